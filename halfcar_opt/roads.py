@@ -1,0 +1,325 @@
+"""Road profiles w(x) [m] along the distance x [m], and the inputs they give the two wheels.
+
+Every road evaluates with ``lib=numpy`` (arrays) and with ``lib=casadi`` (an SX or MX scalar),
+so the same profile feeds a vectorised post-processing step and a CasADi/CVODES integration.
+Conventions: /work/shared/CONVENTIONS.md §1 (front wheel at ``V t``, rear a wheelbase behind).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy
+
+from halfcar_opt.errors import UserError
+
+#: Seed Eq. (9): amplitudes [m] and spatial frequencies [cycles/m] (the seed's "Hz" is a typo).
+SINE_AMPLITUDES = (0.005, 0.003, 0.002, 0.001, 0.0005)
+SINE_FREQUENCIES = (0.1, 0.5, 1.0, 2.0, 10.0)
+
+#: ISO 8608 reference spatial frequency n0 [cycles/m].
+ISO_N0 = 0.1
+#: ISO 8608 geometric-mean displacement PSD Gd(n0) [m^3] per class (each class is 4x the previous).
+ISO_CLASS_GD = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
+#: ISO 8608 spatial band [cycles/m] over which the standard classifies roads.
+ISO_BAND = (0.011, 2.83)
+#: Default number of harmonics in the ISO 8608 superposition (log-spaced over ISO_BAND).
+ISO_COMPONENTS = 200
+
+
+class Road(ABC):
+    """A road profile: height w(x) [m] and slope dw/dx [m/m] at distance x [m]."""
+
+    name: str
+    description: str
+
+    @abstractmethod
+    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+        """Road height w [m] at distance x [m] (numpy array or casadi SX/MX scalar)."""
+
+    @abstractmethod
+    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+        """Road slope dw/dx [m/m] at distance x [m] (numpy array or casadi SX/MX scalar)."""
+
+    @abstractmethod
+    def describe(self) -> dict[str, Any]:
+        """The road's parameters, JSON-serialisable, for reports."""
+
+
+class BumpRoad(Road):
+    """Seed Eq. (8): a Gaussian bump ``w = bh exp(-(x - bp)^2 / (2 (bw/2)^2))``."""
+
+    name = "bump"
+
+    def __init__(self, height: float = 0.03, width: float = 1.0, position: float = 5.0) -> None:
+        """height bh [m], width bw [m] (= 2 standard deviations), position bp [m]."""
+        for label, value in (("bump_height", height), ("bump_width", width),
+                             ("bump_position", position)):
+            if not math.isfinite(value):
+                raise UserError(f"road 'bump': {label} must be a finite number, got {value!r}")
+        if width <= 0:
+            raise UserError(f"road 'bump': bump_width must be > 0 m, got {width!r}")
+        self.bump_height = float(height)
+        self.bump_width = float(width)
+        self.bump_position = float(position)
+        self.description = (f"Gaussian bump (seed Eq. 8), {self.bump_height} m high, "
+                            f"{self.bump_width} m wide, at x = {self.bump_position} m")
+
+    def _sigma2(self) -> float:
+        return (self.bump_width / 2.0) ** 2
+
+    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+        return self.bump_height * lib.exp(-((x - self.bump_position) ** 2) / (2.0 * self._sigma2()))
+
+    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+        return -(x - self.bump_position) / self._sigma2() * self.height(x, lib)
+
+    def describe(self) -> dict[str, Any]:
+        return {"road": self.name, "bump_height_m": self.bump_height,
+                "bump_width_m": self.bump_width, "bump_position_m": self.bump_position}
+
+
+class HarmonicRoad(Road):
+    """A finite sum of sinusoids ``w = sum_i A_i sin(2 pi n_i x + phi_i)`` (n_i in cycles/m)."""
+
+    def __init__(self, amplitudes: Sequence[float], frequencies: Sequence[float],
+                 phases: Sequence[float]) -> None:
+        """amplitudes A_i [m], spatial frequencies n_i [cycles/m], phases phi_i [rad]."""
+        self.amplitudes = numpy.asarray(amplitudes, dtype=float)
+        self.frequencies = numpy.asarray(frequencies, dtype=float)
+        self.phases = numpy.asarray(phases, dtype=float)
+
+    def _terms(self):
+        return zip(self.amplitudes.tolist(), (2.0 * math.pi * self.frequencies).tolist(),
+                   self.phases.tolist(), strict=True)
+
+    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+        # One term at a time: works for casadi scalars and keeps numpy memory at O(len(x)).
+        total = 0.0
+        for amp, k, phi in self._terms():
+            total = total + amp * lib.sin(k * x + phi)
+        return total
+
+    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+        total = 0.0
+        for amp, k, phi in self._terms():
+            total = total + amp * k * lib.cos(k * x + phi)
+        return total
+
+
+class SineRoad(HarmonicRoad):
+    """Seed Eq. (9): the irregular sinusoid, five components with spatial frequencies [cycles/m]."""
+
+    name = "sine"
+
+    def __init__(self, phases: Sequence[float] | None = None) -> None:
+        """phases phi_i [rad], one per component; None means all zero (the documented default)."""
+        phases = numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases
+        super().__init__(SINE_AMPLITUDES, SINE_FREQUENCIES, phases)
+        self.description = ("irregular sinusoid (seed Eq. 9), spatial frequencies "
+                            f"{list(SINE_FREQUENCIES)} cycles/m")
+
+    def describe(self) -> dict[str, Any]:
+        return {"road": self.name, "amplitudes_m": self.amplitudes.tolist(),
+                "spatial_frequencies_cycles_per_m": self.frequencies.tolist(),
+                "phases_rad": self.phases.tolist()}
+
+
+class ISO8608Road(HarmonicRoad):
+    """ISO 8608 random road of a class A..H by harmonic superposition with seeded random phases.
+
+    Displacement PSD (one-sided, spatial) ``Gd(n) = Gd(n0) (n / n0)^-2`` with n0 = 0.1 cycles/m.
+    The band [n_min, n_max] is split into ``components`` log-spaced sub-bands; each contributes one
+    sinusoid at the sub-band's geometric centre whose variance A^2/2 equals the exact integral of
+    Gd over the sub-band, so the profile's variance is ``Gd(n0) n0^2 (1/n_min - 1/n_max)``.
+    """
+
+    name = "iso8608"
+
+    def __init__(self, road_class: str = "C", seed: int = 0, *, band: tuple[float, float] = ISO_BAND,
+                 components: int = ISO_COMPONENTS) -> None:
+        """road_class 'A'..'H'; seed for the phases; band [cycles/m]; number of components."""
+        letter = str(road_class).strip().upper()
+        if letter not in ISO_CLASS_GD:
+            raise UserError(f"road 'iso8608:{road_class}': class must be one letter A..H, "
+                            f"got {road_class!r}")
+        n_min, n_max = (float(v) for v in band)
+        if not 0 < n_min < n_max:
+            raise UserError(f"road 'iso8608': band must satisfy 0 < n_min < n_max, got {band!r}")
+        if int(components) < 1:
+            raise UserError(f"road 'iso8608': components must be >= 1, got {components!r}")
+        self.road_class = letter
+        self.seed = int(seed)
+        self.band = (n_min, n_max)
+        self.gd_n0 = ISO_CLASS_GD[letter]
+        edges = numpy.geomspace(n_min, n_max, int(components) + 1)
+        centres = numpy.sqrt(edges[:-1] * edges[1:])
+        variance = self.gd_n0 * ISO_N0**2 * (1.0 / edges[:-1] - 1.0 / edges[1:])
+        phases = numpy.random.default_rng(self.seed).uniform(0.0, 2.0 * math.pi, centres.size)
+        super().__init__(numpy.sqrt(2.0 * variance), centres, phases)
+        self.description = (f"ISO 8608 class {letter} random road, Gd(n0) = {self.gd_n0:.4g} m^3, "
+                            f"{centres.size} harmonics over {n_min}..{n_max} cycles/m, seed {seed}")
+
+    def psd(self, n: Any) -> numpy.ndarray:
+        """Target one-sided displacement PSD Gd(n) [m^3] at spatial frequency n [cycles/m]."""
+        return self.gd_n0 * (numpy.asarray(n, dtype=float) / ISO_N0) ** -2
+
+    def variance(self) -> float:
+        """Variance of the generated profile [m^2] (sum of A_i^2 / 2)."""
+        return float(numpy.sum(self.amplitudes**2) / 2.0)
+
+    def describe(self) -> dict[str, Any]:
+        return {"road": f"{self.name}:{self.road_class}", "gd_n0_m3": self.gd_n0,
+                "n0_cycles_per_m": ISO_N0, "band_cycles_per_m": list(self.band),
+                "components": int(self.frequencies.size), "seed": self.seed,
+                "rms_m": math.sqrt(self.variance())}
+
+
+class CsvRoad(Road):
+    """A measured road from a CSV with columns ``x`` [m] (strictly increasing) and ``w`` [m].
+
+    Linear interpolation between samples; outside the x range the end heights are held (slope 0).
+    At a sample point the slope is that of the segment to its right.
+    With ``lib=casadi`` the road is a ``casadi.interpolant('linear')`` on a clamped x; in CasADi 3.8
+    this evaluates on both SX (as a call node) and MX, and CVODES integrates through it. The kinks at
+    the samples are not smooth: expect the integrator to take short steps there.
+    """
+
+    name = "csv"
+
+    def __init__(self, path: str | Path) -> None:
+        """path to the CSV file (header row with at least ``x`` and ``w``)."""
+        import casadi
+        import pandas
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise UserError(f"road file '{self.path}': no such file")
+        try:
+            frame = pandas.read_csv(self.path)
+        except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
+            raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
+        frame.columns = [str(c).strip() for c in frame.columns]
+        missing = [c for c in ("x", "w") if c not in frame.columns]
+        if missing:
+            raise UserError(f"road file '{self.path}': missing column(s) {missing}; expected a header "
+                            f"with 'x' [m] and 'w' [m], found {list(frame.columns)}")
+        columns = {}
+        for col in ("x", "w"):
+            values = pandas.to_numeric(frame[col], errors="coerce").to_numpy(dtype=float)
+            bad = numpy.flatnonzero(~numpy.isfinite(values))
+            if bad.size:
+                line = int(bad[0]) + 2  # header is line 1
+                raise UserError(f"road file '{self.path}': line {line}, column '{col}': value "
+                                f"{frame[col].iloc[bad[0]]!r} is not a finite number")
+            columns[col] = values
+        x, w = columns["x"], columns["w"]
+        if x.size < 2:
+            raise UserError(f"road file '{self.path}': need at least 2 data rows, found {x.size}")
+        step = numpy.diff(x)
+        if numpy.any(step <= 0):
+            i = int(numpy.flatnonzero(step <= 0)[0]) + 1
+            raise UserError(f"road file '{self.path}': line {i + 2}, column 'x': distance {x[i]} "
+                            f"does not increase (previous {x[i - 1]}); 'x' must be strictly increasing")
+        self.x, self.w = x, w
+        self._slope_knots = numpy.append(numpy.diff(w) / step, 0.0)
+        sym = casadi.MX.sym("x")
+        clamped = casadi.fmin(casadi.fmax(sym, x[0]), x[-1])
+        interp = casadi.interpolant("road_csv", "linear", [x.tolist()], w.tolist())
+        self._cas_height = casadi.Function("road_csv_w", [sym], [interp(clamped)])
+        self._cas_slope = casadi.Function("road_csv_dw", [sym],
+                                          [casadi.jacobian(interp(clamped), sym)])
+        self.description = (f"measured road from {self.path.name}: {x.size} samples, "
+                            f"x = {x[0]}..{x[-1]} m, linear interpolation, ends held")
+
+    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+        if lib is numpy:
+            return numpy.interp(x, self.x, self.w)
+        return self._cas_height(x)
+
+    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+        if lib is numpy:
+            xa = numpy.asarray(x, dtype=float)
+            idx = numpy.clip(numpy.searchsorted(self.x, xa, side="right") - 1, 0, self.x.size - 1)
+            inside = (xa >= self.x[0]) & (xa < self.x[-1])
+            return numpy.where(inside, self._slope_knots[idx], 0.0)
+        return self._cas_slope(x)
+
+    def describe(self) -> dict[str, Any]:
+        return {"road": self.name, "path": str(self.path), "samples": int(self.x.size),
+                "x_range_m": [float(self.x[0]), float(self.x[-1])],
+                "interpolation": "linear", "outside_range": "hold end values"}
+
+
+def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndarray:
+    count = len(SINE_AMPLITUDES)
+    if phases is None:
+        return numpy.zeros(count)
+    if isinstance(phases, str):
+        if phases.strip().lower() == "random":
+            return numpy.random.default_rng(seed).uniform(0.0, 2.0 * math.pi, count)
+        parts = [p for p in re.split(r"[,\s]+", phases.strip()) if p]
+    else:
+        parts = list(phases)
+    try:
+        values = numpy.array([float(p) for p in parts], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"road 'sine': phases must be 'random' or {count} numbers [rad], "
+                        f"got {phases!r}") from exc
+    if values.size != count or not numpy.all(numpy.isfinite(values)):
+        raise UserError(f"road 'sine': phases must be 'random' or {count} finite numbers [rad] "
+                        f"(one per component, f = {list(SINE_FREQUENCIES)} cycles/m), got {phases!r}")
+    return values
+
+
+def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
+               bump_position: float = 5.0, phases: str | Sequence[float] | None = None,
+               seed: int = 0) -> Road:
+    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>" | <path to CSV>``.
+
+    bump_* in metres; phases for "sine": None (zeros), "random" (seeded uniform [0, 2 pi)) or five
+    numbers [rad]; seed drives random sine phases and the ISO 8608 phases.
+    """
+    spec = str(text).strip()
+    key = spec.lower()
+    if key == "bump":
+        return BumpRoad(bump_height, bump_width, bump_position)
+    if key == "sine":
+        return SineRoad(_parse_phases(phases, seed))
+    if key.startswith("iso8608"):
+        _, _, letter = spec.partition(":")
+        if not letter:
+            raise UserError(f"road '{spec}': give the ISO 8608 class as 'iso8608:<A..H>', "
+                            "for example 'iso8608:C'")
+        return ISO8608Road(letter, seed)
+    path = Path(spec)
+    if path.is_file():
+        return CsvRoad(path)
+    raise UserError(f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') "
+                    "and no such CSV file")
+
+
+def wheel_inputs(road: Road, speed: float, wheelbase: float, t: Any,
+                 lib: ModuleType = numpy) -> dict[str, Any]:
+    """Road under each tyre at time t [s] for forward speed [m/s] and wheelbase l_1 + l_2 [m].
+
+    Returns heights [m] and their time derivatives [m/s]: front w(V t), rear w(V t - wheelbase).
+    """
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"speed must be a finite number > 0 m/s, got {speed!r}")
+    if not (math.isfinite(wheelbase) and wheelbase >= 0):
+        raise UserError(f"wheelbase must be a finite number >= 0 m, got {wheelbase!r}")
+    x_front = speed * t
+    x_rear = speed * t - wheelbase
+    return {
+        "road_front": road.height(x_front, lib),
+        "road_rear": road.height(x_rear, lib),
+        "road_front_dot": speed * road.slope(x_front, lib),
+        "road_rear_dot": speed * road.slope(x_rear, lib),
+    }

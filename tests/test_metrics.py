@@ -1,0 +1,137 @@
+"""Metrics: RMS/peak, settling time, ISO 2631-1 Wk weighting, Welch PSD, damper power."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import signal
+
+from halfcar_opt import metrics
+from halfcar_opt.errors import UserError
+
+# ISO 2631-1:1997 Table 3, weighting Wk (x1000) at the one-third-octave bands 0.5..80 Hz
+# (band numbers -3..19; the table is computed at the exact centres 10^(n/10) Hz). Transcribed
+# from the standard as reproduced in public copies; the filter parameters come from ISO 8041:2005
+# Table 3 (reproduced in the Larson Davis HVM200 reference manual, Table 3.1).
+ISO2631_WK_TABLE = {
+    -3: 418, -2: 459, -1: 477, 0: 482, 1: 484, 2: 494, 3: 531, 4: 631, 5: 804, 6: 967,
+    7: 1039, 8: 1054, 9: 1036, 10: 988, 11: 902, 12: 768, 13: 636, 14: 513, 15: 405,
+    16: 314, 17: 246, 18: 186, 19: 132,
+}
+
+
+def test_rms_peak_trivial():
+    assert metrics.rms([3.0, -3.0, 3.0, -3.0]) == pytest.approx(3.0)
+    assert metrics.rms([1.0, 2.0, 3.0]) == pytest.approx(math.sqrt(14 / 3))
+    assert metrics.peak([1.0, -4.0, 2.0]) == 4.0
+    t = np.linspace(0, 1, 10001)
+    assert metrics.rms(2.0 * np.sin(2 * np.pi * 5 * t[:-1])) == pytest.approx(math.sqrt(2), rel=1e-9)
+
+
+def test_channel_summary():
+    df = pd.DataFrame({"t": [0.0, 0.1, 0.2, 0.3], "body_acc": [1.0, -1.0, 1.0, -1.0],
+                       "defl_front": [0.0, 0.02, 0.04, 0.02]})
+    out = metrics.channel_summary(df)
+    assert list(out.index) == ["body_acc", "defl_front"]
+    assert out.loc["body_acc", "rms"] == pytest.approx(1.0)
+    assert out.loc["defl_front", "peak"] == pytest.approx(0.04)
+    assert out.loc["defl_front", "mean"] == pytest.approx(0.02)
+
+
+@pytest.mark.parametrize("band_num", sorted(ISO2631_WK_TABLE))
+def test_wk_gain_matches_iso_table(band_num):
+    f = 10.0 ** (band_num / 10.0)
+    assert metrics.wk_gain(f) == pytest.approx(ISO2631_WK_TABLE[band_num] / 1000.0, rel=0.02)
+
+
+def test_wk_gain_shape():
+    # band-limited: zero at DC, falls off beyond 100 Hz; maximum near 6.3 Hz
+    f = np.logspace(-2, 3, 2001)
+    g = metrics.wk_gain(f)
+    assert g[0] < 1e-3
+    assert f[np.argmax(g)] == pytest.approx(6.3, rel=0.2)
+    assert metrics.wk_gain(400.0) < 0.003
+
+
+@pytest.mark.parametrize("fs", [100.0, 1000.0])
+# integer and non-integer numbers of periods in the 60 s record (the latter leak in the FFT)
+@pytest.mark.parametrize("freq", [0.8, 2.0, 8.0, 31.5, 0.77, 2.013, 5.13, 16.7])
+def test_weighted_rms_of_sine(fs, freq):
+    t = np.arange(0.0, 60.0, 1.0 / fs)
+    amp = 1.7
+    acc = amp * np.sin(2 * np.pi * freq * t + 0.3)
+    expected = amp / math.sqrt(2.0) * metrics.wk_gain(freq)
+    assert metrics.wk_weighted_rms(t, acc) == pytest.approx(expected, rel=0.01)
+
+
+@pytest.mark.parametrize("fs", [400.0, 1000.0])
+def test_digital_wk_filter_matches_analog(fs):
+    freqs = 10.0 ** (np.arange(-3, 20) / 10.0)
+    freqs = freqs[freqs <= fs / 5]
+    _, h = signal.sosfreqz(metrics.iso2631_wk_sos(fs), worN=freqs, fs=fs)
+    tol = 0.02 if fs >= 1000 else 0.10
+    np.testing.assert_allclose(np.abs(h), metrics.wk_gain(freqs), rtol=tol)
+    b, a = metrics.iso2631_wk_filter(fs)
+    _, h_ba = signal.freqz(b, a, worN=freqs, fs=fs)
+    # the single (b, a) polynomial loses a little accuracy to rounding near z = 1 (0.4 Hz poles)
+    np.testing.assert_allclose(np.abs(h_ba), np.abs(h), rtol=2e-3)
+    # time domain: steady-state sine through sosfilt
+    t = np.arange(0.0, 40.0, 1.0 / fs)
+    y = signal.sosfilt(metrics.iso2631_wk_sos(fs), np.sin(2 * np.pi * 4.0 * t))
+    steady = y[t > 20.0]
+    assert metrics.rms(steady) == pytest.approx(metrics.wk_gain(4.0) / math.sqrt(2), rel=0.01)
+
+
+def test_welch_white_noise_integrates_to_variance():
+    rng = np.random.default_rng(0)
+    fs = 500.0
+    x = rng.normal(0.0, 0.7, 200_000)
+    t = np.arange(x.size) / fs
+    f, pxx = metrics.welch_psd(t, x)
+    assert np.trapezoid(pxx, f) == pytest.approx(np.var(x), rel=0.02)
+    # white: flat at sigma^2 / (fs/2)
+    assert np.median(pxx) == pytest.approx(0.49 / (fs / 2), rel=0.05)
+
+
+def test_settling_time_of_exponential_decay():
+    tau, t_event = 0.3, 1.0
+    t = np.arange(0.0, 5.0, 1e-3)
+    x = np.where(t >= t_event, 0.05 * np.exp(-(t - t_event) / tau), 0.0)
+    assert metrics.settling_time(t, x, t_event=t_event) == pytest.approx(tau * math.log(20), rel=1e-3)
+    assert metrics.settling_time(t, x, t_event=t_event, band=0.05 * 0.01) == pytest.approx(
+        tau * math.log(100), rel=1e-3)
+    # still outside the band at the end of the record: nan
+    short = t < 1.5
+    assert math.isnan(metrics.settling_time(t[short], x[short], t_event=t_event, band=1e-4))
+
+
+def test_settling_time_of_damped_oscillation_uses_last_exit():
+    # x = exp(-a t) cos(w t): band crossed for the last time on the last lobe above the band
+    a, w = 1.0, 2 * np.pi * 2.0
+    t = np.arange(0.0, 10.0, 1e-4)
+    x = np.exp(-a * t) * np.cos(w * t)
+    ts = metrics.settling_time(t, x, t_event=0.0, fraction=0.05)
+    after = np.abs(x[t >= ts + 1e-3])
+    assert np.all(after <= 0.05 + 1e-9)
+    assert np.abs(x[t >= ts - 0.01]).max() > 0.05  # it was outside just before
+    assert ts <= math.log(20) / a + 1e-6  # not later than the envelope's settling time
+
+
+def test_damper_power():
+    force = np.array([100.0, -50.0, 0.0])
+    vel = np.array([0.1, -0.2, 0.3])
+    np.testing.assert_allclose(metrics.damper_power(force, vel), [10.0, 10.0, 0.0])
+    assert metrics.mean_damper_power(force, vel) == pytest.approx(20.0 / 3)
+    # a linear damper c v absorbs c <v^2>
+    t = np.linspace(0, 1, 1001)[:-1]
+    v = 0.2 * np.sin(2 * np.pi * 3 * t)
+    assert metrics.mean_damper_power(2417.42 * v, v) == pytest.approx(2417.42 * 0.02, rel=1e-9)
+
+
+def test_non_uniform_time_is_user_error():
+    t = np.array([0.0, 0.1, 0.2, 0.35, 0.4])
+    with pytest.raises(UserError, match="uniformly sampled"):
+        metrics.wk_weighted_rms(t, np.zeros(5))
