@@ -1,0 +1,219 @@
+"""Lagrangian derivation of a spec's equations of motion with SymPy.
+
+Kinetic energy ``T`` of vertically moving rigid bodies (heave and small rotations about
+body axes), potential energy ``V`` of gravity and of conservative elements (forces that
+depend on the deflection alone and are polynomial in it), generalised forces of every other
+element by virtual work, then Lagrange's equations
+
+    d/dt(dL/dq') - dL/dq = Q,   L = T - V,
+
+put in the form ``M(q) q'' = f(q, q', u, F)``, solved for the explicit first-order system
+``x' = [q'; M^-1 f]``.  Also: outputs with every placeholder substituted, the static
+equilibrium under gravity, and the Jacobians that linearise the model about it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from derive.spec import Element, Spec, sym
+
+
+@dataclass
+class Derived:
+    """Everything the code generators need, as SymPy expressions over x, u, F and p."""
+
+    spec: Spec
+    q: list[sp.Symbol]
+    qd: list[sp.Symbol]
+    inputs: list[sp.Symbol]
+    ports: list[sp.Symbol]
+    params: list[sp.Symbol]
+    kinetic: sp.Expr
+    potential: sp.Expr
+    gen_forces: sp.Matrix
+    mass_matrix: sp.Matrix
+    forcing: sp.Matrix
+    qdd: sp.Matrix
+    rhs: sp.Matrix
+    port_kinematics: sp.Matrix
+    outputs: sp.Matrix
+    static_residual: sp.Matrix
+    equilibrium: sp.Matrix | None
+    conservative: list[str]
+
+    @property
+    def states(self) -> list[sp.Symbol]:
+        """State vector x = [q; q']."""
+        return [*self.q, *self.qd]
+
+    def jacobians(self) -> dict[str, sp.Matrix]:
+        """A = df/dx, B_u = df/du, B_F = df/dF, C = dy/dx, D_u = dy/du, D_F = dy/dF."""
+        x = sp.Matrix(self.states)
+        u = sp.Matrix(self.inputs)
+        f = sp.Matrix(self.ports)
+        return {
+            "A": self.rhs.jacobian(x),
+            "B_u": self.rhs.jacobian(u) if self.inputs else sp.zeros(len(x), 0),
+            "B_F": self.rhs.jacobian(f) if self.ports else sp.zeros(len(x), 0),
+            "C": self.outputs.jacobian(x),
+            "D_u": self.outputs.jacobian(u) if self.inputs else sp.zeros(len(self.outputs), 0),
+            "D_F": self.outputs.jacobian(f) if self.ports else sp.zeros(len(self.outputs), 0),
+        }
+
+
+class _Kinematics:
+    """Time derivatives along the motion: q' for q, u' for inputs, q'' placeholders."""
+
+    def __init__(self, spec: Spec):
+        self.q = [sym(c.name) for c in spec.coordinates]
+        self.qd = [sym(f"{c.name}_dot") for c in spec.coordinates]
+        self.qdd = [sym(f"{c.name}_ddot") for c in spec.coordinates]
+        self.u = [sym(i.name) for i in spec.inputs]
+        self.ud = [sym(f"{i.name}_dot") for i in spec.inputs]
+
+    def dt(self, expr: sp.Expr) -> sp.Expr:
+        """Total time derivative of an expression of q, q' and u (inputs' rates are symbols)."""
+        pairs = [*zip(self.q, self.qd, strict=True), *zip(self.qd, self.qdd, strict=True),
+                 *zip(self.u, self.ud, strict=True)]
+        return sp.Add(*(sp.diff(expr, a) * b for a, b in pairs if expr.has(a)))
+
+
+def _height(spec: Spec, name: str) -> sp.Expr:
+    """Vertical position [m] of a named point, coordinate or input; ``ground`` is 0."""
+    if name == "ground":
+        return sp.Integer(0)
+    for p in spec.points:
+        if p.name == name:
+            return p.expr
+    return spec.symbols[name]
+
+
+def _element_kinematics(spec: Spec, kin: _Kinematics, e: Element) -> tuple[sp.Expr, sp.Expr]:
+    """(d, v): deflection (compression positive) and its rate, or (z, z') for a point force."""
+    if e.type == "force":
+        z = _height(spec, e.at)
+        return z, kin.dt(z)
+    d = _height(spec, e.bottom) - _height(spec, e.top)
+    return d, kin.dt(d)
+
+
+def _is_conservative(e: Element) -> bool:
+    if e.port or e.force is None or e.type == "force":
+        return False
+    d = sym("d")
+    return sym("v") not in e.force.free_symbols and e.force.is_polynomial(d)
+
+
+def derive(spec: Spec) -> Derived:
+    """Derive the equations of motion of ``spec``."""
+    kin = _Kinematics(spec)
+    local_d, local_v = sym("d"), sym("v")
+
+    kinetic = sp.Integer(0)
+    potential = sp.Integer(0)
+    for body in spec.bodies:
+        kinetic += body.mass * kin.dt(body.z) ** 2 / 2
+        for rot in body.rotations:
+            kinetic += rot.inertia * kin.dt(rot.angle) ** 2 / 2
+        if spec.gravity is not None:
+            potential += body.mass * spec.gravity * body.z
+
+    ports = [sym(f"F_{e.name}") for e in spec.ports]
+    element_subs: dict[sp.Symbol, sp.Expr] = {}
+    gen_forces = sp.zeros(len(kin.q), 1)
+    port_kin = []
+    conservative = []
+    for e in spec.elements:
+        d, v = _element_kinematics(spec, kin, e)
+        force = sym(f"F_{e.name}") if e.port else e.force.subs({local_d: d, local_v: v})
+        if e.type != "force":
+            element_subs[sym(f"d_{e.name}")] = d
+            element_subs[sym(f"v_{e.name}")] = v
+        element_subs[sym(f"F_{e.name}")] = force
+        if e.port:
+            port_kin += [d, v]
+        if _is_conservative(e):
+            s = sp.Dummy("s")
+            potential += sp.integrate(e.force.subs(local_d, s), (s, 0, d))
+            conservative.append(e.name)
+            continue
+        # virtual work: two-point elements do -F dd, point forces F dz
+        sign = 1 if e.type == "force" else -1
+        for i, qi in enumerate(kin.q):
+            gen_forces[i] += sign * force * sp.diff(d, qi)
+
+    lagrangian = kinetic - potential
+    eom = sp.Matrix([
+        kin.dt(sp.diff(lagrangian, qdi)) - sp.diff(lagrangian, qi) - gen_forces[i]
+        for i, (qi, qdi) in enumerate(zip(kin.q, kin.qd, strict=True))
+    ])
+    mass_matrix = eom.jacobian(sp.Matrix(kin.qdd))
+    zero_acc = dict.fromkeys(kin.qdd, 0)
+    forcing = (-eom.subs(zero_acc)).applyfunc(sp.expand)
+    mass_matrix = mass_matrix.applyfunc(sp.expand)
+    if mass_matrix.is_diagonal():
+        qdd = sp.Matrix([forcing[i] / mass_matrix[i, i] for i in range(len(kin.q))])
+    else:
+        qdd = mass_matrix.LUsolve(forcing)
+    rhs = sp.Matrix([*kin.qd, *qdd])
+
+    outputs = _outputs(spec, kin, qdd, element_subs)
+    static = forcing.subs({**dict.fromkeys(kin.qd, 0), **dict.fromkeys(kin.u, 0),
+                           **dict.fromkeys(kin.ud, 0), **dict.fromkeys(ports, 0)})
+    used_inputs = _used_inputs(kin, [rhs, outputs, sp.Matrix(port_kin)])
+    return Derived(
+        spec=spec,
+        q=kin.q,
+        qd=kin.qd,
+        inputs=used_inputs,
+        ports=ports,
+        params=[spec.symbols[p.name] for p in spec.parameters],
+        kinetic=sp.expand(kinetic),
+        potential=sp.expand(potential),
+        gen_forces=gen_forces,
+        mass_matrix=mass_matrix,
+        forcing=forcing,
+        qdd=qdd,
+        rhs=rhs,
+        port_kinematics=sp.Matrix(port_kin),
+        outputs=outputs,
+        static_residual=static,
+        equilibrium=_linear_equilibrium(static, kin.q),
+        conservative=conservative,
+    )
+
+
+def _outputs(spec: Spec, kin: _Kinematics, qdd: sp.Matrix,
+             element_subs: dict[sp.Symbol, sp.Expr]) -> sp.Matrix:
+    acc = dict(zip(kin.qdd, qdd, strict=True))
+    subs: dict[sp.Symbol, sp.Expr] = dict(acc)
+    for p in spec.points:
+        subs[sym(f"{p.name}_dot")] = kin.dt(p.expr)
+        subs[sym(f"{p.name}_ddot")] = kin.dt(kin.dt(p.expr)).subs(acc)
+    for key, value in element_subs.items():
+        subs[key] = value.subs(acc)
+    return sp.Matrix([o.expr.subs(subs) for o in spec.outputs]) if spec.outputs else sp.zeros(0, 1)
+
+
+def _used_inputs(kin: _Kinematics, exprs: list[sp.Matrix]) -> list[sp.Symbol]:
+    """Declared inputs, then the rates of those whose derivative appears anywhere."""
+    free: set[sp.Symbol] = set()
+    for m in exprs:
+        free |= m.free_symbols
+    return [*kin.u, *(ud for ud in kin.ud if ud in free)]
+
+
+def _linear_equilibrium(static: sp.Matrix, q: list[sp.Symbol]) -> sp.Matrix | None:
+    """Closed-form static equilibrium when the static forces are affine in q, else None."""
+    jac = static.jacobian(sp.Matrix(q))
+    if any(jac.has(qi) for qi in q) or jac.has(sp.Max, sp.Min, sp.Abs, sp.sign):
+        return None
+    offset = static.subs(dict.fromkeys(q, 0))
+    try:
+        sol = jac.LUsolve(-offset)
+    except (ValueError, ZeroDivisionError):
+        return None
+    return sol.applyfunc(sp.factor)

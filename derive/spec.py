@@ -1,0 +1,491 @@
+"""Declarative model specs: read a TOML file, validate it, and parse its expressions safely.
+
+A spec names parameters, generalised coordinates, inputs, body points, bodies (mass, vertical
+position of the centre of gravity, rotations with inertias), gravity, two-point force elements
+(springs, dampers, tyres; compression positive, see CONVENTIONS §1), point forces, and outputs.
+Every message for a malformed spec names the file, the key, the line where it can be found,
+and what was expected.  See ``docs/spec_format.md``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import keyword
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import sympy as sp
+
+from derive import SPEC_DIR
+from derive.errors import SpecError
+from derive.expressions import FUNCTIONS, ExpressionError, parse_expression
+
+ELEMENT_TYPES = ("spring", "damper", "tyre", "force")
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_C_KEYWORDS = {
+    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum",
+    "extern", "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict", "return",
+    "short", "signed", "sizeof", "static", "struct", "switch", "typedef", "union", "unsigned", "void",
+    "volatile", "while", "main", "exp", "log", "pow", "fabs", "fmax", "fmin", "sqrt", "NAN", "INFINITY",
+}
+_RESERVED = set(FUNCTIONS) | {"pi", "d", "v", "t", "fn", "ground"} | set(keyword.kwlist) | _C_KEYWORDS
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A named constant with its default value and unit."""
+
+    name: str
+    value: float
+    unit: str
+    description: str
+    bounds: tuple[float, float] | None
+
+
+@dataclass(frozen=True)
+class Quantity:
+    """A coordinate or an input: a named signal with its unit."""
+
+    name: str
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
+class Point:
+    """A named point whose vertical position [m] is an expression of the coordinates."""
+
+    name: str
+    expr: sp.Expr
+    description: str
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """A rotational degree of freedom of a body: angle expression [rad] and inertia [kg m^2]."""
+
+    angle: sp.Expr
+    inertia: sp.Expr
+
+
+@dataclass(frozen=True)
+class Body:
+    """A rigid body moving vertically: mass [kg], CG height expression [m], rotations."""
+
+    name: str
+    mass: sp.Expr
+    z: sp.Expr
+    rotations: tuple[Rotation, ...]
+
+
+@dataclass(frozen=True)
+class Element:
+    """A force element.
+
+    Two-point elements (spring, damper, tyre) act between ``top`` and ``bottom`` with
+    deflection ``d = z_bottom - z_top`` (compression positive) and force ``F(d, v) > 0``
+    pushing ``top`` up and ``bottom`` down.  A ``force`` element applies ``F`` upwards at
+    point ``at``.  A port element's force is chosen at run time (damper law, optimiser).
+    """
+
+    name: str
+    type: str
+    top: str | None
+    bottom: str | None
+    at: str | None
+    force: sp.Expr | None
+    port: bool
+    description: str
+
+
+@dataclass(frozen=True)
+class Output:
+    """A named output channel: an expression, its unit, and whether it is reported about equilibrium."""
+
+    name: str
+    expr: sp.Expr
+    unit: str
+    description: str
+    from_equilibrium: bool
+
+
+@dataclass
+class Spec:
+    """A validated model spec; expressions are SymPy objects over :attr:`symbols`."""
+
+    name: str
+    description: str
+    notes: str
+    path: Path
+    sha256: str
+    parameters: list[Parameter]
+    coordinates: list[Quantity]
+    inputs: list[Quantity]
+    points: list[Point]
+    bodies: list[Body]
+    gravity: sp.Expr | None
+    elements: list[Element]
+    outputs: list[Output]
+    symbols: dict[str, sp.Symbol] = field(default_factory=dict)
+
+    @property
+    def ports(self) -> list[Element]:
+        """Elements whose force is an input of the generated model, in spec order."""
+        return [e for e in self.elements if e.port]
+
+    def parameter(self, name: str) -> Parameter:
+        """The parameter called ``name``."""
+        return next(p for p in self.parameters if p.name == name)
+
+    def defaults(self) -> dict[sp.Symbol, float]:
+        """Substitution map of every parameter symbol to its default value."""
+        return {self.symbols[p.name]: p.value for p in self.parameters}
+
+
+def sym(name: str) -> sp.Symbol:
+    """The SymPy symbol used for ``name`` everywhere in the derivation."""
+    return sp.Symbol(name, real=True)
+
+
+def resolve_spec_path(name_or_path: str | Path) -> Path:
+    """A shipped spec name (``halfcar``) or a path to a TOML file."""
+    candidate = Path(name_or_path)
+    if candidate.suffix == ".toml" or candidate.exists() or "/" in str(name_or_path):
+        if not candidate.exists():
+            raise SpecError(f"{candidate}: spec file not found")
+        return candidate
+    shipped = SPEC_DIR / f"{name_or_path}.toml"
+    if not shipped.exists():
+        names = ", ".join(sorted(p.stem for p in SPEC_DIR.glob("*.toml")))
+        raise SpecError(f"unknown spec '{name_or_path}': expected a path to a .toml file or one of: {names}")
+    return shipped
+
+
+def load_spec(name_or_path: str | Path) -> Spec:
+    """Read, validate and parse a spec; raises :class:`SpecError` with file, key and line."""
+    path = resolve_spec_path(name_or_path)
+    raw_bytes = path.read_bytes()
+    text = raw_bytes.decode("utf-8", errors="replace")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: TOML syntax error: {exc}") from None
+    return _Reader(path, text, data, hashlib.sha256(raw_bytes).hexdigest()).read()
+
+
+class _Reader:
+    """Builds a :class:`Spec` from parsed TOML, with located error messages."""
+
+    def __init__(self, path: Path, text: str, data: dict[str, Any], digest: str):
+        self.path = path
+        self.lines = text.splitlines()
+        self.data = data
+        self.digest = digest
+        self.symbols: dict[str, sp.Symbol] = {}
+        self.kinds: dict[str, str] = {}
+
+    # -- error helpers -------------------------------------------------------------
+    def fail(self, key: str, message: str) -> SpecError:
+        line = self._line_of(key)
+        where = f"{self.path}:{line}" if line else str(self.path)
+        return SpecError(f"{where}: [{key}] {message}")
+
+    def _line_of(self, key: str) -> int | None:
+        """Best-effort 1-based line of a dotted key such as ``bodies.body.mass``."""
+        parts = key.split(".")
+        for split in range(len(parts), 0, -1):
+            table, rest = ".".join(parts[:split]), parts[split:]
+            header = re.compile(r"^\s*\[\[?\s*" + re.escape(table) + r"\s*\]\]?\s*(#.*)?$")
+            for i, line in enumerate(self.lines):
+                if header.match(line):
+                    if not rest:
+                        return i + 1
+                    keyline = re.compile(r"^\s*" + re.escape(rest[0]) + r"\s*=")
+                    for j in range(i + 1, len(self.lines)):
+                        if self.lines[j].lstrip().startswith("["):
+                            break
+                        if keyline.match(self.lines[j]):
+                            return j + 1
+                    return i + 1
+        return None
+
+    def expr(self, key: str, value: Any, namespace: dict[str, sp.Expr]) -> sp.Expr:
+        try:
+            return parse_expression(value, namespace)
+        except ExpressionError as exc:
+            col = f" (column {exc.col + 1} of the expression)" if exc.col is not None else ""
+            raise self.fail(key, f"{exc}{col}") from None
+
+    def table(self, key: str, required: bool = True) -> dict[str, Any]:
+        value = self.data.get(key)
+        if value is None:
+            if required:
+                raise self.fail(key, f"missing table [{key}]")
+            return {}
+        if not isinstance(value, dict):
+            raise self.fail(key, f"expected a table, got {type(value).__name__}")
+        return value
+
+    def declare(self, key: str, name: str, kind: str) -> sp.Symbol:
+        if not _NAME.match(name):
+            raise self.fail(key, f"name '{name}' is not valid: use letters, digits and '_', starting with a letter")
+        if name in _RESERVED:
+            raise self.fail(key, f"name '{name}' is reserved (function or local variable name)")
+        if name in self.kinds:
+            raise self.fail(key, f"duplicate name '{name}': already used as a {self.kinds[name]}")
+        self.kinds[name] = kind
+        self.symbols[name] = sym(name)
+        return self.symbols[name]
+
+    @staticmethod
+    def check_keys(reader: _Reader, key: str, entry: dict[str, Any], allowed: set[str]) -> None:
+        for k in entry:
+            if k not in allowed:
+                raise reader.fail(f"{key}.{k}", f"unknown key '{k}' (expected one of: {', '.join(sorted(allowed))})")
+
+    def entry(self, key: str, value: Any, allowed: set[str]) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(key, f"expected a table such as {{ unit = \"m\", description = \"...\" }}, got {value!r}")
+        self.check_keys(self, key, value, allowed)
+        return value
+
+    def string(self, key: str, value: Any, default: str | None = None) -> str:
+        if value is None and default is not None:
+            return default
+        if not isinstance(value, str):
+            raise self.fail(key, f"expected a string, got {value!r}")
+        return value
+
+    # -- sections ------------------------------------------------------------------
+    def read(self) -> Spec:
+        self.check_keys(self, "(top level)", self.data,
+                        {"model", "parameters", "coordinates", "inputs", "points", "bodies",
+                         "gravity", "elements", "outputs"})
+        model = self.table("model")
+        self.check_keys(self, "model", model, {"name", "description", "notes"})
+        name = self.string("model.name", model.get("name"))
+        if not re.match(r"^[a-z][a-z0-9_]*$", name):
+            raise self.fail("model.name", f"'{name}' must be lower-case letters, digits and '_' (it names generated files)")
+        parameters = self.read_parameters()
+        coordinates = self.read_quantities("coordinates", "coordinate", required=True)
+        inputs = self.read_quantities("inputs", "input", required=False)
+        points = self.read_points()
+        elements_raw = self.table("elements", required=False)
+        bodies = self.read_bodies()
+        gravity = self.read_gravity()
+        elements = self.read_elements(elements_raw)
+        outputs = self.read_outputs(elements)
+        spec = Spec(
+            name=name,
+            description=self.string("model.description", model.get("description"), ""),
+            notes=self.string("model.notes", model.get("notes"), ""),
+            path=self.path,
+            sha256=self.digest,
+            parameters=parameters,
+            coordinates=coordinates,
+            inputs=inputs,
+            points=points,
+            bodies=bodies,
+            gravity=gravity,
+            elements=elements,
+            outputs=outputs,
+            symbols=dict(self.symbols),
+        )
+        self.check_coordinates_in_energy(spec)
+        return spec
+
+    def read_parameters(self) -> list[Parameter]:
+        out = []
+        for pname, value in self.table("parameters").items():
+            key = f"parameters.{pname}"
+            entry = self.entry(key, value, {"value", "unit", "description", "bounds"})
+            if "value" not in entry:
+                raise self.fail(key, "missing 'value' (a number)")
+            val = entry["value"]
+            if isinstance(val, bool) or not isinstance(val, int | float):
+                raise self.fail(f"{key}.value", f"expected a number, got {val!r}")
+            bounds = entry.get("bounds")
+            if bounds is not None:
+                ok = (isinstance(bounds, list) and len(bounds) == 2
+                      and all(isinstance(b, int | float) and not isinstance(b, bool) for b in bounds))
+                if not ok or not bounds[0] < bounds[1]:
+                    raise self.fail(f"{key}.bounds", f"expected [lower, upper] with lower < upper, got {bounds!r}")
+                if not bounds[0] <= val <= bounds[1]:
+                    raise self.fail(f"{key}.value", f"value {val} lies outside its bounds {bounds}")
+                bounds = (float(bounds[0]), float(bounds[1]))
+            self.declare(key, pname, "parameter")
+            out.append(Parameter(pname, float(val), self.string(f"{key}.unit", entry.get("unit"), ""),
+                                 self.string(f"{key}.description", entry.get("description"), ""), bounds))
+        return out
+
+    def read_quantities(self, section: str, kind: str, required: bool) -> list[Quantity]:
+        table = self.table(section, required=required)
+        if required and not table:
+            raise self.fail(section, f"at least one {kind} is required")
+        out = []
+        for qname, value in table.items():
+            key = f"{section}.{qname}"
+            entry = self.entry(key, value, {"unit", "description"})
+            self.declare(key, qname, kind)
+            out.append(Quantity(qname, self.string(f"{key}.unit", entry.get("unit"), ""),
+                                self.string(f"{key}.description", entry.get("description"), "")))
+        if section == "coordinates":
+            for q in out:
+                self.declare(f"{section}.{q.name}", f"{q.name}_dot", "coordinate rate")
+        return out
+
+    def namespace(self, *kinds: str) -> dict[str, sp.Expr]:
+        return {n: self.symbols[n] for n, k in self.kinds.items() if k in kinds}
+
+    def read_points(self) -> list[Point]:
+        out = []
+        ns = self.namespace("parameter", "coordinate")
+        for pname, value in self.table("points", required=False).items():
+            key = f"points.{pname}"
+            entry = self.entry(key, value, {"expr", "description"})
+            if "expr" not in entry:
+                raise self.fail(key, "missing 'expr' (the point's height as an expression of the coordinates)")
+            expr = self.expr(f"{key}.expr", entry["expr"], {**ns, **{p.name: p.expr for p in out}})
+            self.declare(key, pname, "point")
+            out.append(Point(pname, expr, self.string(f"{key}.description", entry.get("description"), "")))
+        self.point_exprs = {p.name: p.expr for p in out}
+        return out
+
+    def geometry_namespace(self) -> dict[str, sp.Expr]:
+        return {**self.namespace("parameter", "coordinate"), **self.point_exprs}
+
+    def positive_at_defaults(self, key: str, expr: sp.Expr, what: str) -> None:
+        defaults = {self.symbols[n]: self.param_values[n] for n in self.param_values}
+        value = expr.subs(defaults)
+        if value.free_symbols:
+            raise self.fail(key, f"{what} must be made of parameters only, got '{expr}'")
+        if not float(value) > 0:
+            raise self.fail(key, f"{what} must be positive, got {float(value):g} at the default parameters")
+
+    def read_bodies(self) -> list[Body]:
+        self.param_values = {n: v["value"] for n, v in self.table("parameters").items()}
+        params = self.namespace("parameter")
+        geo = self.geometry_namespace()
+        out = []
+        bodies = self.table("bodies")
+        if not bodies:
+            raise self.fail("bodies", "at least one body is required")
+        for bname, value in bodies.items():
+            key = f"bodies.{bname}"
+            entry = self.entry(key, value, {"mass", "z", "rotations", "description"})
+            for req in ("mass", "z"):
+                if req not in entry:
+                    raise self.fail(key, f"missing '{req}'")
+            mass = self.expr(f"{key}.mass", entry["mass"], params)
+            self.positive_at_defaults(f"{key}.mass", mass, "mass")
+            z = self.expr(f"{key}.z", entry["z"], geo)
+            rotations = []
+            rot_list = entry.get("rotations", [])
+            if not isinstance(rot_list, list):
+                raise self.fail(f"{key}.rotations", "expected a list of { angle = ..., inertia = ... }")
+            for i, rot in enumerate(rot_list):
+                rkey = f"{key}.rotations"
+                if not isinstance(rot, dict) or set(rot) != {"angle", "inertia"}:
+                    raise self.fail(rkey, f"entry {i + 1}: expected {{ angle = \"...\", inertia = \"...\" }}, got {rot!r}")
+                inertia = self.expr(rkey, rot["inertia"], params)
+                self.positive_at_defaults(rkey, inertia, f"inertia of rotation {i + 1}")
+                rotations.append(Rotation(self.expr(rkey, rot["angle"], geo), inertia))
+            out.append(Body(bname, mass, z, tuple(rotations)))
+        return out
+
+    def read_gravity(self) -> sp.Expr | None:
+        table = self.table("gravity", required=False)
+        if not table:
+            return None
+        self.check_keys(self, "gravity", table, {"g"})
+        return self.expr("gravity.g", table.get("g"), self.namespace("parameter"))
+
+    def endpoint(self, key: str, value: Any, allow_inputs: bool) -> str:
+        allowed = {n for n, k in self.kinds.items() if k in ("point", "coordinate")}
+        allowed |= {"ground"}
+        if allow_inputs:
+            allowed |= {n for n, k in self.kinds.items() if k == "input"}
+        if not isinstance(value, str) or value not in allowed:
+            raise self.fail(key, f"unknown point {value!r}: expected one of {', '.join(sorted(allowed))}")
+        return value
+
+    def read_elements(self, table: dict[str, Any]) -> list[Element]:
+        out = []
+        local = {"d": sym("d"), "v": sym("v")}
+        ns = {**self.namespace("parameter", "input"), **local}
+        for ename, value in table.items():
+            key = f"elements.{ename}"
+            entry = self.entry(key, value, {"type", "top", "bottom", "at", "force", "port", "description"})
+            etype = entry.get("type")
+            if etype not in ELEMENT_TYPES:
+                raise self.fail(f"{key}.type", f"expected one of {', '.join(ELEMENT_TYPES)}, got {etype!r}")
+            port = entry.get("port", etype == "damper" and "force" not in entry)
+            if not isinstance(port, bool):
+                raise self.fail(f"{key}.port", f"expected true or false, got {port!r}")
+            if port and "force" in entry:
+                raise self.fail(key, "a port element takes its force at run time: give either 'force' or 'port = true'")
+            if not port and "force" not in entry:
+                raise self.fail(key, "missing 'force' (an expression in d [m] and v [m/s]) or 'port = true'")
+            top = bottom = at = None
+            if etype == "force":
+                if "at" not in entry or "top" in entry or "bottom" in entry:
+                    raise self.fail(key, "a 'force' element needs 'at' (the point it pushes up), not top/bottom")
+                at = self.endpoint(f"{key}.at", entry["at"], allow_inputs=False)
+            else:
+                for end in ("top", "bottom"):
+                    if end not in entry:
+                        raise self.fail(key, f"missing '{end}' (a point, coordinate{', or input' if etype == 'tyre' else ''})")
+                top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=False)
+                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=etype == "tyre")
+                if top == bottom:
+                    raise self.fail(key, f"top and bottom are the same point '{top}'")
+                if etype == "tyre" and self.kinds.get(bottom) != "input":
+                    raise self.fail(f"{key}.bottom", f"a tyre's bottom must be a road input, got '{bottom}'")
+            force = self.expr(f"{key}.force", entry["force"], ns) if "force" in entry else None
+            self.declare(key, ename, "element")
+            out.append(Element(ename, etype, top, bottom, at, force, port,
+                               self.string(f"{key}.description", entry.get("description"), "")))
+        return out
+
+    def read_outputs(self, elements: list[Element]) -> list[Output]:
+        ns = dict(self.namespace("parameter", "coordinate", "input", "coordinate rate"))
+        ns.update(self.point_exprs)
+        for q in (n for n, k in self.kinds.items() if k in ("coordinate", "point", "input")):
+            ns[f"{q}_dot"] = sym(f"{q}_dot")
+            if self.kinds[q] != "input":
+                ns[f"{q}_ddot"] = sym(f"{q}_ddot")
+        for e in elements:
+            for prefix in ("F",) if e.type == "force" else ("d", "v", "F"):
+                ns[f"{prefix}_{e.name}"] = sym(f"{prefix}_{e.name}")
+        out = []
+        for oname, value in self.table("outputs", required=False).items():
+            key = f"outputs.{oname}"
+            if isinstance(value, str):
+                value = {"expr": value}
+            entry = self.entry(key, value, {"expr", "unit", "description", "from_equilibrium"})
+            if "expr" not in entry:
+                raise self.fail(key, "missing 'expr'")
+            if not _NAME.match(oname):
+                raise self.fail(key, f"output name '{oname}' is not valid")
+            feq = entry.get("from_equilibrium", True)
+            if not isinstance(feq, bool):
+                raise self.fail(f"{key}.from_equilibrium", f"expected true or false, got {feq!r}")
+            out.append(Output(oname, self.expr(f"{key}.expr", entry["expr"], ns),
+                              self.string(f"{key}.unit", entry.get("unit"), ""),
+                              self.string(f"{key}.description", entry.get("description"), ""), feq))
+        return out
+
+    def check_coordinates_in_energy(self, spec: Spec) -> None:
+        moving: set[sp.Symbol] = set()
+        for b in spec.bodies:
+            moving |= b.z.free_symbols
+            for r in b.rotations:
+                moving |= r.angle.free_symbols
+        for q in spec.coordinates:
+            if self.symbols[q.name] not in moving:
+                raise self.fail(f"coordinates.{q.name}",
+                                f"coordinate '{q.name}' appears in no kinetic energy term: no body's 'z' or "
+                                "rotation angle depends on it (its mass matrix row would be zero)")

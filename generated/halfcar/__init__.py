@@ -1,0 +1,1 @@
+"""Generated model `halfcar` from halfcar.toml: do not edit."""

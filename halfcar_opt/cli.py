@@ -1,0 +1,48 @@
+"""Command-line dispatcher: one sub-command per module in :mod:`halfcar_opt.commands`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from derive.errors import SpecError
+from halfcar_opt.errors import UserError
+
+#: Sub-command modules, in the order ``--help`` lists them.
+COMMAND_MODULES = [
+    "halfcar_opt.commands.derive",
+]
+
+EXIT_USER_ERROR = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with every registered sub-command."""
+    parser = argparse.ArgumentParser(
+        prog="python -m halfcar_opt",
+        description="Symbolic half-car suspension models: derivation, simulation, "
+        "fitting, optimal damping and C export.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv``, run the command, and turn user errors into exit code 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USER_ERROR
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, SpecError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

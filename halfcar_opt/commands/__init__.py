@@ -1,0 +1,1 @@
+"""Sub-commands of the halfcar_opt command line, one module each."""

@@ -1,0 +1,239 @@
+"""Runtime view of a generated model: parameters, NumPy evaluation, CasADi functions, equilibrium.
+
+``load_model("halfcar")`` imports ``generated/halfcar/model.py``; a spec given by path (or a
+shipped spec whose generated code is stale) is derived once into a cache directory keyed by
+the spec's hash and imported from there, through the same derivation and Python backend.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import os
+import warnings
+from functools import cached_property
+from pathlib import Path
+from types import ModuleType
+
+import casadi as ca
+import numpy as np
+
+from derive.spec import resolve_spec_path
+from halfcar_opt.errors import UserError
+
+
+def cache_dir() -> Path:
+    """Where models derived from user specs are kept (``$HALFCAR_OPT_CACHE`` or ``~/.cache``)."""
+    root = os.environ.get("HALFCAR_OPT_CACHE") or Path.home() / ".cache" / "halfcar_opt"
+    return Path(root)
+
+
+class Model:
+    """A generated model with its parameter defaults; arrays are SI, states x = [q; q']."""
+
+    def __init__(self, module: ModuleType, spec_path: Path):
+        self.module = module
+        self.spec_path = spec_path
+        self.name: str = module.NAME
+        self.param_names: list[str] = [p[0] for p in module.PARAMETERS]
+        self.param_defaults = np.array([p[1] for p in module.PARAMETERS], dtype=float)
+        self.param_units: list[str] = [p[2] for p in module.PARAMETERS]
+        self.param_bounds: list[tuple[float, float] | None] = [p[4] for p in module.PARAMETERS]
+        self.states: list[str] = list(module.STATES)
+        self.coordinates: list[str] = list(module.COORDINATES)
+        self.inputs: list[str] = list(module.INPUTS)
+        self.ports: list[str] = list(module.PORTS)
+        self.port_types: list[str] = list(module.PORT_TYPES)
+        self.outputs: list[str] = [o[0] for o in module.OUTPUTS]
+        self.output_units: list[str] = [o[1] for o in module.OUTPUTS]
+        self.from_equilibrium = np.array([o[3] for o in module.OUTPUTS], dtype=bool)
+        self.nq, self.nx = len(self.coordinates), len(self.states)
+        self.nu, self.nf = len(self.inputs), len(self.ports)
+        self.np, self.ny = len(self.param_names), len(self.outputs)
+
+    def __repr__(self) -> str:
+        return f"Model({self.name!r}, nx={self.nx}, nu={self.nu}, ports={self.ports})"
+
+    # -- parameters ------------------------------------------------------------------
+    def params(self, values: dict[str, float] | None = None, **overrides: float) -> np.ndarray:
+        """Parameter vector: defaults with ``values``/``overrides`` by name (unknown name: UserError)."""
+        p = self.param_defaults.copy()
+        for name, value in {**(values or {}), **overrides}.items():
+            if name not in self.param_names:
+                raise UserError(f"model '{self.name}' has no parameter '{name}' "
+                                f"(parameters: {', '.join(self.param_names)})")
+            p[self.param_names.index(name)] = float(value)
+        return p
+
+    def index(self, kind: str, name: str) -> int:
+        """Position of ``name`` among ``states``, ``inputs``, ``ports``, ``outputs`` or ``params``."""
+        names = self.param_names if kind == "params" else getattr(self, kind)
+        if name not in names:
+            raise UserError(f"model '{self.name}' has no {kind[:-1]} '{name}' (has: {', '.join(names)})")
+        return names.index(name)
+
+    # -- NumPy evaluation (elementwise over trailing axes) -----------------------------
+    def rhs(self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """x' [SI] for states x (nx, ...), inputs u (nu, ...), port forces F (nf, ...)."""
+        return _stack(self.module.rhs(x, u, F, p, np), np.shape(x)[1:])
+
+    def outputs_absolute(self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Output channels before the equilibrium offset is removed, shape (ny, ...)."""
+        return _stack(self.module.outputs(x, u, F, p, np), np.shape(x)[1:])
+
+    def output_values(self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Output channels as reported: change from static equilibrium where the spec says so."""
+        y = self.outputs_absolute(x, u, F, p)
+        offset = self.output_offset(p).reshape((-1,) + (1,) * (y.ndim - 1))
+        return y - offset
+
+    def port_kinematics(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Per port: deflection [m] and rate [m/s], shape (2 nf, ...)."""
+        return _stack(self.module.port_kinematics(x, u, p, np), np.shape(x)[1:])
+
+    def energy(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """T + V [J]."""
+        return _stack(self.module.energy(x, u, p, np), np.shape(x)[1:])[0]
+
+    def mass_matrix(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """M(q) [kg, kg m^2]."""
+        return np.array(self.module.mass_matrix(q, p, np), dtype=float).reshape(self.nq, self.nq)
+
+    # -- equilibrium and linearisation -------------------------------------------------
+    def equilibrium(self, p: np.ndarray) -> np.ndarray:
+        """Static equilibrium q* under gravity with zero inputs and port forces [m, rad]."""
+        closed = self.module.equilibrium(p, np)
+        if closed is not None:
+            return np.array(closed, dtype=float)
+        return self._solve_static(p)
+
+    def _solve_static(self, p: np.ndarray) -> np.ndarray:
+        q = np.zeros(self.nq)
+        for _ in range(100):
+            r = np.array(self._static_fun(q, p)).ravel()
+            if np.max(np.abs(r)) < 1e-10 * (1 + np.max(np.abs(self._static_scale(p)))):
+                return q
+            jac = np.array(self._static_jac(q, p))
+            step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+            q = q + step
+        raise UserError(f"model '{self.name}': no static equilibrium found (Newton did not converge "
+                        f"from q = 0; residual {np.max(np.abs(r)):.3g}); check the springs and gravity")
+
+    @cached_property
+    def _static_fun(self) -> ca.Function:
+        q, p = ca.SX.sym("q", self.nq), ca.SX.sym("p", self.np)
+        return ca.Function("static", [q, p], [ca.vertcat(*self.module.static_residual(q, p, ca))])
+
+    @cached_property
+    def _static_jac(self) -> ca.Function:
+        q, p = ca.SX.sym("q", self.nq), ca.SX.sym("p", self.np)
+        r = ca.vertcat(*self.module.static_residual(q, p, ca))
+        return ca.Function("static_jac", [q, p], [ca.jacobian(r, q)])
+
+    def _static_scale(self, p: np.ndarray) -> np.ndarray:
+        return np.array(self._static_fun(np.zeros(self.nq), p)).ravel()
+
+    def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
+        """Full state at rest at static equilibrium."""
+        return np.concatenate([self.equilibrium(p), np.zeros(self.nq)])
+
+    def output_offset(self, p: np.ndarray) -> np.ndarray:
+        """Output values at static equilibrium (zero where the output is reported absolute)."""
+        y0 = self.outputs_absolute(self.x_equilibrium(p), np.zeros(self.nu), np.zeros(self.nf), p)
+        return np.where(self.from_equilibrium, y0, 0.0)
+
+    def linearize(self, p: np.ndarray) -> dict[str, np.ndarray]:
+        """A, B_u, B_F, C, D_u, D_F at static equilibrium, plus P = d(port kinematics)/dx, P_u."""
+        x0 = self.x_equilibrium(p)
+        jac = self.module.jacobians(x0, np.zeros(self.nu), np.zeros(self.nf), p, np)
+        shapes = {"A": (self.nx, self.nx), "B_u": (self.nx, self.nu), "B_F": (self.nx, self.nf),
+                  "C": (self.ny, self.nx), "D_u": (self.ny, self.nu), "D_F": (self.ny, self.nf)}
+        out = {k: np.array(jac[k], dtype=float).reshape(s) for k, s in shapes.items()}
+        xs, us, ps = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
+        pk = ca.vertcat(*self.module.port_kinematics(xs, us, ps, ca)) if self.nf else ca.SX(0, 1)
+        f = ca.Function("pk_jac", [xs, us, ps], [ca.jacobian(pk, xs), ca.jacobian(pk, us)])
+        P, P_u = f(x0, np.zeros(self.nu), p)
+        out["P"], out["P_u"] = np.array(P).reshape(2 * self.nf, self.nx), np.array(P_u).reshape(2 * self.nf, self.nu)
+        return out
+
+    # -- CasADi ------------------------------------------------------------------------
+    def casadi_expressions(self, x: ca.SX | ca.MX, u: ca.SX | ca.MX, F: ca.SX | ca.MX,
+                           p: ca.SX | ca.MX) -> dict[str, ca.SX | ca.MX]:
+        """Symbolic ``rhs``, ``outputs`` (absolute), ``ports`` (kinematics), ``energy``."""
+        m = self.module
+        empty = type(x)(0, 1)
+        return {
+            "rhs": ca.vertcat(*m.rhs(x, u, F, p, ca)),
+            "outputs": ca.vertcat(*m.outputs(x, u, F, p, ca)) if self.ny else empty,
+            "ports": ca.vertcat(*m.port_kinematics(x, u, p, ca)) if self.nf else empty,
+            "energy": ca.vertcat(*m.energy(x, u, p, ca)),
+        }
+
+    @cached_property
+    def casadi(self) -> dict[str, ca.Function]:
+        """SX Functions ``rhs(x,u,F,p)``, ``outputs(x,u,F,p)``, ``ports(x,u,p)``, ``energy(x,u,p)``."""
+        x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+        F, p = ca.SX.sym("F", self.nf), ca.SX.sym("p", self.np)
+        e = self.casadi_expressions(x, u, F, p)
+        return {
+            "rhs": ca.Function(f"{self.name}_rhs", [x, u, F, p], [e["rhs"]], ["x", "u", "F", "p"], ["xdot"]),
+            "outputs": ca.Function(f"{self.name}_outputs", [x, u, F, p], [e["outputs"]],
+                                   ["x", "u", "F", "p"], ["y"]),
+            "ports": ca.Function(f"{self.name}_ports", [x, u, p], [e["ports"]], ["x", "u", "p"], ["dv"]),
+            "energy": ca.Function(f"{self.name}_energy", [x, u, p], [e["energy"]], ["x", "u", "p"], ["E"]),
+        }
+
+
+def _stack(items: list, shape: tuple[int, ...]) -> np.ndarray:
+    """Stack a generated function's list output, broadcasting constant entries."""
+    return np.stack([np.broadcast_to(np.asarray(v, dtype=float), shape) for v in items]) if items \
+        else np.zeros((0, *shape))
+
+
+_LOADED: dict[tuple[str, str], Model] = {}
+
+
+def load_model(spec: str | Path = "halfcar") -> Model:
+    """The model for a shipped spec name or a spec path (derived and cached when needed)."""
+    from derive.errors import SpecError
+
+    try:
+        path = resolve_spec_path(spec).resolve()
+    except SpecError as exc:
+        raise UserError(str(exc)) from None
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    key = (str(path), digest)
+    if key not in _LOADED:
+        _LOADED[key] = Model(_import_generated(path, digest), path)
+    return _LOADED[key]
+
+
+def _import_generated(path: Path, digest: str) -> ModuleType:
+    from derive import SPEC_DIR
+
+    if path.parent == SPEC_DIR.resolve():
+        try:
+            module = importlib.import_module(f"generated.{path.stem}.model")
+        except ModuleNotFoundError:
+            module = None
+        if module is not None and module.SPEC_SHA256 == digest:
+            return module
+        warnings.warn(f"generated code for '{path.stem}' is missing or stale; deriving it into the cache "
+                      "(run `python -m halfcar_opt derive` to refresh generated/)", stacklevel=3)
+    return _derive_into_cache(path, digest)
+
+
+def _derive_into_cache(path: Path, digest: str) -> ModuleType:
+    from derive.generate import generate, write
+
+    gen = generate(path)
+    out = cache_dir() / f"{gen.spec.name}-{digest[:16]}"
+    module_file = out / gen.spec.name / "model.py"
+    if not module_file.exists():
+        write(gen, out)
+    mod_spec = importlib.util.spec_from_file_location(f"_halfcar_generated_{gen.spec.name}_{digest[:16]}",
+                                                      module_file)
+    module = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(module)
+    return module
