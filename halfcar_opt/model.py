@@ -217,7 +217,7 @@ def _import_generated(path: Path, digest: str) -> ModuleType:
             module = importlib.import_module(f"generated.{path.stem}.model")
         except ModuleNotFoundError:
             module = None
-        if module is not None and module.SPEC_SHA256 == digest:
+        if module is not None and digest == module.SPEC_SHA256:
             return module
         warnings.warn(f"generated code for '{path.stem}' is missing or stale; deriving it into the cache "
                       "(run `python -m halfcar_opt derive` to refresh generated/)", stacklevel=3)

@@ -1,0 +1,112 @@
+"""Inputs of a model along time: a road driven at a speed, or sampled signals (a recording).
+
+Both give NumPy values on any time grid and CasADi expressions of a symbolic time, so the
+adaptive integrator sees the road as a smooth function of time.  Road inputs are matched to
+the model's input names: ``road``/``road_front``/``road_f*`` take w(V t), ``road_rear``/
+``road_r*`` take w(V t - wheelbase) with wheelbase ``l_1 + l_2`` (or a parameter ``wheelbase``);
+a name ending in ``_dot`` takes the time derivative.  Other inputs are zero.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.errors import UserError
+from halfcar_opt.model import Model
+from halfcar_opt.roads import Road
+
+
+class Excitation(ABC):
+    """The model's input vector as a function of time [s] (and of forward speed, for roads)."""
+
+    def __init__(self, model: Model):
+        self.model = model
+
+    @abstractmethod
+    def values(self, t: np.ndarray, speed: float, p: np.ndarray) -> np.ndarray:
+        """Inputs (nu, len(t)) at times t."""
+
+    @abstractmethod
+    def casadi(self, t: Any, speed: Any, p: Any) -> Any:
+        """Inputs as a CasADi column of a symbolic time, speed and parameter vector."""
+
+
+def wheelbase(model: Model, p: Any) -> Any:
+    """Distance front to rear axle [m] from the parameters (``wheelbase`` or ``l_1 + l_2``), else 0."""
+    names = model.param_names
+    if "wheelbase" in names:
+        return p[names.index("wheelbase")]
+    if "l_1" in names and "l_2" in names:
+        return p[names.index("l_1")] + p[names.index("l_2")]
+    return 0
+
+
+def _road_role(name: str) -> tuple[str, bool] | None:
+    """('front'|'rear', is_rate) for a road input name, None for other inputs."""
+    rate = name.endswith("_dot")
+    base = name[:-4] if rate else name
+    if base == "road" or base.startswith("road_f"):
+        return "front", rate
+    if base.startswith("road_r"):
+        return "rear", rate
+    return None
+
+
+class RoadExcitation(Excitation):
+    """A road profile driven over at constant forward speed [m/s], starting at x = 0 at t = 0."""
+
+    def __init__(self, model: Model, road: Road):
+        super().__init__(model)
+        self.road = road
+        self.roles = [_road_role(n) for n in model.inputs]
+        if not any(self.roles):
+            raise UserError(f"model '{model.name}' has no road input (inputs: {model.inputs}); "
+                            "give a recording of its inputs instead")
+
+    def _signal(self, t: Any, speed: Any, p: Any, lib: Any) -> list:
+        out = []
+        for role in self.roles:
+            if role is None:
+                out.append(0 * t)
+                continue
+            where, rate = role
+            x = speed * t - (wheelbase(self.model, p) if where == "rear" else 0)
+            out.append(speed * self.road.slope(x, lib) if rate else self.road.height(x, lib))
+        return out
+
+    def values(self, t: np.ndarray, speed: float, p: np.ndarray) -> np.ndarray:
+        if not speed > 0:
+            raise UserError(f"speed must be > 0 m/s, got {speed}")
+        t = np.asarray(t, dtype=float)
+        return np.stack([np.broadcast_to(np.asarray(v, dtype=float), t.shape)
+                         for v in self._signal(t, speed, p, np)])
+
+    def casadi(self, t: Any, speed: Any, p: Any) -> Any:
+        return ca.vertcat(*self._signal(t, speed, p, ca))
+
+
+class SampledExcitation(Excitation):
+    """Inputs given as samples (a recording), linearly interpolated, held beyond the ends."""
+
+    def __init__(self, model: Model, t: np.ndarray, signals: dict[str, np.ndarray]):
+        super().__init__(model)
+        missing = [n for n in model.inputs if n not in signals]
+        if missing:
+            raise UserError(f"model '{model.name}' needs input(s) {missing}; the recording has "
+                            f"{sorted(signals)}")
+        self.t = np.asarray(t, dtype=float)
+        self.U = np.stack([np.asarray(signals[n], dtype=float) for n in model.inputs])
+        self._interp = [ca.interpolant(f"u_{n}", "linear", [self.t], self.U[i])
+                        for i, n in enumerate(model.inputs)]
+
+    def values(self, t: np.ndarray, speed: float, p: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        return np.stack([np.interp(t, self.t, row) for row in self.U])
+
+    def casadi(self, t: Any, speed: Any, p: Any) -> Any:
+        tc = ca.fmin(ca.fmax(t, self.t[0]), self.t[-1])
+        return ca.vertcat(*(f(tc) for f in self._interp))

@@ -1,0 +1,279 @@
+"""Integrators for a closed-loop system: CasADi CVODES (adaptive), fixed-step RK4, SciPy RK45.
+
+A :class:`Simulator` is built once for a system, an excitation, an output grid and a method,
+then run for any parameters, speed and initial state: the CasADi integrator (or the RK4
+``mapaccum``) is constructed in ``__init__`` and reused by every :meth:`Simulator.run`.
+
+- ``cvodes``: SUNDIALS CVODES through ``casadi.integrator`` (3.6+ signature: ``t0`` and an output
+  grid), BDF with Newton, the road a smooth function of time, forward speed a parameter.
+- ``rk4``: classical Runge-Kutta, ``substeps`` steps per output interval, inputs evaluated at the
+  stage times; one step Function rolled out with ``mapaccum``, compiled with the system C
+  compiler when there is one (cached by the hash of the generated code), CasADi's virtual
+  machine otherwise.
+- ``rk45``: ``scipy.integrate.solve_ivp`` Dormand-Prince on the NumPy right-hand side, the
+  seed's method, for comparison.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import subprocess
+import warnings
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+import pandas as pd
+
+from halfcar_opt.dampers import RangeReport
+from halfcar_opt.errors import UserError
+from halfcar_opt.excitation import Excitation
+from halfcar_opt.model import cache_dir
+from halfcar_opt.system import ClosedLoop
+
+METHODS = ("cvodes", "rk4", "rk45")
+
+
+class IntegrationError(UserError):
+    """An integrator failed; the message says when, in which state, and what to try."""
+
+
+@dataclass
+class SimResult:
+    """A simulated run on the output grid: states, inputs, port forces and output channels (SI)."""
+
+    t: np.ndarray
+    X: np.ndarray
+    U: np.ndarray
+    F: np.ndarray
+    Y: np.ndarray
+    outputs: list[str]
+    method: str
+    range_reports: list[RangeReport] = field(default_factory=list)
+
+    def channel(self, name: str) -> np.ndarray:
+        """One output channel by name."""
+        if name not in self.outputs:
+            raise UserError(f"no channel '{name}' (channels: {', '.join(self.outputs)})")
+        return self.Y[self.outputs.index(name)]
+
+    def frame(self) -> pd.DataFrame:
+        """Column ``t`` then every channel (CONVENTIONS §2)."""
+        return pd.DataFrame({"t": self.t, **{n: self.Y[i] for i, n in enumerate(self.outputs)}})
+
+
+def _check_grid(t: np.ndarray) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2 or not np.all(np.diff(t) > 0):
+        raise UserError("the output time grid must be increasing with at least two points")
+    return t
+
+
+class Simulator:
+    """Simulate ``system`` under ``excitation`` on the output grid ``t`` [s] with one method."""
+
+    def __init__(self, system: ClosedLoop, excitation: Excitation, t: np.ndarray,
+                 method: str = "cvodes", *, rtol: float = 1e-8, atol: float = 1e-10,
+                 substeps: int = 1, compile_c: bool = True, max_step: float | None = None):
+        if method not in METHODS:
+            raise UserError(f"unknown integrator '{method}': expected one of {', '.join(METHODS)}")
+        self.system, self.excitation, self.method = system, excitation, method
+        self.model = system.model
+        self.t = _check_grid(t)
+        self.rtol, self.atol = rtol, atol
+        self.substeps = int(substeps)
+        if method == "cvodes":
+            self._cvodes = self._build_cvodes(max_step)
+        elif method == "rk4":
+            self._rk4 = self._build_rk4(compile_c)
+
+    # -- builders (once) ---------------------------------------------------------------
+    def _build_cvodes(self, max_step: float | None) -> ca.Function:
+        m = self.model
+        x, p, speed, tt = ca.SX.sym("x", m.nx), ca.SX.sym("p", m.np), ca.SX.sym("V"), ca.SX.sym("t")
+        u = self.excitation.casadi(tt, speed, p)
+        ode = self.system.expressions(x, u, p)["rhs"]
+        opts = {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 200000,
+                "fsens_err_con": True, "quad_err_con": True}
+        opts["max_step_size"] = float(max_step) if max_step else float(np.median(np.diff(self.t))) * 20
+        dae = {"x": x, "p": ca.vertcat(p, speed), "t": tt, "ode": ode}
+        return ca.integrator("cvodes_sim", "cvodes", dae, float(self.t[0]), self.t[1:].tolist(), opts)
+
+    @cached_property
+    def step_function(self) -> ca.Function:
+        """One RK4 step ``(x, u0, um, u1, p, h) -> x+`` (SX) of the closed-loop system."""
+        m = self.model
+        x, p, h = ca.SX.sym("x", m.nx), ca.SX.sym("p", m.np), ca.SX.sym("h")
+        u0, um, u1 = ca.SX.sym("u0", m.nu), ca.SX.sym("um", m.nu), ca.SX.sym("u1", m.nu)
+        f = self.system.functions["rhs"]
+        k1 = f(x, u0, p)
+        k2 = f(x + h / 2 * k1, um, p)
+        k3 = f(x + h / 2 * k2, um, p)
+        k4 = f(x + h * k3, u1, p)
+        xn = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.Function("halfcar_rk4_step", [x, u0, um, u1, p, h], [xn],
+                           ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
+
+    def _build_rk4(self, compile_c: bool) -> ca.Function:
+        n_steps = (self.t.size - 1) * self.substeps
+        # u0, um, u1 and h vary per step; x accumulates; p is shared
+        rollout = self.step_function.mapaccum("halfcar_rk4_sim", n_steps, [0], [0])
+        return (compile_function(rollout) if compile_c else None) or rollout
+
+    # -- running -----------------------------------------------------------------------
+    def run(self, p: np.ndarray | None = None, speed: float = 1.0, x0: np.ndarray | None = None,
+            *, check_range: bool = True) -> SimResult:
+        """Simulate from ``x0`` (default: static equilibrium) with parameters ``p`` at ``speed`` [m/s]."""
+        m = self.model
+        p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
+        x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
+        if self.method == "cvodes":
+            X = self._run_cvodes(x0, p, speed)
+        elif self.method == "rk4":
+            X = self._run_rk4(x0, p, speed)
+        else:
+            X = self._run_rk45(x0, p, speed)
+        U = self.excitation.values(self.t, speed, p)
+        F, Y = self.system.trajectory(X, U, p)
+        reports = self.system.range_reports(X, U, p, where=f"{self.method} run") if check_range else []
+        return SimResult(self.t, X, U, F, Y, list(m.outputs), self.method, reports)
+
+    def _run_cvodes(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
+        try:
+            xf = np.array(self._cvodes(x0=x0, p=np.append(p, speed))["xf"])
+        except RuntimeError as exc:
+            raise self._failure(x0, p, speed, str(exc).strip().splitlines()[-1]) from None
+        return np.column_stack([x0, xf])
+
+    def rk4_inputs(self, speed: float, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per-step inputs at step start, midpoint and end, and the step sizes [s]."""
+        frac = np.arange(self.substeps) / self.substeps
+        fine = np.append((self.t[:-1, None] + np.diff(self.t)[:, None] * frac).ravel(), self.t[-1])
+        mid = (fine[:-1] + fine[1:]) / 2
+        u_fine = self.excitation.values(fine, speed, p)
+        u_mid = self.excitation.values(mid, speed, p)
+        return u_fine[:, :-1], u_mid, u_fine[:, 1:], np.diff(fine)[None, :]
+
+    def _run_rk4(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
+        u0, um, u1, h = self.rk4_inputs(speed, p)
+        X = np.array(self._rk4(x0, u0, um, u1, p, h))
+        X = np.column_stack([x0, X[:, self.substeps - 1 :: self.substeps]])
+        if not np.all(np.isfinite(X)):
+            raise self._failure(x0, p, speed, "the state became non-finite", X)
+        return X
+
+    def _run_rk45(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
+        from scipy.integrate import solve_ivp
+
+        def fun(t: float, x: np.ndarray) -> np.ndarray:
+            u = self.excitation.values(np.array([t]), speed, p)[:, 0]
+            return self.system.rhs_numpy(x, u, p)
+
+        sol = solve_ivp(fun, (self.t[0], self.t[-1]), x0, method="RK45", t_eval=self.t,
+                        rtol=self.rtol, atol=self.atol)
+        if sol.status != 0:
+            raise self._failure(x0, p, speed, sol.message)
+        return sol.y
+
+    def _failure(self, x0: np.ndarray, p: np.ndarray, speed: float, reason: str,
+                 X: np.ndarray | None = None) -> IntegrationError:
+        """Locate a failure with a fixed-step rerun and say when, where and what to try."""
+        if X is None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                rerun = Simulator(self.system, self.excitation, self.t, "rk4", substeps=4, compile_c=False)
+                u0, um, u1, h = rerun.rk4_inputs(speed, p)
+                X = np.column_stack([x0, np.array(rerun._rk4(x0, u0, um, u1, p, h))[:, 3::4]])
+        big = ~np.isfinite(X).all(axis=0) | (np.abs(X) > 1e3).any(axis=0)
+        k = int(np.argmax(big)) if big.any() else X.shape[1] - 1
+        k_state = max(k - 1, 0)
+        state = ", ".join(f"{n}={v:.4g}" for n, v in zip(self.model.states, X[:, k_state], strict=True))
+        dv = self.model.port_kinematics(X[:, k_state:k_state + 1], self.excitation.values(
+            self.t[k_state:k_state + 1], speed, p), p)[1::2, 0]
+        hint = ("check the damper law's valid range (a polynomial used far outside its data can damp "
+                "negatively), reduce the excitation, or try --integrator rk4 with a smaller --dt")
+        return IntegrationError(
+            f"{self.method} integration failed ({reason}) near t = {self.t[k]:.4g} s; state there: {state}; "
+            f"port velocities {np.round(dv, 4).tolist()} m/s. Try: {hint}")
+
+    # -- sensitivities -------------------------------------------------------------------
+    def symbolic_channels(self, p: ca.MX, speed: float) -> ca.MX:
+        """Reported channels (ny, N) on the output grid as an MX expression of parameters ``p``."""
+        m = self.model
+        x0 = ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq)) \
+            if m.module.EQUILIBRIUM_CLOSED_FORM else ca.DM(m.x_equilibrium(m.param_defaults))
+        if self.method == "cvodes":
+            X = ca.horzcat(x0, self._cvodes(x0=x0, p=ca.vertcat(p, speed))["xf"])
+        elif self.method == "rk4":
+            if self.substeps != 1:
+                raise UserError("symbolic channels need substeps = 1")
+            u0, um, u1, h = self.rk4_inputs(speed, m.param_defaults)
+            X = ca.horzcat(x0, self.step_function.mapaccum(self.t.size - 1)(x0, u0, um, u1, p, h))
+        else:
+            raise UserError("sensitivities need the cvodes or rk4 integrator")
+        U = self.excitation.values(self.t, speed, m.param_defaults)
+        out = self.system.functions["outputs"]
+        Y = out.map(self.t.size)(X, U, p)
+        u_zero = np.zeros(m.nu)
+        offset = out(x0, u_zero, p) * ca.DM(m.from_equilibrium.astype(float))
+        return Y - ca.repmat(offset, 1, self.t.size)
+
+    def sensitivity(self, metric, p: np.ndarray, wrt: list[str], speed: float = 1.0,
+                    mode: str = "forward") -> tuple[float, np.ndarray]:
+        """Value of ``metric(Y)`` (Y: MX channels) and its gradient w.r.t. parameters ``wrt``.
+
+        ``mode="forward"`` propagates one parameter direction at a time (CVODES forward
+        sensitivities of three or more joint directions are wrong, casadi issue 4383);
+        ``mode="adjoint"`` uses reverse mode (CVODES backward integration for ``cvodes``).
+        Inputs are evaluated at the default parameters (road geometry is not differentiated).
+        """
+        m = self.model
+        idx = [m.index("params", n) for n in wrt]
+        psym = ca.MX.sym("p", m.np)
+        J = metric(self.symbolic_channels(psym, speed))
+        if mode == "forward":
+            cols = [ca.jtimes(J, psym, ca.DM(np.eye(m.np)[:, [i]])) for i in idx]
+            grad_expr = ca.horzcat(*cols)
+        elif mode == "adjoint":
+            grad_expr = ca.gradient(J, psym)[idx].T
+        else:
+            raise UserError(f"unknown sensitivity mode '{mode}': expected forward or adjoint")
+        f = ca.Function("sens", [psym], [J, grad_expr])
+        value, grad = f(np.asarray(p, dtype=float))
+        return float(value), np.array(grad).ravel()
+
+
+def rms_metric(model, channel: str):
+    """Metric ``Y -> RMS of one channel`` for :meth:`Simulator.sensitivity`."""
+    i = model.index("outputs", channel)
+    return lambda Y: ca.sqrt(ca.sumsqr(Y[i, :]) / Y.shape[1])
+
+
+def compile_function(fun: ca.Function) -> ca.Function | None:
+    """``fun`` compiled to a shared library with the system C compiler (cached), or None."""
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return None
+    folder = cache_dir() / "compiled"
+    folder.mkdir(parents=True, exist_ok=True)
+    src_name = f"{fun.name()}.c"
+    tmp = folder / "tmp"
+    tmp.mkdir(exist_ok=True)
+    gen = ca.CodeGenerator(src_name, {"with_header": False})
+    gen.add(fun)
+    code = gen.dump()
+    digest = hashlib.sha256(code.encode()).hexdigest()[:16]
+    lib = folder / f"{fun.name()}_{digest}.so"
+    if not lib.exists():
+        src = tmp / f"{fun.name()}_{digest}.c"
+        src.write_text(code)
+        result = subprocess.run([cc, "-O3", "-march=native", "-fPIC", "-shared", str(src), "-o", str(lib) + ".tmp"],
+                                capture_output=True, text=True)
+        if result.returncode != 0:
+            warnings.warn(f"C compilation failed, using CasADi's virtual machine: {result.stderr[:200]}",
+                          stacklevel=2)
+            return None
+        (folder / (lib.name + ".tmp")).rename(lib)
+    return ca.external(fun.name(), str(lib))
