@@ -1,0 +1,119 @@
+"""``fit damper FILE``: fit damper force-velocity laws to bench data (see docs/fit_damper.md).
+
+The lead wires it under ``fit``: ``register_damper(fit_subparsers)`` adds the ``damper``
+sub-sub-command, whose ``func`` is :func:`run_damper`.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _order(text: str) -> int | None:
+    """``--order``: a non-negative integer, or ``auto`` (None: cross-validated choice)."""
+    if text == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected an integer >= 0 or 'auto', got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0 or 'auto', got {text!r}")
+    return value
+
+
+def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``damper`` to the sub-parsers of a ``fit`` parser; returns the new parser."""
+    from halfcar_opt.damper_fit import (
+        CONSTRAINTS,
+        DISPLACEMENT_UNITS,
+        FORCE_UNITS,
+        VELOCITY_UNITS,
+    )
+
+    p = fit_subparsers.add_parser(
+        "damper",
+        help="fit damper laws F(v) to bench data (pairs or time series)",
+        description="Fit linear, polynomial, constrained and (when the force shows memory) "
+        "Bouc-Wen damper laws to velocity/force pairs or a bench time series; print a table, "
+        "write a damper law for simulate and the optimiser.",
+    )
+    p.add_argument("file", metavar="FILE", help="CSV with a header row")
+    g = p.add_argument_group("columns and units (guessed when not given)")
+    g.add_argument("--velocity", metavar="COL", help="velocity column (guess: v, vel, velocity)")
+    g.add_argument("--force", metavar="COL", help="force column (guess: F, force)")
+    g.add_argument("--displacement", metavar="COL", help="displacement column (guess: D, x, disp)")
+    g.add_argument("--time", metavar="COL", help="time column [s] (guess: t, time)")
+    g.add_argument("--fs", type=float, metavar="HZ",
+                   help="sampling frequency of a time series without a time column")
+    g.add_argument("--velocity-unit", choices=list(VELOCITY_UNITS), default="m/s")
+    g.add_argument("--force-unit", choices=list(FORCE_UNITS), default="N")
+    g.add_argument("--displacement-unit", choices=list(DISPLACEMENT_UNITS), default="m")
+    g.add_argument("--differentiate", action="store_true",
+                   help="velocity from the displacement even when a velocity column exists")
+    g.add_argument("--cutoff", type=float, metavar="HZ",
+                   help="low-pass cutoff of the differentiator (default fs/10)")
+    m = p.add_argument_group("models")
+    m.add_argument("--order", type=_order, default=7, metavar="N|auto",
+                   help="polynomial order (default 7 as the seed), or auto: cross-validated")
+    m.add_argument("--constraint", choices=list(CONSTRAINTS), default="none",
+                   help="passive (F v >= 0), monotone (dF/dv >= 0), split (compression and "
+                   "rebound polynomials); the constrained fit becomes the law written")
+    m.add_argument("--cycles", action="store_true",
+                   help="sinusoidal test: fit per-half-cycle peak force against peak velocity")
+    m.add_argument("--no-dynamic", action="store_true",
+                   help="do not fit a Bouc-Wen law even when hysteresis is detected")
+    m.add_argument("--validate", metavar="FILE2",
+                   help="score every model on a second record (same columns and units)")
+    o = p.add_argument_group("output")
+    o.add_argument("--out-law", metavar="FILE.toml", help="damper law for simulate/optimise")
+    o.add_argument("--out-dynamic", metavar="FILE.toml", help="the Bouc-Wen fit ([dynamic])")
+    o.add_argument("--plot", metavar="FILE.png", help="force-velocity figure")
+    o.add_argument("--json", metavar="FILE", help="models, hysteresis evidence, validation")
+    o.add_argument("--table", metavar="FILE.csv", help="the fit table as CSV")
+    p.set_defaults(func=run_damper)
+    return p
+
+
+def run_damper(args: argparse.Namespace) -> int:
+    """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
+    from halfcar_opt import damper_fit_report as report
+    from halfcar_opt.damper_fit import cycle_peaks, fit_damper, load_bench, validate
+    from halfcar_opt.errors import UserError
+
+    options = {
+        "velocity": args.velocity, "force": args.force, "displacement": args.displacement,
+        "velocity_unit": args.velocity_unit, "force_unit": args.force_unit,
+        "displacement_unit": args.displacement_unit,
+        "differentiate_displacement": args.differentiate, "cutoff": args.cutoff,
+    }
+    bench = load_bench(args.file, time=args.time, fs=args.fs, **options)
+    series = bench if bench.is_series else None
+    fit_data = cycle_peaks(bench) if args.cycles else bench
+    result = fit_damper(fit_data, order=args.order, constraint=args.constraint, series=series,
+                        bouc_wen=not args.no_dynamic)
+    if args.validate:
+        other = load_bench(args.validate, time=args.time, fs=args.fs, **options)
+        validate(result, cycle_peaks(other) if args.cycles else other)
+    print(report.format_report(result))
+    dynamic = next((m for m in result.models if m.dynamic is not None), None)
+    if args.out_law:
+        report.write_law(args.out_law, result)
+        print(f"wrote {args.out_law}")
+    if args.out_dynamic:
+        if dynamic is None:
+            raise UserError("--out-dynamic: no dynamic law was fitted (no hysteresis detected, "
+                            "pairs data, or --no-dynamic)")
+        report.write_dynamic(args.out_dynamic, dynamic)
+        print(f"wrote {args.out_dynamic}")
+    if args.plot:
+        report.plot_fit(args.plot, result, fit_data, series)
+        print(f"wrote {args.plot}")
+    if args.json:
+        report.write_json(args.json, result)
+        print(f"wrote {args.json}")
+    if args.table:
+        report.fit_table(result).to_csv(args.table, index=False)
+        print(f"wrote {args.table}")
+    return 0

@@ -1,0 +1,170 @@
+"""Tables, JSON, law files and the force-velocity figure of ``fit damper``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from halfcar_opt.damper_fit import BenchData, DamperFit, ModelFit
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(f"{x:.4g}" for x in value) + "]"
+    if isinstance(value, float):
+        return f"{value:.5g}"
+    return str(value)
+
+
+def fit_table(result: DamperFit) -> pd.DataFrame:
+    """One row per model: RMSE [N], R^2, valid velocity range [m/s], cross-record scores,
+    parameters (SI, polynomial coefficients highest power first)."""
+    rows = []
+    for m in result.models:
+        row: dict[str, Any] = {"model": m.name, "rmse_N": m.rmse, "r2": m.r2,
+                               "v_min_m_s": m.velocity_range[0], "v_max_m_s": m.velocity_range[1]}
+        if result.validation:
+            val = result.validation.get(m.name, {})
+            row["val_rmse_N"] = val.get("rmse", math.nan)
+            row["val_r2"] = val.get("r2", math.nan)
+            row["val_share_outside"] = val.get("share_outside_range", math.nan)
+            row["val_rmse_inside_N"] = val.get("rmse_inside_range", math.nan)
+        row["parameters"] = "; ".join(f"{k}={_fmt(v)}" for k, v in m.parameters.items())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def format_report(result: DamperFit) -> str:
+    """The text ``fit damper`` prints: input notes, offset, order choice, hysteresis, table."""
+    lines = [f"fit damper: {result.source} ({result.n_points} points)"]
+    lines += [f"  {note}" for note in result.notes]
+    lines.append(f"  force offset (intercept of F = c v + f0): {result.force_offset:.1f} N")
+    if result.order_choice is not None:
+        oc = result.order_choice
+        lines.append(f"  order chosen by {oc.folds}-fold CV ({oc.scheme}, one-standard-error "
+                     f"rule): {oc.order}")
+    lines.append(f"  {result.hysteresis.reason}")
+    if result.validation:
+        lines.append(f"  cross-record validation on {result.validation_source}")
+    table = fit_table(result)
+    with pd.option_context("display.width", 200, "display.max_colwidth", 90):
+        lines.append(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    lines.append(f"  law for simulate/optimise: {result.primary.name}")
+    return "\n".join(lines)
+
+
+def to_json(result: DamperFit) -> dict[str, Any]:
+    """The JSON document of ``--json``: ``models`` (name, rmse, r2, velocity_range, and
+    ``coefficients`` for polynomials, highest power first, N and m/s), ``hysteresis``
+    (``detected`` and the evidence), the order choice, validation and input notes."""
+    doc: dict[str, Any] = {
+        "source": result.source,
+        "n_points": result.n_points,
+        "notes": result.notes,
+        "units": {"velocity": "m/s", "force": "N", "rmse": "N", "coefficients":
+                  "highest power first, F in N for v in m/s (numpy.polyval)"},
+        "force_offset": result.force_offset,
+        "primary_law": result.primary.name,
+        "models": [m.to_dict() for m in result.models],
+        "hysteresis": result.hysteresis.to_dict(),
+    }
+    if result.order_choice is not None:
+        doc["order_choice"] = result.order_choice.__dict__
+    if result.validation:
+        doc["validation"] = {"source": result.validation_source, "models": result.validation}
+    return doc
+
+
+def write_json(path: str | Path, result: DamperFit) -> None:
+    """Write :func:`to_json` to ``path`` (NaN written as null)."""
+    def clean(obj: Any) -> Any:
+        if isinstance(obj, float) and not math.isfinite(obj):
+            return None
+        if isinstance(obj, dict):
+            return {k: clean(v) for k, v in obj.items()}
+        if isinstance(obj, list | tuple):
+            return [clean(v) for v in obj]
+        return obj
+
+    Path(path).write_text(json.dumps(clean(to_json(result)), indent=2) + "\n", encoding="utf-8")
+
+
+def write_law(path: str | Path, result: DamperFit) -> None:
+    """Write the primary memoryless law as a damper TOML file (``halfcar_opt.dampers``)."""
+    m = result.primary
+    m.law.save(path, meta={"source": result.source, "rmse_N": m.rmse,  # type: ignore[attr-defined]
+                           "r2": m.r2, "hysteresis_detected": bool(result.hysteresis.detected)})
+
+
+def write_dynamic(path: str | Path, model: ModelFit) -> None:
+    """Write a fitted dynamic law as TOML: a ``[dynamic]`` table (type, equations, parameters).
+    simulate and the optimiser read only memoryless ``[damper]`` laws; this file is a record."""
+    assert model.dynamic is not None
+    params = model.dynamic.parameters()
+    lines = ["[dynamic]", 'type = "bouc_wen"',
+             'equations = "F = c0 v + k0 (x - mean x) + alpha w + f0; '
+             'dw/dt = rho (v - sigma |v| |w|^(n-1) w + (sigma - 1) v |w|^n)"',
+             'units = "c0 N s/m, k0 N/m, alpha N, f0 N, rho 1/m, sigma and n dimensionless"',
+             f"velocity_range = [{model.velocity_range[0]!r}, {model.velocity_range[1]!r}]",
+             f"rmse_N = {model.rmse!r}", f"r2 = {model.r2!r}"]
+    lines += [f"{k} = {float(v)!r}" for k, v in params.items()]
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
+             series: BenchData | None = None, max_points: int = 6000) -> Path:
+    """Force against velocity (like the seed's Figure 5): data, the linear and polynomial fits
+    (and a constrained one); with a dynamic law, a second panel compares measured and predicted
+    force over a short stretch of the time series."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    dyn = next((m for m in result.models if m.dynamic is not None), None)
+    ncols = 2 if dyn is not None and series is not None else 1
+    fig, axes = plt.subplots(1, ncols, figsize=(6.4 * ncols, 4.6), squeeze=False)
+    ax = axes[0, 0]
+    step = max(1, bench.velocity.size // max_points)
+    ax.plot(bench.velocity[::step], bench.force[::step], ".", ms=2, color="0.6", alpha=0.5,
+            label=f"data ({bench.velocity.size} points)")
+    lo, hi = bench.velocity_range
+    grid = np.linspace(lo, hi, 400)
+    styles = ["--", "-.", "-", ":"]
+    for i, m in enumerate(x for x in result.models if x.dynamic is None):
+        ax.plot(grid, m.law.force(grid), styles[i % len(styles)], lw=1.8,  # type: ignore[attr-defined]
+                label=f"{m.name} (RMSE {m.rmse:.0f} N, R² {m.r2:.3f})")
+    ax.set_xlabel("velocity v [m/s] (compression +)")
+    ax.set_ylabel("damper force F [N]")
+    ax.set_title(f"{Path(result.source).name}: force against velocity")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    if ncols == 2:
+        assert series is not None and series.t is not None and dyn is not None
+        ax2 = axes[0, 1]
+        t = series.t
+        i0 = int(np.argmax(np.abs(series.velocity)))
+        n = min(t.size, round(0.3 / (t[1] - t[0])))
+        a = max(0, min(i0 - n // 2, t.size - n))
+        sl = slice(a, a + n)
+        poly = result.primary
+        ax2.plot(t[sl], series.force[sl], color="0.3", lw=1.2, label="measured")
+        ax2.plot(t[sl], poly.predict(series)[sl], "--", lw=1.2,
+                 label=f"{poly.name} (RMSE {poly.rmse:.0f} N)")
+        ax2.plot(t[sl], dyn.predict(series)[sl], "-", lw=1.2,
+                 label=f"{dyn.name} (RMSE {dyn.rmse:.0f} N)")
+        ax2.set_xlabel("time t [s]")
+        ax2.set_ylabel("damper force F [N]")
+        ax2.set_title("memory: measured vs memoryless and dynamic law")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

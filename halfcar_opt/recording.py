@@ -1,0 +1,265 @@
+"""The shared tabular format of simulations and measurements (CONVENTIONS §2).
+
+A recording is a CSV file with a header row, a time column ``t`` [s] first, then one column per
+channel in SI units, sampled uniformly. Files without a time column (the Silverbox records) are
+read with a given sampling frequency, ``t = n / fs``.
+
+Reading rules:
+
+* fully empty columns (the trailing comma of the Silverbox and MR-damper CSVs) are dropped;
+* partly filled columns (the Schroeder file's ``Ovld1``/``Ovld2``, the MR file's ``fs``, filled
+  in the first row only) are metadata: they are dropped from the channels and their first value
+  is kept in :attr:`Recording.metadata`, unless the caller asks for them, which is an error;
+* any other empty or non-numeric sample is an error naming the file, column and line;
+* time must increase and be uniform: with ``tol = 1e-6 dt + one unit of the typical last
+  printed decimal of t`` (files round their time stamps), every sample lies within ``tol`` of the
+  least-squares grid ``t0 + n dt`` and every step within ``tol`` of ``dt`` (two roundings
+  differ by at most one unit).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from halfcar_opt.errors import UserError
+
+#: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
+TIME_RTOL = 1e-6
+#: A column with at least this share of empty samples is metadata, not a channel.
+SPARSE_SHARE = 0.5
+
+
+@dataclass
+class Recording:
+    """Uniformly sampled channels: ``t`` [s] and ``channels[name]`` in SI units."""
+
+    t: np.ndarray
+    channels: dict[str, np.ndarray]
+    source: str = "<memory>"
+    metadata: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=float)
+        if self.t.ndim != 1 or self.t.size < 2:
+            raise UserError(f"{self.source}: a recording needs at least two samples")
+        for name, values in self.channels.items():
+            values = np.asarray(values, dtype=float)
+            if values.shape != self.t.shape:
+                raise UserError(
+                    f"{self.source}: channel {name!r} has {values.size} samples, t has {self.t.size}"
+                )
+            self.channels[name] = values
+
+    @property
+    def dt(self) -> float:
+        """Sampling interval [s]."""
+        return float((self.t[-1] - self.t[0]) / (self.t.size - 1))
+
+    @property
+    def fs(self) -> float:
+        """Sampling frequency [Hz]."""
+        return 1.0 / self.dt
+
+    def window(self, t0: float, t1: float) -> Recording:
+        """The samples with ``t0 <= t <= t1`` [s]; UserError if the window leaves the record."""
+        lo, hi = float(self.t[0]), float(self.t[-1])
+        slack = 0.5 * self.dt
+        if not t0 < t1:
+            raise UserError(f"{self.source}: window {t0}:{t1} is empty (need T0 < T1)")
+        if t0 < lo - slack or t1 > hi + slack:
+            raise UserError(
+                f"{self.source}: window {t0}:{t1} s is outside the record, which spans "
+                f"{lo:g}:{hi:g} s"
+            )
+        keep = (self.t >= t0 - 1e-9 * self.dt) & (self.t <= t1 + 1e-9 * self.dt)
+        if keep.sum() < 2:
+            raise UserError(f"{self.source}: window {t0}:{t1} s holds fewer than two samples")
+        return Recording(
+            t=self.t[keep],
+            channels={k: v[keep] for k, v in self.channels.items()},
+            source=f"{self.source}[{t0:g}:{t1:g}]",
+            metadata=dict(self.metadata),
+        )
+
+    def to_frame(self) -> pd.DataFrame:
+        """A DataFrame with ``t`` first, then the channels in order."""
+        return pd.DataFrame({"t": self.t, **self.channels})
+
+    def save(self, path: str | Path) -> None:
+        """Write the recording as CSV (header row, ``t`` first, full float precision)."""
+        self.to_frame().to_csv(path, index=False, float_format="%.10g")
+
+
+def parse_map(text: str) -> dict[str, str]:
+    """Parse ``"V1=u,V2=y"`` into ``{"V1": "u", "V2": "y"}``; UserError if malformed."""
+    out: dict[str, str] = {}
+    for item in text.split(","):
+        parts = item.split("=")
+        if len(parts) != 2 or not parts[0].strip() or not parts[1].strip():
+            raise UserError(f"rename map {text!r}: item {item!r} is not OLD=NEW")
+        old, new = parts[0].strip(), parts[1].strip()
+        if old in out:
+            raise UserError(f"rename map {text!r}: column {old!r} is renamed twice")
+        out[old] = new
+    return out
+
+
+def parse_window(text: str) -> tuple[float, float]:
+    """Parse ``"T0:T1"`` [s] into ``(T0, T1)``; UserError if malformed or empty."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        t0, t1 = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise UserError(f"window {text!r}: expected T0:T1 in seconds, e.g. 2.5:10") from None
+    if not (np.isfinite(t0) and np.isfinite(t1) and t0 < t1):
+        raise UserError(f"window {text!r}: need finite T0 < T1")
+    return t0, t1
+
+
+_NUMBER = re.compile(r"^\s*[+-]?\d*\.?(\d*)(?:[eE]([+-]?\d+))?\s*$")
+
+
+def _printed_unit(texts: pd.Series) -> float:
+    """One unit of the typical (median) last printed decimal of the numbers in ``texts``."""
+    decimals = []
+    for text in texts:
+        m = _NUMBER.match(str(text))
+        if m:
+            decimals.append(len(m.group(1)) - int(m.group(2) or 0))
+    return float(10.0 ** -np.median(decimals)) if decimals else 0.0
+
+
+def _line(row: int) -> int:
+    """The file line of data row ``row`` (0-based; the header is line 1)."""
+    return row + 2
+
+
+def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
+    """UserError unless ``t`` increases strictly and uniformly (see module docstring)."""
+    steps = np.diff(t)
+    bad = np.flatnonzero(~(steps > 0))
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise UserError(
+            f"{path}: column 't' does not increase at line {_line(i)} "
+            f"(t = {t[i - 1]:g} then {t[i]:g} s)"
+        )
+    n = np.arange(t.size)
+    dt, t0 = np.polyfit(n, t, 1)
+    tol = TIME_RTOL * dt + _printed_unit(t_text)
+    step_off = np.flatnonzero(np.abs(steps - dt) > tol)
+    grid_off = np.flatnonzero(np.abs(t - (t0 + dt * n)) > tol)
+    if step_off.size or grid_off.size:
+        i = int(step_off[0]) + 1 if step_off.size else int(grid_off[0])
+        j = max(i, 1)
+        raise UserError(
+            f"{path}: column 't' is not uniformly sampled: at line {_line(i)} t = {t[i]:.9g} s, "
+            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s (step there {t[j] - t[j - 1]:.6g} s; "
+            f"tolerance {tol:.3g} s on t and on a step: 1e-6 dt + the printed precision)"
+        )
+
+
+def _numeric(path: str, name: str, raw: pd.Series) -> np.ndarray:
+    """Column ``raw`` (strings) as floats; UserError naming the first empty/non-numeric line."""
+    values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float)
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        i = int(bad[0])
+        what = "an empty" if pd.isna(raw.iloc[i]) or not str(raw.iloc[i]).strip() else (
+            f"a non-numeric ({str(raw.iloc[i]).strip()!r})"
+        )
+        raise UserError(
+            f"{path}: column {name!r} has {what} sample at line {_line(i)} "
+            f"({bad.size} bad samples in this column)"
+        )
+    return values
+
+
+def read_recording(
+    path: str | Path,
+    *,
+    fs: float | None = None,
+    rename: dict[str, str] | None = None,
+    columns: list[str] | None = None,
+) -> Recording:
+    """Read a recording CSV.
+
+    ``fs`` [Hz] gives the time base of a file without a ``t`` column (``t = n / fs``); with a
+    ``t`` column it must agree with it (0.1 %). ``rename`` maps file names to new names before
+    ``columns`` (new names) selects the channels to keep; ``None`` keeps every data column.
+    """
+    path = str(path)
+    if not Path(path).is_file():
+        raise UserError(f"{path}: no such file")
+    try:
+        raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
+                          na_values=[""])
+    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    empty = [c for c in raw.columns if raw[c].isna().all() and str(c).startswith("Unnamed")]
+    raw = raw.drop(columns=empty)
+    rename = dict(rename or {})
+    unknown = [old for old in rename if old not in raw.columns]
+    if unknown:
+        raise UserError(
+            f"{path}: cannot rename column(s) {unknown}: the file has {list(raw.columns)}"
+        )
+    raw = raw.rename(columns=rename)
+    if raw.columns.duplicated().any():
+        dup = sorted({c for c in raw.columns if list(raw.columns).count(c) > 1})
+        raise UserError(f"{path}: column name(s) {dup} occur twice (after renaming)")
+    if len(raw) < 2:
+        raise UserError(f"{path}: needs at least two data rows, found {len(raw)}")
+    available = [c for c in raw.columns if c != "t"]
+    if columns is not None:
+        missing = [c for c in columns if c != "t" and c not in raw.columns]
+        if missing:
+            raise UserError(
+                f"{path}: no column(s) {missing}; the file has {available}"
+                + (" (after renaming)" if rename else "")
+            )
+        wanted = [c for c in columns if c != "t"]
+    else:
+        wanted = available
+
+    if "t" in raw.columns:
+        t = _numeric(path, "t", raw["t"])
+        _check_time(path, raw["t"], t)
+        if fs is not None and abs((t.size - 1) / (t[-1] - t[0]) / fs - 1) > 1e-3:
+            raise UserError(
+                f"{path}: --fs {fs:g} Hz disagrees with column 't' "
+                f"({(t.size - 1) / (t[-1] - t[0]):.6g} Hz)"
+            )
+    elif fs is not None:
+        if not fs > 0:
+            raise UserError(f"{path}: --fs must be positive, got {fs:g}")
+        t = np.arange(len(raw)) / fs
+    else:
+        raise UserError(
+            f"{path}: no time column 't' (columns: {list(raw.columns)}); give --fs HZ, or "
+            "rename the time column to t"
+        )
+
+    channels: dict[str, np.ndarray] = {}
+    metadata: dict[str, float] = {}
+    for name in raw.columns:
+        if name == "t":
+            continue
+        col = raw[name]
+        share_empty = float(col.isna().mean())
+        if name not in wanted:
+            continue
+        if columns is None and share_empty >= SPARSE_SHARE:
+            first = pd.to_numeric(col.dropna(), errors="coerce").dropna()
+            if first.size:
+                metadata[str(name)] = float(first.iloc[0])
+            continue
+        channels[str(name)] = _numeric(path, str(name), col)
+    return Recording(t=t, channels=channels, source=path, metadata=metadata)
