@@ -13,6 +13,8 @@ from halfcar_opt.errors import UserError
 #: Sub-command modules, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "halfcar_opt.commands.derive",
+    "halfcar_opt.commands.simulate",
+    "halfcar_opt.commands.paper",
 ]
 
 EXIT_USER_ERROR = 2
@@ -43,6 +45,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UserError, SpecError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except BrokenPipeError:  # output piped into head & co.
+        return 0
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -50,6 +50,7 @@ class SimResult:
     F: np.ndarray
     Y: np.ndarray
     outputs: list[str]
+    units: list[str]
     method: str
     range_reports: list[RangeReport] = field(default_factory=list)
 
@@ -84,6 +85,7 @@ class Simulator:
         self.t = _check_grid(t)
         self.rtol, self.atol = rtol, atol
         self.substeps = int(substeps)
+        self._batched: dict[int, ca.Function] = {}
         if method == "cvodes":
             self._cvodes = self._build_cvodes(max_step)
         elif method == "rk4":
@@ -138,7 +140,33 @@ class Simulator:
         U = self.excitation.values(self.t, speed, p)
         F, Y = self.system.trajectory(X, U, p)
         reports = self.system.range_reports(X, U, p, where=f"{self.method} run") if check_range else []
-        return SimResult(self.t, X, U, F, Y, list(m.outputs), self.method, reports)
+        return SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), self.method, reports)
+
+    def run_many(self, p: np.ndarray | None, speeds: list[float], threads: int = 2) -> list[SimResult]:
+        """Runs at several speeds; with ``rk4`` one mapped, multi-threaded call (CasADi ``map``)."""
+        if self.method != "rk4":
+            return [self.run(p, speed=v) for v in speeds]
+        m = self.model
+        p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
+        x0 = m.x_equilibrium(p)
+        n = len(speeds)
+        if n not in self._batched:
+            self._batched[n] = self._rk4.map(n, "thread", threads)
+        parts = [self.rk4_inputs(v, p) for v in speeds]
+        args = [np.hstack([part[k] for part in parts]) for k in range(4)]
+        X_all = np.array(self._batched[n](np.tile(x0[:, None], n), *args[:3], np.tile(p[:, None], n), args[3]))
+        steps = self.t.size - 1
+        results = []
+        for j, v in enumerate(speeds):
+            X = np.column_stack([x0, X_all[:, j * steps * self.substeps:(j + 1) * steps * self.substeps]
+                                 [:, self.substeps - 1 :: self.substeps]])
+            if not np.all(np.isfinite(X)):
+                raise self._failure(x0, p, v, "the state became non-finite", X)
+            U = self.excitation.values(self.t, v, p)
+            F, Y = self.system.trajectory(X, U, p)
+            reports = self.system.range_reports(X, U, p, where=f"rk4 run at {v:g} m/s")
+            results.append(SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), "rk4", reports))
+        return results
 
     def _run_cvodes(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
         try:

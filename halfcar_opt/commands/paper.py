@@ -1,0 +1,52 @@
+"""``paper``: the seed study end to end (the main job); figures, CSV tables and report.md."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+N_TASKS = 2 * 4 + 2 * 4 + 2  # bump runs, irregular runs, sweeps
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``paper`` sub-command."""
+    p = sub.add_parser("paper", help="reproduce the seed paper's study (figures, tables, report.md)",
+                       description="Linear vs the seed's polynomial damper on the half-car: bump runs at "
+                       "2.5-10 m/s, irregular-road runs at 5-27.5 m/s, RMS against speed 5-30 m/s, PSDs.")
+    p.add_argument("--out", type=Path, default=Path("paper_out"), help="output directory (default paper_out)")
+    p.add_argument("--phases", default=None,
+                   help="phases of the irregular road's 5 components [rad], comma list or 'random' (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed for --phases random (default 0)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the study with a progress bar and write everything into ``--out``."""
+    from tqdm import tqdm
+
+    from halfcar_opt.paper_report import findings, write_figures, write_report, write_tables
+    from halfcar_opt.paper_study import run_study
+    from halfcar_opt.roads import parse_road
+
+    start = time.perf_counter()
+    args.out.mkdir(parents=True, exist_ok=True)
+    sine = parse_road("sine", phases=args.phases, seed=args.seed)
+    with tqdm(total=N_TASKS, desc="seed study", unit="task") as bar:
+        def step(label: str) -> None:
+            bar.set_postfix_str(label)
+            bar.update(1)
+
+        study = run_study(progress=step, sine=sine)
+    write_figures(study, args.out)
+    write_tables(study, args.out)
+    report = write_report(study, args.out, time.perf_counter() - start)
+    f = findings(study)
+    print(f"resonance (max RMS body displacement): {f['resonance_speed_linear']:g} m/s linear, "
+          f"{f['resonance_speed_paper']:g} m/s polynomial (seed: 12.5 m/s)")
+    print(f"RMS body displacement at resonance, polynomial vs linear: {f['disp_diff_at_resonance_pct']:+.1f} %")
+    print(f"faster settling after the bump with the polynomial at {f['bump_faster_decay_count']} of 4 speeds")
+    for note in study.range_notes:
+        print(f"warning: {note}")
+    print(f"wrote {report} and figures/tables in {args.out} ({time.perf_counter() - start:.1f} s)")
+    return 0

@@ -1,0 +1,92 @@
+"""``simulate``: one run of a spec over a road at a speed with a damper law; CSV and plot out."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` sub-command."""
+    p = sub.add_parser("simulate", help="simulate one run (road, speed, damper) and write channels",
+                       description="Simulate a spec over a road at constant forward speed with a damper "
+                       "law. Writes column t then every output channel (CONVENTIONS §2).")
+    add_scenario_options(p)
+    p.add_argument("--out", type=Path, help="write the channels to this CSV file")
+    p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
+    p.set_defaults(func=run)
+
+
+def add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by commands that describe one run."""
+    p.add_argument("--spec", default="halfcar", help="shipped spec name or path to a .toml spec (default halfcar)")
+    p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a CSV with x,w "
+                   "columns (default bump)")
+    p.add_argument("--bump-height", type=float, default=0.03, help="bump height [m] (default 0.03)")
+    p.add_argument("--bump-width", type=float, default=1.0, help="bump width [m] (default 1.0)")
+    p.add_argument("--bump-position", type=float, default=5.0, help="bump centre along the road [m] (default 5)")
+    p.add_argument("--phases", default=None, help="sine road phases [rad]: comma list of 5 values, or 'random' "
+                   "(seeded by --seed); default all zero")
+    p.add_argument("--seed", type=int, default=0, help="seed for random phases and ISO 8608 roads (default 0)")
+    p.add_argument("--speed", type=float, default=5.0, help="forward speed [m/s] (default 5)")
+    p.add_argument("--damper", default="paper", help="linear | paper | path to a damper-law TOML (default paper)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated time [s] (default: bump: until the rear wheel is past it + 3 s; else 10 s)")
+    p.add_argument("--dt", type=float, default=1e-3, help="output step [s] (default 0.001)")
+    p.add_argument("--integrator", default="cvodes", choices=["cvodes", "rk4", "rk45"],
+                   help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a spec parameter (repeatable), e.g. --param I=1300")
+
+
+def scenario_from_args(args: argparse.Namespace):
+    """A :class:`~halfcar_opt.scenario.Scenario` from parsed options."""
+    from halfcar_opt.errors import UserError
+    from halfcar_opt.scenario import Scenario
+
+    params = {}
+    for item in args.param:
+        name, eq, value = item.partition("=")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            raise UserError(f"--param expects NAME=VALUE with a number, got '{item}'") from None
+        if not eq:
+            raise UserError(f"--param expects NAME=VALUE, got '{item}'")
+    return Scenario(spec=args.spec, road=args.road, speed=args.speed, damper=args.damper,
+                    duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
+                    road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
+                                  "bump_position": args.bump_position, "phases": args.phases,
+                                  "seed": args.seed})
+
+
+def run(args: argparse.Namespace) -> int:
+    """Simulate, print a channel summary, write CSV/plot."""
+    from halfcar_opt.dampers import RangeWarning
+    from halfcar_opt.metrics import channel_summary
+    from halfcar_opt.plots_run import plot_runs
+    from halfcar_opt.scenario import build_simulator
+
+    sc = scenario_from_args(args)
+    sim, p, law = build_simulator(sc)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RangeWarning)
+        result = sim.run(p, speed=sc.speed)
+    for w in caught:
+        if issubclass(w.category, RangeWarning):
+            print(f"warning: {w.message}")
+    frame = result.frame()
+    print(f"{sim.model.name}: road {sc.road} at {sc.speed:g} m/s, damper {law.name}, {sc.integrator}, "
+          f"{result.t[-1]:g} s at dt {sc.dt:g} s")
+    summary = channel_summary(frame)
+    print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        frame.to_csv(args.out, index=False, float_format="%.10g")
+        print(f"wrote {args.out}")
+    if args.plot:
+        plot_runs({law.name: result}, args.plot,
+                  title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
+        print(f"wrote {args.plot}")
+    return 0

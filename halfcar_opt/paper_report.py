@@ -1,0 +1,233 @@
+"""Figures, CSV tables and ``report.md`` of the seed study (:mod:`halfcar_opt.paper_study`)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+from halfcar_opt.paper_study import (
+    BUMP_SPEEDS,
+    IRREGULAR_DURATION,
+    IRREGULAR_SPEEDS,
+    RMS_WINDOW_START,
+    SETTLING_BAND,
+    SWEEP_SPEEDS,
+    PaperStudy,
+    percent_difference,
+    resonance_speed,
+)
+from halfcar_opt.plots_damper import plot_laws
+
+STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "--"}}
+LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], channels: list[tuple[str, str]],
+                      title: str, path: Path) -> Path:
+    fig, axes = plt.subplots(len(channels), len(speeds), figsize=(3.2 * len(speeds), 2.3 * len(channels)),
+                             sharex="col", squeeze=False)
+    for j, speed in enumerate(speeds):
+        for i, (ch, label) in enumerate(channels):
+            ax = axes[i, j]
+            for name in study.laws:
+                r = runs[(name, speed)]
+                ax.plot(r.t, r.channel(ch), lw=1.1, label=LABEL[name], **STYLE[name])
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_ylabel(label, fontsize=8)
+            if i == 0:
+                ax.set_title(f"{speed:g} m/s", fontsize=9)
+            if i == len(channels) - 1:
+                ax.set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
+    """Every PNG of the study into ``out``."""
+    figs = {"damper_laws": plot_laws(list(study.laws.values()), out / "damper_laws.png", v_max=1.0)}
+    bump_ch = [("body_acc", "body acc [m/s²]"), ("body_disp", "body disp [m]"),
+               ("damper_force_front", "front damper force [N]")]
+    figs["bump"] = _time_grid_figure(study, study.bump, BUMP_SPEEDS, bump_ch,
+                                     "Bump (Eq. 8, 0.03 m high, 1 m wide): linear vs polynomial damper",
+                                     out / "bump_time_histories.png")
+    figs["irregular"] = _time_grid_figure(study, study.irregular, IRREGULAR_SPEEDS, bump_ch,
+                                          "Irregular sinusoidal road (Eq. 9): linear vs polynomial damper",
+                                          out / "irregular_time_histories.png")
+    sweep = study.sweep_table
+    panels = [("rms_body_disp", "body displacement [m]"), ("rms_body_acc", "body acceleration [m/s²]"),
+              ("rms_defl_front", "front suspension deflection [m]"),
+              ("rms_damper_force_front", "front damper force [N]"),
+              ("rms_damper_power_front", "front damper power [W]")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 3.2))
+    for ax, (col, label) in zip(axes, panels, strict=True):
+        for name in study.laws:
+            rows = sweep[sweep.damper == name]
+            ax.plot(rows.speed_m_s, rows[col], marker="o", ms=3, label=LABEL[name], **STYLE[name])
+        ax.set_xlabel("speed [m/s]")
+        ax.set_title(f"RMS {label}", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    figs["rms"] = _save(fig, out / "rms_vs_speed.png")
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for name, (f, pxx) in study.psd.items():
+        ax.semilogy(f, pxx, label=LABEL[name], **STYLE[name])
+    ax.set_xlim(0, 30)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("PSD of body acc [(m/s²)²/Hz]")
+    ax.set_title("Body acceleration PSD, irregular road at 12.5 m/s", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    figs["psd"] = _save(fig, out / "psd_body_acc.png")
+    return figs
+
+
+def write_tables(study: PaperStudy, out: Path) -> dict[str, Path]:
+    """CSV tables (bump summary, irregular summary, RMS sweep)."""
+    paths = {"bump": out / "bump_summary.csv", "irregular": out / "irregular_summary.csv",
+             "rms": out / "rms_vs_speed.csv"}
+    study.bump_table.to_csv(paths["bump"], index=False, float_format="%.6g")
+    study.irregular_table.to_csv(paths["irregular"], index=False, float_format="%.6g")
+    study.sweep_table.to_csv(paths["rms"], index=False, float_format="%.6g")
+    return paths
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}g}"
+
+
+def findings(study: PaperStudy) -> dict[str, float]:
+    """The headline numbers of the report."""
+    sweep = study.sweep_table
+    res_lin = resonance_speed(sweep, "linear")
+    res_pap = resonance_speed(sweep, "paper")
+    res_acc = resonance_speed(sweep, "linear", "rms_body_acc")
+    bt = study.bump_table
+    settle = {(r.damper, r.speed_m_s): r.settling_time_s for r in bt.itertuples()}
+    faster = [s for s in BUMP_SPEEDS if settle[("paper", s)] < settle[("linear", s)]]
+    return {
+        "resonance_speed_linear": res_lin,
+        "resonance_speed_paper": res_pap,
+        "resonance_speed_acc_linear": res_acc,
+        "disp_diff_at_resonance_pct": percent_difference(sweep, "rms_body_disp", res_lin),
+        "acc_diff_at_resonance_pct": percent_difference(sweep, "rms_body_acc", res_lin),
+        "disp_diff_at_12_pct": percent_difference(sweep, "rms_body_disp", 12.0),
+        "acc_diff_at_30_pct": percent_difference(sweep, "rms_body_acc", 30.0),
+        "bump_faster_decay_count": len(faster),
+    }
+
+
+def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
+    """``report.md``: the findings in numbers next to the seed's claims."""
+    f = findings(study)
+    bt = study.bump_table
+    lines = [
+        "# Seed study reproduced: linear vs 7th-order polynomial damper on the half-car",
+        "",
+        f"Made by `python -m halfcar_opt paper` in {seconds:.1f} s. Model: `derive/specs/halfcar.toml` "
+        "(equations in `generated/halfcar/equations.md`), parameters of the seed's Table 1; "
+        f"pitch inertia I = {study.params['I']:g} kg m² is **our assumption** (M l_1 l_2; the seed gives none).",
+        "",
+        "## Findings next to the seed's claims",
+        "",
+        "| seed's claim | ours | agrees? |",
+        "|---|---|---|",
+        f"| resonance at 12.5 m/s on the irregular road | RMS body displacement peaks at "
+        f"{f['resonance_speed_linear']:g} m/s (linear) and {f['resonance_speed_paper']:g} m/s (polynomial); "
+        f"RMS body acceleration peaks at {f['resonance_speed_acc_linear']:g} m/s (linear) | "
+        f"{'yes' if abs(f['resonance_speed_linear'] - 12.5) <= 1.5 else 'no'} |",
+        f"| the nonlinear damper gives lower RMS body displacement at resonance | "
+        f"{f['disp_diff_at_resonance_pct']:+.1f} % (polynomial vs linear at {f['resonance_speed_linear']:g} m/s); "
+        f"RMS body acceleration {f['acc_diff_at_resonance_pct']:+.1f} % | "
+        f"{'yes' if f['disp_diff_at_resonance_pct'] < 0 else 'no'} |",
+        f"| faster decay after the bump with the nonlinear damper | settling of body displacement "
+        f"into ±{SETTLING_BAND:g}×bump height is faster at {f['bump_faster_decay_count']} of "
+        f"{len(BUMP_SPEEDS)} speeds (table below) | "
+        f"{'yes' if f['bump_faster_decay_count'] == len(BUMP_SPEEDS) else 'partly' if f['bump_faster_decay_count'] else 'no'} |",
+        "",
+        "Where the resonance comes from: linearised with the linear damper, the half-car's modes are "
+        + ", ".join(f"{fn:.2f} Hz (ζ = {z:.2f})" for fn, z in study.modes)
+        + ". The road's longest component, 0.1 cycles/m with 5 mm amplitude, meets the body modes at "
+        + " and ".join(f"{fn / 0.1:.1f} m/s" for fn, _ in study.modes[:2])
+        + ": the peak of our sweep. Of the seed's four irregular-road speeds (5, 12.5, 20, 27.5 m/s), 12.5 m/s "
+        "is the one nearest to it, which is what the seed reports; a 1 m/s sweep puts it higher.",
+        "",
+        "Why the polynomial damps the resonance harder: its slope at v = 0 is a_7 = 3135 N s/m, 30 % above "
+        "the linear 2417 N s/m, and at resonance the deflection velocities stay small (well inside its "
+        "valid range), where the polynomial acts as a stiffer linear damper. At high speed the "
+        f"polynomial's force saturates near 1.1 kN (|v| ≈ 0.68 m/s), which is why its body acceleration "
+        f"is {f['acc_diff_at_30_pct']:+.1f} % against the linear damper at 30 m/s.",
+        "",
+        "## Bump (Eq. 8: 0.03 m high, 1 m wide, centred at 5 m)",
+        "",
+        "| speed [m/s] | damper | peak body acc [m/s²] | peak body disp [mm] | peak front damper force [N] | "
+        "peak |v| [m/s] | settling [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in bt.itertuples():
+        lines.append(f"| {r.speed_m_s:g} | {r.damper} | {r.peak_body_acc_m_s2:.3f} | {1e3 * r.peak_body_disp_m:.2f} | "
+                     f"{r.peak_damper_force_front_N:.0f} | {r.peak_defl_vel_front_m_s:.3f} | {_fmt(r.settling_time_s)} |")
+    lines += [
+        "",
+        f"Settling time: from the moment the rear wheel is over the bump centre until the body displacement "
+        f"stays within ±{SETTLING_BAND * 1e3 * 0.03:.1f} mm.",
+        "",
+        "## Irregular road (Eq. 9) and RMS against speed",
+        "",
+        f"Runs of {IRREGULAR_DURATION:g} s; RMS over t ≥ {RMS_WINDOW_START:g} s (the start-up transient "
+        f"excluded). Sweep: {len(SWEEP_SPEEDS)} speeds from {SWEEP_SPEEDS[0]:g} to {SWEEP_SPEEDS[-1]:g} m/s, "
+        "compiled RK4 at 1 ms; its RMS body acceleration at 12 m/s differs from CVODES (rtol 1e-8) by "
+        + ", ".join(f"{100 * v:.2g} % ({k})" for k, v in study.cross_check.items()) + ".",
+        "",
+        "| speed [m/s] | damper | RMS body disp [mm] | RMS body acc [m/s²] | RMS front defl [mm] | "
+        "RMS front damper force [N] | RMS front damper power [W] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in study.irregular_table.itertuples():
+        lines.append(f"| {r.speed_m_s:g} | {r.damper} | {1e3 * r.rms_body_disp:.3f} | {r.rms_body_acc:.3f} | "
+                     f"{1e3 * r.rms_defl_front:.3f} | {r.rms_damper_force_front:.1f} | {r.rms_damper_power_front:.2f} |")
+    lines += [
+        "",
+        "## Where ours differ from the seed, and why",
+        "",
+        "- **Pitch inertia.** The seed gives no I; we assume I = M l_1 l_2 (dynamic index 1), which decouples "
+        "front and rear body motion. Another I moves the pitch mode and changes the body acceleration above the "
+        "axles (try `--param I=...` with `simulate`).",
+        "- **Road phases.** Eq. (9) gives no phases; we use φ_i = 0. Phases change the waveform and the "
+        "RMS values by a few percent, not the resonance speed (set `--phases`).",
+        "- **Spatial frequencies.** The seed writes the f_i of Eq. (9) in Hz, but w is a function of distance; "
+        "we read them as cycles/m, so the body resonance (≈1.2 Hz) is excited by the 0.1 cycles/m component "
+        "near 12 m/s — consistent with the seed's 12.5 m/s.",
+        "- **The polynomial's range.** The seed's polynomial is only valid to |v| ≈ 0.68 m/s (it peaks there and "
+        "damps negatively beyond 0.85 m/s). Outside we continue it linearly with its end slope, and every run "
+        "that left the range says so:",
+        "",
+    ]
+    lines += [f"  - {note}" for note in study.range_notes] or ["  - no run left the valid range."]
+    lines += [
+        "",
+        "- **Equations.** The derived equations follow the Lagrangian and our sign conventions, not the "
+        "seed's printed Eqs. (1)-(4), which contain three typos (see `generated/halfcar/equations.md`).",
+        "",
+        "## Files",
+        "",
+        "`damper_laws.png`, `bump_time_histories.png`, `irregular_time_histories.png`, `rms_vs_speed.png`, "
+        "`psd_body_acc.png`, `bump_summary.csv`, `irregular_summary.csv`, `rms_vs_speed.csv`.",
+        "",
+    ]
+    path = out / "report.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return path

@@ -1,0 +1,70 @@
+"""A run as a user describes it: spec, road, speed, damper, duration, output step, integrator.
+
+:func:`build_simulator` validates those choices (clear errors for bad values) and builds
+the :class:`~halfcar_opt.integrators.Simulator` once; the defaults are documented in
+``docs/simulate.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from halfcar_opt.dampers import DamperLaw, load_law
+from halfcar_opt.errors import UserError
+from halfcar_opt.excitation import RoadExcitation, wheelbase
+from halfcar_opt.integrators import Simulator
+from halfcar_opt.model import Model, load_model
+from halfcar_opt.roads import BumpRoad, Road, parse_road
+from halfcar_opt.system import ClosedLoop
+
+DEFAULT_DT = 1e-3
+DEFAULT_DURATION = 10.0
+SETTLE_AFTER_BUMP = 3.0
+
+
+@dataclass
+class Scenario:
+    """What to simulate; units SI (speed m/s, durations s)."""
+
+    spec: str = "halfcar"
+    road: str = "bump"
+    speed: float = 5.0
+    damper: str = "paper"
+    duration: float | None = None
+    dt: float = DEFAULT_DT
+    integrator: str = "cvodes"
+    road_options: dict = field(default_factory=dict)
+    params: dict[str, float] = field(default_factory=dict)
+
+
+def default_duration(road: Road, speed: float, model: Model, p: np.ndarray) -> float:
+    """Bump: until the rear wheel has passed it plus 3 s to settle; other roads: 10 s."""
+    if isinstance(road, BumpRoad):
+        far_edge = road.bump_position + road.bump_width * 2
+        return (far_edge + float(wheelbase(model, p))) / speed + SETTLE_AFTER_BUMP
+    return DEFAULT_DURATION
+
+
+def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
+    """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law)."""
+    if not (math.isfinite(sc.speed) and sc.speed > 0):
+        raise UserError(f"--speed must be a positive number of m/s, got {sc.speed}")
+    if not (math.isfinite(sc.dt) and sc.dt > 0):
+        raise UserError(f"--dt must be a positive number of seconds, got {sc.dt}")
+    model = load_model(sc.spec)
+    p = model.params(sc.params)
+    road = parse_road(sc.road, **sc.road_options)
+    law = load_law(sc.damper)
+    duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
+    if not (math.isfinite(duration) and duration > 0):
+        raise UserError(f"--duration must be a positive number of seconds, got {duration}")
+    if sc.dt >= duration:
+        raise UserError(f"--dt ({sc.dt} s) must be smaller than the duration ({duration} s)")
+    n = round(duration / sc.dt)
+    t = np.arange(n + 1) * sc.dt
+    system = ClosedLoop(model, law)
+    sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
+    return sim, p, law
