@@ -12,6 +12,8 @@ then run for any parameters, speed and initial state: the CasADi integrator (or 
   machine otherwise.
 - ``rk45``: ``scipy.integrate.solve_ivp`` Dormand-Prince on the NumPy right-hand side, the
   seed's method, for comparison.
+- ``rk``: CasADi's own ``rk`` integrator plugin (fixed-step RK4, ``substeps`` per output
+  interval), an independent reference for CVODES sensitivities.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from halfcar_opt.excitation import Excitation
 from halfcar_opt.model import cache_dir
 from halfcar_opt.system import ClosedLoop
 
-METHODS = ("cvodes", "rk4", "rk45")
+METHODS = ("cvodes", "rk4", "rk45", "rk")
 
 
 class IntegrationError(UserError):
@@ -86,22 +88,25 @@ class Simulator:
         self.rtol, self.atol = rtol, atol
         self.substeps = int(substeps)
         self._batched: dict[int, ca.Function] = {}
-        if method == "cvodes":
-            self._cvodes = self._build_cvodes(max_step)
+        if method in ("cvodes", "rk"):
+            self._cvodes = self._build_casadi_integrator(method, max_step)
         elif method == "rk4":
             self._rk4 = self._build_rk4(compile_c)
 
     # -- builders (once) ---------------------------------------------------------------
-    def _build_cvodes(self, max_step: float | None) -> ca.Function:
+    def _build_casadi_integrator(self, plugin: str, max_step: float | None) -> ca.Function:
         m = self.model
         x, p, speed, tt = ca.SX.sym("x", m.nx), ca.SX.sym("p", m.np), ca.SX.sym("V"), ca.SX.sym("t")
         u = self.excitation.casadi(tt, speed, p)
         ode = self.system.expressions(x, u, p)["rhs"]
-        opts = {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 200000,
-                "fsens_err_con": True, "quad_err_con": True}
-        opts["max_step_size"] = float(max_step) if max_step else float(np.median(np.diff(self.t))) * 20
+        if plugin == "cvodes":
+            opts = {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 200000,
+                    "fsens_err_con": True, "quad_err_con": True,
+                    "max_step_size": float(max_step) if max_step else float(np.median(np.diff(self.t))) * 20}
+        else:
+            opts = {"number_of_finite_elements": self.substeps}
         dae = {"x": x, "p": ca.vertcat(p, speed), "t": tt, "ode": ode}
-        return ca.integrator("cvodes_sim", "cvodes", dae, float(self.t[0]), self.t[1:].tolist(), opts)
+        return ca.integrator(f"{plugin}_sim", plugin, dae, float(self.t[0]), self.t[1:].tolist(), opts)
 
     @cached_property
     def step_function(self) -> ca.Function:
@@ -131,7 +136,7 @@ class Simulator:
         m = self.model
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
         x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
-        if self.method == "cvodes":
+        if self.method in ("cvodes", "rk"):
             X = self._run_cvodes(x0, p, speed)
         elif self.method == "rk4":
             X = self._run_rk4(x0, p, speed)
@@ -232,7 +237,7 @@ class Simulator:
         m = self.model
         x0 = ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq)) \
             if m.module.EQUILIBRIUM_CLOSED_FORM else ca.DM(m.x_equilibrium(m.param_defaults))
-        if self.method == "cvodes":
+        if self.method in ("cvodes", "rk"):
             X = ca.horzcat(x0, self._cvodes(x0=x0, p=ca.vertcat(p, speed))["xf"])
         elif self.method == "rk4":
             if self.substeps != 1:
@@ -240,7 +245,7 @@ class Simulator:
             u0, um, u1, h = self.rk4_inputs(speed, m.param_defaults)
             X = ca.horzcat(x0, self.step_function.mapaccum(self.t.size - 1)(x0, u0, um, u1, p, h))
         else:
-            raise UserError("sensitivities need the cvodes or rk4 integrator")
+            raise UserError("sensitivities need the cvodes, rk4 or rk integrator")
         U = self.excitation.values(self.t, speed, m.param_defaults)
         out = self.system.functions["outputs"]
         Y = out.map(self.t.size)(X, U, p)

@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import signal
 
 from halfcar_opt.errors import UserError
 
@@ -119,6 +118,8 @@ def iso2631_wk_sos(fs: float) -> np.ndarray:
     prewarped at 0.45 fs instead. See docs/metrics.md for the measured error against the analog
     curve; ``wk_weighted`` applies the exact analog gain in the frequency domain instead.
     """
+    from scipy import signal
+
     if not (math.isfinite(fs) and fs > 0):
         raise UserError(f"sampling frequency must be > 0 Hz, got {fs!r}")
     p = WK_PARAMS
@@ -143,6 +144,8 @@ def iso2631_wk_filter(fs: float) -> tuple[np.ndarray, np.ndarray]:
     The 8th-order (b, a) form is ill-conditioned at high fs (the 0.4 Hz poles crowd z = 1); prefer
     ``iso2631_wk_sos`` with ``scipy.signal.sosfilt`` for filtering.
     """
+    from scipy import signal
+
     return signal.sos2tf(iso2631_wk_sos(fs))
 
 
@@ -170,6 +173,8 @@ def welch_psd(t: Any, x: Any, nperseg: int | None = None) -> tuple[np.ndarray, n
     Default segment length: the largest power of two <= N/4 (about 7 averaged segments), at
     least 16 samples, so the estimate averages out while resolving fs/nperseg.
     """
+    from scipy import signal
+
     fs = sample_rate(t)
     xa = np.asarray(x, dtype=float)
     if xa.size < 16:

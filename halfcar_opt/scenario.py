@@ -48,21 +48,28 @@ def default_duration(road: Road, speed: float, model: Model, p: np.ndarray) -> f
     return DEFAULT_DURATION
 
 
+def check_numbers(speed: float, dt: float, duration: float | None) -> None:
+    """Speed [m/s], output step [s] and duration [s] must be positive, dt < duration."""
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"--speed must be a positive number of m/s, got {speed}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise UserError(f"--dt must be a positive number of seconds, got {dt}")
+    if duration is not None:
+        if not (math.isfinite(duration) and duration > 0):
+            raise UserError(f"--duration must be a positive number of seconds, got {duration}")
+        if dt >= duration:
+            raise UserError(f"--dt ({dt} s) must be smaller than the duration ({duration} s)")
+
+
 def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law)."""
-    if not (math.isfinite(sc.speed) and sc.speed > 0):
-        raise UserError(f"--speed must be a positive number of m/s, got {sc.speed}")
-    if not (math.isfinite(sc.dt) and sc.dt > 0):
-        raise UserError(f"--dt must be a positive number of seconds, got {sc.dt}")
+    check_numbers(sc.speed, sc.dt, sc.duration)
     model = load_model(sc.spec)
     p = model.params(sc.params)
     road = parse_road(sc.road, **sc.road_options)
     law = load_law(sc.damper)
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
-    if not (math.isfinite(duration) and duration > 0):
-        raise UserError(f"--duration must be a positive number of seconds, got {duration}")
-    if sc.dt >= duration:
-        raise UserError(f"--dt ({sc.dt} s) must be smaller than the duration ({duration} s)")
+    check_numbers(sc.speed, sc.dt, duration)
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
     system = ClosedLoop(model, law)

@@ -43,7 +43,7 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
 def scenario_from_args(args: argparse.Namespace):
     """A :class:`~halfcar_opt.scenario.Scenario` from parsed options."""
     from halfcar_opt.errors import UserError
-    from halfcar_opt.scenario import Scenario
+    from halfcar_opt.scenario import Scenario, check_numbers
 
     params = {}
     for item in args.param:
@@ -54,6 +54,7 @@ def scenario_from_args(args: argparse.Namespace):
             raise UserError(f"--param expects NAME=VALUE with a number, got '{item}'") from None
         if not eq:
             raise UserError(f"--param expects NAME=VALUE, got '{item}'")
+    check_numbers(args.speed, args.dt, args.duration)
     return Scenario(spec=args.spec, road=args.road, speed=args.speed, damper=args.damper,
                     duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
                     road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
@@ -63,12 +64,12 @@ def scenario_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
+    sc = scenario_from_args(args)
     from halfcar_opt.dampers import RangeWarning
     from halfcar_opt.metrics import channel_summary
     from halfcar_opt.plots_run import plot_runs
     from halfcar_opt.scenario import build_simulator
 
-    sc = scenario_from_args(args)
     sim, p, law = build_simulator(sc)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RangeWarning)
