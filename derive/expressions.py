@@ -36,7 +36,6 @@ _BINOPS: dict[type, Callable[[sp.Expr, sp.Expr], sp.Expr]] = {
     ast.Mult: lambda a, b: a * b,
     ast.Div: lambda a, b: a / b,
     ast.Pow: lambda a, b: a**b,
-    ast.BitXor: lambda a, b: a**b,
 }
 
 
@@ -56,12 +55,31 @@ def parse_expression(text: str | int | float, namespace: Mapping[str, sp.Expr]) 
         return sp.Float(text) if isinstance(text, float) else sp.Integer(text)
     if not isinstance(text, str):
         raise ExpressionError(f"expected a number or an expression string, got {type(text).__name__}")
+    source = text.strip()
+    # '^' is a power with the precedence of '**' (Python's '^' would bind looser than '+');
+    # columns in messages are mapped back to the text as written.
+    python_text = source.replace("^", "**")
     try:
-        tree = ast.parse(text.strip(), mode="eval")
+        tree = ast.parse(python_text, mode="eval")
     except SyntaxError as exc:
-        col = (exc.offset - 1) if exc.offset else None
+        col = _original_column(source, exc.offset - 1) if exc.offset else None
         raise ExpressionError(f"cannot parse expression {text!r}: {exc.msg}", col) from None
-    return _convert(tree.body, namespace, text)
+    try:
+        return _convert(tree.body, namespace, python_text)
+    except ExpressionError as exc:
+        raise ExpressionError(str(exc), _original_column(source, exc.col)) from None
+
+
+def _original_column(source: str, col: int | None) -> int | None:
+    """Column in ``source`` of column ``col`` of its '^' -> '**' rewrite."""
+    if col is None:
+        return None
+    shift = 0
+    for i, ch in enumerate(source):
+        if i + shift >= col:
+            return i
+        shift += ch == "^"
+    return col - shift
 
 
 def _convert(node: ast.AST, ns: Mapping[str, sp.Expr], text: str) -> sp.Expr:

@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import sympy as sp
+from sympy.polys.matrices import DomainMatrix
+from sympy.polys.matrices.exceptions import DMNonInvertibleMatrixError
 
 from derive.spec import Element, Spec, sym
 
@@ -212,8 +214,12 @@ def _linear_equilibrium(static: sp.Matrix, q: list[sp.Symbol]) -> sp.Matrix | No
     if any(jac.has(qi) for qi in q) or jac.has(sp.Max, sp.Min, sp.Abs, sp.sign):
         return None
     offset = static.subs(dict.fromkeys(q, 0))
+    # Solve over the field of rational functions of the parameters: unlike Matrix.LUsolve this
+    # cancels as it goes, so a 7-DOF car takes a fraction of a second instead of many minutes.
+    lhs, rhs = DomainMatrix.from_Matrix(jac).to_field(), DomainMatrix.from_Matrix(-offset)
+    domain = lhs.domain.unify(rhs.domain)
     try:
-        sol = jac.LUsolve(-offset)
-    except (ValueError, ZeroDivisionError):
+        sol = lhs.convert_to(domain).lu_solve(rhs.convert_to(domain)).to_Matrix()
+    except (DMNonInvertibleMatrixError, ZeroDivisionError):
         return None
     return sol.applyfunc(sp.factor)

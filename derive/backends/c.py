@@ -47,6 +47,8 @@ def _c_function(prefix: str, name: str, doc: str, args: list[tuple[str, list[sp.
         body.append(f"    const double {s.name} = {_PRINTER.doprint(value)};")
     for i, e in enumerate(reduced):
         body.append(f"    {out}[{i}] = {_PRINTER.doprint(e)};")
+    if not reduced:
+        body.append(f"    (void){out};")
     body.append("}")
     return proto, "\n".join(body) + "\n"
 
