@@ -1,0 +1,1 @@
+"""Generated model `fullcar` from fullcar.toml: do not edit."""

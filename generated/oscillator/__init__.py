@@ -1,0 +1,1 @@
+"""Generated model `oscillator` from oscillator.toml: do not edit."""

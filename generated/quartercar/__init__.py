@@ -1,0 +1,1 @@
+"""Generated model `quartercar` from quartercar.toml: do not edit."""
