@@ -123,10 +123,23 @@ class Simulator:
         return ca.Function("halfcar_rk4_step", [x, u0, um, u1, p, h], [xn],
                            ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
 
+    @cached_property
+    def block_function(self) -> ca.Function:
+        """``substeps`` RK4 steps over one output interval: inputs (nu, substeps) per stage kind."""
+        m, s = self.model, self.substeps
+        if s == 1:
+            return self.step_function
+        x, p, h = ca.SX.sym("x", m.nx), ca.SX.sym("p", m.np), ca.SX.sym("h", 1, s)
+        u0, um, u1 = (ca.SX.sym(n, m.nu, s) for n in ("u0", "um", "u1"))
+        xk = x
+        for k in range(s):
+            xk = self.step_function(xk, u0[:, k], um[:, k], u1[:, k], p, h[k])
+        return ca.Function("halfcar_rk4_block", [x, u0, um, u1, p, h], [xk],
+                           ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
+
     def _build_rk4(self, compile_c: bool) -> ca.Function:
-        n_steps = (self.t.size - 1) * self.substeps
-        # u0, um, u1 and h vary per step; x accumulates; p is shared
-        rollout = self.step_function.mapaccum("halfcar_rk4_sim", n_steps, [0], [0])
+        # one call per output interval: x accumulates, inputs and step sizes are split by columns
+        rollout = self.block_function.mapaccum("halfcar_rk4_sim", self.t.size - 1, [0], [0])
         return (compile_function(rollout) if compile_c else None) or rollout
 
     # -- running -----------------------------------------------------------------------
@@ -163,8 +176,7 @@ class Simulator:
         steps = self.t.size - 1
         results = []
         for j, v in enumerate(speeds):
-            X = np.column_stack([x0, X_all[:, j * steps * self.substeps:(j + 1) * steps * self.substeps]
-                                 [:, self.substeps - 1 :: self.substeps]])
+            X = np.column_stack([x0, X_all[:, j * steps:(j + 1) * steps]])
             if not np.all(np.isfinite(X)):
                 raise self._failure(x0, p, v, "the state became non-finite", X)
             U = self.excitation.values(self.t, v, p)
@@ -191,8 +203,7 @@ class Simulator:
 
     def _run_rk4(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
         u0, um, u1, h = self.rk4_inputs(speed, p)
-        X = np.array(self._rk4(x0, u0, um, u1, p, h))
-        X = np.column_stack([x0, X[:, self.substeps - 1 :: self.substeps]])
+        X = np.column_stack([x0, np.array(self._rk4(x0, u0, um, u1, p, h))])
         if not np.all(np.isfinite(X)):
             raise self._failure(x0, p, speed, "the state became non-finite", X)
         return X
@@ -218,7 +229,7 @@ class Simulator:
                 warnings.simplefilter("ignore")
                 rerun = Simulator(self.system, self.excitation, self.t, "rk4", substeps=4, compile_c=False)
                 u0, um, u1, h = rerun.rk4_inputs(speed, p)
-                X = np.column_stack([x0, np.array(rerun._rk4(x0, u0, um, u1, p, h))[:, 3::4]])
+                X = np.column_stack([x0, np.array(rerun._rk4(x0, u0, um, u1, p, h))])
         big = ~np.isfinite(X).all(axis=0) | (np.abs(X) > 1e3).any(axis=0)
         k = int(np.argmax(big)) if big.any() else X.shape[1] - 1
         k_state = max(k - 1, 0)
@@ -240,10 +251,8 @@ class Simulator:
         if self.method in ("cvodes", "rk"):
             X = ca.horzcat(x0, self._cvodes(x0=x0, p=ca.vertcat(p, speed))["xf"])
         elif self.method == "rk4":
-            if self.substeps != 1:
-                raise UserError("symbolic channels need substeps = 1")
             u0, um, u1, h = self.rk4_inputs(speed, m.param_defaults)
-            X = ca.horzcat(x0, self.step_function.mapaccum(self.t.size - 1)(x0, u0, um, u1, p, h))
+            X = ca.horzcat(x0, self.block_function.mapaccum(self.t.size - 1)(x0, u0, um, u1, p, h))
         else:
             raise UserError("sensitivities need the cvodes, rk4 or rk integrator")
         U = self.excitation.values(self.t, speed, m.param_defaults)
