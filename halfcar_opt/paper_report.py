@@ -148,7 +148,9 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         f"| resonance at 12.5 m/s on the irregular road | RMS body displacement peaks at "
         f"{f['resonance_speed_linear']:g} m/s (linear) and {f['resonance_speed_paper']:g} m/s (polynomial); "
         f"RMS body acceleration peaks at {f['resonance_speed_acc_linear']:g} m/s (linear) | "
-        f"{'yes' if abs(f['resonance_speed_linear'] - 12.5) <= 1.5 else 'no'} |",
+        + ("yes |" if abs(f["resonance_speed_linear"] - 12.5) <= 1.5 else
+           f"no: a 1 m/s sweep peaks at {f['resonance_speed_linear']:g} m/s; 12.5 m/s is the nearest of the "
+           "seed's four speeds (explained below) |"),
         f"| the nonlinear damper gives lower RMS body displacement at resonance | "
         f"{f['disp_diff_at_resonance_pct']:+.1f} % (polynomial vs linear at {f['resonance_speed_linear']:g} m/s); "
         f"RMS body acceleration {f['acc_diff_at_resonance_pct']:+.1f} % | "
@@ -206,11 +208,16 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "- **Pitch inertia.** The seed gives no I; we assume I = M l_1 l_2 (dynamic index 1), which decouples "
         "front and rear body motion. Another I moves the pitch mode and changes the body acceleration above the "
         "axles (try `--param I=...` with `simulate`).",
-        "- **Road phases.** Eq. (9) gives no phases; we use φ_i = 0. Phases change the waveform and the "
-        "RMS values by a few percent, not the resonance speed (set `--phases`).",
+        "- **Road phases.** Eq. (9) gives no phases; we use φ_i = 0 (set others with `--phases`). Measured: "
+        f"with seeded random phases (seed {study.phase_check['seed']}) the polynomial damper's RMS body "
+        f"displacement changes by up to {study.phase_check['max_rms_disp_change_pct']:.2f} % over the sweep "
+        f"and its peak is at {study.phase_check['resonance_speed']:g} m/s. With the linear damper the RMS "
+        "cannot depend on the phases (superposition of distinct frequencies).",
         "- **Spatial frequencies.** The seed writes the f_i of Eq. (9) in Hz, but w is a function of distance; "
-        "we read them as cycles/m, so the body resonance (≈1.2 Hz) is excited by the 0.1 cycles/m component "
-        "near 12 m/s — consistent with the seed's 12.5 m/s.",
+        f"we read them as cycles/m, so the body modes ({study.modes[0][0]:.2f} and {study.modes[1][0]:.2f} Hz) "
+        f"are excited by the 0.1 cycles/m component near {10 * study.modes[0][0]:.1f}-"
+        f"{10 * study.modes[1][0]:.1f} m/s. Read as temporal Hz, the 0.1 Hz component could excite nothing "
+        "near 12.5 m/s.",
         "- **The polynomial's range.** The seed's polynomial is only valid to |v| ≈ 0.68 m/s (it peaks there and "
         "damps negatively beyond 0.85 m/s). Outside we continue it linearly with its end slope, and every run "
         "that left the range says so:",

@@ -32,6 +32,7 @@ IRREGULAR_DURATION = 13.0
 RMS_WINDOW_START = 3.0
 BUMP_AFTER = 3.0
 SETTLING_BAND = 0.05  # fraction of the bump height, on body displacement
+PHASE_CHECK_SEED = 1
 RMS_CHANNELS = ("body_disp", "body_acc", "defl_front", "defl_rear", "damper_force_front",
                 "damper_force_rear", "damper_power_front", "damper_power_rear", "pitch_acc")
 
@@ -51,6 +52,7 @@ class PaperStudy:
     cross_check: dict[str, float] = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
     modes: list[tuple[float, float]] = field(default_factory=list)
+    phase_check: dict[str, float] = field(default_factory=dict)
 
 
 def _grid(duration: float) -> np.ndarray:
@@ -79,6 +81,7 @@ def run_study(progress: Callable[[str], None] = lambda _: None, sine: SineRoad |
         _bump_runs(study, model, p, bump, L, progress)
         _irregular_runs(study, model, p, sine, progress)
         _sweep(study, model, p, sine, progress)
+        _phase_check(study, model, p, sine, progress)
     _collect(caught, study.range_notes)
     return study
 
@@ -148,6 +151,27 @@ def _sweep(study: PaperStudy, model: Model, p: np.ndarray, sine: SineRoad,
         r = study.irregular.get((name, 12.5))
         if r is not None:
             study.psd[name] = welch_psd(r.t[window], r.channel("body_acc")[window])
+
+
+def _phase_check(study: PaperStudy, model: Model, p: np.ndarray, sine: SineRoad,
+                 progress: Callable[[str], None]) -> None:
+    """How much the unknown phases matter: the polynomial-damper sweep again with seeded random phases.
+
+    (For the linear damper the steady RMS does not depend on the phases: the response is a sum of
+    sinusoids at distinct frequencies.)
+    """
+    t = _grid(IRREGULAR_DURATION)
+    window = t >= RMS_WINDOW_START
+    other = SineRoad(np.random.default_rng(PHASE_CHECK_SEED).uniform(0, 2 * np.pi, len(sine.phases)))
+    sim = Simulator(ClosedLoop(model, study.laws["paper"]), RoadExcitation(model, other), t, "rk4")
+    disp = np.array([rms(r.channel("body_disp")[window]) for r in sim.run_many(p, list(SWEEP_SPEEDS))])
+    base = study.sweep_table[study.sweep_table.damper == "paper"].rms_body_disp.to_numpy()
+    study.phase_check = {
+        "seed": PHASE_CHECK_SEED,
+        "resonance_speed": SWEEP_SPEEDS[int(np.argmax(disp))],
+        "max_rms_disp_change_pct": float(100 * np.max(np.abs(disp / base - 1))),
+    }
+    progress("phase check (random phases, polynomial damper)")
 
 
 def closed_loop_modes(model: Model, p: np.ndarray, c: float) -> list[tuple[float, float]]:

@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-N_TASKS = 2 * 4 + 2 * 4 + 2  # bump runs, irregular runs, sweeps
+N_TASKS = 2 * 4 + 2 * 4 + 2 + 1  # bump runs, irregular runs, sweeps, phase check
 
 
 def register(sub: argparse._SubParsersAction) -> None:
