@@ -1,0 +1,134 @@
+"""Text tables, JSON, the fitted parameter file and the overlay figure of ``fit model``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from halfcar_opt.estimation import FitResult, WindowScore
+
+
+def _window_dict(w: WindowScore, fs: float) -> dict[str, Any]:
+    return {"samples": [w.start, w.stop], "t": [float(w.t[0]), float(w.t[-1])],
+            "scored_from_sample": w.start + w.scored_from, "rmse": w.rmse, "nrmse": w.nrmse,
+            "initial_state": w.x0.tolist(), "fs": fs}
+
+
+def to_json(result: FitResult, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``--json`` document: ``parameters`` (name -> value, stderr, start, unit),
+    ``correlation``, ``train``/``test`` (``rmse``, ``nrmse``: channel -> value, in the channels'
+    units), noise levels, every parameter's value, and run information."""
+    fs = 1.0 / float(result.train.t[1] - result.train.t[0])
+    return {
+        "model": result.model,
+        **(extra or {}),
+        "channels": dict(zip(result.channels, result.channel_units, strict=True)),
+        "parameters": result.parameters(),
+        "correlation": {"names": result.free, "matrix": np.nan_to_num(result.correlation).tolist()},
+        "train": _window_dict(result.train, fs),
+        "test": _window_dict(result.test, fs) if result.test else None,
+        "noise": result.noise,
+        "residual_scale": result.residual_scale,
+        "all_parameters": dict(zip(result.param_names, map(float, result.p), strict=True)),
+        "iterations": result.iterations,
+        "seconds": result.seconds,
+        "options": result.options.__dict__,
+        "warnings": result.warnings,
+        "nrmse_definition": "RMSE / standard deviation of the measured channel over the scored samples",
+    }
+
+
+def write_json(path: str | Path, result: FitResult, extra: dict[str, Any] | None = None) -> None:
+    """Write :func:`to_json` to ``path``."""
+    Path(path).write_text(json.dumps(to_json(result, extra), indent=2, allow_nan=True) + "\n")
+
+
+def _scaled(value: float, unit: str) -> str:
+    """An RMSE with a readable prefix for volts and metres."""
+    if unit in ("V", "m") and abs(value) < 1.0:
+        return f"{value * 1e3:.4g} m{unit}"
+    return f"{value:.4g} {unit}"
+
+
+def format_report(result: FitResult) -> str:
+    """The text ``fit model`` prints: parameters with standard errors, correlations, scores."""
+    lines = [f"fit model: {result.model}, {len(result.free)} free parameter(s), channels "
+             f"{', '.join(result.channels)}; {result.iterations} iterations, {result.seconds:.1f} s"]
+    lines.append(f"  {'parameter':<12}{'value':>14}{'stderr':>12}{'rel.':>9}{'start':>14}  unit")
+    for name, d in result.parameters().items():
+        rel = d["stderr"] / abs(d["value"]) if d["value"] else math.inf
+        lines.append(f"  {name:<12}{d['value']:>14.6g}{d['stderr']:>12.3g}{rel:>9.2%}"
+                     f"{d['start']:>14.6g}  {d['unit']}")
+    if len(result.free) > 1:
+        lines.append("  correlations:")
+        for i, name in enumerate(result.free):
+            row = " ".join(f"{result.correlation[i, j]:6.3f}" for j in range(len(result.free)))
+            lines.append(f"    {name:<10}{row}")
+    lines.append("  noise levels (weights): "
+                 + ", ".join(f"{c}={_scaled(s, u)}" for (c, s), u in
+                             zip(result.noise.items(), result.channel_units, strict=True))
+                 + f"; residual scale {result.residual_scale:.3g}")
+    for w in (result.train, result.test):
+        if w is None:
+            continue
+        head = (f"  {w.name} samples {w.start}:{w.stop} ({w.t[0]:.6g}:{w.t[-1]:.6g} s)"
+                + (f", scored after the first {w.scored_from} (initial state)" if w.scored_from
+                   else ""))
+        lines.append(head)
+        for c, u in zip(result.channels, result.channel_units, strict=True):
+            lines.append(f"    {c:<20} RMSE {_scaled(w.rmse[c], u):>12}   NRMSE {w.nrmse[c]:.4f}")
+    lines += [f"  warning: {text}" for text in result.warnings]
+    return "\n".join(lines)
+
+
+def write_parameters(path: str | Path, result: FitResult, source: str) -> None:
+    """The full parameter set (fitted values replacing the starting ones) as TOML."""
+    lines = [f"# parameters of model '{result.model}' fitted by `fit model` to {source}",
+             "# free: " + ", ".join(result.free), "[parameters]"]
+    lines += [f"{n} = {v!r}" for n, v in zip(result.param_names, map(float, result.p), strict=True)]
+    lines += ["", "[stderr]"]
+    lines += [f"{n} = {float(s)!r}" for n, s in zip(result.free, result.stderr, strict=True)]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def plot_overlay(path: str | Path, result: FitResult, zoom: float | None = None) -> None:
+    """Measured vs simulated per channel (the test window, else train; ``zoom`` [s] after the
+    scored start, default 0.5 s) and the error over both windows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    main = result.test or result.train
+    ny = len(result.channels)
+    fig, axes = plt.subplots(ny, 2, figsize=(12, 2.8 * ny + 0.6), squeeze=False)
+    dt = float(main.t[1] - main.t[0])
+    n0 = main.scored_from
+    n1 = min(main.t.size, n0 + max(round((zoom or 0.5) / dt), 10))
+    for i, (c, u) in enumerate(zip(result.channels, result.channel_units, strict=True)):
+        ax = axes[i, 0]
+        ax.plot(main.t[n0:n1], main.measured[i, n0:n1], "k", lw=1.2, label="measured")
+        ax.plot(main.t[n0:n1], main.simulated[i, n0:n1], "C1--", lw=1.2, label="model (free run)")
+        ax.set_ylabel(f"{c} [{u}]")
+        ax.set_title(f"{main.name}: RMSE {_scaled(main.rmse[c], u)}, NRMSE {main.nrmse[c]:.3f}",
+                     fontsize=9)
+        ax.legend(fontsize=8, loc="upper right")
+        ax = axes[i, 1]
+        for w, color in ((result.train, "C0"), (result.test, "C3")):
+            if w is not None:
+                k = w.scored_from
+                ax.plot(w.t[k:], (w.measured[i] - w.simulated[i])[k:], color, lw=0.4,
+                        label=f"{w.name} error")
+        ax.set_ylabel(f"error [{u}]")
+        ax.legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    names = ", ".join(f"{n}={v:.4g}" for n, v in zip(result.free, result.values, strict=True))
+    fig.suptitle(f"fit model {result.model}: {names}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
