@@ -236,6 +236,10 @@ class _Reader:
             raise self.fail(key, f"name '{name}' is reserved (function or local variable name)")
         if name in self.kinds:
             raise self.fail(key, f"duplicate name '{name}': already used as a {self.kinds[name]}")
+        twin = next((n for n, k in self.kinds.items() if k == kind and n.upper() == name.upper()), None)
+        if twin is not None:
+            raise self.fail(key, f"name '{name}' differs from the {kind} '{twin}' only in case; generated C "
+                            "constants are upper case, so use distinct names")
         self.kinds[name] = kind
         self.symbols[name] = sym(name)
         return self.symbols[name]

@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "halfcar_opt.commands.derive",
     "halfcar_opt.commands.simulate",
     "halfcar_opt.commands.paper",
+    "halfcar_opt.commands.fit",
     "halfcar_opt.commands.bench",
 ]
 

@@ -100,7 +100,7 @@ def test_integrators_agree(halfcar):
 
 def _hand_halfcar(p: dict, law, road, speed):
     """Half-car written by hand from CONVENTIONS §1 (Newton), coordinates from static equilibrium."""
-    M, I, Mw, k, kt, l1, l2 = (p[n] for n in ("M", "I", "M_w", "k", "k_t", "l_1", "l_2"))
+    M, inertia, Mw, k, kt, l1, l2 = (p[n] for n in ("M", "I", "M_w", "k", "k_t", "l_1", "l_2"))
 
     def f(t, s):
         yc, th, yf, yr, vc, om, vf, vr = s
@@ -109,7 +109,7 @@ def _hand_halfcar(p: dict, law, road, speed):
         df, dr = yf - zf, yr - zr
         vdf, vdr = vf - (vc + l1 * om), vr - (vc - l2 * om)
         Ff, Fr = k * df + law.force(vdf), k * dr + law.force(vdr)  # push body up, wheel down
-        return [vc, om, vf, vr, (Ff + Fr) / M, (l1 * Ff - l2 * Fr) / I,
+        return [vc, om, vf, vr, (Ff + Fr) / M, (l1 * Ff - l2 * Fr) / inertia,
                 (kt * (wf - yf) - Ff) / Mw, (kt * (wr - yr) - Fr) / Mw]
 
     return f

@@ -109,6 +109,9 @@ CASES = [
      "outputs.body_acc.expr", 'body_acc = {', "unknown symbol 'y_q_ddot'"),
     ("reserved-name", _mutate('k = { value', 'sin = { value'),
      "parameters.sin", "sin = {", "reserved"),
+    ("names-differ-in-case", _mutate('g = { value = 9.81, unit = "m/s^2" }',
+                                     'g = { value = 9.81, unit = "m/s^2" }\nm = { value = 1.0 }'),
+     "parameters.m", "m = { value = 1.0 }", "differs from the parameter 'M' only in case"),
 ]
 
 
