@@ -32,6 +32,7 @@ def test_range_warning_is_printed_for_a_sharp_bump(capsys):
     assert main(["simulate", "--bump-height", "0.05", "--bump-width", "0.5", "--speed", "5"]) == 0
     out = capsys.readouterr().out
     assert "outside its valid range" in out and "worst" in out
+    assert "wk_rms_body_acc_m_s2" in out and "settling_time_s" in out
 
 
 @pytest.mark.parametrize("args,needle", [

@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.dampers import RangeWarning
     from halfcar_opt.metrics import channel_summary
     from halfcar_opt.plots_run import plot_runs
+    from halfcar_opt.run_metrics import headline_metrics
     from halfcar_opt.scenario import build_simulator
 
     sim, p, law = build_simulator(sc)
@@ -82,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
           f"{result.t[-1]:g} s at dt {sc.dt:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
+    for name, value in headline_metrics(result, sim.model, p, sim.excitation.road, sc.speed).items():
+        print(f"{name}: {value:.4g}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         frame.to_csv(args.out, index=False, float_format="%.10g")
