@@ -236,11 +236,10 @@ class _ShootingProblem:
                 float(np.max(viol)) if viol.size else 0.0
 
         ev = self.evaluate(data, nodes, theta, pfix)
-        best = (math.inf, theta.copy())
         for iteration in range(1, options.max_iter + 1):
             J, b, A, a = self.condense(ev)
             if not (np.all(np.isfinite(J)) and np.all(np.isfinite(b))):
-                raise self._failure(names, best[1], iteration, "the model or its Jacobian became "
+                raise self._failure(names, theta, iteration, "the model or its Jacobian became "
                                     "non-finite (the simulation diverged)")
             d = np.linalg.norm(J, axis=0)
             d[d == 0] = 1.0
@@ -249,8 +248,6 @@ class _ShootingProblem:
             rest = max(float(b @ b - qb @ qb), 0.0)
             phi, l1, vmax = merit(ev, rho)
             sse = phi - rho * l1
-            if vmax < DEFECT_TOL and sse < best[0]:
-                best = (sse, theta.copy())
             while True:
                 y = self._lm_step(R, qb, mu, d, theta, lo, hi)
                 dz = y / d
@@ -277,10 +274,10 @@ class _ShootingProblem:
                 mu *= nu
                 nu *= 2.0
                 if mu > 1e16:
-                    raise self._failure(names, best[1], iteration,
+                    raise self._failure(names, theta, iteration,
                                         "no step reduces the cost any more (Levenberg-Marquardt "
                                         "damping exhausted)")
-        raise self._failure(names, best[1], options.max_iter,
+        raise self._failure(names, theta, options.max_iter,
                             f"the iteration limit ({options.max_iter}) was reached")
 
     def _multipliers(self, ev: dict[str, np.ndarray], e_lin: np.ndarray) -> np.ndarray:
@@ -319,8 +316,8 @@ class _ShootingProblem:
                  reason: str) -> FitNotConverged:
         point = ", ".join(f"{n}={v:.6g}" for n, v in zip(names, theta, strict=True)) or "(no parameters)"
         return FitNotConverged(
-            f"fit did not converge after {iteration} iteration(s): {reason}. Best point found: "
-            f"{point}. Try: starting values closer to the truth (--start NAME=VALUE, e.g. from a "
+            f"fit did not converge after {iteration} iteration(s): {reason}. Best point found "
+            f"(lowest merit): {point}. Try: starting values closer to the truth (--start NAME=VALUE, e.g. from a "
             "fit with fewer free parameters), fewer free parameters, bounds (--bounds NAME=LO:HI), "
             "a shorter --shooting-interval, more --substeps, or a larger --max-iter")
 

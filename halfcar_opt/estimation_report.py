@@ -80,7 +80,7 @@ def format_report(result: FitResult) -> str:
                    else ""))
         lines.append(head)
         for c, u in zip(result.channels, result.channel_units, strict=True):
-            lines.append(f"    {c:<20} RMSE {_scaled(w.rmse[c], u):>12}   NRMSE {w.nrmse[c]:.4f}")
+            lines.append(f"    {c:<20} RMSE {_scaled(w.rmse[c], u):>16}   NRMSE {w.nrmse[c]:.4f}")
     lines += [f"  warning: {text}" for text in result.warnings]
     return "\n".join(lines)
 

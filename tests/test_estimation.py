@@ -225,9 +225,10 @@ def test_non_convergence_reports_best_point_and_exit_code_2(osc_csv: Path, monke
                                                             capsys) -> None:
     argv = ["fit", "model", str(osc_csv), "--spec", "oscillator", "--free", "m,c,k,k3",
             "--start", "k=0.5,m=1e-5", "--max-iter", "2"]
-    with pytest.raises(FitNotConverged, match=r"Best point found: m=.*Try:"):
+    with pytest.raises(FitNotConverged, match=r"Best point found \(lowest merit\): m=.*Try:"):
         _run(argv)
-    monkeypatch.setattr(cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"])
+    if "halfcar_opt.commands.fit" not in cli.COMMAND_MODULES:
+        monkeypatch.setattr(cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"])
     assert cli.main(argv) == 2
     assert "iteration limit (2)" in capsys.readouterr().err
 
