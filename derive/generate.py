@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,16 @@ class Generation:
     derived: Derived
     files: dict[str, str]
     seconds: float
+
+
+def derive_code_digest() -> str:
+    """SHA-256 of the derivation's own source (derive/**/*.py): generated code depends on it too."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 def shipped_specs() -> list[Path]:

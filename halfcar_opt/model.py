@@ -225,9 +225,11 @@ def _import_generated(path: Path, digest: str) -> ModuleType:
 
 
 def _derive_into_cache(path: Path, digest: str) -> ModuleType:
-    from derive.generate import generate, write
+    """Derive a spec into the cache, keyed by the spec's and the derivation code's hashes."""
+    from derive.generate import derive_code_digest, generate, write
 
     gen = generate(path)
+    digest = hashlib.sha256((digest + derive_code_digest()).encode()).hexdigest()
     out = cache_dir() / f"{gen.spec.name}-{digest[:16]}"
     module_file = out / gen.spec.name / "model.py"
     if not module_file.exists():
