@@ -1,0 +1,75 @@
+"""``diagnose RECORDING --spec SPEC``: locate a model-data mismatch and name the physics left out.
+
+See docs/diagnose.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``diagnose`` sub-command."""
+    p = subparsers.add_parser(
+        "diagnose", help="locate a model-data mismatch, name the missing physics, model it",
+        description="Fit the spec to an estimation part of the recording, locate the residual "
+        "above the noise floor, fit every candidate effect of CONVENTIONS §3 as a spec "
+        "augmentation, and decide on the validation part.")
+    p.add_argument("recording", metavar="RECORDING", help="CSV recording (CONVENTIONS §2)")
+    p.add_argument("--spec", required=True, help="shipped spec name or a spec .toml")
+    p.add_argument("--damper", default="linear",
+                   help="damper law for the spec's damper ports: linear (default), paper or a law file")
+    p.add_argument("--fs", type=float, metavar="HZ", help="sampling frequency when there is no t column")
+    p.add_argument("--map", metavar="OLD=NEW,...", help="rename recording columns, e.g. V1=u,V2=y")
+    p.add_argument("--channels", metavar="A,B,...", help="measured channels to use (default: all but inputs)")
+    p.add_argument("--window", metavar="T0:T1", help="use only this part of the record [s]")
+    p.add_argument("--est", metavar="T0:T1", help="estimation part [s] (default: interleaved blocks)")
+    p.add_argument("--val", metavar="T0:T1", help="validation part [s]")
+    p.add_argument("--fit", metavar="P1,P2,...", help="spec parameters to fit (default: bounded ones)")
+    p.add_argument("--effects", metavar="E1,E2,...", help="restrict the candidate catalogue")
+    p.add_argument("--json", metavar="FILE", help="write the diagnosis as JSON")
+    p.add_argument("--report", metavar="DIR", help="write report.md, figures and the augmented spec")
+    p.set_defaults(func=run)
+    return p
+
+
+def _list(text: str | None) -> list[str] | None:
+    return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
+    from pathlib import Path
+
+    from halfcar_opt.dampers import load_law
+    from halfcar_opt.diagnose.candidates import EFFECTS
+    from halfcar_opt.diagnose.pipeline import diagnose
+    from halfcar_opt.diagnose.report import write_json, write_report
+    from halfcar_opt.errors import UserError
+    from halfcar_opt.recording import parse_map, parse_window, read_recording
+
+    rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
+    if args.window:
+        rec = rec.window(*parse_window(args.window))
+    effects = _list(args.effects)
+    bad = [e for e in effects or [] if e not in EFFECTS]
+    if bad:
+        raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
+    d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
+                 est_window=parse_window(args.est) if args.est else None,
+                 val_window=parse_window(args.val) if args.val else None,
+                 effects=effects, fit_names=_list(args.fit),
+                 progress=lambda s: print(f"  ... {s}", flush=True))
+    v = d.verdict
+    print(f"verdict: {v.effect}")
+    print(v.summary)
+    print(f"{'candidate':22s} {'score':>8s} {'val NRMSE':>10s}")
+    for c in d.candidates:
+        vn = "failed" if c.val_nrmse is None else f"{c.val_nrmse.mean():10.4f}"
+        print(f"{c.effect:22s} {c.score:8.4f} {vn}")
+    print(f"({d.seconds:.1f} s)")
+    if args.json:
+        write_json(d, Path(args.json))
+    if args.report:
+        print(f"report: {write_report(d, Path(args.report))}")
+    return 0

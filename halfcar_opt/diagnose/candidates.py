@@ -1,0 +1,378 @@
+"""The catalogue of left-out physics (CONVENTIONS §3) as augmentations of a spec.
+
+Each candidate takes the *baseline* spec data (damper ports already closed with a fitted law, see
+:func:`baseline_spec`) and a :class:`Context` (baseline fit values, deflection statistics of its
+elements, the frequency band the residual points to) and returns an :class:`Augmentation`: new
+elements, coordinates, bodies or inputs written into the spec (derived and code-generated like
+any spec), stateful port laws where the physics needs a first-order internal state (series top
+mount, Dahl hysteresis), or measurement terms (bias, gain, delay) for sensor effects, plus the
+added parameters to fit with their start values and scales.
+
+Element effects act at every element of the relevant type (each damper, each spring, each
+tyre) with their own parameters, so an effect at one corner fits as a near-zero value elsewhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper
+from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm, PortState
+from halfcar_opt.diagnose.specedit import add_parameter, clone, two_point_elements
+from halfcar_opt.errors import UserError
+
+#: Candidate effects in catalogue order (CONVENTIONS §3, without none and parameter_error).
+EFFECTS = ("coulomb_friction", "bump_stop", "tyre_liftoff", "mount_compliance",
+           "asymmetric_damping", "progressive_spring", "tyre_damping", "hysteresis",
+           "unmodelled_mode", "time_varying_damping", "sensor_delay", "sensor_offset")
+VERDICT_WORDS = ("none", "parameter_error", *EFFECTS)
+DRIFT_INPUT = "drift_time"
+
+
+@dataclass
+class ElementStats:
+    """An element's motion in the baseline fit: deflection about equilibrium and its rate (SI)."""
+
+    d0: float
+    d_std: float
+    d_max: float
+    d_min: float
+    v_std: float
+    force_scale: float
+
+
+@dataclass
+class Context:
+    """What candidates need from the baseline: fitted values, element statistics, the residual."""
+
+    values: dict[str, float]
+    elements: dict[str, ElementStats]
+    channels: list[str]
+    channel_std: dict[str, float]
+    duration: float
+    step: float
+    peak_frequency: float
+    heaviest_body: str
+
+
+@dataclass
+class Augmentation:
+    """A candidate model: spec data, stateful port laws, measurement terms, parameters to fit."""
+
+    effect: str
+    data: dict[str, Any]
+    free: list[FreeParam]
+    port_states: list[PortState] = field(default_factory=list)
+    measurement: list[MeasurementTerm] = field(default_factory=list)
+    where: list[str] = field(default_factory=list)
+    derived_values: Callable[[dict[str, float]], dict[str, float]] | None = None
+
+
+def baseline_spec(data: dict[str, Any], law: DamperLaw | None) -> tuple[dict[str, Any], list[str]]:
+    """Close every damper port with ``law`` written as a spec force with a fitted coefficient.
+
+    A linear law becomes ``c_<port>*v`` (parameter ``c_<port>`` [N s/m]); a polynomial law
+    ``g_<port>*P(v)`` with a gain ``g_<port>`` (1 = the law as given).  Returns the new data and
+    the names of the added parameters.
+    """
+    out = clone(data)
+    added = []
+    for name, e in out.get("elements", {}).items():
+        is_port = e.get("port", e.get("type") == "damper" and "force" not in e)
+        if not is_port or e.get("type") != "damper":
+            continue
+        if law is None:
+            raise UserError(f"the spec's damper port '{name}' needs a damper law: give --damper "
+                            "(linear, paper or a law file)")
+        if isinstance(law, LinearDamper):
+            pname = f"c_{name}"
+            add_parameter(out, pname, law.c, "N*s/m", f"damping coefficient of {name} ({law.name})",
+                          (0.0, 50.0 * law.c + 1.0))
+            e["force"] = f"{pname}*v"
+        elif isinstance(law, PolynomialDamper):
+            pname = f"g_{name}"
+            add_parameter(out, pname, 1.0, "1", f"force gain of {name}'s law '{law.name}'", (0.0, 10.0))
+            terms = " + ".join(f"({c!r})*v^{len(law.coefficients) - 1 - i}"
+                               for i, c in enumerate(law.coefficients))
+            e["force"] = f"{pname}*({terms})"
+        else:
+            raise UserError(f"diagnose supports linear and polynomial damper laws; '{law.name}' is "
+                            f"of type {law.type}")
+        e.pop("port", None)
+        added.append(pname)
+    return out, added
+
+
+def _name(data: dict[str, Any], effect: str) -> None:
+    data["model"]["name"] = f"{data['model']['name']}_{effect}"[:60]
+
+
+def _damper_coefficient(data: dict[str, Any], element: str) -> str | None:
+    """The parameter name c of a damper whose force is ``c*v`` (else None)."""
+    force = str(data["elements"][element].get("force", "")).replace(" ", "")
+    if force.endswith("*v") and force[:-2].isidentifier() and force[:-2] in data["parameters"]:
+        return force[:-2]
+    return None
+
+
+def _parallel(data: dict[str, Any], element: str, new: str, force: str, etype: str | None = None) -> None:
+    e = data["elements"][element]
+    data["elements"][new] = {"type": etype or e["type"], "top": e["top"], "bottom": e["bottom"],
+                             "force": force, "description": f"diagnose candidate at {element}"}
+
+
+def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Dry friction ``F_c tanh(v/v_eps)`` in parallel with each damper."""
+    data, free, where = clone(base), [], []
+    for e in two_point_elements(base, "damper"):
+        s = ctx.elements[e]
+        add_parameter(data, f"Fc_{e}", 0.0, "N", f"Coulomb friction force at {e}")
+        add_parameter(data, f"veps_{e}", max(0.02 * s.v_std, 1e-12), "m/s", "friction smoothing velocity")
+        _parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
+        free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
+        where.append(e)
+    _name(data, "coulomb")
+    return Augmentation("coulomb_friction", data, free, where=where)
+
+
+def asymmetric_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Extra compression damping ``dc max(v, 0)`` (negative: rebound stiffer) at each damper."""
+    data, free, where = clone(base), [], []
+    for e in two_point_elements(base, "damper"):
+        s = ctx.elements[e]
+        c_eq = s.force_scale / max(s.v_std, 1e-12)
+        add_parameter(data, f"dc_{e}", 0.0, "N*s/m", f"compression minus rebound damping at {e}")
+        _parallel(data, e, f"asym_{e}", f"dc_{e}*max(v, 0)")
+        free.append(FreeParam(f"dc_{e}", 0.0, 0.2 * c_eq, -0.95 * c_eq, 10 * c_eq))
+        where.append(e)
+    _name(data, "asym")
+    return Augmentation("asymmetric_damping", data, free, where=where)
+
+
+def progressive_spring(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """A cubic term ``k3 (d - d0)^3`` about the static deflection ``d0`` at each spring."""
+    data, free, where = clone(base), [], []
+    for e in two_point_elements(base, "spring"):
+        s = ctx.elements[e]
+        k_eq = s.force_scale / max(s.d_std, 1e-12)
+        reach = max(abs(s.d_max), abs(s.d_min), 1e-12)
+        add_parameter(data, f"k3_{e}", 0.0, "N/m^3", f"cubic stiffness of {e}")
+        add_parameter(data, f"d0_{e}", s.d0, "m", f"static deflection of {e} (fixed)")
+        _parallel(data, e, f"cubic_{e}", f"k3_{e}*(d - d0_{e})^3")
+        free.append(FreeParam(f"k3_{e}", 0.0, 0.2 * k_eq / reach**2, -0.5 * k_eq / reach**2))
+        where.append(e)
+    _name(data, "cubic")
+    return Augmentation("progressive_spring", data, free, where=where)
+
+
+def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Travel limiters: ``k_b`` beyond a compression gap and an extension gap at each spring."""
+    data, free, where = clone(base), [], []
+    for e in two_point_elements(base, "spring"):
+        s = ctx.elements[e]
+        k_eq = s.force_scale / max(s.d_std, 1e-12)
+        gc, ge = 0.7 * max(s.d_max, 1e-9), 0.7 * max(-s.d_min, 1e-9)
+        add_parameter(data, f"kb_{e}", 0.0, "N/m", f"travel limiter stiffness at {e}")
+        add_parameter(data, f"gc_{e}", gc, "m", "compression gap from static")
+        add_parameter(data, f"ge_{e}", ge, "m", "extension gap from static")
+        add_parameter(data, f"d0_{e}", s.d0, "m", f"static deflection of {e} (fixed)")
+        _parallel(data, e, f"stop_{e}", f"kb_{e}*max(d - d0_{e} - gc_{e}, 0) + kb_{e}*min(d - d0_{e} + ge_{e}, 0)")
+        free += [FreeParam(f"kb_{e}", 0.2 * k_eq, 0.5 * k_eq, 0.0, 200 * k_eq),
+                 FreeParam(f"gc_{e}", gc, 0.2 * gc, 0.2 * gc, 3 * gc),
+                 FreeParam(f"ge_{e}", ge, 0.2 * ge, 0.2 * ge, 3 * ge)]
+        where.append(e)
+    _name(data, "stop")
+    return Augmentation("bump_stop", data, free, where=where)
+
+
+def tyre_liftoff(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Unilateral contact: each tyre's force ``max(F, 0)`` (the spec's tyre forces are absolute)."""
+    data = clone(base)
+    where = two_point_elements(base, "tyre")
+    for e in where:
+        data["elements"][e]["force"] = f"max({data['elements'][e]['force']}, 0)"
+    _name(data, "liftoff")
+    return Augmentation("tyre_liftoff", data, [], where=where)
+
+
+def tyre_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Viscous tyre damping ``c_t v`` in parallel with each tyre (uses the road rates)."""
+    data, free, where = clone(base), [], []
+    for e in two_point_elements(base, "tyre"):
+        s = ctx.elements[e]
+        c_eq = s.force_scale / max(s.v_std, 1e-12)
+        add_parameter(data, f"ct_{e}", 0.0, "N*s/m", f"tyre damping at {e}")
+        _parallel(data, e, f"damping_{e}", f"ct_{e}*v")
+        free.append(FreeParam(f"ct_{e}", 0.01 * c_eq, 0.05 * c_eq, 0.0))
+        where.append(e)
+    _name(data, "tyredamp")
+    return Augmentation("tyre_damping", data, free, where=where)
+
+
+def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """A spring in series with each linear damper (Maxwell element): ``F' = (c v - F)/tau``.
+
+    The damper becomes a port whose force is an internal state; ``tau = c/k_m`` [s] is fitted
+    (the mount stiffness ``k_m`` is reported).  Needs dampers of the form ``c*v``.
+    """
+    data, free, states, where = clone(base), [], [], []
+    h = ctx.step
+    for e in two_point_elements(base, "damper"):
+        c_name = _damper_coefficient(base, e)
+        if c_name is None:
+            continue
+        entry = data["elements"][e]
+        entry.pop("force")
+        entry["port"] = True
+        tau = f"taum_{e}"
+
+        def law(d, v, z, P, c_name=c_name, tau=tau):
+            return z[0], [(P[c_name] * v - z[0]) / P[tau]]
+
+        states.append(PortState(e, (f"F_{e}",), {tau: 3 * h}, law))
+        free.append(FreeParam(tau, 3 * h, 3 * h, 2 * h, 0.5))
+        where.append(e)
+    if not where:
+        raise UserError("mount_compliance needs a damper of the form c*v")
+    _name(data, "mount")
+
+    def derived(values: dict[str, float]) -> dict[str, float]:
+        return {f"km_{e}": values[c] / values[f"taum_{e}"] for e in where
+                if (c := _damper_coefficient(base, e)) in values and f"taum_{e}" in values}
+
+    return Augmentation("mount_compliance", data, free, port_states=states, where=where,
+                        derived_values=derived)
+
+
+def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """A Dahl element in parallel with each damper: ``F = F_h w``, ``w' = v/d_h (1 - w tanh(v/v_e))``."""
+    data, free, states, where = clone(base), [], [], []
+    for e in two_point_elements(base, "damper"):
+        s = ctx.elements[e]
+        port = f"dahl_{e}"
+        data["elements"][port] = {"type": "damper", "top": data["elements"][e]["top"],
+                                  "bottom": data["elements"][e]["bottom"], "port": True,
+                                  "description": f"diagnose candidate: Dahl hysteresis at {e}"}
+        fh, dh = f"Fh_{e}", f"dh_{e}"
+        veps = max(0.02 * s.v_std, 1e-12)
+
+        def law(d, v, z, P, fh=fh, dh=dh, veps=veps):
+            return P[fh] * z[0], [v / P[dh] * (1 - z[0] * ca.tanh(v / veps))]
+
+        dh_min = 10 * ctx.step * s.v_std  # keeps the state's rate |v|/d_h within RK4's reach
+        dh0 = max(0.2 * s.d_std, 3 * dh_min)
+        states.append(PortState(port, (f"w_{e}",), {fh: 0.0, dh: dh0}, law))
+        free += [FreeParam(fh, 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0),
+                 FreeParam(dh, dh0, dh0, dh_min, 10 * s.d_std + dh0)]
+        where.append(e)
+    _name(data, "dahl")
+    return Augmentation("hysteresis", data, free, port_states=states, where=where)
+
+
+def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """An extra mass on a spring-damper mount on the heaviest body (engine, seat, cab).
+
+    The body's mass becomes ``M - m_x`` (and its inertia ``I - m_x l_x^2``) so that the total
+    stays the spec's; ``l_x`` places the mount along the body when the body pitches.
+    """
+    data = clone(base)
+    body = data["bodies"][ctx.heaviest_body]
+    scale_m = ctx.values.get(str(body["mass"]), 1.0)
+    f0 = ctx.peak_frequency
+    m0 = 0.05 * scale_m
+    k0 = m0 * (2 * np.pi * f0) ** 2
+    c0 = 2 * 0.2 * np.sqrt(k0 * m0)
+    add_parameter(data, "m_x", m0, "kg", "extra mass on mounts")
+    add_parameter(data, "k_x", k0, "N/m", "mount stiffness of the extra mass")
+    add_parameter(data, "c_x", c0, "N*s/m", "mount damping of the extra mass")
+    free = [FreeParam("m_x", m0, 0.5 * m0, 0.002 * scale_m, 0.5 * scale_m),
+            FreeParam("k_x", k0, 0.5 * k0, 0.01 * k0, 100 * k0),
+            FreeParam("c_x", c0, 0.5 * c0, 0.0, 100 * c0)]
+    z = str(body["z"])
+    rot = body.get("rotations", [])
+    if rot:
+        add_parameter(data, "l_x", 0.0, "m", "position of the mount along the body")
+        free.append(FreeParam("l_x", 0.0, 0.5))
+        z = f"{z} + l_x*({rot[0]['angle']})"
+        rot[0]["inertia"] = f"({rot[0]['inertia']}) - m_x*l_x^2"
+    body["mass"] = f"({body['mass']}) - m_x"
+    data["coordinates"]["y_x"] = {"unit": "m", "description": "extra mass heave"}
+    data.setdefault("points", {})["z_x"] = {"expr": z, "description": "mount point on the body"}
+    data["bodies"]["extra_mass"] = {"mass": "m_x", "z": "y_x"}
+    data["elements"]["mount_x"] = {"type": "spring", "top": "y_x", "bottom": "z_x", "force": "k_x*d"}
+    data["elements"]["mount_x_damper"] = {"type": "damper", "top": "y_x", "bottom": "z_x", "force": "c_x*v"}
+    _name(data, "mode")
+
+    def derived(values: dict[str, float]) -> dict[str, float]:
+        if values.get("m_x", 0) > 0 and values.get("k_x", 0) > 0:
+            return {"f_x_Hz": float(np.sqrt(values["k_x"] / values["m_x"]) / (2 * np.pi))}
+        return {}
+
+    return Augmentation("unmodelled_mode", data, free, where=[ctx.heaviest_body], derived_values=derived)
+
+
+def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Damping that drifts linearly with time: ``c_d (t - t_mid) v`` at each damper."""
+    data, free, where = clone(base), [], []
+    data.setdefault("inputs", {})[DRIFT_INPUT] = {"unit": "s", "description": "time from the middle of the record"}
+    for e in two_point_elements(base, "damper"):
+        s = ctx.elements[e]
+        c_eq = s.force_scale / max(s.v_std, 1e-12)
+        add_parameter(data, f"cd_{e}", 0.0, "N*s/m/s", f"damping drift rate at {e}")
+        _parallel(data, e, f"drift_{e}", f"cd_{e}*{DRIFT_INPUT}*v")
+        free.append(FreeParam(f"cd_{e}", 0.0, 0.1 * c_eq / max(ctx.duration, 1e-9)))
+        where.append(e)
+    _name(data, "drift")
+    return Augmentation("time_varying_damping", data, free, where=where)
+
+
+def sensor_delay(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """A delay per measured channel (relative to the inputs)."""
+    terms = [MeasurementTerm("delay", c) for c in ctx.channels]
+    free = [FreeParam(t.name, 0.0, 2 * ctx.step, -0.2 * ctx.duration, 0.2 * ctx.duration) for t in terms]
+    return Augmentation("sensor_delay", clone(base), free, measurement=terms, where=list(ctx.channels))
+
+
+def sensor_offset(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """A bias and a gain error per measured channel."""
+    terms, free = [], []
+    for c in ctx.channels:
+        b, g = MeasurementTerm("bias", c), MeasurementTerm("gain", c)
+        terms += [b, g]
+        free += [FreeParam(b.name, 0.0, 0.1 * ctx.channel_std[c]), FreeParam(g.name, 1.0, 0.05, 0.2, 5.0)]
+    return Augmentation("sensor_offset", clone(base), free, measurement=terms, where=list(ctx.channels))
+
+
+BUILDERS: dict[str, Callable[[dict[str, Any], Context], Augmentation]] = {
+    "coulomb_friction": coulomb_friction,
+    "bump_stop": bump_stop,
+    "tyre_liftoff": tyre_liftoff,
+    "mount_compliance": mount_compliance,
+    "asymmetric_damping": asymmetric_damping,
+    "progressive_spring": progressive_spring,
+    "tyre_damping": tyre_damping,
+    "hysteresis": hysteresis,
+    "unmodelled_mode": unmodelled_mode,
+    "time_varying_damping": time_varying_damping,
+    "sensor_delay": sensor_delay,
+    "sensor_offset": sensor_offset,
+}
+
+
+def applicable(base: dict[str, Any], effect: str) -> bool:
+    """Whether the spec has the elements an effect acts on."""
+    need = {"coulomb_friction": "damper", "asymmetric_damping": "damper", "hysteresis": "damper",
+            "time_varying_damping": "damper", "mount_compliance": "damper",
+            "bump_stop": "spring", "progressive_spring": "spring",
+            "tyre_liftoff": "tyre", "tyre_damping": "tyre"}.get(effect)
+    if need is None:
+        return True
+    names = two_point_elements(base, need)
+    if effect == "mount_compliance":
+        return any(_damper_coefficient(base, e) for e in names)
+    return bool(names)

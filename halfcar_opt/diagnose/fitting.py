@@ -1,0 +1,395 @@
+"""Output-error fits of a spec (and its augmentations) to a recording, built for many fast refits.
+
+A :class:`Plant` is a derived model plus optional *stateful port laws* (force elements with
+first-order internal states, which the spec format has no room for: a series top mount, a Dahl
+hysteresis element) and a *measurement model* (per-channel bias, gain and delay).  Its
+simulation is one CasADi Function (classic RK4, inputs linearly interpolated between samples,
+``mapaccum`` over the record) mapped over several parameter sets at once, so a finite-difference
+Jacobian costs one call.  :func:`fit` is a bounded Levenberg-Marquardt on channel residuals
+scaled by each channel's measured standard deviation, over the *estimation* samples only.
+
+The simulation starts at the static equilibrium of the current parameters (internal states 0);
+the first ``burn_in`` samples are left out of every cost, so records that do not start at rest
+(Silverbox) are handled by letting the initial transient decay.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.errors import UserError
+from halfcar_opt.integrators import compile_function
+from halfcar_opt.model import Model
+
+#: (d [m], v [m/s], z internal states, P parameters by name) -> (force [N], z')
+LawFn = Callable[[ca.SX, ca.SX, ca.SX, dict[str, ca.SX]], tuple[ca.SX, list[ca.SX]]]
+
+
+@dataclass(frozen=True)
+class PortState:
+    """A port force law with internal states: ``F = law(d, v, z, P)[0]``, ``z' = law(...)[1]``."""
+
+    port: str
+    states: tuple[str, ...]
+    params: dict[str, float]
+    law: LawFn
+
+
+@dataclass(frozen=True)
+class MeasurementTerm:
+    """Per-channel sensor error: ``y_meas(t) = gain * y(t - delay) + bias`` (SI)."""
+
+    kind: str  # "bias" | "gain" | "delay"
+    channel: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind}_{self.channel}"
+
+    @property
+    def default(self) -> float:
+        return 1.0 if self.kind == "gain" else 0.0
+
+
+@dataclass(frozen=True)
+class FreeParam:
+    """A fitted parameter: start value, scale (typical size), bounds (SI)."""
+
+    name: str
+    init: float
+    scale: float
+    lower: float = -np.inf
+    upper: float = np.inf
+
+
+@dataclass
+class FitData:
+    """A recording prepared for fitting: inputs by name, measured channels, sample masks."""
+
+    t: np.ndarray
+    inputs: dict[str, np.ndarray]
+    channels: list[str]
+    Y: np.ndarray
+    est: np.ndarray
+    val: np.ndarray
+    scale: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.scale = np.maximum(self.Y[:, self.est | self.val].std(axis=1), 1e-300)
+
+    @property
+    def dt(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+
+class Plant:
+    """``model`` + stateful port laws + measurement terms, simulated on ``data``'s time grid."""
+
+    def __init__(self, model: Model, data: FitData, *, port_states: Sequence[PortState] = (),
+                 measurement: Sequence[MeasurementTerm] = (), substeps: int = 2,
+                 inputs: dict[str, np.ndarray] | None = None):
+        self.model, self.data = model, data
+        self.port_states = list(port_states)
+        self.measurement = list(measurement)
+        self.substeps = int(substeps)
+        missing = [c for c in data.channels if c not in model.outputs]
+        if missing:
+            raise UserError(f"the spec '{model.name}' cannot predict channel(s) {missing} "
+                            f"(its outputs: {', '.join(model.outputs)})")
+        self.out_idx = [model.outputs.index(c) for c in data.channels]
+        extra = [n for ps in self.port_states for n in ps.params]
+        self.param_names = [*model.param_names, *extra, *(m.name for m in self.measurement)]
+        self.defaults = np.array([*model.param_defaults,
+                                  *(v for ps in self.port_states for v in ps.params.values()),
+                                  *(m.default for m in self.measurement)])
+        self.n_dyn = model.np + len(extra)
+        self.nz = sum(len(ps.states) for ps in self.port_states)
+        self.U = self._inputs(inputs or data.inputs)
+        self._build()
+
+    # -- construction ----------------------------------------------------------------
+    def _inputs(self, signals: dict[str, np.ndarray]) -> np.ndarray:
+        missing = [n for n in self.model.inputs if n not in signals]
+        if missing:
+            raise UserError(f"the spec '{self.model.name}' needs input(s) {missing}; the recording "
+                            f"gives {sorted(signals)}")
+        return np.stack([np.asarray(signals[n], dtype=float) for n in self.model.inputs])
+
+    def _symbolic(self, x: ca.SX, u: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]:
+        m = self.model
+        q, z = x[: m.nx], x[m.nx:]
+        pm = p[: m.np]
+        named = {n: p[i] for i, n in enumerate(self.param_names[: self.n_dyn])}
+        dv = ca.vertcat(*m.module.port_kinematics(q, u, pm, ca)) if m.nf else ca.SX(0, 1)
+        forces: list[ca.SX] = [ca.SX(0)] * m.nf
+        zdots: list[ca.SX] = []
+        k = 0
+        for ps in self.port_states:
+            i = m.ports.index(ps.port)
+            zi = z[k: k + len(ps.states)]
+            f, zd = ps.law(dv[2 * i], dv[2 * i + 1], zi, named)
+            forces[i] = f
+            zdots += list(zd)
+            k += len(ps.states)
+        F = ca.vertcat(*forces) if m.nf else ca.SX(0, 1)
+        e = m.casadi_expressions(q, u, F, pm)
+        return ca.vertcat(e["rhs"], *zdots), e["outputs"][self.out_idx]
+
+    def _build(self) -> None:
+        m = self.model
+        nx = m.nx + self.nz
+        x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", m.nu), ca.SX.sym("p", self.n_dyn)
+        rhs, out = self._symbolic(x, u, p)
+        f = ca.Function("f", [x, u, p], [rhs])
+        self.out_fun = ca.Function("y", [x, u, p], [out])
+        h = ca.SX.sym("h")
+        u0, um, u1 = ca.SX.sym("u0", m.nu), ca.SX.sym("um", m.nu), ca.SX.sym("u1", m.nu)
+        k1 = f(x, u0, p)
+        k2 = f(x + h / 2 * k1, um, p)
+        k3 = f(x + h / 2 * k2, um, p)
+        k4 = f(x + h * k3, u1, p)
+        step = ca.Function("rk4", [x, u0, um, u1, p, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+        n = self.data.t.size
+        s = self.substeps
+        acc = step.mapaccum("roll", (n - 1) * s, [0], [0])
+        x0s = ca.MX.sym("x0", nx)
+        ps = ca.MX.sym("p", self.n_dyn)
+        U0, Um, U1 = (ca.MX.sym(k, m.nu, (n - 1) * s) for k in ("U0", "Um", "U1"))
+        H = ca.MX.sym("H", 1, (n - 1) * s)
+        Xs = acc(x0s, U0, Um, U1, ps, H)
+        X = ca.horzcat(x0s, Xs[:, s - 1:: s])
+        Us = ca.MX.sym("Us", m.nu, n)
+        Y = self.out_fun.map(n)(X, Us, ps)
+        sim = ca.Function("diagnose_sim", [x0s, U0, Um, U1, H, Us, ps], [Y, X])
+        self.sim = compile_function(sim) or sim
+        self._maps: dict[int, ca.Function] = {}
+        # per-step inputs: linear interpolation of the samples
+        frac = np.arange(s) / s
+        t = self.data.t
+        fine = np.append((t[:-1, None] + np.diff(t)[:, None] * frac).ravel(), t[-1])
+        mid = (fine[:-1] + fine[1:]) / 2
+        uf = np.stack([np.interp(fine, t, r) for r in self.U])
+        self.step_inputs = (uf[:, :-1], np.stack([np.interp(mid, t, r) for r in self.U]), uf[:, 1:],
+                            np.diff(fine)[None, :])
+
+    def _batch(self, k: int) -> ca.Function:
+        if k not in self._maps:
+            self._maps[k] = self.sim.map(k) if k > 1 else self.sim
+        return self._maps[k]
+
+    # -- evaluation --------------------------------------------------------------------
+    def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
+        """Static equilibrium of the model (internal states zero) for full parameters ``p``."""
+        return np.concatenate([self.model.x_equilibrium(p[: self.model.np]), np.zeros(self.nz)])
+
+    def simulate_many(self, P: np.ndarray) -> list[np.ndarray]:
+        """Reported channels (measurement model applied) for each column of ``P`` (full params)."""
+        P = np.atleast_2d(np.asarray(P, dtype=float).T).T
+        k = P.shape[1]
+        x0 = np.column_stack([self.x_equilibrium(P[:, j]) for j in range(k)])
+        U0, Um, U1, H = self.step_inputs
+        Yabs, _ = self._batch(k)(x0, U0, Um, U1, H, self.U, P[: self.n_dyn])
+        Yabs = np.array(Yabs)
+        ny, n = len(self.out_idx), self.data.t.size
+        out = []
+        feq = self.model.from_equilibrium[self.out_idx]
+        for j in range(k):
+            y = Yabs[:, j * n: (j + 1) * n]
+            off = np.array(self.out_fun(x0[:, j], np.zeros(self.model.nu), P[: self.n_dyn, j])).ravel()
+            y = y - np.where(feq, off, 0.0)[:, None]
+            out.append(self._measure(y.reshape(ny, n), P[:, j]))
+        return out
+
+    def simulate(self, p: np.ndarray) -> np.ndarray:
+        """Reported channels (ny, N) for full parameters ``p``."""
+        return self.simulate_many(np.asarray(p, dtype=float)[:, None])[0]
+
+    def states(self, p: np.ndarray) -> np.ndarray:
+        """State trajectory (nx + nz, N) for full parameters ``p``."""
+        x0 = self.x_equilibrium(p)
+        U0, Um, U1, H = self.step_inputs
+        return np.array(self.sim(x0, U0, Um, U1, H, self.U, p[: self.n_dyn])[1])
+
+    def _measure(self, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+        if not self.measurement:
+            return y
+        y = y.copy()
+        t = self.data.t
+        base = self.n_dyn
+        # delay first, then gain and bias
+        for order in ("delay", "gain", "bias"):
+            for j, term in enumerate(self.measurement):
+                if term.kind != order:
+                    continue
+                i = self.data.channels.index(term.channel)
+                val = p[base + j]
+                if order == "delay":
+                    y[i] = np.interp(t - val, t, y[i])
+                elif order == "gain":
+                    y[i] = val * y[i]
+                else:
+                    y[i] = y[i] + val
+        return y
+
+
+@dataclass
+class FitResult:
+    """A fit: full parameter vector, the fitted ones with standard errors, prediction and scores."""
+
+    plant: Plant
+    p: np.ndarray
+    free: list[FreeParam]
+    values: dict[str, float]
+    stderr: dict[str, float]
+    Y: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+
+    @property
+    def residual(self) -> np.ndarray:
+        """Measured minus predicted, (ny, N), SI."""
+        return self.plant.data.Y - self.Y
+
+    def nrmse(self, mask: np.ndarray) -> np.ndarray:
+        """Per channel RMSE / standard deviation of the measurement on ``mask``."""
+        return channel_nrmse(self.plant.data.Y, self.Y, mask)
+
+    def value(self, name: str) -> float:
+        return float(self.p[self.plant.param_names.index(name)])
+
+
+def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per channel RMSE divided by the measured standard deviation, on the samples in ``mask``."""
+    r = (Y - Yhat)[:, mask]
+    return np.sqrt(np.mean(r**2, axis=1)) / np.maximum(Y[:, mask].std(axis=1), 1e-300)
+
+
+def autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:
+    """Integrated autocorrelation time [samples] of a residual (Sokal's window), >= 1."""
+    r = r - r.mean()
+    n = r.size
+    if n < 8 or not np.any(r):
+        return 1.0
+    f = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[: min(max_lag, n - 1)]
+    acf = acf / acf[0]
+    tau = 1.0
+    for lag in range(1, acf.size):
+        tau += 2 * acf[lag]
+        if lag >= 5 * tau:
+            break
+    return float(np.clip(tau, 1.0, max_lag))
+
+
+def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.ndarray,
+        *, max_iter: int = 25, tol: float = 1e-7) -> FitResult:
+    """Bounded Levenberg-Marquardt on the scaled residuals over ``mask``; FD Jacobian in one call."""
+    data = plant.data
+    idx = [plant.param_names.index(f.name) for f in free]
+    init = np.array([f.init for f in free])
+    scale = np.array([f.scale for f in free])
+    lo = (np.array([f.lower for f in free]) - init) / scale
+    hi = (np.array([f.upper for f in free]) - init) / scale
+    w = 1.0 / data.scale[:, None]
+    dyn = np.array([i < plant.n_dyn for i in idx], dtype=bool)
+
+    def full(z: np.ndarray) -> np.ndarray:
+        p = np.asarray(p_start, dtype=float).copy()
+        p[idx] = init + scale * z
+        return p
+
+    def resid(Y: np.ndarray) -> np.ndarray:
+        return ((data.Y - Y) * w)[:, mask].ravel()
+
+    def evaluate(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Y = _safe_sim(plant, full(z))
+        return Y, resid(Y)
+
+    z = np.zeros(len(free))
+    Y, r = evaluate(z)
+    cost = float(r @ r)
+    lam = 1e-3
+    it = 0
+    converged = not free
+    J = np.zeros((r.size, len(free)))
+    for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
+        if not free:
+            break
+        J = _jacobian(plant, full, z, Y, resid, dyn, mask, w)
+        g = J.T @ r
+        A = J.T @ J
+        improved = False
+        for _ in range(12):
+            step = np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-12 * np.eye(len(z))), -g)
+            z_new = np.clip(z + step, lo, hi)
+            Y_new, r_new = evaluate(z_new)
+            c_new = float(r_new @ r_new)
+            if np.isfinite(c_new) and c_new < cost:
+                rel = (cost - c_new) / max(cost, 1e-300)
+                z, Y, r, cost = z_new, Y_new, r_new, c_new
+                lam = max(lam / 5, 1e-9)
+                improved = True
+                break
+            lam *= 8
+        if not improved or rel < tol:
+            converged = True
+            break
+    if free:
+        J = _jacobian(plant, full, z, Y, resid, dyn, mask, w)
+    values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
+    stderr = _stderr(J, r, scale, data, Y, mask, [f.name for f in free])
+    return FitResult(plant, full(z), list(free), values, stderr, Y, cost, it, converged)
+
+
+def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
+    try:
+        Y = plant.simulate(p)
+    except (RuntimeError, UserError):
+        return np.full_like(plant.data.Y, np.nan)
+    return Y
+
+
+def _jacobian(plant: Plant, full, z: np.ndarray, Y: np.ndarray, resid, dyn: np.ndarray,
+              mask: np.ndarray, w: np.ndarray) -> np.ndarray:
+    h = 1e-6 * np.maximum(1.0, np.abs(z))
+    cols = np.zeros((resid(Y).size, z.size))
+    r0 = resid(Y)
+    dyn_idx = np.flatnonzero(dyn)
+    if dyn_idx.size:
+        P = []
+        for j in dyn_idx:
+            zz = z.copy()
+            zz[j] += h[j]
+            P.append(full(zz))
+        try:
+            Ys = plant.simulate_many(np.column_stack(P))
+        except (RuntimeError, UserError):
+            Ys = [np.full_like(Y, np.nan)] * dyn_idx.size
+        for j, Yj in zip(dyn_idx, Ys, strict=True):
+            cols[:, j] = (resid(Yj) - r0) / h[j]
+    for j in np.flatnonzero(~dyn):
+        zz = z.copy()
+        zz[j] += h[j]
+        cols[:, j] = (resid(_safe_sim(plant, full(zz))) - r0) / h[j]
+    return np.nan_to_num(cols)
+
+
+def _stderr(J: np.ndarray, r: np.ndarray, scale: np.ndarray, data: FitData, Y: np.ndarray,
+            mask: np.ndarray, names: list[str]) -> dict[str, float]:
+    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time."""
+    if not names:
+        return {}
+    n, k = J.shape
+    s2 = float(r @ r) / max(n - k, 1)
+    tau = np.mean([autocorrelation_time(row[mask]) for row in (data.Y - Y)])
+    try:
+        cov = np.linalg.pinv(J.T @ J) * s2 * tau
+    except np.linalg.LinAlgError:
+        return dict.fromkeys(names, float("nan"))
+    se = scale * np.sqrt(np.maximum(np.diag(cov), 0))
+    return dict(zip(names, se.tolist(), strict=True))

@@ -1,0 +1,138 @@
+"""The diagnosis as JSON, a Markdown report with figures, and the augmented spec file."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from halfcar_opt.diagnose.pipeline import Diagnosis
+
+
+def _nrmse(d: Diagnosis, res) -> dict:
+    return {"val_nrmse": float(np.mean(res.nrmse(d.data.val))),
+            "est_nrmse": float(np.mean(res.nrmse(d.data.est))),
+            "val_nrmse_per_channel": dict(zip(d.data.channels, res.nrmse(d.data.val).tolist(), strict=True))}
+
+
+def to_json(d: Diagnosis) -> dict:
+    """The machine-readable diagnosis (see docs/diagnose.md for the keys)."""
+    v = d.verdict
+    before = v.before or d.baseline
+    after = v.after or d.baseline
+    return {
+        "verdict": {"effect": v.effect, "summary": v.summary, "parameters": v.parameters,
+                    "confidence": v.confidence},
+        "location": d.location.to_json(),
+        "candidates": [{"effect": c.effect, "score": c.score, "where": c.aug.where,
+                        "parameters": ({n: {"value": c.result.values[n], "stderr": c.result.stderr.get(n)}
+                                        for n in (f.name for f in c.aug.free)} if c.result else {}),
+                        "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
+                        "excess_removed": getattr(c, "excess_removed", None),
+                        "evidence": c.evidence, "seconds": c.seconds, "error": c.error}
+                       for c in d.candidates],
+        "fit": {"nominal": _nrmse(d, d.nominal), "baseline": _nrmse(d, d.baseline),
+                "baseline_parameters": {n: {"value": d.baseline.values[n], "stderr": d.baseline.stderr[n]}
+                                        for n in d.baseline.values},
+                "before": _nrmse(d, before), "after": _nrmse(d, after)},
+        "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
+        "seconds": d.seconds,
+    }
+
+
+def write_json(d: Diagnosis, path: Path) -> None:
+    path.write_text(json.dumps(to_json(d), indent=1, default=float), encoding="utf-8")
+
+
+def write_report(d: Diagnosis, folder: Path) -> Path:
+    """Figures, ``report.md`` and the augmented spec into ``folder``; returns the report path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    data, loc, v = d.data, d.location, d.verdict
+    t = data.t
+    R = data.Y - d.baseline.Y
+    figs = []
+    # residual over time with the located windows
+    fig, axes = plt.subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
+    for ax, name, r in zip(np.atleast_1d(axes), data.channels, R, strict=True):
+        ax.plot(t, r, lw=0.5)
+        s = loc.noise_std[name]
+        ax.axhline(3 * s, color="k", lw=0.5, ls=":")
+        ax.axhline(-3 * s, color="k", lw=0.5, ls=":")
+        for w in loc.windows:
+            ax.axvspan(w["t0"], w["t1"], color="tab:red", alpha=0.15)
+        ax.set_ylabel(name, fontsize=7)
+    np.atleast_1d(axes)[-1].set_xlabel("t [s]")
+    fig.suptitle("baseline residual (dotted: 3x noise floor; shaded: located windows)")
+    fig.tight_layout()
+    figs.append(("residual_time.png", fig))
+    # residual against the conditioning variable that gave it away
+    if loc.conditioning:
+        key = max(loc.conditioning, key=lambda k: loc.conditioning[k]["eta2"])
+        k_ch = loc.conditioning[key]["channel"]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        m = data.est | data.val
+        ax.plot(d.variables[key][m], R[k_ch][m], ".", ms=1, alpha=0.4)
+        ax.set_xlabel(key)
+        ax.set_ylabel(f"residual {data.channels[k_ch]}")
+        ax.set_title(f"residual against {key} (eta^2 {loc.conditioning[key]['eta2']:.2f})")
+        fig.tight_layout()
+        figs.append(("residual_conditioning.png", fig))
+    # before/after overlays on the worst window
+    after = v.after or d.baseline
+    before = v.before or d.baseline
+    w = loc.windows[0] if loc.windows else {"t0": t[0], "t1": t[min(t.size - 1, int(2 / data.dt))]}
+    sel = (t >= w["t0"] - 0.5) & (t <= w["t1"] + 0.5)
+    fig, axes = plt.subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
+    for i, ax in enumerate(np.atleast_1d(axes)):
+        ax.plot(t[sel], data.Y[i, sel], "k", lw=0.8, label="measured")
+        ax.plot(t[sel], before.Y[i, sel], "tab:orange", lw=0.8, label="before")
+        ax.plot(t[sel], after.Y[i, sel], "tab:blue", lw=0.8, ls="--", label="after")
+        ax.set_ylabel(data.channels[i], fontsize=7)
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper right")
+    np.atleast_1d(axes)[-1].set_xlabel("t [s]")
+    fig.suptitle(f"before/after ({v.effect})")
+    fig.tight_layout()
+    figs.append(("overlay.png", fig))
+    # spectra
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, (f, P) in loc.spectra.items():
+        ax.loglog(f[1:], P[1:] / (loc.noise_std[name] ** 2 / (0.5 / data.dt)), lw=0.8, label=name)
+    ax.axhline(1, color="k", lw=0.6, ls=":")
+    ax.set_xlabel("f [Hz]")
+    ax.set_ylabel("residual PSD / noise floor")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    figs.append(("residual_spectra.png", fig))
+    for name, fig in figs:
+        fig.savefig(folder / name, dpi=100)
+        plt.close(fig)
+    spec_name = None
+    if v.chosen is not None and v.chosen.spec_path is not None:
+        spec_name = "augmented_spec.toml"
+        shutil.copyfile(v.chosen.spec_path, folder / spec_name)
+    js = to_json(d)
+    lines = [f"# Diagnosis: `{v.effect}`", "", v.summary, "",
+             f"Validation NRMSE (mean over channels of RMSE / measured std): before "
+             f"{js['fit']['before']['val_nrmse']:.4f}, after {js['fit']['after']['val_nrmse']:.4f} "
+             f"(nominal spec {js['fit']['nominal']['val_nrmse']:.4f}).", "",
+             "## Where", "", f"Channels above the noise floor: {', '.join(loc.channels) or 'none'}.", ""]
+    lines += [f"- {w['t0']:.2f}-{w['t1']:.2f} s, score {w['score']:.1f} ({', '.join(w['channels'])})"
+              for w in loc.windows[:6]]
+    lines += ["", "## Candidates (ranked on validation data)", "",
+              "| effect | score | val NRMSE | evidence |", "|---|---|---|---|"]
+    for c in js["candidates"]:
+        vn = "failed" if c["val_nrmse"] is None else f"{c['val_nrmse']:.4f}"
+        lines.append(f"| {c['effect']} | {c['score']:.4f} | {vn} | {c['evidence'].get('signature', '')} |")
+    lines += [""] + [f"![{n}]({n})" for n, _ in figs]
+    if spec_name:
+        lines += ["", f"Augmented spec: [{spec_name}]({spec_name})"]
+    path = folder / "report.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path

@@ -1,0 +1,163 @@
+"""``prove``: a benchmark of rig recordings with concealed effects, diagnosed blind.
+
+Each case is simulated by :mod:`halfcar_opt.prove_truth` (hand-written equations, its own
+integrator), measured with sensor noise, written as a CSV, and given to
+:func:`halfcar_opt.diagnose.pipeline.diagnose` with the nominal half-car spec and the linear
+damper, without the truth.  The confusion matrix, parameter recovery and fit improvement are
+printed and saved.
+"""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from halfcar_opt import prove_truth as pt
+from halfcar_opt.diagnose.candidates import VERDICT_WORDS
+
+
+@dataclass
+class Case:
+    """A benchmark record: truth and the parameter whose recovery is scored (truth name, value)."""
+
+    name: str
+    truth: pt.TruthCase
+    recover: tuple[str, float] | None = None
+
+
+def cases(rng: np.random.Generator, energy: float) -> list[Case]:
+    """One record per class of CONVENTIONS §3, effects sized to change the global fit modestly.
+
+    ``energy`` [J] is the energy the nominal front damper dissipates over the record (for fade).
+    """
+    nom = dict(pt.NOMINAL)
+
+    def tc(effect, **ep):
+        return pt.TruthCase(effect, params=dict(nom), effect_params=ep)
+
+    c_err = dict(nom, c_r=nom["c_r"] * 1.3)
+    return [
+        Case("none", tc("none")),
+        Case("parameter_error", pt.TruthCase("parameter_error", params=c_err), ("c_damper_rear", c_err["c_r"])),
+        Case("coulomb_friction", tc("coulomb_friction", Fc=30.0), ("Fc_damper_front", 30.0)),
+        Case("bump_stop", tc("bump_stop", k_bs=3 * nom["k_f"], gap=0.035), ("gc_spring_front", 0.035)),
+        Case("tyre_liftoff", tc("tyre_liftoff", liftoff=1.0)),
+        Case("mount_compliance", tc("mount_compliance", k_m=1.5e5), ("km_damper_front", 1.5e5)),
+        Case("asymmetric_damping", tc("asymmetric_damping", asym=0.4), ("dc_damper_front", -0.4 * nom["c_f"])),
+        Case("progressive_spring", tc("progressive_spring", k3=2.0e6), ("k3_spring_front", 2.0e6)),
+        Case("tyre_damping", tc("tyre_damping", c_t=300.0), ("ct_tyre_front", 300.0)),
+        Case("hysteresis", tc("hysteresis", F_h=40.0, sigma_h=40.0 / 0.002), ("Fh_damper_front", 40.0)),
+        Case("unmodelled_mode", tc("unmodelled_mode", m_e=60.0, k_e=60.0 * (2 * np.pi * 12) ** 2,
+                                   c_e=2 * 0.1 * np.sqrt(60.0 ** 2 * (2 * np.pi * 12) ** 2), l_e=0.9),
+             ("m_x", 60.0)),
+        Case("time_varying_damping", tc("time_varying_damping", beta=np.log(1 / 0.75) / max(energy, 1e-9))),
+        Case("sensor_delay", pt.TruthCase("sensor_delay", params=dict(nom),
+                                          delay={c: 0.006 for c in pt.CHANNELS if "acc" in c}),
+             ("delay_body_acc_front", 0.006)),
+        Case("sensor_offset", pt.TruthCase("sensor_offset", params=dict(nom), bias={"defl_rear": 0.0015},
+                                           gain={"body_acc_rear": 1.06}), ("bias_defl_rear", 0.0015)),
+    ]
+
+
+def make_records(out: Path, duration: float, fs: float, seed: int) -> list[tuple[Case, Path]]:
+    """Simulate, measure and write every case's CSV into ``out``; returns (case, path) pairs."""
+    from halfcar_opt.recording import Recording
+
+    rng = np.random.default_rng(seed)
+    t, front, rear, _events = pt.rig_road(duration, fs, rng)
+    nominal = pt.simulate_truth(pt.TruthCase("none"), t, front, rear)
+    v = np.gradient(nominal["defl_front"], t)
+    energy = float(np.trapezoid(pt.NOMINAL["c_f"] * v**2, t))
+    out.mkdir(parents=True, exist_ok=True)
+    made = []
+    for case in cases(rng, energy):
+        clean = pt.simulate_truth(case.truth, t, front, rear)
+        meas = pt.measure(clean, case.truth, rng)
+        chans = {"road_front": front + pt.NOISE["road_front"] * rng.standard_normal(t.size),
+                 "road_rear": rear + pt.NOISE["road_rear"] * rng.standard_normal(t.size),
+                 **{c: meas[c] for c in pt.CHANNELS}}
+        path = out / f"{case.name}.csv"
+        Recording(t, chans, source=str(path)).save(path)
+        made.append((case, path))
+    return made
+
+
+def _diagnose_one(path: str) -> dict:
+    from halfcar_opt.dampers import load_law
+    from halfcar_opt.diagnose.pipeline import diagnose
+    from halfcar_opt.diagnose.report import to_json
+    from halfcar_opt.recording import read_recording
+
+    d = diagnose(read_recording(path), "halfcar", load_law("linear"))
+    return to_json(d)
+
+
+def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, workers: int = 2) -> dict:
+    """Generate the benchmark, diagnose every record blind, score; results saved into ``out``."""
+    made = make_records(out, duration, fs, seed)
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        results = list(pool.map(_diagnose_one, [str(p) for _, p in made]))
+    rows = []
+    for (case, path), res in zip(made, results, strict=True):
+        got = res["verdict"]["effect"]
+        row = {"record": path.name, "truth": case.truth.effect, "verdict": got,
+               "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
+               "after_val_nrmse": res["fit"]["after"]["val_nrmse"], "seconds": res["seconds"]}
+        if case.recover:
+            name, true = case.recover
+            fitted = res["verdict"]["parameters"].get(name, {}).get("value")
+            row["parameter"] = {"name": name, "true": true, "fitted": fitted,
+                                "relative_error": None if fitted is None else (fitted - true) / true}
+        rows.append(row)
+        (out / f"{case.name}.diagnosis.json").write_text(json.dumps(res, indent=1, default=float))
+    labels = list(VERDICT_WORDS)
+    matrix = np.zeros((len(labels), len(labels)), int)
+    for r in rows:
+        matrix[labels.index(r["truth"]), labels.index(r["verdict"])] += 1
+    summary = {"records": rows, "labels": labels, "confusion": matrix.tolist(),
+               "accuracy": float(np.trace(matrix) / max(len(rows), 1)),
+               "duration_s": duration, "fs_Hz": fs, "seed": seed}
+    (out / "prove.json").write_text(json.dumps(summary, indent=1, default=float))
+    _plot_confusion(matrix, labels, out / "confusion.png")
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """The results as a plain-text table."""
+    lines = [f"{'truth':22s} {'verdict':22s} {'val NRMSE before':>17s} {'after':>8s}  parameter recovery"]
+    for r in summary["records"]:
+        rec = ""
+        if "parameter" in r and r["parameter"]["fitted"] is not None:
+            p = r["parameter"]
+            rec = f"{p['name']}: true {p['true']:.4g}, fitted {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
+        lines.append(f"{r['truth']:22s} {r['verdict']:22s} {r['before_val_nrmse']:17.4f} "
+                     f"{r['after_val_nrmse']:8.4f}  {rec}")
+    lines.append(f"accuracy {100 * summary['accuracy']:.0f}% ({sum(r['truth'] == r['verdict'] for r in summary['records'])}"
+                 f"/{len(summary['records'])})")
+    return "\n".join(lines)
+
+
+def _plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 7))
+    ax.imshow(matrix, cmap="Blues")
+    ax.set_xticks(range(len(labels)), labels, rotation=70, ha="right", fontsize=8)
+    ax.set_yticks(range(len(labels)), labels, fontsize=8)
+    for i in range(len(labels)):
+        for j in range(len(labels)):
+            if matrix[i, j]:
+                ax.text(j, i, str(matrix[i, j]), ha="center", va="center", fontsize=8)
+    ax.set_xlabel("verdict of diagnose")
+    ax.set_ylabel("concealed effect (truth)")
+    ax.set_title("prove: confusion matrix")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
