@@ -1,0 +1,36 @@
+"""``export-c``: write a spec as a standalone C99 library with an example program (docs/export_c.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``export-c`` sub-command."""
+    p = sub.add_parser("export-c", help="export a spec as standalone C99 (RK4 step, channels, example)",
+                       description="Write a standalone C99 library for a spec and a damper law: the generated "
+                       "equations, a documented API (parameters, equilibrium start, one RK4 step, every "
+                       "output channel, the damper law), an example program (input CSV -> channel CSV), "
+                       "a Makefile and a CMakeLists.txt. Only the C standard library and libm are needed.")
+    p.add_argument("--spec", default="halfcar",
+                   help="shipped spec name or path to a .toml spec (default halfcar)")
+    p.add_argument("--damper", default="paper",
+                   help="linear | paper | path to a damper-law TOML (default paper)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="directory to write (created if missing; the export's files are overwritten)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export and print the files written and how to build and run them."""
+    from halfcar_opt.export_c import export_c
+
+    export = export_c(args.spec, args.damper, args.out)
+    print(f"exported model '{export.prefix}' with damper law '{export.law.name}' to {export.out_dir}:")
+    for path in export.files:
+        print(f"  {path.name}")
+    columns = ",".join(["t", *(q.name for q in export.spec.inputs)])
+    print(f"build and run:  make -C {export.out_dir} && {export.out_dir}/example INPUT.csv OUTPUT.csv [DT]")
+    print(f"input columns:  {columns}")
+    return 0

@@ -1,0 +1,124 @@
+"""C backend for damper laws: ``<prefix>_damper_force(v)`` exactly as :mod:`halfcar_opt.dampers`.
+
+The emitted function evaluates the same expression as ``DamperLaw.force`` (the NumPy path):
+the velocity is clamped to the valid range, the raw formula (``c v``, a Horner polynomial, or
+the hinge form of a table) is evaluated at the clamped velocity, and rule ``"linear"`` adds the
+end slope times the excess.  Every constant (coefficients, table slopes, end slopes) is computed
+here in Python and written with 17 significant digits, so C and Python use the same doubles.
+A NaN velocity gives a NaN force (like NumPy), so a diverged run stays visible.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper, TableDamper
+
+
+def c_double(x: float) -> str:
+    """A C double literal that reads back as exactly ``x`` (``HUGE_VAL`` for infinities)."""
+    x = float(x)
+    if math.isinf(x):
+        return "HUGE_VAL" if x > 0 else "(-HUGE_VAL)"
+    if math.isnan(x):
+        raise ValueError("a damper constant is NaN")
+    text = repr(x)
+    return f"({text})" if text.startswith("-") else text
+
+
+def _c_array(name: str, values: list[float], comment: str) -> str:
+    items = ", ".join(c_double(v) for v in values)
+    return f"    /* {comment} */\n    static const double {name}[{len(values)}] = {{{items}}};\n"
+
+
+def _formula(law: DamperLaw, v: str) -> tuple[str, str]:
+    """(declarations, expression) of the raw formula at the C variable ``v``."""
+    if isinstance(law, LinearDamper):
+        return "", f"{c_double(law.c)} * {v}"
+    if isinstance(law, PolynomialDamper):
+        coeffs = [c_double(c) for c in law.coefficients]
+        steps = "".join(f"    f = f * {v} + {c};\n" for c in coeffs[1:])
+        return (f"    /* Horner's rule, coefficients [N, m/s] from the highest power down */\n"
+                f"    double f = {coeffs[0]};\n{steps}"), "f"
+    if isinstance(law, TableDamper):
+        s = np.diff(law.forces) / np.diff(law.velocity)
+        ds = np.diff(s)
+        knots = list(law.velocity[1:-1])
+        expr = f"{c_double(law.forces[0])} + {c_double(s[0])} * ({v} - {c_double(law.velocity[0])})"
+        if not knots:
+            return "", expr
+        decl = _c_array("knot", knots, "interior table velocities [m/s]")
+        decl += _c_array("dslope", [float(x) for x in ds], "slope change at each knot [N s/m]")
+        decl += (f"    double f = {expr};\n    int i;\n"
+                 f"    for (i = 0; i < {len(knots)}; ++i) {{\n"
+                 f"        f += dslope[i] * ({v} > knot[i] ? {v} - knot[i] : 0.0);  /* hinge */\n    }}\n")
+        return decl, "f"
+    raise TypeError(f"no C backend for damper law type {type(law).__name__}")
+
+
+def describe(law: DamperLaw) -> str:
+    """One line for the exported files: name, kind, valid range and the rule outside it."""
+    lo, hi = law.velocity_range
+    if isinstance(law, LinearDamper):
+        what = f"linear, F = c v with c = {law.c:g} N s/m"
+    elif isinstance(law, PolynomialDamper):
+        what = f"polynomial of degree {len(law.coefficients) - 1}"
+    else:
+        what = f"piecewise-linear table of {len(law.velocity)} points"
+    rule = {"linear": "continued with the end slope", "hold": "held at the end force",
+            "formula": "the raw formula"}[law.outside]
+    return f"'{law.name}': {what}; valid range [{lo:g}, {hi:g}] m/s; outside: {rule} (rule '{law.outside}')"
+
+
+def render(law: DamperLaw, prefix: str) -> str:
+    """C definitions of ``<prefix>_damper_force``, ``_damper_in_range`` and ``_damper_range``."""
+    lo, hi = law.velocity_range
+    body = []
+    arg = "v"
+    if law.outside != "formula" and (math.isfinite(lo) or math.isfinite(hi)):
+        arg = "vc"
+        body.append("    double vc = v;  /* velocity clamped to the valid range */")
+        if math.isfinite(lo):
+            body.append(f"    vc = (vc < {c_double(lo)}) ? {c_double(lo)} : vc;")
+        if math.isfinite(hi):
+            body.append(f"    vc = (vc > {c_double(hi)}) ? {c_double(hi)} : vc;")
+    decl, expr = _formula(law, arg)
+    if decl:
+        body.append(decl.rstrip("\n"))
+    ends = [(b, cmp) for b, cmp in ((hi, ">"), (lo, "<")) if math.isfinite(b)]
+    if law.outside == "linear" and ends:
+        body.append(f"    double force = {expr};")
+        for bound, cmp in ends:
+            side = "above" if cmp == ">" else "below"
+            b = c_double(bound)
+            body.append(f"    force += {c_double(float(law.slope(bound)))} * (v {cmp} {b} ? v - {b} : 0.0);"
+                        f"  /* end slope {side} */")
+        body.append("    return force;")
+    else:
+        body.append(f"    return {expr};")
+    force = "\n".join(body)
+    return f"""/* Damper law {describe(law)}.
+ * static inline: inlined where the ports are evaluated, so that the ports' chains overlap. */
+static inline double damper_law(double v)
+{{
+{force}
+}}
+
+double {prefix}_damper_force(double v)
+{{
+    return damper_law(v);
+}}
+
+int {prefix}_damper_in_range(double v)
+{{
+    return v >= {c_double(lo)} && v <= {c_double(hi)};
+}}
+
+void {prefix}_damper_range(double *v_min, double *v_max)
+{{
+    *v_min = {c_double(lo)};
+    *v_max = {c_double(hi)};
+}}
+"""
