@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "halfcar_opt.commands.simulate",
     "halfcar_opt.commands.paper",
     "halfcar_opt.commands.fit",
+    "halfcar_opt.commands.export_c",
     "halfcar_opt.commands.bench",
 ]
 
