@@ -165,7 +165,7 @@ class Plant:
         Us = ca.MX.sym("Us", m.nu, n)
         Y = self.out_fun.map(n)(X, Us, ps)
         sim = ca.Function("diagnose_sim", [x0s, U0, Um, U1, H, Us, ps], [Y, X])
-        self.sim = compile_function(sim) or sim
+        self.sim = _compiled(sim)
         self._maps: dict[int, ca.Function] = {}
         # per-step inputs: linear interpolation of the samples
         frac = np.arange(s) / s
@@ -261,6 +261,17 @@ class FitResult:
 
     def value(self, name: str) -> float:
         return float(self.p[self.plant.param_names.index(name)])
+
+
+def _compiled(fun: ca.Function) -> ca.Function:
+    """``fun`` compiled with gcc when possible; a concurrent compile of the same code by another
+    process can make :func:`compile_function` fail its final rename, so retry once (it is cached)."""
+    for _ in range(2):
+        try:
+            return compile_function(fun) or fun
+        except OSError:
+            continue
+    return fun
 
 
 def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarray:
