@@ -17,6 +17,8 @@ COMMAND_MODULES = [
     "halfcar_opt.commands.paper",
     "halfcar_opt.commands.fit",
     "halfcar_opt.commands.export_c",
+    "halfcar_opt.commands.diagnose",
+    "halfcar_opt.commands.prove",
     "halfcar_opt.commands.bench",
 ]
 

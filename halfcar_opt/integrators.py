@@ -19,6 +19,7 @@ then run for any parameters, speed and initial state: the CasADi integrator (or 
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 import subprocess
 import warnings
@@ -309,13 +310,16 @@ def compile_function(fun: ca.Function) -> ca.Function | None:
     digest = hashlib.sha256(code.encode()).hexdigest()[:16]
     lib = folder / f"{fun.name()}_{digest}.so"
     if not lib.exists():
-        src = tmp / f"{fun.name()}_{digest}.c"
+        # per-process file names, then an atomic rename: concurrent processes may compile the same code
+        stem = f"{fun.name()}_{digest}.{os.getpid()}"
+        src, partial = tmp / f"{stem}.c", tmp / f"{stem}.so"
         src.write_text(code)
-        result = subprocess.run([cc, "-O3", "-march=native", "-fPIC", "-shared", str(src), "-o", str(lib) + ".tmp"],
+        result = subprocess.run([cc, "-O3", "-march=native", "-fPIC", "-shared", str(src), "-o", str(partial)],
                                 capture_output=True, text=True)
+        src.unlink(missing_ok=True)
         if result.returncode != 0:
             warnings.warn(f"C compilation failed, using CasADi's virtual machine: {result.stderr[:200]}",
                           stacklevel=2)
             return None
-        (folder / (lib.name + ".tmp")).rename(lib)
+        os.replace(partial, lib)
     return ca.external(fun.name(), str(lib))
