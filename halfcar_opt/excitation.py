@@ -34,6 +34,13 @@ class Excitation(ABC):
     def casadi(self, t: Any, speed: Any, p: Any) -> Any:
         """Inputs as a CasADi column of a symbolic time, speed and parameter vector."""
 
+    def symbolic_values(self, t: np.ndarray, speed: float, p: Any, p_value: np.ndarray) -> Any:
+        """Inputs (nu, len(t)) on a grid as an expression of symbolic parameters ``p``.
+
+        By default the inputs do not depend on the parameters: their values at ``p_value``.
+        """
+        return ca.DM(self.values(t, speed, p_value))
+
 
 def wheelbase(model: Model, p: Any) -> Any:
     """Distance front to rear axle [m] from the parameters (``wheelbase`` or ``l_1 + l_2``), else 0."""
@@ -87,6 +94,11 @@ class RoadExcitation(Excitation):
 
     def casadi(self, t: Any, speed: Any, p: Any) -> Any:
         return ca.vertcat(*self._signal(t, speed, p, ca))
+
+    def symbolic_values(self, t: np.ndarray, speed: float, p: Any, p_value: np.ndarray) -> Any:
+        row = ca.DM(np.asarray(t, dtype=float)[None, :])
+        return ca.vertcat(*(v if isinstance(v, ca.MX | ca.SX) else ca.DM(np.broadcast_to(v, row.shape))
+                            for v in self._signal(row, speed, p, ca)))
 
 
 class SampledExcitation(Excitation):

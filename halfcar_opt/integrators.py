@@ -193,11 +193,15 @@ class Simulator:
             raise self._failure(x0, p, speed, str(exc).strip().splitlines()[-1]) from None
         return np.column_stack([x0, xf])
 
-    def rk4_inputs(self, speed: float, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per-step inputs at step start, midpoint and end, and the step sizes [s]."""
+    def _stage_times(self) -> tuple[np.ndarray, np.ndarray]:
+        """RK4 step boundaries (``substeps`` per output interval) and step midpoints [s]."""
         frac = np.arange(self.substeps) / self.substeps
         fine = np.append((self.t[:-1, None] + np.diff(self.t)[:, None] * frac).ravel(), self.t[-1])
-        mid = (fine[:-1] + fine[1:]) / 2
+        return fine, (fine[:-1] + fine[1:]) / 2
+
+    def rk4_inputs(self, speed: float, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per-step inputs at step start, midpoint and end, and the step sizes [s]."""
+        fine, mid = self._stage_times()
         u_fine = self.excitation.values(fine, speed, p)
         u_mid = self.excitation.values(mid, speed, p)
         return u_fine[:, :-1], u_mid, u_fine[:, 1:], np.diff(fine)[None, :]
@@ -244,19 +248,27 @@ class Simulator:
             f"port velocities {np.round(dv, 4).tolist()} m/s. Try: {hint}")
 
     # -- sensitivities -------------------------------------------------------------------
-    def symbolic_channels(self, p: ca.MX, speed: float) -> ca.MX:
-        """Reported channels (ny, N) on the output grid as an MX expression of parameters ``p``."""
+    def symbolic_channels(self, p: ca.MX, speed: float, p_value: np.ndarray) -> ca.MX:
+        """Reported channels (ny, N) on the output grid as an MX expression of parameters ``p``.
+
+        ``p_value`` is where the expression will be evaluated: it fixes what is not a function of
+        ``p`` here (the initial state when the equilibrium has no closed form, sampled inputs).
+        Road inputs are expressions of ``p`` (the wheelbase moves the rear road).
+        """
         m = self.model
         x0 = ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq)) \
-            if m.module.EQUILIBRIUM_CLOSED_FORM else ca.DM(m.x_equilibrium(m.param_defaults))
+            if m.module.EQUILIBRIUM_CLOSED_FORM else ca.DM(m.x_equilibrium(p_value))
         if self.method in ("cvodes", "rk"):
             X = ca.horzcat(x0, self._cvodes(x0=x0, p=ca.vertcat(p, speed))["xf"])
         elif self.method == "rk4":
-            u0, um, u1, h = self.rk4_inputs(speed, m.param_defaults)
-            X = ca.horzcat(x0, self.block_function.mapaccum(self.t.size - 1)(x0, u0, um, u1, p, h))
+            fine, mid = self._stage_times()
+            u_fine = self.excitation.symbolic_values(fine, speed, p, p_value)
+            u_mid = self.excitation.symbolic_values(mid, speed, p, p_value)
+            X = ca.horzcat(x0, self.block_function.mapaccum(self.t.size - 1)(
+                x0, u_fine[:, :-1], u_mid, u_fine[:, 1:], p, np.diff(fine)[None, :]))
         else:
             raise UserError("sensitivities need the cvodes, rk4 or rk integrator")
-        U = self.excitation.values(self.t, speed, m.param_defaults)
+        U = self.excitation.symbolic_values(self.t, speed, p, p_value)
         out = self.system.functions["outputs"]
         Y = out.map(self.t.size)(X, U, p)
         u_zero = np.zeros(m.nu)
@@ -270,12 +282,13 @@ class Simulator:
         ``mode="forward"`` propagates one parameter direction at a time (CVODES forward
         sensitivities of three or more joint directions are wrong, casadi issue 4383);
         ``mode="adjoint"`` uses reverse mode (CVODES backward integration for ``cvodes``).
-        Inputs are evaluated at the default parameters (road geometry is not differentiated).
+        Road inputs depend on the parameters (wheelbase); a numerically solved equilibrium does not.
         """
         m = self.model
         idx = [m.index("params", n) for n in wrt]
         psym = ca.MX.sym("p", m.np)
-        J = metric(self.symbolic_channels(psym, speed))
+        p = np.asarray(p, dtype=float)
+        J = metric(self.symbolic_channels(psym, speed, p))
         if mode == "forward":
             cols = [ca.jtimes(J, psym, ca.DM(np.eye(m.np)[:, [i]])) for i in idx]
             grad_expr = ca.horzcat(*cols)
@@ -284,7 +297,7 @@ class Simulator:
         else:
             raise UserError(f"unknown sensitivity mode '{mode}': expected forward or adjoint")
         f = ca.Function("sens", [psym], [J, grad_expr])
-        value, grad = f(np.asarray(p, dtype=float))
+        value, grad = f(p)
         return float(value), np.array(grad).ravel()
 
 

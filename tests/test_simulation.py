@@ -201,3 +201,29 @@ def test_channels_follow_conventions(halfcar):
     np.testing.assert_allclose(r.channel("defl_front"),
                                r.channel("wheel_disp_front") - r.channel("body_disp") - l1 * r.channel("pitch"),
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["cvodes", "rk4"])
+def test_sensitivity_away_from_defaults_includes_wheelbase(halfcar, method):
+    """At non-default parameters, value and gradient (incl. the rear road's wheelbase delay) match run()."""
+    p = halfcar.params(l_1=1.4, M=900.0)
+    system = ClosedLoop(halfcar, load_law("paper"))
+    ex = RoadExcitation(halfcar, BumpRoad())
+    t = np.arange(0, 2.5 + 1e-9, 2e-3)
+    sim = Simulator(system, ex, t, method, compile_c=False, rtol=1e-10, atol=1e-12)
+    wrt = ["l_1", "M", "k"]
+    value, grad = sim.sensitivity(rms_metric(halfcar, "tyre_force_rear"), p, wrt, speed=5.0)
+
+    def metric(pp: np.ndarray) -> float:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return float(np.sqrt(np.mean(sim.run(pp, 5.0).channel("tyre_force_rear") ** 2)))
+
+    assert value == pytest.approx(metric(p), rel=1e-9)
+    for name, g in zip(wrt, grad, strict=True):
+        i = halfcar.param_names.index(name)
+        h = 1e-5 * p[i]
+        up, dn = p.copy(), p.copy()
+        up[i] += h
+        dn[i] -= h
+        assert g == pytest.approx((metric(up) - metric(dn)) / (2 * h), rel=1e-4), name
