@@ -8,6 +8,7 @@ and only names in the given namespace resolve.  ``^`` is read as a power, as in 
 from __future__ import annotations
 
 import ast
+import math
 from collections.abc import Callable, Mapping
 
 import sympy as sp
@@ -29,6 +30,9 @@ FUNCTIONS: dict[str, tuple[Callable[..., sp.Expr], int]] = {
 }
 
 CONSTANTS: dict[str, sp.Expr] = {"pi": sp.pi}
+#: Largest |exponent| of a power with a numeric exponent (larger ones are refused: they only
+#: make the derivation slow, as in ``d^(9^9^9)``).
+MAX_EXPONENT = 64
 
 _BINOPS: dict[type, Callable[[sp.Expr, sp.Expr], sp.Expr]] = {
     ast.Add: lambda a, b: a + b,
@@ -87,6 +91,8 @@ def _convert(node: ast.AST, ns: Mapping[str, sp.Expr], text: str) -> sp.Expr:
     if isinstance(node, ast.Constant):
         if isinstance(node.value, bool) or not isinstance(node.value, int | float):
             raise ExpressionError(f"only numeric constants are allowed, found {node.value!r}", col)
+        if not math.isfinite(node.value):
+            raise ExpressionError(f"constant {ast.get_source_segment(text, node)} is not a finite number", col)
         return sp.Integer(node.value) if isinstance(node.value, int) else sp.Float(node.value)
     if isinstance(node, ast.Name):
         if node.id in ns:
@@ -98,7 +104,10 @@ def _convert(node: ast.AST, ns: Mapping[str, sp.Expr], text: str) -> sp.Expr:
         known = ", ".join(sorted(ns)) or "(none)"
         raise ExpressionError(f"unknown symbol '{node.id}' (known here: {known})", col)
     if isinstance(node, ast.BinOp) and type(node.op) in _BINOPS:
-        return _BINOPS[type(node.op)](_convert(node.left, ns, text), _convert(node.right, ns, text))
+        left, right = _convert(node.left, ns, text), _convert(node.right, ns, text)
+        if isinstance(node.op, ast.Pow | ast.BitXor) and right.is_Number and abs(right) > MAX_EXPONENT:
+            raise ExpressionError(f"exponent {right} is too large (at most {MAX_EXPONENT} in magnitude)", col)
+        return _BINOPS[type(node.op)](left, right)
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
         operand = _convert(node.operand, ns, text)
         return -operand if isinstance(node.op, ast.USub) else operand

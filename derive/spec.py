@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import keyword
+import math
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -309,8 +310,8 @@ class _Reader:
             if "value" not in entry:
                 raise self.fail(key, "missing 'value' (a number)")
             val = entry["value"]
-            if isinstance(val, bool) or not isinstance(val, int | float):
-                raise self.fail(f"{key}.value", f"expected a number, got {val!r}")
+            if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
+                raise self.fail(f"{key}.value", f"expected a finite number, got {val!r}")
             bounds = entry.get("bounds")
             if bounds is not None:
                 ok = (isinstance(bounds, list) and len(bounds) == 2
@@ -366,6 +367,9 @@ class _Reader:
         value = expr.subs(defaults)
         if value.free_symbols:
             raise self.fail(key, f"{what} must be made of parameters only, got '{expr}'")
+        value = sp.N(value)
+        if not (value.is_real and value.is_finite):
+            raise self.fail(key, f"{what} must be a finite real number, got {value} at the default parameters")
         if not float(value) > 0:
             raise self.fail(key, f"{what} must be positive, got {float(value):g} at the default parameters")
 
