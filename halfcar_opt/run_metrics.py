@@ -30,3 +30,22 @@ def headline_metrics(result: SimResult, model: Model, p: np.ndarray, road: Road,
             out["settling_time_s"] = settling_time(result.t, result.channel("body_disp"), t_event=t_rear,
                                                    band=SETTLING_FRACTION * road.bump_height)
     return out
+
+
+def liftoff_messages(result: SimResult, model: Model, p: np.ndarray) -> list[str]:
+    """Where a bilateral tyre would have to pull: total force (static + dynamic) below zero."""
+    offset = model.output_offset(p)
+    messages = []
+    for i, name in enumerate(result.outputs):
+        if not name.startswith("tyre_force") or not model.from_equilibrium[i] or offset[i] <= 0:
+            continue
+        total = result.Y[i] + offset[i]
+        pulling = total < 0
+        if pulling.any():
+            first = float(result.t[np.argmax(pulling)])
+            messages.append(
+                f"{name}: the tyre would lift off during {100 * pulling.mean():.1f} % of the run (first at "
+                f"t = {first:.3g} s; least total force {total.min():.0f} N against a static load of "
+                f"{offset[i]:.0f} N); the model's tyre is bilateral and pulls the wheel down there "
+                "(physics left out: tyre_liftoff)")
+    return messages

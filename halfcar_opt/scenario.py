@@ -8,11 +8,12 @@ the :class:`~halfcar_opt.integrators.Simulator` once; the defaults are documente
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, load_law
+from halfcar_opt.dampers import DamperLaw, is_passive, load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.excitation import RoadExcitation, wheelbase
 from halfcar_opt.integrators import Simulator
@@ -61,13 +62,32 @@ def check_numbers(speed: float, dt: float, duration: float | None) -> None:
             raise UserError(f"--dt ({dt} s) must be smaller than the duration ({duration} s)")
 
 
+def check_bounds(model: Model, overrides: dict[str, float]) -> None:
+    """Overridden parameters must lie inside the spec's bounds (where it gives them)."""
+    for name, value in overrides.items():
+        bounds = model.param_bounds[model.index("params", name)]
+        if bounds is not None and not bounds[0] <= value <= bounds[1]:
+            unit = model.param_units[model.index("params", name)]
+            raise UserError(f"--param {name}={value:g}: outside the spec's bounds [{bounds[0]:g}, {bounds[1]:g}] "
+                            f"{unit} ({model.spec_path.name})")
+
+
 def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law)."""
     check_numbers(sc.speed, sc.dt, sc.duration)
     model = load_model(sc.spec)
     p = model.params(sc.params)
+    check_bounds(model, sc.params)
+    if sc.road_options.get("phases") is not None and sc.road.strip().lower() != "sine":
+        raise UserError(f"--phases applies to the sine road only, not to '{sc.road}'")
     road = parse_road(sc.road, **sc.road_options)
     law = load_law(sc.damper)
+    lo, hi = law.velocity_range
+    v = np.linspace(max(lo, -2.0), min(hi, 2.0), 401)
+    if not is_passive(law, v):
+        warnings.warn(f"damper law '{law.name}' is not passive inside its valid range: F v < 0 at "
+                      f"{np.sum(law.force(v) * v < 0)} of {v.size} velocities in [{v[0]:g}, {v[-1]:g}] m/s "
+                      "(it injects energy)", stacklevel=2)
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     check_numbers(sc.speed, sc.dt, duration)
     n = round(duration / sc.dt)

@@ -44,12 +44,25 @@ def test_range_warning_is_printed_for_a_sharp_bump(capsys):
     (["--dt", "2", "--duration", "1"], "--dt"),
     (["--param", "Q=3"], "no parameter 'Q'"),
     (["--road", "iso8608:Z"], "Z"),
+    (["--param", "I=-5"], "outside the spec's bounds"),
+    (["--phases", "1,2,3,4,5"], "--phases applies to the sine road only"),
+    (["--out", "/proc/halfcar-test/run.csv", "--duration", "0.5"], "/proc/halfcar-test"),
 ])
 def test_bad_input_gives_one_clear_error(args, needle, capsys):
     assert main(["simulate", *args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
     assert needle in err
+
+
+def test_liftoff_and_active_law_are_reported(tmp_path: Path, capsys):
+    assert main(["simulate", "--bump-height", "0.1", "--bump-width", "0.3", "--speed", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "tyre_force_front: the tyre would lift off" in out and "tyre_liftoff" in out
+    active = tmp_path / "active.toml"
+    active.write_text('[damper]\ntype = "linear"\nc = -100\n')
+    assert main(["simulate", "--damper", str(active), "--duration", "1"]) == 0
+    assert "is not passive" in capsys.readouterr().out
 
 
 def test_malformed_damper_file_and_nan_road(tmp_path: Path, capsys):

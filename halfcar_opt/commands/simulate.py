@@ -65,19 +65,20 @@ def scenario_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
     sc = scenario_from_args(args)
-    from halfcar_opt.dampers import RangeWarning
     from halfcar_opt.metrics import channel_summary
     from halfcar_opt.plots_run import plot_runs
-    from halfcar_opt.run_metrics import headline_metrics
+    from halfcar_opt.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.scenario import build_simulator
 
-    sim, p, law = build_simulator(sc)
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", RangeWarning)
+        warnings.simplefilter("always")
+        sim, p, law = build_simulator(sc)
         result = sim.run(p, speed=sc.speed)
     for w in caught:
-        if issubclass(w.category, RangeWarning):
+        if issubclass(w.category, UserWarning):
             print(f"warning: {w.message}")
+    for message in liftoff_messages(result, sim.model, p):
+        print(f"warning: {message}")
     frame = result.frame()
     print(f"{sim.model.name}: road {sc.road} at {sc.speed:g} m/s, damper {law.name}, {sc.integrator}, "
           f"{result.t[-1]:g} s at dt {sc.dt:g} s")
