@@ -57,6 +57,12 @@ class SimResult:
     method: str
     range_reports: list[RangeReport] = field(default_factory=list)
 
+    def until(self, t_end: float) -> SimResult:
+        """The run cut at ``t_end`` [s]."""
+        keep = self.t <= t_end + 1e-12
+        return SimResult(self.t[keep], self.X[:, keep], self.U[:, keep], self.F[:, keep], self.Y[:, keep],
+                         self.outputs, self.units, self.method, self.range_reports)
+
     def channel(self, name: str) -> np.ndarray:
         """One output channel by name."""
         if name not in self.outputs:
@@ -161,13 +167,15 @@ class Simulator:
         reports = self.system.range_reports(X, U, p, where=f"{self.method} run") if check_range else []
         return SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), self.method, reports)
 
-    def run_many(self, p: np.ndarray | None, speeds: list[float], threads: int = 2) -> list[SimResult]:
-        """Runs at several speeds; with ``rk4`` one mapped, multi-threaded call (CasADi ``map``)."""
+    def run_many(self, p: np.ndarray | None, speeds: list[float], threads: int = 2,
+                 x0: np.ndarray | None = None) -> list[SimResult]:
+        """Runs at several speeds from one initial state (default: static equilibrium); with
+        ``rk4`` one mapped, multi-threaded call (CasADi ``map``)."""
         if self.method != "rk4":
-            return [self.run(p, speed=v) for v in speeds]
+            return [self.run(p, speed=v, x0=x0) for v in speeds]
         m = self.model
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
-        x0 = m.x_equilibrium(p)
+        x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
         n = len(speeds)
         if n not in self._batched:
             self._batched[n] = self._rk4.map(n, "thread", threads)

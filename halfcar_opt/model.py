@@ -138,6 +138,30 @@ class Model:
         """Full state at rest at static equilibrium."""
         return np.concatenate([self.equilibrium(p), np.zeros(self.nq)])
 
+    @cached_property
+    def _rest_newton(self) -> ca.Function:
+        q, u, p = ca.SX.sym("q", self.nq), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
+        x = ca.vertcat(q, ca.SX.zeros(self.nq))
+        acc = self.casadi_expressions(x, u, ca.SX.zeros(self.nf), p)["rhs"][self.nq:]
+        return ca.Function("rest_newton", [q, u, p], [acc, ca.jacobian(acc, q)])
+
+    def rest_state(self, p: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """State at rest in static equilibrium under constant inputs ``u`` (input rates taken as 0).
+
+        Starting a run there avoids the step a road that does not start at zero would give.
+        """
+        u = np.array(u, dtype=float)
+        u[[i for i, n in enumerate(self.inputs) if n.endswith("_dot")]] = 0.0
+        q = self.equilibrium(p)
+        for _ in range(50):
+            acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
+            if np.max(np.abs(acc)) < 1e-12:
+                break
+            q = q - np.linalg.solve(jac, acc.ravel())
+        else:
+            raise UserError(f"model '{self.name}': no rest state found under the initial inputs {u.tolist()}")
+        return np.concatenate([q, np.zeros(self.nq)])
+
     def output_offset(self, p: np.ndarray) -> np.ndarray:
         """Output values at static equilibrium (zero where the output is reported absolute)."""
         y0 = self.outputs_absolute(self.x_equilibrium(p), np.zeros(self.nu), np.zeros(self.nf), p)

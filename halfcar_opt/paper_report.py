@@ -9,11 +9,14 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 
 from halfcar_opt.paper_study import (
     BUMP_SPEEDS,
+    CHECK_SPEED,
     IRREGULAR_DURATION,
     IRREGULAR_SPEEDS,
+    PSD_SPEED,
     RMS_WINDOW_START,
     SETTLING_BAND,
     SWEEP_SPEEDS,
@@ -62,7 +65,8 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
     bump_ch = [("body_acc", "body acc [m/s²]"), ("body_disp", "body disp [m]"),
                ("damper_force_front", "front damper force [N]")]
     figs["bump"] = _time_grid_figure(study, study.bump, BUMP_SPEEDS, bump_ch,
-                                     "Bump (Eq. 8, 0.03 m high, 1 m wide): linear vs polynomial damper",
+                                     f"Bump (Eq. 8, {study.bump_road.bump_height:g} m high, "
+                                     f"{study.bump_road.bump_width:g} m wide): linear vs polynomial damper",
                                      out / "bump_time_histories.png")
     figs["irregular"] = _time_grid_figure(study, study.irregular, IRREGULAR_SPEEDS, bump_ch,
                                           "Irregular sinusoidal road (Eq. 9): linear vs polynomial damper",
@@ -88,7 +92,7 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
     ax.set_xlim(0, 30)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("PSD of body acc [(m/s²)²/Hz]")
-    ax.set_title("Body acceleration PSD, irregular road at 12.5 m/s", fontsize=9)
+    ax.set_title(f"Body acceleration PSD, irregular road at {PSD_SPEED:g} m/s", fontsize=9)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     figs["psd"] = _save(fig, out / "psd_body_acc.png")
@@ -103,6 +107,24 @@ def write_tables(study: PaperStudy, out: Path) -> dict[str, Path]:
     study.irregular_table.to_csv(paths["irregular"], index=False, float_format="%.6g")
     study.sweep_table.to_csv(paths["rms"], index=False, float_format="%.6g")
     return paths
+
+
+SEED_RESONANCE = 12.5  # m/s, the seed's claim
+
+
+def quantities(study: PaperStudy) -> dict[str, float]:
+    """Numbers the report's prose quotes, computed from the study's laws and roads."""
+    sine, bump, paper = study.sine_road, study.bump_road, study.laws["paper"]
+    k = int(np.argmin(sine.frequencies))
+    hi = paper.velocity_range[1]
+    roots = np.roots(paper.coefficients)
+    positive = sorted(r.real for r in roots if abs(r.imag) < 1e-9 and r.real > hi)
+    return {
+        "n0": float(sine.frequencies[k]), "A0_mm": 1e3 * float(sine.amplitudes[k]),
+        "slope0": paper.linear_equivalent(), "c_linear": study.laws["linear"].linear_equivalent(),
+        "v_hi": hi, "F_hi": float(paper.force(hi)), "v_negative": positive[0] if positive else float("nan"),
+        "bump_h": bump.bump_height, "bump_w": bump.bump_width, "bump_x": bump.bump_position,
+    }
 
 
 def _fmt(x: float, digits: int = 3) -> str:
@@ -133,6 +155,7 @@ def findings(study: PaperStudy) -> dict[str, float]:
 def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
     """``report.md``: the findings in numbers next to the seed's claims."""
     f = findings(study)
+    q = quantities(study)
     bt = study.bump_table
     lines = [
         "# Seed study reproduced: linear vs 7th-order polynomial damper on the half-car",
@@ -145,11 +168,11 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "",
         "| seed's claim | ours | agrees? |",
         "|---|---|---|",
-        f"| resonance at 12.5 m/s on the irregular road | RMS body displacement peaks at "
+        f"| resonance at {SEED_RESONANCE:g} m/s on the irregular road | RMS body displacement peaks at "
         f"{f['resonance_speed_linear']:g} m/s (linear) and {f['resonance_speed_paper']:g} m/s (polynomial); "
         f"RMS body acceleration peaks at {f['resonance_speed_acc_linear']:g} m/s (linear) | "
-        + ("yes |" if abs(f["resonance_speed_linear"] - 12.5) <= 1.5 else
-           f"no: a 1 m/s sweep peaks at {f['resonance_speed_linear']:g} m/s; 12.5 m/s is the nearest of the "
+        + ("yes |" if abs(f["resonance_speed_linear"] - SEED_RESONANCE) <= 1.5 else
+           f"no: a 1 m/s sweep peaks at {f['resonance_speed_linear']:g} m/s; {SEED_RESONANCE:g} m/s is the nearest of the "
            "seed's four speeds (explained below) |"),
         f"| the nonlinear damper gives lower RMS body displacement at resonance | "
         f"{f['disp_diff_at_resonance_pct']:+.1f} % (polynomial vs linear at {f['resonance_speed_linear']:g} m/s); "
@@ -162,18 +185,20 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "",
         "Where the resonance comes from: linearised with the linear damper, the half-car's modes are "
         + ", ".join(f"{fn:.2f} Hz (ζ = {z:.2f})" for fn, z in study.modes)
-        + ". The road's longest component, 0.1 cycles/m with 5 mm amplitude, meets the body modes at "
-        + " and ".join(f"{fn / 0.1:.1f} m/s" for fn, _ in study.modes[:2])
-        + ": the peak of our sweep. Of the seed's four irregular-road speeds (5, 12.5, 20, 27.5 m/s), 12.5 m/s "
-        "is the one nearest to it, which is what the seed reports; a 1 m/s sweep puts it higher.",
+        + f". The road's longest component, {q['n0']:g} cycles/m with {q['A0_mm']:g} mm amplitude, meets the "
+        "body modes at " + " and ".join(f"{fn / q['n0']:.1f} m/s" for fn, _ in study.modes[:2])
+        + ": the peak of our sweep. Of the seed's irregular-road speeds ("
+        + ", ".join(f"{v:g}" for v in IRREGULAR_SPEEDS) + f" m/s), {SEED_RESONANCE:g} m/s is the one nearest "
+        "to it, which is what the seed reports; a 1 m/s sweep puts it higher.",
         "",
-        "Why the polynomial damps the resonance harder: its slope at v = 0 is a_7 = 3135 N s/m, 30 % above "
-        "the linear 2417 N s/m, and at resonance the deflection velocities stay small (well inside its "
+        f"Why the polynomial damps the resonance harder: its slope at v = 0 is a_7 = {q['slope0']:.0f} N s/m, "
+        f"{100 * (q['slope0'] / q['c_linear'] - 1):.0f} % above the linear {q['c_linear']:.0f} N s/m, and at resonance the deflection velocities stay small (well inside its "
         "valid range), where the polynomial acts as a stiffer linear damper. At high speed the "
-        f"polynomial's force saturates near 1.1 kN (|v| ≈ 0.68 m/s), which is why its body acceleration "
+        f"polynomial's force saturates near {q['F_hi'] / 1e3:.2g} kN (|v| ≈ {q['v_hi']:g} m/s), which is why its "
+        "body acceleration "
         f"is {f['acc_diff_at_30_pct']:+.1f} % against the linear damper at 30 m/s.",
         "",
-        "## Bump (Eq. 8: 0.03 m high, 1 m wide, centred at 5 m)",
+        f"## Bump (Eq. 8: {q['bump_h']:g} m high, {q['bump_w']:g} m wide, centred at {q['bump_x']:g} m)",
         "",
         "| speed [m/s] | damper | peak body acc [m/s²] | peak body disp [mm] | peak front damper force [N] | "
         "peak |v| [m/s] | settling [s] |",
@@ -185,13 +210,13 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
     lines += [
         "",
         f"Settling time: from the moment the rear wheel is over the bump centre until the body displacement "
-        f"stays within ±{SETTLING_BAND * 1e3 * 0.03:.1f} mm.",
+        f"stays within ±{SETTLING_BAND * 1e3 * q['bump_h']:.1f} mm ({SETTLING_BAND:g} × the bump height).",
         "",
         "## Irregular road (Eq. 9) and RMS against speed",
         "",
-        f"Runs of {IRREGULAR_DURATION:g} s; RMS over t ≥ {RMS_WINDOW_START:g} s (the start-up transient "
-        f"excluded). Sweep: {len(SWEEP_SPEEDS)} speeds from {SWEEP_SPEEDS[0]:g} to {SWEEP_SPEEDS[-1]:g} m/s, "
-        "compiled RK4 at 1 ms; its RMS body acceleration at 12 m/s differs from CVODES (rtol 1e-8) by "
+        f"Runs of {IRREGULAR_DURATION:g} s from rest under the road heights at t = 0; RMS over "
+        f"t ≥ {RMS_WINDOW_START:g} s (the start-up transient excluded). Sweep: {len(SWEEP_SPEEDS)} speeds from {SWEEP_SPEEDS[0]:g} to {SWEEP_SPEEDS[-1]:g} m/s, "
+        f"compiled RK4 at 1 ms; its RMS body acceleration at {CHECK_SPEED:g} m/s differs from CVODES (rtol 1e-8) by "
         + ", ".join(f"{100 * v:.2g} % ({k})" for k, v in study.cross_check.items()) + ".",
         "",
         "| speed [m/s] | damper | RMS body disp [mm] | RMS body acc [m/s²] | RMS front defl [mm] | "
@@ -215,11 +240,11 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "cannot depend on the phases (superposition of distinct frequencies).",
         "- **Spatial frequencies.** The seed writes the f_i of Eq. (9) in Hz, but w is a function of distance; "
         f"we read them as cycles/m, so the body modes ({study.modes[0][0]:.2f} and {study.modes[1][0]:.2f} Hz) "
-        f"are excited by the 0.1 cycles/m component near {10 * study.modes[0][0]:.1f}-"
-        f"{10 * study.modes[1][0]:.1f} m/s. Read as temporal Hz, the 0.1 Hz component could excite nothing "
-        "near 12.5 m/s.",
-        "- **The polynomial's range.** The seed's polynomial is only valid to |v| ≈ 0.68 m/s (it peaks there and "
-        "damps negatively beyond 0.85 m/s). Outside we continue it linearly with its end slope, and every run "
+        f"are excited by the {q['n0']:g} cycles/m component near {study.modes[0][0] / q['n0']:.1f}-"
+        f"{study.modes[1][0] / q['n0']:.1f} m/s. Read as temporal Hz, the {q['n0']:g} Hz component could excite "
+        f"nothing near {SEED_RESONANCE:g} m/s.",
+        f"- **The polynomial's range.** The seed's polynomial is only valid to |v| ≈ {q['v_hi']:g} m/s (it peaks "
+        f"there and damps negatively beyond {q['v_negative']:.2f} m/s). Outside we continue it linearly with its end slope, and every run "
         "that left the range says so:",
         "",
     ]

@@ -33,6 +33,8 @@ RMS_WINDOW_START = 3.0
 BUMP_AFTER = 3.0
 SETTLING_BAND = 0.05  # fraction of the bump height, on body displacement
 PHASE_CHECK_SEED = 1
+CHECK_SPEED = 12.0  # m/s, where the RK4 sweep is checked against CVODES
+PSD_SPEED = 12.5  # m/s
 RMS_CHANNELS = ("body_disp", "body_acc", "defl_front", "defl_rear", "damper_force_front",
                 "damper_force_rear", "damper_power_front", "damper_power_rear", "pitch_acc")
 
@@ -42,6 +44,8 @@ class PaperStudy:
     """Every number the report states, with the runs behind the figures."""
 
     laws: dict[str, DamperLaw]
+    bump_road: BumpRoad
+    sine_road: SineRoad
     bump: dict[tuple[str, float], SimResult] = field(default_factory=dict)
     irregular: dict[tuple[str, float], SimResult] = field(default_factory=dict)
     bump_table: pd.DataFrame | None = None
@@ -71,34 +75,34 @@ def run_study(progress: Callable[[str], None] = lambda _: None, sine: SineRoad |
     model = model or load_model("halfcar")
     p = model.params()
     laws = {name: load_law(name) for name in DAMPERS}
-    study = PaperStudy(laws=laws, params=dict(zip(model.param_names, p.tolist(), strict=True)),
+    study = PaperStudy(laws=laws, bump_road=BumpRoad(), sine_road=sine or SineRoad(),
+                       params=dict(zip(model.param_names, p.tolist(), strict=True)),
                        modes=closed_loop_modes(model, p, laws["linear"].linear_equivalent()))
-    bump = BumpRoad()
-    sine = sine or SineRoad()
-    L = float(wheelbase(model, p))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RangeWarning)
-        _bump_runs(study, model, p, bump, L, progress)
-        _irregular_runs(study, model, p, sine, progress)
-        _sweep(study, model, p, sine, progress)
-        _phase_check(study, model, p, sine, progress)
+        _bump_runs(study, model, p, progress)
+        references = _irregular_runs(study, model, p, progress)
+        _sweep(study, model, p, references, progress)
+        _phase_check(study, model, p, progress)
     _collect(caught, study.range_notes)
     return study
 
 
-def _bump_runs(study: PaperStudy, model: Model, p: np.ndarray, bump: BumpRoad, L: float,
-               progress: Callable[[str], None]) -> None:
+def _bump_runs(study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]) -> None:
+    """One CVODES simulator per law on the slowest run's grid; faster runs are cut to length."""
+    bump = study.bump_road
+    L = float(wheelbase(model, p))
+    durations = {v: (bump.bump_position + 2 * bump.bump_width + L) / v + BUMP_AFTER for v in BUMP_SPEEDS}
+    t = _grid(max(durations.values()))
     rows = []
-    for speed in BUMP_SPEEDS:
-        duration = (bump.bump_position + 2 * bump.bump_width + L) / speed + BUMP_AFTER
-        t = _grid(duration)
-        t_rear = (bump.bump_position + L) / speed
-        for name, law in study.laws.items():
-            sim = Simulator(ClosedLoop(model, law), RoadExcitation(model, bump), t, "cvodes")
-            r = sim.run(p, speed=speed)
+    for name, law in study.laws.items():
+        sim = Simulator(ClosedLoop(model, law), RoadExcitation(model, bump), t, "cvodes")
+        for speed in BUMP_SPEEDS:
+            r = sim.run(p, speed=speed).until(durations[speed])
             progress(f"bump {name} {speed:g} m/s")
             study.bump[(name, speed)] = r
             z = r.channel("body_disp")
+            t_rear = (bump.bump_position + L) / speed
             rows.append({
                 "damper": name, "speed_m_s": speed,
                 "peak_body_acc_m_s2": float(np.max(np.abs(r.channel("body_acc")))),
@@ -106,55 +110,62 @@ def _bump_runs(study: PaperStudy, model: Model, p: np.ndarray, bump: BumpRoad, L
                 "peak_damper_force_front_N": float(np.max(np.abs(r.channel("damper_force_front")))),
                 "peak_defl_vel_front_m_s": float(np.max(np.abs(r.channel("defl_vel_front")))),
                 "rms_body_acc_m_s2": rms(r.channel("body_acc")),
-                "settling_time_s": settling_time(t, z, t_event=t_rear, band=SETTLING_BAND * bump.bump_height),
+                "settling_time_s": settling_time(r.t, z, t_event=t_rear, band=SETTLING_BAND * bump.bump_height),
             })
     study.bump_table = pd.DataFrame(rows)
 
 
-def _irregular_runs(study: PaperStudy, model: Model, p: np.ndarray, sine: SineRoad,
-                    progress: Callable[[str], None]) -> None:
+def _rest_start(model: Model, p: np.ndarray, excitation: RoadExcitation) -> np.ndarray:
+    """At rest under the road heights at t = 0 (the rear tyre of the sine road does not start at 0)."""
+    return model.rest_state(p, excitation.values(np.zeros(1), 1.0, p)[:, 0])
+
+
+def _irregular_runs(study: PaperStudy, model: Model, p: np.ndarray,
+                    progress: Callable[[str], None]) -> dict[str, Simulator]:
+    """CVODES runs at the seed's four speeds; returns the simulators (reused for the cross-check)."""
     t = _grid(IRREGULAR_DURATION)
     window = t >= RMS_WINDOW_START
-    rows = []
+    excitation = RoadExcitation(model, study.sine_road)
+    x0 = _rest_start(model, p, excitation)
+    rows, sims = [], {}
     for name, law in study.laws.items():
-        sim = Simulator(ClosedLoop(model, law), RoadExcitation(model, sine), t, "cvodes")
+        sims[name] = Simulator(ClosedLoop(model, law), excitation, t, "cvodes")
         for speed in IRREGULAR_SPEEDS:
-            r = sim.run(p, speed=speed)
+            r = sims[name].run(p, speed=speed, x0=x0)
             progress(f"irregular {name} {speed:g} m/s")
             study.irregular[(name, speed)] = r
             rows.append({"damper": name, "speed_m_s": speed,
                          **{f"rms_{c}": rms(r.channel(c)[window]) for c in RMS_CHANNELS}})
     study.irregular_table = pd.DataFrame(rows)
+    for name in study.laws:
+        r = study.irregular[(name, PSD_SPEED)]
+        study.psd[name] = welch_psd(r.t[window], r.channel("body_acc")[window])
+    return sims
 
 
-def _sweep(study: PaperStudy, model: Model, p: np.ndarray, sine: SineRoad,
+def _sweep(study: PaperStudy, model: Model, p: np.ndarray, references: dict[str, Simulator],
            progress: Callable[[str], None]) -> None:
+    """RMS against speed with compiled RK4, all speeds in one mapped call, checked against CVODES."""
     t = _grid(IRREGULAR_DURATION)
     window = t >= RMS_WINDOW_START
+    excitation = RoadExcitation(model, study.sine_road)
+    x0 = _rest_start(model, p, excitation)
     rows = []
     for name, law in study.laws.items():
-        system = ClosedLoop(model, law)
-        sim = Simulator(system, RoadExcitation(model, sine), t, "rk4")
-        runs = sim.run_many(p, list(SWEEP_SPEEDS))
+        sim = Simulator(ClosedLoop(model, law), excitation, t, "rk4")
+        runs = sim.run_many(p, list(SWEEP_SPEEDS), x0=x0)
         for speed, r in zip(SWEEP_SPEEDS, runs, strict=True):
             rows.append({"damper": name, "speed_m_s": speed,
                          **{f"rms_{c}": rms(r.channel(c)[window]) for c in RMS_CHANNELS}})
-        # cross-check the fixed-step sweep against the adaptive integrator at one speed
-        check_speed = 12.0
-        ref = Simulator(system, RoadExcitation(model, sine), t, "cvodes").run(p, speed=check_speed)
-        fixed = runs[SWEEP_SPEEDS.index(check_speed)]
+        ref = references[name].run(p, speed=CHECK_SPEED, x0=x0)
+        fixed = runs[SWEEP_SPEEDS.index(CHECK_SPEED)]
         study.cross_check[name] = abs(rms(fixed.channel("body_acc")[window]) /
                                       rms(ref.channel("body_acc")[window]) - 1)
         progress(f"RMS sweep {name} ({len(SWEEP_SPEEDS)} speeds, rk4)")
     study.sweep_table = pd.DataFrame(rows)
-    for name in study.laws:
-        r = study.irregular.get((name, 12.5))
-        if r is not None:
-            study.psd[name] = welch_psd(r.t[window], r.channel("body_acc")[window])
 
 
-def _phase_check(study: PaperStudy, model: Model, p: np.ndarray, sine: SineRoad,
-                 progress: Callable[[str], None]) -> None:
+def _phase_check(study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]) -> None:
     """How much the unknown phases matter: the polynomial-damper sweep again with seeded random phases.
 
     (For the linear damper the steady RMS does not depend on the phases: the response is a sum of
@@ -162,9 +173,12 @@ def _phase_check(study: PaperStudy, model: Model, p: np.ndarray, sine: SineRoad,
     """
     t = _grid(IRREGULAR_DURATION)
     window = t >= RMS_WINDOW_START
+    sine = study.sine_road
     other = SineRoad(np.random.default_rng(PHASE_CHECK_SEED).uniform(0, 2 * np.pi, len(sine.phases)))
-    sim = Simulator(ClosedLoop(model, study.laws["paper"]), RoadExcitation(model, other), t, "rk4")
-    disp = np.array([rms(r.channel("body_disp")[window]) for r in sim.run_many(p, list(SWEEP_SPEEDS))])
+    excitation = RoadExcitation(model, other)
+    sim = Simulator(ClosedLoop(model, study.laws["paper"]), excitation, t, "rk4")
+    runs = sim.run_many(p, list(SWEEP_SPEEDS), x0=_rest_start(model, p, excitation))
+    disp = np.array([rms(r.channel("body_disp")[window]) for r in runs])
     base = study.sweep_table[study.sweep_table.damper == "paper"].rms_body_disp.to_numpy()
     study.phase_check = {
         "seed": PHASE_CHECK_SEED,
