@@ -89,7 +89,13 @@ def run_benchmark(repeats: int = 5, log: Callable[[str], None] = print) -> dict:
     system = ClosedLoop(model, law)
     excitation = RoadExcitation(model, road)
     acc = model.outputs.index("body_acc")
-    warnings.simplefilter("ignore", RangeWarning)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RangeWarning)
+        return _measure(model, p, law, road, t, system, excitation, acc, repeats, log)
+
+
+def _measure(model: Model, p: np.ndarray, law: DamperLaw, road: SineRoad, t: np.ndarray, system: ClosedLoop,
+             excitation: RoadExcitation, acc: int, repeats: int, log: Callable[[str], None]) -> dict:
 
     reference = Simulator(system, excitation, t, "cvodes", rtol=1e-12, atol=1e-14).run(p, SPEED).Y[acc]
     peak = float(np.max(np.abs(reference)))

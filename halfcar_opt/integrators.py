@@ -335,7 +335,7 @@ def compile_function(fun: ca.Function) -> ca.Function | None:
         stem = f"{fun.name()}_{digest}.{os.getpid()}"
         src, partial = tmp / f"{stem}.c", tmp / f"{stem}.so"
         src.write_text(code)
-        result = subprocess.run([cc, "-O3", "-march=native", "-fPIC", "-shared", str(src), "-o", str(partial)],
+        result = subprocess.run([cc, "-O3", "-fPIC", "-shared", str(src), "-o", str(partial)],
                                 capture_output=True, text=True)
         src.unlink(missing_ok=True)
         if result.returncode != 0:

@@ -227,3 +227,13 @@ def test_sensitivity_away_from_defaults_includes_wheelbase(halfcar, method):
         up[i] += h
         dn[i] -= h
         assert g == pytest.approx((metric(up) - metric(dn)) / (2 * h), rel=1e-4), name
+
+
+def test_rest_state_under_inputs_is_static(halfcar):
+    p = halfcar.params()
+    u = np.array([0.012, -0.004])
+    x = halfcar.rest_state(p, u)
+    xdot = halfcar.rhs(x, u, np.zeros(halfcar.nf), p)
+    assert np.max(np.abs(xdot)) < 1e-9
+    # linear springs: the rest state moves from equilibrium by the static compliance times the road
+    assert not np.allclose(x, halfcar.x_equilibrium(p))

@@ -12,13 +12,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit", help="fit damper laws or model parameters to measurements",
                        description="Fit damper laws to bench data (fit damper) or model "
                        "parameters to a recording (fit model).")
+    from halfcar_opt.commands.fit_damper import register_damper
+
     fit_sub = p.add_subparsers(dest="fit_command", metavar="WHAT")
-    try:
-        from halfcar_opt.commands.fit_damper import register_damper
-    except ImportError:  # fit damper is developed separately; fit model works without it
-        register_damper = None
-    if register_damper is not None:
-        register_damper(fit_sub)
+    register_damper(fit_sub)
     register_model(fit_sub)
     p.set_defaults(func=lambda args: _no_target(p))
 
