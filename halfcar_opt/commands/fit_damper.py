@@ -9,8 +9,11 @@ from __future__ import annotations
 import argparse
 
 
+MAX_ORDER = 15  # monomials beyond this are too ill-conditioned to fit in double precision
+
+
 def _order(text: str) -> int | None:
-    """``--order``: a non-negative integer, or ``auto`` (None: cross-validated choice)."""
+    """``--order``: an integer 0..MAX_ORDER, or ``auto`` (None: cross-validated choice)."""
     if text == "auto":
         return None
     try:
@@ -18,8 +21,10 @@ def _order(text: str) -> int | None:
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected an integer >= 0 or 'auto', got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0 or 'auto', got {text!r}")
+    if not 0 <= value <= MAX_ORDER:
+        raise argparse.ArgumentTypeError(
+            f"expected an integer from 0 to {MAX_ORDER} or 'auto', got {text!r} (higher-order polynomials "
+            "are ill-conditioned; the seed uses 7)")
     return value
 
 
