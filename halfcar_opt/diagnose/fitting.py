@@ -8,9 +8,10 @@ simulation is one CasADi Function (classic RK4, inputs linearly interpolated bet
 Jacobian costs one call.  :func:`fit` is a bounded Levenberg-Marquardt on channel residuals
 scaled by each channel's measured standard deviation, over the *estimation* samples only.
 
-The simulation starts at the static equilibrium of the current parameters (internal states 0);
-the first ``burn_in`` samples are left out of every cost, so records that do not start at rest
-(Silverbox) are handled by letting the initial transient decay.
+The simulation starts at the static equilibrium of the current parameters plus an initial-state
+offset: the trailing parameters ``x0_<state>`` (0 by default; internal states start at 0), which
+:func:`fit` can estimate like any parameter, so records that do not start at rest (Silverbox) need
+no burn-in.
 """
 
 from __future__ import annotations
@@ -102,11 +103,14 @@ class Plant:
                             f"(its outputs: {', '.join(model.outputs)})")
         self.out_idx = [model.outputs.index(c) for c in data.channels]
         extra = [n for ps in self.port_states for n in ps.params]
-        self.param_names = [*model.param_names, *extra, *(m.name for m in self.measurement)]
+        self.x0_names = [f"x0_{s}" for s in model.states]
+        self.param_names = [*model.param_names, *extra, *(m.name for m in self.measurement),
+                            *self.x0_names]
         self.defaults = np.array([*model.param_defaults,
                                   *(v for ps in self.port_states for v in ps.params.values()),
-                                  *(m.default for m in self.measurement)])
+                                  *(m.default for m in self.measurement), *np.zeros(model.nx)])
         self.n_dyn = model.np + len(extra)
+        self.i_x0 = self.n_dyn + len(self.measurement)
         self.nz = sum(len(ps.states) for ps in self.port_states)
         self.U = self._inputs(inputs or data.inputs)
         self._build()
@@ -165,7 +169,7 @@ class Plant:
         Us = ca.MX.sym("Us", m.nu, n)
         Y = self.out_fun.map(n)(X, Us, ps)
         sim = ca.Function("diagnose_sim", [x0s, U0, Um, U1, H, Us, ps], [Y, X])
-        self.sim = _compiled(sim)
+        self.sim = compile_function(sim) or sim
         self._maps: dict[int, ca.Function] = {}
         # per-step inputs: linear interpolation of the samples
         frac = np.arange(s) / s
@@ -181,16 +185,30 @@ class Plant:
             self._maps[k] = self.sim.map(k) if k > 1 else self.sim
         return self._maps[k]
 
+    def parameters(self, values: dict[str, float]) -> np.ndarray:
+        """The full parameter vector: defaults, overridden by the ``values`` this plant has."""
+        p = self.defaults.copy()
+        for n, v in values.items():
+            if n in self.param_names:
+                p[self.param_names.index(n)] = v
+        return p
+
     # -- evaluation --------------------------------------------------------------------
     def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
         """Static equilibrium of the model (internal states zero) for full parameters ``p``."""
         return np.concatenate([self.model.x_equilibrium(p[: self.model.np]), np.zeros(self.nz)])
 
+    def x_start(self, p: np.ndarray) -> np.ndarray:
+        """Initial state: the equilibrium plus the offsets ``x0_<state>`` of full parameters ``p``."""
+        x0 = self.x_equilibrium(p)
+        x0[: self.model.nx] += p[self.i_x0: self.i_x0 + self.model.nx]
+        return x0
+
     def simulate_many(self, P: np.ndarray) -> list[np.ndarray]:
         """Reported channels (measurement model applied) for each column of ``P`` (full params)."""
         P = np.atleast_2d(np.asarray(P, dtype=float).T).T
         k = P.shape[1]
-        x0 = np.column_stack([self.x_equilibrium(P[:, j]) for j in range(k)])
+        x0 = np.column_stack([self.x_start(P[:, j]) for j in range(k)])
         U0, Um, U1, H = self.step_inputs
         Yabs, _ = self._batch(k)(x0, U0, Um, U1, H, self.U, P[: self.n_dyn])
         Yabs = np.array(Yabs)
@@ -199,7 +217,8 @@ class Plant:
         feq = self.model.from_equilibrium[self.out_idx]
         for j in range(k):
             y = Yabs[:, j * n: (j + 1) * n]
-            off = np.array(self.out_fun(x0[:, j], np.zeros(self.model.nu), P[: self.n_dyn, j])).ravel()
+            x_eq = self.x_equilibrium(P[:, j])
+            off = np.array(self.out_fun(x_eq, np.zeros(self.model.nu), P[: self.n_dyn, j])).ravel()
             y = y - np.where(feq, off, 0.0)[:, None]
             out.append(self._measure(y.reshape(ny, n), P[:, j]))
         return out
@@ -210,7 +229,7 @@ class Plant:
 
     def states(self, p: np.ndarray) -> np.ndarray:
         """State trajectory (nx + nz, N) for full parameters ``p``."""
-        x0 = self.x_equilibrium(p)
+        x0 = self.x_start(p)
         U0, Um, U1, H = self.step_inputs
         return np.array(self.sim(x0, U0, Um, U1, H, self.U, p[: self.n_dyn])[1])
 
@@ -263,17 +282,6 @@ class FitResult:
         return float(self.p[self.plant.param_names.index(name)])
 
 
-def _compiled(fun: ca.Function) -> ca.Function:
-    """``fun`` compiled with gcc when possible; a concurrent compile of the same code by another
-    process can make :func:`compile_function` fail its final rename, so retry once (it is cached)."""
-    for _ in range(2):
-        try:
-            return compile_function(fun) or fun
-        except OSError:
-            continue
-    return fun
-
-
 def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Per channel RMSE divided by the measured standard deviation, on the samples in ``mask``."""
     r = (Y - Yhat)[:, mask]
@@ -307,7 +315,6 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
     lo = (np.array([f.lower for f in free]) - init) / scale
     hi = (np.array([f.upper for f in free]) - init) / scale
     w = 1.0 / data.scale[:, None]
-    dyn = np.array([i < plant.n_dyn for i in idx], dtype=bool)
 
     def full(z: np.ndarray) -> np.ndarray:
         p = np.asarray(p_start, dtype=float).copy()
@@ -331,7 +338,7 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
     for it in range(1, max_iter + 1):  # noqa: B007 - the count is returned
         if not free:
             break
-        J = _jacobian(plant, full, z, Y, resid, dyn, mask, w)
+        J = _jacobian(plant, free, full(z), z, Y, mask, w)
         g = J.T @ r
         A = J.T @ J
         improved = False
@@ -351,7 +358,7 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
             converged = True
             break
     if free:
-        J = _jacobian(plant, full, z, Y, resid, dyn, mask, w)
+        J = _jacobian(plant, free, full(z), z, Y, mask, w)
     values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
     stderr = _stderr(J, r, scale, data, Y, mask, [f.name for f in free])
     return FitResult(plant, full(z), list(free), values, stderr, Y, cost, it, converged)
@@ -365,28 +372,27 @@ def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
     return Y
 
 
-def _jacobian(plant: Plant, full, z: np.ndarray, Y: np.ndarray, resid, dyn: np.ndarray,
+def sensitivities(plant: Plant, p: np.ndarray, names: Sequence[str], steps: np.ndarray,
+                  Y0: np.ndarray) -> np.ndarray:
+    """Forward differences dY/dp_j (k, ny, N) of the reported channels at full parameters ``p``
+    (prediction ``Y0``), steps ``steps`` in the parameters' units, in one batched simulation."""
+    idx = [plant.param_names.index(n) for n in names]
+    steps = np.asarray(steps, dtype=float)
+    P = np.repeat(np.asarray(p, dtype=float)[:, None], len(idx), axis=1)
+    P[idx, np.arange(len(idx))] += steps
+    try:
+        Ys = np.stack(plant.simulate_many(P))
+    except (RuntimeError, UserError):
+        Ys = np.full((len(idx), *Y0.shape), np.nan)
+    return (Ys - Y0[None]) / steps[:, None, None]
+
+
+def _jacobian(plant: Plant, free: Sequence[FreeParam], p: np.ndarray, z: np.ndarray, Y: np.ndarray,
               mask: np.ndarray, w: np.ndarray) -> np.ndarray:
-    h = 1e-6 * np.maximum(1.0, np.abs(z))
-    cols = np.zeros((resid(Y).size, z.size))
-    r0 = resid(Y)
-    dyn_idx = np.flatnonzero(dyn)
-    if dyn_idx.size:
-        P = []
-        for j in dyn_idx:
-            zz = z.copy()
-            zz[j] += h[j]
-            P.append(full(zz))
-        try:
-            Ys = plant.simulate_many(np.column_stack(P))
-        except (RuntimeError, UserError):
-            Ys = [np.full_like(Y, np.nan)] * dyn_idx.size
-        for j, Yj in zip(dyn_idx, Ys, strict=True):
-            cols[:, j] = (resid(Yj) - r0) / h[j]
-    for j in np.flatnonzero(~dyn):
-        zz = z.copy()
-        zz[j] += h[j]
-        cols[:, j] = (resid(_safe_sim(plant, full(zz))) - r0) / h[j]
+    """Jacobian of the scaled residuals over ``mask`` in the scaled variables ``z``."""
+    scale = np.array([f.scale for f in free])
+    S = sensitivities(plant, p, [f.name for f in free], 1e-6 * np.maximum(1.0, np.abs(z)) * scale, Y)
+    cols = -(S * w[None])[:, :, mask].reshape(len(free), -1).T * scale
     return np.nan_to_num(cols)
 
 
