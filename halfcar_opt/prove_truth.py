@@ -20,6 +20,9 @@ over a batch of records).  Every effect of CONVENTIONS §3 is a switch with its 
   of the fine trajectory; bias and gain),
 - ``parameter_error``: a parameter off its nominal value, no extra physics; ``none``: nothing.
 
+Outside the catalogue (to test the sparse-regression fallback): ``c2`` adds quadratic damping
+``c2 v|v|`` [N s^2/m^2] to each damper.
+
 Sensor noise is white Gaussian per channel (accelerometers, LVDTs); the road inputs are measured
 by the rig's actuator LVDTs with their own noise.
 """
@@ -44,7 +47,7 @@ CHANNELS = tuple(c for c in NOISE if not c.startswith("road"))
 #: Effect parameters: zero (or neutral) when the effect is off.
 EFFECT_DEFAULTS = {"Fc": 0.0, "veps": 0.002, "k_bs": 0.0, "gap": 1.0, "liftoff": 0.0, "k_m": 0.0,
                    "asym": 0.0, "k3": 0.0, "c_t": 0.0, "F_h": 0.0, "sigma_h": 1e5, "m_e": 0.0,
-                   "k_e": 1.0, "c_e": 0.0, "l_e": 0.0, "beta": 0.0}
+                   "k_e": 1.0, "c_e": 0.0, "l_e": 0.0, "beta": 0.0, "c2": 0.0}
 CORNER = ("f", "r")
 
 
@@ -104,7 +107,7 @@ def _rhs(x: ca.SX, w: ca.SX, wd: ca.SX, P: dict[str, float]) -> tuple[ca.SX, dic
             fd = Fm[c]
             dots[f"Fm_{c}"] = P[f"k_m_{c}"] * (vc_ - Fm[c] / c0)
         else:
-            fd = c_lin * vc_
+            fd = c_lin * vc_ + P[f"c2_{c}"] * vc_ * ca.fabs(vc_)
             dots[f"Fm_{c}"] = ca.SX(0)
         fric = P[f"Fc_{c}"] * ca.tanh(vc_ / P[f"veps_{c}"])
         if P[f"F_h_{c}"] > 0:

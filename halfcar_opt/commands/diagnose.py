@@ -21,6 +21,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="damper law for the spec's damper ports: linear (default), paper or a law file")
     p.add_argument("--fs", type=float, metavar="HZ", help="sampling frequency when there is no t column")
     p.add_argument("--map", metavar="OLD=NEW,...", help="rename recording columns, e.g. V1=u,V2=y")
+    p.add_argument("--remove-mean", metavar="CH,...",
+                   help="subtract these columns' whole-record means first (as fit model), e.g. u,y")
+    p.add_argument("--x0", choices=("estimate", "equilibrium"), default="estimate",
+                   help="initial state: fitted with the baseline (default) or the static equilibrium "
+                   "with the first 0.2 s left out")
     p.add_argument("--channels", metavar="A,B,...", help="measured channels to use (default: all but inputs)")
     p.add_argument("--window", metavar="T0:T1", help="use only this part of the record [s]")
     p.add_argument("--est", metavar="T0:T1", help="estimation part [s] (default: interleaved blocks)")
@@ -44,11 +49,16 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.dampers import load_law
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
-    from halfcar_opt.diagnose.report import write_json, write_report
+    from halfcar_opt.diagnose.report import format_rmse, to_json, write_json, write_report
     from halfcar_opt.errors import UserError
     from halfcar_opt.recording import parse_map, parse_window, read_recording
 
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
+    for name in _list(args.remove_mean) or []:
+        if name not in rec.channels:
+            raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "
+                            f"(columns: {', '.join(rec.channels)})")
+        rec.channels[name] = rec.channels[name] - rec.channels[name].mean()
     if args.window:
         rec = rec.window(*parse_window(args.window))
     effects = _list(args.effects)
@@ -58,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
                  est_window=parse_window(args.est) if args.est else None,
                  val_window=parse_window(args.val) if args.val else None,
-                 effects=effects, fit_names=_list(args.fit),
+                 effects=effects, fit_names=_list(args.fit), estimate_x0=args.x0 == "estimate",
                  progress=lambda s: print(f"  ... {s}", flush=True))
     v = d.verdict
     print(f"verdict: {v.effect}")
@@ -67,6 +77,12 @@ def run(args: argparse.Namespace) -> int:
     for c in d.candidates:
         vn = "failed" if c.val_nrmse is None else f"{c.val_nrmse.mean():10.4f}"
         print(f"{c.effect:22s} {c.score:8.4f} {vn}")
+    if v.fallback is not None:
+        print(f"sparse regression: {v.fallback['formula'] or 'no term passes the validation test'}")
+    fit = to_json(d)["fit"]
+    print("validation RMSE: " + ", ".join(
+        f"{c} {format_rmse(fit['before']['val_rmse_per_channel'][c], u)} -> "
+        f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))
     print(f"({d.seconds:.1f} s)")
     if args.json:
         write_json(d, Path(args.json))

@@ -120,7 +120,7 @@ def _damper_coefficient(data: dict[str, Any], element: str) -> str | None:
     return None
 
 
-def _parallel(data: dict[str, Any], element: str, new: str, force: str, etype: str | None = None) -> None:
+def add_parallel(data: dict[str, Any], element: str, new: str, force: str, etype: str | None = None) -> None:
     e = data["elements"][element]
     data["elements"][new] = {"type": etype or e["type"], "top": e["top"], "bottom": e["bottom"],
                              "force": force, "description": f"diagnose candidate at {element}"}
@@ -133,7 +133,7 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
         s = ctx.elements[e]
         add_parameter(data, f"Fc_{e}", 0.0, "N", f"Coulomb friction force at {e}")
         add_parameter(data, f"veps_{e}", max(0.02 * s.v_std, 1e-12), "m/s", "friction smoothing velocity")
-        _parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
+        add_parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
         free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
         where.append(e)
     _name(data, "coulomb")
@@ -147,7 +147,7 @@ def asymmetric_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
         add_parameter(data, f"dc_{e}", 0.0, "N*s/m", f"compression minus rebound damping at {e}")
-        _parallel(data, e, f"asym_{e}", f"dc_{e}*max(v, 0)")
+        add_parallel(data, e, f"asym_{e}", f"dc_{e}*max(v, 0)")
         free.append(FreeParam(f"dc_{e}", 0.0, 0.2 * c_eq, -0.95 * c_eq, 10 * c_eq))
         where.append(e)
     _name(data, "asym")
@@ -163,7 +163,7 @@ def progressive_spring(base: dict[str, Any], ctx: Context) -> Augmentation:
         reach = max(abs(s.d_max), abs(s.d_min), 1e-12)
         add_parameter(data, f"k3_{e}", 0.0, "N/m^3", f"cubic stiffness of {e}")
         add_parameter(data, f"d0_{e}", s.d0, "m", f"static deflection of {e} (fixed)")
-        _parallel(data, e, f"cubic_{e}", f"k3_{e}*(d - d0_{e})^3")
+        add_parallel(data, e, f"cubic_{e}", f"k3_{e}*(d - d0_{e})^3")
         free.append(FreeParam(f"k3_{e}", 0.0, 0.2 * k_eq / reach**2, -0.5 * k_eq / reach**2))
         where.append(e)
     _name(data, "cubic")
@@ -181,7 +181,7 @@ def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(data, f"gc_{e}", gc, "m", "compression gap from static")
         add_parameter(data, f"ge_{e}", ge, "m", "extension gap from static")
         add_parameter(data, f"d0_{e}", s.d0, "m", f"static deflection of {e} (fixed)")
-        _parallel(data, e, f"stop_{e}", f"kb_{e}*max(d - d0_{e} - gc_{e}, 0) + kb_{e}*min(d - d0_{e} + ge_{e}, 0)")
+        add_parallel(data, e, f"stop_{e}", f"kb_{e}*max(d - d0_{e} - gc_{e}, 0) + kb_{e}*min(d - d0_{e} + ge_{e}, 0)")
         free += [FreeParam(f"kb_{e}", 0.2 * k_eq, 0.5 * k_eq, 0.0, 200 * k_eq),
                  FreeParam(f"gc_{e}", gc, 0.2 * gc, 0.2 * gc, 3 * gc),
                  FreeParam(f"ge_{e}", ge, 0.2 * ge, 0.2 * ge, 3 * ge)]
@@ -207,7 +207,7 @@ def tyre_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
         add_parameter(data, f"ct_{e}", 0.0, "N*s/m", f"tyre damping at {e}")
-        _parallel(data, e, f"damping_{e}", f"ct_{e}*v")
+        add_parallel(data, e, f"damping_{e}", f"ct_{e}*v")
         free.append(FreeParam(f"ct_{e}", 0.01 * c_eq, 0.05 * c_eq, 0.0))
         where.append(e)
     _name(data, "tyredamp")
@@ -324,7 +324,7 @@ def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
         add_parameter(data, f"cd_{e}", 0.0, "N*s/m/s", f"damping drift rate at {e}")
-        _parallel(data, e, f"drift_{e}", f"cd_{e}*{DRIFT_INPUT}*v")
+        add_parallel(data, e, f"drift_{e}", f"cd_{e}*{DRIFT_INPUT}*v")
         free.append(FreeParam(f"cd_{e}", 0.0, 0.1 * c_eq / max(ctx.duration, 1e-9)))
         where.append(e)
     _name(data, "drift")

@@ -16,12 +16,16 @@ import numpy as np
 
 from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam
 from halfcar_opt.diagnose.locate import Location
+from halfcar_opt.diagnose.sindy import coefficient_unit, formula
 
 PENALTY = 0.002
 ACCEPT = 0.02
 EXCESS_SHARE = 0.2
 PARAM_CHANGE = 0.05
 NOMINAL_GAIN = 0.05
+#: Validation mean square over the noise variance, minus one, above which the sparse-regression
+#: fallback runs when no named effect is accepted (the channel threshold of :mod:`.locate`).
+FALLBACK_EXCESS = 0.5
 
 
 @dataclass
@@ -35,6 +39,7 @@ class Verdict:
     before: FitResult | None = None
     after: FitResult | None = None
     confidence: str = "high"
+    fallback: dict | None = None
 
 
 def _mse(data: FitData, Y: np.ndarray) -> np.ndarray:
@@ -79,6 +84,69 @@ def evidence(effect: str, loc: Location, where: list[str]) -> dict:
     return {"strength": 0.0, "signature": ""}
 
 
+def _noise(data: FitData, loc: Location) -> np.ndarray:
+    return np.array([loc.noise_std[c] ** 2 for c in data.channels])
+
+
+def _score(cf, data: FitData, baseline: FitResult, loc: Location) -> None:
+    """Set ``cf.score`` (validation MSE reduction minus the parameter penalty) and
+    ``cf.excess_removed`` (share of the baseline's validation error above the noise removed)."""
+    if cf.result is None:
+        cf.score, cf.excess_removed = -np.inf, 0.0
+        return
+    mse_b = _mse(data, baseline.Y)
+    excess_b = np.maximum(mse_b - _noise(data, loc), 0)
+    cf.score = float(np.mean((mse_b - cf.val_mse) / mse_b) - PENALTY * cf.n_added)
+    cf.excess_removed = float(np.sum(np.clip(mse_b - cf.val_mse, 0, None)) / max(np.sum(excess_b), 1e-300))
+
+
+def _accepted(cf) -> bool:
+    return cf.score >= ACCEPT and cf.excess_removed >= EXCESS_SHARE
+
+
+def unexplained(data: FitData, baseline: FitResult, loc: Location) -> float:
+    """Mean over channels of the baseline's validation MSE over the noise variance, minus one."""
+    return float(np.mean(_mse(data, baseline.Y) / np.maximum(_noise(data, loc), 1e-300) - 1))
+
+
+def decide_fallback(data: FitData, baseline: FitResult, verdict: Verdict, found, refit, loc: Location) -> Verdict:
+    """The verdict after the sparse regression ``found`` (and the nonlinear ``refit`` of its terms).
+
+    The formula is reported when its refit passes the same validation test as a named candidate;
+    the verdict word is then the §3 word of its leading term, or ``none`` with confidence
+    ``low`` when no named effect has that form (the formula says what was found).
+    """
+    info = {"method": "sindy (STLSQ on output sensitivities)", "formula": None, "terms": [],
+            "val_gain_linearised": found.gain, "path": found.path}
+    if refit is None:
+        verdict.fallback = info
+        return verdict
+    _score(refit, data, baseline, loc)
+    if refit.result is None or not _accepted(refit):
+        info["rejected"] = refit.error or f"refit score {refit.score:.4f} below the acceptance test"
+        verdict.fallback = info
+        return verdict
+    res = refit.result
+    kept = [(lo.name, t, res.values[q], res.stderr.get(q, float("nan")), share)
+            for lo, t, q, _, share in found.kept]
+    info.update(formula=formula([k[:4] for k in kept], found.units), val_nrmse=float(np.mean(refit.val_nrmse)),
+                score=refit.score,
+                terms=[{"location": lo, "term": t.name, "coefficient": v, "stderr": se,
+                        "unit": coefficient_unit(t, found.units), "effect": t.effect, "share": share}
+                       for lo, t, v, se, share in kept])
+    before = float(np.mean(baseline.nrmse(data.val)))
+    word = found.effect
+    named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
+             "no effect of CONVENTIONS §3 has this form, so the verdict word is 'none' with low "
+             "confidence: the residual is not noise, read the formula")
+    summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
+               f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "
+               f"the validation NRMSE {before:.4f} -> {info['val_nrmse']:.4f}; {named}.")
+    params = {q: {"value": res.values[q], "stderr": res.stderr.get(q, float("nan"))} for _, _, q, _, _ in found.kept}
+    return Verdict(word or "none", summary, params, refit, baseline, res,
+                   "medium" if word else "low", info)
+
+
 def _param_table(res: FitResult, names: list[str], derived: dict[str, float] | None = None) -> dict:
     out = {n: {"value": res.values[n], "stderr": res.stderr.get(n, float("nan"))} for n in names}
     for n, v in (derived or {}).items():
@@ -89,19 +157,11 @@ def _param_table(res: FitResult, names: list[str], derived: dict[str, float] | N
 def decide(data: FitData, nominal: FitResult, baseline: FitResult, fits: list, loc: Location,
            base_free: list[FreeParam]) -> Verdict:
     """Score and rank ``fits`` in place; return the verdict."""
-    mse_b = _mse(data, baseline.Y)
-    noise = np.array([loc.noise_std[c] ** 2 for c in data.channels])
-    excess_b = np.maximum(mse_b - noise, 0)
     for cf in fits:
-        if cf.result is None:
-            cf.score = -np.inf
-            continue
-        rel = np.mean((mse_b - cf.val_mse) / mse_b)
-        cf.score = float(rel - PENALTY * cf.n_added)
-        cf.excess_removed = float(np.sum(np.clip(mse_b - cf.val_mse, 0, None)) / max(np.sum(excess_b), 1e-300))
+        _score(cf, data, baseline, loc)
     fits.sort(key=lambda c: -c.score)
     best = fits[0] if fits else None
-    if best is not None and best.score >= ACCEPT and getattr(best, "excess_removed", 0) >= EXCESS_SHARE:
+    if best is not None and _accepted(best):
         names = [f.name for f in best.aug.free]
         derived = best.aug.derived_values(best.result.values) if best.aug.derived_values else {}
         params = _param_table(best.result, names, derived)
@@ -113,6 +173,7 @@ def decide(data: FitData, nominal: FitResult, baseline: FitResult, fits: list, l
                    f"explained after the parameter penalty). Evidence: {best.evidence.get('signature', '')}.")
         return Verdict(best.effect, summary, params, best, baseline, best.result)
     # no structural candidate: refit alone?
+    mse_b, noise = _mse(data, baseline.Y), _noise(data, loc)
     mse_n = _mse(data, nominal.Y)
     gain = float(np.mean((mse_n - mse_b) / mse_n))
     moved = {}

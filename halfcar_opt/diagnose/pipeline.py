@@ -13,9 +13,17 @@ import sympy as sp
 from derive.spec import load_spec
 from halfcar_opt.dampers import DamperLaw
 from halfcar_opt.diagnose import candidates as cands
-from halfcar_opt.diagnose.decide import Verdict, decide, evidence
+from halfcar_opt.diagnose.decide import (
+    FALLBACK_EXCESS,
+    Verdict,
+    decide,
+    decide_fallback,
+    evidence,
+    unexplained,
+)
 from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam, Plant, channel_nrmse, fit
 from halfcar_opt.diagnose.locate import Location, locate
+from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
 from halfcar_opt.diagnose.specedit import model_of, read_spec_data
 from halfcar_opt.errors import UserError
 from halfcar_opt.recording import Recording
@@ -200,17 +208,22 @@ def _element_variables(spec_path: Path, model, X: np.ndarray, p: np.ndarray, U: 
 def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channels: list[str] | None = None,
              est_window: tuple[float, float] | None = None, val_window: tuple[float, float] | None = None,
              effects: list[str] | None = None, fit_names: list[str] | None = None,
-             progress=None) -> Diagnosis:
-    """Diagnose the mismatch between ``spec`` (with damper ``law``) and recording ``rec``."""
+             estimate_x0: bool = True, progress=None) -> Diagnosis:
+    """Diagnose the mismatch between ``spec`` (with damper ``law``) and recording ``rec``.
+
+    ``estimate_x0``: fit the initial state with the baseline's parameters (and score from the
+    first sample); otherwise start at static equilibrium and leave the first 0.2 s out.
+    """
     start = time.perf_counter()
     say = progress or (lambda *_: None)
     raw, _ = read_spec_data(spec)
     base_data, _added = cands.baseline_spec(raw, law)
     base_model, base_path = model_of(base_data, header=f"diagnose baseline of {spec}")
-    data = prepare(rec, base_model.inputs, base_model.outputs, channels, est_window, val_window)
-    p0 = base_model.param_defaults.copy()
-    sub = _substeps(base_model, p0, data.dt)
+    data = prepare(rec, base_model.inputs, base_model.outputs, channels, est_window, val_window,
+                   burn_s=0.0 if estimate_x0 else 0.2)
+    sub = _substeps(base_model, base_model.param_defaults, data.dt)
     plant = Plant(base_model, data, substeps=sub)
+    p0 = plant.defaults.copy()
     names = fit_names or _default_fit(base_model)
     unknown = [n for n in names if n not in base_model.param_names]
     if unknown:
@@ -225,8 +238,9 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
     names = choose_free(plant, p0, names, data.est)
     free = [FreeParam(n, p0[plant.param_names.index(n)], max(abs(p0[plant.param_names.index(n)]), 1e-9),
                       *(_bounds(base_model, n))) for n in names]
-    say(f"baseline fit of {', '.join(names)}")
-    baseline = fit(plant, p0, free, data.est)
+    say(f"baseline fit of {', '.join(names)}" + (" and the initial state" if estimate_x0 else ""))
+    x0_free = _x0_free(plant, p0) if estimate_x0 else []
+    baseline = fit(plant, p0, [*free, *x0_free], data.est)
     X = plant.states(baseline.p)
     U = plant.U
     variables, stats = _element_variables(base_path, base_model, X, baseline.p, U, data.dt)
@@ -245,16 +259,44 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
                         peak_frequency=max(loc.peak_frequency, 0.5),
                         heaviest_body=_heaviest(base_data, ctx_values=dict(zip(base_model.param_names, baseline.p.tolist(), strict=False))))
     base_free = [FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free]
+    x0 = {n: baseline.value(n) for n in plant.x0_names}
     fits = []
     for effect in effects or list(cands.EFFECTS):
         if not cands.applicable(base_data, effect):
             continue
         say(f"candidate {effect}")
-        fits.append(_fit_candidate(effect, base_data, ctx, base_free, baseline, data, sub))
+        fits.append(_fit_candidate(cands.BUILDERS[effect](base_data, ctx), ctx, base_free, x0, data, sub))
         fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
     verdict = decide(data, nominal, baseline, fits, loc, free)
+    if verdict.effect in ("none", "parameter_error") and unexplained(data, baseline, loc) >= FALLBACK_EXCESS:
+        say("no named effect explains the residual: sparse regression on the element library")
+        found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
+        verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
     return Diagnosis(data, base_path, nominal, baseline, loc, variables, fits, verdict,
                      time.perf_counter() - start)
+
+
+def _fallback(base_data: dict, ctx: cands.Context, baseline: FitResult, base_free: list[FreeParam],
+              x0: dict[str, float], data: FitData, sub: int) -> tuple[SindyResult, CandidateFit | None]:
+    """Sparse regression, the nonlinear refit of its terms, and one more refit without the terms
+    whose refitted coefficient is within two standard errors of zero."""
+    found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub)
+    if not found.kept:
+        return found, None
+    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+    if refit.result is not None:
+        res = refit.result
+        weak = {q for _, _, q, _, _ in found.kept if abs(res.values[q]) < 2 * res.stderr.get(q, np.inf)}
+        if weak and len(weak) < len(found.kept):
+            found = found.without(weak)
+            refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+    return found, refit
+
+
+def _x0_free(plant: Plant, p: np.ndarray) -> list[FreeParam]:
+    """Initial-state offsets to fit, scaled by each state's spread along the nominal simulation."""
+    spread = np.std(plant.states(p)[: plant.model.nx], axis=1)
+    return [FreeParam(n, 0.0, float(max(s, 1e-9))) for n, s in zip(plant.x0_names, spread, strict=True)]
 
 
 def _bounds(model, name: str) -> tuple[float, float]:
@@ -276,17 +318,14 @@ def _heaviest(data: dict[str, Any], ctx_values: dict[str, float]) -> str:
     return max(data["bodies"], key=mass)
 
 
-def _fit_candidate(effect: str, base_data: dict, ctx: cands.Context, base_free: list[FreeParam],
-                   baseline: FitResult, data: FitData, sub: int) -> CandidateFit:
+def _fit_candidate(aug: cands.Augmentation, ctx: cands.Context, base_free: list[FreeParam],
+                   x0: dict[str, float], data: FitData, sub: int) -> CandidateFit:
     t0 = time.perf_counter()
-    aug = cands.BUILDERS[effect](base_data, ctx)
+    effect = aug.effect
     try:
         model, path = model_of(aug.data, header=f"diagnose candidate {effect}")
         plant = Plant(model, data, port_states=aug.port_states, measurement=aug.measurement, substeps=sub)
-        p = plant.defaults.copy()
-        for n, v in ctx.values.items():
-            if n in plant.param_names:
-                p[plant.param_names.index(n)] = v
+        p = plant.parameters({**ctx.values, **x0})
         for f in aug.free:
             p[plant.param_names.index(f.name)] = f.init
         if aug.free:  # the candidate's own parameters first, then jointly with the baseline's

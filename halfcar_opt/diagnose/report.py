@@ -12,9 +12,22 @@ from halfcar_opt.diagnose.pipeline import Diagnosis
 
 
 def _nrmse(d: Diagnosis, res) -> dict:
+    rmse = np.sqrt(np.mean(res.residual[:, d.data.val] ** 2, axis=1))
     return {"val_nrmse": float(np.mean(res.nrmse(d.data.val))),
             "est_nrmse": float(np.mean(res.nrmse(d.data.est))),
-            "val_nrmse_per_channel": dict(zip(d.data.channels, res.nrmse(d.data.val).tolist(), strict=True))}
+            "val_nrmse_per_channel": dict(zip(d.data.channels, res.nrmse(d.data.val).tolist(), strict=True)),
+            "val_rmse_per_channel": dict(zip(d.data.channels, rmse.tolist(), strict=True))}
+
+
+def channel_units(d: Diagnosis) -> dict[str, str]:
+    """Unit of each measured channel (the spec's output units)."""
+    m = d.baseline.plant.model
+    return {c: m.output_units[m.outputs.index(c)] for c in d.data.channels}
+
+
+def format_rmse(value: float, unit: str) -> str:
+    """An RMSE with its unit, volts as millivolts (Silverbox)."""
+    return f"{1e3 * value:.3f} mV" if unit == "V" else f"{value:.4g} {unit}"
 
 
 def to_json(d: Diagnosis) -> dict:
@@ -24,7 +37,7 @@ def to_json(d: Diagnosis) -> dict:
     after = v.after or d.baseline
     return {
         "verdict": {"effect": v.effect, "summary": v.summary, "parameters": v.parameters,
-                    "confidence": v.confidence},
+                    "confidence": v.confidence, "sindy": v.fallback},
         "location": d.location.to_json(),
         "candidates": [{"effect": c.effect, "score": c.score, "where": c.aug.where,
                         "parameters": ({n: {"value": c.result.values[n], "stderr": c.result.stderr.get(n)}
@@ -36,7 +49,7 @@ def to_json(d: Diagnosis) -> dict:
         "fit": {"nominal": _nrmse(d, d.nominal), "baseline": _nrmse(d, d.baseline),
                 "baseline_parameters": {n: {"value": d.baseline.values[n], "stderr": d.baseline.stderr[n]}
                                         for n in d.baseline.values},
-                "before": _nrmse(d, before), "after": _nrmse(d, after)},
+                "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
         "seconds": d.seconds,
     }
@@ -122,7 +135,14 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
              f"Validation NRMSE (mean over channels of RMSE / measured std): before "
              f"{js['fit']['before']['val_nrmse']:.4f}, after {js['fit']['after']['val_nrmse']:.4f} "
              f"(nominal spec {js['fit']['nominal']['val_nrmse']:.4f}).", "",
-             "## Where", "", f"Channels above the noise floor: {', '.join(loc.channels) or 'none'}.", ""]
+             "Validation RMSE per channel: " + ", ".join(
+                 f"{c} {format_rmse(js['fit']['before']['val_rmse_per_channel'][c], u)} -> "
+                 f"{format_rmse(js['fit']['after']['val_rmse_per_channel'][c], u)}"
+                 for c, u in js["fit"]["units"].items()) + ".", ""]
+    if v.fallback is not None:
+        lines += ["## Sparse regression (fallback)", "",
+                  f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.", ""]
+    lines += ["## Where", "", f"Channels above the noise floor: {', '.join(loc.channels) or 'none'}.", ""]
     lines += [f"- {w['t0']:.2f}-{w['t1']:.2f} s, score {w['score']:.1f} ({', '.join(w['channels'])})"
               for w in loc.windows[:6]]
     lines += ["", "## Candidates (ranked on validation data)", "",
