@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from halfcar_opt.damper_fit import BenchData, DamperFit, ModelFit
+from halfcar_opt.figures import save_figure
 
 
 def _fmt(value: Any) -> str:
@@ -164,7 +165,4 @@ def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
         ax2.set_title("memory: measured vs memoryless and dynamic law")
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=130)

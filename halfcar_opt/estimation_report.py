@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from halfcar_opt.estimation import FitResult, WindowScore
+from halfcar_opt.figures import save_figure
 
 
 def _window_dict(w: WindowScore, fs: float) -> dict[str, Any]:
@@ -129,6 +130,4 @@ def plot_overlay(path: str | Path, result: FitResult, zoom: float | None = None)
     axes[-1, 1].set_xlabel("t [s]")
     names = ", ".join(f"{n}={v:.4g}" for n, v in zip(result.free, result.values, strict=True))
     fig.suptitle(f"fit model {result.model}: {names}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from halfcar_opt.figures import save_figure
 from halfcar_opt.paper_study import (
     BUMP_SPEEDS,
     CHECK_SPEED,
@@ -28,13 +29,6 @@ from halfcar_opt.plots_damper import plot_laws
 
 STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "--"}}
 LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}
-
-
-def _save(fig: plt.Figure, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], channels: list[tuple[str, str]],
@@ -56,7 +50,7 @@ def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], 
                 ax.set_xlabel("t [s]")
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
@@ -85,7 +79,7 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
         ax.set_title(f"RMS {label}", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    figs["rms"] = _save(fig, out / "rms_vs_speed.png")
+    figs["rms"] = save_figure(fig, out / "rms_vs_speed.png")
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for name, (f, pxx) in study.psd.items():
         ax.semilogy(f, pxx, label=LABEL[name], **STYLE[name])
@@ -95,7 +89,7 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
     ax.set_title(f"Body acceleration PSD, irregular road at {PSD_SPEED:g} m/s", fontsize=9)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    figs["psd"] = _save(fig, out / "psd_body_acc.png")
+    figs["psd"] = save_figure(fig, out / "psd_body_acc.png")
     return figs
 
 

@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from halfcar_opt.dampers import PRESETS, DamperLaw
+from halfcar_opt.figures import save_figure
 
 DEFAULT_FIGURE = Path("docs/figures/damper_laws.png")
 
@@ -47,11 +48,7 @@ def plot_laws(laws: Sequence[DamperLaw], path: str | Path, v_max: float = 1.0) -
     ax.set_title("Damper force-velocity laws")
     ax.legend(fontsize=8, loc="upper left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

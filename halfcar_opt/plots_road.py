@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from halfcar_opt.figures import save_figure
 from halfcar_opt.roads import Road, parse_road
 
 #: The roads of docs/figures/roads.png (the CSV is the synthetic example shipped in docs/examples).
@@ -28,12 +29,7 @@ def plot_roads(roads: Sequence[Road], path: str | Path, *, x_max: float = 20.0,
         ax.set_title(road.description, fontsize=9, loc="left")
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[-1].set_xlabel("distance x [m]")
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, path, dpi=120)
 
 
 def main() -> None:

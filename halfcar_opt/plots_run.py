@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from halfcar_opt.figures import save_figure
 from halfcar_opt.integrators import SimResult
 
 DEFAULT_CHANNELS = ("road_front", "body_acc", "body_disp", "pitch", "defl_front", "damper_force_front",
@@ -32,9 +33,4 @@ def plot_runs(runs: dict[str, SimResult], path: str | Path, channels: Sequence[s
     axes[-1, 0].set_xlabel("t [s]")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
