@@ -46,7 +46,7 @@ from scipy.optimize import lsq_linear
 
 from halfcar_opt.errors import UserError
 from halfcar_opt.excitation import SampledExcitation
-from halfcar_opt.integrators import Simulator
+from halfcar_opt.integrators import Simulator, rk4_step
 from halfcar_opt.recording import Recording
 from halfcar_opt.system import ClosedLoop
 
@@ -150,7 +150,7 @@ class _ShootingProblem:
         self.K, self.S = K, substeps
         self.nx, self.npf, self.ny = m.nx, len(free), len(channels)
         self.nz = self.nx + self.npf
-        step = _step_function(system)
+        step = rk4_step(system.functions["rhs"])
         out = system.functions["outputs"]
         n = K * substeps
         s, theta, pfix = ca.SX.sym("s", m.nx), ca.SX.sym("theta", self.npf), ca.SX.sym("p", m.np)
@@ -336,14 +336,6 @@ class _Segments:
     Y_int: np.ndarray
     weights: np.ndarray
     mapped: ca.Function
-
-
-def _step_function(system: ClosedLoop) -> ca.Function:
-    """The engine's RK4 step of ``system`` (``Simulator.step_function``)."""
-    model = system.model
-    t = np.array([0.0, 1.0])
-    excitation = SampledExcitation(model, t, {n: np.zeros(2) for n in model.inputs})
-    return Simulator(system, excitation, t, "rk45").step_function
 
 
 def _full_parameters(pfix: ca.SX | ca.MX, theta: ca.SX | ca.MX, free: list[int]) -> ca.SX | ca.MX:

@@ -118,17 +118,7 @@ class Simulator:
     @cached_property
     def step_function(self) -> ca.Function:
         """One RK4 step ``(x, u0, um, u1, p, h) -> x+`` (SX) of the closed-loop system."""
-        m = self.model
-        x, p, h = ca.SX.sym("x", m.nx), ca.SX.sym("p", m.np), ca.SX.sym("h")
-        u0, um, u1 = ca.SX.sym("u0", m.nu), ca.SX.sym("um", m.nu), ca.SX.sym("u1", m.nu)
-        f = self.system.functions["rhs"]
-        k1 = f(x, u0, p)
-        k2 = f(x + h / 2 * k1, um, p)
-        k3 = f(x + h / 2 * k2, um, p)
-        k4 = f(x + h * k3, u1, p)
-        xn = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function("halfcar_rk4_step", [x, u0, um, u1, p, h], [xn],
-                           ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
+        return rk4_step(self.system.functions["rhs"])
 
     @cached_property
     def block_function(self) -> ca.Function:
@@ -307,6 +297,21 @@ class Simulator:
         f = ca.Function("sens", [psym], [J, grad_expr])
         value, grad = f(p)
         return float(value), np.array(grad).ravel()
+
+
+def rk4_step(f: ca.Function, name: str = "halfcar_rk4_step") -> ca.Function:
+    """Classical RK4 step ``(x, u0, um, u1, p, h) -> x+`` of ``f(x, u, p) -> x'`` (SX).
+
+    ``u0``, ``um``, ``u1``: inputs at the start, midpoint and end of the step; ``h`` [s].
+    """
+    x, p, h = ca.SX.sym("x", f.size1_in(0)), ca.SX.sym("p", f.size1_in(2)), ca.SX.sym("h")
+    u0, um, u1 = (ca.SX.sym(n, f.size1_in(1)) for n in ("u0", "um", "u1"))
+    k1 = f(x, u0, p)
+    k2 = f(x + h / 2 * k1, um, p)
+    k3 = f(x + h / 2 * k2, um, p)
+    k4 = f(x + h * k3, u1, p)
+    return ca.Function(name, [x, u0, um, u1, p, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)],
+                       ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
 
 
 def rms_metric(model, channel: str):

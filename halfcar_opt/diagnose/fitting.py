@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.errors import UserError
-from halfcar_opt.integrators import compile_function
+from halfcar_opt.integrators import compile_function, rk4_step
 from halfcar_opt.model import Model
 
 #: (d [m], v [m/s], z internal states, P parameters by name) -> (force [N], z')
@@ -150,13 +150,7 @@ class Plant:
         rhs, out = self._symbolic(x, u, p)
         f = ca.Function("f", [x, u, p], [rhs])
         self.out_fun = ca.Function("y", [x, u, p], [out])
-        h = ca.SX.sym("h")
-        u0, um, u1 = ca.SX.sym("u0", m.nu), ca.SX.sym("um", m.nu), ca.SX.sym("u1", m.nu)
-        k1 = f(x, u0, p)
-        k2 = f(x + h / 2 * k1, um, p)
-        k3 = f(x + h / 2 * k2, um, p)
-        k4 = f(x + h * k3, u1, p)
-        step = ca.Function("rk4", [x, u0, um, u1, p, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+        step = rk4_step(f, "rk4")
         n = self.data.t.size
         s = self.substeps
         acc = step.mapaccum("roll", (n - 1) * s, [0], [0])
