@@ -18,6 +18,7 @@ then run for any parameters, speed and initial state: the CasADi integrator (or 
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import shutil
@@ -25,6 +26,7 @@ import subprocess
 import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -95,6 +97,7 @@ class Simulator:
         self.rtol, self.atol = rtol, atol
         self.substeps = int(substeps)
         self._batched: dict[int, ca.Function] = {}
+        self._rk4_native: NativeFunction | None = None
         if method in ("cvodes", "rk"):
             self._cvodes = self._build_casadi_integrator(method, max_step)
         elif method == "rk4":
@@ -137,7 +140,11 @@ class Simulator:
     def _build_rk4(self, compile_c: bool) -> ca.Function:
         # one call per output interval: x accumulates, inputs and step sizes are split by columns
         rollout = self.block_function.mapaccum("halfcar_rk4_sim", self.t.size - 1, [0], [0])
-        return (compile_function(rollout) if compile_c else None) or rollout
+        lib = compiled_library(rollout) if compile_c else None
+        if lib is None:
+            return rollout
+        self._rk4_native = NativeFunction(rollout, lib)
+        return ca.external(rollout.name(), str(lib))
 
     # -- running -----------------------------------------------------------------------
     def run(self, p: np.ndarray | None = None, speed: float = 1.0, x0: np.ndarray | None = None,
@@ -159,9 +166,13 @@ class Simulator:
 
     def run_many(self, p: np.ndarray | None, speeds: list[float], threads: int = 2,
                  x0: np.ndarray | None = None) -> list[SimResult]:
-        """Runs at several speeds from one initial state (default: static equilibrium); with
-        ``rk4`` one mapped, multi-threaded call (CasADi ``map``)."""
-        if self.method != "rk4":
+        """Runs at several speeds from one initial state (default: static equilibrium).
+
+        Compiled ``rk4`` calls the library directly per speed (measured faster than CasADi's
+        threaded ``map`` here, which spends its time converting arrays); ``rk4`` on CasADi's
+        virtual machine runs all speeds in one multi-threaded ``map`` call.
+        """
+        if self.method != "rk4" or self._rk4_native is not None:
             return [self.run(p, speed=v, x0=x0) for v in speeds]
         m = self.model
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
@@ -206,7 +217,10 @@ class Simulator:
 
     def _run_rk4(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
         u0, um, u1, h = self.rk4_inputs(speed, p)
-        X = np.column_stack([x0, np.array(self._rk4(x0, u0, um, u1, p, h))])
+        if self._rk4_native is not None:
+            X = np.column_stack([x0, self._rk4_native(x0, u0, um, u1, p, h)[0]])
+        else:
+            X = np.column_stack([x0, np.array(self._rk4(x0, u0, um, u1, p, h))])
         if not np.all(np.isfinite(X)):
             raise self._failure(x0, p, speed, "the state became non-finite", X)
         return X
@@ -320,17 +334,16 @@ def rms_metric(model, channel: str):
     return lambda Y: ca.sqrt(ca.sumsqr(Y[i, :]) / Y.shape[1])
 
 
-def compile_function(fun: ca.Function) -> ca.Function | None:
-    """``fun`` compiled to a shared library with the system C compiler (cached), or None."""
+def compiled_library(fun: ca.Function) -> Path | None:
+    """Shared library of ``fun``'s generated C, compiled with the system C compiler (cached), or None."""
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         return None
     folder = cache_dir() / "compiled"
     folder.mkdir(parents=True, exist_ok=True)
-    src_name = f"{fun.name()}.c"
     tmp = folder / "tmp"
     tmp.mkdir(exist_ok=True)
-    gen = ca.CodeGenerator(src_name, {"with_header": False})
+    gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
     gen.add(fun)
     code = gen.dump()
     digest = hashlib.sha256(code.encode()).hexdigest()[:16]
@@ -348,4 +361,56 @@ def compile_function(fun: ca.Function) -> ca.Function | None:
                           stacklevel=2)
             return None
         os.replace(partial, lib)
-    return ca.external(fun.name(), str(lib))
+    return lib
+
+
+def compile_function(fun: ca.Function) -> ca.Function | None:
+    """``fun`` compiled to a shared library and loaded as a CasADi external (cached), or None."""
+    lib = compiled_library(fun)
+    return None if lib is None else ca.external(fun.name(), str(lib))
+
+
+class NativeFunction:
+    """A compiled CasADi function called directly on NumPy arrays (no DM conversions).
+
+    Dense inputs and outputs only; arrays are passed column-major as CasADi stores them.
+    """
+
+    def __init__(self, fun: ca.Function, lib: Path):
+        self.n_out = fun.n_out()
+        self.in_shapes = [fun.sparsity_in(i).shape for i in range(fun.n_in())]
+        self.out_shapes = [fun.sparsity_out(i).shape for i in range(fun.n_out())]
+        if not all(fun.sparsity_in(i).is_dense() for i in range(fun.n_in())) or \
+                not all(fun.sparsity_out(i).is_dense() for i in range(fun.n_out())):
+            raise ValueError("NativeFunction needs dense inputs and outputs")
+        self._lib = ctypes.CDLL(str(lib))
+        self._eval = getattr(self._lib, fun.name())
+        dptr = ctypes.POINTER(ctypes.c_double)
+        self._eval.argtypes = [ctypes.POINTER(dptr), ctypes.POINTER(dptr), ctypes.POINTER(ctypes.c_longlong),
+                               dptr, ctypes.c_int]
+        self._eval.restype = ctypes.c_int
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(self._lib, f"{fun.name()}_work")(*(ctypes.byref(v) for v in sizes))
+        n_arg, n_res, n_iw, n_w = (max(int(v.value), 1) for v in sizes)
+        self._args = (dptr * n_arg)()
+        self._res = (dptr * n_res)()
+        self._iw = np.zeros(n_iw, dtype=np.int64)
+        self._w = np.zeros(n_w)
+
+    def __call__(self, *inputs: np.ndarray) -> list[np.ndarray]:
+        """Evaluate; returns the outputs as NumPy arrays of their CasADi shapes."""
+        held = []
+        for i, (value, shape) in enumerate(zip(inputs, self.in_shapes, strict=True)):
+            arr = np.asarray(value, dtype=float)
+            arr = arr.reshape(shape) if arr.size == shape[0] * shape[1] else arr.reshape(shape[0], -1)
+            arr = np.asfortranarray(np.broadcast_to(arr, shape))  # columns repeat, as CasADi does
+            held.append(arr)
+            self._args[i] = arr.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        outs = [np.zeros(shape, order="F") for shape in self.out_shapes]
+        for i, out in enumerate(outs):
+            self._res[i] = out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        status = self._eval(self._args, self._res, self._iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
+                            self._w.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), 0)
+        if status != 0:
+            raise RuntimeError(f"compiled function returned status {status}")
+        return outs

@@ -237,3 +237,18 @@ def test_rest_state_under_inputs_is_static(halfcar):
     assert np.max(np.abs(xdot)) < 1e-9
     # linear springs: the rest state moves from equilibrium by the static compliance times the road
     assert not np.allclose(x, halfcar.x_equilibrium(p))
+
+
+def test_compiled_rk4_equals_casadi_virtual_machine(halfcar):
+    """The compiled library called on NumPy arrays gives the VM's numbers (substeps > 1 too)."""
+    p = halfcar.params()
+    system = ClosedLoop(halfcar, load_law("paper"))
+    ex = RoadExcitation(halfcar, OneSine([0.004, 0.001], [0.5, 2.0], [0.3, 1.0]))
+    t = np.arange(0, 1.0 + 1e-9, 1e-3)
+    fast = Simulator(system, ex, t, "rk4", substeps=2)
+    if fast._rk4_native is None:
+        pytest.skip("no C compiler")
+    slow = Simulator(system, ex, t, "rk4", substeps=2, compile_c=False)
+    np.testing.assert_allclose(fast.run(p, 20.0).X, slow.run(p, 20.0).X, rtol=0, atol=1e-13)
+    runs = fast.run_many(p, [10.0, 20.0])
+    np.testing.assert_allclose(runs[1].X, slow.run(p, 20.0).X, rtol=0, atol=1e-13)
