@@ -4,9 +4,9 @@ Both advance the half-car with the seed's polynomial (``paper``) damper by the s
 step over the same sampled road inputs, storing every state:
 
 - exported C: ``halfcar_step`` in a loop (a timing driver written here, linked to the export),
-  built with the export's Makefile flags (``-std=c99 -O2``) and with CasADi's (``-O3 -march=native``);
+  built with the export's Makefile flags (``-std=c99 -O2``) and with ``-O3 -march=native``;
 - CasADi: ``Simulator.step_function`` ("halfcar_rk4_step") rolled out with ``mapaccum`` and compiled
-  by ``halfcar_opt.integrators.compile_function`` (gcc ``-O3 -march=native``), called from Python.
+  by ``halfcar_opt.integrators.compile_function`` (gcc ``-O3``), called from Python.
 
 Median of 5 repetitions each, run side by side (CONVENTIONS §4), as wall-clock time and as CPU
 time of the process (the machine is shared: CPU time does not count time spent descheduled).  Prints a table and writes
@@ -143,7 +143,7 @@ def main() -> None:
         export_c("halfcar", "paper", folder)
         load_before = os.getloadavg()[0]
         timing, x_casadi = bench_casadi(model, law, t, u)
-        results["casadi_compiled"] = {"flags": "-O3 -march=native (compile_function)", **timing}
+        results["casadi_compiled"] = {"flags": "-O3 (compile_function)", **timing}
         for label, flags in (("exported_c_O2", ["-std=c99", "-O2"]),
                              ("exported_c_O3_native", ["-std=c99", "-O3", "-march=native"])):
             timing, x_c = bench_c(folder, u, flags)
