@@ -1,0 +1,277 @@
+"""``optimize force`` and ``optimize damper`` (see docs/optimize_force.md, docs/optimize_damper.md)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def add_ride_options(p: argparse.ArgumentParser, force_max_default: float | None = None) -> None:
+    """Objective, limits and grid options shared by the optimisers and the study."""
+    g = p.add_argument_group("objective and limits")
+    g.add_argument("--weighting", choices=("plain", "wk"), default="plain",
+                   help="plain RMS, or ISO 2631-1 Wk-weighted (causal filter) [default plain]")
+    g.add_argument("--pitch-weight", type=float, default=0.0, metavar="M",
+                   help="add L^2 * mean(pitch_acc^2) to the objective, L in m [default 0]")
+    g.add_argument("--rattle", type=float, default=0.075, metavar="M",
+                   help="suspension travel limit |defl| from equilibrium [default 0.075 m]")
+    g.add_argument("--no-tyre-contact", action="store_true",
+                   help="drop the limit dynamic tyre force >= -static load")
+    g.add_argument("--force-max", type=float, default=force_max_default, metavar="N",
+                   help=f"bound on |F| [N] [default {force_max_default or 'none'}]")
+    g.add_argument("--dt", type=float, default=None, metavar="S",
+                   help="RK4 grid step [default 0.005 s]")
+    g.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="grid length [default: bump until 3 s after the rear wheel left it, else 8 s]")
+
+
+def ride_spec(args: argparse.Namespace) -> Any:
+    """The RideSpec of the parsed options."""
+    from halfcar_opt.ride_problem import RideSpec
+
+    return RideSpec(weighting=args.weighting, pitch_weight=args.pitch_weight, rattle=args.rattle,
+                    tyre_contact=not args.no_tyre_contact, force_max=args.force_max,
+                    **({"c_max": args.c_max} if getattr(args, "c_max", None) else {}))
+
+
+def grid_step(args: argparse.Namespace) -> float:
+    """--dt or the default step [s]."""
+    from halfcar_opt.ride_problem import DEFAULT_DT
+
+    return args.dt if args.dt is not None else DEFAULT_DT
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``optimize`` with ``force`` and ``damper``."""
+    opt = subparsers.add_parser("optimize", help="optimal damper forces or the optimal damper law",
+                                description="Optimal control of the damper forces on one road, "
+                                "or the optimal passive damper law over a set of scenarios.")
+    sub = opt.add_subparsers(dest="what", metavar="WHAT", required=True)
+
+    f = sub.add_parser("force", help="optimal active / semi-active damper forces on a time grid",
+                       description="Optimal damper forces (CasADi Opti + IPOPT, multiple shooting "
+                       "on the RK4 grid) compared with the linear and paper dampers.")
+    f.add_argument("--road", default="bump", help="bump | sine | iso8608:<A..H> | CSV [default bump]")
+    f.add_argument("--speed", type=float, default=5.0, metavar="M/S", help="[default 5 m/s]")
+    f.add_argument("--mode", choices=("active", "semi-active"), default="active")
+    f.add_argument("--c-max", type=float, default=None, metavar="NS/M",
+                   help="semi-active damping bound, F = c v with 0 <= c <= c_max [default 20000]")
+    add_ride_options(f)
+    o = f.add_argument_group("output")
+    o.add_argument("--out", metavar="FILE.csv", help="every channel of the optimal run (t first)")
+    o.add_argument("--plot", metavar="FILE.png", help="force against time and against velocity")
+    o.add_argument("--json", metavar="FILE", help="objectives, status, limits, timings")
+    f.set_defaults(func=run_force)
+
+    d = sub.add_parser("damper", help="optimal passive polynomial damper law over scenarios",
+                       description="The passive polynomial damper law of least summed objective "
+                       "over scenarios (multi-start IPOPT, exact gradients), against the paper "
+                       "polynomial and the best linear damper.")
+    d.add_argument("--scenarios", action="append", metavar="ROAD@SPEED,...",
+                   help="e.g. bump@5,sine@12.5 (repeatable) [default: the seed's bump speeds "
+                   "2.5,5,7.5,10 and irregular-road speeds 5,12.5,20,27.5 m/s]")
+    d.add_argument("--order", type=int, default=7, help="polynomial order [default 7, the seed's]")
+    d.add_argument("--range", default=None, metavar="LO:HI",
+                   help="valid velocity range [m/s] [default the paper law's, -0.68:0.68]")
+    d.add_argument("--starts", type=int, default=2, metavar="N",
+                   help="random starts besides best linear and paper [default 2]")
+    d.add_argument("--seed", type=int, default=0, help="seed of the random starts [default 0]")
+    d.add_argument("--chain", action="store_true",
+                   help="also solve the active and semi-active force problems per scenario and "
+                   "report active <= semi-active <= optimal passive <= paper, best linear")
+    add_ride_options(d, force_max_default=3000.0)
+    o = d.add_argument_group("output")
+    o.add_argument("--out-law", metavar="FILE.toml", default="optimal_damper.toml",
+                   help="the optimal law for simulate --damper [default optimal_damper.toml]")
+    o.add_argument("--plot", metavar="FILE.png", help="the laws F(v)")
+    o.add_argument("--json", metavar="FILE", help="objectives, coefficients, scenarios")
+    d.set_defaults(func=run_damper)
+
+
+def _passive_runs(model: Any, p: Any, sc: Any, ch: Any) -> dict[str, Any]:
+    from halfcar_opt.dampers import load_law
+    from halfcar_opt.ride_problem import simulate_law
+
+    out = {}
+    for name in ("linear", "paper"):
+        run = simulate_law(model, p, load_law(name), sc)
+        out[name] = (run, ch.objective_numpy(run.Y, 1.0 / sc.dt))
+    return out
+
+
+def run_force(args: argparse.Namespace) -> int:
+    """Run ``optimize force``."""
+    import numpy as np
+    import pandas as pd
+
+    from halfcar_opt.dampers import load_law
+    from halfcar_opt.model import load_model
+    from halfcar_opt.optimal_force import ForceOptimizer, OptimizationFailed
+    from halfcar_opt.optimization_report import plot_forces, write_json
+    from halfcar_opt.ride_problem import RideChannels, make_scenario, scenario_data
+
+    model = load_model("halfcar")
+    p = model.param_defaults
+    spec = ride_spec(args)
+    sc = make_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
+    d = scenario_data(model, p, sc)
+    ch = RideChannels(model, p, spec)
+    passive = _passive_runs(model, p, sc, ch)
+    opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, args.mode)
+    start = min(("linear", "paper"), key=lambda n: passive[n][1])
+    warm = opt.warm_start(d, load_law(start))
+    base: dict[str, Any] = {"mode": args.mode, "scenario": sc.describe(), "spec": spec.describe(),
+                            "integrator": "rk4", "warm_start": start}
+    try:
+        sol = opt.solve(d, warm)
+    except OptimizationFailed as exc:
+        if args.json:
+            write_json(args.json, base | {"status": exc.status, "best": exc.best})
+        raise
+    objective = {"optimal": sol.objective, "linear": passive["linear"][1],
+                 "paper": passive["paper"][1]}
+    print(f"optimize force: {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
+          f"({sol.status}, {sol.iterations} iterations, {sol.solve_time:.2f} s)")
+    for name, value in objective.items():
+        print(f"  {name:8s} J = {value:.5g} m/s^2")
+    limits = ch.violations(sc.t, sol.Y)
+    print("  limits: " + ("; ".join(limits) if limits else "all met"))
+    if args.out:
+        frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
+        frame.to_csv(args.out, index=False)
+    if args.plot:
+        rates = model.port_kinematics(sol.X, d.U, p)[1::2]
+        runs = {f"optimal ({args.mode})": (sol.F, rates)}
+        for name, (run, _) in passive.items():
+            runs[name] = (run.F, model.port_kinematics(run.X, run.U, p)[1::2])
+        plot_forces(sc.t, runs, model.ports, args.plot,
+                    f"optimal damper forces, {sc.label} m/s ({args.mode})")
+    if args.json:
+        write_json(args.json, base | {
+            "objective": objective, "status": sol.status, "iterations": sol.iterations,
+            "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
+            "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
+            "peak_force_N": float(np.max(np.abs(sol.F))),
+            "summary": {"optimal": ch.summary(sc.t, sol.Y),
+                        **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
+    return 0
+
+
+def _velocity_range(text: str | None) -> tuple[float, float]:
+    from halfcar_opt.dampers import load_law
+    from halfcar_opt.errors import UserError
+
+    if text is None:
+        return load_law("paper").velocity_range
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise UserError(f"--range '{text}': expected LO:HI in m/s, for example -0.68:0.68") from None
+    if not lo < 0 < hi:
+        raise UserError(f"--range '{text}': expected LO < 0 < HI (m/s)")
+    return lo, hi
+
+
+def run_damper(args: argparse.Namespace) -> int:
+    """Run ``optimize damper``."""
+    import numpy as np
+
+    from halfcar_opt.dampers import load_law
+    from halfcar_opt.errors import UserError
+    from halfcar_opt.law_families import PolynomialFamily
+    from halfcar_opt.model import load_model
+    from halfcar_opt.optimal_damper import design_damper
+    from halfcar_opt.optimization_report import markdown_table, plot_laws, write_json
+    from halfcar_opt.ride_problem import parse_scenarios
+
+    if args.starts < 0:
+        raise UserError(f"--starts must be >= 0, got {args.starts}")
+    model = load_model("halfcar")
+    p = model.param_defaults
+    spec = ride_spec(args)
+    scenarios = parse_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
+    family = PolynomialFamily(args.order, _velocity_range(args.range))
+    paper = load_law("paper")
+    design = design_damper(model, p, scenarios, spec, family, paper, args.starts, args.seed)
+    law = design.optimal.law
+    objective = {"optimal": design.optimal.total, "paper": design.paper.total,
+                 "best_linear": design.linear.total}
+    rows = [[s.scenario.label, s.objective, pp.objective, ll.objective]
+            for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
+                                 design.linear.scenarios, strict=True)]
+    rows.append(["sum", *objective.values()])
+    print(f"optimize damper: order {family.order} over {list(family.velocity_range)} m/s, "
+          f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
+    print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
+                         rows))
+    chain = _chain(model, p, scenarios, spec, design) if args.chain else None
+    if chain:
+        tot = chain["total"]
+        print(f"consistency chain (summed J): active {tot['active']:.5g} <= semi-active "
+              f"{tot['semi-active']:.5g} <= optimal passive {tot['optimal_passive']:.5g} <= "
+              f"min(paper {tot['paper']:.5g}, best linear {tot['best_linear']:.5g}): "
+              + ("holds" if chain["holds"] else "DOES NOT HOLD"))
+    meta = {"objective_sum": design.optimal.total, "scenarios": [s.label for s in scenarios],
+            "integrator": "rk4", "dt": scenarios[0].dt, "weighting": spec.weighting}
+    law.save(args.out_law, meta=meta)
+    print(f"wrote {args.out_law}")
+    if args.plot:
+        v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
+                     if k.startswith("peak_defl_vel"))
+        plot_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
+                                                       family.velocity_range[1]) * 1.3,
+                  args.plot, "optimal passive law against the paper and best linear laws", v_seen)
+    if args.json:
+        dense_v = np.linspace(*family.velocity_range, 20001)
+        write_json(args.json, {
+            "objective": objective, "coefficients": list(law.coefficients),
+            "velocity_range": list(family.velocity_range), "outside": "linear",
+            "order": family.order, "best_linear_c": design.best_linear_c,
+            "law_file": str(args.out_law), "integrator": "rk4", "spec": spec.describe(),
+            "scenarios": [s.scenario.describe() | {"objective": s.objective,
+                                                   "paper": pp.objective,
+                                                   "best_linear": ll.objective,
+                                                   "limits_broken": s.violations}
+                          for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
+                                               design.linear.scenarios, strict=True)],
+            "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
+            "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
+            "solve_time_s": design.solve_time, "chain": chain})
+    return 0
+
+
+def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:
+    """Semi-active (warm-started from the optimal law) then active optima per scenario."""
+    from halfcar_opt.optimal_force import ForceOptimizer, WarmStart
+    from halfcar_opt.ride_problem import scenario_data
+
+    built: dict[tuple, ForceOptimizer] = {}
+
+    def optimizer(sc: Any, mode: str) -> ForceOptimizer:
+        key = (sc.n_steps, sc.dt, mode)
+        if key not in built:
+            built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
+        return built[key]
+
+    per: list[dict[str, Any]] = []
+    for sc in scenarios:
+        d = scenario_data(model, p, sc)
+        semi_opt = optimizer(sc, "semi-active")
+        warm = semi_opt.warm_start(d, design.optimal.law)
+        semi = semi_opt.solve(d, warm)
+        act = optimizer(sc, "active").solve(
+            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
+        per.append({"scenario": sc.label, "active": act.objective, "semi-active": semi.objective,
+                    "optimal_passive": warm.law_objective,
+                    "optimal_passive_replayed": warm.objective,
+                    "active_status": act.status, "semi-active_status": semi.status})
+        print(f"  chain {sc.label}: active {act.objective:.5g} <= semi-active {semi.objective:.5g}"
+              f" <= optimal passive {warm.law_objective:.5g}", file=sys.stderr)
+    total = {"active": sum(r["active"] for r in per),
+             "semi-active": sum(r["semi-active"] for r in per),
+             "optimal_passive": sum(r["optimal_passive"] for r in per),
+             "paper": design.paper.total, "best_linear": design.linear.total}
+    holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
+        <= min(total["paper"], total["best_linear"])
+    return {"per_scenario": per, "total": total, "holds": bool(holds)}

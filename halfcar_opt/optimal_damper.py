@@ -1,0 +1,322 @@
+"""The optimal passive damper law over a set of scenarios (``optimize damper``).
+
+Design variables: the parameters of a :class:`~halfcar_opt.law_families.LawFamily` (a polynomial
+of chosen order over a valid velocity range, continued linearly outside it). Objective: the sum
+over scenarios of the ride objective J (:mod:`halfcar_opt.ride_problem`) of the law simulated by
+RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout; exact gradients by
+CasADi's algorithmic differentiation). Constraints: rattle space and tyre contact at every
+sample of every scenario, as one Kreisselmeier-Steinhauser aggregate, which bounds the maximum
+from above (so a law that meets it meets every sample-wise limit); passivity ``F(v) v >= 0`` on a velocity grid over
+the range and non-negative end slopes (so the linear extension is passive too).
+
+The best linear damper is the same problem over ``F = c v``; the optimum starts from it, from
+the seed polynomial and from seeded random laws (multi-start) and keeps the best feasible point.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.dampers import DamperLaw, PolynomialDamper, is_passive
+from halfcar_opt.errors import UserError
+from halfcar_opt.law_families import LawFamily, LinearFamily, PolynomialFamily
+from halfcar_opt.model import Model
+from halfcar_opt.optimal_force import OptimizationFailed
+from halfcar_opt.ride_problem import (
+    JIT_OPTIONS,
+    LawRollout,
+    RideChannels,
+    RideSpec,
+    Scenario,
+    ScenarioData,
+    law_step,
+    scenario_data,
+    simulate_law,
+)
+
+#: KS aggregation sharpness on limits scaled to 1: the aggregate exceeds the max by <= ln(n)/KS_RHO.
+KS_RHO = 400.0
+#: Compile the RK4 step of the law and its derivatives with the C compiler (when there is one).
+JIT = shutil.which("gcc") is not None or shutil.which("cc") is not None
+IPOPT_OPTIONS = {"print_level": 0, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 5,
+                 "acceptable_obj_change_tol": 1e-7, "max_iter": 150,
+                 "hessian_approximation": "limited-memory", "sb": "yes"}
+#: Default bound on |F(v)| over the valid range [N] for a designed law: without it the
+#: polynomial is free wherever no scenario reaches and its coefficients run away.
+DEFAULT_LAW_FORCE_MAX = 3000.0
+
+
+def ks_max(g: Any, rho: float = KS_RHO) -> Any:
+    """Smooth upper bound of max(g) (Kreisselmeier-Steinhauser), CasADi."""
+    g = ca.vec(g)
+    gmax = ca.mmax(g)
+    return gmax + ca.log(ca.sum1(ca.exp(rho * (g - gmax)))) / rho
+
+
+@dataclass
+class ScenarioScore:
+    """A law's objective J [m/s^2] on one scenario by simulation, and the limits it breaks."""
+
+    scenario: Scenario
+    objective: float
+    violations: list[str]
+    summary: dict[str, float]
+
+
+@dataclass
+class LawScore:
+    """A law's summed objective over scenarios (by simulation) and per-scenario scores."""
+
+    law: DamperLaw
+    total: float
+    scenarios: list[ScenarioScore]
+
+    @property
+    def feasible(self) -> bool:
+        """True when no scenario breaks a limit."""
+        return not any(s.violations for s in self.scenarios)
+
+
+def score_law(model: Model, p: np.ndarray, law: DamperLaw, scenarios: list[Scenario],
+              spec: RideSpec) -> LawScore:
+    """Objective of ``law`` on every scenario by the engine's RK4 simulator (as ``simulate``)."""
+    ch = RideChannels(model, p, spec)
+    scores = []
+    for sc in scenarios:
+        run = simulate_law(model, p, law, sc)
+        scores.append(ScenarioScore(sc, ch.objective_numpy(run.Y, 1.0 / sc.dt),
+                                    ch.violations(sc.t, run.Y), ch.summary(sc.t, run.Y)))
+    return LawScore(law, float(sum(s.objective for s in scores)), scores)
+
+
+@dataclass
+class FamilyOptimum:
+    """IPOPT's answer for one family: parameters, objective, status, starts tried."""
+
+    family: LawFamily
+    theta: np.ndarray
+    objective: float
+    status: str
+    starts: list[dict[str, Any]] = field(default_factory=list)
+    solve_time: float = 0.0
+
+    @property
+    def law(self) -> DamperLaw:
+        """The law of the optimal parameters."""
+        return self.family.law(self.theta)
+
+
+class DamperProblem:
+    """Summed ride objective of a law family over scenarios, with limits and passivity (built once)."""
+
+    def __init__(self, model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
+                 family: LawFamily, n_passivity: int = 801):
+        if not scenarios:
+            raise UserError("no scenarios: give at least one road@speed")
+        self.model, self.p, self.scenarios, self.spec, self.family = model, p, scenarios, spec, family
+        self.ch = RideChannels(model, p, spec)
+        self.data: list[ScenarioData] = [scenario_data(model, p, sc) for sc in scenarios]
+        self.n_passivity = n_passivity
+        rollouts: dict[int, LawRollout] = {}
+        step = law_step(model, family, JIT_OPTIONS if JIT else None)
+        ts = ca.MX.sym("theta_s", family.n)
+        theta = ts * ca.DM(family.scale)
+        per, limits = [], []
+        for d in self.data:
+            n = d.scenario.n_steps
+            ro = rollouts.setdefault(n, LawRollout(model, family, n, step))
+            Y, _ = ro.channels(theta, d, p)
+            per.append(ca.sqrt(self.ch.objective_sq(Y, 1.0 / d.scenario.dt)))
+            travel, tyre = self.ch.limit_rows(Y)
+            limits += [ca.vec(travel), -ca.vec(travel), -ca.vec(tyre)]
+        # one Function node: its Jacobian costs two reverse sweeps through the rollouts
+        # one Function node with two outputs: its Jacobian is two reverse sweeps
+        self.rollout = ca.Function("damper_rollouts", [ts],
+                                   [ca.sum1(ca.vertcat(*per)), ks_max(ca.vertcat(*limits))],
+                                   ["theta_s"], ["J", "limit"], {"ad_weight": 1.0})
+        self.scenario_objectives = ca.Function("damper_scenarios", [ts], [ca.vertcat(*per)])
+        self.theta_s = ca.MX.sym("theta_s", family.n)
+        self.total, self.limits = self.rollout(self.theta_s)  # limits: <= 1
+        self.passivity = self._passivity(self.theta_s * ca.DM(family.scale))  # each >= 0
+
+    def _passivity(self, theta: Any) -> Any:
+        """F(v) v / (F_ref v_ref) on a grid, end slopes / (F_ref / v_ref) (and the force bound)."""
+        if isinstance(self.family, LinearFamily):
+            return theta[0] / self.family.c_ref
+        if not isinstance(self.family, PolynomialFamily):
+            return ca.MX(0, 1)
+        lo, hi = self.family.velocity_range
+        v = np.linspace(lo, hi, self.n_passivity)
+        v = v[np.abs(v) > 1e-12]
+        f_ref, v_ref = self.family.force_ref, max(-lo, hi)
+        power = ca.vertcat(*[self.family.raw(float(vi), theta) * vi for vi in v]) / (f_ref * v_ref)
+        slopes = ca.vertcat(self.family.raw_slope(lo, theta), self.family.raw_slope(hi, theta))
+        # F(0) = 0 (a continuous passive law), then F v >= 0 on the grid and end slopes >= 0
+        rows = [theta[self.family.n - 1] / f_ref, -theta[self.family.n - 1] / f_ref, power,
+                slopes * v_ref / f_ref]
+        if self.spec.force_max is not None:
+            # |F(v)| <= F_max on the grid: (F_max - F)(F_max + F) >= 0, scaled
+            f = ca.vertcat(*[self.family.raw(float(vi), theta) for vi in v]) / self.spec.force_max
+            rows.append((1 - f) * (1 + f))
+        return ca.vertcat(*rows)
+
+    @cached_property
+    def evaluate(self) -> ca.Function:
+        """``theta_s -> (total, limit aggregate, passivity, d total / d theta_s)``."""
+        grad = ca.gradient(self.total, self.theta_s)
+        return ca.Function("damper_objective", [self.theta_s],
+                           [self.total, self.limits, self.passivity, grad],
+                           ["theta_s"], ["J", "limit", "passivity", "grad"])
+
+    @cached_property
+    def solver(self) -> ca.Function:
+        """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0."""
+        g = ca.vertcat(self.limits, self.passivity)
+        nlp = {"x": self.theta_s, "f": self.total, "g": g}
+        return ca.nlpsol("damper_nlp", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False})
+
+    def bounds(self) -> dict[str, np.ndarray]:
+        """Constraint bounds for :attr:`solver`."""
+        n_l, n_p = self.limits.numel(), self.passivity.numel()
+        return {"lbg": np.concatenate([np.full(n_l, -np.inf), np.zeros(n_p)]),
+                "ubg": np.concatenate([np.ones(n_l), np.full(n_p, np.inf)])}
+
+    def scaled(self, theta: np.ndarray) -> np.ndarray:
+        """theta / scale."""
+        return np.asarray(theta, dtype=float) / self.family.scale
+
+    def feasible(self, theta: np.ndarray, tol: float = 1e-6) -> bool:
+        """True when theta meets every aggregate limit and the passivity conditions."""
+        out = self.evaluate(self.scaled(theta))
+        return bool(np.all(np.array(out[1]) <= 1 + tol) and np.all(np.array(out[2]) >= -tol))
+
+    def value(self, theta: np.ndarray) -> float:
+        """Summed objective at theta [m/s^2]."""
+        return float(self.evaluate(self.scaled(theta))[0])
+
+    def optimise(self, starts: list[tuple[str, np.ndarray]]) -> FamilyOptimum:
+        """IPOPT from each start; the best feasible point among results and (feasible) starts."""
+        t0 = time.perf_counter()
+        best: tuple[float, np.ndarray, str] | None = None
+        tried = []
+        last_status = "not run"
+        for name, theta0 in starts:
+            for label, theta, status in self._candidates(name, theta0):
+                ok = self.feasible(theta)
+                value = self.value(theta)
+                tried.append({"start": label, "status": status, "objective": value, "feasible": ok})
+                last_status = status
+                if ok and (best is None or value < best[0]):
+                    best = (value, theta, label)
+        elapsed = time.perf_counter() - t0
+        if best is None:
+            raise self._infeasible(starts, tried, last_status)
+        return FamilyOptimum(self.family, best[1], best[0], best[2], tried, elapsed)
+
+    def _candidates(self, name: str, theta0: np.ndarray) -> list[tuple[str, np.ndarray, str]]:
+        sol = self.solver(x0=self.scaled(theta0), **self.bounds())
+        status = str(self.solver.stats()["return_status"])
+        theta = np.array(sol["x"]).ravel() * self.family.scale
+        return [(f"{name} (start)", np.asarray(theta0, dtype=float), "start"),
+                (f"{name} -> ipopt", theta, status)]
+
+    def _infeasible(self, starts: list[tuple[str, np.ndarray]], tried: list[dict[str, Any]],
+                    status: str) -> UserError:
+        """Name the scenarios and limits the least-violating point breaks."""
+        theta = min(((t, self._violation(t)) for _, t in starts), key=lambda x: x[1])[0]
+        parts = []
+        for sc in self.scenarios:
+            run = simulate_law(self.model, self.p, self.family.law(theta), sc)
+            parts += [f"{sc.road_text} at {sc.speed:g} m/s: {v}"
+                      for v in self.ch.violations(sc.t, run.Y)]
+        if parts:
+            return UserError("no passive law of this family meets the limits on every scenario "
+                             f"(IPOPT status {status}); at the least-violating start: "
+                             + "; ".join(parts))
+        return OptimizationFailed(f"IPOPT found no feasible point (last status {status}) although "
+                                  "a start meets the sampled limits; best point: "
+                                  f"{np.round(theta, 6).tolist()}", status,
+                                  {"theta": theta.tolist(), "tried": tried})
+
+    def _violation(self, theta: np.ndarray) -> float:
+        out = self.evaluate(self.scaled(theta))
+        return float(np.sum(np.maximum(np.array(out[1]) - 1, 0))
+                     + np.sum(np.maximum(-np.array(out[2]), 0)))
+
+
+def best_linear(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
+                c_range: tuple[float, float] = (200.0, 20000.0), n_scan: int = 25) -> FamilyOptimum:
+    """The best ``F = c v`` [N s/m]: a log-spaced scan of c, then IPOPT from the best scanned c."""
+    prob = DamperProblem(model, p, scenarios, spec, LinearFamily())
+    grid = np.geomspace(*c_range, n_scan)
+    values = [(prob.value(np.array([c])), c) for c in grid if prob.feasible(np.array([c]))]
+    if not values:
+        raise prob._infeasible([("scan", np.array([c])) for c in grid], [], "scan")
+    c0 = min(values)[1]
+    return prob.optimise([(f"c = {c0:.5g}", np.array([c0]))])
+
+
+def random_starts(family: PolynomialFamily, c_lin: float, count: int, seed: int = 0
+                  ) -> list[tuple[str, np.ndarray]]:
+    """Seeded random passive-looking polynomials near a linear law of coefficient c [N s/m]."""
+    rng = np.random.default_rng(seed)
+    lo, hi = family.velocity_range
+    v_ref = max(-lo, hi)
+    out = []
+    for k in range(count):
+        c = c_lin * math.exp(rng.uniform(-0.7, 0.7))
+        coeffs = np.zeros(family.n)
+        coeffs[-2] = c
+        if family.order >= 3:
+            # a softening cubic term: F = c v (1 - s (v / v_ref)^2), s in [0, 0.5] keeps F v >= 0
+            coeffs[-4] = -c * rng.uniform(0.0, 0.5) / v_ref**2
+        out.append((f"random {k + 1}", coeffs))
+    return out
+
+
+@dataclass
+class DamperDesign:
+    """The optimal passive law with its references, each scored by simulation."""
+
+    optimal: LawScore
+    paper: LawScore
+    linear: LawScore
+    best_linear_c: float
+    optimum: FamilyOptimum
+    linear_optimum: FamilyOptimum
+    nlp_objective: float
+    passive_dense: bool
+    solve_time: float
+
+
+def design_damper(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
+                  family: PolynomialFamily, paper: DamperLaw, n_random: int = 2,
+                  seed: int = 0) -> DamperDesign:
+    """Best linear, then the optimal polynomial from best linear, ``paper`` and random starts."""
+    t0 = time.perf_counter()
+    lin = best_linear(model, p, scenarios, spec)
+    c_best = float(lin.theta[0])
+    prob = DamperProblem(model, p, scenarios, spec, family)
+    starts = [(f"best linear c = {c_best:.5g}", family.embed(lin.law))]
+    if isinstance(paper, PolynomialDamper) and paper.velocity_range == family.velocity_range \
+            and len(paper.coefficients) <= family.n:
+        starts.append((paper.name, family.embed(paper)))
+    starts += random_starts(family, c_best, n_random, seed)
+    opt = prob.optimise(starts)
+    law = family.law(opt.theta, name="optimal")
+    lo, hi = family.velocity_range
+    dense = np.linspace(lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo), 20001)
+    return DamperDesign(
+        optimal=score_law(model, p, law, scenarios, spec),
+        paper=score_law(model, p, paper, scenarios, spec),
+        linear=score_law(model, p, lin.law, scenarios, spec),
+        best_linear_c=c_best, optimum=opt, linear_optimum=lin, nlp_objective=opt.objective,
+        passive_dense=is_passive(law, dense, atol=1e-6), solve_time=time.perf_counter() - t0)

@@ -1,0 +1,370 @@
+"""The ride-optimisation problem shared by ``optimize force``, ``optimize damper`` and ``study``.
+
+One discretisation for every objective, so the numbers compare exactly: classical RK4 on a
+uniform grid with the road inputs at the stage times (as :class:`~halfcar_opt.integrators.
+Simulator` ``method="rk4"``), the damper force evaluated at every RK4 stage. A force
+trajectory is given per stage (4 values per port per step, plus one at the last node); a damper
+law fills the stages with ``F(v_stage)``, so every passive law is one particular force
+trajectory and ``active >= semi-active >= passive`` as sets.
+
+Objective (per scenario, over the N+1 grid samples): ``J = sqrt(mean(a^2) + L^2 mean(th^2))``
+with ``a`` the body acceleration at the CG [m/s^2], ``th`` the pitch acceleration [rad/s^2] and
+``L`` the pitch weight [m] (0: heave only). ``weighting="wk"`` passes both through the ISO 2631-1
+Wk filter as :func:`scipy.signal.sosfilt` of :func:`~halfcar_opt.metrics.iso2631_wk_sos` (causal,
+zero initial state) does. Constraints at the grid samples: ``|defl_*| <= rattle`` (from
+equilibrium), dynamic tyre force ``>= -static load`` (the tyre keeps contact), ``|F| <= F_max``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.errors import UserError
+from halfcar_opt.excitation import RoadExcitation
+from halfcar_opt.integrators import SimResult, Simulator
+from halfcar_opt.law_families import LawFamily
+from halfcar_opt.metrics import iso2631_wk_sos
+from halfcar_opt.model import Model
+from halfcar_opt.roads import BumpRoad, Road, parse_road
+from halfcar_opt.system import ClosedLoop
+
+#: Default grid step [s] and settling time after the rear wheel leaves a bump [s].
+DEFAULT_DT = 0.005
+BUMP_SETTLE = 3.0
+#: Default duration on a road that is not a bump [s].
+DEFAULT_DURATION = 8.0
+#: Default scenario set: the seed's bump and irregular-road speeds [m/s].
+DEFAULT_SCENARIOS = ("bump@2.5", "bump@5", "bump@7.5", "bump@10",
+                     "sine@5", "sine@12.5", "sine@20", "sine@27.5")
+WEIGHTINGS = ("plain", "wk")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A road driven at a speed [m/s] on the grid t = 0, dt, ..., t_end [s]."""
+
+    road_text: str
+    speed: float
+    dt: float
+    t_end: float
+    road: Road = field(compare=False, repr=False)
+
+    @property
+    def label(self) -> str:
+        """``road@speed`` as on the command line."""
+        return f"{self.road_text}@{self.speed:g}"
+
+    @property
+    def n_steps(self) -> int:
+        """Number of RK4 steps (grid intervals)."""
+        return round(self.t_end / self.dt)
+
+    @property
+    def t(self) -> np.ndarray:
+        """The output grid [s]."""
+        return np.linspace(0.0, self.n_steps * self.dt, self.n_steps + 1)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready: road, speed, grid."""
+        return {"road": self.road_text, "speed": self.speed, "dt": self.dt,
+                "t_end": self.n_steps * self.dt, "steps": self.n_steps}
+
+
+def make_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
+                  dt: float = DEFAULT_DT, t_end: float | None = None) -> Scenario:
+    """A scenario; ``t_end`` default: a bump until ``BUMP_SETTLE`` s after the rear wheel left it."""
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"scenario '{road_text}@{speed}': speed must be a finite number > 0 m/s")
+    if not (math.isfinite(dt) and dt > 0):
+        raise UserError(f"time step must be a finite number > 0 s, got {dt}")
+    road = parse_road(road_text)
+    if t_end is None:
+        if isinstance(road, BumpRoad):
+            wb = float(np.sum([p[model.param_names.index(n)] for n in ("l_1", "l_2")
+                               if n in model.param_names]))
+            t_end = (road.bump_position + road.bump_width + wb) / speed + BUMP_SETTLE
+        else:
+            t_end = DEFAULT_DURATION
+    if not (math.isfinite(t_end) and t_end >= 2 * dt):
+        raise UserError(f"scenario '{road_text}@{speed:g}': duration {t_end} s must be at least "
+                        f"two time steps ({2 * dt} s)")
+    t_end = round(t_end / dt) * dt
+    return Scenario(road_text, float(speed), float(dt), float(t_end), road)
+
+
+def parse_scenarios(model: Model, p: np.ndarray, texts: Sequence[str] | None, dt: float = DEFAULT_DT,
+                    t_end: float | None = None) -> list[Scenario]:
+    """``road@speed`` items (comma-separated or a list; empty/None: :data:`DEFAULT_SCENARIOS`)."""
+    items = [s.strip() for text in (texts or DEFAULT_SCENARIOS) for s in str(text).split(",")]
+    items = [s for s in items if s]
+    if not items:
+        raise UserError("no scenarios given: expected items like 'bump@5,sine@12.5' (road@speed m/s)")
+    out = []
+    for item in items:
+        road_text, sep, speed_text = item.rpartition("@")
+        if not sep or not road_text:
+            raise UserError(f"scenario '{item}': expected road@speed, for example bump@5")
+        try:
+            speed = float(speed_text)
+        except ValueError:
+            raise UserError(f"scenario '{item}': speed '{speed_text}' is not a number (m/s)") from None
+        out.append(make_scenario(model, p, road_text, speed, dt, t_end))
+    return out
+
+
+@dataclass(frozen=True)
+class RideSpec:
+    """Objective and limits: weighting ``plain``|``wk``, pitch weight [m], rattle [m], F_max [N].
+
+    ``c_max`` [N s/m] bounds the damping a semi-active damper can set (F = c v, 0 <= c <= c_max).
+    """
+
+    weighting: str = "plain"
+    pitch_weight: float = 0.0
+    rattle: float = 0.075
+    tyre_contact: bool = True
+    force_max: float | None = None
+    c_max: float = 20000.0
+
+    def __post_init__(self) -> None:
+        if self.weighting not in WEIGHTINGS:
+            raise UserError(f"weighting must be one of {', '.join(WEIGHTINGS)}, got {self.weighting!r}")
+        if not (math.isfinite(self.pitch_weight) and self.pitch_weight >= 0):
+            raise UserError(f"pitch weight must be a finite number >= 0 m, got {self.pitch_weight}")
+        if not (math.isfinite(self.rattle) and self.rattle > 0):
+            raise UserError(f"rattle space must be a finite number > 0 m, got {self.rattle}")
+        if self.force_max is not None and not (math.isfinite(self.force_max) and self.force_max > 0):
+            raise UserError(f"force bound must be a finite number > 0 N, got {self.force_max}")
+        if not (math.isfinite(self.c_max) and self.c_max > 0):
+            raise UserError(f"semi-active damping bound must be a finite number > 0 N s/m, "
+                            f"got {self.c_max}")
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready objective definition."""
+        return {"weighting": self.weighting, "pitch_weight_m": self.pitch_weight,
+                "rattle_m": self.rattle, "tyre_contact": self.tyre_contact,
+                "force_max_N": self.force_max, "c_max_Ns_per_m": self.c_max}
+
+
+def wk_step(fs: float) -> ca.Function:
+    """One sample of the Wk filter: ``(z, a) -> (z_next, a_w)``, 2 states per section (DF2T).
+
+    The recursion :func:`scipy.signal.sosfilt` runs on :func:`iso2631_wk_sos` ``(fs)``.
+    """
+    sos = iso2631_wk_sos(fs)
+    z, a = ca.SX.sym("z", 2 * sos.shape[0]), ca.SX.sym("a")
+    x, z_next = a, []
+    for i, (b0, b1, b2, _, a1, a2) in enumerate(sos):
+        s1, s2 = z[2 * i], z[2 * i + 1]
+        y = b0 * x + s1
+        z_next += [b1 * x - a1 * y + s2, b2 * x - a2 * y]
+        x = y
+    return ca.Function("wk_step", [z, a], [ca.vertcat(*z_next), x], ["z", "a"], ["z_next", "a_w"])
+
+
+def wk_filter_numpy(fs: float, a: np.ndarray) -> np.ndarray:
+    """Wk-weighted samples [m/s^2] of ``a`` (rows filtered independently), causal, zero state."""
+    from scipy.signal import sosfilt
+
+    return sosfilt(iso2631_wk_sos(fs), np.asarray(a, dtype=float), axis=-1)
+
+
+class RideChannels:
+    """Indices, static loads and scalings of the channels the objective and limits use."""
+
+    def __init__(self, model: Model, p: np.ndarray, spec: RideSpec):
+        self.model, self.spec = model, spec
+        self.acc = model.index("outputs", "body_acc")
+        self.pitch = model.index("outputs", "pitch_acc") if spec.pitch_weight > 0 else None
+        self.travel = [i for i, n in enumerate(model.outputs)
+                       if n.startswith("defl_") and not n.startswith("defl_vel")]
+        self.rates = [i for i, n in enumerate(model.outputs) if n.startswith("defl_vel")]
+        self.tyre = [i for i, n in enumerate(model.outputs) if n.startswith("tyre_force")] \
+            if spec.tyre_contact else []
+        self.offset = model.output_offset(p)
+        #: static load per tyre channel [N]: the absolute tyre force at equilibrium
+        self.static_load = np.abs(self.offset[self.tyre])
+        if self.tyre and np.any(self.static_load <= 0):
+            raise UserError(f"model '{model.name}': a tyre channel has no static load at equilibrium; "
+                            "use --no-tyre-contact")
+
+    # -- objective -----------------------------------------------------------------------------
+    def objective_sq(self, Y: Any, fs: float) -> Any:
+        """J^2 from reported channels Y (ny, N+1), CasADi (SX/MX)."""
+        rows = [Y[self.acc, :]] + ([Y[self.pitch, :]] if self.pitch is not None else [])
+        if self.spec.weighting == "wk":
+            wk = wk_step(fs).mapaccum(Y.shape[1])
+            nz = wk.size1_in(0)
+            rows = [wk(ca.DM.zeros(nz), r)[1] for r in rows]
+        n = Y.shape[1]
+        total = ca.sumsqr(rows[0]) / n
+        if self.pitch is not None:
+            total = total + self.spec.pitch_weight**2 * ca.sumsqr(rows[1]) / n
+        return total
+
+    def objective_numpy(self, Y: np.ndarray, fs: float) -> float:
+        """J [m/s^2] from reported channels Y (ny, N+1)."""
+        rows = Y[[self.acc] + ([self.pitch] if self.pitch is not None else [])]
+        if self.spec.weighting == "wk":
+            rows = wk_filter_numpy(fs, rows)
+        total = np.mean(rows[0] ** 2)
+        if self.pitch is not None:
+            total += self.spec.pitch_weight**2 * np.mean(rows[1] ** 2)
+        return float(np.sqrt(total))
+
+    # -- limits ----------------------------------------------------------------------------------
+    def limit_rows(self, Y: Any) -> Any:
+        """Scaled limit functions, each required in [-1, 1] (travel) or >= -1 (tyre)."""
+        travel = ca.vertcat(*[Y[i, :] / self.spec.rattle for i in self.travel])
+        tyre = ca.vertcat(*[Y[i, :] / s for i, s in zip(self.tyre, self.static_load, strict=True)])
+        return travel, tyre
+
+    def violations(self, t: np.ndarray, Y: np.ndarray, tol: float = 1e-6) -> list[str]:
+        """Sentences for every limit a run breaks (empty: all met), with the amount and time."""
+        out = []
+        for i in self.travel:
+            k = int(np.argmax(np.abs(Y[i])))
+            excess = abs(Y[i, k]) - self.spec.rattle
+            if excess > tol * self.spec.rattle:
+                out.append(f"rattle space: |{self.model.outputs[i]}| reaches {abs(Y[i, k]):.4g} m "
+                           f"> {self.spec.rattle:g} m (by {excess:.3g} m) at t = {t[k]:.3g} s")
+        for i, s in zip(self.tyre, self.static_load, strict=True):
+            k = int(np.argmin(Y[i]))
+            excess = -s - Y[i, k]
+            if excess > tol * s:
+                out.append(f"tyre contact: {self.model.outputs[i]} falls to {Y[i, k]:.4g} N, below "
+                           f"minus the static load -{s:.4g} N (by {excess:.3g} N) at t = {t[k]:.3g} s")
+        return out
+
+    def summary(self, t: np.ndarray, Y: np.ndarray) -> dict[str, float]:
+        """Peak travel [m] and rate [m/s], RMS and least dynamic tyre force / static load [-]."""
+        out: dict[str, float] = {}
+        for i in self.travel + self.rates:
+            out[f"peak_{self.model.outputs[i]}"] = float(np.max(np.abs(Y[i])))
+        for i, s in zip(self.tyre, self.static_load, strict=True):
+            out[f"rms_{self.model.outputs[i]}_rel"] = float(np.sqrt(np.mean(Y[i] ** 2)) / s)
+            out[f"min_{self.model.outputs[i]}_rel"] = float(np.min(Y[i]) / s)
+        return out
+
+
+ForceAt = Callable[[int, Any], Any]
+
+
+def rk4_with_stage_forces(model: Model, x: Any, u0: Any, um: Any, u1: Any, p: Any, h: Any,
+                          force_at: ForceAt) -> tuple[Any, list, list]:
+    """One RK4 step; ``force_at(stage, v)`` gives the port forces at a stage from its port rates.
+
+    Returns x_next and, per stage, the forces and the port deflection rates (CasADi columns).
+    """
+    rhs, ports = model.casadi["rhs"], model.casadi["ports"]
+    forces, rates, ks = [], [], []
+    for s, (dx, u) in enumerate(((0, u0), (0.5, um), (0.5, um), (1.0, u1))):
+        xs = x if s == 0 else x + dx * h * ks[-1]
+        v = ports(xs, u, p)[1::2]
+        f = force_at(s, v)
+        ks.append(rhs(xs, u, f, p))
+        forces.append(f)
+        rates.append(v)
+    x_next = x + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+    return x_next, forces, rates
+
+
+def damper_mask(model: Model) -> np.ndarray:
+    """1 for damper ports, 0 for others (a law drives only the damper ports)."""
+    return np.array([1.0 if k == "damper" else 0.0 for k in model.port_types])
+
+
+#: CasADi options to compile a Function and its derivatives just in time with the C compiler.
+JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
+                               "jit_options": {"flags": ["-O2"], "verbose": False}}
+JIT_OPTIONS["der_options"] = dict(JIT_OPTIONS)
+
+
+def law_step(model: Model, family: LawFamily, options: dict[str, Any] | None = None) -> ca.Function:
+    """RK4 step of the model closed with ``family``: ``(x, u0, um, u1, theta, p, h) -> (x+, F4)``.
+
+    F4 stacks the port forces of the four stages (4 nf) [N].
+    """
+    x, p, h = ca.SX.sym("x", model.nx), ca.SX.sym("p", model.np), ca.SX.sym("h")
+    u0, um, u1 = (ca.SX.sym(n, model.nu) for n in ("u0", "um", "u1"))
+    theta = ca.SX.sym("theta", family.n)
+    mask = damper_mask(model)
+
+    def force_at(_: int, v: Any) -> Any:
+        return ca.vertcat(*[mask[i] * family.casadi(v[i], theta) for i in range(model.nf)])
+
+    xn, forces, _ = rk4_with_stage_forces(model, x, u0, um, u1, p, h, force_at)
+    return ca.Function("law_rk4_step", [x, u0, um, u1, theta, p, h], [xn, ca.vertcat(*forces)],
+                       ["x", "u0", "um", "u1", "theta", "p", "h"], ["xnext", "F4"], options or {})
+
+
+def law_outputs(model: Model, family: LawFamily) -> ca.Function:
+    """Absolute outputs at a node with the law's force: ``(x, u, theta, p) -> (y, F)``."""
+    x, u, p = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu), ca.SX.sym("p", model.np)
+    theta = ca.SX.sym("theta", family.n)
+    v = model.casadi["ports"](x, u, p)[1::2]
+    mask = damper_mask(model)
+    f = ca.vertcat(*[mask[i] * family.casadi(v[i], theta) for i in range(model.nf)])
+    return ca.Function("law_outputs", [x, u, theta, p], [model.casadi["outputs"](x, u, f, p), f],
+                       ["x", "u", "theta", "p"], ["y", "F"])
+
+
+@dataclass
+class ScenarioData:
+    """Numeric inputs of one scenario on its grid: RK4 stage inputs, node inputs, x0."""
+
+    scenario: Scenario
+    U0: np.ndarray
+    Um: np.ndarray
+    U1: np.ndarray
+    h: np.ndarray
+    U: np.ndarray
+    x0: np.ndarray
+
+
+def scenario_data(model: Model, p: np.ndarray, sc: Scenario) -> ScenarioData:
+    """Stage inputs as the engine's RK4 simulator uses them, and the equilibrium start."""
+    sim = reference_simulator(model, None, sc)
+    u0, um, u1, h = sim.rk4_inputs(sc.speed, p)
+    U = sim.excitation.values(sim.t, sc.speed, p)
+    return ScenarioData(sc, u0, um, u1, h, U, model.x_equilibrium(p))
+
+
+def reference_simulator(model: Model, law: Any, sc: Scenario) -> Simulator:
+    """The engine's RK4 simulator (not compiled) of ``model`` with ``law`` on the scenario grid."""
+    return Simulator(ClosedLoop(model, law), RoadExcitation(model, sc.road), sc.t, "rk4",
+                     compile_c=False)
+
+
+def simulate_law(model: Model, p: np.ndarray, law: Any, sc: Scenario) -> SimResult:
+    """A run of ``law`` on the scenario by the engine's simulator (what ``simulate`` does)."""
+    return reference_simulator(model, law, sc).run(p, sc.speed, check_range=False)
+
+
+class LawRollout:
+    """Reported channels Y (ny, N+1) of a law family on an N-step grid, built once per (family, N).
+
+    ``channels(theta, data, p)`` takes symbolic or numeric theta (CasADi); ``step`` (default
+    :func:`law_step`) may be shared between rollouts of different lengths.
+    """
+
+    def __init__(self, model: Model, family: LawFamily, n_steps: int,
+                 step: ca.Function | None = None):
+        self.model, self.family, self.n_steps = model, family, n_steps
+        self.step = step or law_step(model, family)
+        self.accum = self.step.mapaccum("law_rollout", n_steps, [0], [0])
+        self.out_map = law_outputs(model, family).map(n_steps + 1)
+
+    def channels(self, theta: Any, d: ScenarioData, p: np.ndarray) -> Any:
+        """Reported channels (ny, N+1) and node forces (nf, N+1)."""
+        X, _ = self.accum(d.x0, d.U0, d.Um, d.U1, theta, p, d.h)
+        X = ca.horzcat(ca.DM(d.x0), X)
+        Y, F = self.out_map(X, d.U, theta, p)
+        offset = ca.DM(self.model.output_offset(p))
+        return Y - ca.repmat(offset, 1, self.n_steps + 1), F

@@ -1,0 +1,115 @@
+"""optimize damper: AD gradients against finite differences of the engine's simulation, the KS
+bound, a small design whose saved law reproduces its figures under simulate's RK4, the
+consistency chain, and a clear message when no passive law meets the limits."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from halfcar_opt.dampers import is_passive, load_law, read_law_file
+from halfcar_opt.errors import UserError
+from halfcar_opt.law_families import PolynomialFamily
+from halfcar_opt.model import load_model
+from halfcar_opt.optimal_damper import DamperProblem, design_damper, ks_max, score_law
+from halfcar_opt.ride_problem import RideSpec, make_scenario, parse_scenarios, simulate_law
+from tests.test_optimal_force import _cli
+
+MODEL = load_model("halfcar")
+P = MODEL.param_defaults
+FAMILY = PolynomialFamily(7, (-0.68, 0.68))
+
+
+def _scenarios(*items, t_end=2.0):
+    return [make_scenario(MODEL, P, r, v, dt=0.01, t_end=t_end) for r, v in items]
+
+
+def test_ks_bounds_the_max():
+    import casadi as ca
+
+    g = np.random.default_rng(0).uniform(-1, 1, 2000)
+    val = float(ks_max(ca.DM(g)))
+    assert g.max() <= val <= g.max() + np.log(g.size) / 400.0
+
+
+def test_gradient_against_finite_differences_of_simulation():
+    scs = _scenarios(("bump", 7.5), ("sine", 12.5))
+    spec = RideSpec(weighting="wk", pitch_weight=0.5)
+    prob = DamperProblem(MODEL, P, scs, spec, FAMILY)
+    theta = FAMILY.embed(load_law("paper"))
+    out = prob.evaluate(prob.scaled(theta))
+    grad = np.array(out[3]).ravel() / FAMILY.scale  # d J / d theta
+    assert float(out[0]) == pytest.approx(score_law(MODEL, P, load_law("paper"), scs, spec).total,
+                                          rel=1e-10)
+    for i in (0, 4, 6):  # v^7, v^3 and v coefficients
+        h = 1e-4 * FAMILY.scale[i]
+        up, dn = theta.copy(), theta.copy()
+        up[i] += h
+        dn[i] -= h
+        fd = (score_law(MODEL, P, FAMILY.law(up), scs, spec).total
+              - score_law(MODEL, P, FAMILY.law(dn), scs, spec).total) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-12 * FAMILY.scale[i])
+
+
+@pytest.fixture(scope="module")
+def design():
+    scs = _scenarios(("bump", 5.0), ("sine", 20.0))
+    return scs, design_damper(MODEL, P, scs, RideSpec(force_max=3000.0), FAMILY,
+                              load_law("paper"), n_random=1)
+
+
+def test_design_beats_references_and_is_passive(design):
+    _, d = design
+    assert d.optimal.total <= d.paper.total
+    assert d.optimal.total <= d.linear.total
+    assert d.optimal.feasible
+    assert d.optimal.total == pytest.approx(d.nlp_objective, rel=1e-10)
+    lo, hi = FAMILY.velocity_range
+    assert is_passive(d.optimal.law, np.linspace(1.5 * lo, 1.5 * hi, 4001), atol=1.0)
+    assert np.all(np.abs(d.optimal.law.force(np.linspace(lo, hi, 801))) <= 3000.0 * (1 + 1e-6))
+
+
+def test_saved_law_reproduces_each_scenario(design, tmp_path):
+    scs, d = design
+    path = tmp_path / "law.toml"
+    d.optimal.law.save(path)
+    law = read_law_file(path)
+    from halfcar_opt.ride_problem import RideChannels
+
+    ch = RideChannels(MODEL, P, RideSpec())
+    for sc, score in zip(scs, d.optimal.scenarios, strict=True):
+        run = simulate_law(MODEL, P, law, sc)
+        assert ch.objective_numpy(run.Y, 1 / sc.dt) == pytest.approx(score.objective, rel=1e-12)
+
+
+def test_no_passive_law_meets_a_tiny_rattle_space():
+    scs = _scenarios(("bump", 10.0))
+    with pytest.raises(UserError, match="rattle space"):
+        design_damper(MODEL, P, scs, RideSpec(rattle=0.002), FAMILY, load_law("paper"), n_random=0)
+
+
+def test_cli_damper_chain(tmp_path):
+    out, law = tmp_path / "d.json", tmp_path / "law.toml"
+    rc = _cli(["optimize", "damper", "--scenarios", "bump@10", "--dt", "0.01", "--duration", "1.5",
+               "--starts", "0", "--chain", "--json", str(out), "--out-law", str(law),
+               "--plot", str(tmp_path / "d.png")])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert set(data["objective"]) == {"optimal", "paper", "best_linear"}
+    assert len(data["coefficients"]) == 8
+    assert data["scenarios"][0]["road"] == "bump" and data["scenarios"][0]["speed"] == 10.0
+    assert data["chain"]["holds"]
+    tot = data["chain"]["total"]
+    assert tot["active"] <= tot["semi-active"] <= tot["optimal_passive"] \
+        <= min(tot["paper"], tot["best_linear"])
+    assert read_law_file(law).coefficients == tuple(data["coefficients"])
+
+
+def test_bad_scenarios_exit_2(capsys):
+    assert _cli(["optimize", "damper", "--scenarios", "bump@fast"]) == 2
+    assert "speed 'fast' is not a number" in capsys.readouterr().err
+    assert _cli(["optimize", "damper", "--range", "0.1:0.5"]) == 2
+    with pytest.raises(UserError):
+        parse_scenarios(MODEL, P, [" , "])
