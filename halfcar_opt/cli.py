@@ -16,6 +16,8 @@ COMMAND_MODULES = [
     "halfcar_opt.commands.simulate",
     "halfcar_opt.commands.paper",
     "halfcar_opt.commands.fit",
+    "halfcar_opt.commands.optimize",
+    "halfcar_opt.commands.study",
     "halfcar_opt.commands.export_c",
     "halfcar_opt.commands.diagnose",
     "halfcar_opt.commands.prove",
