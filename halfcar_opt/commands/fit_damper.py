@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 
-
 MAX_ORDER = 15  # monomials beyond this are too ill-conditioned to fit in double precision
 
 
