@@ -592,6 +592,6 @@ class Estimator:
             warns.append("the Jacobian is rank deficient: some parameters (or initial states) "
                          "are not identifiable from these channels; standard errors are unreliable")
         if used < n:
-            warns.append(f"the fit used the first {used} of {n} training samples (whole shooting "
-                         f"intervals of {self.options.interval}); all are scored")
+            warns.append(f"the parameters were fitted on the first {used} of {n} training samples (whole "
+                         f"shooting intervals of {self.options.interval}); the training score covers all {n}")
         return warns

@@ -152,17 +152,24 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
             f"(t = {t[i - 1]:g} then {t[i]:g} s)"
         )
     n = np.arange(t.size)
-    dt, t0 = np.polyfit(n, t, 1)
+    dt, t0 = np.polyfit(n, t, 1)  # the grid (robust to rounded time stamps)
     tol = TIME_RTOL * dt + _printed_unit(t_text)
-    step_off = np.flatnonzero(np.abs(steps - dt) > tol)
+    # steps against the median step, so the first odd step is the one reported
+    step_off = np.flatnonzero(np.abs(steps - np.median(steps)) > tol)
     grid_off = np.flatnonzero(np.abs(t - (t0 + dt * n)) > tol)
-    if step_off.size or grid_off.size:
-        i = int(step_off[0]) + 1 if step_off.size else int(grid_off[0])
-        j = max(i, 1)
+    if step_off.size:
+        i = int(step_off[0]) + 1
         raise UserError(
-            f"{path}: column 't' is not uniformly sampled: at line {_line(i)} t = {t[i]:.9g} s, "
-            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s (step there {t[j] - t[j - 1]:.6g} s; "
-            f"tolerance {tol:.3g} s on t and on a step: 1e-6 dt + the printed precision)"
+            f"{path}: column 't' is not uniformly sampled: at line {_line(i)} the step is "
+            f"{t[i] - t[i - 1]:.6g} s (t = {t[i - 1]:.9g} then {t[i]:.9g} s), the usual step is "
+            f"{np.median(steps):.6g} s (tolerance {tol:.3g} s: 1e-6 dt + the printed precision)"
+        )
+    if grid_off.size:
+        i = int(grid_off[0])
+        raise UserError(
+            f"{path}: column 't' drifts off a uniform grid: at line {_line(i)} t = {t[i]:.9g} s, "
+            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s (tolerance {tol:.3g} s: 1e-6 dt + the "
+            "printed precision)"
         )
 
 

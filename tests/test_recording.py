@@ -76,7 +76,7 @@ def test_time_must_increase_uniformly(tmp_path: Path) -> None:
     with pytest.raises(UserError, match=r"does not increase at line 4"):
         read_recording(path)
     rows = "".join(f"{0.01 * i:.3f},{i}\n" for i in range(40) if i != 17)  # one sample lost
-    with pytest.raises(UserError, match=r"not uniformly sampled: at line 19 .*step there 0.02 s"):
+    with pytest.raises(UserError, match=r"not uniformly sampled: at line 19 the step is 0.02 s.*usual step is 0.01 s"):
         read_recording(_write(tmp_path, "t,a\n" + rows, "gap.csv"))
     # rounding to the printed precision is not an error
     rows = "".join(f"{i / 3.0:.3f},{i}\n" for i in range(200))
