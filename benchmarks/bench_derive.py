@@ -2,7 +2,7 @@
 
 Run from the repository root:
 
-    /work/venv/bin/python benchmarks/bench_derive.py
+    python benchmarks/bench_derive.py
 
 Each repetition runs in a fresh subprocess (SymPy's cache would otherwise make repeats
 faster than a user's first run); the figure is the median of 5 of ``derive.generate.generate``
