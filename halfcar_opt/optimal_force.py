@@ -46,13 +46,19 @@ from halfcar_opt.ride_problem import (
 MODES = ("active", "semi-active")
 #: Scales of the decision variables: force [N], damping [N s/m], position [m], rate [m/s].
 F_REF, C_REF, Q_REF, QD_REF = 1000.0, 2000.0, 0.01, 0.1
+#: Deflection rate [m/s] below which a warm start's damping F / v is not formed.
+V_SMALL = 1e-6
 #: Weight of the mean squared node-to-node force change [(m/s^2)^2 per (1000 N)^2]: keeps the
 #: forces between samples from oscillating where the objective does not see them.
 REGULARISATION = 1e-6
 IPOPT_OPTIONS = {"print_level": 0, "tol": 1e-8, "acceptable_tol": 1e-6, "max_iter": 1000,
                  "mu_strategy": "adaptive", "sb": "yes"}
-#: The semi-active problem is nonconvex with a flat valley at its end: stop at 1e-6.
-SEMI_ACTIVE_OPTIONS = {"tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 3}
+#: The semi-active problem is nonconvex with a flat valley at its end. Measured on the 10 s bump
+#: at 1000 intervals from the paper law (docs/optimize_force.md): exact Hessian, tol 1e-6: 218
+#: iterations, 30 s, J 0.12535; exact, tol 1e-5: 83 iterations, 14 s, J 0.12540; L-BFGS, tol
+#: 1e-5: 84 iterations, 7.5 s, J 0.12984 (iterations half the cost; below every passive law).
+SEMI_ACTIVE_OPTIONS = {"tol": 1e-5, "acceptable_tol": 1e-3, "acceptable_iter": 3,
+                       "hessian_approximation": "limited-memory"}
 
 
 class OptimizationFailed(UserError):
@@ -110,6 +116,8 @@ class WarmStart:
     source: str
     objective: float
     law_objective: float
+    #: damping c = F / v [N s/m] at the nodes for the semi-active start (None: from X and F)
+    damping: np.ndarray | None = None
 
 
 class ForceOptimizer:
@@ -243,7 +251,12 @@ class ForceOptimizer:
         """A passive law's node forces (engine RK4 run), replayed with the hold: a feasible start."""
         run = simulate_law(self.model, self.p, law, d.scenario)
         X, _, J = self.replay_forces(d, run.F)
-        return WarmStart(X, run.F, law.name, J, self.ch.objective_numpy(run.Y, 1.0 / self.dt))
+        # the law's own secant F(v) / v on its own run (on the replayed states, v near a zero
+        # crossing differs and the ratio explodes); its slope at 0 where v ~ 0
+        rates = self.model.port_kinematics(run.X, run.U, self.p)[1::2]
+        small = np.abs(rates) < V_SMALL
+        c = np.where(small, law.linear_equivalent(), run.F / np.where(small, 1.0, rates))
+        return WarmStart(X, run.F, law.name, J, self.ch.objective_numpy(run.Y, 1.0 / self.dt), c)
 
     # -- solving ---------------------------------------------------------------------------------
     def _set(self, opti: ca.Opti, v: dict[str, Any], d: ScenarioData, warm: WarmStart) -> None:
@@ -256,9 +269,12 @@ class ForceOptimizer:
         opti.set_value(v["x0"], d.x0)
         opti.set_initial(v["Xs"], (warm.X - d.x0[:, None]) / self.x_scale[:, None])
         if self.mode == "semi-active":
-            rates = self.model.port_kinematics(warm.X, d.U, self.p)[1::2]
-            c = np.where(np.abs(rates) > 1e-9, warm.F / np.where(rates == 0, 1.0, rates), 0.0)
-            opti.set_initial(v["ctrl"], np.clip(c, 0.0, None) / C_REF)
+            c = warm.damping
+            if c is None:
+                rates = self.model.port_kinematics(warm.X, d.U, self.p)[1::2]
+                small = np.abs(rates) < V_SMALL
+                c = np.where(small, 0.0, warm.F / np.where(small, 1.0, rates))
+            opti.set_initial(v["ctrl"], np.clip(c, 0.0, self.spec.c_max) / C_REF)
         else:
             opti.set_initial(v["ctrl"], warm.F / F_REF)
         if "Z" in v:
