@@ -11,6 +11,9 @@ computed here is what a simulation of the saved law reports.
 - :class:`PolynomialFamily`: a polynomial of chosen order over a valid range [lo, hi] m/s,
   continued linearly with the end slopes outside (range rule ``linear``), theta = coefficients
   highest power first [N, m/s];
+- :class:`TableFamily`: a piecewise-linear law through (0, 0) on a velocity grid over the valid
+  range, theta = the segment slopes [N s/m], bounded below by 0: monotone and passive by
+  construction (and outside the range, continued with the end slopes);
 - :class:`FixedFamily`: one given law, no parameters.
 """
 
@@ -23,7 +26,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper, polynomial_force
+from halfcar_opt.dampers import (
+    DamperLaw,
+    LinearDamper,
+    PolynomialDamper,
+    TableDamper,
+    polynomial_force,
+)
 from halfcar_opt.errors import UserError
 
 
@@ -45,6 +54,11 @@ class LawFamily(ABC):
     def scale(self) -> np.ndarray:
         """Typical magnitude of each parameter (the optimiser works in theta / scale)."""
         return np.ones(self.n)
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower bound of each parameter (-inf: free)."""
+        return np.full(self.n, -np.inf)
 
     def describe(self) -> dict[str, Any]:
         """Family name and parameter count for reports."""
@@ -189,3 +203,95 @@ class PolynomialFamily(LawFamily):
     def describe(self) -> dict[str, Any]:
         return {"family": self.name, "order": int(self.order),
                 "velocity_range": list(self.velocity_range), "outside": "linear"}
+
+
+@dataclass(frozen=True)
+class TableFamily(LawFamily):
+    """Piecewise-linear F(v) through (0, 0), ``segments`` segments over ``velocity_range`` [m/s].
+
+    The knots are uniform on each side of 0 (0 is a knot; each side gets segments in proportion
+    to its length, at least one). theta = the slopes [N s/m] of the segments from lo to hi, each
+    >= 0 (:attr:`lower`), so F is monotone and F v >= 0; the law is the
+    :class:`~halfcar_opt.dampers.TableDamper` through the knots (range rule ``linear``: the end
+    segments continue outside).
+    """
+
+    segments: int
+    velocity_range: tuple[float, float]
+    c_ref: float = 2000.0
+    name = "table"
+
+    def __post_init__(self) -> None:
+        lo, hi = self.velocity_range
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < 0 < hi):
+            raise UserError(f"table damper: the valid velocity range must satisfy lo < 0 < hi "
+                            f"(finite, m/s), got [{lo}, {hi}]")
+        if not 2 <= int(self.segments) <= 200:
+            raise UserError(f"table damper: the number of segments must be 2..200, got "
+                            f"{self.segments}")
+
+    @property
+    def n(self) -> int:  # type: ignore[override]
+        return int(self.segments)
+
+    @property
+    def scale(self) -> np.ndarray:
+        return np.full(self.n, self.c_ref)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.zeros(self.n)
+
+    @property
+    def knots(self) -> np.ndarray:
+        """The velocity grid [m/s], lo ... 0 ... hi (segments + 1 points)."""
+        lo, hi = self.velocity_range
+        n_neg = min(max(round(self.n * -lo / (hi - lo)), 1), self.n - 1)
+        return np.concatenate([np.linspace(lo, 0.0, n_neg + 1)[:-1],
+                               np.linspace(0.0, hi, self.n - n_neg + 1)])
+
+    @property
+    def zero_knot(self) -> int:
+        """Index of the knot v = 0."""
+        return int(np.flatnonzero(self.knots == 0.0)[0])
+
+    def knot_forces(self, theta: Any) -> Any:
+        """F at the knots [N] (numpy or CasADi): cumulative slope x width outward from F(0) = 0."""
+        widths, k = np.diff(self.knots), self.zero_knot
+        lib = np if isinstance(theta, np.ndarray) else ca
+        out = [0 * theta[0]]
+        for i in range(k, self.n):
+            out.append(out[-1] + theta[i] * widths[i])
+        neg = [0 * theta[0]]
+        for i in range(k - 1, -1, -1):
+            neg.append(neg[-1] - theta[i] * widths[i])
+        items = neg[:0:-1] + out
+        return np.array(items, dtype=float) if lib is np else ca.vertcat(*items)
+
+    def casadi(self, v: Any, theta: Any) -> Any:
+        # TableDamper._evaluate with rule "linear": clamp, hinge formula, end slopes outside
+        knots, lo, hi = self.knots, *self.velocity_range
+        forces = self.knot_forces(theta)
+        vc = ca.fmin(ca.fmax(v, lo), hi)
+        f = forces[0] + theta[0] * (vc - knots[0])
+        for i in range(1, self.n):
+            f = f + (theta[i] - theta[i - 1]) * ca.fmax(vc - knots[i], 0.0)
+        f = f + theta[self.n - 1] * ca.fmax(v - hi, 0.0)
+        return f + theta[0] * ca.fmin(v - lo, 0.0)
+
+    def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
+        slopes = np.maximum(np.ravel(np.asarray(theta, dtype=float)), 0.0)
+        return TableDamper(velocity=tuple(self.knots.tolist()),
+                           forces=tuple(self.knot_forces(slopes).tolist()),
+                           name=name or "optimal", outside="linear",
+                           description=f"optimal monotone passive table, {self.n} segments")
+
+    def embed(self, law: DamperLaw) -> np.ndarray:
+        """Slopes of the chords of ``law`` between the knots, clipped at 0 (a monotone start)."""
+        k = self.knots
+        f = law.force(k) - law.force(0.0)
+        return np.maximum(np.diff(f) / np.diff(k), 0.0)
+
+    def describe(self) -> dict[str, Any]:
+        return {"family": self.name, "segments": self.n, "velocity_range": list(self.velocity_range),
+                "velocity": self.knots.tolist(), "outside": "linear"}

@@ -1,7 +1,8 @@
 """The optimal passive damper law over a set of scenarios (``optimize damper``).
 
 Design variables: the parameters of a :class:`~halfcar_opt.law_families.LawFamily` (a polynomial
-of chosen order over a valid velocity range, continued linearly outside it). Objective: the sum
+of chosen order over a valid velocity range, continued linearly outside it, or a monotone table
+law through (0, 0) whose segment slopes are bounded below by 0). Objective: the sum
 over scenarios of the ride objective J (:mod:`halfcar_opt.ride_problem`) of the law simulated by
 RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout; exact gradients by
 CasADi's algorithmic differentiation). Constraints: rattle space and tyre contact at every
@@ -27,7 +28,7 @@ import numpy as np
 
 from halfcar_opt.dampers import DamperLaw, PolynomialDamper, is_passive
 from halfcar_opt.errors import UserError
-from halfcar_opt.law_families import LawFamily, LinearFamily, PolynomialFamily
+from halfcar_opt.law_families import LawFamily, LinearFamily, PolynomialFamily, TableFamily
 from halfcar_opt.model import Model
 from halfcar_opt.optimal_force import OptimizationFailed
 from halfcar_opt.ride_problem import (
@@ -151,6 +152,13 @@ class DamperProblem:
         """F(v) v / (F_ref v_ref) on a grid, end slopes / (F_ref / v_ref) (and the force bound)."""
         if isinstance(self.family, LinearFamily):
             return theta[0] / self.family.c_ref
+        if isinstance(self.family, TableFamily):
+            # passive and monotone by the slope bounds; |F| <= F_max is met at the range ends
+            if self.spec.force_max is None:
+                return ca.MX(0, 1)
+            forces = self.family.knot_forces(theta)
+            return ca.vertcat(1 - forces[self.family.n] / self.spec.force_max,
+                              1 + forces[0] / self.spec.force_max)
         if not isinstance(self.family, PolynomialFamily):
             return ca.MX(0, 1)
         lo, hi = self.family.velocity_range
@@ -187,7 +195,8 @@ class DamperProblem:
         """Constraint bounds for :attr:`solver`."""
         n_l, n_p = self.limits.numel(), self.passivity.numel()
         return {"lbg": np.concatenate([np.full(n_l, -np.inf), np.zeros(n_p)]),
-                "ubg": np.concatenate([np.ones(n_l), np.full(n_p, np.inf)])}
+                "ubg": np.concatenate([np.ones(n_l), np.full(n_p, np.inf)]),
+                "lbx": self.family.lower / self.family.scale}
 
     def scaled(self, theta: np.ndarray) -> np.ndarray:
         """theta / scale."""
@@ -196,7 +205,8 @@ class DamperProblem:
     def feasible(self, theta: np.ndarray, tol: float = 1e-6) -> bool:
         """True when theta meets every aggregate limit and the passivity conditions."""
         out = self.evaluate(self.scaled(theta))
-        return bool(np.all(np.array(out[1]) <= 1 + tol) and np.all(np.array(out[2]) >= -tol))
+        return bool(np.all(np.array(out[1]) <= 1 + tol) and np.all(np.array(out[2]) >= -tol)
+                    and np.all(np.asarray(theta) >= self.family.lower))
 
     def value(self, theta: np.ndarray) -> float:
         """Summed objective at theta [m/s^2]."""
@@ -224,7 +234,8 @@ class DamperProblem:
     def _candidates(self, name: str, theta0: np.ndarray) -> list[tuple[str, np.ndarray, str]]:
         sol = self.solver(x0=self.scaled(theta0), **self.bounds())
         status = str(self.solver.stats()["return_status"])
-        theta = np.array(sol["x"]).ravel() * self.family.scale
+        # IPOPT may end a hair outside a bound (relaxed bounds); project back onto them
+        theta = np.maximum(np.array(sol["x"]).ravel() * self.family.scale, self.family.lower)
         return [(f"{name} (start)", np.asarray(theta0, dtype=float), "start"),
                 (f"{name} -> ipopt", theta, status)]
 
@@ -264,10 +275,16 @@ def best_linear(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: Ri
     return prob.optimise([(f"c = {c0:.5g}", np.array([c0]))])
 
 
-def random_starts(family: PolynomialFamily, c_lin: float, count: int, seed: int = 0
+def random_starts(family: PolynomialFamily | TableFamily, c_lin: float, count: int, seed: int = 0
                   ) -> list[tuple[str, np.ndarray]]:
-    """Seeded random passive-looking polynomials near a linear law of coefficient c [N s/m]."""
+    """Seeded random passive laws near a linear law of coefficient c [N s/m].
+
+    Polynomial: softening cubics; table: each segment slope c exp(U(-0.7, 0.7)).
+    """
     rng = np.random.default_rng(seed)
+    if isinstance(family, TableFamily):
+        return [(f"random {k + 1}", c_lin * np.exp(rng.uniform(-0.7, 0.7, family.n)))
+                for k in range(count)]
     lo, hi = family.velocity_range
     v_ref = max(-lo, hi)
     out = []
@@ -298,16 +315,17 @@ class DamperDesign:
 
 
 def design_damper(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
-                  family: PolynomialFamily, paper: DamperLaw, n_random: int = 2,
+                  family: PolynomialFamily | TableFamily, paper: DamperLaw, n_random: int = 2,
                   seed: int = 0) -> DamperDesign:
-    """Best linear, then the optimal polynomial from best linear, ``paper`` and random starts."""
+    """Best linear, then the optimal law from best linear, ``paper`` and random starts."""
     t0 = time.perf_counter()
     lin = best_linear(model, p, scenarios, spec)
     c_best = float(lin.theta[0])
     prob = DamperProblem(model, p, scenarios, spec, family)
     starts = [(f"best linear c = {c_best:.5g}", family.embed(lin.law))]
-    if isinstance(paper, PolynomialDamper) and paper.velocity_range == family.velocity_range \
-            and len(paper.coefficients) <= family.n:
+    if isinstance(family, TableFamily) or (
+            isinstance(paper, PolynomialDamper) and paper.velocity_range == family.velocity_range
+            and len(paper.coefficients) <= family.n):
         starts.append((paper.name, family.embed(paper)))
     starts += random_starts(family, c_best, n_random, seed)
     opt = prob.optimise(starts)

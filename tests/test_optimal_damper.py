@@ -113,3 +113,26 @@ def test_bad_scenarios_exit_2(capsys):
     assert _cli(["optimize", "damper", "--range", "0.1:0.5"]) == 2
     with pytest.raises(UserError):
         parse_scenarios(MODEL, P, [" , "])
+
+
+def test_table_law_beats_best_linear_and_reproduces(tmp_path):
+    from halfcar_opt.law_families import TableFamily
+    from halfcar_opt.ride_problem import RideChannels
+
+    scs = _scenarios(("bump", 5.0), ("sine", 20.0))
+    fam = TableFamily(6, (-0.68, 0.68))
+    spec = RideSpec(force_max=3000.0)
+    d = design_damper(MODEL, P, scs, spec, fam, load_law("paper"), n_random=1)
+    assert d.optimal.feasible
+    assert d.optimal.total <= d.linear.total
+    assert d.optimal.total == pytest.approx(d.nlp_objective, rel=1e-9)
+    law = d.optimal.law
+    assert np.all(np.diff(law.forces) >= 0) and law.force(0.0) == 0.0  # monotone through (0, 0)
+    assert is_passive(law, np.linspace(-2.0, 2.0, 4001))
+    path = tmp_path / "table.toml"
+    law.save(path)
+    again = read_law_file(path)
+    ch = RideChannels(MODEL, P, RideSpec())
+    for sc, score in zip(scs, d.optimal.scenarios, strict=True):
+        run = simulate_law(MODEL, P, again, sc)  # the engine's RK4 simulator, as simulate runs it
+        assert ch.objective_numpy(run.Y, 1 / sc.dt) == pytest.approx(score.objective, rel=1e-10)
