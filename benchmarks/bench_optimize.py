@@ -2,7 +2,7 @@
 
 Writes benchmarks/results/optimize.json and the docs figures. Run from the repo root:
 
-    /work/venv/bin/python benchmarks/bench_optimize.py [--quick]
+    python benchmarks/bench_optimize.py [--quick]
 
 Targets (issue 5): optimize force on a 10 s bump at 1000 intervals < 10 s; optimize damper
 over 8 scenarios < 2 min; a 10,000-run sweep < 60 s.

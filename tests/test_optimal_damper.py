@@ -136,3 +136,23 @@ def test_table_law_beats_best_linear_and_reproduces(tmp_path):
     for sc, score in zip(scs, d.optimal.scenarios, strict=True):
         run = simulate_law(MODEL, P, again, sc)  # the engine's RK4 simulator, as simulate runs it
         assert ch.objective_numpy(run.Y, 1 / sc.dt) == pytest.approx(score.objective, rel=1e-10)
+
+
+def test_cli_table_law_is_monotone_passive_and_reproduced_by_simulate(tmp_path, capsys):
+    """``optimize damper --law table:N`` writes a monotone passive table that ``simulate`` reproduces."""
+    from halfcar_opt.cli import main
+
+    law_file, out_json = tmp_path / "table.toml", tmp_path / "table.json"
+    assert main(["optimize", "damper", "--law", "table:6", "--scenarios", "sine@20", "--duration", "2",
+                 "--dt", "0.01", "--starts", "0", "--out-law", str(law_file), "--json", str(out_json)]) == 0
+    result = json.loads(out_json.read_text())
+    assert result["law"] == "table" and result["objective"]["optimal"] <= result["objective"]["best_linear"] + 1e-9
+    law = read_law_file(law_file)
+    forces = np.array(law.forces)
+    assert np.all(np.diff(forces) >= -1e-9) and is_passive(law, np.linspace(-2, 2, 801))
+    capsys.readouterr()
+    assert main(["simulate", "--road", "sine", "--speed", "20", "--damper", str(law_file), "--integrator", "rk4",
+                 "--dt", "0.01", "--duration", "2"]) == 0
+    line = next(s for s in capsys.readouterr().out.splitlines() if s.startswith("rms_body_acc_m_s2"))
+    assert float(line.split()[-1]) == pytest.approx(result["scenarios"][0]["objective"], rel=1e-3)
+    assert main(["optimize", "damper", "--law", "spline:3"]) == 2

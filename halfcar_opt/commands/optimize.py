@@ -71,6 +71,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--scenarios", action="append", metavar="ROAD@SPEED,...",
                    help="e.g. bump@5,sine@12.5 (repeatable) [default: the seed's bump speeds "
                    "2.5,5,7.5,10 and irregular-road speeds 5,12.5,20,27.5 m/s]")
+    d.add_argument("--law", default="polynomial", metavar="polynomial|table:N",
+                   help="law family: polynomial of --order, or table:N, a piecewise-linear law through "
+                   "(0, 0) with N segments of non-negative slope (monotone and passive by construction) "
+                   "[default polynomial]")
     d.add_argument("--order", type=int, default=7, help="polynomial order [default 7, the seed's]")
     d.add_argument("--range", default=None, metavar="LO:HI",
                    help="valid velocity range [m/s] [default the paper law's, -0.68:0.68]")
@@ -179,7 +183,7 @@ def run_damper(args: argparse.Namespace) -> int:
 
     from halfcar_opt.dampers import load_law
     from halfcar_opt.errors import UserError
-    from halfcar_opt.law_families import PolynomialFamily
+    from halfcar_opt.law_families import PolynomialFamily, TableFamily
     from halfcar_opt.model import load_model
     from halfcar_opt.optimal_damper import design_damper
     from halfcar_opt.optimization_report import markdown_table, plot_laws, write_json
@@ -191,7 +195,13 @@ def run_damper(args: argparse.Namespace) -> int:
     p = model.param_defaults
     spec = ride_spec(args)
     scenarios = parse_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
-    family = PolynomialFamily(args.order, _velocity_range(args.range))
+    kind, _, segments = args.law.partition(":")
+    if kind == "polynomial" and not segments:
+        family = PolynomialFamily(args.order, _velocity_range(args.range))
+    elif kind == "table" and segments.isdigit():
+        family = TableFamily(int(segments), _velocity_range(args.range))
+    else:
+        raise UserError(f"--law {args.law!r}: expected 'polynomial' or 'table:N' (N segments, e.g. table:12)")
     paper = load_law("paper")
     design = design_damper(model, p, scenarios, spec, family, paper, args.starts, args.seed)
     law = design.optimal.law
@@ -201,7 +211,8 @@ def run_damper(args: argparse.Namespace) -> int:
             for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
                                  design.linear.scenarios, strict=True)]
     rows.append(["sum", *objective.values()])
-    print(f"optimize damper: order {family.order} over {list(family.velocity_range)} m/s, "
+    label = f"order {family.order}" if kind == "polynomial" else f"table of {family.n} segments"
+    print(f"optimize damper: {label} over {list(family.velocity_range)} m/s, "
           f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
@@ -224,10 +235,12 @@ def run_damper(args: argparse.Namespace) -> int:
                   args.plot, "optimal passive law against the paper and best linear laws", v_seen)
     if args.json:
         dense_v = np.linspace(*family.velocity_range, 20001)
+        shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
+                 else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
         write_json(args.json, {
-            "objective": objective, "coefficients": list(law.coefficients),
+            "objective": objective, "law": kind, **shape,
             "velocity_range": list(family.velocity_range), "outside": "linear",
-            "order": family.order, "best_linear_c": design.best_linear_c,
+            "best_linear_c": design.best_linear_c,
             "law_file": str(args.out_law), "integrator": "rk4", "spec": spec.describe(),
             "scenarios": [s.scenario.describe() | {"objective": s.objective,
                                                    "paper": pp.objective,
