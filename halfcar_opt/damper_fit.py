@@ -31,13 +31,14 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, signal
 
+from halfcar_opt.damper_fit_options import (
+    CONSTRAINTS,
+    DISPLACEMENT_UNITS,
+    FORCE_UNITS,
+    VELOCITY_UNITS,
+)
 from halfcar_opt.errors import UserError
 from halfcar_opt.recording import Recording, read_recording
-
-VELOCITY_UNITS = {"m/s": 1.0, "cm/s": 1e-2, "mm/s": 1e-3}
-FORCE_UNITS = {"N": 1.0, "kN": 1e3}
-DISPLACEMENT_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
-CONSTRAINTS = ("none", "passive", "monotone", "split")
 
 #: Column names tried, in order and case-insensitively, when a role's column is not given.
 GUESSES: dict[str, tuple[str, ...]] = {

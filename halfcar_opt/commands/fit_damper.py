@@ -29,7 +29,7 @@ def _order(text: str) -> int | None:
 
 def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``damper`` to the sub-parsers of a ``fit`` parser; returns the new parser."""
-    from halfcar_opt.damper_fit import (
+    from halfcar_opt.damper_fit_options import (
         CONSTRAINTS,
         DISPLACEMENT_UNITS,
         FORCE_UNITS,
