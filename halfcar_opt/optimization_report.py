@@ -25,12 +25,13 @@ def _pyplot() -> Any:
 
 
 def _save(fig: Any, path: str | Path) -> None:
+    from halfcar_opt.figures import save_figure
+
     try:
-        fig.savefig(path, dpi=120)
+        save_figure(fig, path, dpi=120)
     except OSError as exc:
-        raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
-    finally:
         _pyplot().close(fig)
+        raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
 
 
 def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
@@ -76,7 +77,6 @@ def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]]
         axes[1, j].axvline(0, color="k", lw=0.5)
         axes[0, j].legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
     _save(fig, path)
 
 
@@ -95,7 +95,6 @@ def plot_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path, title: 
     ax.set_ylabel("damper force F [N]")
     ax.set_title(title)
     ax.legend()
-    fig.tight_layout()
     _save(fig, path)
 
 
@@ -142,5 +141,4 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
         ax.set_xlabel("road holding: RMS dynamic tyre force / static load [-]")
         ax.set_ylabel("comfort J [m/s^2]")
         ax.set_title(f"{road}: Pareto fronts (comfort, road holding, travel)")
-    fig.tight_layout()
     _save(fig, path)

@@ -18,6 +18,7 @@ import numpy as np
 
 from halfcar_opt import prove_truth as pt
 from halfcar_opt.diagnose.candidates import VERDICT_WORDS
+from halfcar_opt.figures import save_figure
 
 
 @dataclass
@@ -158,6 +159,4 @@ def _plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> None:
     ax.set_xlabel("verdict of diagnose")
     ax.set_ylabel("concealed effect (truth)")
     ax.set_title("prove: confusion matrix")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from halfcar_opt.diagnose.pipeline import Diagnosis
+from halfcar_opt.figures import save_figure
 
 
 def _nrmse(d: Diagnosis, res) -> dict:
@@ -83,7 +84,6 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
         ax.set_ylabel(name, fontsize=7)
     np.atleast_1d(axes)[-1].set_xlabel("t [s]")
     fig.suptitle("baseline residual (dotted: 3x noise floor; shaded: located windows)")
-    fig.tight_layout()
     figs.append(("residual_time.png", fig))
     # residual against the conditioning variable that gave it away
     if loc.conditioning:
@@ -95,7 +95,6 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
         ax.set_xlabel(key)
         ax.set_ylabel(f"residual {data.channels[k_ch]}")
         ax.set_title(f"residual against {key} (eta^2 {loc.conditioning[key]['eta2']:.2f})")
-        fig.tight_layout()
         figs.append(("residual_conditioning.png", fig))
     # before/after overlays on the worst window
     after = v.after or d.baseline
@@ -111,7 +110,6 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     np.atleast_1d(axes)[0].legend(fontsize=7, loc="upper right")
     np.atleast_1d(axes)[-1].set_xlabel("t [s]")
     fig.suptitle(f"before/after ({v.effect})")
-    fig.tight_layout()
     figs.append(("overlay.png", fig))
     # spectra
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -121,11 +119,9 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     ax.set_xlabel("f [Hz]")
     ax.set_ylabel("residual PSD / noise floor")
     ax.legend(fontsize=6)
-    fig.tight_layout()
     figs.append(("residual_spectra.png", fig))
     for name, fig in figs:
-        fig.savefig(folder / name, dpi=100)
-        plt.close(fig)
+        save_figure(fig, folder / name, dpi=100)
     spec_name = None
     if v.chosen is not None and v.chosen.spec_path is not None:
         spec_name = "augmented_spec.toml"
