@@ -303,23 +303,3 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
         return CsvRoad(path)
     raise UserError(f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') "
                     "and no such CSV file")
-
-
-def wheel_inputs(road: Road, speed: float, wheelbase: float, t: Any,
-                 lib: ModuleType = numpy) -> dict[str, Any]:
-    """Road under each tyre at time t [s] for forward speed [m/s] and wheelbase l_1 + l_2 [m].
-
-    Returns heights [m] and their time derivatives [m/s]: front w(V t), rear w(V t - wheelbase).
-    """
-    if not (math.isfinite(speed) and speed > 0):
-        raise UserError(f"speed must be a finite number > 0 m/s, got {speed!r}")
-    if not (math.isfinite(wheelbase) and wheelbase >= 0):
-        raise UserError(f"wheelbase must be a finite number >= 0 m, got {wheelbase!r}")
-    x_front = speed * t
-    x_rear = speed * t - wheelbase
-    return {
-        "road_front": road.height(x_front, lib),
-        "road_rear": road.height(x_rear, lib),
-        "road_front_dot": speed * road.slope(x_front, lib),
-        "road_rear_dot": speed * road.slope(x_rear, lib),
-    }

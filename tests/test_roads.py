@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from derive import SPEC_DIR
 from halfcar_opt.errors import UserError
+from halfcar_opt.excitation import RoadExcitation
+from halfcar_opt.model import load_model
 from halfcar_opt.roads import (
     ISO_CLASS_GD,
     BumpRoad,
@@ -18,8 +21,12 @@ from halfcar_opt.roads import (
     ISO8608Road,
     SineRoad,
     parse_road,
-    wheel_inputs,
 )
+
+
+@pytest.fixture(scope="module")
+def halfcar():
+    return load_model("halfcar")
 
 
 def _casadi_eval(road, xs):
@@ -173,32 +180,44 @@ def test_unknown_road_and_missing_file():
         CsvRoad("/nonexistent/road.csv")
 
 
-def test_wheel_inputs_rear_delay_and_derivatives():
+def test_road_inputs_rear_delay(halfcar):
     road = BumpRoad()
-    speed, wheelbase = 5.0, 2.3
+    speed = 5.0
+    p = halfcar.params()
+    wheelbase = p[halfcar.param_names.index("l_1")] + p[halfcar.param_names.index("l_2")]
+    excitation = RoadExcitation(halfcar, road)
     t = np.linspace(0.0, 3.0, 301)
-    inputs = wheel_inputs(road, speed, wheelbase, t)
-    np.testing.assert_allclose(inputs["road_front"], road.height(speed * t))
-    np.testing.assert_allclose(inputs["road_rear"], road.height(speed * t - wheelbase))
+    front, rear = excitation.values(t, speed, p)
+    np.testing.assert_allclose(front, road.height(speed * t))
+    np.testing.assert_allclose(rear, road.height(speed * t - wheelbase))
     # rear sees the front's profile wheelbase/speed later
-    i_front = int(np.argmax(inputs["road_front"]))
-    i_rear = int(np.argmax(inputs["road_rear"]))
-    assert t[i_rear] - t[i_front] == pytest.approx(wheelbase / speed, abs=0.011)
-    h = 1e-6
-    num = (road.height(speed * (t + h)) - road.height(speed * (t - h))) / (2 * h)
-    np.testing.assert_allclose(inputs["road_front_dot"], num, atol=1e-6)
-    ts = casadi.SX.sym("t")
-    sym = wheel_inputs(road, speed, wheelbase, ts, lib=casadi)
-    fun = casadi.Function("u", [ts], [sym["road_rear"], sym["road_rear_dot"]])
-    r, rd = fun(1.5)
-    assert float(r) == pytest.approx(road.height(speed * 1.5 - wheelbase))
-    assert float(rd) == pytest.approx(speed * road.slope(speed * 1.5 - wheelbase))
+    assert t[int(np.argmax(rear))] - t[int(np.argmax(front))] == pytest.approx(wheelbase / speed, abs=0.011)
+    ts, ps = casadi.SX.sym("t"), casadi.SX.sym("p", halfcar.np)
+    fun = casadi.Function("u", [ts, ps], [excitation.casadi(ts, speed, ps)])
+    assert float(fun(1.5, p)[1]) == pytest.approx(road.height(speed * 1.5 - wheelbase))
+
+
+def test_road_rate_inputs_are_the_time_derivative(tmp_path):
+    """A spec with tyre damping takes road_dot = V w'(V t) as an input (analytic slope)."""
+    text = (SPEC_DIR / "quartercar.toml").read_text()
+    text = text.replace('g = { value = 9.81', 'c_t = { value = 100.0, unit = "N*s/m" }\ng = { value = 9.81', 1)
+    text = text.replace('force = "k_t*d"', 'force = "k_t*d + c_t*v"', 1)
+    spec = tmp_path / "quartercar_tyre_damping.toml"
+    spec.write_text(text)
+    model = load_model(spec)
+    assert model.inputs == ["road", "road_dot"]
+    road, speed, h = SineRoad(), 12.0, 1e-6
+    t = np.linspace(0.0, 2.0, 201)
+    w, w_dot = RoadExcitation(model, road).values(t, speed, model.params())
+    numeric = (road.height(speed * (t + h)) - road.height(speed * (t - h))) / (2 * h)
+    np.testing.assert_allclose(w, road.height(speed * t))
+    np.testing.assert_allclose(w_dot, numeric, atol=1e-6)
 
 
 @pytest.mark.parametrize("speed", [0.0, -1.0, float("nan")])
-def test_wheel_inputs_bad_speed(speed):
+def test_road_inputs_bad_speed(halfcar, speed):
     with pytest.raises(UserError, match="speed"):
-        wheel_inputs(BumpRoad(), speed, 2.3, 0.0)
+        RoadExcitation(halfcar, BumpRoad()).values(np.zeros(1), speed, halfcar.params())
 
 
 def test_describe_is_json_ready():
