@@ -21,6 +21,7 @@ from halfcar_opt.integrators import SimResult, Simulator
 from halfcar_opt.metrics import rms, settling_time, welch_psd
 from halfcar_opt.model import Model, load_model
 from halfcar_opt.roads import BumpRoad, SineRoad
+from halfcar_opt.scenario import default_duration
 from halfcar_opt.system import ClosedLoop
 
 BUMP_SPEEDS = (2.5, 5.0, 7.5, 10.0)
@@ -30,7 +31,6 @@ DAMPERS = ("linear", "paper")
 DT = 1e-3
 IRREGULAR_DURATION = 13.0
 RMS_WINDOW_START = 3.0
-BUMP_AFTER = 3.0
 SETTLING_BAND = 0.05  # fraction of the bump height, on body displacement
 PHASE_CHECK_SEED = 1
 CHECK_SPEED = 12.0  # m/s, where the RK4 sweep is checked against CVODES
@@ -92,7 +92,7 @@ def _bump_runs(study: PaperStudy, model: Model, p: np.ndarray, progress: Callabl
     """One CVODES simulator per law on the slowest run's grid; faster runs are cut to length."""
     bump = study.bump_road
     L = float(wheelbase(model, p))
-    durations = {v: (bump.bump_position + 2 * bump.bump_width + L) / v + BUMP_AFTER for v in BUMP_SPEEDS}
+    durations = {v: default_duration(bump, v, model, p) for v in BUMP_SPEEDS}
     t = _grid(max(durations.values()))
     rows = []
     for name, law in study.laws.items():

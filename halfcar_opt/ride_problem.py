@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.errors import UserError
-from halfcar_opt.excitation import RoadExcitation
+from halfcar_opt.excitation import RoadExcitation, wheelbase
 from halfcar_opt.integrators import SimResult, Simulator
 from halfcar_opt.law_families import LawFamily
 from halfcar_opt.metrics import iso2631_wk_sos
@@ -86,9 +86,7 @@ def make_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
     road = parse_road(road_text)
     if t_end is None:
         if isinstance(road, BumpRoad):
-            wb = float(np.sum([p[model.param_names.index(n)] for n in ("l_1", "l_2")
-                               if n in model.param_names]))
-            t_end = (road.bump_position + road.bump_width + wb) / speed + BUMP_SETTLE
+            t_end = (road.bump_position + road.bump_width + float(wheelbase(model, p))) / speed + BUMP_SETTLE
         else:
             t_end = DEFAULT_DURATION
     if not (math.isfinite(t_end) and t_end >= 2 * dt):
