@@ -109,34 +109,20 @@ class Model:
         return self._solve_static(p)
 
     def _solve_static(self, p: np.ndarray) -> np.ndarray:
-        q = np.zeros(self.nq)
+        return self._newton_rest(p, np.zeros(self.nu), np.zeros(self.nq))
+
+    def _newton_rest(self, p: np.ndarray, u: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Coordinates [m, rad] where the accelerations vanish at rest under inputs ``u`` (Newton)."""
+        acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
+        tol = 1e-10 * (1 + np.max(np.abs(acc)))
         for _ in range(100):
-            r = np.array(self._static_fun(q, p)).ravel()
-            if np.max(np.abs(r)) < 1e-10 * (1 + np.max(np.abs(self._static_scale(p)))):
+            if np.max(np.abs(acc)) < tol:
                 return q
-            jac = np.array(self._static_jac(q, p))
-            step = np.linalg.lstsq(jac, -r, rcond=None)[0]
-            q = q + step
+            q = q + np.linalg.lstsq(jac, -acc.ravel(), rcond=None)[0]
+            acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
         raise UserError(f"model '{self.name}': no static equilibrium found (Newton did not converge "
-                        f"from q = 0; residual {np.max(np.abs(r)):.3g}); check the springs and gravity")
-
-    @cached_property
-    def _static_fun(self) -> ca.Function:
-        q, p = ca.SX.sym("q", self.nq), ca.SX.sym("p", self.np)
-        return ca.Function("static", [q, p], [ca.vertcat(*self.module.static_residual(q, p, ca))])
-
-    @cached_property
-    def _static_jac(self) -> ca.Function:
-        q, p = ca.SX.sym("q", self.nq), ca.SX.sym("p", self.np)
-        r = ca.vertcat(*self.module.static_residual(q, p, ca))
-        return ca.Function("static_jac", [q, p], [ca.jacobian(r, q)])
-
-    def _static_scale(self, p: np.ndarray) -> np.ndarray:
-        return np.array(self._static_fun(np.zeros(self.nq), p)).ravel()
-
-    def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
-        """Full state at rest at static equilibrium."""
-        return np.concatenate([self.equilibrium(p), np.zeros(self.nq)])
+                        f"from q = {np.round(q, 6).tolist()} under inputs {np.asarray(u).tolist()}; "
+                        f"largest acceleration {np.max(np.abs(acc)):.3g}); check the springs and gravity")
 
     @cached_property
     def _rest_newton(self) -> ca.Function:
@@ -152,15 +138,11 @@ class Model:
         """
         u = np.array(u, dtype=float)
         u[[i for i, n in enumerate(self.inputs) if n.endswith("_dot")]] = 0.0
-        q = self.equilibrium(p)
-        for _ in range(50):
-            acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
-            if np.max(np.abs(acc)) < 1e-12:
-                break
-            q = q - np.linalg.solve(jac, acc.ravel())
-        else:
-            raise UserError(f"model '{self.name}': no rest state found under the initial inputs {u.tolist()}")
-        return np.concatenate([q, np.zeros(self.nq)])
+        return np.concatenate([self._newton_rest(p, u, self.equilibrium(p)), np.zeros(self.nq)])
+
+    def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
+        """Full state at rest at static equilibrium."""
+        return np.concatenate([self.equilibrium(p), np.zeros(self.nq)])
 
     def output_offset(self, p: np.ndarray) -> np.ndarray:
         """Output values at static equilibrium (zero where the output is reported absolute)."""
