@@ -38,6 +38,7 @@ from halfcar_opt.damper_fit_options import (
     VELOCITY_UNITS,
 )
 from halfcar_opt.errors import UserError
+from halfcar_opt.metrics import rms
 from halfcar_opt.recording import Recording, read_recording
 
 #: Column names tried, in order and case-insensitively, when a role's column is not given.
@@ -255,7 +256,7 @@ def rmse_r2(force: np.ndarray, predicted: np.ndarray) -> tuple[float, float]:
     resid = force - predicted
     sst = float(np.sum((force - force.mean()) ** 2))
     r2 = 1.0 - float(np.sum(resid**2)) / sst if sst > 0 else math.nan
-    return float(np.sqrt(np.mean(resid**2))), r2
+    return rms(resid), r2
 
 
 def linear_average(v: np.ndarray, f: np.ndarray) -> float:
@@ -396,7 +397,7 @@ def cross_validate_order(
         for k in range(folds):
             test = fold_of == k
             coef = fit_polynomial(v[~test], f[~test], order)
-            errs.append(float(np.sqrt(np.mean((f[test] - np.polyval(coef, v[test])) ** 2))))
+            errs.append(rms(f[test] - np.polyval(coef, v[test])))
         means.append(float(np.mean(errs)))
         ses.append(float(np.std(errs, ddof=1) / np.sqrt(folds)))
     best = int(np.argmin(means))
@@ -793,7 +794,7 @@ def validate(result: DamperFit, bench: BenchData) -> None:
         rmse, r2 = rmse_r2(bench.force, predicted)
         lo, hi = model.velocity_range
         inside = (bench.velocity >= lo) & (bench.velocity <= hi)
-        rmse_in = (float(np.sqrt(np.mean((bench.force - predicted)[inside] ** 2)))
+        rmse_in = (rms((bench.force - predicted)[inside])
                    if inside.any() else math.nan)
         result.validation[model.name] = {"rmse": rmse, "r2": r2,
                                          "share_outside_range": float(1 - inside.mean()),

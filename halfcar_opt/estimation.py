@@ -47,6 +47,7 @@ from scipy.optimize import lsq_linear
 from halfcar_opt.errors import UserError
 from halfcar_opt.excitation import SampledExcitation
 from halfcar_opt.integrators import Simulator, rk4_step
+from halfcar_opt.metrics import rms
 from halfcar_opt.recording import Recording
 from halfcar_opt.system import ClosedLoop
 
@@ -134,10 +135,6 @@ def noise_level(y: np.ndarray, max_order: int = 4) -> float:
     levels = [math.sqrt(np.mean(np.diff(y, k) ** 2) / math.comb(2 * k, k))
               for k in range(1, max_order + 1) if y.size > k + 1]
     return float(min(levels)) if levels else 0.0
-
-
-def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
 
 
 class _ShootingProblem:
@@ -458,7 +455,7 @@ class Estimator:
             scored_from = self.options.init_samples
         Ysim = _simulate_channels(sim, self.channels, p, x0)
         err = (Y - Ysim)[:, scored_from:]
-        rmse = {c: _rms(err[i]) for i, c in enumerate(self.channels)}
+        rmse = {c: rms(err[i]) for i, c in enumerate(self.channels)}
         nrmse = {c: rmse[c] / max(float(np.std(Y[i, scored_from:])), 1e-300)
                  for i, c in enumerate(self.channels)}
         return WindowScore(name, start, stop, sim.t, Y, Ysim, scored_from, np.asarray(x0), rmse,
@@ -494,7 +491,7 @@ class Estimator:
         for pass_ in range(2 if reweight else 1):
             if pass_:
                 res = Y - _simulate_channels(sim, self.channels, p_hat, nodes[:, 0])
-                sigma = {c: (sigma[c] if c in noise else max(_rms(res[i]), 1e-300))
+                sigma = {c: (sigma[c] if c in noise else max(rms(res[i]), 1e-300))
                          for i, c in enumerate(self.channels)}
             weights = 1.0 / np.array([sigma[c] for c in self.channels])
             data = _segments(self.fit_problem, sim, Y, weights, p)
