@@ -97,8 +97,7 @@ class RoadExcitation(Excitation):
 
     def symbolic_values(self, t: np.ndarray, speed: float, p: Any, p_value: np.ndarray) -> Any:
         row = ca.DM(np.asarray(t, dtype=float)[None, :])
-        return ca.vertcat(*(v if isinstance(v, ca.MX | ca.SX) else ca.DM(np.broadcast_to(v, row.shape))
-                            for v in self._signal(row, speed, p, ca)))
+        return ca.vertcat(*(v + ca.DM.zeros(*row.shape) for v in self._signal(row, speed, p, ca)))
 
 
 class SampledExcitation(Excitation):
