@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from halfcar_opt import prove_truth as pt
-from halfcar_opt.diagnose.candidates import VERDICT_WORDS
+from halfcar_opt.diagnose.candidates import REGISTRY, VERDICT_WORDS
 from halfcar_opt.figures import save_figure
 
 
@@ -31,37 +31,22 @@ class Case:
 
 
 def cases(rng: np.random.Generator, energy: float) -> list[Case]:
-    """One record per class of CONVENTIONS §3, effects sized to change the global fit modestly.
+    """One record per class of CONVENTIONS §3: ``none``, ``parameter_error`` and every candidate
+    effect of the registry, switched on in the truth simulator by its entry's truth switch
+    (effects sized to change the global fit modestly).
 
     ``energy`` [J] is the energy the nominal front damper dissipates over the record (for fade).
     """
     nom = dict(pt.NOMINAL)
-
-    def tc(effect, **ep):
-        return pt.TruthCase(effect, params=dict(nom), effect_params=ep)
-
     c_err = dict(nom, c_r=nom["c_r"] * 1.3)
-    return [
-        Case("none", tc("none")),
-        Case("parameter_error", pt.TruthCase("parameter_error", params=c_err), ("c_damper_rear", c_err["c_r"])),
-        Case("coulomb_friction", tc("coulomb_friction", Fc=30.0), ("Fc_damper_front", 30.0)),
-        Case("bump_stop", tc("bump_stop", k_bs=3 * nom["k_f"], gap=0.035), ("gc_spring_front", 0.035)),
-        Case("tyre_liftoff", tc("tyre_liftoff", liftoff=1.0)),
-        Case("mount_compliance", tc("mount_compliance", k_m=1.5e5), ("km_damper_front", 1.5e5)),
-        Case("asymmetric_damping", tc("asymmetric_damping", asym=0.4), ("dc_damper_front", -0.4 * nom["c_f"])),
-        Case("progressive_spring", tc("progressive_spring", k3=2.0e6), ("k3_spring_front", 2.0e6)),
-        Case("tyre_damping", tc("tyre_damping", c_t=300.0), ("ct_tyre_front", 300.0)),
-        Case("hysteresis", tc("hysteresis", F_h=40.0, sigma_h=40.0 / 0.002), ("Fh_damper_front", 40.0)),
-        Case("unmodelled_mode", tc("unmodelled_mode", m_e=60.0, k_e=60.0 * (2 * np.pi * 12) ** 2,
-                                   c_e=2 * 0.1 * np.sqrt(60.0 ** 2 * (2 * np.pi * 12) ** 2), l_e=0.9),
-             ("m_x", 60.0)),
-        Case("time_varying_damping", tc("time_varying_damping", beta=np.log(1 / 0.75) / max(energy, 1e-9))),
-        Case("sensor_delay", pt.TruthCase("sensor_delay", params=dict(nom),
-                                          delay={c: 0.006 for c in pt.CHANNELS if "acc" in c}),
-             ("delay_body_acc_front", 0.006)),
-        Case("sensor_offset", pt.TruthCase("sensor_offset", params=dict(nom), bias={"defl_rear": 0.0015},
-                                           gain={"body_acc_rear": 1.06}), ("bias_defl_rear", 0.0015)),
-    ]
+    out = [Case("none", pt.TruthCase("none", params=dict(nom))),
+           Case("parameter_error", pt.TruthCase("parameter_error", params=c_err), ("c_damper_rear", c_err["c_r"]))]
+    for effect in REGISTRY.values():
+        sw = effect.truth(nom, energy)
+        truth = pt.TruthCase(effect.name, params=dict(nom), effect_params=dict(sw.effect_params),
+                             delay=dict(sw.delay), bias=dict(sw.bias), gain=dict(sw.gain))
+        out.append(Case(effect.name, truth, sw.recover))
+    return out
 
 
 def make_records(out: Path, duration: float, fs: float, seed: int) -> list[tuple[Case, Path]]:

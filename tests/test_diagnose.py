@@ -82,7 +82,7 @@ def test_sindy_fallback_finds_quadratic_damping():
     for t in terms.values():
         assert t["coefficient"] == pytest.approx(c2, rel=0.1)
         assert t["unit"] == "N/((m/s)^2)"
-    assert d.verdict.effect == "none" and d.verdict.confidence == "low"  # no §3 word has this form
+    assert d.verdict.effect == "other"  # no named §3 effect has this form: CONVENTIONS §3 "other"
     assert np.mean(d.verdict.after.nrmse(d.data.val)) < 0.5 * np.mean(d.verdict.before.nrmse(d.data.val))
 
 

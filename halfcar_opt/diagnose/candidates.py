@@ -10,6 +10,11 @@ added parameters to fit with their start values and scales.
 
 Element effects act at every element of the relevant type (each damper, each spring, each
 tyre) with their own parameters, so an effect at one corner fits as a near-zero value elsewhere.
+
+:data:`REGISTRY` is the one catalogue: per effect its §3 word, the element type it acts on, its
+builder, its evidence rule (the residual signature that points to it, in the spec's element
+names) and its truth switch in ``prove``'s independent simulator.  Adding an effect is one
+builder, one evidence rule and one :class:`Effect` entry here, plus its tests.
 """
 
 from __future__ import annotations
@@ -23,14 +28,10 @@ import numpy as np
 
 from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper
 from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm, PortState
+from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.specedit import add_parameter, clone, two_point_elements
 from halfcar_opt.errors import UserError
 
-#: Candidate effects in catalogue order (CONVENTIONS §3, without none and parameter_error).
-EFFECTS = ("coulomb_friction", "bump_stop", "tyre_liftoff", "mount_compliance",
-           "asymmetric_damping", "progressive_spring", "tyre_damping", "hysteresis",
-           "unmodelled_mode", "time_varying_damping", "sensor_delay", "sensor_offset")
-VERDICT_WORDS = ("none", "parameter_error", *EFFECTS)
 DRIFT_INPUT = "drift_time"
 
 
@@ -348,31 +349,144 @@ def sensor_offset(base: dict[str, Any], ctx: Context) -> Augmentation:
     return Augmentation("sensor_offset", clone(base), free, measurement=terms, where=list(ctx.channels))
 
 
-BUILDERS: dict[str, Callable[[dict[str, Any], Context], Augmentation]] = {
-    "coulomb_friction": coulomb_friction,
-    "bump_stop": bump_stop,
-    "tyre_liftoff": tyre_liftoff,
-    "mount_compliance": mount_compliance,
-    "asymmetric_damping": asymmetric_damping,
-    "progressive_spring": progressive_spring,
-    "tyre_damping": tyre_damping,
-    "hysteresis": hysteresis,
-    "unmodelled_mode": unmodelled_mode,
-    "time_varying_damping": time_varying_damping,
-    "sensor_delay": sensor_delay,
-    "sensor_offset": sensor_offset,
-}
+# -- evidence rules: the residual signature that points to an effect --------------------------
+#: What the pipeline's motion variables are, in words (prefix of the variable name -> phrase).
+VARIABLE_WORDS = {"d_": "deflection", "v_": "deflection rate", "sign_v_": "sign of the deflection rate",
+                  "load_": "tyre load"}
 
 
-def applicable(base: dict[str, Any], effect: str) -> bool:
-    """Whether the spec has the elements an effect acts on."""
-    need = {"coulomb_friction": "damper", "asymmetric_damping": "damper", "hysteresis": "damper",
-            "time_varying_damping": "damper", "mount_compliance": "damper",
-            "bump_stop": "spring", "progressive_spring": "spring",
-            "tyre_liftoff": "tyre", "tyre_damping": "tyre"}.get(effect)
-    if need is None:
-        return True
-    names = two_point_elements(base, need)
-    if effect == "mount_compliance":
-        return any(_damper_coefficient(base, e) for e in names)
-    return bool(names)
+def _best(loc: ResidualAnalysis, prefix: str, where: list[str], key: str) -> tuple[float, str, str]:
+    """Largest ``key`` of the conditioning variables ``prefix + element`` over the ``where``
+    elements: (value, element, channel); (0, '', '') when none was analysed."""
+    cond = loc.conditioning
+    items = [(cond[prefix + e][key], e, loc.analysed[cond[prefix + e]["channel"]])
+             for e in where if prefix + e in cond]
+    return max(items) if items else (0.0, "", "")
+
+
+def _eta(prefix: str, text: str) -> Callable[[ResidualAnalysis, list[str]], dict]:
+    """Evidence from the correlation ratio of the residual with a motion variable of ``where``."""
+    def rule(loc: ResidualAnalysis, where: list[str]) -> dict:
+        s, e, ch = _best(loc, prefix, where, "eta2")
+        what = f"the {VARIABLE_WORDS[prefix]} of {e}" if e else f"the {VARIABLE_WORDS[prefix]} (not analysed)"
+        return {"strength": s, "signature": f"{ch or 'the'} residual {text} {what} (eta^2 {s:.2f})"}
+    return rule
+
+
+def _tail(prefix: str, text: str) -> Callable[[ResidualAnalysis, list[str]], dict]:
+    """Evidence from the residual power in the 5% largest values of a motion variable of ``where``
+    (``text``: where, in words, e.g. 'in the 5% largest deflections')."""
+    def rule(loc: ResidualAnalysis, where: list[str]) -> dict:
+        s, e, ch = _best(loc, prefix, where, "tail_power_ratio")
+        if not e:
+            return {"strength": 0.0, "signature": f"no {VARIABLE_WORDS[prefix]} analysed"}
+        return {"strength": (s - 1) / 10, "signature": f"{ch} residual power {s:.1f}x larger {text} of {e}"}
+    return rule
+
+
+def _band(loc: ResidualAnalysis, where: list[str]) -> dict:
+    """Evidence from the residual spectrum: the band that stands highest above the noise floor."""
+    band = loc.bands[0] if loc.bands else None
+    text = (f"residual spectrum above the noise in {band['f0']:.3g}-{band['f1']:.3g} Hz, peak "
+            f"{loc.peak_frequency:.3g} Hz" if band else "no band above the noise")
+    return {"strength": (band["excess"] / 100) if band else 0.0, "signature": text}
+
+
+def _drift(loc: ResidualAnalysis, where: list[str]) -> dict:
+    s = loc.conditioning.get("time", {}).get("eta2", 0.0)
+    return {"strength": s, "signature": f"residual changes along the record (eta^2 on time {s:.2f})"}
+
+
+def _lag(loc: ResidualAnalysis, where: list[str]) -> dict:
+    name, worst = max(loc.input_correlation.items(), key=lambda kv: abs(kv[1]["max_abs_rho"]),
+                      default=("", {}))
+    rho = worst.get("max_abs_rho", 0.0)
+    return {"strength": abs(rho),
+            "signature": f"{worst.get('channel') or 'the'} residual correlates with input {name or '-'} "
+                         f"at lag {worst.get('lag', 0)} samples (rho {rho:.2f})"}
+
+
+def _sensor(loc: ResidualAnalysis, where: list[str]) -> dict:
+    return {"strength": 0.0, "signature": f"per-channel bias and gain of {', '.join(where)}"}
+
+
+# -- the registry ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TruthSwitch:
+    """How ``prove``'s independent simulator switches an effect on (:class:`prove_truth.TruthCase`
+    fields), and the fitted parameter whose recovery is scored (name, true value)."""
+
+    effect_params: dict[str, float] = field(default_factory=dict)
+    delay: dict[str, float] = field(default_factory=dict)
+    bias: dict[str, float] = field(default_factory=dict)
+    gain: dict[str, float] = field(default_factory=dict)
+    recover: tuple[str, float] | None = None
+
+
+@dataclass(frozen=True)
+class Effect:
+    """One word of CONVENTIONS §3 as a diagnosis candidate.
+
+    ``acts_on``: element type it augments (None: the whole model or the sensors); ``build``:
+    baseline spec data + :class:`Context` -> :class:`Augmentation`; ``evidence``: residual
+    analysis + the augmented elements -> ``{"strength", "signature"}``; ``truth``: nominal
+    half-car parameters and the energy the nominal front damper dissipates over a record [J]
+    -> its :class:`TruthSwitch`; ``needs``: an extra applicability test on the spec data.
+    """
+
+    name: str
+    acts_on: str | None
+    build: Callable[[dict[str, Any], Context], Augmentation]
+    evidence: Callable[[ResidualAnalysis, list[str]], dict]
+    truth: Callable[[dict[str, float], float], TruthSwitch]
+    needs: Callable[[dict[str, Any]], bool] | None = None
+
+    def applies(self, base: dict[str, Any]) -> bool:
+        """Whether the spec has the elements this effect acts on."""
+        if self.acts_on is not None and not two_point_elements(base, self.acts_on):
+            return False
+        return self.needs is None or self.needs(base)
+
+
+def _mode_truth(nom: dict[str, float], energy: float) -> TruthSwitch:
+    m, f = 60.0, 12.0
+    k = m * (2 * np.pi * f) ** 2
+    return TruthSwitch({"m_e": m, "k_e": k, "c_e": 2 * 0.1 * np.sqrt(k * m), "l_e": 0.9}, recover=("m_x", m))
+
+
+_ENTRIES = (
+    Effect("coulomb_friction", "damper", coulomb_friction, _eta("sign_v_", "steps with"),
+           lambda nom, E: TruthSwitch({"Fc": 30.0}, recover=("Fc_damper_front", 30.0))),
+    Effect("bump_stop", "spring", bump_stop, _tail("d_", "in the 5% largest deflections"),
+           lambda nom, E: TruthSwitch({"k_bs": 3 * nom["k_f"], "gap": 0.035}, recover=("gc_spring_front", 0.035))),
+    Effect("tyre_liftoff", "tyre", tyre_liftoff, _tail("load_", "at the 5% most extreme tyre loads"),
+           lambda nom, E: TruthSwitch({"liftoff": 1.0})),
+    Effect("mount_compliance", "damper", mount_compliance, _band,
+           lambda nom, E: TruthSwitch({"k_m": 1.5e5}, recover=("km_damper_front", 1.5e5)),
+           needs=lambda base: any(_damper_coefficient(base, e) for e in two_point_elements(base, "damper"))),
+    Effect("asymmetric_damping", "damper", asymmetric_damping, _eta("v_", "depends on"),
+           lambda nom, E: TruthSwitch({"asym": 0.4}, recover=("dc_damper_front", -0.4 * nom["c_f"]))),
+    Effect("progressive_spring", "spring", progressive_spring, _tail("d_", "in the 5% largest deflections"),
+           lambda nom, E: TruthSwitch({"k3": 2.0e6}, recover=("k3_spring_front", 2.0e6))),
+    Effect("tyre_damping", "tyre", tyre_damping, _band,
+           lambda nom, E: TruthSwitch({"c_t": 300.0}, recover=("ct_tyre_front", 300.0))),
+    Effect("hysteresis", "damper", hysteresis, _band,
+           lambda nom, E: TruthSwitch({"F_h": 40.0, "sigma_h": 40.0 / 0.002}, recover=("Fh_damper_front", 40.0))),
+    Effect("unmodelled_mode", None, unmodelled_mode, _band, _mode_truth),
+    Effect("time_varying_damping", "damper", time_varying_damping, _drift,
+           lambda nom, E: TruthSwitch({"beta": np.log(1 / 0.75) / max(E, 1e-9)})),
+    Effect("sensor_delay", None, sensor_delay, _lag,
+           lambda nom, E: TruthSwitch(delay={c: 0.006 for c in ("body_acc_front", "body_acc_rear",
+                                                                "wheel_acc_front", "wheel_acc_rear")},
+                                      recover=("delay_body_acc_front", 0.006))),
+    Effect("sensor_offset", None, sensor_offset, _sensor,
+           lambda nom, E: TruthSwitch(bias={"defl_rear": 0.0015}, gain={"body_acc_rear": 1.06},
+                                      recover=("bias_defl_rear", 0.0015))),
+)
+#: The candidate effects by §3 word, in catalogue order.
+REGISTRY: dict[str, Effect] = {e.name: e for e in _ENTRIES}
+EFFECTS = tuple(REGISTRY)
+#: §3 words with no candidate: ``free_play`` (not built yet) and ``other`` (the sparse-regression
+#: formula that no word covers).
+UNBUILT_WORDS = ("free_play", "other")
+VERDICT_WORDS = ("none", "parameter_error", *EFFECTS, *UNBUILT_WORDS)

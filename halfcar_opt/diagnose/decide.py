@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam
-from halfcar_opt.diagnose.locate import Location
+from halfcar_opt.diagnose.candidates import REGISTRY
+from halfcar_opt.diagnose.fitting import FitData, FreeParam, PlantFit
+from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.sindy import coefficient_unit, formula
 
 PENALTY = 0.002
@@ -36,8 +37,8 @@ class Verdict:
     summary: str
     parameters: dict[str, dict] = field(default_factory=dict)
     chosen: object | None = None
-    before: FitResult | None = None
-    after: FitResult | None = None
+    before: PlantFit | None = None
+    after: PlantFit | None = None
     confidence: str = "high"
     fallback: dict | None = None
 
@@ -46,49 +47,17 @@ def _mse(data: FitData, Y: np.ndarray) -> np.ndarray:
     return np.mean((data.Y - Y)[:, data.val] ** 2, axis=1)
 
 
-def evidence(effect: str, loc: Location, where: list[str]) -> dict:
-    """The residual signature that points to ``effect`` (strength in [0, 1+] and a phrase)."""
-    cond = loc.conditioning
-
-    def best(prefix: str, key: str = "eta2") -> tuple[float, str]:
-        items = [(v[key], k) for k, v in cond.items() if k.startswith(prefix)]
-        return max(items) if items else (0.0, "")
-
-    if effect == "coulomb_friction":
-        s, k = best("sign_v_")
-        return {"strength": s, "signature": f"residual steps with the sign of {k[7:] or 'v'} (eta^2 {s:.2f})"}
-    if effect == "asymmetric_damping":
-        s, k = best("v_")
-        return {"strength": s, "signature": f"residual depends on deflection velocity {k[2:]} (eta^2 {s:.2f})"}
-    if effect in ("progressive_spring", "bump_stop"):
-        s, k = best("d_spring", "tail_power_ratio") if any(c.startswith("d_spring") for c in cond) else best("d_", "tail_power_ratio")
-        return {"strength": (s - 1) / 10, "signature": f"residual power {s:.1f}x larger in the 5% largest deflections of {k[2:]}"}
-    if effect == "tyre_liftoff":
-        s, k = best("load_", "tail_power_ratio")
-        return {"strength": (s - 1) / 10, "signature": f"residual power {s:.1f}x larger at extreme tyre load ({k[5:]})"}
-    if effect == "time_varying_damping":
-        s = cond.get("time", {}).get("eta2", 0.0)
-        return {"strength": s, "signature": f"residual changes along the record (eta^2 on time {s:.2f})"}
-    if effect in ("tyre_damping", "mount_compliance", "unmodelled_mode", "hysteresis"):
-        band = loc.bands[0] if loc.bands else None
-        text = (f"residual spectrum above the noise in {band['f0']:.3g}-{band['f1']:.3g} Hz, peak "
-                f"{loc.peak_frequency:.3g} Hz" if band else "no band above the noise")
-        return {"strength": (band["excess"] / 100) if band else 0.0, "signature": text}
-    if effect == "sensor_delay":
-        worst = max(loc.input_correlation.values(), key=lambda v: abs(v["max_abs_rho"]), default={})
-        return {"strength": abs(worst.get("max_abs_rho", 0.0)),
-                "signature": f"residual correlates with input at lag {worst.get('lag', 0)} samples "
-                             f"(rho {worst.get('max_abs_rho', 0.0):.2f})"}
-    if effect == "sensor_offset":
-        return {"strength": 0.0, "signature": "per-channel bias and gain"}
-    return {"strength": 0.0, "signature": ""}
+def evidence(effect: str, loc: ResidualAnalysis, where: list[str]) -> dict:
+    """The residual signature that points to ``effect`` (strength in [0, 1+] and a phrase naming
+    the spec's elements), by the effect's rule in :data:`~.candidates.REGISTRY`."""
+    return REGISTRY[effect].evidence(loc, where)
 
 
-def _noise(data: FitData, loc: Location) -> np.ndarray:
+def _noise(data: FitData, loc: ResidualAnalysis) -> np.ndarray:
     return np.array([loc.noise_std[c] ** 2 for c in data.channels])
 
 
-def _score(cf, data: FitData, baseline: FitResult, loc: Location) -> None:
+def _score(cf, data: FitData, baseline: PlantFit, loc: ResidualAnalysis) -> None:
     """Set ``cf.score`` (validation MSE reduction minus the parameter penalty) and
     ``cf.excess_removed`` (share of the baseline's validation error above the noise removed)."""
     if cf.result is None:
@@ -104,17 +73,17 @@ def _accepted(cf) -> bool:
     return cf.score >= ACCEPT and cf.excess_removed >= EXCESS_SHARE
 
 
-def unexplained(data: FitData, baseline: FitResult, loc: Location) -> float:
+def unexplained(data: FitData, baseline: PlantFit, loc: ResidualAnalysis) -> float:
     """Mean over channels of the baseline's validation MSE over the noise variance, minus one."""
     return float(np.mean(_mse(data, baseline.Y) / np.maximum(_noise(data, loc), 1e-300) - 1))
 
 
-def decide_fallback(data: FitData, baseline: FitResult, verdict: Verdict, found, refit, loc: Location) -> Verdict:
+def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, refit, loc: ResidualAnalysis) -> Verdict:
     """The verdict after the sparse regression ``found`` (and the nonlinear ``refit`` of its terms).
 
     The formula is reported when its refit passes the same validation test as a named candidate;
-    the verdict word is then the §3 word of its leading term, or ``none`` with confidence
-    ``low`` when no named effect has that form (the formula says what was found).
+    the verdict word is then the §3 word of its leading term, or ``other`` (CONVENTIONS §3:
+    physics outside the list, the formula reported with it) when no named effect has that form.
     """
     info = {"method": "sindy (STLSQ on output sensitivities)", "formula": None, "terms": [],
             "val_gain_linearised": found.gain, "path": found.path}
@@ -137,24 +106,23 @@ def decide_fallback(data: FitData, baseline: FitResult, verdict: Verdict, found,
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
     named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
-             "no effect of CONVENTIONS §3 has this form, so the verdict word is 'none' with low "
-             "confidence: the residual is not noise, read the formula")
+             "no effect of CONVENTIONS §3 has this form, so the verdict word is 'other': the "
+             "residual is not noise, read the formula")
     summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
                f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "
                f"the validation NRMSE {before:.4f} -> {info['val_nrmse']:.4f}; {named}.")
     params = {q: {"value": res.values[q], "stderr": res.stderr.get(q, float("nan"))} for _, _, q, _, _ in found.kept}
-    return Verdict(word or "none", summary, params, refit, baseline, res,
-                   "medium" if word else "low", info)
+    return Verdict(word or "other", summary, params, refit, baseline, res, "medium", info)
 
 
-def _param_table(res: FitResult, names: list[str], derived: dict[str, float] | None = None) -> dict:
+def _param_table(res: PlantFit, names: list[str], derived: dict[str, float] | None = None) -> dict:
     out = {n: {"value": res.values[n], "stderr": res.stderr.get(n, float("nan"))} for n in names}
     for n, v in (derived or {}).items():
         out[n] = {"value": v, "stderr": float("nan"), "derived": True}
     return out
 
 
-def decide(data: FitData, nominal: FitResult, baseline: FitResult, fits: list, loc: Location,
+def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc: ResidualAnalysis,
            base_free: list[FreeParam]) -> Verdict:
     """Score and rank ``fits`` in place; return the verdict."""
     for cf in fits:

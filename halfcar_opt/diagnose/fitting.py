@@ -250,7 +250,7 @@ class Plant:
 
 
 @dataclass
-class FitResult:
+class PlantFit:
     """A fit: full parameter vector, the fitted ones with standard errors, prediction and scores."""
 
     plant: Plant
@@ -300,7 +300,7 @@ def autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:
 
 
 def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.ndarray,
-        *, max_iter: int = 25, tol: float = 1e-7) -> FitResult:
+        *, max_iter: int = 25, tol: float = 1e-7) -> PlantFit:
     """Bounded Levenberg-Marquardt on the scaled residuals over ``mask``; FD Jacobian in one call."""
     data = plant.data
     idx = [plant.param_names.index(f.name) for f in free]
@@ -355,7 +355,7 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
         J = _jacobian(plant, free, full(z), z, Y, mask, w)
     values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
     stderr = _stderr(J, r, scale, data, Y, mask, [f.name for f in free])
-    return FitResult(plant, full(z), list(free), values, stderr, Y, cost, it, converged)
+    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged)
 
 
 def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:

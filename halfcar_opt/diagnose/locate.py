@@ -26,8 +26,14 @@ NOISE_BAND = (0.6, 0.95)
 
 
 @dataclass
-class Location:
-    """The residual analysis of one fit (all quantities SI; ratios dimensionless)."""
+class ResidualAnalysis:
+    """The residual analysis of one fit (all quantities SI; ratios dimensionless).
+
+    ``analysed``: every channel analysed (conditioning ``channel`` indices point into it);
+    ``channels``: those whose residual stands above the noise floor.
+    """
+
+    analysed: list[str]
 
     noise_std: dict[str, float]
     excess: dict[str, float]
@@ -224,7 +230,7 @@ def _input_correlation(R: np.ndarray, mask: np.ndarray, channels: list[str],
 
 def locate(t: np.ndarray, Y: np.ndarray, Yhat: np.ndarray, channels: list[str], mask: np.ndarray,
            inputs: dict[str, np.ndarray], variables: dict[str, np.ndarray],
-           window_s: float = 0.5) -> Location:
+           window_s: float = 0.5) -> ResidualAnalysis:
     """Analyse the residual ``Y - Yhat`` on ``mask`` (see module docstring)."""
     fs = 1.0 / float(t[1] - t[0])
     R = Y - Yhat
@@ -239,7 +245,8 @@ def locate(t: np.ndarray, Y: np.ndarray, Yhat: np.ndarray, channels: list[str], 
     n_win = max(round(window_s * fs), 16)
     windows, score = _windows(t, R, sigma, mask, channels, n_win)
     bands, peak, spectra = _bands(Rm, sigma, channels, fs)
-    return Location(
+    return ResidualAnalysis(
+        analysed=list(channels),
         noise_std=dict(zip(channels, sigma.tolist(), strict=True)),
         excess=excess,
         channels=located,

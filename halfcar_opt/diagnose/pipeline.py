@@ -21,8 +21,8 @@ from halfcar_opt.diagnose.decide import (
     evidence,
     unexplained,
 )
-from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam, Plant, channel_nrmse, fit
-from halfcar_opt.diagnose.locate import Location, locate
+from halfcar_opt.diagnose.fitting import FitData, FreeParam, Plant, PlantFit, channel_nrmse, fit
+from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
 from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
 from halfcar_opt.diagnose.specedit import model_of, read_spec_data
 from halfcar_opt.errors import UserError
@@ -38,7 +38,7 @@ class CandidateFit:
 
     effect: str
     aug: cands.Augmentation
-    result: FitResult | None
+    result: PlantFit | None
     spec_path: Path | None
     val_nrmse: np.ndarray | None
     val_mse: np.ndarray | None
@@ -55,9 +55,9 @@ class Diagnosis:
 
     data: FitData
     base_spec: Path
-    nominal: FitResult
-    baseline: FitResult
-    location: Location
+    nominal: PlantFit
+    baseline: PlantFit
+    location: ResidualAnalysis
     variables: dict[str, np.ndarray]
     candidates: list[CandidateFit]
     verdict: Verdict
@@ -262,10 +262,11 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
     x0 = {n: baseline.value(n) for n in plant.x0_names}
     fits = []
     for effect in effects or list(cands.EFFECTS):
-        if not cands.applicable(base_data, effect):
+        entry = cands.REGISTRY[effect]
+        if not entry.applies(base_data):
             continue
         say(f"candidate {effect}")
-        fits.append(_fit_candidate(cands.BUILDERS[effect](base_data, ctx), ctx, base_free, x0, data, sub))
+        fits.append(_fit_candidate(entry.build(base_data, ctx), ctx, base_free, x0, data, sub))
         fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
     verdict = decide(data, nominal, baseline, fits, loc, free)
     if verdict.effect in ("none", "parameter_error") and unexplained(data, baseline, loc) >= FALLBACK_EXCESS:
@@ -276,7 +277,7 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
                      time.perf_counter() - start)
 
 
-def _fallback(base_data: dict, ctx: cands.Context, baseline: FitResult, base_free: list[FreeParam],
+def _fallback(base_data: dict, ctx: cands.Context, baseline: PlantFit, base_free: list[FreeParam],
               x0: dict[str, float], data: FitData, sub: int) -> tuple[SindyResult, CandidateFit | None]:
     """Sparse regression, the nonlinear refit of its terms, and one more refit without the terms
     whose refitted coefficient is within two standard errors of zero."""

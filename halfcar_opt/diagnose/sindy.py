@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from halfcar_opt.diagnose.candidates import Augmentation, Context, add_parallel
-from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam, Plant, sensitivities
+from halfcar_opt.diagnose.fitting import FitData, FreeParam, Plant, PlantFit, sensitivities
 from halfcar_opt.diagnose.specedit import add_parameter, clone, model_of
 
 #: Validation penalty per library term kept (share of the baseline's scaled mean square).
@@ -67,7 +67,7 @@ def library(stats) -> list[Term]:
 
 
 @dataclass
-class Location:
+class LibrarySite:
     """Where extra force terms act: the elements between one pair of points."""
 
     name: str
@@ -81,8 +81,8 @@ class Location:
 class SindyResult:
     """The sparse formula: kept terms per location with (linearised) coefficients and scores."""
 
-    locations: list[Location]
-    kept: list[tuple[Location, Term, str, float, float]]  # location, term, parameter, coefficient,
+    locations: list[LibrarySite]
+    kept: list[tuple[LibrarySite, Term, str, float, float]]  # location, term, parameter, coefficient,
     # share of the explained (linearised) residual
     gain: float  # validation reduction of the scaled mean square (linearised)
     path: list[dict]
@@ -147,7 +147,7 @@ def spec_units(data: dict) -> tuple[str, str]:
     return length, "N"
 
 
-def _locations(base: dict, ctx: Context) -> list[Location]:
+def _locations(base: dict, ctx: Context) -> list[LibrarySite]:
     groups: dict[tuple[str, str], list[str]] = {}
     for name, e in base.get("elements", {}).items():
         if e.get("type") in ("spring", "damper", "tyre") and name in ctx.elements:
@@ -155,7 +155,7 @@ def _locations(base: dict, ctx: Context) -> list[Location]:
     out = []
     for names in groups.values():
         terms = library(_merged(ctx, names))
-        out.append(Location("/".join(names), names, ctx.elements[names[0]].d0, terms,
+        out.append(LibrarySite("/".join(names), names, ctx.elements[names[0]].d0, terms,
                             [f"sx{k}_{names[0]}" for k in range(len(terms))]))
     return out
 
@@ -167,7 +167,7 @@ def _merged(ctx: Context, names: list[str]):
                    max(ctx.elements[n].force_scale for n in names))
 
 
-def _add_location(data: dict, loc: Location, terms: list[Term], params: list[str],
+def _add_location(data: dict, loc: LibrarySite, terms: list[Term], params: list[str],
                   units: tuple[str, str]) -> None:
     d0 = f"d0x_{loc.elements[0]}"
     add_parameter(data, d0, loc.d0, units[0], f"static deflection at {loc.name} (fixed)")
@@ -192,7 +192,7 @@ def stlsq(A: np.ndarray, b: np.ndarray, keep: np.ndarray, threshold: float, iter
     return x
 
 
-def sparse_regression(base: dict, ctx: Context, baseline: FitResult, base_free: list[FreeParam],
+def sparse_regression(base: dict, ctx: Context, baseline: PlantFit, base_free: list[FreeParam],
                       x0: dict[str, float], data: FitData, sub: int) -> SindyResult:
     """Regress the baseline residual on the library at every location (see module docstring)."""
     locs = _locations(base, ctx)
@@ -253,7 +253,7 @@ def sparse_regression(base: dict, ctx: Context, baseline: FitResult, base_free: 
     return SindyResult(locs, kept, float(gain), path, units)
 
 
-def _probe(ctx: Context, loc: Location, term: Term) -> float:
+def _probe(ctx: Context, loc: LibrarySite, term: Term) -> float:
     """A finite-difference step for a term's coefficient: 1e-4 of the location's force scale
     at the term's typical size."""
     s = _merged(ctx, loc.elements)

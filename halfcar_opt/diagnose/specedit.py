@@ -1,4 +1,4 @@
-"""Spec augmentation as data: read a spec's TOML into dicts, edit, write TOML text, derive it.
+"""Spec augmentation as data: read a spec's TOML into dicts, edit, write it (:mod:`derive.spec_writer`), derive it.
 
 Augmented specs go through the same reader, Lagrange derivation and code generation as any
 user spec (:func:`halfcar_opt.model.load_model` on a written file); nothing is patched by hand.
@@ -8,20 +8,14 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import json
-import math
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from derive.spec import resolve_spec_path
+from derive.spec_writer import spec_to_toml
 from halfcar_opt.errors import UserError
 from halfcar_opt.model import Model, cache_dir, load_model
-
-#: Tables whose entries are written as ``[table.entry]`` sections (the rest as inline tables).
-_SECTION_TABLES = ("bodies", "elements")
-_ORDER = ("model", "parameters", "coordinates", "inputs", "points", "bodies", "gravity",
-          "elements", "outputs")
 
 
 def read_spec_data(spec: str | Path) -> tuple[dict[str, Any], Path]:
@@ -38,43 +32,9 @@ def read_spec_data(spec: str | Path) -> tuple[dict[str, Any], Path]:
         raise UserError(f"{path}: TOML syntax error: {exc}") from None
 
 
-def _value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"cannot write non-finite number {v} to a spec")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
-    if isinstance(v, list):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def to_toml(data: dict[str, Any], header: str = "") -> str:
-    """TOML text for spec data (the subset the spec format uses)."""
-    lines = [f"# {h}" for h in header.splitlines()] if header else []
-    keys = [k for k in _ORDER if k in data] + [k for k in data if k not in _ORDER]
-    for key in keys:
-        table = data[key]
-        if key in _SECTION_TABLES:
-            for name, entry in table.items():
-                lines += ["", f"[{key}.{name}]"]
-                lines += [f"{k} = {_value(v)}" for k, v in entry.items()]
-        else:
-            lines += ["", f"[{key}]"]
-            lines += [f"{k} = {_value(v)}" for k, v in table.items()]
-    return "\n".join(lines) + "\n"
-
-
 def write_spec(data: dict[str, Any], header: str = "", folder: Path | None = None) -> Path:
     """Write spec data to a content-addressed file in the cache (or ``folder``); returns the path."""
-    text = to_toml(data, header)
+    text = spec_to_toml(data, header)
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     out = folder or cache_dir() / "diagnose_specs"
     out.mkdir(parents=True, exist_ok=True)
