@@ -17,7 +17,6 @@ TOML file (``[damper]`` table, see docs/dampers.md).
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 import warnings
@@ -31,6 +30,7 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
+from derive.spec_writer import toml_table
 from halfcar_opt.errors import UserError
 
 OUTSIDE_RULES = ("linear", "hold", "formula")
@@ -239,9 +239,9 @@ class DamperLaw(ABC):
 
     def save(self, path: str | Path, meta: Mapping[str, Any] | None = None) -> None:
         """Write the law as a TOML file; ``meta`` (flat: scalars, strings, lists) goes to ``[meta]``."""
-        text = "[damper]\n" + _toml_table(self.to_dict())
+        text = "[damper]\n" + toml_table(self.to_dict())
         if meta:
-            text += "\n[meta]\n" + _toml_table(dict(meta))
+            text += "\n[meta]\n" + toml_table(dict(meta))
         Path(path).write_text(text, encoding="utf-8")
 
 
@@ -369,28 +369,6 @@ _TYPE_KEYS = {
 }
 _REQUIRED = {"linear": ("c",), "polynomial": ("coefficients", "velocity_range"),
              "table": ("velocity", "force")}
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)  # a JSON string is a TOML basic string
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} to TOML: {value!r}")
-
-
-def _toml_table(table: Mapping[str, Any]) -> str:
-    return "".join(f"{key} = {_toml_value(value)}\n" for key, value in table.items())
 
 
 def _is_number(x: Any) -> bool:
