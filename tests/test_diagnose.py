@@ -111,6 +111,32 @@ def test_silverbox_names_the_progressive_spring():
     assert d.verdict.parameters["k3_spring"]["value"] == pytest.approx(3.79, rel=0.03)
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not SILVERBOX.exists(), reason="Silverbox data not present")
+def test_silverbox_parameter_from_zero_is_named_with_its_share(monkeypatch):
+    """The shipped oscillator spec (k3 = 0 by default): the refit moves k3 from zero to the cubic
+    stiffness, and the summary names it by value, standard error and share of the improvement."""
+    from halfcar_opt.diagnose.report import to_json
+    from halfcar_opt.recording import read_recording
+
+    rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"})
+    for c in ("u", "y"):
+        rec.channels[c] = rec.channels[c] - rec.channels[c].mean()
+    rec = rec.window(66.6, 208.73)
+    monkeypatch.setattr(pipeline, "FALLBACK_EXCESS", np.inf)  # the verdict of the refit alone
+    d = diagnose(rec, "oscillator", None, est_window=(66.6, 173.2), val_window=(173.2, 208.73), effects=[])
+    assert d.verdict.effect == "parameter_error"
+    k3 = to_json(d)["verdict"]["parameters"]["k3"]
+    assert k3["nominal"] == 0 and k3["relative_change"] is None
+    assert k3["value"] == pytest.approx(3.79, rel=0.02)  # fit model with the cubic spec: 3.7906
+    assert 0 < k3["stderr"] < 0.01 * k3["value"] and k3["stderr_status"] == "ok"
+    assert 0.2 < k3["share"] < 1 and k3["val_nrmse_reset"] > 10 * np.mean(d.baseline.nrmse(d.data.val))
+    shares = [p["share"] for p in d.verdict.parameters.values()]
+    assert shares == sorted(shares, reverse=True) and sum(shares) <= 1 + 1e-9
+    assert f"k3 0 -> {k3['value']:.4g} ± {k3['stderr']:.2g} V/V^3 (from zero" in d.verdict.summary
+    assert f"{100 * k3['share']:.0f}% of the improvement" in d.verdict.summary
+
+
 def test_bad_input_messages():
     long = _record(pt.TruthCase("none"), T=4.0)
     with pytest.raises(UserError, match="too short"):

@@ -5,7 +5,8 @@ against the baseline refit, minus a penalty per added parameter.  A candidate is
 its score clears :data:`ACCEPT` *and* it removes at least :data:`EXCESS_SHARE` of the baseline's
 validation error above the noise floor; otherwise the verdict is ``parameter_error`` when the
 refit of the spec's own parameters explained a clear nominal misfit (a parameter moved by more
-than :data:`PARAM_CHANGE` and by more than three standard errors), else ``none``.
+than three standard errors, and by more than :data:`PARAM_CHANGE` relative or carrying at least
+:data:`SHARE_MIN` of the improvement: see :func:`parameter_changes`), else ``none``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from halfcar_opt.diagnose.candidates import REGISTRY
-from halfcar_opt.diagnose.fitting import FitData, FreeParam, PlantFit
+from halfcar_opt.diagnose.fitting import (
+    FitData,
+    FreeParam,
+    PlantFit,
+    channel_nrmse,
+    estimate_entry,
+    format_estimate,
+)
 from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.sindy import coefficient_unit, formula
 
@@ -23,6 +31,9 @@ PENALTY = 0.002
 ACCEPT = 0.02
 EXCESS_SHARE = 0.2
 PARAM_CHANGE = 0.05
+#: Share of the refit's improvement above which a parameter is named even when its relative
+#: change is small or undefined (a parameter moving from zero).
+SHARE_MIN = 0.05
 NOMINAL_GAIN = 0.05
 #: Validation mean square over the noise variance, minus one, above which the sparse-regression
 #: fallback runs when no named effect is accepted (the channel threshold of :mod:`.locate`).
@@ -96,13 +107,14 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
         verdict.fallback = info
         return verdict
     res = refit.result
-    kept = [(lo.name, t, res.values[q], res.stderr.get(q, float("nan")), share)
+    kept = [(lo.name, t, res.values[q], res.stderr.get(q, np.inf), share)
             for lo, t, q, _, share in found.kept]
     info.update(formula=formula([k[:4] for k in kept], found.units), val_nrmse=float(np.mean(refit.val_nrmse)),
                 score=refit.score,
-                terms=[{"location": lo, "term": t.name, "coefficient": v, "stderr": se,
+                terms=[{"location": lo, "term": t.name, "coefficient": v,
+                        **{k: e for k, e in res.estimate(q).items() if k != "value"},
                         "unit": coefficient_unit(t, found.units), "effect": t.effect, "share": share}
-                       for lo, t, v, se, share in kept])
+                       for (lo, t, v, _, share), (_, _, q, _, _) in zip(kept, found.kept, strict=True)])
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
     named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
@@ -111,15 +123,61 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
     summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
                f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "
                f"the validation NRMSE {before:.4f} -> {info['val_nrmse']:.4f}; {named}.")
-    params = {q: {"value": res.values[q], "stderr": res.stderr.get(q, float("nan"))} for _, _, q, _, _ in found.kept}
+    params = {q: res.estimate(q) for _, _, q, _, _ in found.kept}
     return Verdict(word or "other", summary, params, refit, baseline, res, "medium", info)
 
 
 def _param_table(res: PlantFit, names: list[str], derived: dict[str, float] | None = None) -> dict:
-    out = {n: {"value": res.values[n], "stderr": res.stderr.get(n, float("nan"))} for n in names}
+    out = {n: res.estimate(n) for n in names}
     for n, v in (derived or {}).items():
-        out[n] = {"value": v, "stderr": float("nan"), "derived": True}
+        out[n] = {**estimate_entry(v, None, "derived from the fitted parameters"), "derived": True}
     return out
+
+
+def parameter_changes(data: FitData, nominal: PlantFit, baseline: PlantFit,
+                      base_free: list[FreeParam]) -> dict[str, dict]:
+    """What each refitted spec parameter did, by name, most important first.
+
+    Per parameter: nominal and fitted value (with its checked standard error), the absolute change
+    and, when the nominal value is not zero, the relative one; the validation NRMSE (mean over
+    channels) of the baseline with this one parameter reset to its nominal value, and ``share``:
+    its increase over the baseline's NRMSE as a fraction of the sum over all parameters (how much
+    of the improvement nominal -> refit this parameter carries; shares add up to 1).
+    """
+    plant = baseline.plant
+    units = dict(zip(plant.model.param_names, plant.model.param_units, strict=True))
+    if not base_free:
+        return {}
+    P = np.repeat(baseline.p[:, None], len(base_free), axis=1)
+    for j, f in enumerate(base_free):
+        P[plant.param_names.index(f.name), j] = f.init
+    try:
+        Ys = plant.simulate_many(P)
+    except (RuntimeError, ValueError):
+        Ys = [np.full_like(baseline.Y, np.nan)] * len(base_free)
+    e_b = float(np.mean(baseline.nrmse(data.val)))
+    e_n = float(np.mean(nominal.nrmse(data.val)))
+    reset = np.array([float(np.mean(channel_nrmse(data.Y, Y, data.val))) for Y in Ys])
+    # a reset that diverges counts as the nominal model's whole error
+    up = np.clip(np.where(np.isfinite(reset), reset, max(e_n, e_b)) - e_b, 0.0, None)
+    share = up / up.sum() if up.sum() > 0 else np.zeros_like(up)
+    out = {}
+    for f, r, sh in zip(base_free, reset, share, strict=True):
+        v = baseline.values[f.name]
+        out[f.name] = {**baseline.estimate(f.name), "unit": units.get(f.name, ""), "nominal": f.init,
+                       "change": v - f.init, "relative_change": (v - f.init) / f.init if f.init else None,
+                       "val_nrmse_reset": float(r) if np.isfinite(r) else None, "share": float(sh)}
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]["share"]))
+
+
+def _change_text(n: str, c: dict) -> str:
+    """``k3 0 -> 3.79 ± 0.003 V/V^3 (from zero; 71% of the improvement, ...)``."""
+    size = "from zero" if c["relative_change"] is None else (
+        "to zero" if c["value"] == 0 else f"{100 * c['relative_change']:+.1f}%")
+    reset = ("diverges with it reset" if c["val_nrmse_reset"] is None else
+             f"validation NRMSE {c['val_nrmse_reset']:.4f} with it reset")
+    return (f"{n} {c['nominal']:.4g} -> {format_estimate(c)} {c['unit']} ({size}, change {c['change']:+.4g}; "
+            f"{100 * c['share']:.0f}% of the improvement: {reset})")
 
 
 def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc: ResidualAnalysis,
@@ -135,7 +193,7 @@ def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc
         params = _param_table(best.result, names, derived)
         before = float(np.mean(baseline.nrmse(data.val)))
         after = float(np.mean(best.val_nrmse))
-        main = ", ".join(f"{n} = {p['value']:.4g} ± {p['stderr']:.2g}" for n, p in list(params.items())[:4])
+        main = ", ".join(f"{n} = {format_estimate(p)}" for n, p in list(params.items())[:4])
         summary = (f"{best.effect.replace('_', ' ')} at {', '.join(best.aug.where)}: {main}; validation "
                    f"NRMSE {before:.4f} -> {after:.4f} ({100 * best.score:.1f}% of the validation MSE "
                    f"explained after the parameter penalty). Evidence: {best.evidence.get('signature', '')}.")
@@ -144,21 +202,17 @@ def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc
     mse_b, noise = _mse(data, baseline.Y), _noise(data, loc)
     mse_n = _mse(data, nominal.Y)
     gain = float(np.mean((mse_n - mse_b) / mse_n))
-    moved = {}
-    for f in base_free:
-        v = baseline.values[f.name]
-        se = baseline.stderr.get(f.name, np.inf)
-        rel = (v - f.init) / f.init if f.init else 0.0
-        if abs(rel) > PARAM_CHANGE and abs(v - f.init) > 3 * se:
-            moved[f.name] = {"value": v, "stderr": se, "nominal": f.init, "relative_change": rel}
+    changes = parameter_changes(data, nominal, baseline, base_free)
+    moved = {n: c for n, c in changes.items()
+             if c["stderr"] is not None and abs(c["change"]) > 3 * c["stderr"]
+             and ((c["relative_change"] is not None and abs(c["relative_change"]) > PARAM_CHANGE)
+                  or c["share"] >= SHARE_MIN)}
     if gain >= NOMINAL_GAIN and moved:
-        order = sorted(moved, key=lambda n: -abs(moved[n]["relative_change"]))
-        text = ", ".join(f"{n} {100 * moved[n]['relative_change']:+.1f}% ({moved[n]['nominal']:.4g} -> "
-                         f"{moved[n]['value']:.4g} ± {moved[n]['stderr']:.2g})" for n in order)
+        text = ", ".join(_change_text(n, c) for n, c in moved.items())
         summary = (f"the structure fits; parameter values are off: {text}. Refitting them lowers the "
                    f"validation NRMSE from {np.mean(nominal.nrmse(data.val)):.4f} to "
                    f"{np.mean(baseline.nrmse(data.val)):.4f}; no candidate of the catalogue improves it further.")
-        return Verdict("parameter_error", summary, {n: moved[n] for n in order}, None, nominal, baseline)
+        return Verdict("parameter_error", summary, moved, None, nominal, baseline)
     excess = float(np.mean(mse_b / np.maximum(noise, 1e-300) - 1))
     confidence = "high" if excess < 1.0 else "low"
     summary = (f"nothing missing: after refitting the spec's parameters the validation residual is "

@@ -251,7 +251,10 @@ class Plant:
 
 @dataclass
 class PlantFit:
-    """A fit: full parameter vector, the fitted ones with standard errors, prediction and scores."""
+    """A fit: full parameter vector, the fitted ones with standard errors, prediction and scores.
+
+    ``stderr``: by fitted name, ``inf`` where not valid; ``stderr_reasons`` says why.
+    """
 
     plant: Plant
     p: np.ndarray
@@ -262,6 +265,7 @@ class PlantFit:
     cost: float
     iterations: int
     converged: bool
+    stderr_reasons: dict[str, str] = field(default_factory=dict)
 
     @property
     def residual(self) -> np.ndarray:
@@ -274,6 +278,10 @@ class PlantFit:
 
     def value(self, name: str) -> float:
         return float(self.p[self.plant.param_names.index(name)])
+
+    def estimate(self, name: str) -> dict:
+        """The fitted parameter ``name`` as an :func:`estimate_entry` (standard error checked)."""
+        return estimate_entry(self.values[name], self.stderr.get(name), self.stderr_reasons.get(name))
 
 
 def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -354,8 +362,8 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
     if free:
         J = _jacobian(plant, free, full(z), z, Y, mask, w)
     values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
-    stderr = _stderr(J, r, scale, data, Y, mask, [f.name for f in free])
-    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged)
+    stderr, reasons = _stderr(J, r, free, init + scale * z, data, Y, mask)
+    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged, reasons)
 
 
 def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
@@ -390,17 +398,83 @@ def _jacobian(plant: Plant, free: Sequence[FreeParam], p: np.ndarray, z: np.ndar
     return np.nan_to_num(cols)
 
 
-def _stderr(J: np.ndarray, r: np.ndarray, scale: np.ndarray, data: FitData, Y: np.ndarray,
-            mask: np.ndarray, names: list[str]) -> dict[str, float]:
-    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time."""
-    if not names:
-        return {}
+#: Largest condition number of the column-normalised Jacobian (finite-difference columns,
+#: about 1e-6 relative accuracy) whose directions still give a standard error.
+COND_SE = 1e6
+#: A standard error below this fraction of the parameter's size (or scale) is numerical noise.
+SE_FLOOR = 1e-12
+
+
+def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, scales: np.ndarray,
+                    bounds: Sequence[tuple[float, float]]) -> dict[str, str]:
+    """Why a parameter's Gauss-Newton standard error is not valid, by name (valid ones absent).
+
+    ``J``: residual Jacobian (rows: residuals, columns: ``names``); a parameter is *at bound*
+    when its value sits on ``bounds``, *not identifiable* when its column is zero or it takes
+    part in a direction of the column-normalised ``J`` whose singular value is below
+    ``1/COND_SE`` of the largest (the data fix only a combination of the parameters named).
+    """
+    reasons: dict[str, str] = {}
+    for n, v, sc, (lo, hi) in zip(names, values, scales, bounds, strict=True):
+        tol = 1e-9 * max(abs(v), sc, 1e-300)
+        if (np.isfinite(lo) and v <= lo + tol) or (np.isfinite(hi) and v >= hi - tol):
+            reasons[n] = f"at bound ({lo:g}, {hi:g}): the error of an unconstrained optimum does not apply"
+    norms = np.linalg.norm(J, axis=0) if J.size else np.zeros(len(names))
+    dead = ~np.isfinite(norms) | (norms <= 1e-12 * max(float(np.nanmax(norms, initial=0.0)), 1e-300))
+    for n in np.array(names)[dead]:
+        reasons.setdefault(str(n), "not identifiable: no effect on the fitted channels")
+    live = np.flatnonzero(~dead)
+    if live.size > 1:
+        _, sv, Vt = np.linalg.svd(J[:, live] / norms[live], full_matrices=False)
+        for k in np.flatnonzero(sv < sv[0] / COND_SE):
+            group = [names[live[j]] for j in np.flatnonzero(np.abs(Vt[k]) > 0.2)]
+            cond = sv[0] / max(sv[k], 1e-300)
+            for n in group:
+                reasons.setdefault(n, f"not identifiable: the data fix only a combination of "
+                                      f"{', '.join(group)} (condition number {cond:.1e})")
+    return reasons
+
+
+def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.ndarray,
+            data: FitData, Y: np.ndarray, mask: np.ndarray) -> tuple[dict[str, float], dict[str, str]]:
+    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time, and the
+    reasons of those that are not valid (their error is ``inf``; see :func:`stderr_validity`)."""
+    if not free:
+        return {}, {}
+    names = [f.name for f in free]
+    scale = np.array([f.scale for f in free])
     n, k = J.shape
     s2 = float(r @ r) / max(n - k, 1)
     tau = np.mean([autocorrelation_time(row[mask]) for row in (data.Y - Y)])
-    try:
-        cov = np.linalg.pinv(J.T @ J) * s2 * tau
+    reasons = stderr_validity(J, names, values, scale, [(f.lower, f.upper) for f in free])
+    d = np.linalg.norm(J, axis=0)
+    d[~(d > 0)] = 1.0
+    try:  # in column-normalised variables: the parameters' scales do not limit the precision
+        Jn = J / d
+        cov = np.linalg.pinv(Jn.T @ Jn) / np.outer(d, d) * s2 * tau
+        se = scale * np.sqrt(np.maximum(np.diag(cov), 0))
     except np.linalg.LinAlgError:
-        return dict.fromkeys(names, float("nan"))
-    se = scale * np.sqrt(np.maximum(np.diag(cov), 0))
-    return dict(zip(names, se.tolist(), strict=True))
+        se = np.full(k, np.inf)
+        for nm in names:
+            reasons.setdefault(nm, "not identifiable: the Jacobian has no pseudo-inverse")
+    for nm, e, v, sc in zip(names, se, values, scale, strict=True):
+        if nm not in reasons and not (np.isfinite(e) and e > SE_FLOOR * max(abs(v), sc)):
+            reasons[nm] = (f"not identifiable: a standard error of {e:.1e} is below the numerical "
+                           f"resolution of the fit ({SE_FLOOR:g} relative)")
+    return ({nm: (np.inf if nm in reasons else float(e)) for nm, e in zip(names, se, strict=True)},
+            reasons)
+
+
+def estimate_entry(value: float, stderr: float | None, reason: str | None = None) -> dict:
+    """A fitted value for a report: ``value``, ``stderr`` (None when not valid) and
+    ``stderr_status`` ("ok" or why the standard error is not given)."""
+    ok = reason is None and stderr is not None and bool(np.isfinite(stderr))
+    return {"value": float(value), "stderr": float(stderr) if ok else None,
+            "stderr_status": "ok" if ok else (reason or "not available")}
+
+
+def format_estimate(entry: dict, digits: int = 4) -> str:
+    """``3.79 ± 0.003`` or ``3.79 (standard error: at bound ...)`` for an :func:`estimate_entry`."""
+    if entry.get("stderr") is not None:
+        return f"{entry['value']:.{digits}g} ± {entry['stderr']:.2g}"
+    return f"{entry['value']:.{digits}g} (no standard error: {entry['stderr_status']})"

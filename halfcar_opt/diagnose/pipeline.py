@@ -261,7 +261,7 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
     base_free = [FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
     fits = []
-    for effect in effects or list(cands.EFFECTS):
+    for effect in cands.EFFECTS if effects is None else effects:
         entry = cands.REGISTRY[effect]
         if not entry.applies(base_data):
             continue

@@ -41,15 +41,14 @@ def to_json(d: Diagnosis) -> dict:
                     "confidence": v.confidence, "sindy": v.fallback},
         "location": d.location.to_json(),
         "candidates": [{"effect": c.effect, "score": c.score, "where": c.aug.where,
-                        "parameters": ({n: {"value": c.result.values[n], "stderr": c.result.stderr.get(n)}
-                                        for n in (f.name for f in c.aug.free)} if c.result else {}),
+                        "parameters": ({n: c.result.estimate(n) for n in (f.name for f in c.aug.free)}
+                                       if c.result else {}),
                         "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
                         "excess_removed": getattr(c, "excess_removed", None),
                         "evidence": c.evidence, "seconds": c.seconds, "error": c.error}
                        for c in d.candidates],
         "fit": {"nominal": _nrmse(d, d.nominal), "baseline": _nrmse(d, d.baseline),
-                "baseline_parameters": {n: {"value": d.baseline.values[n], "stderr": d.baseline.stderr[n]}
-                                        for n in d.baseline.values},
+                "baseline_parameters": {n: d.baseline.estimate(n) for n in d.baseline.values},
                 "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
         "seconds": d.seconds,
