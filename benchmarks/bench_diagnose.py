@@ -10,10 +10,10 @@ import time
 
 import numpy as np
 
-from halfcar_opt import prove_truth as pt
-from halfcar_opt.dampers import load_law
+from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.pipeline import diagnose
-from halfcar_opt.recording import Recording
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.recording import Recording
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ step over the same sampled road inputs, storing every state:
 - exported C: ``halfcar_step`` in a loop (a timing driver written here, linked to the export),
   built with the export's Makefile flags (``-std=c99 -O2``) and with ``-O3 -march=native``;
 - CasADi: ``Simulator.step_function`` ("halfcar_rk4_step") rolled out with ``mapaccum`` and compiled
-  by ``halfcar_opt.integrators.compile_function`` (gcc ``-O3``), called from Python.
+  by ``halfcar_opt.engine.integrators.compile_function`` (gcc ``-O3``), called from Python.
 
 Median of 5 repetitions each, run side by side (CONVENTIONS §4), as wall-clock time and as CPU
 time of the process (the machine is shared: CPU time does not count time spent descheduled).  Prints a table and writes
@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from halfcar_opt.dampers import load_law
-from halfcar_opt.excitation import RoadExcitation, SampledExcitation
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation
+from halfcar_opt.engine.integrators import Simulator, compile_function
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.roads import BumpRoad
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.export_c import export_c
-from halfcar_opt.integrators import Simulator, compile_function
-from halfcar_opt.model import load_model
-from halfcar_opt.roads import BumpRoad
-from halfcar_opt.system import ClosedLoop
 
 N_STEPS = 200_000
 DT = 1e-3

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from halfcar_opt.dampers import load_law
-from halfcar_opt.estimation import Estimator, FitOptions
-from halfcar_opt.excitation import RoadExcitation, SampledExcitation
-from halfcar_opt.integrators import Simulator
-from halfcar_opt.model import load_model
-from halfcar_opt.recording import Recording, parse_map, read_recording
-from halfcar_opt.roads import parse_road
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.estimation import Estimator, FitOptions
+from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.recording import Recording, parse_map, read_recording
+from halfcar_opt.engine.roads import parse_road
+from halfcar_opt.engine.system import ClosedLoop
 
 ROOT = Path(__file__).resolve().parents[1]
 SILVERBOX = ROOT.parent / "shared" / "data" / "silverbox" / "SNLS80mV.csv"

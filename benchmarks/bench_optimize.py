@@ -20,14 +20,19 @@ from pathlib import Path
 
 import numpy as np
 
-from halfcar_opt.dampers import load_law
-from halfcar_opt.law_families import PolynomialFamily
-from halfcar_opt.model import load_model
-from halfcar_opt.optimal_damper import DEFAULT_LAW_FORCE_MAX, design_damper
-from halfcar_opt.optimal_force import ForceOptimizer, WarmStart
-from halfcar_opt.optimization_report import plot_forces, plot_laws, plot_sweep
-from halfcar_opt.ride_problem import RideSpec, make_scenario, parse_scenarios, scenario_data
-from halfcar_opt.sweep import SweepSpec, best_per_speed, run_local
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.optimize.damper import DEFAULT_LAW_FORCE_MAX, design_damper
+from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
+from halfcar_opt.optimize.law_families import PolynomialFamily
+from halfcar_opt.optimize.report import plot_forces, plot_laws, plot_sweep
+from halfcar_opt.optimize.ride_problem import (
+    RideSpec,
+    make_scenario,
+    parse_scenarios,
+    scenario_data,
+)
+from halfcar_opt.optimize.sweep import SweepSpec, best_per_speed, run_local
 
 ROOT = Path(__file__).resolve().parent.parent
 FIG = ROOT / "docs" / "figures"

@@ -13,10 +13,10 @@ import pytest
 from scipy import signal
 from scipy.integrate import solve_ivp
 
-from halfcar_opt import damper_fit as dfit
 from halfcar_opt.commands.fit_damper import register_damper
-from halfcar_opt.dampers import load_law
+from halfcar_opt.engine.dampers import load_law
 from halfcar_opt.errors import UserError
+from halfcar_opt.fit import damper as dfit
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke"
 #: The seed's polynomial (CONVENTIONS §1), highest power first, N and m/s.

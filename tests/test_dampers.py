@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from halfcar_opt.dampers import (
+from halfcar_opt.engine.dampers import (
     PRESETS,
     LinearDamper,
     PolynomialDamper,
@@ -293,7 +293,7 @@ def test_missing_file_and_unknown_name(tmp_path):
 
 
 def test_plot_laws(tmp_path):
-    from halfcar_opt.plots_damper import plot_laws
+    from halfcar_opt.plots.damper import plot_laws
 
     out = plot_laws([PRESETS["linear"], PRESETS["paper"], TABLE], tmp_path / "f" / "d.png", 1.0)
     assert out.stat().st_size > 10_000

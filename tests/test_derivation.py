@@ -12,7 +12,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from halfcar_opt.model import Model, load_model
+from halfcar_opt.engine.model import Model, load_model
 
 RNG_SEED = 20240611
 SHIPPED = ("halfcar", "quartercar", "oscillator", "fullcar")

@@ -5,14 +5,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from halfcar_opt import prove_truth as pt
-from halfcar_opt.dampers import load_law
 from halfcar_opt.diagnose import pipeline
+from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.locate import correlation_ratio, noise_floor
 from halfcar_opt.diagnose.pipeline import diagnose
 from halfcar_opt.diagnose.sindy import Term, coefficient_unit, stlsq
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.recording import Recording
 from halfcar_opt.errors import UserError
-from halfcar_opt.recording import Recording
 
 EFFECTS = ["coulomb_friction", "progressive_spring", "tyre_liftoff"]
 
@@ -94,7 +94,7 @@ SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox
 def test_silverbox_names_the_progressive_spring():
     """Real data (Wigren & Schoukens 2013): the linear oscillator misses the cubic spring."""
     from halfcar_opt.diagnose.report import to_json
-    from halfcar_opt.recording import read_recording
+    from halfcar_opt.engine.recording import read_recording
 
     rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"})
     for c in ("u", "y"):

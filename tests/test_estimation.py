@@ -15,15 +15,15 @@ from scipy.signal import butter, lfilter
 
 from halfcar_opt import cli
 from halfcar_opt.commands import fit
-from halfcar_opt.dampers import load_law
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.estimation import Estimator, FitNotConverged, FitOptions, noise_level
+from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.roads import parse_road
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.estimation import Estimator, FitNotConverged, FitOptions, noise_level
-from halfcar_opt.excitation import RoadExcitation, SampledExcitation
-from halfcar_opt.integrators import Simulator
-from halfcar_opt.model import load_model
-from halfcar_opt.recording import Recording
-from halfcar_opt.roads import parse_road
-from halfcar_opt.system import ClosedLoop
 
 SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
 FS_SILVERBOX = 1e7 / 2**14

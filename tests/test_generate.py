@@ -16,7 +16,7 @@ import pytest
 
 from derive.generate import GENERATED_DIR, shipped_specs
 from halfcar_opt.cli import main
-from halfcar_opt.model import load_model
+from halfcar_opt.engine.model import load_model
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = [p.stem for p in shipped_specs()]

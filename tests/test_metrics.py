@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from scipy import signal
 
-from halfcar_opt import metrics
+from halfcar_opt.engine import metrics
 from halfcar_opt.errors import UserError
 
 # ISO 2631-1:1997 Table 3, weighting Wk (x1000) at the one-third-octave bands 0.5..80 Hz

@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from halfcar_opt.dampers import is_passive, load_law, read_law_file
+from halfcar_opt.engine.dampers import is_passive, load_law, read_law_file
+from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.law_families import PolynomialFamily
-from halfcar_opt.model import load_model
-from halfcar_opt.optimal_damper import DamperProblem, design_damper, ks_max, score_law
-from halfcar_opt.ride_problem import RideSpec, make_scenario, parse_scenarios, simulate_law
+from halfcar_opt.optimize.damper import DamperProblem, design_damper, ks_max, score_law
+from halfcar_opt.optimize.law_families import PolynomialFamily
+from halfcar_opt.optimize.ride_problem import RideSpec, make_scenario, parse_scenarios, simulate_law
 from tests.test_optimal_force import _cli
 
 MODEL = load_model("halfcar")
@@ -76,7 +76,7 @@ def test_saved_law_reproduces_each_scenario(design, tmp_path):
     path = tmp_path / "law.toml"
     d.optimal.law.save(path)
     law = read_law_file(path)
-    from halfcar_opt.ride_problem import RideChannels
+    from halfcar_opt.optimize.ride_problem import RideChannels
 
     ch = RideChannels(MODEL, P, RideSpec())
     for sc, score in zip(scs, d.optimal.scenarios, strict=True):
@@ -116,8 +116,8 @@ def test_bad_scenarios_exit_2(capsys):
 
 
 def test_table_law_beats_best_linear_and_reproduces(tmp_path):
-    from halfcar_opt.law_families import TableFamily
-    from halfcar_opt.ride_problem import RideChannels
+    from halfcar_opt.optimize.law_families import TableFamily
+    from halfcar_opt.optimize.ride_problem import RideChannels
 
     scs = _scenarios(("bump", 5.0), ("sine", 20.0))
     fam = TableFamily(6, (-0.68, 0.68))

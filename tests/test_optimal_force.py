@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from scipy.signal import sosfilt
 
-from halfcar_opt.dampers import load_law
-from halfcar_opt.law_families import FixedFamily, PolynomialFamily
-from halfcar_opt.metrics import iso2631_wk_sos
-from halfcar_opt.model import load_model
-from halfcar_opt.optimal_force import ForceOptimizer, InfeasibleProblem
-from halfcar_opt.ride_problem import (
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.metrics import iso2631_wk_sos
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.optimize.force import ForceOptimizer, InfeasibleProblem
+from halfcar_opt.optimize.law_families import FixedFamily, PolynomialFamily
+from halfcar_opt.optimize.ride_problem import (
     LawRollout,
     RideChannels,
     RideSpec,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from halfcar_opt import prove_truth as pt
+from halfcar_opt.diagnose import prove_truth as pt
 
 
 def _road(fs=200.0, T=4.0):
@@ -15,11 +15,11 @@ def _road(fs=200.0, T=4.0):
 
 def test_linear_truth_matches_generated_model():
     """Two code paths (hand-written + own RK4 vs derived spec + CVODES) agree on the nominal car."""
-    from halfcar_opt.dampers import load_law
-    from halfcar_opt.excitation import SampledExcitation
-    from halfcar_opt.integrators import Simulator
-    from halfcar_opt.model import load_model
-    from halfcar_opt.system import ClosedLoop
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.excitation import SampledExcitation
+    from halfcar_opt.engine.integrators import Simulator
+    from halfcar_opt.engine.model import load_model
+    from halfcar_opt.engine.system import ClosedLoop
 
     t, f, r = _road()
     truth = pt.simulate_truth(pt.TruthCase("none"), t, f, r)

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from halfcar_opt.engine.recording import Recording, parse_map, parse_window, read_recording
 from halfcar_opt.errors import UserError
-from halfcar_opt.recording import Recording, parse_map, parse_window, read_recording
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

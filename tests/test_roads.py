@@ -11,10 +11,9 @@ import pytest
 from scipy import signal
 
 from derive import SPEC_DIR
-from halfcar_opt.errors import UserError
-from halfcar_opt.excitation import RoadExcitation
-from halfcar_opt.model import load_model
-from halfcar_opt.roads import (
+from halfcar_opt.engine.excitation import RoadExcitation
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.roads import (
     ISO_CLASS_GD,
     BumpRoad,
     CsvRoad,
@@ -22,6 +21,7 @@ from halfcar_opt.roads import (
     SineRoad,
     parse_road,
 )
+from halfcar_opt.errors import UserError
 
 
 @pytest.fixture(scope="module")

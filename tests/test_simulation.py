@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from halfcar_opt.dampers import LinearDamper, load_law
-from halfcar_opt.excitation import RoadExcitation, SampledExcitation
-from halfcar_opt.integrators import Simulator, rms_metric
-from halfcar_opt.model import load_model
-from halfcar_opt.roads import BumpRoad, HarmonicRoad
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.engine.dampers import LinearDamper, load_law
+from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation
+from halfcar_opt.engine.integrators import Simulator, rms_metric
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.roads import BumpRoad, HarmonicRoad
+from halfcar_opt.engine.system import ClosedLoop
 
 C_LIN = 2417.42
 

@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from halfcar_opt.dampers import LinearDamper, load_law
+from halfcar_opt.engine.dampers import LinearDamper, load_law
+from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.model import load_model
-from halfcar_opt.optimal_damper import best_linear
-from halfcar_opt.ride_problem import RideChannels, RideSpec, make_scenario, simulate_law
-from halfcar_opt.sweep import (
+from halfcar_opt.optimize.damper import best_linear
+from halfcar_opt.optimize.ride_problem import RideChannels, RideSpec, make_scenario, simulate_law
+from halfcar_opt.optimize.sweep import (
     SweepSpec,
     best_per_speed,
     pareto_mask,

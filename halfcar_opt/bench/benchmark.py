@@ -22,12 +22,12 @@ import numpy as np
 import scipy
 import sympy as sp
 
-from halfcar_opt.dampers import DamperLaw, RangeWarning, load_law
-from halfcar_opt.excitation import RoadExcitation
-from halfcar_opt.integrators import Simulator
-from halfcar_opt.model import Model, load_model
-from halfcar_opt.roads import SineRoad
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.engine.dampers import DamperLaw, RangeWarning, load_law
+from halfcar_opt.engine.excitation import RoadExcitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import Model, load_model
+from halfcar_opt.engine.roads import SineRoad
+from halfcar_opt.engine.system import ClosedLoop
 
 SPEED = 12.5
 DURATION = 10.0
@@ -128,7 +128,7 @@ def _measure(model: Model, p: np.ndarray, law: DamperLaw, road: SineRoad, t: np.
             break
     log(f"{rk4.name}: {rk4.seconds:.4f} s, error {rk4.error:.2e}, {base_s / rk4.seconds:.0f}x")
 
-    from halfcar_opt.paper_study import IRREGULAR_DURATION, SWEEP_SPEEDS
+    from halfcar_opt.engine.scenario import IRREGULAR_DURATION, SWEEP_SPEEDS
 
     sweep_t = np.arange(round(IRREGULAR_DURATION / DT) + 1) * DT
     sims = [Simulator(ClosedLoop(model, load_law(name)), excitation, sweep_t, "rk4") for name in ("linear", "paper")]

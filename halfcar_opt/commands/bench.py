@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run and print the benchmark; write JSON if asked."""
-    from halfcar_opt.benchmark import run_benchmark
+    from halfcar_opt.bench.benchmark import run_benchmark
     from halfcar_opt.errors import UserError
 
     if args.repeats < 1:

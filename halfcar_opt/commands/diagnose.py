@@ -46,12 +46,12 @@ def run(args: argparse.Namespace) -> int:
     """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
     from pathlib import Path
 
-    from halfcar_opt.dampers import load_law
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
     from halfcar_opt.diagnose.report import format_rmse, to_json, write_json, write_report
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
-    from halfcar_opt.recording import parse_map, parse_window, read_recording
 
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for name in _list(args.remove_mean) or []:

@@ -87,8 +87,8 @@ def _names(text: str | None, what: str) -> list[str]:
 
 
 def _values(text: str | None, what: str) -> dict[str, float]:
+    from halfcar_opt.engine.recording import parse_map
     from halfcar_opt.errors import UserError
-    from halfcar_opt.recording import parse_map
 
     out = {}
     for name, value in (parse_map(text) if text else {}).items():
@@ -102,8 +102,8 @@ def _values(text: str | None, what: str) -> dict[str, float]:
 
 
 def _bounds(text: str | None) -> dict[str, tuple[float, float]]:
+    from halfcar_opt.engine.recording import parse_map
     from halfcar_opt.errors import UserError
-    from halfcar_opt.recording import parse_map
 
     out = {}
     for name, value in (parse_map(text) if text else {}).items():
@@ -137,7 +137,7 @@ def _samples(text: str, n: int, what: str) -> tuple[int, int]:
 
 def _window(rec, seconds: str | None, samples: str | None, what: str) -> tuple[int, int] | None:
     """Sample range ``[A, B)`` of a window given in seconds (t0 <= t <= t1) or samples."""
-    from halfcar_opt.recording import parse_window
+    from halfcar_opt.engine.recording import parse_window
 
     if samples is not None:
         return _samples(samples, rec.t.size, f"--{what}-samples")
@@ -153,13 +153,13 @@ def run_model(args: argparse.Namespace) -> int:
     """Run ``fit model``; user mistakes raise UserError (exit code 2 in the CLI)."""
     import warnings
 
-    from halfcar_opt import estimation_report as report
-    from halfcar_opt.dampers import load_law
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.estimation import Estimator, FitOptions
+    from halfcar_opt.engine.model import load_model
+    from halfcar_opt.engine.recording import parse_map, read_recording
+    from halfcar_opt.engine.system import ClosedLoop
     from halfcar_opt.errors import UserError
-    from halfcar_opt.estimation import Estimator, FitOptions
-    from halfcar_opt.model import load_model
-    from halfcar_opt.recording import parse_map, read_recording
-    from halfcar_opt.system import ClosedLoop
+    from halfcar_opt.fit import model_report as report
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "deriving into the cache" notices

@@ -29,7 +29,7 @@ def _order(text: str) -> int | None:
 
 def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``damper`` to the sub-parsers of a ``fit`` parser; returns the new parser."""
-    from halfcar_opt.damper_fit_options import (
+    from halfcar_opt.fit.damper_options import (
         CONSTRAINTS,
         DISPLACEMENT_UNITS,
         FORCE_UNITS,
@@ -82,9 +82,9 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
 
 def run_damper(args: argparse.Namespace) -> int:
     """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
-    from halfcar_opt import damper_fit_report as report
-    from halfcar_opt.damper_fit import cycle_peaks, fit_damper, load_bench, validate
     from halfcar_opt.errors import UserError
+    from halfcar_opt.fit import damper_report as report
+    from halfcar_opt.fit.damper import cycle_peaks, fit_damper, load_bench, validate
 
     options = {
         "velocity": args.velocity, "force": args.force, "displacement": args.displacement,

@@ -28,7 +28,7 @@ def add_ride_options(p: argparse.ArgumentParser, force_max_default: float | None
 
 def ride_spec(args: argparse.Namespace) -> Any:
     """The RideSpec of the parsed options."""
-    from halfcar_opt.ride_problem import RideSpec
+    from halfcar_opt.optimize.ride_problem import RideSpec
 
     return RideSpec(weighting=args.weighting, pitch_weight=args.pitch_weight, rattle=args.rattle,
                     tyre_contact=not args.no_tyre_contact, force_max=args.force_max,
@@ -37,7 +37,7 @@ def ride_spec(args: argparse.Namespace) -> Any:
 
 def grid_step(args: argparse.Namespace) -> float:
     """--dt or the default step [s]."""
-    from halfcar_opt.ride_problem import DEFAULT_DT
+    from halfcar_opt.optimize.ride_problem import DEFAULT_DT
 
     return args.dt if args.dt is not None else DEFAULT_DT
 
@@ -94,8 +94,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _passive_runs(model: Any, p: Any, sc: Any, ch: Any) -> dict[str, Any]:
-    from halfcar_opt.dampers import load_law
-    from halfcar_opt.ride_problem import simulate_law
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.optimize.ride_problem import simulate_law
 
     out = {}
     for name in ("linear", "paper"):
@@ -109,11 +109,11 @@ def run_force(args: argparse.Namespace) -> int:
     import numpy as np
     import pandas as pd
 
-    from halfcar_opt.dampers import load_law
-    from halfcar_opt.model import load_model
-    from halfcar_opt.optimal_force import ForceOptimizer, OptimizationFailed
-    from halfcar_opt.optimization_report import plot_forces, write_json
-    from halfcar_opt.ride_problem import RideChannels, make_scenario, scenario_data
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.model import load_model
+    from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
+    from halfcar_opt.optimize.report import plot_forces, write_json
+    from halfcar_opt.optimize.ride_problem import RideChannels, make_scenario, scenario_data
 
     model = load_model("halfcar")
     p = model.param_defaults
@@ -163,7 +163,7 @@ def run_force(args: argparse.Namespace) -> int:
 
 
 def _velocity_range(text: str | None) -> tuple[float, float]:
-    from halfcar_opt.dampers import load_law
+    from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.errors import UserError
 
     if text is None:
@@ -181,13 +181,13 @@ def run_damper(args: argparse.Namespace) -> int:
     """Run ``optimize damper``."""
     import numpy as np
 
-    from halfcar_opt.dampers import load_law
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.model import load_model
     from halfcar_opt.errors import UserError
-    from halfcar_opt.law_families import PolynomialFamily, TableFamily
-    from halfcar_opt.model import load_model
-    from halfcar_opt.optimal_damper import design_damper
-    from halfcar_opt.optimization_report import markdown_table, plot_laws, write_json
-    from halfcar_opt.ride_problem import parse_scenarios
+    from halfcar_opt.optimize.damper import design_damper
+    from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
+    from halfcar_opt.optimize.report import markdown_table, plot_laws, write_json
+    from halfcar_opt.optimize.ride_problem import parse_scenarios
 
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
@@ -256,8 +256,8 @@ def run_damper(args: argparse.Namespace) -> int:
 
 def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:
     """Semi-active (warm-started from the optimal law) then active optima per scenario."""
-    from halfcar_opt.optimal_force import ForceOptimizer, WarmStart
-    from halfcar_opt.ride_problem import scenario_data
+    from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
+    from halfcar_opt.optimize.ride_problem import scenario_data
 
     built: dict[tuple, ForceOptimizer] = {}
 

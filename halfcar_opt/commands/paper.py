@@ -25,9 +25,9 @@ def run(args: argparse.Namespace) -> int:
     """Run the study with a progress bar and write everything into ``--out``."""
     from tqdm import tqdm
 
-    from halfcar_opt.paper_report import findings, write_figures, write_report, write_tables
-    from halfcar_opt.paper_study import run_study
-    from halfcar_opt.roads import parse_road
+    from halfcar_opt.engine.roads import parse_road
+    from halfcar_opt.paper.report import findings, write_figures, write_report, write_tables
+    from halfcar_opt.paper.study import run_study
 
     start = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -28,9 +28,9 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark."""
     from pathlib import Path
 
+    from halfcar_opt.diagnose.prove import format_summary
+    from halfcar_opt.diagnose.prove import run as prove
     from halfcar_opt.errors import UserError
-    from halfcar_opt.prove import format_summary
-    from halfcar_opt.prove import run as prove
 
     if not (args.duration >= 5 and args.fs >= 100):
         raise UserError("prove needs --duration >= 5 s and --fs >= 100 Hz")

@@ -41,9 +41,9 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
 
 
 def scenario_from_args(args: argparse.Namespace):
-    """A :class:`~halfcar_opt.scenario.Scenario` from parsed options."""
+    """A :class:`~halfcar_opt.engine.scenario.Scenario` from parsed options."""
+    from halfcar_opt.engine.scenario import Scenario, check_numbers
     from halfcar_opt.errors import UserError
-    from halfcar_opt.scenario import Scenario, check_numbers
 
     params = {}
     for item in args.param:
@@ -65,10 +65,10 @@ def scenario_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
     sc = scenario_from_args(args)
-    from halfcar_opt.metrics import channel_summary
-    from halfcar_opt.plots_run import plot_runs
-    from halfcar_opt.run_metrics import headline_metrics, liftoff_messages
-    from halfcar_opt.scenario import build_simulator
+    from halfcar_opt.engine.metrics import channel_summary
+    from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
+    from halfcar_opt.engine.scenario import build_simulator
+    from halfcar_opt.plots.run import plot_runs
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

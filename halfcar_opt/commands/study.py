@@ -48,8 +48,14 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.commands.optimize import grid_step, ride_spec
     from halfcar_opt.errors import UserError
-    from halfcar_opt.optimization_report import markdown_table, plot_sweep, write_json
-    from halfcar_opt.sweep import SweepSpec, best_per_speed, parse_range, run_dask, run_local
+    from halfcar_opt.optimize.report import markdown_table, plot_sweep, write_json
+    from halfcar_opt.optimize.sweep import (
+        SweepSpec,
+        best_per_speed,
+        parse_range,
+        run_dask,
+        run_local,
+    )
 
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")

@@ -21,9 +21,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper
 from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm, PortState
 from halfcar_opt.diagnose.specedit import add_parameter, clone, two_point_elements
+from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper
 from halfcar_opt.errors import UserError
 
 #: Candidate effects in catalogue order (CONVENTIONS §3, without none and parameter_error).

@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.integrators import compile_function, rk4_step
+from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
-from halfcar_opt.integrators import compile_function, rk4_step
-from halfcar_opt.model import Model
 
 #: (d [m], v [m/s], z internal states, P parameters by name) -> (force [N], z')
 LawFn = Callable[[ca.SX, ca.SX, ca.SX, dict[str, ca.SX]], tuple[ca.SX, list[ca.SX]]]

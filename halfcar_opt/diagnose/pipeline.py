@@ -11,7 +11,6 @@ import numpy as np
 import sympy as sp
 
 from derive.spec import load_spec
-from halfcar_opt.dampers import DamperLaw
 from halfcar_opt.diagnose import candidates as cands
 from halfcar_opt.diagnose.decide import (
     FALLBACK_EXCESS,
@@ -25,8 +24,9 @@ from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam, Plant, c
 from halfcar_opt.diagnose.locate import Location, locate
 from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
 from halfcar_opt.diagnose.specedit import model_of, read_spec_data
+from halfcar_opt.engine.dampers import DamperLaw
+from halfcar_opt.engine.recording import Recording
 from halfcar_opt.errors import UserError
-from halfcar_opt.recording import Recording
 
 MIN_SAMPLES = 300
 COND_MAX = 1e4

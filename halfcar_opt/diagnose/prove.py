@@ -1,6 +1,6 @@
 """``prove``: a benchmark of rig recordings with concealed effects, diagnosed blind.
 
-Each case is simulated by :mod:`halfcar_opt.prove_truth` (hand-written equations, its own
+Each case is simulated by :mod:`halfcar_opt.diagnose.prove_truth` (hand-written equations, its own
 integrator), measured with sensor noise, written as a CSV, and given to
 :func:`halfcar_opt.diagnose.pipeline.diagnose` with the nominal half-car spec and the linear
 damper, without the truth.  The confusion matrix, parameter recovery and fit improvement are
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from halfcar_opt import prove_truth as pt
+from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import VERDICT_WORDS
-from halfcar_opt.figures import save_figure
+from halfcar_opt.plots.figures import save_figure
 
 
 @dataclass
@@ -66,7 +66,7 @@ def cases(rng: np.random.Generator, energy: float) -> list[Case]:
 
 def make_records(out: Path, duration: float, fs: float, seed: int) -> list[tuple[Case, Path]]:
     """Simulate, measure and write every case's CSV into ``out``; returns (case, path) pairs."""
-    from halfcar_opt.recording import Recording
+    from halfcar_opt.engine.recording import Recording
 
     rng = np.random.default_rng(seed)
     t, front, rear, _events = pt.rig_road(duration, fs, rng)
@@ -88,10 +88,10 @@ def make_records(out: Path, duration: float, fs: float, seed: int) -> list[tuple
 
 
 def _diagnose_one(path: str) -> dict:
-    from halfcar_opt.dampers import load_law
     from halfcar_opt.diagnose.pipeline import diagnose
     from halfcar_opt.diagnose.report import to_json
-    from halfcar_opt.recording import read_recording
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.recording import read_recording
 
     d = diagnose(read_recording(path), "halfcar", load_law("linear"))
     return to_json(d)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from halfcar_opt.diagnose.pipeline import Diagnosis
-from halfcar_opt.figures import save_figure
+from halfcar_opt.plots.figures import save_figure
 
 
 def _nrmse(d: Diagnosis, res) -> dict:

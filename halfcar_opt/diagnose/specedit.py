@@ -1,7 +1,7 @@
 """Spec augmentation as data: read a spec's TOML into dicts, edit, write TOML text, derive it.
 
 Augmented specs go through the same reader, Lagrange derivation and code generation as any
-user spec (:func:`halfcar_opt.model.load_model` on a written file); nothing is patched by hand.
+user spec (:func:`halfcar_opt.engine.model.load_model` on a written file); nothing is patched by hand.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from derive.spec import resolve_spec_path
+from halfcar_opt.engine.model import Model, cache_dir, load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.model import Model, cache_dir, load_model
 
 #: Tables whose entries are written as ``[table.entry]`` sections (the rest as inline tables).
 _SECTION_TABLES = ("bodies", "elements")

@@ -35,7 +35,7 @@ from halfcar_opt.errors import UserError
 
 OUTSIDE_RULES = ("linear", "hold", "formula")
 UNBOUNDED = (-math.inf, math.inf)
-PRESET_DIR = Path(__file__).resolve().parent / "presets"
+PRESET_DIR = Path(__file__).resolve().parents[1] / "presets"
 
 
 class RangeWarning(UserWarning):

@@ -44,12 +44,12 @@ import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import lsq_linear
 
+from halfcar_opt.engine.excitation import SampledExcitation
+from halfcar_opt.engine.integrators import Simulator, rk4_step
+from halfcar_opt.engine.metrics import rms
+from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.excitation import SampledExcitation
-from halfcar_opt.integrators import Simulator, rk4_step
-from halfcar_opt.metrics import rms
-from halfcar_opt.recording import Recording
-from halfcar_opt.system import ClosedLoop
 
 #: Residuals needed per unknown (parameters + initial states) in the training window.
 MIN_RESIDUALS_PER_UNKNOWN = 5

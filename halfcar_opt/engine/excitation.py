@@ -15,9 +15,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.roads import Road
 from halfcar_opt.errors import UserError
-from halfcar_opt.model import Model
-from halfcar_opt.roads import Road
 
 
 class Excitation(ABC):

@@ -32,11 +32,11 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.dampers import RangeReport
+from halfcar_opt.engine.dampers import RangeReport
+from halfcar_opt.engine.excitation import Excitation
+from halfcar_opt.engine.model import cache_dir
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.excitation import Excitation
-from halfcar_opt.model import cache_dir
-from halfcar_opt.system import ClosedLoop
 
 METHODS = ("cvodes", "rk4", "rk45", "rk")
 

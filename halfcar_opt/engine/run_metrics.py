@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from halfcar_opt.excitation import wheelbase
-from halfcar_opt.integrators import SimResult
-from halfcar_opt.metrics import mean_damper_power, rms, settling_time, wk_weighted_rms
-from halfcar_opt.model import Model
-from halfcar_opt.roads import BumpRoad, Road
+from halfcar_opt.engine.excitation import wheelbase
+from halfcar_opt.engine.integrators import SimResult
+from halfcar_opt.engine.metrics import mean_damper_power, rms, settling_time, wk_weighted_rms
+from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.roads import BumpRoad, Road
 
 SETTLING_FRACTION = 0.05  # of the bump height, on body displacement
 

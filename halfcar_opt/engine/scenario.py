@@ -1,7 +1,7 @@
 """A run as a user describes it: spec, road, speed, damper, duration, output step, integrator.
 
 :func:`build_simulator` validates those choices (clear errors for bad values) and builds
-the :class:`~halfcar_opt.integrators.Simulator` once; the defaults are documented in
+the :class:`~halfcar_opt.engine.integrators.Simulator` once; the defaults are documented in
 ``docs/simulate.md``.
 """
 
@@ -13,17 +13,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, is_passive, load_law
+from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
+from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import Model, load_model
+from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.excitation import RoadExcitation, wheelbase
-from halfcar_opt.integrators import Simulator
-from halfcar_opt.model import Model, load_model
-from halfcar_opt.roads import BumpRoad, Road, parse_road
-from halfcar_opt.system import ClosedLoop
 
 DEFAULT_DT = 1e-3
 DEFAULT_DURATION = 10.0
 SETTLE_AFTER_BUMP = 3.0
+# The seed study's RMS-against-speed sweep: speeds [m/s] and run length [s] on the irregular
+# road.  Here, not in halfcar_opt.paper, because the paper study and the engine benchmark share it.
+SWEEP_SPEEDS = tuple(float(v) for v in np.arange(5.0, 30.0 + 1e-9, 1.0))
+IRREGULAR_DURATION = 13.0
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """A model closed with its port laws: x' = f(x, u, F(d, v), p), the system an integrator runs.
 
-Damper ports take a :class:`~halfcar_opt.dampers.DamperLaw` of their deflection velocity;
+Damper ports take a :class:`~halfcar_opt.engine.dampers.DamperLaw` of their deflection velocity;
 point-force ports (actuators) default to zero force.  The same object gives the CasADi
 expressions (for CVODES, RK4 and optimisation) and the NumPy evaluation of port forces and
 output channels on a simulated trajectory.
@@ -14,9 +14,9 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, RangeReport, warn_if_outside
+from halfcar_opt.engine.dampers import DamperLaw, RangeReport, warn_if_outside
+from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
-from halfcar_opt.model import Model
 
 
 class ClosedLoop:

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper, TableDamper
+from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper, TableDamper
 
 
 def c_double(x: float) -> str:

@@ -18,7 +18,7 @@ from pathlib import Path
 from derive.errors import SpecError
 from derive.generate import Generation, generate
 from derive.spec import Spec, resolve_spec_path
-from halfcar_opt.dampers import DamperLaw, load_law
+from halfcar_opt.engine.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.export_c import damper_c
 

@@ -31,15 +31,15 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, signal
 
-from halfcar_opt.damper_fit_options import (
+from halfcar_opt.engine.metrics import rms
+from halfcar_opt.engine.recording import Recording, read_recording
+from halfcar_opt.errors import UserError
+from halfcar_opt.fit.damper_options import (
     CONSTRAINTS,
     DISPLACEMENT_UNITS,
     FORCE_UNITS,
     VELOCITY_UNITS,
 )
-from halfcar_opt.errors import UserError
-from halfcar_opt.metrics import rms
-from halfcar_opt.recording import Recording, read_recording
 
 #: Column names tried, in order and case-insensitively, when a role's column is not given.
 GUESSES: dict[str, tuple[str, ...]] = {
@@ -639,7 +639,7 @@ class ModelFit:
     r2: float
     velocity_range: tuple[float, float]
     parameters: dict[str, float | list[float]]
-    law: object = None  # a memoryless halfcar_opt.dampers.DamperLaw, None for a dynamic law
+    law: object = None  # a memoryless halfcar_opt.engine.dampers.DamperLaw, None for a dynamic law
     dynamic: BoucWen | None = None
 
     def predict(self, bench: BenchData) -> np.ndarray:
@@ -697,7 +697,7 @@ def fit_damper(
     """Fit every model to ``fit_data``; ``order=None`` chooses it by cross-validation. The
     hysteresis check and the dynamic law use ``series`` (default ``fit_data`` when it is a time
     series; with ``--cycles`` it is the unreduced record)."""
-    from halfcar_opt.dampers import LinearDamper, PolynomialDamper, TableDamper
+    from halfcar_opt.engine.dampers import LinearDamper, PolynomialDamper, TableDamper
 
     series = series if series is not None else (fit_data if fit_data.is_series else None)
     v, f, src = fit_data.velocity, fit_data.force, fit_data.source

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.damper_fit import BenchData, DamperFit, ModelFit
-from halfcar_opt.figures import save_figure
+from halfcar_opt.fit.damper import BenchData, DamperFit, ModelFit
+from halfcar_opt.plots.figures import save_figure
 
 
 def _fmt(value: Any) -> str:
@@ -96,7 +96,7 @@ def write_json(path: str | Path, result: DamperFit) -> None:
 
 
 def write_law(path: str | Path, result: DamperFit) -> None:
-    """Write the primary memoryless law as a damper TOML file (``halfcar_opt.dampers``)."""
+    """Write the primary memoryless law as a damper TOML file (``halfcar_opt.engine.dampers``)."""
     m = result.primary
     m.law.save(path, meta={"source": result.source, "rmse_N": m.rmse,  # type: ignore[attr-defined]
                            "r2": m.r2, "hysteresis_detected": bool(result.hysteresis.detected)})

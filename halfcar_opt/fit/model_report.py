@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from halfcar_opt.estimation import FitResult, WindowScore
-from halfcar_opt.figures import save_figure
+from halfcar_opt.engine.estimation import FitResult, WindowScore
+from halfcar_opt.plots.figures import save_figure
 
 
 def _window_dict(w: WindowScore, fs: float) -> dict[str, Any]:

@@ -1,9 +1,9 @@
 """The optimal passive damper law over a set of scenarios (``optimize damper``).
 
-Design variables: the parameters of a :class:`~halfcar_opt.law_families.LawFamily` (a polynomial
+Design variables: the parameters of a :class:`~halfcar_opt.optimize.law_families.LawFamily` (a polynomial
 of chosen order over a valid velocity range, continued linearly outside it, or a monotone table
 law through (0, 0) whose segment slopes are bounded below by 0). Objective: the sum
-over scenarios of the ride objective J (:mod:`halfcar_opt.ride_problem`) of the law simulated by
+over scenarios of the ride objective J (:mod:`halfcar_opt.optimize.ride_problem`) of the law simulated by
 RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout; exact gradients by
 CasADi's algorithmic differentiation). Constraints: rattle space and tyre contact at every
 sample of every scenario, as one Kreisselmeier-Steinhauser aggregate, which bounds the maximum
@@ -26,12 +26,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.dampers import DamperLaw, PolynomialDamper, is_passive
+from halfcar_opt.engine.dampers import DamperLaw, PolynomialDamper, is_passive
+from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
-from halfcar_opt.law_families import LawFamily, LinearFamily, PolynomialFamily, TableFamily
-from halfcar_opt.model import Model
-from halfcar_opt.optimal_force import OptimizationFailed
-from halfcar_opt.ride_problem import (
+from halfcar_opt.optimize.force import OptimizationFailed
+from halfcar_opt.optimize.law_families import LawFamily, LinearFamily, PolynomialFamily, TableFamily
+from halfcar_opt.optimize.ride_problem import (
     JIT_OPTIONS,
     LawRollout,
     RideChannels,

@@ -3,7 +3,7 @@
 The controls are the forces of the generated model's ports at the grid nodes, linear in time
 between nodes (first-order hold; the RK4 midpoint stages take the mean of the two ends), the
 states at the nodes are decision variables (multiple shooting), and the RK4 step is one SX
-Function mapped over the horizon. Objective and limits: :mod:`halfcar_opt.ride_problem`. Modes:
+Function mapped over the horizon. Objective and limits: :mod:`halfcar_opt.optimize.ride_problem`. Modes:
 
 - ``active``: any force;
 - ``semi-active``: the damper absorbs power at every node, ``F v >= 0``, as ``F = c(t) v``
@@ -31,9 +31,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
-from halfcar_opt.model import Model
-from halfcar_opt.ride_problem import (
+from halfcar_opt.optimize.ride_problem import (
     RideChannels,
     RideSpec,
     ScenarioData,

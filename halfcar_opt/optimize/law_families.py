@@ -2,7 +2,7 @@
 
 The optimiser (``optimize damper``) and the sweeps (``study damping``) vary the parameters
 ``theta`` of a family; :meth:`LawFamily.law` turns a numeric ``theta`` into the ordinary
-:class:`~halfcar_opt.dampers.DamperLaw` that ``simulate`` runs, and the family's symbolic force
+:class:`~halfcar_opt.engine.dampers.DamperLaw` that ``simulate`` runs, and the family's symbolic force
 equals that law's ``casadi`` force for the same ``theta`` (tests check it), so an objective
 computed here is what a simulation of the saved law reports.
 
@@ -26,7 +26,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.dampers import (
+from halfcar_opt.engine.dampers import (
     DamperLaw,
     LinearDamper,
     PolynomialDamper,
@@ -137,7 +137,7 @@ class PolynomialFamily(LawFamily):
     """Polynomial of ``order`` over ``velocity_range`` [m/s], linear with the end slopes outside.
 
     theta = [a_order, ..., a_1, a_0] (highest power first, N and m/s), as
-    :class:`~halfcar_opt.dampers.PolynomialDamper` with ``outside="linear"``.
+    :class:`~halfcar_opt.engine.dampers.PolynomialDamper` with ``outside="linear"``.
     """
 
     order: int
@@ -212,7 +212,7 @@ class TableFamily(LawFamily):
     The knots are uniform on each side of 0 (0 is a knot; each side gets segments in proportion
     to its length, at least one). theta = the slopes [N s/m] of the segments from lo to hi, each
     >= 0 (:attr:`lower`), so F is monotone and F v >= 0; the law is the
-    :class:`~halfcar_opt.dampers.TableDamper` through the knots (range rule ``linear``: the end
+    :class:`~halfcar_opt.engine.dampers.TableDamper` through the knots (range rule ``linear``: the end
     segments continue outside).
     """
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.dampers import DamperLaw
+from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.errors import UserError
 
 
@@ -25,7 +25,7 @@ def _pyplot() -> Any:
 
 
 def _save(fig: Any, path: str | Path) -> None:
-    from halfcar_opt.figures import save_figure
+    from halfcar_opt.plots.figures import save_figure
 
     try:
         save_figure(fig, path, dpi=120)

@@ -1,7 +1,7 @@
 """The ride-optimisation problem shared by ``optimize force``, ``optimize damper`` and ``study``.
 
 One discretisation for every objective, so the numbers compare exactly: classical RK4 on a
-uniform grid with the road inputs at the stage times (as :class:`~halfcar_opt.integrators.
+uniform grid with the road inputs at the stage times (as :class:`~halfcar_opt.engine.integrators.
 Simulator` ``method="rk4"``), the damper force evaluated at every RK4 stage. A force
 trajectory is given per stage (4 values per port per step, plus one at the last node); a damper
 law fills the stages with ``F(v_stage)``, so every passive law is one particular force
@@ -10,7 +10,7 @@ trajectory and ``active >= semi-active >= passive`` as sets.
 Objective (per scenario, over the N+1 grid samples): ``J = sqrt(mean(a^2) + L^2 mean(th^2))``
 with ``a`` the body acceleration at the CG [m/s^2], ``th`` the pitch acceleration [rad/s^2] and
 ``L`` the pitch weight [m] (0: heave only). ``weighting="wk"`` passes both through the ISO 2631-1
-Wk filter as :func:`scipy.signal.sosfilt` of :func:`~halfcar_opt.metrics.iso2631_wk_sos` (causal,
+Wk filter as :func:`scipy.signal.sosfilt` of :func:`~halfcar_opt.engine.metrics.iso2631_wk_sos` (causal,
 zero initial state) does. Constraints at the grid samples: ``|defl_*| <= rattle`` (from
 equilibrium), dynamic tyre force ``>= -static load`` (the tyre keeps contact), ``|F| <= F_max``.
 """
@@ -25,14 +25,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
+from halfcar_opt.engine.integrators import SimResult, Simulator
+from halfcar_opt.engine.metrics import iso2631_wk_sos
+from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.excitation import RoadExcitation, wheelbase
-from halfcar_opt.integrators import SimResult, Simulator
-from halfcar_opt.law_families import LawFamily
-from halfcar_opt.metrics import iso2631_wk_sos
-from halfcar_opt.model import Model
-from halfcar_opt.roads import BumpRoad, Road, parse_road
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.optimize.law_families import LawFamily
 
 #: Default grid step [s] and settling time after the rear wheel leaves a bump [s].
 DEFAULT_DT = 0.005

@@ -1,6 +1,6 @@
 """Damping sweeps (``study damping``): law parameter x speed x road grids, in parallel.
 
-Every run is the RK4 rollout of :mod:`halfcar_opt.ride_problem` (the engine's discretisation)
+Every run is the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation)
 reduced inside one CasADi Function to four numbers: comfort J [m/s^2], road holding (RMS of
 the dynamic tyre force over the static load, worst axle) [-], peak suspension travel [m] and
 the lowest dynamic tyre force over the static load [-]. That Function is compiled to C once per
@@ -27,12 +27,12 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.dampers import load_law
+from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.integrators import compile_function
+from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.integrators import compile_function
-from halfcar_opt.law_families import LawFamily, LinearFamily, ScaledFamily
-from halfcar_opt.model import load_model
-from halfcar_opt.ride_problem import (
+from halfcar_opt.optimize.law_families import LawFamily, LinearFamily, ScaledFamily
+from halfcar_opt.optimize.ride_problem import (
     DEFAULT_DT,
     LawRollout,
     RideChannels,

@@ -1,4 +1,4 @@
-"""Figures, CSV tables and ``report.md`` of the seed study (:mod:`halfcar_opt.paper_study`)."""
+"""Figures, CSV tables and ``report.md`` of the seed study (:mod:`halfcar_opt.paper.study`)."""
 
 from __future__ import annotations
 
@@ -11,21 +11,20 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from halfcar_opt.figures import save_figure
-from halfcar_opt.paper_study import (
+from halfcar_opt.engine.scenario import IRREGULAR_DURATION, SWEEP_SPEEDS
+from halfcar_opt.paper.study import (
     BUMP_SPEEDS,
     CHECK_SPEED,
-    IRREGULAR_DURATION,
     IRREGULAR_SPEEDS,
     PSD_SPEED,
     RMS_WINDOW_START,
     SETTLING_BAND,
-    SWEEP_SPEEDS,
     PaperStudy,
     percent_difference,
     resonance_speed,
 )
-from halfcar_opt.plots_damper import plot_laws
+from halfcar_opt.plots.damper import plot_laws
+from halfcar_opt.plots.figures import save_figure
 
 STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "--"}}
 LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}

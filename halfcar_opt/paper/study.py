@@ -3,7 +3,7 @@
 Linear damper (c = 2417.42 N s/m) against the seed's 7th-order polynomial (``paper``) on the
 half-car spec.  Time histories use CVODES; the RMS sweep uses the compiled fixed-step RK4 with
 all speeds in one mapped call, and is cross-checked against CVODES at one speed.  Figures and
-the report are made by :mod:`halfcar_opt.paper_report`.
+the report are made by :mod:`halfcar_opt.paper.report`.
 """
 
 from __future__ import annotations
@@ -15,21 +15,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.dampers import DamperLaw, RangeWarning, load_law
-from halfcar_opt.excitation import RoadExcitation, wheelbase
-from halfcar_opt.integrators import SimResult, Simulator
-from halfcar_opt.metrics import rms, settling_time, welch_psd
-from halfcar_opt.model import Model, load_model
-from halfcar_opt.roads import BumpRoad, SineRoad
-from halfcar_opt.scenario import default_duration
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.engine.dampers import DamperLaw, RangeWarning, load_law
+from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
+from halfcar_opt.engine.integrators import SimResult, Simulator
+from halfcar_opt.engine.metrics import rms, settling_time, welch_psd
+from halfcar_opt.engine.model import Model, load_model
+from halfcar_opt.engine.roads import BumpRoad, SineRoad
+from halfcar_opt.engine.scenario import IRREGULAR_DURATION, SWEEP_SPEEDS, default_duration
+from halfcar_opt.engine.system import ClosedLoop
 
 BUMP_SPEEDS = (2.5, 5.0, 7.5, 10.0)
 IRREGULAR_SPEEDS = (5.0, 12.5, 20.0, 27.5)
-SWEEP_SPEEDS = tuple(float(v) for v in np.arange(5.0, 30.0 + 1e-9, 1.0))
 DAMPERS = ("linear", "paper")
 DT = 1e-3
-IRREGULAR_DURATION = 13.0
 RMS_WINDOW_START = 3.0
 SETTLING_BAND = 0.05  # fraction of the bump height, on body displacement
 PHASE_CHECK_SEED = 1

@@ -1,7 +1,7 @@
 """Force-velocity plot of damper laws: the law as used (range rule applied), its valid
 range shaded, and the raw formula dashed beyond the range.
 
-Regenerate the docs figure with ``python -m halfcar_opt.plots_damper``.
+Regenerate the docs figure with ``python -m halfcar_opt.plots.damper``.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from halfcar_opt.dampers import PRESETS, DamperLaw
-from halfcar_opt.figures import save_figure
+from halfcar_opt.engine.dampers import PRESETS, DamperLaw
+from halfcar_opt.plots.figures import save_figure
 
 DEFAULT_FIGURE = Path("docs/figures/damper_laws.png")
 

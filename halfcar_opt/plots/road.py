@@ -11,8 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from halfcar_opt.figures import save_figure
-from halfcar_opt.roads import Road, parse_road
+from halfcar_opt.engine.roads import Road, parse_road
+from halfcar_opt.plots.figures import save_figure
 
 #: The roads of docs/figures/roads.png (the CSV is the synthetic example shipped in docs/examples).
 DOC_ROADS = ("bump", "sine", "iso8608:C", "docs/examples/pothole_road.csv")

@@ -10,8 +10,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from halfcar_opt.figures import save_figure
-from halfcar_opt.integrators import SimResult
+from halfcar_opt.engine.integrators import SimResult
+from halfcar_opt.plots.figures import save_figure
 
 DEFAULT_CHANNELS = ("road_front", "body_acc", "body_disp", "pitch", "defl_front", "damper_force_front",
                     "tyre_force_front")

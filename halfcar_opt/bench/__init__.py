@@ -1,0 +1,1 @@
+"""`bench`: engine speed against the baseline of CONVENTIONS §4."""

@@ -1,0 +1,1 @@
+"""`fit damper` (laws from bench data) and `fit model` reporting (the estimator is in the engine)."""

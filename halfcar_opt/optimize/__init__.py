@@ -1,0 +1,1 @@
+"""Optimal damping: optimal forces, the optimal passive law, the ride problem, law families, sweeps."""

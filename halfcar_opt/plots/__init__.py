@@ -1,0 +1,1 @@
+"""Figures: saving (:mod:`.figures`), damper laws, road profiles and run time histories."""
