@@ -6,13 +6,13 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from halfcar_opt import prove
-from halfcar_opt import prove_truth as pt
-from halfcar_opt.dampers import load_law
 from halfcar_opt.diagnose import candidates as cands
+from halfcar_opt.diagnose import prove
+from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.decide import evidence
 from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.specedit import read_spec_data, two_point_elements
+from halfcar_opt.engine.dampers import load_law
 
 #: CONVENTIONS §3, copied by hand: the reference the registry is checked against.
 WORDS_3 = ("none", "parameter_error", "coulomb_friction", "bump_stop", "tyre_liftoff",

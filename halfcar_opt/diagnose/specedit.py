@@ -1,7 +1,7 @@
 """Spec augmentation as data: read a spec's TOML into dicts, edit, write it (:mod:`derive.spec_writer`), derive it.
 
 Augmented specs go through the same reader, Lagrange derivation and code generation as any
-user spec (:func:`halfcar_opt.model.load_model` on a written file); nothing is patched by hand.
+user spec (:func:`halfcar_opt.engine.model.load_model` on a written file); nothing is patched by hand.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Any
 
 from derive.spec import resolve_spec_path
 from derive.spec_writer import spec_to_toml
+from halfcar_opt.engine.model import Model, cache_dir, load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.model import Model, cache_dir, load_model
 
 
 def read_spec_data(spec: str | Path) -> tuple[dict[str, Any], Path]:
