@@ -4,11 +4,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from report_checks import assert_trustworthy
 
 from halfcar_opt.diagnose import pipeline
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.locate import correlation_ratio, noise_floor
 from halfcar_opt.diagnose.pipeline import diagnose
+from halfcar_opt.diagnose.report import to_json
 from halfcar_opt.diagnose.sindy import Term, coefficient_unit, stlsq
 from halfcar_opt.engine.dampers import load_law
 from halfcar_opt.engine.recording import Recording
@@ -38,6 +40,7 @@ def test_names_friction_and_recovers_its_size():
     d = diagnose(_record(pt.TruthCase("coulomb_friction", effect_params={"Fc": 50.0})), "halfcar",
                  load_law("linear"), effects=EFFECTS)
     assert d.verdict.effect == "coulomb_friction"
+    assert_trustworthy(to_json(d))
     assert d.verdict.parameters["Fc_damper_front"]["value"] == pytest.approx(50.0, rel=0.25)
     assert np.mean(d.verdict.after.nrmse(d.data.val)) < np.mean(d.verdict.before.nrmse(d.data.val))
 
@@ -47,11 +50,13 @@ def test_invents_nothing_on_a_clean_record(monkeypatch):
     rec = _record(pt.TruthCase("none"))
     d = diagnose(rec, "halfcar", load_law("linear"), effects=EFFECTS)
     assert d.verdict.effect == "none"
+    assert_trustworthy(to_json(d))
     assert d.verdict.fallback is None  # the residual is noise: the fallback does not run
     # forced to run on noise, the sparse regression reports no formula either
     monkeypatch.setattr(pipeline, "FALLBACK_EXCESS", -np.inf)
     d = diagnose(rec, "halfcar", load_law("linear"), effects=EFFECTS)
     assert d.verdict.effect == "none" and d.verdict.confidence == "high"
+    assert_trustworthy(to_json(d))
     assert d.verdict.fallback is not None and d.verdict.fallback["formula"] is None
 
 
@@ -77,6 +82,7 @@ def test_sindy_fallback_finds_quadratic_damping():
                  load_law("linear"), effects=EFFECTS)
     fb = d.verdict.fallback
     assert fb is not None and fb["formula"], d.verdict.summary
+    assert_trustworthy(to_json(d))
     terms = {(t["location"], t["term"]): t for t in fb["terms"]}
     assert set(terms) == {("spring_front/damper_front", "v|v|"), ("spring_rear/damper_rear", "v|v|")}
     for t in terms.values():
@@ -93,7 +99,6 @@ SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox
 @pytest.mark.skipif(not SILVERBOX.exists(), reason="Silverbox data not present")
 def test_silverbox_names_the_progressive_spring():
     """Real data (Wigren & Schoukens 2013): the linear oscillator misses the cubic spring."""
-    from halfcar_opt.diagnose.report import to_json
     from halfcar_opt.engine.recording import read_recording
 
     rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"})
@@ -104,6 +109,7 @@ def test_silverbox_names_the_progressive_spring():
     d = diagnose(rec, spec, None, est_window=(66.6, 173.2), val_window=(173.2, 208.73),
                  effects=["progressive_spring", "bump_stop"])
     assert d.verdict.effect == "progressive_spring"
+    assert_trustworthy(to_json(d))
     assert d.location.conditioning["d_spring"]["tail_power_ratio"] > 2  # large amplitudes
     fit = to_json(d)["fit"]
     assert fit["before"]["val_rmse_per_channel"]["y"] > 6e-3  # V: the best linear model, ~7 mV
@@ -116,7 +122,6 @@ def test_silverbox_names_the_progressive_spring():
 def test_silverbox_parameter_from_zero_is_named_with_its_share(monkeypatch):
     """The shipped oscillator spec (k3 = 0 by default): the refit moves k3 from zero to the cubic
     stiffness, and the summary names it by value, standard error and share of the improvement."""
-    from halfcar_opt.diagnose.report import to_json
     from halfcar_opt.engine.recording import read_recording
 
     rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"})
@@ -126,6 +131,7 @@ def test_silverbox_parameter_from_zero_is_named_with_its_share(monkeypatch):
     monkeypatch.setattr(pipeline, "FALLBACK_EXCESS", np.inf)  # the verdict of the refit alone
     d = diagnose(rec, "oscillator", None, est_window=(66.6, 173.2), val_window=(173.2, 208.73), effects=[])
     assert d.verdict.effect == "parameter_error"
+    assert_trustworthy(to_json(d))
     k3 = to_json(d)["verdict"]["parameters"]["k3"]
     assert k3["nominal"] == 0 and k3["relative_change"] is None
     assert k3["value"] == pytest.approx(3.79, rel=0.02)  # fit model with the cubic spec: 3.7906
@@ -164,3 +170,24 @@ def test_cli_exit_code_2(tmp_path, capsys):
     with pytest.raises(UserError):
         args.func(args)
     assert EXIT_USER_ERROR == 2
+
+
+def test_quantised_encoder_channel_gets_its_rounding_floor():
+    """A position encoder with a 1 um step on a slow motion: the residual's white level is near
+    zero, the floor is the rounding noise q/sqrt(12) and the window scores stay finite."""
+    from halfcar_opt.diagnose.locate import locate
+    from halfcar_opt.engine.recording import quantisation_step
+
+    q, fs = 1e-6, 500.0
+    t = np.arange(5000) / fs
+    x = 3e-6 * np.sin(2 * np.pi * 0.1 * t) + 0.1234567  # m, at most 2 um/s: a step every 0.5 s or more
+    y = np.round(x / q) * q
+    assert quantisation_step(y) == pytest.approx(q, rel=1e-6)
+    assert quantisation_step(x) == 0.0 and quantisation_step(np.random.default_rng(0).normal(size=999)) == 0.0
+    r = y - x
+    assert noise_floor(r - r.mean(), fs) < 0.2 * q / np.sqrt(12)  # the white estimate alone: scores > 25
+    mask = np.ones(t.size, bool)
+    loc = locate(t, y[None], x[None], ["defl_front"], mask, {"road_front": np.sin(t)}, {})
+    assert loc.noise_std["defl_front"] == pytest.approx(q / np.sqrt(12), rel=1e-9)
+    scores = loc.window_score[1]
+    assert np.all(np.isfinite(scores)) and np.max(scores) < 3  # rounding noise is q^2/12 on average

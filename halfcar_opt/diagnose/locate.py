@@ -2,7 +2,8 @@
 
 Given measured channels, a prediction and the motion variables of the model's elements, this
 module estimates each channel's noise floor (the white level of the residual's spectrum in the
-top of the band, where a vehicle model's errors do not reach), and reports
+top of the band, where a vehicle model's errors do not reach; for a quantised channel at least
+its rounding noise q/sqrt(12)), and reports
 
 - channels whose residual stands above that floor (excess variance ratio),
 - time windows where the normalised residual power is high,
@@ -20,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import signal
+
+from halfcar_opt.engine.recording import quantisation_step
 
 #: Fraction of the Nyquist band, from the top, taken as noise only.
 NOISE_BAND = (0.6, 0.95)
@@ -73,6 +76,13 @@ def noise_floor(r: np.ndarray, fs: float) -> float:
     band = (f >= NOISE_BAND[0] * fs / 2) & (f <= NOISE_BAND[1] * fs / 2)
     level = float(np.median(P[band])) if band.any() else float(np.median(P))
     return float(np.sqrt(max(level * fs / 2, 0.0)))
+
+
+def channel_floor(r: np.ndarray, y: np.ndarray, fs: float) -> float:
+    """Noise floor [channel unit] of residual ``r`` of measured channel ``y``: the white level
+    (:func:`noise_floor`), at least the rounding noise ``q/sqrt(12)`` of a quantised channel
+    (:func:`~halfcar_opt.engine.recording.quantisation_step`) and at least 1e-12 of its std."""
+    return max(noise_floor(r, fs), quantisation_step(y) / np.sqrt(12.0), 1e-12 * max(float(np.std(y)), 1e-300))
 
 
 def _window_scores(R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, n_win: int) -> tuple[np.ndarray, np.ndarray]:
@@ -237,8 +247,7 @@ def locate(t: np.ndarray, Y: np.ndarray, Yhat: np.ndarray, channels: list[str], 
     R = np.where(mask[None, :], R, 0.0)
     first = int(np.argmax(mask))
     Rm = R[:, first:]
-    sigma = np.array([max(noise_floor(r, fs), 1e-12 * max(np.std(y), 1e-300))
-                      for r, y in zip(Rm, Y, strict=True)])
+    sigma = np.array([channel_floor(r, y, fs) for r, y in zip(Rm, Y, strict=True)])
     var = R[:, mask].var(axis=1)
     excess = {c: float(v / s**2 - 1.0) for c, v, s in zip(channels, var, sigma, strict=True)}
     located = [c for c in sorted(excess, key=lambda c: -excess[c]) if excess[c] > 0.5]

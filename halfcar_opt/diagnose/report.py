@@ -36,15 +36,18 @@ def to_json(d: Diagnosis) -> dict:
     v = d.verdict
     before = v.before or d.baseline
     after = v.after or d.baseline
+    def finite(x: float | None) -> float | None:
+        return None if x is None or not np.isfinite(x) else float(x)
+
     return {
         "verdict": {"effect": v.effect, "summary": v.summary, "parameters": v.parameters,
                     "confidence": v.confidence, "sindy": v.fallback},
         "location": d.location.to_json(),
-        "candidates": [{"effect": c.effect, "score": c.score, "where": c.aug.where,
+        "candidates": [{"effect": c.effect, "score": finite(c.score), "where": c.aug.where,
                         "parameters": ({n: c.result.estimate(n) for n in (f.name for f in c.aug.free)}
                                        if c.result else {}),
                         "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
-                        "excess_removed": getattr(c, "excess_removed", None),
+                        "excess_removed": finite(getattr(c, "excess_removed", None)),
                         "evidence": c.evidence, "seconds": c.seconds, "error": c.error}
                        for c in d.candidates],
         "fit": {"nominal": _nrmse(d, d.nominal), "baseline": _nrmse(d, d.baseline),
@@ -144,7 +147,8 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
               "| effect | score | val NRMSE | evidence |", "|---|---|---|---|"]
     for c in js["candidates"]:
         vn = "failed" if c["val_nrmse"] is None else f"{c['val_nrmse']:.4f}"
-        lines.append(f"| {c['effect']} | {c['score']:.4f} | {vn} | {c['evidence'].get('signature', '')} |")
+        sc = "-" if c["score"] is None else f"{c['score']:.4f}"
+        lines.append(f"| {c['effect']} | {sc} | {vn} | {c['evidence'].get('signature', '')} |")
     lines += [""] + [f"![{n}]({n})" for n, _ in figs]
     if spec_name:
         lines += ["", f"Augmented spec: [{spec_name}]({spec_name})"]

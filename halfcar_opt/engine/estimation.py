@@ -22,7 +22,8 @@ Numerics (multiple shooting, Bock's condensed Gauss-Newton):
 Statistics: with ``J`` the weighted residual Jacobian in ``(x0, theta)`` at the optimum and
 ``s^2 = |e|^2 / (n_residuals - n_unknowns)``, ``Cov = s^2 (J^T J)^-1``; standard errors and
 correlations are the ``theta`` block.  Noise levels per channel (the weights) are given, or
-come from the differencing estimator :func:`noise_level`; with several channels a second pass
+come from the differencing estimator :func:`noise_level` (at least q/sqrt(12) for a channel quantised
+with step q, see :func:`~halfcar_opt.engine.recording.quantisation_step`); with several channels a second pass
 re-weights each channel by its residual RMS of the first (maximum likelihood for unknown
 per-channel noise variances).  Only the relative weights change the estimate.
 
@@ -47,7 +48,7 @@ from scipy.optimize import lsq_linear
 from halfcar_opt.engine.excitation import SampledExcitation
 from halfcar_opt.engine.integrators import Simulator, rk4_step
 from halfcar_opt.engine.metrics import rms
-from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.recording import Recording, quantisation_step
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -571,7 +572,7 @@ class Estimator:
                             f"({', '.join(self.channels)})")
         sigma = {}
         for i, c in enumerate(self.channels):
-            s = float(given[c]) if c in given else noise_level(Y[i])
+            s = float(given[c]) if c in given else max(noise_level(Y[i]), quantisation_step(Y[i]) / math.sqrt(12))
             if not (s > 0 and math.isfinite(s)):
                 raise UserError(f"{source}: channel {c!r} has noise level {s:g} (a constant or "
                                 f"noise-free channel?); give --noise {c}=SIGMA")

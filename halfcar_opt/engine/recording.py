@@ -95,6 +95,24 @@ class Recording:
         self.to_frame().to_csv(path, index=False, float_format="%.10g")
 
 
+def quantisation_step(y: np.ndarray) -> float:
+    """The resolution ``q`` of a quantised channel (an encoder, an ADC, a file's printed decimals),
+    in the channel's unit, or 0 when its values do not lie on a grid.
+
+    Detected from the distinct levels: ``q`` is the smallest step between them, and every
+    level must be an integer number of steps (within 1 %) from the lowest.  The white noise of
+    rounding to a grid of step ``q`` has the standard deviation ``q / sqrt(12)``.
+    """
+    levels = np.unique(np.asarray(y, dtype=float)[np.isfinite(y)])
+    if levels.size < 3:
+        return 0.0
+    q = float(np.min(np.diff(levels)))
+    if not q > 8 * np.finfo(float).eps * max(float(np.max(np.abs(levels))), 1e-300):
+        return 0.0
+    k = (levels - levels[0]) / q
+    return q if float(np.max(np.abs(k - np.round(k)))) <= 0.01 else 0.0
+
+
 def parse_map(text: str) -> dict[str, str]:
     """Parse ``"V1=u,V2=y"`` into ``{"V1": "u", "V2": "y"}``; UserError if malformed."""
     out: dict[str, str] = {}
