@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from report_checks import assert_trustworthy
 from scipy.signal import butter, lfilter
 
 from halfcar_opt import cli
@@ -155,6 +156,8 @@ def test_cli_writes_json_parameters_and_plot(tmp_path: Path) -> None:
                  "--out", str(out_toml), "--plot", str(out_png)])
     assert code == 0
     doc = json.loads(out_json.read_text())
+    assert_trustworthy(doc)
+    assert doc["converged"] is True and doc["stop_reason"] is None
     assert set(doc["parameters"]) == {"m", "c", "k", "k3"}
     for name, d in doc["parameters"].items():
         assert abs(d["value"] - p_true[["m", "c", "k", "k3"].index(name)]) < 3 * d["stderr"]
@@ -223,10 +226,19 @@ def test_bad_records_give_clear_errors(tmp_path: Path) -> None:
 
 def test_non_convergence_reports_best_point_and_exit_code_2(osc_csv: Path, monkeypatch,
                                                             capsys) -> None:
+    out = osc_csv.parent / "stopped.json"
     argv = ["fit", "model", str(osc_csv), "--spec", "oscillator", "--free", "m,c,k,k3",
-            "--start", "k=0.5,m=1e-5", "--max-iter", "2"]
+            "--start", "k=0.5,m=1e-5", "--max-iter", "2", "--json", str(out)]
     with pytest.raises(FitNotConverged, match=r"Best point found \(lowest merit\): m=.*Try:"):
         _run(argv)
+    # the stopped fit still reports: its best point, its scores, and that it did not converge
+    doc = json.loads(out.read_text())
+    assert doc["converged"] is False and "iteration limit (2)" in doc["stop_reason"]
+    assert doc["iterations"] == 2 and set(doc["parameters"]) == {"m", "c", "k", "k3"}
+    assert doc["parameters"]["k"]["value"] != 0.5  # moved from the start
+    assert doc["train"]["rmse"]["y"] > 0 and doc["train"]["nrmse"]["y"] > 0
+    assert_trustworthy(doc)
+    assert "NOT CONVERGED" in capsys.readouterr().out
     if "halfcar_opt.commands.fit" not in cli.COMMAND_MODULES:
         monkeypatch.setattr(cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"])
     assert cli.main(argv) == 2
@@ -240,7 +252,9 @@ def _silverbox(free: str, tmp_path: Path) -> dict:
                  "--train-samples", "40650:105712", "--test-samples", "105712:127400",
                  "--substeps", "2", "--json", str(out)])
     assert code == 0
-    return json.loads(out.read_text())
+    doc = json.loads(out.read_text())
+    assert_trustworthy(doc)
+    return doc
 
 
 @pytest.mark.slow

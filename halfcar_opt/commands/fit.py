@@ -154,7 +154,7 @@ def run_model(args: argparse.Namespace) -> int:
     import warnings
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.estimation import Estimator, FitOptions
+    from halfcar_opt.engine.estimation import Estimator, FitNotConverged, FitOptions
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.engine.recording import parse_map, read_recording
     from halfcar_opt.engine.system import ClosedLoop
@@ -205,4 +205,6 @@ def run_model(args: argparse.Namespace) -> int:
     if args.out:
         report.write_parameters(args.out, result, str(args.recording))
         print(f"wrote {args.out}")
+    if not result.converged:
+        raise FitNotConverged(result.stop_reason)
     return 0

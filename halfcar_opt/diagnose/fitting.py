@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.estimation import SE_FLOOR, stderr_validity
 from halfcar_opt.engine.integrators import compile_function, rk4_step
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
@@ -396,43 +397,6 @@ def _jacobian(plant: Plant, free: Sequence[FreeParam], p: np.ndarray, z: np.ndar
     S = sensitivities(plant, p, [f.name for f in free], 1e-6 * np.maximum(1.0, np.abs(z)) * scale, Y)
     cols = -(S * w[None])[:, :, mask].reshape(len(free), -1).T * scale
     return np.nan_to_num(cols)
-
-
-#: Largest condition number of the column-normalised Jacobian (finite-difference columns,
-#: about 1e-6 relative accuracy) whose directions still give a standard error.
-COND_SE = 1e6
-#: A standard error below this fraction of the parameter's size (or scale) is numerical noise.
-SE_FLOOR = 1e-12
-
-
-def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, scales: np.ndarray,
-                    bounds: Sequence[tuple[float, float]]) -> dict[str, str]:
-    """Why a parameter's Gauss-Newton standard error is not valid, by name (valid ones absent).
-
-    ``J``: residual Jacobian (rows: residuals, columns: ``names``); a parameter is *at bound*
-    when its value sits on ``bounds``, *not identifiable* when its column is zero or it takes
-    part in a direction of the column-normalised ``J`` whose singular value is below
-    ``1/COND_SE`` of the largest (the data fix only a combination of the parameters named).
-    """
-    reasons: dict[str, str] = {}
-    for n, v, sc, (lo, hi) in zip(names, values, scales, bounds, strict=True):
-        tol = 1e-9 * max(abs(v), sc, 1e-300)
-        if (np.isfinite(lo) and v <= lo + tol) or (np.isfinite(hi) and v >= hi - tol):
-            reasons[n] = f"at bound ({lo:g}, {hi:g}): the error of an unconstrained optimum does not apply"
-    norms = np.linalg.norm(J, axis=0) if J.size else np.zeros(len(names))
-    dead = ~np.isfinite(norms) | (norms <= 1e-12 * max(float(np.nanmax(norms, initial=0.0)), 1e-300))
-    for n in np.array(names)[dead]:
-        reasons.setdefault(str(n), "not identifiable: no effect on the fitted channels")
-    live = np.flatnonzero(~dead)
-    if live.size > 1:
-        _, sv, Vt = np.linalg.svd(J[:, live] / norms[live], full_matrices=False)
-        for k in np.flatnonzero(sv < sv[0] / COND_SE):
-            group = [names[live[j]] for j in np.flatnonzero(np.abs(Vt[k]) > 0.2)]
-            cond = sv[0] / max(sv[k], 1e-300)
-            for n in group:
-                reasons.setdefault(n, f"not identifiable: the data fix only a combination of "
-                                      f"{', '.join(group)} (condition number {cond:.1e})")
-    return reasons
 
 
 def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.ndarray,

@@ -39,6 +39,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -116,12 +117,57 @@ class FitResult:
     seconds: float
     options: FitOptions
     warnings: list[str] = field(default_factory=list)
+    stderr_reasons: dict[str, str] = field(default_factory=dict)
+    converged: bool = True
+    stop_reason: str = ""
 
-    def parameters(self) -> dict[str, dict[str, float]]:
-        """Free parameters: name -> value, stderr, start, unit."""
-        return {n: {"value": float(v), "stderr": float(s), "start": float(s0), "unit": u}
-                for n, v, s, s0, u in zip(self.free, self.values, self.stderr, self.start_values,
-                                          self.free_units, strict=True)}
+    def parameters(self) -> dict[str, dict[str, Any]]:
+        """Free parameters: name -> value, stderr (None where not valid), stderr_status ("ok" or
+        why not), start, unit."""
+        out = {}
+        for n, v, s, s0, u in zip(self.free, self.values, self.stderr, self.start_values,
+                                  self.free_units, strict=True):
+            why = self.stderr_reasons.get(n)
+            out[n] = {"value": float(v), "stderr": None if why else float(s),
+                      "stderr_status": why or "ok", "start": float(s0), "unit": u}
+        return out
+
+
+#: Largest condition number of a column-normalised Jacobian whose directions still give a
+#: standard error (finite-difference or exact columns alike).
+COND_SE = 1e6
+#: A standard error below this fraction of the parameter's size is numerical noise, not an error.
+SE_FLOOR = 1e-12
+
+
+def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, scales: np.ndarray,
+                    bounds: Sequence[tuple[float, float]]) -> dict[str, str]:
+    """Why a parameter's Gauss-Newton standard error is not valid, by name (valid ones absent).
+
+    ``J``: residual Jacobian (rows: residuals, columns: ``names``); a parameter is *at bound*
+    when its value sits on ``bounds``, *not identifiable* when its column is zero or it takes
+    part in a direction of the column-normalised ``J`` whose singular value is below
+    ``1/COND_SE`` of the largest (the data fix only a combination of the parameters named).
+    """
+    reasons: dict[str, str] = {}
+    for n, v, sc, (lo, hi) in zip(names, values, scales, bounds, strict=True):
+        tol = 1e-9 * max(abs(v), sc, 1e-300)
+        if (np.isfinite(lo) and v <= lo + tol) or (np.isfinite(hi) and v >= hi - tol):
+            reasons[n] = f"at bound ({lo:g}, {hi:g}): the error of an unconstrained optimum does not apply"
+    norms = np.linalg.norm(J, axis=0) if J.size else np.zeros(len(names))
+    dead = ~np.isfinite(norms) | (norms <= 1e-12 * max(float(np.nanmax(norms, initial=0.0)), 1e-300))
+    for n in np.array(names)[dead]:
+        reasons.setdefault(str(n), "not identifiable: no effect on the fitted channels")
+    live = np.flatnonzero(~dead)
+    if live.size > 1:
+        _, sv, Vt = np.linalg.svd(J[:, live] / norms[live], full_matrices=False)
+        for k in np.flatnonzero(sv < sv[0] / COND_SE):
+            group = [names[live[j]] for j in np.flatnonzero(np.abs(Vt[k]) > 0.2)]
+            cond = sv[0] / max(sv[k], 1e-300)
+            for n in group:
+                reasons.setdefault(n, f"not identifiable: the data fix only a combination of "
+                                      f"{', '.join(group)} (condition number {cond:.1e})")
+    return reasons
 
 
 def noise_level(y: np.ndarray, max_order: int = 4) -> float:
@@ -219,8 +265,10 @@ class _ShootingProblem:
     # -- the Levenberg-Marquardt iteration on the condensed problem -------------------------
     def solve(self, data: _Segments, nodes: np.ndarray, theta: np.ndarray, pfix: np.ndarray,
               bounds: list[tuple[float, float]], options: FitOptions, names: list[str]
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-        """Minimise from ``(nodes, theta)``; returns nodes, theta, J, e (at the optimum), iterations."""
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, str | None]:
+        """Minimise from ``(nodes, theta)``; returns nodes, theta, J, e (at the optimum or the
+        best point), iterations, and None when converged or else why it stopped (with the best
+        point and what to try).  A simulation that diverges raises :class:`FitNotConverged`."""
         lo = np.array([b[0] for b in bounds], dtype=float)
         hi = np.array([b[1] for b in bounds], dtype=float)
         x_scale = np.maximum(np.std(nodes, axis=1), 1e-9 * (1 + np.max(np.abs(nodes))))
@@ -257,7 +305,7 @@ class _ShootingProblem:
                 phi, l1, vmax = merit(ev, rho)
                 pred = phi - model_val
                 if pred <= options.tol * max(phi, 1e-300) and vmax < DEFECT_TOL:
-                    return nodes, theta, J, b, iteration
+                    return nodes, theta, J, b, iteration, None
                 dnodes = (A @ dz + a).T
                 trial_nodes, trial_theta = nodes + dnodes, np.clip(theta + dz[self.nx:], lo, hi)
                 trial = self.evaluate(data, trial_nodes, trial_theta, pfix)
@@ -272,11 +320,13 @@ class _ShootingProblem:
                 mu *= nu
                 nu *= 2.0
                 if mu > 1e16:
-                    raise self._failure(names, theta, iteration,
-                                        "no step reduces the cost any more (Levenberg-Marquardt "
-                                        "damping exhausted)")
-        raise self._failure(names, theta, options.max_iter,
-                            f"the iteration limit ({options.max_iter}) was reached")
+                    return (nodes, theta, J, b, iteration,
+                            str(self._failure(names, theta, iteration, "no step reduces the cost any "
+                                              "more (Levenberg-Marquardt damping exhausted)")))
+        J, b, _, _ = self.condense(ev)
+        return (nodes, theta, J, b, options.max_iter,
+                str(self._failure(names, theta, options.max_iter,
+                                  f"the iteration limit ({options.max_iter}) was reached")))
 
     def _multipliers(self, ev: dict[str, np.ndarray], e_lin: np.ndarray) -> np.ndarray:
         """Multipliers (M-1, nx) of the linearised continuity constraints at the step whose
@@ -441,7 +491,7 @@ class Estimator:
         data = _segments(self.init_problem, sim_init, Y[:, :n], weights, p)
         nodes = self.model.x_equilibrium(p)[:, None]
         nodes, *_ = self.init_problem.solve(data, nodes, np.zeros(0), p, [], self.options, [])
-        return nodes[:, 0]
+        return nodes[:, 0]  # converged or not: the best fit of the first samples
 
     def score(self, rec: Recording, name: str, start: int, stop: int, p: np.ndarray,
               weights: np.ndarray, x0: np.ndarray | None = None) -> WindowScore:
@@ -496,16 +546,27 @@ class Estimator:
                          for i, c in enumerate(self.channels)}
             weights = 1.0 / np.array([sigma[c] for c in self.channels])
             data = _segments(self.fit_problem, sim, Y, weights, p)
-            nodes, theta, J, e, its = self.fit_problem.solve(data, nodes.copy(), theta, p, box,
-                                                             opts, self.free)
+            nodes, theta, J, e, its, stop = self.fit_problem.solve(data, nodes.copy(), theta, p, box,
+                                                                   opts, self.free)
             iterations += its
             p_hat = p.copy()
             p_hat[self.ifree] = theta
+            if stop is not None:  # report the best point with its scores, flagged
+                break
         cov, scale, full_rank = _statistics(J, e, m.nx)
         warns = self._warnings(theta, box, full_rank, data.M * opts.interval + 1,
                                train[1] - train[0])
         cov_t = cov[m.nx:, m.nx:]
         stderr = np.sqrt(np.maximum(np.diag(cov_t), 0.0))
+        names_all = [f"x0_{x}" for x in m.states] + self.free
+        values_all = np.concatenate([nodes[:, 0], theta])
+        scale_all = np.concatenate([np.maximum(np.abs(nodes[:, 0]), 1e-300), np.maximum(np.abs(theta0), 1e-300)])
+        reasons = stderr_validity(J, names_all, values_all, scale_all, [(-math.inf, math.inf)] * m.nx + box)
+        for name, se, v in zip(self.free, stderr, theta, strict=True):
+            if name not in reasons and not se > SE_FLOOR * abs(v):
+                reasons[name] = (f"not identifiable: a standard error of {se:.1e} is below the "
+                                 f"numerical resolution of the fit ({SE_FLOOR:g} relative)")
+        reasons = {n: r for n, r in reasons.items() if n in self.free}
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov_t / np.outer(stderr, stderr)
         train_score = self.score(rec, "train", *train, p_hat, weights, x0=nodes[:, 0])
@@ -517,7 +578,8 @@ class Estimator:
             correlation=corr, start_values=theta0, bounds=box, p=p_hat,
             param_names=list(m.param_names), noise=sigma, residual_scale=scale,
             train=train_score, test=test_score, iterations=iterations,
-            seconds=time.perf_counter() - t_start, options=opts, warnings=warns)
+            seconds=time.perf_counter() - t_start, options=opts, warnings=warns,
+            stderr_reasons=reasons, converged=stop is None, stop_reason=stop or "")
 
     def _check_record(self, rec: Recording, train: tuple[int, int],
                       test: tuple[int, int] | None) -> None:

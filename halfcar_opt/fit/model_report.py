@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from derive.spec_writer import toml_table
 from halfcar_opt.engine.estimation import FitResult, WindowScore
 from halfcar_opt.plots.figures import save_figure
 
@@ -20,7 +20,8 @@ def _window_dict(w: WindowScore, fs: float) -> dict[str, Any]:
 
 
 def to_json(result: FitResult, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The ``--json`` document: ``parameters`` (name -> value, stderr, start, unit),
+    """The ``--json`` document: ``parameters`` (name -> value, stderr or null, stderr_status,
+    start, unit), ``converged`` and ``stop_reason``,
     ``correlation``, ``train``/``test`` (``rmse``, ``nrmse``: channel -> value, in the channels'
     units), noise levels, every parameter's value, and run information."""
     fs = 1.0 / float(result.train.t[1] - result.train.t[0])
@@ -39,6 +40,8 @@ def to_json(result: FitResult, extra: dict[str, Any] | None = None) -> dict[str,
         "seconds": result.seconds,
         "options": result.options.__dict__,
         "warnings": result.warnings,
+        "converged": result.converged,
+        "stop_reason": result.stop_reason or None,
         "nrmse_definition": "RMSE / standard deviation of the measured channel over the scored samples",
     }
 
@@ -60,10 +63,19 @@ def format_report(result: FitResult) -> str:
     lines = [f"fit model: {result.model}, {len(result.free)} free parameter(s), channels "
              f"{', '.join(result.channels)}; {result.iterations} iterations, {result.seconds:.1f} s"]
     lines.append(f"  {'parameter':<12}{'value':>14}{'stderr':>12}{'rel.':>9}{'start':>14}  unit")
+    if not result.converged:
+        lines.append(f"  NOT CONVERGED: {result.stop_reason}")
+        lines.append("  the values and scores below are the best point found, not an optimum")
+    notes = []
     for name, d in result.parameters().items():
-        rel = d["stderr"] / abs(d["value"]) if d["value"] else math.inf
-        lines.append(f"  {name:<12}{d['value']:>14.6g}{d['stderr']:>12.3g}{rel:>9.2%}"
-                     f"{d['start']:>14.6g}  {d['unit']}")
+        if d["stderr"] is None:
+            se, rel = f"{'n/a':>12}", f"{'':>9}"
+            notes.append(f"  {name}: no standard error: {d['stderr_status']}")
+        else:
+            se = f"{d['stderr']:>12.3g}"
+            rel = f"{d['stderr'] / abs(d['value']):>9.2%}" if d["value"] else f"{'':>9}"
+        lines.append(f"  {name:<12}{d['value']:>14.6g}{se}{rel}{d['start']:>14.6g}  {d['unit']}")
+    lines += notes
     if len(result.free) > 1:
         lines.append("  correlations:")
         for i, name in enumerate(result.free):
@@ -88,12 +100,15 @@ def format_report(result: FitResult) -> str:
 
 def write_parameters(path: str | Path, result: FitResult, source: str) -> None:
     """The full parameter set (fitted values replacing the starting ones) as TOML."""
-    lines = [f"# parameters of model '{result.model}' fitted by `fit model` to {source}",
-             "# free: " + ", ".join(result.free), "[parameters]"]
-    lines += [f"{n} = {v!r}" for n, v in zip(result.param_names, map(float, result.p), strict=True)]
-    lines += ["", "[stderr]"]
-    lines += [f"{n} = {float(s)!r}" for n, s in zip(result.free, result.stderr, strict=True)]
-    Path(path).write_text("\n".join(lines) + "\n")
+    head = [f"# parameters of model '{result.model}' fitted by `fit model` to {source}",
+            "# free: " + ", ".join(result.free)]
+    if not result.converged:
+        head.append("# NOT CONVERGED (best point found): " + result.stop_reason.splitlines()[0][:200])
+    valid = {n: d["stderr"] for n, d in result.parameters().items() if d["stderr"] is not None}
+    text = ("\n".join(head) + "\n[parameters]\n"
+            + toml_table(dict(zip(result.param_names, map(float, result.p), strict=True)))
+            + "\n[stderr]\n" + toml_table(valid))
+    Path(path).write_text(text)
 
 
 def plot_overlay(path: str | Path, result: FitResult, zoom: float | None = None) -> None:
