@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from report_checks import assert_trustworthy
 from scipy import signal
 from scipy.integrate import solve_ivp
 
@@ -17,6 +18,7 @@ from halfcar_opt.commands.fit_damper import register_damper
 from halfcar_opt.engine.dampers import load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.fit import damper as dfit
+from halfcar_opt.fit import damper_report as report
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke"
 #: The seed's polynomial (CONVENTIONS §1), highest power first, N and m/s.
@@ -173,6 +175,29 @@ def test_hysteresis_no_on_memoryless_yes_on_bouc_wen_and_parameters_recovered() 
         assert getattr(fit, name) == pytest.approx(getattr(true, name), rel=0.1), name
 
 
+def test_non_physical_bouc_wen_is_flagged_and_a_passive_one_offered() -> None:
+    """A record whose best Bouc-Wen law has negative stiffness: flagged in the notes, and the
+    constrained law (c0, k0 >= 0) fitted next to it, no better than the unconstrained one."""
+    t, x = _noise_motion(seconds=4.0)
+    rng = np.random.default_rng(3)
+    true = dfit.BoucWen(c0=1200.0, k0=-6000.0, alpha=700.0, f0=0.0, rho=400.0, sigma=1.5)
+    bench = _series(t, x)
+    bench.force = true.force(bench) + rng.normal(0, 10, t.size)
+    result = dfit.fit_damper(bench, order=5)
+    models = {m.name: m for m in result.models}
+    assert models["bouc_wen"].dynamic.k0 == pytest.approx(-6000.0, rel=0.1)
+    assert dfit.non_physical(models["bouc_wen"].dynamic) == [
+        f"stiffness k0 = {models['bouc_wen'].dynamic.k0:.5g} N/m < 0"]
+    passive = models["bouc_wen_passive"].dynamic
+    assert passive.c0 >= 0 and passive.k0 >= 0 and dfit.non_physical(passive) == []
+    assert models["bouc_wen_passive"].rmse >= models["bouc_wen"].rmse
+    assert any("bouc_wen is not physical" in n and "k0 = " in n for n in result.notes)
+    # a physical law is not flagged: no constrained twin
+    ok = _series(t, x)
+    ok.force = dfit.BoucWen(1200.0, 4000.0, 700.0, 0.0, 400.0, 1.5).force(ok) + rng.normal(0, 10, t.size)
+    assert "bouc_wen_passive" not in [m.name for m in dfit.fit_damper(ok, order=5).models]
+
+
 def test_cli_outputs_and_law_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     v = np.linspace(-0.5, 0.5, 101)
     pd.DataFrame({"v": v, "F": np.polyval(SEED, v)}).to_csv(tmp_path / "p.csv", index=False)
@@ -227,3 +252,7 @@ def test_real_mr_damper_cross_record(tmp_path: Path) -> None:
     assert models["bouc_wen"].rmse < models["polynomial_7"].rmse
     assert result.validation["bouc_wen"]["rmse"] < result.validation["polynomial_7"]["rmse"]
     assert models["polynomial_7"].r2 > 0.75
+    # its best Bouc-Wen law has a negative k0: flagged, and the passive law costs < 1 % RMSE
+    assert models["bouc_wen"].dynamic.k0 < 0 and models["bouc_wen_passive"].dynamic.k0 >= 0
+    assert models["bouc_wen_passive"].rmse < 1.01 * models["bouc_wen"].rmse
+    assert_trustworthy(report.to_json(result))

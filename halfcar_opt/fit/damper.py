@@ -597,23 +597,38 @@ def simulate_w(bench: BenchData, rho: float, sigma: float) -> np.ndarray:
     return np.concatenate([[0.0], out.ravel()])
 
 
-def _bouc_wen_linear(bench: BenchData, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _bouc_wen_linear(bench: BenchData, w: np.ndarray, passive: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(c0, k0, alpha, f0) by linear least squares for the state ``w``, with ``c0, k0 >= 0`` when
+    ``passive``; and the force residual [N]."""
     x = _require_series(bench)
     design = np.column_stack([bench.velocity, x - x.mean(), w, np.ones_like(w)])
-    coef = np.linalg.lstsq(design, bench.force, rcond=None)[0]
+    if passive:
+        norm = np.maximum(np.linalg.norm(design, axis=0), 1e-300)
+        sol = optimize.lsq_linear(design / norm, bench.force,
+                                  bounds=([0.0, 0.0, -np.inf, -np.inf], np.inf))
+        coef = sol.x / norm
+    else:
+        coef = np.linalg.lstsq(design, bench.force, rcond=None)[0]
     return coef, bench.force - design @ coef
 
 
-def fit_bouc_wen(bench: BenchData) -> BoucWen:
+def non_physical(bw: BoucWen) -> list[str]:
+    """The passive-damper terms of a Bouc-Wen law that are negative, in words (empty: none)."""
+    return [f"{what} {name} = {value:.5g} {unit} < 0" for name, value, what, unit in
+            (("c0", bw.c0, "viscous damping", "N s/m"), ("k0", bw.k0, "stiffness", "N/m"))
+            if value < 0]
+
+
+def fit_bouc_wen(bench: BenchData, passive: bool = False) -> BoucWen:
     """Fit :class:`BoucWen` to a time series by variable projection: for each (rho, sigma) the
-    state w is simulated and (c0, k0, alpha, f0) follow by linear least squares; (log rho,
-    sigma in [0.5, 20]) are searched on a grid scaled by the displacement RMS, then refined by
-    ``scipy.optimize.least_squares``."""
+    state w is simulated and (c0, k0, alpha, f0) follow by linear least squares (``passive``:
+    bounded to c0, k0 >= 0); (log rho, sigma in [0.5, 20]) are searched on a grid scaled by the
+    displacement RMS, then refined by ``scipy.optimize.least_squares``."""
     x = _require_series(bench)
     x_rms = float(np.std(x)) or float(np.max(np.abs(x))) or 1.0
 
     def resid(theta: np.ndarray) -> np.ndarray:
-        return _bouc_wen_linear(bench, simulate_w(bench, math.exp(theta[0]), theta[1]))[1]
+        return _bouc_wen_linear(bench, simulate_w(bench, math.exp(theta[0]), theta[1]), passive)[1]
 
     grid = [(math.log(s / x_rms), sig) for s in (0.3, 1.0, 3.0, 10.0, 30.0)
             for sig in (0.5, 1.0, 2.0)]
@@ -621,7 +636,7 @@ def fit_bouc_wen(bench: BenchData) -> BoucWen:
     sol = optimize.least_squares(resid, np.array(start), bounds=([-np.inf, 0.5], [np.inf, 20.0]),
                                  x_scale=[1.0, 0.5], diff_step=1e-4, max_nfev=40)
     rho, sigma = math.exp(sol.x[0]), float(sol.x[1])
-    coef, _ = _bouc_wen_linear(bench, simulate_w(bench, rho, sigma))
+    coef, _ = _bouc_wen_linear(bench, simulate_w(bench, rho, sigma), passive)
     return BoucWen(c0=float(coef[0]), k0=float(coef[1]), alpha=float(coef[2]), f0=float(coef[3]),
                    rho=rho, sigma=sigma)
 
@@ -750,6 +765,15 @@ def fit_damper(
         rmse, r2 = rmse_r2(series.force, bw.force(series))
         models.append(ModelFit("bouc_wen", "bouc_wen", rmse, r2, series.velocity_range,
                                bw.parameters(), dynamic=bw))
+        bad = non_physical(bw)
+        if bad:  # not a passive damper: offer the constrained law next to it
+            bwp = fit_bouc_wen(series, passive=True)
+            rmse_p, r2_p = rmse_r2(series.force, bwp.force(series))
+            models.append(ModelFit("bouc_wen_passive", "bouc_wen", rmse_p, r2_p, series.velocity_range,
+                                   bwp.parameters(), dynamic=bwp))
+            notes.append(f"warning: bouc_wen is not physical for a passive damper ({'; '.join(bad)}); "
+                         f"bouc_wen_passive (c0, k0 >= 0) is fitted too: RMSE {rmse_p:.4g} N vs "
+                         f"{rmse:.4g} N unconstrained")
     return DamperFit(src, int(v.size), notes, force_offset(v, f), models,
                      primary, hyst, choice)
 

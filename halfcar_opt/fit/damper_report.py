@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from derive.spec_writer import toml_table
 from halfcar_opt.fit.damper import BenchData, DamperFit, ModelFit
 from halfcar_opt.plots.figures import save_figure
 
@@ -106,15 +107,13 @@ def write_dynamic(path: str | Path, model: ModelFit) -> None:
     """Write a fitted dynamic law as TOML: a ``[dynamic]`` table (type, equations, parameters).
     simulate and the optimiser read only memoryless ``[damper]`` laws; this file is a record."""
     assert model.dynamic is not None
-    params = model.dynamic.parameters()
-    lines = ["[dynamic]", 'type = "bouc_wen"',
-             'equations = "F = c0 v + k0 (x - mean x) + alpha w + f0; '
-             'dw/dt = rho (v - sigma |v| |w|^(n-1) w + (sigma - 1) v |w|^n)"',
-             'units = "c0 N s/m, k0 N/m, alpha N, f0 N, rho 1/m, sigma and n dimensionless"',
-             f"velocity_range = [{model.velocity_range[0]!r}, {model.velocity_range[1]!r}]",
-             f"rmse_N = {model.rmse!r}", f"r2 = {model.r2!r}"]
-    lines += [f"{k} = {float(v)!r}" for k, v in params.items()]
-    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    table = {"type": "bouc_wen",
+             "equations": "F = c0 v + k0 (x - mean x) + alpha w + f0; "
+                          "dw/dt = rho (v - sigma |v| |w|^(n-1) w + (sigma - 1) v |w|^n)",
+             "units": "c0 N s/m, k0 N/m, alpha N, f0 N, rho 1/m, sigma and n dimensionless",
+             "velocity_range": list(model.velocity_range), "rmse_N": model.rmse, "r2": model.r2,
+             **model.dynamic.parameters()}
+    Path(path).write_text("[dynamic]\n" + toml_table(table), encoding="utf-8")
 
 
 def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
