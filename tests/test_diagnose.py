@@ -191,3 +191,17 @@ def test_quantised_encoder_channel_gets_its_rounding_floor():
     assert loc.noise_std["defl_front"] == pytest.approx(q / np.sqrt(12), rel=1e-9)
     scores = loc.window_score[1]
     assert np.all(np.isfinite(scores)) and np.max(scores) < 3  # rounding noise is q^2/12 on average
+
+
+def test_numerical_warnings_become_one_report_line_and_others_pass():
+    import warnings
+
+    from halfcar_opt.errors import numerical_warnings
+
+    notes: list[str] = []
+    with pytest.warns(UserWarning, match="kept"), numerical_warnings(notes):
+        big = np.full((2, 2), 1e200)
+        _ = big @ big  # overflow encountered in matmul, twice would count twice
+        _ = big @ big
+        warnings.warn("kept", UserWarning, stacklevel=1)
+    assert len(notes) == 1 and "overflow" in notes[0] and notes[0].endswith("(x2)")

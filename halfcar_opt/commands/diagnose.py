@@ -48,7 +48,13 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
-    from halfcar_opt.diagnose.report import format_rmse, to_json, write_json, write_report
+    from halfcar_opt.diagnose.report import (
+        format_rmse,
+        numerical_line,
+        to_json,
+        write_json,
+        write_report,
+    )
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
@@ -83,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
     print("validation RMSE: " + ", ".join(
         f"{c} {format_rmse(fit['before']['val_rmse_per_channel'][c], u)} -> "
         f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))
+    if d.numerical:
+        print(numerical_line(d))
     print(f"({d.seconds:.1f} s)")
     if args.json:
         write_json(d, Path(args.json))

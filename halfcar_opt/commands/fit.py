@@ -158,7 +158,7 @@ def run_model(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.engine.recording import parse_map, read_recording
     from halfcar_opt.engine.system import ClosedLoop
-    from halfcar_opt.errors import UserError
+    from halfcar_opt.errors import UserError, numerical_warnings
     from halfcar_opt.fit import model_report as report
 
     with warnings.catch_warnings():
@@ -192,8 +192,13 @@ def run_model(args: argparse.Namespace) -> int:
     options = FitOptions(interval=args.shooting_interval, substeps=args.substeps,
                          max_iter=args.max_iter, init_samples=args.init_samples)
     estimator = Estimator(system, channels, free, options)
-    result = estimator.fit(rec, train, test, p=p0, bounds=_bounds(args.bounds),
-                           noise=_values(args.noise, "--noise"))
+    numerics: list[str] = []
+    with numerical_warnings(numerics):
+        result = estimator.fit(rec, train, test, p=p0, bounds=_bounds(args.bounds),
+                               noise=_values(args.noise, "--noise"))
+    if numerics:
+        result.warnings.append("numerical warnings during the fit (rejected trial points): "
+                               + "; ".join(numerics))
     print(report.format_report(result))
     if args.json:
         report.write_json(args.json, result, {"recording": str(args.recording),

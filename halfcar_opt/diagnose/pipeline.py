@@ -26,7 +26,7 @@ from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
 from halfcar_opt.diagnose.specedit import model_of, read_spec_data
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.recording import Recording
-from halfcar_opt.errors import UserError
+from halfcar_opt.errors import UserError, numerical_warnings
 
 MIN_SAMPLES = 300
 COND_MAX = 1e4
@@ -62,6 +62,7 @@ class Diagnosis:
     candidates: list[CandidateFit]
     verdict: Verdict
     seconds: float
+    numerical: list[str] = field(default_factory=list)
 
 
 def _masks(n: int, burn: int, est_window: tuple[int, int] | None, val_window: tuple[int, int] | None,
@@ -213,7 +214,21 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
 
     ``estimate_x0``: fit the initial state with the baseline's parameters (and score from the
     first sample); otherwise start at static equilibrium and leave the first 0.2 s out.
+    Floating-point warnings of trial steps and diverging candidates are gathered into
+    :attr:`Diagnosis.numerical`, not shown raw.
     """
+    notes: list[str] = []
+    with numerical_warnings(notes):
+        d = _diagnose(rec, spec, law, channels=channels, est_window=est_window, val_window=val_window,
+                      effects=effects, fit_names=fit_names, estimate_x0=estimate_x0, progress=progress)
+    d.numerical = notes
+    return d
+
+
+def _diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channels: list[str] | None,
+              est_window: tuple[float, float] | None, val_window: tuple[float, float] | None,
+              effects: list[str] | None, fit_names: list[str] | None, estimate_x0: bool,
+              progress) -> Diagnosis:
     start = time.perf_counter()
     say = progress or (lambda *_: None)
     raw, _ = read_spec_data(spec)

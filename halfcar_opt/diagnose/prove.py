@@ -92,7 +92,8 @@ def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, wor
         got = res["verdict"]["effect"]
         row = {"record": path.name, "truth": case.truth.effect, "verdict": got,
                "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
-               "after_val_nrmse": res["fit"]["after"]["val_nrmse"], "seconds": res["seconds"]}
+               "after_val_nrmse": res["fit"]["after"]["val_nrmse"], "seconds": res["seconds"],
+               "numerical_warnings": res["numerical_warnings"]}
         if case.recover:
             name, true = case.recover
             fitted = res["verdict"]["parameters"].get(name, {}).get("value")
@@ -122,6 +123,10 @@ def format_summary(summary: dict) -> str:
             rec = f"{p['name']}: true {p['true']:.4g}, fitted {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
         lines.append(f"{r['truth']:22s} {r['verdict']:22s} {r['before_val_nrmse']:17.4f} "
                      f"{r['after_val_nrmse']:8.4f}  {rec}")
+    noisy = [r["record"] for r in summary["records"] if r.get("numerical_warnings")]
+    if noisy:
+        lines.append(f"numerical warnings (overflowing trial points, rejected) in {len(noisy)} record(s): "
+                     f"{', '.join(noisy)}; see their .diagnosis.json")
     lines.append(f"accuracy {100 * summary['accuracy']:.0f}% ({sum(r['truth'] == r['verdict'] for r in summary['records'])}"
                  f"/{len(summary['records'])})")
     return "\n".join(lines)

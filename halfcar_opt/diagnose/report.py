@@ -55,7 +55,16 @@ def to_json(d: Diagnosis) -> dict:
                 "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
         "seconds": d.seconds,
+        "numerical_warnings": d.numerical,
     }
+
+
+def numerical_line(d: Diagnosis) -> str:
+    """The diagnosis' floating-point warnings in one line (empty when there were none)."""
+    if not d.numerical:
+        return ""
+    return ("numerical warnings during the fits (trial points that overflowed were rejected; the "
+            "reported fits are finite): " + "; ".join(d.numerical))
 
 
 def write_json(d: Diagnosis, path: Path) -> None:
@@ -137,6 +146,8 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
                  f"{c} {format_rmse(js['fit']['before']['val_rmse_per_channel'][c], u)} -> "
                  f"{format_rmse(js['fit']['after']['val_rmse_per_channel'][c], u)}"
                  for c, u in js["fit"]["units"].items()) + ".", ""]
+    if d.numerical:
+        lines += [numerical_line(d), ""]
     if v.fallback is not None:
         lines += ["## Sparse regression (fallback)", "",
                   f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.", ""]
