@@ -24,9 +24,11 @@ import os
 import shutil
 import subprocess
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -313,6 +315,19 @@ class Simulator:
         return float(value), np.array(grad).ravel()
 
 
+def rk4(x: Any, u0: Any, um: Any, u1: Any, h: Any, slope: Callable[[int, Any, Any], Any]) -> Any:
+    """One classical RK4 step from ``x`` over ``h`` [s]: the one Runge-Kutta of the runtime.
+
+    ``slope(stage, x_stage, u_stage)`` gives the state derivative at stage 0..3 (inputs ``u0``,
+    ``um``, ``um``, ``u1``: start, midpoint, midpoint, end of the step); the stage index lets a
+    caller close the model with stage-dependent forces (the ride problem's damper laws).
+    """
+    ks: list[Any] = []
+    for stage, (a, u) in enumerate(((0.0, u0), (0.5, um), (0.5, um), (1.0, u1))):
+        ks.append(slope(stage, x if stage == 0 else x + a * h * ks[-1], u))
+    return x + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+
+
 def rk4_step(f: ca.Function, name: str = "halfcar_rk4_step") -> ca.Function:
     """Classical RK4 step ``(x, u0, um, u1, p, h) -> x+`` of ``f(x, u, p) -> x'`` (SX).
 
@@ -320,12 +335,8 @@ def rk4_step(f: ca.Function, name: str = "halfcar_rk4_step") -> ca.Function:
     """
     x, p, h = ca.SX.sym("x", f.size1_in(0)), ca.SX.sym("p", f.size1_in(2)), ca.SX.sym("h")
     u0, um, u1 = (ca.SX.sym(n, f.size1_in(1)) for n in ("u0", "um", "u1"))
-    k1 = f(x, u0, p)
-    k2 = f(x + h / 2 * k1, um, p)
-    k3 = f(x + h / 2 * k2, um, p)
-    k4 = f(x + h * k3, u1, p)
-    return ca.Function(name, [x, u0, um, u1, p, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)],
-                       ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
+    xnext = rk4(x, u0, um, u1, h, lambda _, xs, u: f(xs, u, p))
+    return ca.Function(name, [x, u0, um, u1, p, h], [xnext], ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
 
 
 def rms_metric(model, channel: str):

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
-from halfcar_opt.engine.integrators import SimResult, Simulator
+from halfcar_opt.engine.integrators import SimResult, Simulator, rk4
 from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import Model
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
@@ -261,16 +261,16 @@ def rk4_with_stage_forces(model: Model, x: Any, u0: Any, um: Any, u1: Any, p: An
     Returns x_next and, per stage, the forces and the port deflection rates (CasADi columns).
     """
     rhs, ports = model.casadi["rhs"], model.casadi["ports"]
-    forces, rates, ks = [], [], []
-    for s, (dx, u) in enumerate(((0, u0), (0.5, um), (0.5, um), (1.0, u1))):
-        xs = x if s == 0 else x + dx * h * ks[-1]
+    forces, rates = [], []
+
+    def slope(stage: int, xs: Any, u: Any) -> Any:
         v = ports(xs, u, p)[1::2]
-        f = force_at(s, v)
-        ks.append(rhs(xs, u, f, p))
+        f = force_at(stage, v)
         forces.append(f)
         rates.append(v)
-    x_next = x + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
-    return x_next, forces, rates
+        return rhs(xs, u, f, p)
+
+    return rk4(x, u0, um, u1, h, slope), forces, rates
 
 
 def damper_mask(model: Model) -> np.ndarray:
