@@ -18,6 +18,7 @@ import numpy as np
 
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import REGISTRY, VERDICT_WORDS
+from halfcar_opt.diagnose.report import report_problems
 from halfcar_opt.plots.figures import save_figure
 
 
@@ -93,7 +94,7 @@ def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, wor
         row = {"record": path.name, "truth": case.truth.effect, "verdict": got,
                "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
                "after_val_nrmse": res["fit"]["after"]["val_nrmse"], "seconds": res["seconds"],
-               "numerical_warnings": res["numerical_warnings"]}
+               "numerical_warnings": res["numerical_warnings"], "report_problems": report_problems(res)}
         if case.recover:
             name, true = case.recover
             fitted = res["verdict"]["parameters"].get(name, {}).get("value")
@@ -123,6 +124,9 @@ def format_summary(summary: dict) -> str:
             rec = f"{p['name']}: true {p['true']:.4g}, fitted {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
         lines.append(f"{r['truth']:22s} {r['verdict']:22s} {r['before_val_nrmse']:17.4f} "
                      f"{r['after_val_nrmse']:8.4f}  {rec}")
+    bad = [r["record"] for r in summary["records"] if r.get("report_problems")]
+    lines.append(f"reports: {len(summary['records']) - len(bad)}/{len(summary['records'])} without NaN, "
+                 f"inf or a standard error below 1e-12 relative" + (f" (not: {', '.join(bad)})" if bad else ""))
     noisy = [r["record"] for r in summary["records"] if r.get("numerical_warnings")]
     if noisy:
         lines.append(f"numerical warnings (overflowing trial points, rejected) in {len(noisy)} record(s): "

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,6 +59,30 @@ def to_json(d: Diagnosis) -> dict:
         "seconds": d.seconds,
         "numerical_warnings": d.numerical,
     }
+
+
+#: Smallest standard error relative to its value that a report may print.
+SE_RELATIVE_MIN = 1e-12
+
+
+def report_problems(obj: Any, path: str = "$") -> list[str]:
+    """Every non-finite number and every too-small standard error in a JSON-like object."""
+    out: list[str] = []
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            out.append(f"{path} = {obj}")
+    elif isinstance(obj, dict):
+        se = obj.get("stderr")
+        value = obj.get("value", obj.get("coefficient"))
+        if isinstance(se, int | float) and isinstance(value, int | float) and math.isfinite(se) \
+                and se <= SE_RELATIVE_MIN * abs(value):
+            out.append(f"{path}: stderr {se:g} below {SE_RELATIVE_MIN:g} of the value {value:g}")
+        for k, v in obj.items():
+            out += report_problems(v, f"{path}.{k}")
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            out += report_problems(v, f"{path}[{i}]")
+    return out
 
 
 def numerical_line(d: Diagnosis) -> str:
