@@ -271,3 +271,16 @@ def test_silverbox_cubic_reaches_one_millivolt(tmp_path: Path) -> None:
     doc = _silverbox("m,c,k,k3", tmp_path)
     assert doc["test"]["rmse"]["y"] * 1e3 <= 1.0
     assert doc["parameters"]["k3"]["value"] > 10 * doc["parameters"]["k3"]["stderr"] > 0
+
+
+def test_autocorrelation_time_of_white_and_ar1_noise() -> None:
+    """The whiteness check of the standard errors: tau = 1 for white noise and (1 + phi)/(1 - phi)
+    for an AR(1) residual (19 for phi = 0.9)."""
+    from scipy.signal import lfilter
+
+    from halfcar_opt.engine.estimation import WHITE_TAU_MAX, autocorrelation_time
+
+    e = np.random.default_rng(0).standard_normal(200_000)
+    assert autocorrelation_time(e) == pytest.approx(1.0, abs=0.1)
+    assert autocorrelation_time(e) < WHITE_TAU_MAX
+    assert autocorrelation_time(lfilter([1.0], [1.0, -0.9], e)) == pytest.approx(19.0, rel=0.1)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.engine.estimation import SE_FLOOR, stderr_validity
+from halfcar_opt.engine.estimation import SE_FLOOR, autocorrelation_time, stderr_validity
 from halfcar_opt.engine.integrators import compile_function, rk4_step
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
@@ -289,23 +289,6 @@ def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarr
     """Per channel RMSE divided by the measured standard deviation, on the samples in ``mask``."""
     r = (Y - Yhat)[:, mask]
     return np.sqrt(np.mean(r**2, axis=1)) / np.maximum(Y[:, mask].std(axis=1), 1e-300)
-
-
-def autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:
-    """Integrated autocorrelation time [samples] of a residual (Sokal's window), >= 1."""
-    r = r - r.mean()
-    n = r.size
-    if n < 8 or not np.any(r):
-        return 1.0
-    f = np.fft.rfft(r, 2 * n)
-    acf = np.fft.irfft(f * np.conj(f))[: min(max_lag, n - 1)]
-    acf = acf / acf[0]
-    tau = 1.0
-    for lag in range(1, acf.size):
-        tau += 2 * acf[lag]
-        if lag >= 5 * tau:
-            break
-    return float(np.clip(tau, 1.0, max_lag))
 
 
 def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.ndarray,

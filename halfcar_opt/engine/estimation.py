@@ -120,6 +120,7 @@ class FitResult:
     stderr_reasons: dict[str, str] = field(default_factory=dict)
     converged: bool = True
     stop_reason: str = ""
+    residual_tau: dict[str, float] = field(default_factory=dict)
 
     def parameters(self) -> dict[str, dict[str, Any]]:
         """Free parameters: name -> value, stderr (None where not valid), stderr_status ("ok" or
@@ -138,6 +139,8 @@ class FitResult:
 COND_SE = 1e6
 #: A standard error below this fraction of the parameter's size is numerical noise, not an error.
 SE_FLOOR = 1e-12
+#: Integrated autocorrelation time [samples] of a residual above which it is called not white.
+WHITE_TAU_MAX = 3.0
 
 
 def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, scales: np.ndarray,
@@ -168,6 +171,23 @@ def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, sca
                 reasons.setdefault(n, f"not identifiable: the data fix only a combination of "
                                       f"{', '.join(group)} (condition number {cond:.1e})")
     return reasons
+
+
+def autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:
+    """Integrated autocorrelation time [samples] of a residual (Sokal's window), >= 1."""
+    r = r - r.mean()
+    n = r.size
+    if n < 8 or not np.any(r):
+        return 1.0
+    f = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[: min(max_lag, n - 1)]
+    acf = acf / acf[0]
+    tau = 1.0
+    for lag in range(1, acf.size):
+        tau += 2 * acf[lag]
+        if lag >= 5 * tau:
+            break
+    return float(np.clip(tau, 1.0, max_lag))
 
 
 def noise_level(y: np.ndarray, max_order: int = 4) -> float:
@@ -570,6 +590,13 @@ class Estimator:
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov_t / np.outer(stderr, stderr)
         train_score = self.score(rec, "train", *train, p_hat, weights, x0=nodes[:, 0])
+        tau = {c: autocorrelation_time(train_score.measured[i] - train_score.simulated[i])
+               for i, c in enumerate(self.channels)}
+        worst = max(tau, key=tau.get)
+        if tau[worst] > WHITE_TAU_MAX:
+            warns.append(f"the training residual is not white (integrated autocorrelation time "
+                         f"{tau[worst]:.1f} samples on {worst}): the standard errors assume white noise "
+                         f"and are too small by about sqrt(tau) = {math.sqrt(tau[worst]):.1f}x")
         test_score = self.score(rec, "test", *test, p_hat, weights) if test else None
         return FitResult(
             model=m.name, channels=self.channels,
@@ -579,7 +606,8 @@ class Estimator:
             param_names=list(m.param_names), noise=sigma, residual_scale=scale,
             train=train_score, test=test_score, iterations=iterations,
             seconds=time.perf_counter() - t_start, options=opts, warnings=warns,
-            stderr_reasons=reasons, converged=stop is None, stop_reason=stop or "")
+            stderr_reasons=reasons, converged=stop is None, stop_reason=stop or "",
+            residual_tau=tau)
 
     def _check_record(self, rec: Recording, train: tuple[int, int],
                       test: tuple[int, int] | None) -> None:
