@@ -205,3 +205,22 @@ def test_numerical_warnings_become_one_report_line_and_others_pass():
         _ = big @ big
         warnings.warn("kept", UserWarning, stacklevel=1)
     assert len(notes) == 1 and "overflow" in notes[0] and notes[0].endswith("(x2)")
+
+
+def test_derived_quantity_gets_a_delta_method_standard_error():
+    """A mount stiffness k_m = c / tau from fitted c and tau: first-order error from their
+    covariance (was ± nan), none when tau itself has no valid error."""
+    from halfcar_opt.diagnose.fitting import FreeParam, PlantFit
+
+    c, tau = 2400.0, 0.016
+    C = np.array([[30.0**2, 0.5 * 30 * 0.001], [0.5 * 30 * 0.001, 0.001**2]])
+    free = [FreeParam("c", c, c), FreeParam("tau", tau, tau)]
+    fit = PlantFit(None, np.zeros(2), free, {"c": c, "tau": tau}, {"c": 30.0, "tau": 0.001}, None, 0.0, 1,
+                   True, {}, C)
+    km = fit.derived_estimates(lambda v: {"km": v["c"] / v["tau"]})["km"]
+    g = np.array([1 / tau, -c / tau**2])
+    assert km["value"] == pytest.approx(c / tau)
+    assert km["stderr"] == pytest.approx(np.sqrt(g @ C @ g), rel=1e-4) and km["derived"]
+    fit.stderr_reasons = {"tau": "at bound (0.01, 0.5): ..."}
+    km = fit.derived_estimates(lambda v: {"km": v["c"] / v["tau"]})["km"]
+    assert km["stderr"] is None and "tau" in km["stderr_status"]

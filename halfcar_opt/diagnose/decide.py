@@ -21,7 +21,6 @@ from halfcar_opt.diagnose.fitting import (
     FreeParam,
     PlantFit,
     channel_nrmse,
-    estimate_entry,
     format_estimate,
 )
 from halfcar_opt.diagnose.locate import ResidualAnalysis
@@ -127,10 +126,11 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
     return Verdict(word or "other", summary, params, refit, baseline, res, "medium", info)
 
 
-def _param_table(res: PlantFit, names: list[str], derived: dict[str, float] | None = None) -> dict:
+def _param_table(res: PlantFit, names: list[str], derived=None) -> dict:
+    """Fitted parameters ``names`` and the quantities ``derived(values)`` computes from them."""
     out = {n: res.estimate(n) for n in names}
-    for n, v in (derived or {}).items():
-        out[n] = {**estimate_entry(v, None, "derived from the fitted parameters"), "derived": True}
+    if derived is not None:
+        out.update(res.derived_estimates(derived))
     return out
 
 
@@ -189,8 +189,7 @@ def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc
     best = fits[0] if fits else None
     if best is not None and _accepted(best):
         names = [f.name for f in best.aug.free]
-        derived = best.aug.derived_values(best.result.values) if best.aug.derived_values else {}
-        params = _param_table(best.result, names, derived)
+        params = _param_table(best.result, names, best.aug.derived_values)
         before = float(np.mean(baseline.nrmse(data.val)))
         after = float(np.mean(best.val_nrmse))
         main = ", ".join(f"{n} = {format_estimate(p)}" for n, p in list(params.items())[:4])

@@ -267,6 +267,7 @@ class PlantFit:
     iterations: int
     converged: bool
     stderr_reasons: dict[str, str] = field(default_factory=dict)
+    covariance: np.ndarray | None = None
 
     @property
     def residual(self) -> np.ndarray:
@@ -283,6 +284,32 @@ class PlantFit:
     def estimate(self, name: str) -> dict:
         """The fitted parameter ``name`` as an :func:`estimate_entry` (standard error checked)."""
         return estimate_entry(self.values[name], self.stderr.get(name), self.stderr_reasons.get(name))
+
+    def derived_estimates(self, fn: Callable[[dict[str, float]], dict[str, float]]) -> dict[str, dict]:
+        """Quantities ``fn(values)`` derived from the fitted parameters (a mount stiffness c/tau)
+        as :func:`estimate_entry` with a first-order (delta-method) standard error; none when a
+        parameter they depend on has no valid standard error."""
+        base = fn(self.values)
+        names = [f.name for f in self.free]
+        grads = {n: np.zeros(len(names)) for n in base}
+        for j, name in enumerate(names):
+            h = 1e-6 * max(abs(self.values[name]), self.free[j].scale)
+            bumped = fn({**self.values, name: self.values[name] + h})
+            for n in base:
+                grads[n][j] = (bumped.get(n, base[n]) - base[n]) / h
+        out = {}
+        for n, v in base.items():
+            used = [names[j] for j in np.flatnonzero(grads[n])]
+            bad = [u for u in used if u in self.stderr_reasons]
+            if self.covariance is None or bad or not used:
+                why = f"derived from {', '.join(bad or used) or 'no fitted parameter'}, " + (
+                    "which has no standard error" if bad else "no covariance")
+                out[n] = {**estimate_entry(v, None, why), "derived": True}
+                continue
+            se = float(np.sqrt(max(grads[n] @ self.covariance @ grads[n], 0.0)))
+            out[n] = {**estimate_entry(v, se, None if se > SE_FLOOR * abs(v) else
+                                       "below the numerical resolution of the fit"), "derived": True}
+        return out
 
 
 def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -346,8 +373,8 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
     if free:
         J = _jacobian(plant, free, full(z), z, Y, mask, w)
     values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
-    stderr, reasons = _stderr(J, r, free, init + scale * z, data, Y, mask)
-    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged, reasons)
+    stderr, reasons, cov = _stderr(J, r, free, init + scale * z, data, Y, mask)
+    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged, reasons, cov)
 
 
 def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
@@ -383,11 +410,13 @@ def _jacobian(plant: Plant, free: Sequence[FreeParam], p: np.ndarray, z: np.ndar
 
 
 def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.ndarray,
-            data: FitData, Y: np.ndarray, mask: np.ndarray) -> tuple[dict[str, float], dict[str, str]]:
-    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time, and the
-    reasons of those that are not valid (their error is ``inf``; see :func:`stderr_validity`)."""
+            data: FitData, Y: np.ndarray, mask: np.ndarray
+            ) -> tuple[dict[str, float], dict[str, str], np.ndarray | None]:
+    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time, the
+    reasons of those that are not valid (their error is ``inf``; see :func:`stderr_validity`),
+    and the covariance of the fitted parameters in their units (None without a pseudo-inverse)."""
     if not free:
-        return {}, {}
+        return {}, {}, None
     names = [f.name for f in free]
     scale = np.array([f.scale for f in free])
     n, k = J.shape
@@ -398,10 +427,10 @@ def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.
     d[~(d > 0)] = 1.0
     try:  # in column-normalised variables: the parameters' scales do not limit the precision
         Jn = J / d
-        cov = np.linalg.pinv(Jn.T @ Jn) / np.outer(d, d) * s2 * tau
-        se = scale * np.sqrt(np.maximum(np.diag(cov), 0))
+        cov = np.linalg.pinv(Jn.T @ Jn) / np.outer(d, d) * s2 * tau * np.outer(scale, scale)
+        se = np.sqrt(np.maximum(np.diag(cov), 0))
     except np.linalg.LinAlgError:
-        se = np.full(k, np.inf)
+        cov, se = None, np.full(k, np.inf)
         for nm in names:
             reasons.setdefault(nm, "not identifiable: the Jacobian has no pseudo-inverse")
     for nm, e, v, sc in zip(names, se, values, scale, strict=True):
@@ -409,7 +438,7 @@ def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.
             reasons[nm] = (f"not identifiable: a standard error of {e:.1e} is below the numerical "
                            f"resolution of the fit ({SE_FLOOR:g} relative)")
     return ({nm: (np.inf if nm in reasons else float(e)) for nm, e in zip(names, se, strict=True)},
-            reasons)
+            reasons, cov)
 
 
 def estimate_entry(value: float, stderr: float | None, reason: str | None = None) -> dict:
