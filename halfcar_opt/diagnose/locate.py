@@ -204,11 +204,10 @@ def _whiteness(R: np.ndarray, mask: np.ndarray, channels: list[str], lags: int =
     out = {}
     for name, r in zip(channels, R, strict=True):
         x = r[mask] - r[mask].mean()
-        n = x.size
-        acf = np.correlate(x[: min(n, 20000)], x[: min(n, 20000)], "full")
-        mid = acf.size // 2
-        acf = acf[mid + 1: mid + 1 + lags] / acf[mid]
-        bound = 1.96 / np.sqrt(min(n, 20000))
+        x = x[: min(x.size, 20000)]
+        # the first ``lags`` autocorrelations only: O(N lags), not the O(N^2) full correlation
+        acf = np.array([x[: x.size - k] @ x[k:] for k in range(1, lags + 1)]) / max(float(x @ x), 1e-300)
+        bound = 1.96 / np.sqrt(x.size)
         out[name] = {"fraction_outside": float(np.mean(np.abs(acf) > bound)),
                      "lag1": float(acf[0]), "white": bool(np.mean(np.abs(acf) > bound) <= 0.1)}
     return out
