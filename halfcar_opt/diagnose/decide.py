@@ -110,10 +110,10 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
             for lo, t, q, _, share in found.kept]
     info.update(formula=formula([k[:4] for k in kept], found.units), val_nrmse=float(np.mean(refit.val_nrmse)),
                 score=refit.score,
-                terms=[{"location": lo, "term": t.name, "coefficient": v,
-                        **{k: e for k, e in res.estimate(q).items() if k != "value"},
+                terms=[{"location": lo.name, "term": t.name, "coefficient": res.values[q],
+                        "stderr": res.estimate(q)["stderr"], "stderr_status": res.estimate(q)["stderr_status"],
                         "unit": coefficient_unit(t, found.units), "effect": t.effect, "share": share}
-                       for (lo, t, v, _, share), (_, _, q, _, _) in zip(kept, found.kept, strict=True)])
+                       for lo, t, q, _, share in found.kept])
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
     named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else

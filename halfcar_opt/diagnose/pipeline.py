@@ -231,6 +231,9 @@ def _diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channe
               progress) -> Diagnosis:
     start = time.perf_counter()
     say = progress or (lambda *_: None)
+    unknown = [e for e in effects or [] if e not in cands.REGISTRY]
+    if unknown:
+        raise UserError(f"unknown effect(s) {unknown} (expected some of: {', '.join(cands.EFFECTS)})")
     raw, _ = read_spec_data(spec)
     base_data, _added = cands.baseline_spec(raw, law)
     base_model, base_path = model_of(base_data, header=f"diagnose baseline of {spec}")
