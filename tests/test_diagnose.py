@@ -47,16 +47,18 @@ def test_names_friction_and_recovers_its_size():
 
 @pytest.mark.slow
 def test_invents_nothing_on_a_clean_record(monkeypatch):
+    from halfcar_opt.diagnose.decide import unexplained
+
     rec = _record(pt.TruthCase("none"))
-    d = diagnose(rec, "halfcar", load_law("linear"), effects=EFFECTS)
-    assert d.verdict.effect == "none"
-    assert_trustworthy(to_json(d))
-    assert d.verdict.fallback is None  # the residual is noise: the fallback does not run
-    # forced to run on noise, the sparse regression reports no formula either
+    threshold = pipeline.FALLBACK_EXCESS
+    # one diagnosis with the fallback forced to run (the verdict before it is the same)
     monkeypatch.setattr(pipeline, "FALLBACK_EXCESS", -np.inf)
     d = diagnose(rec, "halfcar", load_law("linear"), effects=EFFECTS)
     assert d.verdict.effect == "none" and d.verdict.confidence == "high"
     assert_trustworthy(to_json(d))
+    # the residual is noise: unforced, the fallback would not run ...
+    assert unexplained(d.data, d.baseline, d.location) < threshold
+    # ... and forced to run on noise, the sparse regression reports no formula either
     assert d.verdict.fallback is not None and d.verdict.fallback["formula"] is None
 
 
