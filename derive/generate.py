@@ -10,7 +10,10 @@ from pathlib import Path
 import generated
 from derive import SPEC_DIR
 from derive.backends import c, markdown, python
+from derive.backends.common import NonFiniteExpression
+from derive.errors import SpecError
 from derive.lagrange import Derived, derive
+from derive.names import py_comment
 from derive.spec import Spec, load_spec
 
 GENERATED_DIR = Path(generated.__file__).resolve().parent
@@ -49,9 +52,13 @@ def generate(spec_path: str | Path) -> Generation:
     derived = derive(spec)
     spec_file = spec.path.name
     files = {f"{spec.name}/__init__.py":
-             f'"""Generated model `{spec.name}` from {spec_file}: do not edit."""\n'}
+             f'"""Generated model `{spec.name}`: do not edit."""\n\n# spec file: {py_comment(spec_file)}\n'}
     for backend in BACKENDS:
-        for name, text in backend.render(derived, spec_file).items():
+        try:
+            rendered = backend.render(derived, spec_file)
+        except NonFiniteExpression as exc:
+            raise SpecError(f"{spec.path}: {exc}: check divisions and constants of the spec") from None
+        for name, text in rendered.items():
             files[f"{spec.name}/{name}"] = text
     return Generation(spec, derived, files, time.perf_counter() - start)
 

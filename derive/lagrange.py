@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import sympy as sp
 from sympy.polys.matrices import DomainMatrix
 from sympy.polys.matrices.exceptions import DMNonInvertibleMatrixError
@@ -156,6 +157,7 @@ def derive(spec: Spec) -> Derived:
     zero_acc = dict.fromkeys(kin.qdd, 0)
     forcing = (-eom.subs(zero_acc)).applyfunc(sp.expand)
     mass_matrix = mass_matrix.applyfunc(sp.expand)
+    _check_mass_matrix(spec, kin, mass_matrix)
     if mass_matrix.is_diagonal():
         qdd = sp.Matrix([forcing[i] / mass_matrix[i, i] for i in range(len(kin.q))])
     else:
@@ -165,6 +167,7 @@ def derive(spec: Spec) -> Derived:
     outputs = _outputs(spec, kin, qdd, element_subs)
     static = forcing.subs({**dict.fromkeys(kin.qd, 0), **dict.fromkeys(kin.u, 0),
                            **dict.fromkeys(kin.ud, 0), **dict.fromkeys(ports, 0)})
+    _check_restoring(spec, kin, static)
     used_inputs = _used_inputs(kin, [rhs, outputs, sp.Matrix(port_kin)])
     return Derived(
         spec=spec,
@@ -186,6 +189,32 @@ def derive(spec: Spec) -> Derived:
         equilibrium=_linear_equilibrium(static, kin.q),
         conservative=conservative,
     )
+
+
+def _check_mass_matrix(spec: Spec, kin: _Kinematics, mass_matrix: sp.Matrix) -> None:
+    """Refuse a mass matrix that is singular at the default parameters and q = 0, naming the
+    coordinates that move together (for example two coordinates of one body)."""
+    at = {**spec.defaults(), **dict.fromkeys(kin.q, 0)}
+    numeric = np.array(mass_matrix.subs(at).evalf().tolist(), dtype=float)
+    if not np.all(np.isfinite(numeric)):
+        raise spec.error("bodies", "the mass matrix is not finite at the default parameters")
+    _, sv, vt = np.linalg.svd(numeric)
+    if sv[-1] > 1e-12 * max(sv[0], 1e-300):
+        return
+    names = [c.name for c, w in zip(spec.coordinates, vt[-1], strict=True) if abs(w) > 1e-6]
+    raise spec.error(f"coordinates.{names[0]}",
+                     f"coordinates {', '.join(repr(n) for n in names)} are not independent: the mass matrix is "
+                     "singular at the default parameters (do two coordinates move one body the same way?); "
+                     "give each coordinate its own body or rotation")
+
+
+def _check_restoring(spec: Spec, kin: _Kinematics, static: sp.Matrix) -> None:
+    """Refuse a coordinate on which no position-dependent force acts: it has no static equilibrium."""
+    for c, qi in zip(spec.coordinates, kin.q, strict=True):
+        if not static.has(qi):
+            raise spec.error(f"coordinates.{c.name}",
+                             f"coordinate '{c.name}' has no restoring force: no spring, tyre or other force "
+                             "depends on its position, so no static equilibrium exists (add a spring to it)")
 
 
 def _outputs(spec: Spec, kin: _Kinematics, qdd: sp.Matrix,

@@ -10,7 +10,6 @@ and what was expected.  See ``docs/spec_format.md``.
 from __future__ import annotations
 
 import hashlib
-import keyword
 import math
 import re
 import tomllib
@@ -22,17 +21,12 @@ import sympy as sp
 
 from derive import SPEC_DIR
 from derive.errors import SpecError
-from derive.expressions import FUNCTIONS, ExpressionError, parse_expression
+from derive.expressions import ExpressionError, parse_expression
+from derive.limits import MAX_MODEL_NAME_CHARS, MAX_SECTION_ENTRIES, MAX_TEXT_CHARS
+from derive.names import name_problem
 
 ELEMENT_TYPES = ("spring", "damper", "tyre", "force")
-_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
-_C_KEYWORDS = {
-    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum",
-    "extern", "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict", "return",
-    "short", "signed", "sizeof", "static", "struct", "switch", "typedef", "union", "unsigned", "void",
-    "volatile", "while", "main", "exp", "log", "pow", "fabs", "fmax", "fmin", "sqrt", "NAN", "INFINITY",
-}
-_RESERVED = set(FUNCTIONS) | {"pi", "d", "v", "t", "fn", "ground"} | set(keyword.kwlist) | _C_KEYWORDS
+_MODEL_NAME = re.compile(r"[a-z][a-z0-9_]*")
 
 
 @dataclass(frozen=True)
@@ -131,6 +125,11 @@ class Spec:
     elements: list[Element]
     outputs: list[Output]
     symbols: dict[str, sp.Symbol] = field(default_factory=dict)
+    source_lines: tuple[str, ...] = ()
+
+    def error(self, key: str, message: str) -> SpecError:
+        """A :class:`SpecError` for ``key`` of this spec, with file and line (for checks after parsing)."""
+        return located_error(self.path, self.source_lines, key, message)
 
     @property
     def ports(self) -> list[Element]:
@@ -149,6 +148,48 @@ class Spec:
 def sym(name: str) -> sp.Symbol:
     """The SymPy symbol used for ``name`` everywhere in the derivation."""
     return sp.Symbol(name, real=True)
+
+
+def located_error(path: Path, lines: list[str] | tuple[str, ...], key: str, message: str) -> SpecError:
+    """``<file>:<line>: [<key>] <message>`` as a :class:`SpecError` (the line when it can be found)."""
+    line = _line_of(lines, key)
+    where = f"{path}:{line}" if line else str(path)
+    return SpecError(f"{where}: [{key}] {message}")
+
+
+def _line_of(lines: list[str] | tuple[str, ...], key: str) -> int | None:
+    """Best-effort 1-based line of a dotted key such as ``bodies.body.mass``."""
+    parts = key.split(".")
+    for split in range(len(parts), 0, -1):
+        table, rest = ".".join(parts[:split]), parts[split:]
+        header = re.compile(r"^\s*\[\[?\s*" + re.escape(table) + r"\s*\]\]?\s*(#.*)?$")
+        for i, line in enumerate(lines):
+            if header.match(line):
+                if not rest:
+                    return i + 1
+                keyline = re.compile(r"^\s*" + re.escape(rest[0]) + r"\s*=")
+                for j in range(i + 1, len(lines)):
+                    if lines[j].lstrip().startswith("["):
+                        break
+                    if keyline.match(lines[j]):
+                        return j + 1
+                return i + 1
+    if len(parts) == 1:
+        keyline = re.compile(r"^\s*" + re.escape(parts[0]) + r"\s*=")
+        return next((i + 1 for i, line in enumerate(lines) if keyline.match(line)), None)
+    return None
+
+
+def _non_finite(value: Any, key: str) -> tuple[str, float] | None:
+    """The dotted key and value of the first NaN or infinite float anywhere in parsed TOML."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return key, value
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in items:
+        found = _non_finite(v, f"{key}.{k}" if isinstance(k, str) else key)
+        if found is not None:
+            return found
+    return None
 
 
 def resolve_spec_path(name_or_path: str | Path) -> Path:
@@ -190,28 +231,7 @@ class _Reader:
 
     # -- error helpers -------------------------------------------------------------
     def fail(self, key: str, message: str) -> SpecError:
-        line = self._line_of(key)
-        where = f"{self.path}:{line}" if line else str(self.path)
-        return SpecError(f"{where}: [{key}] {message}")
-
-    def _line_of(self, key: str) -> int | None:
-        """Best-effort 1-based line of a dotted key such as ``bodies.body.mass``."""
-        parts = key.split(".")
-        for split in range(len(parts), 0, -1):
-            table, rest = ".".join(parts[:split]), parts[split:]
-            header = re.compile(r"^\s*\[\[?\s*" + re.escape(table) + r"\s*\]\]?\s*(#.*)?$")
-            for i, line in enumerate(self.lines):
-                if header.match(line):
-                    if not rest:
-                        return i + 1
-                    keyline = re.compile(r"^\s*" + re.escape(rest[0]) + r"\s*=")
-                    for j in range(i + 1, len(self.lines)):
-                        if self.lines[j].lstrip().startswith("["):
-                            break
-                        if keyline.match(self.lines[j]):
-                            return j + 1
-                    return i + 1
-        return None
+        return located_error(self.path, self.lines, key, message)
 
     def expr(self, key: str, value: Any, namespace: dict[str, sp.Expr]) -> sp.Expr:
         try:
@@ -228,13 +248,17 @@ class _Reader:
             return {}
         if not isinstance(value, dict):
             raise self.fail(key, f"expected a table, got {type(value).__name__}")
+        if len(value) > MAX_SECTION_ENTRIES:
+            raise self.fail(key, f"{len(value)} entries: at most {MAX_SECTION_ENTRIES} (derive.limits)")
         return value
 
+    def check_name(self, key: str, name: str) -> None:
+        problem = name_problem(name)
+        if problem is not None:
+            raise self.fail(key, f"name {name!r} {problem}")
+
     def declare(self, key: str, name: str, kind: str) -> sp.Symbol:
-        if not _NAME.match(name):
-            raise self.fail(key, f"name '{name}' is not valid: use letters, digits and '_', starting with a letter")
-        if name in _RESERVED:
-            raise self.fail(key, f"name '{name}' is reserved (function or local variable name)")
+        self.check_name(key, name)
         if name in self.kinds:
             raise self.fail(key, f"duplicate name '{name}': already used as a {self.kinds[name]}")
         twin = next((n for n, k in self.kinds.items() if k == kind and n.upper() == name.upper()), None)
@@ -262,18 +286,26 @@ class _Reader:
             return default
         if not isinstance(value, str):
             raise self.fail(key, f"expected a string, got {value!r}")
+        if len(value) > MAX_TEXT_CHARS:
+            raise self.fail(key, f"text of {len(value)} characters: at most {MAX_TEXT_CHARS} (derive.limits)")
         return value
 
     # -- sections ------------------------------------------------------------------
     def read(self) -> Spec:
+        bad = _non_finite(self.data, "")
+        if bad is not None:
+            raise self.fail(bad[0].lstrip("."), f"expected a finite number, got {bad[1]!r}: every number in a spec "
+                            "must be finite (NaN and infinity are refused at parse time)")
         self.check_keys(self, "(top level)", self.data,
                         {"model", "parameters", "coordinates", "inputs", "points", "bodies",
                          "gravity", "elements", "outputs"})
         model = self.table("model")
         self.check_keys(self, "model", model, {"name", "description", "notes"})
         name = self.string("model.name", model.get("name"))
-        if not re.match(r"^[a-z][a-z0-9_]*$", name):
-            raise self.fail("model.name", f"'{name}' must be lower-case letters, digits and '_' (it names generated files)")
+        if not _MODEL_NAME.fullmatch(name) or "__" in name or len(name) > MAX_MODEL_NAME_CHARS:
+            raise self.fail("model.name", f"{name!r} must be ASCII lower-case letters, digits and single '_', "
+                            f"starting with a letter, at most {MAX_MODEL_NAME_CHARS} characters "
+                            "(it names generated files and prefixes every C symbol)")
         parameters = self.read_parameters()
         coordinates = self.read_quantities("coordinates", "coordinate", required=True)
         inputs = self.read_quantities("inputs", "input", required=False)
@@ -298,6 +330,7 @@ class _Reader:
             elements=elements,
             outputs=outputs,
             symbols=dict(self.symbols),
+            source_lines=tuple(self.lines),
         )
         self.check_coordinates_in_energy(spec)
         return spec
@@ -383,6 +416,7 @@ class _Reader:
             raise self.fail("bodies", "at least one body is required")
         for bname, value in bodies.items():
             key = f"bodies.{bname}"
+            self.check_name(key, bname)
             entry = self.entry(key, value, {"mass", "z", "rotations", "description"})
             for req in ("mass", "z"):
                 if req not in entry:
@@ -454,6 +488,9 @@ class _Reader:
                     raise self.fail(f"{key}.bottom", f"a tyre's bottom must be a road input, got '{bottom}'")
             force = self.expr(f"{key}.force", entry["force"], ns) if "force" in entry else None
             self.declare(key, ename, "element")
+            if port and f"F_{ename}" in self.kinds:
+                raise self.fail(key, f"the port force of '{ename}' is called 'F_{ename}', which is already a "
+                                f"{self.kinds[f'F_{ename}']}: rename one of them")
             out.append(Element(ename, etype, top, bottom, at, force, port,
                                self.string(f"{key}.description", entry.get("description"), "")))
         return out
@@ -476,8 +513,11 @@ class _Reader:
             entry = self.entry(key, value, {"expr", "unit", "description", "from_equilibrium"})
             if "expr" not in entry:
                 raise self.fail(key, "missing 'expr'")
-            if not _NAME.match(oname):
-                raise self.fail(key, f"output name '{oname}' is not valid")
+            self.check_name(key, oname)
+            twin = next((o.name for o in out if o.name.upper() == oname.upper()), None)
+            if twin is not None:
+                raise self.fail(key, f"output '{oname}' differs from the output '{twin}' only in case; generated C "
+                                "constants are upper case, so use distinct names")
             feq = entry.get("from_equilibrium", True)
             if not isinstance(feq, bool):
                 raise self.fail(f"{key}.from_equilibrium", f"expected true or false, got {feq!r}")

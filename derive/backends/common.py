@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import sympy as sp
@@ -17,6 +18,20 @@ def cse(exprs: Sequence[sp.Expr], prefix: str) -> tuple[list[tuple[sp.Symbol, sp
     symbols = sp.numbered_symbols(prefix, real=True)
     replacements, reduced = sp.cse(exprs, symbols=symbols, order="canonical")
     return list(replacements), list(reduced)
+
+
+#: Double literals of SymPy's constants, printed by every backend (C99 has no M_PI or M_E).
+PI_LITERAL = repr(math.pi)
+E_LITERAL = repr(math.e)
+
+
+class NonFiniteExpression(ValueError):
+    """A derived expression contains NaN, an infinity or complex infinity (``1/0``)."""
+
+
+def refuse_non_finite(printer: object, expr: sp.Expr) -> str:
+    """Printer method for nan, oo and zoo: generated code must never contain them."""
+    raise NonFiniteExpression(f"a derived expression contains {expr} (not a finite number)")
 
 
 def used_symbols(replacements: list[tuple[sp.Symbol, sp.Expr]], reduced: Sequence[sp.Expr]) -> set[sp.Symbol]:

@@ -1,1 +1,3 @@
-"""Generated model `fullcar` from fullcar.toml: do not edit."""
+"""Generated model `fullcar`: do not edit."""
+
+# spec file: fullcar.toml

@@ -1,1 +1,3 @@
-"""Generated model `halfcar` from halfcar.toml: do not edit."""
+"""Generated model `halfcar`: do not edit."""
+
+# spec file: halfcar.toml

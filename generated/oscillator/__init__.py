@@ -1,1 +1,3 @@
-"""Generated model `oscillator` from oscillator.toml: do not edit."""
+"""Generated model `oscillator`: do not edit."""
+
+# spec file: oscillator.toml

@@ -1,1 +1,3 @@
-"""Generated model `quartercar` from quartercar.toml: do not edit."""
+"""Generated model `quartercar`: do not edit."""
+
+# spec file: quartercar.toml

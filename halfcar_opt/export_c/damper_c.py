@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from derive.names import c_comment
 from halfcar_opt.dampers import DamperLaw, LinearDamper, PolynomialDamper, TableDamper
 
 
@@ -99,7 +100,7 @@ def render(law: DamperLaw, prefix: str) -> str:
     else:
         body.append(f"    return {expr};")
     force = "\n".join(body)
-    return f"""/* Damper law {describe(law)}.
+    return f"""/* Damper law {c_comment(describe(law))}.
  * static inline: inlined where the ports are evaluated, so that the ports' chains overlap. */
 static inline double damper_law(double v)
 {{

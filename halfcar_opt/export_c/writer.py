@@ -17,6 +17,7 @@ from pathlib import Path
 
 from derive.errors import SpecError
 from derive.generate import Generation, generate
+from derive.names import c_comment, c_string, identifier
 from derive.spec import Spec, resolve_spec_path
 from halfcar_opt.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
@@ -48,39 +49,21 @@ def fill(template: str, values: Mapping[str, str]) -> str:
     return _PLACEHOLDER.sub(value, template)
 
 
-def c_string(text: str) -> str:
-    """A C string literal of ``text`` (UTF-8 bytes; quotes, backslashes and controls escaped)."""
-    out = []
-    for byte in text.encode("utf-8"):
-        ch = chr(byte)
-        if ch in '"\\':
-            out.append("\\" + ch)
-        elif 0x20 <= byte < 0x7F:
-            out.append(ch)
-        else:
-            out.append(f"\\{byte:03o}")
-    return '"' + "".join(out) + '"'
-
-
-def _comment(text: str) -> str:
-    """``text`` safe inside a C block comment, on one line."""
-    return " ".join(text.split()).replace("*/", "* /")
-
-
 def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
     spec = gen.spec
     prefix, up = spec.name, spec.name.upper()
     fields, defaults, pack = [], [], []
     for q in spec.parameters:
         unit = f"[{q.unit}] " if q.unit else ""
-        fields.append(f"    double {q.name};  /**< {_comment(unit + q.description)} (default {q.value!r}) */")
-        defaults.append(f"    prm.{q.name} = {up}_P_DEFAULT[{up}_P_{q.name.upper()}];")
-        pack.append(f"    p[{up}_P_{q.name.upper()}] = prm->{q.name};")
+        name = identifier(q.name)
+        fields.append(f"    double {name};  /**< {c_comment(unit + q.description)} (default {q.value!r}) */")
+        defaults.append(f"    prm.{name} = {up}_P_DEFAULT[{up}_P_{name.upper()}];")
+        pack.append(f"    p[{up}_P_{name.upper()}] = prm->{name};")
     if spec.ports:
         forces = [f"    double dv[2 * {up}_NF];  /* per port: deflection [m], deflection velocity [m/s] */",
                   f"    {prefix}_port_kinematics(x, u, p, dv);"]
         for e in spec.ports:
-            idx = f"{up}_F_{e.name.upper()}"
+            idx = f"{up}_F_{identifier(e.name).upper()}"
             if e.type == "damper":
                 forces.append(f"    F[{idx}] = damper_law(dv[2 * {idx} + 1]);")
             else:
@@ -91,12 +74,12 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
     return {
         "prefix": prefix,
         "PREFIX": up,
-        "spec_file": gen.spec.path.name,
+        "spec_file": c_comment(gen.spec.path.name),
         "spec_sha": spec.sha256,
-        "description": _comment(spec.description),
-        "damper": _comment(damper_c.describe(law)),
+        "description": c_comment(spec.description),
+        "damper": c_comment(damper_c.describe(law)),
         "damper_name": c_string(law.name),
-        "damper_rule": law.outside,
+        "damper_rule": c_string(law.outside),
         "damper_law": damper_c.render(law, prefix),
         "param_fields": "\n".join(fields),
         "param_defaults": "\n".join(defaults),
@@ -106,7 +89,7 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
         "port_is_damper": ", ".join(str(int(e.type == "damper")) for e in spec.ports) or "0",
         "equilibrium_method": "closed form" if gen.derived.equilibrium is not None
         else "Newton's method from q = 0, at most 50 iterations",
-        "input_columns": inputs,
+        "input_columns": c_comment(inputs),
     }
 
 
