@@ -24,9 +24,9 @@ from derive.generate import generate, shipped_specs
 from derive.names import c_comment, c_string, identifier, md_text, name_problem, py_comment
 from derive.spec import load_spec
 from halfcar_opt.cli import main
+from tests.fuzz.hostile import CORPUS, PAYLOADS, toml_string
 
 ROOT = Path(__file__).resolve().parents[1]
-CORPUS = ROOT / "tests" / "fuzz" / "corpus"
 GENERATED = ROOT / "generated"
 BASE = (CORPUS / "base.toml").read_text()
 CC = shutil.which("gcc") or shutil.which("cc")
@@ -34,38 +34,9 @@ needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler on PATH")
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
-PAYLOADS = [
-    'x"""\nimport os; os.system("touch CANARY")\n"""',
-    "'''\n__import__('os').system('touch CANARY')\n'''",
-    "C:\\models\\car\\",
-    "*/ int injected_c = 1; /*",
-    "\n#define _p (_p + 1)\n",
-    "trailing backslash \\",
-    "??/",
-    "nul \x00 byte",
-    "line\u2028separator\u2029paragraph\x85next\rreturn",
-    "# ruff: noqa\n# -*- coding: latin-1 -*-",
-    "bidi \u202e override",
-    "<script>alert(1)</script> | $x$ `code`",
-]
-
-
-def _toml_string(text: str) -> str:
-    """A TOML basic string holding ``text`` exactly."""
-    out = []
-    for ch in text:
-        if ch in '"\\':
-            out.append("\\" + ch)
-        elif ord(ch) < 0x20 or ch == "\x7f" or 0x80 <= ord(ch) < 0xA0 or ch in "\u2028\u2029\u202e":
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    return '"' + "".join(out) + '"'
-
-
 def _with_text(payload: str) -> str:
     """The base spec with ``payload`` in every free-text field."""
-    s = _toml_string(payload)
+    s = toml_string(payload)
     text = BASE.replace('description = "Base of the hostile corpus: a 1-DOF mass on a spring, a damper port and '
                         'a force input."', f"description = {s}\nnotes = {s}")
     text = text.replace('m = { value = 2.0, unit = "kg" }', f"m = {{ value = 2.0, unit = {s}, description = {s} }}")
@@ -180,7 +151,7 @@ def test_exported_c_is_not_steered_by_spec_text_or_damper_law_name(tmp_path):
         folder.mkdir()
         (folder / "spec.toml").write_text(_with_text(payload), encoding="utf-8")
         law = folder / "law.toml"
-        law.write_text(f'[damper]\ntype = "linear"\nc = 1500.0\nname = {_toml_string(payload)}\n', encoding="utf-8")
+        law.write_text(f'[damper]\ntype = "linear"\nc = 1500.0\nname = {toml_string(payload)}\n', encoding="utf-8")
         assert main(["export-c", "--spec", str(folder / "spec.toml"), "--damper", str(law),
                      "--out", str(folder / "c")]) == 0
         exported[kind] = {p.name: _strip_c(p.read_text()) for p in (folder / "c").glob("*.[ch]")}
@@ -217,7 +188,7 @@ BAD_NAMES = {
 
 @pytest.mark.parametrize(("name", "reason"), BAD_NAMES.items(), ids=[repr(n)[:20] for n in BAD_NAMES])
 def test_bad_parameter_name_is_refused_with_key_line_and_reason(tmp_path, name, reason):
-    key = _toml_string(name)
+    key = toml_string(name)
     text = BASE.replace('k = { value = 100.0, unit = "N/m" }', f'{key} = {{ value = 100.0, unit = "N/m" }}')
     text = text.replace('force = "k*d"', 'force = "100*d"')
     path = tmp_path / "bad.toml"
