@@ -23,6 +23,9 @@ MAX_CONSTANT = 1e300
 #: with the model prefix and a suffix such as ``_X_..._DOT`` it stays within C99's 63 significant
 #: characters of an identifier.
 MAX_NAME_CHARS = 24
+#: Longest identifier in generated code: a spec name with a derived prefix or suffix
+#: (``F_<element>``, ``<coordinate>_dot``) [characters].
+MAX_IDENTIFIER_CHARS = 32
 #: Longest model name [characters] (the prefix of every generated C symbol).
 MAX_MODEL_NAME_CHARS = 24
 #: Longest free text (description, notes, unit) [characters].

@@ -13,7 +13,7 @@ from __future__ import annotations
 import keyword
 import re
 
-from derive.limits import MAX_NAME_CHARS
+from derive.limits import MAX_IDENTIFIER_CHARS, MAX_NAME_CHARS
 
 _IDENTIFIER = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
@@ -39,13 +39,13 @@ SPEC_RESERVED = frozenset({"pi", "d", "v", "t", "ground", "sin", "cos", "tan", "
 C_SUFFIXES = frozenset({"NAMES", "DEFAULT", "FROM_EQUILIBRIUM"})
 
 
-def name_problem(name: str) -> str | None:
+def name_problem(name: str, max_chars: int = MAX_NAME_CHARS) -> str | None:
     """Why ``name`` cannot name a parameter, coordinate, input, point, element or output; None if it can."""
     if not isinstance(name, str) or not _IDENTIFIER.fullmatch(name):
         return ("is not valid: use ASCII letters, digits and '_', starting with a letter "
                 "(generated Python and C use it as an identifier)")
-    if len(name) > MAX_NAME_CHARS:
-        return f"is {len(name)} characters long: at most {MAX_NAME_CHARS} (C identifiers built from it must stay short)"
+    if len(name) > max_chars:
+        return f"is {len(name)} characters long: at most {max_chars} (C identifiers built from it must stay short)"
     if "__" in name:
         return "contains '__': double underscores are reserved in C"
     for what, words in (("a Python keyword or a name the generated Python uses", PY_RESERVED),
@@ -59,8 +59,9 @@ def name_problem(name: str) -> str | None:
 
 
 def identifier(name: str) -> str:
-    """``name`` for use as an identifier in generated code; a ValueError if it breaks the rule."""
-    problem = name_problem(name)
+    """``name`` (a spec name, or one derived from it such as ``F_<element>``) for use as an identifier
+    in generated code; a ValueError if it breaks the rule."""
+    problem = name_problem(name, MAX_IDENTIFIER_CHARS)
     if problem is not None:
         raise ValueError(f"name {name!r} {problem}")
     return name

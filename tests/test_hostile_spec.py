@@ -21,7 +21,15 @@ import pytest
 
 from derive.errors import SpecError
 from derive.generate import generate, shipped_specs
-from derive.names import c_comment, c_string, identifier, md_text, name_problem, py_comment
+from derive.names import (
+    c_comment,
+    c_string,
+    identifier,
+    md_text,
+    name_problem,
+    printable,
+    py_comment,
+)
 from derive.spec import load_spec
 from halfcar_opt.cli import main
 from tests.fuzz.hostile import CORPUS, PAYLOADS, toml_string
@@ -197,9 +205,10 @@ def test_bad_parameter_name_is_refused_with_key_line_and_reason(tmp_path, name, 
         load_spec(path)
     message = str(info.value)
     assert message.startswith(f"{path}:"), message
-    assert f"[parameters.{name}]" in message and reason in message, message
-    with pytest.raises(ValueError):
-        identifier(name)
+    assert f"[parameters.{printable(name)}]" in message and reason in message, message
+    if len(name) <= 24:  # derived names (F_<element>, <coordinate>_dot) may be longer
+        with pytest.raises(ValueError):
+            identifier(name)
 
 
 def test_one_rule_accepts_every_shipped_name():
@@ -231,7 +240,7 @@ def _generated_python_imports(model_py: Path) -> None:
 
 
 @needs_cc
-@pytest.mark.parametrize("spec", [*(p.stem for p in shipped_specs()), "constants", "injection_description"])
+@pytest.mark.parametrize("spec", [*(p.stem for p in shipped_specs()), "constants", "injection_description", "nonsmooth"])
 def test_generated_code_compiles_strict_and_imports(tmp_path, spec):
     if spec in {p.stem for p in shipped_specs()}:
         folder = GENERATED / spec

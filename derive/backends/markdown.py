@@ -6,7 +6,7 @@ import numpy as np
 import sympy as sp
 
 from derive.lagrange import Derived
-from derive.names import md_block, md_text
+from derive.names import identifier, md_block, md_text
 
 _GREEK = {"alpha", "beta", "gamma", "delta", "epsilon", "zeta", "eta", "theta", "iota", "kappa",
           "lambda", "mu", "nu", "xi", "rho", "sigma", "tau", "phi", "chi", "psi", "omega"}
@@ -73,10 +73,10 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     if spec.notes.strip():
         lines += ["## Notes from the spec", "", md_block(spec.notes.strip()), ""]
     lines += ["## Parameters", "", "| name | symbol | default | unit | description |", "|---|---|---|---|---|"]
-    lines += [f"| `{p.name}` | ${tex_name(p.name)}$ | {p.value:g} | {md_text(p.unit)} | {md_text(p.description)} |"
+    lines += [f"| `{identifier(p.name)}` | ${tex_name(p.name)}$ | {p.value:g} | {md_text(p.unit)} | {md_text(p.description)} |"
               for p in spec.parameters]
     lines += ["", "## Coordinates and inputs", "", "| name | symbol | unit | description |", "|---|---|---|---|"]
-    lines += [f"| `{q.name}` | ${tex_name(q.name)}$ | {md_text(q.unit)} | {md_text(q.description)} |"
+    lines += [f"| `{identifier(q.name)}` | ${tex_name(q.name)}$ | {md_text(q.unit)} | {md_text(q.description)} |"
               for q in [*spec.coordinates, *spec.inputs]]
     lines += ["", "## Energies", "", "Kinetic energy:", "", f"$$T = {_latex(derived.kinetic)}$$", "",
               "Potential energy (gravity" + (", " + ", ".join(f"`{n}`" for n in derived.conservative)
@@ -99,7 +99,7 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     lines += ["## Port elements (force chosen at run time)", ""]
     for i, e in enumerate(spec.ports):
         d, v = derived.port_kinematics[2 * i], derived.port_kinematics[2 * i + 1]
-        lines.append(f"- `{e.name}` ({e.type}): force $F_{{{_sub(e.name)}}}$, "
+        lines.append(f"- `{identifier(e.name)}` ({e.type}): force $F_{{{_sub(e.name)}}}$, "
                      f"$d = {_latex(d)}$, $v = {_latex(v)}$")
     if not spec.ports:
         lines.append("(none)")
@@ -113,6 +113,6 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     else:
         lines += ["No closed form (the static forces are nonlinear in q): solved numerically at run time.", ""]
     lines += ["## Outputs", "", "| channel | unit | expression | about equilibrium |", "|---|---|---|---|"]
-    lines += [f"| `{o.name}` | {md_text(o.unit)} | ${_latex(e)}$ | {'yes' if o.from_equilibrium else 'no'} |"
+    lines += [f"| `{identifier(o.name)}` | {md_text(o.unit)} | ${_latex(e)}$ | {'yes' if o.from_equilibrium else 'no'} |"
               for o, e in zip(spec.outputs, derived.outputs, strict=True)]
     return {"equations.md": "\n".join(lines) + "\n"}
