@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ast
 import math
+import warnings
 from collections.abc import Callable, Mapping
 
 import sympy as sp
@@ -77,7 +78,9 @@ def parse_expression(text: str | int | float, namespace: Mapping[str, sp.Expr]) 
     # columns in messages are mapped back to the text as written.
     python_text = source.replace("^", "**")
     try:
-        tree = ast.parse(python_text, mode="eval")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SyntaxWarning)  # e.g. '1and': refused below or parsed as is
+            tree = ast.parse(python_text, mode="eval")
     except SyntaxError as exc:
         col = _original_column(source, exc.offset - 1) if exc.offset else None
         raise ExpressionError(f"cannot parse expression {text!r}: {exc.msg}", col) from None
