@@ -9,6 +9,8 @@ folder, so that a payload such as ``touch CANARY`` would leave its file there.
 from __future__ import annotations
 
 import ast
+import contextlib
+import io
 import os
 import re
 import shutil
@@ -72,9 +74,10 @@ def _python_code(text: str) -> str:
 
 
 def _derive(path: Path, out: Path) -> dict[str, str]:
-    proc = subprocess.run([sys.executable, "-m", "halfcar_opt", "derive", str(path), "--out", str(out)],
-                          cwd=path.parent, env=ENV, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    """``derive`` in this process (it never executes spec text; importing the result is done apart)."""
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        assert main(["derive", str(path), "--out", str(out)]) == 0, err.getvalue()
     folder = next(p for p in out.iterdir() if p.is_dir())
     return {p.name: p.read_text(encoding="utf-8") for p in folder.iterdir() if p.is_file()}
 
@@ -131,7 +134,7 @@ def test_text_does_not_change_generated_code(tmp_path, payload):
     assert syms[0] == syms[1] and "injected" not in syms[1]
     md = files_hostile["equations.md"]
     assert "<script>" not in md and "\n#define" not in md and "\n# ruff" not in md
-    assert not list(tmp_path.rglob("CANARY"))
+    assert not list(tmp_path.rglob("CANARY")) and not (ROOT / "CANARY").exists() and not Path("CANARY").exists()
 
 
 @needs_cc
@@ -147,7 +150,7 @@ def test_file_name_cannot_inject_code(tmp_path):
     syms = _compile(tmp_path / "out" / "fuzzbase", ["fuzzbase.c"], tmp_path)
     assert "injected" not in syms
     assert "SPEC_FILE = " + repr(name) in files["model.py"]
-    assert not list(tmp_path.rglob("CANARY"))
+    assert not list(tmp_path.rglob("CANARY")) and not (ROOT / "CANARY").exists() and not Path("CANARY").exists()
 
 
 @needs_cc
