@@ -11,7 +11,8 @@ from derive.spec_writer import spec_to_toml, toml_table, toml_value
 
 
 def _fields(spec) -> dict:
-    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("path", "sha256")}
+    """The spec's content: everything but where it was read from (path, hash, source text)."""
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("path", "sha256", "source_lines")}
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in SPEC_DIR.glob("*.toml")))
