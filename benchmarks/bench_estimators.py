@@ -1,6 +1,6 @@
 """The two output-error estimators side by side on one problem (issue 10: keep the faster one).
 
-Run: ``python benchmarks/bench_estimators.py``.  Silverbox SNLS80mV (means removed), the
+Run from the repository root: ``PYTHONPATH=. python benchmarks/bench_estimators.py``.  Silverbox SNLS80mV (means removed), the
 shipped ``oscillator`` spec, free m, c, k, k3 from the spec defaults (k3 = 0) and the initial
 state, estimation samples 40650-105712, 2 RK4 substeps per sample, median of 5 repetitions:
 
