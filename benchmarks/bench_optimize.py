@@ -25,7 +25,7 @@ from halfcar_opt.engine.model import load_model
 from halfcar_opt.optimize.damper import DEFAULT_LAW_FORCE_MAX, design_damper
 from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
 from halfcar_opt.optimize.law_families import PolynomialFamily
-from halfcar_opt.optimize.report import plot_forces, plot_laws, plot_sweep
+from halfcar_opt.optimize.report import plot_forces, plot_optimal_laws, plot_sweep
 from halfcar_opt.optimize.ride_problem import (
     RideSpec,
     make_scenario,
@@ -82,7 +82,7 @@ def bench_damper(model, p, dt: float, chain: bool) -> dict:
     wall = time.perf_counter() - t0
     v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                  if k.startswith("peak_defl_vel"))
-    plot_laws([design.optimal.law, load_law("paper"), design.linear.law], 0.9,
+    plot_optimal_laws([design.optimal.law, load_law("paper"), design.linear.law], 0.9,
               FIG / "optimize_damper.png", "optimal passive law (8 seed scenarios)", v_seen)
     out = {"scenarios": [s.label for s in scs], "dt": dt, "wall_s": wall,
            "objective": {"optimal": design.optimal.total, "paper": design.paper.total,

@@ -186,7 +186,7 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.damper import design_damper
     from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
-    from halfcar_opt.optimize.report import markdown_table, plot_laws, write_json
+    from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws, write_json
     from halfcar_opt.optimize.ride_problem import parse_scenarios
 
     if args.starts < 0:
@@ -230,7 +230,7 @@ def run_damper(args: argparse.Namespace) -> int:
     if args.plot:
         v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                      if k.startswith("peak_defl_vel"))
-        plot_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
+        plot_optimal_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
                                                        family.velocity_range[1]) * 1.3,
                   args.plot, "optimal passive law against the paper and best linear laws", v_seen)
     if args.json:

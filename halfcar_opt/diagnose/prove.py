@@ -18,7 +18,7 @@ import numpy as np
 
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import VERDICT_WORDS
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 @dataclass
@@ -143,12 +143,8 @@ def format_summary(summary: dict) -> str:
 
 
 def _plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> None:
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 7))
+    fig, ax = subplots(figsize=(8, 7))
     ax.imshow(matrix, cmap="Blues")
     ax.set_xticks(range(len(labels)), labels, rotation=70, ha="right", fontsize=8)
     ax.set_yticks(range(len(labels)), labels, fontsize=8)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from halfcar_opt.diagnose.pipeline import Diagnosis
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 def _nrmse(d: Diagnosis, res) -> dict:
@@ -62,10 +62,6 @@ def write_json(d: Diagnosis, path: Path) -> None:
 
 def write_report(d: Diagnosis, folder: Path) -> Path:
     """Figures, ``report.md`` and the augmented spec into ``folder``; returns the report path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     folder.mkdir(parents=True, exist_ok=True)
     data, loc, v = d.data, d.location, d.verdict
@@ -73,7 +69,7 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     R = data.Y - d.baseline.Y
     figs = []
     # residual over time with the located windows
-    fig, axes = plt.subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
+    fig, axes = subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
     for ax, name, r in zip(np.atleast_1d(axes), data.channels, R, strict=True):
         ax.plot(t, r, lw=0.5)
         s = loc.noise_std[name]
@@ -89,7 +85,7 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     if loc.conditioning:
         key = max(loc.conditioning, key=lambda k: loc.conditioning[k]["eta2"])
         k_ch = loc.conditioning[key]["channel"]
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = subplots(figsize=(6, 4))
         m = data.est | data.val
         ax.plot(d.variables[key][m], R[k_ch][m], ".", ms=1, alpha=0.4)
         ax.set_xlabel(key)
@@ -101,7 +97,7 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     before = v.before or d.baseline
     w = loc.windows[0] if loc.windows else {"t0": t[0], "t1": t[min(t.size - 1, int(2 / data.dt))]}
     sel = (t >= w["t0"] - 0.5) & (t <= w["t1"] + 0.5)
-    fig, axes = plt.subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
+    fig, axes = subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
     for i, ax in enumerate(np.atleast_1d(axes)):
         ax.plot(t[sel], data.Y[i, sel], "k", lw=0.8, label="measured")
         ax.plot(t[sel], before.Y[i, sel], "tab:orange", lw=0.8, label="before")
@@ -112,7 +108,7 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     fig.suptitle(f"before/after ({v.effect})")
     figs.append(("overlay.png", fig))
     # spectra
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots(figsize=(7, 4))
     for name, (f, P) in loc.spectra.items():
         ax.loglog(f[1:], P[1:] / (loc.noise_std[name] ** 2 / (0.5 / data.dt)), lw=0.8, label=name)
     ax.axhline(1, color="k", lw=0.6, ls=":")

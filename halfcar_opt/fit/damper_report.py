@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from halfcar_opt.fit.damper import BenchData, DamperFit, ModelFit
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 def _fmt(value: Any) -> str:
@@ -122,15 +122,11 @@ def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
     """Force against velocity (like the seed's Figure 5): data, the linear and polynomial fits
     (and a constrained one); with a dynamic law, a second panel compares measured and predicted
     force over a short stretch of the time series."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     path = Path(path)
     dyn = next((m for m in result.models if m.dynamic is not None), None)
     ncols = 2 if dyn is not None and series is not None else 1
-    fig, axes = plt.subplots(1, ncols, figsize=(6.4 * ncols, 4.6), squeeze=False)
+    fig, axes = subplots(1, ncols, figsize=(6.4 * ncols, 4.6), squeeze=False)
     ax = axes[0, 0]
     step = max(1, bench.velocity.size // max_points)
     ax.plot(bench.velocity[::step], bench.force[::step], ".", ms=2, color="0.6", alpha=0.5,

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from halfcar_opt.engine.estimation import FitResult, WindowScore
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 def _window_dict(w: WindowScore, fs: float) -> dict[str, Any]:
@@ -99,14 +99,10 @@ def write_parameters(path: str | Path, result: FitResult, source: str) -> None:
 def plot_overlay(path: str | Path, result: FitResult, zoom: float | None = None) -> None:
     """Measured vs simulated per channel (the test window, else train; ``zoom`` [s] after the
     scored start, default 0.5 s) and the error over both windows."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     main = result.test or result.train
     ny = len(result.channels)
-    fig, axes = plt.subplots(ny, 2, figsize=(12, 2.8 * ny + 0.6), squeeze=False)
+    fig, axes = subplots(ny, 2, figsize=(12, 2.8 * ny + 0.6), squeeze=False)
     dt = float(main.t[1] - main.t[0])
     n0 = main.scored_from
     n1 = min(main.t.size, n0 + max(round((zoom or 0.5) / dt), 10))

@@ -13,24 +13,13 @@ import pandas as pd
 
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.errors import UserError
-
-
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 def _save(fig: Any, path: str | Path) -> None:
-    from halfcar_opt.plots.figures import save_figure
-
     try:
         save_figure(fig, path, dpi=120)
     except OSError as exc:
-        _pyplot().close(fig)
         raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
 
 
@@ -61,8 +50,7 @@ def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]]
 
     ``runs``: label -> (forces (nf, N), deflection velocities (nf, N)).
     """
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, len(ports), figsize=(5.5 * len(ports), 7), squeeze=False)
+    fig, axes = subplots(2, len(ports), figsize=(5.5 * len(ports), 7), squeeze=False)
     for label, (F, V) in runs.items():
         for j, port in enumerate(ports):
             axes[0, j].plot(t, F[j], lw=1, label=label)
@@ -80,11 +68,10 @@ def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]]
     _save(fig, path)
 
 
-def plot_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path, title: str,
+def plot_optimal_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path, title: str,
               v_seen: float | None = None) -> None:
     """F(v) of the laws over [-v_max, v_max] m/s; ``v_seen``: largest |v| the scenarios reach."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = subplots(figsize=(7, 4.5))
     v = np.linspace(-v_max, v_max, 801)
     for law in laws:
         ax.plot(v, law.force(v), label=law.name)
@@ -110,9 +97,8 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str | Path) -> None:
     """Carpet plots (comfort over parameter x speed, one row per road) and Pareto fronts."""
-    plt = _pyplot()
     roads = list(dict.fromkeys(df["road"]))
-    fig, axes = plt.subplots(len(roads), 2, figsize=(12, 4.2 * len(roads)), squeeze=False)
+    fig, axes = subplots(len(roads), 2, figsize=(12, 4.2 * len(roads)), squeeze=False)
     for r, road in enumerate(roads):
         sub = df[df["road"] == road]
         grid = sub.pivot_table(index="speed", columns=parameter, values="comfort")

@@ -5,10 +5,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from halfcar_opt.engine.scenario import IRREGULAR_DURATION, SWEEP_SPEEDS
@@ -24,7 +20,7 @@ from halfcar_opt.paper.study import (
     resonance_speed,
 )
 from halfcar_opt.plots.damper import plot_laws
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "--"}}
 LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}
@@ -32,7 +28,7 @@ LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2
 
 def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], channels: list[tuple[str, str]],
                       title: str, path: Path) -> Path:
-    fig, axes = plt.subplots(len(channels), len(speeds), figsize=(3.2 * len(speeds), 2.3 * len(channels)),
+    fig, axes = subplots(len(channels), len(speeds), figsize=(3.2 * len(speeds), 2.3 * len(channels)),
                              sharex="col", squeeze=False)
     for j, speed in enumerate(speeds):
         for i, (ch, label) in enumerate(channels):
@@ -69,7 +65,7 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
               ("rms_defl_front", "front suspension deflection [m]"),
               ("rms_damper_force_front", "front damper force [N]"),
               ("rms_damper_power_front", "front damper power [W]")]
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 3.2))
+    fig, axes = subplots(1, len(panels), figsize=(3.3 * len(panels), 3.2))
     for ax, (col, label) in zip(axes, panels, strict=True):
         for name in study.laws:
             rows = sweep[sweep.damper == name]
@@ -79,7 +75,7 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     figs["rms"] = save_figure(fig, out / "rms_vs_speed.png")
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = subplots(figsize=(6, 3.6))
     for name, (f, pxx) in study.psd.items():
         ax.semilogy(f, pxx, label=LABEL[name], **STYLE[name])
     ax.set_xlim(0, 30)

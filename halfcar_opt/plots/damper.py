@@ -11,14 +11,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from halfcar_opt.engine.dampers import PRESETS, DamperLaw
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 DEFAULT_FIGURE = Path("docs/figures/damper_laws.png")
 
@@ -27,7 +23,7 @@ def plot_laws(laws: Sequence[DamperLaw], path: str | Path, v_max: float = 1.0) -
     """Plot F(v) [N] of ``laws`` over ``[-v_max, v_max]`` [m/s] and save a PNG to ``path``."""
     path = Path(path)
     v = np.linspace(-v_max, v_max, 801)
-    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    fig, ax = subplots(figsize=(7.0, 4.5))
     for i, law in enumerate(laws):
         color = f"C{i}"
         ax.plot(v, law.force(v), color=color, lw=2,

@@ -1,18 +1,14 @@
-"""Figure of road profiles w(x) for the docs (matplotlib, Agg backend)."""
+"""Figure of road profiles w(x) for the docs (matplotlib)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from halfcar_opt.engine.roads import Road, parse_road
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 #: The roads of docs/figures/roads.png (the CSV is the synthetic example shipped in docs/examples).
 DOC_ROADS = ("bump", "sine", "iso8608:C", "docs/examples/pothole_road.csv")
@@ -22,7 +18,7 @@ def plot_roads(roads: Sequence[Road], path: str | Path, *, x_max: float = 20.0,
                dx: float = 0.01) -> Path:
     """Plot each road's height [mm] over 0..x_max [m] in its own panel; save to path; return it."""
     x = np.arange(0.0, x_max + dx / 2, dx)
-    fig, axes = plt.subplots(len(roads), 1, figsize=(8, 2.0 * len(roads)), sharex=True)
+    fig, axes = subplots(len(roads), 1, figsize=(8, 2.0 * len(roads)), sharex=True)
     for ax, road in zip(np.atleast_1d(axes), roads, strict=True):
         ax.plot(x, 1e3 * road.height(x), lw=1.0)
         ax.set_ylabel("w [mm]")

@@ -5,13 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
 from halfcar_opt.engine.integrators import SimResult
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 DEFAULT_CHANNELS = ("road_front", "body_acc", "body_disp", "pitch", "defl_front", "damper_force_front",
                     "tyre_force_front")
@@ -22,7 +17,7 @@ def plot_runs(runs: dict[str, SimResult], path: str | Path, channels: Sequence[s
     """One panel per channel, one line per labelled run; saves a PNG."""
     first = next(iter(runs.values()))
     chans = [c for c in channels if c in first.outputs] or list(first.outputs[:6])
-    fig, axes = plt.subplots(len(chans), 1, figsize=(8, 1.7 * len(chans) + 0.6), sharex=True, squeeze=False)
+    fig, axes = subplots(len(chans), 1, figsize=(8, 1.7 * len(chans) + 0.6), sharex=True, squeeze=False)
     units = dict(zip(first.outputs, first.units, strict=True))
     for ax, ch in zip(axes[:, 0], chans, strict=True):
         for i, (label, run) in enumerate(runs.items()):
