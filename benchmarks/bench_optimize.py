@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.law_families import PolynomialFamily
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.optimize.damper import DEFAULT_LAW_FORCE_MAX, design_damper
 from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
-from halfcar_opt.optimize.law_families import PolynomialFamily
 from halfcar_opt.optimize.report import plot_forces, plot_optimal_laws, plot_sweep
 from halfcar_opt.optimize.ride_problem import (
     RideSpec,
-    make_scenario,
-    parse_scenarios,
+    make_ride_scenario,
+    parse_ride_scenarios,
     scenario_data,
 )
 from halfcar_opt.optimize.sweep import SweepSpec, best_per_speed, run_local
@@ -40,7 +40,7 @@ FIG = ROOT / "docs" / "figures"
 
 def bench_force(model, p, repeats: int) -> dict:
     """Active (and once semi-active) on a 10 s bump at 5 m/s, 1000 intervals of 0.01 s."""
-    sc = make_scenario(model, p, "bump", 5.0, dt=0.01, t_end=10.0)
+    sc = make_ride_scenario(model, p, "bump", 5.0, dt=0.01, t_end=10.0)
     spec = RideSpec()
     times, result = [], None
     for _ in range(repeats):
@@ -74,7 +74,7 @@ def bench_force(model, p, repeats: int) -> dict:
 
 def bench_damper(model, p, dt: float, chain: bool) -> dict:
     """Optimal order-7 law over the 8 default scenarios, then the chain on the same scenarios."""
-    scs = parse_scenarios(model, p, None, dt=dt)
+    scs = parse_ride_scenarios(model, p, None, dt=dt)
     spec = RideSpec(force_max=DEFAULT_LAW_FORCE_MAX)
     fam = PolynomialFamily(7, load_law("paper").velocity_range)
     t0 = time.perf_counter()
@@ -136,7 +136,7 @@ def bench_sweep() -> dict:
     plot_sweep(sdf, best_per_speed(small, sdf), "c", FIG / "study_damping.png")
     return {"runs": sweep.size, "wall_s_median": statistics.median(times), "wall_s_all": times,
             "rk4_steps_total": len(sweep.values) * sum(
-                make_scenario(model, model.param_defaults, "bump", v).n_steps for v in sweep.speeds),
+                make_ride_scenario(model, model.param_defaults, "bump", v).n_steps for v in sweep.speeds),
             "best_per_speed": best.to_dict(orient="records")}
 
 

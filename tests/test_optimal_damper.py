@@ -10,11 +10,16 @@ import numpy as np
 import pytest
 
 from halfcar_opt.engine.dampers import is_passive, load_law, read_law_file
+from halfcar_opt.engine.law_families import PolynomialFamily
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import DamperProblem, design_damper, ks_max, score_law
-from halfcar_opt.optimize.law_families import PolynomialFamily
-from halfcar_opt.optimize.ride_problem import RideSpec, make_scenario, parse_scenarios, simulate_law
+from halfcar_opt.optimize.ride_problem import (
+    RideSpec,
+    make_ride_scenario,
+    parse_ride_scenarios,
+    simulate_law,
+)
 from tests.test_optimal_force import _cli
 
 MODEL = load_model("halfcar")
@@ -23,7 +28,7 @@ FAMILY = PolynomialFamily(7, (-0.68, 0.68))
 
 
 def _scenarios(*items, t_end=2.0):
-    return [make_scenario(MODEL, P, r, v, dt=0.01, t_end=t_end) for r, v in items]
+    return [make_ride_scenario(MODEL, P, r, v, dt=0.01, t_end=t_end) for r, v in items]
 
 
 def test_ks_bounds_the_max():
@@ -112,11 +117,11 @@ def test_bad_scenarios_exit_2(capsys):
     assert "speed 'fast' is not a number" in capsys.readouterr().err
     assert _cli(["optimize", "damper", "--range", "0.1:0.5"]) == 2
     with pytest.raises(UserError):
-        parse_scenarios(MODEL, P, [" , "])
+        parse_ride_scenarios(MODEL, P, [" , "])
 
 
 def test_table_law_beats_best_linear_and_reproduces(tmp_path):
-    from halfcar_opt.optimize.law_families import TableFamily
+    from halfcar_opt.engine.law_families import TableFamily
     from halfcar_opt.optimize.ride_problem import RideChannels
 
     scs = _scenarios(("bump", 5.0), ("sine", 20.0))

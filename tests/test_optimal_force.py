@@ -12,15 +12,15 @@ import pytest
 from scipy.signal import sosfilt
 
 from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.law_families import FixedFamily, PolynomialFamily
 from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.optimize.force import ForceOptimizer, InfeasibleProblem
-from halfcar_opt.optimize.law_families import FixedFamily, PolynomialFamily
 from halfcar_opt.optimize.ride_problem import (
     LawRollout,
     RideChannels,
     RideSpec,
-    make_scenario,
+    make_ride_scenario,
     scenario_data,
     simulate_law,
     wk_step,
@@ -33,7 +33,7 @@ DT = 0.01
 
 @pytest.fixture(scope="module")
 def bump():
-    sc = make_scenario(MODEL, P, "bump", 10.0, dt=DT, t_end=2.0)
+    sc = make_ride_scenario(MODEL, P, "bump", 10.0, dt=DT, t_end=2.0)
     return sc, scenario_data(MODEL, P, sc)
 
 
@@ -95,7 +95,7 @@ def test_mode_ordering_and_passivity(solved, bump):
 
 def test_resolve_for_a_new_road(solved):
     _, _, _, act = solved
-    sc = make_scenario(MODEL, P, "sine", 12.5, dt=DT, t_end=2.0)
+    sc = make_ride_scenario(MODEL, P, "sine", 12.5, dt=DT, t_end=2.0)
     d = scenario_data(MODEL, P, sc)
     again = act.solve(d, act.warm_start(d, load_law("linear")))
     fresh = ForceOptimizer(MODEL, P, sc.n_steps, DT, RideSpec(), "active")

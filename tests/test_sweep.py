@@ -12,7 +12,12 @@ from halfcar_opt.engine.dampers import LinearDamper, load_law
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import best_linear
-from halfcar_opt.optimize.ride_problem import RideChannels, RideSpec, make_scenario, simulate_law
+from halfcar_opt.optimize.ride_problem import (
+    RideChannels,
+    RideSpec,
+    make_ride_scenario,
+    simulate_law,
+)
 from halfcar_opt.optimize.sweep import (
     SweepSpec,
     best_per_speed,
@@ -36,7 +41,7 @@ def local():
 def test_metrics_are_the_simulated_run(local):
     ch = RideChannels(MODEL, P, RideSpec())
     for c, speed in ((2000.0, 5.0), (6000.0, 10.0)):
-        sc = make_scenario(MODEL, P, "bump", speed, dt=0.01, t_end=2.0)
+        sc = make_ride_scenario(MODEL, P, "bump", speed, dt=0.01, t_end=2.0)
         run = simulate_law(MODEL, P, LinearDamper(c), sc)
         row = local[(local["c"] == c) & (local["speed"] == speed)].iloc[0]
         assert row["comfort"] == pytest.approx(ch.objective_numpy(run.Y, 100.0), rel=1e-12)
@@ -57,7 +62,7 @@ def test_dask_local_cluster_gives_identical_results(local):
 def test_scale_sweep_at_one_is_the_base_law():
     sw = SweepSpec("scale", (1.0,), (7.5,), ("sine",), dt=0.01, t_end=2.0)
     df = run_local(sw, progress=False)
-    sc = make_scenario(MODEL, P, "sine", 7.5, dt=0.01, t_end=2.0)
+    sc = make_ride_scenario(MODEL, P, "sine", 7.5, dt=0.01, t_end=2.0)
     run = simulate_law(MODEL, P, load_law("paper"), sc)
     ch = RideChannels(MODEL, P, RideSpec())
     assert df["comfort"].iloc[0] == pytest.approx(ch.objective_numpy(run.Y, 100.0), rel=1e-12)
@@ -67,7 +72,7 @@ def test_best_per_speed_brackets_the_1d_optimum():
     values = tuple(np.linspace(1000.0, 6000.0, 51).tolist())
     sw = SweepSpec("c", values, (10.0,), ("bump",), dt=0.01, t_end=2.0)
     best = best_per_speed(sw, run_local(sw, progress=False))
-    sc = make_scenario(MODEL, P, "bump", 10.0, dt=0.01, t_end=2.0)
+    sc = make_ride_scenario(MODEL, P, "bump", 10.0, dt=0.01, t_end=2.0)
     c_opt = float(best_linear(MODEL, P, [sc], RideSpec()).theta[0])
     assert abs(best["c"].iloc[0] - c_opt) <= values[1] - values[0]
 

@@ -113,12 +113,12 @@ def run_force(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
     from halfcar_opt.optimize.report import plot_forces, write_json
-    from halfcar_opt.optimize.ride_problem import RideChannels, make_scenario, scenario_data
+    from halfcar_opt.optimize.ride_problem import RideChannels, make_ride_scenario, scenario_data
 
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
-    sc = make_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
+    sc = make_ride_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
     d = scenario_data(model, p, sc)
     ch = RideChannels(model, p, spec)
     passive = _passive_runs(model, p, sc, ch)
@@ -182,19 +182,19 @@ def run_damper(args: argparse.Namespace) -> int:
     import numpy as np
 
     from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.law_families import PolynomialFamily, TableFamily
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.damper import design_damper
-    from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
     from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws, write_json
-    from halfcar_opt.optimize.ride_problem import parse_scenarios
+    from halfcar_opt.optimize.ride_problem import parse_ride_scenarios
 
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
-    scenarios = parse_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
+    scenarios = parse_ride_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
     kind, _, segments = args.law.partition(":")
     if kind == "polynomial" and not segments:
         family = PolynomialFamily(args.order, _velocity_range(args.range))

@@ -23,6 +23,9 @@ from halfcar_opt.errors import UserError
 class Excitation(ABC):
     """The model's input vector as a function of time [s] (and of forward speed, for roads)."""
 
+    #: True when the inputs depend on the forward speed (a road): a run must be given one.
+    needs_speed: bool = False
+
     def __init__(self, model: Model):
         self.model = model
 
@@ -65,6 +68,8 @@ def _road_role(name: str) -> tuple[str, bool] | None:
 
 class RoadExcitation(Excitation):
     """A road profile driven over at constant forward speed [m/s], starting at x = 0 at t = 0."""
+
+    needs_speed = True
 
     def __init__(self, model: Model, road: Road):
         super().__init__(model)

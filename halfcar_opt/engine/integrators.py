@@ -24,9 +24,11 @@ import os
 import shutil
 import subprocess
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -34,7 +36,7 @@ import pandas as pd
 
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
-from halfcar_opt.engine.model import cache_dir
+from halfcar_opt.engine.model import Model, cache_dir
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -98,6 +100,8 @@ class Simulator:
         self.substeps = int(substeps)
         self._batched: dict[int, ca.Function] = {}
         self._rk4_native: NativeFunction | None = None
+        #: options of the CasADi integrator plugin (``cvodes`` and ``rk`` only)
+        self.integrator_options: dict[str, Any] = {}
         if method in ("cvodes", "rk"):
             self._cvodes = self._build_casadi_integrator(method, max_step)
         elif method == "rk4":
@@ -110,13 +114,15 @@ class Simulator:
         u = self.excitation.casadi(tt, speed, p)
         ode = self.system.expressions(x, u, p)["rhs"]
         if plugin == "cvodes":
-            opts = {"abstol": self.atol, "reltol": self.rtol, "max_num_steps": 200000,
-                    "fsens_err_con": True, "quad_err_con": True,
-                    "max_step_size": float(max_step) if max_step else float(np.median(np.diff(self.t))) * 20}
+            self.integrator_options = {
+                "abstol": self.atol, "reltol": self.rtol, "max_num_steps": 200000,
+                "fsens_err_con": True, "quad_err_con": True,
+                "max_step_size": float(max_step) if max_step else float(np.median(np.diff(self.t))) * 20}
         else:
-            opts = {"number_of_finite_elements": self.substeps}
+            self.integrator_options = {"number_of_finite_elements": self.substeps}
         dae = {"x": x, "p": ca.vertcat(p, speed), "t": tt, "ode": ode}
-        return ca.integrator(f"{plugin}_sim", plugin, dae, float(self.t[0]), self.t[1:].tolist(), opts)
+        return ca.integrator(f"{plugin}_sim", plugin, dae, float(self.t[0]), self.t[1:].tolist(),
+                             self.integrator_options)
 
     @cached_property
     def step_function(self) -> ca.Function:
@@ -147,10 +153,26 @@ class Simulator:
         return ca.external(rollout.name(), str(lib))
 
     # -- running -----------------------------------------------------------------------
-    def run(self, p: np.ndarray | None = None, speed: float = 1.0, x0: np.ndarray | None = None,
+    def forward_speed(self, speed: float | None) -> float:
+        """``speed`` [m/s] checked: required (> 0) when the excitation is a road; else unused (0)."""
+        if speed is None:
+            if self.excitation.needs_speed:
+                raise UserError("this run drives over a road: give its forward speed in m/s "
+                                "(for example run(p, speed=10.0)); there is no default speed")
+            return 0.0
+        speed = float(speed)
+        if self.excitation.needs_speed and not (np.isfinite(speed) and speed > 0):
+            raise UserError(f"speed must be a positive number of m/s, got {speed}")
+        return speed
+
+    def run(self, p: np.ndarray | None = None, speed: float | None = None, x0: np.ndarray | None = None,
             *, check_range: bool = True) -> SimResult:
-        """Simulate from ``x0`` (default: static equilibrium) with parameters ``p`` at ``speed`` [m/s]."""
+        """Simulate from ``x0`` (default: static equilibrium) with parameters ``p`` at ``speed`` [m/s].
+
+        A road needs ``speed``; a recording (sampled inputs) does not use it.
+        """
         m = self.model
+        speed = self.forward_speed(speed)
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
         x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
         if self.method in ("cvodes", "rk"):
@@ -172,6 +194,7 @@ class Simulator:
         threaded ``map`` here, which spends its time converting arrays); ``rk4`` on CasADi's
         virtual machine runs all speeds in one multi-threaded ``map`` call.
         """
+        speeds = [self.forward_speed(v) for v in speeds]
         if self.method != "rk4" or self._rk4_native is not None:
             return [self.run(p, speed=v, x0=x0) for v in speeds]
         m = self.model
@@ -202,15 +225,16 @@ class Simulator:
             raise self._failure(x0, p, speed, str(exc).strip().splitlines()[-1]) from None
         return np.column_stack([x0, xf])
 
-    def _stage_times(self) -> tuple[np.ndarray, np.ndarray]:
+    def stage_times(self) -> tuple[np.ndarray, np.ndarray]:
         """RK4 step boundaries (``substeps`` per output interval) and step midpoints [s]."""
         frac = np.arange(self.substeps) / self.substeps
         fine = np.append((self.t[:-1, None] + np.diff(self.t)[:, None] * frac).ravel(), self.t[-1])
         return fine, (fine[:-1] + fine[1:]) / 2
 
-    def rk4_inputs(self, speed: float, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def rk4_inputs(self, speed: float | None, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per-step inputs at step start, midpoint and end, and the step sizes [s]."""
-        fine, mid = self._stage_times()
+        speed = self.forward_speed(speed)
+        fine, mid = self.stage_times()
         u_fine = self.excitation.values(fine, speed, p)
         u_mid = self.excitation.values(mid, speed, p)
         return u_fine[:, :-1], u_mid, u_fine[:, 1:], np.diff(fine)[None, :]
@@ -260,7 +284,14 @@ class Simulator:
             f"port velocities {np.round(dv, 4).tolist()} m/s. Try: {hint}")
 
     # -- sensitivities -------------------------------------------------------------------
-    def symbolic_channels(self, p: ca.MX, speed: float, p_value: np.ndarray) -> ca.MX:
+    def initial_state(self, p: ca.MX, p_value: np.ndarray) -> ca.MX | ca.DM:
+        """Static equilibrium as an expression of ``p`` (closed form), else its value at ``p_value``."""
+        m = self.model
+        if m.module.EQUILIBRIUM_CLOSED_FORM:
+            return ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq))
+        return ca.DM(m.x_equilibrium(p_value))
+
+    def symbolic_channels(self, p: ca.MX, speed: float | None, p_value: np.ndarray) -> ca.MX:
         """Reported channels (ny, N) on the output grid as an MX expression of parameters ``p``.
 
         ``p_value`` is where the expression will be evaluated: it fixes what is not a function of
@@ -268,12 +299,12 @@ class Simulator:
         Road inputs are expressions of ``p`` (the wheelbase moves the rear road).
         """
         m = self.model
-        x0 = ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq)) \
-            if m.module.EQUILIBRIUM_CLOSED_FORM else ca.DM(m.x_equilibrium(p_value))
+        speed = self.forward_speed(speed)
+        x0 = self.initial_state(p, p_value)
         if self.method in ("cvodes", "rk"):
             X = ca.horzcat(x0, self._cvodes(x0=x0, p=ca.vertcat(p, speed))["xf"])
         elif self.method == "rk4":
-            fine, mid = self._stage_times()
+            fine, mid = self.stage_times()
             u_fine = self.excitation.symbolic_values(fine, speed, p, p_value)
             u_mid = self.excitation.symbolic_values(mid, speed, p, p_value)
             X = ca.horzcat(x0, self.block_function.mapaccum(self.t.size - 1)(
@@ -287,8 +318,8 @@ class Simulator:
         offset = out(x0, u_zero, p) * ca.DM(m.from_equilibrium.astype(float))
         return Y - ca.repmat(offset, 1, self.t.size)
 
-    def sensitivity(self, metric, p: np.ndarray, wrt: list[str], speed: float = 1.0,
-                    mode: str = "forward") -> tuple[float, np.ndarray]:
+    def sensitivity(self, metric: Callable[[ca.MX], ca.MX], p: np.ndarray, wrt: list[str],
+                    speed: float | None = None, mode: str = "forward") -> tuple[float, np.ndarray]:
         """Value of ``metric(Y)`` (Y: MX channels) and its gradient w.r.t. parameters ``wrt``.
 
         ``mode="forward"`` propagates one parameter direction at a time (CVODES forward
@@ -301,16 +332,18 @@ class Simulator:
         psym = ca.MX.sym("p", m.np)
         p = np.asarray(p, dtype=float)
         J = metric(self.symbolic_channels(psym, speed, p))
-        if mode == "forward":
-            cols = [ca.jtimes(J, psym, ca.DM(np.eye(m.np)[:, [i]])) for i in idx]
-            grad_expr = ca.horzcat(*cols)
-        elif mode == "adjoint":
-            grad_expr = ca.gradient(J, psym)[idx].T
-        else:
-            raise UserError(f"unknown sensitivity mode '{mode}': expected forward or adjoint")
-        f = ca.Function("sens", [psym], [J, grad_expr])
+        f = ca.Function("sens", [psym], [J, gradient_expression(J, psym, idx, mode)])
         value, grad = f(p)
         return float(value), np.array(grad).ravel()
+
+
+def gradient_expression(J: ca.MX, z: ca.MX, idx: list[int], mode: str) -> ca.MX:
+    """Row of dJ/dz[i] for i in ``idx``: forward (one direction at a time) or adjoint mode."""
+    if mode == "forward":
+        return ca.horzcat(*[ca.jtimes(J, z, ca.DM(np.eye(z.numel())[:, [i]])) for i in idx])
+    if mode == "adjoint":
+        return ca.gradient(J, z)[idx].T
+    raise UserError(f"unknown sensitivity mode '{mode}': expected forward or adjoint")
 
 
 def rk4_step(f: ca.Function, name: str = "halfcar_rk4_step") -> ca.Function:
@@ -328,7 +361,7 @@ def rk4_step(f: ca.Function, name: str = "halfcar_rk4_step") -> ca.Function:
                        ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
 
 
-def rms_metric(model, channel: str):
+def rms_metric(model: Model, channel: str) -> Callable[[ca.MX], ca.MX]:
     """Metric ``Y -> RMS of one channel`` for :meth:`Simulator.sensitivity`."""
     i = model.index("outputs", channel)
     return lambda Y: ca.sqrt(ca.sumsqr(Y[i, :]) / Y.shape[1])

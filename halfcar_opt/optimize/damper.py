@@ -1,6 +1,6 @@
 """The optimal passive damper law over a set of scenarios (``optimize damper``).
 
-Design variables: the parameters of a :class:`~halfcar_opt.optimize.law_families.LawFamily` (a polynomial
+Design variables: the parameters of a :class:`~halfcar_opt.engine.law_families.LawFamily` (a polynomial
 of chosen order over a valid velocity range, continued linearly outside it, or a monotone table
 law through (0, 0) whose segment slopes are bounded below by 0). Objective: the sum
 over scenarios of the ride objective J (:mod:`halfcar_opt.optimize.ride_problem`) of the law simulated by
@@ -27,16 +27,16 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, PolynomialDamper, is_passive
+from halfcar_opt.engine.law_families import LawFamily, LinearFamily, PolynomialFamily, TableFamily
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.force import OptimizationFailed
-from halfcar_opt.optimize.law_families import LawFamily, LinearFamily, PolynomialFamily, TableFamily
 from halfcar_opt.optimize.ride_problem import (
     JIT_OPTIONS,
     LawRollout,
     RideChannels,
+    RideScenario,
     RideSpec,
-    Scenario,
     ScenarioData,
     law_step,
     scenario_data,
@@ -66,7 +66,7 @@ def ks_max(g: Any, rho: float = KS_RHO) -> Any:
 class ScenarioScore:
     """A law's objective J [m/s^2] on one scenario by simulation, and the limits it breaks."""
 
-    scenario: Scenario
+    scenario: RideScenario
     objective: float
     violations: list[str]
     summary: dict[str, float]
@@ -86,7 +86,7 @@ class LawScore:
         return not any(s.violations for s in self.scenarios)
 
 
-def score_law(model: Model, p: np.ndarray, law: DamperLaw, scenarios: list[Scenario],
+def score_law(model: Model, p: np.ndarray, law: DamperLaw, scenarios: list[RideScenario],
               spec: RideSpec) -> LawScore:
     """Objective of ``law`` on every scenario by the engine's RK4 simulator (as ``simulate``)."""
     ch = RideChannels(model, p, spec)
@@ -118,7 +118,7 @@ class FamilyOptimum:
 class DamperProblem:
     """Summed ride objective of a law family over scenarios, with limits and passivity (built once)."""
 
-    def __init__(self, model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
+    def __init__(self, model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
                  family: LawFamily, n_passivity: int = 801):
         if not scenarios:
             raise UserError("no scenarios: give at least one road@speed")
@@ -263,7 +263,7 @@ class DamperProblem:
                      + np.sum(np.maximum(-np.array(out[2]), 0)))
 
 
-def best_linear(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
+def best_linear(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
                 c_range: tuple[float, float] = (200.0, 20000.0), n_scan: int = 25) -> FamilyOptimum:
     """The best ``F = c v`` [N s/m]: a log-spaced scan of c, then IPOPT from the best scanned c."""
     prob = DamperProblem(model, p, scenarios, spec, LinearFamily())
@@ -314,7 +314,7 @@ class DamperDesign:
     solve_time: float
 
 
-def design_damper(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
+def design_damper(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
                   family: PolynomialFamily | TableFamily, paper: DamperLaw, n_random: int = 2,
                   seed: int = 0) -> DamperDesign:
     """Best linear, then the optimal law from best linear, ``paper`` and random starts."""

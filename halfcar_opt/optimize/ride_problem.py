@@ -27,12 +27,12 @@ import numpy as np
 
 from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
 from halfcar_opt.engine.integrators import SimResult, Simulator
+from halfcar_opt.engine.law_families import LawFamily
 from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import Model
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.optimize.law_families import LawFamily
 
 #: Default grid step [s] and settling time after the rear wheel leaves a bump [s].
 DEFAULT_DT = 0.005
@@ -46,8 +46,11 @@ WEIGHTINGS = ("plain", "wk")
 
 
 @dataclass(frozen=True)
-class Scenario:
-    """A road driven at a speed [m/s] on the grid t = 0, dt, ..., t_end [s]."""
+class RideScenario:
+    """A road driven at a speed [m/s] on the RK4 grid t = 0, dt, ..., t_end [s] of the ride problem.
+
+    (A user's run of `simulate` is :class:`halfcar_opt.engine.scenario.Scenario`.)
+    """
 
     road_text: str
     speed: float
@@ -76,8 +79,8 @@ class Scenario:
                 "t_end": self.n_steps * self.dt, "steps": self.n_steps}
 
 
-def make_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
-                  dt: float = DEFAULT_DT, t_end: float | None = None) -> Scenario:
+def make_ride_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
+                  dt: float = DEFAULT_DT, t_end: float | None = None) -> RideScenario:
     """A scenario; ``t_end`` default: a bump until ``BUMP_SETTLE`` s after the rear wheel left it."""
     if not (math.isfinite(speed) and speed > 0):
         raise UserError(f"scenario '{road_text}@{speed}': speed must be a finite number > 0 m/s")
@@ -93,11 +96,11 @@ def make_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
         raise UserError(f"scenario '{road_text}@{speed:g}': duration {t_end} s must be at least "
                         f"two time steps ({2 * dt} s)")
     t_end = round(t_end / dt) * dt
-    return Scenario(road_text, float(speed), float(dt), float(t_end), road)
+    return RideScenario(road_text, float(speed), float(dt), float(t_end), road)
 
 
-def parse_scenarios(model: Model, p: np.ndarray, texts: Sequence[str] | None, dt: float = DEFAULT_DT,
-                    t_end: float | None = None) -> list[Scenario]:
+def parse_ride_scenarios(model: Model, p: np.ndarray, texts: Sequence[str] | None, dt: float = DEFAULT_DT,
+                    t_end: float | None = None) -> list[RideScenario]:
     """``road@speed`` items (comma-separated or a list; empty/None: :data:`DEFAULT_SCENARIOS`)."""
     items = [s.strip() for text in (texts or DEFAULT_SCENARIOS) for s in str(text).split(",")]
     items = [s for s in items if s]
@@ -112,7 +115,7 @@ def parse_scenarios(model: Model, p: np.ndarray, texts: Sequence[str] | None, dt
             speed = float(speed_text)
         except ValueError:
             raise UserError(f"scenario '{item}': speed '{speed_text}' is not a number (m/s)") from None
-        out.append(make_scenario(model, p, road_text, speed, dt, t_end))
+        out.append(make_ride_scenario(model, p, road_text, speed, dt, t_end))
     return out
 
 
@@ -317,7 +320,7 @@ def law_outputs(model: Model, family: LawFamily) -> ca.Function:
 class ScenarioData:
     """Numeric inputs of one scenario on its grid: RK4 stage inputs, node inputs, x0."""
 
-    scenario: Scenario
+    scenario: RideScenario
     U0: np.ndarray
     Um: np.ndarray
     U1: np.ndarray
@@ -326,7 +329,7 @@ class ScenarioData:
     x0: np.ndarray
 
 
-def scenario_data(model: Model, p: np.ndarray, sc: Scenario) -> ScenarioData:
+def scenario_data(model: Model, p: np.ndarray, sc: RideScenario) -> ScenarioData:
     """Stage inputs as the engine's RK4 simulator uses them, and the equilibrium start."""
     sim = reference_simulator(model, None, sc)
     u0, um, u1, h = sim.rk4_inputs(sc.speed, p)
@@ -334,13 +337,13 @@ def scenario_data(model: Model, p: np.ndarray, sc: Scenario) -> ScenarioData:
     return ScenarioData(sc, u0, um, u1, h, U, model.x_equilibrium(p))
 
 
-def reference_simulator(model: Model, law: Any, sc: Scenario) -> Simulator:
+def reference_simulator(model: Model, law: Any, sc: RideScenario) -> Simulator:
     """The engine's RK4 simulator (not compiled) of ``model`` with ``law`` on the scenario grid."""
     return Simulator(ClosedLoop(model, law), RoadExcitation(model, sc.road), sc.t, "rk4",
                      compile_c=False)
 
 
-def simulate_law(model: Model, p: np.ndarray, law: Any, sc: Scenario) -> SimResult:
+def simulate_law(model: Model, p: np.ndarray, law: Any, sc: RideScenario) -> SimResult:
     """A run of ``law`` on the scenario by the engine's simulator (what ``simulate`` does)."""
     return reference_simulator(model, law, sc).run(p, sc.speed, check_range=False)
 

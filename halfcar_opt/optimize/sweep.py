@@ -29,15 +29,15 @@ import pandas as pd
 
 from halfcar_opt.engine.dampers import load_law
 from halfcar_opt.engine.integrators import compile_function
+from halfcar_opt.engine.law_families import LawFamily, LinearFamily, ScaledFamily
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.optimize.law_families import LawFamily, LinearFamily, ScaledFamily
 from halfcar_opt.optimize.ride_problem import (
     DEFAULT_DT,
     LawRollout,
     RideChannels,
     RideSpec,
-    make_scenario,
+    make_ride_scenario,
     scenario_data,
 )
 
@@ -149,7 +149,7 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
     """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process)."""
     model = load_model(task["model"])
     p = np.array(task["p"])
-    sc = make_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
+    sc = make_ride_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
     d = scenario_data(model, p, sc)
     fun_key = (task["model"], task["family"], sc.n_steps, sc.dt, task["spec"], tuple(task["p"]))
     values = np.asarray(task["values"], dtype=float)
@@ -168,7 +168,7 @@ def tasks(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK) -> list[dict[s
     out = []
     for road in sweep.roads:
         for speed in sweep.speeds:
-            make_scenario(model, np.array(p), road, speed, sweep.dt, sweep.t_end)  # validate early
+            make_ride_scenario(model, np.array(p), road, speed, sweep.dt, sweep.t_end)  # validate early
             for k in range(0, len(sweep.values), chunk):
                 out.append({"model": sweep.model, "p": p, "family": _family_key(sweep),
                             "road": road, "speed": float(speed), "dt": sweep.dt,

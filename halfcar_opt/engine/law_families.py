@@ -1,7 +1,7 @@
 """Damper laws with free parameters: F(v; theta) as CasADi expressions, and the law they make.
 
-The optimiser (``optimize damper``) and the sweeps (``study damping``) vary the parameters
-``theta`` of a family; :meth:`LawFamily.law` turns a numeric ``theta`` into the ordinary
+The optimiser (``optimize damper``), the sweeps (``study damping``) and the law-coefficient
+sensitivities (:mod:`halfcar_opt.engine.sensitivity`) vary the parameters ``theta`` of a family; :meth:`LawFamily.law` turns a numeric ``theta`` into the ordinary
 :class:`~halfcar_opt.engine.dampers.DamperLaw` that ``simulate`` runs, and the family's symbolic force
 equals that law's ``casadi`` force for the same ``theta`` (tests check it), so an objective
 computed here is what a simulation of the saved law reports.
@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import (
+    UNBOUNDED,
     DamperLaw,
     LinearDamper,
     PolynomialDamper,
@@ -49,6 +50,11 @@ class LawFamily(ABC):
     @abstractmethod
     def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
         """The ordinary damper law for numeric parameters theta."""
+
+    @property
+    def names(self) -> list[str]:
+        """Name of each parameter (``theta_0``, ... unless the family has its own)."""
+        return [f"theta_{i}" for i in range(self.n)]
 
     @property
     def scale(self) -> np.ndarray:
@@ -92,6 +98,10 @@ class LinearFamily(LawFamily):
     n = 1
 
     @property
+    def names(self) -> list[str]:
+        return ["c"]
+
+    @property
     def scale(self) -> np.ndarray:
         return np.array([self.c_ref])
 
@@ -113,6 +123,10 @@ class ScaledFamily(LawFamily):
     @property
     def name(self) -> str:  # type: ignore[override]
         return f"scale*{self.base.name}"
+
+    @property
+    def names(self) -> list[str]:
+        return ["s"]
 
     def casadi(self, v: Any, theta: Any) -> Any:
         return theta[0] * self.base.casadi(v)
@@ -136,8 +150,10 @@ class ScaledFamily(LawFamily):
 class PolynomialFamily(LawFamily):
     """Polynomial of ``order`` over ``velocity_range`` [m/s], linear with the end slopes outside.
 
-    theta = [a_order, ..., a_1, a_0] (highest power first, N and m/s), as
-    :class:`~halfcar_opt.engine.dampers.PolynomialDamper` with ``outside="linear"``.
+    theta = the coefficients highest power first [N, m/s], as
+    :class:`~halfcar_opt.engine.dampers.PolynomialDamper` with ``outside="linear"``; named
+    ``a_1`` (of v^order) ... ``a_{order+1}`` (the constant) as in the seed's Table 2, where
+    ``a_7`` is the coefficient of v of the 7th-order law.
     """
 
     order: int
@@ -156,6 +172,10 @@ class PolynomialFamily(LawFamily):
     @property
     def n(self) -> int:  # type: ignore[override]
         return int(self.order) + 1
+
+    @property
+    def names(self) -> list[str]:
+        return [f"a_{i + 1}" for i in range(self.n)]
 
     @property
     def scale(self) -> np.ndarray:
@@ -235,6 +255,10 @@ class TableFamily(LawFamily):
         return int(self.segments)
 
     @property
+    def names(self) -> list[str]:
+        return [f"slope_{i}" for i in range(self.n)]
+
+    @property
     def scale(self) -> np.ndarray:
         return np.full(self.n, self.c_ref)
 
@@ -295,3 +319,19 @@ class TableFamily(LawFamily):
     def describe(self) -> dict[str, Any]:
         return {"family": self.name, "segments": self.n, "velocity_range": list(self.velocity_range),
                 "velocity": self.knots.tolist(), "outside": "linear"}
+
+
+def family_of(law: DamperLaw) -> tuple[LawFamily, np.ndarray]:
+    """The family that reproduces ``law`` exactly, and the law's own parameters theta.
+
+    Linear laws (F = c v, any range: the linear continuation is the same line) and polynomial
+    laws with range rule ``linear`` have one; other laws raise a UserError naming the law.
+    """
+    if isinstance(law, LinearDamper) and (law.outside != "hold" or law.velocity_range == UNBOUNDED):
+        return LinearFamily(), np.array([law.c])
+    if isinstance(law, PolynomialDamper) and law.outside == "linear":
+        family = PolynomialFamily(len(law.coefficients) - 1, law.velocity_range)
+        return family, np.array(law.coefficients, dtype=float)
+    raise UserError(f"damper law '{law.name}' ({law.type}, outside rule '{law.outside}'): "
+                    "coefficient sensitivities exist for linear laws and for polynomial laws with "
+                    "outside = \"linear\"")
