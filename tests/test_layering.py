@@ -29,10 +29,8 @@ ALLOWED: dict[str, set[str]] = {
 }
 # Imports between command modules that are allowed for now, each with its reason.
 COMMAND_EXCEPTIONS = {
-    # `study` reuses the ride options and the scenario builder of `optimize`; the shared part moves
-    # out of the command layer in a later step of issue 10.
-    ("halfcar_opt.commands.study", "halfcar_opt.commands.optimize"),
-    # `fit damper` is a sub-command of `fit`: `fit` registers it.
+    # `fit damper` is a sub-command of `fit`: `fit` registers it (argument wiring only; the
+    # workflow is halfcar_opt.fit.damper).
     ("halfcar_opt.commands.fit", "halfcar_opt.commands.fit_damper"),
 }
 

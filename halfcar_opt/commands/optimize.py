@@ -6,40 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-
-def add_ride_options(p: argparse.ArgumentParser, force_max_default: float | None = None) -> None:
-    """Objective, limits and grid options shared by the optimisers and the study."""
-    g = p.add_argument_group("objective and limits")
-    g.add_argument("--weighting", choices=("plain", "wk"), default="plain",
-                   help="plain RMS, or ISO 2631-1 Wk-weighted (causal filter) [default plain]")
-    g.add_argument("--pitch-weight", type=float, default=0.0, metavar="M",
-                   help="add L^2 * mean(pitch_acc^2) to the objective, L in m [default 0]")
-    g.add_argument("--rattle", type=float, default=0.075, metavar="M",
-                   help="suspension travel limit |defl| from equilibrium [default 0.075 m]")
-    g.add_argument("--no-tyre-contact", action="store_true",
-                   help="drop the limit dynamic tyre force >= -static load")
-    g.add_argument("--force-max", type=float, default=force_max_default, metavar="N",
-                   help=f"bound on |F| [N] [default {force_max_default or 'none'}]")
-    g.add_argument("--dt", type=float, default=None, metavar="S",
-                   help="RK4 grid step [default 0.005 s]")
-    g.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="grid length [default: bump until 3 s after the rear wheel left it, else 8 s]")
-
-
-def ride_spec(args: argparse.Namespace) -> Any:
-    """The RideSpec of the parsed options."""
-    from halfcar_opt.optimize.ride_problem import RideSpec
-
-    return RideSpec(weighting=args.weighting, pitch_weight=args.pitch_weight, rattle=args.rattle,
-                    tyre_contact=not args.no_tyre_contact, force_max=args.force_max,
-                    **({"c_max": args.c_max} if getattr(args, "c_max", None) else {}))
-
-
-def grid_step(args: argparse.Namespace) -> float:
-    """--dt or the default step [s]."""
-    from halfcar_opt.optimize.ride_problem import DEFAULT_DT
-
-    return args.dt if args.dt is not None else DEFAULT_DT
+from halfcar_opt.optimize.ride_options import add_ride_options, grid_step, ride_spec
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -185,6 +152,7 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.law_families import PolynomialFamily, TableFamily
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.errors import UserError
+    from halfcar_opt.optimize.chain import consistency_chain
     from halfcar_opt.optimize.damper import design_damper
     from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws, write_json
     from halfcar_opt.optimize.ride_problem import parse_ride_scenarios
@@ -216,7 +184,8 @@ def run_damper(args: argparse.Namespace) -> int:
           f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
-    chain = _chain(model, p, scenarios, spec, design) if args.chain else None
+    chain = consistency_chain(model, p, scenarios, spec, design,
+                              progress=lambda line: print(f"  {line}", file=sys.stderr)) if args.chain else None
     if chain:
         tot = chain["total"]
         print(f"consistency chain (summed J): active {tot['active']:.5g} <= semi-active "
@@ -252,39 +221,3 @@ def run_damper(args: argparse.Namespace) -> int:
             "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
             "solve_time_s": design.solve_time, "chain": chain})
     return 0
-
-
-def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:
-    """Semi-active (warm-started from the optimal law) then active optima per scenario."""
-    from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
-    from halfcar_opt.optimize.ride_problem import scenario_data
-
-    built: dict[tuple, ForceOptimizer] = {}
-
-    def optimizer(sc: Any, mode: str) -> ForceOptimizer:
-        key = (sc.n_steps, sc.dt, mode)
-        if key not in built:
-            built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
-        return built[key]
-
-    per: list[dict[str, Any]] = []
-    for sc in scenarios:
-        d = scenario_data(model, p, sc)
-        semi_opt = optimizer(sc, "semi-active")
-        warm = semi_opt.warm_start(d, design.optimal.law)
-        semi = semi_opt.solve(d, warm)
-        act = optimizer(sc, "active").solve(
-            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
-        per.append({"scenario": sc.label, "active": act.objective, "semi-active": semi.objective,
-                    "optimal_passive": warm.law_objective,
-                    "optimal_passive_replayed": warm.objective,
-                    "active_status": act.status, "semi-active_status": semi.status})
-        print(f"  chain {sc.label}: active {act.objective:.5g} <= semi-active {semi.objective:.5g}"
-              f" <= optimal passive {warm.law_objective:.5g}", file=sys.stderr)
-    total = {"active": sum(r["active"] for r in per),
-             "semi-active": sum(r["semi-active"] for r in per),
-             "optimal_passive": sum(r["optimal_passive"] for r in per),
-             "paper": design.paper.total, "best_linear": design.linear.total}
-    holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
-        <= min(total["paper"], total["best_linear"])
-    return {"per_scenario": per, "total": total, "holds": bool(holds)}

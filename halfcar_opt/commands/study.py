@@ -7,7 +7,7 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``study`` with ``damping``."""
-    from halfcar_opt.commands.optimize import add_ride_options
+    from halfcar_opt.optimize.ride_options import add_ride_options
 
     st = subparsers.add_parser("study", help="parameter studies (damping sweeps)",
                                description="Sweeps over damper-law parameters, speeds and roads.")
@@ -46,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
     """Run ``study damping``."""
     import time
 
-    from halfcar_opt.commands.optimize import grid_step, ride_spec
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_sweep, write_json
+    from halfcar_opt.optimize.ride_options import grid_step, ride_spec
     from halfcar_opt.optimize.sweep import (
         SweepSpec,
         best_per_speed,

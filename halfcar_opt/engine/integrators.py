@@ -74,8 +74,10 @@ class SimResult:
         return self.Y[self.outputs.index(name)]
 
     def frame(self) -> pd.DataFrame:
-        """Column ``t`` then every channel (CONVENTIONS §2)."""
-        return pd.DataFrame({"t": self.t, **{n: self.Y[i] for i, n in enumerate(self.outputs)}})
+        """Column ``t`` [s] then every channel (CONVENTIONS §2); ``attrs["units"]``: column -> unit."""
+        df = pd.DataFrame({"t": self.t, **{n: self.Y[i] for i, n in enumerate(self.outputs)}})
+        df.attrs["units"] = {"t": "s", **dict(zip(self.outputs, self.units, strict=True))}
+        return df
 
 
 def _check_grid(t: np.ndarray) -> np.ndarray:

@@ -1,23 +1,29 @@
 """A run as a user describes it: spec, road, speed, damper, duration, output step, integrator.
 
 :func:`build_simulator` validates those choices (clear errors for bad values) and builds
-the :class:`~halfcar_opt.engine.integrators.Simulator` once; the defaults are documented in
-``docs/simulate.md``.
+the :class:`~halfcar_opt.engine.integrators.Simulator` once; :func:`simulate` runs it to a
+DataFrame and :func:`sensitivity` differentiates a metric of it with respect to spec parameters
+and damper-law coefficients. The defaults are those of ``simulate`` (``docs/simulate.md``);
+the speed has none: it is required.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import pandas as pd
 
 from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
 from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
-from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.integrators import Simulator, rms_metric
 from halfcar_opt.engine.model import Model, load_model
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
+from halfcar_opt.engine.sensitivity import Metric
+from halfcar_opt.engine.sensitivity import sensitivity as run_sensitivity
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -30,13 +36,22 @@ SWEEP_SPEEDS = tuple(float(v) for v in np.arange(5.0, 30.0 + 1e-9, 1.0))
 IRREGULAR_DURATION = 13.0
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Scenario:
-    """What to simulate; units SI (speed m/s, durations s)."""
+    """What to simulate; units SI.
 
+    ``speed`` [m/s] forward speed (required: no default for a physical quantity); ``spec`` a
+    shipped spec name or a ``.toml`` path; ``road`` as ``--road`` (``bump``, ``sine``,
+    ``iso8608:C``, a CSV path) with ``road_options`` (``bump_height``, ``bump_width``,
+    ``bump_position`` [m], ``phases``, ``seed``); ``damper`` a preset (``paper``, ``linear``) or a
+    law TOML path; ``duration`` [s] (None: bump until the rear wheel has passed it + 3 s, other
+    roads 10 s); ``dt`` output step [s]; ``integrator`` ``cvodes`` | ``rk4`` | ``rk45`` | ``rk``;
+    ``params`` spec-parameter overrides by name.
+    """
+
+    speed: float
     spec: str = "halfcar"
     road: str = "bump"
-    speed: float = 5.0
     damper: str = "paper"
     duration: float | None = None
     dt: float = DEFAULT_DT
@@ -99,3 +114,27 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     system = ClosedLoop(model, law)
     sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
     return sim, p, law
+
+
+def simulate(sc: Scenario) -> pd.DataFrame:
+    """Run ``sc``: column ``t`` [s] then every output channel; ``attrs["units"]`` maps column -> unit.
+
+    The same run (and numbers) as ``python -m halfcar_opt simulate`` with the same options.
+    """
+    sim, p, _ = build_simulator(sc)
+    return sim.run(p, speed=sc.speed).frame()
+
+
+def sensitivity(sc: Scenario, wrt: Sequence[str], metric: str | Metric = "body_acc",
+                mode: str = "forward") -> tuple[float, dict[str, float]]:
+    """``metric`` of the run and its exact gradient: {name: d metric / d name} over ``wrt``.
+
+    ``metric``: a channel name (its RMS over the run, in the channel's unit) or a function of the
+    channels Y (CasADi MX, ny x N+1) to a scalar. ``wrt``: spec parameters (``M``, ``k_t``, ...)
+    and/or coefficients of the damper law (``a_1`` ... ``a_8`` of a polynomial, ``c`` of a linear
+    law; see :mod:`halfcar_opt.engine.sensitivity`). ``mode``: ``forward`` or ``adjoint``.
+    """
+    sim, p, _ = build_simulator(sc)
+    fun = rms_metric(sim.model, metric) if isinstance(metric, str) else metric
+    value, grad = run_sensitivity(sim, fun, p, list(wrt), sc.speed, mode)
+    return value, dict(zip(wrt, (float(g) for g in grad), strict=True))

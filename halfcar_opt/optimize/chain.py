@@ -1,0 +1,59 @@
+"""The consistency chain of the optimal-damping results: active <= semi-active <= optimal passive
+<= min(paper, best linear), summed over the scenarios (``optimize damper --chain``).
+
+Each set contains the next (a passive law is one semi-active force trajectory, a semi-active one
+is an active one), so on the same discretisation the optima must be ordered; a broken chain
+means an optimiser stopped early.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from halfcar_opt.engine.model import Model
+from halfcar_opt.optimize.damper import DamperDesign
+from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
+from halfcar_opt.optimize.ride_problem import RideScenario, RideSpec, scenario_data
+
+
+def consistency_chain(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
+                      design: DamperDesign, progress: Callable[[str], None] | None = None
+                      ) -> dict[str, Any]:
+    """Semi-active (warm-started from the optimal law) then active optima per scenario [m/s^2].
+
+    Returns ``per_scenario`` rows, summed ``total`` objectives and whether the chain ``holds``;
+    ``progress`` receives one line per scenario.
+    """
+    built: dict[tuple, ForceOptimizer] = {}
+
+    def optimizer(sc: RideScenario, mode: str) -> ForceOptimizer:
+        key = (sc.n_steps, sc.dt, mode)
+        if key not in built:
+            built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
+        return built[key]
+
+    per: list[dict[str, Any]] = []
+    for sc in scenarios:
+        d = scenario_data(model, p, sc)
+        semi_opt = optimizer(sc, "semi-active")
+        warm = semi_opt.warm_start(d, design.optimal.law)
+        semi = semi_opt.solve(d, warm)
+        act = optimizer(sc, "active").solve(
+            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
+        per.append({"scenario": sc.label, "active": act.objective, "semi-active": semi.objective,
+                    "optimal_passive": warm.law_objective,
+                    "optimal_passive_replayed": warm.objective,
+                    "active_status": act.status, "semi-active_status": semi.status})
+        if progress is not None:
+            progress(f"chain {sc.label}: active {act.objective:.5g} <= semi-active "
+                     f"{semi.objective:.5g} <= optimal passive {warm.law_objective:.5g}")
+    total = {"active": sum(r["active"] for r in per),
+             "semi-active": sum(r["semi-active"] for r in per),
+             "optimal_passive": sum(r["optimal_passive"] for r in per),
+             "paper": design.paper.total, "best_linear": design.linear.total}
+    holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
+        <= min(total["paper"], total["best_linear"])
+    return {"per_scenario": per, "total": total, "holds": bool(holds)}
