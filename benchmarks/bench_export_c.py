@@ -8,7 +8,7 @@ step over the same sampled road inputs, storing every state:
 - CasADi: ``Simulator.step_function`` ("halfcar_rk4_step") rolled out with ``mapaccum`` and compiled
   by ``halfcar_opt.engine.integrators.compile_function`` (gcc ``-O3``), called from Python.
 
-Median of 5 repetitions each, run side by side (CONVENTIONS §4), as wall-clock time and as CPU
+Median of 5 repetitions each, run side by side (docs/conventions.md §4), as wall-clock time and as CPU
 time of the process (the machine is shared: CPU time does not count time spent descheduled).  Prints a table and writes
 ``benchmarks/results/export_c.json``.  Run: ``python benchmarks/bench_export_c.py``.
 """

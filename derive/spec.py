@@ -2,7 +2,7 @@
 
 A spec names parameters, generalised coordinates, inputs, body points, bodies (mass, vertical
 position of the centre of gravity, rotations with inertias), gravity, two-point force elements
-(springs, dampers, tyres; compression positive, see CONVENTIONS §1), point forces, and outputs.
+(springs, dampers, tyres; compression positive, see docs/conventions.md §1), point forces, and outputs.
 Every message for a malformed spec names the file, the key, the line where it can be found,
 and what was expected.  See ``docs/spec_format.md``.
 """

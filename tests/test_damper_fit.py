@@ -19,7 +19,7 @@ from halfcar_opt.errors import UserError
 from halfcar_opt.fit import damper as dfit
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke"
-#: The seed's polynomial (CONVENTIONS §1), highest power first, N and m/s.
+#: The seed's polynomial (docs/conventions.md §1), highest power first, N and m/s.
 SEED = np.array([-3.032e4, 3.373, 3.154e4, -2.175e-11, -1.14e4, 3.685e-12, 3135, -1.039e-13])
 
 

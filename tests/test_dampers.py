@@ -26,7 +26,7 @@ from halfcar_opt.engine.dampers import (
 )
 from halfcar_opt.errors import UserError
 
-# shared/CONVENTIONS.md §1, seed Table 2, highest power first
+# docs/conventions.md §1, seed Table 2, highest power first
 SEED_A = [-3.032e4, 3.373, 3.154e4, -2.175e-11, -1.14e4, 3.685e-12, 3135, -1.039e-13]
 SEED_C = 2417.42
 

@@ -1,4 +1,4 @@
-"""Derived models against independent hand derivations (Newton's laws, CONVENTIONS §1).
+"""Derived models against independent hand derivations (Newton's laws, docs/conventions.md §1).
 
 Each reference below is written from free-body diagrams, not from the Lagrangian: suspension
 force S = k d + F_D on the body point (up) and -S on the wheel, tyre force k_t (w - y_wheel)

@@ -1,4 +1,4 @@
-"""Tests of the shared recording format (CONVENTIONS §2) on hand-made and real files."""
+"""Tests of the shared recording format (docs/conventions.md §2) on hand-made and real files."""
 
 from __future__ import annotations
 

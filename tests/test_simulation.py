@@ -99,7 +99,7 @@ def test_integrators_agree(halfcar):
 
 
 def _hand_halfcar(p: dict, law, road, speed):
-    """Half-car written by hand from CONVENTIONS §1 (Newton), coordinates from static equilibrium."""
+    """Half-car written by hand from docs/conventions.md §1 (Newton), coordinates from static equilibrium."""
     M, inertia, Mw, k, kt, l1, l2 = (p[n] for n in ("M", "I", "M_w", "k", "k_t", "l_1", "l_2"))
 
     def f(t, s):

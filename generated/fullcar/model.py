@@ -9,7 +9,7 @@ array library fn (numpy to evaluate, casadi to build expressions); they return l
 # ruff: noqa
 NAME = 'fullcar'
 SPEC_FILE = 'fullcar.toml'
-SPEC_SHA256 = 'd28a229dbfdc95417ba50dc2e467df97f6e901712e21ef19e7c19d55ce7daa5d'
+SPEC_SHA256 = '41a6dcd8869d5e39877d3b2bcf717c8171dda1d1f5f12a6e092fe1a04d7531d6'
 DESCRIPTION = 'Full car (7 DOF): sprung body (heave y_c, pitch theta, roll phi) on four unsprung wheels, linear corner springs and tyres, four damper force ports.'
 #: (name, default value, unit, description, bounds or None)
 PARAMETERS = (

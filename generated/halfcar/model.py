@@ -9,7 +9,7 @@ array library fn (numpy to evaluate, casadi to build expressions); they return l
 # ruff: noqa
 NAME = 'halfcar'
 SPEC_FILE = 'halfcar.toml'
-SPEC_SHA256 = '10b5a046b407989e91e0f9ad18591972a4723b482a1ae7a03a7fb5def2af1029'
+SPEC_SHA256 = 'b4065458ac8f579db78b8ce8792e4c8eed05c9d7bc0eae521f20d2918b20dac3'
 DESCRIPTION = 'Seed half-car: sprung body (heave y_c, pitch theta) on two unsprung wheels (y_f, y_r), linear springs and tyres, damper force ports.'
 #: (name, default value, unit, description, bounds or None)
 PARAMETERS = (

@@ -9,7 +9,7 @@ array library fn (numpy to evaluate, casadi to build expressions); they return l
 # ruff: noqa
 NAME = 'oscillator'
 SPEC_FILE = 'oscillator.toml'
-SPEC_SHA256 = 'd76e5858a13fe1a471b3a7b483a7db3bbd1b8501382d6d6ddb4bbda3e6f11a91'
+SPEC_SHA256 = '483c5f0c054d10deda704da4371e4939b8f5a4b015d8c2798b224897974cd671'
 DESCRIPTION = "Forced Duffing-type oscillator m y'' + c y' + k y + k3 y^3 = u (Silverbox structure); units are those of the data."
 #: (name, default value, unit, description, bounds or None)
 PARAMETERS = (

@@ -9,7 +9,7 @@ array library fn (numpy to evaluate, casadi to build expressions); they return l
 # ruff: noqa
 NAME = 'quartercar'
 SPEC_FILE = 'quartercar.toml'
-SPEC_SHA256 = '29e7e6ea3f3e20e5f507baeb7ce73376b4a5a244f440be7bf469ffc535916a37'
+SPEC_SHA256 = 'ed3e47fcbeaf8e61559c3c88ad679cc80679c47a981788ada59f37f667bbe669'
 DESCRIPTION = 'Quarter-car: sprung body (y_b) on one unsprung wheel (y_w), linear spring and tyre, damper force port, gravity.'
 #: (name, default value, unit, description, bounds or None)
 PARAMETERS = (

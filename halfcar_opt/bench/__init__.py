@@ -1,1 +1,1 @@
-"""`bench`: engine speed against the baseline of CONVENTIONS §4."""
+"""`bench`: engine speed against the baseline of docs/conventions.md §4."""

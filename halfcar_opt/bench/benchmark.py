@@ -1,4 +1,4 @@
-"""Speed of the simulation engine against the baseline of CONVENTIONS §4, at matched accuracy.
+"""Speed of the simulation engine against the baseline of docs/conventions.md §4, at matched accuracy.
 
 Problem: the half-car with the ``paper`` damper on the irregular road (Eq. 9) at 12.5 m/s for
 10 s, output every 1 ms.  Baseline: ``scipy.integrate.solve_ivp`` RK45 with a right-hand side

@@ -1,4 +1,4 @@
-"""``bench``: engine speed against the solve_ivp + lambdify baseline (CONVENTIONS §4)."""
+"""``bench``: engine speed against the solve_ivp + lambdify baseline (docs/conventions.md §4)."""
 
 from __future__ import annotations
 

@@ -13,9 +13,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "diagnose", help="locate a model-data mismatch, name the missing physics, model it",
         description="Fit the spec to an estimation part of the recording, locate the residual "
-        "above the noise floor, fit every candidate effect of CONVENTIONS §3 as a spec "
+        "above the noise floor, fit every candidate effect of docs/conventions.md §3 as a spec "
         "augmentation, and decide on the validation part.")
-    p.add_argument("recording", metavar="RECORDING", help="CSV recording (CONVENTIONS §2)")
+    p.add_argument("recording", metavar="RECORDING", help="CSV recording (docs/conventions.md §2)")
     p.add_argument("--spec", required=True, help="shipped spec name or a spec .toml")
     p.add_argument("--damper", default="linear",
                    help="damper law for the spec's damper ports: linear (default), paper or a law file")

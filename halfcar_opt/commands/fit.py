@@ -30,7 +30,7 @@ def register_model(fit_sub: argparse._SubParsersAction) -> argparse.ArgumentPars
     p = fit_sub.add_parser(
         "model", help="estimate spec parameters from a recording (output error, multiple shooting)",
         description="Grey-box output-error fit of chosen spec parameters and the initial state to "
-        "a recording (CONVENTIONS §2: t first, one column per channel; inputs by the model's "
+        "a recording (docs/conventions.md §2: t first, one column per channel; inputs by the model's "
         "input names, measured channels by its output names), by multiple shooting with exact "
         "CasADi sensitivities and Gauss-Newton/Levenberg-Marquardt. Prints parameters with "
         "standard errors and correlations, RMSE/NRMSE per channel on the training and test "

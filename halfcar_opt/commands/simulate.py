@@ -11,7 +11,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
     p = sub.add_parser("simulate", help="simulate one run (road, speed, damper) and write channels",
                        description="Simulate a spec over a road at constant forward speed with a damper "
-                       "law. Writes column t then every output channel (CONVENTIONS §2).")
+                       "law. Writes column t then every output channel (docs/conventions.md §2).")
     add_scenario_options(p)
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")

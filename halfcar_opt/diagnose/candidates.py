@@ -1,4 +1,4 @@
-"""The catalogue of left-out physics (CONVENTIONS §3) as augmentations of a spec.
+"""The catalogue of left-out physics (docs/conventions.md §3) as augmentations of a spec.
 
 Each candidate takes the *baseline* spec data (damper ports already closed with a fitted law, see
 :func:`baseline_spec`) and a :class:`Context` (baseline fit values, deflection statistics of its
@@ -26,7 +26,7 @@ from halfcar_opt.diagnose.specedit import add_parameter, clone, two_point_elemen
 from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper
 from halfcar_opt.errors import UserError
 
-#: Candidate effects in catalogue order (CONVENTIONS §3, without none and parameter_error).
+#: Candidate effects in catalogue order (docs/conventions.md §3, without none and parameter_error).
 EFFECTS = ("coulomb_friction", "bump_stop", "tyre_liftoff", "mount_compliance",
            "asymmetric_damping", "progressive_spring", "tyre_damping", "hysteresis",
            "unmodelled_mode", "time_varying_damping", "sensor_delay", "sensor_offset")

@@ -30,7 +30,7 @@ FALLBACK_EXCESS = 0.5
 
 @dataclass
 class Verdict:
-    """The decision: one word of CONVENTIONS §3, a sentence, the fitted parameters."""
+    """The decision: one word of docs/conventions.md §3, a sentence, the fitted parameters."""
 
     effect: str
     summary: str
@@ -137,7 +137,7 @@ def decide_fallback(data: FitData, baseline: FitResult, verdict: Verdict, found,
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
     named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
-             "no effect of CONVENTIONS §3 has this form, so the verdict word is 'none' with low "
+             "no effect of docs/conventions.md §3 has this form, so the verdict word is 'none' with low "
              "confidence: the residual is not noise, read the formula")
     summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
                f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "

@@ -31,7 +31,7 @@ class Case:
 
 
 def cases(rng: np.random.Generator, energy: float) -> list[Case]:
-    """One record per class of CONVENTIONS §3, effects sized to change the global fit modestly.
+    """One record per class of docs/conventions.md §3, effects sized to change the global fit modestly.
 
     ``energy`` [J] is the energy the nominal front damper dissipates over the record (for fade).
     """

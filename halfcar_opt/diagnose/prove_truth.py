@@ -1,9 +1,9 @@
 """An independent half-car rig simulator with switchable left-out physics, for ``prove``.
 
 Nothing here comes from the spec, the derivation or the generated code: the equations are written
-by hand from CONVENTIONS §1 in coordinates measured from static equilibrium, and integrated with
+by hand from docs/conventions.md §1 in coordinates measured from static equilibrium, and integrated with
 a fixed-step classical Runge-Kutta at ``oversample`` steps per output sample (NumPy, vectorised
-over a batch of records).  Every effect of CONVENTIONS §3 is a switch with its own parameters:
+over a batch of records).  Every effect of docs/conventions.md §3 is a switch with its own parameters:
 
 - ``coulomb_friction``: ``F_c tanh(v / 2 mm/s)`` in each damper,
 - ``bump_stop``: ``k_bs (d - gap)`` beyond a compression gap (an elastomer stop),
@@ -35,10 +35,10 @@ import casadi as ca
 import numpy as np
 
 G = 9.81
-#: Nominal half-car (CONVENTIONS §1, seed values) with the linear damper of Table 1.
+#: Nominal half-car (docs/conventions.md §1, seed values) with the linear damper of Table 1.
 NOMINAL = {"M": 835.0, "I": 1102.2, "M_w": 50.0, "k_f": 52250.0, "k_r": 52250.0, "k_t": 120000.0,
            "c_f": 2417.42, "c_r": 2417.42, "l_1": 1.1, "l_2": 1.2}
-#: Measured channels of a rig record (CONVENTIONS §2) and their sensor noise standard deviation.
+#: Measured channels of a rig record (docs/conventions.md §2) and their sensor noise standard deviation.
 NOISE = {"road_front": 2e-5, "road_rear": 2e-5,
          "body_acc_front": 0.015, "body_acc_rear": 0.015,
          "wheel_acc_front": 0.05, "wheel_acc_rear": 0.05,

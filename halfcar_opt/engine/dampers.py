@@ -1,6 +1,6 @@
 """Damper force-velocity laws F(v): linear, polynomial and piecewise-linear table.
 
-Conventions (shared/CONVENTIONS.md §1): ``v`` is the suspension deflection velocity
+Conventions (docs/conventions.md §1): ``v`` is the suspension deflection velocity
 [m/s], compression positive; ``F`` is the damper force [N], ``F > 0`` for ``v > 0``.
 
 Every law has a valid velocity range and an explicit rule for outside it:

@@ -74,7 +74,7 @@ class SimResult:
         return self.Y[self.outputs.index(name)]
 
     def frame(self) -> pd.DataFrame:
-        """Column ``t`` [s] then every channel (CONVENTIONS §2); ``attrs["units"]``: column -> unit."""
+        """Column ``t`` [s] then every channel (docs/conventions.md §2); ``attrs["units"]``: column -> unit."""
         df = pd.DataFrame({"t": self.t, **{n: self.Y[i] for i, n in enumerate(self.outputs)}})
         df.attrs["units"] = {"t": "s", **dict(zip(self.outputs, self.units, strict=True))}
         return df

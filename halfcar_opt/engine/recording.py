@@ -1,4 +1,4 @@
-"""The shared tabular format of simulations and measurements (CONVENTIONS §2).
+"""The shared tabular format of simulations and measurements (docs/conventions.md §2).
 
 A recording is a CSV file with a header row, a time column ``t`` [s] first, then one column per
 channel in SI units, sampled uniformly. Files without a time column (the Silverbox records) are

@@ -2,7 +2,7 @@
 
 Every road evaluates with ``lib=numpy`` (arrays) and with ``lib=casadi`` (an SX or MX scalar),
 so the same profile feeds a vectorised post-processing step and a CasADi/CVODES integration.
-Conventions: ../shared/CONVENTIONS.md §1 (front wheel at ``V t``, rear a wheelbase behind).
+Conventions: docs/conventions.md §1 (front wheel at ``V t``, rear a wheelbase behind).
 """
 
 from __future__ import annotations

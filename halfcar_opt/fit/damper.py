@@ -1,6 +1,6 @@
 """Fitting damper force-velocity laws to bench data (the numerics of ``fit damper``).
 
-Conventions (CONVENTIONS §1): velocity ``v`` [m/s] compression positive, force ``F`` [N],
+Conventions (docs/conventions.md §1): velocity ``v`` [m/s] compression positive, force ``F`` [N],
 ``F > 0`` for ``v > 0``. Polynomial coefficients are highest power first (numpy.polyval, the
 seed's a_1..a_8).
 
