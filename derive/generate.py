@@ -9,12 +9,13 @@ from pathlib import Path
 
 import generated
 from derive import SPEC_DIR
-from derive.backends import c, markdown, python
+from derive.backends import Backend, c, markdown, python
 from derive.lagrange import Derived, derive
 from derive.spec import Spec, load_spec
 
 GENERATED_DIR = Path(generated.__file__).resolve().parent
-BACKENDS = (python, c, markdown)
+#: Every target, one module each (docs/architecture.md, "New code-generation target").
+BACKENDS: tuple[Backend, ...] = (python, c, markdown)
 
 
 @dataclass
