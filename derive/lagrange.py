@@ -96,8 +96,10 @@ def _height(spec: Spec, name: str) -> sp.Expr:
 def _element_kinematics(spec: Spec, kin: _Kinematics, e: Element) -> tuple[sp.Expr, sp.Expr]:
     """(d, v): deflection (compression positive) and its rate, or (z, z') for a point force."""
     if e.type == "force":
+        assert e.at is not None, "the spec reader requires `at` of a point force"
         z = _height(spec, e.at)
         return z, kin.dt(z)
+    assert e.bottom is not None and e.top is not None, "the spec reader requires both ends"
     d = _height(spec, e.bottom) - _height(spec, e.top)
     return d, kin.dt(d)
 
@@ -130,7 +132,11 @@ def derive(spec: Spec) -> Derived:
     conservative = []
     for e in spec.elements:
         d, v = _element_kinematics(spec, kin, e)
-        force = sym(f"F_{e.name}") if e.port else e.force.subs({local_d: d, local_v: v})
+        if e.port:
+            force = sym(f"F_{e.name}")
+        else:
+            assert e.force is not None, "the spec reader gives every non-port element a law"
+            force = e.force.subs({local_d: d, local_v: v})
         if e.type != "force":
             element_subs[sym(f"d_{e.name}")] = d
             element_subs[sym(f"v_{e.name}")] = v
@@ -138,6 +144,7 @@ def derive(spec: Spec) -> Derived:
         if e.port:
             port_kin += [d, v]
         if _is_conservative(e):
+            assert e.force is not None
             s = sp.Dummy("s")
             potential += sp.integrate(e.force.subs(local_d, s), (s, 0, d))
             conservative.append(e.name)

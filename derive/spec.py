@@ -346,7 +346,7 @@ class _Reader:
         return {n: self.symbols[n] for n, k in self.kinds.items() if k in kinds}
 
     def read_points(self) -> list[Point]:
-        out = []
+        out: list[Point] = []
         ns = self.namespace("parameter", "coordinate")
         for pname, value in self.table("points", required=False).items():
             key = f"points.{pname}"

@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeGuard
 
 import casadi as ca
 import numpy as np
@@ -56,6 +56,7 @@ def polynomial_force(v: Any, coefficients: Any, lib: Any = np) -> Any:
     numbers or casadi symbols, or a casadi SX/MX vector (symbolic coefficients).
     ``lib`` is ``numpy`` (``v`` becomes a float array) or ``casadi`` (``v`` may be SX/MX).
     """
+    terms: list[Any]
     if lib is np:
         v = np.asarray(v, dtype=float)
         terms = [float(c) for c in coefficients]
@@ -393,7 +394,7 @@ def _toml_table(table: Mapping[str, Any]) -> str:
     return "".join(f"{key} = {_toml_value(value)}\n" for key, value in table.items())
 
 
-def _is_number(x: Any) -> bool:
+def _is_number(x: Any) -> TypeGuard[float]:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 

@@ -38,6 +38,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import casadi as ca
 import numpy as np
@@ -47,6 +48,7 @@ from scipy.optimize import lsq_linear
 from halfcar_opt.engine.excitation import SampledExcitation
 from halfcar_opt.engine.integrators import Simulator, rk4_step
 from halfcar_opt.engine.metrics import rms
+from halfcar_opt.engine.model import Sym
 from halfcar_opt.engine.recording import Recording
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
@@ -116,7 +118,7 @@ class FitResult:
     options: FitOptions
     warnings: list[str] = field(default_factory=list)
 
-    def parameters(self) -> dict[str, dict[str, float]]:
+    def parameters(self) -> dict[str, dict[str, float | str]]:
         """Free parameters: name -> value, stderr, start, unit."""
         return {n: {"value": float(v), "stderr": float(s), "start": float(s0), "unit": u}
                 for n, v, s, s0, u in zip(self.free, self.values, self.stderr, self.start_values,
@@ -335,7 +337,7 @@ class _Segments:
     mapped: ca.Function
 
 
-def _full_parameters(pfix: ca.SX | ca.MX, theta: ca.SX | ca.MX, free: list[int]) -> ca.SX | ca.MX:
+def _full_parameters(pfix: Sym, theta: Sym, free: list[int]) -> Sym:
     """The parameter vector with the free entries taken from ``theta``."""
     entries = [theta[free.index(j)] if j in free else pfix[j] for j in range(pfix.shape[0])]
     return ca.vertcat(*entries)
@@ -388,7 +390,7 @@ def _statistics(J: np.ndarray, e: np.ndarray, nx: int) -> tuple[np.ndarray, floa
     n_res, nz = J.shape
     d = np.linalg.norm(J, axis=0)
     d[d == 0] = 1.0
-    R = np.linalg.qr(J / d, mode="r")
+    R = cast(np.ndarray, np.linalg.qr(J / d, mode="r"))  # mode "r": R alone (numpy's stubs say a tuple)
     sv = np.linalg.svd(R, compute_uv=False)
     full_rank = bool(sv.size and sv[-1] > 1e-10 * sv[0])
     s2 = float(e @ e) / max(n_res - nz, 1)

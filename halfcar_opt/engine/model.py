@@ -15,12 +15,16 @@ import warnings
 from functools import cached_property
 from pathlib import Path
 from types import ModuleType
+from typing import TypeVar
 
 import casadi as ca
 import numpy as np
 
 from derive.spec import resolve_spec_path
 from halfcar_opt.errors import UserError
+
+#: A CasADi symbolic type: functions that build the same expression for SX and MX take this.
+Sym = TypeVar("Sym", ca.SX, ca.MX)
 
 
 def cache_dir() -> Path:
@@ -164,8 +168,7 @@ class Model:
         return out
 
     # -- CasADi ------------------------------------------------------------------------
-    def casadi_expressions(self, x: ca.SX | ca.MX, u: ca.SX | ca.MX, F: ca.SX | ca.MX,
-                           p: ca.SX | ca.MX) -> dict[str, ca.SX | ca.MX]:
+    def casadi_expressions(self, x: Sym, u: Sym, F: Sym, p: Sym) -> dict[str, Sym]:
         """Symbolic ``rhs``, ``outputs`` (absolute), ``ports`` (kinematics), ``energy``."""
         m = self.module
         empty = type(x)(0, 1)
@@ -242,6 +245,8 @@ def _derive_into_cache(path: Path, digest: str) -> ModuleType:
         write(gen, out)
     mod_spec = importlib.util.spec_from_file_location(f"_halfcar_generated_{gen.spec.name}_{digest[:16]}",
                                                       module_file)
+    if mod_spec is None or mod_spec.loader is None:
+        raise UserError(f"cannot import the model derived into {module_file}")
     module = importlib.util.module_from_spec(mod_spec)
     mod_spec.loader.exec_module(module)
     return module

@@ -16,6 +16,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy
+from numpy.typing import ArrayLike
 
 from halfcar_opt.errors import UserError
 
@@ -88,8 +89,7 @@ class BumpRoad(Road):
 class HarmonicRoad(Road):
     """A finite sum of sinusoids ``w = sum_i A_i sin(2 pi n_i x + phi_i)`` (n_i in cycles/m)."""
 
-    def __init__(self, amplitudes: Sequence[float], frequencies: Sequence[float],
-                 phases: Sequence[float]) -> None:
+    def __init__(self, amplitudes: ArrayLike, frequencies: ArrayLike, phases: ArrayLike) -> None:
         """amplitudes A_i [m], spatial frequencies n_i [cycles/m], phases phi_i [rad]."""
         self.amplitudes = numpy.asarray(amplitudes, dtype=float)
         self.frequencies = numpy.asarray(frequencies, dtype=float)
@@ -118,10 +118,10 @@ class SineRoad(HarmonicRoad):
 
     name = "sine"
 
-    def __init__(self, phases: Sequence[float] | None = None) -> None:
+    def __init__(self, phases: ArrayLike | None = None) -> None:
         """phases phi_i [rad], one per component; None means all zero (the documented default)."""
-        phases = numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases
-        super().__init__(SINE_AMPLITUDES, SINE_FREQUENCIES, phases)
+        super().__init__(SINE_AMPLITUDES, SINE_FREQUENCIES,
+                         numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases)
         self.description = ("irregular sinusoid (seed Eq. 9), spatial frequencies "
                             f"{list(SINE_FREQUENCIES)} cycles/m")
 

@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, RangeReport, warn_if_outside
-from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.model import Model, Sym
 from halfcar_opt.errors import UserError
 
 
@@ -48,7 +48,7 @@ class ClosedLoop:
         return np.stack([law.force(dv[2 * i + 1]) if law is not None else np.zeros(n)
                          for i, law in enumerate(self.laws.values())]) if self.laws else np.zeros((0, *n))
 
-    def expressions(self, x: ca.SX | ca.MX, u: ca.SX | ca.MX, p: ca.SX | ca.MX) -> dict:
+    def expressions(self, x: Sym, u: Sym, p: Sym) -> dict[str, Sym]:
         """Symbolic closed-loop ``rhs``, ``outputs`` (absolute) and port ``forces``."""
         m = self.model
         dv = ca.vertcat(*m.module.port_kinematics(x, u, p, ca)) if m.nf else type(x)(0, 1)
