@@ -15,7 +15,10 @@ pandas or matplotlib (``tests/test_imports.py``).
 from __future__ import annotations
 
 import importlib
-from typing import Any
+
+TYPE_CHECKING = False  # typing itself costs ~25 ms to import; type checkers read this as True
+if TYPE_CHECKING:
+    from typing import Any
 
 __version__ = "0.1.0"
 
