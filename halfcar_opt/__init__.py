@@ -69,6 +69,7 @@ _API: dict[str, tuple[str, str]] = {
     "make_ride_scenario": ("halfcar_opt.optimize.ride_problem", "make_ride_scenario"),
     "parse_ride_scenarios": ("halfcar_opt.optimize.ride_problem", "parse_ride_scenarios"),
     "ForceOptimizer": ("halfcar_opt.optimize.force", "ForceOptimizer"),
+    "force_problem": ("halfcar_opt.optimize.force", "force_problem"),
     "design_damper": ("halfcar_opt.optimize.damper", "design_damper"),
     "consistency_chain": ("halfcar_opt.optimize.chain", "consistency_chain"),
     # diagnose, export

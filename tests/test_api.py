@@ -106,3 +106,17 @@ def test_no_silent_speed():
     sampled = hc.SampledExcitation(m, t, {n: np.zeros_like(t) for n in m.inputs})
     still = hc.Simulator(hc.ClosedLoop(m, hc.load_law("linear")), sampled, t, "rk4").run(p)
     assert np.max(np.abs(still.channel("body_acc"))) < 1e-9
+
+
+def test_force_problem_beats_its_passive_references():
+    """hc.force_problem: the optimum is no worse than the passive laws it starts from, and the
+    passive objectives are those of the engine's runs of the laws."""
+    model = hc.load_model("halfcar")
+    p = model.param_defaults
+    sc = hc.make_ride_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.5)
+    problem = hc.force_problem(model, p, sc, hc.RideSpec(force_max=3000.0))
+    assert problem.warm.source == min(problem.passive, key=lambda n: problem.passive[n][1])
+    run, objective = problem.passive["paper"]
+    assert objective == pytest.approx(hc.rms(run.channel("body_acc")), rel=1e-12)  # plain, no pitch weight
+    best = problem.solve()
+    assert best.objective < min(j for _, j in problem.passive.values())

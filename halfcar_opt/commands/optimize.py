@@ -60,42 +60,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run_damper)
 
 
-def _passive_runs(model: Any, p: Any, sc: Any, ch: Any) -> dict[str, Any]:
-    from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.optimize.ride_problem import simulate_law
-
-    out = {}
-    for name in ("linear", "paper"):
-        run = simulate_law(model, p, load_law(name), sc)
-        out[name] = (run, ch.objective_numpy(run.Y, 1.0 / sc.dt))
-    return out
-
-
 def run_force(args: argparse.Namespace) -> int:
     """Run ``optimize force``."""
     import numpy as np
     import pandas as pd
 
-    from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.model import load_model
-    from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
+    from halfcar_opt.optimize.force import OptimizationFailed, force_problem
     from halfcar_opt.optimize.report import plot_forces, write_json
-    from halfcar_opt.optimize.ride_problem import RideChannels, make_ride_scenario, scenario_data
+    from halfcar_opt.optimize.ride_problem import make_ride_scenario
 
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
     sc = make_ride_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
-    d = scenario_data(model, p, sc)
-    ch = RideChannels(model, p, spec)
-    passive = _passive_runs(model, p, sc, ch)
-    opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, args.mode)
-    start = min(("linear", "paper"), key=lambda n: passive[n][1])
-    warm = opt.warm_start(d, load_law(start))
+    problem = force_problem(model, p, sc, spec, args.mode)
+    d, passive, warm, ch = problem.data, problem.passive, problem.warm, problem.optimizer.ch
     base: dict[str, Any] = {"mode": args.mode, "scenario": sc.describe(), "spec": spec.describe(),
-                            "integrator": "rk4", "warm_start": start}
+                            "integrator": "rk4", "warm_start": warm.source}
     try:
-        sol = opt.solve(d, warm)
+        sol = problem.solve()
     except OptimizationFailed as exc:
         if args.json:
             write_json(args.json, base | {"status": exc.status, "best": exc.best})

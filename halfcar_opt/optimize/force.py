@@ -31,14 +31,17 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.integrators import SimResult
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.ride_problem import (
     RideChannels,
+    RideScenario,
     RideSpec,
     ScenarioData,
     damper_mask,
     rk4_with_stage_forces,
+    scenario_data,
     simulate_law,
     wk_step,
 )
@@ -349,3 +352,35 @@ def _solve(opti: ca.Opti) -> tuple[Any, dict[str, Any]]:
         return sol, sol.stats()
     except RuntimeError:
         return opti.debug, opti.stats()
+
+
+@dataclass
+class ForceProblem:
+    """``optimize force`` on one scenario: the optimizer, its inputs, the passive references
+    (``linear`` and ``paper``: their engine RK4 run and objective J [m/s^2]) and the warm start
+    from the better of them."""
+
+    optimizer: ForceOptimizer
+    data: ScenarioData
+    passive: dict[str, tuple[SimResult, float]]
+    warm: WarmStart
+
+    def solve(self) -> ForceSolution:
+        """The optimal forces (raises :class:`OptimizationFailed` with the best iterate)."""
+        return self.optimizer.solve(self.data, self.warm)
+
+
+def force_problem(model: Model, p: np.ndarray, scenario: RideScenario, spec: RideSpec,
+                  mode: str = "active") -> ForceProblem:
+    """Build the optimal-force problem of ``scenario`` and warm-start it from a passive law."""
+    from halfcar_opt.engine.dampers import load_law
+
+    data = scenario_data(model, p, scenario)
+    channels = RideChannels(model, p, spec)
+    passive = {}
+    for name in ("linear", "paper"):
+        run = simulate_law(model, p, load_law(name), scenario)
+        passive[name] = (run, channels.objective_numpy(run.Y, 1.0 / scenario.dt))
+    optimizer = ForceOptimizer(model, p, scenario.n_steps, scenario.dt, spec, mode)
+    start = min(passive, key=lambda n: passive[n][1])
+    return ForceProblem(optimizer, data, passive, optimizer.warm_start(data, load_law(start)))
