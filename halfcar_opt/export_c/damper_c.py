@@ -1,4 +1,4 @@
-"""C backend for damper laws: ``<prefix>_damper_force(v)`` exactly as :mod:`halfcar_opt.dampers`.
+"""C backend for damper laws: ``<prefix>_damper_force(v)`` exactly as :mod:`halfcar_opt.engine.dampers`.
 
 The emitted function evaluates the same expression as ``DamperLaw.force`` (the NumPy path):
 the velocity is clamped to the valid range, the raw formula (``c v``, a Horner polynomial, or
@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from derive.names import c_comment
 from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper, TableDamper
 
 
@@ -99,7 +100,7 @@ def render(law: DamperLaw, prefix: str) -> str:
     else:
         body.append(f"    return {expr};")
     force = "\n".join(body)
-    return f"""/* Damper law {describe(law)}.
+    return f"""/* Damper law {c_comment(describe(law))}.
  * static inline: inlined where the ports are evaluated, so that the ports' chains overlap. */
 static inline double damper_law(double v)
 {{
