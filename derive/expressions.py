@@ -120,7 +120,7 @@ def _check_size(root: ast.AST) -> None:
                   if not isinstance(child, ast.expr_context | ast.operator | ast.unaryop)]
 
 
-def _number(value: int | float, col: int | None, text: str) -> sp.Expr:
+def _number(value: object, col: int | None, text: str) -> sp.Expr:
     """A numeric literal as SymPy, refused when not finite or beyond MAX_INTEGER / MAX_CONSTANT."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ExpressionError(f"only numeric constants are allowed, found {value!r}", col)

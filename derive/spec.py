@@ -505,7 +505,7 @@ class _Reader:
         for e in elements:
             for prefix in ("F",) if e.type == "force" else ("d", "v", "F"):
                 ns[f"{prefix}_{e.name}"] = sym(f"{prefix}_{e.name}")
-        out = []
+        out: list[Output] = []
         for oname, value in self.table("outputs", required=False).items():
             key = f"outputs.{oname}"
             if isinstance(value, str):
