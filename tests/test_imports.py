@@ -49,3 +49,10 @@ def test_saving_a_figure_keeps_the_backend():
             "assert out.read_bytes()[:4] == b'\\x89PNG'\n"
             "print(matplotlib.get_backend(), plt.get_fignums())")
     assert _run(code) == "svg []"
+
+
+def test_a_shipped_model_runs_without_the_derivation():
+    """Loading a model whose generated code is fresh needs neither SymPy nor pandas (~1 s saved)."""
+    loaded = _run("import sys, halfcar_opt as hc; hc.load_model('halfcar'); "
+                  "print([m for m in ('sympy', 'pandas', 'matplotlib') if m in sys.modules])")
+    assert loaded == "[]"

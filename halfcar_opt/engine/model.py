@@ -20,7 +20,7 @@ from typing import TypeVar
 import casadi as ca
 import numpy as np
 
-from derive.spec import resolve_spec_path
+from derive import resolve_spec_path
 from halfcar_opt.errors import UserError
 
 #: A CasADi symbolic type: functions that build the same expression for SX and MX take this.
