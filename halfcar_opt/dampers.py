@@ -483,6 +483,9 @@ def read_law_file(path: str | Path) -> DamperLaw:
         raise UserError(f"{path}: cannot read damper law file ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason}); a damper "
+                        "law file is TOML text") from None
     for key in doc:
         if key not in ("damper", "meta"):
             raise UserError(f"{path}: top-level key '{key}' is not known; expected a "

@@ -160,7 +160,9 @@ class Simulator:
         else:
             X = self._run_rk45(x0, p, speed)
         U = self.excitation.values(self.t, speed, p)
-        F, Y = self.system.trajectory(X, U, p)
+        with np.errstate(all="ignore"):
+            F, Y = self.system.trajectory(X, U, p)
+        self._check_finite(X, F, Y, speed)
         reports = self.system.range_reports(X, U, p, where=f"{self.method} run") if check_range else []
         return SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), self.method, reports)
 
@@ -190,7 +192,9 @@ class Simulator:
             if not np.all(np.isfinite(X)):
                 raise self._failure(x0, p, v, "the state became non-finite", X)
             U = self.excitation.values(self.t, v, p)
-            F, Y = self.system.trajectory(X, U, p)
+            with np.errstate(all="ignore"):
+                F, Y = self.system.trajectory(X, U, p)
+            self._check_finite(X, F, Y, v)
             reports = self.system.range_reports(X, U, p, where=f"rk4 run at {v:g} m/s")
             results.append(SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), "rk4", reports))
         return results
@@ -237,6 +241,25 @@ class Simulator:
         if sol.status != 0:
             raise self._failure(x0, p, speed, sol.message)
         return sol.y
+
+    def _check_finite(self, X: np.ndarray, F: np.ndarray, Y: np.ndarray, speed: float) -> None:
+        """IntegrationError at the first sample where a state, port force or channel is not finite."""
+        names = ([f"state {s}" for s in self.model.states]
+                 + [f"force of port {n}" for n in self.model.ports]
+                 + [f"channel {n}" for n in self.model.outputs])
+        rows = np.vstack([X, F, Y])
+        bad = ~np.isfinite(rows)
+        if not bad.any():
+            return
+        k = int(np.argmax(bad.any(axis=0)))
+        first = [names[i] for i in np.flatnonzero(bad[:, k])]
+        state = ", ".join(f"{n}={v:.4g}" for n, v in zip(self.model.states, X[:, max(k - 1, 0)],
+                                                          strict=True))
+        raise IntegrationError(
+            f"{self.method} run at {speed:g} m/s blew up: {', '.join(first[:4])}"
+            f"{' and more' if len(first) > 4 else ''} not finite at t = {self.t[k]:.4g} s; "
+            f"state one step before: {state}. Check the excitation's size and the damper law's "
+            "valid range")
 
     def _failure(self, x0: np.ndarray, p: np.ndarray, speed: float, reason: str,
                  X: np.ndarray | None = None) -> IntegrationError:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy
 
 from halfcar_opt.errors import UserError
+from halfcar_opt.limits import check_magnitude
 
 #: Seed Eq. (9): amplitudes [m] and spatial frequencies [cycles/m] (the seed's "Hz" is a typo).
 SINE_AMPLITUDES = (0.005, 0.003, 0.002, 0.001, 0.0005)
@@ -61,8 +62,7 @@ class BumpRoad(Road):
         """height bh [m], width bw [m] (= 2 standard deviations), position bp [m]."""
         for label, value in (("bump_height", height), ("bump_width", width),
                              ("bump_position", position)):
-            if not math.isfinite(value):
-                raise UserError(f"road 'bump': {label} must be a finite number, got {value!r}")
+            check_magnitude(value, f"road 'bump': {label} (--{label.replace('_', '-')})", "m")
         if width <= 0:
             raise UserError(f"road 'bump': bump_width must be > 0 m, got {width!r}")
         self.bump_height = float(height)
@@ -288,6 +288,8 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
     """
     spec = str(text).strip()
     key = spec.lower()
+    if not 0 <= seed < 2**63:
+        raise UserError(f"--seed {seed}: expected an integer from 0 to 2^63 - 1")
     if key == "bump":
         return BumpRoad(bump_height, bump_width, bump_position)
     if key == "sine":

@@ -17,6 +17,7 @@ from halfcar_opt.dampers import DamperLaw, is_passive, load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.excitation import RoadExcitation, wheelbase
 from halfcar_opt.integrators import Simulator
+from halfcar_opt.limits import check_magnitude, check_samples
 from halfcar_opt.model import Model, load_model
 from halfcar_opt.roads import BumpRoad, Road, parse_road
 from halfcar_opt.system import ClosedLoop
@@ -53,6 +54,7 @@ def check_numbers(speed: float, dt: float, duration: float | None) -> None:
     """Speed [m/s], output step [s] and duration [s] must be positive, dt < duration."""
     if not (math.isfinite(speed) and speed > 0):
         raise UserError(f"--speed must be a positive number of m/s, got {speed}")
+    check_magnitude(speed, "--speed", "m/s")
     if not (math.isfinite(dt) and dt > 0):
         raise UserError(f"--dt must be a positive number of seconds, got {dt}")
     if duration is not None:
@@ -90,6 +92,10 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
                       "(it injects energy)", stacklevel=2)
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     check_numbers(sc.speed, sc.dt, duration)
+    what = (f"--duration {duration:g} s" if sc.duration is not None else
+            f"the default duration {duration:g} s (for road '{sc.road}' at {sc.speed:g} m/s)")
+    check_samples(duration / sc.dt + 1, 1 + model.nx + model.nu + 2 * model.nf + len(model.outputs),
+                  f"{what} at --dt {sc.dt:g} s")
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
     system = ClosedLoop(model, law)
