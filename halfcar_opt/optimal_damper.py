@@ -32,12 +32,12 @@ from halfcar_opt.law_families import LawFamily, LinearFamily, PolynomialFamily, 
 from halfcar_opt.model import Model
 from halfcar_opt.optimal_force import OptimizationFailed
 from halfcar_opt.ride_problem import (
-    JIT_OPTIONS,
     LawRollout,
     RideChannels,
     RideSpec,
     Scenario,
     ScenarioData,
+    jit_options,
     law_step,
     scenario_data,
     simulate_law,
@@ -127,7 +127,7 @@ class DamperProblem:
         self.data: list[ScenarioData] = [scenario_data(model, p, sc) for sc in scenarios]
         self.n_passivity = n_passivity
         rollouts: dict[int, LawRollout] = {}
-        step = law_step(model, family, JIT_OPTIONS if JIT else None)
+        step = law_step(model, family, jit_options() if JIT else None)
         ts = ca.MX.sym("theta_s", family.n)
         theta = ts * ca.DM(family.scale)
         per, limits = [], []

@@ -18,8 +18,12 @@ equilibrium), dynamic tyre force ``>= -static load`` (the tyre keeps contact), `
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import casadi as ca
@@ -30,7 +34,7 @@ from halfcar_opt.excitation import RoadExcitation, wheelbase
 from halfcar_opt.integrators import SimResult, Simulator
 from halfcar_opt.law_families import LawFamily
 from halfcar_opt.metrics import iso2631_wk_sos
-from halfcar_opt.model import Model
+from halfcar_opt.model import Model, cache_dir
 from halfcar_opt.roads import BumpRoad, Road, parse_road
 from halfcar_opt.system import ClosedLoop
 
@@ -278,10 +282,37 @@ def damper_mask(model: Model) -> np.ndarray:
     return np.array([1.0 if k == "damper" else 0.0 for k in model.port_types])
 
 
-#: CasADi options to compile a Function and its derivatives just in time with the C compiler.
-JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
-                               "jit_options": {"flags": ["-O2"], "verbose": False}}
-JIT_OPTIONS["der_options"] = dict(JIT_OPTIONS)
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@lru_cache(maxsize=1)
+def jit_options() -> dict[str, Any]:
+    """CasADi options to compile a Function and its derivatives just in time with the C compiler.
+
+    The compiler's scratch files (``jit_tmp*.c``, ``tmp_casadi_compiler_shell*``) go into a
+    per-process folder under ``$HALFCAR_OPT_CACHE/jit``, never the working folder. CasADi removes
+    its files when the Functions die; folders of processes that no longer run (killed) are
+    removed here.
+    """
+    folder = cache_dir() / "jit"
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("p*-*"):
+        pid = old.name[1:].split("-")[0]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    scratch = tempfile.mkdtemp(prefix=f"p{os.getpid()}-", dir=folder)
+    options: dict[str, Any] = {"jit": True, "compiler": "shell",
+                               "jit_options": {"flags": ["-O2"], "verbose": False,
+                                               "directory": scratch + os.sep}}
+    options["der_options"] = dict(options)
+    return options
 
 
 def law_step(model: Model, family: LawFamily, options: dict[str, Any] | None = None) -> ca.Function:

@@ -31,6 +31,7 @@ from halfcar_opt.dampers import load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.integrators import compile_function
 from halfcar_opt.law_families import LawFamily, LinearFamily, ScaledFamily
+from halfcar_opt.limits import MAX_SWEEP_RUNS, check_magnitude
 from halfcar_opt.model import load_model
 from halfcar_opt.ride_problem import (
     DEFAULT_DT,
@@ -70,8 +71,8 @@ class SweepSpec:
                              ("roads", self.roads)):
             if not items:
                 raise UserError(f"the sweep grid is empty: no {label} given")
-        if not all(math.isfinite(v) for v in self.values):
-            raise UserError(f"sweep values must be finite numbers, got {list(self.values)}")
+        for v in self.values:
+            check_magnitude(v, f"sweep value of {self.parameter}")
         if any(v < 0 for v in self.values):
             raise UserError(f"sweep values must be >= 0 (a negative {self.parameter} is an active, "
                             f"energy-supplying damper), got min {min(self.values)}")
@@ -91,6 +92,9 @@ def parse_range(text: str, name: str) -> tuple[float, ...]:
             lo, hi, count = float(a), float(b), int(n)
             if count < 1:
                 raise UserError(f"{name} '{text}': the count must be >= 1")
+            if count > MAX_SWEEP_RUNS:
+                raise UserError(f"{name} '{text}': {count:,} values; the limit is "
+                                f"{MAX_SWEEP_RUNS:,} runs per study (halfcar_opt.limits)")
             if count > 1 and not lo < hi:
                 raise UserError(f"{name} '{text}': the range start must be below its end")
             return tuple(np.linspace(lo, hi, count).tolist())
@@ -252,14 +256,18 @@ def run_dask(sweep: SweepSpec, scheduler: str | None = None, workers: int = 0,
 
 
 def finish(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
-    """Add ``feasible`` (limits met) and ``pareto`` (non-dominated within its road and speed)."""
+    """Add ``feasible`` (limits met) and ``pareto`` (non-dominated within its road and speed).
+
+    A run whose metrics are not finite (it blew up) is infeasible and never on the front.
+    """
     spec = sweep.spec
-    feasible = df["travel"] <= spec.rattle
+    finite = np.isfinite(df[list(METRICS)].to_numpy(dtype=float)).all(axis=1)
+    feasible = (df["travel"] <= spec.rattle) & finite
     if spec.tyre_contact:
         feasible &= df["tyre_min"] >= -1.0
     df["feasible"] = feasible
     df["pareto"] = False
-    for _, group in df.groupby(["road", "speed"], sort=False):
+    for _, group in df[finite].groupby(["road", "speed"], sort=False):
         pts = group[["comfort", "road_holding", "travel"]].to_numpy()
         keep = pareto_mask(pts)
         df.loc[group.index[keep], "pareto"] = True

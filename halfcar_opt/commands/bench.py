@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``bench`` sub-command."""
@@ -14,6 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "with a sympy.lambdify right-hand side, at matched accuracy (median of --repeats).")
     p.add_argument("--repeats", type=int, default=5, help="repetitions per timing, median taken (default 5)")
     p.add_argument("--json", type=Path, help="write the figures, machine and versions to this JSON file")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
@@ -21,14 +24,15 @@ def run(args: argparse.Namespace) -> int:
     """Run and print the benchmark; write JSON if asked."""
     from halfcar_opt.benchmark import run_benchmark
     from halfcar_opt.errors import UserError
+    from halfcar_opt.outputs import check_file, write_text
 
+    json_out = check_file(args.json, args.force, "--json")
     if args.repeats < 1:
         raise UserError(f"--repeats must be at least 1, got {args.repeats}")
     result = run_benchmark(repeats=args.repeats)
     print(f"speed-up vs baseline: cvodes {result['cvodes']['speedup']:.0f}x, rk4 {result['rk4']['speedup']:.0f}x; "
           f"sweep {result['sweep']['seconds']:.2f} s")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+    if json_out:
+        write_text(json_out, json.dumps(result, indent=2))
+        print(f"wrote {json_out}")
     return 0

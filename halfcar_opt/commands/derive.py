@@ -1,9 +1,17 @@
-"""``derive``: regenerate ``generated/`` from specs, or ``--check`` that it is up to date."""
+"""``derive``: regenerate ``generated/`` from specs, or ``--check`` that it is up to date.
+
+Where it writes without ``--out`` (docs/derive.md): inside a source checkout (``pyproject.toml``
+and ``.git`` next to the package) into the committed ``generated/``, which ``derive`` exists to
+regenerate; in an installed package into the user cache ``$HALFCAR_OPT_CACHE/generated`` (default
+``~/.cache/halfcar_opt/generated``), never into the installed package.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from halfcar_opt.outputs import add_force_option
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,15 +24,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--check", action="store_true",
                    help="write nothing; exit 1 naming the stale files if generated/ does not match its specs")
     p.add_argument("--out", type=Path, default=None,
-                   help="output directory (default: the package's generated/)")
+                   help="output folder (default: generated/ in a source checkout, else the user cache "
+                   "$HALFCAR_OPT_CACHE/generated); a non-empty --out folder needs --force")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Generate or check; returns 1 when ``--check`` finds stale files."""
     from derive.generate import GENERATED_DIR, generate, shipped_specs, stale_files, write
+    from halfcar_opt.model import cache_dir
+    from halfcar_opt.outputs import check_folder
 
-    out_dir = args.out or GENERATED_DIR
+    if args.out is not None:
+        out_dir = args.out if args.check else check_folder(args.out, args.force, "--out")
+    elif args.check or in_source_checkout(GENERATED_DIR):
+        out_dir = GENERATED_DIR
+    else:
+        out_dir = cache_dir() / "generated"
+        print(f"note: installed package, writing into the user cache {out_dir} (use --out to choose)")
     specs = args.specs or shipped_specs()
     stale_all = []
     for spec in specs:
@@ -44,3 +62,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {path}")
         return 1
     return 0
+
+
+def in_source_checkout(generated_dir: Path) -> bool:
+    """True when ``generated_dir``'s parent holds ``pyproject.toml`` and ``.git`` (a source checkout)."""
+    root = generated_dir.resolve().parent
+    return (root / "pyproject.toml").is_file() and (root / ".git").exists()

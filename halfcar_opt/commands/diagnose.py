@@ -10,6 +10,8 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``diagnose`` sub-command."""
+    from halfcar_opt.outputs import add_force_option
+
     p = subparsers.add_parser(
         "diagnose", help="locate a model-data mismatch, name the missing physics, model it",
         description="Fit the spec to an estimation part of the recording, locate the residual "
@@ -34,6 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--effects", metavar="E1,E2,...", help="restrict the candidate catalogue")
     p.add_argument("--json", metavar="FILE", help="write the diagnosis as JSON")
     p.add_argument("--report", metavar="DIR", help="write report.md, figures and the augmented spec")
+    add_force_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -44,15 +47,17 @@ def _list(text: str | None) -> list[str] | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
-    from pathlib import Path
 
     from halfcar_opt.dampers import load_law
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
     from halfcar_opt.diagnose.report import format_rmse, to_json, write_json, write_report
     from halfcar_opt.errors import UserError
+    from halfcar_opt.outputs import atomic_file, check_file, check_folder, staged_folder
     from halfcar_opt.recording import parse_map, parse_window, read_recording
 
+    json_out = check_file(args.json, args.force, "--json")
+    report_dir = check_folder(args.report, args.force, "--report") if args.report is not None else None
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
@@ -84,8 +89,12 @@ def run(args: argparse.Namespace) -> int:
         f"{c} {format_rmse(fit['before']['val_rmse_per_channel'][c], u)} -> "
         f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))
     print(f"({d.seconds:.1f} s)")
-    if args.json:
-        write_json(d, Path(args.json))
-    if args.report:
-        print(f"report: {write_report(d, Path(args.report))}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(d, tmp)
+        print(f"wrote {json_out}")
+    if report_dir:
+        with staged_folder(report_dir) as stage:
+            name = write_report(d, stage).relative_to(stage)
+        print(f"report: {report_dir / name}")
     return 0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``export-c`` sub-command."""
@@ -18,19 +20,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--damper", default="paper",
                    help="linear | paper | path to a damper-law TOML (default paper)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="directory to write (created if missing; the export's files are overwritten)")
+                   help="folder to write (created if missing; a non-empty folder needs --force, "
+                   "which replaces the export's files)")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Export and print the files written and how to build and run them."""
     from halfcar_opt.export_c import export_c
+    from halfcar_opt.outputs import check_folder, staged_folder
 
-    export = export_c(args.spec, args.damper, args.out)
-    print(f"exported model '{export.prefix}' with damper law '{export.law.name}' to {export.out_dir}:")
+    out = check_folder(args.out, args.force, "--out")
+    with staged_folder(out) as stage:
+        export = export_c(args.spec, args.damper, stage)
+    print(f"exported model '{export.prefix}' with damper law '{export.law.name}' to {out}:")
     for path in export.files:
         print(f"  {path.name}")
     columns = ",".join(["t", *(q.name for q in export.spec.inputs)])
-    print(f"build and run:  make -C {export.out_dir} && {export.out_dir}/example INPUT.csv OUTPUT.csv [DT]")
+    print(f"build and run:  make -C {out} && {out}/example INPUT.csv OUTPUT.csv [DT]")
     print(f"input columns:  {columns}")
     return 0

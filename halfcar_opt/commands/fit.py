@@ -27,6 +27,8 @@ def _no_target(parser: argparse.ArgumentParser) -> int:
 
 def register_model(fit_sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``model`` to the sub-parsers of ``fit``; returns the new parser."""
+    from halfcar_opt.outputs import add_force_option
+
     p = fit_sub.add_parser(
         "model", help="estimate spec parameters from a recording (output error, multiple shooting)",
         description="Grey-box output-error fit of chosen spec parameters and the initial state to "
@@ -73,6 +75,7 @@ def register_model(fit_sub: argparse._SubParsersAction) -> argparse.ArgumentPars
     o.add_argument("--json", metavar="FILE", help="parameters, stderr, correlations, RMSE/NRMSE")
     o.add_argument("--plot", metavar="FILE.png", help="overlay of measured and simulated outputs")
     o.add_argument("--out", metavar="FILE.toml", help="the fitted parameter set")
+    add_force_option(o)
     p.set_defaults(func=run_model)
     return p
 
@@ -158,9 +161,13 @@ def run_model(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.estimation import Estimator, FitOptions
     from halfcar_opt.model import load_model
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
     from halfcar_opt.recording import parse_map, read_recording
     from halfcar_opt.system import ClosedLoop
 
+    json_out = check_file(args.json, args.force, "--json")
+    plot = check_plot(args.plot, args.force)
+    out = check_file(args.out, args.force, "--out")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "deriving into the cache" notices
         model = load_model(args.spec)
@@ -195,14 +202,17 @@ def run_model(args: argparse.Namespace) -> int:
     result = estimator.fit(rec, train, test, p=p0, bounds=_bounds(args.bounds),
                            noise=_values(args.noise, "--noise"))
     print(report.format_report(result))
-    if args.json:
-        report.write_json(args.json, result, {"recording": str(args.recording),
-                                              "spec": str(args.spec)})
-        print(f"wrote {args.json}")
-    if args.plot:
-        report.plot_overlay(args.plot, result)
-        print(f"wrote {args.plot}")
-    if args.out:
-        report.write_parameters(args.out, result, str(args.recording))
-        print(f"wrote {args.out}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            report.write_json(tmp, result, {"recording": str(args.recording),
+                                            "spec": str(args.spec)})
+        print(f"wrote {json_out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            report.plot_overlay(tmp, result)
+        print(f"wrote {plot}")
+    if out:
+        with atomic_file(out) as tmp:
+            report.write_parameters(tmp, result, str(args.recording))
+        print(f"wrote {out}")
     return 0

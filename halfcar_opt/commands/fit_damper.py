@@ -35,6 +35,7 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
         FORCE_UNITS,
         VELOCITY_UNITS,
     )
+    from halfcar_opt.outputs import add_force_option
 
     p = fit_subparsers.add_parser(
         "damper",
@@ -76,6 +77,7 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
     o.add_argument("--plot", metavar="FILE.png", help="force-velocity figure")
     o.add_argument("--json", metavar="FILE", help="models, hysteresis evidence, validation")
     o.add_argument("--table", metavar="FILE.csv", help="the fit table as CSV")
+    add_force_option(o)
     p.set_defaults(func=run_damper)
     return p
 
@@ -85,7 +87,13 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt import damper_fit_report as report
     from halfcar_opt.damper_fit import cycle_peaks, fit_damper, load_bench, validate
     from halfcar_opt.errors import UserError
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
+    outs = {"law": check_file(args.out_law, args.force, "--out-law"),
+            "dynamic": check_file(args.out_dynamic, args.force, "--out-dynamic"),
+            "plot": check_plot(args.plot, args.force),
+            "json": check_file(args.json, args.force, "--json"),
+            "table": check_file(args.table, args.force, "--table")}
     options = {
         "velocity": args.velocity, "force": args.force, "displacement": args.displacement,
         "velocity_unit": args.velocity_unit, "force_unit": args.force_unit,
@@ -102,22 +110,17 @@ def run_damper(args: argparse.Namespace) -> int:
         validate(result, cycle_peaks(other) if args.cycles else other)
     print(report.format_report(result))
     dynamic = next((m for m in result.models if m.dynamic is not None), None)
-    if args.out_law:
-        report.write_law(args.out_law, result)
-        print(f"wrote {args.out_law}")
-    if args.out_dynamic:
-        if dynamic is None:
-            raise UserError("--out-dynamic: no dynamic law was fitted (no hysteresis detected, "
-                            "pairs data, or --no-dynamic)")
-        report.write_dynamic(args.out_dynamic, dynamic)
-        print(f"wrote {args.out_dynamic}")
-    if args.plot:
-        report.plot_fit(args.plot, result, fit_data, series)
-        print(f"wrote {args.plot}")
-    if args.json:
-        report.write_json(args.json, result)
-        print(f"wrote {args.json}")
-    if args.table:
-        report.fit_table(result).to_csv(args.table, index=False)
-        print(f"wrote {args.table}")
+    if outs["dynamic"] and dynamic is None:
+        raise UserError("--out-dynamic: no dynamic law was fitted (no hysteresis detected, "
+                        "pairs data, or --no-dynamic)")
+    writers = {"law": lambda path: report.write_law(path, result),
+               "dynamic": lambda path: report.write_dynamic(path, dynamic),
+               "plot": lambda path: report.plot_fit(path, result, fit_data, series),
+               "json": lambda path: report.write_json(path, result),
+               "table": lambda path: report.fit_table(result).to_csv(path, index=False)}
+    for key, path in outs.items():
+        if path:
+            with atomic_file(path) as tmp:
+                writers[key](tmp)
+            print(f"wrote {path}")
     return 0

@@ -44,6 +44,8 @@ def grid_step(args: argparse.Namespace) -> float:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``optimize`` with ``force`` and ``damper``."""
+    from halfcar_opt.outputs import add_force_option
+
     opt = subparsers.add_parser("optimize", help="optimal damper forces or the optimal damper law",
                                 description="Optimal control of the damper forces on one road, "
                                 "or the optimal passive damper law over a set of scenarios.")
@@ -62,6 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="every channel of the optimal run (t first)")
     o.add_argument("--plot", metavar="FILE.png", help="force against time and against velocity")
     o.add_argument("--json", metavar="FILE", help="objectives, status, limits, timings")
+    add_force_option(o)
     f.set_defaults(func=run_force)
 
     d = sub.add_parser("damper", help="optimal passive polynomial damper law over scenarios",
@@ -86,10 +89,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "report active <= semi-active <= optimal passive <= paper, best linear")
     add_ride_options(d, force_max_default=3000.0)
     o = d.add_argument_group("output")
-    o.add_argument("--out-law", metavar="FILE.toml", default="optimal_damper.toml",
-                   help="the optimal law for simulate --damper [default optimal_damper.toml]")
+    o.add_argument("--out-law", metavar="FILE.toml", default=None,
+                   help="the optimal law for simulate --damper [default "
+                   "optimize_damper_out/optimal_damper.toml, or optimize_damper_out-2/... when that "
+                   "folder is not empty]")
     o.add_argument("--plot", metavar="FILE.png", help="the laws F(v)")
     o.add_argument("--json", metavar="FILE", help="objectives, coefficients, scenarios")
+    add_force_option(o)
     d.set_defaults(func=run_damper)
 
 
@@ -113,8 +119,12 @@ def run_force(args: argparse.Namespace) -> int:
     from halfcar_opt.model import load_model
     from halfcar_opt.optimal_force import ForceOptimizer, OptimizationFailed
     from halfcar_opt.optimization_report import plot_forces, write_json
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
     from halfcar_opt.ride_problem import RideChannels, make_scenario, scenario_data
 
+    out = check_file(args.out, args.force, "--out")
+    plot = check_plot(args.plot, args.force)
+    json_out = check_file(args.json, args.force, "--json")
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
@@ -130,8 +140,9 @@ def run_force(args: argparse.Namespace) -> int:
     try:
         sol = opt.solve(d, warm)
     except OptimizationFailed as exc:
-        if args.json:
-            write_json(args.json, base | {"status": exc.status, "best": exc.best})
+        if json_out:
+            with atomic_file(json_out) as tmp:
+                write_json(tmp, base | {"status": exc.status, "best": exc.best})
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
@@ -141,24 +152,29 @@ def run_force(args: argparse.Namespace) -> int:
         print(f"  {name:8s} J = {value:.5g} m/s^2")
     limits = ch.violations(sc.t, sol.Y)
     print("  limits: " + ("; ".join(limits) if limits else "all met"))
-    if args.out:
+    if out:
         frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
-        frame.to_csv(args.out, index=False)
-    if args.plot:
+        with atomic_file(out) as tmp:
+            frame.to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
         rates = model.port_kinematics(sol.X, d.U, p)[1::2]
         runs = {f"optimal ({args.mode})": (sol.F, rates)}
         for name, (run, _) in passive.items():
             runs[name] = (run.F, model.port_kinematics(run.X, run.U, p)[1::2])
-        plot_forces(sc.t, runs, model.ports, args.plot,
-                    f"optimal damper forces, {sc.label} m/s ({args.mode})")
-    if args.json:
-        write_json(args.json, base | {
-            "objective": objective, "status": sol.status, "iterations": sol.iterations,
-            "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
-            "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
-            "peak_force_N": float(np.max(np.abs(sol.F))),
-            "summary": {"optimal": ch.summary(sc.t, sol.Y),
-                        **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
+        with atomic_file(plot) as tmp:
+            plot_forces(sc.t, runs, model.ports, tmp,
+                        f"optimal damper forces, {sc.label} m/s ({args.mode})")
+        print(f"wrote {plot}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, base | {
+                "objective": objective, "status": sol.status, "iterations": sol.iterations,
+                "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
+                "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
+                "peak_force_N": float(np.max(np.abs(sol.F))),
+                "summary": {"optimal": ch.summary(sc.t, sol.Y),
+                            **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
     return 0
 
 
@@ -187,10 +203,22 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.model import load_model
     from halfcar_opt.optimal_damper import design_damper
     from halfcar_opt.optimization_report import markdown_table, plot_laws, write_json
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot, choose_folder
     from halfcar_opt.ride_problem import parse_scenarios
 
+    if args.out_law is None:
+        folder, note = choose_folder(None, "optimize_damper", args.force)
+        out_law = folder / "optimal_damper.toml"
+    else:
+        out_law, note = check_file(args.out_law, args.force, "--out-law"), ""
+    plot = check_plot(args.plot, args.force)
+    json_out = check_file(args.json, args.force, "--json")
+    if note:
+        print(note)
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
+    if args.seed < 0:
+        raise UserError(f"--seed {args.seed}: expected an integer >= 0")
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
@@ -225,32 +253,36 @@ def run_damper(args: argparse.Namespace) -> int:
               + ("holds" if chain["holds"] else "DOES NOT HOLD"))
     meta = {"objective_sum": design.optimal.total, "scenarios": [s.label for s in scenarios],
             "integrator": "rk4", "dt": scenarios[0].dt, "weighting": spec.weighting}
-    law.save(args.out_law, meta=meta)
-    print(f"wrote {args.out_law}")
-    if args.plot:
+    with atomic_file(out_law) as tmp:
+        law.save(tmp, meta=meta)
+    print(f"wrote {out_law}")
+    if plot:
         v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                      if k.startswith("peak_defl_vel"))
-        plot_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
-                                                       family.velocity_range[1]) * 1.3,
-                  args.plot, "optimal passive law against the paper and best linear laws", v_seen)
-    if args.json:
+        with atomic_file(plot) as tmp:
+            plot_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
+                                                           family.velocity_range[1]) * 1.3,
+                      tmp, "optimal passive law against the paper and best linear laws", v_seen)
+        print(f"wrote {plot}")
+    if json_out:
         dense_v = np.linspace(*family.velocity_range, 20001)
         shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
                  else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
-        write_json(args.json, {
-            "objective": objective, "law": kind, **shape,
-            "velocity_range": list(family.velocity_range), "outside": "linear",
-            "best_linear_c": design.best_linear_c,
-            "law_file": str(args.out_law), "integrator": "rk4", "spec": spec.describe(),
-            "scenarios": [s.scenario.describe() | {"objective": s.objective,
-                                                   "paper": pp.objective,
-                                                   "best_linear": ll.objective,
-                                                   "limits_broken": s.violations}
-                          for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
-                                               design.linear.scenarios, strict=True)],
-            "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
-            "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
-            "solve_time_s": design.solve_time, "chain": chain})
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {
+                "objective": objective, "law": kind, **shape,
+                "velocity_range": list(family.velocity_range), "outside": "linear",
+                "best_linear_c": design.best_linear_c,
+                "law_file": str(out_law), "integrator": "rk4", "spec": spec.describe(),
+                "scenarios": [s.scenario.describe() | {"objective": s.objective,
+                                                       "paper": pp.objective,
+                                                       "best_linear": ll.objective,
+                                                       "limits_broken": s.violations}
+                              for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
+                                                   design.linear.scenarios, strict=True)],
+                "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
+                "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
+                "solve_time_s": design.solve_time, "chain": chain})
     return 0
 
 

@@ -6,6 +6,8 @@ import argparse
 import time
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 N_TASKS = 2 * 4 + 2 * 4 + 2 + 1  # bump runs, irregular runs, sweeps, phase check
 
 
@@ -14,10 +16,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("paper", help="reproduce the seed paper's study (figures, tables, report.md)",
                        description="Linear vs the seed's polynomial damper on the half-car: bump runs at "
                        "2.5-10 m/s, irregular-road runs at 5-27.5 m/s, RMS against speed 5-30 m/s, PSDs.")
-    p.add_argument("--out", type=Path, default=Path("paper_out"), help="output directory (default paper_out)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default paper_out/, or paper_out-2/ ... when that is not empty)")
     p.add_argument("--phases", default=None,
                    help="phases of the irregular road's 5 components [rad], comma list or 'random' (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed for --phases random (default 0)")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
@@ -25,12 +29,15 @@ def run(args: argparse.Namespace) -> int:
     """Run the study with a progress bar and write everything into ``--out``."""
     from tqdm import tqdm
 
+    from halfcar_opt.outputs import choose_folder, staged_folder
     from halfcar_opt.paper_report import findings, write_figures, write_report, write_tables
     from halfcar_opt.paper_study import run_study
     from halfcar_opt.roads import parse_road
 
     start = time.perf_counter()
-    args.out.mkdir(parents=True, exist_ok=True)
+    out, note = choose_folder(args.out, "paper", args.force)
+    if note:
+        print(note)
     sine = parse_road("sine", phases=args.phases, seed=args.seed)
     with tqdm(total=N_TASKS, desc="seed study", unit="task") as bar:
         def step(label: str) -> None:
@@ -38,9 +45,10 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1)
 
         study = run_study(progress=step, sine=sine)
-    write_figures(study, args.out)
-    write_tables(study, args.out)
-    report = write_report(study, args.out, time.perf_counter() - start)
+    with staged_folder(out) as stage:
+        write_figures(study, stage)
+        write_tables(study, stage)
+        report = out / write_report(study, stage, time.perf_counter() - start).relative_to(stage)
     f = findings(study)
     print(f"resonance (max RMS body displacement): {f['resonance_speed_linear']:g} m/s linear, "
           f"{f['resonance_speed_paper']:g} m/s polynomial (seed: 12.5 m/s)")
@@ -48,5 +56,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"faster settling after the bump with the polynomial at {f['bump_faster_decay_count']} of 4 speeds")
     for note in study.range_notes:
         print(f"warning: {note}")
-    print(f"wrote {report} and figures/tables in {args.out} ({time.perf_counter() - start:.1f} s)")
+    print(f"wrote {report} and figures/tables in {out} ({time.perf_counter() - start:.1f} s)")
     return 0

@@ -6,6 +6,8 @@ import argparse
 import warnings
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
@@ -14,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "law. Writes column t then every output channel (CONVENTIONS §2).")
     add_scenario_options(p)
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
-    p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
+    p.add_argument("--plot", type=Path, help="write a time-history plot (.png, .pdf, .svg, ...)")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
@@ -64,6 +67,10 @@ def scenario_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
+
+    out = check_file(args.out, args.force, "--out")
+    plot = check_plot(args.plot, args.force)
     sc = scenario_from_args(args)
     from halfcar_opt.metrics import channel_summary
     from halfcar_opt.plots_run import plot_runs
@@ -86,12 +93,13 @@ def run(args: argparse.Namespace) -> int:
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
     for name, value in headline_metrics(result, sim.model, p, sim.excitation.road, sc.speed).items():
         print(f"{name}: {value:.4g}")
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        frame.to_csv(args.out, index=False, float_format="%.10g")
-        print(f"wrote {args.out}")
-    if args.plot:
-        plot_runs({law.name: result}, args.plot,
-                  title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
-        print(f"wrote {args.plot}")
+    if out:
+        with atomic_file(out) as tmp:
+            frame.to_csv(tmp, index=False, float_format="%.10g")
+        print(f"wrote {out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_runs({law.name: result}, tmp,
+                      title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
+        print(f"wrote {plot}")
     return 0

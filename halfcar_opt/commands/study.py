@@ -8,6 +8,7 @@ import argparse
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``study`` with ``damping``."""
     from halfcar_opt.commands.optimize import add_ride_options
+    from halfcar_opt.outputs import add_force_option
 
     st = subparsers.add_parser("study", help="parameter studies (damping sweeps)",
                                description="Sweeps over damper-law parameters, speeds and roads.")
@@ -39,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="one row per run")
     o.add_argument("--plot", metavar="FILE.png", help="carpet plots and Pareto fronts")
     o.add_argument("--json", metavar="FILE", help="best parameter per speed, grid, timings")
+    add_force_option(o)
     d.set_defaults(func=run)
 
 
@@ -48,15 +50,22 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.commands.optimize import grid_step, ride_spec
     from halfcar_opt.errors import UserError
+    from halfcar_opt.limits import check_runs
     from halfcar_opt.optimization_report import markdown_table, plot_sweep, write_json
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
     from halfcar_opt.sweep import SweepSpec, best_per_speed, parse_range, run_dask, run_local
 
+    out = check_file(args.out, args.force, "--out")
+    plot = check_plot(args.plot, args.force)
+    json_out = check_file(args.json, args.force, "--json")
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
     roads = tuple(r.strip() for r in args.roads.split(",") if r.strip())
     sweep = SweepSpec(args.parameter, parse_range(args.values, "--values"),
                       parse_range(args.speeds, "--speeds"), roads, base_law=args.base_law,
                       dt=grid_step(args), t_end=args.duration, spec=ride_spec(args))
+    check_runs(sweep.size, f"--values ({len(sweep.values)}) x --speeds ({len(sweep.speeds)}) x "
+               f"--roads ({len(roads)})")
     t0 = time.perf_counter()
     if args.runner == "dask" or args.scheduler:
         df = run_dask(sweep, args.scheduler, args.workers)
@@ -69,16 +78,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"study damping: {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
           f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}")
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
-    if args.out:
-        df.to_csv(args.out, index=False)
-    if args.plot:
-        plot_sweep(df, best, args.parameter, args.plot)
-    if args.json:
-        write_json(args.json, {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
-                               "elapsed_s": elapsed, "spec": sweep.spec.describe(),
-                               "dt": sweep.dt, "values": list(sweep.values),
-                               "speeds": list(sweep.speeds), "roads": list(roads),
-                               "best_per_speed": best.to_dict(orient="records"),
-                               "pareto_runs": int(df["pareto"].sum()),
-                               "feasible_runs": int(df["feasible"].sum())})
+    if out:
+        with atomic_file(out) as tmp:
+            df.to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_sweep(df, best, args.parameter, tmp)
+        print(f"wrote {plot}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
+                                   "elapsed_s": elapsed, "spec": sweep.spec.describe(),
+                                   "dt": sweep.dt, "values": list(sweep.values),
+                                   "speeds": list(sweep.speeds), "roads": list(roads),
+                                   "best_per_speed": best.to_dict(orient="records"),
+                                   "pareto_runs": int(df["pareto"].sum()),
+                                   "feasible_runs": int(df["feasible"].sum())})
     return 0
