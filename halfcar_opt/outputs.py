@@ -28,10 +28,13 @@ from halfcar_opt.errors import UserError
 PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp")
 
 
-def add_force_option(p: argparse.ArgumentParser) -> None:
-    """Add ``--force``: allow replacing existing output files / writing into a non-empty folder."""
-    p.add_argument("--force", action="store_true",
-                   help="overwrite existing output files (default: refuse, nothing is lost)")
+def add_force_option(p: argparse.ArgumentParser, names: tuple[str, ...] = ("--force", "--overwrite")
+                     ) -> None:
+    """Add ``--force`` (alias ``--overwrite``; ``fit damper``, whose ``--force`` names the force
+    column, has only ``--overwrite``) as ``args.overwrite``: allow replacing existing outputs."""
+    p.add_argument(*names, dest="overwrite", action="store_true",
+                   help="overwrite existing output files / write into a non-empty output folder "
+                   "(default: refuse, nothing is lost)")
 
 
 def _nonempty_dir(path: Path) -> bool:
@@ -67,8 +70,8 @@ def check_file(path: str | Path | None, force: bool, option: str,
         raise UserError(f"{option} {out}: unsupported format '{out.suffix or '(none)'}'; "
                         f"supported: .{', .'.join(suffixes)}")
     if out.exists() and not force:
-        raise UserError(f"{option} {out}: file exists; choose another name or add --force to "
-                        "overwrite it")
+        raise UserError(f"{option} {out}: file exists; choose another name or add --force (--overwrite) "
+                        "to replace it")
     _check_parent(out, option)
     return out
 
@@ -84,10 +87,10 @@ def check_folder(path: str | Path, force: bool, option: str) -> Path:
         raise UserError(f"{option} '': give a folder name")
     out = Path(path)
     if out.exists() and not out.is_dir():
-        raise UserError(f"{option} {out}: is a file, expected a folder")
+        raise UserError(f"{option} {out}: is a file; {option} must be a directory")
     if _nonempty_dir(out) and not force:
         raise UserError(f"{option} {out}: folder exists and is not empty; choose another folder or "
-                        "add --force to replace the files of the same name in it")
+                        "add --force (--overwrite) to replace the files of the same name in it")
     _check_parent(out, option)
     return out
 

@@ -72,7 +72,7 @@ def test_check_detects_a_changed_spec(halfcar_copy, tmp_path, capsys):
     for name in ("model.py", "halfcar.c", "halfcar.h", "equations.md"):
         assert str(halfcar_copy / "halfcar" / name) in out
     # regenerating into the copy rewrites exactly those four files
-    assert main(["derive", str(spec), "--out", str(halfcar_copy)]) == 0
+    assert main(["derive", str(spec), "--out", str(halfcar_copy), "--force"]) == 0
     assert "4 of 5 file(s) changed" in capsys.readouterr().out
 
 

@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.outputs import check_file, write_text
 
-    json_out = check_file(args.json, args.force, "--json")
+    json_out = check_file(args.json, args.overwrite, "--json")
     if args.repeats < 1:
         raise UserError(f"--repeats must be at least 1, got {args.repeats}")
     result = run_benchmark(repeats=args.repeats)

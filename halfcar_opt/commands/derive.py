@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import check_folder
 
     if args.out is not None:
-        out_dir = args.out if args.check else check_folder(args.out, args.force, "--out")
+        out_dir = args.out if args.check else check_folder(args.out, args.overwrite, "--out")
     elif args.check or in_source_checkout(GENERATED_DIR):
         out_dir = GENERATED_DIR
     else:

@@ -56,8 +56,8 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import atomic_file, check_file, check_folder, staged_folder
     from halfcar_opt.recording import parse_map, parse_window, read_recording
 
-    json_out = check_file(args.json, args.force, "--json")
-    report_dir = check_folder(args.report, args.force, "--report") if args.report is not None else None
+    json_out = check_file(args.json, args.overwrite, "--json")
+    report_dir = check_folder(args.report, args.overwrite, "--report") if args.report is not None else None
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.export_c import export_c
     from halfcar_opt.outputs import check_folder, staged_folder
 
-    out = check_folder(args.out, args.force, "--out")
+    out = check_folder(args.out, args.overwrite, "--out")
     with staged_folder(out) as stage:
         export = export_c(args.spec, args.damper, stage)
     print(f"exported model '{export.prefix}' with damper law '{export.law.name}' to {out}:")

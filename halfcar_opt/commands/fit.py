@@ -165,9 +165,9 @@ def run_model(args: argparse.Namespace) -> int:
     from halfcar_opt.recording import parse_map, read_recording
     from halfcar_opt.system import ClosedLoop
 
-    json_out = check_file(args.json, args.force, "--json")
-    plot = check_plot(args.plot, args.force)
-    out = check_file(args.out, args.force, "--out")
+    json_out = check_file(args.json, args.overwrite, "--json")
+    plot = check_plot(args.plot, args.overwrite)
+    out = check_file(args.out, args.overwrite, "--out")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "deriving into the cache" notices
         model = load_model(args.spec)

@@ -77,7 +77,7 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
     o.add_argument("--plot", metavar="FILE.png", help="force-velocity figure")
     o.add_argument("--json", metavar="FILE", help="models, hysteresis evidence, validation")
     o.add_argument("--table", metavar="FILE.csv", help="the fit table as CSV")
-    add_force_option(o)
+    add_force_option(o, ("--overwrite",))
     p.set_defaults(func=run_damper)
     return p
 
@@ -89,11 +89,11 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
-    outs = {"law": check_file(args.out_law, args.force, "--out-law"),
-            "dynamic": check_file(args.out_dynamic, args.force, "--out-dynamic"),
-            "plot": check_plot(args.plot, args.force),
-            "json": check_file(args.json, args.force, "--json"),
-            "table": check_file(args.table, args.force, "--table")}
+    outs = {"law": check_file(args.out_law, args.overwrite, "--out-law"),
+            "dynamic": check_file(args.out_dynamic, args.overwrite, "--out-dynamic"),
+            "plot": check_plot(args.plot, args.overwrite),
+            "json": check_file(args.json, args.overwrite, "--json"),
+            "table": check_file(args.table, args.overwrite, "--table")}
     options = {
         "velocity": args.velocity, "force": args.force, "displacement": args.displacement,
         "velocity_unit": args.velocity_unit, "force_unit": args.force_unit,

@@ -122,9 +122,9 @@ def run_force(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
     from halfcar_opt.ride_problem import RideChannels, make_scenario, scenario_data
 
-    out = check_file(args.out, args.force, "--out")
-    plot = check_plot(args.plot, args.force)
-    json_out = check_file(args.json, args.force, "--json")
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
@@ -207,12 +207,12 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.ride_problem import parse_scenarios
 
     if args.out_law is None:
-        folder, note = choose_folder(None, "optimize_damper", args.force)
+        folder, note = choose_folder(None, "optimize_damper", args.overwrite)
         out_law = folder / "optimal_damper.toml"
     else:
-        out_law, note = check_file(args.out_law, args.force, "--out-law"), ""
-    plot = check_plot(args.plot, args.force)
-    json_out = check_file(args.json, args.force, "--json")
+        out_law, note = check_file(args.out_law, args.overwrite, "--out-law"), ""
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     if note:
         print(note)
     if args.starts < 0:

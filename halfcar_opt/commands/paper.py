@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.roads import parse_road
 
     start = time.perf_counter()
-    out, note = choose_folder(args.out, "paper", args.force)
+    out, note = choose_folder(args.out, "paper", args.overwrite)
     if note:
         print(note)
     sine = parse_road("sine", phases=args.phases, seed=args.seed)

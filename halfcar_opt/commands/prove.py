@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("prove needs --duration >= 5 s and --fs >= 100 Hz")
     if args.seed < 0:
         raise UserError(f"--seed {args.seed}: expected an integer >= 0")
-    out, note = choose_folder(args.out, "prove", args.force)
+    out, note = choose_folder(args.out, "prove", args.overwrite)
     if note:
         print(note)
     summary = prove(out, args.duration, args.fs, args.seed, args.workers)

@@ -69,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
-    out = check_file(args.out, args.force, "--out")
-    plot = check_plot(args.plot, args.force)
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
     sc = scenario_from_args(args)
     from halfcar_opt.metrics import channel_summary
     from halfcar_opt.plots_run import plot_runs

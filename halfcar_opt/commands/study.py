@@ -55,9 +55,9 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
     from halfcar_opt.sweep import SweepSpec, best_per_speed, parse_range, run_dask, run_local
 
-    out = check_file(args.out, args.force, "--out")
-    plot = check_plot(args.plot, args.force)
-    json_out = check_file(args.json, args.force, "--json")
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
     roads = tuple(r.strip() for r in args.roads.split(",") if r.strip())
