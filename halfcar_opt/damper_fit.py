@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 from scipy import optimize, signal
 
 from halfcar_opt.damper_fit_options import (
@@ -39,7 +38,7 @@ from halfcar_opt.damper_fit_options import (
 )
 from halfcar_opt.errors import UserError
 from halfcar_opt.metrics import rms
-from halfcar_opt.recording import Recording, read_recording
+from halfcar_opt.recording import Recording, check_csv_file, read_recording
 
 #: Column names tried, in order and case-insensitively, when a role's column is not given.
 GUESSES: dict[str, tuple[str, ...]] = {
@@ -184,6 +183,9 @@ def bench_from_recording(
         bench.notes.append(f"warning: |v| reaches {vmax:g} m/s; is --velocity-unit right?")
     if vmax == 0.0:
         raise UserError(f"{src}: the velocity is zero everywhere; nothing to fit")
+    if np.ptp(bench.velocity) == 0.0:
+        raise UserError(f"{src}: the velocity is constant ({bench.velocity[0]:g} m/s in every row); "
+                        "a force-velocity law needs at least two different velocities")
     return bench
 
 
@@ -198,12 +200,9 @@ def load_bench(
     ``fs`` [Hz] is given, else velocity/force pairs. ``options`` go to
     :func:`bench_from_recording`."""
     path = str(path)
-    if not Path(path).is_file():
-        raise UserError(f"{path}: no such file")
-    try:
-        header = [str(c) for c in pd.read_csv(path, nrows=0).columns]
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    header = check_csv_file(path)
+    if not any(header):
+        raise UserError(f"{path}: not a readable CSV file (no header row)")
     t_col = guess_column(header, "time", time, path)
     rename = {t_col: "t"} if t_col not in (None, "t") else None
     if t_col is not None or fs is not None:

@@ -10,7 +10,12 @@ Reading rules:
 * partly filled columns (the Schroeder file's ``Ovld1``/``Ovld2``, the MR file's ``fs``, filled
   in the first row only) are metadata: they are dropped from the channels and their first value
   is kept in :attr:`Recording.metadata`, unless the caller asks for them, which is an error;
-* any other empty or non-numeric sample is an error naming the file, column and line;
+* any other empty, non-numeric, non-finite or absurd sample (magnitude above
+  :data:`~halfcar_opt.limits.MAX_ABS_VALUE`, e.g. 1e300) is an error naming the file, column and
+  line; two columns of the same name are an error naming both;
+* files above :data:`~halfcar_opt.limits.MAX_RECORDING_BYTES` or
+  :data:`~halfcar_opt.limits.MAX_RECORDING_ROWS` are refused before any work, with the size and
+  the limit;
 * time must increase and be uniform: with ``tol = 1e-6 dt + one unit of the typical last
   printed decimal of t`` (files round their time stamps), every sample lies within ``tol`` of the
   least-squares grid ``t0 + n dt`` and every step within ``tol`` of ``dt`` (two roundings
@@ -19,6 +24,7 @@ Reading rules:
 
 from __future__ import annotations
 
+import csv
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +33,12 @@ import numpy as np
 import pandas as pd
 
 from halfcar_opt.errors import UserError
+from halfcar_opt.limits import (
+    MAX_ABS_VALUE,
+    MAX_RECORDING_BYTES,
+    MAX_RECORDING_ROWS,
+    human_bytes,
+)
 
 #: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
 TIME_RTOL = 1e-6
@@ -173,15 +185,61 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
         )
 
 
+def check_csv_file(path: str | Path) -> list[str]:
+    """Size limits and header of a CSV file before it is parsed; returns the column names.
+
+    UserError when the file is missing, above :data:`MAX_RECORDING_BYTES`, not UTF-8 text, or has
+    two columns of the same name (naming both, by position).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{path}: no such file")
+    size = p.stat().st_size
+    if size > MAX_RECORDING_BYTES:
+        raise UserError(f"{path}: {human_bytes(size)} is larger than the limit of "
+                        f"{human_bytes(MAX_RECORDING_BYTES)} per recording (halfcar_opt.limits); "
+                        "cut the record (a time window, fewer channels) before reading it")
+    try:
+        with p.open(encoding="utf-8-sig", newline="") as fh:
+            header = next(csv.reader(fh), [])
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not a UTF-8 text CSV file (byte {exc.start}: {exc.reason})"
+                        ) from None
+    except csv.Error as exc:
+        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    names = [h.strip() for h in header]
+    seen: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if name and name in seen:
+            raise UserError(f"{path}: column {name!r} occurs twice in the header (columns "
+                            f"{seen[name] + 1} and {i + 1}); rename one of them")
+        seen[name] = i
+    return names
+
+
+def check_rows(path: str, rows: int) -> None:
+    """UserError when a recording has more than :data:`MAX_RECORDING_ROWS` data rows."""
+    if rows > MAX_RECORDING_ROWS:
+        raise UserError(f"{path}: {rows:,} data rows is more than the limit of "
+                        f"{MAX_RECORDING_ROWS:,} per recording (halfcar_opt.limits)")
+
+
 def _numeric(path: str, name: str, raw: pd.Series) -> np.ndarray:
-    """Column ``raw`` (strings) as floats; UserError naming the first empty/non-numeric line."""
+    """Column ``raw`` (strings) as floats; UserError naming the first empty, non-numeric,
+    non-finite or absurd (above :data:`MAX_ABS_VALUE` in magnitude) line."""
     values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float)
-    bad = np.flatnonzero(~np.isfinite(values))
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero(~(np.abs(values) <= MAX_ABS_VALUE))
     if bad.size:
         i = int(bad[0])
-        what = "an empty" if pd.isna(raw.iloc[i]) or not str(raw.iloc[i]).strip() else (
-            f"a non-numeric ({str(raw.iloc[i]).strip()!r})"
-        )
+        text = "" if pd.isna(raw.iloc[i]) else str(raw.iloc[i]).strip()
+        if not text:
+            what = "an empty"
+        elif np.isnan(values[i]) and text.lower() not in ("nan", "+nan", "-nan"):
+            what = f"a non-numeric ({text!r})"
+        else:
+            what = (f"a non-finite or absurd ({text!r}; the limit is |value| <= "
+                    f"{MAX_ABS_VALUE:g}, halfcar_opt.limits)")
         raise UserError(
             f"{path}: column {name!r} has {what} sample at line {_line(i)} "
             f"({bad.size} bad samples in this column)"
@@ -203,13 +261,13 @@ def read_recording(
     ``columns`` (new names) selects the channels to keep; ``None`` keeps every data column.
     """
     path = str(path)
-    if not Path(path).is_file():
-        raise UserError(f"{path}: no such file")
+    check_csv_file(path)
     try:
         raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
-                          na_values=[""])
+                          na_values=[""], encoding="utf-8-sig")
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    check_rows(path, len(raw))
     empty = [c for c in raw.columns if raw[c].isna().all() and str(c).startswith("Unnamed")]
     raw = raw.drop(columns=empty)
     rename = dict(rename or {})

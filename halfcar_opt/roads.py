@@ -18,7 +18,7 @@ from typing import Any
 import numpy
 
 from halfcar_opt.errors import UserError
-from halfcar_opt.limits import check_magnitude
+from halfcar_opt.limits import MAX_ABS_VALUE, check_magnitude
 
 #: Seed Eq. (9): amplitudes [m] and spatial frequencies [cycles/m] (the seed's "Hz" is a typo).
 SINE_AMPLITUDES = (0.005, 0.003, 0.002, 0.001, 0.0005)
@@ -198,13 +198,17 @@ class CsvRoad(Road):
         import casadi
         import pandas
 
+        from halfcar_opt.recording import check_csv_file, check_rows
+
         self.path = Path(path)
         if not self.path.is_file():
             raise UserError(f"road file '{self.path}': no such file")
+        check_csv_file(self.path)
         try:
-            frame = pandas.read_csv(self.path)
+            frame = pandas.read_csv(self.path, encoding="utf-8-sig")
         except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
             raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
+        check_rows(str(self.path), len(frame))
         frame.columns = [str(c).strip() for c in frame.columns]
         missing = [c for c in ("x", "w") if c not in frame.columns]
         if missing:
@@ -213,11 +217,13 @@ class CsvRoad(Road):
         columns = {}
         for col in ("x", "w"):
             values = pandas.to_numeric(frame[col], errors="coerce").to_numpy(dtype=float)
-            bad = numpy.flatnonzero(~numpy.isfinite(values))
+            with numpy.errstate(invalid="ignore"):
+                bad = numpy.flatnonzero(~(numpy.abs(values) <= MAX_ABS_VALUE))
             if bad.size:
                 line = int(bad[0]) + 2  # header is line 1
                 raise UserError(f"road file '{self.path}': line {line}, column '{col}': value "
-                                f"{frame[col].iloc[bad[0]]!r} is not a finite number")
+                                f"{frame[col].iloc[bad[0]]!r} is not a finite number of magnitude "
+                                f"<= {MAX_ABS_VALUE:g} m (halfcar_opt.limits)")
             columns[col] = values
         x, w = columns["x"], columns["w"]
         if x.size < 2:

@@ -108,3 +108,30 @@ def test_paper_study_end_to_end(tmp_path: Path):
     # the body modes (~1.5 Hz) meet the 0.1 cycles/m road component near 15 m/s
     lin = sweep[sweep.damper == "linear"]
     assert 13.0 <= lin.speed_m_s.iloc[lin.rms_body_disp.argmax()] <= 16.0
+    _check_headline_numbers(sweep, pd.read_csv(tmp_path / "bump_summary.csv"), proc.stdout)
+
+
+#: The seed study's headline numbers as documented (README, docs/paper.md), with tolerances: a
+#: sign flip, a changed damper or a shifted resonance fails.
+HEADLINE = {"resonance_speed": 15.0, "disp_at_resonance_pct": -11.4, "acc_at_30_pct": 9.3,
+            "faster_settling": 4}
+PCT_TOL = 0.3
+
+
+def _check_headline_numbers(sweep: pd.DataFrame, bump: pd.DataFrame, stdout: str) -> None:
+    """Recompute the headline numbers from the written tables, independently of paper_report."""
+    table = sweep.pivot(index="speed_m_s", columns="damper")
+    resonance = float(table["rms_body_disp"]["linear"].idxmax())
+    assert resonance == HEADLINE["resonance_speed"]
+    disp = table["rms_body_disp"].loc[resonance]
+    assert 100 * (disp["paper"] / disp["linear"] - 1) == pytest.approx(
+        HEADLINE["disp_at_resonance_pct"], abs=PCT_TOL)
+    acc = table["rms_body_acc"].loc[30.0]
+    assert 100 * (acc["paper"] / acc["linear"] - 1) == pytest.approx(HEADLINE["acc_at_30_pct"],
+                                                                       abs=PCT_TOL)
+    settle = bump.pivot(index="speed_m_s", columns="damper", values="settling_time_s")
+    assert len(settle) == 4
+    assert int((settle["paper"] < settle["linear"]).sum()) == HEADLINE["faster_settling"]
+    # the command prints the same numbers
+    assert f"{HEADLINE['disp_at_resonance_pct']:+.1f} %" in stdout
+    assert f"at {HEADLINE['faster_settling']} of 4 speeds" in stdout

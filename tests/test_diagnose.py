@@ -124,17 +124,10 @@ def test_bad_input_messages():
 
 
 def test_cli_exit_code_2(tmp_path, capsys):
-    import argparse
+    from halfcar_opt.cli import main
 
-    from halfcar_opt.commands import diagnose as cmd
-
-    parser = argparse.ArgumentParser()
-    cmd.register(parser.add_subparsers())
     path = tmp_path / "short.csv"
     _record(pt.TruthCase("none"), T=4.0).window(0, 1.0).save(path)
-    args = parser.parse_args(["diagnose", str(path), "--spec", "halfcar"])
-    from halfcar_opt.cli import EXIT_USER_ERROR
-
-    with pytest.raises(UserError):
-        args.func(args)
-    assert EXIT_USER_ERROR == 2
+    assert main(["diagnose", str(path), "--spec", "halfcar"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and str(path) in err

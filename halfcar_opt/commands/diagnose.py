@@ -47,6 +47,7 @@ def _list(text: str | None) -> list[str] | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
+    import numpy as np
 
     from halfcar_opt.dampers import load_law
     from halfcar_opt.diagnose.candidates import EFFECTS
@@ -70,11 +71,21 @@ def run(args: argparse.Namespace) -> int:
     bad = [e for e in effects or [] if e not in EFFECTS]
     if bad:
         raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
-    d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
-                 est_window=parse_window(args.est) if args.est else None,
-                 val_window=parse_window(args.val) if args.val else None,
-                 effects=effects, fit_names=_list(args.fit), estimate_x0=args.x0 == "estimate",
-                 progress=lambda s: print(f"  ... {s}", flush=True))
+    try:
+        d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
+                     est_window=parse_window(args.est) if args.est else None,
+                     val_window=parse_window(args.val) if args.val else None,
+                     effects=effects, fit_names=_list(args.fit), estimate_x0=args.x0 == "estimate",
+                     progress=lambda s: print(f"  ... {s}", flush=True))
+    except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        raise UserError(f"{args.recording}: the diagnosis failed numerically ({exc}); check the "
+                        "record's units and magnitudes") from None
+    fit = to_json(d)["fit"]
+    scores = [fit[k]["val_rmse_per_channel"][c] for k in ("before", "after") for c in fit["units"]]
+    if not np.all(np.isfinite(np.asarray(scores, dtype=float))):
+        raise UserError(f"{args.recording}: the diagnosis gave non-finite validation errors (the "
+                        "baseline model diverges on this record); check the record's units and "
+                        "magnitudes; no verdict")
     v = d.verdict
     print(f"verdict: {v.effect}")
     print(v.summary)
@@ -84,7 +95,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"{c.effect:22s} {c.score:8.4f} {vn}")
     if v.fallback is not None:
         print(f"sparse regression: {v.fallback['formula'] or 'no term passes the validation test'}")
-    fit = to_json(d)["fit"]
     print("validation RMSE: " + ", ".join(
         f"{c} {format_rmse(fit['before']['val_rmse_per_channel'][c], u)} -> "
         f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))

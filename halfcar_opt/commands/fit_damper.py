@@ -84,6 +84,8 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
 
 def run_damper(args: argparse.Namespace) -> int:
     """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
+    import numpy as np
+
     from halfcar_opt import damper_fit_report as report
     from halfcar_opt.damper_fit import cycle_peaks, fit_damper, load_bench, validate
     from halfcar_opt.errors import UserError
@@ -103,8 +105,16 @@ def run_damper(args: argparse.Namespace) -> int:
     bench = load_bench(args.file, time=args.time, fs=args.fs, **options)
     series = bench if bench.is_series else None
     fit_data = cycle_peaks(bench) if args.cycles else bench
-    result = fit_damper(fit_data, order=args.order, constraint=args.constraint, series=series,
-                        bouc_wen=not args.no_dynamic)
+    try:
+        result = fit_damper(fit_data, order=args.order, constraint=args.constraint, series=series,
+                            bouc_wen=not args.no_dynamic)
+    except np.linalg.LinAlgError as exc:
+        raise UserError(f"{args.file}: the least-squares fit failed numerically ({exc}); check the "
+                        "columns' units and magnitudes") from None
+    lo, hi = fit_data.velocity_range
+    if not np.all(np.isfinite(result.primary.law.force(np.linspace(lo, hi, 201)))):
+        raise UserError(f"{args.file}: the fitted law '{result.primary.name}' is not finite over "
+                        f"[{lo:g}, {hi:g}] m/s; nothing written (check the data for outliers)")
     if args.validate:
         other = load_bench(args.validate, time=args.time, fs=args.fs, **options)
         validate(result, cycle_peaks(other) if args.cycles else other)
