@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="spec names (halfcar, quartercar, ...) or .toml paths; default: every shipped spec")
     p.add_argument("--check", action="store_true",
                    help="write nothing; exit 1 naming the stale files if generated/ does not match its specs")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", default=None,
                    help="output folder (default: generated/ in a source checkout, else the user cache "
                    "$HALFCAR_OPT_CACHE/generated); a non-empty --out folder needs --force")
     add_force_option(p)
@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import check_folder
 
     if args.out is not None:
-        out_dir = args.out if args.check else check_folder(args.out, args.overwrite, "--out")
+        out_dir = Path(args.out) if args.check else check_folder(args.out, args.overwrite, "--out")
     elif args.check or in_source_checkout(GENERATED_DIR):
         out_dir = GENERATED_DIR
     else:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from halfcar_opt.outputs import add_force_option
 
@@ -19,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shipped spec name or path to a .toml spec (default halfcar)")
     p.add_argument("--damper", default="paper",
                    help="linear | paper | path to a damper-law TOML (default paper)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+    p.add_argument("--out", required=True, metavar="DIR",
                    help="folder to write (created if missing; a non-empty folder needs --force, "
                    "which replaces the export's files)")
     add_force_option(p)

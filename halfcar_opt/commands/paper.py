@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 from halfcar_opt.outputs import add_force_option
 
@@ -16,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("paper", help="reproduce the seed paper's study (figures, tables, report.md)",
                        description="Linear vs the seed's polynomial damper on the half-car: bump runs at "
                        "2.5-10 m/s, irregular-road runs at 5-27.5 m/s, RMS against speed 5-30 m/s, PSDs.")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", default=None,
                    help="output folder (default paper_out/, or paper_out-2/ ... when that is not empty)")
     p.add_argument("--phases", default=None,
                    help="phases of the irregular road's 5 components [rad], comma list or 'random' (default 0)")
