@@ -185,6 +185,11 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
         )
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (parsers end theirs with line breaks)."""
+    return " ".join(str(exc).split())
+
+
 def check_csv_file(path: str | Path) -> list[str]:
     """Size limits and header of a CSV file before it is parsed; returns the column names.
 
@@ -206,7 +211,7 @@ def check_csv_file(path: str | Path) -> list[str]:
         raise UserError(f"{path}: not a UTF-8 text CSV file (byte {exc.start}: {exc.reason})"
                         ) from None
     except csv.Error as exc:
-        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+        raise UserError(f"{path}: not a readable CSV file ({one_line(exc)})") from None
     names = [h.strip() for h in header]
     seen: dict[str, int] = {}
     for i, name in enumerate(names):
@@ -266,7 +271,7 @@ def read_recording(
         raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
                           na_values=[""], encoding="utf-8-sig")
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
-        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+        raise UserError(f"{path}: not a readable CSV file ({one_line(exc)})") from None
     check_rows(path, len(raw))
     empty = [c for c in raw.columns if raw[c].isna().all() and str(c).startswith("Unnamed")]
     raw = raw.drop(columns=empty)

@@ -198,16 +198,17 @@ class CsvRoad(Road):
         import casadi
         import pandas
 
-        from halfcar_opt.recording import check_csv_file, check_rows
+        from halfcar_opt.recording import check_csv_file, check_rows, one_line
 
         self.path = Path(path)
         if not self.path.is_file():
             raise UserError(f"road file '{self.path}': no such file")
         check_csv_file(self.path)
         try:
-            frame = pandas.read_csv(self.path, encoding="utf-8-sig")
+            frame = pandas.read_csv(self.path, encoding="utf-8-sig", dtype=str)
         except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
+            raise UserError(f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
+                            ) from None
         check_rows(str(self.path), len(frame))
         frame.columns = [str(c).strip() for c in frame.columns]
         missing = [c for c in ("x", "w") if c not in frame.columns]
