@@ -308,8 +308,9 @@ def read_recording(
                 f"({(t.size - 1) / (t[-1] - t[0]):.6g} Hz)"
             )
     elif fs is not None:
-        if not fs > 0:
-            raise UserError(f"{path}: --fs must be positive, got {fs:g}")
+        if not 0 < fs <= MAX_ABS_VALUE:
+            raise UserError(f"{path}: --fs must be a positive number of Hz, at most "
+                            f"{MAX_ABS_VALUE:g}, got {fs:g}")
         t = np.arange(len(raw)) / fs
     else:
         raise UserError(

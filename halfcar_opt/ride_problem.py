@@ -33,6 +33,7 @@ from halfcar_opt.errors import UserError
 from halfcar_opt.excitation import RoadExcitation, wheelbase
 from halfcar_opt.integrators import SimResult, Simulator
 from halfcar_opt.law_families import LawFamily
+from halfcar_opt.limits import check_samples
 from halfcar_opt.metrics import iso2631_wk_sos
 from halfcar_opt.model import Model, cache_dir
 from halfcar_opt.roads import BumpRoad, Road, parse_road
@@ -96,6 +97,8 @@ def make_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
     if not (math.isfinite(t_end) and t_end >= 2 * dt):
         raise UserError(f"scenario '{road_text}@{speed:g}': duration {t_end} s must be at least "
                         f"two time steps ({2 * dt} s)")
+    check_samples(t_end / dt + 1, model.nx + model.nu + len(model.outputs),
+                  f"scenario '{road_text}@{speed:g}': --duration {t_end:g} s at --dt {dt:g} s")
     t_end = round(t_end / dt) * dt
     return Scenario(road_text, float(speed), float(dt), float(t_end), road)
 

@@ -138,3 +138,11 @@ def test_long_legal_study_shows_progress_with_eta(monkeypatch):
     bar.refresh()
     bar.close()
     assert "10/100" in stream.getvalue() and "<" in stream.getvalue()
+
+
+@pytest.mark.parametrize("argv", [["optimize", "force", "--duration", "1e9"],
+                                  ["optimize", "damper", "--dt", "1e-9"],
+                                  ["study", "damping", "--dt", "1e-9", "--speeds", "5"]])
+def test_optimizers_refuse_grids_beyond_the_sample_limit(argv, capsys):
+    err = _error(argv, capsys)
+    assert "samples" in err and "TiB" in err and f"{limits.MAX_SAMPLES_PER_RUN:,}" in err
