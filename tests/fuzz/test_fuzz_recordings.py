@@ -4,7 +4,7 @@ Mutations: NaN/inf/1e300/empty/text cells, duplicate or renamed headers, missing
 non-uniform, jittered or decreasing time, a UTF-8 byte-order mark, binary junk, truncated and empty
 files. Property: no traceback (only :class:`UserError`), exit code 0 or 2, no case beyond its time
 budget. Quick by default (well under 60 s); ``HALFCAR_FUZZ_LONG=1`` runs the long mode (more cases,
-``diagnose`` end to end as well). Figures and the commands: docs/fuzz.md.
+``diagnose`` end to end as well). Figures and the commands: docs/fuzz_recordings.md.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import signal
 import tempfile
+from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
@@ -33,6 +34,10 @@ READER_BUDGET, COMMAND_BUDGET, DIAGNOSE_BUDGET = 10.0, 60.0, 300.0
 
 FUZZ = settings(max_examples=READER_CASES, deadline=None, database=None, derandomize=not LONG,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+#: Outcomes per test (printed with ``pytest -s``; the figures in docs/fuzz_recordings.md).
+OUTCOMES: Counter[str] = Counter()
 
 
 class Hang(Exception):
@@ -179,10 +184,13 @@ def test_readers_accept_or_refuse_cleanly(kind: str) -> None:
             with budget(READER_BUDGET):
                 try:
                     _read(kind, path)
+                    OUTCOMES[f"reader {kind}: read"] += 1
                 except UserError as exc:
                     assert str(exc).strip() and "\n" not in str(exc).strip()
+                    OUTCOMES[f"reader {kind}: refused"] += 1
 
         case()
+        print(dict(OUTCOMES))
 
 
 # -- commands -----------------------------------------------------------------------------------
@@ -198,6 +206,24 @@ def _argv(kind: str, path: Path, out: Path) -> list[str]:
             "--json", str(out / "fit.json"), "--overwrite"]
 
 
+def _check_outputs_finite(out: Path) -> None:
+    """A law written is finite (coefficients, table); a channel CSV has only finite cells."""
+    import tomllib
+
+    import pandas as pd
+
+    law = out / "law.toml"
+    if law.exists():
+        damper = tomllib.loads(law.read_text())["damper"]
+        numbers = [*damper.get("coefficients", []), *damper.get("velocity", []),
+                   *damper.get("force", []), *damper.get("velocity_range", [])]
+        numbers += [damper["c"]] if "c" in damper else []
+        assert numbers and np.all(np.isfinite(numbers)), damper
+    run = out / "run.csv"
+    if run.exists():
+        assert np.all(np.isfinite(pd.read_csv(run).to_numpy(dtype=float)))
+
+
 @pytest.mark.parametrize("kind", list(BASES))
 def test_commands_exit_0_or_2_without_traceback(kind: str, capsys: pytest.CaptureFixture) -> None:
     """The command reading each mutated file exits 0 or 2; an exit 0 wrote finite outputs."""
@@ -208,6 +234,8 @@ def test_commands_exit_0_or_2_without_traceback(kind: str, capsys: pytest.Captur
         @settings(FUZZ, max_examples=COMMAND_CASES)
         @given(data=mutated(kind))
         def case(data: bytes) -> None:
+            for old in out.iterdir():
+                old.unlink()
             path = _write(data, folder)
             with budget(COMMAND_BUDGET):
                 code = main(_argv(kind, path, out))
@@ -216,13 +244,12 @@ def test_commands_exit_0_or_2_without_traceback(kind: str, capsys: pytest.Captur
             assert "Traceback" not in err
             if code == 2:
                 assert err.startswith("error: ")
-            written = [p for p in out.iterdir() if p.suffix in (".toml", ".csv", ".json")]
-            for p in written:
-                text = p.read_text()
-                assert "nan" not in text.lower().replace("nan_", "") or p.suffix == ".json"
-                p.unlink()
+            else:
+                _check_outputs_finite(out)
+            OUTCOMES[f"command {kind}: exit {code}"] += 1
 
         case()
+        print(dict(OUTCOMES))
 
 
 @pytest.mark.skipif(not LONG, reason="long mode only (HALFCAR_FUZZ_LONG=1): ~15 s per case")
@@ -238,5 +265,7 @@ def test_diagnose_exits_0_or_2_without_traceback(capsys: pytest.CaptureFixture) 
             err = capsys.readouterr().err
             assert code in (0, 2), err
             assert "Traceback" not in err
+            OUTCOMES[f"diagnose: exit {code}"] += 1
 
         case()
+        print(dict(OUTCOMES))
