@@ -89,9 +89,10 @@ CELLS = st.sampled_from(["nan", "NaN", "inf", "-inf", "1e300", "-1e300", "1e150"
 
 
 @st.composite
-def mutated(draw: st.DrawFn, kind: str) -> bytes:
-    """A base record of ``kind`` with a few random mutations, as file bytes."""
-    rows = [list(r) for r in BASES[kind](draw(st.integers(0, 120)))]
+def mutated(draw: st.DrawFn, kind: str, rows_max: int = 120, rows_min: int = 0) -> bytes:
+    """A base record of ``kind`` (``rows_min``..``rows_max`` rows) with a few random mutations,
+    as file bytes."""
+    rows = [list(r) for r in BASES[kind](draw(st.integers(rows_min, rows_max)))]
     for _ in range(draw(st.integers(0, 3))):
         op = draw(st.sampled_from(["cell", "dup_header", "drop_column", "rename", "jitter_time",
                                    "decrease_time", "repeat_row", "ragged", "scale"]))
@@ -115,7 +116,9 @@ def mutated(draw: st.DrawFn, kind: str) -> bytes:
                 st.sampled_from(["", "t", "x", "v", "F", "w", "road_front", "tíme", "a b"]))
         elif op == "jitter_time" and len(body) > 2:
             r = draw(st.integers(1, len(body) - 1))
-            body[r][0] = f"{float(body[r][0] or 0) + draw(st.floats(-0.01, 0.01)):.9g}"
+            shift = draw(st.floats(-0.01, 0.01))
+            with suppress(ValueError, IndexError):
+                body[r][0] = f"{float(body[r][0]) + shift:.9g}"
         elif op == "decrease_time" and len(body) > 2:
             r = draw(st.integers(1, len(body) - 1))
             body[r][0], body[r - 1][0] = body[r - 1][0], body[r][0]
@@ -256,7 +259,7 @@ def test_commands_exit_0_or_2_without_traceback(kind: str, capsys: pytest.Captur
 def test_diagnose_exits_0_or_2_without_traceback(capsys: pytest.CaptureFixture) -> None:
     with tempfile.TemporaryDirectory() as folder:
         @settings(FUZZ, max_examples=40)
-        @given(data=mutated("rig"))
+        @given(data=mutated("rig", rows_max=500, rows_min=300))
         def case(data: bytes) -> None:
             path = _write(data, folder)
             with budget(DIAGNOSE_BUDGET):
