@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,8 @@ import pandas as pd
 import pytest
 
 from halfcar_opt.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(args: list[str]) -> subprocess.CompletedProcess:
@@ -96,19 +99,36 @@ def test_integrator_failure_says_when_and_where(tmp_path: Path, capsys):
 
 @pytest.mark.slow
 def test_paper_study_end_to_end(tmp_path: Path):
-    proc = _run(["paper", "--out", str(tmp_path)])
-    assert proc.returncode == 0, proc.stderr
-    report = (tmp_path / "report.md").read_text()
+    """The main job with its default output, twice: the second run keeps the first's results."""
+    def paper() -> subprocess.CompletedProcess:
+        proc = subprocess.run([sys.executable, "-m", "halfcar_opt", "paper"], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=600,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert proc.returncode == 0, proc.stderr
+        return proc
+
+    def files(folder: Path) -> dict[str, bytes]:
+        return {p.name: p.read_bytes() for p in folder.iterdir()}
+
+    runs = [paper()]
+    first = files(tmp_path / "paper_out")
+    runs.append(paper())
+    assert "writing into paper_out-2/" in runs[1].stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["paper_out", "paper_out-2"]
+    assert files(tmp_path / "paper_out") == first
+    assert sorted(files(tmp_path / "paper_out-2")) == sorted(first)
+    proc, out = runs[0], tmp_path / "paper_out"
+    report = (out / "report.md").read_text()
     for name in ("damper_laws.png", "bump_time_histories.png", "irregular_time_histories.png",
                  "rms_vs_speed.png", "psd_body_acc.png", "rms_vs_speed.csv", "bump_summary.csv"):
-        assert (tmp_path / name).exists(), name
+        assert (out / name).exists(), name
     assert "12.5 m/s" in report and "assumption" in report
-    sweep = pd.read_csv(tmp_path / "rms_vs_speed.csv")
+    sweep = pd.read_csv(out / "rms_vs_speed.csv")
     assert len(sweep) == 2 * 26
     # the body modes (~1.5 Hz) meet the 0.1 cycles/m road component near 15 m/s
     lin = sweep[sweep.damper == "linear"]
     assert 13.0 <= lin.speed_m_s.iloc[lin.rms_body_disp.argmax()] <= 16.0
-    _check_headline_numbers(sweep, pd.read_csv(tmp_path / "bump_summary.csv"), proc.stdout)
+    _check_headline_numbers(sweep, pd.read_csv(out / "bump_summary.csv"), proc.stdout)
 
 
 #: The seed study's headline numbers as documented (README, docs/paper.md), with tolerances: a

@@ -150,22 +150,10 @@ def test_default_outputs_run_twice_lose_nothing(tmp_path, capsys, monkeypatch):
     assert "writing into optimize_damper_out-2/" in out
     assert first.read_bytes() == kept
     assert (tmp_path / "optimize_damper_out-2" / "optimal_damper.toml").is_file()
+    # paper, the main job, run twice with its default output: test_cli_simulate.py
     # nothing else in the working folder: no JIT scratch files (jit_tmp*.c, *.so)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["optimize_damper_out",
                                                           "optimize_damper_out-2"]
-
-
-@pytest.mark.slow
-def test_paper_twice_with_default_output(tmp_path):
-    for _ in range(2):
-        proc = subprocess.run([sys.executable, "-m", "halfcar_opt", "paper"], cwd=tmp_path,
-                              capture_output=True, text=True, timeout=600,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
-        assert proc.returncode == 0, proc.stderr
-    assert "writing into paper_out-2/" in proc.stdout
-    for folder in ("paper_out", "paper_out-2"):
-        assert (tmp_path / folder / "report.md").is_file()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["paper_out", "paper_out-2"]
 
 
 # -- derive ---------------------------------------------------------------------------------------
