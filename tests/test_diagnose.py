@@ -90,7 +90,7 @@ def test_sindy_fallback_finds_quadratic_damping():
     for t in terms.values():
         assert t["coefficient"] == pytest.approx(c2, rel=0.1)
         assert t["unit"] == "N/((m/s)^2)"
-    assert d.verdict.effect == "other"  # no named §3 effect has this form: CONVENTIONS §3 "other"
+    assert d.verdict.effect == "other"  # no named §3 effect has this form: docs/conventions.md §3 "other"
     assert np.mean(d.verdict.after.nrmse(d.data.val)) < 0.5 * np.mean(d.verdict.before.nrmse(d.data.val))
 
 
@@ -158,20 +158,13 @@ def test_bad_input_messages():
 
 
 def test_cli_exit_code_2(tmp_path, capsys):
-    import argparse
+    from halfcar_opt.cli import main
 
-    from halfcar_opt.commands import diagnose as cmd
-
-    parser = argparse.ArgumentParser()
-    cmd.register(parser.add_subparsers())
     path = tmp_path / "short.csv"
     _record(pt.TruthCase("none"), T=4.0).window(0, 1.0).save(path)
-    args = parser.parse_args(["diagnose", str(path), "--spec", "halfcar"])
-    from halfcar_opt.cli import EXIT_USER_ERROR
-
-    with pytest.raises(UserError):
-        args.func(args)
-    assert EXIT_USER_ERROR == 2
+    assert main(["diagnose", str(path), "--spec", "halfcar"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and str(path) in err
 
 
 def test_quantised_encoder_channel_gets_its_rounding_floor():

@@ -1,7 +1,9 @@
-"""The registry of diagnosis effects: every entry complete, every word of CONVENTIONS §3, every
+"""The registry of diagnosis effects: every entry complete, every word of docs/conventions.md §3, every
 truth switch really switching physics on in the independent simulator."""
 
+import re
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,11 +16,17 @@ from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.specedit import read_spec_data, two_point_elements
 from halfcar_opt.engine.dampers import load_law
 
-#: CONVENTIONS §3, copied by hand: the reference the registry is checked against.
-WORDS_3 = ("none", "parameter_error", "coulomb_friction", "bump_stop", "tyre_liftoff",
-           "mount_compliance", "asymmetric_damping", "progressive_spring", "tyre_damping",
-           "hysteresis", "unmodelled_mode", "time_varying_damping", "sensor_delay", "sensor_offset",
-           "free_play", "other")
+
+def _section_3_words() -> list[str]:
+    """The verdict words of docs/conventions.md §3 (its table's first column): the reference the
+    registry is checked against."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "conventions.md").read_text(encoding="utf-8")
+    section = text[text.index("\n## 3."):]
+    section = section[: section.index("\n## ", 1)]
+    return re.findall(r"^\| `(\w+)` \|", section, flags=re.M)
+
+
+WORDS_3 = _section_3_words()
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +60,7 @@ def _analysis(base, hot: str) -> ResidualAnalysis:
 
 
 def test_registry_covers_the_vocabulary_and_every_entry_is_complete(base):
+    assert len(WORDS_3) == 16 and "free_play" in WORDS_3 and "other" in WORDS_3
     assert set(cands.VERDICT_WORDS) == set(WORDS_3) and len(cands.VERDICT_WORDS) == len(WORDS_3)
     assert set(cands.EFFECTS) == set(WORDS_3) - {"none", "parameter_error", *cands.UNBUILT_WORDS}
     for name, effect in cands.REGISTRY.items():

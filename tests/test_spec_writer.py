@@ -6,7 +6,8 @@ import tomllib
 
 import pytest
 
-from derive.spec import SPEC_DIR, load_spec
+from derive import SPEC_DIR
+from derive.spec import load_spec
 from derive.spec_writer import spec_to_toml, toml_table, toml_value
 
 

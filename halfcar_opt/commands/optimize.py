@@ -6,44 +6,13 @@ import argparse
 import sys
 from typing import Any
 
-
-def add_ride_options(p: argparse.ArgumentParser, force_max_default: float | None = None) -> None:
-    """Objective, limits and grid options shared by the optimisers and the study."""
-    g = p.add_argument_group("objective and limits")
-    g.add_argument("--weighting", choices=("plain", "wk"), default="plain",
-                   help="plain RMS, or ISO 2631-1 Wk-weighted (causal filter) [default plain]")
-    g.add_argument("--pitch-weight", type=float, default=0.0, metavar="M",
-                   help="add L^2 * mean(pitch_acc^2) to the objective, L in m [default 0]")
-    g.add_argument("--rattle", type=float, default=0.075, metavar="M",
-                   help="suspension travel limit |defl| from equilibrium [default 0.075 m]")
-    g.add_argument("--no-tyre-contact", action="store_true",
-                   help="drop the limit dynamic tyre force >= -static load")
-    g.add_argument("--force-max", type=float, default=force_max_default, metavar="N",
-                   help=f"bound on |F| [N] [default {force_max_default or 'none'}]")
-    g.add_argument("--dt", type=float, default=None, metavar="S",
-                   help="RK4 grid step [default 0.005 s]")
-    g.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="grid length [default: bump until 3 s after the rear wheel left it, else 8 s]")
-
-
-def ride_spec(args: argparse.Namespace) -> Any:
-    """The RideSpec of the parsed options."""
-    from halfcar_opt.optimize.ride_problem import RideSpec
-
-    return RideSpec(weighting=args.weighting, pitch_weight=args.pitch_weight, rattle=args.rattle,
-                    tyre_contact=not args.no_tyre_contact, force_max=args.force_max,
-                    **({"c_max": args.c_max} if getattr(args, "c_max", None) else {}))
-
-
-def grid_step(args: argparse.Namespace) -> float:
-    """--dt or the default step [s]."""
-    from halfcar_opt.optimize.ride_problem import DEFAULT_DT
-
-    return args.dt if args.dt is not None else DEFAULT_DT
+from halfcar_opt.optimize.ride_options import add_ride_options, grid_step, ride_spec
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``optimize`` with ``force`` and ``damper``."""
+    from halfcar_opt.outputs import add_force_option
+
     opt = subparsers.add_parser("optimize", help="optimal damper forces or the optimal damper law",
                                 description="Optimal control of the damper forces on one road, "
                                 "or the optimal passive damper law over a set of scenarios.")
@@ -62,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="every channel of the optimal run (t first)")
     o.add_argument("--plot", metavar="FILE.png", help="force against time and against velocity")
     o.add_argument("--json", metavar="FILE", help="objectives, status, limits, timings")
+    add_force_option(o)
     f.set_defaults(func=run_force)
 
     d = sub.add_parser("damper", help="optimal passive polynomial damper law over scenarios",
@@ -86,22 +56,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "report active <= semi-active <= optimal passive <= paper, best linear")
     add_ride_options(d, force_max_default=3000.0)
     o = d.add_argument_group("output")
-    o.add_argument("--out-law", metavar="FILE.toml", default="optimal_damper.toml",
-                   help="the optimal law for simulate --damper [default optimal_damper.toml]")
+    o.add_argument("--out-law", metavar="FILE.toml", default=None,
+                   help="the optimal law for simulate --damper [default "
+                   "optimize_damper_out/optimal_damper.toml, or optimize_damper_out-2/... when that "
+                   "folder is not empty]")
     o.add_argument("--plot", metavar="FILE.png", help="the laws F(v)")
     o.add_argument("--json", metavar="FILE", help="objectives, coefficients, scenarios")
+    add_force_option(o)
     d.set_defaults(func=run_damper)
-
-
-def _passive_runs(model: Any, p: Any, sc: Any, ch: Any) -> dict[str, Any]:
-    from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.optimize.ride_problem import simulate_law
-
-    out = {}
-    for name in ("linear", "paper"):
-        run = simulate_law(model, p, load_law(name), sc)
-        out[name] = (run, ch.objective_numpy(run.Y, 1.0 / sc.dt))
-    return out
 
 
 def run_force(args: argparse.Namespace) -> int:
@@ -109,29 +71,29 @@ def run_force(args: argparse.Namespace) -> int:
     import numpy as np
     import pandas as pd
 
-    from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.model import load_model
-    from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
+    from halfcar_opt.optimize.force import OptimizationFailed, force_problem
     from halfcar_opt.optimize.report import plot_forces, write_json
-    from halfcar_opt.optimize.ride_problem import RideChannels, make_scenario, scenario_data
+    from halfcar_opt.optimize.ride_problem import make_ride_scenario
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
-    sc = make_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
-    d = scenario_data(model, p, sc)
-    ch = RideChannels(model, p, spec)
-    passive = _passive_runs(model, p, sc, ch)
-    opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, args.mode)
-    start = min(("linear", "paper"), key=lambda n: passive[n][1])
-    warm = opt.warm_start(d, load_law(start))
+    sc = make_ride_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
+    problem = force_problem(model, p, sc, spec, args.mode)
+    d, passive, warm, ch = problem.data, problem.passive, problem.warm, problem.optimizer.ch
     base: dict[str, Any] = {"mode": args.mode, "scenario": sc.describe(), "spec": spec.describe(),
-                            "integrator": "rk4", "warm_start": start}
+                            "integrator": "rk4", "warm_start": warm.source}
     try:
-        sol = opt.solve(d, warm)
+        sol = problem.solve()
     except OptimizationFailed as exc:
-        if args.json:
-            write_json(args.json, base | {"status": exc.status, "best": exc.best})
+        if json_out:
+            with atomic_file(json_out) as tmp:
+                write_json(tmp, base | {"status": exc.status, "best": exc.best})
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
@@ -141,24 +103,29 @@ def run_force(args: argparse.Namespace) -> int:
         print(f"  {name:8s} J = {value:.5g} m/s^2")
     limits = ch.violations(sc.t, sol.Y)
     print("  limits: " + ("; ".join(limits) if limits else "all met"))
-    if args.out:
+    if out:
         frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
-        frame.to_csv(args.out, index=False)
-    if args.plot:
+        with atomic_file(out) as tmp:
+            frame.to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
         rates = model.port_kinematics(sol.X, d.U, p)[1::2]
         runs = {f"optimal ({args.mode})": (sol.F, rates)}
         for name, (run, _) in passive.items():
             runs[name] = (run.F, model.port_kinematics(run.X, run.U, p)[1::2])
-        plot_forces(sc.t, runs, model.ports, args.plot,
-                    f"optimal damper forces, {sc.label} m/s ({args.mode})")
-    if args.json:
-        write_json(args.json, base | {
-            "objective": objective, "status": sol.status, "iterations": sol.iterations,
-            "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
-            "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
-            "peak_force_N": float(np.max(np.abs(sol.F))),
-            "summary": {"optimal": ch.summary(sc.t, sol.Y),
-                        **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
+        with atomic_file(plot) as tmp:
+            plot_forces(sc.t, runs, model.ports, tmp,
+                        f"optimal damper forces, {sc.label} m/s ({args.mode})")
+        print(f"wrote {plot}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, base | {
+                "objective": objective, "status": sol.status, "iterations": sol.iterations,
+                "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
+                "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
+                "peak_force_N": float(np.max(np.abs(sol.F))),
+                "summary": {"optimal": ch.summary(sc.t, sol.Y),
+                            **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
     return 0
 
 
@@ -182,19 +149,32 @@ def run_damper(args: argparse.Namespace) -> int:
     import numpy as np
 
     from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.law_families import PolynomialFamily, TableFamily
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.errors import UserError
+    from halfcar_opt.optimize.chain import consistency_chain
     from halfcar_opt.optimize.damper import design_damper
-    from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
-    from halfcar_opt.optimize.report import markdown_table, plot_laws, write_json
-    from halfcar_opt.optimize.ride_problem import parse_scenarios
+    from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws, write_json
+    from halfcar_opt.optimize.ride_problem import parse_ride_scenarios
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot, choose_folder
 
+    if args.out_law is None:
+        folder, note = choose_folder(None, "optimize_damper", args.overwrite)
+        out_law = folder / "optimal_damper.toml"
+    else:
+        out_law, note = check_file(args.out_law, args.overwrite, "--out-law"), ""
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
+    if note:
+        print(note)
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
+    if args.seed < 0:
+        raise UserError(f"--seed {args.seed}: expected an integer >= 0")
     model = load_model("halfcar")
     p = model.param_defaults
     spec = ride_spec(args)
-    scenarios = parse_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
+    scenarios = parse_ride_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
     kind, _, segments = args.law.partition(":")
     if kind == "polynomial" and not segments:
         family = PolynomialFamily(args.order, _velocity_range(args.range))
@@ -216,7 +196,8 @@ def run_damper(args: argparse.Namespace) -> int:
           f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
-    chain = _chain(model, p, scenarios, spec, design) if args.chain else None
+    chain = consistency_chain(model, p, scenarios, spec, design,
+                              progress=lambda line: print(f"  {line}", file=sys.stderr)) if args.chain else None
     if chain:
         tot = chain["total"]
         print(f"consistency chain (summed J): active {tot['active']:.5g} <= semi-active "
@@ -225,66 +206,34 @@ def run_damper(args: argparse.Namespace) -> int:
               + ("holds" if chain["holds"] else "DOES NOT HOLD"))
     meta = {"objective_sum": design.optimal.total, "scenarios": [s.label for s in scenarios],
             "integrator": "rk4", "dt": scenarios[0].dt, "weighting": spec.weighting}
-    law.save(args.out_law, meta=meta)
-    print(f"wrote {args.out_law}")
-    if args.plot:
+    with atomic_file(out_law) as tmp:
+        law.save(tmp, meta=meta)
+    print(f"wrote {out_law}")
+    if plot:
         v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                      if k.startswith("peak_defl_vel"))
-        plot_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
-                                                       family.velocity_range[1]) * 1.3,
-                  args.plot, "optimal passive law against the paper and best linear laws", v_seen)
-    if args.json:
+        with atomic_file(plot) as tmp:
+            plot_optimal_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
+                                                                   family.velocity_range[1]) * 1.3,
+                              tmp, "optimal passive law against the paper and best linear laws", v_seen)
+        print(f"wrote {plot}")
+    if json_out:
         dense_v = np.linspace(*family.velocity_range, 20001)
         shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
                  else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
-        write_json(args.json, {
-            "objective": objective, "law": kind, **shape,
-            "velocity_range": list(family.velocity_range), "outside": "linear",
-            "best_linear_c": design.best_linear_c,
-            "law_file": str(args.out_law), "integrator": "rk4", "spec": spec.describe(),
-            "scenarios": [s.scenario.describe() | {"objective": s.objective,
-                                                   "paper": pp.objective,
-                                                   "best_linear": ll.objective,
-                                                   "limits_broken": s.violations}
-                          for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
-                                               design.linear.scenarios, strict=True)],
-            "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
-            "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
-            "solve_time_s": design.solve_time, "chain": chain})
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {
+                "objective": objective, "law": kind, **shape,
+                "velocity_range": list(family.velocity_range), "outside": "linear",
+                "best_linear_c": design.best_linear_c,
+                "law_file": str(out_law), "integrator": "rk4", "spec": spec.describe(),
+                "scenarios": [s.scenario.describe() | {"objective": s.objective,
+                                                       "paper": pp.objective,
+                                                       "best_linear": ll.objective,
+                                                       "limits_broken": s.violations}
+                              for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
+                                                   design.linear.scenarios, strict=True)],
+                "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
+                "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
+                "solve_time_s": design.solve_time, "chain": chain})
     return 0
-
-
-def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:
-    """Semi-active (warm-started from the optimal law) then active optima per scenario."""
-    from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
-    from halfcar_opt.optimize.ride_problem import scenario_data
-
-    built: dict[tuple, ForceOptimizer] = {}
-
-    def optimizer(sc: Any, mode: str) -> ForceOptimizer:
-        key = (sc.n_steps, sc.dt, mode)
-        if key not in built:
-            built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
-        return built[key]
-
-    per: list[dict[str, Any]] = []
-    for sc in scenarios:
-        d = scenario_data(model, p, sc)
-        semi_opt = optimizer(sc, "semi-active")
-        warm = semi_opt.warm_start(d, design.optimal.law)
-        semi = semi_opt.solve(d, warm)
-        act = optimizer(sc, "active").solve(
-            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
-        per.append({"scenario": sc.label, "active": act.objective, "semi-active": semi.objective,
-                    "optimal_passive": warm.law_objective,
-                    "optimal_passive_replayed": warm.objective,
-                    "active_status": act.status, "semi-active_status": semi.status})
-        print(f"  chain {sc.label}: active {act.objective:.5g} <= semi-active {semi.objective:.5g}"
-              f" <= optimal passive {warm.law_objective:.5g}", file=sys.stderr)
-    total = {"active": sum(r["active"] for r in per),
-             "semi-active": sum(r["semi-active"] for r in per),
-             "optimal_passive": sum(r["optimal_passive"] for r in per),
-             "paper": design.paper.total, "best_linear": design.linear.total}
-    holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
-        <= min(total["paper"], total["best_linear"])
-    return {"per_scenario": per, "total": total, "holds": bool(holds)}

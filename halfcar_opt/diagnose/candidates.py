@@ -1,4 +1,4 @@
-"""The catalogue of left-out physics (CONVENTIONS §3) as augmentations of a spec.
+"""The catalogue of left-out physics (docs/conventions.md §3) as augmentations of a spec.
 
 Each candidate takes the *baseline* spec data (damper ports already closed with a fitted law, see
 :func:`baseline_spec`) and a :class:`Context` (baseline fit values, deflection statistics of its
@@ -425,7 +425,7 @@ class TruthSwitch:
 
 @dataclass(frozen=True)
 class Effect:
-    """One word of CONVENTIONS §3 as a diagnosis candidate.
+    """One word of docs/conventions.md §3 as a diagnosis candidate.
 
     ``acts_on``: element type it augments (None: the whole model or the sensors); ``build``:
     baseline spec data + :class:`Context` -> :class:`Augmentation`; ``evidence``: residual

@@ -41,7 +41,7 @@ FALLBACK_EXCESS = 0.5
 
 @dataclass
 class Verdict:
-    """The decision: one word of CONVENTIONS §3, a sentence, the fitted parameters."""
+    """The decision: one word of docs/conventions.md §3, a sentence, the fitted parameters."""
 
     effect: str
     summary: str
@@ -92,7 +92,7 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
     """The verdict after the sparse regression ``found`` (and the nonlinear ``refit`` of its terms).
 
     The formula is reported when its refit passes the same validation test as a named candidate;
-    the verdict word is then the §3 word of its leading term, or ``other`` (CONVENTIONS §3:
+    the verdict word is then the §3 word of its leading term, or ``other`` (docs/conventions.md §3:
     physics outside the list, the formula reported with it) when no named effect has that form.
     """
     info = {"method": "sindy (STLSQ on output sensitivities)", "formula": None, "terms": [],
@@ -117,7 +117,7 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
     named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
-             "no effect of CONVENTIONS §3 has this form, so the verdict word is 'other': the "
+             "no effect of docs/conventions.md §3 has this form, so the verdict word is 'other': the "
              "residual is not noise, read the formula")
     summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
                f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "

@@ -19,7 +19,7 @@ import numpy as np
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import REGISTRY, VERDICT_WORDS
 from halfcar_opt.diagnose.report import report_problems
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 @dataclass
@@ -32,7 +32,7 @@ class Case:
 
 
 def cases(rng: np.random.Generator, energy: float) -> list[Case]:
-    """One record per class of CONVENTIONS §3: ``none``, ``parameter_error`` and every candidate
+    """One record per class of docs/conventions.md §3: ``none``, ``parameter_error`` and every candidate
     effect of the registry, switched on in the truth simulator by its entry's truth switch
     (effects sized to change the global fit modestly).
 
@@ -137,12 +137,8 @@ def format_summary(summary: dict) -> str:
 
 
 def _plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> None:
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 7))
+    fig, ax = subplots(figsize=(8, 7))
     ax.imshow(matrix, cmap="Blues")
     ax.set_xticks(range(len(labels)), labels, rotation=70, ha="right", fontsize=8)
     ax.set_yticks(range(len(labels)), labels, fontsize=8)

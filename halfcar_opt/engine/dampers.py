@@ -1,6 +1,6 @@
 """Damper force-velocity laws F(v): linear, polynomial and piecewise-linear table.
 
-Conventions (shared/CONVENTIONS.md §1): ``v`` is the suspension deflection velocity
+Conventions (docs/conventions.md §1): ``v`` is the suspension deflection velocity
 [m/s], compression positive; ``F`` is the damper force [N], ``F > 0`` for ``v > 0``.
 
 Every law has a valid velocity range and an explicit rule for outside it:
@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeGuard
 
 import casadi as ca
 import numpy as np
@@ -56,6 +56,7 @@ def polynomial_force(v: Any, coefficients: Any, lib: Any = np) -> Any:
     numbers or casadi symbols, or a casadi SX/MX vector (symbolic coefficients).
     ``lib`` is ``numpy`` (``v`` becomes a float array) or ``casadi`` (``v`` may be SX/MX).
     """
+    terms: list[Any]
     if lib is np:
         v = np.asarray(v, dtype=float)
         terms = [float(c) for c in coefficients]
@@ -371,7 +372,7 @@ _REQUIRED = {"linear": ("c",), "polynomial": ("coefficients", "velocity_range"),
              "table": ("velocity", "force")}
 
 
-def _is_number(x: Any) -> bool:
+def _is_number(x: Any) -> TypeGuard[float]:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
@@ -461,6 +462,9 @@ def read_law_file(path: str | Path) -> DamperLaw:
         raise UserError(f"{path}: cannot read damper law file ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason}); a damper "
+                        "law file is TOML text") from None
     for key in doc:
         if key not in ("damper", "meta"):
             raise UserError(f"{path}: top-level key '{key}' is not known; expected a "
