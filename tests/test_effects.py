@@ -120,3 +120,46 @@ def test_every_truth_switch_changes_the_simulated_record():
                           np.random.default_rng(0))
         change = max(np.max(np.abs(meas[c] - base_meas[c])) / pt.NOISE[c] for c in pt.CHANNELS)
         assert change > 3, f"{name}: the truth switch changes no channel beyond 3 noise levels"
+
+
+def test_recipe_new_diagnosis_effect(monkeypatch, base):
+    """docs/architecture.md, "New diagnosis effect", followed with a throwaway dead-band damper."""
+    import argparse
+
+    from halfcar_opt.commands import diagnose as cmd
+    from halfcar_opt.diagnose.fitting import FreeParam
+    from halfcar_opt.diagnose.specedit import add_parameter, clone
+    from halfcar_opt.errors import UserError
+
+    def dead_band(base_data, ctx):  # step 1: the builder
+        data, free, where = clone(base_data), [], []
+        for e in two_point_elements(base_data, "damper"):
+            add_parameter(data, f"vb_{e}", 0.01, "m/s", f"dead band of {e}")
+            cands.add_parallel(data, e, f"band_{e}", f"-c_{e}*(v - max(v - vb_{e}, 0) - min(v + vb_{e}, 0))")
+            free.append(FreeParam(f"vb_{e}", 0.01, 0.01, 0.0, 1.0))
+            where.append(e)
+        return cands.Augmentation("free_play", data, free, where=where)
+
+    # step 3 for a throwaway: an existing truth parameter stands in for hand-written physics
+    entry = cands.Effect("free_play", "damper", dead_band, cands._eta("sign_v_", "steps with"),  # steps 2, 4
+                         lambda nom, E: cands.TruthSwitch({"Fc": 20.0}, recover=("vb_damper_front", 0.0)))
+    monkeypatch.setitem(cands.REGISTRY, "free_play", entry)
+    monkeypatch.setattr(cands, "EFFECTS", (*cands.EFFECTS, "free_play"))
+    monkeypatch.setattr(cands, "UNBUILT_WORDS", ("other",))
+    # step 5: the registry tests accept it
+    test_registry_covers_the_vocabulary_and_every_entry_is_complete(base)
+    test_each_entry_builds_an_augmentation_at_its_elements(base)
+    aug = entry.build(base, _context(base))
+    assert aug.where == ["damper_front", "damper_rear"]
+    ev = evidence("free_play", _analysis(base, "sign_v_damper_front"), aug.where)
+    assert "sign of the deflection rate of damper_front" in ev["signature"]
+    # the command line and prove read the registry
+    parser = argparse.ArgumentParser()
+    cmd.register(parser.add_subparsers())
+    args = parser.parse_args(["diagnose", "missing.csv", "--spec", "halfcar", "--effects", "free_play"])
+    with pytest.raises(UserError, match=r"missing\.csv"):  # past the --effects check, at reading the file
+        args.func(args)
+    args.effects = "free_plays"
+    with pytest.raises(UserError, match=r"--effects: unknown effect\(s\) \['free_plays'\].*free_play"):
+        args.func(args)
+    assert "free_play" in {c.name for c in prove.cases(np.random.default_rng(0), 1.0)}

@@ -65,6 +65,10 @@ def run(args: argparse.Namespace) -> int:
 
     json_out = check_file(args.json, args.overwrite, "--json")
     report_dir = check_folder(args.report, args.overwrite, "--report") if args.report is not None else None
+    effects = _list(args.effects)
+    bad = [e for e in effects or [] if e not in EFFECTS]
+    if bad:
+        raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
@@ -73,10 +77,6 @@ def run(args: argparse.Namespace) -> int:
         rec.channels[name] = rec.channels[name] - rec.channels[name].mean()
     if args.window:
         rec = rec.window(*parse_window(args.window))
-    effects = _list(args.effects)
-    bad = [e for e in effects or [] if e not in EFFECTS]
-    if bad:
-        raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
     try:
         d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
                      est_window=parse_window(args.est) if args.est else None,
