@@ -241,7 +241,7 @@ def test_non_convergence_reports_best_point_and_exit_code_2(osc_csv: Path, monke
     assert "NOT CONVERGED" in capsys.readouterr().out
     if "halfcar_opt.commands.fit" not in cli.COMMAND_MODULES:
         monkeypatch.setattr(cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"])
-    assert cli.main(argv) == 2
+    assert cli.main([*argv, "--force"]) == 2  # the JSON of the first run exists
     assert "iteration limit (2)" in capsys.readouterr().err
 
 

@@ -86,7 +86,7 @@ def run_damper(args: argparse.Namespace) -> int:
     """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
     import numpy as np
 
-    from halfcar_opt.errors import UserError
+    from halfcar_opt.errors import UserError, numerical_warnings
     from halfcar_opt.fit import damper_report as report
     from halfcar_opt.fit.damper import cycle_peaks, fit_damper, load_bench, validate
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
@@ -105,9 +105,11 @@ def run_damper(args: argparse.Namespace) -> int:
     bench = load_bench(args.file, time=args.time, fs=args.fs, **options)
     series = bench if bench.is_series else None
     fit_data = cycle_peaks(bench) if args.cycles else bench
+    numerics: list[str] = []
     try:
-        result = fit_damper(fit_data, order=args.order, constraint=args.constraint, series=series,
-                            bouc_wen=not args.no_dynamic)
+        with numerical_warnings(numerics):
+            result = fit_damper(fit_data, order=args.order, constraint=args.constraint, series=series,
+                                bouc_wen=not args.no_dynamic)
     except np.linalg.LinAlgError as exc:
         raise UserError(f"{args.file}: the least-squares fit failed numerically ({exc}); check the "
                         "columns' units and magnitudes") from None
@@ -117,7 +119,11 @@ def run_damper(args: argparse.Namespace) -> int:
                         f"[{lo:g}, {hi:g}] m/s; nothing written (check the data for outliers)")
     if args.validate:
         other = load_bench(args.validate, time=args.time, fs=args.fs, **options)
-        validate(result, cycle_peaks(other) if args.cycles else other)
+        with numerical_warnings(numerics):
+            validate(result, cycle_peaks(other) if args.cycles else other)
+    if numerics:
+        result.notes.append("numerical warnings during the fit (handled; the reported numbers are "
+                            "finite): " + "; ".join(numerics))
     print(report.format_report(result))
     dynamic = next((m for m in result.models if m.dynamic is not None), None)
     if outs["dynamic"] and dynamic is None:

@@ -503,10 +503,20 @@ def detect_hysteresis(bench: BenchData, order: int, permutations: int = 20) -> H
         loop_area_ratio_null=float(null),
         residual_r2_history=r2_hist,
         history_share_of_variance=share,
-        residual_corr_displacement=float(np.corrcoef(resid, x)[0, 1]),
-        residual_corr_acceleration=float(np.corrcoef(resid, bench.acceleration)[0, 1]),
+        residual_corr_displacement=correlation(resid, x),
+        residual_corr_acceleration=correlation(resid, bench.acceleration),
         cycles=cycles,
     )
+
+
+def correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation of two signals; 0 when either is constant or not finite (no NaN)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return 0.0
+    da, db = a - a.mean(), b - b.mean()
+    den = float(np.sqrt((da @ da) * (db @ db)))
+    return float(da @ db / den) if den > 0 and np.isfinite(den) else 0.0
 
 
 # ----------------------------------------------------------------------------- Bouc-Wen
