@@ -95,7 +95,7 @@ def _height(spec: Spec, name: str) -> sp.Expr:
 
 def _element_kinematics(spec: Spec, kin: _Kinematics, e: Element) -> tuple[sp.Expr, sp.Expr]:
     """(d, v): deflection (compression positive) and its rate, or (z, z') for a point force."""
-    if e.type == "force":
+    if not e.kind.two_point:
         z = _height(spec, e.at)
         return z, kin.dt(z)
     d = _height(spec, e.bottom) - _height(spec, e.top)
@@ -103,7 +103,7 @@ def _element_kinematics(spec: Spec, kin: _Kinematics, e: Element) -> tuple[sp.Ex
 
 
 def _is_conservative(e: Element) -> bool:
-    if e.port or e.force is None or e.type == "force":
+    if e.port or e.force is None or not e.kind.may_store_energy:
         return False
     d = sym("d")
     return sym("v") not in e.force.free_symbols and e.force.is_polynomial(d)
@@ -131,10 +131,9 @@ def derive(spec: Spec) -> Derived:
     for e in spec.elements:
         d, v = _element_kinematics(spec, kin, e)
         force = sym(f"F_{e.name}") if e.port else e.force.subs({local_d: d, local_v: v})
-        if e.type != "force":
-            element_subs[sym(f"d_{e.name}")] = d
-            element_subs[sym(f"v_{e.name}")] = v
-        element_subs[sym(f"F_{e.name}")] = force
+        for prefix, value in zip(("d", "v", "F"), (d, v, force), strict=True):
+            if prefix in e.kind.output_prefixes():
+                element_subs[sym(f"{prefix}_{e.name}")] = value
         if e.port:
             port_kin += [d, v]
         if _is_conservative(e):
@@ -143,9 +142,8 @@ def derive(spec: Spec) -> Derived:
             conservative.append(e.name)
             continue
         # virtual work: two-point elements do -F dd, point forces F dz
-        sign = 1 if e.type == "force" else -1
         for i, qi in enumerate(kin.q):
-            gen_forces[i] += sign * force * sp.diff(d, qi)
+            gen_forces[i] += e.kind.virtual_work_sign * force * sp.diff(d, qi)
 
     lagrangian = kinetic - potential
     eom = sp.Matrix([

@@ -21,10 +21,10 @@ from typing import Any
 import sympy as sp
 
 from derive import SPEC_DIR
+from derive.elements import ELEMENT_TYPES, ElementType, element_type
 from derive.errors import SpecError
 from derive.expressions import FUNCTIONS, ExpressionError, parse_expression
 
-ELEMENT_TYPES = ("spring", "damper", "tyre", "force")
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _C_KEYWORDS = {
     "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum",
@@ -100,6 +100,11 @@ class Element:
     force: sp.Expr | None
     port: bool
     description: str
+
+    @property
+    def kind(self) -> ElementType:
+        """This element's entry in the element-type registry (:mod:`derive.elements`)."""
+        return element_type(self.type)
 
 
 @dataclass(frozen=True)
@@ -426,11 +431,13 @@ class _Reader:
         ns = {**self.namespace("parameter", "input"), **local}
         for ename, value in table.items():
             key = f"elements.{ename}"
-            entry = self.entry(key, value, {"type", "top", "bottom", "at", "force", "port", "description"})
-            etype = entry.get("type")
+            etype = value.get("type") if isinstance(value, dict) else None
             if etype not in ELEMENT_TYPES:
+                self.entry(key, value, {"type"} | {k for t in ELEMENT_TYPES.values() for k in t.keys})
                 raise self.fail(f"{key}.type", f"expected one of {', '.join(ELEMENT_TYPES)}, got {etype!r}")
-            port = entry.get("port", etype == "damper" and "force" not in entry)
+            kind = ELEMENT_TYPES[etype]
+            entry = self.entry(key, value, set(kind.keys))
+            port = entry.get("port", kind.port_by_default and "force" not in entry)
             if not isinstance(port, bool):
                 raise self.fail(f"{key}.port", f"expected true or false, got {port!r}")
             if port and "force" in entry:
@@ -438,20 +445,21 @@ class _Reader:
             if not port and "force" not in entry:
                 raise self.fail(key, "missing 'force' (an expression in d [m] and v [m/s]) or 'port = true'")
             top = bottom = at = None
-            if etype == "force":
-                if "at" not in entry or "top" in entry or "bottom" in entry:
-                    raise self.fail(key, "a 'force' element needs 'at' (the point it pushes up), not top/bottom")
+            if not kind.two_point:
+                if "at" not in entry:
+                    raise self.fail(key, f"a '{etype}' element needs 'at' (the point it pushes up), not top/bottom")
                 at = self.endpoint(f"{key}.at", entry["at"], allow_inputs=False)
             else:
                 for end in ("top", "bottom"):
                     if end not in entry:
-                        raise self.fail(key, f"missing '{end}' (a point, coordinate{', or input' if etype == 'tyre' else ''})")
+                        raise self.fail(key, f"missing '{end}' (a point, coordinate"
+                                        f"{', or input' if kind.bottom_must_be_input else ''})")
                 top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=False)
-                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=etype == "tyre")
+                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=kind.bottom_must_be_input)
                 if top == bottom:
                     raise self.fail(key, f"top and bottom are the same point '{top}'")
-                if etype == "tyre" and self.kinds.get(bottom) != "input":
-                    raise self.fail(f"{key}.bottom", f"a tyre's bottom must be a road input, got '{bottom}'")
+                if kind.bottom_must_be_input and self.kinds.get(bottom) != "input":
+                    raise self.fail(f"{key}.bottom", f"a {etype}'s bottom must be a road input, got '{bottom}'")
             force = self.expr(f"{key}.force", entry["force"], ns) if "force" in entry else None
             self.declare(key, ename, "element")
             out.append(Element(ename, etype, top, bottom, at, force, port,
@@ -466,7 +474,7 @@ class _Reader:
             if self.kinds[q] != "input":
                 ns[f"{q}_ddot"] = sym(f"{q}_ddot")
         for e in elements:
-            for prefix in ("F",) if e.type == "force" else ("d", "v", "F"):
+            for prefix in e.kind.output_prefixes():
                 ns[f"{prefix}_{e.name}"] = sym(f"{prefix}_{e.name}")
         out = []
         for oname, value in self.table("outputs", required=False).items():
