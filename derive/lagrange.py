@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import sympy as sp
 from sympy.polys.matrices import DomainMatrix
 from sympy.polys.matrices.exceptions import DMNonInvertibleMatrixError
@@ -45,6 +46,7 @@ class Derived:
     static_residual: sp.Matrix
     equilibrium: sp.Matrix | None
     conservative: list[str]
+    free: list[str]
 
     @property
     def states(self) -> list[sp.Symbol]:
@@ -154,6 +156,7 @@ def derive(spec: Spec) -> Derived:
     zero_acc = dict.fromkeys(kin.qdd, 0)
     forcing = (-eom.subs(zero_acc)).applyfunc(sp.expand)
     mass_matrix = mass_matrix.applyfunc(sp.expand)
+    _check_mass(spec, kin, mass_matrix)
     if mass_matrix.is_diagonal():
         qdd = sp.Matrix([forcing[i] / mass_matrix[i, i] for i in range(len(kin.q))])
     else:
@@ -163,6 +166,8 @@ def derive(spec: Spec) -> Derived:
     outputs = _outputs(spec, kin, qdd, element_subs)
     static = forcing.subs({**dict.fromkeys(kin.qd, 0), **dict.fromkeys(kin.u, 0),
                            **dict.fromkeys(kin.ud, 0), **dict.fromkeys(ports, 0)})
+    free = _free_coordinates(spec, kin, static)
+    static, equilibrium = _rest(spec, kin, static, free)
     used_inputs = _used_inputs(kin, [rhs, outputs, sp.Matrix(port_kin)])
     return Derived(
         spec=spec,
@@ -181,8 +186,9 @@ def derive(spec: Spec) -> Derived:
         port_kinematics=sp.Matrix(port_kin),
         outputs=outputs,
         static_residual=static,
-        equilibrium=_linear_equilibrium(static, kin.q),
+        equilibrium=equilibrium,
         conservative=conservative,
+        free=[q.name for q, f in zip(kin.q, free, strict=True) if f],
     )
 
 
@@ -204,6 +210,88 @@ def _used_inputs(kin: _Kinematics, exprs: list[sp.Matrix]) -> list[sp.Symbol]:
     for m in exprs:
         free |= m.free_symbols
     return [*kin.u, *(ud for ud in kin.ud if ud in free)]
+
+
+def _numeric(spec: Spec, m: sp.Matrix, kin: _Kinematics) -> np.ndarray:
+    """``m`` at the default parameters and q = 0 (the structure checks' test point)."""
+    at = {**spec.defaults(), **dict.fromkeys(kin.q, 0)}
+    return np.array(m.subs(at).evalf().tolist(), dtype=complex).real
+
+
+def _null_names(kin: _Kinematics, matrix: np.ndarray, columns: list[int]) -> str | None:
+    """The coordinates a null vector of ``matrix`` moves, or None when it is regular."""
+    if matrix.size == 0:
+        return None
+    _, sv, vt = np.linalg.svd(matrix)
+    if sv[-1] > 1e-9 * max(sv[0], 1e-300):
+        return None
+    vec = vt[-1]
+    moved = [kin.q[columns[i]].name for i in range(len(vec)) if abs(vec[i]) > 1e-6 * np.max(np.abs(vec))]
+    return ", ".join(f"'{n}'" for n in moved)
+
+
+def _check_mass(spec: Spec, kin: _Kinematics, mass_matrix: sp.Matrix) -> None:
+    """A singular mass matrix (a motion that carries no mass or inertia) is a spec error."""
+    moved = _null_names(kin, _numeric(spec, mass_matrix, kin), list(range(len(kin.q))))
+    if moved is not None:
+        first = moved.split(", ")[0].strip("'")
+        raise spec.fail(f"coordinates.{first}",
+                        f"the mass matrix is singular: a motion of coordinate(s) {moved} carries no mass or "
+                        "inertia (at the default parameters, q = 0); give the body that moves with it a mass "
+                        "or rotation inertia, or remove the coordinate")
+
+
+def _free_coordinates(spec: Spec, kin: _Kinematics, static: sp.Matrix) -> list[bool]:
+    """Per coordinate: free (declared so, or no static force depends on it).
+
+    A coordinate nothing holds but gravity pulls is a floating body: an error unless declared free.
+    """
+    jac = static.jacobian(sp.Matrix(kin.q))
+    free = []
+    for i, c in enumerate(spec.coordinates):
+        unheld = all(sp.expand(jac[r, i]) == 0 for r in range(jac.rows))
+        if unheld and not c.free and spec.gravity is not None:
+            pull = sum((b.mass * spec.gravity * sp.diff(b.z, kin.q[i]) for b in spec.bodies), sp.Integer(0))
+            if sp.expand(pull) != 0:
+                raise spec.fail(f"coordinates.{c.name}",
+                                f"coordinate '{c.name}' is held by nothing (no element's force depends on it) "
+                                "and gravity pulls it: a floating body has no rest state. Add an element that "
+                                "holds it, or declare it `free = true` to start it from a given state")
+        free.append(c.free or unheld)
+    return free
+
+
+def _rest(spec: Spec, kin: _Kinematics, static: sp.Matrix,
+          free: list[bool]) -> tuple[sp.Matrix, sp.Matrix | None]:
+    """The rest residual and its closed-form root (None: solve numerically at run time).
+
+    Rows of free coordinates are replaced by the coordinate itself: a free coordinate is held at
+    its reference 0 while the others settle.  A singular static stiffness of the held coordinates
+    (a motion no element resists) is a spec error naming the coordinates.
+    """
+    n = len(kin.q)
+    held = [i for i in range(n) if not free[i]]
+    at_zero = {kin.q[i]: 0 for i in range(n) if free[i]}
+    residual = sp.Matrix([kin.q[i] if free[i] else static[i].subs(at_zero) for i in range(n)])
+    if not held:
+        return residual, sp.zeros(n, 1)
+    sub = residual.extract(held, [0])
+    jac = sub.jacobian(sp.Matrix([kin.q[i] for i in held]))
+    if not any(jac.has(kin.q[i]) for i in held):
+        moved = _null_names(kin, _numeric(spec, jac, kin), held)
+        if moved is not None:
+            first = moved.split(", ")[0].strip("'")
+            raise spec.fail(f"coordinates.{first}",
+                            f"no static equilibrium: a motion of coordinate(s) {moved} is resisted by no "
+                            "element (the static stiffness is singular at the default parameters). Add an "
+                            "element that holds it, or declare one of them `free = true`")
+    solved = _linear_equilibrium(sub, [kin.q[i] for i in held])
+    if solved is None:
+        return residual, None
+    full = sp.zeros(n, 1)
+    for row, i in enumerate(held):
+        full[i] = solved[row]
+    return residual, full
 
 
 def _linear_equilibrium(static: sp.Matrix, q: list[sp.Symbol]) -> sp.Matrix | None:

@@ -53,6 +53,8 @@ class Quantity:
     name: str
     unit: str
     description: str
+    #: a coordinate declared free (no static equilibrium; starts from a given state)
+    free: bool = False
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,11 @@ class Spec:
     elements: list[Element]
     outputs: list[Output]
     symbols: dict[str, sp.Symbol] = field(default_factory=dict)
+    text: str = ""
+
+    def fail(self, key: str, message: str) -> SpecError:
+        """A :class:`SpecError` for a problem the derivation finds, located like the reader's."""
+        return _Reader(self.path, self.text, {}, self.sha256).fail(key, message)
 
     @property
     def ports(self) -> list[Element]:
@@ -303,6 +310,7 @@ class _Reader:
             elements=elements,
             outputs=outputs,
             symbols=dict(self.symbols),
+            text="\n".join(self.lines),
         )
         self.check_coordinates_in_energy(spec)
         return spec
@@ -338,10 +346,13 @@ class _Reader:
         out = []
         for qname, value in table.items():
             key = f"{section}.{qname}"
-            entry = self.entry(key, value, {"unit", "description"})
+            entry = self.entry(key, value, {"unit", "description"} | ({"free"} if section == "coordinates" else set()))
+            free = entry.get("free", False)
+            if not isinstance(free, bool):
+                raise self.fail(f"{key}.free", f"expected true or false, got {free!r}")
             self.declare(key, qname, kind)
             out.append(Quantity(qname, self.string(f"{key}.unit", entry.get("unit"), ""),
-                                self.string(f"{key}.description", entry.get("description"), "")))
+                                self.string(f"{key}.description", entry.get("description"), ""), free))
         if section == "coordinates":
             for q in out:
                 self.declare(f"{section}.{q.name}", f"{q.name}_dot", "coordinate rate")

@@ -42,6 +42,8 @@ class Model:
         self.param_bounds: list[tuple[float, float] | None] = [p[4] for p in module.PARAMETERS]
         self.states: list[str] = list(module.STATES)
         self.coordinates: list[str] = list(module.COORDINATES)
+        #: coordinates with no static equilibrium: held at 0 in rest states, else given by the caller
+        self.free: list[str] = list(module.FREE_COORDINATES)
         self.inputs: list[str] = list(module.INPUTS)
         self.ports: list[str] = list(module.PORTS)
         self.port_types: list[str] = list(module.PORT_TYPES)
@@ -129,6 +131,8 @@ class Model:
         q, u, p = ca.SX.sym("q", self.nq), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
         x = ca.vertcat(q, ca.SX.zeros(self.nq))
         acc = self.casadi_expressions(x, u, ca.SX.zeros(self.nf), p)["rhs"][self.nq:]
+        # a free coordinate has no rest position: hold it at 0 while the others settle
+        acc = ca.vertcat(*(q[i] if n in self.free else acc[i] for i, n in enumerate(self.coordinates)))
         return ca.Function("rest_newton", [q, u, p], [acc, ca.jacobian(acc, q)])
 
     def rest_state(self, p: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -103,6 +103,10 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     if not spec.ports:
         lines.append("(none)")
     lines += ["", "## Static equilibrium under gravity", ""]
+    if derived.free:
+        lines += ["Free coordinates (no element holds them, so they have no static equilibrium; a run "
+                  "starts them from a given state, the equilibrium below holds them at 0): "
+                  + ", ".join(f"${tex_name(n)}$" for n in derived.free) + ".", ""]
     if derived.equilibrium is not None:
         for qi, val in zip(derived.q, derived.equilibrium, strict=True):
             lines += [f"$${tex_name(qi.name)}^* = {_latex(val)}$$", ""]

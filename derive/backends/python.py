@@ -124,6 +124,8 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
         f"STATES = {tuple(s.name for s in x)!r}",
         f"STATE_UNITS = {state_units!r}",
         f"COORDINATES = {tuple(s.name for s in derived.q)!r}",
+        "#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state",
+        f"FREE_COORDINATES = {tuple(derived.free)!r}",
         f"INPUTS = {tuple(s.name for s in u)!r}",
         f"INPUT_UNITS = {tuple(input_units.get(s.name, input_units.get(s.name[:-4], '') + '/s') for s in u)!r}",
         f"PORTS = {tuple(e.name for e in spec.ports)!r}",
@@ -148,7 +150,8 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
                   [("_x", x), ("_u", u), ("_p", p)], list(derived.port_kinematics)),
         _function("energy", "Total mechanical energy T + V [J] (gravity and conservative elements).",
                   [("_x", x), ("_u", u), ("_p", p)], [derived.kinetic + derived.potential]),
-        _function("static_residual", "Generalised static forces at rest, zero inputs and port forces [N or N m].",
+        _function("static_residual", "Generalised static forces at rest, zero inputs and port forces [N or N m]; a free "
+                  "coordinate's row is the coordinate itself (held at 0).",
                   [("_q", derived.q), ("_p", p)], list(derived.static_residual)),
         _function("mass_matrix", "Mass matrix M(q) as a flat row-major list [kg or kg m^2].",
                   [("_q", derived.q), ("_p", p)], list(derived.mass_matrix)),

@@ -27,6 +27,8 @@ PARAMETERS = (
 STATES = ('y_c', 'theta', 'phi', 'y_fl', 'y_fr', 'y_rl', 'y_rr', 'y_c_dot', 'theta_dot', 'phi_dot', 'y_fl_dot', 'y_fr_dot', 'y_rl_dot', 'y_rr_dot')
 STATE_UNITS = ('m', 'rad', 'rad', 'm', 'm', 'm', 'm', 'm/s', 'rad/s', 'rad/s', 'm/s', 'm/s', 'm/s', 'm/s')
 COORDINATES = ('y_c', 'theta', 'phi', 'y_fl', 'y_fr', 'y_rl', 'y_rr')
+#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
+FREE_COORDINATES = ()
 INPUTS = ('road_fl', 'road_fr', 'road_rl', 'road_rr')
 INPUT_UNITS = ('m', 'm', 'm', 'm')
 PORTS = ('damper_fl', 'damper_fr', 'damper_rl', 'damper_rr')
@@ -371,7 +373,7 @@ def energy(_x, _u, _p, fn):
 
 
 def static_residual(_q, _p, fn):
-    """Generalised static forces at rest, zero inputs and port forces [N or N m]."""
+    """Generalised static forces at rest, zero inputs and port forces [N or N m]; a free coordinate's row is the coordinate itself (held at 0)."""
     y_c = _q[0]
     theta = _q[1]
     phi = _q[2]

@@ -25,6 +25,8 @@ PARAMETERS = (
 STATES = ('y_c', 'theta', 'y_f', 'y_r', 'y_c_dot', 'theta_dot', 'y_f_dot', 'y_r_dot')
 STATE_UNITS = ('m', 'rad', 'm', 'm', 'm/s', 'rad/s', 'm/s', 'm/s')
 COORDINATES = ('y_c', 'theta', 'y_f', 'y_r')
+#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
+FREE_COORDINATES = ()
 INPUTS = ('road_front', 'road_rear')
 INPUT_UNITS = ('m', 'm')
 PORTS = ('damper_front', 'damper_rear')
@@ -222,7 +224,7 @@ def energy(_x, _u, _p, fn):
 
 
 def static_residual(_q, _p, fn):
-    """Generalised static forces at rest, zero inputs and port forces [N or N m]."""
+    """Generalised static forces at rest, zero inputs and port forces [N or N m]; a free coordinate's row is the coordinate itself (held at 0)."""
     y_c = _q[0]
     theta = _q[1]
     y_f = _q[2]

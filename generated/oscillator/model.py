@@ -21,6 +21,8 @@ PARAMETERS = (
 STATES = ('y', 'y_dot')
 STATE_UNITS = ('V', 'V/s')
 COORDINATES = ('y',)
+#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
+FREE_COORDINATES = ()
 INPUTS = ('u',)
 INPUT_UNITS = ('V',)
 PORTS = ()
@@ -76,7 +78,7 @@ def energy(_x, _u, _p, fn):
 
 
 def static_residual(_q, _p, fn):
-    """Generalised static forces at rest, zero inputs and port forces [N or N m]."""
+    """Generalised static forces at rest, zero inputs and port forces [N or N m]; a free coordinate's row is the coordinate itself (held at 0)."""
     y = _q[0]
     k = _p[2]
     k3 = _p[3]

@@ -22,6 +22,8 @@ PARAMETERS = (
 STATES = ('y_b', 'y_w', 'y_b_dot', 'y_w_dot')
 STATE_UNITS = ('m', 'm', 'm/s', 'm/s')
 COORDINATES = ('y_b', 'y_w')
+#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
+FREE_COORDINATES = ()
 INPUTS = ('road',)
 INPUT_UNITS = ('m',)
 PORTS = ('damper',)
@@ -131,7 +133,7 @@ def energy(_x, _u, _p, fn):
 
 
 def static_residual(_q, _p, fn):
-    """Generalised static forces at rest, zero inputs and port forces [N or N m]."""
+    """Generalised static forces at rest, zero inputs and port forces [N or N m]; a free coordinate's row is the coordinate itself (held at 0)."""
     y_b = _q[0]
     y_w = _q[1]
     M = _p[0]

@@ -1,0 +1,1 @@
+"""Generated model `friction_stage` from friction_stage.toml: do not edit."""
