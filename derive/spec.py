@@ -463,14 +463,17 @@ class _Reader:
             else:
                 for end in ("top", "bottom"):
                     if end not in entry:
-                        raise self.fail(key, f"missing '{end}' (a point, coordinate"
-                                        f"{', or input' if kind.bottom_must_be_input else ''})")
-                top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=False)
-                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=kind.bottom_must_be_input)
+                        raise self.fail(key, f"missing '{end}' (a point, coordinate, ground or input)")
+                # either end may be a driven point: an input is a prescribed height [m]
+                top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=True)
+                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=True)
                 if top == bottom:
                     raise self.fail(key, f"top and bottom are the same point '{top}'")
                 if kind.bottom_must_be_input and self.kinds.get(bottom) != "input":
                     raise self.fail(f"{key}.bottom", f"a {etype}'s bottom must be a road input, got '{bottom}'")
+                if all(self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)):
+                    raise self.fail(key, f"both ends ('{top}', '{bottom}') are prescribed (inputs or ground): "
+                                    "the element would act on no coordinate")
             force = self.expr(f"{key}.force", entry["force"], ns) if "force" in entry else None
             self.declare(key, ename, "element")
             out.append(Element(ename, etype, top, bottom, at, force, port,

@@ -4,7 +4,8 @@ Both give NumPy values on any time grid and CasADi expressions of a symbolic tim
 adaptive integrator sees the road as a smooth function of time.  Road inputs are matched to
 the model's input names: ``road``/``road_front``/``road_f*`` take w(V t), ``road_rear``/
 ``road_r*`` take w(V t - wheelbase) with wheelbase ``l_1 + l_2`` (or a parameter ``wheelbase``);
-a name ending in ``_dot`` takes the time derivative.  Other inputs are zero.
+a name ending in ``_dot`` takes the time derivative.  Other inputs are zero.  A recording that
+lacks an input's rate ``<input>_dot`` (a driven point's velocity) gets it by differentiation.
 """
 
 from __future__ import annotations
@@ -100,11 +101,19 @@ class RoadExcitation(Excitation):
         return ca.vertcat(*(v + ca.DM.zeros(*row.shape) for v in self._signal(row, speed, p, ca)))
 
 
+def _rates(model: Model, t: np.ndarray, signals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Rates ``<input>_dot`` the model needs and the record lacks, differentiated from ``<input>``
+    (central differences, one-sided at the ends) [unit/s]."""
+    return {n: np.gradient(np.asarray(signals[n[:-4]], dtype=float), np.asarray(t, dtype=float))
+            for n in model.inputs if n.endswith("_dot") and n not in signals and n[:-4] in signals}
+
+
 class SampledExcitation(Excitation):
     """Inputs given as samples (a recording), linearly interpolated, held beyond the ends."""
 
     def __init__(self, model: Model, t: np.ndarray, signals: dict[str, np.ndarray]):
         super().__init__(model)
+        signals = {**_rates(model, t, signals), **signals}
         missing = [n for n in model.inputs if n not in signals]
         if missing:
             raise UserError(f"model '{model.name}' needs input(s) {missing}; the recording has "

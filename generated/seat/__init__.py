@@ -1,0 +1,1 @@
+"""Generated model `seat` from seat.toml: do not edit."""
