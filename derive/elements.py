@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 #: Keys every element entry may use, whatever its type.
-COMMON_KEYS = frozenset({"type", "force", "port", "description"})
+COMMON_KEYS = frozenset({"type", "force", "port", "description", "states"})
 
 
 @dataclass(frozen=True)

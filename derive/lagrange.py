@@ -7,8 +7,9 @@ element by virtual work, then Lagrange's equations
 
     d/dt(dL/dq') - dL/dq = Q,   L = T - V,
 
-put in the form ``M(q) q'' = f(q, q', u, F)``, solved for the explicit first-order system
-``x' = [q'; M^-1 f]``.  Also: outputs with every placeholder substituted, the static
+put in the form ``M(q) q'' = f(q, q', z, u, F)``, solved for the explicit first-order system
+``x' = [q'; M^-1 f; z']`` where ``z`` are the elements' internal states with their own
+first-order equations (a Maxwell mount's force, a Bouc-Wen hysteresis variable).  Also: outputs with every placeholder substituted, the static
 equilibrium under gravity, and the Jacobians that linearise the model about it.
 """
 
@@ -47,11 +48,15 @@ class Derived:
     equilibrium: sp.Matrix | None
     conservative: list[str]
     free: list[str]
+    #: internal states of elements (spec order), their rates and initial values
+    z: list[sp.Symbol]
+    z_rates: sp.Matrix
+    z_initial: sp.Matrix
 
     @property
     def states(self) -> list[sp.Symbol]:
-        """State vector x = [q; q']."""
-        return [*self.q, *self.qd]
+        """State vector x = [q; q'; z] (z: the elements' internal states, in spec order)."""
+        return [*self.q, *self.qd, *self.z]
 
     def jacobians(self) -> dict[str, sp.Matrix]:
         """A = df/dx, B_u = df/du, B_F = df/dF, C = dy/dx, D_u = dy/du, D_F = dy/dF."""
@@ -105,7 +110,7 @@ def _element_kinematics(spec: Spec, kin: _Kinematics, e: Element) -> tuple[sp.Ex
 
 
 def _is_conservative(e: Element) -> bool:
-    if e.port or e.force is None or not e.kind.may_store_energy:
+    if e.port or e.force is None or e.states or not e.kind.may_store_energy:
         return False
     d = sym("d")
     return sym("v") not in e.force.free_symbols and e.force.is_polynomial(d)
@@ -130,9 +135,14 @@ def derive(spec: Spec) -> Derived:
     gen_forces = sp.zeros(len(kin.q), 1)
     port_kin = []
     conservative = []
+    z, z_rates, z_initial = [], [], []
     for e in spec.elements:
         d, v = _element_kinematics(spec, kin, e)
         force = sym(f"F_{e.name}") if e.port else e.force.subs({local_d: d, local_v: v})
+        for st in e.states:
+            z.append(sym(st.name))
+            z_rates.append(st.rate.subs({local_d: d, local_v: v}))
+            z_initial.append(st.initial)
         for prefix, value in zip(("d", "v", "F"), (d, v, force), strict=True):
             if prefix in e.kind.output_prefixes():
                 element_subs[sym(f"{prefix}_{e.name}")] = value
@@ -161,11 +171,12 @@ def derive(spec: Spec) -> Derived:
         qdd = sp.Matrix([forcing[i] / mass_matrix[i, i] for i in range(len(kin.q))])
     else:
         qdd = mass_matrix.LUsolve(forcing)
-    rhs = sp.Matrix([*kin.qd, *qdd])
+    rhs = sp.Matrix([*kin.qd, *qdd, *z_rates])
 
     outputs = _outputs(spec, kin, qdd, element_subs)
     static = forcing.subs({**dict.fromkeys(kin.qd, 0), **dict.fromkeys(kin.u, 0),
-                           **dict.fromkeys(kin.ud, 0), **dict.fromkeys(ports, 0)})
+                           **dict.fromkeys(kin.ud, 0), **dict.fromkeys(ports, 0),
+                           **dict(zip(z, z_initial, strict=True))})
     free = _free_coordinates(spec, kin, static)
     static, equilibrium = _rest(spec, kin, static, free)
     used_inputs = _used_inputs(kin, [rhs, outputs, sp.Matrix(port_kin)])
@@ -189,6 +200,9 @@ def derive(spec: Spec) -> Derived:
         equilibrium=equilibrium,
         conservative=conservative,
         free=[q.name for q, f in zip(kin.q, free, strict=True) if f],
+        z=z,
+        z_rates=sp.Matrix(len(z), 1, z_rates),
+        z_initial=sp.Matrix(len(z), 1, z_initial),
     )
 
 

@@ -85,6 +85,23 @@ class Body:
 
 
 @dataclass(frozen=True)
+class InternalState:
+    """A first-order state declared by an element: ``name' = rate`` from ``initial``.
+
+    ``name`` is the global name ``<element>_<local>`` (in the state vector and outputs); inside its
+    element's ``force`` and ``rate`` expressions it is ``local``.  ``rate`` and ``initial`` are
+    already expressed in global symbols (``rate`` in d, v of the element: see the derivation).
+    """
+
+    name: str
+    local: str
+    rate: sp.Expr
+    initial: sp.Expr
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
 class Element:
     """A force element.
 
@@ -102,6 +119,7 @@ class Element:
     force: sp.Expr | None
     port: bool
     description: str
+    states: tuple[InternalState, ...] = ()
 
     @property
     def kind(self) -> ElementType:
@@ -474,14 +492,48 @@ class _Reader:
                 if all(self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)):
                     raise self.fail(key, f"both ends ('{top}', '{bottom}') are prescribed (inputs or ground): "
                                     "the element would act on no coordinate")
-            force = self.expr(f"{key}.force", entry["force"], ns) if "force" in entry else None
+            states, local_states = self.read_states(key, ename, entry.get("states"), ns, port)
+            force = self.expr(f"{key}.force", entry["force"], {**ns, **local_states}) if "force" in entry else None
             self.declare(key, ename, "element")
             out.append(Element(ename, etype, top, bottom, at, force, port,
-                               self.string(f"{key}.description", entry.get("description"), "")))
+                               self.string(f"{key}.description", entry.get("description"), ""), states))
         return out
 
+    def read_states(self, key: str, element: str, table: Any, ns: dict[str, sp.Expr],
+                    port: bool) -> tuple[tuple[InternalState, ...], dict[str, sp.Expr]]:
+        """An element's ``states`` table: local name -> { rate, initial, unit, description }."""
+        if table is None:
+            return (), {}
+        key = f"{key}.states"
+        if not isinstance(table, dict) or not table:
+            raise self.fail(key, "expected a table of states such as { F = { rate = \"k*(v - F/c)\", unit = \"N\" } }")
+        if port:
+            raise self.fail(key, "a port element's force is chosen at run time: internal states belong to "
+                            "elements with a 'force' law")
+        local = {}
+        for sname in table:
+            if not isinstance(sname, str) or not _NAME.match(sname) or sname in ("d", "v") or sname in ns:
+                raise self.fail(f"{key}.{sname}", f"state name '{sname}' must be a name that is not 'd', 'v', "
+                                "a parameter or an input")
+            local[sname] = self.declare(f"{key}.{sname}", f"{element}_{sname}", "internal state")
+        states = []
+        scope = {**ns, **local}
+        params = self.namespace("parameter")
+        for sname, value in table.items():
+            skey = f"{key}.{sname}"
+            entry = self.entry(skey, value, {"rate", "initial", "unit", "description"})
+            if "rate" not in entry:
+                raise self.fail(skey, "missing 'rate' (the state's time derivative: an expression in d, v, "
+                                "parameters, inputs and the element's states)")
+            states.append(InternalState(
+                local[sname].name, sname, self.expr(f"{skey}.rate", entry["rate"], scope),
+                self.expr(f"{skey}.initial", entry.get("initial", 0), params),
+                self.string(f"{skey}.unit", entry.get("unit"), ""),
+                self.string(f"{skey}.description", entry.get("description"), "")))
+        return tuple(states), local
+
     def read_outputs(self, elements: list[Element]) -> list[Output]:
-        ns = dict(self.namespace("parameter", "coordinate", "input", "coordinate rate"))
+        ns = dict(self.namespace("parameter", "coordinate", "input", "coordinate rate", "internal state"))
         ns.update(self.point_exprs)
         for q in (n for n, k in self.kinds.items() if k in ("coordinate", "point", "input")):
             ns[f"{q}_dot"] = sym(f"{q}_dot")

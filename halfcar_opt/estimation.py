@@ -356,7 +356,7 @@ def _offset_function(model, channels: list[int], free: list[int]) -> ca.Function
             qs, ps = ca.MX.sym("q", model.nq), ca.MX.sym("p", model.np)
             g = ca.Function("static", [qs, ps], [ca.vertcat(*model.module.static_residual(qs, ps, ca))])
             q = ca.rootfinder("equilibrium", "newton", g)(ca.DM.zeros(model.nq), p)
-        x_eq = ca.vertcat(q, ca.MX.zeros(model.nq))
+        x_eq = model.state_at_rest(q, p)
         F0, u0 = ca.MX.zeros(model.nf), ca.MX.zeros(model.nu)
         y_eq = model.casadi_expressions(x_eq, u0, F0, p)["outputs"][channels]
         off = y_eq * ca.DM(mask)

@@ -268,7 +268,7 @@ class Simulator:
         Road inputs are expressions of ``p`` (the wheelbase moves the rear road).
         """
         m = self.model
-        x0 = ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq)) \
+        x0 = m.state_at_rest(ca.vertcat(*m.module.equilibrium(p, ca)), p) \
             if m.module.EQUILIBRIUM_CLOSED_FORM else ca.DM(m.x_equilibrium(p_value))
         if self.method in ("cvodes", "rk"):
             X = ca.horzcat(x0, self._cvodes(x0=x0, p=ca.vertcat(p, speed))["xf"])

@@ -50,7 +50,9 @@ class Model:
         self.outputs: list[str] = [o[0] for o in module.OUTPUTS]
         self.output_units: list[str] = [o[1] for o in module.OUTPUTS]
         self.from_equilibrium = np.array([o[3] for o in module.OUTPUTS], dtype=bool)
-        self.nq, self.nx = len(self.coordinates), len(self.states)
+        #: elements' internal states, after [q; q'] in the state vector
+        self.internal: list[str] = list(module.INTERNAL_STATES)
+        self.nq, self.nx, self.nz = len(self.coordinates), len(self.states), len(self.internal)
         self.nu, self.nf = len(self.inputs), len(self.ports)
         self.np, self.ny = len(self.param_names), len(self.outputs)
 
@@ -129,7 +131,7 @@ class Model:
     @cached_property
     def _rest_newton(self) -> ca.Function:
         q, u, p = ca.SX.sym("q", self.nq), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
-        x = ca.vertcat(q, ca.SX.zeros(self.nq))
+        x = self.state_at_rest(q, p)
         acc = self.casadi_expressions(x, u, ca.SX.zeros(self.nf), p)["rhs"][self.nq:]
         # a free coordinate has no rest position: hold it at 0 while the others settle
         acc = ca.vertcat(*(q[i] if n in self.free else acc[i] for i, n in enumerate(self.coordinates)))
@@ -142,11 +144,19 @@ class Model:
         """
         u = np.array(u, dtype=float)
         u[[i for i, n in enumerate(self.inputs) if n.endswith("_dot")]] = 0.0
-        return np.concatenate([self._newton_rest(p, u, self.equilibrium(p)), np.zeros(self.nq)])
+        return self.state_at_rest(self._newton_rest(p, u, self.equilibrium(p)), p)
 
     def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
         """Full state at rest at static equilibrium."""
-        return np.concatenate([self.equilibrium(p), np.zeros(self.nq)])
+        return self.state_at_rest(self.equilibrium(p), p)
+
+    def state_at_rest(self, q, p):
+        """State ``[q; 0; z0(p)]`` at rest at coordinates ``q``, internal states at their initial
+        values; NumPy arrays in, NumPy out, or CasADi expressions in and out."""
+        if isinstance(q, np.ndarray):
+            z0 = np.array(self.module.internal_initial(p, np), dtype=float).reshape(self.nz)
+            return np.concatenate([q, np.zeros(self.nq), z0])
+        return ca.vertcat(q, type(q).zeros(self.nq), *self.module.internal_initial(p, ca))
 
     def output_offset(self, p: np.ndarray) -> np.ndarray:
         """Output values at static equilibrium (zero where the output is reported absolute)."""

@@ -282,3 +282,28 @@ def test_command_writes_the_files_and_rejects_bad_input(tmp_path, capsys):
         args = _cli(["--spec", "quartercar", "--out", str(tmp_path / "x"), *argv])
         with pytest.raises(UserError, match=message):
             export_command.run(args)
+
+
+@needs_cc
+@pytest.mark.parametrize("spec,make_signals", [
+    ("quartercar_maxwell_boucwen", lambda t: {
+        "road": 0.03 * np.exp(-((t - 0.5) / 0.08) ** 2) + 0.005 * np.sin(2 * np.pi * 4 * t),
+        "u_V": np.clip(np.sin(2 * np.pi * t), 0, None)}),
+    ("friction_stage", lambda t: {"u": 0.3 * np.sin(2 * np.pi * 0.7 * t) + 0.1 * np.sin(2 * np.pi * 5 * t)}),
+    ("damper_rig", lambda t: {"stroke": 0.01 * np.sin(2 * np.pi * 3 * t),
+                              "stroke_dot": 0.02 * np.pi * 3 * np.cos(2 * np.pi * 3 * t)}),
+], ids=["internal-states", "free-coordinate", "driven-point"])
+def test_stateful_free_and_driven_specs_match_python_and_are_sanitizer_clean(spec, make_signals, tmp_path):
+    """Internal states (Maxwell mount, Bouc-Wen MR damper with a coil voltage), a free coordinate
+    (springless stage) and a driven point (damper rig): the C is Python's to 1e-9, ASan/UBSan clean."""
+    export_c(spec, "linear", tmp_path)
+    t = np.arange(0.0, 1.5 + 5e-4, 1e-3)
+    signals = make_signals(t)
+    write_inputs(tmp_path / "in.csv", t, signals)
+    ref = python_rk4(spec, load_law("linear"), t, signals)
+    for flags, name in ((STRICT, "example"), (SANITIZE, "example_asan")):
+        exe = build(tmp_path, spec, flags, name)
+        result = run_example(exe, tmp_path / "in.csv", tmp_path / f"out_{name}.csv")
+        assert result.returncode == 0, result.stderr
+        assert "Sanitizer" not in result.stderr and "runtime error" not in result.stderr, result.stderr
+        assert_same_channels(tmp_path / f"out_{name}.csv", ref)

@@ -48,7 +48,8 @@ def _natural_frequencies(derived: Derived) -> list[float]:
         return []
     q_eq = derived.equilibrium.subs(defaults)
     at = {**dict(zip(derived.q, q_eq, strict=True)), **dict.fromkeys(derived.qd, 0),
-          **dict.fromkeys(derived.inputs, 0), **dict.fromkeys(derived.ports, 0)}
+          **dict.fromkeys(derived.inputs, 0), **dict.fromkeys(derived.ports, 0),
+          **dict(zip(derived.z, derived.z_initial, strict=True))}
     stiffness = -derived.forcing.jacobian(sp.Matrix(derived.q)).subs(at).subs(defaults)
     mass = derived.mass_matrix.subs(at).subs(defaults)
     k = np.array(stiffness.tolist(), dtype=float)
@@ -95,6 +96,13 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
             lines += [f"$${_latex(m[i, i])}\\,{acc} = {_latex(derived.forcing[i])}$$", ""]
     else:
         lines += [f"$$M = {_latex(m)}$$", "", f"$$f = {_latex(derived.forcing)}$$", ""]
+    if derived.z:
+        lines += ["## Internal states of elements", "",
+                  "First-order states declared by elements, after $[q; \\dot q]$ in the state vector "
+                  "(rates with the element's $d$, $v$ substituted):", ""]
+        for zi, rate, z0 in zip(derived.z, derived.z_rates, derived.z_initial, strict=True):
+            lines += [f"$$\\dot{{{tex_name(zi.name)}}} = {_latex(rate)}, \\quad "
+                      f"{tex_name(zi.name)}(0) = {_latex(z0)}$$", ""]
     lines += ["## Port elements (force chosen at run time)", ""]
     for i, e in enumerate(spec.ports):
         d, v = derived.port_kinematics[2 * i], derived.port_kinematics[2 * i + 1]

@@ -97,8 +97,9 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     args_xufp = [("_x", x), ("_u", u), ("_F", f), ("_p", p)]
     parameters = tuple((q.name, q.value, q.unit, q.description, q.bounds) for q in spec.parameters)
     outputs = tuple((o.name, o.unit, o.description, o.from_equilibrium) for o in spec.outputs)
+    internal = [st for e in spec.elements for st in e.states]
     state_units = tuple(c.unit for c in spec.coordinates) + tuple(
-        f"{c.unit}/s" if c.unit else "1/s" for c in spec.coordinates)
+        f"{c.unit}/s" if c.unit else "1/s" for c in spec.coordinates) + tuple(st.unit for st in internal)
     input_units = {i.name: i.unit for i in spec.inputs}
     port_kin_names = []
     for e in spec.ports:
@@ -126,6 +127,8 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
         f"COORDINATES = {tuple(s.name for s in derived.q)!r}",
         "#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state",
         f"FREE_COORDINATES = {tuple(derived.free)!r}",
+        "#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)",
+        f"INTERNAL_STATES = {tuple(s.name for s in derived.z)!r}",
         f"INPUTS = {tuple(s.name for s in u)!r}",
         f"INPUT_UNITS = {tuple(input_units.get(s.name, input_units.get(s.name[:-4], '') + '/s') for s in u)!r}",
         f"PORTS = {tuple(e.name for e in spec.ports)!r}",
@@ -150,6 +153,8 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
                   [("_x", x), ("_u", u), ("_p", p)], list(derived.port_kinematics)),
         _function("energy", "Total mechanical energy T + V [J] (gravity and conservative elements).",
                   [("_x", x), ("_u", u), ("_p", p)], [derived.kinetic + derived.potential]),
+        _function("internal_initial", "Initial values of the internal states (also their values at rest).",
+                  [("_p", p)], list(derived.z_initial)),
         _function("static_residual", "Generalised static forces at rest, zero inputs and port forces [N or N m]; a free "
                   "coordinate's row is the coordinate itself (held at 0).",
                   [("_q", derived.q), ("_p", p)], list(derived.static_residual)),

@@ -51,6 +51,12 @@ void damper_rig_energy(const double *_x, const double *_u, const double *_p, dou
     _e[0] = (1.0/2.0)*k_r*y_t*y_t + (1.0/2.0)*m_t*y_t_dot*y_t_dot;
 }
 
+void damper_rig_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void damper_rig_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double y_t = _q[0];

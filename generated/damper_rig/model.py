@@ -21,6 +21,8 @@ STATE_UNITS = ('m', 'm/s')
 COORDINATES = ('y_t',)
 #: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
 FREE_COORDINATES = ()
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
 INPUTS = ('stroke', 'stroke_dot')
 INPUT_UNITS = ('m', 'm/s')
 PORTS = ('damper',)
@@ -88,6 +90,12 @@ def energy(_x, _u, _p, fn):
     k_r = _p[1]
     return [
         ((1/2))*k_r*y_t**2 + ((1/2))*m_t*y_t_dot**2,
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
     ]
 
 

@@ -52,6 +52,12 @@ void friction_stage_energy(const double *_x, const double *_u, const double *_p,
     _e[0] = (1.0/2.0)*m*x_dot*x_dot;
 }
 
+void friction_stage_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void friction_stage_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double x = _q[0];

@@ -25,6 +25,8 @@ STATE_UNITS = ('m', 'm/s')
 COORDINATES = ('x',)
 #: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
 FREE_COORDINATES = ('x',)
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
 INPUTS = ('u',)
 INPUT_UNITS = ('V',)
 PORTS = ()
@@ -88,6 +90,12 @@ def energy(_x, _u, _p, fn):
     m = _p[0]
     return [
         ((1/2))*m*x_dot**2,
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
     ]
 
 

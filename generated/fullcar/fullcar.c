@@ -282,6 +282,12 @@ void fullcar_energy(const double *_x, const double *_u, const double *_p, double
     _e[0] = (1.0/2.0)*I_x*phi_dot*phi_dot + (1.0/2.0)*I_y*theta_dot*theta_dot + M*g*y_c + (1.0/2.0)*M*y_c_dot*y_c_dot + _c0*y_fl + _c0*y_fr + _c0*y_rl + _c0*y_rr - _c1*y_fl - _c1*y_fr - _c1*y_rl - _c1*y_rr + _c10*_c11 + _c10*_c7 + _c11*_c6 + _c11*_c8 + _c11*_c9 + _c11*road_fl*road_fl + _c11*road_fr*road_fr + _c11*road_rl*road_rl + _c11*road_rr*road_rr - _c12*y_fl + _c12*y_fr - _c12*y_rl + _c12*y_rr + _c13*l_1 - _c13*l_2 - _c14*y_fl - _c14*y_fr + _c15*l_1*l_1 + _c15*l_2*l_2 + _c3*y_rl + _c3*y_rr + _c4*y_fl_dot*y_fl_dot + _c4*y_fr_dot*y_fr_dot + _c4*y_rl_dot*y_rl_dot + _c4*y_rr_dot*y_rr_dot + _c5*y_c*y_c + _c6*_c7 + _c7*_c8 + _c7*_c9 + _c7*b*b*phi*phi - k_t*road_fl*y_fl - k_t*road_fr*y_fr - k_t*road_rl*y_rl - k_t*road_rr*y_rr;
 }
 
+void fullcar_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void fullcar_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double y_c = _q[0];

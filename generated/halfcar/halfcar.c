@@ -156,6 +156,12 @@ void halfcar_energy(const double *_x, const double *_u, const double *_p, double
     _e[0] = (1.0/2.0)*I*theta_dot*theta_dot + M*g*y_c + (1.0/2.0)*M*y_c_dot*y_c_dot + _c0*y_f + _c0*y_r + _c1*_c2 - _c1*_c3 - _c1*y_f - _c1*y_r - _c2*k*y_f + _c3*k*y_r + _c4*y_f_dot*y_f_dot + _c4*y_r_dot*y_r_dot + _c5*_c6 + _c5*_c8 + _c6*_c7 + _c7*_c8 + _c8*road_front*road_front + _c8*road_rear*road_rear + _c9*l_1*l_1 + _c9*l_2*l_2 + k*y_c*y_c - k_t*road_front*y_f - k_t*road_rear*y_r;
 }
 
+void halfcar_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void halfcar_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double y_c = _q[0];

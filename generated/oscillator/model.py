@@ -23,6 +23,8 @@ STATE_UNITS = ('V', 'V/s')
 COORDINATES = ('y',)
 #: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
 FREE_COORDINATES = ()
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
 INPUTS = ('u',)
 INPUT_UNITS = ('V',)
 PORTS = ()
@@ -74,6 +76,12 @@ def energy(_x, _u, _p, fn):
     k3 = _p[3]
     return [
         ((1/2))*k*y**2 + ((1/4))*k3*y**4 + ((1/2))*m*y_dot**2,
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
     ]
 
 

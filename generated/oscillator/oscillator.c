@@ -45,6 +45,12 @@ void oscillator_energy(const double *_x, const double *_u, const double *_p, dou
     _e[0] = (1.0/2.0)*k*y*y + (1.0/4.0)*k3*pow(y, 4) + (1.0/2.0)*m*y_dot*y_dot;
 }
 
+void oscillator_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void oscillator_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double y = _q[0];

@@ -24,6 +24,8 @@ STATE_UNITS = ('m', 'm', 'm/s', 'm/s')
 COORDINATES = ('y_b', 'y_w')
 #: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
 FREE_COORDINATES = ()
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
 INPUTS = ('road',)
 INPUT_UNITS = ('m',)
 PORTS = ('damper',)
@@ -129,6 +131,12 @@ def energy(_x, _u, _p, fn):
     _c2 = ((1/2))*k_t
     return [
         M*g*y_b + ((1/2))*M*y_b_dot**2 + M_w*g*y_w + ((1/2))*M_w*y_w_dot**2 + _c0*_c1 + _c0*y_b**2 + _c1*_c2 + _c2*road**2 - k*y_b*y_w - k_t*road*y_w,
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
     ]
 
 

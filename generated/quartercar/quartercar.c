@@ -82,6 +82,12 @@ void quartercar_energy(const double *_x, const double *_u, const double *_p, dou
     _e[0] = M*g*y_b + (1.0/2.0)*M*y_b_dot*y_b_dot + M_w*g*y_w + (1.0/2.0)*M_w*y_w_dot*y_w_dot + _c0*_c1 + _c0*y_b*y_b + _c1*_c2 + _c2*road*road - k*y_b*y_w - k_t*road*y_w;
 }
 
+void quartercar_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void quartercar_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double y_b = _q[0];

@@ -23,6 +23,8 @@ STATE_UNITS = ('m', 'm/s')
 COORDINATES = ('z',)
 #: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
 FREE_COORDINATES = ()
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
 INPUTS = ('floor', 'floor_dot')
 INPUT_UNITS = ('m', 'm/s')
 PORTS = ()
@@ -93,6 +95,12 @@ def energy(_x, _u, _p, fn):
     _c0 = ((1/2))*k
     return [
         _c0*floor**2 + _c0*z**2 - floor*k*z + g*m*z + ((1/2))*m*z_dot**2,
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
     ]
 
 

@@ -57,6 +57,12 @@ void seat_energy(const double *_x, const double *_u, const double *_p, double *_
     _e[0] = _c0*floor*floor + _c0*z*z - floor*k*z + g*m*z + (1.0/2.0)*m*z_dot*z_dot;
 }
 
+void seat_internal_initial(const double *_p, double *_z0)
+{
+    (void)_p;
+    (void)_z0;
+}
+
 void seat_static_residual(const double *_q, const double *_p, double *_r)
 {
     const double z = _q[0];
