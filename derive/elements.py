@@ -35,6 +35,9 @@ class ElementType:
     bottom_must_be_input: bool = False
     #: a law of the deflection alone, polynomial in it, is stored in V (else virtual work only)
     may_store_energy: bool = True
+    #: a one-sided law (max, min, piecewise) of this type carrying load at rest is worth a warning
+    #: (a bump stop written "from ride height"); not for a tyre, whose contact carries the weight
+    warn_one_sided_load: bool = True
 
     @property
     def keys(self) -> frozenset[str]:
@@ -60,7 +63,7 @@ ELEMENT_TYPES: dict[str, ElementType] = {t.name: t for t in (
     ElementType("damper", "two-point element; without 'force' a port whose law is chosen at run time",
                 two_point=True, port_by_default=True),
     ElementType("tyre", "two-point element from a wheel to a road input (its bottom)", two_point=True,
-                bottom_must_be_input=True),
+                bottom_must_be_input=True, warn_one_sided_load=False),
     ElementType("force", "force F(d, v) pushing point 'at' up (d: its height, v: its rate)",
                 two_point=False, may_store_energy=False),
     ElementType("actuator", "two-point force port (active suspension): its force is chosen at run "

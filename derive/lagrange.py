@@ -52,6 +52,10 @@ class Derived:
     z: list[sp.Symbol]
     z_rates: sp.Matrix
     z_initial: sp.Matrix
+    #: elements with a one-sided law (max, min, piecewise) to check for load at rest, and their
+    #: forces as expressions of x, u, p
+    one_sided: list[str]
+    one_sided_forces: sp.Matrix
 
     @property
     def states(self) -> list[sp.Symbol]:
@@ -136,9 +140,12 @@ def derive(spec: Spec) -> Derived:
     port_kin = []
     conservative = []
     z, z_rates, z_initial = [], [], []
+    one_sided: dict[str, sp.Expr] = {}
     for e in spec.elements:
         d, v = _element_kinematics(spec, kin, e)
         force = sym(f"F_{e.name}") if e.port else e.force.subs({local_d: d, local_v: v})
+        if not e.port and e.kind.warn_one_sided_load and e.force.has(sp.Max, sp.Min, sp.Piecewise, sp.Heaviside):
+            one_sided[e.name] = force
         for st in e.states:
             z.append(sym(st.name))
             z_rates.append(st.rate.subs({local_d: d, local_v: v}))
@@ -203,6 +210,8 @@ def derive(spec: Spec) -> Derived:
         z=z,
         z_rates=sp.Matrix(len(z), 1, z_rates),
         z_initial=sp.Matrix(len(z), 1, z_initial),
+        one_sided=list(one_sided),
+        one_sided_forces=sp.Matrix(len(one_sided), 1, list(one_sided.values())),
     )
 
 

@@ -29,6 +29,10 @@ def cache_dir() -> Path:
     return Path(root)
 
 
+class RestLoadWarning(UserWarning):
+    """A one-sided element carries load at rest (see :meth:`Model.rest_loads`)."""
+
+
 class Model:
     """A generated model with its parameter defaults; arrays are SI, states x = [q; q']."""
 
@@ -158,6 +162,19 @@ class Model:
             return np.concatenate([q, np.zeros(self.nq), z0])
         return ca.vertcat(q, type(q).zeros(self.nq), *self.module.internal_initial(p, ca))
 
+    def rest_loads(self, p: np.ndarray) -> list[str]:
+        """Messages for one-sided elements (max/min/piecewise laws, not tyres) that carry load at rest
+        in static equilibrium under zero inputs: a hint that a stop was written "from ride height"."""
+        if not self.module.ONE_SIDED:
+            return []
+        x = self.x_equilibrium(p)
+        forces = np.array(self.module.one_sided_forces(x, np.zeros(self.nu), p, np), dtype=float).ravel()
+        return [f"model '{self.name}': element '{name}' has a one-sided law and carries {force:.6g} N at rest "
+                "(static equilibrium, zero inputs); its deflection d is measured from the free length "
+                "(every coordinate 0), not from the rest position: if it is meant to be unloaded at rest "
+                "(a bump stop with a gap from ride height), shift its law by the static deflection"
+                for name, force in zip(self.module.ONE_SIDED, forces, strict=True) if abs(force) > 1e-9]
+
     def output_offset(self, p: np.ndarray) -> np.ndarray:
         """Output values at static equilibrium (zero where the output is reported absolute)."""
         y0 = self.outputs_absolute(self.x_equilibrium(p), np.zeros(self.nu), np.zeros(self.nf), p)
@@ -226,6 +243,8 @@ def load_model(spec: str | Path = "halfcar") -> Model:
     key = (str(path), digest)
     if key not in _LOADED:
         _LOADED[key] = Model(_import_generated(path, digest), path)
+        for message in _LOADED[key].rest_loads(_LOADED[key].param_defaults):
+            warnings.warn(message, RestLoadWarning, stacklevel=2)
     return _LOADED[key]
 
 

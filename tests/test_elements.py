@@ -79,3 +79,34 @@ def test_actuator_with_a_force_law_is_refused_as_a_port_with_force(tmp_path):
     text = ACTIVE.replace('bottom = "y2"\n[outputs]', 'bottom = "y2"\nport = true\nforce = "1"\n[outputs]')
     with pytest.raises(SpecError, match="give either 'force' or 'port = true'"):
         load_spec(write(tmp_path, text))
+
+
+QUARTERCAR = Path(__file__).resolve().parents[1] / "derive" / "specs" / "quartercar.toml"
+STOP = '''[elements.stop]
+type = "spring"
+top = "y_b"
+bottom = "y_w"
+force = "k_s*max(d - 0.05, 0)"
+
+[elements.tyre]'''
+
+
+def test_one_sided_element_loaded_at_rest_is_named_with_its_load(tmp_path):
+    """A bump stop written "from ride height" (5 cm gap, but the static deflection is 7.8 cm)."""
+    text = QUARTERCAR.read_text().replace("[elements.tyre]", STOP).replace(
+        "[coordinates]", 'k_s = { value = 1.0e6, unit = "N/m" }\n\n[coordinates]')
+    with pytest.warns(UserWarning, match=r"element 'stop' has a one-sided law and carries ([0-9.]+) N at rest") as rec:
+        model = load_model(write(tmp_path, text))
+    load = float(str(rec[0].message).split("carries ")[1].split(" N")[0])
+    M, k = model.param_defaults[model.param_names.index("M")], model.param_defaults[model.param_names.index("k")]
+    d = (M * 9.81 + 1e6 * 0.05) / (k + 1e6)  # the stop engaged: k d + k_s (d - gap) = M g
+    assert load == pytest.approx(1e6 * (d - 0.05), rel=1e-5)
+    # shifted by the static deflection, the same stop is unloaded at rest: no warning
+    shifted = text.replace("max(d - 0.05, 0)", f"max(d - {float(M * 9.81 / k + 0.05)!r}, 0)")
+    assert not load_model(write(tmp_path, shifted, "shifted.toml")).rest_loads(model.param_defaults)
+
+
+def test_unilateral_tyre_carrying_the_weight_is_not_a_warning(tmp_path):
+    text = QUARTERCAR.read_text().replace('force = "k_t*d"', 'force = "max(k_t*d, 0)"')
+    model = load_model(write(tmp_path, text))
+    assert model.module.ONE_SIDED == () and model.rest_loads(model.param_defaults) == []

@@ -129,6 +129,8 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
         f"FREE_COORDINATES = {tuple(derived.free)!r}",
         "#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)",
         f"INTERNAL_STATES = {tuple(s.name for s in derived.z)!r}",
+        "#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest",
+        f"ONE_SIDED = {tuple(derived.one_sided)!r}",
         f"INPUTS = {tuple(s.name for s in u)!r}",
         f"INPUT_UNITS = {tuple(input_units.get(s.name, input_units.get(s.name[:-4], '') + '/s') for s in u)!r}",
         f"PORTS = {tuple(e.name for e in spec.ports)!r}",
@@ -153,6 +155,8 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
                   [("_x", x), ("_u", u), ("_p", p)], list(derived.port_kinematics)),
         _function("energy", "Total mechanical energy T + V [J] (gravity and conservative elements).",
                   [("_x", x), ("_u", u), ("_p", p)], [derived.kinetic + derived.potential]),
+        _function("one_sided_forces", "Forces [N] of the ONE_SIDED elements.", [("_x", x), ("_u", u), ("_p", p)],
+                  list(derived.one_sided_forces)),
         _function("internal_initial", "Initial values of the internal states (also their values at rest).",
                   [("_p", p)], list(derived.z_initial)),
         _function("static_residual", "Generalised static forces at rest, zero inputs and port forces [N or N m]; a free "

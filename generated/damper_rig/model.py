@@ -23,6 +23,8 @@ COORDINATES = ('y_t',)
 FREE_COORDINATES = ()
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('stroke', 'stroke_dot')
 INPUT_UNITS = ('m', 'm/s')
 PORTS = ('damper',)
@@ -90,6 +92,12 @@ def energy(_x, _u, _p, fn):
     k_r = _p[1]
     return [
         ((1/2))*k_r*y_t**2 + ((1/2))*m_t*y_t_dot**2,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 

@@ -27,6 +27,8 @@ COORDINATES = ('x',)
 FREE_COORDINATES = ('x',)
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('u',)
 INPUT_UNITS = ('V',)
 PORTS = ()
@@ -90,6 +92,12 @@ def energy(_x, _u, _p, fn):
     m = _p[0]
     return [
         ((1/2))*m*x_dot**2,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 

@@ -31,6 +31,8 @@ COORDINATES = ('y_c', 'theta', 'phi', 'y_fl', 'y_fr', 'y_rl', 'y_rr')
 FREE_COORDINATES = ()
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('road_fl', 'road_fr', 'road_rl', 'road_rr')
 INPUT_UNITS = ('m', 'm', 'm', 'm')
 PORTS = ('damper_fl', 'damper_fr', 'damper_rl', 'damper_rr')
@@ -371,6 +373,12 @@ def energy(_x, _u, _p, fn):
     _c15 = k*theta**2
     return [
         ((1/2))*I_x*phi_dot**2 + ((1/2))*I_y*theta_dot**2 + M*g*y_c + ((1/2))*M*y_c_dot**2 + _c0*y_fl + _c0*y_fr + _c0*y_rl + _c0*y_rr - _c1*y_fl - _c1*y_fr - _c1*y_rl - _c1*y_rr + _c10*_c11 + _c10*_c7 + _c11*_c6 + _c11*_c8 + _c11*_c9 + _c11*road_fl**2 + _c11*road_fr**2 + _c11*road_rl**2 + _c11*road_rr**2 - _c12*y_fl + _c12*y_fr - _c12*y_rl + _c12*y_rr + _c13*l_1 - _c13*l_2 - _c14*y_fl - _c14*y_fr + _c15*l_1**2 + _c15*l_2**2 + _c3*y_rl + _c3*y_rr + _c4*y_fl_dot**2 + _c4*y_fr_dot**2 + _c4*y_rl_dot**2 + _c4*y_rr_dot**2 + _c5*y_c**2 + _c6*_c7 + _c7*_c8 + _c7*_c9 + _c7*b**2*phi**2 - k_t*road_fl*y_fl - k_t*road_fr*y_fr - k_t*road_rl*y_rl - k_t*road_rr*y_rr,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 

@@ -29,6 +29,8 @@ COORDINATES = ('y_c', 'theta', 'y_f', 'y_r')
 FREE_COORDINATES = ()
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('road_front', 'road_rear')
 INPUT_UNITS = ('m', 'm')
 PORTS = ('damper_front', 'damper_rear')
@@ -222,6 +224,12 @@ def energy(_x, _u, _p, fn):
     _c9 = _c6*theta**2
     return [
         ((1/2))*I*theta_dot**2 + M*g*y_c + ((1/2))*M*y_c_dot**2 + _c0*y_f + _c0*y_r + _c1*_c2 - _c1*_c3 - _c1*y_f - _c1*y_r - _c2*k*y_f + _c3*k*y_r + _c4*y_f_dot**2 + _c4*y_r_dot**2 + _c5*_c6 + _c5*_c8 + _c6*_c7 + _c7*_c8 + _c8*road_front**2 + _c8*road_rear**2 + _c9*l_1**2 + _c9*l_2**2 + k*y_c**2 - k_t*road_front*y_f - k_t*road_rear*y_r,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 

@@ -25,6 +25,8 @@ COORDINATES = ('y',)
 FREE_COORDINATES = ()
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('u',)
 INPUT_UNITS = ('V',)
 PORTS = ()
@@ -76,6 +78,12 @@ def energy(_x, _u, _p, fn):
     k3 = _p[3]
     return [
         ((1/2))*k*y**2 + ((1/4))*k3*y**4 + ((1/2))*m*y_dot**2,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 

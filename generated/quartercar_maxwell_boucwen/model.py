@@ -35,6 +35,8 @@ COORDINATES = ('y_b', 'y_w')
 FREE_COORDINATES = ()
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ('mount_F', 'mr_z')
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('road', 'u_V')
 INPUT_UNITS = ('m', 'V')
 PORTS = ()
@@ -154,6 +156,12 @@ def energy(_x, _u, _p, fn):
     _c2 = ((1/2))*k_t
     return [
         M*g*y_b + ((1/2))*M*y_b_dot**2 + M_w*g*y_w + ((1/2))*M_w*y_w_dot**2 + _c0*_c1 + _c0*y_b**2 + _c1*_c2 + _c2*road**2 - k*y_b*y_w - k_t*road*y_w,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 

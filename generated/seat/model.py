@@ -25,6 +25,8 @@ COORDINATES = ('z',)
 FREE_COORDINATES = ()
 #: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
 INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('floor', 'floor_dot')
 INPUT_UNITS = ('m', 'm/s')
 PORTS = ()
@@ -95,6 +97,12 @@ def energy(_x, _u, _p, fn):
     _c0 = ((1/2))*k
     return [
         _c0*floor**2 + _c0*z**2 - floor*k*z + g*m*z + ((1/2))*m*z_dot**2,
+    ]
+
+
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
     ]
 
 
