@@ -10,7 +10,7 @@ import pytest
 from derive.elements import ELEMENT_TYPES
 from derive.errors import SpecError
 from derive.spec import load_spec
-from halfcar_opt.model import load_model
+from halfcar_opt.engine.model import load_model
 
 # Two masses, a spring between them and an active actuator (the recipe's example entry).
 ACTIVE = """

@@ -18,12 +18,12 @@ from scipy.signal import butter, lfilter
 from derive.errors import SpecError
 from derive.lagrange import derive
 from derive.spec import load_spec
-from halfcar_opt.estimation import Estimator, FitOptions
-from halfcar_opt.excitation import SampledExcitation
-from halfcar_opt.integrators import Simulator
-from halfcar_opt.model import load_model
-from halfcar_opt.recording import Recording
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.engine.estimation import Estimator, FitOptions
+from halfcar_opt.engine.excitation import SampledExcitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.system import ClosedLoop
 
 STAGE = Path(__file__).resolve().parents[1] / "derive" / "specs" / "friction_stage.toml"
 

@@ -17,10 +17,10 @@ from scipy.integrate import solve_ivp
 
 from derive.errors import SpecError
 from derive.spec import load_spec
-from halfcar_opt.excitation import SampledExcitation
-from halfcar_opt.integrators import Simulator
-from halfcar_opt.model import load_model
-from halfcar_opt.system import ClosedLoop
+from halfcar_opt.engine.excitation import SampledExcitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.system import ClosedLoop
 
 NAME = "quartercar_maxwell_boucwen"
 SPEC = Path(__file__).resolve().parents[1] / "derive" / "specs" / f"{NAME}.toml"
