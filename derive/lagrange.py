@@ -165,17 +165,19 @@ def derive(spec: Spec) -> Derived:
             gen_forces[i] += e.kind.virtual_work_sign * force * sp.diff(d, qi)
 
     lagrangian = kinetic - potential
-    eom = sp.Matrix([
+    n = len(kin.q)
+    eom = sp.Matrix(n, 1, [
         kin.dt(sp.diff(lagrangian, qdi)) - sp.diff(lagrangian, qi) - gen_forces[i]
         for i, (qi, qdi) in enumerate(zip(kin.q, kin.qd, strict=True))
     ])
-    mass_matrix = eom.jacobian(sp.Matrix(kin.qdd))
+    # a bench (no coordinates) has an empty mass matrix: only its elements' internal states move
+    mass_matrix = eom.jacobian(sp.Matrix(kin.qdd)) if n else sp.zeros(0, 0)
     zero_acc = dict.fromkeys(kin.qdd, 0)
     forcing = (-eom.subs(zero_acc)).applyfunc(sp.expand)
     mass_matrix = mass_matrix.applyfunc(sp.expand)
     _check_mass(spec, kin, mass_matrix)
     if mass_matrix.is_diagonal():
-        qdd = sp.Matrix([forcing[i] / mass_matrix[i, i] for i in range(len(kin.q))])
+        qdd = sp.Matrix(n, 1, [forcing[i] / mass_matrix[i, i] for i in range(n)])
     else:
         qdd = mass_matrix.LUsolve(forcing)
     rhs = sp.Matrix([*kin.qd, *qdd, *z_rates])
@@ -269,6 +271,8 @@ def _free_coordinates(spec: Spec, kin: _Kinematics, static: sp.Matrix) -> list[b
 
     A coordinate nothing holds but gravity pulls is a floating body: an error unless declared free.
     """
+    if not kin.q:
+        return []
     jac = static.jacobian(sp.Matrix(kin.q))
     free = []
     for i, c in enumerate(spec.coordinates):

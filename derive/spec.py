@@ -305,7 +305,9 @@ class _Reader:
         if not re.match(r"^[a-z][a-z0-9_]*$", name):
             raise self.fail("model.name", f"'{name}' must be lower-case letters, digits and '_' (it names generated files)")
         parameters = self.read_parameters()
+        # an empty [coordinates] table is a bench: every element between prescribed ends
         coordinates = self.read_quantities("coordinates", "coordinate", required=True)
+        self.bench = not coordinates
         inputs = self.read_quantities("inputs", "input", required=False)
         points = self.read_points()
         elements_raw = self.table("elements", required=False)
@@ -359,8 +361,6 @@ class _Reader:
 
     def read_quantities(self, section: str, kind: str, required: bool) -> list[Quantity]:
         table = self.table(section, required=required)
-        if required and not table:
-            raise self.fail(section, f"at least one {kind} is required")
         out = []
         for qname, value in table.items():
             key = f"{section}.{qname}"
@@ -412,8 +412,11 @@ class _Reader:
         params = self.namespace("parameter")
         geo = self.geometry_namespace()
         out = []
-        bodies = self.table("bodies")
-        if not bodies:
+        bodies = self.table("bodies", required=not self.bench)
+        if self.bench and bodies:
+            raise self.fail("bodies", "a spec without coordinates (a bench whose elements all sit between "
+                            "prescribed ends) has no bodies: declare the coordinates the bodies move with")
+        if not bodies and not self.bench:
             raise self.fail("bodies", "at least one body is required")
         for bname, value in bodies.items():
             key = f"bodies.{bname}"
@@ -489,9 +492,10 @@ class _Reader:
                     raise self.fail(key, f"top and bottom are the same point '{top}'")
                 if kind.bottom_must_be_input and self.kinds.get(bottom) != "input":
                     raise self.fail(f"{key}.bottom", f"a {etype}'s bottom must be a road input, got '{bottom}'")
-                if all(self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)):
+                if not self.bench and all(self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)):
                     raise self.fail(key, f"both ends ('{top}', '{bottom}') are prescribed (inputs or ground): "
-                                    "the element would act on no coordinate")
+                                    "the element would act on no coordinate (only a bench spec, with an "
+                                    "empty [coordinates] table, holds such elements)")
             states, local_states = self.read_states(key, ename, entry.get("states"), ns, port)
             force = self.expr(f"{key}.force", entry["force"], {**ns, **local_states}) if "force" in entry else None
             self.declare(key, ename, "element")

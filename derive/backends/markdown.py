@@ -44,7 +44,7 @@ def _natural_frequencies(derived: Derived) -> list[float]:
     """Undamped natural frequencies [Hz] of the linearisation at default parameters (ports at zero)."""
     spec = derived.spec
     defaults = spec.defaults()
-    if derived.equilibrium is None:
+    if derived.equilibrium is None or not derived.q:
         return []
     q_eq = derived.equilibrium.subs(defaults)
     at = {**dict(zip(derived.q, q_eq, strict=True)), **dict.fromkeys(derived.qd, 0),

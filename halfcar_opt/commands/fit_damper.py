@@ -73,6 +73,8 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
     o = p.add_argument_group("output")
     o.add_argument("--out-law", metavar="FILE.toml", help="damper law for simulate/optimise")
     o.add_argument("--out-dynamic", metavar="FILE.toml", help="the Bouc-Wen fit ([dynamic])")
+    o.add_argument("--out-spec", metavar="FILE.toml",
+                   help="the Bouc-Wen fit as a bench spec (simulate --inputs and export-c run it)")
     o.add_argument("--plot", metavar="FILE.png", help="force-velocity figure")
     o.add_argument("--json", metavar="FILE", help="models, hysteresis evidence, validation")
     o.add_argument("--table", metavar="FILE.csv", help="the fit table as CSV")
@@ -111,6 +113,12 @@ def run_damper(args: argparse.Namespace) -> int:
                             "pairs data, or --no-dynamic)")
         report.write_dynamic(args.out_dynamic, dynamic)
         print(f"wrote {args.out_dynamic}")
+    if args.out_spec:
+        if dynamic is None or series is None:
+            raise UserError("--out-spec: no dynamic law was fitted (no hysteresis detected, "
+                            "pairs data, or --no-dynamic)")
+        report.write_dynamic_spec(args.out_spec, dynamic, series, str(args.file))
+        print(f"wrote {args.out_spec}")
     if args.plot:
         report.plot_fit(args.plot, result, fit_data, series)
         print(f"wrote {args.plot}")

@@ -121,6 +121,8 @@ class Model:
 
     def _newton_rest(self, p: np.ndarray, u: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Coordinates [m, rad] where the accelerations vanish at rest under inputs ``u`` (Newton)."""
+        if self.nq == 0:
+            return q
         acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
         tol = 1e-10 * (1 + np.max(np.abs(acc)))
         for _ in range(100):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -115,6 +116,66 @@ def write_dynamic(path: str | Path, model: ModelFit) -> None:
              f"rmse_N = {model.rmse!r}", f"r2 = {model.r2!r}"]
     lines += [f"{k} = {float(v)!r}" for k, v in params.items()]
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+#: The fitted Bouc-Wen law as a bench spec (derive/specs format): no coordinates, the damper between
+#: the fixed frame and the recorded displacement (a driven point), w its internal state.
+_BOUC_WEN_SPEC = """\
+# Written by `python -m halfcar_opt fit damper` from {source}: the fitted Bouc-Wen law as a bench
+# spec that `simulate --inputs` and `export-c` run.  The damper sits between the fixed frame
+# (`ground`) and the recorded displacement `stroke` (a driven point, compression positive as in
+# the record); its hysteresis variable w is an internal state, w = 0 at the start:
+#     F = c0 v + k0 (d - x_mean) + alpha w + f0
+#     w' = rho (v - sigma |v| |w| w + (sigma - 1) v w^2)          (n = 2)
+# d = stroke [m], v = stroke_dot [m/s] (an input too: give the recorded velocity, or it is
+# differentiated from stroke).  x_mean is the training record's mean displacement.
+# Fit on the training record: RMSE {rmse:.6g} N, R^2 {r2:.6g}.
+
+[model]
+name = "{name}"
+description = "Bouc-Wen damper fitted by fit damper to {source_name}, on a displacement-driven bench (no coordinates)."
+
+[parameters]
+c0 = {{ value = {c0!r}, unit = "N s/m", description = "viscous coefficient" }}
+k0 = {{ value = {k0!r}, unit = "N/m", description = "stiffness about x_mean (gas spring, accumulator)" }}
+alpha = {{ value = {alpha!r}, unit = "N", description = "hysteretic force scale" }}
+f0 = {{ value = {f0!r}, unit = "N", description = "force offset" }}
+rho = {{ value = {rho!r}, unit = "1/m", description = "Bouc-Wen rate: how fast w saturates with stroke" }}
+sigma = {{ value = {sigma!r}, unit = "1", description = "Bouc-Wen shape parameter" }}
+x_mean = {{ value = {x_mean!r}, unit = "m", description = "mean displacement of the training record" }}
+
+[coordinates]
+
+[inputs]
+stroke = {{ unit = "m", description = "damper displacement (compression positive, as recorded)" }}
+
+[elements.damper]
+type = "damper"
+top = "ground"
+bottom = "stroke"
+force = "c0*v + k0*(d - x_mean) + alpha*w + f0"
+description = "fitted Bouc-Wen damper (n = 2)"
+states.w = {{ rate = "rho*(v - sigma*abs(v)*abs(w)*w + (sigma - 1)*v*w^2)", unit = "1", description = "normalised Bouc-Wen hysteresis variable" }}
+
+[outputs]
+stroke = {{ expr = "stroke", unit = "m", description = "damper displacement", from_equilibrium = false }}
+velocity = {{ expr = "stroke_dot", unit = "m/s", description = "damper velocity", from_equilibrium = false }}
+damper_force = {{ expr = "F_damper", unit = "N", description = "damper force", from_equilibrium = false }}
+hysteresis = {{ expr = "damper_w", unit = "1", description = "Bouc-Wen hysteresis variable w", from_equilibrium = false }}
+"""
+
+
+def write_dynamic_spec(path: str | Path, model: ModelFit, series: BenchData, source: str) -> None:
+    """Write a fitted Bouc-Wen law as a runnable bench spec: ``simulate --spec FILE --inputs REC``
+    replays it on a recorded motion and ``export-c`` exports it (its force is what the fit reports)."""
+    assert model.dynamic is not None and series.displacement is not None
+    bw = model.dynamic
+    stem = re.sub(r"[^a-z0-9_]", "_", Path(path).stem.lower())
+    name = stem if re.match(r"^[a-z][a-z0-9_]*$", stem) else "bouc_wen_damper"
+    Path(path).write_text(_BOUC_WEN_SPEC.format(
+        source=" ".join(source.split()), source_name=json.dumps(Path(source).name)[1:-1], name=name,
+        rmse=model.rmse, r2=model.r2, c0=bw.c0, k0=bw.k0, alpha=bw.alpha, f0=bw.f0, rho=bw.rho,
+        sigma=bw.sigma, x_mean=float(np.mean(series.displacement))), encoding="utf-8")
 
 
 def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,

@@ -1,0 +1,78 @@
+"""``fit damper --out-spec``: the fitted Bouc-Wen law as a bench spec that simulate and export-c run.
+
+Reference: the force ``fit damper`` reports for its Bouc-Wen model (``BoucWen.force``, its own
+exact displacement-step update of w), against the spec's force replayed on the recorded motion by
+the derived model (CVODES) and by the exported C (RK4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from halfcar_opt.commands.fit_damper import register_damper
+from halfcar_opt.engine.excitation import SampledExcitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.metrics import rms
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.system import ClosedLoop
+from halfcar_opt.fit import damper as dfit
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke"
+
+
+def _fit(tmp_path: Path, *extra: str) -> int:
+    parser = argparse.ArgumentParser()
+    register_damper(parser.add_subparsers())
+    args = parser.parse_args(["damper", str(DATA / "ranran_50_converted.csv"), "--velocity-unit", "cm/s",
+                              "--displacement-unit", "cm", *extra])
+    return args.func(args)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DATA.is_dir(), reason="MR-damper data not present")
+def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
+    spec = tmp_path / "mr_bouc_wen.toml"
+    assert _fit(tmp_path, "--out-spec", str(spec)) == 0
+    report = capsys.readouterr().out
+    assert f"wrote {spec}" in report
+    bench = dfit.load_bench(DATA / "ranran_50_converted.csv", velocity_unit="cm/s", displacement_unit="cm")
+    result = dfit.fit_damper(bench, order=7)
+    fitted = next(m for m in result.models if m.dynamic is not None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = load_model(spec)
+    assert model.states == ["damper_w"] and model.coordinates == []
+    t = bench.t
+    exc = SampledExcitation(model, t, {"stroke": bench.displacement, "stroke_dot": bench.velocity})
+    run = Simulator(ClosedLoop(model, None), exc, t, "cvodes", rtol=1e-9, atol=1e-12).run()
+    replay, reported = run.channel("damper_force"), fitted.predict(bench)
+    # the replayed model scores what the fit reported (measured: 281.0 N against 280.5 N)
+    assert rms(bench.force - replay) == pytest.approx(fitted.rmse, rel=0.01)
+    # and follows the fit's force closely (measured: 24 N RMS, 3 % of the force RMS).  Not exactly:
+    # the fit updates w per sample as if the motion kept one direction within a step, while the
+    # spec integrates w' on the linearly interpolated motion; with rho = 1.8e4 /m, w saturates
+    # within about one sample (rho dx ~ 1), so reversals between samples differ.
+    assert rms(replay - reported) < 0.05 * rms(bench.force)
+    assert np.corrcoef(replay, reported)[0, 1] > 0.998
+    assert f"{fitted.rmse:.1f}" in report  # the RMSE fit damper printed
+
+    # the exported C replays it too, equal to Python's RK4 to 1e-9.  The fitted w is stiff
+    # (|dw'/dw| up to 2 sigma rho |v| = 3e5 /s), so the fixed-step RK4 needs DT well below the
+    # record's 0.33 ms: DT = 2 us here (at the record's step it diverges, and says so)
+    from test_export_c import SANITIZE, assert_same_channels, build, python_rk4, run_example, write_inputs
+
+    from halfcar_opt.export_c import export_c
+    n, dt = 600, 2e-6
+    signals = {"stroke": bench.displacement[:n], "stroke_dot": bench.velocity[:n]}
+    export_c(spec, "linear", tmp_path / "c")
+    write_inputs(tmp_path / "c" / "in.csv", t[:n], signals)
+    exe = build(tmp_path / "c", model.name, SANITIZE, "example_asan")
+    out = run_example(exe, tmp_path / "c" / "in.csv", tmp_path / "c" / "out.csv", dt)
+    assert out.returncode == 0 and "Sanitizer" not in out.stderr, out.stderr
+    grid = t[0] + dt * np.arange(int((t[n - 1] - t[0]) / dt * (1 + 1e-12)) + 1)
+    assert_same_channels(tmp_path / "c" / "out.csv", python_rk4(spec, None, t[:n], signals, grid))
