@@ -13,6 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_export_c import (
+    SANITIZE,
+    assert_same_channels,
+    build,
+    python_rk4,
+    run_example,
+    write_inputs,
+)
 
 from halfcar_opt.commands.fit_damper import register_damper
 from halfcar_opt.engine.excitation import SampledExcitation
@@ -20,6 +28,7 @@ from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.metrics import rms
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.system import ClosedLoop
+from halfcar_opt.export_c import export_c
 from halfcar_opt.fit import damper as dfit
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke"
@@ -64,9 +73,6 @@ def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     # the exported C replays it too, equal to Python's RK4 to 1e-9.  The fitted w is stiff
     # (|dw'/dw| up to 2 sigma rho |v| = 3e5 /s), so the fixed-step RK4 needs DT well below the
     # record's 0.33 ms: DT = 2 us here (at the record's step it diverges, and says so)
-    from test_export_c import SANITIZE, assert_same_channels, build, python_rk4, run_example, write_inputs
-
-    from halfcar_opt.export_c import export_c
     n, dt = 600, 2e-6
     signals = {"stroke": bench.displacement[:n], "stroke_dot": bench.velocity[:n]}
     export_c(spec, "linear", tmp_path / "c")
