@@ -38,6 +38,11 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
                    help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a spec parameter (repeatable), e.g. --param I=1300")
+    p.add_argument("--inputs", default=None, metavar="FILE.csv",
+                   help="run on a recording of the model's inputs (columns t and the input names; "
+                   "a driven point's rate is differentiated when missing) instead of a road")
+    p.add_argument("--initial", action="append", default=[], metavar="STATE=VALUE",
+                   help="start with a state entry set (repeatable), e.g. a free coordinate --initial x=0.1")
 
 
 def scenario_from_args(args: argparse.Namespace):
@@ -45,21 +50,26 @@ def scenario_from_args(args: argparse.Namespace):
     from halfcar_opt.engine.scenario import Scenario, check_numbers
     from halfcar_opt.errors import UserError
 
-    params = {}
-    for item in args.param:
-        name, eq, value = item.partition("=")
-        try:
-            params[name.strip()] = float(value)
-        except ValueError:
-            raise UserError(f"--param expects NAME=VALUE with a number, got '{item}'") from None
-        if not eq:
-            raise UserError(f"--param expects NAME=VALUE, got '{item}'")
+    def pairs(items: list[str], option: str) -> dict[str, float]:
+        out = {}
+        for item in items:
+            name, eq, value = item.partition("=")
+            try:
+                out[name.strip()] = float(value)
+            except ValueError:
+                raise UserError(f"{option} expects NAME=VALUE with a number, got '{item}'") from None
+            if not eq:
+                raise UserError(f"{option} expects NAME=VALUE, got '{item}'")
+        return out
+
+    params = pairs(args.param, "--param")
     check_numbers(args.speed, args.dt, args.duration)
     return Scenario(spec=args.spec, road=args.road, speed=args.speed, damper=args.damper,
                     duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
                     road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
                                   "bump_position": args.bump_position, "phases": args.phases,
-                                  "seed": args.seed})
+                                  "seed": args.seed},
+                    inputs=args.inputs, initial=pairs(args.initial, "--initial"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,24 +77,27 @@ def run(args: argparse.Namespace) -> int:
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
-    from halfcar_opt.engine.scenario import build_simulator
+    from halfcar_opt.engine.scenario import build_simulator, start_state
     from halfcar_opt.plots.run import plot_runs
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         sim, p, law = build_simulator(sc)
-        result = sim.run(p, speed=sc.speed)
+        result = sim.run(p, speed=sc.speed, x0=start_state(sim, p, sc))
     for w in caught:
         if issubclass(w.category, UserWarning):
             print(f"warning: {w.message}")
     for message in liftoff_messages(result, sim.model, p):
         print(f"warning: {message}")
     frame = result.frame()
-    print(f"{sim.model.name}: road {sc.road} at {sc.speed:g} m/s, damper {law.name}, {sc.integrator}, "
-          f"{result.t[-1]:g} s at dt {sc.dt:g} s")
+    road = getattr(sim.excitation, "road", None)
+    where = f"inputs {sc.inputs}" if sc.inputs else f"road {sc.road} at {sc.speed:g} m/s"
+    step = float(result.t[1] - result.t[0])
+    damper = f"damper {law.name}" if "damper" in sim.model.port_types else "no damper port"
+    print(f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
-    for name, value in headline_metrics(result, sim.model, p, sim.excitation.road, sc.speed).items():
+    for name, value in headline_metrics(result, sim.model, p, road, sc.speed).items():
         print(f"{name}: {value:.4g}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -92,6 +105,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}")
     if args.plot:
         plot_runs({law.name: result}, args.plot,
-                  title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
+                  title=f"{sim.model.name}, {where}")
         print(f"wrote {args.plot}")
     return 0

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
-from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
+from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation, wheelbase
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.model import Model, load_model
+from halfcar_opt.engine.recording import read_recording
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
@@ -43,6 +44,10 @@ class Scenario:
     integrator: str = "cvodes"
     road_options: dict = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
+    #: a recording (CSV) of the model's inputs to run on instead of a road: its time base is the run's
+    inputs: str | None = None
+    #: state entries by name (a free coordinate's start, an internal state) over the rest state
+    initial: dict[str, float] = field(default_factory=dict)
 
 
 def default_duration(road: Road, speed: float, model: Model, p: np.ndarray) -> float:
@@ -92,10 +97,28 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
         warnings.warn(f"damper law '{law.name}' is not passive inside its valid range: F v < 0 at "
                       f"{np.sum(law.force(v) * v < 0)} of {v.size} velocities in [{v[0]:g}, {v[-1]:g}] m/s "
                       "(it injects energy)", stacklevel=2)
+    system = ClosedLoop(model, law)
+    if sc.inputs is not None:
+        rec = read_recording(sc.inputs)
+        signals = {n: rec.channels[n] for n in model.inputs if n in rec.channels}
+        return Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator), p, law
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     check_numbers(sc.speed, sc.dt, duration)
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
-    system = ClosedLoop(model, law)
     sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
     return sim, p, law
+
+
+def start_state(sim: Simulator, p: np.ndarray, sc: Scenario) -> np.ndarray:
+    """The run's initial state: at rest (static equilibrium; under the first input sample for a
+    recording of inputs), with the entries ``sc.initial`` names set (a free coordinate, a rate,
+    an internal state) [SI]."""
+    m = sim.model
+    if sc.inputs is not None:
+        x0 = m.rest_state(p, sim.excitation.values(sim.t[:1], sc.speed, p)[:, 0])
+    else:
+        x0 = m.x_equilibrium(p)
+    for name, value in sc.initial.items():
+        x0[m.index("states", name)] = value
+    return x0
