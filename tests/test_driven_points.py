@@ -109,3 +109,24 @@ def test_element_between_two_prescribed_ends_is_refused(tmp_path: Path):
     path.write_text(text)
     with pytest.raises(SpecError, match=r"\[elements.cushion_damper\] both ends .* are prescribed"):
         load_spec(path)
+
+
+def test_fit_model_recovers_the_cushion_from_seat_acceleration_on_a_recorded_floor():
+    from scipy.signal import butter, lfilter
+
+    from halfcar_opt.engine.estimation import Estimator, FitOptions
+    from halfcar_opt.engine.recording import Recording
+
+    seat = _model("seat")
+    t = np.arange(0, 5.0, 2e-3)
+    rng = np.random.default_rng(3)
+    floor = 0.05 * lfilter(*butter(2, 10 / 250), rng.normal(size=t.size))
+    truth = {"k": 30000.0, "c": 700.0}
+    sim = Simulator(ClosedLoop(seat, None), SampledExcitation(seat, t, {"floor": floor}), t, "cvodes",
+                    rtol=1e-10, atol=1e-12)
+    acc = sim.run(seat.params(truth)).channel("seat_acc")
+    rec = Recording(t, {"floor": floor, "seat_acc": acc + 0.01 * acc.std() * rng.normal(size=t.size)})
+    est = Estimator(ClosedLoop(seat, None), ["seat_acc"], list(truth), FitOptions(substeps=2))
+    result = est.fit(rec, (0, t.size), p=seat.params(k=25000.0, c=550.0))
+    z = (result.values - np.array(list(truth.values()))) / result.stderr
+    assert np.all(np.abs(z) < 2), z

@@ -123,3 +123,30 @@ def test_states_table_errors_name_the_key(tmp_path):
         path.write_text(bad)
         with pytest.raises(SpecError, match=message):
             load_spec(path)
+
+
+def test_fit_model_recovers_mount_and_voltage_dependence_from_a_synthetic_record():
+    """Output-error fit through the internal states: k_m, c_m of the Maxwell mount and the MR
+    damper's hysteretic stiffness per volt, from body acceleration and deflection (1 % noise)."""
+    from scipy.signal import butter, lfilter
+
+    from halfcar_opt.engine.estimation import Estimator, FitOptions
+    from halfcar_opt.engine.recording import Recording
+
+    m = _model()
+    t = np.arange(0, 6.0, 1e-3)
+    rng = np.random.default_rng(1)
+    road = 0.1 * lfilter(*butter(2, 8 / 500), rng.normal(size=t.size))
+    volt = (np.sin(2 * np.pi * 0.5 * t) > 0).astype(float)
+    truth = {"k_m": 1.5e5, "c_m": 1800.0, "alpha_b": 1.3e5}
+    sim = Simulator(ClosedLoop(m, None), SampledExcitation(m, t, {"road": road, "u_V": volt}), t, "cvodes",
+                    rtol=1e-10, atol=1e-12)
+    run = sim.run(m.params(truth))
+    acc = run.channel("body_acc")
+    rec = Recording(t, {"road": road, "u_V": volt, "body_acc": acc + 0.01 * acc.std() * rng.normal(size=t.size),
+                        "defl": run.channel("defl") + 1e-5 * rng.normal(size=t.size)})
+    est = Estimator(ClosedLoop(m, None), ["body_acc", "defl"], list(truth), FitOptions(substeps=2))
+    result = est.fit(rec, (0, t.size), p=m.params(k_m=2e5, c_m=1500.0, alpha_b=1e5))
+    z = (result.values - np.array(list(truth.values()))) / result.stderr
+    assert np.all(np.abs(z) < 2), z
+    assert np.all(result.stderr < 0.01 * np.array(list(truth.values())))

@@ -425,7 +425,7 @@ class Estimator:
     # -- windows ---------------------------------------------------------------------------
     def _window(self, rec: Recording, start: int, stop: int) -> tuple[Simulator, np.ndarray]:
         t = rec.t[start:stop]
-        signals = {n: rec.channels[n][start:stop] for n in self.model.inputs}
+        signals = {n: rec.channels[n][start:stop] for n in self.model.inputs if n in rec.channels}
         sim = Simulator(self.system, SampledExcitation(self.model, t, signals), t, "rk4",
                         substeps=self.options.substeps, compile_c=False)
         Y = np.stack([rec.channels[c][start:stop] for c in self.channels])
@@ -521,7 +521,9 @@ class Estimator:
     def _check_record(self, rec: Recording, train: tuple[int, int],
                       test: tuple[int, int] | None) -> None:
         n = rec.t.size
-        for name in [*self.model.inputs, *self.channels]:
+        # a driven point's rate is differentiated from its motion when the record lacks it
+        needed = [n for n in self.model.inputs if not (n.endswith("_dot") and n[:-4] in rec.channels)]
+        for name in [*needed, *self.channels]:
             if name not in rec.channels:
                 raise UserError(f"{rec.source}: no channel {name!r} (channels: "
                                 f"{', '.join(rec.channels)}); rename columns with --map OLD=NEW")
