@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import sympy as sp
 from sympy.polys.matrices import DomainMatrix
-from sympy.polys.matrices.exceptions import DMNonInvertibleMatrixError
+from sympy.polys.matrices.exceptions import DMNonInvertibleMatrixError, DMNotAField
 
 from derive.spec import Element, Spec, sym
 
@@ -333,6 +333,6 @@ def _linear_equilibrium(static: sp.Matrix, q: list[sp.Symbol]) -> sp.Matrix | No
     domain = lhs.domain.unify(rhs.domain)
     try:
         sol = lhs.convert_to(domain).lu_solve(rhs.convert_to(domain)).to_Matrix()
-    except (DMNonInvertibleMatrixError, ZeroDivisionError):
+    except (DMNonInvertibleMatrixError, DMNotAField, ZeroDivisionError):
         return None
     return sol.applyfunc(sp.factor)

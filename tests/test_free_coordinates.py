@@ -145,3 +145,14 @@ mass = "m"\nz = "a"\n[bodies.two]\nmass = "m"\nz = "b"\n[gravity]\ng = "g"
     assert d.free == ["a"]
     assert d.equilibrium[0] == 0
     assert float(d.equilibrium[1].subs(spec.defaults())) == pytest.approx(-9.81 * 1.0 / 10.0, rel=1e-12)
+
+
+def test_derive_command_exits_2_with_one_line_naming_the_coordinate(tmp_path, capsys):
+    from halfcar_opt import cli
+
+    path = tmp_path / "floating.toml"
+    path.write_text(BASE + """[bodies.one]\nmass = "m"\nz = "a"\n[bodies.two]\nmass = "m"\nz = "b"\n[gravity]\ng = "g"
+[elements.s]\ntype = "spring"\ntop = "b"\nbottom = "ground"\nforce = "k*d"\n""")
+    assert cli.main(["derive", "--out", str(tmp_path / "gen"), str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "coordinate 'a' is held by nothing" in err and "Traceback" not in err and "DMNotAField" not in err
