@@ -130,3 +130,27 @@ def test_fit_model_recovers_the_cushion_from_seat_acceleration_on_a_recorded_flo
     result = est.fit(rec, (0, t.size), p=seat.params(k=25000.0, c=550.0))
     z = (result.values - np.array(list(truth.values()))) / result.stderr
     assert np.all(np.abs(z) < 2), z
+
+
+def test_fit_model_recovers_rod_compliance_and_top_mass_from_the_load_cell():
+    """The rig's series compliance and upper-eye mass from the load-cell force, a linear damper of
+    known coefficient driven by a band-limited random stroke (0.5 % noise)."""
+    from scipy.signal import butter, lfilter
+
+    from halfcar_opt.engine.estimation import Estimator, FitOptions
+    from halfcar_opt.engine.recording import Recording
+
+    rig = _model("damper_rig")
+    t = np.arange(0, 0.5, 2e-4)
+    rng = np.random.default_rng(11)
+    stroke = 2e-3 * lfilter(*butter(2, 400 / 2500), rng.normal(size=t.size))
+    law = LinearDamper(2.0e4)
+    truth = {"k_r": 3.0e6, "m_t": 1.5}
+    signals = {"stroke": stroke, "stroke_dot": np.gradient(stroke, t)}
+    sim = Simulator(ClosedLoop(rig, law), SampledExcitation(rig, t, signals), t, "cvodes", rtol=1e-10, atol=1e-14)
+    force = sim.run(rig.params(truth)).channel("load_cell")
+    rec = Recording(t, {**signals, "load_cell": force + 0.005 * force.std() * rng.normal(size=t.size)})
+    est = Estimator(ClosedLoop(rig, law), ["load_cell"], list(truth), FitOptions(substeps=6))
+    result = est.fit(rec, (0, t.size), p=rig.params(k_r=5.0e6, m_t=2.0))
+    z = (result.values - np.array(list(truth.values()))) / result.stderr
+    assert np.all(np.abs(z) < 2), (result.values, z)
