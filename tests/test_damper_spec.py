@@ -8,6 +8,7 @@ the derived model (CVODES) and by the exported C (RK4).
 from __future__ import annotations
 
 import argparse
+import re
 import warnings
 from pathlib import Path
 
@@ -50,25 +51,27 @@ def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     report = capsys.readouterr().out
     assert f"wrote {spec}" in report
     bench = dfit.load_bench(DATA / "ranran_50_converted.csv", velocity_unit="cm/s", displacement_unit="cm")
-    result = dfit.fit_damper(bench, order=7)
-    fitted = next(m for m in result.models if m.dynamic is not None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = load_model(spec)
+    # the law fit damper reported: its printed RMSE, its parameters as written into the spec
+    reported_rmse = float(re.search(r"^\s*bouc_wen\s+([0-9.]+)", report, re.M).group(1))
+    named = dict(zip(model.param_names, model.param_defaults, strict=True))
+    law = dfit.BoucWen(**{k: named[k] for k in ("c0", "k0", "alpha", "f0", "rho", "sigma")})
     assert model.states == ["damper_w"] and model.coordinates == []
     t = bench.t
     exc = SampledExcitation(model, t, {"stroke": bench.displacement, "stroke_dot": bench.velocity})
     run = Simulator(ClosedLoop(model, None), exc, t, "cvodes", rtol=1e-9, atol=1e-12).run()
-    replay, reported = run.channel("damper_force"), fitted.predict(bench)
+    replay, reported = run.channel("damper_force"), law.force(bench)
+    assert rms(bench.force - reported) == pytest.approx(reported_rmse, abs=0.05)
     # the replayed model scores what the fit reported (measured: 281.0 N against 280.5 N)
-    assert rms(bench.force - replay) == pytest.approx(fitted.rmse, rel=0.01)
+    assert rms(bench.force - replay) == pytest.approx(reported_rmse, rel=0.01)
     # and follows the fit's force closely (measured: 24 N RMS, 3 % of the force RMS).  Not exactly:
     # the fit updates w per sample as if the motion kept one direction within a step, while the
     # spec integrates w' on the linearly interpolated motion; with rho = 1.8e4 /m, w saturates
     # within about one sample (rho dx ~ 1), so reversals between samples differ.
     assert rms(replay - reported) < 0.05 * rms(bench.force)
     assert np.corrcoef(replay, reported)[0, 1] > 0.998
-    assert f"{fitted.rmse:.1f}" in report  # the RMSE fit damper printed
 
     # the exported C replays it too, equal to Python's RK4 to 1e-9.  The fitted w is stiff
     # (|dw'/dw| up to 2 sigma rho |v| = 3e5 /s), so the fixed-step RK4 needs DT well below the

@@ -70,7 +70,7 @@ def test_stage_matches_scipy_integration_of_the_hand_written_equation(friction):
                     rtol=1e-10, atol=1e-12)
     run = sim.run(p, x0=x0)
     ref = solve_ivp(_stage_by_hand(named, lambda s: np.interp(s, t, u)), (t[0], t[-1]), x0, t_eval=t,
-                    rtol=1e-11, atol=1e-13, method="Radau", max_step=0.002)
+                    rtol=1e-11, atol=1e-13, method="DOP853", max_step=0.002)
     assert np.max(np.abs(run.channel("position") - ref.y[0])) < 1e-7 * (1 + np.max(np.abs(ref.y[0])))
     np.testing.assert_allclose(run.channel("motor_force"), named["g"] * u - named["offset"], rtol=1e-12)
 

@@ -56,7 +56,7 @@ def test_maxwell_mount_matches_the_hand_written_frequency_response(f):
     p = m.params(c0_a=0.0, c0_b=0.0, alpha_a=0.0, alpha_b=0.0)
     v = dict(zip(m.param_names, p, strict=True))
     w = 2 * np.pi * f
-    t = np.linspace(0, 15.0 + 10 / f, 80001)
+    t = np.arange(0, 15.0 + 10 / f, min(1e-3, 1 / (60 * f)))
     road = 1e-3 * np.sin(w * t)
     sim = Simulator(ClosedLoop(m, None), SampledExcitation(m, t, {"road": road, "u_V": 0 * t}), t, "cvodes",
                     rtol=1e-10, atol=1e-13)

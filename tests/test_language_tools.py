@@ -36,7 +36,7 @@ def test_simulate_a_free_stage_from_recorded_inputs_and_a_given_state(tmp_path: 
     model = _model("friction_stage")
     named = dict(zip(model.param_names, model.params(F_c=1.0), strict=True))
     ref = solve_ivp(_stage_by_hand(named, lambda s: np.interp(s, t, u)), (0, t[-1]), [0.1, 0.05], t_eval=t,
-                    rtol=1e-11, atol=1e-13, method="Radau", max_step=1e-3)
+                    rtol=1e-11, atol=1e-13, method="DOP853", max_step=1e-3)
     np.testing.assert_allclose(run["position"], ref.y[0], atol=1e-6)
     assert cli.main(["simulate", "--spec", "friction_stage", "--inputs", str(tmp_path / "u.csv"),
                      "--initial", "q=1"]) == 2
