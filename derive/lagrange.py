@@ -175,7 +175,7 @@ def derive(spec: Spec) -> Derived:
     zero_acc = dict.fromkeys(kin.qdd, 0)
     forcing = (-eom.subs(zero_acc)).applyfunc(sp.expand)
     mass_matrix = mass_matrix.applyfunc(sp.expand)
-    _check_mass(spec, kin, mass_matrix)
+    _check_mass_matrix(spec, kin, mass_matrix)
     if mass_matrix.is_diagonal():
         qdd = sp.Matrix(n, 1, [forcing[i] / mass_matrix[i, i] for i in range(n)])
     else:
@@ -217,6 +217,25 @@ def derive(spec: Spec) -> Derived:
     )
 
 
+def _check_mass_matrix(spec: Spec, kin: _Kinematics, mass_matrix: sp.Matrix) -> None:
+    """Refuse a mass matrix that is singular at the default parameters and q = 0, naming the
+    coordinates that move together (for example two coordinates of one body)."""
+    if not kin.q:
+        return
+    at = {**spec.defaults(), **dict.fromkeys(kin.q, 0)}
+    numeric = np.array(mass_matrix.subs(at).evalf().tolist(), dtype=float)
+    if not np.all(np.isfinite(numeric)):
+        raise spec.error("bodies", "the mass matrix is not finite at the default parameters")
+    _, sv, vt = np.linalg.svd(numeric)
+    if sv[-1] > 1e-12 * max(sv[0], 1e-300):
+        return
+    names = [c.name for c, w in zip(spec.coordinates, vt[-1], strict=True) if abs(w) > 1e-6]
+    raise spec.error(f"coordinates.{names[0]}",
+                     f"coordinates {', '.join(repr(n) for n in names)} are not independent: the mass matrix is "
+                     "singular at the default parameters (do two coordinates move one body the same way?); "
+                     "give each coordinate its own body or rotation")
+
+
 def _outputs(spec: Spec, kin: _Kinematics, qdd: sp.Matrix,
              element_subs: dict[sp.Symbol, sp.Expr]) -> sp.Matrix:
     acc = dict(zip(kin.qdd, qdd, strict=True))
@@ -255,17 +274,6 @@ def _null_names(kin: _Kinematics, matrix: np.ndarray, columns: list[int]) -> str
     return ", ".join(f"'{n}'" for n in moved)
 
 
-def _check_mass(spec: Spec, kin: _Kinematics, mass_matrix: sp.Matrix) -> None:
-    """A singular mass matrix (a motion that carries no mass or inertia) is a spec error."""
-    moved = _null_names(kin, _numeric(spec, mass_matrix, kin), list(range(len(kin.q))))
-    if moved is not None:
-        first = moved.split(", ")[0].strip("'")
-        raise spec.fail(f"coordinates.{first}",
-                        f"the mass matrix is singular: a motion of coordinate(s) {moved} carries no mass or "
-                        "inertia (at the default parameters, q = 0); give the body that moves with it a mass "
-                        "or rotation inertia, or remove the coordinate")
-
-
 def _free_coordinates(spec: Spec, kin: _Kinematics, static: sp.Matrix) -> list[bool]:
     """Per coordinate: free (declared so, or no static force depends on it).
 
@@ -280,7 +288,7 @@ def _free_coordinates(spec: Spec, kin: _Kinematics, static: sp.Matrix) -> list[b
         if unheld and not c.free and spec.gravity is not None:
             pull = sum((b.mass * spec.gravity * sp.diff(b.z, kin.q[i]) for b in spec.bodies), sp.Integer(0))
             if sp.expand(pull) != 0:
-                raise spec.fail(f"coordinates.{c.name}",
+                raise spec.error(f"coordinates.{c.name}",
                                 f"coordinate '{c.name}' is held by nothing (no element's force depends on it) "
                                 "and gravity pulls it: a floating body has no rest state. Add an element that "
                                 "holds it, or declare it `free = true` to start it from a given state")
@@ -308,7 +316,7 @@ def _rest(spec: Spec, kin: _Kinematics, static: sp.Matrix,
         moved = _null_names(kin, _numeric(spec, jac, kin), held)
         if moved is not None:
             first = moved.split(", ")[0].strip("'")
-            raise spec.fail(f"coordinates.{first}",
+            raise spec.error(f"coordinates.{first}",
                             f"no static equilibrium: a motion of coordinate(s) {moved} is resisted by no "
                             "element (the static stiffness is singular at the default parameters). Add an "
                             "element that holds it, or declare one of them `free = true`")

@@ -292,7 +292,7 @@ def test_command_writes_the_files_and_rejects_bad_input(tmp_path, capsys):
 
 @needs_cc
 @pytest.mark.parametrize("spec,make_signals", [
-    ("quartercar_maxwell_boucwen", lambda t: {
+    ("qcar_maxwell_boucwen", lambda t: {
         "road": 0.03 * np.exp(-((t - 0.5) / 0.08) ** 2) + 0.005 * np.sin(2 * np.pi * 4 * t),
         "u_V": np.clip(np.sin(2 * np.pi * t), 0, None)}),
     ("friction_stage", lambda t: {"u": 0.3 * np.sin(2 * np.pi * 0.7 * t) + 0.1 * np.sin(2 * np.pi * 5 * t)}),

@@ -125,7 +125,7 @@ b = { unit = "m" }
      r"\[coordinates.a\] no static equilibrium: a motion of coordinate\(s\) 'a', 'b' is resisted by no element"),
     ("""[bodies.one]\nmass = "m"\nz = "a + b"
 [elements.s]\ntype = "spring"\ntop = "a"\nbottom = "ground"\nforce = "k*d"\n""",
-     r"\[coordinates.a\] the mass matrix is singular: a motion of coordinate\(s\) 'a', 'b' carries no mass"),
+     r"\[coordinates.a\] coordinates 'a', 'b' are not independent: the mass matrix is singular"),
 ], ids=["floating-under-gravity", "unheld-pair", "no-mass"])
 def test_singular_structure_is_a_spec_error_naming_the_coordinate(tmp_path, body, expected):
     path = tmp_path / "broken.toml"

@@ -1,5 +1,5 @@
 """Internal states of elements (issue 11 §3): a Maxwell top mount and a voltage-dependent
-Bouc-Wen MR damper in ``quartercar_maxwell_boucwen``.
+Bouc-Wen MR damper in ``qcar_maxwell_boucwen``.
 
 References: the linear model's frequency response written by hand (the Maxwell element's complex
 stiffness k_m c_m jw / (k_m + c_m jw) in parallel with the spring), and a SciPy integration of the
@@ -22,7 +22,7 @@ from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.system import ClosedLoop
 
-NAME = "quartercar_maxwell_boucwen"
+NAME = "qcar_maxwell_boucwen"
 SPEC = Path(__file__).resolve().parents[1] / "derive" / "specs" / f"{NAME}.toml"
 
 

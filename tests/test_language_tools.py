@@ -56,7 +56,7 @@ def test_simulate_a_driven_rig_and_internal_states_from_recorded_inputs(tmp_path
     road = 0.02 * np.sin(2 * np.pi * 1.5 * t)
     volt = (t > 0.5).astype(float)
     pd.DataFrame({"t": t, "road": road, "u_V": volt}).to_csv(tmp_path / "q.csv", index=False)
-    assert cli.main(["simulate", "--spec", "quartercar_maxwell_boucwen", "--inputs", str(tmp_path / "q.csv"),
+    assert cli.main(["simulate", "--spec", "qcar_maxwell_boucwen", "--inputs", str(tmp_path / "q.csv"),
                      "--out", str(tmp_path / "q_out.csv")]) == 0
     q = pd.read_csv(tmp_path / "q_out.csv")
     assert "no damper port" in capsys.readouterr().out

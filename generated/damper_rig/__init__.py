@@ -1,1 +1,3 @@
-"""Generated model `damper_rig` from damper_rig.toml: do not edit."""
+"""Generated model `damper_rig`: do not edit."""
+
+# spec file: damper_rig.toml

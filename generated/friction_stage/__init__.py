@@ -1,1 +1,3 @@
-"""Generated model `friction_stage` from friction_stage.toml: do not edit."""
+"""Generated model `friction_stage`: do not edit."""
+
+# spec file: friction_stage.toml

@@ -1,1 +1,3 @@
-"""Generated model `seat` from seat.toml: do not edit."""
+"""Generated model `seat`: do not edit."""
+
+# spec file: seat.toml

@@ -170,8 +170,8 @@ def write_dynamic_spec(path: str | Path, model: ModelFit, series: BenchData, sou
     replays it on a recorded motion and ``export-c`` exports it (its force is what the fit reports)."""
     assert model.dynamic is not None and series.displacement is not None
     bw = model.dynamic
-    stem = re.sub(r"[^a-z0-9_]", "_", Path(path).stem.lower())
-    name = stem if re.match(r"^[a-z][a-z0-9_]*$", stem) else "bouc_wen_damper"
+    stem = re.sub(r"_+", "_", re.sub(r"[^a-z0-9_]", "_", Path(path).stem.lower()))[:24].strip("_")
+    name = stem if re.fullmatch(r"[a-z][a-z0-9_]*", stem) else "bouc_wen_damper"
     Path(path).write_text(_BOUC_WEN_SPEC.format(
         source=" ".join(source.split()), source_name=json.dumps(Path(source).name)[1:-1], name=name,
         rmse=model.rmse, r2=model.r2, c0=bw.c0, k0=bw.k0, alpha=bw.alpha, f0=bw.f0, rho=bw.rho,

@@ -1,1 +1,0 @@
-"""Generated model `quartercar_maxwell_boucwen` from quartercar_maxwell_boucwen.toml: do not edit."""
