@@ -79,9 +79,10 @@ def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     n, dt = 600, 2e-6
     signals = {"stroke": bench.displacement[:n], "stroke_dot": bench.velocity[:n]}
     export_c(spec, "linear", tmp_path / "c")
-    write_inputs(tmp_path / "c" / "in.csv", t[:n], signals)
+    t_c = np.arange(n) / 3004.8  # the record's t is rounded to 4 digits; the C example wants uniform
+    write_inputs(tmp_path / "c" / "in.csv", t_c, signals)
     exe = build(tmp_path / "c", model.name, SANITIZE, "example_asan")
     out = run_example(exe, tmp_path / "c" / "in.csv", tmp_path / "c" / "out.csv", dt)
     assert out.returncode == 0 and "Sanitizer" not in out.stderr, out.stderr
-    grid = t[0] + dt * np.arange(int((t[n - 1] - t[0]) / dt * (1 + 1e-12)) + 1)
-    assert_same_channels(tmp_path / "c" / "out.csv", python_rk4(spec, None, t[:n], signals, grid))
+    grid = dt * np.arange(int(t_c[-1] / dt * (1 + 1e-12)) + 1)
+    assert_same_channels(tmp_path / "c" / "out.csv", python_rk4(spec, None, t_c, signals, grid))
