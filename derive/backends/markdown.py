@@ -116,12 +116,15 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
         lines += ["Free coordinates (no element holds them, so they have no static equilibrium; a run "
                   "starts them from a given state, the equilibrium below holds them at 0): "
                   + ", ".join(f"${tex_name(n)}$" for n in derived.free) + ".", ""]
-    if derived.equilibrium is not None:
+    if not derived.q:
+        lines += ["No coordinates (a bench: every element sits between prescribed ends).", ""]
+    elif derived.equilibrium is not None:
         for qi, val in zip(derived.q, derived.equilibrium, strict=True):
             lines += [f"$${tex_name(qi.name)}^* = {_latex(val)}$$", ""]
         freqs = _natural_frequencies(derived)
         lines += ["Undamped natural frequencies of the linearisation at the default parameters "
-                  "(port forces zero): " + ", ".join(f"{f:.4g} Hz" for f in freqs) + ".", ""]
+                  "(port forces zero): " + ", ".join(f"{f:.4g} Hz" for f in freqs) + "."
+                  + (" A free coordinate contributes a 0 Hz (rigid-body) mode." if derived.free else ""), ""]
     else:
         lines += ["No closed form (the static forces are nonlinear in q): solved numerically at run time.", ""]
     lines += ["## Outputs", "", "| channel | unit | expression | about equilibrium |", "|---|---|---|---|"]
