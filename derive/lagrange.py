@@ -107,8 +107,10 @@ def _height(spec: Spec, name: str) -> sp.Expr:
 def _element_kinematics(spec: Spec, kin: _Kinematics, e: Element) -> tuple[sp.Expr, sp.Expr]:
     """(d, v): deflection (compression positive) and its rate, or (z, z') for a point force."""
     if not e.kind.two_point:
+        assert e.at is not None, "the spec reader requires `at` of a point force"
         z = _height(spec, e.at)
         return z, kin.dt(z)
+    assert e.bottom is not None and e.top is not None, "the spec reader requires both ends"
     d = _height(spec, e.bottom) - _height(spec, e.top)
     return d, kin.dt(d)
 
@@ -143,9 +145,13 @@ def derive(spec: Spec) -> Derived:
     one_sided: dict[str, sp.Expr] = {}
     for e in spec.elements:
         d, v = _element_kinematics(spec, kin, e)
-        force = sym(f"F_{e.name}") if e.port else e.force.subs({local_d: d, local_v: v})
-        if not e.port and e.kind.warn_one_sided_load and e.force.has(sp.Max, sp.Min, sp.Piecewise, sp.Heaviside):
-            one_sided[e.name] = force
+        if e.port:
+            force = sym(f"F_{e.name}")
+        else:
+            assert e.force is not None, "the spec reader gives every non-port element a law"
+            force = e.force.subs({local_d: d, local_v: v})
+            if e.kind.warn_one_sided_load and e.force.has(sp.Max, sp.Min, sp.Piecewise, sp.Heaviside):
+                one_sided[e.name] = force
         for st in e.states:
             z.append(sym(st.name))
             z_rates.append(st.rate.subs({local_d: d, local_v: v}))
@@ -156,6 +162,7 @@ def derive(spec: Spec) -> Derived:
         if e.port:
             port_kin += [d, v]
         if _is_conservative(e):
+            assert e.force is not None
             s = sp.Dummy("s")
             potential += sp.integrate(e.force.subs(local_d, s), (s, 0, d))
             conservative.append(e.name)

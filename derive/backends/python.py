@@ -103,7 +103,7 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     state_units = tuple(c.unit for c in spec.coordinates) + tuple(
         f"{c.unit}/s" if c.unit else "1/s" for c in spec.coordinates) + tuple(st.unit for st in internal)
     input_units = {i.name: i.unit for i in spec.inputs}
-    port_kin_names = []
+    port_kin_names: list[str] = []
     for e in spec.ports:
         port_kin_names += e.kind.kinematics_names(e.name)
     header = [

@@ -18,7 +18,7 @@ import numpy as np
 
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import VERDICT_WORDS
-from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 @dataclass
@@ -31,7 +31,7 @@ class Case:
 
 
 def cases(rng: np.random.Generator, energy: float) -> list[Case]:
-    """One record per class of CONVENTIONS §3, effects sized to change the global fit modestly.
+    """One record per class of docs/conventions.md §3, effects sized to change the global fit modestly.
 
     ``energy`` [J] is the energy the nominal front damper dissipates over the record (for fade).
     """
@@ -143,12 +143,8 @@ def format_summary(summary: dict) -> str:
 
 
 def _plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> None:
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 7))
+    fig, ax = subplots(figsize=(8, 7))
     ax.imshow(matrix, cmap="Blues")
     ax.set_xticks(range(len(labels)), labels, rotation=70, ha="right", fontsize=8)
     ax.set_yticks(range(len(labels)), labels, fontsize=8)
