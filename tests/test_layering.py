@@ -1,8 +1,8 @@
 """The house's layering, checked on the import statements of every module (parsed with ``ast``).
 
 - ``halfcar_opt.engine`` (model, closed loop, excitation, roads, dampers, integrators, recordings,
-  metrics, scenarios, the output-error estimator) imports only the engine, ``halfcar_opt.errors``,
-  ``derive`` and ``generated``.
+  metrics, scenarios, the output-error estimator) imports only the engine, the shared utilities
+  (``errors``, ``limits``, ``outputs``, ``results``), ``derive`` and ``generated``.
 - ``halfcar_opt.plots`` imports only the engine and ``errors``.
 - A workflow package (fit, optimize, diagnose, paper, bench, export_c) imports only itself, the
   engine, plots, errors and derive: never another workflow.
@@ -21,11 +21,14 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKFLOWS = ("fit", "optimize", "diagnose", "paper", "bench", "export_c")
+# Shared utilities every layer may use: user errors, limits, output paths, result files. They
+# import only each other.
+SHARED = {"errors", "limits", "outputs", "results"}
 ALLOWED: dict[str, set[str]] = {
-    "engine": {"engine", "errors", "derive", "generated"},
-    "plots": {"plots", "engine", "errors"},
-    "errors": set(),
-    **{w: {w, "engine", "plots", "errors", "derive"} for w in WORKFLOWS},
+    "engine": {"engine", "derive", "generated"} | SHARED,
+    "plots": {"plots", "engine"} | SHARED,
+    **{u: set(SHARED) for u in SHARED},
+    **{w: {w, "engine", "plots", "derive"} | SHARED for w in WORKFLOWS},
 }
 # Imports between command modules that are allowed for now, each with its reason.
 COMMAND_EXCEPTIONS = {

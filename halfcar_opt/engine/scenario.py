@@ -27,6 +27,7 @@ from halfcar_opt.engine.sensitivity import Metric
 from halfcar_opt.engine.sensitivity import sensitivity as run_sensitivity
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
+from halfcar_opt.limits import check_magnitude, check_samples
 
 DEFAULT_DT = 1e-3
 DEFAULT_DURATION = 10.0
@@ -77,6 +78,7 @@ def check_numbers(speed: float, dt: float, duration: float | None) -> None:
     """Speed [m/s], output step [s] and duration [s] must be positive, dt < duration."""
     if not (math.isfinite(speed) and speed > 0):
         raise UserError(f"--speed must be a positive number of m/s, got {speed}")
+    check_magnitude(speed, "--speed", "m/s")
     if not (math.isfinite(dt) and dt > 0):
         raise UserError(f"--dt must be a positive number of seconds, got {dt}")
     if duration is not None:
@@ -119,6 +121,10 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
         return Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator), p, law
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     check_numbers(sc.speed, sc.dt, duration)
+    what = (f"--duration {duration:g} s" if sc.duration is not None else
+            f"the default duration {duration:g} s (for road '{sc.road}' at {sc.speed:g} m/s)")
+    check_samples(duration / sc.dt + 1, 1 + model.nx + model.nu + 2 * model.nf + len(model.outputs),
+                  f"{what} at --dt {sc.dt:g} s")
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
     sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)

@@ -165,12 +165,14 @@ hysteresis = {{ expr = "damper_w", unit = "1", description = "Bouc-Wen hysteresi
 """
 
 
-def write_dynamic_spec(path: str | Path, model: ModelFit, series: BenchData, source: str) -> None:
+def write_dynamic_spec(path: str | Path, model: ModelFit, series: BenchData, source: str,
+                       stem: str | None = None) -> None:
     """Write a fitted Bouc-Wen law as a runnable bench spec: ``simulate --spec FILE --inputs REC``
-    replays it on a recorded motion and ``export-c`` exports it (its force is what the fit reports)."""
+    replays it on a recorded motion and ``export-c`` exports it (its force is what the fit reports).
+    The model is named after ``stem`` (default: the file's), made a valid model name."""
     assert model.dynamic is not None and series.displacement is not None
     bw = model.dynamic
-    stem = re.sub(r"_+", "_", re.sub(r"[^a-z0-9_]", "_", Path(path).stem.lower()))[:24].strip("_")
+    stem = re.sub(r"_+", "_", re.sub(r"[^a-z0-9_]", "_", (stem or Path(path).stem).lower()))[:24].strip("_")
     name = stem if re.fullmatch(r"[a-z][a-z0-9_]*", stem) else "bouc_wen_damper"
     Path(path).write_text(_BOUC_WEN_SPEC.format(
         source=" ".join(source.split()), source_name=json.dumps(Path(source).name)[1:-1], name=name,
