@@ -20,12 +20,12 @@ from typing import Any
 import sympy as sp
 
 from derive import resolve_spec_path
+from derive.elements import ELEMENT_TYPES, ElementType, element_type
 from derive.errors import SpecError
 from derive.expressions import ExpressionError, parse_expression
 from derive.limits import MAX_MODEL_NAME_CHARS, MAX_SECTION_ENTRIES, MAX_TEXT_CHARS
 from derive.names import name_problem
 
-ELEMENT_TYPES = ("spring", "damper", "tyre", "force")
 _MODEL_NAME = re.compile(r"[a-z][a-z0-9_]*")
 
 
@@ -47,6 +47,8 @@ class Quantity:
     name: str
     unit: str
     description: str
+    #: a coordinate declared free (no static equilibrium; starts from a given state)
+    free: bool = False
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,23 @@ class Body:
 
 
 @dataclass(frozen=True)
+class InternalState:
+    """A first-order state declared by an element: ``name' = rate`` from ``initial``.
+
+    ``name`` is the global name ``<element>_<local>`` (in the state vector and outputs); inside its
+    element's ``force`` and ``rate`` expressions it is ``local``.  ``rate`` and ``initial`` are
+    already expressed in global symbols (``rate`` in d, v of the element: see the derivation).
+    """
+
+    name: str
+    local: str
+    rate: sp.Expr
+    initial: sp.Expr
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
 class Element:
     """A force element.
 
@@ -94,6 +113,12 @@ class Element:
     force: sp.Expr | None
     port: bool
     description: str
+    states: tuple[InternalState, ...] = ()
+
+    @property
+    def kind(self) -> ElementType:
+        """This element's entry in the element-type registry (:mod:`derive.elements`)."""
+        return element_type(self.type)
 
 
 @dataclass(frozen=True)
@@ -293,7 +318,9 @@ class _Reader:
                             f"starting with a letter, at most {MAX_MODEL_NAME_CHARS} characters "
                             "(it names generated files and prefixes every C symbol)")
         parameters = self.read_parameters()
+        # an empty [coordinates] table is a bench: every element between prescribed ends
         coordinates = self.read_quantities("coordinates", "coordinate", required=True)
+        self.bench = not coordinates
         inputs = self.read_quantities("inputs", "input", required=False)
         points = self.read_points()
         elements_raw = self.table("elements", required=False)
@@ -347,15 +374,16 @@ class _Reader:
 
     def read_quantities(self, section: str, kind: str, required: bool) -> list[Quantity]:
         table = self.table(section, required=required)
-        if required and not table:
-            raise self.fail(section, f"at least one {kind} is required")
         out = []
         for qname, value in table.items():
             key = f"{section}.{qname}"
-            entry = self.entry(key, value, {"unit", "description"})
+            entry = self.entry(key, value, {"unit", "description"} | ({"free"} if section == "coordinates" else set()))
+            free = entry.get("free", False)
+            if not isinstance(free, bool):
+                raise self.fail(f"{key}.free", f"expected true or false, got {free!r}")
             self.declare(key, qname, kind)
             out.append(Quantity(qname, self.string(f"{key}.unit", entry.get("unit"), ""),
-                                self.string(f"{key}.description", entry.get("description"), "")))
+                                self.string(f"{key}.description", entry.get("description"), ""), free))
         if section == "coordinates":
             for q in out:
                 self.declare(f"{section}.{q.name}", f"{q.name}_dot", "coordinate rate")
@@ -397,8 +425,11 @@ class _Reader:
         params = self.namespace("parameter")
         geo = self.geometry_namespace()
         out = []
-        bodies = self.table("bodies")
-        if not bodies:
+        bodies = self.table("bodies", required=not self.bench)
+        if self.bench and bodies:
+            raise self.fail("bodies", "a spec without coordinates (a bench whose elements all sit between "
+                            "prescribed ends) has no bodies: declare the coordinates the bodies move with")
+        if not bodies and not self.bench:
             raise self.fail("bodies", "at least one body is required")
         for bname, value in bodies.items():
             key = f"bodies.{bname}"
@@ -446,11 +477,13 @@ class _Reader:
         ns = {**self.namespace("parameter", "input"), **local}
         for ename, value in table.items():
             key = f"elements.{ename}"
-            entry = self.entry(key, value, {"type", "top", "bottom", "at", "force", "port", "description"})
-            etype = entry.get("type")
+            etype = value.get("type") if isinstance(value, dict) else None
             if etype not in ELEMENT_TYPES:
+                self.entry(key, value, {"type"} | {k for t in ELEMENT_TYPES.values() for k in t.keys})
                 raise self.fail(f"{key}.type", f"expected one of {', '.join(ELEMENT_TYPES)}, got {etype!r}")
-            port = entry.get("port", etype == "damper" and "force" not in entry)
+            kind = ELEMENT_TYPES[etype]
+            entry = self.entry(key, value, set(kind.keys))
+            port = entry.get("port", kind.port_by_default and "force" not in entry)
             if not isinstance(port, bool):
                 raise self.fail(f"{key}.port", f"expected true or false, got {port!r}")
             if port and "force" in entry:
@@ -458,38 +491,77 @@ class _Reader:
             if not port and "force" not in entry:
                 raise self.fail(key, "missing 'force' (an expression in d [m] and v [m/s]) or 'port = true'")
             top = bottom = at = None
-            if etype == "force":
-                if "at" not in entry or "top" in entry or "bottom" in entry:
-                    raise self.fail(key, "a 'force' element needs 'at' (the point it pushes up), not top/bottom")
+            if not kind.two_point:
+                if "at" not in entry:
+                    raise self.fail(key, f"a '{etype}' element needs 'at' (the point it pushes up), not top/bottom")
                 at = self.endpoint(f"{key}.at", entry["at"], allow_inputs=False)
             else:
                 for end in ("top", "bottom"):
                     if end not in entry:
-                        raise self.fail(key, f"missing '{end}' (a point, coordinate{', or input' if etype == 'tyre' else ''})")
-                top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=False)
-                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=etype == "tyre")
+                        raise self.fail(key, f"missing '{end}' (a point, coordinate, ground or input)")
+                # either end may be a driven point: an input is a prescribed height [m]
+                top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=True)
+                bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=True)
                 if top == bottom:
                     raise self.fail(key, f"top and bottom are the same point '{top}'")
-                if etype == "tyre" and self.kinds.get(bottom) != "input":
-                    raise self.fail(f"{key}.bottom", f"a tyre's bottom must be a road input, got '{bottom}'")
-            force = self.expr(f"{key}.force", entry["force"], ns) if "force" in entry else None
+                if kind.bottom_must_be_input and self.kinds.get(bottom) != "input":
+                    raise self.fail(f"{key}.bottom", f"a {etype}'s bottom must be a road input, got '{bottom}'")
+                if not self.bench and all(self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)):
+                    raise self.fail(key, f"both ends ('{top}', '{bottom}') are prescribed (inputs or ground): "
+                                    "the element would act on no coordinate (only a bench spec, with an "
+                                    "empty [coordinates] table, holds such elements)")
+            states, local_states = self.read_states(key, ename, entry.get("states"), ns, port)
+            force = self.expr(f"{key}.force", entry["force"], {**ns, **local_states}) if "force" in entry else None
             self.declare(key, ename, "element")
             if port and f"F_{ename}" in self.kinds:
                 raise self.fail(key, f"the port force of '{ename}' is called 'F_{ename}', which is already a "
                                 f"{self.kinds[f'F_{ename}']}: rename one of them")
             out.append(Element(ename, etype, top, bottom, at, force, port,
-                               self.string(f"{key}.description", entry.get("description"), "")))
+                               self.string(f"{key}.description", entry.get("description"), ""), states))
         return out
 
+    def read_states(self, key: str, element: str, table: Any, ns: dict[str, sp.Expr],
+                    port: bool) -> tuple[tuple[InternalState, ...], dict[str, sp.Expr]]:
+        """An element's ``states`` table: local name -> { rate, initial, unit, description }."""
+        if table is None:
+            return (), {}
+        key = f"{key}.states"
+        if not isinstance(table, dict) or not table:
+            raise self.fail(key, "expected a table of states such as { F = { rate = \"k*(v - F/c)\", unit = \"N\" } }")
+        if port:
+            raise self.fail(key, "a port element's force is chosen at run time: internal states belong to "
+                            "elements with a 'force' law")
+        local = {}
+        for sname in table:
+            if not isinstance(sname, str) or name_problem(sname) is not None or sname in ns:
+                raise self.fail(f"{key}.{sname}", f"state name '{sname}' must be a name that is not 'd', 'v', "
+                                "a parameter or an input")
+            local[sname] = self.declare(f"{key}.{sname}", f"{element}_{sname}", "internal state")
+        states = []
+        scope = {**ns, **local}
+        params = self.namespace("parameter")
+        for sname, value in table.items():
+            skey = f"{key}.{sname}"
+            entry = self.entry(skey, value, {"rate", "initial", "unit", "description"})
+            if "rate" not in entry:
+                raise self.fail(skey, "missing 'rate' (the state's time derivative: an expression in d, v, "
+                                "parameters, inputs and the element's states)")
+            states.append(InternalState(
+                local[sname].name, sname, self.expr(f"{skey}.rate", entry["rate"], scope),
+                self.expr(f"{skey}.initial", entry.get("initial", 0), params),
+                self.string(f"{skey}.unit", entry.get("unit"), ""),
+                self.string(f"{skey}.description", entry.get("description"), "")))
+        return tuple(states), local
+
     def read_outputs(self, elements: list[Element]) -> list[Output]:
-        ns = dict(self.namespace("parameter", "coordinate", "input", "coordinate rate"))
+        ns = dict(self.namespace("parameter", "coordinate", "input", "coordinate rate", "internal state"))
         ns.update(self.point_exprs)
         for q in (n for n, k in self.kinds.items() if k in ("coordinate", "point", "input")):
             ns[f"{q}_dot"] = sym(f"{q}_dot")
             if self.kinds[q] != "input":
                 ns[f"{q}_ddot"] = sym(f"{q}_ddot")
         for e in elements:
-            for prefix in ("F",) if e.type == "force" else ("d", "v", "F"):
+            for prefix in e.kind.output_prefixes():
                 ns[f"{prefix}_{e.name}"] = sym(f"{prefix}_{e.name}")
         out: list[Output] = []
         for oname, value in self.table("outputs", required=False).items():

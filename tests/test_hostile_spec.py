@@ -298,11 +298,13 @@ LIMIT_CASES = {
                    "elements.spring.force", "nested more than"),
     "unary-1000": (_spec_with('force = "k*d"', 'force = "' + "-" * 1000 + 'd"'), "elements.spring.force",
                    "nested more than"),
-    "no-elements": (re.sub(r"\[elements\..*?(?=\[outputs\])", "", BASE, flags=re.S), "coordinates.y",
-                    "has no restoring force"),
+    # without gravity these are free coordinates (issue 11); under gravity, floating bodies
+    "no-elements": (re.sub(r"\[elements\..*?(?=\[outputs\])", "[gravity]\ng = 9.81\n\n", BASE, flags=re.S),
+                    "coordinates.y", "coordinate 'y' is held by nothing"),
     "springless": (_spec_with('type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*d"',
-                              'type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*v"'),
-                   "coordinates.y", "coordinate 'y' has no restoring force"),
+                              'type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*v"')
+                   .replace("[elements.spring]", "[gravity]\ng = 9.81\n\n[elements.spring]"),
+                   "coordinates.y", "coordinate 'y' is held by nothing"),
     "two-coordinates-one-body": (_spec_with('y = { unit = "m" }\n', 'y = { unit = "m" }\ny2 = { unit = "m" }\n')
                                  .replace('z = "y"', 'z = "y + y2"'), "coordinates.y", "'y', 'y2' are not independent"),
     "coordinate-without-mass": (_spec_with('y = { unit = "m" }\n', 'y = { unit = "m" }\nq = { unit = "m" }\n'),

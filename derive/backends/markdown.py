@@ -45,11 +45,12 @@ def _natural_frequencies(derived: Derived) -> list[float]:
     """Undamped natural frequencies [Hz] of the linearisation at default parameters (ports at zero)."""
     spec = derived.spec
     defaults = spec.defaults()
-    if derived.equilibrium is None:
+    if derived.equilibrium is None or not derived.q:
         return []
     q_eq = derived.equilibrium.subs(defaults)
     at = {**dict(zip(derived.q, q_eq, strict=True)), **dict.fromkeys(derived.qd, 0),
-          **dict.fromkeys(derived.inputs, 0), **dict.fromkeys(derived.ports, 0)}
+          **dict.fromkeys(derived.inputs, 0), **dict.fromkeys(derived.ports, 0),
+          **dict(zip(derived.z, derived.z_initial, strict=True))}
     stiffness = -derived.forcing.jacobian(sp.Matrix(derived.q)).subs(at).subs(defaults)
     mass = derived.mass_matrix.subs(at).subs(defaults)
     k = np.array(stiffness.tolist(), dtype=float)
@@ -96,6 +97,13 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
             lines += [f"$${_latex(m[i, i])}\\,{acc} = {_latex(derived.forcing[i])}$$", ""]
     else:
         lines += [f"$$M = {_latex(m)}$$", "", f"$$f = {_latex(derived.forcing)}$$", ""]
+    if derived.z:
+        lines += ["## Internal states of elements", "",
+                  "First-order states declared by elements, after $[q; \\dot q]$ in the state vector "
+                  "(rates with the element's $d$, $v$ substituted):", ""]
+        for zi, rate, z0 in zip(derived.z, derived.z_rates, derived.z_initial, strict=True):
+            lines += [f"$$\\dot{{{tex_name(zi.name)}}} = {_latex(rate)}, \\quad "
+                      f"{tex_name(zi.name)}(0) = {_latex(z0)}$$", ""]
     lines += ["## Port elements (force chosen at run time)", ""]
     for i, e in enumerate(spec.ports):
         d, v = derived.port_kinematics[2 * i], derived.port_kinematics[2 * i + 1]
@@ -104,12 +112,19 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     if not spec.ports:
         lines.append("(none)")
     lines += ["", "## Static equilibrium under gravity", ""]
-    if derived.equilibrium is not None:
+    if derived.free:
+        lines += ["Free coordinates (no element holds them, so they have no static equilibrium; a run "
+                  "starts them from a given state, the equilibrium below holds them at 0): "
+                  + ", ".join(f"${tex_name(n)}$" for n in derived.free) + ".", ""]
+    if not derived.q:
+        lines += ["No coordinates (a bench: every element sits between prescribed ends).", ""]
+    elif derived.equilibrium is not None:
         for qi, val in zip(derived.q, derived.equilibrium, strict=True):
             lines += [f"$${tex_name(qi.name)}^* = {_latex(val)}$$", ""]
         freqs = _natural_frequencies(derived)
         lines += ["Undamped natural frequencies of the linearisation at the default parameters "
-                  "(port forces zero): " + ", ".join(f"{f:.4g} Hz" for f in freqs) + ".", ""]
+                  "(port forces zero): " + ", ".join(f"{f:.4g} Hz" for f in freqs) + "."
+                  + (" A free coordinate contributes a 0 Hz (rigid-body) mode." if derived.free else ""), ""]
     else:
         lines += ["No closed form (the static forces are nonlinear in q): solved numerically at run time.", ""]
     lines += ["## Outputs", "", "| channel | unit | expression | about equilibrium |", "|---|---|---|---|"]

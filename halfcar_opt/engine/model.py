@@ -15,7 +15,7 @@ import warnings
 from functools import cached_property
 from pathlib import Path
 from types import ModuleType
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
@@ -33,6 +33,10 @@ def cache_dir() -> Path:
     return Path(root)
 
 
+class RestLoadWarning(UserWarning):
+    """A one-sided element carries load at rest (see :meth:`Model.rest_loads`)."""
+
+
 class Model:
     """A generated model with its parameter defaults; arrays are SI, states x = [q; q']."""
 
@@ -46,13 +50,17 @@ class Model:
         self.param_bounds: list[tuple[float, float] | None] = [p[4] for p in module.PARAMETERS]
         self.states: list[str] = list(module.STATES)
         self.coordinates: list[str] = list(module.COORDINATES)
+        #: coordinates with no static equilibrium: held at 0 in rest states, else given by the caller
+        self.free: list[str] = list(module.FREE_COORDINATES)
         self.inputs: list[str] = list(module.INPUTS)
         self.ports: list[str] = list(module.PORTS)
         self.port_types: list[str] = list(module.PORT_TYPES)
         self.outputs: list[str] = [o[0] for o in module.OUTPUTS]
         self.output_units: list[str] = [o[1] for o in module.OUTPUTS]
         self.from_equilibrium = np.array([o[3] for o in module.OUTPUTS], dtype=bool)
-        self.nq, self.nx = len(self.coordinates), len(self.states)
+        #: elements' internal states, after [q; q'] in the state vector
+        self.internal: list[str] = list(module.INTERNAL_STATES)
+        self.nq, self.nx, self.nz = len(self.coordinates), len(self.states), len(self.internal)
         self.nu, self.nf = len(self.inputs), len(self.ports)
         self.np, self.ny = len(self.param_names), len(self.outputs)
 
@@ -117,6 +125,8 @@ class Model:
 
     def _newton_rest(self, p: np.ndarray, u: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Coordinates [m, rad] where the accelerations vanish at rest under inputs ``u`` (Newton)."""
+        if self.nq == 0:
+            return q
         acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
         tol = 1e-10 * (1 + np.max(np.abs(acc)))
         for _ in range(100):
@@ -131,8 +141,10 @@ class Model:
     @cached_property
     def _rest_newton(self) -> ca.Function:
         q, u, p = ca.SX.sym("q", self.nq), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
-        x = ca.vertcat(q, ca.SX.zeros(self.nq))
+        x = self.state_at_rest(q, p)
         acc = self.casadi_expressions(x, u, ca.SX.zeros(self.nf), p)["rhs"][self.nq:]
+        # a free coordinate has no rest position: hold it at 0 while the others settle
+        acc = ca.vertcat(*(q[i] if n in self.free else acc[i] for i, n in enumerate(self.coordinates)))
         return ca.Function("rest_newton", [q, u, p], [acc, ca.jacobian(acc, q)])
 
     def rest_state(self, p: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -142,11 +154,32 @@ class Model:
         """
         u = np.array(u, dtype=float)
         u[[i for i, n in enumerate(self.inputs) if n.endswith("_dot")]] = 0.0
-        return np.concatenate([self._newton_rest(p, u, self.equilibrium(p)), np.zeros(self.nq)])
+        return self.state_at_rest(self._newton_rest(p, u, self.equilibrium(p)), p)
 
     def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
         """Full state at rest at static equilibrium."""
-        return np.concatenate([self.equilibrium(p), np.zeros(self.nq)])
+        return self.state_at_rest(self.equilibrium(p), p)
+
+    def state_at_rest(self, q: Any, p: Any) -> Any:
+        """State ``[q; 0; z0(p)]`` at rest at coordinates ``q``, internal states at their initial
+        values; NumPy arrays in, NumPy out, or CasADi expressions in and out."""
+        if isinstance(q, np.ndarray):
+            z0 = np.array(self.module.internal_initial(p, np), dtype=float).reshape(self.nz)
+            return np.concatenate([q, np.zeros(self.nq), z0])
+        return ca.vertcat(q, type(q).zeros(self.nq), *self.module.internal_initial(p, ca))
+
+    def rest_loads(self, p: np.ndarray) -> list[str]:
+        """Messages for one-sided elements (max/min/piecewise laws, not tyres) that carry load at rest
+        in static equilibrium under zero inputs: a hint that a stop was written "from ride height"."""
+        if not self.module.ONE_SIDED:
+            return []
+        x = self.x_equilibrium(p)
+        forces = np.array(self.module.one_sided_forces(x, np.zeros(self.nu), p, np), dtype=float).ravel()
+        return [f"model '{self.name}': element '{name}' has a one-sided law and carries {force:.6g} N at rest "
+                "(static equilibrium, zero inputs); its deflection d is measured from the free length "
+                "(every coordinate 0), not from the rest position: if it is meant to be unloaded at rest "
+                "(a bump stop with a gap from ride height), shift its law by the static deflection"
+                for name, force in zip(self.module.ONE_SIDED, forces, strict=True) if abs(force) > 1e-9]
 
     def output_offset(self, p: np.ndarray) -> np.ndarray:
         """Output values at static equilibrium (zero where the output is reported absolute)."""
@@ -215,6 +248,8 @@ def load_model(spec: str | Path = "halfcar") -> Model:
     key = (str(path), digest)
     if key not in _LOADED:
         _LOADED[key] = Model(_import_generated(path, digest), path)
+        for message in _LOADED[key].rest_loads(_LOADED[key].param_defaults):
+            warnings.warn(message, RestLoadWarning, stacklevel=2)
     return _LOADED[key]
 
 

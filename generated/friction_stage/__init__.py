@@ -1,0 +1,3 @@
+"""Generated model `friction_stage`: do not edit."""
+
+# spec file: friction_stage.toml
