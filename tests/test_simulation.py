@@ -240,13 +240,13 @@ def test_rest_state_under_inputs_is_static(halfcar):
 
 
 def test_compiled_rk4_equals_casadi_virtual_machine(halfcar):
-    """The compiled library called on NumPy arrays gives the VM's numbers (substeps > 1 too)."""
+    """The compiled kernel (road in C, substeps > 1, batches) gives the VM's numbers."""
     p = halfcar.params()
     system = ClosedLoop(halfcar, load_law("paper"))
     ex = RoadExcitation(halfcar, OneSine([0.004, 0.001], [0.5, 2.0], [0.3, 1.0]))
     t = np.arange(0, 1.0 + 1e-9, 1e-3)
     fast = Simulator(system, ex, t, "rk4", substeps=2)
-    if fast._rk4_native is None:
+    if fast._native is None:
         pytest.skip("no C compiler")
     slow = Simulator(system, ex, t, "rk4", substeps=2, compile_c=False)
     np.testing.assert_allclose(fast.run(p, 20.0).X, slow.run(p, 20.0).X, rtol=0, atol=1e-13)

@@ -7,9 +7,10 @@ then run for any parameters, speed and initial state: the CasADi integrator (or 
 - ``cvodes``: SUNDIALS CVODES through ``casadi.integrator`` (3.6+ signature: ``t0`` and an output
   grid), BDF with Newton, the road a smooth function of time, forward speed a parameter.
 - ``rk4``: classical Runge-Kutta, ``substeps`` steps per output interval, inputs evaluated at the
-  stage times; one step Function rolled out with ``mapaccum``, compiled with the system C
-  compiler when there is one (cached by the hash of the generated code), CasADi's virtual
-  machine otherwise.
+  stage times.  With a C compiler: the engine kernel of :mod:`halfcar_opt.engine.native` (the
+  derived C, road and channels in C, many runs in one call, cached across processes); where a
+  law has no C form, the CasADi step rolled out with ``mapaccum`` and compiled; without a
+  compiler, that rollout on CasADi's virtual machine.
 - ``rk45``: ``scipy.integrate.solve_ivp`` Dormand-Prince on the NumPy right-hand side, the
   seed's method, for comparison.
 - ``rk``: CasADi's own ``rk`` integrator plugin (fixed-step RK4, ``substeps`` per output
@@ -35,6 +36,7 @@ import pandas as pd
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
 from halfcar_opt.engine.model import cache_dir
+from halfcar_opt.engine.native import NativeRollout
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -98,10 +100,14 @@ class Simulator:
         self.substeps = int(substeps)
         self._batched: dict[int, ca.Function] = {}
         self._rk4_native: NativeFunction | None = None
+        self._native: NativeRollout | None = None
         if method in ("cvodes", "rk"):
             self._cvodes = self._build_casadi_integrator(method, max_step)
         elif method == "rk4":
-            self._rk4 = self._build_rk4(compile_c)
+            if compile_c:
+                self._native = NativeRollout.create(system, excitation, self.t, self.substeps)
+            if self._native is None:
+                self._rk4 = self._build_rk4(compile_c)
 
     # -- builders (once) ---------------------------------------------------------------
     def _build_casadi_integrator(self, plugin: str, max_step: float | None) -> ca.Function:
@@ -153,6 +159,8 @@ class Simulator:
         m = self.model
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
         x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
+        if self._native is not None:
+            return self._run_native(p[None, :], [speed], x0[None, :], [check_range])[0]
         if self.method in ("cvodes", "rk"):
             X = self._run_cvodes(x0, p, speed)
         elif self.method == "rk4":
@@ -168,15 +176,17 @@ class Simulator:
                  x0: np.ndarray | None = None) -> list[SimResult]:
         """Runs at several speeds from one initial state (default: static equilibrium).
 
-        Compiled ``rk4`` calls the library directly per speed (measured faster than CasADi's
-        threaded ``map`` here, which spends its time converting arrays); ``rk4`` on CasADi's
-        virtual machine runs all speeds in one multi-threaded ``map`` call.
+        The engine kernel runs all speeds in C, split over ``threads`` calls that run in parallel
+        (``ctypes`` releases the GIL); ``rk4`` on CasADi's virtual machine runs all speeds in one
+        multi-threaded ``map`` call; the other methods run one speed after another.
         """
-        if self.method != "rk4" or self._rk4_native is not None:
-            return [self.run(p, speed=v, x0=x0) for v in speeds]
         m = self.model
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
         x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
+        if self._native is not None:
+            return self.run_batch(np.tile(p, (len(speeds), 1)), speeds, np.tile(x0, (len(speeds), 1)), threads)
+        if self.method != "rk4" or self._rk4_native is not None:
+            return [self.run(p, speed=v, x0=x0) for v in speeds]
         n = len(speeds)
         if n not in self._batched:
             self._batched[n] = self._rk4.map(n, "thread", threads)
@@ -193,6 +203,49 @@ class Simulator:
             F, Y = self.system.trajectory(X, U, p)
             reports = self.system.range_reports(X, U, p, where=f"rk4 run at {v:g} m/s")
             results.append(SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), "rk4", reports))
+        return results
+
+    def run_batch(self, P: np.ndarray, speeds: list[float] | np.ndarray, X0: np.ndarray | None = None,
+                  threads: int = 1, *, check_range: bool = True) -> list[SimResult]:
+        """Runs with parameter rows ``P`` (n, np) at ``speeds`` [m/s] from ``X0`` (n, nx; default rest).
+
+        The compiled ``rk4`` kernel does all runs in C (``threads`` parallel calls); other methods
+        run one after another.
+        """
+        m = self.model
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        speeds = np.asarray(speeds, dtype=float).ravel()
+        X0 = np.stack([m.x_equilibrium(p) for p in P]) if X0 is None else np.atleast_2d(np.asarray(X0, float))
+        if not (P.shape[0] == speeds.size == X0.shape[0]):
+            raise UserError(f"run_batch: {P.shape[0]} parameter rows, {speeds.size} speeds and "
+                            f"{X0.shape[0]} initial states must match")
+        if self._native is None:
+            return [self.run(p, float(v), x0, check_range=check_range) for p, v, x0 in zip(P, speeds, X0, strict=True)]
+        parts = np.array_split(np.arange(speeds.size), max(1, min(int(threads), speeds.size)))
+        if len(parts) == 1:
+            return self._run_native(P, speeds, X0, [check_range] * speeds.size)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(parts)) as pool:
+            chunks = pool.map(lambda idx: self._run_native(P[idx], speeds[idx], X0[idx],
+                                                           [check_range] * idx.size), parts)
+            return [r for chunk in chunks for r in chunk]
+
+    def _run_native(self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]) -> list[SimResult]:
+        """Runs of the compiled kernel as results (failure located and explained, ranges checked)."""
+        m = self.model
+        for v in speeds:
+            if not v > 0:
+                raise UserError(f"speed must be > 0 m/s, got {v}")
+        X, U, F, Y, status = self._native.run(P, np.asarray(speeds, dtype=float), X0)
+        results = []
+        for j, v in enumerate(speeds):
+            if status[j] >= 0:
+                raise self._failure(X0[j], P[j], float(v), "the state became non-finite", X[j].T)
+            where = f"rk4 run at {v:g} m/s" if len(speeds) > 1 else "rk4 run"
+            reports = self.system.range_reports(X[j].T, U[j].T, P[j], where=where) if check[j] else []
+            results.append(SimResult(self.t, X[j].T, U[j].T, F[j].T, Y[j].T, list(m.outputs),
+                                     list(m.output_units), "rk4", reports))
         return results
 
     def _run_cvodes(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:

@@ -73,8 +73,8 @@ def describe(law: DamperLaw) -> str:
     return f"'{law.name}': {what}; valid range [{lo:g}, {hi:g}] m/s; outside: {rule} (rule '{law.outside}')"
 
 
-def render(law: DamperLaw, prefix: str) -> str:
-    """C definitions of ``<prefix>_damper_force``, ``_damper_in_range`` and ``_damper_range``."""
+def law_function(law: DamperLaw, name: str = "damper_law") -> str:
+    """C definition of ``static inline double <name>(double v)``: the law's force [N] at ``v`` [m/s]."""
     lo, hi = law.velocity_range
     body = []
     arg = "v"
@@ -102,11 +102,17 @@ def render(law: DamperLaw, prefix: str) -> str:
     force = "\n".join(body)
     return f"""/* Damper law {c_comment(describe(law))}.
  * static inline: inlined where the ports are evaluated, so that the ports' chains overlap. */
-static inline double damper_law(double v)
+static inline double {name}(double v)
 {{
 {force}
 }}
+"""
 
+
+def render(law: DamperLaw, prefix: str) -> str:
+    """C definitions of ``damper_law`` and ``<prefix>_damper_force``, ``_damper_in_range``, ``_damper_range``."""
+    lo, hi = law.velocity_range
+    return law_function(law) + f"""
 double {prefix}_damper_force(double v)
 {{
     return damper_law(v);
