@@ -8,3 +8,19 @@ Markdown; ``derive.generate`` writes (or checks) ``generated/<model>/``.
 from pathlib import Path
 
 SPEC_DIR = Path(__file__).resolve().parent / "specs"
+
+
+def resolve_spec_path(name_or_path: str | Path) -> Path:
+    """A shipped spec name (``halfcar``) or a path to a TOML file."""
+    from derive import errors  # light: no SymPy, so that loading a shipped model stays fast
+
+    candidate = Path(name_or_path)
+    if candidate.suffix == ".toml" or candidate.exists() or "/" in str(name_or_path):
+        if not candidate.exists():
+            raise errors.SpecError(f"{candidate}: spec file not found")
+        return candidate
+    shipped = SPEC_DIR / f"{name_or_path}.toml"
+    if not shipped.exists():
+        names = ", ".join(sorted(p.stem for p in SPEC_DIR.glob("*.toml")))
+        raise errors.SpecError(f"unknown spec '{name_or_path}': expected a path to a .toml file or one of: {names}")
+    return shipped

@@ -19,7 +19,7 @@ from typing import Any
 
 import sympy as sp
 
-from derive import SPEC_DIR
+from derive import SPEC_DIR, resolve_spec_path  # noqa: F401 (re-exported)
 from derive.errors import SpecError
 from derive.expressions import ExpressionError, parse_expression
 from derive.limits import MAX_MODEL_NAME_CHARS, MAX_SECTION_ENTRIES, MAX_TEXT_CHARS
@@ -190,20 +190,6 @@ def _non_finite(value: Any, key: str) -> tuple[str, float] | None:
         if found is not None:
             return found
     return None
-
-
-def resolve_spec_path(name_or_path: str | Path) -> Path:
-    """A shipped spec name (``halfcar``) or a path to a TOML file."""
-    candidate = Path(name_or_path)
-    if candidate.suffix == ".toml" or candidate.exists() or "/" in str(name_or_path):
-        if not candidate.exists():
-            raise SpecError(f"{candidate}: spec file not found")
-        return candidate
-    shipped = SPEC_DIR / f"{name_or_path}.toml"
-    if not shipped.exists():
-        names = ", ".join(sorted(p.stem for p in SPEC_DIR.glob("*.toml")))
-        raise SpecError(f"unknown spec '{name_or_path}': expected a path to a .toml file or one of: {names}")
-    return shipped
 
 
 def load_spec(name_or_path: str | Path) -> Spec:

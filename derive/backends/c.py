@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
+from sympy.printing.precedence import PRECEDENCE
 
 from derive.backends.common import E_LITERAL, PI_LITERAL, cse, refuse_non_finite, used_symbols
 from derive.lagrange import Derived
@@ -17,9 +18,39 @@ from derive.names import c_comment, c_string, identifier
 
 class _Printer(C99CodePrinter):
     """C99 printer: small integer powers as products, pi and E as double literals (C99 has no M_PI),
-    integers beyond int range as doubles, and no NaN or infinity ever."""
+    integers beyond int range as doubles, and no NaN or infinity ever.
+
+    ``late``: symbols known last when the function runs inside an integrator (the port forces, and
+    the temporaries computed from them).  A sum adds its one late term last, or its late
+    temporaries grouped, and a late product divides by a symbol as a multiplication by its
+    reciprocal (computed off the chain), so that the dependency chain from a damper force to an
+    acceleration is short: with Estrin's damper polynomial, about 1.5x more RK4 steps per second
+    for the half-car (docs/benchmarks.md).
+    """
 
     math_macros: dict = {}  # noqa: RUF012 -- no M_SQRT2, M_PI, ...: they are not C99
+    late: frozenset = frozenset()
+
+    def _print_Add(self, expr: sp.Add, order: str | None = None) -> str:
+        late = [a for a in expr.args if a.free_symbols & self.late]
+        if not late or len(late) == len(expr.args) or (len(late) > 1 and not all(a.is_Symbol for a in late)):
+            # several late products (force times lever arm): SymPy's order measured faster
+            return super()._print_Add(expr, order)
+        early = self._print(sp.Add(*[a for a in expr.args if a not in late]))
+        if len(late) > 1:
+            return f"{early} + ({self._print(sp.Add(*late))})"
+        term = late[0]
+        if term.could_extract_minus_sign():
+            return f"{early} - {self.parenthesize(-term, PRECEDENCE['Add'] + 1)}"
+        return f"{early} + {self.parenthesize(term, PRECEDENCE['Add'])}"
+
+    def _print_Mul(self, expr: sp.Mul) -> str:
+        inverse = [f for f in expr.args if f.is_Pow and f.exp == -1 and f.base.is_Symbol]
+        if not inverse or not expr.free_symbols & self.late:
+            return super()._print_Mul(expr)
+        rest = sp.Mul(*[f for f in expr.args if f not in inverse])
+        return "*".join([self.parenthesize(rest, PRECEDENCE["Mul"])] +
+                        [f"(1.0/{self._print(f.base)})" for f in inverse])
 
     def _print_Pi(self, expr: sp.Expr) -> str:
         return PI_LITERAL
@@ -49,6 +80,11 @@ def _c_function(prefix: str, name: str, doc: str, args: list[tuple[str, list[sp.
     """(prototype, definition) of ``void <prefix>_<name>(const double *a, ..., double *out)``."""
     replacements, reduced = cse(exprs, "_c")
     used = used_symbols(replacements, reduced)
+    late = {s for a, symbols in args if a == "_f" for s in symbols}
+    for s, value in replacements:
+        if value.free_symbols & late:
+            late.add(s)
+    _PRINTER.late = frozenset(late)
     params = ", ".join([f"const double *{a}" for a, _ in args] + [f"double *{out}"])
     proto = f"/** {doc} */\nvoid {prefix}_{name}({params});"
     body = [f"void {prefix}_{name}({params})", "{"]

@@ -27,19 +27,19 @@ void halfcar_rhs(const double *_x, const double *_u, const double *_f, const dou
     const double g = _p[7];
     const double _c0 = k*y_c;
     const double _c1 = k*theta;
-    const double _c2 = F_damper_front - _c1*l_1 + k*y_f;
+    const double _c2 = -_c1*l_1 + k*y_f + F_damper_front;
     const double _c3 = k*y_r;
-    const double _c4 = F_damper_rear + _c1*l_2 + _c3;
+    const double _c4 = _c1*l_2 + _c3 + F_damper_rear;
     const double _c5 = 1.0/M_w;
     const double _c6 = M_w*g - k*y_c;
     _xdot[0] = y_c_dot;
     _xdot[1] = theta_dot;
     _xdot[2] = y_f_dot;
     _xdot[3] = y_r_dot;
-    _xdot[4] = (-M*g - 2*_c0 + _c2 + _c4)/M;
-    _xdot[5] = (F_damper_front*l_1 - F_damper_rear*l_2 - _c0*l_1 - _c1*l_1*l_1 - _c1*l_2*l_2 - _c3*l_2 + k*l_1*y_f + k*l_2*y_c)/I;
-    _xdot[6] = _c5*(-_c2 - _c6 + k_t*road_front - k_t*y_f);
-    _xdot[7] = _c5*(-_c4 - _c6 + k_t*road_rear - k_t*y_r);
+    _xdot[4] = (-M*g - 2*_c0 + (_c2 + _c4))*(1.0/M);
+    _xdot[5] = (F_damper_front*l_1 - F_damper_rear*l_2 - _c0*l_1 - _c1*l_1*l_1 - _c1*l_2*l_2 - _c3*l_2 + k*l_1*y_f + k*l_2*y_c)*(1.0/I);
+    _xdot[6] = _c5*(-_c6 + k_t*road_front - k_t*y_f - _c2);
+    _xdot[7] = _c5*(-_c6 + k_t*road_rear - k_t*y_r - _c4);
 }
 
 void halfcar_outputs(const double *_x, const double *_u, const double *_f, const double *_p, double *_y)
@@ -66,13 +66,13 @@ void halfcar_outputs(const double *_x, const double *_u, const double *_f, const
     const double g = _p[7];
     const double _c0 = k*y_c;
     const double _c1 = l_1*theta;
-    const double _c2 = F_damper_front - _c1*k + k*y_f;
+    const double _c2 = -_c1*k + k*y_f + F_damper_front;
     const double _c3 = k*y_r;
     const double _c4 = l_2*theta;
-    const double _c5 = F_damper_rear + _c3 + _c4*k;
-    const double _c6 = (-M*g - 2*_c0 + _c2 + _c5)/M;
+    const double _c5 = _c3 + _c4*k + F_damper_rear;
+    const double _c6 = (-M*g - 2*_c0 + (_c2 + _c5))*(1.0/M);
     const double _c7 = k*theta;
-    const double _c8 = (F_damper_front*l_1 - F_damper_rear*l_2 - _c0*l_1 - _c3*l_2 - _c7*l_1*l_1 - _c7*l_2*l_2 + k*l_1*y_f + k*l_2*y_c)/I;
+    const double _c8 = (F_damper_front*l_1 - F_damper_rear*l_2 - _c0*l_1 - _c3*l_2 - _c7*l_1*l_1 - _c7*l_2*l_2 + k*l_1*y_f + k*l_2*y_c)*(1.0/I);
     const double _c9 = 1.0/M_w;
     const double _c10 = M_w*g - k*y_c;
     const double _c11 = -y_f;
@@ -90,8 +90,8 @@ void halfcar_outputs(const double *_x, const double *_u, const double *_f, const
     _y[9] = _c6 - _c8*l_2;
     _y[10] = y_f;
     _y[11] = y_r;
-    _y[12] = _c9*(-_c10 - _c2 + k_t*road_front - k_t*y_f);
-    _y[13] = _c9*(-_c10 - _c5 + k_t*road_rear - k_t*y_r);
+    _y[12] = _c9*(-_c10 + k_t*road_front - k_t*y_f - _c2);
+    _y[13] = _c9*(-_c10 + k_t*road_rear - k_t*y_r - _c5);
     _y[14] = -_c1 - _c11 - y_c;
     _y[15] = _c4 - y_c + y_r;
     _y[16] = _c12;

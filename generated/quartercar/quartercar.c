@@ -16,11 +16,11 @@ void quartercar_rhs(const double *_x, const double *_u, const double *_f, const 
     const double k = _p[2];
     const double k_t = _p[3];
     const double g = _p[4];
-    const double _c0 = F_damper - k*y_b + k*y_w;
+    const double _c0 = -k*y_b + k*y_w + F_damper;
     _xdot[0] = y_b_dot;
     _xdot[1] = y_w_dot;
-    _xdot[2] = (-M*g + _c0)/M;
-    _xdot[3] = (-M_w*g - _c0 + k_t*road - k_t*y_w)/M_w;
+    _xdot[2] = (-M*g + _c0)*(1.0/M);
+    _xdot[3] = (-M_w*g + k_t*road - k_t*y_w - _c0)*(1.0/M_w);
 }
 
 void quartercar_outputs(const double *_x, const double *_u, const double *_f, const double *_p, double *_y)
@@ -36,15 +36,15 @@ void quartercar_outputs(const double *_x, const double *_u, const double *_f, co
     const double k = _p[2];
     const double k_t = _p[3];
     const double g = _p[4];
-    const double _c0 = F_damper - k*y_b + k*y_w;
+    const double _c0 = -k*y_b + k*y_w + F_damper;
     const double _c1 = -y_w;
     const double _c2 = -y_b_dot + y_w_dot;
     _y[0] = road;
     _y[1] = y_b;
     _y[2] = y_b_dot;
-    _y[3] = (-M*g + _c0)/M;
+    _y[3] = (-M*g + _c0)*(1.0/M);
     _y[4] = y_w;
-    _y[5] = (-M_w*g - _c0 + k_t*road - k_t*y_w)/M_w;
+    _y[5] = (-M_w*g + k_t*road - k_t*y_w - _c0)*(1.0/M_w);
     _y[6] = -_c1 - y_b;
     _y[7] = _c2;
     _y[8] = F_damper;

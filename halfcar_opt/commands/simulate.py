@@ -68,7 +68,6 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.engine.scenario import build_simulator
-    from halfcar_opt.plots.run import plot_runs
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -91,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         frame.to_csv(args.out, index=False, float_format="%.10g")
         print(f"wrote {args.out}")
     if args.plot:
+        from halfcar_opt.plots.run import plot_runs  # matplotlib: only when a plot is asked for
+
         plot_runs({law.name: result}, args.plot,
                   title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
         print(f"wrote {args.plot}")

@@ -50,7 +50,11 @@ def _minmax(lib: Any) -> tuple[Any, Any]:
 
 
 def polynomial_force(v: Any, coefficients: Any, lib: Any = np) -> Any:
-    """Raw polynomial ``c[0] v^(n-1) + ... + c[n-1]`` by Horner's rule [N].
+    """Raw polynomial ``c[0] v^(n-1) + ... + c[n-1]`` by Estrin's scheme [N].
+
+    Estrin's scheme (pairs ``c_i + v c_(i+1)`` from the lowest power, then ``+ v^2 (...)``,
+    ``+ v^4 (...)``) is the exported C's evaluation too (operation for operation, so the two give
+    the same doubles); its dependency chain is about log2(degree) long instead of Horner's degree.
 
     ``coefficients`` are highest power first (like ``numpy.polyval``): a sequence of
     numbers or casadi symbols, or a casadi SX/MX vector (symbolic coefficients).
@@ -65,10 +69,13 @@ def polynomial_force(v: Any, coefficients: Any, lib: Any = np) -> Any:
         terms = list(coefficients)
     if not terms:
         raise ValueError("polynomial_force needs at least one coefficient")
-    acc = terms[0] + 0 * v
-    for c in terms[1:]:
-        acc = acc * v + c
-    return acc
+    terms, power = terms[::-1], v
+    while len(terms) > 1:
+        terms = [terms[i] + power * terms[i + 1] if i + 1 < len(terms) else terms[i]
+                 for i in range(0, len(terms), 2)]
+        if len(terms) > 1:
+            power = power * power
+    return terms[0] + 0 * v
 
 
 def _derivative_coefficients(coefficients: Sequence[float]) -> tuple[float, ...]:

@@ -19,7 +19,7 @@ from types import ModuleType
 import casadi as ca
 import numpy as np
 
-from derive.spec import resolve_spec_path
+from derive import resolve_spec_path
 from halfcar_opt.errors import UserError
 
 
