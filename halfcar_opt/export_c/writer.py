@@ -71,6 +71,8 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
     else:
         forces = ["    (void)x;", "    (void)u;", "    (void)p;", "    (void)F;  /* the model has no ports */"]
     inputs = ", ".join(q.name for q in spec.inputs) or "none"
+    functions = re.findall(rf"^void ({prefix}_\w+)\(", gen.files[f"{prefix}/{prefix}.h"], flags=re.M)
+    private = [f"#define {name} {name}_in_sim_" for name in functions] + [f'#include "{prefix}.c"']
     return {
         "prefix": prefix,
         "PREFIX": up,
@@ -90,6 +92,7 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
         "equilibrium_method": "closed form" if gen.derived.equilibrium is not None
         else "Newton's method from q = 0, at most 50 iterations",
         "input_columns": c_comment(inputs),
+        "private_model": "\n".join(private),
     }
 
 
