@@ -12,8 +12,9 @@ Paths: ``cvodes`` and ``rk4`` warm (built once, in process); the previous ``rk4`
 start-up, imports, model load, kernel from the compiled cache, one run) and the first run ever
 (same with an empty cache: the C compile included); the ``simulate`` command from a shell; the
 seed's RMS sweep (26 speeds x 2 dampers, 13 s each); the exported C (steps per second).  Every
-time is the median of ``repeats`` runs; wall and CPU time and the 1-minute load average are
-recorded with each figure.
+time is the median of ``repeats`` runs; wall and CPU time (for a fresh process: its CPU time and
+its children's) and the 1-minute load average are recorded with each figure, and ratios to the
+baseline are given for both.
 """
 
 from __future__ import annotations
@@ -228,6 +229,8 @@ def _measure(repeats: int, log: Callable[[str], None], with_export_c: bool) -> d
         entry = paths[key]
         ok = entry.get("reaches_baseline_accuracy", True)
         entry["speedup"] = base_s / entry["seconds"] if ok else None
+        # CPU-time ratio: less sensitive to other processes on a shared machine than wall clock
+        entry["speedup_cpu"] = baseline["cpu_seconds"] / entry["cpu_seconds"] if ok else None
     result = {
         "problem": f"half-car, paper damper, irregular road (Eq. 9) at {SPEED} m/s, {DURATION} s, output dt {DT} s",
         "repeats": repeats, "baseline": baseline, **paths, "targets": TARGETS,

@@ -20,8 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _fmt_ms(entry: dict) -> str:
-    return f"{entry['seconds'] * 1e3:9.2f} ms"
+def _fmt_ms(seconds: float) -> str:
+    return f"{seconds * 1e3:9.2f} ms"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,18 +32,25 @@ def run(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise UserError(f"--repeats must be at least 1, got {args.repeats}")
     r = run_benchmark(repeats=args.repeats, export_c=not args.no_export_c)
-    print(f"\n{'path':24s} {'setting':24s} {'error':>9s} {'median':>12s} {'vs baseline':>12s}")
+    print(f"\n{'path':22s} {'setting':22s} {'error':>9s} {'wall':>12s} {'CPU':>12s} {'vs baseline wall, CPU':>22s}")
     for key in ("baseline", "cvodes", "rk4_warm", "rk4_previous_casadi", "rk4_cold", "rk4_first_run",
                 "simulate_cli_rk4", "simulate_cli_cvodes", "sweep"):
         e = r[key]
-        ratio = "1x" if key == "baseline" else ("not reached" if e.get("speedup", 0) is None
-                                                else f"{e['speedup']:.0f}x" if "speedup" in e else "")
+        if key == "baseline":
+            ratio = "1x"
+        elif "speedup" not in e:
+            ratio = ""
+        elif e["speedup"] is None:
+            ratio = "accuracy not reached"
+        else:
+            ratio = f"{e['speedup']:.0f}x, {e['speedup_cpu']:.0f}x"
         err = f"{e['error']:.2e}" if "error" in e else ""
-        print(f"{key:24s} {e.get('setting', ''):24s} {err:>9s} {_fmt_ms(e)} {ratio:>12s}")
+        print(f"{key:22s} {e.get('setting', '')[:22]:22s} {err:>9s} {_fmt_ms(e['seconds'])} "
+              f"{_fmt_ms(e['cpu_seconds'])} {ratio:>22s}")
     if "exported_c" in r:
         for label, e in r["exported_c"]["results"].items():
-            print(f"{label:24s} {e['flags']:24s} {'':9s} {e['steps_per_s_wall'] / 1e6:9.2f} M steps/s wall, "
-                  f"{e['steps_per_s_cpu'] / 1e6:.2f} CPU")
+            print(f"{label:22s} {e['flags'][:22]:22s} {'':9s} {e['steps_per_s_wall'] / 1e6:9.2f} M steps/s wall, "
+                  f"{e['steps_per_s_cpu'] / 1e6:.2f} M steps/s CPU")
     print(f"targets (quiet machine): {TARGETS}; 1-minute load average {r['load_average_1min'][0]:.1f} -> "
           f"{r['load_average_1min'][1]:.1f} on {r['machine']['cpus']} cores")
     out = args.json or RESULTS

@@ -38,7 +38,7 @@ from halfcar_opt.engine.roads import BumpRoad, HarmonicRoad
 from halfcar_opt.engine.system import ClosedLoop
 
 #: Bump this when the kernel's C changes meaning: it is part of every compiled library's name.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 3
 #: Compiler flags of the engine's kernels (no -ffast-math: IEEE arithmetic, results reproducible).
 CFLAGS = ("-std=c99", "-O3", "-fPIC", "-shared")
 #: Points between exact sin/cos evaluations of a sinusoid (the recurrence in between).
@@ -58,6 +58,7 @@ _KERNEL = r"""
 #define NY @PREFIX@_NY
 #define NF_DIM (@PREFIX@_NF > 0 ? @PREFIX@_NF : 1)
 #define NU_DIM (NU > 0 ? NU : 1)
+#define NP_DIM (@PREFIX@_NP > 0 ? @PREFIX@_NP : 1)
 #define ANCHOR @ANCHOR@
 
 @LAWS@
@@ -71,6 +72,21 @@ static inline void closed_rhs(const double *x, const double *u, const double *p,
     double F[NF_DIM] = {0.0};
     port_forces(x, u, p, F);
     @NAME@_rhs(x, u, F, p, xdot);
+}
+
+/* One classical RK4 step of size hj from x (in place); w: inputs at the start, midpoint, end. */
+static void rk4_step(double *x, const double *w, const double *p, double hj)
+{
+    double xs[NX], k1[NX], k2[NX], k3[NX], k4[NX];
+    int i;
+    closed_rhs(x, w, p, k1);
+    for (i = 0; i < NX; ++i) xs[i] = x[i] + hj / 2 * k1[i];
+    closed_rhs(xs, w + NU, p, k2);
+    for (i = 0; i < NX; ++i) xs[i] = x[i] + hj / 2 * k2[i];
+    closed_rhs(xs, w + NU, p, k3);
+    for (i = 0; i < NX; ++i) xs[i] = x[i] + hj * k3[i];
+    closed_rhs(xs, w + 2 * NU, p, k4);
+    for (i = 0; i < NX; ++i) x[i] = x[i] + hj / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
 }
 
 /* Road height (rate = 0) or its time rate V dw/dx (rate = 1) at x_j = V t_j - off into out[j*stride].
@@ -137,11 +153,11 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *ts, c
     const int n_ts = 2 * n_steps + 1, n_out = n_steps / sub + 1;
     int r;
     for (r = 0; r < n_runs; ++r) {
-        const double *pr = p + (long)r * @PREFIX@_NP;
+        double pr[NP_DIM];  /* a local copy: the compiler may keep it in registers (outputs cannot alias it) */
         double *Xr = X + (long)r * n_out * NX, *Ur = U + (long)r * n_out * NU_DIM;
         double *Fr = F + (long)r * n_out * NF_DIM, *Yr = Y + (long)r * n_out * NY;
         const double *W;
-        double x[NX], xs[NX], k1[NX], k2[NX], k3[NX], k4[NX];
+        double x[NX];
         int i, j, o;
         if (kind == @ROAD_TABLE@) {
             W = u_in + (long)r * n_ts * NU;
@@ -152,34 +168,25 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *ts, c
             W = Wr;
         }
         memcpy(x, x0 + (long)r * NX, sizeof x);
+        memcpy(pr, p + (long)r * @PREFIX@_NP, sizeof(double) * @PREFIX@_NP);
         status[r] = -1;
-        for (j = 0, o = 0; j <= n_steps; ++j) {
-            if (j % sub == 0) {
-                double *xo = Xr + (long)o * NX, *yo = Yr + (long)o * NY, *fo = Fr + (long)o * NF_DIM;
-                const double *uo = W + (long)2 * j * NU;
-                for (i = 0; i < NX; ++i) {
-                    xo[i] = x[i];
-                    if (!isfinite(x[i]) && status[r] < 0) status[r] = o;
-                }
-                for (i = 0; i < NU; ++i) Ur[(long)o * NU_DIM + i] = uo[i];
-                port_forces(x, uo, pr, fo);
-                @NAME@_outputs(x, uo, fo, pr, yo);
-                for (i = 0; i < NY; ++i) yo[i] -= yoff[(long)r * NY + i];
-                ++o;
+        /* the steps first (a tight loop: states at the output times only), then the channels */
+        for (j = 0, o = 0, i = 0; j < n_steps; ++j) {
+            if (i == 0) memcpy(Xr + (long)o++ * NX, x, sizeof x);
+            i = i + 1 == sub ? 0 : i + 1;
+            rk4_step(x, W + (long)2 * j * NU, pr, h[j]);
+        }
+        memcpy(Xr + (long)o * NX, x, sizeof x);
+        for (o = 0; o < n_out; ++o) {
+            const double *xo = Xr + (long)o * NX, *uo = W + (long)2 * o * sub * NU;
+            double *yo = Yr + (long)o * NY, *fo = Fr + (long)o * NF_DIM;
+            for (i = 0; i < NX; ++i) {
+                if (!isfinite(xo[i]) && status[r] < 0) status[r] = o;
             }
-            if (j == n_steps) break;
-            {
-                const double hj = h[j];
-                const double *u0 = W + (long)2 * j * NU, *um = u0 + NU, *u1 = u0 + 2 * NU;
-                closed_rhs(x, u0, pr, k1);
-                for (i = 0; i < NX; ++i) xs[i] = x[i] + hj / 2 * k1[i];
-                closed_rhs(xs, um, pr, k2);
-                for (i = 0; i < NX; ++i) xs[i] = x[i] + hj / 2 * k2[i];
-                closed_rhs(xs, um, pr, k3);
-                for (i = 0; i < NX; ++i) xs[i] = x[i] + hj * k3[i];
-                closed_rhs(xs, u1, pr, k4);
-                for (i = 0; i < NX; ++i) x[i] = x[i] + hj / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
-            }
+            for (i = 0; i < NU; ++i) Ur[(long)o * NU_DIM + i] = uo[i];
+            port_forces(xo, uo, pr, fo);
+            @NAME@_outputs(xo, uo, fo, pr, yo);
+            for (i = 0; i < NY; ++i) yo[i] -= yoff[(long)r * NY + i];
         }
     }
 }
