@@ -9,7 +9,7 @@ from pathlib import Path
 
 import generated
 from derive import SPEC_DIR
-from derive.backends import c, markdown, python
+from derive.backends import Backend, c, markdown, python
 from derive.backends.common import NonFiniteExpression
 from derive.errors import SpecError
 from derive.lagrange import Derived, derive
@@ -17,7 +17,8 @@ from derive.names import py_comment
 from derive.spec import Spec, load_spec
 
 GENERATED_DIR = Path(generated.__file__).resolve().parent
-BACKENDS = (python, c, markdown)
+#: Every target, one module each (docs/architecture.md, "New code-generation target").
+BACKENDS: tuple[Backend, ...] = (python, c, markdown)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Every speed figure of the engine in one run, side by side, against the baseline of CONVENTIONS §4.
+"""Every speed figure of the engine in one run, side by side, against the baseline of docs/conventions.md §4.
 
 Problem: the half-car with the ``paper`` damper on the irregular road (Eq. 9) at 12.5 m/s for
 10 s, output every 1 ms.  Baseline: ``scipy.integrate.solve_ivp`` RK45 with a right-hand side
