@@ -15,6 +15,7 @@ import pytest
 
 from derive.generate import generate
 from halfcar_opt.commands import export_c as export_command
+from halfcar_opt.engine import damper_c
 from halfcar_opt.engine.dampers import (
     DamperLaw,
     LinearDamper,
@@ -28,7 +29,7 @@ from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.roads import BumpRoad
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
-from halfcar_opt.export_c import damper_c, export_c
+from halfcar_opt.export_c import export_c
 
 CC = shutil.which("cc") or shutil.which("gcc")
 needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc or gcc) on PATH: cannot build the exported C")

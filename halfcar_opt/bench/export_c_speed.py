@@ -4,7 +4,7 @@ Both advance the half-car with the seed's polynomial (``paper``) damper by the s
 step over the same sampled road inputs, storing every state:
 
 - exported C: ``halfcar_step`` in a loop (a timing driver written here, linked to the export),
-  built with the export's Makefile flags (``-std=c99 -O2``) and with ``-O3 -march=native``;
+  built with the export's Makefile flags (``-std=c99 -O3``) and with ``-O3 -march=native``;
 - CasADi: ``Simulator.step_function`` ("halfcar_rk4_step") rolled out with ``mapaccum`` and compiled
   by ``halfcar_opt.engine.integrators.compile_function`` (gcc ``-O3``), called from Python.
 
@@ -21,6 +21,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -34,7 +35,6 @@ from halfcar_opt.engine.integrators import Simulator, compile_function
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.roads import BumpRoad
 from halfcar_opt.engine.system import ClosedLoop
-from halfcar_opt.export_c import export_c
 
 N_STEPS = 200_000
 DT = 1e-3
@@ -142,7 +142,10 @@ def measure() -> dict:
     with warnings.catch_warnings(), tempfile.TemporaryDirectory() as tmp:
         warnings.simplefilter("ignore")
         folder = Path(tmp)
-        export_c("halfcar", "paper", folder)
+        # the shipped command, in its own process (the bench workflow does not import the export workflow)
+        subprocess.run([sys.executable, "-m", "halfcar_opt", "export-c", "--spec", "halfcar", "--damper", "paper",
+                        "--out", str(folder)], check=True, capture_output=True,
+                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
         load_before = os.getloadavg()[0]
         timing, x_casadi = bench_casadi(model, law, t, u)
         results["casadi_compiled"] = {"flags": "-O3 (compile_function)", **timing}

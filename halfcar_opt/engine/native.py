@@ -2,7 +2,7 @@
 
 The kernel is one C translation unit made of the model's derived C (``generated/<model>/<model>.c``,
 the derive pipeline's C backend, never re-typed), the damper laws of
-:mod:`halfcar_opt.export_c.damper_c`, the road evaluated in C (Gaussian bump; sums of sinusoids by
+:mod:`halfcar_opt.engine.damper_c`, the road evaluated in C (Gaussian bump; sums of sinusoids by
 angle-addition recurrence, re-anchored with ``sin``/``cos`` every ``ANCHOR`` points) and a loop
 over runs: for each run the inputs at every RK4 stage time, the classical RK4 steps (``substeps``
 per output interval, inputs at the step start, midpoint and end, as :func:`~.integrators.rk4_step`)
@@ -206,7 +206,7 @@ def _road_kind(excitation: Excitation) -> tuple[int, np.ndarray, int]:
 
 def kernel_source(system: ClosedLoop) -> str | None:
     """C source of the engine kernel for ``system``, or None when a port law has no C form."""
-    from halfcar_opt.export_c import damper_c
+    from halfcar_opt.engine import damper_c
 
     model = system.model
     name = model.module.NAME

@@ -3,7 +3,7 @@
 The model equations are the C backend of the derive pipeline (``derive.generate.generate``: the
 spec is derived and rendered on every export, so the C is always the spec's own, never re-typed).
 This module adds, from the templates in ``templates/``: ``<prefix>_sim.h/.c`` (parameter and
-state structs, static equilibrium, the damper law from :mod:`.damper_c`, one RK4 step, the
+state structs, static equilibrium, the damper law from :mod:`halfcar_opt.engine.damper_c`, one RK4 step, the
 reported channels), ``example.c`` (CSV in, CSV out), a ``Makefile`` and a ``CMakeLists.txt``.
 """
 
@@ -19,9 +19,9 @@ from derive.errors import SpecError
 from derive.generate import Generation, generate
 from derive.names import c_comment, c_string, identifier
 from derive.spec import Spec, resolve_spec_path
+from halfcar_opt.engine import damper_c
 from halfcar_opt.engine.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
-from halfcar_opt.export_c import damper_c
 
 _PLACEHOLDER = re.compile(r"\$\{(\w+)\}")
 _TEMPLATES = {"sim.h.in": "{prefix}_sim.h", "sim.c.in": "{prefix}_sim.c", "example.c.in": "example.c",
