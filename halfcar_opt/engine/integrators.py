@@ -20,10 +20,6 @@ then run for any parameters, speed and initial state: the CasADi integrator (or 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,8 +33,8 @@ import pandas as pd
 
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
-from halfcar_opt.engine.model import Model, cache_dir
-from halfcar_opt.engine.native import NativeRollout
+from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.native import NativeRollout, compile_cached
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -420,33 +416,10 @@ def rms_metric(model: Model, channel: str) -> Callable[[ca.MX], ca.MX]:
 
 
 def compiled_library(fun: ca.Function) -> Path | None:
-    """Shared library of ``fun``'s generated C, compiled with the system C compiler (cached), or None."""
-    cc = shutil.which("gcc") or shutil.which("cc")
-    if cc is None:
-        return None
-    folder = cache_dir() / "compiled"
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / "tmp"
-    tmp.mkdir(exist_ok=True)
+    """Shared library of ``fun``'s generated C from the cross-process cache (gcc ``-O3``), or None."""
     gen = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
     gen.add(fun)
-    code = gen.dump()
-    digest = hashlib.sha256(code.encode()).hexdigest()[:16]
-    lib = folder / f"{fun.name()}_{digest}.so"
-    if not lib.exists():
-        # per-process file names, then an atomic rename: concurrent processes may compile the same code
-        stem = f"{fun.name()}_{digest}.{os.getpid()}"
-        src, partial = tmp / f"{stem}.c", tmp / f"{stem}.so"
-        src.write_text(code)
-        result = subprocess.run([cc, "-O3", "-fPIC", "-shared", str(src), "-o", str(partial)],
-                                capture_output=True, text=True)
-        src.unlink(missing_ok=True)
-        if result.returncode != 0:
-            warnings.warn(f"C compilation failed, using CasADi's virtual machine: {result.stderr[:200]}",
-                          stacklevel=2)
-            return None
-        os.replace(partial, lib)
-    return lib
+    return compile_cached(gen.dump(), fun.name(), ("-O3", "-fPIC", "-shared"))
 
 
 def compile_function(fun: ca.Function) -> ca.Function | None:

@@ -288,7 +288,7 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
     src.unlink(missing_ok=True)
     if result.returncode != 0:
         partial.unlink(missing_ok=True)
-        warnings.warn(f"C compilation of the {stem} kernel failed, using CasADi instead: {result.stderr[:300]}",
+        warnings.warn(f"C compilation of {stem} failed, falling back to CasADi: {result.stderr[:300]}",
                       stacklevel=3)
         return None
     os.replace(partial, lib)  # atomic: another process sees no library or a whole one
