@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``bench`` sub-command."""
@@ -15,8 +17,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "accuracy (median of --repeats), with the load average; saves machine and versions.")
     p.add_argument("--repeats", type=int, default=5, help="repetitions per timing, median taken (default 5)")
     p.add_argument("--json", type=Path, default=None,
-                   help="where to write the figures (default benchmarks/results/bench.json in the repository)")
+                   help="where to write the figures (default benchmarks/results/bench.json in the repository, "
+                   "replaced on every run: it is the benchmark's tracked result; another existing file needs --force)")
     p.add_argument("--no-export-c", action="store_true", help="skip the exported-C steps/s measurement")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
@@ -28,7 +32,9 @@ def run(args: argparse.Namespace) -> int:
     """Run and print the benchmark; write the JSON."""
     from halfcar_opt.bench.benchmark import RESULTS, TARGETS, run_benchmark
     from halfcar_opt.errors import UserError
+    from halfcar_opt.outputs import check_file, write_text
 
+    json_out = check_file(args.json, args.overwrite, "--json")
     if args.repeats < 1:
         raise UserError(f"--repeats must be at least 1, got {args.repeats}")
     r = run_benchmark(repeats=args.repeats, export_c=not args.no_export_c)
@@ -53,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
                   f"{e['steps_per_s_cpu'] / 1e6:.2f} M steps/s CPU")
     print(f"targets (quiet machine): {TARGETS}; 1-minute load average {r['load_average_1min'][0]:.1f} -> "
           f"{r['load_average_1min'][1]:.1f} on {r['machine']['cpus']} cores")
-    out = args.json or RESULTS
+    out = json_out or RESULTS
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(r, indent=2) + "\n")
+    write_text(out, json.dumps(r, indent=2) + "\n")
     print(f"wrote {out}")
     return 0

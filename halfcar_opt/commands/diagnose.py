@@ -10,6 +10,8 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``diagnose`` sub-command."""
+    from halfcar_opt.outputs import add_force_option
+
     p = subparsers.add_parser(
         "diagnose", help="locate a model-data mismatch, name the missing physics, model it",
         description="Fit the spec to an estimation part of the recording, locate the residual "
@@ -34,6 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--effects", metavar="E1,E2,...", help="restrict the candidate catalogue")
     p.add_argument("--json", metavar="FILE", help="write the diagnosis as JSON")
     p.add_argument("--report", metavar="DIR", help="write report.md, figures and the augmented spec")
+    add_force_option(p)
     p.set_defaults(func=run)
     return p
 
@@ -44,7 +47,7 @@ def _list(text: str | None) -> list[str] | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
-    from pathlib import Path
+    import numpy as np
 
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
@@ -52,7 +55,10 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
+    from halfcar_opt.outputs import atomic_file, check_file, check_folder, staged_folder
 
+    json_out = check_file(args.json, args.overwrite, "--json")
+    report_dir = check_folder(args.report, args.overwrite, "--report") if args.report is not None else None
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
@@ -65,11 +71,21 @@ def run(args: argparse.Namespace) -> int:
     bad = [e for e in effects or [] if e not in EFFECTS]
     if bad:
         raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
-    d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
-                 est_window=parse_window(args.est) if args.est else None,
-                 val_window=parse_window(args.val) if args.val else None,
-                 effects=effects, fit_names=_list(args.fit), estimate_x0=args.x0 == "estimate",
-                 progress=lambda s: print(f"  ... {s}", flush=True))
+    try:
+        d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
+                     est_window=parse_window(args.est) if args.est else None,
+                     val_window=parse_window(args.val) if args.val else None,
+                     effects=effects, fit_names=_list(args.fit), estimate_x0=args.x0 == "estimate",
+                     progress=lambda s: print(f"  ... {s}", flush=True))
+    except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        raise UserError(f"{args.recording}: the diagnosis failed numerically ({exc}); check the "
+                        "record's units and magnitudes") from None
+    fit = to_json(d)["fit"]
+    scores = [fit[k]["val_rmse_per_channel"][c] for k in ("before", "after") for c in fit["units"]]
+    if not np.all(np.isfinite(np.asarray(scores, dtype=float))):
+        raise UserError(f"{args.recording}: the diagnosis gave non-finite validation errors (the "
+                        "baseline model diverges on this record); check the record's units and "
+                        "magnitudes; no verdict")
     v = d.verdict
     print(f"verdict: {v.effect}")
     print(v.summary)
@@ -79,13 +95,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"{c.effect:22s} {c.score:8.4f} {vn}")
     if v.fallback is not None:
         print(f"sparse regression: {v.fallback['formula'] or 'no term passes the validation test'}")
-    fit = to_json(d)["fit"]
     print("validation RMSE: " + ", ".join(
         f"{c} {format_rmse(fit['before']['val_rmse_per_channel'][c], u)} -> "
         f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))
     print(f"({d.seconds:.1f} s)")
-    if args.json:
-        write_json(d, Path(args.json))
-    if args.report:
-        print(f"report: {write_report(d, Path(args.report))}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(d, tmp)
+        print(f"wrote {json_out}")
+    if report_dir:
+        with staged_folder(report_dir) as stage:
+            name = write_report(d, stage).relative_to(stage)
+        print(f"report: {report_dir / name}")
     return 0
