@@ -12,7 +12,7 @@ void damper_rig_rhs(const double *_x, const double *_u, const double *_f, const 
     const double m_t = _p[0];
     const double k_r = _p[1];
     _xdot[0] = y_t_dot;
-    _xdot[1] = (F_damper - k_r*y_t)/m_t;
+    _xdot[1] = (-k_r*y_t + F_damper)*(1.0/m_t);
 }
 
 void damper_rig_outputs(const double *_x, const double *_u, const double *_f, const double *_p, double *_y)
