@@ -85,7 +85,6 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.engine.scenario import build_simulator, start_state
-    from halfcar_opt.plots.run import plot_runs
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -111,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
             frame.to_csv(tmp, index=False, float_format="%.10g")
         print(f"wrote {out}")
     if plot:
+        from halfcar_opt.plots.run import plot_runs  # matplotlib: only when a plot is asked for
+
         with atomic_file(plot) as tmp:
             plot_runs({law.name: result}, tmp,
                       title=f"{sim.model.name}, {where}")
