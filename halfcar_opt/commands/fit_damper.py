@@ -50,6 +50,9 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
     g.add_argument("--velocity", metavar="COL", help="velocity column (guess: v, vel, velocity)")
     g.add_argument("--force", metavar="COL", help="force column (guess: F, force)")
     g.add_argument("--displacement", metavar="COL", help="displacement column (guess: D, x, disp)")
+    g.add_argument("--voltage", metavar="COL",
+                   help="control-voltage column [V] of an MR damper: also fit the voltage-dependent "
+                   "Bouc-Wen law (bouc_wen_voltage), which --out-spec then writes")
     g.add_argument("--time", metavar="COL", help="time column [s] (guess: t, time)")
     g.add_argument("--fs", type=float, metavar="HZ",
                    help="sampling frequency of a time series without a time column")
@@ -105,6 +108,7 @@ def run_damper(args: argparse.Namespace) -> int:
         "velocity_unit": args.velocity_unit, "force_unit": args.force_unit,
         "displacement_unit": args.displacement_unit,
         "differentiate_displacement": args.differentiate, "cutoff": args.cutoff,
+        "voltage": args.voltage,
     }
     bench = load_bench(args.file, time=args.time, fs=args.fs, **options)
     series = bench if bench.is_series else None
@@ -130,13 +134,15 @@ def run_damper(args: argparse.Namespace) -> int:
                             "finite): " + "; ".join(numerics))
     print(report.format_report(result))
     dynamic = next((m for m in result.models if m.dynamic is not None), None)
+    # the spec carries the voltage-dependent law when it was fitted (--voltage), else the plain one
+    spec_law = next((m for m in result.models if m.kind == "bouc_wen_voltage"), dynamic)
     for key, option in (("dynamic", "--out-dynamic"), ("spec", "--out-spec")):
         if outs[key] and (dynamic is None or series is None):
             raise UserError(f"{option}: no dynamic law was fitted (no hysteresis detected, "
                             "pairs data, or --no-dynamic)")
     writers = {"law": lambda path: report.write_law(path, result),
                "dynamic": lambda path: report.write_dynamic(path, dynamic),
-               "spec": lambda path: report.write_dynamic_spec(path, dynamic, series, str(args.file),
+               "spec": lambda path: report.write_dynamic_spec(path, spec_law, series, str(args.file),
                                                               stem=Path(args.out_spec).stem),
                "plot": lambda path: report.plot_fit(path, result, fit_data, series),
                "json": lambda path: report.write_json(path, result),

@@ -15,7 +15,9 @@ What is here:
   ``split`` (separate compression/rebound polynomials, continuous at v = 0), and
   :func:`cross_validate_order` (K-fold, one-standard-error rule).
 * :func:`detect_hysteresis`: is the force a single function of velocity?
-* :func:`fit_bouc_wen`: a dynamic (hysteretic) law fitted to the time series.
+* :func:`fit_bouc_wen`: a dynamic (hysteretic) law fitted to the time series;
+  :func:`fit_voltage_bouc_wen`: the same with Spencer's voltage dependence (c0, alpha affine in
+  the lagged voltage u) when the record has a voltage column (``--voltage COL``).
 """
 
 from __future__ import annotations
@@ -77,6 +79,7 @@ class BenchData:
     displacement: np.ndarray | None = None
     acceleration: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    voltage: np.ndarray | None = None  # control voltage [V] (MR damper circuit), when given
 
     @property
     def is_series(self) -> bool:
@@ -132,12 +135,14 @@ def bench_from_recording(
     differentiate_displacement: bool = False,
     cutoff: float | None = None,
     series: bool = True,
+    voltage: str | None = None,
 ) -> BenchData:
     """Bench data from a recording: columns given or guessed (:data:`GUESSES`), units to SI.
 
     Velocity is the velocity column, or (when there is none or ``differentiate_displacement``)
     :func:`differentiate` of the displacement; acceleration is the derivative of velocity.
     ``cutoff`` [Hz] defaults to fs/10. ``series=False`` treats rows as velocity/force pairs.
+    ``voltage`` names the control-voltage column [V] of an MR damper (never guessed).
     """
     names = list(rec.channels)
     src = rec.source
@@ -154,6 +159,8 @@ def bench_from_recording(
         disp = rec.channels[d_col] * _unit(DISPLACEMENT_UNITS, displacement_unit, "displacement")
     notes = [f"force from column {f_col!r} [{force_unit}]"]
     if not series:
+        if voltage is not None:
+            raise UserError(f"{src}: --voltage needs a time series (a time column or --fs)")
         if v_col is None:
             raise UserError(f"{src}: velocity/force pairs need a velocity column (tried "
                             f"{GUESSES['velocity']}); give --velocity COL, or --time/--fs for a "
@@ -178,6 +185,9 @@ def bench_from_recording(
             notes.append("displacement = trapezoidal integral of velocity (no displacement column)")
         bench = BenchData(vel, frc, src, t=rec.t, displacement=disp,
                           acceleration=differentiate(vel, rec.fs, cutoff), notes=notes)
+        if voltage is not None:
+            bench.voltage = rec.channels[guess_column(names, "voltage", voltage, src)]  # type: ignore[index]
+            notes.append(f"voltage from column {voltage!r} [V]")
     vmax = float(np.max(np.abs(bench.velocity)))
     if vmax > 10.0:
         bench.notes.append(f"warning: |v| reaches {vmax:g} m/s; is --velocity-unit right?")
@@ -650,6 +660,85 @@ def fit_bouc_wen(bench: BenchData, passive: bool = False) -> BoucWen:
                    rho=rho, sigma=sigma)
 
 
+def effective_voltage(bench: BenchData, eta: float) -> np.ndarray:
+    """The current driver's lagged voltage u(t) [V], u' = -eta (u - Y), u = 0 at the first sample,
+    with Y [V] linearly interpolated between samples (the step is exact for that, so it equals what
+    an ODE solver gives on the same interpolated input); ``eta`` [1/s]."""
+    if bench.voltage is None or bench.t is None:
+        raise UserError(f"{bench.source}: the voltage-dependent law needs --voltage COL and a time series")
+    y = bench.voltage
+    h = float((bench.t[-1] - bench.t[0]) / (bench.t.size - 1))
+    a = math.exp(-eta * h)
+    b = (1.0 - a) / (eta * h)  # u_k+1 = a u_k + (1 - b) Y_k+1 + (b - a) Y_k
+    out = np.zeros_like(y, dtype=float)
+    out[1:] = signal.lfilter([1.0], [1.0, -a], (1.0 - b) * y[1:] + (b - a) * y[:-1])
+    return out
+
+
+@dataclass
+class VoltageBoucWen:
+    """Voltage-dependent Bouc-Wen MR damper (Spencer et al. 1997, without the series dashpot c1):
+    the :class:`BoucWen` law with c0 and alpha affine in the lagged voltage u [V],
+
+        F = (c0 + c0_u u) v + k0 x + (alpha + alpha_u u) w + f0,   u' = -eta (u - Y),
+
+    w as in :class:`BoucWen` (n = 2), u(0) = w(0) = 0; ``c0_u`` [N s/(m V)], ``alpha_u`` [N/V],
+    ``eta`` [1/s], the others as in :class:`BoucWen`."""
+
+    c0: float
+    c0_u: float
+    k0: float
+    alpha: float
+    alpha_u: float
+    f0: float
+    rho: float
+    sigma: float
+    eta: float
+    n: float = 2.0
+
+    def classic(self) -> dict[str, float]:
+        """The classic-form parameters of the voltage-free part (see :meth:`BoucWen.classic`)."""
+        return BoucWen(self.c0, self.k0, self.alpha, self.f0, self.rho, self.sigma).classic()
+
+    def parameters(self) -> dict[str, float]:
+        """The fitted parameters by name (SI, volts)."""
+        return {k: float(getattr(self, k)) for k in
+                ("c0", "c0_u", "k0", "alpha", "alpha_u", "f0", "rho", "sigma", "eta", "n")}
+
+    def force(self, bench: BenchData) -> np.ndarray:
+        """Predicted force [N] along the time series of ``bench`` (its voltage drives u)."""
+        coef = np.array([self.c0, self.c0_u, self.k0, self.alpha, self.alpha_u, self.f0])
+        return _voltage_design(bench, simulate_w(bench, self.rho, self.sigma),
+                               effective_voltage(bench, self.eta)) @ coef
+
+
+def _voltage_design(bench: BenchData, w: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Columns multiplying (c0, c0_u, k0, alpha, alpha_u, f0)."""
+    x = _require_series(bench)
+    return np.column_stack([bench.velocity, u * bench.velocity, x - x.mean(), w, u * w,
+                            np.ones_like(w)])
+
+
+def fit_voltage_bouc_wen(bench: BenchData, start: BoucWen) -> VoltageBoucWen:
+    """Fit :class:`VoltageBoucWen` by variable projection over (log rho, sigma, log eta): the linear
+    coefficients by least squares, eta started on a grid (20, 100, 500 /s) at the voltage-free
+    fit's (rho, sigma) ``start``, then all three refined by ``scipy.optimize.least_squares``."""
+    def resid(theta: np.ndarray) -> np.ndarray:
+        design = _voltage_design(bench, simulate_w(bench, math.exp(theta[0]), theta[1]),
+                                 effective_voltage(bench, math.exp(theta[2])))
+        return bench.force - design @ np.linalg.lstsq(design, bench.force, rcond=None)[0]
+
+    grid = [np.array([math.log(start.rho), start.sigma, math.log(eta)]) for eta in (20.0, 100.0, 500.0)]
+    theta0 = min(grid, key=lambda th: float(np.sum(resid(th) ** 2)))
+    sol = optimize.least_squares(resid, theta0, bounds=([-np.inf, 0.5, 0.0], [np.inf, 20.0, 12.0]),
+                                 x_scale=[1.0, 0.5, 1.0], diff_step=1e-4, max_nfev=40)
+    rho, sigma, eta = math.exp(sol.x[0]), float(sol.x[1]), math.exp(sol.x[2])
+    design = _voltage_design(bench, simulate_w(bench, rho, sigma), effective_voltage(bench, eta))
+    c = np.linalg.lstsq(design, bench.force, rcond=None)[0]
+    return VoltageBoucWen(c0=float(c[0]), c0_u=float(c[1]), k0=float(c[2]), alpha=float(c[3]),
+                          alpha_u=float(c[4]), f0=float(c[5]), rho=rho, sigma=sigma, eta=eta)
+
+
 # ----------------------------------------------------------------------------- the whole fit
 
 
@@ -658,13 +747,13 @@ class ModelFit:
     """One fitted model with its scores on the fitting data."""
 
     name: str
-    kind: str  # "linear" | "polynomial" | "split" | "bouc_wen"
+    kind: str  # "linear" | "polynomial" | "split" | "bouc_wen" | "bouc_wen_voltage"
     rmse: float
     r2: float
     velocity_range: tuple[float, float]
     parameters: dict[str, float | list[float]]
     law: object = None  # a memoryless halfcar_opt.engine.dampers.DamperLaw, None for a dynamic law
-    dynamic: BoucWen | None = None
+    dynamic: BoucWen | VoltageBoucWen | None = None
 
     def predict(self, bench: BenchData) -> np.ndarray:
         """Predicted force [N] on ``bench``: a memoryless law with its range rule (as simulate
@@ -783,6 +872,11 @@ def fit_damper(
             notes.append(f"warning: bouc_wen is not physical for a passive damper ({'; '.join(bad)}); "
                          f"bouc_wen_passive (c0, k0 >= 0) is fitted too: RMSE {rmse_p:.4g} N vs "
                          f"{rmse:.4g} N unconstrained")
+        if series.voltage is not None:
+            mr = fit_voltage_bouc_wen(series, bw)
+            rmse_v, r2_v = rmse_r2(series.force, mr.force(series))
+            models.append(ModelFit("bouc_wen_voltage", "bouc_wen_voltage", rmse_v, r2_v,
+                                   series.velocity_range, mr.parameters(), dynamic=mr))
     return DamperFit(src, int(v.size), notes, force_offset(v, f), models,
                      primary, hyst, choice)
 
@@ -822,6 +916,8 @@ def validate(result: DamperFit, bench: BenchData) -> None:
     result.validation_source = bench.source
     for model in result.models:
         if model.dynamic is not None and not bench.is_series:
+            continue
+        if isinstance(model.dynamic, VoltageBoucWen) and bench.voltage is None:
             continue
         predicted = model.predict(bench)
         rmse, r2 = rmse_r2(bench.force, predicted)

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from derive.spec_writer import toml_table
-from halfcar_opt.fit.damper import BenchData, DamperFit, ModelFit
+from halfcar_opt.fit.damper import BenchData, DamperFit, ModelFit, VoltageBoucWen
 from halfcar_opt.plots.figures import save_figure, subplots
 
 
@@ -164,19 +164,55 @@ hysteresis = {{ expr = "damper_w", unit = "1", description = "Bouc-Wen hysteresi
 """
 
 
+#: The voltage-dependent law (``--voltage``): the same bench with the voltage a signal input and the
+#: driver's lagged voltage u a second internal state.
+_VOLTAGE_SPEC_CHANGES = {
+    "the fitted Bouc-Wen law as a bench": "the fitted voltage-dependent Bouc-Wen law (Spencer et al. 1997) as a bench",
+    "    F = c0 v + k0 (d - x_mean) + alpha w + f0\n":
+        "    F = (c0 + c0_u u) v + k0 (d - x_mean) + (alpha + alpha_u u) w + f0\n"
+        "#     u' = -eta (u - voltage)   (the current driver's lag; u = 0 at the start)\n",
+    "differentiated from stroke).": "differentiated from stroke); voltage [V] is the recorded control voltage.",
+    'description = "Bouc-Wen damper': 'description = "Voltage-dependent Bouc-Wen MR damper',
+    "alpha = {{": 'c0_u = {{ value = {c0_u!r}, unit = "N s/(m V)", description = "viscous coefficient per volt of u" }}\n'
+                  'alpha_u = {{ value = {alpha_u!r}, unit = "N/V", description = "hysteretic force per volt of u" }}\n'
+                  'eta = {{ value = {eta!r}, unit = "1/s", description = "current-driver rate: u follows the voltage with time constant 1/eta" }}\n'
+                  "alpha = {{",
+    'description = "damper displacement (compression positive, as recorded)" }}\n':
+        'description = "damper displacement (compression positive, as recorded)" }}\n'
+        'voltage = {{ unit = "V", description = "control voltage to the damper circuit (a signal input)" }}\n',
+    'force = "c0*v + k0*(d - x_mean) + alpha*w + f0"': 'force = "(c0 + c0_u*u)*v + k0*(d - x_mean) + (alpha + alpha_u*u)*w + f0"',
+    '(n = 2)"\n': '(n = 2) with voltage-dependent c0 and alpha"\n'
+                  'states.u = {{ rate = "-eta*(u - voltage)", unit = "V", description = "lagged (effective) voltage of the current driver" }}\n',
+}
+
+
+def _voltage_template() -> str:
+    """The spec template of the voltage-dependent law (:data:`_BOUC_WEN_SPEC` with its changes)."""
+    text = _BOUC_WEN_SPEC
+    for old, new in _VOLTAGE_SPEC_CHANGES.items():
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    return text + ('effective_voltage = {{ expr = "damper_u", unit = "V", description = '
+                   '"lagged voltage u", from_equilibrium = false }}\n')
+
+
 def write_dynamic_spec(path: str | Path, model: ModelFit, series: BenchData, source: str,
                        stem: str | None = None) -> None:
-    """Write a fitted Bouc-Wen law as a runnable bench spec: ``simulate --spec FILE --inputs REC``
-    replays it on a recorded motion and ``export-c`` exports it (its force is what the fit reports).
-    The model is named after ``stem`` (default: the file's), made a valid model name."""
+    """Write a fitted Bouc-Wen law (plain, or voltage-dependent with inputs ``stroke`` and
+    ``voltage`` and states ``w``, ``u``) as a runnable bench spec: ``simulate --spec FILE --inputs
+    REC`` replays it on a recorded motion and ``export-c`` exports it (its force is what the fit
+    reports). The model is named after ``stem`` (default: the file's), made a valid model name."""
     assert model.dynamic is not None and series.displacement is not None
     bw = model.dynamic
     stem = re.sub(r"_+", "_", re.sub(r"[^a-z0-9_]", "_", (stem or Path(path).stem).lower()))[:24].strip("_")
     name = stem if re.fullmatch(r"[a-z][a-z0-9_]*", stem) else "bouc_wen_damper"
-    Path(path).write_text(_BOUC_WEN_SPEC.format(
+    template = _voltage_template() if isinstance(bw, VoltageBoucWen) else _BOUC_WEN_SPEC
+    extra = ({"c0_u": bw.c0_u, "alpha_u": bw.alpha_u, "eta": bw.eta}
+             if isinstance(bw, VoltageBoucWen) else {})
+    Path(path).write_text(template.format(
         source=" ".join(source.split()), source_name=json.dumps(Path(source).name)[1:-1], name=name,
         rmse=model.rmse, r2=model.r2, c0=bw.c0, k0=bw.k0, alpha=bw.alpha, f0=bw.f0, rho=bw.rho,
-        sigma=bw.sigma, x_mean=float(np.mean(series.displacement))), encoding="utf-8")
+        sigma=bw.sigma, x_mean=float(np.mean(series.displacement)), **extra), encoding="utf-8")
 
 
 def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
