@@ -242,8 +242,8 @@ def test_bad_input_is_a_user_error(tmp_path: Path) -> None:
 @pytest.mark.skipif(not DATA.is_dir(), reason="MR-damper data not present")
 def test_real_mr_damper_cross_record(tmp_path: Path) -> None:
     opts = {"velocity_unit": "cm/s", "displacement_unit": "cm"}
-    train = dfit.load_bench(DATA / "ranran_50_converted.csv", **opts)
-    test = dfit.load_bench(DATA / "ransim_u_converted.csv", **opts)
+    train = dfit.load_bench(DATA / "ranran_50_converted.csv", voltage="Y", **opts)
+    test = dfit.load_bench(DATA / "ransim_u_converted.csv", voltage="Y", **opts)
     result = dfit.fit_damper(train, order=7)
     assert result.hysteresis.detected is True
     assert result.force_offset < -50.0  # N: the damper pushes about -100 N at rest
@@ -255,4 +255,8 @@ def test_real_mr_damper_cross_record(tmp_path: Path) -> None:
     # its best Bouc-Wen law has a negative k0: flagged, and the passive law costs < 1 % RMSE
     assert models["bouc_wen"].dynamic.k0 < 0 and models["bouc_wen_passive"].dynamic.k0 >= 0
     assert models["bouc_wen_passive"].rmse < 1.01 * models["bouc_wen"].rmse
+    # the voltage-dependent law (--voltage Y) beats the plain one on both records
+    # (measured: 137.7 N against 280.5 N on ranran_50, 412.3 N against 472.7 N on ransim_u)
+    assert models["bouc_wen_voltage"].rmse < 0.6 * models["bouc_wen"].rmse
+    assert result.validation["bouc_wen_voltage"]["rmse"] < 0.95 * result.validation["bouc_wen"]["rmse"]
     assert_trustworthy(report.to_json(result))

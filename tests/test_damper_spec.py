@@ -31,6 +31,7 @@ from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.metrics import rms
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.system import ClosedLoop
+from halfcar_opt.errors import UserError
 from halfcar_opt.export_c import export_c
 from halfcar_opt.fit import damper as dfit
 
@@ -148,3 +149,13 @@ def test_voltage_bouc_wen_spec_replays_the_reported_force_through_simulate(tmp_p
     assert res.returncode == 0 and "Sanitizer" not in res.stderr, res.stderr
     grid = dt * np.arange(int(t_c[-1] / dt * (1 + 1e-12)) + 1)
     assert_same_channels(tmp_path / "c" / "out.csv", python_rk4(spec, None, t_c, signals, grid))
+
+
+def test_voltage_option_errors_name_the_column_and_the_data(tmp_path, capsys):
+    """``--voltage`` with a column the file lacks, or on velocity/force pairs: a clear UserError."""
+    with pytest.raises(UserError, match=r"no column 'U' for the voltage; the file has \['A', 'D', 'Y'"):
+        dfit.load_bench(DATA / "ranran_50_converted.csv", voltage="U")
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("v,F,Y\n0.1,100,1\n0.2,210,1\n-0.1,-90,0\n", encoding="utf-8")
+    with pytest.raises(UserError, match="--voltage needs a time series"):
+        dfit.load_bench(pairs, voltage="Y")
