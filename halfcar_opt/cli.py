@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "halfcar_opt.commands.optimize",
     "halfcar_opt.commands.study",
     "halfcar_opt.commands.export_c",
+    "halfcar_opt.commands.export_fmu",
     "halfcar_opt.commands.diagnose",
     "halfcar_opt.commands.prove",
     "halfcar_opt.commands.bench",
