@@ -54,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
 
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
+    for note in rec.notes:
+        print(f"note: {note}")
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
             raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "

@@ -166,6 +166,8 @@ def run_model(args: argparse.Namespace) -> int:
         model = load_model(args.spec)
     rec = read_recording(args.recording, fs=args.fs,
                          rename=parse_map(args.map) if args.map else None)
+    for note in rec.notes:
+        print(f"note: {note}")
     for name in _names(args.remove_mean, "--remove-mean"):
         if name not in rec.channels:
             raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "

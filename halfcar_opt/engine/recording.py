@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from halfcar_opt.engine import formats
 from halfcar_opt.errors import UserError
 
 #: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
@@ -42,6 +43,10 @@ class Recording:
     channels: dict[str, np.ndarray]
     source: str = "<memory>"
     metadata: dict[str, float] = field(default_factory=dict)
+    #: Units the file gave (``name [unit]`` headers, Parquet/MDF4 metadata); channel -> unit.
+    units: dict[str, str] = field(default_factory=dict)
+    #: What the reader did to the data (e.g. resampling of a multi-rate MDF4 file), for the user.
+    notes: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.t = np.asarray(self.t, dtype=float)
@@ -84,6 +89,8 @@ class Recording:
             channels={k: v[keep] for k, v in self.channels.items()},
             source=f"{self.source}[{t0:g}:{t1:g}]",
             metadata=dict(self.metadata),
+            units=dict(self.units),
+            notes=list(self.notes),
         )
 
     def to_frame(self) -> pd.DataFrame:
@@ -196,8 +203,9 @@ def read_recording(
     rename: dict[str, str] | None = None,
     columns: list[str] | None = None,
 ) -> Recording:
-    """Read a recording CSV.
+    """Read a recording: CSV, or Parquet, MATLAB ``.mat`` or MDF4 by extension (:mod:`.formats`).
 
+    Headers ``name [unit]`` are read as channel ``name`` with its unit (:attr:`Recording.units`).
     ``fs`` [Hz] gives the time base of a file without a ``t`` column (``t = n / fs``); with a
     ``t`` column it must agree with it (0.1 %). ``rename`` maps file names to new names before
     ``columns`` (new names) selects the channels to keep; ``None`` keeps every data column.
@@ -205,13 +213,11 @@ def read_recording(
     path = str(path)
     if not Path(path).is_file():
         raise UserError(f"{path}: no such file")
-    try:
-        raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
-                          na_values=[""])
-    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
-        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    table = formats.read_table(path) if formats.is_other_format(path) else _read_csv(path)
+    raw = table.frame
     empty = [c for c in raw.columns if raw[c].isna().all() and str(c).startswith("Unnamed")]
     raw = raw.drop(columns=empty)
+    units = dict(table.units)
     rename = dict(rename or {})
     unknown = [old for old in rename if old not in raw.columns]
     if unknown:
@@ -219,6 +225,7 @@ def read_recording(
             f"{path}: cannot rename column(s) {unknown}: the file has {list(raw.columns)}"
         )
     raw = raw.rename(columns=rename)
+    units = {rename.get(k, k): v for k, v in units.items()}
     if raw.columns.duplicated().any():
         dup = sorted({c for c in raw.columns if list(raw.columns).count(c) > 1})
         raise UserError(f"{path}: column name(s) {dup} occur twice (after renaming)")
@@ -269,4 +276,19 @@ def read_recording(
                 metadata[str(name)] = float(first.iloc[0])
             continue
         channels[str(name)] = _numeric(path, str(name), col)
-    return Recording(t=t, channels=channels, source=path, metadata=metadata)
+    return Recording(t=t, channels=channels, source=path, metadata=metadata,
+                     units={k: v for k, v in units.items() if k in channels or k == "t"},
+                     notes=list(table.notes))
+
+
+def _read_csv(path: str) -> formats.Table:
+    """The CSV as text columns, ``name [unit]`` headers split into names and units."""
+    try:
+        raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
+                          na_values=[""])
+    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    headers = [formats.split_unit(c) if not str(c).startswith("Unnamed") else (str(c), "")
+               for c in raw.columns]
+    raw.columns = [name for name, _ in headers]
+    return formats.Table(raw, {name: unit for name, unit in headers if unit})
