@@ -179,3 +179,36 @@ def test_clear_errors_for_every_format(tmp_path):
         read_recording(tmp_path / "rec.mf4", columns=["u", "y"])
     with pytest.raises(UserError, match=r"rec\.parquet: no such file"):
         read_recording(tmp_path / "rec.parquet")
+
+
+def test_fit_damper_reads_other_formats_with_map(tmp_path):
+    """``fit damper`` bench data from MDF4 with German channel names mapped, equal to the CSV."""
+    from halfcar_opt.fit.damper import load_bench
+
+    t = np.arange(2000) / 1000.0
+    v = 0.5 * np.sin(2 * np.pi * 1.5 * t)
+    force = 2000.0 * v + 300.0 * v**3
+    write_csv(tmp_path / "bench.csv", {"t": t, "v": v, "F": force})
+    write_mdf(tmp_path / "bench.mf4", [(t, {"Geschw": v, "Kraft": force})], {"Geschw": "m/s", "Kraft": "N"})
+    ref = load_bench(tmp_path / "bench.csv")
+    got = load_bench(tmp_path / "bench.mf4", rename={"Geschw": "v", "Kraft": "F"})
+    np.testing.assert_array_equal(got.velocity, ref.velocity)
+    np.testing.assert_array_equal(got.force, ref.force)
+    np.testing.assert_array_equal(got.t, ref.t)
+
+
+def test_simulate_road_file_in_other_formats_with_map(tmp_path):
+    """``simulate --road FILE --map``: a measured road as MATLAB v5 with its own names = the CSV road."""
+    from halfcar_opt.engine.roads import parse_road
+
+    x = np.linspace(0.0, 20.0, 401)
+    w = 0.02 * np.sin(0.7 * x) + 0.005 * np.cos(3.1 * x)
+    pd.DataFrame({"x [m]": x, "w [m]": w}).to_csv(tmp_path / "road.csv", index=False, float_format="%.17g")
+    scipy_io.savemat(tmp_path / "road.mat", {"distance": x, "height": w})
+    probe = np.linspace(-1.0, 21.0, 997)
+    ref = parse_road(str(tmp_path / "road.csv")).height(probe)
+    np.testing.assert_array_equal(parse_road(str(tmp_path / "road.mat"), rename="distance=x,height=w").height(probe), ref)
+    with pytest.raises(UserError, match=r"cannot rename column\(s\) \['dist'\]"):
+        parse_road(str(tmp_path / "road.mat"), rename="dist=x")
+    with pytest.raises(UserError, match="is not a file"):
+        parse_road("bump", rename="a=x")

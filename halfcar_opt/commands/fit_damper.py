@@ -43,12 +43,14 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
         "Bouc-Wen damper laws to velocity/force pairs or a bench time series; print a table, "
         "write a damper law for simulate and the optimiser.",
     )
-    p.add_argument("file", metavar="FILE", help="CSV with a header row")
+    p.add_argument("file", metavar="FILE", help="bench data: CSV with a header row, Parquet, MATLAB .mat or "
+                   "MDF4 (docs/recordings.md)")
     g = p.add_argument_group("columns and units (guessed when not given)")
     g.add_argument("--velocity", metavar="COL", help="velocity column (guess: v, vel, velocity)")
     g.add_argument("--force", metavar="COL", help="force column (guess: F, force)")
     g.add_argument("--displacement", metavar="COL", help="displacement column (guess: D, x, disp)")
     g.add_argument("--time", metavar="COL", help="time column [s] (guess: t, time)")
+    g.add_argument("--map", metavar="OLD=NEW,...", help="rename columns first, e.g. Kraft=F,Geschw=v")
     g.add_argument("--fs", type=float, metavar="HZ",
                    help="sampling frequency of a time series without a time column")
     g.add_argument("--velocity-unit", choices=list(VELOCITY_UNITS), default="m/s")
@@ -82,6 +84,7 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
 
 def run_damper(args: argparse.Namespace) -> int:
     """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
+    from halfcar_opt.engine.recording import parse_map
     from halfcar_opt.errors import UserError
     from halfcar_opt.fit import damper_report as report
     from halfcar_opt.fit.damper import cycle_peaks, fit_damper, load_bench, validate
@@ -92,13 +95,14 @@ def run_damper(args: argparse.Namespace) -> int:
         "displacement_unit": args.displacement_unit,
         "differentiate_displacement": args.differentiate, "cutoff": args.cutoff,
     }
-    bench = load_bench(args.file, time=args.time, fs=args.fs, **options)
+    rename = parse_map(args.map) if args.map else None
+    bench = load_bench(args.file, time=args.time, fs=args.fs, rename=rename, **options)
     series = bench if bench.is_series else None
     fit_data = cycle_peaks(bench) if args.cycles else bench
     result = fit_damper(fit_data, order=args.order, constraint=args.constraint, series=series,
                         bouc_wen=not args.no_dynamic)
     if args.validate:
-        other = load_bench(args.validate, time=args.time, fs=args.fs, **options)
+        other = load_bench(args.validate, time=args.time, fs=args.fs, rename=rename, **options)
         validate(result, cycle_peaks(other) if args.cycles else other)
     print(report.format_report(result))
     dynamic = next((m for m in result.models if m.dynamic is not None), None)

@@ -21,8 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """Options shared by commands that describe one run."""
     p.add_argument("--spec", default="halfcar", help="shipped spec name or path to a .toml spec (default halfcar)")
-    p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a CSV with x,w "
-                   "columns (default bump)")
+    p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a road file with "
+                   "x,w columns: CSV, Parquet, MATLAB .mat or MDF4 (default bump)")
+    p.add_argument("--map", metavar="OLD=NEW,...", default=None,
+                   help="rename the road file's columns first, e.g. distance=x,height=w")
     p.add_argument("--bump-height", type=float, default=0.03, help="bump height [m] (default 0.03)")
     p.add_argument("--bump-width", type=float, default=1.0, help="bump width [m] (default 1.0)")
     p.add_argument("--bump-position", type=float, default=5.0, help="bump centre along the road [m] (default 5)")
@@ -59,7 +61,7 @@ def scenario_from_args(args: argparse.Namespace):
                     duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
                     road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
                                   "bump_position": args.bump_position, "phases": args.phases,
-                                  "seed": args.seed})
+                                  "seed": args.seed, "rename": args.map})
 
 
 def run(args: argparse.Namespace) -> int:

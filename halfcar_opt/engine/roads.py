@@ -193,19 +193,31 @@ class CsvRoad(Road):
 
     name = "csv"
 
-    def __init__(self, path: str | Path) -> None:
-        """path to the CSV file (header row with at least ``x`` and ``w``)."""
+    def __init__(self, path: str | Path, rename: dict[str, str] | None = None) -> None:
+        """path to the road file (CSV with a header row, or Parquet / MATLAB / MDF4 as recordings)
+        with at least ``x`` and ``w`` (``name [unit]`` headers allowed); ``rename`` maps its column
+        names first."""
         import casadi
         import pandas
+
+        from halfcar_opt.engine import formats
 
         self.path = Path(path)
         if not self.path.is_file():
             raise UserError(f"road file '{self.path}': no such file")
-        try:
-            frame = pandas.read_csv(self.path)
-        except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
-        frame.columns = [str(c).strip() for c in frame.columns]
+        if formats.is_other_format(self.path):
+            frame = formats.read_table(self.path).frame
+        else:
+            try:
+                frame = pandas.read_csv(self.path)
+            except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
+                raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
+        frame.columns = [formats.split_unit(c)[0] for c in frame.columns]
+        unknown = [old for old in (rename or {}) if old not in frame.columns]
+        if unknown:
+            raise UserError(f"road file '{self.path}': cannot rename column(s) {unknown}: the file has "
+                            f"{list(frame.columns)}")
+        frame = frame.rename(columns=rename or {})
         missing = [c for c in ("x", "w") if c not in frame.columns]
         if missing:
             raise UserError(f"road file '{self.path}': missing column(s) {missing}; expected a header "
@@ -280,14 +292,17 @@ def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndar
 
 def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
                bump_position: float = 5.0, phases: str | Sequence[float] | None = None,
-               seed: int = 0) -> Road:
-    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>" | <path to CSV>``.
+               seed: int = 0, rename: str | None = None) -> Road:
+    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>" | <path to a road file>``.
 
     bump_* in metres; phases for "sine": None (zeros), "random" (seeded uniform [0, 2 pi)) or five
-    numbers [rad]; seed drives random sine phases and the ISO 8608 phases.
+    numbers [rad]; seed drives random sine phases and the ISO 8608 phases; rename (``"a=x,b=w"``,
+    ``--map``) renames a road file's columns.
     """
     spec = str(text).strip()
     key = spec.lower()
+    if rename is not None and not Path(spec).is_file():
+        raise UserError(f"--map renames the columns of a road file, but road '{spec}' is not a file")
     if key == "bump":
         return BumpRoad(bump_height, bump_width, bump_position)
     if key == "sine":
@@ -300,6 +315,8 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
         return ISO8608Road(letter, seed)
     path = Path(spec)
     if path.is_file():
-        return CsvRoad(path)
+        from halfcar_opt.engine.recording import parse_map
+
+        return CsvRoad(path, parse_map(rename) if rename else None)
     raise UserError(f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') "
                     "and no such CSV file")

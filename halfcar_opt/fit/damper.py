@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, signal
 
+from halfcar_opt.engine import formats
 from halfcar_opt.engine.metrics import rms
 from halfcar_opt.engine.recording import Recording, read_recording
 from halfcar_opt.errors import UserError
@@ -153,7 +154,7 @@ def bench_from_recording(
     disp = None
     if d_col is not None:
         disp = rec.channels[d_col] * _unit(DISPLACEMENT_UNITS, displacement_unit, "displacement")
-    notes = [f"force from column {f_col!r} [{force_unit}]"]
+    notes = [*rec.notes, f"force from column {f_col!r} [{force_unit}]"]
     if not series:
         if v_col is None:
             raise UserError(f"{src}: velocity/force pairs need a velocity column (tried "
@@ -192,24 +193,33 @@ def load_bench(
     *,
     time: str | None = None,
     fs: float | None = None,
+    rename: dict[str, str] | None = None,
     **options: object,
 ) -> BenchData:
-    """Read a bench CSV: a time series when it has a time column (``time`` or guessed) or
-    ``fs`` [Hz] is given, else velocity/force pairs. ``options`` go to
-    :func:`bench_from_recording`."""
+    """Read bench data (CSV, Parquet, MATLAB or MDF4 by extension, as :func:`read_recording`):
+    a time series when it has a time column (``time`` or guessed) or ``fs`` [Hz] is given, else
+    velocity/force pairs. ``rename`` maps file column names to new ones first (``--map``);
+    ``options`` go to :func:`bench_from_recording`."""
     path = str(path)
     if not Path(path).is_file():
         raise UserError(f"{path}: no such file")
-    try:
-        header = [str(c) for c in pd.read_csv(path, nrows=0).columns]
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    if formats.is_other_format(path):
+        header = [str(c) for c in formats.read_table(path).frame.columns]
+    else:
+        try:
+            header = [formats.split_unit(c)[0] for c in pd.read_csv(path, nrows=0).columns]
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+            raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+    rename = dict(rename or {})
+    header = [rename.get(c, c) for c in header]
     t_col = guess_column(header, "time", time, path)
-    rename = {t_col: "t"} if t_col not in (None, "t") else None
+    if t_col not in (None, "t"):
+        original = next((old for old, new in rename.items() if new == t_col), t_col)
+        rename[original] = "t"
     if t_col is not None or fs is not None:
-        rec = read_recording(path, fs=fs, rename=rename)
+        rec = read_recording(path, fs=fs, rename=rename or None)
         return bench_from_recording(rec, series=True, **options)  # type: ignore[arg-type]
-    rec = read_recording(path, fs=1.0)
+    rec = read_recording(path, fs=1.0, rename=rename or None)
     return bench_from_recording(rec, series=False, **options)  # type: ignore[arg-type]
 
 
