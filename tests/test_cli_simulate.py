@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from halfcar_opt.cli import main
+from halfcar_opt.engine.formats import split_unit
 
 
 def _run(args: list[str]) -> subprocess.CompletedProcess:
@@ -22,9 +23,9 @@ def test_simulate_writes_conventions_csv_and_plot(tmp_path: Path):
     assert main(["simulate", "--road", "sine", "--speed", "12.5", "--duration", "2", "--integrator", "rk4",
                  "--out", str(out), "--plot", str(png)]) == 0
     frame = pd.read_csv(out)
-    assert frame.columns[0] == "t"
-    assert {"body_acc", "defl_front", "damper_force_rear", "tyre_force_front"} <= set(frame.columns)
-    assert frame["t"].iloc[-1] == pytest.approx(2.0)
+    assert frame.columns[0] == "t [s]"  # units in the header (docs/results.md)
+    assert {"body_acc [m/s^2]", "defl_front [m]", "damper_force_rear [N]", "tyre_force_front [N]"} <= set(frame.columns)
+    assert frame["t [s]"].iloc[-1] == pytest.approx(2.0)
     assert png.stat().st_size > 10_000
 
 
@@ -104,7 +105,9 @@ def test_paper_study_end_to_end(tmp_path: Path):
         assert (tmp_path / name).exists(), name
     assert "12.5 m/s" in report and "assumption" in report
     sweep = pd.read_csv(tmp_path / "rms_vs_speed.csv")
+    assert list(sweep.columns[:3]) == ["damper", "speed [m/s]", "rms_body_disp [m]"]
+    sweep.columns = [split_unit(c)[0] for c in sweep.columns]
     assert len(sweep) == 2 * 26
     # the body modes (~1.5 Hz) meet the 0.1 cycles/m road component near 15 m/s
     lin = sweep[sweep.damper == "linear"]
-    assert 13.0 <= lin.speed_m_s.iloc[lin.rms_body_disp.argmax()] <= 16.0
+    assert 13.0 <= lin.speed.iloc[lin.rms_body_disp.argmax()] <= 16.0

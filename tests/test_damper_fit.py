@@ -17,6 +17,7 @@ from halfcar_opt.commands.fit_damper import register_damper
 from halfcar_opt.engine.dampers import load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.fit import damper as dfit
+from halfcar_opt.results import validate
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke"
 #: The seed's polynomial (CONVENTIONS §1), highest power first, N and m/s.
@@ -182,6 +183,7 @@ def test_cli_outputs_and_law_file(tmp_path: Path, capsys: pytest.CaptureFixture[
     printed = capsys.readouterr().out
     assert "polynomial_7_monotone" in printed and "not testable" in printed
     doc = json.loads(Path(f"{out}.json").read_text())
+    validate(doc)  # against halfcar_opt/schemas/fit_damper.schema.json
     names = [m["name"] for m in doc["models"]]
     assert names == ["linear_average", "linear_ls", "polynomial_7", "polynomial_7_monotone"]
     poly = doc["models"][2]

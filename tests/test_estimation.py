@@ -24,6 +24,7 @@ from halfcar_opt.engine.recording import Recording
 from halfcar_opt.engine.roads import parse_road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
+from halfcar_opt.results import validate
 
 SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
 FS_SILVERBOX = 1e7 / 2**14
@@ -155,6 +156,7 @@ def test_cli_writes_json_parameters_and_plot(tmp_path: Path) -> None:
                  "--out", str(out_toml), "--plot", str(out_png)])
     assert code == 0
     doc = json.loads(out_json.read_text())
+    validate(doc)  # against halfcar_opt/schemas/fit_model.schema.json
     assert set(doc["parameters"]) == {"m", "c", "k", "k3"}
     for name, d in doc["parameters"].items():
         assert abs(d["value"] - p_true[["m", "c", "k", "k3"].index(name)]) < 3 * d["stderr"]

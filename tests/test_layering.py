@@ -4,8 +4,10 @@
   metrics, scenarios, the output-error estimator) imports only the engine, ``halfcar_opt.errors``,
   ``derive`` and ``generated``.
 - ``halfcar_opt.plots`` imports only the engine and ``errors``.
+- ``halfcar_opt.results`` (the one JSON and CSV result writer, with the shipped JSON Schemas) imports
+  only the engine (the header convention of ``engine.formats``) and ``errors``.
 - A workflow package (fit, optimize, diagnose, paper, bench, export_c) imports only itself, the
-  engine, plots, errors and derive: never another workflow.
+  engine, plots, results, errors and derive: never another workflow.
 - ``halfcar_opt.commands`` may import anything; nothing imports commands except the command line
   (``cli``, which loads them by name).
 - ``derive/`` never imports ``halfcar_opt``; ``generated/`` is data and pure functions: it imports
@@ -25,7 +27,8 @@ ALLOWED: dict[str, set[str]] = {
     "engine": {"engine", "errors", "derive", "generated"},
     "plots": {"plots", "engine", "errors"},
     "errors": set(),
-    **{w: {w, "engine", "plots", "errors", "derive"} for w in WORKFLOWS},
+    "results": {"results", "engine", "errors"},
+    **{w: {w, "engine", "plots", "results", "errors", "derive"} for w in WORKFLOWS},
 }
 # Imports between command modules that are allowed for now, each with its reason.
 COMMAND_EXCEPTIONS = {

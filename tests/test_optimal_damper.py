@@ -15,6 +15,7 @@ from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import DamperProblem, design_damper, ks_max, score_law
 from halfcar_opt.optimize.law_families import PolynomialFamily
 from halfcar_opt.optimize.ride_problem import RideSpec, make_scenario, parse_scenarios, simulate_law
+from halfcar_opt.results import validate
 from tests.test_optimal_force import _cli
 
 MODEL = load_model("halfcar")
@@ -97,6 +98,7 @@ def test_cli_damper_chain(tmp_path):
                "--plot", str(tmp_path / "d.png")])
     assert rc == 0
     data = json.loads(out.read_text())
+    validate(data)  # against halfcar_opt/schemas/optimize_damper.schema.json
     assert set(data["objective"]) == {"optimal", "paper", "best_linear"}
     assert len(data["coefficients"]) == 8
     assert data["scenarios"][0]["road"] == "bump" and data["scenarios"][0]["speed"] == 10.0
@@ -146,6 +148,7 @@ def test_cli_table_law_is_monotone_passive_and_reproduced_by_simulate(tmp_path, 
     assert main(["optimize", "damper", "--law", "table:6", "--scenarios", "sine@20", "--duration", "2",
                  "--dt", "0.01", "--starts", "0", "--out-law", str(law_file), "--json", str(out_json)]) == 0
     result = json.loads(out_json.read_text())
+    validate(result)
     assert result["law"] == "table" and result["objective"]["optimal"] <= result["objective"]["best_linear"] + 1e-9
     law = read_law_file(law_file)
     forces = np.array(law.forces)

@@ -25,6 +25,7 @@ from halfcar_opt.optimize.ride_problem import (
     simulate_law,
     wk_step,
 )
+from halfcar_opt.results import validate
 
 MODEL = load_model("halfcar")
 P = MODEL.param_defaults
@@ -138,6 +139,7 @@ def test_cli_force_json(tmp_path):
                "--out", str(tmp_path / "f.csv")])
     assert rc == 0
     data = json.loads(out.read_text())
+    validate(data)  # against halfcar_opt/schemas/optimize_force.schema.json
     assert data["mode"] == "active"
     assert set(data["objective"]) == {"optimal", "linear", "paper"}
     assert data["objective"]["optimal"] <= min(data["objective"]["linear"], data["objective"]["paper"])

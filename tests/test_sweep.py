@@ -21,6 +21,7 @@ from halfcar_opt.optimize.sweep import (
     run_dask,
     run_local,
 )
+from halfcar_opt.results import validate
 from tests.test_optimal_force import _cli
 
 MODEL = load_model("halfcar")
@@ -89,6 +90,7 @@ def test_cli_study(tmp_path, capsys):
                  "--dt", "0.01", "--duration", "1.5", "--json", str(out),
                  "--plot", str(tmp_path / "s.png"), "--out", str(tmp_path / "s.csv")]) == 0
     data = json.loads(out.read_text())
+    validate(data)  # against halfcar_opt/schemas/study_damping.schema.json
     assert data["runs"] == 8 and len(data["best_per_speed"]) == 2
     assert _cli(["study", "damping", "--speeds", "10:5:3"]) == 2
     assert _cli(["study", "damping", "--values=-100,200"]) == 2

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 
@@ -21,6 +20,7 @@ def run(args: argparse.Namespace) -> int:
     """Run and print the benchmark; write JSON if asked."""
     from halfcar_opt.bench.benchmark import run_benchmark
     from halfcar_opt.errors import UserError
+    from halfcar_opt.results import write_json
 
     if args.repeats < 1:
         raise UserError(f"--repeats must be at least 1, got {args.repeats}")
@@ -28,7 +28,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"speed-up vs baseline: cvodes {result['cvodes']['speedup']:.0f}x, rk4 {result['rk4']['speedup']:.0f}x; "
           f"sweep {result['sweep']['seconds']:.2f} s")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, "bench", result)
         print(f"wrote {args.json}")
     return 0

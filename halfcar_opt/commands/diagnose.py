@@ -48,10 +48,11 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
-    from halfcar_opt.diagnose.report import format_rmse, to_json, write_json, write_report
+    from halfcar_opt.diagnose.report import format_rmse, to_json, write_report
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
+    from halfcar_opt.results import write_json
 
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for note in rec.notes:
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))
     print(f"({d.seconds:.1f} s)")
     if args.json:
-        write_json(d, Path(args.json))
+        write_json(args.json, "diagnose", to_json(d))
     if args.report:
         print(f"report: {write_report(d, Path(args.report))}")
     return 0

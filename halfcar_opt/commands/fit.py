@@ -160,6 +160,7 @@ def run_model(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.system import ClosedLoop
     from halfcar_opt.errors import UserError
     from halfcar_opt.fit import model_report as report
+    from halfcar_opt.results import write_json
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "deriving into the cache" notices
@@ -198,8 +199,8 @@ def run_model(args: argparse.Namespace) -> int:
                            noise=_values(args.noise, "--noise"))
     print(report.format_report(result))
     if args.json:
-        report.write_json(args.json, result, {"recording": str(args.recording),
-                                              "spec": str(args.spec)})
+        write_json(args.json, "fit model", report.to_json(result, {"recording": str(args.recording),
+                                                                    "spec": str(args.spec)}))
         print(f"wrote {args.json}")
     if args.plot:
         report.plot_overlay(args.plot, result)

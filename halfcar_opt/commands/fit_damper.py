@@ -88,6 +88,7 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.fit import damper_report as report
     from halfcar_opt.fit.damper import cycle_peaks, fit_damper, load_bench, validate
+    from halfcar_opt.results import write_csv, write_json
 
     options = {
         "velocity": args.velocity, "force": args.force, "displacement": args.displacement,
@@ -119,9 +120,9 @@ def run_damper(args: argparse.Namespace) -> int:
         report.plot_fit(args.plot, result, fit_data, series)
         print(f"wrote {args.plot}")
     if args.json:
-        report.write_json(args.json, result)
+        write_json(args.json, "fit damper", report.to_json(result))
         print(f"wrote {args.json}")
     if args.table:
-        report.fit_table(result).to_csv(args.table, index=False)
+        write_csv(args.table, report.fit_table(result), report.TABLE_UNITS)
         print(f"wrote {args.table}")
     return 0

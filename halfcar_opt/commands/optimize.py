@@ -112,8 +112,9 @@ def run_force(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
-    from halfcar_opt.optimize.report import plot_forces, write_json
+    from halfcar_opt.optimize.report import plot_forces
     from halfcar_opt.optimize.ride_problem import RideChannels, make_scenario, scenario_data
+    from halfcar_opt.results import write_csv, write_json
 
     model = load_model("halfcar")
     p = model.param_defaults
@@ -131,7 +132,7 @@ def run_force(args: argparse.Namespace) -> int:
         sol = opt.solve(d, warm)
     except OptimizationFailed as exc:
         if args.json:
-            write_json(args.json, base | {"status": exc.status, "best": exc.best})
+            write_json(args.json, "optimize force", base | {"status": exc.status, "best": exc.best})
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
@@ -143,7 +144,7 @@ def run_force(args: argparse.Namespace) -> int:
     print("  limits: " + ("; ".join(limits) if limits else "all met"))
     if args.out:
         frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
-        frame.to_csv(args.out, index=False)
+        write_csv(args.out, frame, {"t": "s", **dict(zip(model.outputs, model.output_units, strict=True))})
     if args.plot:
         rates = model.port_kinematics(sol.X, d.U, p)[1::2]
         runs = {f"optimal ({args.mode})": (sol.F, rates)}
@@ -152,7 +153,7 @@ def run_force(args: argparse.Namespace) -> int:
         plot_forces(sc.t, runs, model.ports, args.plot,
                     f"optimal damper forces, {sc.label} m/s ({args.mode})")
     if args.json:
-        write_json(args.json, base | {
+        write_json(args.json, "optimize force", base | {
             "objective": objective, "status": sol.status, "iterations": sol.iterations,
             "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
             "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
@@ -186,8 +187,9 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.damper import design_damper
     from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
-    from halfcar_opt.optimize.report import markdown_table, plot_laws, write_json
+    from halfcar_opt.optimize.report import markdown_table, plot_laws
     from halfcar_opt.optimize.ride_problem import parse_scenarios
+    from halfcar_opt.results import write_json
 
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
@@ -237,7 +239,7 @@ def run_damper(args: argparse.Namespace) -> int:
         dense_v = np.linspace(*family.velocity_range, 20001)
         shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
                  else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
-        write_json(args.json, {
+        write_json(args.json, "optimize damper", {
             "objective": objective, "law": kind, **shape,
             "velocity_range": list(family.velocity_range), "outside": "linear",
             "best_linear_c": design.best_linear_c,

@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.engine.scenario import build_simulator
     from halfcar_opt.plots.run import plot_runs
+    from halfcar_opt.results import write_csv
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -89,8 +90,8 @@ def run(args: argparse.Namespace) -> int:
     for name, value in headline_metrics(result, sim.model, p, sim.excitation.road, sc.speed).items():
         print(f"{name}: {value:.4g}")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        frame.to_csv(args.out, index=False, float_format="%.10g")
+        units = {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))}
+        write_csv(args.out, frame, units)
         print(f"wrote {args.out}")
     if args.plot:
         plot_runs({law.name: result}, args.plot,

@@ -48,14 +48,16 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.commands.optimize import grid_step, ride_spec
     from halfcar_opt.errors import UserError
-    from halfcar_opt.optimize.report import markdown_table, plot_sweep, write_json
+    from halfcar_opt.optimize.report import markdown_table, plot_sweep
     from halfcar_opt.optimize.sweep import (
+        UNITS,
         SweepSpec,
         best_per_speed,
         parse_range,
         run_dask,
         run_local,
     )
+    from halfcar_opt.results import write_csv, write_json
 
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
@@ -76,11 +78,11 @@ def run(args: argparse.Namespace) -> int:
           f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}")
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
     if args.out:
-        df.to_csv(args.out, index=False)
+        write_csv(args.out, df, UNITS)
     if args.plot:
         plot_sweep(df, best, args.parameter, args.plot)
     if args.json:
-        write_json(args.json, {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
+        write_json(args.json, "study damping", {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
                                "elapsed_s": elapsed, "spec": sweep.spec.describe(),
                                "dt": sweep.dt, "values": list(sweep.values),
                                "speeds": list(sweep.speeds), "roads": list(roads),

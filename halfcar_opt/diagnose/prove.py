@@ -9,7 +9,6 @@ printed and saved.
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import VERDICT_WORDS
 from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.results import write_json
 
 
 @dataclass
@@ -114,7 +114,7 @@ def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, wor
             row["parameter"] = {"name": name, "true": true, "fitted": fitted,
                                 "relative_error": None if fitted is None else (fitted - true) / true}
         rows.append(row)
-        (out / f"{case.name}.diagnosis.json").write_text(json.dumps(res, indent=1, default=float))
+        write_json(out / f"{case.name}.diagnosis.json", "diagnose", res)
     labels = list(VERDICT_WORDS)
     matrix = np.zeros((len(labels), len(labels)), int)
     for r in rows:
@@ -122,7 +122,7 @@ def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, wor
     summary = {"records": rows, "labels": labels, "confusion": matrix.tolist(),
                "accuracy": float(np.trace(matrix) / max(len(rows), 1)),
                "duration_s": duration, "fs_Hz": fs, "seed": seed}
-    (out / "prove.json").write_text(json.dumps(summary, indent=1, default=float))
+    write_json(out / "prove.json", "prove", summary)
     _plot_confusion(matrix, labels, out / "confusion.png")
     return summary
 

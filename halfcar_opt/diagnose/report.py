@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -54,10 +53,6 @@ def to_json(d: Diagnosis) -> dict:
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
         "seconds": d.seconds,
     }
-
-
-def write_json(d: Diagnosis, path: Path) -> None:
-    path.write_text(json.dumps(to_json(d), indent=1, default=float), encoding="utf-8")
 
 
 def write_report(d: Diagnosis, folder: Path) -> Path:

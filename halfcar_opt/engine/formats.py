@@ -52,6 +52,14 @@ def split_unit(header: str) -> tuple[str, str]:
     return (m.group(1), m.group(2).strip()) if m and m.group(1) else (str(header).strip(), "")
 
 
+def join_unit(name: str, unit: str | None) -> str:
+    """``name [unit]`` (the header of docs/results.md); ``unit=""`` is dimensionless (``[-]``), ``None``
+    a text column (no brackets)."""
+    if unit is None:
+        return name
+    return f"{name} [{unit or '-'}]"
+
+
 def is_other_format(path: str | Path) -> bool:
     """True when ``path`` names a Parquet, MATLAB or MDF4 file (by extension)."""
     return Path(path).suffix.lower() in SUFFIXES

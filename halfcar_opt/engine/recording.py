@@ -98,8 +98,11 @@ class Recording:
         return pd.DataFrame({"t": self.t, **self.channels})
 
     def save(self, path: str | Path) -> None:
-        """Write the recording as CSV (header row, ``t`` first, full float precision)."""
-        self.to_frame().to_csv(path, index=False, float_format="%.10g")
+        """Write the recording as CSV (header row ``name [unit]`` where the unit is known, ``t [s]``
+        first, 10 significant digits)."""
+        frame = self.to_frame()
+        frame.columns = [formats.join_unit(c, "s" if c == "t" else self.units.get(c)) for c in frame.columns]
+        frame.to_csv(path, index=False, float_format="%.10g")
 
 
 def parse_map(text: str) -> dict[str, str]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -22,19 +21,24 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+#: Units of the fit table's columns ("" dimensionless, None text), for its CSV header.
+TABLE_UNITS = {"model": None, "rmse": "N", "r2": "", "v_min": "m/s", "v_max": "m/s", "val_rmse": "N",
+               "val_r2": "", "val_share_outside": "", "val_rmse_inside": "N", "parameters": None}
+
+
 def fit_table(result: DamperFit) -> pd.DataFrame:
     """One row per model: RMSE [N], R^2, valid velocity range [m/s], cross-record scores,
-    parameters (SI, polynomial coefficients highest power first)."""
+    parameters (SI, polynomial coefficients highest power first); units in :data:`TABLE_UNITS`."""
     rows = []
     for m in result.models:
-        row: dict[str, Any] = {"model": m.name, "rmse_N": m.rmse, "r2": m.r2,
-                               "v_min_m_s": m.velocity_range[0], "v_max_m_s": m.velocity_range[1]}
+        row: dict[str, Any] = {"model": m.name, "rmse": m.rmse, "r2": m.r2,
+                               "v_min": m.velocity_range[0], "v_max": m.velocity_range[1]}
         if result.validation:
             val = result.validation.get(m.name, {})
-            row["val_rmse_N"] = val.get("rmse", math.nan)
+            row["val_rmse"] = val.get("rmse", math.nan)
             row["val_r2"] = val.get("r2", math.nan)
             row["val_share_outside"] = val.get("share_outside_range", math.nan)
-            row["val_rmse_inside_N"] = val.get("rmse_inside_range", math.nan)
+            row["val_rmse_inside"] = val.get("rmse_inside_range", math.nan)
         row["parameters"] = "; ".join(f"{k}={_fmt(v)}" for k, v in m.parameters.items())
         rows.append(row)
     return pd.DataFrame(rows)
@@ -79,20 +83,6 @@ def to_json(result: DamperFit) -> dict[str, Any]:
     if result.validation:
         doc["validation"] = {"source": result.validation_source, "models": result.validation}
     return doc
-
-
-def write_json(path: str | Path, result: DamperFit) -> None:
-    """Write :func:`to_json` to ``path`` (NaN written as null)."""
-    def clean(obj: Any) -> Any:
-        if isinstance(obj, float) and not math.isfinite(obj):
-            return None
-        if isinstance(obj, dict):
-            return {k: clean(v) for k, v in obj.items()}
-        if isinstance(obj, list | tuple):
-            return [clean(v) for v in obj]
-        return obj
-
-    Path(path).write_text(json.dumps(clean(to_json(result)), indent=2) + "\n", encoding="utf-8")
 
 
 def write_law(path: str | Path, result: DamperFit) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -41,11 +40,6 @@ def to_json(result: FitResult, extra: dict[str, Any] | None = None) -> dict[str,
         "warnings": result.warnings,
         "nrmse_definition": "RMSE / standard deviation of the measured channel over the scored samples",
     }
-
-
-def write_json(path: str | Path, result: FitResult, extra: dict[str, Any] | None = None) -> None:
-    """Write :func:`to_json` to ``path``."""
-    Path(path).write_text(json.dumps(to_json(result, extra), indent=2, allow_nan=True) + "\n")
 
 
 def _scaled(value: float, unit: str) -> str:

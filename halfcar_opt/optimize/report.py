@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,27 +30,6 @@ def _save(fig: Any, path: str | Path) -> None:
     except OSError as exc:
         _pyplot().close(fig)
         raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
-
-
-def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
-    """Write ``data`` as indented JSON (NaN as null)."""
-    def clean(x: Any) -> Any:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, list | tuple):
-            return [clean(v) for v in x]
-        if isinstance(x, np.floating | np.integer):
-            return clean(x.item())
-        if isinstance(x, np.bool_):
-            return bool(x)
-        return x
-
-    try:
-        Path(path).write_text(json.dumps(clean(dict(data)), indent=2) + "\n", encoding="utf-8")
-    except OSError as exc:
-        raise UserError(f"{path}: cannot write the JSON file ({exc.strerror})") from None
 
 
 def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]],

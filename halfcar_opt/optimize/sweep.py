@@ -43,6 +43,9 @@ from halfcar_opt.optimize.ride_problem import (
 
 PARAMETERS = ("c", "scale")
 METRICS = ("comfort", "road_holding", "travel", "tyre_min")
+#: Units of the sweep table's columns ("" dimensionless, None text or boolean), for its CSV header.
+UNITS = {"c": "N s/m", "scale": "", "speed": "m/s", "road": None, "comfort": "m/s^2", "road_holding": "",
+         "travel": "m", "tyre_min": "", "feasible": None, "pareto": None}
 #: Parameter values per threaded map call.
 CHUNK = 250
 

@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.scenario import IRREGULAR_DURATION, SWEEP_SPEEDS
 from halfcar_opt.paper.study import (
     BUMP_SPEEDS,
@@ -25,6 +26,7 @@ from halfcar_opt.paper.study import (
 )
 from halfcar_opt.plots.damper import plot_laws
 from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.results import write_csv
 
 STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "--"}}
 LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}
@@ -92,13 +94,26 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
     return figs
 
 
+#: CSV header names and units of the tables' columns whose names carry a unit suffix; ``rms_<channel>``
+#: columns take the channel's unit.
+TABLE_COLUMNS = {"damper": ("damper", None), "speed_m_s": ("speed", "m/s"),
+                 "peak_body_acc_m_s2": ("peak_body_acc", "m/s^2"), "peak_body_disp_m": ("peak_body_disp", "m"),
+                 "peak_damper_force_front_N": ("peak_damper_force_front", "N"),
+                 "peak_defl_vel_front_m_s": ("peak_defl_vel_front", "m/s"),
+                 "rms_body_acc_m_s2": ("rms_body_acc", "m/s^2"), "settling_time_s": ("settling_time", "s")}
+
+
 def write_tables(study: PaperStudy, out: Path) -> dict[str, Path]:
     """CSV tables (bump summary, irregular summary, RMS sweep)."""
     paths = {"bump": out / "bump_summary.csv", "irregular": out / "irregular_summary.csv",
              "rms": out / "rms_vs_speed.csv"}
-    study.bump_table.to_csv(paths["bump"], index=False, float_format="%.6g")
-    study.irregular_table.to_csv(paths["irregular"], index=False, float_format="%.6g")
-    study.sweep_table.to_csv(paths["rms"], index=False, float_format="%.6g")
+    model = load_model("halfcar")
+    channel_units = dict(zip(model.outputs, model.output_units, strict=True))
+    for key, table in (("bump", study.bump_table), ("irregular", study.irregular_table), ("rms", study.sweep_table)):
+        names = {c: TABLE_COLUMNS.get(c, (c, None))[0] for c in table.columns}
+        units = {names[c]: TABLE_COLUMNS[c][1] if c in TABLE_COLUMNS else channel_units[c.removeprefix("rms_")]
+                 for c in table.columns}
+        write_csv(paths[key], table.rename(columns=names), units, float_format="%.6g")
     return paths
 
 

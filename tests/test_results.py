@@ -1,0 +1,170 @@
+"""Results people can parse: one JSON writer (NaN -> null, ``schema_version``), JSON Schemas shipped
+for every command and every command's JSON validating against its schema, CSV headers ``name [unit]``.
+
+The JSON of ``fit model``, ``fit damper``, ``optimize force``, ``optimize damper`` and ``study
+damping`` is validated where their tests write it (test_estimation, test_damper_fit,
+test_optimal_force, test_optimal_damper, test_sweep); ``diagnose``, ``prove`` and ``bench`` here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pandas as pd
+import pytest
+
+from halfcar_opt import cli, results
+from halfcar_opt.engine.recording import read_recording
+
+COMMANDS = ["fit model", "fit damper", "diagnose", "optimize force", "optimize damper", "study damping",
+            "bench", "prove"]
+
+
+def test_nan_and_numpy_become_plain_json(tmp_path):
+    data = {"a": float("nan"), "b": [np.float64(1.5), np.inf, -np.inf], "c": np.arange(3), "d": (np.bool_(True),),
+            "e": {1: np.int64(4)}, "f": tmp_path}
+    path = results.write_json(tmp_path / "x.json", "bench", data)
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    doc = json.loads(text)
+    assert doc == {"schema_version": results.SCHEMA_VERSION, "command": "bench", "a": None, "b": [1.5, None, None],
+                   "c": [0, 1, 2], "d": [True], "e": {"1": 4}, "f": str(tmp_path)}
+    assert list(doc)[:2] == ["schema_version", "command"]
+    with pytest.raises(TypeError, match="cannot write object"):
+        results.jsonable(object())
+
+
+def test_one_json_writer():
+    """No command module or workflow writes JSON itself: json.dumps lives in results.py only."""
+    root = Path(__file__).resolve().parents[1] / "halfcar_opt"
+    writers = [str(p.relative_to(root)) for p in root.rglob("*.py")
+               if "json.dump(" in p.read_text() or "json.dumps(" in p.read_text()]
+    # dampers.py and specedit.py quote TOML strings with json.dumps, they write no JSON results
+    assert sorted(writers) == ["diagnose/specedit.py", "engine/dampers.py", "results.py"], writers
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_schema_is_a_valid_draft_2020_12_schema(command):
+    s = results.schema(command)
+    jsonschema.Draft202012Validator.check_schema(s)
+    assert s["properties"]["schema_version"] == {"const": results.SCHEMA_VERSION}
+    assert s["properties"]["command"] == {"const": command}
+    assert {"schema_version", "command"} <= set(s["required"])
+
+
+def test_schemas_catch_a_wrong_document():
+    good = {"schema_version": 1, "command": "study damping", "parameter": "c", "runs": 1, "runner": "threads",
+            "elapsed_s": 0.1, "spec": {"weighting": "iso2631", "pitch_weight_m": 0.0, "rattle_m": 0.1,
+                                       "tyre_contact": True, "force_max_N": None, "c_max_Ns_per_m": 1e4},
+            "dt": 0.01, "values": [1.0], "speeds": [5.0], "roads": ["bump"], "best_per_speed": [],
+            "pareto_runs": 1, "feasible_runs": 1}
+    results.validate(good)
+    for broken in ({**good, "schema_version": 2}, {k: v for k, v in good.items() if k != "runs"},
+                   {**good, "runs": "one"}, {**good, "command": "bench"}):
+        with pytest.raises(jsonschema.ValidationError):
+            results.validate(broken)
+
+
+def _oscillator_csv(path: Path, n: int = 1500, fs: float = 500.0) -> Path:
+    """A short oscillator record (spec defaults, smooth random input, small noise)."""
+    import warnings
+
+    from halfcar_opt.engine.excitation import SampledExcitation
+    from halfcar_opt.engine.integrators import Simulator
+    from halfcar_opt.engine.model import load_model
+    from halfcar_opt.engine.system import ClosedLoop
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = load_model("oscillator")
+    rng = np.random.default_rng(5)
+    t = np.arange(n) / fs
+    u = np.convolve(rng.normal(size=n + 10), np.ones(10) / 10, mode="valid")[:n]
+    y = Simulator(ClosedLoop(m, None), SampledExcitation(m, t, {"u": u}), t, "cvodes").run(m.params()).channel("y")
+    results.write_csv(path, pd.DataFrame({"t": t, "u": u, "y": y + 1e-3 * np.std(y) * rng.normal(size=n)}),
+                      {"t": "s", "u": "V", "y": "V"}, float_format="%.17g")
+    return path
+
+
+@pytest.fixture(scope="module")
+def diagnosis(tmp_path_factory) -> dict:
+    folder = tmp_path_factory.mktemp("diag")
+    rec = _oscillator_csv(folder / "osc.csv")
+    out = folder / "d.json"
+    assert cli.main(["diagnose", str(rec), "--spec", "oscillator", "--effects", "progressive_spring",
+                     "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_diagnose_json_validates(diagnosis):
+    results.validate(diagnosis)
+    assert diagnosis["command"] == "diagnose" and diagnosis["verdict"]["effect"]
+
+
+def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
+    """prove.json through the real writer; the diagnoses are the one above (a full prove takes minutes)."""
+    from concurrent.futures import Executor
+
+    from halfcar_opt.diagnose import prove
+    from halfcar_opt.diagnose import prove_truth as pt
+
+    class Inline(Executor):
+        def __init__(self, max_workers: int = 1):
+            pass
+
+        def map(self, fn, *iterables, **kwargs):
+            return map(fn, *iterables)
+
+    made = [(prove.Case("none", pt.TruthCase("none")), tmp_path / "none.csv"),
+            (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0)), tmp_path / "stiff.csv")]
+    monkeypatch.setattr(prove, "make_records", lambda out, duration, fs, seed: made)
+    monkeypatch.setattr(prove, "_diagnose_one", lambda path: diagnosis)
+    monkeypatch.setattr(prove, "ProcessPoolExecutor", Inline)
+    prove.run(tmp_path, duration=1.0, fs=100.0, seed=1, workers=1)
+    summary = json.loads((tmp_path / "prove.json").read_text())
+    results.validate(summary)
+    assert summary["records"][1]["parameter"]["name"] == "k"
+    results.validate(json.loads((tmp_path / "none.diagnosis.json").read_text()))
+
+
+@pytest.mark.slow
+def test_bench_json_validates(tmp_path):
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "--repeats", "1", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    results.validate(doc)
+    assert doc["cvodes"]["speedup"] > 1
+
+
+def test_csv_headers_carry_units_and_read_back(tmp_path):
+    frame = pd.DataFrame({"t": [0.0, 0.1], "body_acc": [1.0, 2.0], "ratio": [0.5, 0.25], "law": ["a", "b"]})
+    path = results.write_csv(tmp_path / "x.csv", frame, {"t": "s", "body_acc": "m/s^2", "ratio": "", "law": None})
+    assert path.read_text().splitlines()[0] == "t [s],body_acc [m/s^2],ratio [-],law"
+    with pytest.raises(KeyError, match="no unit for CSV column"):
+        results.write_csv(tmp_path / "y.csv", frame, {"t": "s"})
+
+
+def _parse(command_module, argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    command_module.register(parser.add_subparsers())
+    return parser.parse_args(argv)
+
+
+def test_simulate_csv_has_units_and_reads_back_as_a_recording(tmp_path):
+    from halfcar_opt.commands import simulate
+
+    out = tmp_path / "run.csv"
+    args = _parse(simulate, ["simulate", "--spec", "quartercar", "--damper", "linear", "--duration", "0.5",
+                             "--out", str(out)])
+    assert simulate.run(args) == 0
+    head = out.read_text().splitlines()[0].split(",")
+    assert head[0] == "t [s]" and "body_acc [m/s^2]" in head and "damper_force [N]" in head
+    assert all("[" in h for h in head)
+    rec = read_recording(out)
+    assert "body_acc" in rec.channels and rec.units["body_acc"] == "m/s^2" and rec.units["t"] == "s"
+    assert math.isclose(rec.dt, 1e-3)
