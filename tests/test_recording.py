@@ -21,14 +21,17 @@ def _write(tmp_path: Path, text: str, name: str = "rec.csv") -> Path:
 
 def test_save_and_read_round_trip(tmp_path: Path) -> None:
     t = np.arange(50) * 0.01
-    rec = Recording(t=t, channels={"body_acc": np.sin(t), "defl_front": t**2}, source="x")
+    rec = Recording(t=t, channels={"body_acc": np.sin(t), "defl_front": t**2}, source="x",
+                    units={"body_acc": "m/s^2"})
     rec.save(tmp_path / "r.csv")
     back = read_recording(tmp_path / "r.csv")
     assert list(back.channels) == ["body_acc", "defl_front"]
     np.testing.assert_allclose(back.channels["body_acc"], np.sin(t), rtol=1e-9)
     assert back.fs == pytest.approx(100.0)
     assert back.dt == pytest.approx(0.01)
-    assert (tmp_path / "r.csv").read_text().splitlines()[0] == "t,body_acc,defl_front"
+    # units in the header where known (docs/results.md), read back
+    assert (tmp_path / "r.csv").read_text().splitlines()[0] == "t [s],body_acc [m/s^2],defl_front"
+    assert back.units == {"t": "s", "body_acc": "m/s^2"}
 
 
 def test_fs_without_time_column_and_rename(tmp_path: Path) -> None:
