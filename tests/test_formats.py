@@ -212,3 +212,16 @@ def test_simulate_road_file_in_other_formats_with_map(tmp_path):
         parse_road(str(tmp_path / "road.mat"), rename="dist=x")
     with pytest.raises(UserError, match="is not a file"):
         parse_road("bump", rename="a=x")
+
+
+def test_a_unit_that_differs_from_the_spec_is_reported(tmp_path, capsys):
+    data = _record(400)
+    write_mdf(tmp_path / "mV.mf4", [(data["t"], {"u": data["u"], "y": 1e3 * data["y"]})], {"u": "V", "y": "mV"})
+    rec = read_recording(tmp_path / "mV.mf4")
+    assert rec.unit_warnings({"y": "V", "u": "V"}) == [
+        f"{tmp_path / 'mV.mf4'}: channel 'y' is in [mV] in the file, but the model expects [V]; the values are "
+        "used as they are (convert them, or check the channel map)"]
+    assert rec.unit_warnings({"y": "mV", "u": " V"}) == []
+    capsys.readouterr()
+    _fit(tmp_path / "mV.mf4", tmp_path)
+    assert "warning: " + rec.unit_warnings({"y": "V"})[0] in capsys.readouterr().out

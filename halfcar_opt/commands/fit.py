@@ -169,6 +169,8 @@ def run_model(args: argparse.Namespace) -> int:
                          rename=parse_map(args.map) if args.map else None)
     for note in rec.notes:
         print(f"note: {note}")
+    for message in rec.unit_warnings(dict(zip(model.outputs, model.output_units, strict=True))):
+        print(f"warning: {message}")
     for name in _names(args.remove_mean, "--remove-mean"):
         if name not in rec.channels:
             raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "

@@ -93,6 +93,18 @@ class Recording:
             notes=list(self.notes),
         )
 
+    def unit_warnings(self, expected: dict[str, str]) -> list[str]:
+        """One message per channel whose unit in the file differs from ``expected[channel]`` (the
+        spec's unit); channels the file gives no unit for are not checked.  Spelling is normalised
+        (spaces, ``*``, ``·``, ``²``/``³``), the units themselves are not converted."""
+        def norm(unit: str) -> str:
+            return unit.replace("²", "^2").replace("³", "^3").replace("·", "").replace("*", "").replace(" ", "")
+
+        return [f"{self.source}: channel {name!r} is in [{self.units[name]}] in the file, but the model "
+                f"expects [{unit}]; the values are used as they are (convert them, or check the channel map)"
+                for name, unit in expected.items()
+                if self.units.get(name) and unit and norm(self.units[name]) != norm(unit)]
+
     def to_frame(self) -> pd.DataFrame:
         """A DataFrame with ``t`` first, then the channels in order."""
         return pd.DataFrame({"t": self.t, **self.channels})
