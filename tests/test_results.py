@@ -132,8 +132,11 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
     results.validate(json.loads((tmp_path / "none.diagnosis.json").read_text()))
 
 
-@pytest.mark.slow
-def test_bench_json_validates(tmp_path):
+def test_bench_json_validates(tmp_path, monkeypatch):
+    """The real command on a 1 s problem instead of 10 s (the document has the same fields)."""
+    from halfcar_opt.bench import benchmark
+
+    monkeypatch.setattr(benchmark, "DURATION", 1.0)
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--repeats", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
