@@ -348,3 +348,20 @@ def test_command_and_bad_input(tmp_path, capsys):
         args = _cli(["--spec", "quartercar", "--out", str(tmp_path / "x.fmu"), *argv])
         with pytest.raises(UserError, match=message):
             export_command.run(args)
+
+
+def test_spec_text_cannot_break_the_model_description(tmp_path):
+    """Descriptions and units with XML/C metacharacters and a control character: still a valid FMU."""
+    from derive.generate import generate
+
+    hostile = 'a <b> & \\"c\\" */ \\u0001 ünïcode </fmiModelDescription>'
+    text = Path(generate("quartercar").spec.path).read_text(encoding="utf-8")
+    text = text.replace('description = "Quarter-car:', f'description = "{hostile} Quarter-car:', 1)
+    text = text.replace('description = "unsprung (wheel) mass"', f'description = "{hostile}"', 1)
+    spec = tmp_path / "hostile.toml"
+    spec.write_text(text, encoding="utf-8")
+    path = export_fmu(spec, "linear", tmp_path / "h.fmu").path
+    assert validate_fmu(str(path)) == []
+    md = read_model_description(str(path), validate=True)
+    assert "<b> & \"c\"" in md.description
+    assert {v.name: v for v in md.modelVariables}["p.M_w"].description.startswith("a <b> &")

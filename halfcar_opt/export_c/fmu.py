@@ -63,6 +63,13 @@ def fmi2_headers() -> Path:
     return folder
 
 
+def _xml_text(text: str) -> str:
+    """``text`` on one line without the characters XML 1.0 cannot hold (C0 controls, surrogates)."""
+    kept = "".join(ch for ch in str(text) if ch in "\t\n\r" or (ord(ch) >= 0x20 and not 0xD800 <= ord(ch) <= 0xDFFF
+                                                              and ch not in "\ufffe\uffff"))
+    return " ".join(kept.split())
+
+
 def _per_second(unit: str) -> str:
     """The unit of the time derivative of a quantity in ``unit``."""
     if not unit:
@@ -113,7 +120,7 @@ def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: st
 
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0", "modelName": spec.name, "guid": guid,
-        "description": " ".join(f"{spec.description} Damper law: {damper_c.describe(law)}.".split()),
+        "description": _xml_text(f"{spec.description} Damper law: {damper_c.describe(law)}."),
         "generationTool": f"halfcar_opt {__version__} export-fmu",
         "variableNamingConvention": "structured", "numberOfEventIndicators": "0"})
     common = {"modelIdentifier": identifier, "canGetAndSetFMUstate": "false", "canSerializeFMUstate": "false",
@@ -131,20 +138,20 @@ def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: st
     units = sorted({str(v["unit"]) for v in variables if v["unit"]})
     unit_defs = ET.SubElement(root, "UnitDefinitions")
     for unit in units:
-        ET.SubElement(unit_defs, "Unit", {"name": unit})
+        ET.SubElement(unit_defs, "Unit", {"name": _xml_text(unit)})
     ET.SubElement(root, "DefaultExperiment", {"startTime": "0.0", "stepSize": repr(CS_STEP_MAX)})
     model_vars = ET.SubElement(root, "ModelVariables")
     for vr, v in enumerate(variables):
         attrs = {"name": str(v["name"]), "valueReference": str(vr), "causality": str(v["causality"]),
                  "variability": str(v["variability"])}
         if v["description"]:
-            attrs["description"] = " ".join(str(v["description"]).split())
+            attrs["description"] = _xml_text(str(v["description"]))
         if v["initial"]:
             attrs["initial"] = str(v["initial"])
         sv = ET.SubElement(model_vars, "ScalarVariable", attrs)
         real = {}
         if v["unit"]:
-            real["unit"] = str(v["unit"])
+            real["unit"] = _xml_text(str(v["unit"]))
         if v["derivative"]:
             real["derivative"] = str(v["derivative"])
         if v["start"] is not None:
