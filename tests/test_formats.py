@@ -225,3 +225,30 @@ def test_a_unit_that_differs_from_the_spec_is_reported(tmp_path, capsys):
     capsys.readouterr()
     _fit(tmp_path / "mV.mf4", tmp_path)
     assert "warning: " + rec.unit_warnings({"y": "V"})[0] in capsys.readouterr().out
+
+
+def test_simulate_inputs_from_a_recording(tmp_path, capsys):
+    """``simulate --inputs REC --map``: the model driven by recorded inputs equals the engine's run on them."""
+    from halfcar_opt import cli
+    from halfcar_opt.engine.dampers import load_law
+
+    t = np.arange(1501) * 1e-3
+    road = 0.02 * np.exp(-((t - 0.5) / 0.05) ** 2)
+    write_parquet(tmp_path / "rig.parquet", {"t": t, "actuator": road}, {"t": "s", "actuator": "m"})
+    out = tmp_path / "run.csv"
+    assert cli.main(["simulate", "--spec", "quartercar", "--damper", "linear", "--inputs", str(tmp_path / "rig.parquet"),
+                     "--map", "actuator=road", "--duration", "1.2", "--out", str(out)]) == 0
+    assert "inputs from" in capsys.readouterr().out
+    got = read_recording(out)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = load_model("quartercar")
+    grid = np.arange(1201) * 1e-3
+    ref = Simulator(ClosedLoop(m, load_law("linear")), SampledExcitation(m, t, {"road": road}), grid,
+                    "cvodes").run(m.params()).frame()
+    np.testing.assert_allclose(got.t, grid, atol=1e-12)
+    np.testing.assert_allclose(got.channels["body_acc"], ref["body_acc"], rtol=1e-8, atol=1e-9)
+    for argv, message in ((["--map", "actuator=road", "--duration", "5"], "longer than the --inputs recording"),
+                          ([], "needs input(s) ['road']")):
+        assert cli.main(["simulate", "--spec", "quartercar", "--inputs", str(tmp_path / "rig.parquet"), *argv]) == 2
+        assert message in capsys.readouterr().err

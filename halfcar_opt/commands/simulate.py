@@ -13,6 +13,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Simulate a spec over a road at constant forward speed with a damper "
                        "law. Writes column t then every output channel (CONVENTIONS §2).")
     add_scenario_options(p)
+    p.add_argument("--inputs", metavar="RECORDING", default=None,
+                   help="drive the model's inputs from a recording (CSV, Parquet, MATLAB .mat or MDF4; one "
+                   "channel per model input, renamed with --map) instead of --road: linear interpolation "
+                   "between samples, from its first sample for --duration or the whole record")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
     p.set_defaults(func=run)
@@ -24,7 +28,8 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a road file with "
                    "x,w columns: CSV, Parquet, MATLAB .mat or MDF4 (default bump)")
     p.add_argument("--map", metavar="OLD=NEW,...", default=None,
-                   help="rename the road file's columns first, e.g. distance=x,height=w")
+                   help="rename the columns of the road file (or of the --inputs recording) first, "
+                   "e.g. distance=x,height=w")
     p.add_argument("--bump-height", type=float, default=0.03, help="bump height [m] (default 0.03)")
     p.add_argument("--bump-width", type=float, default=1.0, help="bump width [m] (default 1.0)")
     p.add_argument("--bump-position", type=float, default=5.0, help="bump centre along the road [m] (default 5)")
@@ -68,14 +73,20 @@ def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
+    from halfcar_opt.engine.recording import parse_map, read_recording
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.engine.scenario import build_simulator
     from halfcar_opt.plots.run import plot_runs
     from halfcar_opt.results import write_csv
 
+    inputs = None
+    if args.inputs:
+        inputs = read_recording(args.inputs, rename=parse_map(args.map) if args.map else None)
+        for note in inputs.notes:
+            print(f"note: {note}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        sim, p, law = build_simulator(sc)
+        sim, p, law = build_simulator(sc, inputs)
         result = sim.run(p, speed=sc.speed)
     for w in caught:
         if issubclass(w.category, UserWarning):
@@ -83,11 +94,13 @@ def run(args: argparse.Namespace) -> int:
     for message in liftoff_messages(result, sim.model, p):
         print(f"warning: {message}")
     frame = result.frame()
-    print(f"{sim.model.name}: road {sc.road} at {sc.speed:g} m/s, damper {law.name}, {sc.integrator}, "
-          f"{result.t[-1]:g} s at dt {sc.dt:g} s")
+    source = f"inputs from {inputs.source}" if inputs is not None else f"road {sc.road} at {sc.speed:g} m/s"
+    print(f"{sim.model.name}: {source}, damper {law.name}, {sc.integrator}, "
+          f"{result.t[-1] - result.t[0]:g} s at dt {sc.dt:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
-    for name, value in headline_metrics(result, sim.model, p, sim.excitation.road, sc.speed).items():
+    for name, value in headline_metrics(result, sim.model, p, getattr(sim.excitation, "road", None),
+                                        sc.speed).items():
         print(f"{name}: {value:.4g}")
     if args.out:
         units = {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))}
@@ -95,6 +108,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}")
     if args.plot:
         plot_runs({law.name: result}, args.plot,
-                  title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
+                  title=f"{sim.model.name}, {source}")
         print(f"wrote {args.plot}")
     return 0

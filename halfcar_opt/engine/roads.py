@@ -302,7 +302,8 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
     spec = str(text).strip()
     key = spec.lower()
     if rename is not None and not Path(spec).is_file():
-        raise UserError(f"--map renames the columns of a road file, but road '{spec}' is not a file")
+        raise UserError(f"--map renames the columns of a road file (or of simulate --inputs), but road "
+                        f"'{spec}' is not a file")
     if key == "bump":
         return BumpRoad(bump_height, bump_width, bump_position)
     if key == "sine":

@@ -13,7 +13,7 @@ from halfcar_opt.engine.roads import BumpRoad, Road
 SETTLING_FRACTION = 0.05  # of the bump height, on body displacement
 
 
-def headline_metrics(result: SimResult, model: Model, p: np.ndarray, road: Road, speed: float) -> dict[str, float]:
+def headline_metrics(result: SimResult, model: Model, p: np.ndarray, road: Road | None, speed: float) -> dict[str, float]:
     """Wk-weighted RMS body acceleration [m/s^2], mean damper power per port [W], bump settling time [s]."""
     out: dict[str, float] = {}
     if "body_acc" in result.outputs:

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
-from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
+from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation, wheelbase
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.model import Model, load_model
+from halfcar_opt.engine.recording import Recording
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
@@ -76,15 +77,20 @@ def check_bounds(model: Model, overrides: dict[str, float]) -> None:
                             f"{unit} ({model.spec_path.name})")
 
 
-def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
-    """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law)."""
+def build_simulator(sc: Scenario, inputs: Recording | None = None) -> tuple[Simulator, np.ndarray, DamperLaw]:
+    """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law).
+
+    With ``inputs`` (a recording with a channel per model input) the model is driven by the recorded
+    inputs, linearly interpolated, instead of ``sc.road``: the run starts at the recording's first
+    sample and lasts ``sc.duration`` or the whole recording, on the grid ``sc.dt``."""
     check_numbers(sc.speed, sc.dt, sc.duration)
     model = load_model(sc.spec)
     p = model.params(sc.params)
     check_bounds(model, sc.params)
-    if sc.road_options.get("phases") is not None and sc.road.strip().lower() != "sine":
-        raise UserError(f"--phases applies to the sine road only, not to '{sc.road}'")
-    road = parse_road(sc.road, **sc.road_options)
+    if inputs is None:
+        if sc.road_options.get("phases") is not None and sc.road.strip().lower() != "sine":
+            raise UserError(f"--phases applies to the sine road only, not to '{sc.road}'")
+        road = parse_road(sc.road, **sc.road_options)
     law = load_law(sc.damper)
     lo, hi = law.velocity_range
     v = np.linspace(max(lo, -2.0), min(hi, 2.0), 401)
@@ -92,6 +98,8 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
         warnings.warn(f"damper law '{law.name}' is not passive inside its valid range: F v < 0 at "
                       f"{np.sum(law.force(v) * v < 0)} of {v.size} velocities in [{v[0]:g}, {v[-1]:g}] m/s "
                       "(it injects energy)", stacklevel=2)
+    if inputs is not None:
+        return _sampled_simulator(sc, inputs, model, law), p, law
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     check_numbers(sc.speed, sc.dt, duration)
     n = round(duration / sc.dt)
@@ -99,3 +107,17 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     system = ClosedLoop(model, law)
     sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
     return sim, p, law
+
+
+def _sampled_simulator(sc: Scenario, rec: Recording, model: Model, law: DamperLaw) -> Simulator:
+    """The run of :func:`build_simulator` driven by the recording ``rec``."""
+    span = float(rec.t[-1] - rec.t[0])
+    duration = span if sc.duration is None else sc.duration
+    if duration > span * (1 + 1e-9):
+        raise UserError(f"--duration {duration:g} s is longer than the --inputs recording {rec.source}, which "
+                        f"spans {span:g} s")
+    n = math.floor(duration / sc.dt + 1e-9)
+    if n < 1:
+        raise UserError(f"--dt {sc.dt:g} s is longer than the run ({duration:g} s)")
+    t = rec.t[0] + np.arange(n + 1) * sc.dt
+    return Simulator(ClosedLoop(model, law), SampledExcitation(model, rec.t, rec.channels), t, sc.integrator)
