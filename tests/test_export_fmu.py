@@ -271,7 +271,7 @@ int main(int argc, char **argv)
     fmi2EnterContinuousTimeMode(c);
     for (i = 0; i < 2000; ++i) {
         t = i * h;
-        u[0] = u[1] = 0.02 * (t > 0.5);
+        u[0] = u[1] = 0.08 * (t > 0.5);  /* a kerb: drives the damper past its valid range */
         fmi2SetTime(c, t);
         fmi2SetReal(c, vr_u, 2, u);
         fmi2GetContinuousStates(c, x, %(NX)d);
@@ -330,6 +330,10 @@ def test_sanitizers_clean(tmp_path):
     assert "Sanitizer" not in result.stderr and "runtime error" not in result.stderr, result.stderr
     assert np.isfinite(float(result.stdout))
     assert "GUID mismatch" in result.stderr
+    # leaving the damper law's range is logged, once when it happens and with counts at fmi2Terminate
+    assert "damper law \"paper\" left its valid range" not in result.stderr  # the name is a C string
+    assert "damper law paper left its valid range; it continues by its rule 'linear'" in result.stderr
+    assert "was evaluated outside its valid range [-0.68, 0.68] m/s at" in result.stderr
 
 
 def _cli(argv: list[str]) -> argparse.Namespace:
