@@ -44,12 +44,14 @@ def _list(text: str | None) -> list[str] | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
+    import warnings
     from pathlib import Path
 
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
     from halfcar_opt.diagnose.report import format_rmse, to_json, write_report
     from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.model import load_model
     from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
     from halfcar_opt.results import write_json
@@ -57,6 +59,11 @@ def run(args: argparse.Namespace) -> int:
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for note in rec.notes:
         print(f"note: {note}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "deriving into the cache" notices
+        model = load_model(args.spec)
+    for message in rec.unit_warnings(dict(zip(model.outputs, model.output_units, strict=True))):
+        print(f"warning: {message}")
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
             raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "
