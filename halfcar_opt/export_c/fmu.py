@@ -26,6 +26,7 @@ from pathlib import Path
 from derive.errors import SpecError
 from derive.generate import Generation, generate
 from derive.spec import Spec, resolve_spec_path
+from halfcar_opt import __version__
 from halfcar_opt.engine.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
 from halfcar_opt.export_c import damper_c, writer
@@ -116,8 +117,6 @@ def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: st
                       sources: list[str]) -> bytes:
     """``modelDescription.xml`` (FMI 2.0) of the generated spec with ``law``, UTF-8 bytes."""
     spec = gen.spec
-    from halfcar_opt import __version__
-
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0", "modelName": spec.name, "guid": guid,
         "description": _xml_text(f"{spec.description} Damper law: {damper_c.describe(law)}."),
@@ -206,22 +205,18 @@ def compiler() -> str:
     return found
 
 
-def build_binary(sources: Path, identifier: str, out: Path, flags: list[str] | None = None) -> None:
-    """Compile the C files in ``sources`` into the shared library ``out`` (``flags`` replace CFLAGS)."""
+def build_binary(sources: Path, identifier: str, out: Path) -> None:
+    """Compile the C files in ``sources`` into the shared library ``out`` with :data:`CFLAGS`."""
     c_files = sorted(str(p) for p in sources.glob("*.c"))
-    cmd = [compiler(), *(CFLAGS if flags is None else flags), f"-I{fmi2_headers()}", f"-I{sources}",
+    cmd = [compiler(), *CFLAGS, f"-I{fmi2_headers()}", f"-I{sources}",
            "-o", str(out), *c_files, "-lm"]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
         raise UserError(f"compiling the FMU binary of '{identifier}' failed:\n{' '.join(cmd)}\n{result.stderr}")
 
 
-def export_fmu(spec: str | Path, damper: str | DamperLaw, out: str | Path,
-               flags: list[str] | None = None) -> FmuExport:
-    """Derive ``spec``, build its FMU with ``damper`` and write it to ``out`` (a ``.fmu`` file).
-
-    ``flags`` replace the compiler flags (the tests build a sanitizer binary this way).
-    """
+def export_fmu(spec: str | Path, damper: str | DamperLaw, out: str | Path) -> FmuExport:
+    """Derive ``spec``, build its FMU with ``damper`` and write it to ``out`` (a ``.fmu`` file)."""
     law = load_law(damper) if isinstance(damper, str) else damper
     out = Path(out)
     if out.suffix != ".fmu":
@@ -242,7 +237,7 @@ def export_fmu(spec: str | Path, damper: str | DamperLaw, out: str | Path,
         for name, text in sources.items():
             (src / name).write_text(text, encoding="utf-8")
         binary = Path(tmp) / f"{identifier}{suffix}"
-        build_binary(src, identifier, binary, flags)
+        build_binary(src, identifier, binary)
         out.parent.mkdir(parents=True, exist_ok=True)
         with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as fmu:
             fmu.writestr("modelDescription.xml", xml)
