@@ -178,7 +178,13 @@ def test_fmu_validates_and_describes_the_spec(halfcar_fmu):
     assert by_name["der(x.y_c)"].derivative is by_name["x.y_c"]
     with zipfile.ZipFile(halfcar_fmu) as z:
         names = set(z.namelist())
+        binary = z.extract("binaries/linux64/halfcar.so", halfcar_fmu.parent / "unzipped")
     assert {"binaries/linux64/halfcar.so", "sources/halfcar_fmi2.c", "sources/halfcar_sim.c"} <= names
+    if shutil.which("nm"):  # the binary exports the FMI functions and nothing else (no clashes in a master)
+        symbols = subprocess.run(["nm", "-D", "--defined-only", binary], capture_output=True, text=True,
+                                 check=True).stdout.split()
+        exported = {s for s in symbols if s.startswith("fmi2") or s.startswith("halfcar")}
+        assert exported and all(s.startswith("fmi2") for s in exported), exported
 
 
 @pytest.fixture(scope="module")
