@@ -6,8 +6,7 @@
   scalars and arrays, tuples and paths become plain JSON values.
 * CSV (:func:`write_csv`): headers carry units as ``name [unit]`` (``[-]`` for dimensionless
   numbers, no brackets for text columns); the readers accept headers with or without ``[unit]``
-  (:func:`halfcar_opt.engine.formats.split_unit`; :func:`~halfcar_opt.engine.formats.join_unit` writes
-  them).  See docs/results.md.
+  (:func:`halfcar_opt.engine.formats.split_unit`; :func:`join_unit` writes them).  See docs/results.md.
 """
 
 from __future__ import annotations
@@ -22,8 +21,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.engine.formats import join_unit
 from halfcar_opt.errors import UserError
+from halfcar_opt.outputs import atomic_file, write_text
 
 #: Version of the JSON result documents; raised when a field changes meaning or is removed.
 SCHEMA_VERSION = 1
@@ -63,15 +62,13 @@ def dumps(command: str, data: Mapping[str, Any]) -> str:
 
 
 def write_json(path: str | Path, command: str, data: Mapping[str, Any]) -> Path:
-    """Write the JSON result of ``command`` to ``path``; UserError if it cannot be written."""
-    path = Path(path)
+    """Write the JSON result of ``command`` to ``path`` atomically (:func:`halfcar_opt.outputs.write_text`);
+    UserError if it cannot be written."""
     text = dumps(command, data)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text, encoding="utf-8")
+        return write_text(path, text)
     except OSError as exc:
         raise UserError(f"{path}: cannot write the JSON file ({exc.strerror})") from None
-    return path
 
 
 def schema_name(command: str) -> str:
@@ -93,17 +90,24 @@ def validate(doc: Mapping[str, Any]) -> None:
     jsonschema.validate(doc, schema(str(doc["command"])), cls=jsonschema.Draft202012Validator)
 
 
+def join_unit(name: str, unit: str | None) -> str:
+    """``name [unit]``; ``unit=""`` is dimensionless (``[-]``), ``None`` a text or boolean column (no brackets)."""
+    if unit is None:
+        return name
+    return f"{name} [{unit or '-'}]"
+
+
 def write_csv(path: str | Path, frame: pd.DataFrame, units: Mapping[str, str | None],
               float_format: str = "%.10g") -> Path:
-    """Write ``frame`` with ``name [unit]`` headers; every column needs an entry in ``units``."""
+    """Write ``frame`` with ``name [unit]`` headers, atomically; every column needs an entry in ``units``."""
     missing = [c for c in frame.columns if c not in units]
     if missing:
         raise KeyError(f"no unit for CSV column(s) {missing}")  # a bug in the caller, not user input
     path = Path(path)
     out = frame.rename(columns={c: join_unit(str(c), units[c]) for c in frame.columns})
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        out.to_csv(path, index=False, float_format=float_format)
+        with atomic_file(path) as tmp:
+            out.to_csv(tmp, index=False, float_format=float_format)
     except OSError as exc:
         raise UserError(f"{path}: cannot write the CSV file ({exc.strerror})") from None
     return path

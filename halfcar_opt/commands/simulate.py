@@ -6,6 +6,8 @@ import argparse
 import warnings
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
@@ -18,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "channel per model input, renamed with --map) instead of --road: linear interpolation "
                    "between samples, from its first sample for --duration or the whole record")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
-    p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
+    p.add_argument("--plot", type=Path, help="write a time-history plot (.png, .pdf, .svg, ...)")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
@@ -71,6 +74,10 @@ def scenario_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
+
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.recording import parse_map, read_recording
@@ -102,12 +109,11 @@ def run(args: argparse.Namespace) -> int:
     for name, value in headline_metrics(result, sim.model, p, getattr(sim.excitation, "road", None),
                                         sc.speed).items():
         print(f"{name}: {value:.4g}")
-    if args.out:
-        units = {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))}
-        write_csv(args.out, frame, units)
-        print(f"wrote {args.out}")
-    if args.plot:
-        plot_runs({law.name: result}, args.plot,
-                  title=f"{sim.model.name}, {source}")
-        print(f"wrote {args.plot}")
+    if out:
+        write_csv(out, frame, {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))})
+        print(f"wrote {out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_runs({law.name: result}, tmp, title=f"{sim.model.name}, {source}")
+        print(f"wrote {plot}")
     return 0

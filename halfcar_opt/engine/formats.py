@@ -14,8 +14,8 @@ units the file carries, and notes on what was done to the data (resampling).
   time base of the fastest group, cut to the span all groups cover; the note says which channels,
   from which rate, onto which grid.
 
-Headers ``name [unit]`` are split into name and unit for every format (CSV included: the units
-row convention of docs/results.md).  Every problem is a :class:`UserError` naming the file, the
+Headers ``name [unit]`` (written by :func:`halfcar_opt.results.join_unit`) are split into name and
+unit for every format, CSV included (docs/results.md).  Every problem is a :class:`UserError` naming the file, the
 channel and what was expected.
 """
 
@@ -50,14 +50,6 @@ def split_unit(header: str) -> tuple[str, str]:
     """``"body_acc [m/s^2]"`` -> ``("body_acc", "m/s^2")``; a header without ``[unit]`` -> ``(header, "")``."""
     m = _UNIT.match(str(header))
     return (m.group(1), m.group(2).strip()) if m and m.group(1) else (str(header).strip(), "")
-
-
-def join_unit(name: str, unit: str | None) -> str:
-    """``name [unit]`` (the header of docs/results.md); ``unit=""`` is dimensionless (``[-]``), ``None``
-    a text column (no brackets)."""
-    if unit is None:
-        return name
-    return f"{name} [{unit or '-'}]"
 
 
 def is_other_format(path: str | Path) -> bool:

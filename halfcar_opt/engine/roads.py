@@ -19,6 +19,7 @@ import numpy
 from numpy.typing import ArrayLike
 
 from halfcar_opt.errors import UserError
+from halfcar_opt.limits import MAX_ABS_VALUE, check_magnitude
 
 #: Seed Eq. (9): amplitudes [m] and spatial frequencies [cycles/m] (the seed's "Hz" is a typo).
 SINE_AMPLITUDES = (0.005, 0.003, 0.002, 0.001, 0.0005)
@@ -62,8 +63,7 @@ class BumpRoad(Road):
         """height bh [m], width bw [m] (= 2 standard deviations), position bp [m]."""
         for label, value in (("bump_height", height), ("bump_width", width),
                              ("bump_position", position)):
-            if not math.isfinite(value):
-                raise UserError(f"road 'bump': {label} must be a finite number, got {value!r}")
+            check_magnitude(value, f"road 'bump': {label} (--{label.replace('_', '-')})", "m")
         if width <= 0:
             raise UserError(f"road 'bump': bump_width must be > 0 m, got {width!r}")
         self.bump_height = float(height)
@@ -201,6 +201,7 @@ class CsvRoad(Road):
         import pandas
 
         from halfcar_opt.engine import formats
+        from halfcar_opt.engine.recording import check_csv_file, check_rows, one_line
 
         self.path = Path(path)
         if not self.path.is_file():
@@ -208,10 +209,13 @@ class CsvRoad(Road):
         if formats.is_other_format(self.path):
             frame = formats.read_table(self.path).frame
         else:
+            check_csv_file(self.path)
             try:
-                frame = pandas.read_csv(self.path)
+                frame = pandas.read_csv(self.path, encoding="utf-8-sig", dtype=str)
             except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
-                raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
+                raise UserError(f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
+                                ) from None
+        check_rows(str(self.path), len(frame))
         frame.columns = [formats.split_unit(c)[0] for c in frame.columns]
         unknown = [old for old in (rename or {}) if old not in frame.columns]
         if unknown:
@@ -225,11 +229,13 @@ class CsvRoad(Road):
         columns = {}
         for col in ("x", "w"):
             values = pandas.to_numeric(frame[col], errors="coerce").to_numpy(dtype=float)
-            bad = numpy.flatnonzero(~numpy.isfinite(values))
+            with numpy.errstate(invalid="ignore"):
+                bad = numpy.flatnonzero(~(numpy.abs(values) <= MAX_ABS_VALUE))
             if bad.size:
                 line = int(bad[0]) + 2  # header is line 1
                 raise UserError(f"road file '{self.path}': line {line}, column '{col}': value "
-                                f"{frame[col].iloc[bad[0]]!r} is not a finite number")
+                                f"{frame[col].iloc[bad[0]]!r} is not a finite number of magnitude "
+                                f"<= {MAX_ABS_VALUE:g} m (halfcar_opt.limits)")
             columns[col] = values
         x, w = columns["x"], columns["w"]
         if x.size < 2:
@@ -301,6 +307,8 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
     """
     spec = str(text).strip()
     key = spec.lower()
+    if not 0 <= seed < 2**63:
+        raise UserError(f"--seed {seed}: expected an integer from 0 to 2^63 - 1")
     if rename is not None and not Path(spec).is_file():
         raise UserError(f"--map renames the columns of a road file (or of simulate --inputs), but road "
                         f"'{spec}' is not a file")

@@ -28,12 +28,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 from scipy import optimize, signal
 
 from halfcar_opt.engine import formats
 from halfcar_opt.engine.metrics import rms
-from halfcar_opt.engine.recording import Recording, read_recording
+from halfcar_opt.engine.recording import Recording, check_csv_file, read_recording
 from halfcar_opt.errors import UserError
 from halfcar_opt.fit.damper_options import (
     CONSTRAINTS,
@@ -185,6 +184,9 @@ def bench_from_recording(
         bench.notes.append(f"warning: |v| reaches {vmax:g} m/s; is --velocity-unit right?")
     if vmax == 0.0:
         raise UserError(f"{src}: the velocity is zero everywhere; nothing to fit")
+    if np.ptp(bench.velocity) == 0.0:
+        raise UserError(f"{src}: the velocity is constant ({bench.velocity[0]:g} m/s in every row); "
+                        "a force-velocity law needs at least two different velocities")
     return bench
 
 
@@ -201,15 +203,14 @@ def load_bench(
     velocity/force pairs. ``rename`` maps file column names to new ones first (``--map``);
     ``options`` go to :func:`bench_from_recording`."""
     path = str(path)
-    if not Path(path).is_file():
-        raise UserError(f"{path}: no such file")
     if formats.is_other_format(path):
+        if not Path(path).is_file():
+            raise UserError(f"{path}: no such file")
         header = [str(c) for c in formats.read_table(path).frame.columns]
     else:
-        try:
-            header = [formats.split_unit(c)[0] for c in pd.read_csv(path, nrows=0).columns]
-        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise UserError(f"{path}: not a readable CSV file ({exc})") from None
+        header = [formats.split_unit(c)[0] for c in check_csv_file(path)]
+        if not any(header):
+            raise UserError(f"{path}: not a readable CSV file (no header row)")
     rename = dict(rename or {})
     header = [rename.get(c, c) for c in header]
     t_col = guess_column(header, "time", time, path)
