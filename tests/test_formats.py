@@ -237,18 +237,17 @@ def test_simulate_inputs_from_a_recording(tmp_path, capsys):
     write_parquet(tmp_path / "rig.parquet", {"t": t, "actuator": road}, {"t": "s", "actuator": "m"})
     out = tmp_path / "run.csv"
     assert cli.main(["simulate", "--spec", "quartercar", "--damper", "linear", "--inputs", str(tmp_path / "rig.parquet"),
-                     "--map", "actuator=road", "--duration", "1.2", "--out", str(out)]) == 0
-    assert "inputs from" in capsys.readouterr().out
+                     "--map", "actuator=road", "--out", str(out)]) == 0
+    assert "quartercar: inputs " in capsys.readouterr().out
     got = read_recording(out)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         m = load_model("quartercar")
-    grid = np.arange(1201) * 1e-3
+    grid = t  # the recording's time base
     ref = Simulator(ClosedLoop(m, load_law("linear")), SampledExcitation(m, t, {"road": road}), grid,
-                    "cvodes").run(m.params()).frame()
+                    "cvodes").run(m.params(), x0=m.rest_state(m.params(), np.array([road[0]]))).frame()
     np.testing.assert_allclose(got.t, grid, atol=1e-12)
     np.testing.assert_allclose(got.channels["body_acc"], ref["body_acc"], rtol=1e-8, atol=1e-9)
-    for argv, message in ((["--map", "actuator=road", "--duration", "5"], "longer than the --inputs recording"),
-                          ([], "needs input(s) ['road']")):
+    for argv, message in (([], "needs input(s) ['road']"),):
         assert cli.main(["simulate", "--spec", "quartercar", "--inputs", str(tmp_path / "rig.parquet"), *argv]) == 2
         assert message in capsys.readouterr().err

@@ -44,8 +44,8 @@ def test_one_json_writer():
     root = Path(__file__).resolve().parents[1] / "halfcar_opt"
     writers = [str(p.relative_to(root)) for p in root.rglob("*.py")
                if "json.dump(" in p.read_text() or "json.dumps(" in p.read_text()]
-    # dampers.py and specedit.py quote TOML strings with json.dumps, they write no JSON results
-    assert sorted(writers) == ["diagnose/specedit.py", "engine/dampers.py", "results.py"], writers
+    # dampers.py, specedit.py and damper_report.py quote TOML strings with json.dumps, they write no JSON results
+    assert sorted(writers) == ["diagnose/specedit.py", "engine/dampers.py", "fit/damper_report.py", "results.py"], writers
 
 
 @pytest.mark.parametrize("command", COMMANDS)

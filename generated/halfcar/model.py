@@ -27,6 +27,12 @@ PARAMETERS = (
 STATES = ('y_c', 'theta', 'y_f', 'y_r', 'y_c_dot', 'theta_dot', 'y_f_dot', 'y_r_dot')
 STATE_UNITS = ('m', 'rad', 'm', 'm', 'm/s', 'rad/s', 'm/s', 'm/s')
 COORDINATES = ('y_c', 'theta', 'y_f', 'y_r')
+#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
+FREE_COORDINATES = ()
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('road_front', 'road_rear')
 INPUT_UNITS = ('m', 'm')
 PORTS = ('damper_front', 'damper_rear')
@@ -223,8 +229,20 @@ def energy(_x, _u, _p, fn):
     ]
 
 
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
+    ]
+
+
 def static_residual(_q, _p, fn):
-    """Generalised static forces at rest, zero inputs and port forces [N or N m]."""
+    """Generalised static forces at rest, zero inputs and port forces [N or N m]; a free coordinate's row is the coordinate itself (held at 0)."""
     y_c = _q[0]
     theta = _q[1]
     y_f = _q[2]

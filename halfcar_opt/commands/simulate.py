@@ -15,10 +15,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Simulate a spec over a road at constant forward speed with a damper "
                        "law. Writes column t then every output channel (docs/conventions.md §2).")
     add_scenario_options(p)
-    p.add_argument("--inputs", metavar="RECORDING", default=None,
-                   help="drive the model's inputs from a recording (CSV, Parquet, MATLAB .mat or MDF4; one "
-                   "channel per model input, renamed with --map) instead of --road: linear interpolation "
-                   "between samples, from its first sample for --duration or the whole record")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (.png, .pdf, .svg, ...)")
     add_force_option(p)
@@ -48,6 +44,11 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
                    help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a spec parameter (repeatable), e.g. --param I=1300")
+    p.add_argument("--inputs", default=None, metavar="FILE.csv",
+                   help="run on a recording of the model's inputs (columns t and the input names; "
+                   "a driven point's rate is differentiated when missing) instead of a road")
+    p.add_argument("--initial", action="append", default=[], metavar="STATE=VALUE",
+                   help="start with a state entry set (repeatable), e.g. a free coordinate --initial x=0.1")
 
 
 def scenario_from_args(args: argparse.Namespace):
@@ -55,21 +56,26 @@ def scenario_from_args(args: argparse.Namespace):
     from halfcar_opt.engine.scenario import Scenario, check_numbers
     from halfcar_opt.errors import UserError
 
-    params = {}
-    for item in args.param:
-        name, eq, value = item.partition("=")
-        try:
-            params[name.strip()] = float(value)
-        except ValueError:
-            raise UserError(f"--param expects NAME=VALUE with a number, got '{item}'") from None
-        if not eq:
-            raise UserError(f"--param expects NAME=VALUE, got '{item}'")
+    def pairs(items: list[str], option: str) -> dict[str, float]:
+        out = {}
+        for item in items:
+            name, eq, value = item.partition("=")
+            try:
+                out[name.strip()] = float(value)
+            except ValueError:
+                raise UserError(f"{option} expects NAME=VALUE with a number, got '{item}'") from None
+            if not eq:
+                raise UserError(f"{option} expects NAME=VALUE, got '{item}'")
+        return out
+
+    params = pairs(args.param, "--param")
     check_numbers(args.speed, args.dt, args.duration)
     return Scenario(spec=args.spec, road=args.road, speed=args.speed, damper=args.damper,
                     duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
                     road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
                                   "bump_position": args.bump_position, "phases": args.phases,
-                                  "seed": args.seed, "rename": args.map})
+                                  "seed": args.seed, "rename": args.map},
+                    inputs=args.inputs, initial=pairs(args.initial, "--initial"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,40 +86,36 @@ def run(args: argparse.Namespace) -> int:
     plot = check_plot(args.plot, args.overwrite)
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
-    from halfcar_opt.engine.recording import parse_map, read_recording
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
-    from halfcar_opt.engine.scenario import build_simulator
+    from halfcar_opt.engine.scenario import build_simulator, start_state
     from halfcar_opt.plots.run import plot_runs
     from halfcar_opt.results import write_csv
 
-    inputs = None
-    if args.inputs:
-        inputs = read_recording(args.inputs, rename=parse_map(args.map) if args.map else None)
-        for note in inputs.notes:
-            print(f"note: {note}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        sim, p, law = build_simulator(sc, inputs)
-        result = sim.run(p, speed=sc.speed)
+        sim, p, law = build_simulator(sc)
+        result = sim.run(p, speed=sc.speed, x0=start_state(sim, p, sc))
     for w in caught:
         if issubclass(w.category, UserWarning):
             print(f"warning: {w.message}")
     for message in liftoff_messages(result, sim.model, p):
         print(f"warning: {message}")
     frame = result.frame()
-    source = f"inputs from {inputs.source}" if inputs is not None else f"road {sc.road} at {sc.speed:g} m/s"
-    print(f"{sim.model.name}: {source}, damper {law.name}, {sc.integrator}, "
-          f"{result.t[-1] - result.t[0]:g} s at dt {sc.dt:g} s")
+    road = getattr(sim.excitation, "road", None)
+    where = f"inputs {sc.inputs}" if sc.inputs else f"road {sc.road} at {sc.speed:g} m/s"
+    step = float(result.t[1] - result.t[0])
+    damper = f"damper {law.name}" if "damper" in sim.model.port_types else "no damper port"
+    print(f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
-    for name, value in headline_metrics(result, sim.model, p, getattr(sim.excitation, "road", None),
-                                        sc.speed).items():
+    for name, value in headline_metrics(result, sim.model, p, road, sc.speed).items():
         print(f"{name}: {value:.4g}")
     if out:
         write_csv(out, frame, {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))})
         print(f"wrote {out}")
     if plot:
         with atomic_file(plot) as tmp:
-            plot_runs({law.name: result}, tmp, title=f"{sim.model.name}, {source}")
+            plot_runs({law.name: result}, tmp,
+                      title=f"{sim.model.name}, {where}")
         print(f"wrote {plot}")
     return 0

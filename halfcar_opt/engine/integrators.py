@@ -313,7 +313,7 @@ class Simulator:
         """Static equilibrium as an expression of ``p`` (closed form), else its value at ``p_value``."""
         m = self.model
         if m.module.EQUILIBRIUM_CLOSED_FORM:
-            return ca.vertcat(*m.module.equilibrium(p, ca), ca.MX.zeros(m.nq))
+            return m.state_at_rest(ca.vertcat(*m.module.equilibrium(p, ca)), p)
         return ca.DM(m.x_equilibrium(p_value))
 
     def symbolic_channels(self, p: ca.MX, speed: float | None, p_value: np.ndarray) -> ca.MX:

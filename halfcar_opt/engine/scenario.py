@@ -21,7 +21,7 @@ from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
 from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation, wheelbase
 from halfcar_opt.engine.integrators import Simulator, rms_metric
 from halfcar_opt.engine.model import Model, load_model
-from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.recording import parse_map, read_recording
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.sensitivity import Metric
 from halfcar_opt.engine.sensitivity import sensitivity as run_sensitivity
@@ -60,6 +60,10 @@ class Scenario:
     integrator: str = "cvodes"
     road_options: dict = field(default_factory=dict)
     params: dict[str, float] = field(default_factory=dict)
+    #: a recording (CSV) of the model's inputs to run on instead of a road: its time base is the run's
+    inputs: str | None = None
+    #: state entries by name (a free coordinate's start, an internal state) over the rest state
+    initial: dict[str, float] = field(default_factory=dict)
 
 
 def default_duration(road: Road, speed: float, model: Model, p: np.ndarray) -> float:
@@ -94,20 +98,20 @@ def check_bounds(model: Model, overrides: dict[str, float]) -> None:
                             f"{unit} ({model.spec_path.name})")
 
 
-def build_simulator(sc: Scenario, inputs: Recording | None = None) -> tuple[Simulator, np.ndarray, DamperLaw]:
+def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law).
 
-    With ``inputs`` (a recording with a channel per model input) the model is driven by the recorded
-    inputs, linearly interpolated, instead of ``sc.road``: the run starts at the recording's first
-    sample and lasts ``sc.duration`` or the whole recording, on the grid ``sc.dt``."""
+    With ``sc.inputs`` the recording (any format of :mod:`.formats`; ``road_options["rename"]``, the
+    ``--map``, renames its channels) drives the model instead of the road."""
     check_numbers(sc.speed, sc.dt, sc.duration)
     model = load_model(sc.spec)
     p = model.params(sc.params)
     check_bounds(model, sc.params)
-    if inputs is None:
-        if sc.road_options.get("phases") is not None and sc.road.strip().lower() != "sine":
-            raise UserError(f"--phases applies to the sine road only, not to '{sc.road}'")
-        road = parse_road(sc.road, **sc.road_options)
+    if sc.road_options.get("phases") is not None and sc.road.strip().lower() != "sine":
+        raise UserError(f"--phases applies to the sine road only, not to '{sc.road}'")
+    road_options = dict(sc.road_options)
+    rename = road_options.pop("rename", None) if sc.inputs is not None else None
+    road = parse_road(sc.road, **road_options)
     law = load_law(sc.damper)
     lo, hi = law.velocity_range
     v = np.linspace(max(lo, -2.0), min(hi, 2.0), 401)
@@ -115,8 +119,13 @@ def build_simulator(sc: Scenario, inputs: Recording | None = None) -> tuple[Simu
         warnings.warn(f"damper law '{law.name}' is not passive inside its valid range: F v < 0 at "
                       f"{np.sum(law.force(v) * v < 0)} of {v.size} velocities in [{v[0]:g}, {v[-1]:g}] m/s "
                       "(it injects energy)", stacklevel=2)
-    if inputs is not None:
-        return _sampled_simulator(sc, inputs, model, law), p, law
+    system = ClosedLoop(model, law)
+    if sc.inputs is not None:
+        rec = read_recording(sc.inputs, rename=parse_map(rename) if rename else None)
+        for note in rec.notes:  # e.g. how a multi-rate MDF4 file was resampled
+            warnings.warn(note, stacklevel=2)
+        signals = {n: rec.channels[n] for n in model.inputs if n in rec.channels}
+        return Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator), p, law
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     check_numbers(sc.speed, sc.dt, duration)
     what = (f"--duration {duration:g} s" if sc.duration is not None else
@@ -125,23 +134,22 @@ def build_simulator(sc: Scenario, inputs: Recording | None = None) -> tuple[Simu
                   f"{what} at --dt {sc.dt:g} s")
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
-    system = ClosedLoop(model, law)
     sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
     return sim, p, law
 
 
-def _sampled_simulator(sc: Scenario, rec: Recording, model: Model, law: DamperLaw) -> Simulator:
-    """The run of :func:`build_simulator` driven by the recording ``rec``."""
-    span = float(rec.t[-1] - rec.t[0])
-    duration = span if sc.duration is None else sc.duration
-    if duration > span * (1 + 1e-9):
-        raise UserError(f"--duration {duration:g} s is longer than the --inputs recording {rec.source}, which "
-                        f"spans {span:g} s")
-    n = math.floor(duration / sc.dt + 1e-9)
-    if n < 1:
-        raise UserError(f"--dt {sc.dt:g} s is longer than the run ({duration:g} s)")
-    t = rec.t[0] + np.arange(n + 1) * sc.dt
-    return Simulator(ClosedLoop(model, law), SampledExcitation(model, rec.t, rec.channels), t, sc.integrator)
+def start_state(sim: Simulator, p: np.ndarray, sc: Scenario) -> np.ndarray:
+    """The run's initial state: at rest (static equilibrium; under the first input sample for a
+    recording of inputs), with the entries ``sc.initial`` names set (a free coordinate, a rate,
+    an internal state) [SI]."""
+    m = sim.model
+    if sc.inputs is not None:
+        x0 = m.rest_state(p, sim.excitation.values(sim.t[:1], sc.speed, p)[:, 0])
+    else:
+        x0 = m.x_equilibrium(p)
+    for name, value in sc.initial.items():
+        x0[m.index("states", name)] = value
+    return x0
 
 
 def simulate(sc: Scenario) -> pd.DataFrame:
@@ -150,7 +158,7 @@ def simulate(sc: Scenario) -> pd.DataFrame:
     The same run (and numbers) as ``python -m halfcar_opt simulate`` with the same options.
     """
     sim, p, _ = build_simulator(sc)
-    return sim.run(p, speed=sc.speed).frame()
+    return sim.run(p, speed=sc.speed, x0=start_state(sim, p, sc)).frame()
 
 
 def sensitivity(sc: Scenario, wrt: Sequence[str], metric: str | Metric = "body_acc",

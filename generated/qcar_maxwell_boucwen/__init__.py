@@ -1,0 +1,3 @@
+"""Generated model `qcar_maxwell_boucwen`: do not edit."""
+
+# spec file: qcar_maxwell_boucwen.toml

@@ -1,0 +1,3 @@
+"""Generated model `seat`: do not edit."""
+
+# spec file: seat.toml
