@@ -375,3 +375,21 @@ def test_spec_text_cannot_break_the_model_description(tmp_path):
     md = read_model_description(str(path), validate=True)
     assert "<b> & \"c\"" in md.description
     assert {v.name: v for v in md.modelVariables}["p.M_w"].description.startswith("a <b> &")
+
+
+def test_stateful_bouc_wen_quarter_car(tmp_path):
+    """A spec with internal states (Maxwell mount force, Bouc-Wen z of an MR damper driven by a coil
+    voltage input): the states are FMU states too, and ME and CS reproduce simulate."""
+    spec = "qcar_maxwell_boucwen"
+    path = export_fmu(spec, "linear", tmp_path / "bw.fmu").path
+    assert validate_fmu(str(path)) == []
+    md = read_model_description(str(path))
+    names = [v.name for v in md.modelVariables]
+    assert md.numberOfContinuousStates == 6 and {"x.mr_z", "der(x.mr_z)", "x.mount_F", "u.u_V"} <= set(names)
+    t = np.round(np.arange(0.0, 2.0 + DT / 2, DT), 12)
+    signals = {"road": 0.03 * np.exp(-(((t - 0.6) / 0.08) ** 2)), "u_V": 0.5 + 0.5 * np.sin(2 * np.pi * t)}
+    ref = simulate_recording(spec, "linear", t, signals)
+    err, name = worst(ref, run_me(path, spec, t, signals))
+    assert err < TOL, ("ME", err, name)
+    err, name = worst(ref, run_cs(path, spec, t, signals, {"cs_step_max": 2.5e-4}))
+    assert err < TOL, ("CS", err, name)

@@ -80,11 +80,16 @@ def _per_second(unit: str) -> str:
     return unit + "/s"
 
 
-def _variables(spec: Spec) -> list[dict[str, str | None]]:
-    """Every FMU variable in value-reference order (the order of the VR_* blocks of fmi2.c.in)."""
+def _variables(gen: Generation) -> list[dict[str, str | None]]:
+    """Every FMU variable in value-reference order (the order of the VR_* blocks of fmi2.c.in); the
+    states are x = [q; dq/dt; z], z the elements' internal states (e.g. a Bouc-Wen z) in spec order."""
+    spec = gen.spec
     coords = spec.coordinates
+    internal = {s.name: s for e in spec.elements for s in e.states}
     states = ([(f"x.{q.name}", q.unit, q.description or f"coordinate {q.name}") for q in coords]
-              + [(f"x.{q.name}_dot", _per_second(q.unit), f"rate of {q.description or q.name}") for q in coords])
+              + [(f"x.{q.name}_dot", _per_second(q.unit), f"rate of {q.description or q.name}") for q in coords]
+              + [(f"x.{z}", internal[str(z)].unit, internal[str(z)].description or f"internal state {z}")
+                 for z in gen.derived.z])
     out: list[dict[str, str | None]] = []
     for name, unit, text in states:
         out.append({"name": name, "unit": unit, "description": text, "causality": "local",
@@ -133,7 +138,7 @@ def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: st
         for name in sources:
             if name.endswith(".c"):
                 ET.SubElement(files, "File", {"name": name})
-    variables = _variables(spec)
+    variables = _variables(gen)
     units = sorted({str(v["unit"]) for v in variables if v["unit"]})
     unit_defs = ET.SubElement(root, "UnitDefinitions")
     for unit in units:
