@@ -88,7 +88,6 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.engine.scenario import build_simulator, start_state
-    from halfcar_opt.plots.run import plot_runs
     from halfcar_opt.results import write_csv
 
     with warnings.catch_warnings(record=True) as caught:
@@ -114,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
         write_csv(out, frame, {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))})
         print(f"wrote {out}")
     if plot:
+        from halfcar_opt.plots.run import plot_runs  # matplotlib: only when a plot is asked for
+
         with atomic_file(plot) as tmp:
             plot_runs({law.name: result}, tmp,
                       title=f"{sim.model.name}, {where}")

@@ -27,9 +27,10 @@ from derive.errors import SpecError
 from derive.generate import Generation, generate
 from derive.spec import Spec, resolve_spec_path
 from halfcar_opt import __version__
+from halfcar_opt.engine import damper_c
 from halfcar_opt.engine.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
-from halfcar_opt.export_c import damper_c, writer
+from halfcar_opt.export_c import writer
 
 #: Default Co-Simulation RK4 substep bound [s] (the ``cs_step_max`` parameter).
 CS_STEP_MAX = 1e-3
