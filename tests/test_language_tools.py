@@ -14,7 +14,15 @@ from scipy.integrate import solve_ivp
 from test_free_coordinates import _command, _stage_by_hand, _stage_record
 
 from halfcar_opt import cli
+from halfcar_opt.engine.formats import split_unit
 from halfcar_opt.engine.model import load_model
+
+
+def _read(path) -> pd.DataFrame:
+    """A command's CSV: headers carry units (docs/results.md), stripped here to the channel names."""
+    frame = pd.read_csv(path)
+    frame.columns = [split_unit(c)[0] for c in frame.columns]
+    return frame
 
 
 def _model(name: str):
@@ -32,7 +40,7 @@ def test_simulate_a_free_stage_from_recorded_inputs_and_a_given_state(tmp_path: 
                      "--initial", "x=0.1", "--initial", "x_dot=0.05", "--param", "F_c=1.0",
                      "--out", str(out)]) == 0
     assert "friction_stage: inputs" in capsys.readouterr().out
-    run = pd.read_csv(out)
+    run = _read(out)
     model = _model("friction_stage")
     named = dict(zip(model.param_names, model.params(F_c=1.0), strict=True))
     ref = solve_ivp(_stage_by_hand(named, lambda s: np.interp(s, t, u)), (0, t[-1]), [0.1, 0.05], t_eval=t,
@@ -49,7 +57,7 @@ def test_simulate_a_driven_rig_and_internal_states_from_recorded_inputs(tmp_path
     pd.DataFrame({"t": t, "stroke": stroke}).to_csv(tmp_path / "s.csv", index=False, float_format="%.17g")
     assert cli.main(["simulate", "--spec", "damper_rig", "--inputs", str(tmp_path / "s.csv"), "--damper", "linear",
                      "--out", str(tmp_path / "rig.csv")]) == 0
-    rig = pd.read_csv(tmp_path / "rig.csv")
+    rig = _read(tmp_path / "rig.csv")
     c = 2417.42  # the linear law; at 2 Hz the rod compliance is negligible: load cell = c v_stroke
     late = rig["t"] > 0.2
     np.testing.assert_allclose(rig["load_cell"][late], c * np.gradient(stroke, t)[late], rtol=0, atol=0.01 * c * 0.13)
@@ -58,7 +66,7 @@ def test_simulate_a_driven_rig_and_internal_states_from_recorded_inputs(tmp_path
     pd.DataFrame({"t": t, "road": road, "u_V": volt}).to_csv(tmp_path / "q.csv", index=False)
     assert cli.main(["simulate", "--spec", "qcar_maxwell_boucwen", "--inputs", str(tmp_path / "q.csv"),
                      "--out", str(tmp_path / "q_out.csv")]) == 0
-    q = pd.read_csv(tmp_path / "q_out.csv")
+    q = _read(tmp_path / "q_out.csv")
     assert "no damper port" in capsys.readouterr().out
     assert np.max(np.abs(q["mr_z"])) > 1e-4 and np.max(np.abs(q["mount_force"])) > 1.0
 
