@@ -25,6 +25,7 @@ from halfcar_opt.engine.recording import Recording
 from halfcar_opt.engine.roads import parse_road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
+from halfcar_opt.results import validate
 
 SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
 FS_SILVERBOX = 1e7 / 2**14
@@ -157,6 +158,7 @@ def test_cli_writes_json_parameters_and_plot(tmp_path: Path) -> None:
     assert code == 0
     doc = json.loads(out_json.read_text())
     assert_trustworthy(doc)
+    validate(doc)  # against halfcar_opt/schemas/fit_model.schema.json
     assert doc["converged"] is True and doc["stop_reason"] is None
     assert set(doc["parameters"]) == {"m", "c", "k", "k3"}
     for name, d in doc["parameters"].items():

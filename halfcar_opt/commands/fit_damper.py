@@ -45,12 +45,14 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
         "Bouc-Wen damper laws to velocity/force pairs or a bench time series; print a table, "
         "write a damper law for simulate and the optimiser.",
     )
-    p.add_argument("file", metavar="FILE", help="CSV with a header row")
+    p.add_argument("file", metavar="FILE", help="bench data: CSV with a header row, Parquet, MATLAB .mat or "
+                   "MDF4 (docs/recordings.md)")
     g = p.add_argument_group("columns and units (guessed when not given)")
     g.add_argument("--velocity", metavar="COL", help="velocity column (guess: v, vel, velocity)")
     g.add_argument("--force", metavar="COL", help="force column (guess: F, force)")
     g.add_argument("--displacement", metavar="COL", help="displacement column (guess: D, x, disp)")
     g.add_argument("--time", metavar="COL", help="time column [s] (guess: t, time)")
+    g.add_argument("--map", metavar="OLD=NEW,...", help="rename columns first, e.g. Kraft=F,Geschw=v")
     g.add_argument("--fs", type=float, metavar="HZ",
                    help="sampling frequency of a time series without a time column")
     g.add_argument("--velocity-unit", choices=list(VELOCITY_UNITS), default="m/s")
@@ -89,10 +91,12 @@ def run_damper(args: argparse.Namespace) -> int:
     """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
     import numpy as np
 
+    from halfcar_opt.engine.recording import parse_map
     from halfcar_opt.errors import UserError, numerical_warnings
     from halfcar_opt.fit import damper_report as report
     from halfcar_opt.fit.damper import cycle_peaks, fit_damper, load_bench, validate
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
+    from halfcar_opt.results import dumps, write_csv
 
     outs = {"law": check_file(args.out_law, args.overwrite, "--out-law"),
             "dynamic": check_file(args.out_dynamic, args.overwrite, "--out-dynamic"),
@@ -106,7 +110,8 @@ def run_damper(args: argparse.Namespace) -> int:
         "displacement_unit": args.displacement_unit,
         "differentiate_displacement": args.differentiate, "cutoff": args.cutoff,
     }
-    bench = load_bench(args.file, time=args.time, fs=args.fs, **options)
+    rename = parse_map(args.map) if args.map else None
+    bench = load_bench(args.file, time=args.time, fs=args.fs, rename=rename, **options)
     series = bench if bench.is_series else None
     fit_data = cycle_peaks(bench) if args.cycles else bench
     numerics: list[str] = []
@@ -122,7 +127,7 @@ def run_damper(args: argparse.Namespace) -> int:
         raise UserError(f"{args.file}: the fitted law '{result.primary.name}' is not finite over "
                         f"[{lo:g}, {hi:g}] m/s; nothing written (check the data for outliers)")
     if args.validate:
-        other = load_bench(args.validate, time=args.time, fs=args.fs, **options)
+        other = load_bench(args.validate, time=args.time, fs=args.fs, rename=rename, **options)
         with numerical_warnings(numerics):
             validate(result, cycle_peaks(other) if args.cycles else other)
     if numerics:
@@ -139,8 +144,8 @@ def run_damper(args: argparse.Namespace) -> int:
                "spec": lambda path: report.write_dynamic_spec(path, dynamic, series, str(args.file),
                                                               stem=Path(args.out_spec).stem),
                "plot": lambda path: report.plot_fit(path, result, fit_data, series),
-               "json": lambda path: report.write_json(path, result),
-               "table": lambda path: report.fit_table(result).to_csv(path, index=False)}
+               "json": lambda path: path.write_text(dumps("fit damper", report.to_json(result)), encoding="utf-8"),
+               "table": lambda path: write_csv(path, report.fit_table(result), report.TABLE_UNITS)}
     for key, path in outs.items():
         if path:
             with atomic_file(path) as tmp:

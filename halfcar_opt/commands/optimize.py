@@ -73,9 +73,10 @@ def run_force(args: argparse.Namespace) -> int:
 
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.optimize.force import OptimizationFailed, force_problem
-    from halfcar_opt.optimize.report import plot_forces, write_json
+    from halfcar_opt.optimize.report import plot_forces
     from halfcar_opt.optimize.ride_problem import make_ride_scenario
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
+    from halfcar_opt.results import write_csv, write_json
 
     out = check_file(args.out, args.overwrite, "--out")
     plot = check_plot(args.plot, args.overwrite)
@@ -92,8 +93,7 @@ def run_force(args: argparse.Namespace) -> int:
         sol = problem.solve()
     except OptimizationFailed as exc:
         if json_out:
-            with atomic_file(json_out) as tmp:
-                write_json(tmp, base | {"status": exc.status, "best": exc.best})
+            write_json(json_out, "optimize force", base | {"status": exc.status, "best": exc.best})
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
@@ -105,8 +105,7 @@ def run_force(args: argparse.Namespace) -> int:
     print("  limits: " + ("; ".join(limits) if limits else "all met"))
     if out:
         frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
-        with atomic_file(out) as tmp:
-            frame.to_csv(tmp, index=False)
+        write_csv(out, frame, {"t": "s", **dict(zip(model.outputs, model.output_units, strict=True))})
         print(f"wrote {out}")
     if plot:
         rates = model.port_kinematics(sol.X, d.U, p)[1::2]
@@ -118,14 +117,13 @@ def run_force(args: argparse.Namespace) -> int:
                         f"optimal damper forces, {sc.label} m/s ({args.mode})")
         print(f"wrote {plot}")
     if json_out:
-        with atomic_file(json_out) as tmp:
-            write_json(tmp, base | {
-                "objective": objective, "status": sol.status, "iterations": sol.iterations,
-                "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
-                "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
-                "peak_force_N": float(np.max(np.abs(sol.F))),
-                "summary": {"optimal": ch.summary(sc.t, sol.Y),
-                            **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
+        write_json(json_out, "optimize force", base | {
+            "objective": objective, "status": sol.status, "iterations": sol.iterations,
+            "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
+            "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
+            "peak_force_N": float(np.max(np.abs(sol.F))),
+            "summary": {"optimal": ch.summary(sc.t, sol.Y),
+                        **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
     return 0
 
 
@@ -154,9 +152,10 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.chain import consistency_chain
     from halfcar_opt.optimize.damper import design_damper
-    from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws, write_json
+    from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws
     from halfcar_opt.optimize.ride_problem import parse_ride_scenarios
     from halfcar_opt.outputs import atomic_file, check_file, check_plot, choose_folder
+    from halfcar_opt.results import write_json
 
     if args.out_law is None:
         folder, note = choose_folder(None, "optimize_damper", args.overwrite)
@@ -221,19 +220,18 @@ def run_damper(args: argparse.Namespace) -> int:
         dense_v = np.linspace(*family.velocity_range, 20001)
         shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
                  else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
-        with atomic_file(json_out) as tmp:
-            write_json(tmp, {
-                "objective": objective, "law": kind, **shape,
-                "velocity_range": list(family.velocity_range), "outside": "linear",
-                "best_linear_c": design.best_linear_c,
-                "law_file": str(out_law), "integrator": "rk4", "spec": spec.describe(),
-                "scenarios": [s.scenario.describe() | {"objective": s.objective,
-                                                       "paper": pp.objective,
-                                                       "best_linear": ll.objective,
-                                                       "limits_broken": s.violations}
-                              for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
-                                                   design.linear.scenarios, strict=True)],
-                "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
-                "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
-                "solve_time_s": design.solve_time, "chain": chain})
+        write_json(json_out, "optimize damper", {
+            "objective": objective, "law": kind, **shape,
+            "velocity_range": list(family.velocity_range), "outside": "linear",
+            "best_linear_c": design.best_linear_c,
+            "law_file": str(out_law), "integrator": "rk4", "spec": spec.describe(),
+            "scenarios": [s.scenario.describe() | {"objective": s.objective,
+                                                   "paper": pp.objective,
+                                                   "best_linear": ll.objective,
+                                                   "limits_broken": s.violations}
+                          for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
+                                               design.linear.scenarios, strict=True)],
+            "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
+            "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
+            "solve_time_s": design.solve_time, "chain": chain})
     return 0
