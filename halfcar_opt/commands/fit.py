@@ -164,6 +164,7 @@ def run_model(args: argparse.Namespace) -> int:
     from halfcar_opt.errors import UserError, numerical_warnings
     from halfcar_opt.fit import model_report as report
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
+    from halfcar_opt.results import write_json
 
     json_out = check_file(args.json, args.overwrite, "--json")
     plot = check_plot(args.plot, args.overwrite)
@@ -173,6 +174,10 @@ def run_model(args: argparse.Namespace) -> int:
         model = load_model(args.spec)
     rec = read_recording(args.recording, fs=args.fs,
                          rename=parse_map(args.map) if args.map else None)
+    for note in rec.notes:
+        print(f"note: {note}")
+    for message in rec.unit_warnings(dict(zip(model.outputs, model.output_units, strict=True))):
+        print(f"warning: {message}")
     for name in _names(args.remove_mean, "--remove-mean"):
         if name not in rec.channels:
             raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "
@@ -208,9 +213,8 @@ def run_model(args: argparse.Namespace) -> int:
                                + "; ".join(numerics))
     print(report.format_report(result))
     if json_out:
-        with atomic_file(json_out) as tmp:
-            report.write_json(tmp, result, {"recording": str(args.recording),
-                                            "spec": str(args.spec)})
+        write_json(json_out, "fit model", report.to_json(result, {"recording": str(args.recording),
+                                                                   "spec": str(args.spec)}))
         print(f"wrote {json_out}")
     if plot:
         with atomic_file(plot) as tmp:

@@ -24,8 +24,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """Options shared by commands that describe one run."""
     p.add_argument("--spec", default="halfcar", help="shipped spec name or path to a .toml spec (default halfcar)")
-    p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a CSV with x,w "
-                   "columns (default bump)")
+    p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a road file with "
+                   "x,w columns: CSV, Parquet, MATLAB .mat or MDF4 (default bump)")
+    p.add_argument("--map", metavar="OLD=NEW,...", default=None,
+                   help="rename the columns of the road file (or of the --inputs recording) first, "
+                   "e.g. distance=x,height=w")
     p.add_argument("--bump-height", type=float, default=0.03, help="bump height [m] (default 0.03)")
     p.add_argument("--bump-width", type=float, default=1.0, help="bump width [m] (default 1.0)")
     p.add_argument("--bump-position", type=float, default=5.0, help="bump centre along the road [m] (default 5)")
@@ -71,7 +74,7 @@ def scenario_from_args(args: argparse.Namespace):
                     duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
                     road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
                                   "bump_position": args.bump_position, "phases": args.phases,
-                                  "seed": args.seed},
+                                  "seed": args.seed, "rename": args.map},
                     inputs=args.inputs, initial=pairs(args.initial, "--initial"))
 
 
@@ -85,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
     from halfcar_opt.engine.scenario import build_simulator, start_state
+    from halfcar_opt.results import write_csv
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -106,8 +110,7 @@ def run(args: argparse.Namespace) -> int:
     for name, value in headline_metrics(result, sim.model, p, road, sc.speed).items():
         print(f"{name}: {value:.4g}")
     if out:
-        with atomic_file(out) as tmp:
-            frame.to_csv(tmp, index=False, float_format="%.10g")
+        write_csv(out, frame, {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))})
         print(f"wrote {out}")
     if plot:
         from halfcar_opt.plots.run import plot_runs  # matplotlib: only when a plot is asked for

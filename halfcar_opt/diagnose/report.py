@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 from pathlib import Path
@@ -91,10 +90,6 @@ def numerical_line(d: Diagnosis) -> str:
         return ""
     return ("numerical warnings during the fits (trial points that overflowed were rejected; the "
             "reported fits are finite): " + "; ".join(d.numerical))
-
-
-def write_json(d: Diagnosis, path: Path) -> None:
-    path.write_text(json.dumps(to_json(d), indent=1, default=float), encoding="utf-8")
 
 
 def write_report(d: Diagnosis, folder: Path) -> Path:
