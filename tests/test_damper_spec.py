@@ -27,6 +27,7 @@ from test_export_c import (
 from halfcar_opt import cli
 from halfcar_opt.commands.fit_damper import register_damper
 from halfcar_opt.engine.excitation import SampledExcitation
+from halfcar_opt.engine.formats import split_unit
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.metrics import rms
 from halfcar_opt.engine.model import load_model
@@ -128,6 +129,7 @@ def test_voltage_bouc_wen_spec_replays_the_reported_force_through_simulate(tmp_p
     out = tmp_path / "replay.csv"
     assert cli.main(["simulate", "--spec", str(spec), "--inputs", str(inputs), "--out", str(out)]) == 0
     run = pd.read_csv(out)
+    run.columns = [split_unit(c)[0] for c in run.columns]  # headers carry units (docs/results.md)
     np.testing.assert_allclose(run["t"], t_u, rtol=0, atol=1e-8)  # written to 10 digits
     replay = run["damper_force"].to_numpy()
     err = rms(replay - reported)
