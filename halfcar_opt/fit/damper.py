@@ -887,8 +887,9 @@ def fit_damper(
         if series.voltage is not None:
             mr = fit_voltage_bouc_wen(series, bw)
             rmse_v, r2_v = rmse_r2(series.force, mr.force(series))
+            mr_params: dict[str, float | list[float]] = dict(mr.parameters())
             models.append(ModelFit("bouc_wen_voltage", "bouc_wen_voltage", rmse_v, r2_v,
-                                   series.velocity_range, mr.parameters(), dynamic=mr))
+                                   series.velocity_range, mr_params, dynamic=mr))
     return DamperFit(src, int(v.size), notes, force_offset(v, f), models,
                      primary, hyst, choice)
 
