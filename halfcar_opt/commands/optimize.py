@@ -7,13 +7,49 @@ import sys
 from typing import Any
 
 
+def add_spec_options(p: argparse.ArgumentParser) -> None:
+    """``--spec`` and ``--param``: which vehicle, with which parameter values."""
+    g = p.add_argument_group("vehicle")
+    g.add_argument("--spec", default="halfcar",
+                   help="shipped spec (halfcar, quartercar, fullcar) or a .toml path [default halfcar]")
+    g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a spec parameter (repeatable), e.g. --param M=400")
+
+
+def spec_model(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The model and parameter vector of ``--spec`` / ``--param``."""
+    from halfcar_opt.engine.overrides import model_and_params
+
+    return model_and_params(args.spec, args.param)
+
+
+def _comfort(text: str | None) -> tuple[tuple[str, float], ...]:
+    from halfcar_opt.errors import UserError
+
+    if not text:
+        return ()
+    out = []
+    for item in text.split(","):
+        name, _, weight = item.strip().partition(":")
+        try:
+            out.append((name.strip(), float(weight) if weight else 1.0))
+        except ValueError:
+            raise UserError(f"--comfort item '{item}': expected NAME or NAME:WEIGHT with a "
+                            "number") from None
+    return tuple(out)
+
+
 def add_ride_options(p: argparse.ArgumentParser, force_max_default: float | None = None) -> None:
     """Objective, limits and grid options shared by the optimisers and the study."""
+    add_spec_options(p)
     g = p.add_argument_group("objective and limits")
     g.add_argument("--weighting", choices=("plain", "wk"), default="plain",
                    help="plain RMS, or ISO 2631-1 Wk-weighted (causal filter) [default plain]")
     g.add_argument("--pitch-weight", type=float, default=0.0, metavar="M",
                    help="add L^2 * mean(pitch_acc^2) to the objective, L in m [default 0]")
+    g.add_argument("--comfort", default=None, metavar="NAME[:W],...",
+                   help="comfort channels and weights, J^2 = sum W^2 mean(NAME^2), e.g. "
+                   "body_acc,pitch_acc:1.1,roll_acc:0.75 [default body_acc]")
     g.add_argument("--rattle", type=float, default=0.075, metavar="M",
                    help="suspension travel limit |defl| from equilibrium [default 0.075 m]")
     g.add_argument("--no-tyre-contact", action="store_true",
@@ -32,6 +68,7 @@ def ride_spec(args: argparse.Namespace) -> Any:
 
     return RideSpec(weighting=args.weighting, pitch_weight=args.pitch_weight, rattle=args.rattle,
                     tyre_contact=not args.no_tyre_contact, force_max=args.force_max,
+                    comfort=_comfort(args.comfort),
                     **({"c_max": args.c_max} if getattr(args, "c_max", None) else {}))
 
 
@@ -55,6 +92,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--road", default="bump", help="bump | sine | iso8608:<A..H> | CSV [default bump]")
     f.add_argument("--speed", type=float, default=5.0, metavar="M/S", help="[default 5 m/s]")
     f.add_argument("--mode", choices=("active", "semi-active"), default="active")
+    f.add_argument("--ports", default=None, metavar="NAME,...",
+                   help="optimise only these force ports; the other damper ports keep the better "
+                   "of the linear and paper laws (the warm start) [default every port]")
     f.add_argument("--c-max", type=float, default=None, metavar="NS/M",
                    help="semi-active damping bound, F = c v with 0 <= c <= c_max [default 20000]")
     add_ride_options(f)
@@ -110,23 +150,23 @@ def run_force(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.model import load_model
     from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
     from halfcar_opt.optimize.report import plot_forces, write_json
     from halfcar_opt.optimize.ride_problem import RideChannels, make_scenario, scenario_data
 
-    model = load_model("halfcar")
-    p = model.param_defaults
+    model, p = spec_model(args)
     spec = ride_spec(args)
     sc = make_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
     d = scenario_data(model, p, sc)
     ch = RideChannels(model, p, spec)
     passive = _passive_runs(model, p, sc, ch)
-    opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, args.mode)
     start = min(("linear", "paper"), key=lambda n: passive[n][1])
+    ports = [n.strip() for n in args.ports.split(",") if n.strip()] if args.ports else None
+    opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, args.mode, ports, load_law(start))
     warm = opt.warm_start(d, load_law(start))
-    base: dict[str, Any] = {"mode": args.mode, "scenario": sc.describe(), "spec": spec.describe(),
-                            "integrator": "rk4", "warm_start": start}
+    base: dict[str, Any] = {"model": model.name, "mode": args.mode, "scenario": sc.describe(),
+                            "spec": spec.describe(), "integrator": "rk4",
+                            "warm_start": start, "ports": ports or list(model.ports)}
     try:
         sol = opt.solve(d, warm)
     except OptimizationFailed as exc:
@@ -135,7 +175,7 @@ def run_force(args: argparse.Namespace) -> int:
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
-    print(f"optimize force: {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
+    print(f"optimize force: {model.name}, {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
           f"({sol.status}, {sol.iterations} iterations, {sol.solve_time:.2f} s)")
     for name, value in objective.items():
         print(f"  {name:8s} J = {value:.5g} m/s^2")
@@ -182,7 +222,6 @@ def run_damper(args: argparse.Namespace) -> int:
     import numpy as np
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.model import load_model
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.damper import design_damper
     from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
@@ -191,8 +230,7 @@ def run_damper(args: argparse.Namespace) -> int:
 
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
-    model = load_model("halfcar")
-    p = model.param_defaults
+    model, p = spec_model(args)
     spec = ride_spec(args)
     scenarios = parse_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
     kind, _, segments = args.law.partition(":")
@@ -212,7 +250,7 @@ def run_damper(args: argparse.Namespace) -> int:
                                  design.linear.scenarios, strict=True)]
     rows.append(["sum", *objective.values()])
     label = f"order {family.order}" if kind == "polynomial" else f"table of {family.n} segments"
-    print(f"optimize damper: {label} over {list(family.velocity_range)} m/s, "
+    print(f"optimize damper: {model.name}, {label} over {list(family.velocity_range)} m/s, "
           f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
@@ -242,6 +280,7 @@ def run_damper(args: argparse.Namespace) -> int:
             "velocity_range": list(family.velocity_range), "outside": "linear",
             "best_linear_c": design.best_linear_c,
             "law_file": str(args.out_law), "integrator": "rk4", "spec": spec.describe(),
+            "model": model.name,
             "scenarios": [s.scenario.describe() | {"objective": s.objective,
                                                    "paper": pp.objective,
                                                    "best_linear": ll.objective,

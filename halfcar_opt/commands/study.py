@@ -16,10 +16,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        description="RK4 runs over parameter x speed x road, in parallel (CasADi "
                        "thread map) or on a Dask cluster: carpet plots, Pareto fronts and the best "
                        "parameter per speed.")
-    d.add_argument("--parameter", choices=("c", "scale"), default="c",
-                   help="c: linear damper F = c v [N s/m]; scale: s * BASE law [-] [default c]")
+    d.add_argument("--parameter", default="c", metavar="c|scale|law:a_K|NAME",
+                   help="c: linear damper F = c v [N s/m]; scale: s * BASE law [-]; law:a_K: the "
+                   "K-th coefficient of a polynomial BASE law (a_1 multiplies the highest power); "
+                   "NAME: a parameter of the spec (k, M, k_t, ...) with the BASE law [default c]")
     d.add_argument("--base-law", default="paper", metavar="LAW",
-                   help="law scaled by --parameter scale: paper, linear or a TOML file [default paper]")
+                   help="the law of --parameter scale, law:a_K or NAME: paper, linear or a TOML "
+                   "file [default paper]")
     d.add_argument("--values", default="500:8000:16", metavar="A:B:N|LIST",
                    help="parameter values [default 500:8000:16]")
     d.add_argument("--speeds", default="2.5,5,7.5,10", metavar="A:B:N|LIST",
@@ -47,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from halfcar_opt.commands.optimize import grid_step, ride_spec
+    from halfcar_opt.engine.overrides import model_and_params, parse_param_items
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_sweep, write_json
     from halfcar_opt.optimize.sweep import (
@@ -60,9 +64,11 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
     roads = tuple(r.strip() for r in args.roads.split(",") if r.strip())
+    model_and_params(args.spec, args.param)  # unknown spec, parameter or out-of-bounds: exit 2
     sweep = SweepSpec(args.parameter, parse_range(args.values, "--values"),
                       parse_range(args.speeds, "--speeds"), roads, base_law=args.base_law,
-                      dt=grid_step(args), t_end=args.duration, spec=ride_spec(args))
+                      dt=grid_step(args), t_end=args.duration, spec=ride_spec(args),
+                      model=args.spec, params=tuple(parse_param_items(args.param).items()))
     t0 = time.perf_counter()
     if args.runner == "dask" or args.scheduler:
         df = run_dask(sweep, args.scheduler, args.workers)
@@ -72,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         runner = "threads"
     elapsed = time.perf_counter() - t0
     best = best_per_speed(sweep, df)
-    print(f"study damping: {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
+    print(f"study damping: {args.spec}, {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
           f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}")
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
     if args.out:
@@ -80,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         plot_sweep(df, best, args.parameter, args.plot)
     if args.json:
-        write_json(args.json, {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
+        write_json(args.json, {"model": args.spec, "parameter": args.parameter, "runs": sweep.size, "runner": runner,
                                "elapsed_s": elapsed, "spec": sweep.spec.describe(),
                                "dt": sweep.dt, "values": list(sweep.values),
                                "speeds": list(sweep.speeds), "roads": list(roads),

@@ -9,6 +9,9 @@ Function mapped over the horizon. Objective and limits: :mod:`halfcar_opt.optimi
 - ``semi-active``: the damper absorbs power at every node, ``F v >= 0``, as ``F = c(t) v``
   with a damping ``c >= 0`` per node (smooth, unlike the complementarity form ``F v >= 0``).
 
+Every force port of the spec is a control by default; with ``ports`` only the named ones are,
+and the other damper ports keep a given passive law ``F(v)`` at the nodes (``fixed_law``).
+
 The objective gets a tiny penalty on node-to-node force changes (:data:`REGULARISATION`);
 reported objectives exclude it.
 
@@ -24,6 +27,7 @@ inputs, start state) as Opti parameters and re-solves, warm-started from a passi
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -31,6 +35,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.ride_problem import (
@@ -124,12 +129,18 @@ class ForceOptimizer:
     """The optimal-force NLP for one model, parameters, N-step grid of step dt [s], spec and mode."""
 
     def __init__(self, model: Model, p: np.ndarray, n_steps: int, dt: float, spec: RideSpec,
-                 mode: str = "active"):
+                 mode: str = "active", ports: Sequence[str] | None = None,
+                 fixed_law: DamperLaw | None = None):
         if mode not in MODES:
             raise UserError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if n_steps < 2:
             raise UserError(f"the force grid needs at least 2 intervals, got {n_steps}")
         self.model, self.p, self.N, self.dt, self.spec, self.mode = model, p, n_steps, dt, spec, mode
+        #: 1 for a port whose force is optimised, 0 for one held by ``fixed_law`` (or zero)
+        self.free = free_ports(model, ports)
+        if fixed_law is None and not self.free.all():
+            raise UserError("ports outside --ports need a passive law to follow")
+        self.fixed_law = fixed_law
         self.ch = RideChannels(model, p, spec)
         self.step = foh_step(model)
         self.replay = self.step.mapaccum("force_replay", n_steps, [0], [0])
@@ -192,13 +203,17 @@ class ForceOptimizer:
         xs, x0 = ca.SX.sym("xs", m.nx), ca.SX.sym("x0", m.nx)
         u, ctrl = ca.SX.sym("u", m.nu), ca.SX.sym("ctrl", m.nf)
         x = x0 + ca.DM(self.x_scale) * xs
+        rates = m.casadi["ports"](x, u, self.p)[1::2]
         if self.mode == "semi-active":
-            rates = m.casadi["ports"](x, u, self.p)[1::2]
             F = C_REF * ca.DM(damper_mask(m)) * ctrl * rates
         else:
             F = F_REF * ctrl
+        if not self.free.all():
+            mask = damper_mask(m)
+            held = ca.vertcat(*[mask[i] * self.fixed_law.casadi(rates[i]) for i in range(m.nf)])
+            F = ca.DM(self.free) * F + ca.DM(1 - self.free) * held
         Y = m.casadi["outputs"](x, u, F, self.p) - ca.DM(ch.offset)
-        rows = ca.vertcat(Y[ch.acc], *([Y[ch.pitch]] if ch.pitch is not None else []))
+        rows = ca.vertcat(*[Y[i] for i in ch.row_indices])
         travel, tyre = ch.limit_rows(Y)
         return ca.Function("force_node", [xs, x0, u, ctrl], [F, rows, travel, tyre],
                            ["xs", "x0", "u", "ctrl"], ["F", "rows", "travel", "tyre"])
@@ -230,10 +245,7 @@ class ForceOptimizer:
                 v["Z"].append(Z)
                 weighted.append(a_w)
             rows = weighted
-        total = ca.sumsqr(rows[0]) / (N + 1)
-        if ch.pitch is not None:
-            total = total + self.spec.pitch_weight**2 * ca.sumsqr(rows[1]) / (N + 1)
-        return total
+        return ch.weighted_sum(rows, N + 1)
 
     @cached_property
     def _relaxed(self) -> tuple[ca.Opti, dict[str, Any]]:
@@ -279,7 +291,7 @@ class ForceOptimizer:
             opti.set_initial(v["ctrl"], warm.F / F_REF)
         if "Z" in v:
             Y = self.model.output_values(warm.X, d.U, warm.F, self.p)
-            rows = [Y[self.ch.acc]] + ([Y[self.ch.pitch]] if self.ch.pitch is not None else [])
+            rows = [Y[i] for i in self.ch.row_indices]
             wk = wk_step(1.0 / self.dt).mapaccum(self.N + 1)
             nz = wk.size1_in(0)
             for Z, r in zip(v["Z"], rows, strict=True):
@@ -340,6 +352,17 @@ class ForceOptimizer:
         return InfeasibleProblem(f"the {self.mode} force problem on {d.scenario.road_text} at "
                                  f"{d.scenario.speed:g} m/s is infeasible: " + "; ".join(parts),
                                  shortfalls)
+
+
+def free_ports(model: Model, ports: Sequence[str] | None) -> np.ndarray:
+    """1.0 for each port named in ``ports`` (None: every port), 0.0 for the others."""
+    if ports is None:
+        return np.ones(model.nf)
+    unknown = [n for n in ports if n not in model.ports]
+    if unknown or not ports:
+        raise UserError(f"--ports {','.join(ports)}: model '{model.name}' has the force ports "
+                        f"{', '.join(model.ports)}" + (f" (no {', '.join(unknown)})" if unknown else ""))
+    return np.array([1.0 if n in ports else 0.0 for n in model.ports])
 
 
 def _solve(opti: ca.Opti) -> tuple[Any, dict[str, Any]]:

@@ -14,6 +14,7 @@ computed here is what a simulation of the saved law reports.
 - :class:`TableFamily`: a piecewise-linear law through (0, 0) on a velocity grid over the valid
   range, theta = the segment slopes [N s/m], bounded below by 0: monotone and passive by
   construction (and outside the range, continued with the end slopes);
+- :class:`CoefficientFamily`: one coefficient of a polynomial law, theta = [a_K];
 - :class:`FixedFamily`: one given law, no parameters.
 """
 
@@ -130,6 +131,43 @@ class ScaledFamily(LawFamily):
                                     outside=b.outside)
         raise UserError(f"damper law '{b.name}' of type \"{b.type}\": scaling is supported for "
                         "linear and polynomial laws")
+
+
+@dataclass(frozen=True)
+class CoefficientFamily(LawFamily):
+    """A polynomial base law with its coefficient ``index`` (highest power first) free: theta = [a].
+
+    Every range rule is linear in the coefficients, so F = F_base + (a - a_base) F_monomial with
+    the monomial under the base's range and rule: the law :meth:`law` returns, exactly.
+    """
+
+    base: PolynomialDamper
+    index: int
+    n = 1
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return f"{self.base.name}:a_{self.index + 1}"
+
+    @property
+    def scale(self) -> np.ndarray:
+        return np.array([abs(self.base.coefficients[self.index]) or 1.0])
+
+    def _monomial(self) -> PolynomialDamper:
+        unit = tuple(1.0 if i == self.index else 0.0 for i in range(len(self.base.coefficients)))
+        return PolynomialDamper(unit, velocity_range=self.base.velocity_range,
+                                outside=self.base.outside)
+
+    def casadi(self, v: Any, theta: Any) -> Any:
+        a0 = self.base.coefficients[self.index]
+        return self.base.casadi(v) + (theta[0] - a0) * self._monomial().casadi(v)
+
+    def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
+        coeffs = list(self.base.coefficients)
+        coeffs[self.index] = float(np.ravel(theta)[0])
+        desc = f"{self.base.name} with a_{self.index + 1} = {coeffs[self.index]:.6g}"
+        return PolynomialDamper(tuple(coeffs), name=name or desc, description=desc,
+                                velocity_range=self.base.velocity_range, outside=self.base.outside)
 
 
 @dataclass(frozen=True)

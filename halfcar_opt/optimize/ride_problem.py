@@ -9,7 +9,10 @@ trajectory and ``active >= semi-active >= passive`` as sets.
 
 Objective (per scenario, over the N+1 grid samples): ``J = sqrt(mean(a^2) + L^2 mean(th^2))``
 with ``a`` the body acceleration at the CG [m/s^2], ``th`` the pitch acceleration [rad/s^2] and
-``L`` the pitch weight [m] (0: heave only). ``weighting="wk"`` passes both through the ISO 2631-1
+``L`` the pitch weight [m] (0: heave only); a spec without those outputs (a seat, a custom model)
+names its comfort channels and weights instead (``RideSpec.comfort``: ``J^2 = sum w_i^2 mean(y_i^2)``).
+Travel channels are the outputs ``defl*`` (not ``defl_vel*``), tyre channels ``tyre_force*``
+(CONVENTIONS §2), whatever the spec's corners are called. ``weighting="wk"`` passes each through the ISO 2631-1
 Wk filter as :func:`scipy.signal.sosfilt` of :func:`~halfcar_opt.engine.metrics.iso2631_wk_sos` (causal,
 zero initial state) does. Constraints at the grid samples: ``|defl_*| <= rattle`` (from
 equilibrium), dynamic tyre force ``>= -static load`` (the tyre keeps contact), ``|F| <= F_max``.
@@ -129,6 +132,8 @@ class RideSpec:
     tyre_contact: bool = True
     force_max: float | None = None
     c_max: float = 20000.0
+    #: comfort channels and weights [(output name, weight)]; empty: body_acc (+ pitch_acc x L)
+    comfort: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.weighting not in WEIGHTINGS:
@@ -142,12 +147,20 @@ class RideSpec:
         if not (math.isfinite(self.c_max) and self.c_max > 0):
             raise UserError(f"semi-active damping bound must be a finite number > 0 N s/m, "
                             f"got {self.c_max}")
+        for name, weight in self.comfort:
+            if not (math.isfinite(weight) and weight > 0):
+                raise UserError(f"comfort channel '{name}': weight must be a finite number > 0, "
+                                f"got {weight}")
+        if self.comfort and self.pitch_weight > 0:
+            raise UserError("give the pitch term either as --pitch-weight or as pitch_acc:L in "
+                            "--comfort, not both")
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready objective definition."""
         return {"weighting": self.weighting, "pitch_weight_m": self.pitch_weight,
                 "rattle_m": self.rattle, "tyre_contact": self.tyre_contact,
-                "force_max_N": self.force_max, "c_max_Ns_per_m": self.c_max}
+                "force_max_N": self.force_max, "c_max_Ns_per_m": self.c_max,
+                "comfort": [list(c) for c in self.comfort] or None}
 
 
 def wk_step(fs: float) -> ca.Function:
@@ -178,10 +191,10 @@ class RideChannels:
 
     def __init__(self, model: Model, p: np.ndarray, spec: RideSpec):
         self.model, self.spec = model, spec
-        self.acc = model.index("outputs", "body_acc")
-        self.pitch = model.index("outputs", "pitch_acc") if spec.pitch_weight > 0 else None
+        #: (output index, weight) of each comfort row: J^2 = sum w^2 mean(y^2)
+        self.rows = self._comfort_rows(model, spec)
         self.travel = [i for i, n in enumerate(model.outputs)
-                       if n.startswith("defl_") and not n.startswith("defl_vel")]
+                       if n.startswith("defl") and not n.startswith("defl_vel")]
         self.rates = [i for i, n in enumerate(model.outputs) if n.startswith("defl_vel")]
         self.tyre = [i for i, n in enumerate(model.outputs) if n.startswith("tyre_force")] \
             if spec.tyre_contact else []
@@ -192,29 +205,46 @@ class RideChannels:
             raise UserError(f"model '{model.name}': a tyre channel has no static load at equilibrium; "
                             "use --no-tyre-contact")
 
+    @staticmethod
+    def _comfort_rows(model: Model, spec: RideSpec) -> list[tuple[int, float]]:
+        wanted = list(spec.comfort) or [("body_acc", 1.0)] + (
+            [("pitch_acc", spec.pitch_weight)] if spec.pitch_weight > 0 else [])
+        missing = [n for n, _ in wanted if n not in model.outputs]
+        if missing:
+            raise UserError(f"model '{model.name}' ({model.spec_path.name}) has no output(s) "
+                            f"{missing} for the comfort objective; name its channels with "
+                            f"--comfort NAME[:WEIGHT],... (outputs: {', '.join(model.outputs)})")
+        return [(model.index("outputs", n), float(w)) for n, w in wanted]
+
+    @property
+    def row_indices(self) -> list[int]:
+        """Output indices of the comfort rows."""
+        return [i for i, _ in self.rows]
+
+    def weighted_sum(self, rows: Sequence[Any], n: int) -> Any:
+        """J^2 = sum w^2 sum(row^2) / n over the comfort rows (CasADi or NumPy rows)."""
+        total = 0
+        for r, (_, w) in zip(rows, self.rows, strict=True):
+            total = total + w**2 * (ca.sumsqr(r) if isinstance(r, (ca.SX, ca.MX, ca.DM))
+                                    else float(np.sum(np.asarray(r) ** 2))) / n
+        return total
+
     # -- objective -----------------------------------------------------------------------------
     def objective_sq(self, Y: Any, fs: float) -> Any:
         """J^2 from reported channels Y (ny, N+1), CasADi (SX/MX)."""
-        rows = [Y[self.acc, :]] + ([Y[self.pitch, :]] if self.pitch is not None else [])
+        rows = [Y[i, :] for i in self.row_indices]
         if self.spec.weighting == "wk":
             wk = wk_step(fs).mapaccum(Y.shape[1])
             nz = wk.size1_in(0)
             rows = [wk(ca.DM.zeros(nz), r)[1] for r in rows]
-        n = Y.shape[1]
-        total = ca.sumsqr(rows[0]) / n
-        if self.pitch is not None:
-            total = total + self.spec.pitch_weight**2 * ca.sumsqr(rows[1]) / n
-        return total
+        return self.weighted_sum(rows, Y.shape[1])
 
     def objective_numpy(self, Y: np.ndarray, fs: float) -> float:
-        """J [m/s^2] from reported channels Y (ny, N+1)."""
-        rows = Y[[self.acc] + ([self.pitch] if self.pitch is not None else [])]
+        """J from reported channels Y (ny, N+1) (units of the comfort channels, m/s^2 by default)."""
+        rows = Y[self.row_indices]
         if self.spec.weighting == "wk":
             rows = wk_filter_numpy(fs, rows)
-        total = np.mean(rows[0] ** 2)
-        if self.pitch is not None:
-            total += self.spec.pitch_weight**2 * np.mean(rows[1] ** 2)
-        return float(np.sqrt(total))
+        return float(np.sqrt(self.weighted_sum(list(rows), Y.shape[1])))
 
     # -- limits ----------------------------------------------------------------------------------
     def limit_rows(self, Y: Any) -> Any:

@@ -27,11 +27,17 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.dampers import PolynomialDamper, load_law
 from halfcar_opt.engine.integrators import compile_function
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.errors import UserError
-from halfcar_opt.optimize.law_families import LawFamily, LinearFamily, ScaledFamily
+from halfcar_opt.optimize.law_families import (
+    CoefficientFamily,
+    FixedFamily,
+    LawFamily,
+    LinearFamily,
+    ScaledFamily,
+)
 from halfcar_opt.optimize.ride_problem import (
     DEFAULT_DT,
     LawRollout,
@@ -41,6 +47,7 @@ from halfcar_opt.optimize.ride_problem import (
     scenario_data,
 )
 
+#: Law parameters; ``law:a_K`` (a coefficient of the base polynomial) and any spec parameter too.
 PARAMETERS = ("c", "scale")
 METRICS = ("comfort", "road_holding", "travel", "tyre_min")
 #: Parameter values per threaded map call.
@@ -49,8 +56,13 @@ CHUNK = 250
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """A sweep: ``parameter`` (``c`` [N s/m] of F = c v, or ``scale`` [-] of ``base_law``) values
-    x ``speeds`` [m/s] x ``roads``, on RK4 grids of step ``dt`` [s] and duration ``t_end`` [s]."""
+    """A sweep: ``parameter`` values x ``speeds`` [m/s] x ``roads``, on RK4 grids of step ``dt`` [s]
+    and duration ``t_end`` [s], for the spec ``model`` with parameter overrides ``params``.
+
+    ``parameter``: ``c`` [N s/m] of F = c v; ``scale`` [-] of ``base_law``; ``law:a_K`` the K-th
+    coefficient of the polynomial ``base_law`` (K = 1 the highest power, as the seed's a_1..a_8);
+    or the name of a spec parameter (``k``, ``M``, ...; the damper is then ``base_law``).
+    """
 
     parameter: str
     values: tuple[float, ...]
@@ -61,25 +73,57 @@ class SweepSpec:
     t_end: float | None = None
     spec: RideSpec = field(default_factory=RideSpec)
     model: str = "halfcar"
+    params: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.parameter not in PARAMETERS:
-            raise UserError(f"sweep parameter must be one of {', '.join(PARAMETERS)}, "
-                            f"got {self.parameter!r}")
         for label, items in (("parameter values", self.values), ("speeds", self.speeds),
                              ("roads", self.roads)):
             if not items:
                 raise UserError(f"the sweep grid is empty: no {label} given")
         if not all(math.isfinite(v) for v in self.values):
             raise UserError(f"sweep values must be finite numbers, got {list(self.values)}")
-        if any(v < 0 for v in self.values):
+        kind = self.kind
+        if kind in ("c", "scale") and any(v < 0 for v in self.values):
             raise UserError(f"sweep values must be >= 0 (a negative {self.parameter} is an active, "
                             f"energy-supplying damper), got min {min(self.values)}")
+        if kind == "spec":
+            model = load_model(self.model)
+            if self.parameter not in model.param_names:
+                raise UserError(f"sweep parameter {self.parameter!r}: expected c, scale, law:a_K or "
+                                f"a parameter of '{model.name}' ({', '.join(model.param_names)})")
+            bounds = model.param_bounds[model.index("params", self.parameter)]
+            if bounds is not None and not all(bounds[0] <= v <= bounds[1] for v in self.values):
+                raise UserError(f"sweep values of {self.parameter} must lie inside the spec's bounds "
+                                f"[{bounds[0]:g}, {bounds[1]:g}] ({model.spec_path.name})")
+        if kind == "law":
+            _coefficient_index(self)
+
+    @property
+    def kind(self) -> str:
+        """``c``, ``scale``, ``law`` (a base-law coefficient) or ``spec`` (a spec parameter)."""
+        if self.parameter in PARAMETERS:
+            return self.parameter
+        return "law" if self.parameter.startswith("law:") else "spec"
 
     @property
     def size(self) -> int:
         """Number of runs."""
         return len(self.values) * len(self.speeds) * len(self.roads)
+
+
+def _coefficient_index(sweep: SweepSpec) -> int:
+    """Index (highest power first) of the ``law:a_K`` coefficient in the polynomial base law."""
+    law = load_law(sweep.base_law)
+    name = sweep.parameter.removeprefix("law:")
+    if not isinstance(law, PolynomialDamper):
+        raise UserError(f"sweep parameter {sweep.parameter!r}: the base law '{law.name}' is not a "
+                        "polynomial (law:a_K sweeps a coefficient of a polynomial --base-law)")
+    n = len(law.coefficients)
+    k = name.removeprefix("a_")
+    if not (name.startswith("a_") and k.isdigit() and 1 <= int(k) <= n):
+        raise UserError(f"sweep parameter {sweep.parameter!r}: expected law:a_K with K in 1..{n} "
+                        f"(a_1 multiplies v^{n - 1}, a_{n} is the constant)")
+    return int(k) - 1
 
 
 def parse_range(text: str, name: str) -> tuple[float, ...]:
@@ -104,40 +148,53 @@ def parse_range(text: str, name: str) -> tuple[float, ...]:
 
 @lru_cache(maxsize=16)
 def _metrics_function(model_name: str, family_key: tuple, n_steps: int, dt: float,
-                      spec: RideSpec, p_key: tuple[float, ...]) -> ca.Function:
-    """``(theta, x0, U0, Um, U1, U, h) -> metrics (4)`` for an N-step grid, compiled when possible."""
+                      spec: RideSpec) -> ca.Function:
+    """``(theta, p, x0, offset, load, U0, Um, U1, U, h) -> metrics (4)`` on an N-step grid.
+
+    The parameters, start state, output offset and static tyre loads are inputs, so one compiled
+    Function serves a sweep of a spec parameter too.
+    """
     model = load_model(model_name)
-    p = np.array(p_key)
     family = _family_from_key(family_key)
-    ch = RideChannels(model, p, spec)
+    ch = RideChannels(model, model.param_defaults, spec)
     ro = LawRollout(model, family, n_steps)
-    theta, x0 = ca.MX.sym("theta", family.n), ca.MX.sym("x0", model.nx)
+    theta, p = ca.MX.sym("theta", family.n), ca.MX.sym("p", model.np)
+    x0, off = ca.MX.sym("x0", model.nx), ca.MX.sym("offset", model.ny)
+    load = ca.MX.sym("load", len(ch.tyre))
     U0, Um, U1 = (ca.MX.sym(n, model.nu, n_steps) for n in ("U0", "Um", "U1"))
     U, h = ca.MX.sym("U", model.nu, n_steps + 1), ca.MX.sym("h", 1, n_steps)
     X, _ = ro.accum(x0, U0, Um, U1, theta, p, h)
     X = ca.horzcat(x0, X)
     Y, _ = ro.out_map(X, U, theta, p)
-    Y = Y - ca.repmat(ca.DM(ch.offset), 1, n_steps + 1)
+    Y = Y - ca.repmat(off, 1, n_steps + 1)
     comfort = ca.sqrt(ch.objective_sq(Y, 1.0 / dt))
     travel = ca.mmax(ca.fabs(ca.vertcat(*[Y[i, :] for i in ch.travel]))) if ch.travel else 0
-    holding = [ca.sqrt(ca.sumsqr(Y[i, :]) / (n_steps + 1)) / s
-               for i, s in zip(ch.tyre, ch.static_load, strict=True)]
-    lowest = [ca.mmin(Y[i, :]) / s for i, s in zip(ch.tyre, ch.static_load, strict=True)]
+    holding = [ca.sqrt(ca.sumsqr(Y[i, :]) / (n_steps + 1)) / load[j]
+               for j, i in enumerate(ch.tyre)]
+    lowest = [ca.mmin(Y[i, :]) / load[j] for j, i in enumerate(ch.tyre)]
     out = ca.vertcat(comfort, ca.mmax(ca.vertcat(*holding)) if holding else 0,
                      travel, ca.mmin(ca.vertcat(*lowest)) if lowest else 0)
-    fun = ca.Function(f"sweep_metrics_{n_steps}", [theta, x0, U0, Um, U1, U, h], [out],
-                      ["theta", "x0", "U0", "Um", "U1", "U", "h"], ["metrics"])
+    names = ["theta", "p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h"]
+    fun = ca.Function(f"sweep_metrics_{n_steps}", [theta, p, x0, off, load, U0, Um, U1, U, h],
+                      [out], names, ["metrics"])
     return compile_function(fun) or fun
 
 
 def _family_key(sweep: SweepSpec) -> tuple:
-    return (sweep.parameter, sweep.base_law)
+    kind = sweep.kind
+    return (kind, sweep.base_law, _coefficient_index(sweep) if kind == "law" else None)
 
 
 def _family_from_key(key: tuple) -> LawFamily:
-    """The one-parameter family: F = c v, or s times a base law."""
-    parameter, base = key
-    return LinearFamily() if parameter == "c" else ScaledFamily(load_law(base))
+    """The sweep's family: F = c v, s times a base law, one base-law coefficient, or the base law."""
+    kind, base, index = key
+    if kind == "c":
+        return LinearFamily()
+    if kind == "scale":
+        return ScaledFamily(load_law(base))
+    if kind == "law":
+        return CoefficientFamily(load_law(base), index)
+    return FixedFamily(load_law(base))
 
 
 @lru_cache(maxsize=64)
@@ -145,34 +202,68 @@ def _mapped(fun_key: tuple, chunk: int, threads: int) -> ca.Function:
     return _metrics_function(*fun_key).map(chunk, "thread", threads)
 
 
+def _run_parameters(task: dict[str, Any], model: Any, value: float) -> np.ndarray:
+    """The spec parameters of one run: the task's, with the swept spec parameter set to value."""
+    p = np.array(task["p"])
+    if task["family"][0] == "spec":
+        p[model.index("params", task["parameter"])] = value
+    return p
+
+
 def run_chunk(task: dict[str, Any]) -> np.ndarray:
     """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process)."""
     model = load_model(task["model"])
-    p = np.array(task["p"])
-    sc = make_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
-    d = scenario_data(model, p, sc)
-    fun_key = (task["model"], task["family"], sc.n_steps, sc.dt, task["spec"], tuple(task["p"]))
     values = np.asarray(task["values"], dtype=float)
     padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
+    spec: RideSpec = task["spec"]
+    tyre = RideChannels(model, model.param_defaults, spec).tyre
+    cols: dict[str, list] = {k: [] for k in ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")}
+    per_value = task["family"][0] == "spec"
+    n_steps, dt = None, None
+    for value in (padded if per_value else padded[:1]):
+        p = _run_parameters(task, model, value)
+        sc = make_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
+        d = scenario_data(model, p, sc)
+        n_steps, dt = sc.n_steps, sc.dt
+        offset = model.output_offset(p)
+        for key, val in (("p", p), ("x0", d.x0), ("offset", offset),
+                         ("load", np.abs(offset[tyre])), ("U0", d.U0), ("Um", d.Um),
+                         ("U1", d.U1), ("U", d.U), ("h", d.h)):
+            cols[key].append(np.reshape(val, (-1, 1)) if key in ("p", "x0", "offset", "load")
+                             else np.atleast_2d(val))
+    fun_key = (task["model"], task["family"], n_steps, dt, spec)
     mapped = _mapped(fun_key, task["chunk"], task["threads"])
-    out = mapped(padded[None, :], d.x0, d.U0, d.Um, d.U1, d.U, d.h)
+    args = [np.hstack(v) for v in cols.values()]
+    theta = np.zeros((0, 1)) if per_value else padded[None, :]
+    out = mapped(theta, *args)
     return np.array(out).T[: values.size]
 
 
 def tasks(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK) -> list[dict[str, Any]]:
-    """The sweep as picklable tasks: one per (road, speed, chunk of values)."""
+    """The sweep as picklable tasks: one per (road, speed, chunk of values).
+
+    A spec-parameter sweep runs every value on the longest default grid of its values (a bump
+    lasts until the rear wheel of the longest car has left it), so one Function serves them all.
+    """
     model = load_model(sweep.model)
-    p = tuple(float(x) for x in model.param_defaults)
+    p = model.params(dict(sweep.params))
     threads = threads or os.cpu_count() or 1
     chunk = min(chunk, len(sweep.values))
+    family = _family_key(sweep)
     out = []
     for road in sweep.roads:
         for speed in sweep.speeds:
-            make_scenario(model, np.array(p), road, speed, sweep.dt, sweep.t_end)  # validate early
+            t_end = sweep.t_end
+            if sweep.kind == "spec" and t_end is None:
+                t_end = max(make_scenario(model, _run_parameters(
+                    {"p": p, "family": family, "parameter": sweep.parameter}, model, v),
+                    road, speed, sweep.dt).t_end for v in sweep.values)
+            make_scenario(model, p, road, speed, sweep.dt, t_end)  # validate early
             for k in range(0, len(sweep.values), chunk):
-                out.append({"model": sweep.model, "p": p, "family": _family_key(sweep),
+                out.append({"model": sweep.model, "p": tuple(float(x) for x in p),
+                            "family": family, "parameter": sweep.parameter,
                             "road": road, "speed": float(speed), "dt": sweep.dt,
-                            "t_end": sweep.t_end, "spec": sweep.spec, "chunk": chunk,
+                            "t_end": t_end, "spec": sweep.spec, "chunk": chunk,
                             "threads": threads, "values": sweep.values[k:k + chunk]})
     return out
 
