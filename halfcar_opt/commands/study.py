@@ -44,6 +44,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--json", metavar="FILE", help="best parameter per speed, grid, timings")
     d.set_defaults(func=run)
 
+    from halfcar_opt.commands.optimize import add_spec_options
+
+    s = sub.add_parser("speed", help="RMS of ride channels against forward speed (paper Figs. 10-11)",
+                       description="Each damper law over one road at every speed (compiled RK4, "
+                       "from rest on the road's initial heights), RMS of ride channels after the "
+                       "start transient, for any spec.")
+    add_spec_options(s)
+    s.add_argument("--road", default="sine", help="bump | sine | iso8608:<A..H> | CSV [default sine]")
+    s.add_argument("--seed", type=int, default=0, help="seed of ISO 8608 phases [default 0]")
+    s.add_argument("--speeds", default="5:30:26", metavar="A:B:N|LIST",
+                   help="speeds [m/s] [default 5:30:26, the seed's RMS study]")
+    s.add_argument("--dampers", default="linear,paper", metavar="LAW,...",
+                   help="damper laws: linear, paper or TOML files [default linear,paper]")
+    s.add_argument("--channels", default=None, metavar="NAME,...",
+                   help="output channels [default: body_acc, body_disp, pitch_acc, roll_acc, "
+                   "defl*, tyre_force* where the spec has them]")
+    s.add_argument("--duration", type=float, default=13.0, metavar="S", help="run length [default 13 s]")
+    s.add_argument("--window-start", type=float, default=3.0, metavar="S",
+                   help="RMS over t >= this [default 3 s]")
+    s.add_argument("--dt", type=float, default=1e-3, metavar="S", help="RK4 step [default 0.001 s]")
+    o = s.add_argument_group("output")
+    o.add_argument("--out", metavar="FILE.csv", help="one row per damper and speed")
+    o.add_argument("--plot", metavar="FILE.png", help="RMS against speed, one panel per channel")
+    o.add_argument("--json", metavar="FILE", help="peak speeds, grid, timings")
+    s.set_defaults(func=run_speed)
+
 
 def run(args: argparse.Namespace) -> int:
     """Run ``study damping``."""
@@ -93,4 +119,50 @@ def run(args: argparse.Namespace) -> int:
                                "best_per_speed": best.to_dict(orient="records"),
                                "pareto_runs": int(df["pareto"].sum()),
                                "feasible_runs": int(df["feasible"].sum())})
+    return 0
+
+
+def run_speed(args: argparse.Namespace) -> int:
+    """Run ``study speed``."""
+    import time
+
+    from halfcar_opt.commands.optimize import spec_model
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.roads import parse_road
+    from halfcar_opt.optimize.report import markdown_table, plot_speed_sweep, write_json
+    from halfcar_opt.optimize.speed_sweep import (
+        SpeedSweep,
+        default_channels,
+        peak_speeds,
+        run_speed_sweep,
+    )
+    from halfcar_opt.optimize.sweep import parse_range
+
+    t0 = time.perf_counter()
+    model, p = spec_model(args)
+    channels = tuple(c.strip() for c in args.channels.split(",") if c.strip()) if args.channels \
+        else tuple(default_channels(model))
+    sweep = SpeedSweep(parse_range(args.speeds, "--speeds"), channels, args.duration,
+                       args.window_start, args.dt)
+    road = parse_road(args.road, seed=args.seed)
+    laws = [load_law(n.strip()) for n in args.dampers.split(",") if n.strip()]
+    df = run_speed_sweep(model, p, road, laws, sweep)
+    peaks = peak_speeds(df, channels)
+    if args.out:
+        df.to_csv(args.out, index=False)
+    if args.plot:
+        units = dict(zip(model.outputs, model.output_units, strict=True))
+        plot_speed_sweep(df, channels, units, args.plot,
+                         f"{model.name}: RMS against speed on {args.road}")
+    elapsed = time.perf_counter() - t0
+    print(f"study speed: {model.name}, {len(laws)} dampers x {len(sweep.speeds)} speeds on "
+          f"{args.road}, RMS over t >= {sweep.window_start:g} s, {elapsed:.1f} s in all")
+    print(markdown_table(list(peaks.columns), peaks.to_numpy().tolist()))
+    if args.json:
+        write_json(args.json, {"model": model.name, "road": args.road, "speeds": list(sweep.speeds),
+                               "dampers": [law.name for law in laws], "channels": list(channels),
+                               "dt": sweep.dt, "duration": sweep.duration,
+                               "window_start": sweep.window_start, "elapsed_s": elapsed,
+                               "peaks": peaks.to_dict(orient="records"),
+                               "rows": df.to_dict(orient="records")})
     return 0

@@ -142,3 +142,26 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
         ax.set_ylabel("comfort J [m/s^2]")
         ax.set_title(f"{road}: Pareto fronts (comfort, road holding, travel)")
     _save(fig, path)
+
+
+def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[str, str],
+                     path: str | Path, title: str) -> None:
+    """RMS of each channel against speed, one panel per channel, one line per damper."""
+    plt = _pyplot()
+    n = len(channels)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.8 * cols, 3.4 * rows), squeeze=False)
+    for ax, c in zip(axes.flat, channels, strict=False):
+        for damper, g in df.groupby("damper", sort=False):
+            ax.plot(g["speed_m_s"], g[f"rms_{c}"], "o-", ms=3, label=damper)
+        ax.set_title(c)
+        ax.set_xlabel("speed [m/s]")
+        ax.set_ylabel(f"RMS [{units.get(c, '')}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
