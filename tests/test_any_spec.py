@@ -105,3 +105,23 @@ def test_speed_sweep_is_the_quarter_car_frequency_response():
         yb = np.linalg.solve(K, np.array([0.0, kt * A]))[0]
         total += abs(s**2 * yb) ** 2 / 2
     assert df["rms_body_acc"].iloc[0] == pytest.approx(np.sqrt(total), rel=2e-4)  # measured 4e-5
+
+
+def test_one_law_per_port_is_what_simulation_of_the_saved_laws_gives(tmp_path):
+    from halfcar_opt.engine.dampers import read_law_file
+
+    out = tmp_path / "pp.json"
+    assert _cli(["optimize", "damper", "--per-port", "--order", "5", "--scenarios", "sine@20",
+                 "--dt", "0.01", "--duration", "1.5", "--starts", "0", "--json", str(out),
+                 "--out-law", str(tmp_path / "law.toml")]) == 0
+    data = json.loads(out.read_text())
+    model = load_model("halfcar")
+    p = model.param_defaults
+    laws = {port: read_law_file(entry["law_file"]) for port, entry in data["per_port"].items()}
+    assert set(laws) == {"damper_front", "damper_rear"}
+    assert laws["damper_front"].coefficients != laws["damper_rear"].coefficients
+    sc = make_scenario(model, p, "sine", 20.0, dt=0.01, t_end=1.5)
+    comfort = RideChannels(model, p, RideSpec()).objective_numpy(
+        simulate_law(model, p, laws, sc).Y, 100.0)
+    assert comfort == pytest.approx(data["scenarios"][0]["objective"], rel=1e-9)
+    assert comfort < 0.9 * data["objective"]["best_linear"]

@@ -116,6 +116,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(0, 0) with N segments of non-negative slope (monotone and passive by construction) "
                    "[default polynomial]")
     d.add_argument("--order", type=int, default=7, help="polynomial order [default 7, the seed's]")
+    d.add_argument("--per-port", action="store_true",
+                   help="one law per damper port (written as FILE_<port>.toml each) instead of one "
+                   "law shared by every damper port")
     d.add_argument("--range", default=None, metavar="LO:HI",
                    help="valid velocity range [m/s] [default the paper law's, -0.68:0.68]")
     d.add_argument("--starts", type=int, default=2, metavar="N",
@@ -224,7 +227,7 @@ def run_damper(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.damper import design_damper
-    from halfcar_opt.optimize.law_families import PolynomialFamily, TableFamily
+    from halfcar_opt.optimize.law_families import PerPortFamily, PolynomialFamily, TableFamily
     from halfcar_opt.optimize.report import markdown_table, plot_laws, write_json
     from halfcar_opt.optimize.ride_problem import parse_scenarios
 
@@ -240,17 +243,26 @@ def run_damper(args: argparse.Namespace) -> int:
         family = TableFamily(int(segments), _velocity_range(args.range))
     else:
         raise UserError(f"--law {args.law!r}: expected 'polynomial' or 'table:N' (N segments, e.g. table:12)")
+    base = family
+    dampers = tuple(n for n, k in zip(model.ports, model.port_types, strict=True) if k == "damper")
+    if args.per_port:
+        if not dampers:
+            raise UserError(f"--per-port: model '{model.name}' has no damper port")
+        family = PerPortFamily(base, dampers)
     paper = load_law("paper")
     design = design_damper(model, p, scenarios, spec, family, paper, args.starts, args.seed)
     law = design.optimal.law
+    laws = law if isinstance(law, dict) else {"": law}
+    files = {port: _law_path(args.out_law, port) for port in laws}
     objective = {"optimal": design.optimal.total, "paper": design.paper.total,
                  "best_linear": design.linear.total}
     rows = [[s.scenario.label, s.objective, pp.objective, ll.objective]
             for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
                                  design.linear.scenarios, strict=True)]
     rows.append(["sum", *objective.values()])
-    label = f"order {family.order}" if kind == "polynomial" else f"table of {family.n} segments"
-    print(f"optimize damper: {model.name}, {label} over {list(family.velocity_range)} m/s, "
+    label = f"order {base.order}" if kind == "polynomial" else f"table of {base.n} segments"
+    label += f", one law per port ({', '.join(dampers)})" if args.per_port else ""
+    print(f"optimize damper: {model.name}, {label} over {list(base.velocity_range)} m/s, "
           f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
@@ -263,23 +275,31 @@ def run_damper(args: argparse.Namespace) -> int:
               + ("holds" if chain["holds"] else "DOES NOT HOLD"))
     meta = {"objective_sum": design.optimal.total, "scenarios": [s.label for s in scenarios],
             "integrator": "rk4", "dt": scenarios[0].dt, "weighting": spec.weighting}
-    law.save(args.out_law, meta=meta)
-    print(f"wrote {args.out_law}")
+    for port, one in laws.items():
+        one.save(files[port], meta=meta | ({"port": port} if port else {}))
+        print(f"wrote {files[port]}")
     if args.plot:
         v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                      if k.startswith("peak_defl_vel"))
-        plot_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
-                                                       family.velocity_range[1]) * 1.3,
+        plot_laws([*laws.values(), paper, design.linear.law], max(-base.velocity_range[0],
+                                                                  base.velocity_range[1]) * 1.3,
                   args.plot, "optimal passive law against the paper and best linear laws", v_seen)
     if args.json:
-        dense_v = np.linspace(*family.velocity_range, 20001)
-        shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
-                 else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
+        dense_v = np.linspace(*base.velocity_range, 20001)
+
+        def shape(one: Any) -> dict[str, Any]:
+            return ({"coefficients": list(one.coefficients), "order": base.order}
+                    if kind == "polynomial"
+                    else {"table": {"velocity": list(one.velocity), "force": list(one.forces)}})
+
+        shapes = ({"per_port": {port: shape(one) | {"law_file": str(files[port])}
+                                for port, one in laws.items()}}
+                  if args.per_port else shape(law) | {"law_file": str(args.out_law)})
         write_json(args.json, {
-            "objective": objective, "law": kind, **shape,
-            "velocity_range": list(family.velocity_range), "outside": "linear",
+            "objective": objective, "law": kind, **shapes,
+            "velocity_range": list(base.velocity_range), "outside": "linear",
             "best_linear_c": design.best_linear_c,
-            "law_file": str(args.out_law), "integrator": "rk4", "spec": spec.describe(),
+            "integrator": "rk4", "spec": spec.describe(),
             "model": model.name,
             "scenarios": [s.scenario.describe() | {"objective": s.objective,
                                                    "paper": pp.objective,
@@ -288,9 +308,20 @@ def run_damper(args: argparse.Namespace) -> int:
                           for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
                                                design.linear.scenarios, strict=True)],
             "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
-            "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
+            "min_power_over_range_W": float(min(np.min(one.force(dense_v) * dense_v)
+                                                for one in laws.values())),
             "solve_time_s": design.solve_time, "chain": chain})
     return 0
+
+
+def _law_path(path: str, port: str) -> str:
+    """``path`` itself for a shared law, ``<stem>_<port><suffix>`` for one port's law."""
+    from pathlib import Path
+
+    if not port:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}_{port}{p.suffix or '.toml'}"))
 
 
 def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:

@@ -30,7 +30,13 @@ from halfcar_opt.engine.dampers import DamperLaw, PolynomialDamper, is_passive
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.force import OptimizationFailed
-from halfcar_opt.optimize.law_families import LawFamily, LinearFamily, PolynomialFamily, TableFamily
+from halfcar_opt.optimize.law_families import (
+    LawFamily,
+    LinearFamily,
+    PerPortFamily,
+    PolynomialFamily,
+    TableFamily,
+)
 from halfcar_opt.optimize.ride_problem import (
     JIT_OPTIONS,
     LawRollout,
@@ -146,33 +152,38 @@ class DamperProblem:
         self.scenario_objectives = ca.Function("damper_scenarios", [ts], [ca.vertcat(*per)])
         self.theta_s = ca.MX.sym("theta_s", family.n)
         self.total, self.limits = self.rollout(self.theta_s)  # limits: <= 1
-        self.passivity = self._passivity(self.theta_s * ca.DM(family.scale))  # each >= 0
+        theta = self.theta_s * ca.DM(family.scale)
+        if isinstance(family, PerPortFamily):  # each port's law passive on its own
+            self.passivity = ca.vertcat(*[self._passivity(family.base, family.part(j, theta))
+                                          for j in range(len(family.ports))])
+        else:
+            self.passivity = self._passivity(family, theta)  # each >= 0
 
-    def _passivity(self, theta: Any) -> Any:
+    def _passivity(self, family: LawFamily, theta: Any) -> Any:
         """F(v) v / (F_ref v_ref) on a grid, end slopes / (F_ref / v_ref) (and the force bound)."""
-        if isinstance(self.family, LinearFamily):
-            return theta[0] / self.family.c_ref
-        if isinstance(self.family, TableFamily):
+        if isinstance(family, LinearFamily):
+            return theta[0] / family.c_ref
+        if isinstance(family, TableFamily):
             # passive and monotone by the slope bounds; |F| <= F_max is met at the range ends
             if self.spec.force_max is None:
                 return ca.MX(0, 1)
-            forces = self.family.knot_forces(theta)
-            return ca.vertcat(1 - forces[self.family.n] / self.spec.force_max,
+            forces = family.knot_forces(theta)
+            return ca.vertcat(1 - forces[family.n] / self.spec.force_max,
                               1 + forces[0] / self.spec.force_max)
-        if not isinstance(self.family, PolynomialFamily):
+        if not isinstance(family, PolynomialFamily):
             return ca.MX(0, 1)
-        lo, hi = self.family.velocity_range
+        lo, hi = family.velocity_range
         v = np.linspace(lo, hi, self.n_passivity)
         v = v[np.abs(v) > 1e-12]
-        f_ref, v_ref = self.family.force_ref, max(-lo, hi)
-        power = ca.vertcat(*[self.family.raw(float(vi), theta) * vi for vi in v]) / (f_ref * v_ref)
-        slopes = ca.vertcat(self.family.raw_slope(lo, theta), self.family.raw_slope(hi, theta))
+        f_ref, v_ref = family.force_ref, max(-lo, hi)
+        power = ca.vertcat(*[family.raw(float(vi), theta) * vi for vi in v]) / (f_ref * v_ref)
+        slopes = ca.vertcat(family.raw_slope(lo, theta), family.raw_slope(hi, theta))
         # F(0) = 0 (a continuous passive law), then F v >= 0 on the grid and end slopes >= 0
-        rows = [theta[self.family.n - 1] / f_ref, -theta[self.family.n - 1] / f_ref, power,
+        rows = [theta[family.n - 1] / f_ref, -theta[family.n - 1] / f_ref, power,
                 slopes * v_ref / f_ref]
         if self.spec.force_max is not None:
             # |F(v)| <= F_max on the grid: (F_max - F)(F_max + F) >= 0, scaled
-            f = ca.vertcat(*[self.family.raw(float(vi), theta) for vi in v]) / self.spec.force_max
+            f = ca.vertcat(*[family.raw(float(vi), theta) for vi in v]) / self.spec.force_max
             rows.append((1 - f) * (1 + f))
         return ca.vertcat(*rows)
 
@@ -315,26 +326,35 @@ class DamperDesign:
 
 
 def design_damper(model: Model, p: np.ndarray, scenarios: list[Scenario], spec: RideSpec,
-                  family: PolynomialFamily | TableFamily, paper: DamperLaw, n_random: int = 2,
-                  seed: int = 0) -> DamperDesign:
-    """Best linear, then the optimal law from best linear, ``paper`` and random starts."""
+                  family: PolynomialFamily | TableFamily | PerPortFamily, paper: DamperLaw,
+                  n_random: int = 2, seed: int = 0) -> DamperDesign:
+    """Best linear, then the optimal law from best linear, ``paper`` and random starts.
+
+    A :class:`PerPortFamily` starts every port from the same law (best linear, paper, each
+    random start); the references stay one law on every port.
+    """
     t0 = time.perf_counter()
     lin = best_linear(model, p, scenarios, spec)
     c_best = float(lin.theta[0])
     prob = DamperProblem(model, p, scenarios, spec, family)
+    base = family.base if isinstance(family, PerPortFamily) else family
+    copies = len(family.ports) if isinstance(family, PerPortFamily) else 1
     starts = [(f"best linear c = {c_best:.5g}", family.embed(lin.law))]
-    if isinstance(family, TableFamily) or (
-            isinstance(paper, PolynomialDamper) and paper.velocity_range == family.velocity_range
-            and len(paper.coefficients) <= family.n):
+    if isinstance(base, TableFamily) or (
+            isinstance(paper, PolynomialDamper) and paper.velocity_range == base.velocity_range
+            and len(paper.coefficients) <= base.n):
         starts.append((paper.name, family.embed(paper)))
-    starts += random_starts(family, c_best, n_random, seed)
+    starts += [(name, np.tile(theta, copies)) for name, theta in
+               random_starts(base, c_best, n_random, seed)]
     opt = prob.optimise(starts)
     law = family.law(opt.theta, name="optimal")
-    lo, hi = family.velocity_range
+    lo, hi = base.velocity_range
     dense = np.linspace(lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo), 20001)
+    laws = law.values() if isinstance(law, dict) else [law]
     return DamperDesign(
         optimal=score_law(model, p, law, scenarios, spec),
         paper=score_law(model, p, paper, scenarios, spec),
         linear=score_law(model, p, lin.law, scenarios, spec),
         best_linear_c=c_best, optimum=opt, linear_optimum=lin, nlp_objective=opt.objective,
-        passive_dense=is_passive(law, dense, atol=1e-6), solve_time=time.perf_counter() - t0)
+        passive_dense=all(is_passive(x, dense, atol=1e-6) for x in laws),
+        solve_time=time.perf_counter() - t0)

@@ -267,8 +267,12 @@ class ForceOptimizer:
         # crossing differs and the ratio explodes); its slope at 0 where v ~ 0
         rates = self.model.port_kinematics(run.X, run.U, self.p)[1::2]
         small = np.abs(rates) < V_SMALL
-        c = np.where(small, law.linear_equivalent(), run.F / np.where(small, 1.0, rates))
-        return WarmStart(X, run.F, law.name, J, self.ch.objective_numpy(run.Y, 1.0 / self.dt), c)
+        laws = law if isinstance(law, dict) else dict.fromkeys(self.model.ports, law)
+        c_small = np.array([[laws[n].linear_equivalent() if laws.get(n) is not None else 0.0]
+                            for n in self.model.ports])
+        c = np.where(small, c_small, run.F / np.where(small, 1.0, rates))
+        name = law.name if not isinstance(law, dict) else "per-port laws"
+        return WarmStart(X, run.F, name, J, self.ch.objective_numpy(run.Y, 1.0 / self.dt), c)
 
     # -- solving ---------------------------------------------------------------------------------
     def _set(self, opti: ca.Opti, v: dict[str, Any], d: ScenarioData, warm: WarmStart) -> None:

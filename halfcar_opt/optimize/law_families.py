@@ -15,7 +15,10 @@ computed here is what a simulation of the saved law reports.
   range, theta = the segment slopes [N s/m], bounded below by 0: monotone and passive by
   construction (and outside the range, continued with the end slopes);
 - :class:`CoefficientFamily`: one coefficient of a polynomial law, theta = [a_K];
-- :class:`FixedFamily`: one given law, no parameters.
+- :class:`FixedFamily`: one given law, no parameters;
+- :class:`PerPortFamily`: one law of a base family per damper port, theta = the ports' thetas
+  one after another; its :meth:`~PerPortFamily.law` is a mapping port name -> law, which
+  :class:`~halfcar_opt.engine.system.ClosedLoop` takes.
 """
 
 from __future__ import annotations
@@ -50,6 +53,10 @@ class LawFamily(ABC):
     @abstractmethod
     def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
         """The ordinary damper law for numeric parameters theta."""
+
+    def port_casadi(self, j: int, v: Any, theta: Any) -> Any:
+        """F [N] of the j-th damper port (every port the same law unless a family says otherwise)."""
+        return self.casadi(v, theta)
 
     @property
     def scale(self) -> np.ndarray:
@@ -333,3 +340,49 @@ class TableFamily(LawFamily):
     def describe(self) -> dict[str, Any]:
         return {"family": self.name, "segments": self.n, "velocity_range": list(self.velocity_range),
                 "velocity": self.knots.tolist(), "outside": "linear"}
+
+
+@dataclass(frozen=True)
+class PerPortFamily(LawFamily):
+    """One law of ``base`` per damper port (``ports``, in the model's order): theta stacks them."""
+
+    base: PolynomialFamily | TableFamily
+    ports: tuple[str, ...]
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return f"{self.base.name} per port"
+
+    @property
+    def n(self) -> int:  # type: ignore[override]
+        return self.base.n * len(self.ports)
+
+    def part(self, j: int, theta: Any) -> Any:
+        """theta of the j-th port."""
+        return theta[j * self.base.n:(j + 1) * self.base.n]
+
+    def casadi(self, v: Any, theta: Any) -> Any:
+        raise TypeError("a per-port family has one law per port: use port_casadi")
+
+    def port_casadi(self, j: int, v: Any, theta: Any) -> Any:
+        return self.base.casadi(v, self.part(j, theta))
+
+    @property
+    def scale(self) -> np.ndarray:
+        return np.tile(self.base.scale, len(self.ports))
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.tile(self.base.lower, len(self.ports))
+
+    def law(self, theta: np.ndarray, name: str = "") -> dict[str, DamperLaw]:  # type: ignore[override]
+        theta = np.ravel(theta)
+        return {port: self.base.law(self.part(j, theta), name=f"{name or 'optimal'}_{port}")
+                for j, port in enumerate(self.ports)}
+
+    def embed(self, law: DamperLaw) -> np.ndarray:
+        """The same law on every port."""
+        return np.tile(self.base.embed(law), len(self.ports))
+
+    def describe(self) -> dict[str, Any]:
+        return self.base.describe() | {"per_port": list(self.ports)}

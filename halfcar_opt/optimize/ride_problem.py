@@ -308,6 +308,18 @@ def damper_mask(model: Model) -> np.ndarray:
     return np.array([1.0 if k == "damper" else 0.0 for k in model.port_types])
 
 
+def law_forces(model: Model, family: LawFamily, v: Any, theta: Any) -> Any:
+    """Port forces [N] of a law family from the port rates v: the law on damper ports, else 0."""
+    out, j = [], 0
+    for i, kind in enumerate(model.port_types):
+        if kind == "damper":
+            out.append(family.port_casadi(j, v[i], theta))
+            j += 1
+        else:
+            out.append(0 * v[i])
+    return ca.vertcat(*out)
+
+
 #: CasADi options to compile a Function and its derivatives just in time with the C compiler.
 JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
                                "jit_options": {"flags": ["-O2"], "verbose": False}}
@@ -322,10 +334,9 @@ def law_step(model: Model, family: LawFamily, options: dict[str, Any] | None = N
     x, p, h = ca.SX.sym("x", model.nx), ca.SX.sym("p", model.np), ca.SX.sym("h")
     u0, um, u1 = (ca.SX.sym(n, model.nu) for n in ("u0", "um", "u1"))
     theta = ca.SX.sym("theta", family.n)
-    mask = damper_mask(model)
 
     def force_at(_: int, v: Any) -> Any:
-        return ca.vertcat(*[mask[i] * family.casadi(v[i], theta) for i in range(model.nf)])
+        return law_forces(model, family, v, theta)
 
     xn, forces, _ = rk4_with_stage_forces(model, x, u0, um, u1, p, h, force_at)
     return ca.Function("law_rk4_step", [x, u0, um, u1, theta, p, h], [xn, ca.vertcat(*forces)],
@@ -337,8 +348,7 @@ def law_outputs(model: Model, family: LawFamily) -> ca.Function:
     x, u, p = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu), ca.SX.sym("p", model.np)
     theta = ca.SX.sym("theta", family.n)
     v = model.casadi["ports"](x, u, p)[1::2]
-    mask = damper_mask(model)
-    f = ca.vertcat(*[mask[i] * family.casadi(v[i], theta) for i in range(model.nf)])
+    f = law_forces(model, family, v, theta)
     return ca.Function("law_outputs", [x, u, theta, p], [model.casadi["outputs"](x, u, f, p), f],
                        ["x", "u", "theta", "p"], ["y", "F"])
 
