@@ -164,7 +164,7 @@ def test_csv_road_integrates_in_cvodes(tmp_path):
     ("x,w\n0,0\n1,abc\n", r"line 3, column 'w'"),
     ("x,w\n0,0\n2,0\n1,0\n", r"line 4, column 'x'.*strictly increasing"),
     ("x,w\n0,0\n0,1\n", r"line 3, column 'x'"),
-    ("t,w\n0,0\n1,0\n", r"missing column\(s\) \['x'\]"),
+    ("y,w\n0,0\n1,0\n", r"missing column\(s\) \['x'\]"),  # (t, w is a time-based road)
     ("x,w\n0,0\n", r"at least 2 data rows"),
 ])
 def test_csv_road_bad_input(tmp_path, text, match):

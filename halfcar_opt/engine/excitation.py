@@ -4,11 +4,17 @@ Both give NumPy values on any time grid and CasADi expressions of a symbolic tim
 adaptive integrator sees the road as a smooth function of time.  Road inputs are matched to
 the model's input names: ``road``/``road_front``/``road_f*`` take w(V t), ``road_rear``/
 ``road_r*`` take w(V t - wheelbase) with wheelbase ``l_1 + l_2`` (or a parameter ``wheelbase``);
-a name ending in ``_dot`` takes the time derivative.  Other inputs are zero.
+a name ending in ``_dot`` takes the time derivative.  Other inputs are zero.  Corner names
+``road_<f|r><l|r>`` (the full car's ``road_fl`` ... ``road_rr``) also say the side: the right
+wheels run the road's right track (:func:`~halfcar_opt.engine.tracks.track_of`: a second,
+coherent profile for ISO 8608 roads, the same profile for the others) a track width away
+(parameter ``track_width`` or ``b``, default values).  A time-based profile (a CSV of ``t, w``)
+is the height under the front wheel at time t whatever the speed.
 """
 
 from __future__ import annotations
 
+import re
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -17,6 +23,7 @@ import numpy as np
 
 from halfcar_opt.engine.model import Model
 from halfcar_opt.engine.roads import Road
+from halfcar_opt.engine.tracks import track_of
 from halfcar_opt.errors import UserError
 
 
@@ -52,14 +59,24 @@ def wheelbase(model: Model, p: Any) -> Any:
     return 0
 
 
-def _road_role(name: str) -> tuple[str, bool] | None:
-    """('front'|'rear', is_rate) for a road input name, None for other inputs."""
+def track_width(model: Model, p: Any) -> float | None:
+    """Distance between the left and right wheels [m] (parameter ``track_width`` or ``b``), else None."""
+    for name in ("track_width", "b"):
+        if name in model.param_names:
+            return float(p[model.param_names.index(name)])
+    return None
+
+
+def _road_role(name: str) -> tuple[str, bool, str] | None:
+    """('front'|'rear', is_rate, 'left'|'right'|'') for a road input name, None for other inputs."""
     rate = name.endswith("_dot")
     base = name[:-4] if rate else name
+    corner = re.fullmatch(r"road_([fr])([lr])", base)
+    side = ("left" if corner.group(2) == "l" else "right") if corner else ""
     if base == "road" or base.startswith("road_f"):
-        return "front", rate
+        return "front", rate, side
     if base.startswith("road_r"):
-        return "rear", rate
+        return "rear", rate, side
     return None
 
 
@@ -73,6 +90,15 @@ class RoadExcitation(Excitation):
         if not any(self.roles):
             raise UserError(f"model '{model.name}' has no road input (inputs: {model.inputs}); "
                             "give a recording of its inputs instead")
+        width = track_width(model, model.param_defaults)
+        sides = {role[2] for role in self.roles if role is not None and role[2]}
+        if "right" in sides and width is None and getattr(road, "track_width", None) is None \
+                and road is not track_of(road, "right", 1.0):
+            raise UserError(f"model '{model.name}' has right wheels but no parameter track_width "
+                            "or b: give the track width in the road text, e.g. iso8608:C:track=1.5")
+        self.tracks = {side: track_of(road, side, width or 0.0) for side in sides | {"left"}}
+        self.tracks[""] = road
+        self.time_based = bool(getattr(road, "time_based", False))
 
     def _signal(self, t: Any, speed: Any, p: Any, lib: Any) -> list:
         out = []
@@ -80,9 +106,13 @@ class RoadExcitation(Excitation):
             if role is None:
                 out.append(0 * t)
                 continue
-            where, rate = role
+            where, rate, side = role
+            road = self.tracks[side]
             x = speed * t - (wheelbase(self.model, p) if where == "rear" else 0)
-            out.append(speed * self.road.slope(x, lib) if rate else self.road.height(x, lib))
+            if self.time_based:  # the profile is w(t) under the front wheel: d/dt needs no V
+                out.append(road.slope(x / speed, lib) if rate else road.height(x / speed, lib))
+            else:
+                out.append(speed * road.slope(x, lib) if rate else road.height(x, lib))
         return out
 
     def values(self, t: np.ndarray, speed: float, p: np.ndarray) -> np.ndarray:

@@ -31,6 +31,8 @@ ISO_CLASS_GD = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
 ISO_BAND = (0.011, 2.83)
 #: Default number of harmonics in the ISO 8608 superposition (log-spaced over ISO_BAND).
 ISO_COMPONENTS = 200
+#: Default fade-in length of an ISO 8608 road [m]: flat up to x = 0, full roughness from here on.
+ISO_FADE_IN = 10.0
 
 
 class Road(ABC):
@@ -86,31 +88,64 @@ class BumpRoad(Road):
 
 
 class HarmonicRoad(Road):
-    """A finite sum of sinusoids ``w = sum_i A_i sin(2 pi n_i x + phi_i)`` (n_i in cycles/m)."""
+    """A finite sum of sinusoids ``w = sum_i A_i sin(2 pi n_i x + phi_i)`` (n_i in cycles/m).
+
+    With a fade-in length L > 0 [m] the sum is multiplied by ``h(x) = (1 - cos(pi s)) / 2``,
+    ``s = clip(x / L, 0, 1)``: the road is flat (0) up to x = 0, rises smoothly (h and dh/dx
+    continuous) over 0..L, and is the plain sum from L on.  Every wheel then starts on w = 0
+    (the rear one is at x = -wheelbase at t = 0), so the static equilibrium start has no step.
+    """
+
+    name = "harmonic"
+    description = "sum of sinusoids"
 
     def __init__(self, amplitudes: Sequence[float], frequencies: Sequence[float],
-                 phases: Sequence[float]) -> None:
-        """amplitudes A_i [m], spatial frequencies n_i [cycles/m], phases phi_i [rad]."""
+                 phases: Sequence[float], fade_in: float = 0.0) -> None:
+        """amplitudes A_i [m], spatial frequencies n_i [cycles/m], phases phi_i [rad], fade-in [m]."""
         self.amplitudes = numpy.asarray(amplitudes, dtype=float)
         self.frequencies = numpy.asarray(frequencies, dtype=float)
         self.phases = numpy.asarray(phases, dtype=float)
+        if not (math.isfinite(fade_in) and fade_in >= 0):
+            raise UserError(f"road fade-in length must be a finite number >= 0 m, got {fade_in!r}")
+        self.fade_in = float(fade_in)
 
     def _terms(self):
         return zip(self.amplitudes.tolist(), (2.0 * math.pi * self.frequencies).tolist(),
                    self.phases.tolist(), strict=True)
 
-    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+    def _sum(self, x: Any, lib: ModuleType) -> Any:
         # One term at a time: works for casadi scalars and keeps numpy memory at O(len(x)).
         total = 0.0
         for amp, k, phi in self._terms():
             total = total + amp * lib.sin(k * x + phi)
         return total
 
-    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+    def _sum_slope(self, x: Any, lib: ModuleType) -> Any:
         total = 0.0
         for amp, k, phi in self._terms():
             total = total + amp * k * lib.cos(k * x + phi)
         return total
+
+    def _ramp(self, x: Any, lib: ModuleType) -> tuple[Any, Any]:
+        """h(x) and dh/dx of the fade-in."""
+        s = lib.fmin(lib.fmax(x / self.fade_in, 0.0), 1.0)
+        return 0.5 * (1.0 - lib.cos(math.pi * s)), 0.5 * math.pi / self.fade_in * lib.sin(math.pi * s)
+
+    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+        if not self.fade_in:
+            return self._sum(x, lib)
+        return self._ramp(x, lib)[0] * self._sum(x, lib)
+
+    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+        if not self.fade_in:
+            return self._sum_slope(x, lib)
+        h, dh = self._ramp(x, lib)
+        return h * self._sum_slope(x, lib) + dh * self._sum(x, lib)
+
+    def describe(self) -> dict[str, Any]:
+        return {"road": self.name, "amplitudes_m": self.amplitudes.tolist(),
+                "spatial_frequencies_cycles_per_m": self.frequencies.tolist(),
+                "phases_rad": self.phases.tolist(), "fade_in_m": self.fade_in}
 
 
 class SineRoad(HarmonicRoad):
@@ -143,8 +178,10 @@ class ISO8608Road(HarmonicRoad):
     name = "iso8608"
 
     def __init__(self, road_class: str = "C", seed: int = 0, *, band: tuple[float, float] = ISO_BAND,
-                 components: int = ISO_COMPONENTS) -> None:
-        """road_class 'A'..'H'; seed for the phases; band [cycles/m]; number of components."""
+                 components: int = ISO_COMPONENTS, fade_in: float = ISO_FADE_IN,
+                 track_width: float | None = None) -> None:
+        """road_class 'A'..'H'; seed for the phases; band [cycles/m]; number of components;
+        fade-in length [m] (0: none); track width [m] of the second track (None: the vehicle's)."""
         letter = str(road_class).strip().upper()
         if letter not in ISO_CLASS_GD:
             raise UserError(f"road 'iso8608:{road_class}': class must be one letter A..H, "
@@ -162,9 +199,13 @@ class ISO8608Road(HarmonicRoad):
         centres = numpy.sqrt(edges[:-1] * edges[1:])
         variance = self.gd_n0 * ISO_N0**2 * (1.0 / edges[:-1] - 1.0 / edges[1:])
         phases = numpy.random.default_rng(self.seed).uniform(0.0, 2.0 * math.pi, centres.size)
-        super().__init__(numpy.sqrt(2.0 * variance), centres, phases)
+        super().__init__(numpy.sqrt(2.0 * variance), centres, phases, fade_in)
+        if track_width is not None and not (math.isfinite(track_width) and track_width > 0):
+            raise UserError(f"road 'iso8608:{letter}': track width must be > 0 m, got {track_width!r}")
+        self.track_width = track_width
         self.description = (f"ISO 8608 class {letter} random road, Gd(n0) = {self.gd_n0:.4g} m^3, "
-                            f"{centres.size} harmonics over {n_min}..{n_max} cycles/m, seed {seed}")
+                            f"{centres.size} harmonics over {n_min}..{n_max} cycles/m, seed {seed}"
+                            + (f", faded in over {self.fade_in:g} m" if self.fade_in else ""))
 
     def psd(self, n: Any) -> numpy.ndarray:
         """Target one-sided displacement PSD Gd(n) [m^3] at spatial frequency n [cycles/m]."""
@@ -178,11 +219,17 @@ class ISO8608Road(HarmonicRoad):
         return {"road": f"{self.name}:{self.road_class}", "gd_n0_m3": self.gd_n0,
                 "n0_cycles_per_m": ISO_N0, "band_cycles_per_m": list(self.band),
                 "components": int(self.frequencies.size), "seed": self.seed,
-                "rms_m": math.sqrt(self.variance())}
+                "rms_m": math.sqrt(self.variance()), "fade_in_m": self.fade_in,
+                "track_width_m": self.track_width}
 
 
 class CsvRoad(Road):
     """A measured road from a CSV with columns ``x`` [m] (strictly increasing) and ``w`` [m].
+
+    Or a time-based profile: columns ``t`` [s] and ``w`` [m], the height under the front wheel
+    against time whatever the speed (a rig's actuator record); ``time_based`` is then True, the
+    "distance" and "slope" of the methods below are time [s] and dw/dt [m/s], and the rear
+    wheel sees the profile a wheelbase / speed later.
 
     Linear interpolation between samples; outside the x range the end heights are held (slope 0).
     At a sample point the slope is that of the segment to its right.
@@ -206,17 +253,22 @@ class CsvRoad(Road):
         except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
             raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
         frame.columns = [str(c).strip() for c in frame.columns]
-        missing = [c for c in ("x", "w") if c not in frame.columns]
+        self.time_based = "x" not in frame.columns and "t" in frame.columns
+        along = "t" if self.time_based else "x"
+        missing = [c for c in (along, "w") if c not in frame.columns]
         if missing:
             raise UserError(f"road file '{self.path}': missing column(s) {missing}; expected a header "
-                            f"with 'x' [m] and 'w' [m], found {list(frame.columns)}")
+                            f"with 'x' [m] (or 't' [s], a time-based profile) and 'w' [m], found "
+                            f"{list(frame.columns)}")
         columns = {}
+        frame = frame.rename(columns={along: "x"})
         for col in ("x", "w"):
             values = pandas.to_numeric(frame[col], errors="coerce").to_numpy(dtype=float)
             bad = numpy.flatnonzero(~numpy.isfinite(values))
             if bad.size:
                 line = int(bad[0]) + 2  # header is line 1
-                raise UserError(f"road file '{self.path}': line {line}, column '{col}': value "
+                raise UserError(f"road file '{self.path}': line {line}, column "
+                                f"'{along if col == 'x' else col}': value "
                                 f"{frame[col].iloc[bad[0]]!r} is not a finite number")
             columns[col] = values
         x, w = columns["x"], columns["w"]
@@ -225,8 +277,9 @@ class CsvRoad(Road):
         step = numpy.diff(x)
         if numpy.any(step <= 0):
             i = int(numpy.flatnonzero(step <= 0)[0]) + 1
-            raise UserError(f"road file '{self.path}': line {i + 2}, column 'x': distance {x[i]} "
-                            f"does not increase (previous {x[i - 1]}); 'x' must be strictly increasing")
+            raise UserError(f"road file '{self.path}': line {i + 2}, column '{along}': {x[i]} "
+                            f"does not increase (previous {x[i - 1]}); '{along}' must be strictly "
+                            "increasing")
         self.x, self.w = x, w
         self._slope_knots = numpy.append(numpy.diff(w) / step, 0.0)
         sym = casadi.MX.sym("x")
@@ -235,8 +288,9 @@ class CsvRoad(Road):
         self._cas_height = casadi.Function("road_csv_w", [sym], [interp(clamped)])
         self._cas_slope = casadi.Function("road_csv_dw", [sym],
                                           [casadi.jacobian(interp(clamped), sym)])
+        unit = "s (time-based)" if self.time_based else "m"
         self.description = (f"measured road from {self.path.name}: {x.size} samples, "
-                            f"x = {x[0]}..{x[-1]} m, linear interpolation, ends held")
+                            f"{along} = {x[0]}..{x[-1]} {unit}, linear interpolation, ends held")
 
     def height(self, x: Any, lib: ModuleType = numpy) -> Any:
         if lib is numpy:
@@ -252,9 +306,27 @@ class CsvRoad(Road):
         return self._cas_slope(x)
 
     def describe(self) -> dict[str, Any]:
+        key = "t_range_s" if self.time_based else "x_range_m"
         return {"road": self.name, "path": str(self.path), "samples": int(self.x.size),
-                "x_range_m": [float(self.x[0]), float(self.x[-1])],
+                key: [float(self.x[0]), float(self.x[-1])], "time_based": self.time_based,
                 "interpolation": "linear", "outside_range": "hold end values"}
+
+
+def _iso_options(spec: str, options: Sequence[str]) -> dict[str, float]:
+    """``fade=M`` and ``track=M`` of an ISO road text (metres)."""
+    names = {"fade": "fade_in", "track": "track_width"}
+    out: dict[str, float] = {}
+    for item in options:
+        key, eq, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if key.strip() not in names or not eq or not math.isfinite(number):
+            raise UserError(f"road '{spec}': option '{item}' is not fade=METRES or track=METRES "
+                            "(e.g. iso8608:C:fade=20:track=1.5)")
+        out[names[key.strip()]] = number
+    return out
 
 
 def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndarray:
@@ -281,7 +353,11 @@ def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndar
 def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
                bump_position: float = 5.0, phases: str | Sequence[float] | None = None,
                seed: int = 0) -> Road:
-    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>" | <path to CSV>``.
+    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>[:fade=M][:track=M]" | <path to CSV>``.
+
+    ISO roads fade in over ``fade`` m (default :data:`ISO_FADE_IN`, 0: none) and give a second,
+    coherent track ``track`` m to the side (default: the vehicle's track width) to vehicles
+    with left and right wheels (:mod:`halfcar_opt.engine.tracks`).
 
     bump_* in metres; phases for "sine": None (zeros), "random" (seeded uniform [0, 2 pi)) or five
     numbers [rad]; seed drives random sine phases and the ISO 8608 phases.
@@ -293,11 +369,12 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
     if key == "sine":
         return SineRoad(_parse_phases(phases, seed))
     if key.startswith("iso8608"):
-        _, _, letter = spec.partition(":")
+        _, _, rest = spec.partition(":")
+        letter, *options = rest.split(":")
         if not letter:
             raise UserError(f"road '{spec}': give the ISO 8608 class as 'iso8608:<A..H>', "
                             "for example 'iso8608:C'")
-        return ISO8608Road(letter, seed)
+        return ISO8608Road(letter, seed, **_iso_options(spec, options))
     path = Path(spec)
     if path.is_file():
         return CsvRoad(path)
