@@ -99,7 +99,8 @@ def test_paper_study_end_to_end(tmp_path: Path):
     proc = _run(["paper", "--out", str(tmp_path)])
     assert proc.returncode == 0, proc.stderr
     report = (tmp_path / "report.md").read_text()
-    for name in ("damper_laws.png", "bump_time_histories.png", "irregular_time_histories.png",
+    for name in ("road_profiles.png", "damper_laws.png", "bump_time_histories.png",
+                 "irregular_time_histories.png",
                  "rms_vs_speed.png", "psd_body_acc.png", "rms_vs_speed.csv", "bump_summary.csv"):
         assert (tmp_path / name).exists(), name
     assert "12.5 m/s" in report and "assumption" in report

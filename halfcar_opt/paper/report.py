@@ -25,6 +25,7 @@ from halfcar_opt.paper.study import (
 )
 from halfcar_opt.plots.damper import plot_laws
 from halfcar_opt.plots.figures import save_figure
+from halfcar_opt.plots.road import plot_roads
 
 STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "--"}}
 LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}
@@ -54,7 +55,10 @@ def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], 
 
 def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
     """Every PNG of the study into ``out``."""
-    figs = {"damper_laws": plot_laws(list(study.laws.values()), out / "damper_laws.png", v_max=1.0)}
+    figs = {"damper_laws": plot_laws(list(study.laws.values()), out / "damper_laws.png", v_max=1.0),
+            # the seed's Fig. 4: both road profiles against distance
+            "roads": plot_roads([study.bump_road, study.sine_road], out / "road_profiles.png",
+                                x_max=20.0)}
     bump_ch = [("body_acc", "body acc [m/s²]"), ("body_disp", "body disp [m]"),
                ("damper_force_front", "front damper force [N]")]
     figs["bump"] = _time_grid_figure(study, study.bump, BUMP_SPEEDS, bump_ch,
@@ -207,6 +211,9 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "",
         "## Irregular road (Eq. 9) and RMS against speed",
         "",
+        "Both road profiles against distance, as the seed's Fig. 4: `road_profiles.png` (bump of Eq. 8, "
+        "irregular sinusoid of Eq. 9 with φ_i = 0, 0-20 m).",
+        "",
         f"Runs of {IRREGULAR_DURATION:g} s from rest under the road heights at t = 0; RMS over "
         f"t ≥ {RMS_WINDOW_START:g} s (the start-up transient excluded). Sweep: {len(SWEEP_SPEEDS)} speeds from {SWEEP_SPEEDS[0]:g} to {SWEEP_SPEEDS[-1]:g} m/s, "
         f"compiled RK4 at 1 ms; its RMS body acceleration at {CHECK_SPEED:g} m/s differs from CVODES (rtol 1e-8) by "
@@ -249,7 +256,7 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "",
         "## Files",
         "",
-        "`damper_laws.png`, `bump_time_histories.png`, `irregular_time_histories.png`, `rms_vs_speed.png`, "
+        "`road_profiles.png` (Fig. 4), `damper_laws.png`, `bump_time_histories.png`, `irregular_time_histories.png`, `rms_vs_speed.png`, "
         "`psd_body_acc.png`, `bump_summary.csv`, `irregular_summary.csv`, `rms_vs_speed.csv`.",
         "",
     ]
