@@ -135,6 +135,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--json", metavar="FILE", help="objectives, coefficients, scenarios")
     d.set_defaults(func=run_damper)
 
+    s = sub.add_parser("suspension", help="springs and dampers together: comfort against road holding",
+                       description="Spring parameters and a linear damper minimising comfort J "
+                       "subject to road holding and travel limits over scenarios (IPOPT, exact "
+                       "gradients through the RK4 rollouts), and the comfort / road holding "
+                       "Pareto front.")
+    add_spec_options(s)
+    s.add_argument("--scenarios", action="append", metavar="ROAD@SPEED,...",
+                   help="e.g. iso8608:C@20,iso8608:B@30 [default iso8608:C@20]")
+    s.add_argument("--design", default=None, metavar="NAME,...",
+                   help="spec parameters to design and c (linear damper on every damper port) "
+                   "[default k,c]")
+    s.add_argument("--holding", type=float, default=None, metavar="FRACTION",
+                   help="one design: RMS dynamic tyre load <= FRACTION x static load [default: "
+                   "the front only]")
+    s.add_argument("--travel", default="peak:0.075", metavar="rms|peak:M",
+                   help="suspension travel limit from equilibrium [default peak:0.075]")
+    s.add_argument("--sag", type=float, default=0.25, metavar="M",
+                   help="static deflection limit of every defl channel [default 0.25 m, ~1 Hz]")
+    s.add_argument("--front", type=int, default=7, metavar="N", help="Pareto points [default 7]")
+    s.add_argument("--weighting", choices=("plain", "wk"), default="plain",
+                   help="comfort: plain RMS or ISO 2631-1 Wk-weighted [default plain]")
+    s.add_argument("--comfort", default=None, metavar="NAME[:W],...",
+                   help="comfort channels and weights [default body_acc]")
+    s.add_argument("--dt", type=float, default=None, metavar="S", help="RK4 step [default 0.005 s]")
+    s.add_argument("--duration", type=float, default=None, metavar="S", help="[default 8 s]")
+    o = s.add_argument_group("output")
+    o.add_argument("--table", metavar="FILE.csv", help="the front, one row per point")
+    o.add_argument("--plot", metavar="FILE.png", help="comfort against road holding")
+    o.add_argument("--json", metavar="FILE", help="default, design, front, simulation checks")
+    s.set_defaults(func=run_suspension)
+
 
 def _passive_runs(model: Any, p: Any, sc: Any, ch: Any) -> dict[str, Any]:
     from halfcar_opt.engine.dampers import load_law
@@ -358,3 +389,73 @@ def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[
     holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
         <= min(total["paper"], total["best_linear"])
     return {"per_scenario": per, "total": total, "holds": bool(holds)}
+
+
+def run_suspension(args: argparse.Namespace) -> int:
+    """Run ``optimize suspension``."""
+    import time
+
+    import pandas as pd
+
+    from halfcar_opt.errors import UserError
+    from halfcar_opt.optimize.report import markdown_table, plot_suspension_front, write_json
+    from halfcar_opt.optimize.ride_problem import RideSpec, parse_scenarios
+    from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem, dominates
+
+    t0 = time.perf_counter()
+    model, p = spec_model(args)
+    kind, _, limit = args.travel.partition(":")
+    try:
+        travel = float(limit)
+    except ValueError:
+        raise UserError(f"--travel {args.travel!r}: expected rms:M or peak:M (metres)") from None
+    limits = SuspensionLimits(args.holding, travel, kind, args.sag)
+    ride = RideSpec(weighting=args.weighting, comfort=_comfort(args.comfort))
+    design = [n.strip() for n in (args.design or "k,c").split(",") if n.strip()]
+    scenarios = parse_scenarios(model, p, args.scenarios or ["iso8608:C@20"], grid_step(args),
+                                args.duration)
+    prob = SuspensionProblem(model, p, scenarios, ride, design, limits)
+    default = prob.default()
+    single = prob.best_comfort(args.holding) if args.holding is not None else None
+    front = prob.front(args.front)
+    rows = []
+    for d in [*front, *([single] if single else [])]:
+        sim = prob.simulate(d)
+        d.extra["simulated"] = sim
+        d.extra["dominates_default"] = dominates(d, default)
+    for d in front:
+        rows.append({"holding_limit": d.extra["holding_limit"], "comfort": d.comfort,
+                     "holding": d.holding, "travel": d.travel, "sag": d.extra["simulated"]["sag"],
+                     **{f"design_{n}": v for n, v in d.values.items()}, "status": d.status,
+                     "dominates_default": d.extra["dominates_default"]})
+    table = pd.DataFrame(rows)
+    elapsed = time.perf_counter() - t0
+    print(f"optimize suspension: {model.name}, design {', '.join(design)}, "
+          f"{len(scenarios)} scenarios, travel {kind} <= {travel:g} m, sag <= {args.sag:g} m, "
+          f"{elapsed:.1f} s in all")
+    print(f"  default ({', '.join(f'{n}={v:.5g}' for n, v in default.values.items())}): "
+          f"J = {default.comfort:.5g}, road holding {default.holding:.4g}, travel {default.travel:.4g} m")
+    if single:
+        print(f"  design for road holding <= {args.holding:g}: "
+              + ", ".join(f"{n}={v:.5g}" for n, v in single.values.items())
+              + f": J = {single.comfort:.5g}, road holding {single.holding:.4g} ({single.status})")
+    print(markdown_table(list(table.columns), table.to_numpy().tolist()))
+    print(f"  {int(table['dominates_default'].sum())} of {len(table)} front points dominate the default")
+    if args.table:
+        table.to_csv(args.table, index=False)
+    if args.plot:
+        plot_suspension_front(table, {"comfort": default.comfort, "holding": default.holding},
+                              args.plot, f"{model.name}: comfort against road holding, "
+                              f"{', '.join(s.label for s in scenarios)} m/s")
+    if args.json:
+        def entry(d: Any) -> dict[str, Any]:
+            return {"values": d.values, "comfort": d.comfort, "holding": d.holding,
+                    "travel": d.travel, "status": d.status, **d.extra}
+
+        write_json(args.json, {
+            "model": model.name, "design": design, "scenarios": [s.describe() for s in scenarios],
+            "limits": {"holding": args.holding, "travel": travel, "travel_kind": kind,
+                       "sag": args.sag}, "ride": ride.describe(), "integrator": "rk4",
+            "default": entry(default), "single": entry(single) if single else None,
+            "front": [entry(d) for d in front], "elapsed_s": elapsed})
+    return 0

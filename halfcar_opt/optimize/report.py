@@ -165,3 +165,23 @@ def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[s
     fig.suptitle(title)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], path: str | Path,
+                          title: str) -> None:
+    """Comfort [m/s^2] against road holding [-]: the Pareto front and the default design."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.8))
+    ax.plot(front["holding"], front["comfort"], "o-", label="Pareto front (optimal springs and dampers)")
+    design = [c for c in front.columns if c.startswith("design_")]
+    for _, row in front.iterrows():
+        text = ", ".join(f"{c.removeprefix('design_')}={row[c]:.4g}" for c in design)
+        ax.annotate(text, (row["holding"], row["comfort"]), fontsize=7, xytext=(4, 4),
+                    textcoords="offset points")
+    ax.plot([default["holding"]], [default["comfort"]], "r*", ms=12, label="spec default")
+    ax.set_xlabel("road holding: RMS dynamic tyre load / static load [-]")
+    ax.set_ylabel("comfort J [m/s^2]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    _save(fig, path)

@@ -1,0 +1,295 @@
+"""Springs and dampers together: the ride trade-off (``optimize suspension``).
+
+Design variables: spec parameters (springs by default, ``k``; any parameter of the spec may be
+named) and the coefficient ``c`` [N s/m] of a linear damper on every damper port.  For each
+scenario the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation,
+what ``simulate --integrator rk4`` runs) is built with the parameters symbolic: the start state
+is the static equilibrium of the designed parameters (the spec's closed form, or a CasADi
+Newton rootfinder, both differentiable), the output offsets and static tyre loads follow it.
+
+- comfort: ``J = sum over scenarios of sqrt(J^2)`` of :class:`RideChannels` (RMS body
+  acceleration, or ISO 2631-1 Wk-weighted, or named channels) [m/s^2];
+- road holding: per scenario and tyre, ``RMS(dynamic tyre force) / static load`` [-]; the
+  constraint is every one ``<= holding``;
+- travel: per scenario and ``defl*`` channel, RMS [m] ``<= travel`` (``travel_kind="rms"``), or
+  the peak |defl| [m] ``<= travel`` (``"peak"``, as one Kreisselmeier-Steinhauser aggregate,
+  which bounds the maximum from above).
+- static sag: the static deflection of each ``defl*`` channel (compression from the springs'
+  free length at equilibrium) ``<= sag`` [m]: travel is measured from equilibrium, so without it
+  the softest spring would win however far the car sank (ride frequency ~ sqrt(g / sag) / 2 pi:
+  0.25 m is 1.0 Hz).
+
+Exact gradients by CasADi's algorithmic differentiation through the ``mapaccum`` rollouts; IPOPT.
+The Pareto front comfort against road holding is the epsilon-constraint method: minimise J subject
+to road holding ``<= eps`` for ``eps`` between the least road holding reachable within the travel
+limit and the road holding of the comfort optimum.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.engine.dampers import LinearDamper, load_law
+from halfcar_opt.engine.model import Model
+from halfcar_opt.errors import UserError
+from halfcar_opt.optimize.damper import ks_max
+from halfcar_opt.optimize.law_families import LinearFamily
+from halfcar_opt.optimize.ride_problem import (
+    LawRollout,
+    RideChannels,
+    RideSpec,
+    Scenario,
+    law_step,
+    scenario_data,
+    simulate_law,
+)
+
+TRAVEL_KINDS = ("rms", "peak")
+#: Bounds of the damper coefficient c [N s/m] when the spec gives none.
+C_BOUNDS = (100.0, 20000.0)
+#: Relative margin the NLP keeps inside every limit, so a design re-simulated meets it exactly.
+MARGIN = 1e-6
+IPOPT_OPTIONS = {"print_level": 0, "tol": 1e-9, "acceptable_tol": 1e-7, "max_iter": 300, "sb": "yes"}
+
+
+@dataclass(frozen=True)
+class SuspensionLimits:
+    """Road holding limit [-] (None: free), travel limit [m] of kind ``rms`` or ``peak``."""
+
+    holding: float | None = None
+    travel: float = 0.075
+    travel_kind: str = "peak"
+    sag: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.travel_kind not in TRAVEL_KINDS:
+            raise UserError(f"--travel: kind must be rms or peak, got {self.travel_kind!r}")
+        if not (math.isfinite(self.travel) and self.travel > 0):
+            raise UserError(f"--travel: the limit must be a finite number > 0 m, got {self.travel}")
+        if not (math.isfinite(self.sag) and self.sag > 0):
+            raise UserError(f"--sag must be a finite number > 0 m, got {self.sag}")
+        if self.holding is not None and not (math.isfinite(self.holding) and self.holding > 0):
+            raise UserError(f"--holding must be a finite number > 0 (a fraction of the static "
+                            f"load), got {self.holding}")
+
+
+@dataclass
+class Design:
+    """One design: the parameter values, and its numbers by the NLP's rollout."""
+
+    values: dict[str, float]
+    comfort: float
+    holding: float
+    travel: float
+    status: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def symbolic_equilibrium(model: Model, p: Any) -> Any:
+    """Static equilibrium q*(p) as a CasADi expression (closed form, else a Newton rootfinder)."""
+    closed = model.module.equilibrium(p, ca)
+    if closed is not None:
+        return ca.vertcat(*closed)
+    q, ps = ca.MX.sym("q", model.nq), ca.MX.sym("p", model.np)
+    x = ca.vertcat(q, ca.MX.zeros(model.nq))
+    acc = model.casadi["rhs"](x, ca.MX.zeros(model.nu), ca.MX.zeros(model.nf), ps)[model.nq:]
+    root = ca.rootfinder("static_equilibrium", "newton", {"x": q, "p": ps, "g": acc})
+    return root(model.equilibrium(model.param_defaults), p)
+
+
+class SuspensionProblem:
+    """Comfort, road holding and travel of (spring parameters, c) over scenarios, built once."""
+
+    def __init__(self, model: Model, p: np.ndarray, scenarios: Sequence[Scenario], ride: RideSpec,
+                 design: Sequence[str], limits: SuspensionLimits):
+        if not scenarios:
+            raise UserError("no scenarios: give at least one road@speed")
+        design = list(design)
+        unknown = [n for n in design if n != "c" and n not in model.param_names]
+        if unknown or not design or len(set(design)) != len(design):
+            raise UserError(f"--design {','.join(design)}: expected distinct names among c (the "
+                            f"linear damper) and the parameters of '{model.name}' "
+                            f"({', '.join(model.param_names)})")
+        if "c" in design and "damper" not in model.port_types:
+            raise UserError(f"--design c: model '{model.name}' has no damper port")
+        self.model, self.p, self.scenarios, self.ride, self.limits = model, p, list(scenarios), ride, limits
+        self.design = design
+        self.ch = RideChannels(model, p, ride)
+        if limits.holding is not None and not self.ch.tyre:
+            raise UserError(f"--holding: model '{model.name}' has no tyre_force* output")
+        self.c0 = load_law("linear").c
+        self.start = np.array([self.c0 if n == "c" else p[model.index("params", n)] for n in design])
+        self.lower, self.upper = self._bounds()
+        self.z = ca.MX.sym("z", len(design))  # scaled: value = z * start
+        value = self.z * ca.DM(self.start)
+        self._build(value)
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = [], []
+        for n in self.design:
+            if n == "c":
+                b = C_BOUNDS
+            else:
+                b = self.model.param_bounds[self.model.index("params", n)]
+                if b is None:
+                    raise UserError(f"--design {n}: the spec gives no bounds for {n}; add "
+                                    f"bounds = [lo, hi] to it in {self.model.spec_path.name}")
+            lo.append(b[0])
+            hi.append(b[1])
+        return np.array(lo, dtype=float), np.array(hi, dtype=float)
+
+    def _build(self, value: Any) -> None:
+        m, ch = self.model, self.ch
+        p = ca.MX(ca.DM(self.p))
+        for j, n in enumerate(self.design):
+            if n != "c":
+                p[m.index("params", n)] = value[j]
+        theta = value[self.design.index("c")] if "c" in self.design else ca.MX(self.c0)
+        x0 = ca.vertcat(symbolic_equilibrium(m, p), ca.MX.zeros(m.nq))
+        y0 = m.casadi["outputs"](x0, ca.MX.zeros(m.nu), ca.MX.zeros(m.nf), p)
+        offset = y0 * ca.DM(m.from_equilibrium.astype(float))
+        loads = ca.vertcat(*[ca.fabs(offset[i]) for i in ch.tyre])
+        step = law_step(m, LinearFamily())
+        rollouts: dict[int, LawRollout] = {}
+        comfort, holding, travel = [], [], []
+        for sc in self.scenarios:
+            d = scenario_data(m, self.p, sc)
+            n = sc.n_steps
+            ro = rollouts.setdefault(n, LawRollout(m, LinearFamily(), n, step))
+            X, _ = ro.accum(x0, d.U0, d.Um, d.U1, theta, p, d.h)
+            Y, _ = ro.out_map(ca.horzcat(x0, X), d.U, theta, p)
+            Y = Y - ca.repmat(offset, 1, n + 1)
+            comfort.append(ca.sqrt(ch.objective_sq(Y, 1.0 / sc.dt)))
+            holding += [ca.sqrt(ca.sumsqr(Y[i, :]) / (n + 1)) / loads[j] for j, i in enumerate(ch.tyre)]
+            if self.limits.travel_kind == "rms":
+                travel += [ca.sqrt(ca.sumsqr(Y[i, :]) / (n + 1)) for i in ch.travel]
+            else:
+                travel += [ca.vec(Y[i, :]) for i in ch.travel]
+        self.J = ca.sum1(ca.vertcat(*comfort))
+        self.holding_rows = ca.vertcat(*holding) if holding else ca.MX(0, 1)
+        if self.limits.travel_kind == "rms":
+            rows = ca.vertcat(*travel) / self.limits.travel if travel else ca.MX(0, 1)
+            self.travel_value = ca.mmax(ca.vertcat(*travel)) if travel else ca.MX(0)
+        else:
+            allv = ca.vertcat(*travel) if travel else ca.MX(0, 1)
+            rows = ks_max(ca.vertcat(allv, -allv) / self.limits.travel) if travel else ca.MX(0, 1)
+            self.travel_value = ca.mmax(ca.fabs(allv)) if travel else ca.MX(0)
+        sag = ca.vertcat(*[offset[i] for i in ch.travel]) / self.limits.sag
+        self.travel_rows = ca.vertcat(rows, sag)  # each <= 1
+        self.evaluate = ca.Function(
+            "suspension_eval", [self.z],
+            [self.J, ca.mmax(self.holding_rows) if holding else ca.MX(0), self.travel_value,
+             self.holding_rows, self.travel_rows, ca.gradient(self.J, self.z)],
+            ["z"], ["J", "holding", "travel", "holding_rows", "travel_rows", "grad"])
+        self._solvers: dict[str, ca.Function] = {}
+
+    # -- solving ---------------------------------------------------------------------------------
+    def _solver(self, goal: str) -> ca.Function:
+        """IPOPT for ``goal`` ``comfort`` (min J s.t. holding <= eps, travel) or ``holding``."""
+        if goal not in self._solvers:
+            eps = ca.MX.sym("eps")
+            if goal == "comfort":
+                f, g = self.J, ca.vertcat(self.holding_rows - eps, self.travel_rows)
+            else:  # least road holding: the sum of the holding rows, within the travel limit
+                f, g = ca.sum1(self.holding_rows), self.travel_rows
+            nlp = {"x": self.z, "p": eps, "f": f, "g": g}
+            self._solvers[goal] = ca.nlpsol(f"suspension_{goal}", "ipopt", nlp,
+                                            {"ipopt": IPOPT_OPTIONS, "print_time": False})
+        return self._solvers[goal]
+
+    def solve(self, goal: str = "comfort", holding: float | None = None,
+              start: np.ndarray | None = None) -> Design:
+        """Optimal design for ``goal`` with road holding <= ``holding`` (None: unconstrained)."""
+        solver = self._solver(goal)
+        n_h = self.holding_rows.numel()
+        n_t = self.travel_rows.numel()
+        if goal == "comfort":
+            ubg = np.concatenate([np.zeros(n_h), np.full(n_t, 1 - MARGIN)])
+        else:
+            ubg = np.full(n_t, 1 - MARGIN)
+        eps = holding * (1 - MARGIN) if holding is not None else 1e6
+        z0 = (start if start is not None else self.start) / self.start
+        t0 = time.perf_counter()
+        sol = solver(x0=z0, p=eps, lbx=self.lower / self.start, ubx=self.upper / self.start,
+                     lbg=-np.inf, ubg=ubg)
+        status = str(solver.stats()["return_status"])
+        z = np.clip(np.array(sol["x"]).ravel(), self.lower / self.start, self.upper / self.start)
+        design = self.design_at(z * self.start, status)
+        design.extra["solve_time_s"] = time.perf_counter() - t0
+        return design
+
+    def design_at(self, values: np.ndarray, status: str = "") -> Design:
+        """Numbers of a design (parameter values in --design order) by the NLP's rollout."""
+        out = self.evaluate(np.asarray(values, dtype=float) / self.start)
+        return Design(dict(zip(self.design, (float(v) for v in values), strict=True)),
+                      float(out[0]), float(out[1]), float(out[2]), status)
+
+    def best_comfort(self, holding: float | None = None) -> Design:
+        """Least J from the default and from a softer start (the problem is not convex)."""
+        soft = np.array([0.5 * v if n == "c" else 0.4 * v for n, v in zip(self.design, self.start,
+                                                                           strict=True)])
+        tries = [self.solve("comfort", holding, start) for start in (None, soft)]
+        ok = [d for d in tries if d.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")]
+        if not ok:
+            raise UserError("IPOPT found no design meeting the limits (statuses "
+                            + ", ".join(d.status for d in tries) + "); relax --travel, --sag or "
+                            "--holding")
+        return min(ok, key=lambda d: d.comfort)
+
+    def default(self) -> Design:
+        """The spec's default springs with the seed's linear damper."""
+        return self.design_at(self.start, "default")
+
+    def front(self, points: int) -> list[Design]:
+        """The comfort / road holding Pareto front (epsilon-constraint), least holding first."""
+        if points < 2:
+            raise UserError(f"--front needs at least 2 points, got {points}")
+        if not self.ch.tyre:
+            raise UserError(f"model '{self.model.name}' has no tyre_force* output: no road holding "
+                            "to trade comfort against")
+        best = self.best_comfort()
+        least = self.solve("holding", start=np.array(list(best.values.values())))
+        lo, hi = least.holding, best.holding
+        if not hi > lo:
+            return [best]
+        out, start = [], np.array(list(least.values.values()))
+        for eps in np.linspace(lo * (1 + 4 * MARGIN), hi, points)[:-1]:
+            d = self.solve("comfort", float(eps), start)
+            d.extra["holding_limit"] = float(eps)
+            out.append(d)
+            start = np.array(list(d.values.values()))
+        best.extra["holding_limit"] = None  # the comfort optimum: road holding free
+        return [*out, best]
+
+    # -- checks -----------------------------------------------------------------------------------
+    def simulate(self, design: Design) -> dict[str, float]:
+        """The design run by the engine's RK4 simulator on every scenario (as ``simulate``)."""
+        m = self.model
+        p = m.params({n: v for n, v in design.values.items() if n != "c"})
+        law = LinearDamper(design.values.get("c", self.c0))
+        ch = RideChannels(m, p, self.ride)
+        comfort, holding, travel = 0.0, 0.0, 0.0
+        sag = max((float(ch.offset[i]) for i in ch.travel), default=0.0)
+        for sc in self.scenarios:
+            run = simulate_law(m, p, law, sc)
+            comfort += ch.objective_numpy(run.Y, 1.0 / sc.dt)
+            for i, s in zip(ch.tyre, ch.static_load, strict=True):
+                holding = max(holding, float(np.sqrt(np.mean(run.Y[i] ** 2)) / s))
+            for i in ch.travel:
+                value = (np.sqrt(np.mean(run.Y[i] ** 2)) if self.limits.travel_kind == "rms"
+                         else np.max(np.abs(run.Y[i])))
+                travel = max(travel, float(value))
+        return {"comfort": comfort, "holding": holding, "travel": travel, "sag": sag}
+
+
+def dominates(a: Design, b: Design) -> bool:
+    """a is no worse than b in comfort and road holding and better in one."""
+    return (a.comfort <= b.comfort and a.holding <= b.holding
+            and (a.comfort < b.comfort or a.holding < b.holding))
