@@ -18,7 +18,13 @@ from halfcar_opt.errors import UserError
 #: [Hz], Q4, upward step f5, f6 [Hz], Q5, Q6. Gain K = 1.
 WK_PARAMS = {"f1": 0.4, "f2": 100.0, "f3": 12.5, "f4": 12.5, "Q4": 0.63,
              "f5": 2.37, "Q5": 0.91, "f6": 3.35, "Q6": 0.91}
+#: ISO 2631-1:1997 Table A.2 (ISO 8041): W_d, horizontal seat and whole-body x/y (a-v transition
+#: at 2 Hz, no upward step).
+WD_PARAMS = {"f1": 0.4, "f2": 100.0, "f3": 2.0, "f4": 2.0, "Q4": 0.63}
+WEIGHTING_PARAMS = {"wk": WK_PARAMS, "wd": WD_PARAMS}
 _Q_BAND = 1.0 / math.sqrt(2.0)
+#: Integration time of the running RMS for MTVV [s] (ISO 2631-1 §6.3.1).
+MTVV_TAU = 1.0
 
 
 def rms(x: Any) -> float:
@@ -82,26 +88,77 @@ def settling_time(t: Any, x: Any, *, t_event: float, band: float | None = None,
     return float(t_cross - t_event)
 
 
-def _wk_analog_sections() -> list[tuple[list[float], list[float]]]:
-    """Wk as (numerator, denominator) polynomials in s, highest power first, one per section."""
-    w = {k: 2.0 * math.pi * v for k, v in WK_PARAMS.items() if k.startswith("f")}
-    p = WK_PARAMS
-    return [
+def _analog_sections(p: dict[str, float]) -> list[tuple[list[float], list[float]]]:
+    """An ISO 2631-1 weighting as (numerator, denominator) polynomials in s, one per section."""
+    w = {k: 2.0 * math.pi * v for k, v in p.items() if k.startswith("f")}
+    sections = [
         ([1.0, 0.0, 0.0], [1.0, w["f1"] / _Q_BAND, w["f1"] ** 2]),             # high pass 0.4 Hz
         ([w["f2"] ** 2], [1.0, w["f2"] / _Q_BAND, w["f2"] ** 2]),              # low pass 100 Hz
         ([w["f4"] ** 2 / w["f3"], w["f4"] ** 2],                               # a-v transition
          [1.0, w["f4"] / p["Q4"], w["f4"] ** 2]),
-        ([1.0, w["f5"] / p["Q5"], w["f5"] ** 2], [1.0, w["f6"] / p["Q6"], w["f6"] ** 2]),  # step
     ]
+    if "f5" in p:  # upward step (Wk)
+        sections.append(([1.0, w["f5"] / p["Q5"], w["f5"] ** 2],
+                         [1.0, w["f6"] / p["Q6"], w["f6"] ** 2]))
+    return sections
+
+
+def _wk_analog_sections() -> list[tuple[list[float], list[float]]]:
+    """Wk as (numerator, denominator) polynomials in s, highest power first, one per section."""
+    return _analog_sections(WK_PARAMS)
+
+
+def weighting_response(f: Any, weighting: str = "wk") -> np.ndarray:
+    """Complex analytic ISO 2631-1 weighting ``wk`` or ``wd`` at frequencies f [Hz]."""
+    if weighting not in WEIGHTING_PARAMS:
+        raise UserError(f"weighting must be one of {', '.join(WEIGHTING_PARAMS)}, got {weighting!r}")
+    s = 2j * np.pi * np.asarray(f, dtype=float)
+    h = np.ones_like(s)
+    for num, den in _analog_sections(WEIGHTING_PARAMS[weighting]):
+        h = h * np.polyval(num, s) / np.polyval(den, s)
+    return h
+
+
+def weighted(t: Any, acc: Any, weighting: str = "wk") -> np.ndarray:
+    """Weighted acceleration [m/s^2] (``wk`` or ``wd``), exact analog weighting on the FFT."""
+    fs = sample_rate(t)
+    a = np.asarray(acc, dtype=float)
+    spectrum = np.fft.rfft(a - np.mean(a))
+    f = np.fft.rfftfreq(a.size, d=1.0 / fs)
+    return np.fft.irfft(spectrum * weighting_response(f, weighting), n=a.size)
+
+
+def vdv(t: Any, a_w: Any) -> float:
+    """Vibration dose value (integral of a_w^4 dt)^(1/4) [m/s^1.75] of a weighted record (ISO 2631-1 §6.3.2)."""
+    dt = 1.0 / sample_rate(t)
+    return float(np.sum(np.asarray(a_w, dtype=float) ** 4) * dt) ** 0.25
+
+
+def mtvv(t: Any, a_w: Any, tau: float = MTVV_TAU) -> float:
+    """Maximum transient vibration value [m/s^2]: the largest running RMS over tau s (§6.3.1)."""
+    fs = sample_rate(t)
+    n = max(1, round(tau * fs))
+    sq = np.asarray(a_w, dtype=float) ** 2
+    if sq.size < n:
+        raise UserError(f"MTVV needs a record of at least {tau:g} s, got {sq.size / fs:.3g} s")
+    window = np.convolve(sq, np.ones(n), mode="valid") / n
+    return float(np.sqrt(np.max(window)))
+
+
+def seat_value(t: Any, floor_acc: Any, seat_acc: Any, weighting: str = "wk",
+               kind: str = "rms") -> float:
+    """SEAT [%]: weighted seat over weighted floor vibration, by RMS or VDV (Griffin)."""
+    if kind not in ("rms", "vdv"):
+        raise UserError(f"SEAT kind must be rms or vdv, got {kind!r}")
+    seat, floor = weighted(t, seat_acc, weighting), weighted(t, floor_acc, weighting)
+    if kind == "rms":
+        return 100.0 * rms(seat) / rms(floor)
+    return 100.0 * vdv(t, seat) / vdv(t, floor)
 
 
 def wk_response(f: Any) -> np.ndarray:
     """Complex analytic Wk(j 2 pi f) at frequencies f [Hz] (ISO 2631-1 Annex A)."""
-    s = 2j * np.pi * np.asarray(f, dtype=float)
-    h = np.ones_like(s)
-    for num, den in _wk_analog_sections():
-        h = h * np.polyval(num, s) / np.polyval(den, s)
-    return h
+    return weighting_response(f, "wk")
 
 
 def wk_gain(f: Any) -> np.ndarray:
@@ -155,11 +212,7 @@ def wk_weighted(t: Any, acc: Any) -> np.ndarray:
     The record is treated as one period (no padding); the mean is removed first (Wk(0) = 0).
     Exact at every frequency up to fs/2, for any fs; the end discontinuity leaks slightly.
     """
-    fs = sample_rate(t)
-    a = np.asarray(acc, dtype=float)
-    spectrum = np.fft.rfft(a - np.mean(a))
-    f = np.fft.rfftfreq(a.size, d=1.0 / fs)
-    return np.fft.irfft(spectrum * wk_response(f), n=a.size)
+    return weighted(t, acc, "wk")
 
 
 def wk_weighted_rms(t: Any, acc: Any) -> float:
