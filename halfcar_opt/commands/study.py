@@ -70,6 +70,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--json", metavar="FILE", help="peak speeds, grid, timings")
     s.set_defaults(func=run_speed)
 
+    fr = sub.add_parser("frequency", help="transmissibility / Bode plots from the linearisation",
+                        description="Frequency response of outputs to one input of any spec, "
+                        "from the linearisation at static equilibrium with the damper laws' "
+                        "slopes at v = 0; optionally checked against time simulation.")
+    add_spec_options(fr)
+    fr.add_argument("--input", default=None, metavar="NAME",
+                    help="input of the spec [default: its first input]")
+    fr.add_argument("--outputs", default=None, metavar="NAME,...",
+                    help="output channels [default: body_acc, body_disp, defl*, tyre_force* "
+                    "where the spec has them]")
+    fr.add_argument("--damper", default="linear", metavar="LAW",
+                    help="damper law on every damper port, linearised at v = 0 [default linear]")
+    fr.add_argument("--freqs", default="0.1:50:400", metavar="A:B:N|LIST",
+                    help="frequencies [Hz]: A:B:N log-spaced, or a list [default 0.1:50:400]")
+    fr.add_argument("--check", default=None, metavar="F,...",
+                    help="also simulate a sinusoidal input at these frequencies [Hz] and compare "
+                    "the steady-state amplitude ratio (RK4, 10 s settling)")
+    o = fr.add_argument_group("output")
+    o.add_argument("--out", metavar="FILE.csv", help="f, then |H| and phase [deg] per output")
+    o.add_argument("--plot", metavar="FILE.png", help="Bode plot")
+    o.add_argument("--json", metavar="FILE", help="peaks, checks")
+    fr.set_defaults(func=run_frequency)
+
 
 def run(args: argparse.Namespace) -> int:
     """Run ``study damping``."""
@@ -165,4 +188,66 @@ def run_speed(args: argparse.Namespace) -> int:
                                "window_start": sweep.window_start, "elapsed_s": elapsed,
                                "peaks": peaks.to_dict(orient="records"),
                                "rows": df.to_dict(orient="records")})
+    return 0
+
+
+def run_frequency(args: argparse.Namespace) -> int:
+    """Run ``study frequency``."""
+    import numpy as np
+    import pandas as pd
+
+    from halfcar_opt.commands.optimize import spec_model
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.frequency import frequency_response, steady_state_ratio
+    from halfcar_opt.errors import UserError
+    from halfcar_opt.optimize.report import markdown_table, plot_bode, write_json
+    from halfcar_opt.optimize.speed_sweep import default_channels
+    from halfcar_opt.optimize.sweep import parse_range
+
+    model, p = spec_model(args)
+    if not model.inputs:
+        raise UserError(f"model '{model.name}' has no inputs")
+    inp = args.input or model.inputs[0]
+    outputs = [c.strip() for c in args.outputs.split(",") if c.strip()] if args.outputs else \
+        [c for c in default_channels(model) if c not in ("pitch_acc", "roll_acc")]
+    values = np.array(parse_range(args.freqs, "--freqs"))
+    if not np.all(values > 0):
+        raise UserError(f"--freqs '{args.freqs}': frequencies must be > 0 Hz")
+    f = np.geomspace(values[0], values[-1], values.size) if ":" in args.freqs else values
+    law = load_law(args.damper)
+    H = frequency_response(model, p, law, inp, outputs, f)
+    units = dict(zip(model.outputs, model.output_units, strict=True))
+    peaks = [[o, float(f[np.argmax(np.abs(h))]), float(np.max(np.abs(h)))]
+             for o, h in zip(outputs, H, strict=True)]
+    print(f"study frequency: {model.name}, {', '.join(outputs)} against {inp}, damper {law.name} "
+          f"(slope at 0: {float(law.slope(0.0)):.5g} N s/m), {f.size} frequencies")
+    print(markdown_table(["output", "peak at [Hz]", "peak |H|"], peaks))
+    checks = []
+    for item in (args.check or "").split(","):
+        if not item.strip():
+            continue
+        try:
+            fk = float(item)
+        except ValueError:
+            raise UserError(f"--check '{item}': expected frequencies in Hz") from None
+        Hk = frequency_response(model, p, law, inp, outputs, np.array([fk]))[:, 0]
+        simulated = steady_state_ratio(model, p, law, inp, outputs, fk)
+        for o, h, sim in zip(outputs, Hk, simulated, strict=True):
+            checks.append({"f_Hz": fk, "output": o, "H": abs(h), "simulated": abs(sim),
+                           "relative_difference": abs(sim - h) / abs(h)})
+    if checks:
+        print(markdown_table(["f [Hz]", "output", "|H| linearisation", "|H| simulation", "rel. diff"],
+                             [list(c.values()) for c in checks]))
+    if args.out:
+        cols = {"f_Hz": f}
+        for o, h in zip(outputs, H, strict=True):
+            cols[f"mag_{o}"] = np.abs(h)
+            cols[f"phase_deg_{o}"] = np.degrees(np.unwrap(np.angle(h)))
+        pd.DataFrame(cols).to_csv(args.out, index=False)
+    if args.plot:
+        plot_bode(f, H, outputs, units, inp, args.plot,
+                  f"{model.name}: frequency response to {inp} (damper {law.name}, linearised)")
+    if args.json:
+        write_json(args.json, {"model": model.name, "input": inp, "outputs": outputs,
+                               "damper": law.name, "peaks": peaks, "checks": checks})
     return 0

@@ -185,3 +185,21 @@ def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], pat
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
     _save(fig, path)
+
+
+def plot_bode(f: np.ndarray, H: np.ndarray, outputs: Sequence[str], units: Mapping[str, str],
+              input_label: str, path: str | Path, title: str) -> None:
+    """Magnitude (log-log) and phase [deg] of each output against one input."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(7.5, 6.5), sharex=True)
+    for name, h in zip(outputs, H, strict=True):
+        axes[0].loglog(f, np.abs(h), label=f"{name} [{units.get(name, '')}] / {input_label}")
+        axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), label=name)
+    axes[0].set_ylabel("|H|")
+    axes[1].set_ylabel("phase [deg]")
+    axes[1].set_xlabel("frequency [Hz]")
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    _save(fig, path)

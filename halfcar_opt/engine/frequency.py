@@ -1,0 +1,128 @@
+"""Frequency response of any output to any input, from the linearisation at static equilibrium.
+
+The spec's linearisation ``x' = A x + B_u u + B_F F``, ``y = C x + D_u u + D_F F`` is closed
+with each damper port's law linearised at v = 0 (its slope, ``F = c_i v_i``, ``v = P_v x + P_uv
+u``), so
+
+    H(s) = C_cl (s I - A_cl)^-1 b + d,   A_cl = A + B_F K P_v,  C_cl = C + D_F K P_v
+
+for the input column b of ``B_u + B_F K P_uv`` (and the same for d).  An input with a rate
+partner ``<name>_dot`` among the spec's inputs (tyre damping) is driven as ``(u, s u)``.
+``H`` of a displacement output against a displacement input is the transmissibility.  A
+nonlinear law (the seed's polynomial) enters with its slope at 0: small-amplitude behaviour.
+
+:class:`SineExcitation` drives one input with a sinusoid for the time-domain check
+(:func:`steady_state_ratio`): the complex amplitude ratio fitted over whole periods after the
+transient.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from halfcar_opt.engine.dampers import DamperLaw
+from halfcar_opt.engine.excitation import Excitation
+from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.system import ClosedLoop
+from halfcar_opt.errors import UserError
+
+
+def _port_gains(model: Model, laws: DamperLaw | Mapping[str, DamperLaw | None] | None) -> np.ndarray:
+    """Linear damping c_i = dF/dv at v = 0 [N s/m] per port (0 for ports without a law)."""
+    loop = ClosedLoop(model, laws)
+    return np.array([float(law.slope(0.0)) if law is not None else 0.0
+                     for law in loop.laws.values()])
+
+
+def closed_loop_matrices(model: Model, p: np.ndarray,
+                         laws: DamperLaw | Mapping[str, DamperLaw | None] | None
+                         ) -> dict[str, np.ndarray]:
+    """A, B, C, D of the model closed with the laws' slopes at v = 0, at static equilibrium."""
+    lin = model.linearize(p)
+    K = np.diag(_port_gains(model, laws)) if model.nf else np.zeros((0, 0))
+    Pv, Puv = lin["P"][1::2], lin["P_u"][1::2]
+    return {"A": lin["A"] + lin["B_F"] @ K @ Pv, "B": lin["B_u"] + lin["B_F"] @ K @ Puv,
+            "C": lin["C"] + lin["D_F"] @ K @ Pv, "D": lin["D_u"] + lin["D_F"] @ K @ Puv}
+
+
+def frequency_response(model: Model, p: np.ndarray, laws: Any, input_name: str,
+                       outputs: Sequence[str], f: np.ndarray) -> np.ndarray:
+    """H (len(outputs), len(f)) complex, output unit per input unit, at frequencies f [Hz]."""
+    if input_name not in model.inputs:
+        raise UserError(f"model '{model.name}' has no input '{input_name}' (inputs: "
+                        f"{', '.join(model.inputs)})")
+    missing = [o for o in outputs if o not in model.outputs]
+    if missing:
+        raise UserError(f"model '{model.name}' has no output(s) {missing} (outputs: "
+                        f"{', '.join(model.outputs)})")
+    f = np.asarray(f, dtype=float)
+    if not np.all(np.isfinite(f) & (f > 0)):
+        raise UserError("frequencies must be finite numbers > 0 Hz")
+    m = closed_loop_matrices(model, p, laws)
+    j = model.index("inputs", input_name)
+    rate = f"{input_name}_dot"
+    jr = model.index("inputs", rate) if rate in model.inputs else None
+    rows = [model.index("outputs", o) for o in outputs]
+    C, D = m["C"][rows], m["D"][rows]
+    out = np.empty((len(rows), f.size), dtype=complex)
+    eye = np.eye(model.nx)
+    for k, fk in enumerate(f):
+        s = 2j * math.pi * fk
+        b = m["B"][:, j] + (s * m["B"][:, jr] if jr is not None else 0)
+        d = D[:, j] + (s * D[:, jr] if jr is not None else 0)
+        out[:, k] = C @ np.linalg.solve(s * eye - m["A"], b) + d
+    return out
+
+
+class SineExcitation(Excitation):
+    """One input ``amplitude sin(2 pi f t)`` (and its ``_dot`` partner the derivative), others 0."""
+
+    def __init__(self, model: Model, input_name: str, frequency: float, amplitude: float):
+        super().__init__(model)
+        self.j = model.index("inputs", input_name)
+        rate = f"{input_name}_dot"
+        self.jr = model.index("inputs", rate) if rate in model.inputs else None
+        self.w, self.a = 2 * math.pi * frequency, amplitude
+
+    def _rows(self, t: Any, lib: Any) -> list:
+        rows = [0 * t for _ in self.model.inputs]
+        rows[self.j] = self.a * lib.sin(self.w * t)
+        if self.jr is not None:
+            rows[self.jr] = self.a * self.w * lib.cos(self.w * t)
+        return rows
+
+    def values(self, t: np.ndarray, speed: float, p: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        return np.stack(self._rows(t, np))
+
+    def casadi(self, t: Any, speed: Any, p: Any) -> Any:
+        return ca.vertcat(*self._rows(t, ca))
+
+
+def steady_state_ratio(model: Model, p: np.ndarray, laws: Any, input_name: str,
+                       outputs: Sequence[str], frequency: float, amplitude: float = 1e-3,
+                       settle: float = 10.0, periods: int = 10, dt: float = 2e-4) -> np.ndarray:
+    """Complex output / input amplitude ratios (one per output) from an RK4 run in steady state.
+
+    The run lasts ``settle`` s plus ``periods`` whole periods; each output over those periods is
+    fitted by least squares with ``a sin + b cos + offset``: ratio = (a + i b) / amplitude.
+    """
+    period = 1.0 / frequency
+    t_end = settle + periods * period
+    t = np.arange(round(t_end / dt) + 1) * dt
+    sim = Simulator(ClosedLoop(model, laws), SineExcitation(model, input_name, frequency, amplitude),
+                    t, "rk4")
+    run = sim.run(p, check_range=False)
+    window = t >= t[-1] - periods * period - 1e-12
+    w = 2 * math.pi * frequency
+    basis = np.column_stack([np.sin(w * t[window]), np.cos(w * t[window]),
+                             np.ones(int(window.sum()))])
+    Y = np.column_stack([run.channel(o)[window] for o in outputs])
+    coef = np.linalg.lstsq(basis, Y, rcond=None)[0]
+    return (coef[0] + 1j * coef[1]) / amplitude
