@@ -13,6 +13,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Simulate a spec over a road at constant forward speed with a damper "
                        "law. Writes column t then every output channel (CONVENTIONS §2).")
     add_scenario_options(p)
+    p.add_argument("--inputs", type=Path, metavar="REC",
+                   help="drive the spec's inputs from this recording (CSV with t and one column "
+                   "per input) instead of a road; see docs/simulate.md")
+    p.add_argument("--inputs-map", default=None, metavar="OLD=NEW,...",
+                   help="rename recording columns to input names, e.g. acc_floor=floor")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
     p.set_defaults(func=run)
@@ -72,26 +77,48 @@ def run(args: argparse.Namespace) -> int:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        sim, p, law = build_simulator(sc)
-        result = sim.run(p, speed=sc.speed)
+        if args.inputs:
+            sim, p, law, x0 = _recorded(args, sc)
+        else:
+            sim, p, law = build_simulator(sc)
+            x0 = None
+        result = sim.run(p, speed=sc.speed, x0=x0)
     for w in caught:
         if issubclass(w.category, UserWarning):
             print(f"warning: {w.message}")
     for message in liftoff_messages(result, sim.model, p):
         print(f"warning: {message}")
     frame = result.frame()
-    print(f"{sim.model.name}: road {sc.road} at {sc.speed:g} m/s, damper {law.name}, {sc.integrator}, "
+    source = f"inputs from {args.inputs}" if args.inputs else f"road {sc.road} at {sc.speed:g} m/s"
+    print(f"{sim.model.name}: {source}, damper {law.name}, {sc.integrator}, "
           f"{result.t[-1]:g} s at dt {sc.dt:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
-    for name, value in headline_metrics(result, sim.model, p, sim.excitation.road, sc.speed).items():
+    road = getattr(sim.excitation, "road", None)
+    for name, value in headline_metrics(result, sim.model, p, road, sc.speed).items():
         print(f"{name}: {value:.4g}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         frame.to_csv(args.out, index=False, float_format="%.10g")
         print(f"wrote {args.out}")
     if args.plot:
-        plot_runs({law.name: result}, args.plot,
-                  title=f"{sim.model.name}, {sc.road} at {sc.speed:g} m/s")
+        plot_runs({law.name: result}, args.plot, title=f"{sim.model.name}, {source}")
         print(f"wrote {args.plot}")
     return 0
+
+
+def _recorded(args: argparse.Namespace, sc):
+    """Simulator, parameters, law and start state of a run driven by ``--inputs``."""
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.model import load_model
+    from halfcar_opt.engine.recorded_inputs import recorded_simulator
+    from halfcar_opt.engine.recording import parse_map, read_recording
+    from halfcar_opt.engine.scenario import check_bounds
+
+    model = load_model(sc.spec)
+    p = model.params(sc.params)
+    check_bounds(model, sc.params)
+    law = load_law(sc.damper)
+    rec = read_recording(args.inputs, rename=parse_map(args.inputs_map) if args.inputs_map else None)
+    sim, x0 = recorded_simulator(model, p, law, rec, sc.dt, sc.duration, sc.integrator)
+    return sim, p, law, x0

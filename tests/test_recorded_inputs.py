@@ -1,0 +1,76 @@
+"""simulate --inputs REC (issue 12, step 5): a seat on a recorded floor motion against an
+independent SciPy integration of the seat's equation written out here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.integrate import solve_ivp
+
+from tests.test_optimal_force import _cli
+
+SEAT = Path(__file__).parent / "specs" / "seat.toml"
+M, K, C, G = 80.0, 60000.0, 900.0, 9.81
+
+
+def _floor(tmp_path: Path, column: str = "floor") -> tuple[Path, np.ndarray, np.ndarray]:
+    t = np.arange(0, 4.0 + 1e-9, 0.002)
+    w = (0.01 * np.sin(2 * np.pi * 1.3 * t) + 0.004 * np.sin(2 * np.pi * 4.1 * t + 1)
+         + 0.002 * np.sin(2 * np.pi * 9 * t + 2) + 0.005)  # not at zero at t = 0
+    path = tmp_path / "floor.csv"
+    pd.DataFrame({"t": t, column: w}).to_csv(path, index=False)
+    return path, t, w
+
+
+def test_seat_on_a_recorded_floor_matches_scipy(tmp_path):
+    path, tr, w = _floor(tmp_path)
+    out = tmp_path / "seat.csv"
+    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--out", str(out)]) == 0
+    run = pd.read_csv(out)
+    w_dot = np.gradient(w, tr)  # the documented rate of a recorded input without its _dot column
+
+    def rhs(t: float, x: np.ndarray) -> list[float]:
+        floor, floor_dot = np.interp(t, tr, w), np.interp(t, tr, w_dot)
+        return [x[1], (-M * G + K * (floor - x[0]) + C * (floor_dot - x[1])) / M]
+
+    y0 = w[0] - M * G / K  # at rest on the floor's first height
+    sol = solve_ivp(rhs, (0, run["t"].iloc[-1]), [y0, 0.0], method="DOP853", t_eval=run["t"],
+                    rtol=1e-11, atol=1e-13, max_step=0.002)
+    y, yd = sol.y
+    acc = (-M * G + K * (np.interp(sol.t, tr, w) - y) + C * (np.interp(sol.t, tr, w_dot) - yd)) / M
+    disp = y + M * G / K  # from static equilibrium
+    for name, ref in (("seat_acc", acc), ("seat_disp", disp)):
+        err = np.sqrt(np.mean((run[name] - ref) ** 2)) / np.sqrt(np.mean(ref**2))
+        assert err < 1e-4, (name, err)
+    np.testing.assert_allclose(run["floor"], np.interp(run["t"], tr, w), atol=1e-12)
+
+
+def test_inputs_map_and_missing_input(tmp_path, capsys):
+    path, _, _ = _floor(tmp_path, column="acc_floor")
+    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path)]) == 2
+    assert "needs input(s) ['floor'" in capsys.readouterr().err
+    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--inputs-map",
+                 "acc_floor=floor", "--duration", "1", "--integrator", "rk4"]) == 0
+    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--duration", "9",
+                 "--inputs-map", "acc_floor=floor"]) == 2
+
+
+@pytest.mark.parametrize("integrator", ["rk4"])
+def test_road_inputs_from_a_recording(tmp_path, integrator):
+    """A quarter car's road from a recording equals the same road driven at a speed."""
+    t = np.arange(0, 3.0 + 1e-9, 0.001)
+    x = 5.0 * t
+    w = 0.03 * np.exp(-((x - 5.0) ** 2) / (2 * 0.5**2))
+    rec = tmp_path / "road.csv"
+    pd.DataFrame({"t": t, "road": w}).to_csv(rec, index=False)
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert _cli(["simulate", "--spec", "quartercar", "--inputs", str(rec), "--integrator", integrator,
+                 "--damper", "linear", "--out", str(a)]) == 0
+    assert _cli(["simulate", "--spec", "quartercar", "--road", "bump", "--speed", "5", "--duration",
+                 "3", "--integrator", integrator, "--damper", "linear", "--out", str(b)]) == 0
+    ra, rb = pd.read_csv(a), pd.read_csv(b)
+    err = np.sqrt(np.mean((ra["body_acc"] - rb["body_acc"]) ** 2)) / np.sqrt(np.mean(rb["body_acc"] ** 2))
+    assert err < 1e-3  # linear interpolation of a 1 kHz recording
