@@ -47,8 +47,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USER_ERROR
+    import time
+
+    t0 = time.perf_counter()
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        # one honest wall-clock time for the whole command (model loading, compiling, writing)
+        print(f"{args.command}{' ' + args.what if getattr(args, 'what', None) else ''}: "
+              f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)
+        return code
     except (UserError, SpecError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -294,7 +294,7 @@ def run_damper(args: argparse.Namespace) -> int:
     label = f"order {base.order}" if kind == "polynomial" else f"table of {base.n} segments"
     label += f", one law per port ({', '.join(dampers)})" if args.per_port else ""
     print(f"optimize damper: {model.name}, {label} over {list(base.velocity_range)} m/s, "
-          f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
+          f"{len(scenarios)} scenarios, design {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
     chain = _chain(model, p, scenarios, spec, design) if args.chain else None
@@ -357,6 +357,7 @@ def _law_path(path: str, port: str) -> str:
 
 def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:
     """Semi-active (warm-started from the optimal law) then active optima per scenario."""
+    from halfcar_opt.engine.progress import track
     from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
     from halfcar_opt.optimize.ride_problem import scenario_data
 
@@ -369,7 +370,7 @@ def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[
         return built[key]
 
     per: list[dict[str, Any]] = []
-    for sc in scenarios:
+    for sc in track(scenarios, "consistency chain", "scenario"):
         d = scenario_data(model, p, sc)
         semi_opt = optimizer(sc, "semi-active")
         warm = semi_opt.warm_start(d, design.optimal.law)

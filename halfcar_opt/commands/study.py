@@ -199,6 +199,7 @@ def run_frequency(args: argparse.Namespace) -> int:
     from halfcar_opt.commands.optimize import spec_model
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.frequency import frequency_response, steady_state_ratio
+    from halfcar_opt.engine.progress import track
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_bode, write_json
     from halfcar_opt.optimize.speed_sweep import default_channels
@@ -223,9 +224,8 @@ def run_frequency(args: argparse.Namespace) -> int:
           f"(slope at 0: {float(law.slope(0.0)):.5g} N s/m), {f.size} frequencies")
     print(markdown_table(["output", "peak at [Hz]", "peak |H|"], peaks))
     checks = []
-    for item in (args.check or "").split(","):
-        if not item.strip():
-            continue
+    items = [item for item in (args.check or "").split(",") if item.strip()]
+    for item in track(items, "steady-state checks", "frequency"):
         try:
             fk = float(item)
         except ValueError:

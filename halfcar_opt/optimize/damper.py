@@ -28,6 +28,7 @@ import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, PolynomialDamper, is_passive
 from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.progress import track
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.force import OptimizationFailed
 from halfcar_opt.optimize.law_families import (
@@ -229,7 +230,7 @@ class DamperProblem:
         best: tuple[float, np.ndarray, str] | None = None
         tried = []
         last_status = "not run"
-        for name, theta0 in starts:
+        for name, theta0 in track(starts, f"optimize damper ({self.family.name})", "start"):
             for label, theta, status in self._candidates(name, theta0):
                 ok = self.feasible(theta)
                 value = self.value(theta)

@@ -11,7 +11,6 @@ to the comfort and ride channels the spec has: ``body_acc``, ``body_disp``, ``pi
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ from halfcar_opt.engine.excitation import RoadExcitation
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.metrics import rms
 from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.progress import bar
 from halfcar_opt.engine.roads import Road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
@@ -72,15 +72,12 @@ class SpeedSweep:
 def run_speed_sweep(model: Model, p: np.ndarray, road: Road, laws: Sequence[DamperLaw],
                     sweep: SpeedSweep, progress: bool = True) -> pd.DataFrame:
     """One row per (damper, speed): ``damper``, ``speed_m_s``, ``rms_<channel>`` for each channel."""
-    from tqdm import tqdm
-
     sweep.check_channels(model)
     t = np.arange(round(sweep.duration / sweep.dt) + 1) * sweep.dt
     window = t >= sweep.window_start
     excitation = RoadExcitation(model, road)
     rows = []
-    bar = tqdm(total=len(laws) * len(sweep.speeds), desc="study speed", unit="run",
-               file=sys.stderr, disable=None if progress else True)
+    runs = bar(len(laws) * len(sweep.speeds), "study speed", "run", enabled=progress)
     for law in laws:
         sim = Simulator(ClosedLoop(model, law), excitation, t, "rk4")
         for speed in sweep.speeds:
@@ -88,8 +85,8 @@ def run_speed_sweep(model: Model, p: np.ndarray, road: Road, laws: Sequence[Damp
             r = sim.run(p, speed=speed, x0=x0)
             rows.append({"damper": law.name, "speed_m_s": float(speed),
                          **{f"rms_{c}": rms(r.channel(c)[window]) for c in sweep.channels}})
-            bar.update(1)
-    bar.close()
+            runs.update(1)
+    runs.close()
     return pd.DataFrame(rows)
 
 

@@ -38,6 +38,7 @@ import numpy as np
 
 from halfcar_opt.engine.dampers import LinearDamper, load_law
 from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.progress import track
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import ks_max
 from halfcar_opt.optimize.law_families import LinearFamily
@@ -260,7 +261,8 @@ class SuspensionProblem:
         if not hi > lo:
             return [best]
         out, start = [], np.array(list(least.values.values()))
-        for eps in np.linspace(lo * (1 + 4 * MARGIN), hi, points)[:-1]:
+        limits = np.linspace(lo * (1 + 4 * MARGIN), hi, points)[:-1]
+        for eps in track(limits, "Pareto front", "point"):
             d = self.solve("comfort", float(eps), start)
             d.extra["holding_limit"] = float(eps)
             out.append(d)

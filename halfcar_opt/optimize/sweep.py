@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -30,6 +29,7 @@ import pandas as pd
 from halfcar_opt.engine.dampers import PolynomialDamper, load_law
 from halfcar_opt.engine.integrators import compile_function
 from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.progress import bar
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.law_families import (
     CoefficientFamily,
@@ -282,9 +282,7 @@ def _frame(task_list: Sequence[dict[str, Any]], results: Iterable[np.ndarray],
 
 
 def _progress(total: int, desc: str) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="run", file=sys.stderr, disable=None)
+    return bar(total, desc, "run")
 
 
 def run_local(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK,
