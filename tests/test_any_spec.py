@@ -125,3 +125,18 @@ def test_one_law_per_port_is_what_simulation_of_the_saved_laws_gives(tmp_path):
         simulate_law(model, p, laws, sc).Y, 100.0)
     assert comfort == pytest.approx(data["scenarios"][0]["objective"], rel=1e-9)
     assert comfort < 0.9 * data["objective"]["best_linear"]
+
+
+@pytest.mark.parametrize("spec", ["quartercar", "fullcar"])
+def test_force_and_study_commands_on_other_specs(spec, tmp_path):
+    semi, act = tmp_path / "semi.json", tmp_path / "act.json"
+    common = ["--spec", spec, "--speed", "10", "--dt", "0.01", "--duration", "1.2"]
+    assert _cli(["optimize", "force", *common, "--mode", "semi-active", "--json", str(semi)]) == 0
+    assert _cli(["optimize", "force", *common, "--json", str(act)]) == 0
+    s, a = json.loads(semi.read_text())["objective"], json.loads(act.read_text())["objective"]
+    assert a["optimal"] <= s["optimal"] <= min(s["linear"], s["paper"])
+    out = tmp_path / "study.json"
+    assert _cli(["study", "damping", "--spec", spec, "--values", "1000:5000:5", "--speeds", "10",
+                 "--dt", "0.01", "--duration", "1.2", "--json", str(out)]) == 0
+    best = json.loads(out.read_text())["best_per_speed"][0]
+    assert best["comfort"] >= s["optimal"]  # no linear damper beats the semi-active optimum

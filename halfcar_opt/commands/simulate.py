@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {message}")
     frame = result.frame()
     source = f"inputs from {args.inputs}" if args.inputs else f"road {sc.road} at {sc.speed:g} m/s"
-    print(f"{sim.model.name}: {source}, damper {law.name}, {sc.integrator}, "
+    damper = law.name if "damper" in sim.model.port_types else "none (no damper port)"
+    print(f"{sim.model.name}: {source}, damper {damper}, {sc.integrator}, "
           f"{result.t[-1]:g} s at dt {sc.dt:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
