@@ -74,3 +74,25 @@ def test_road_inputs_from_a_recording(tmp_path, integrator):
     ra, rb = pd.read_csv(a), pd.read_csv(b)
     err = np.sqrt(np.mean((ra["body_acc"] - rb["body_acc"]) ** 2)) / np.sqrt(np.mean(rb["body_acc"] ** 2))
     assert err < 1e-3  # linear interpolation of a 1 kHz recording
+
+
+def test_seat_value_is_the_seat_transmissibility_at_one_frequency(tmp_path, capsys):
+    """Floor A sin(2 pi f t): SEAT = 100 |seat_acc / floor_acc| at f (the weighting cancels),
+    with the ratio from the linearisation (study frequency's engine)."""
+    from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.frequency import frequency_response
+    from halfcar_opt.engine.model import load_model
+
+    f = 3.0
+    t = np.arange(0, 30.0 + 1e-9, 0.002)
+    path = tmp_path / "floor.csv"
+    pd.DataFrame({"t": t, "floor": 0.005 * np.sin(2 * np.pi * f * t)}).to_csv(path, index=False)
+    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--integrator", "rk4",
+                 "--seat", "seat_acc:floor"]) == 0
+    out = capsys.readouterr().out
+    seat = float(out.split("seat_rms_percent:")[1].split()[0])
+    model = load_model(str(SEAT))
+    H = frequency_response(model, model.param_defaults, load_law("linear"), "floor", ["seat_acc"],
+                           np.array([f]))[0, 0] / (2 * np.pi * f) ** 2
+    assert seat == pytest.approx(100 * abs(H), rel=5e-3)
+    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--seat", "x:floor"]) == 2

@@ -18,6 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "per input) instead of a road; see docs/simulate.md")
     p.add_argument("--inputs-map", default=None, metavar="OLD=NEW,...",
                    help="rename recording columns to input names, e.g. acc_floor=floor")
+    p.add_argument("--seat", default=None, metavar="SEAT:FLOOR",
+                   help="also print ISO 2631-1 Wk a_w, VDV, MTVV of the acceleration output SEAT "
+                   "and its SEAT value [%%] against FLOOR (an input or output height, or a *_acc "
+                   "channel), e.g. seat_acc:floor")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
     p.set_defaults(func=run)
@@ -71,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
-    from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
+    from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages, seat_metrics
     from halfcar_opt.engine.scenario import build_simulator
     from halfcar_opt.plots.run import plot_runs
 
@@ -96,7 +100,11 @@ def run(args: argparse.Namespace) -> int:
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
     road = getattr(sim.excitation, "road", None)
-    for name, value in headline_metrics(result, sim.model, p, road, sc.speed).items():
+    headline = headline_metrics(result, sim.model, p, road, sc.speed)
+    if args.seat:
+        seat, _, floor = args.seat.partition(":")
+        headline |= seat_metrics(result, sim.model, seat.strip(), floor.strip())
+    for name, value in headline.items():
         print(f"{name}: {value:.4g}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -49,3 +49,33 @@ def liftoff_messages(result: SimResult, model: Model, p: np.ndarray) -> list[str
                 f"{offset[i]:.0f} N); the model's tyre is bilateral and pulls the wheel down there "
                 "(physics left out: tyre_liftoff)")
     return messages
+
+
+def seat_metrics(result: SimResult, model: Model, seat: str, floor: str,
+                 weighting: str = "wk") -> dict[str, float]:
+    """ISO 2631-1 comfort of a seat channel and its SEAT [%] against a floor input or channel.
+
+    ``seat``: an acceleration output [m/s^2]; ``floor``: an input or output of the run, a floor
+    height [m] (differentiated twice on the run's grid) unless its name ends in ``_acc``.
+    Returns the weighted RMS a_w [m/s^2], VDV [m/s^1.75] and MTVV [m/s^2] of the seat and SEAT by
+    RMS and by VDV (Griffin): weighted seat over weighted floor vibration.
+    """
+    from halfcar_opt.engine.metrics import mtvv, seat_value, vdv, weighted
+    from halfcar_opt.errors import UserError
+
+    if seat not in result.outputs:
+        raise UserError(f"--seat {seat}:{floor}: no output {seat!r} (outputs: {', '.join(result.outputs)})")
+    if floor in result.outputs:
+        signal = result.channel(floor)
+    elif floor in model.inputs:
+        signal = result.U[model.index("inputs", floor)]
+    else:
+        raise UserError(f"--seat {seat}:{floor}: no input or output {floor!r}")
+    floor_acc = signal if floor.endswith("_acc") else np.gradient(np.gradient(signal, result.t),
+                                                                   result.t)
+    seat_acc = result.channel(seat)
+    a_w = weighted(result.t, seat_acc, weighting)
+    return {f"{weighting}_rms_{seat}_m_s2": rms(a_w), f"vdv_{seat}_m_s1.75": vdv(result.t, a_w),
+            f"mtvv_{seat}_m_s2": mtvv(result.t, a_w),
+            "seat_rms_percent": seat_value(result.t, floor_acc, seat_acc, weighting, "rms"),
+            "seat_vdv_percent": seat_value(result.t, floor_acc, seat_acc, weighting, "vdv")}
