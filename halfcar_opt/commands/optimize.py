@@ -433,7 +433,7 @@ def run_suspension(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
     print(f"optimize suspension: {model.name}, design {', '.join(design)}, "
           f"{len(scenarios)} scenarios, travel {kind} <= {travel:g} m, sag <= {args.sag:g} m, "
-          f"{elapsed:.1f} s in all")
+          f"{elapsed:.1f} s")
     print(f"  default ({', '.join(f'{n}={v:.5g}' for n, v in default.values.items())}): "
           f"J = {default.comfort:.5g}, road holding {default.holding:.4g}, travel {default.travel:.4g} m")
     if single:

@@ -179,7 +179,7 @@ def run_speed(args: argparse.Namespace) -> int:
                          f"{model.name}: RMS against speed on {args.road}")
     elapsed = time.perf_counter() - t0
     print(f"study speed: {model.name}, {len(laws)} dampers x {len(sweep.speeds)} speeds on "
-          f"{args.road}, RMS over t >= {sweep.window_start:g} s, {elapsed:.1f} s in all")
+          f"{args.road}, RMS over t >= {sweep.window_start:g} s, {elapsed:.1f} s")
     print(markdown_table(list(peaks.columns), peaks.to_numpy().tolist()))
     if args.json:
         write_json(args.json, {"model": model.name, "road": args.road, "speeds": list(sweep.speeds),
