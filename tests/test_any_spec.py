@@ -20,7 +20,7 @@ from halfcar_opt.optimize.force import ForceOptimizer
 from halfcar_opt.optimize.ride_problem import (
     RideChannels,
     RideSpec,
-    make_scenario,
+    make_ride_scenario,
     scenario_data,
     simulate_law,
 )
@@ -49,7 +49,7 @@ def test_damper_chain_holds_on_other_specs(spec, tmp_path):
 def test_force_on_named_ports_holds_the_others_on_the_law():
     model = load_model("fullcar")
     p = model.param_defaults
-    sc = make_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.0)
+    sc = make_ride_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.0)
     d = scenario_data(model, p, sc)
     law = load_law("linear")
     opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, RideSpec(), "active",
@@ -71,7 +71,7 @@ def test_spec_parameter_and_law_coefficient_sweeps_are_simulations():
                              model="quartercar"), progress=False)
     for k, comfort in zip(df["k"], df["comfort"], strict=True):
         p = model.params({"k": k})
-        sc = make_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.5)
+        sc = make_ride_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.5)
         assert comfort == pytest.approx(ch.objective_numpy(simulate_law(model, p, load_law("paper"),
                                                                         sc).Y, 100.0), rel=1e-10)
     paper = load_law("paper")
@@ -81,7 +81,7 @@ def test_spec_parameter_and_law_coefficient_sweeps_are_simulations():
     changed[6] = 1500.0
     law = type(paper)(tuple(changed), velocity_range=paper.velocity_range, outside=paper.outside)
     p = model.param_defaults
-    sc = make_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.5)
+    sc = make_ride_scenario(model, p, "bump", 10.0, dt=0.01, t_end=1.5)
     assert df["comfort"].iloc[0] == pytest.approx(
         ch.objective_numpy(simulate_law(model, p, law, sc).Y, 100.0), rel=1e-10)
     assert _cli(["study", "damping", "--spec", "quartercar", "--parameter", "I"]) == 2
@@ -121,7 +121,7 @@ def test_one_law_per_port_is_what_simulation_of_the_saved_laws_gives(tmp_path):
     laws = {port: read_law_file(entry["law_file"]) for port, entry in data["per_port"].items()}
     assert set(laws) == {"damper_front", "damper_rear"}
     assert laws["damper_front"].coefficients != laws["damper_rear"].coefficients
-    sc = make_scenario(model, p, "sine", 20.0, dt=0.01, t_end=1.0)
+    sc = make_ride_scenario(model, p, "sine", 20.0, dt=0.01, t_end=1.0)
     comfort = RideChannels(model, p, RideSpec()).objective_numpy(
         simulate_law(model, p, laws, sc).Y, 100.0)
     assert comfort == pytest.approx(data["scenarios"][0]["objective"], rel=1e-9)

@@ -6,81 +6,20 @@ import argparse
 import sys
 from typing import Any
 
-
-def add_spec_options(p: argparse.ArgumentParser) -> None:
-    """``--spec`` and ``--param``: which vehicle, with which parameter values."""
-    g = p.add_argument_group("vehicle")
-    g.add_argument("--spec", default="halfcar",
-                   help="shipped spec (halfcar, quartercar, fullcar) or a .toml path [default halfcar]")
-    g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a spec parameter (repeatable), e.g. --param M=400")
-
-
-def spec_model(args: argparse.Namespace) -> tuple[Any, Any]:
-    """The model and parameter vector of ``--spec`` / ``--param``."""
-    from halfcar_opt.engine.overrides import model_and_params
-
-    return model_and_params(args.spec, args.param)
-
-
-def _comfort(text: str | None) -> tuple[tuple[str, float], ...]:
-    from halfcar_opt.errors import UserError
-
-    if not text:
-        return ()
-    out = []
-    for item in text.split(","):
-        name, _, weight = item.strip().partition(":")
-        try:
-            out.append((name.strip(), float(weight) if weight else 1.0))
-        except ValueError:
-            raise UserError(f"--comfort item '{item}': expected NAME or NAME:WEIGHT with a "
-                            "number") from None
-    return tuple(out)
-
-
-def add_ride_options(p: argparse.ArgumentParser, force_max_default: float | None = None) -> None:
-    """Objective, limits and grid options shared by the optimisers and the study."""
-    add_spec_options(p)
-    g = p.add_argument_group("objective and limits")
-    g.add_argument("--weighting", choices=("plain", "wk"), default="plain",
-                   help="plain RMS, or ISO 2631-1 Wk-weighted (causal filter) [default plain]")
-    g.add_argument("--pitch-weight", type=float, default=0.0, metavar="M",
-                   help="add L^2 * mean(pitch_acc^2) to the objective, L in m [default 0]")
-    g.add_argument("--comfort", default=None, metavar="NAME[:W],...",
-                   help="comfort channels and weights, J^2 = sum W^2 mean(NAME^2), e.g. "
-                   "body_acc,pitch_acc:1.1,roll_acc:0.75 [default body_acc]")
-    g.add_argument("--rattle", type=float, default=0.075, metavar="M",
-                   help="suspension travel limit |defl| from equilibrium [default 0.075 m]")
-    g.add_argument("--no-tyre-contact", action="store_true",
-                   help="drop the limit dynamic tyre force >= -static load")
-    g.add_argument("--force-max", type=float, default=force_max_default, metavar="N",
-                   help=f"bound on |F| [N] [default {force_max_default or 'none'}]")
-    g.add_argument("--dt", type=float, default=None, metavar="S",
-                   help="RK4 grid step [default 0.005 s]")
-    g.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="grid length [default: bump until 3 s after the rear wheel left it, else 8 s]")
-
-
-def ride_spec(args: argparse.Namespace) -> Any:
-    """The RideSpec of the parsed options."""
-    from halfcar_opt.optimize.ride_problem import RideSpec
-
-    return RideSpec(weighting=args.weighting, pitch_weight=args.pitch_weight, rattle=args.rattle,
-                    tyre_contact=not args.no_tyre_contact, force_max=args.force_max,
-                    comfort=_comfort(args.comfort),
-                    **({"c_max": args.c_max} if getattr(args, "c_max", None) else {}))
-
-
-def grid_step(args: argparse.Namespace) -> float:
-    """--dt or the default step [s]."""
-    from halfcar_opt.optimize.ride_problem import DEFAULT_DT
-
-    return args.dt if args.dt is not None else DEFAULT_DT
+from halfcar_opt.optimize.ride_options import (
+    add_ride_options,
+    add_spec_options,
+    comfort_channels,
+    grid_step,
+    ride_spec,
+    spec_model,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``optimize`` with ``force`` and ``damper``."""
+    from halfcar_opt.outputs import add_force_option
+
     opt = subparsers.add_parser("optimize", help="optimal damper forces or the optimal damper law",
                                 description="Optimal control of the damper forces on one road, "
                                 "or the optimal passive damper law over a set of scenarios.")
@@ -102,6 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="every channel of the optimal run (t first)")
     o.add_argument("--plot", metavar="FILE.png", help="force against time and against velocity")
     o.add_argument("--json", metavar="FILE", help="objectives, status, limits, timings")
+    add_force_option(o)
     f.set_defaults(func=run_force)
 
     d = sub.add_parser("damper", help="optimal passive polynomial damper law over scenarios",
@@ -129,10 +69,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "report active <= semi-active <= optimal passive <= paper, best linear")
     add_ride_options(d, force_max_default=3000.0)
     o = d.add_argument_group("output")
-    o.add_argument("--out-law", metavar="FILE.toml", default="optimal_damper.toml",
-                   help="the optimal law for simulate --damper [default optimal_damper.toml]")
+    o.add_argument("--out-law", metavar="FILE.toml", default=None,
+                   help="the optimal law for simulate --damper [default "
+                   "optimize_damper_out/optimal_damper.toml, or optimize_damper_out-2/... when that "
+                   "folder is not empty]")
     o.add_argument("--plot", metavar="FILE.png", help="the laws F(v)")
     o.add_argument("--json", metavar="FILE", help="objectives, coefficients, scenarios")
+    add_force_option(o)
     d.set_defaults(func=run_damper)
 
     s = sub.add_parser("suspension", help="springs and dampers together: comfort against road holding",
@@ -164,18 +107,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--table", metavar="FILE.csv", help="the front, one row per point")
     o.add_argument("--plot", metavar="FILE.png", help="comfort against road holding")
     o.add_argument("--json", metavar="FILE", help="default, design, front, simulation checks")
+    add_force_option(o)
     s.set_defaults(func=run_suspension)
-
-
-def _passive_runs(model: Any, p: Any, sc: Any, ch: Any) -> dict[str, Any]:
-    from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.optimize.ride_problem import simulate_law
-
-    out = {}
-    for name in ("linear", "paper"):
-        run = simulate_law(model, p, load_law(name), sc)
-        out[name] = (run, ch.objective_numpy(run.Y, 1.0 / sc.dt))
-    return out
 
 
 def run_force(args: argparse.Namespace) -> int:
@@ -183,29 +116,29 @@ def run_force(args: argparse.Namespace) -> int:
     import numpy as np
     import pandas as pd
 
-    from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.optimize.force import ForceOptimizer, OptimizationFailed
+    from halfcar_opt.optimize.force import OptimizationFailed, force_problem
     from halfcar_opt.optimize.report import plot_forces, write_json
-    from halfcar_opt.optimize.ride_problem import RideChannels, make_scenario, scenario_data
+    from halfcar_opt.optimize.ride_problem import make_ride_scenario
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     model, p = spec_model(args)
     spec = ride_spec(args)
-    sc = make_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
-    d = scenario_data(model, p, sc)
-    ch = RideChannels(model, p, spec)
-    passive = _passive_runs(model, p, sc, ch)
-    start = min(("linear", "paper"), key=lambda n: passive[n][1])
+    sc = make_ride_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
     ports = [n.strip() for n in args.ports.split(",") if n.strip()] if args.ports else None
-    opt = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, args.mode, ports, load_law(start))
-    warm = opt.warm_start(d, load_law(start))
+    problem = force_problem(model, p, sc, spec, args.mode, ports)
+    d, passive, warm, ch = problem.data, problem.passive, problem.warm, problem.optimizer.ch
     base: dict[str, Any] = {"model": model.name, "mode": args.mode, "scenario": sc.describe(),
                             "spec": spec.describe(), "integrator": "rk4",
-                            "warm_start": start, "ports": ports or list(model.ports)}
+                            "warm_start": warm.source, "ports": ports or list(model.ports)}
     try:
-        sol = opt.solve(d, warm)
+        sol = problem.solve()
     except OptimizationFailed as exc:
-        if args.json:
-            write_json(args.json, base | {"status": exc.status, "best": exc.best})
+        if json_out:
+            with atomic_file(json_out) as tmp:
+                write_json(tmp, base | {"status": exc.status, "best": exc.best})
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
@@ -215,24 +148,29 @@ def run_force(args: argparse.Namespace) -> int:
         print(f"  {name:8s} J = {value:.5g} m/s^2")
     limits = ch.violations(sc.t, sol.Y)
     print("  limits: " + ("; ".join(limits) if limits else "all met"))
-    if args.out:
+    if out:
         frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
-        frame.to_csv(args.out, index=False)
-    if args.plot:
+        with atomic_file(out) as tmp:
+            frame.to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
         rates = model.port_kinematics(sol.X, d.U, p)[1::2]
         runs = {f"optimal ({args.mode})": (sol.F, rates)}
         for name, (run, _) in passive.items():
             runs[name] = (run.F, model.port_kinematics(run.X, run.U, p)[1::2])
-        plot_forces(sc.t, runs, model.ports, args.plot,
-                    f"optimal damper forces, {sc.label} m/s ({args.mode})")
-    if args.json:
-        write_json(args.json, base | {
-            "objective": objective, "status": sol.status, "iterations": sol.iterations,
-            "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
-            "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
-            "peak_force_N": float(np.max(np.abs(sol.F))),
-            "summary": {"optimal": ch.summary(sc.t, sol.Y),
-                        **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
+        with atomic_file(plot) as tmp:
+            plot_forces(sc.t, runs, model.ports, tmp,
+                        f"optimal damper forces, {sc.label} m/s ({args.mode})")
+        print(f"wrote {plot}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, base | {
+                "objective": objective, "status": sol.status, "iterations": sol.iterations,
+                "solve_time_s": sol.solve_time, "warm_start_objective": warm.objective,
+                "warm_start_law_objective": warm.law_objective, "limits_broken": limits,
+                "peak_force_N": float(np.max(np.abs(sol.F))),
+                "summary": {"optimal": ch.summary(sc.t, sol.Y),
+                            **{n: ch.summary(sc.t, r.Y) for n, (r, _) in passive.items()}}})
     return 0
 
 
@@ -256,17 +194,30 @@ def run_damper(args: argparse.Namespace) -> int:
     import numpy as np
 
     from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.law_families import PerPortFamily, PolynomialFamily, TableFamily
     from halfcar_opt.errors import UserError
+    from halfcar_opt.optimize.chain import consistency_chain
     from halfcar_opt.optimize.damper import design_damper
-    from halfcar_opt.optimize.law_families import PerPortFamily, PolynomialFamily, TableFamily
-    from halfcar_opt.optimize.report import markdown_table, plot_laws, write_json
-    from halfcar_opt.optimize.ride_problem import parse_scenarios
+    from halfcar_opt.optimize.report import markdown_table, plot_optimal_laws, write_json
+    from halfcar_opt.optimize.ride_problem import parse_ride_scenarios
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot, choose_folder
 
+    if args.out_law is None:
+        folder, note = choose_folder(None, "optimize_damper", args.overwrite)
+        out_law = folder / "optimal_damper.toml"
+    else:
+        out_law, note = check_file(args.out_law, args.overwrite, "--out-law"), ""
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
+    if note:
+        print(note)
     if args.starts < 0:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
+    if args.seed < 0:
+        raise UserError(f"--seed {args.seed}: expected an integer >= 0")
     model, p = spec_model(args)
     spec = ride_spec(args)
-    scenarios = parse_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
+    scenarios = parse_ride_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
     kind, _, segments = args.law.partition(":")
     if kind == "polynomial" and not segments:
         family = PolynomialFamily(args.order, _velocity_range(args.range))
@@ -284,7 +235,7 @@ def run_damper(args: argparse.Namespace) -> int:
     design = design_damper(model, p, scenarios, spec, family, paper, args.starts, args.seed)
     law = design.optimal.law
     laws = law if isinstance(law, dict) else {"": law}
-    files = {port: _law_path(args.out_law, port) for port in laws}
+    files = {port: _law_path(str(out_law), port) for port in laws}
     objective = {"optimal": design.optimal.total, "paper": design.paper.total,
                  "best_linear": design.linear.total}
     rows = [[s.scenario.label, s.objective, pp.objective, ll.objective]
@@ -297,7 +248,8 @@ def run_damper(args: argparse.Namespace) -> int:
           f"{len(scenarios)} scenarios, design {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
-    chain = _chain(model, p, scenarios, spec, design) if args.chain else None
+    chain = consistency_chain(model, p, scenarios, spec, design,
+                              progress=lambda line: print(f"  {line}", file=sys.stderr)) if args.chain else None
     if chain:
         tot = chain["total"]
         print(f"consistency chain (summed J): active {tot['active']:.5g} <= semi-active "
@@ -307,15 +259,18 @@ def run_damper(args: argparse.Namespace) -> int:
     meta = {"objective_sum": design.optimal.total, "scenarios": [s.label for s in scenarios],
             "integrator": "rk4", "dt": scenarios[0].dt, "weighting": spec.weighting}
     for port, one in laws.items():
-        one.save(files[port], meta=meta | ({"port": port} if port else {}))
+        with atomic_file(files[port]) as tmp:
+            one.save(tmp, meta=meta | ({"port": port} if port else {}))
         print(f"wrote {files[port]}")
-    if args.plot:
+    if plot:
         v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                      if k.startswith("peak_defl_vel"))
-        plot_laws([*laws.values(), paper, design.linear.law], max(-base.velocity_range[0],
-                                                                  base.velocity_range[1]) * 1.3,
-                  args.plot, "optimal passive law against the paper and best linear laws", v_seen)
-    if args.json:
+        with atomic_file(plot) as tmp:
+            plot_optimal_laws([*laws.values(), paper, design.linear.law],
+                              max(-base.velocity_range[0], base.velocity_range[1]) * 1.3,
+                              tmp, "optimal passive law against the paper and best linear laws", v_seen)
+        print(f"wrote {plot}")
+    if json_out:
         dense_v = np.linspace(*base.velocity_range, 20001)
 
         def shape(one: Any) -> dict[str, Any]:
@@ -323,25 +278,25 @@ def run_damper(args: argparse.Namespace) -> int:
                     if kind == "polynomial"
                     else {"table": {"velocity": list(one.velocity), "force": list(one.forces)}})
 
-        shapes = ({"per_port": {port: shape(one) | {"law_file": str(files[port])}
+        shapes = ({"per_port": {port: shape(one) | {"law_file": files[port]}
                                 for port, one in laws.items()}}
-                  if args.per_port else shape(law) | {"law_file": str(args.out_law)})
-        write_json(args.json, {
-            "objective": objective, "law": kind, **shapes,
-            "velocity_range": list(base.velocity_range), "outside": "linear",
-            "best_linear_c": design.best_linear_c,
-            "integrator": "rk4", "spec": spec.describe(),
-            "model": model.name,
-            "scenarios": [s.scenario.describe() | {"objective": s.objective,
-                                                   "paper": pp.objective,
-                                                   "best_linear": ll.objective,
-                                                   "limits_broken": s.violations}
-                          for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
-                                               design.linear.scenarios, strict=True)],
-            "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
-            "min_power_over_range_W": float(min(np.min(one.force(dense_v) * dense_v)
-                                                for one in laws.values())),
-            "solve_time_s": design.solve_time, "chain": chain})
+                  if args.per_port else shape(law) | {"law_file": str(out_law)})
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {
+                "objective": objective, "law": kind, **shapes,
+                "velocity_range": list(base.velocity_range), "outside": "linear",
+                "best_linear_c": design.best_linear_c, "model": model.name,
+                "integrator": "rk4", "spec": spec.describe(),
+                "scenarios": [s.scenario.describe() | {"objective": s.objective,
+                                                       "paper": pp.objective,
+                                                       "best_linear": ll.objective,
+                                                       "limits_broken": s.violations}
+                              for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
+                                                   design.linear.scenarios, strict=True)],
+                "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
+                "min_power_over_range_W": float(min(np.min(one.force(dense_v) * dense_v)
+                                                    for one in laws.values())),
+                "solve_time_s": design.solve_time, "chain": chain})
     return 0
 
 
@@ -355,43 +310,6 @@ def _law_path(path: str, port: str) -> str:
     return str(p.with_name(f"{p.stem}_{port}{p.suffix or '.toml'}"))
 
 
-def _chain(model: Any, p: Any, scenarios: list, spec: Any, design: Any) -> dict[str, Any]:
-    """Semi-active (warm-started from the optimal law) then active optima per scenario."""
-    from halfcar_opt.engine.progress import track
-    from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
-    from halfcar_opt.optimize.ride_problem import scenario_data
-
-    built: dict[tuple, ForceOptimizer] = {}
-
-    def optimizer(sc: Any, mode: str) -> ForceOptimizer:
-        key = (sc.n_steps, sc.dt, mode)
-        if key not in built:
-            built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
-        return built[key]
-
-    per: list[dict[str, Any]] = []
-    for sc in track(scenarios, "consistency chain", "scenario"):
-        d = scenario_data(model, p, sc)
-        semi_opt = optimizer(sc, "semi-active")
-        warm = semi_opt.warm_start(d, design.optimal.law)
-        semi = semi_opt.solve(d, warm)
-        act = optimizer(sc, "active").solve(
-            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
-        per.append({"scenario": sc.label, "active": act.objective, "semi-active": semi.objective,
-                    "optimal_passive": warm.law_objective,
-                    "optimal_passive_replayed": warm.objective,
-                    "active_status": act.status, "semi-active_status": semi.status})
-        print(f"  chain {sc.label}: active {act.objective:.5g} <= semi-active {semi.objective:.5g}"
-              f" <= optimal passive {warm.law_objective:.5g}", file=sys.stderr)
-    total = {"active": sum(r["active"] for r in per),
-             "semi-active": sum(r["semi-active"] for r in per),
-             "optimal_passive": sum(r["optimal_passive"] for r in per),
-             "paper": design.paper.total, "best_linear": design.linear.total}
-    holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
-        <= min(total["paper"], total["best_linear"])
-    return {"per_scenario": per, "total": total, "holds": bool(holds)}
-
-
 def run_suspension(args: argparse.Namespace) -> int:
     """Run ``optimize suspension``."""
     import time
@@ -400,10 +318,14 @@ def run_suspension(args: argparse.Namespace) -> int:
 
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_suspension_front, write_json
-    from halfcar_opt.optimize.ride_problem import RideSpec, parse_scenarios
+    from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
     from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem, dominates
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
     t0 = time.perf_counter()
+    table_out = check_file(args.table, args.overwrite, "--table")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     model, p = spec_model(args)
     kind, _, limit = args.travel.partition(":")
     try:
@@ -411,9 +333,9 @@ def run_suspension(args: argparse.Namespace) -> int:
     except ValueError:
         raise UserError(f"--travel {args.travel!r}: expected rms:M or peak:M (metres)") from None
     limits = SuspensionLimits(args.holding, travel, kind, args.sag)
-    ride = RideSpec(weighting=args.weighting, comfort=_comfort(args.comfort))
+    ride = RideSpec(weighting=args.weighting, comfort=comfort_channels(args.comfort))
     design = [n.strip() for n in (args.design or "k,c").split(",") if n.strip()]
-    scenarios = parse_scenarios(model, p, args.scenarios or ["iso8608:C@20"], grid_step(args),
+    scenarios = parse_ride_scenarios(model, p, args.scenarios or ["iso8608:C@20"], grid_step(args),
                                 args.duration)
     prob = SuspensionProblem(model, p, scenarios, ride, design, limits)
     default = prob.default()
@@ -442,21 +364,26 @@ def run_suspension(args: argparse.Namespace) -> int:
               + f": J = {single.comfort:.5g}, road holding {single.holding:.4g} ({single.status})")
     print(markdown_table(list(table.columns), table.to_numpy().tolist()))
     print(f"  {int(table['dominates_default'].sum())} of {len(table)} front points dominate the default")
-    if args.table:
-        table.to_csv(args.table, index=False)
-    if args.plot:
-        plot_suspension_front(table, {"comfort": default.comfort, "holding": default.holding},
-                              args.plot, f"{model.name}: comfort against road holding, "
-                              f"{', '.join(s.label for s in scenarios)} m/s")
-    if args.json:
+    if table_out:
+        with atomic_file(table_out) as tmp:
+            table.to_csv(tmp, index=False)
+        print(f"wrote {table_out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_suspension_front(table, {"comfort": default.comfort, "holding": default.holding},
+                                  tmp, f"{model.name}: comfort against road holding, "
+                                  f"{', '.join(s.label for s in scenarios)} m/s")
+        print(f"wrote {plot}")
+    if json_out:
         def entry(d: Any) -> dict[str, Any]:
             return {"values": d.values, "comfort": d.comfort, "holding": d.holding,
                     "travel": d.travel, "status": d.status, **d.extra}
 
-        write_json(args.json, {
-            "model": model.name, "design": design, "scenarios": [s.describe() for s in scenarios],
-            "limits": {"holding": args.holding, "travel": travel, "travel_kind": kind,
-                       "sag": args.sag}, "ride": ride.describe(), "integrator": "rk4",
-            "default": entry(default), "single": entry(single) if single else None,
-            "front": [entry(d) for d in front], "elapsed_s": elapsed})
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {
+                "model": model.name, "design": design, "scenarios": [s.describe() for s in scenarios],
+                "limits": {"holding": args.holding, "travel": travel, "travel_kind": kind,
+                           "sag": args.sag}, "ride": ride.describe(), "integrator": "rk4",
+                "default": entry(default), "single": entry(single) if single else None,
+                "front": [entry(d) for d in front], "elapsed_s": elapsed})
     return 0

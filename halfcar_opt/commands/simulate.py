@@ -6,12 +6,14 @@ import argparse
 import warnings
 from pathlib import Path
 
+from halfcar_opt.outputs import add_force_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
     p = sub.add_parser("simulate", help="simulate one run (road, speed, damper) and write channels",
                        description="Simulate a spec over a road at constant forward speed with a damper "
-                       "law. Writes column t then every output channel (CONVENTIONS §2).")
+                       "law. Writes column t then every output channel (docs/conventions.md §2).")
     add_scenario_options(p)
     p.add_argument("--inputs", type=Path, metavar="REC",
                    help="drive the spec's inputs from this recording (CSV with t and one column "
@@ -23,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "and its SEAT value [%%] against FLOOR (an input or output height, or a *_acc "
                    "channel), e.g. seat_acc:floor")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
-    p.add_argument("--plot", type=Path, help="write a time-history plot (PNG)")
+    p.add_argument("--plot", type=Path, help="write a time-history plot (.png, .pdf, .svg, ...)")
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
@@ -73,6 +76,10 @@ def scenario_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Simulate, print a channel summary, write CSV/plot."""
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
+
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages, seat_metrics
@@ -106,13 +113,15 @@ def run(args: argparse.Namespace) -> int:
         headline |= seat_metrics(result, sim.model, seat.strip(), floor.strip())
     for name, value in headline.items():
         print(f"{name}: {value:.4g}")
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        frame.to_csv(args.out, index=False, float_format="%.10g")
-        print(f"wrote {args.out}")
-    if args.plot:
-        plot_runs({law.name: result}, args.plot, title=f"{sim.model.name}, {source}")
-        print(f"wrote {args.plot}")
+    if out:
+        with atomic_file(out) as tmp:
+            frame.to_csv(tmp, index=False, float_format="%.10g")
+        print(f"wrote {out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_runs({law.name: result}, tmp,
+                      title=f"{sim.model.name}, {source}")
+        print(f"wrote {plot}")
     return 0
 
 

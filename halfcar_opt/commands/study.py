@@ -7,7 +7,8 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``study`` with ``damping``."""
-    from halfcar_opt.commands.optimize import add_ride_options
+    from halfcar_opt.optimize.ride_options import add_ride_options
+    from halfcar_opt.outputs import add_force_option
 
     st = subparsers.add_parser("study", help="parameter studies (damping sweeps)",
                                description="Sweeps over damper-law parameters, speeds and roads.")
@@ -42,9 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="one row per run")
     o.add_argument("--plot", metavar="FILE.png", help="carpet plots and Pareto fronts")
     o.add_argument("--json", metavar="FILE", help="best parameter per speed, grid, timings")
+    add_force_option(o)
     d.set_defaults(func=run)
 
-    from halfcar_opt.commands.optimize import add_spec_options
+    from halfcar_opt.optimize.ride_options import add_spec_options
 
     s = sub.add_parser("speed", help="RMS of ride channels against forward speed (paper Figs. 10-11)",
                        description="Each damper law over one road at every speed (compiled RK4, "
@@ -68,6 +70,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="one row per damper and speed")
     o.add_argument("--plot", metavar="FILE.png", help="RMS against speed, one panel per channel")
     o.add_argument("--json", metavar="FILE", help="peak speeds, grid, timings")
+    add_force_option(o)
     s.set_defaults(func=run_speed)
 
     fr = sub.add_parser("frequency", help="transmissibility / Bode plots from the linearisation",
@@ -91,6 +94,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--out", metavar="FILE.csv", help="f, then |H| and phase [deg] per output")
     o.add_argument("--plot", metavar="FILE.png", help="Bode plot")
     o.add_argument("--json", metavar="FILE", help="peaks, checks")
+    add_force_option(o)
     fr.set_defaults(func=run_frequency)
 
 
@@ -98,10 +102,11 @@ def run(args: argparse.Namespace) -> int:
     """Run ``study damping``."""
     import time
 
-    from halfcar_opt.commands.optimize import grid_step, ride_spec
     from halfcar_opt.engine.overrides import model_and_params, parse_param_items
     from halfcar_opt.errors import UserError
+    from halfcar_opt.limits import check_runs
     from halfcar_opt.optimize.report import markdown_table, plot_sweep, write_json
+    from halfcar_opt.optimize.ride_options import grid_step, ride_spec
     from halfcar_opt.optimize.sweep import (
         SweepSpec,
         best_per_speed,
@@ -109,7 +114,11 @@ def run(args: argparse.Namespace) -> int:
         run_dask,
         run_local,
     )
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
     roads = tuple(r.strip() for r in args.roads.split(",") if r.strip())
@@ -118,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
                       parse_range(args.speeds, "--speeds"), roads, base_law=args.base_law,
                       dt=grid_step(args), t_end=args.duration, spec=ride_spec(args),
                       model=args.spec, params=tuple(parse_param_items(args.param).items()))
+    check_runs(sweep.size, f"--values ({len(sweep.values)}) x --speeds ({len(sweep.speeds)}) x "
+               f"--roads ({len(roads)})")
     t0 = time.perf_counter()
     if args.runner == "dask" or args.scheduler:
         df = run_dask(sweep, args.scheduler, args.workers)
@@ -130,18 +141,23 @@ def run(args: argparse.Namespace) -> int:
     print(f"study damping: {args.spec}, {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
           f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}")
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
-    if args.out:
-        df.to_csv(args.out, index=False)
-    if args.plot:
-        plot_sweep(df, best, args.parameter, args.plot)
-    if args.json:
-        write_json(args.json, {"model": args.spec, "parameter": args.parameter, "runs": sweep.size, "runner": runner,
-                               "elapsed_s": elapsed, "spec": sweep.spec.describe(),
-                               "dt": sweep.dt, "values": list(sweep.values),
-                               "speeds": list(sweep.speeds), "roads": list(roads),
-                               "best_per_speed": best.to_dict(orient="records"),
-                               "pareto_runs": int(df["pareto"].sum()),
-                               "feasible_runs": int(df["feasible"].sum())})
+    if out:
+        with atomic_file(out) as tmp:
+            df.to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_sweep(df, best, args.parameter, tmp)
+        print(f"wrote {plot}")
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {"model": args.spec, "parameter": args.parameter, "runs": sweep.size, "runner": runner,
+                                   "elapsed_s": elapsed, "spec": sweep.spec.describe(),
+                                   "dt": sweep.dt, "values": list(sweep.values),
+                                   "speeds": list(sweep.speeds), "roads": list(roads),
+                                   "best_per_speed": best.to_dict(orient="records"),
+                                   "pareto_runs": int(df["pareto"].sum()),
+                                   "feasible_runs": int(df["feasible"].sum())})
     return 0
 
 
@@ -149,10 +165,10 @@ def run_speed(args: argparse.Namespace) -> int:
     """Run ``study speed``."""
     import time
 
-    from halfcar_opt.commands.optimize import spec_model
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.roads import parse_road
     from halfcar_opt.optimize.report import markdown_table, plot_speed_sweep, write_json
+    from halfcar_opt.optimize.ride_options import spec_model
     from halfcar_opt.optimize.speed_sweep import (
         SpeedSweep,
         default_channels,
@@ -160,8 +176,12 @@ def run_speed(args: argparse.Namespace) -> int:
         run_speed_sweep,
     )
     from halfcar_opt.optimize.sweep import parse_range
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
     t0 = time.perf_counter()
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     model, p = spec_model(args)
     channels = tuple(c.strip() for c in args.channels.split(",") if c.strip()) if args.channels \
         else tuple(default_channels(model))
@@ -171,18 +191,23 @@ def run_speed(args: argparse.Namespace) -> int:
     laws = [load_law(n.strip()) for n in args.dampers.split(",") if n.strip()]
     df = run_speed_sweep(model, p, road, laws, sweep)
     peaks = peak_speeds(df, channels)
-    if args.out:
-        df.to_csv(args.out, index=False)
-    if args.plot:
+    if out:
+        with atomic_file(out) as tmp:
+            df.to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
         units = dict(zip(model.outputs, model.output_units, strict=True))
-        plot_speed_sweep(df, channels, units, args.plot,
-                         f"{model.name}: RMS against speed on {args.road}")
+        with atomic_file(plot) as tmp:
+            plot_speed_sweep(df, channels, units, tmp,
+                             f"{model.name}: RMS against speed on {args.road}")
+        print(f"wrote {plot}")
     elapsed = time.perf_counter() - t0
     print(f"study speed: {model.name}, {len(laws)} dampers x {len(sweep.speeds)} speeds on "
           f"{args.road}, RMS over t >= {sweep.window_start:g} s, {elapsed:.1f} s")
     print(markdown_table(list(peaks.columns), peaks.to_numpy().tolist()))
-    if args.json:
-        write_json(args.json, {"model": model.name, "road": args.road, "speeds": list(sweep.speeds),
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {"model": model.name, "road": args.road, "speeds": list(sweep.speeds),
                                "dampers": [law.name for law in laws], "channels": list(channels),
                                "dt": sweep.dt, "duration": sweep.duration,
                                "window_start": sweep.window_start, "elapsed_s": elapsed,
@@ -196,15 +221,19 @@ def run_frequency(args: argparse.Namespace) -> int:
     import numpy as np
     import pandas as pd
 
-    from halfcar_opt.commands.optimize import spec_model
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.frequency import frequency_response, steady_state_ratio
     from halfcar_opt.engine.progress import track
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_bode, write_json
+    from halfcar_opt.optimize.ride_options import spec_model
     from halfcar_opt.optimize.speed_sweep import default_channels
     from halfcar_opt.optimize.sweep import parse_range
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
+    out = check_file(args.out, args.overwrite, "--out")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
     model, p = spec_model(args)
     if not model.inputs:
         raise UserError(f"model '{model.name}' has no inputs")
@@ -238,16 +267,20 @@ def run_frequency(args: argparse.Namespace) -> int:
     if checks:
         print(markdown_table(["f [Hz]", "output", "|H| linearisation", "|H| simulation", "rel. diff"],
                              [list(c.values()) for c in checks]))
-    if args.out:
+    if out:
         cols = {"f_Hz": f}
         for o, h in zip(outputs, H, strict=True):
             cols[f"mag_{o}"] = np.abs(h)
             cols[f"phase_deg_{o}"] = np.degrees(np.unwrap(np.angle(h)))
-        pd.DataFrame(cols).to_csv(args.out, index=False)
-    if args.plot:
-        plot_bode(f, H, outputs, units, inp, args.plot,
+        with atomic_file(out) as tmp:
+            pd.DataFrame(cols).to_csv(tmp, index=False)
+        print(f"wrote {out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_bode(f, H, outputs, units, inp, tmp,
                   f"{model.name}: frequency response to {inp} (damper {law.name}, linearised)")
-    if args.json:
-        write_json(args.json, {"model": model.name, "input": inp, "outputs": outputs,
+    if json_out:
+        with atomic_file(json_out) as tmp:
+            write_json(tmp, {"model": model.name, "input": inp, "outputs": outputs,
                                "damper": law.name, "peaks": peaks, "checks": checks})
     return 0

@@ -2,7 +2,7 @@
 
 Every road evaluates with ``lib=numpy`` (arrays) and with ``lib=casadi`` (an SX or MX scalar),
 so the same profile feeds a vectorised post-processing step and a CasADi/CVODES integration.
-Conventions: ../shared/CONVENTIONS.md §1 (front wheel at ``V t``, rear a wheelbase behind).
+Conventions: docs/conventions.md §1 (front wheel at ``V t``, rear a wheelbase behind).
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ from types import ModuleType
 from typing import Any
 
 import numpy
+from numpy.typing import ArrayLike
 
 from halfcar_opt.errors import UserError
+from halfcar_opt.limits import MAX_ABS_VALUE, check_magnitude
 
 #: Seed Eq. (9): amplitudes [m] and spatial frequencies [cycles/m] (the seed's "Hz" is a typo).
 SINE_AMPLITUDES = (0.005, 0.003, 0.002, 0.001, 0.0005)
@@ -63,8 +65,7 @@ class BumpRoad(Road):
         """height bh [m], width bw [m] (= 2 standard deviations), position bp [m]."""
         for label, value in (("bump_height", height), ("bump_width", width),
                              ("bump_position", position)):
-            if not math.isfinite(value):
-                raise UserError(f"road 'bump': {label} must be a finite number, got {value!r}")
+            check_magnitude(value, f"road 'bump': {label} (--{label.replace('_', '-')})", "m")
         if width <= 0:
             raise UserError(f"road 'bump': bump_width must be > 0 m, got {width!r}")
         self.bump_height = float(height)
@@ -99,8 +100,8 @@ class HarmonicRoad(Road):
     name = "harmonic"
     description = "sum of sinusoids"
 
-    def __init__(self, amplitudes: Sequence[float], frequencies: Sequence[float],
-                 phases: Sequence[float], fade_in: float = 0.0) -> None:
+    def __init__(self, amplitudes: ArrayLike, frequencies: ArrayLike, phases: ArrayLike,
+                 fade_in: float = 0.0) -> None:
         """amplitudes A_i [m], spatial frequencies n_i [cycles/m], phases phi_i [rad], fade-in [m]."""
         self.amplitudes = numpy.asarray(amplitudes, dtype=float)
         self.frequencies = numpy.asarray(frequencies, dtype=float)
@@ -153,10 +154,10 @@ class SineRoad(HarmonicRoad):
 
     name = "sine"
 
-    def __init__(self, phases: Sequence[float] | None = None) -> None:
+    def __init__(self, phases: ArrayLike | None = None) -> None:
         """phases phi_i [rad], one per component; None means all zero (the documented default)."""
-        phases = numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases
-        super().__init__(SINE_AMPLITUDES, SINE_FREQUENCIES, phases)
+        super().__init__(SINE_AMPLITUDES, SINE_FREQUENCIES,
+                         numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases)
         self.description = ("irregular sinusoid (seed Eq. 9), spatial frequencies "
                             f"{list(SINE_FREQUENCIES)} cycles/m")
 
@@ -245,13 +246,18 @@ class CsvRoad(Road):
         import casadi
         import pandas
 
+        from halfcar_opt.engine.recording import check_csv_file, check_rows, one_line
+
         self.path = Path(path)
         if not self.path.is_file():
             raise UserError(f"road file '{self.path}': no such file")
+        check_csv_file(self.path)
         try:
-            frame = pandas.read_csv(self.path)
+            frame = pandas.read_csv(self.path, encoding="utf-8-sig", dtype=str)
         except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise UserError(f"road file '{self.path}': cannot read as CSV ({exc})") from exc
+            raise UserError(f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
+                            ) from None
+        check_rows(str(self.path), len(frame))
         frame.columns = [str(c).strip() for c in frame.columns]
         self.time_based = "x" not in frame.columns and "t" in frame.columns
         along = "t" if self.time_based else "x"
@@ -264,12 +270,14 @@ class CsvRoad(Road):
         frame = frame.rename(columns={along: "x"})
         for col in ("x", "w"):
             values = pandas.to_numeric(frame[col], errors="coerce").to_numpy(dtype=float)
-            bad = numpy.flatnonzero(~numpy.isfinite(values))
+            with numpy.errstate(invalid="ignore"):
+                bad = numpy.flatnonzero(~(numpy.abs(values) <= MAX_ABS_VALUE))
             if bad.size:
                 line = int(bad[0]) + 2  # header is line 1
                 raise UserError(f"road file '{self.path}': line {line}, column "
                                 f"'{along if col == 'x' else col}': value "
-                                f"{frame[col].iloc[bad[0]]!r} is not a finite number")
+                                f"{frame[col].iloc[bad[0]]!r} is not a finite number of magnitude "
+                                f"<= {MAX_ABS_VALUE:g} m (halfcar_opt.limits)")
             columns[col] = values
         x, w = columns["x"], columns["w"]
         if x.size < 2:
@@ -364,6 +372,8 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
     """
     spec = str(text).strip()
     key = spec.lower()
+    if not 0 <= seed < 2**63:
+        raise UserError(f"--seed {seed}: expected an integer from 0 to 2^63 - 1")
     if key == "bump":
         return BumpRoad(bump_height, bump_width, bump_position)
     if key == "sine":

@@ -13,24 +13,13 @@ import pandas as pd
 
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.errors import UserError
-
-
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from halfcar_opt.plots.figures import save_figure, subplots
 
 
 def _save(fig: Any, path: str | Path) -> None:
-    from halfcar_opt.plots.figures import save_figure
-
     try:
         save_figure(fig, path, dpi=120)
     except OSError as exc:
-        _pyplot().close(fig)
         raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
 
 
@@ -61,8 +50,7 @@ def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]]
 
     ``runs``: label -> (forces (nf, N), deflection velocities (nf, N)).
     """
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, len(ports), figsize=(5.5 * len(ports), 7), squeeze=False)
+    fig, axes = subplots(2, len(ports), figsize=(5.5 * len(ports), 7), squeeze=False)
     for label, (F, V) in runs.items():
         for j, port in enumerate(ports):
             axes[0, j].plot(t, F[j], lw=1, label=label)
@@ -80,11 +68,10 @@ def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]]
     _save(fig, path)
 
 
-def plot_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path, title: str,
+def plot_optimal_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path, title: str,
               v_seen: float | None = None) -> None:
     """F(v) of the laws over [-v_max, v_max] m/s; ``v_seen``: largest |v| the scenarios reach."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = subplots(figsize=(7, 4.5))
     v = np.linspace(-v_max, v_max, 801)
     for law in laws:
         ax.plot(v, law.force(v), label=law.name)
@@ -110,9 +97,8 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str | Path) -> None:
     """Carpet plots (comfort over parameter x speed, one row per road) and Pareto fronts."""
-    plt = _pyplot()
     roads = list(dict.fromkeys(df["road"]))
-    fig, axes = plt.subplots(len(roads), 2, figsize=(12, 4.2 * len(roads)), squeeze=False)
+    fig, axes = subplots(len(roads), 2, figsize=(12, 4.2 * len(roads)), squeeze=False)
     for r, road in enumerate(roads):
         sub = df[df["road"] == road]
         grid = sub.pivot_table(index="speed", columns=parameter, values="comfort")
@@ -147,11 +133,10 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
 def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[str, str],
                      path: str | Path, title: str) -> None:
     """RMS of each channel against speed, one panel per channel, one line per damper."""
-    plt = _pyplot()
     n = len(channels)
     cols = min(n, 3)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.8 * cols, 3.4 * rows), squeeze=False)
+    fig, axes = subplots(rows, cols, figsize=(4.8 * cols, 3.4 * rows), squeeze=False)
     for ax, c in zip(axes.flat, channels, strict=False):
         for damper, g in df.groupby("damper", sort=False):
             ax.plot(g["speed_m_s"], g[f"rms_{c}"], "o-", ms=3, label=damper)
@@ -170,8 +155,7 @@ def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[s
 def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], path: str | Path,
                           title: str) -> None:
     """Comfort [m/s^2] against road holding [-]: the Pareto front and the default design."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.8))
+    fig, ax = subplots(figsize=(7, 4.8))
     ax.plot(front["holding"], front["comfort"], "o-", label="Pareto front (optimal springs and dampers)")
     design = [c for c in front.columns if c.startswith("design_")]
     for _, row in front.iterrows():
@@ -190,8 +174,7 @@ def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], pat
 def plot_bode(f: np.ndarray, H: np.ndarray, outputs: Sequence[str], units: Mapping[str, str],
               input_label: str, path: str | Path, title: str) -> None:
     """Magnitude (log-log) and phase [deg] of each output against one input."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 1, figsize=(7.5, 6.5), sharex=True)
+    fig, axes = subplots(2, 1, figsize=(7.5, 6.5), sharex=True)
     for name, h in zip(outputs, H, strict=True):
         axes[0].loglog(f, np.abs(h), label=f"{name} [{units.get(name, '')}] / {input_label}")
         axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), label=name)

@@ -37,16 +37,16 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import LinearDamper, load_law
+from halfcar_opt.engine.law_families import LinearFamily
 from halfcar_opt.engine.model import Model
 from halfcar_opt.engine.progress import track
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import ks_max
-from halfcar_opt.optimize.law_families import LinearFamily
 from halfcar_opt.optimize.ride_problem import (
     LawRollout,
     RideChannels,
+    RideScenario,
     RideSpec,
-    Scenario,
     law_step,
     scenario_data,
     simulate_law,
@@ -108,7 +108,7 @@ def symbolic_equilibrium(model: Model, p: Any) -> Any:
 class SuspensionProblem:
     """Comfort, road holding and travel of (spring parameters, c) over scenarios, built once."""
 
-    def __init__(self, model: Model, p: np.ndarray, scenarios: Sequence[Scenario], ride: RideSpec,
+    def __init__(self, model: Model, p: np.ndarray, scenarios: Sequence[RideScenario], ride: RideSpec,
                  design: Sequence[str], limits: SuspensionLimits):
         if not scenarios:
             raise UserError("no scenarios: give at least one road@speed")

@@ -28,22 +28,23 @@ import pandas as pd
 
 from halfcar_opt.engine.dampers import PolynomialDamper, load_law
 from halfcar_opt.engine.integrators import compile_function
-from halfcar_opt.engine.model import load_model
-from halfcar_opt.engine.progress import bar
-from halfcar_opt.errors import UserError
-from halfcar_opt.optimize.law_families import (
+from halfcar_opt.engine.law_families import (
     CoefficientFamily,
     FixedFamily,
     LawFamily,
     LinearFamily,
     ScaledFamily,
 )
+from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.progress import bar
+from halfcar_opt.errors import UserError
+from halfcar_opt.limits import MAX_SWEEP_RUNS, check_magnitude
 from halfcar_opt.optimize.ride_problem import (
     DEFAULT_DT,
     LawRollout,
     RideChannels,
     RideSpec,
-    make_scenario,
+    make_ride_scenario,
     scenario_data,
 )
 
@@ -80,8 +81,8 @@ class SweepSpec:
                              ("roads", self.roads)):
             if not items:
                 raise UserError(f"the sweep grid is empty: no {label} given")
-        if not all(math.isfinite(v) for v in self.values):
-            raise UserError(f"sweep values must be finite numbers, got {list(self.values)}")
+        for v in self.values:
+            check_magnitude(v, f"sweep value of {self.parameter}")
         kind = self.kind
         if kind in ("c", "scale") and any(v < 0 for v in self.values):
             raise UserError(f"sweep values must be >= 0 (a negative {self.parameter} is an active, "
@@ -135,6 +136,9 @@ def parse_range(text: str, name: str) -> tuple[float, ...]:
             lo, hi, count = float(a), float(b), int(n)
             if count < 1:
                 raise UserError(f"{name} '{text}': the count must be >= 1")
+            if count > MAX_SWEEP_RUNS:
+                raise UserError(f"{name} '{text}': {count:,} values; the limit is "
+                                f"{MAX_SWEEP_RUNS:,} runs per study (halfcar_opt.limits)")
             if count > 1 and not lo < hi:
                 raise UserError(f"{name} '{text}': the range start must be below its end")
             return tuple(np.linspace(lo, hi, count).tolist())
@@ -222,7 +226,7 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
     n_steps, dt = None, None
     for value in (padded if per_value else padded[:1]):
         p = _run_parameters(task, model, value)
-        sc = make_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
+        sc = make_ride_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
         d = scenario_data(model, p, sc)
         n_steps, dt = sc.n_steps, sc.dt
         offset = model.output_offset(p)
@@ -255,10 +259,10 @@ def tasks(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK) -> list[dict[s
         for speed in sweep.speeds:
             t_end = sweep.t_end
             if sweep.kind == "spec" and t_end is None:
-                t_end = max(make_scenario(model, _run_parameters(
+                t_end = max(make_ride_scenario(model, _run_parameters(
                     {"p": p, "family": family, "parameter": sweep.parameter}, model, v),
                     road, speed, sweep.dt).t_end for v in sweep.values)
-            make_scenario(model, p, road, speed, sweep.dt, t_end)  # validate early
+            make_ride_scenario(model, p, road, speed, sweep.dt, t_end)  # validate early
             for k in range(0, len(sweep.values), chunk):
                 out.append({"model": sweep.model, "p": tuple(float(x) for x in p),
                             "family": family, "parameter": sweep.parameter,
@@ -341,14 +345,18 @@ def run_dask(sweep: SweepSpec, scheduler: str | None = None, workers: int = 0,
 
 
 def finish(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
-    """Add ``feasible`` (limits met) and ``pareto`` (non-dominated within its road and speed)."""
+    """Add ``feasible`` (limits met) and ``pareto`` (non-dominated within its road and speed).
+
+    A run whose metrics are not finite (it blew up) is infeasible and never on the front.
+    """
     spec = sweep.spec
-    feasible = df["travel"] <= spec.rattle
+    finite = np.isfinite(df[list(METRICS)].to_numpy(dtype=float)).all(axis=1)
+    feasible = (df["travel"] <= spec.rattle) & finite
     if spec.tyre_contact:
         feasible &= df["tyre_min"] >= -1.0
     df["feasible"] = feasible
     df["pareto"] = False
-    for _, group in df.groupby(["road", "speed"], sort=False):
+    for _, group in df[finite].groupby(["road", "speed"], sort=False):
         pts = group[["comfort", "road_holding", "travel"]].to_numpy()
         keep = pareto_mask(pts)
         df.loc[group.index[keep], "pareto"] = True
