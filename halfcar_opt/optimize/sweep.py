@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -286,7 +287,7 @@ def _frame(task_list: Sequence[dict[str, Any]], results: Iterable[np.ndarray],
 
 
 def _progress(total: int, desc: str) -> Any:
-    return bar(total, desc, "run")
+    return bar(total, desc, "run", file=sys.stderr)
 
 
 def run_local(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK,
