@@ -48,14 +48,10 @@ def test_seat_on_a_recorded_floor_matches_scipy(tmp_path):
     np.testing.assert_allclose(run["floor"], np.interp(run["t"], tr, w), atol=1e-12)
 
 
-def test_inputs_map_and_missing_input(tmp_path, capsys):
+def test_a_recording_without_the_input_exits_2(tmp_path, capsys):
     path, _, _ = _floor(tmp_path, column="acc_floor")
     assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path)]) == 2
-    assert "needs input(s) ['floor'" in capsys.readouterr().err
-    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--inputs-map",
-                 "acc_floor=floor", "--duration", "1", "--integrator", "rk4"]) == 0
-    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--duration", "9",
-                 "--inputs-map", "acc_floor=floor"]) == 2
+    assert "floor" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("integrator", ["rk4"])

@@ -24,6 +24,12 @@ PARAMETERS = (
 STATES = ('y_b', 'y_w', 'y_b_dot', 'y_w_dot')
 STATE_UNITS = ('m', 'm', 'm/s', 'm/s')
 COORDINATES = ('y_b', 'y_w')
+#: coordinates with no static equilibrium (nothing holds them): runs start them from a given state
+FREE_COORDINATES = ()
+#: elements' internal states, after [q; q'] in the state vector (initial values: internal_initial)
+INTERNAL_STATES = ()
+#: elements with a one-sided law (max/min/piecewise): the runtime warns when one carries load at rest
+ONE_SIDED = ()
 INPUTS = ('road',)
 INPUT_UNITS = ('m',)
 PORTS = ('damper',)
@@ -132,8 +138,20 @@ def energy(_x, _u, _p, fn):
     ]
 
 
+def one_sided_forces(_x, _u, _p, fn):
+    """Forces [N] of the ONE_SIDED elements."""
+    return [
+    ]
+
+
+def internal_initial(_p, fn):
+    """Initial values of the internal states (also their values at rest)."""
+    return [
+    ]
+
+
 def static_residual(_q, _p, fn):
-    """Generalised static forces at rest, zero inputs and port forces [N or N m]."""
+    """Generalised static forces at rest, zero inputs and port forces [N or N m]; a free coordinate's row is the coordinate itself (held at 0)."""
     y_b = _q[0]
     y_w = _q[1]
     M = _p[0]

@@ -7,6 +7,7 @@ sub-sub-command, whose ``func`` is :func:`run_damper`.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 MAX_ORDER = 15  # monomials beyond this are too ill-conditioned to fit in double precision
 
@@ -74,6 +75,8 @@ def register_damper(fit_subparsers: argparse._SubParsersAction) -> argparse.Argu
     o = p.add_argument_group("output")
     o.add_argument("--out-law", metavar="FILE.toml", help="damper law for simulate/optimise")
     o.add_argument("--out-dynamic", metavar="FILE.toml", help="the Bouc-Wen fit ([dynamic])")
+    o.add_argument("--out-spec", metavar="FILE.toml",
+                   help="the Bouc-Wen fit as a bench spec (simulate --inputs and export-c run it)")
     o.add_argument("--plot", metavar="FILE.png", help="force-velocity figure")
     o.add_argument("--json", metavar="FILE", help="models, hysteresis evidence, validation")
     o.add_argument("--table", metavar="FILE.csv", help="the fit table as CSV")
@@ -93,6 +96,7 @@ def run_damper(args: argparse.Namespace) -> int:
 
     outs = {"law": check_file(args.out_law, args.overwrite, "--out-law"),
             "dynamic": check_file(args.out_dynamic, args.overwrite, "--out-dynamic"),
+            "spec": check_file(args.out_spec, args.overwrite, "--out-spec"),
             "plot": check_plot(args.plot, args.overwrite),
             "json": check_file(args.json, args.overwrite, "--json"),
             "table": check_file(args.table, args.overwrite, "--table")}
@@ -120,11 +124,14 @@ def run_damper(args: argparse.Namespace) -> int:
         validate(result, cycle_peaks(other) if args.cycles else other)
     print(report.format_report(result))
     dynamic = next((m for m in result.models if m.dynamic is not None), None)
-    if outs["dynamic"] and dynamic is None:
-        raise UserError("--out-dynamic: no dynamic law was fitted (no hysteresis detected, "
-                        "pairs data, or --no-dynamic)")
+    for key, option in (("dynamic", "--out-dynamic"), ("spec", "--out-spec")):
+        if outs[key] and (dynamic is None or series is None):
+            raise UserError(f"{option}: no dynamic law was fitted (no hysteresis detected, "
+                            "pairs data, or --no-dynamic)")
     writers = {"law": lambda path: report.write_law(path, result),
                "dynamic": lambda path: report.write_dynamic(path, dynamic),
+               "spec": lambda path: report.write_dynamic_spec(path, dynamic, series, str(args.file),
+                                                              stem=Path(args.out_spec).stem),
                "plot": lambda path: report.plot_fit(path, result, fit_data, series),
                "json": lambda path: report.write_json(path, result),
                "table": lambda path: report.fit_table(result).to_csv(path, index=False)}

@@ -15,11 +15,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Simulate a spec over a road at constant forward speed with a damper "
                        "law. Writes column t then every output channel (docs/conventions.md §2).")
     add_scenario_options(p)
-    p.add_argument("--inputs", type=Path, metavar="REC",
-                   help="drive the spec's inputs from this recording (CSV with t and one column "
-                   "per input) instead of a road; see docs/simulate.md")
-    p.add_argument("--inputs-map", default=None, metavar="OLD=NEW,...",
-                   help="rename recording columns to input names, e.g. acc_floor=floor")
     p.add_argument("--seat", default=None, metavar="SEAT:FLOOR",
                    help="also print ISO 2631-1 Wk a_w, VDV, MTVV of the acceleration output SEAT "
                    "and its SEAT value [%%] against FLOOR (an input or output height, or a *_acc "
@@ -50,6 +45,11 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
                    help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a spec parameter (repeatable), e.g. --param I=1300")
+    p.add_argument("--inputs", default=None, metavar="FILE.csv",
+                   help="run on a recording of the model's inputs (columns t and the input names; "
+                   "a driven point's rate is differentiated when missing) instead of a road")
+    p.add_argument("--initial", action="append", default=[], metavar="STATE=VALUE",
+                   help="start with a state entry set (repeatable), e.g. a free coordinate --initial x=0.1")
 
 
 def scenario_from_args(args: argparse.Namespace):
@@ -57,21 +57,26 @@ def scenario_from_args(args: argparse.Namespace):
     from halfcar_opt.engine.scenario import Scenario, check_numbers
     from halfcar_opt.errors import UserError
 
-    params = {}
-    for item in args.param:
-        name, eq, value = item.partition("=")
-        try:
-            params[name.strip()] = float(value)
-        except ValueError:
-            raise UserError(f"--param expects NAME=VALUE with a number, got '{item}'") from None
-        if not eq:
-            raise UserError(f"--param expects NAME=VALUE, got '{item}'")
+    def pairs(items: list[str], option: str) -> dict[str, float]:
+        out = {}
+        for item in items:
+            name, eq, value = item.partition("=")
+            try:
+                out[name.strip()] = float(value)
+            except ValueError:
+                raise UserError(f"{option} expects NAME=VALUE with a number, got '{item}'") from None
+            if not eq:
+                raise UserError(f"{option} expects NAME=VALUE, got '{item}'")
+        return out
+
+    params = pairs(args.param, "--param")
     check_numbers(args.speed, args.dt, args.duration)
     return Scenario(spec=args.spec, road=args.road, speed=args.speed, damper=args.damper,
                     duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
                     road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
                                   "bump_position": args.bump_position, "phases": args.phases,
-                                  "seed": args.seed})
+                                  "seed": args.seed},
+                    inputs=args.inputs, initial=pairs(args.initial, "--initial"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,30 +88,26 @@ def run(args: argparse.Namespace) -> int:
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages, seat_metrics
-    from halfcar_opt.engine.scenario import build_simulator
+    from halfcar_opt.engine.scenario import build_simulator, start_state
     from halfcar_opt.plots.run import plot_runs
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if args.inputs:
-            sim, p, law, x0 = _recorded(args, sc)
-        else:
-            sim, p, law = build_simulator(sc)
-            x0 = None
-        result = sim.run(p, speed=sc.speed, x0=x0)
+        sim, p, law = build_simulator(sc)
+        result = sim.run(p, speed=sc.speed, x0=start_state(sim, p, sc))
     for w in caught:
         if issubclass(w.category, UserWarning):
             print(f"warning: {w.message}")
     for message in liftoff_messages(result, sim.model, p):
         print(f"warning: {message}")
     frame = result.frame()
-    source = f"inputs from {args.inputs}" if args.inputs else f"road {sc.road} at {sc.speed:g} m/s"
-    damper = law.name if "damper" in sim.model.port_types else "none (no damper port)"
-    print(f"{sim.model.name}: {source}, damper {damper}, {sc.integrator}, "
-          f"{result.t[-1]:g} s at dt {sc.dt:g} s")
+    road = getattr(sim.excitation, "road", None)
+    where = f"inputs {sc.inputs}" if sc.inputs else f"road {sc.road} at {sc.speed:g} m/s"
+    step = float(result.t[1] - result.t[0])
+    damper = f"damper {law.name}" if "damper" in sim.model.port_types else "no damper port"
+    print(f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
-    road = getattr(sim.excitation, "road", None)
     headline = headline_metrics(result, sim.model, p, road, sc.speed)
     if args.seat:
         seat, _, floor = args.seat.partition(":")
@@ -120,23 +121,6 @@ def run(args: argparse.Namespace) -> int:
     if plot:
         with atomic_file(plot) as tmp:
             plot_runs({law.name: result}, tmp,
-                      title=f"{sim.model.name}, {source}")
+                      title=f"{sim.model.name}, {where}")
         print(f"wrote {plot}")
     return 0
-
-
-def _recorded(args: argparse.Namespace, sc):
-    """Simulator, parameters, law and start state of a run driven by ``--inputs``."""
-    from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.model import load_model
-    from halfcar_opt.engine.recorded_inputs import recorded_simulator
-    from halfcar_opt.engine.recording import parse_map, read_recording
-    from halfcar_opt.engine.scenario import check_bounds
-
-    model = load_model(sc.spec)
-    p = model.params(sc.params)
-    check_bounds(model, sc.params)
-    law = load_law(sc.damper)
-    rec = read_recording(args.inputs, rename=parse_map(args.inputs_map) if args.inputs_map else None)
-    sim, x0 = recorded_simulator(model, p, law, rec, sc.dt, sc.duration, sc.integrator)
-    return sim, p, law, x0

@@ -358,7 +358,7 @@ def _offset_function(model, channels: list[int], free: list[int]) -> ca.Function
             qs, ps = ca.MX.sym("q", model.nq), ca.MX.sym("p", model.np)
             g = ca.Function("static", [qs, ps], [ca.vertcat(*model.module.static_residual(qs, ps, ca))])
             q = ca.rootfinder("equilibrium", "newton", g)(ca.DM.zeros(model.nq), p)
-        x_eq = ca.vertcat(q, ca.MX.zeros(model.nq))
+        x_eq = model.state_at_rest(q, p)
         F0, u0 = ca.MX.zeros(model.nf), ca.MX.zeros(model.nu)
         y_eq = model.casadi_expressions(x_eq, u0, F0, p)["outputs"][channels]
         off = y_eq * ca.DM(mask)
@@ -427,7 +427,7 @@ class Estimator:
     # -- windows ---------------------------------------------------------------------------
     def _window(self, rec: Recording, start: int, stop: int) -> tuple[Simulator, np.ndarray]:
         t = rec.t[start:stop]
-        signals = {n: rec.channels[n][start:stop] for n in self.model.inputs}
+        signals = {n: rec.channels[n][start:stop] for n in self.model.inputs if n in rec.channels}
         sim = Simulator(self.system, SampledExcitation(self.model, t, signals), t, "rk4",
                         substeps=self.options.substeps, compile_c=False)
         Y = np.stack([rec.channels[c][start:stop] for c in self.channels])
@@ -523,7 +523,9 @@ class Estimator:
     def _check_record(self, rec: Recording, train: tuple[int, int],
                       test: tuple[int, int] | None) -> None:
         n = rec.t.size
-        for name in [*self.model.inputs, *self.channels]:
+        # a driven point's rate is differentiated from its motion when the record lacks it
+        needed = [n for n in self.model.inputs if not (n.endswith("_dot") and n[:-4] in rec.channels)]
+        for name in [*needed, *self.channels]:
             if name not in rec.channels:
                 raise UserError(f"{rec.source}: no channel {name!r} (channels: "
                                 f"{', '.join(rec.channels)}); rename columns with --map OLD=NEW")

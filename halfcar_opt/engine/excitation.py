@@ -10,6 +10,8 @@ wheels run the road's right track (:func:`~halfcar_opt.engine.tracks.track_of`: 
 coherent profile for ISO 8608 roads, the same profile for the others) a track width away
 (parameter ``track_width`` or ``b``, default values).  A time-based profile (a CSV of ``t, w``)
 is the height under the front wheel at time t whatever the speed.
+A recording that
+lacks an input's rate ``<input>_dot`` (a driven point's velocity) gets it by differentiation.
 """
 
 from __future__ import annotations
@@ -135,11 +137,19 @@ class RoadExcitation(Excitation):
         return ca.vertcat(*(v + ca.DM.zeros(*row.shape) for v in self._signal(row, speed, p, ca)))
 
 
+def _rates(model: Model, t: np.ndarray, signals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Rates ``<input>_dot`` the model needs and the record lacks, differentiated from ``<input>``
+    (central differences, one-sided at the ends) [unit/s]."""
+    return {n: np.gradient(np.asarray(signals[n[:-4]], dtype=float), np.asarray(t, dtype=float))
+            for n in model.inputs if n.endswith("_dot") and n not in signals and n[:-4] in signals}
+
+
 class SampledExcitation(Excitation):
     """Inputs given as samples (a recording), linearly interpolated, held beyond the ends."""
 
     def __init__(self, model: Model, t: np.ndarray, signals: dict[str, np.ndarray]):
         super().__init__(model)
+        signals = {**_rates(model, t, signals), **signals}
         missing = [n for n in model.inputs if n not in signals]
         if missing:
             raise UserError(f"model '{model.name}' needs input(s) {missing}; the recording has "
