@@ -3,7 +3,7 @@
 The model equations are the C backend of the derive pipeline (``derive.generate.generate``: the
 spec is derived and rendered on every export, so the C is always the spec's own, never re-typed).
 This module adds, from the templates in ``templates/``: ``<prefix>_sim.h/.c`` (parameter and
-state structs, static equilibrium, the damper law from :mod:`.damper_c`, one RK4 step, the
+state structs, static equilibrium, the damper law from :mod:`halfcar_opt.engine.damper_c`, one RK4 step, the
 reported channels), ``example.c`` (CSV in, CSV out), a ``Makefile`` and a ``CMakeLists.txt``.
 """
 
@@ -19,9 +19,9 @@ from derive.errors import SpecError
 from derive.generate import Generation, generate
 from derive.names import c_comment, c_string, identifier
 from derive.spec import Spec, resolve_spec_path
+from halfcar_opt.engine import damper_c
 from halfcar_opt.engine.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
-from halfcar_opt.export_c import damper_c
 
 _PLACEHOLDER = re.compile(r"\$\{(\w+)\}")
 _TEMPLATES = {"sim.h.in": "{prefix}_sim.h", "sim.c.in": "{prefix}_sim.c", "example.c.in": "example.c",
@@ -71,6 +71,8 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
     else:
         forces = ["    (void)x;", "    (void)u;", "    (void)p;", "    (void)F;  /* the model has no ports */"]
     inputs = ", ".join(q.name for q in spec.inputs) or "none"
+    functions = re.findall(rf"^void ({prefix}_\w+)\(", gen.files[f"{prefix}/{prefix}.h"], flags=re.M)
+    private = [f"#define {name} {name}_in_sim_" for name in functions] + [f'#include "{prefix}.c"']
     return {
         "prefix": prefix,
         "PREFIX": up,
@@ -90,6 +92,7 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
         "equilibrium_method": "closed form" if gen.derived.equilibrium is not None
         else "Newton's method from q = 0, at most 50 iterations",
         "input_columns": c_comment(inputs),
+        "private_model": "\n".join(private),
     }
 
 
