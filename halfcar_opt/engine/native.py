@@ -196,12 +196,26 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *ts, c
 def _road_kind(excitation: Excitation) -> tuple[int, np.ndarray, int]:
     """(kind, road parameters, number of harmonics) of an excitation for the kernel."""
     road = getattr(excitation, "road", None) if isinstance(excitation, RoadExcitation) else None
+    if not _kernel_road(excitation):
+        return ROAD_TABLE, np.zeros(1), 0  # sampled in NumPy at the stage times
     if isinstance(road, HarmonicRoad):
         k = 2.0 * math.pi * road.frequencies  # as HarmonicRoad._terms
         return ROAD_HARMONIC, np.concatenate([road.amplitudes, k, road.phases]), int(k.size)
     if isinstance(road, BumpRoad):
         return ROAD_BUMP, np.array([road.bump_height, road.bump_position, road._sigma2()]), 0
     return ROAD_TABLE, np.zeros(1), 0
+
+
+def _kernel_road(excitation: Excitation) -> bool:
+    """True when the kernel's own road evaluation is the excitation's (one track, no fade-in, a
+    distance profile); otherwise the road is sampled in NumPy (a faded-in or two-track ISO road, a
+    time-based profile)."""
+    if not isinstance(excitation, RoadExcitation):
+        return True
+    road = excitation.road
+    if getattr(road, "fade_in", 0.0) or excitation.time_based:
+        return False
+    return all(track is road for track in excitation.tracks.values())
 
 
 def kernel_source(system: ClosedLoop) -> str | None:
@@ -248,7 +262,7 @@ def _input_fill(system: ClosedLoop) -> str:
         role = _road_role(input_name)
         if role is None:
             continue  # inputs other than the road stay 0
-        where, rate = role
+        where, rate = role[:2]
         off = "off[r]" if where == "rear" else "0.0"
         lines.append(f"            road_fill(kind, rp, n_harm, {int(rate)}, n_ts, ts, speed[r], {off}, uniform, "
                      f"Wr + {i}, NU, sc, sc + n_harm, sc + 2 * n_harm, sc + 3 * n_harm);  /* {input_name} */")
