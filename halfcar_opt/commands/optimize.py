@@ -6,7 +6,14 @@ import argparse
 import sys
 from typing import Any
 
-from halfcar_opt.optimize.ride_options import add_ride_options, grid_step, ride_spec
+from halfcar_opt.optimize.ride_options import (
+    add_ride_options,
+    add_spec_options,
+    comfort_channels,
+    grid_step,
+    ride_spec,
+    spec_model,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,6 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--road", default="bump", help="bump | sine | iso8608:<A..H> | CSV [default bump]")
     f.add_argument("--speed", type=float, default=5.0, metavar="M/S", help="[default 5 m/s]")
     f.add_argument("--mode", choices=("active", "semi-active"), default="active")
+    f.add_argument("--ports", default=None, metavar="NAME,...",
+                   help="optimise only these force ports; the other damper ports keep the better "
+                   "of the linear and paper laws (the warm start) [default every port]")
     f.add_argument("--c-max", type=float, default=None, metavar="NS/M",
                    help="semi-active damping bound, F = c v with 0 <= c <= c_max [default 20000]")
     add_ride_options(f)
@@ -46,6 +56,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(0, 0) with N segments of non-negative slope (monotone and passive by construction) "
                    "[default polynomial]")
     d.add_argument("--order", type=int, default=7, help="polynomial order [default 7, the seed's]")
+    d.add_argument("--per-port", action="store_true",
+                   help="one law per damper port (written as FILE_<port>.toml each) instead of one "
+                   "law shared by every damper port")
     d.add_argument("--range", default=None, metavar="LO:HI",
                    help="valid velocity range [m/s] [default the paper law's, -0.68:0.68]")
     d.add_argument("--starts", type=int, default=2, metavar="N",
@@ -65,13 +78,44 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_force_option(o)
     d.set_defaults(func=run_damper)
 
+    s = sub.add_parser("suspension", help="springs and dampers together: comfort against road holding",
+                       description="Spring parameters and a linear damper minimising comfort J "
+                       "subject to road holding and travel limits over scenarios (IPOPT, exact "
+                       "gradients through the RK4 rollouts), and the comfort / road holding "
+                       "Pareto front.")
+    add_spec_options(s)
+    s.add_argument("--scenarios", action="append", metavar="ROAD@SPEED,...",
+                   help="e.g. iso8608:C@20,iso8608:B@30 [default iso8608:C@20]")
+    s.add_argument("--design", default=None, metavar="NAME,...",
+                   help="spec parameters to design and c (linear damper on every damper port) "
+                   "[default k,c]")
+    s.add_argument("--holding", type=float, default=None, metavar="FRACTION",
+                   help="one design: RMS dynamic tyre load <= FRACTION x static load [default: "
+                   "the front only]")
+    s.add_argument("--travel", default="peak:0.075", metavar="rms|peak:M",
+                   help="suspension travel limit from equilibrium [default peak:0.075]")
+    s.add_argument("--sag", type=float, default=0.25, metavar="M",
+                   help="static deflection limit of every defl channel [default 0.25 m, ~1 Hz]")
+    s.add_argument("--front", type=int, default=7, metavar="N", help="Pareto points [default 7]")
+    s.add_argument("--weighting", choices=("plain", "wk"), default="plain",
+                   help="comfort: plain RMS or ISO 2631-1 Wk-weighted [default plain]")
+    s.add_argument("--comfort", default=None, metavar="NAME[:W],...",
+                   help="comfort channels and weights [default body_acc]")
+    s.add_argument("--dt", type=float, default=None, metavar="S", help="RK4 step [default 0.005 s]")
+    s.add_argument("--duration", type=float, default=None, metavar="S", help="[default 8 s]")
+    o = s.add_argument_group("output")
+    o.add_argument("--table", metavar="FILE.csv", help="the front, one row per point")
+    o.add_argument("--plot", metavar="FILE.png", help="comfort against road holding")
+    o.add_argument("--json", metavar="FILE", help="default, design, front, simulation checks")
+    add_force_option(o)
+    s.set_defaults(func=run_suspension)
+
 
 def run_force(args: argparse.Namespace) -> int:
     """Run ``optimize force``."""
     import numpy as np
     import pandas as pd
 
-    from halfcar_opt.engine.model import load_model
     from halfcar_opt.optimize.force import OptimizationFailed, force_problem
     from halfcar_opt.optimize.report import plot_forces
     from halfcar_opt.optimize.ride_problem import make_ride_scenario
@@ -81,14 +125,15 @@ def run_force(args: argparse.Namespace) -> int:
     out = check_file(args.out, args.overwrite, "--out")
     plot = check_plot(args.plot, args.overwrite)
     json_out = check_file(args.json, args.overwrite, "--json")
-    model = load_model("halfcar")
-    p = model.param_defaults
+    model, p = spec_model(args)
     spec = ride_spec(args)
     sc = make_ride_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
-    problem = force_problem(model, p, sc, spec, args.mode)
+    ports = [n.strip() for n in args.ports.split(",") if n.strip()] if args.ports else None
+    problem = force_problem(model, p, sc, spec, args.mode, ports)
     d, passive, warm, ch = problem.data, problem.passive, problem.warm, problem.optimizer.ch
-    base: dict[str, Any] = {"mode": args.mode, "scenario": sc.describe(), "spec": spec.describe(),
-                            "integrator": "rk4", "warm_start": warm.source}
+    base: dict[str, Any] = {"model": model.name, "mode": args.mode, "scenario": sc.describe(),
+                            "spec": spec.describe(), "integrator": "rk4",
+                            "warm_start": warm.source, "ports": ports or list(model.ports)}
     try:
         sol = problem.solve()
     except OptimizationFailed as exc:
@@ -97,7 +142,7 @@ def run_force(args: argparse.Namespace) -> int:
         raise
     objective = {"optimal": sol.objective, "linear": passive["linear"][1],
                  "paper": passive["paper"][1]}
-    print(f"optimize force: {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
+    print(f"optimize force: {model.name}, {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
           f"({sol.status}, {sol.iterations} iterations, {sol.solve_time:.2f} s)")
     for name, value in objective.items():
         print(f"  {name:8s} J = {value:.5g} m/s^2")
@@ -147,8 +192,7 @@ def run_damper(args: argparse.Namespace) -> int:
     import numpy as np
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.law_families import PolynomialFamily, TableFamily
-    from halfcar_opt.engine.model import load_model
+    from halfcar_opt.engine.law_families import PerPortFamily, PolynomialFamily, TableFamily
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.chain import consistency_chain
     from halfcar_opt.optimize.damper import design_damper
@@ -170,8 +214,7 @@ def run_damper(args: argparse.Namespace) -> int:
         raise UserError(f"--starts must be >= 0, got {args.starts}")
     if args.seed < 0:
         raise UserError(f"--seed {args.seed}: expected an integer >= 0")
-    model = load_model("halfcar")
-    p = model.param_defaults
+    model, p = spec_model(args)
     spec = ride_spec(args)
     scenarios = parse_ride_scenarios(model, p, args.scenarios, grid_step(args), args.duration)
     kind, _, segments = args.law.partition(":")
@@ -181,18 +224,27 @@ def run_damper(args: argparse.Namespace) -> int:
         family = TableFamily(int(segments), _velocity_range(args.range))
     else:
         raise UserError(f"--law {args.law!r}: expected 'polynomial' or 'table:N' (N segments, e.g. table:12)")
+    base = family
+    dampers = tuple(n for n, k in zip(model.ports, model.port_types, strict=True) if k == "damper")
+    if args.per_port:
+        if not dampers:
+            raise UserError(f"--per-port: model '{model.name}' has no damper port")
+        family = PerPortFamily(base, dampers)
     paper = load_law("paper")
     design = design_damper(model, p, scenarios, spec, family, paper, args.starts, args.seed)
     law = design.optimal.law
+    laws = law if isinstance(law, dict) else {"": law}
+    files = {port: _law_path(str(out_law), port) for port in laws}
     objective = {"optimal": design.optimal.total, "paper": design.paper.total,
                  "best_linear": design.linear.total}
     rows = [[s.scenario.label, s.objective, pp.objective, ll.objective]
             for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
                                  design.linear.scenarios, strict=True)]
     rows.append(["sum", *objective.values()])
-    label = f"order {family.order}" if kind == "polynomial" else f"table of {family.n} segments"
-    print(f"optimize damper: {label} over {list(family.velocity_range)} m/s, "
-          f"{len(scenarios)} scenarios, {design.solve_time:.1f} s")
+    label = f"order {base.order}" if kind == "polynomial" else f"table of {base.n} segments"
+    label += f", one law per port ({', '.join(dampers)})" if args.per_port else ""
+    print(f"optimize damper: {model.name}, {label} over {list(base.velocity_range)} m/s, "
+          f"{len(scenarios)} scenarios, design {design.solve_time:.1f} s")
     print(markdown_table(["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"],
                          rows))
     chain = consistency_chain(model, p, scenarios, spec, design,
@@ -205,26 +257,34 @@ def run_damper(args: argparse.Namespace) -> int:
               + ("holds" if chain["holds"] else "DOES NOT HOLD"))
     meta = {"objective_sum": design.optimal.total, "scenarios": [s.label for s in scenarios],
             "integrator": "rk4", "dt": scenarios[0].dt, "weighting": spec.weighting}
-    with atomic_file(out_law) as tmp:
-        law.save(tmp, meta=meta)
-    print(f"wrote {out_law}")
+    for port, one in laws.items():
+        with atomic_file(files[port]) as tmp:
+            one.save(tmp, meta=meta | ({"port": port} if port else {}))
+        print(f"wrote {files[port]}")
     if plot:
         v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
                      if k.startswith("peak_defl_vel"))
         with atomic_file(plot) as tmp:
-            plot_optimal_laws([law, paper, design.linear.law], max(-family.velocity_range[0],
-                                                                   family.velocity_range[1]) * 1.3,
+            plot_optimal_laws([*laws.values(), paper, design.linear.law],
+                              max(-base.velocity_range[0], base.velocity_range[1]) * 1.3,
                               tmp, "optimal passive law against the paper and best linear laws", v_seen)
         print(f"wrote {plot}")
     if json_out:
-        dense_v = np.linspace(*family.velocity_range, 20001)
-        shape = ({"coefficients": list(law.coefficients), "order": family.order} if kind == "polynomial"
-                 else {"table": {"velocity": list(law.velocity), "force": list(law.forces)}})
+        dense_v = np.linspace(*base.velocity_range, 20001)
+
+        def shape(one: Any) -> dict[str, Any]:
+            return ({"coefficients": list(one.coefficients), "order": base.order}
+                    if kind == "polynomial"
+                    else {"table": {"velocity": list(one.velocity), "force": list(one.forces)}})
+
+        shapes = ({"per_port": {port: shape(one) | {"law_file": files[port]}
+                                for port, one in laws.items()}}
+                  if args.per_port else shape(law) | {"law_file": str(out_law)})
         write_json(json_out, "optimize damper", {
-            "objective": objective, "law": kind, **shape,
-            "velocity_range": list(family.velocity_range), "outside": "linear",
-            "best_linear_c": design.best_linear_c,
-            "law_file": str(out_law), "integrator": "rk4", "spec": spec.describe(),
+            "objective": objective, "law": kind, **shapes,
+            "velocity_range": list(base.velocity_range), "outside": "linear",
+            "best_linear_c": design.best_linear_c, "model": model.name,
+            "integrator": "rk4", "spec": spec.describe(),
             "scenarios": [s.scenario.describe() | {"objective": s.objective,
                                                    "paper": pp.objective,
                                                    "best_linear": ll.objective,
@@ -232,6 +292,96 @@ def run_damper(args: argparse.Namespace) -> int:
                           for s, pp, ll in zip(design.optimal.scenarios, design.paper.scenarios,
                                                design.linear.scenarios, strict=True)],
             "nlp_objective": design.nlp_objective, "starts": design.optimum.starts,
-            "min_power_over_range_W": float(np.min(law.force(dense_v) * dense_v)),
+            "min_power_over_range_W": float(min(np.min(one.force(dense_v) * dense_v)
+                                                for one in laws.values())),
             "solve_time_s": design.solve_time, "chain": chain})
+    return 0
+
+
+def _law_path(path: str, port: str) -> str:
+    """``path`` itself for a shared law, ``<stem>_<port><suffix>`` for one port's law."""
+    from pathlib import Path
+
+    if not port:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}_{port}{p.suffix or '.toml'}"))
+
+
+def run_suspension(args: argparse.Namespace) -> int:
+    """Run ``optimize suspension``."""
+    import time
+
+    import pandas as pd
+
+    from halfcar_opt.errors import UserError
+    from halfcar_opt.optimize.report import markdown_table, plot_suspension_front
+    from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
+    from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem, dominates
+    from halfcar_opt.outputs import atomic_file, check_file, check_plot
+    from halfcar_opt.results import write_json
+
+    t0 = time.perf_counter()
+    table_out = check_file(args.table, args.overwrite, "--table")
+    plot = check_plot(args.plot, args.overwrite)
+    json_out = check_file(args.json, args.overwrite, "--json")
+    model, p = spec_model(args)
+    kind, _, limit = args.travel.partition(":")
+    try:
+        travel = float(limit)
+    except ValueError:
+        raise UserError(f"--travel {args.travel!r}: expected rms:M or peak:M (metres)") from None
+    limits = SuspensionLimits(args.holding, travel, kind, args.sag)
+    ride = RideSpec(weighting=args.weighting, comfort=comfort_channels(args.comfort))
+    design = [n.strip() for n in (args.design or "k,c").split(",") if n.strip()]
+    scenarios = parse_ride_scenarios(model, p, args.scenarios or ["iso8608:C@20"], grid_step(args),
+                                args.duration)
+    prob = SuspensionProblem(model, p, scenarios, ride, design, limits)
+    default = prob.default()
+    single = prob.best_comfort(args.holding) if args.holding is not None else None
+    front = prob.front(args.front)
+    rows = []
+    for d in [*front, *([single] if single else [])]:
+        sim = prob.simulate(d)
+        d.extra["simulated"] = sim
+        d.extra["dominates_default"] = dominates(d, default)
+    for d in front:
+        rows.append({"holding_limit": d.extra["holding_limit"], "comfort": d.comfort,
+                     "holding": d.holding, "travel": d.travel, "sag": d.extra["simulated"]["sag"],
+                     **{f"design_{n}": v for n, v in d.values.items()}, "status": d.status,
+                     "dominates_default": d.extra["dominates_default"]})
+    table = pd.DataFrame(rows)
+    elapsed = time.perf_counter() - t0
+    print(f"optimize suspension: {model.name}, design {', '.join(design)}, "
+          f"{len(scenarios)} scenarios, travel {kind} <= {travel:g} m, sag <= {args.sag:g} m, "
+          f"{elapsed:.1f} s")
+    print(f"  default ({', '.join(f'{n}={v:.5g}' for n, v in default.values.items())}): "
+          f"J = {default.comfort:.5g}, road holding {default.holding:.4g}, travel {default.travel:.4g} m")
+    if single:
+        print(f"  design for road holding <= {args.holding:g}: "
+              + ", ".join(f"{n}={v:.5g}" for n, v in single.values.items())
+              + f": J = {single.comfort:.5g}, road holding {single.holding:.4g} ({single.status})")
+    print(markdown_table(list(table.columns), table.to_numpy().tolist()))
+    print(f"  {int(table['dominates_default'].sum())} of {len(table)} front points dominate the default")
+    if table_out:
+        with atomic_file(table_out) as tmp:
+            table.to_csv(tmp, index=False)
+        print(f"wrote {table_out}")
+    if plot:
+        with atomic_file(plot) as tmp:
+            plot_suspension_front(table, {"comfort": default.comfort, "holding": default.holding},
+                                  tmp, f"{model.name}: comfort against road holding, "
+                                  f"{', '.join(s.label for s in scenarios)} m/s")
+        print(f"wrote {plot}")
+    if json_out:
+        def entry(d: Any) -> dict[str, Any]:
+            return {"values": d.values, "comfort": d.comfort, "holding": d.holding,
+                    "travel": d.travel, "status": d.status, **d.extra}
+
+        write_json(json_out, "optimize suspension", {
+            "model": model.name, "design": design, "scenarios": [s.describe() for s in scenarios],
+            "limits": {"holding": args.holding, "travel": travel, "travel_kind": kind,
+                       "sag": args.sag}, "ride": ride.describe(), "integrator": "rk4",
+            "default": entry(default), "single": entry(single) if single else None,
+            "front": [entry(d) for d in front], "elapsed_s": elapsed})
     return 0

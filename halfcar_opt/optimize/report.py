@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -104,4 +105,62 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
         ax.set_xlabel("road holding: RMS dynamic tyre force / static load [-]")
         ax.set_ylabel("comfort J [m/s^2]")
         ax.set_title(f"{road}: Pareto fronts (comfort, road holding, travel)")
+    _save(fig, path)
+
+
+def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[str, str],
+                     path: str | Path, title: str) -> None:
+    """RMS of each channel against speed, one panel per channel, one line per damper."""
+    n = len(channels)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = subplots(rows, cols, figsize=(4.8 * cols, 3.4 * rows), squeeze=False)
+    for ax, c in zip(axes.flat, channels, strict=False):
+        for damper, g in df.groupby("damper", sort=False):
+            ax.plot(g["speed_m_s"], g[f"rms_{c}"], "o-", ms=3, label=damper)
+        ax.set_title(c)
+        ax.set_xlabel("speed [m/s]")
+        ax.set_ylabel(f"RMS [{units.get(c, '')}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], path: str | Path,
+                          title: str) -> None:
+    """Comfort [m/s^2] against road holding [-]: the Pareto front and the default design."""
+    fig, ax = subplots(figsize=(7, 4.8))
+    ax.plot(front["holding"], front["comfort"], "o-", label="Pareto front (optimal springs and dampers)")
+    design = [c for c in front.columns if c.startswith("design_")]
+    for _, row in front.iterrows():
+        text = ", ".join(f"{c.removeprefix('design_')}={row[c]:.4g}" for c in design)
+        ax.annotate(text, (row["holding"], row["comfort"]), fontsize=7, xytext=(4, 4),
+                    textcoords="offset points")
+    ax.plot([default["holding"]], [default["comfort"]], "r*", ms=12, label="spec default")
+    ax.set_xlabel("road holding: RMS dynamic tyre load / static load [-]")
+    ax.set_ylabel("comfort J [m/s^2]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    _save(fig, path)
+
+
+def plot_bode(f: np.ndarray, H: np.ndarray, outputs: Sequence[str], units: Mapping[str, str],
+              input_label: str, path: str | Path, title: str) -> None:
+    """Magnitude (log-log) and phase [deg] of each output against one input."""
+    fig, axes = subplots(2, 1, figsize=(7.5, 6.5), sharex=True)
+    for name, h in zip(outputs, H, strict=True):
+        axes[0].loglog(f, np.abs(h), label=f"{name} [{units.get(name, '')}] / {input_label}")
+        axes[1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), label=name)
+    axes[0].set_ylabel("|H|")
+    axes[1].set_ylabel("phase [deg]")
+    axes[1].set_xlabel("frequency [Hz]")
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
     _save(fig, path)
