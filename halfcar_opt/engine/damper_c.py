@@ -63,7 +63,8 @@ def _estrin(coeffs: list[str], v: str) -> tuple[str, str]:
     log2(degree) multiply-adds instead of Horner's ``degree`` (measured 1.2x more RK4 steps/s for
     the seed's degree 7; the roundings differ from Horner's by a few units in the last place).
     """
-    terms, power, decls = coeffs, v, []
+    terms, power = coeffs, v
+    decls: list[str] = []
     while len(terms) > 1:
         terms = [f"({terms[i]} + {power} * {terms[i + 1]})" if i + 1 < len(terms) else terms[i]
                  for i in range(0, len(terms), 2)]
@@ -82,8 +83,10 @@ def describe(law: DamperLaw) -> str:
         what = f"linear, F = c v with c = {law.c:g} N s/m"
     elif isinstance(law, PolynomialDamper):
         what = f"polynomial of degree {len(law.coefficients) - 1}"
-    else:
+    elif isinstance(law, TableDamper):
         what = f"piecewise-linear table of {len(law.velocity)} points"
+    else:
+        what = type(law).__name__
     rule = {"linear": "continued with the end slope", "hold": "held at the end force",
             "formula": "the raw formula"}[law.outside]
     return f"'{law.name}': {what}; valid range [{lo:g}, {hi:g}] m/s; outside: {rule} (rule '{law.outside}')"

@@ -593,7 +593,7 @@ class Estimator:
         train_score = self.score(rec, "train", *train, p_hat, weights, x0=nodes[:, 0])
         tau = {c: autocorrelation_time(train_score.measured[i] - train_score.simulated[i])
                for i, c in enumerate(self.channels)}
-        worst = max(tau, key=tau.get)
+        worst = max(tau, key=lambda c: tau[c])
         if tau[worst] > WHITE_TAU_MAX:
             warns.append(f"the training residual is not white (integrated autocorrelation time "
                          f"{tau[worst]:.1f} samples on {worst}): the standard errors assume white noise "

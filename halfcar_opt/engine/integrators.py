@@ -259,6 +259,7 @@ class Simulator:
     def _run_native(self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]) -> list[SimResult]:
         """Runs of the compiled kernel as results (failure located and explained, ranges checked)."""
         m = self.model
+        assert self._native is not None, "the compiled kernel is not available"
         X, U, F, Y, status = self._native.run(P, np.asarray(speeds, dtype=float), X0)
         results = []
         for j, v in enumerate(speeds):

@@ -224,7 +224,7 @@ def kernel_source(system: ClosedLoop) -> str | None:
 
     model = system.model
     name = model.module.NAME
-    folder = Path(model.module.__file__).parent
+    folder = Path(str(model.module.__file__)).parent
     header, source = folder / f"{name}.h", folder / f"{name}.c"
     if not (header.exists() and source.exists()):
         return None

@@ -399,7 +399,9 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
         if not letter:
             raise UserError(f"road '{spec}': give the ISO 8608 class as 'iso8608:<A..H>', "
                             "for example 'iso8608:C'")
-        return ISO8608Road(letter, seed, **_iso_options(spec, options))
+        opts = _iso_options(spec, options)
+        return ISO8608Road(letter, seed, fade_in=opts.get("fade_in", ISO_FADE_IN),
+                           track_width=opts.get("track_width"))
     path = Path(spec)
     if path.is_file():
         from halfcar_opt.engine.recording import parse_map
