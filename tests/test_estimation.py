@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from report_checks import assert_trustworthy
 from scipy.signal import butter, lfilter
 
 from halfcar_opt import cli
@@ -155,6 +156,8 @@ def test_cli_writes_json_parameters_and_plot(tmp_path: Path) -> None:
                  "--out", str(out_toml), "--plot", str(out_png)])
     assert code == 0
     doc = json.loads(out_json.read_text())
+    assert_trustworthy(doc)
+    assert doc["converged"] is True and doc["stop_reason"] is None
     assert set(doc["parameters"]) == {"m", "c", "k", "k3"}
     for name, d in doc["parameters"].items():
         assert abs(d["value"] - p_true[["m", "c", "k", "k3"].index(name)]) < 3 * d["stderr"]
@@ -223,13 +226,22 @@ def test_bad_records_give_clear_errors(tmp_path: Path) -> None:
 
 def test_non_convergence_reports_best_point_and_exit_code_2(osc_csv: Path, monkeypatch,
                                                             capsys) -> None:
+    out = osc_csv.parent / "stopped.json"
     argv = ["fit", "model", str(osc_csv), "--spec", "oscillator", "--free", "m,c,k,k3",
-            "--start", "k=0.5,m=1e-5", "--max-iter", "2"]
+            "--start", "k=0.5,m=1e-5", "--max-iter", "2", "--json", str(out)]
     with pytest.raises(FitNotConverged, match=r"Best point found \(lowest merit\): m=.*Try:"):
         _run(argv)
+    # the stopped fit still reports: its best point, its scores, and that it did not converge
+    doc = json.loads(out.read_text())
+    assert doc["converged"] is False and "iteration limit (2)" in doc["stop_reason"]
+    assert doc["iterations"] == 2 and set(doc["parameters"]) == {"m", "c", "k", "k3"}
+    assert doc["parameters"]["k"]["value"] != 0.5  # moved from the start
+    assert doc["train"]["rmse"]["y"] > 0 and doc["train"]["nrmse"]["y"] > 0
+    assert_trustworthy(doc)
+    assert "NOT CONVERGED" in capsys.readouterr().out
     if "halfcar_opt.commands.fit" not in cli.COMMAND_MODULES:
         monkeypatch.setattr(cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"])
-    assert cli.main(argv) == 2
+    assert cli.main([*argv, "--force"]) == 2  # the JSON of the first run exists
     assert "iteration limit (2)" in capsys.readouterr().err
 
 
@@ -240,7 +252,9 @@ def _silverbox(free: str, tmp_path: Path) -> dict:
                  "--train-samples", "40650:105712", "--test-samples", "105712:127400",
                  "--substeps", "2", "--json", str(out)])
     assert code == 0
-    return json.loads(out.read_text())
+    doc = json.loads(out.read_text())
+    assert_trustworthy(doc)
+    return doc
 
 
 @pytest.mark.slow
@@ -257,3 +271,16 @@ def test_silverbox_cubic_reaches_one_millivolt(tmp_path: Path) -> None:
     doc = _silverbox("m,c,k,k3", tmp_path)
     assert doc["test"]["rmse"]["y"] * 1e3 <= 1.0
     assert doc["parameters"]["k3"]["value"] > 10 * doc["parameters"]["k3"]["stderr"] > 0
+
+
+def test_autocorrelation_time_of_white_and_ar1_noise() -> None:
+    """The whiteness check of the standard errors: tau = 1 for white noise and (1 + phi)/(1 - phi)
+    for an AR(1) residual (19 for phi = 0.9)."""
+    from scipy.signal import lfilter
+
+    from halfcar_opt.engine.estimation import WHITE_TAU_MAX, autocorrelation_time
+
+    e = np.random.default_rng(0).standard_normal(200_000)
+    assert autocorrelation_time(e) == pytest.approx(1.0, abs=0.1)
+    assert autocorrelation_time(e) < WHITE_TAU_MAX
+    assert autocorrelation_time(lfilter([1.0], [1.0, -0.9], e)) == pytest.approx(19.0, rel=0.1)

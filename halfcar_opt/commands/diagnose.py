@@ -51,7 +51,13 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
-    from halfcar_opt.diagnose.report import format_rmse, to_json, write_json, write_report
+    from halfcar_opt.diagnose.report import (
+        format_rmse,
+        numerical_line,
+        to_json,
+        write_json,
+        write_report,
+    )
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
@@ -59,6 +65,10 @@ def run(args: argparse.Namespace) -> int:
 
     json_out = check_file(args.json, args.overwrite, "--json")
     report_dir = check_folder(args.report, args.overwrite, "--report") if args.report is not None else None
+    effects = _list(args.effects)
+    bad = [e for e in effects or [] if e not in EFFECTS]
+    if bad:
+        raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
@@ -67,10 +77,6 @@ def run(args: argparse.Namespace) -> int:
         rec.channels[name] = rec.channels[name] - rec.channels[name].mean()
     if args.window:
         rec = rec.window(*parse_window(args.window))
-    effects = _list(args.effects)
-    bad = [e for e in effects or [] if e not in EFFECTS]
-    if bad:
-        raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
     try:
         d = diagnose(rec, args.spec, load_law(args.damper), channels=_list(args.channels),
                      est_window=parse_window(args.est) if args.est else None,
@@ -98,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
     print("validation RMSE: " + ", ".join(
         f"{c} {format_rmse(fit['before']['val_rmse_per_channel'][c], u)} -> "
         f"{format_rmse(fit['after']['val_rmse_per_channel'][c], u)}" for c, u in fit["units"].items()))
+    if d.numerical:
+        print(numerical_line(d))
     print(f"({d.seconds:.1f} s)")
     if json_out:
         with atomic_file(json_out) as tmp:

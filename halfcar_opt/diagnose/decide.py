@@ -5,7 +5,8 @@ against the baseline refit, minus a penalty per added parameter.  A candidate is
 its score clears :data:`ACCEPT` *and* it removes at least :data:`EXCESS_SHARE` of the baseline's
 validation error above the noise floor; otherwise the verdict is ``parameter_error`` when the
 refit of the spec's own parameters explained a clear nominal misfit (a parameter moved by more
-than :data:`PARAM_CHANGE` and by more than three standard errors), else ``none``.
+than three standard errors, and by more than :data:`PARAM_CHANGE` relative or carrying at least
+:data:`SHARE_MIN` of the improvement: see :func:`parameter_changes`), else ``none``.
 """
 
 from __future__ import annotations
@@ -14,14 +15,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam
-from halfcar_opt.diagnose.locate import Location
+from halfcar_opt.diagnose.candidates import REGISTRY
+from halfcar_opt.diagnose.fitting import (
+    FitData,
+    FreeParam,
+    PlantFit,
+    channel_nrmse,
+    format_estimate,
+)
+from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.sindy import coefficient_unit, formula
 
 PENALTY = 0.002
 ACCEPT = 0.02
 EXCESS_SHARE = 0.2
 PARAM_CHANGE = 0.05
+#: Share of the refit's improvement above which a parameter is named even when its relative
+#: change is small or undefined (a parameter moving from zero).
+SHARE_MIN = 0.05
 NOMINAL_GAIN = 0.05
 #: Validation mean square over the noise variance, minus one, above which the sparse-regression
 #: fallback runs when no named effect is accepted (the channel threshold of :mod:`.locate`).
@@ -36,8 +47,8 @@ class Verdict:
     summary: str
     parameters: dict[str, dict] = field(default_factory=dict)
     chosen: object | None = None
-    before: FitResult | None = None
-    after: FitResult | None = None
+    before: PlantFit | None = None
+    after: PlantFit | None = None
     confidence: str = "high"
     fallback: dict | None = None
 
@@ -46,49 +57,17 @@ def _mse(data: FitData, Y: np.ndarray) -> np.ndarray:
     return np.mean((data.Y - Y)[:, data.val] ** 2, axis=1)
 
 
-def evidence(effect: str, loc: Location, where: list[str]) -> dict:
-    """The residual signature that points to ``effect`` (strength in [0, 1+] and a phrase)."""
-    cond = loc.conditioning
-
-    def best(prefix: str, key: str = "eta2") -> tuple[float, str]:
-        items = [(v[key], k) for k, v in cond.items() if k.startswith(prefix)]
-        return max(items) if items else (0.0, "")
-
-    if effect == "coulomb_friction":
-        s, k = best("sign_v_")
-        return {"strength": s, "signature": f"residual steps with the sign of {k[7:] or 'v'} (eta^2 {s:.2f})"}
-    if effect == "asymmetric_damping":
-        s, k = best("v_")
-        return {"strength": s, "signature": f"residual depends on deflection velocity {k[2:]} (eta^2 {s:.2f})"}
-    if effect in ("progressive_spring", "bump_stop"):
-        s, k = best("d_spring", "tail_power_ratio") if any(c.startswith("d_spring") for c in cond) else best("d_", "tail_power_ratio")
-        return {"strength": (s - 1) / 10, "signature": f"residual power {s:.1f}x larger in the 5% largest deflections of {k[2:]}"}
-    if effect == "tyre_liftoff":
-        s, k = best("load_", "tail_power_ratio")
-        return {"strength": (s - 1) / 10, "signature": f"residual power {s:.1f}x larger at extreme tyre load ({k[5:]})"}
-    if effect == "time_varying_damping":
-        s = cond.get("time", {}).get("eta2", 0.0)
-        return {"strength": s, "signature": f"residual changes along the record (eta^2 on time {s:.2f})"}
-    if effect in ("tyre_damping", "mount_compliance", "unmodelled_mode", "hysteresis"):
-        band = loc.bands[0] if loc.bands else None
-        text = (f"residual spectrum above the noise in {band['f0']:.3g}-{band['f1']:.3g} Hz, peak "
-                f"{loc.peak_frequency:.3g} Hz" if band else "no band above the noise")
-        return {"strength": (band["excess"] / 100) if band else 0.0, "signature": text}
-    if effect == "sensor_delay":
-        worst = max(loc.input_correlation.values(), key=lambda v: abs(v["max_abs_rho"]), default={})
-        return {"strength": abs(worst.get("max_abs_rho", 0.0)),
-                "signature": f"residual correlates with input at lag {worst.get('lag', 0)} samples "
-                             f"(rho {worst.get('max_abs_rho', 0.0):.2f})"}
-    if effect == "sensor_offset":
-        return {"strength": 0.0, "signature": "per-channel bias and gain"}
-    return {"strength": 0.0, "signature": ""}
+def evidence(effect: str, loc: ResidualAnalysis, where: list[str]) -> dict:
+    """The residual signature that points to ``effect`` (strength in [0, 1+] and a phrase naming
+    the spec's elements), by the effect's rule in :data:`~.candidates.REGISTRY`."""
+    return REGISTRY[effect].evidence(loc, where)
 
 
-def _noise(data: FitData, loc: Location) -> np.ndarray:
+def _noise(data: FitData, loc: ResidualAnalysis) -> np.ndarray:
     return np.array([loc.noise_std[c] ** 2 for c in data.channels])
 
 
-def _score(cf, data: FitData, baseline: FitResult, loc: Location) -> None:
+def _score(cf, data: FitData, baseline: PlantFit, loc: ResidualAnalysis) -> None:
     """Set ``cf.score`` (validation MSE reduction minus the parameter penalty) and
     ``cf.excess_removed`` (share of the baseline's validation error above the noise removed)."""
     if cf.result is None:
@@ -104,17 +83,17 @@ def _accepted(cf) -> bool:
     return cf.score >= ACCEPT and cf.excess_removed >= EXCESS_SHARE
 
 
-def unexplained(data: FitData, baseline: FitResult, loc: Location) -> float:
+def unexplained(data: FitData, baseline: PlantFit, loc: ResidualAnalysis) -> float:
     """Mean over channels of the baseline's validation MSE over the noise variance, minus one."""
     return float(np.mean(_mse(data, baseline.Y) / np.maximum(_noise(data, loc), 1e-300) - 1))
 
 
-def decide_fallback(data: FitData, baseline: FitResult, verdict: Verdict, found, refit, loc: Location) -> Verdict:
+def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, refit, loc: ResidualAnalysis) -> Verdict:
     """The verdict after the sparse regression ``found`` (and the nonlinear ``refit`` of its terms).
 
     The formula is reported when its refit passes the same validation test as a named candidate;
-    the verdict word is then the §3 word of its leading term, or ``none`` with confidence
-    ``low`` when no named effect has that form (the formula says what was found).
+    the verdict word is then the §3 word of its leading term, or ``other`` (docs/conventions.md §3:
+    physics outside the list, the formula reported with it) when no named effect has that form.
     """
     info = {"method": "sindy (STLSQ on output sensitivities)", "formula": None, "terms": [],
             "val_gain_linearised": found.gain, "path": found.path}
@@ -127,34 +106,81 @@ def decide_fallback(data: FitData, baseline: FitResult, verdict: Verdict, found,
         verdict.fallback = info
         return verdict
     res = refit.result
-    kept = [(lo.name, t, res.values[q], res.stderr.get(q, float("nan")), share)
+    kept = [(lo.name, t, res.values[q], res.stderr.get(q, np.inf), share)
             for lo, t, q, _, share in found.kept]
     info.update(formula=formula([k[:4] for k in kept], found.units), val_nrmse=float(np.mean(refit.val_nrmse)),
                 score=refit.score,
-                terms=[{"location": lo, "term": t.name, "coefficient": v, "stderr": se,
+                terms=[{"location": lo.name, "term": t.name, "coefficient": res.values[q],
+                        "stderr": res.estimate(q)["stderr"], "stderr_status": res.estimate(q)["stderr_status"],
                         "unit": coefficient_unit(t, found.units), "effect": t.effect, "share": share}
-                       for lo, t, v, se, share in kept])
+                       for lo, t, q, _, share in found.kept])
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
     named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
-             "no effect of docs/conventions.md §3 has this form, so the verdict word is 'none' with low "
-             "confidence: the residual is not noise, read the formula")
+             "no effect of docs/conventions.md §3 has this form, so the verdict word is 'other': the "
+             "residual is not noise, read the formula")
     summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
                f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "
                f"the validation NRMSE {before:.4f} -> {info['val_nrmse']:.4f}; {named}.")
-    params = {q: {"value": res.values[q], "stderr": res.stderr.get(q, float("nan"))} for _, _, q, _, _ in found.kept}
-    return Verdict(word or "none", summary, params, refit, baseline, res,
-                   "medium" if word else "low", info)
+    params = {q: res.estimate(q) for _, _, q, _, _ in found.kept}
+    return Verdict(word or "other", summary, params, refit, baseline, res, "medium", info)
 
 
-def _param_table(res: FitResult, names: list[str], derived: dict[str, float] | None = None) -> dict:
-    out = {n: {"value": res.values[n], "stderr": res.stderr.get(n, float("nan"))} for n in names}
-    for n, v in (derived or {}).items():
-        out[n] = {"value": v, "stderr": float("nan"), "derived": True}
+def _param_table(res: PlantFit, names: list[str], derived=None) -> dict:
+    """Fitted parameters ``names`` and the quantities ``derived(values)`` computes from them."""
+    out = {n: res.estimate(n) for n in names}
+    if derived is not None:
+        out.update(res.derived_estimates(derived))
     return out
 
 
-def decide(data: FitData, nominal: FitResult, baseline: FitResult, fits: list, loc: Location,
+def parameter_changes(data: FitData, nominal: PlantFit, baseline: PlantFit,
+                      base_free: list[FreeParam]) -> dict[str, dict]:
+    """What each refitted spec parameter did, by name, most important first.
+
+    Per parameter: nominal and fitted value (with its checked standard error), the absolute change
+    and, when the nominal value is not zero, the relative one; the validation NRMSE (mean over
+    channels) of the baseline with this one parameter reset to its nominal value, and ``share``:
+    its increase over the baseline's NRMSE as a fraction of the sum over all parameters (how much
+    of the improvement nominal -> refit this parameter carries; shares add up to 1).
+    """
+    plant = baseline.plant
+    units = dict(zip(plant.model.param_names, plant.model.param_units, strict=True))
+    if not base_free:
+        return {}
+    P = np.repeat(baseline.p[:, None], len(base_free), axis=1)
+    for j, f in enumerate(base_free):
+        P[plant.param_names.index(f.name), j] = f.init
+    try:
+        Ys = plant.simulate_many(P)
+    except (RuntimeError, ValueError):
+        Ys = [np.full_like(baseline.Y, np.nan)] * len(base_free)
+    e_b = float(np.mean(baseline.nrmse(data.val)))
+    e_n = float(np.mean(nominal.nrmse(data.val)))
+    reset = np.array([float(np.mean(channel_nrmse(data.Y, Y, data.val))) for Y in Ys])
+    # a reset that diverges counts as the nominal model's whole error
+    up = np.clip(np.where(np.isfinite(reset), reset, max(e_n, e_b)) - e_b, 0.0, None)
+    share = up / up.sum() if up.sum() > 0 else np.zeros_like(up)
+    out = {}
+    for f, r, sh in zip(base_free, reset, share, strict=True):
+        v = baseline.values[f.name]
+        out[f.name] = {**baseline.estimate(f.name), "unit": units.get(f.name, ""), "nominal": f.init,
+                       "change": v - f.init, "relative_change": (v - f.init) / f.init if f.init else None,
+                       "val_nrmse_reset": float(r) if np.isfinite(r) else None, "share": float(sh)}
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]["share"]))
+
+
+def _change_text(n: str, c: dict) -> str:
+    """``k3 0 -> 3.79 ± 0.003 V/V^3 (from zero; 71% of the improvement, ...)``."""
+    size = "from zero" if c["relative_change"] is None else (
+        "to zero" if c["value"] == 0 else f"{100 * c['relative_change']:+.1f}%")
+    reset = ("diverges with it reset" if c["val_nrmse_reset"] is None else
+             f"validation NRMSE {c['val_nrmse_reset']:.4f} with it reset")
+    return (f"{n} {c['nominal']:.4g} -> {format_estimate(c)} {c['unit']} ({size}, change {c['change']:+.4g}; "
+            f"{100 * c['share']:.0f}% of the improvement: {reset})")
+
+
+def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc: ResidualAnalysis,
            base_free: list[FreeParam]) -> Verdict:
     """Score and rank ``fits`` in place; return the verdict."""
     for cf in fits:
@@ -163,11 +189,10 @@ def decide(data: FitData, nominal: FitResult, baseline: FitResult, fits: list, l
     best = fits[0] if fits else None
     if best is not None and _accepted(best):
         names = [f.name for f in best.aug.free]
-        derived = best.aug.derived_values(best.result.values) if best.aug.derived_values else {}
-        params = _param_table(best.result, names, derived)
+        params = _param_table(best.result, names, best.aug.derived_values)
         before = float(np.mean(baseline.nrmse(data.val)))
         after = float(np.mean(best.val_nrmse))
-        main = ", ".join(f"{n} = {p['value']:.4g} ± {p['stderr']:.2g}" for n, p in list(params.items())[:4])
+        main = ", ".join(f"{n} = {format_estimate(p)}" for n, p in list(params.items())[:4])
         summary = (f"{best.effect.replace('_', ' ')} at {', '.join(best.aug.where)}: {main}; validation "
                    f"NRMSE {before:.4f} -> {after:.4f} ({100 * best.score:.1f}% of the validation MSE "
                    f"explained after the parameter penalty). Evidence: {best.evidence.get('signature', '')}.")
@@ -176,21 +201,17 @@ def decide(data: FitData, nominal: FitResult, baseline: FitResult, fits: list, l
     mse_b, noise = _mse(data, baseline.Y), _noise(data, loc)
     mse_n = _mse(data, nominal.Y)
     gain = float(np.mean((mse_n - mse_b) / mse_n))
-    moved = {}
-    for f in base_free:
-        v = baseline.values[f.name]
-        se = baseline.stderr.get(f.name, np.inf)
-        rel = (v - f.init) / f.init if f.init else 0.0
-        if abs(rel) > PARAM_CHANGE and abs(v - f.init) > 3 * se:
-            moved[f.name] = {"value": v, "stderr": se, "nominal": f.init, "relative_change": rel}
+    changes = parameter_changes(data, nominal, baseline, base_free)
+    moved = {n: c for n, c in changes.items()
+             if c["stderr"] is not None and abs(c["change"]) > 3 * c["stderr"]
+             and ((c["relative_change"] is not None and abs(c["relative_change"]) > PARAM_CHANGE)
+                  or c["share"] >= SHARE_MIN)}
     if gain >= NOMINAL_GAIN and moved:
-        order = sorted(moved, key=lambda n: -abs(moved[n]["relative_change"]))
-        text = ", ".join(f"{n} {100 * moved[n]['relative_change']:+.1f}% ({moved[n]['nominal']:.4g} -> "
-                         f"{moved[n]['value']:.4g} ± {moved[n]['stderr']:.2g})" for n in order)
+        text = ", ".join(_change_text(n, c) for n, c in moved.items())
         summary = (f"the structure fits; parameter values are off: {text}. Refitting them lowers the "
                    f"validation NRMSE from {np.mean(nominal.nrmse(data.val)):.4f} to "
                    f"{np.mean(baseline.nrmse(data.val)):.4f}; no candidate of the catalogue improves it further.")
-        return Verdict("parameter_error", summary, {n: moved[n] for n in order}, None, nominal, baseline)
+        return Verdict("parameter_error", summary, moved, None, nominal, baseline)
     excess = float(np.mean(mse_b / np.maximum(noise, 1e-300) - 1))
     confidence = "high" if excess < 1.0 else "low"
     summary = (f"nothing missing: after refitting the spec's parameters the validation residual is "

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from halfcar_opt.engine.estimation import SE_FLOOR, autocorrelation_time, stderr_validity
 from halfcar_opt.engine.integrators import compile_function, rk4_step
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
@@ -250,8 +251,11 @@ class Plant:
 
 
 @dataclass
-class FitResult:
-    """A fit: full parameter vector, the fitted ones with standard errors, prediction and scores."""
+class PlantFit:
+    """A fit: full parameter vector, the fitted ones with standard errors, prediction and scores.
+
+    ``stderr``: by fitted name, ``inf`` where not valid; ``stderr_reasons`` says why.
+    """
 
     plant: Plant
     p: np.ndarray
@@ -262,6 +266,8 @@ class FitResult:
     cost: float
     iterations: int
     converged: bool
+    stderr_reasons: dict[str, str] = field(default_factory=dict)
+    covariance: np.ndarray | None = None
 
     @property
     def residual(self) -> np.ndarray:
@@ -275,6 +281,36 @@ class FitResult:
     def value(self, name: str) -> float:
         return float(self.p[self.plant.param_names.index(name)])
 
+    def estimate(self, name: str) -> dict:
+        """The fitted parameter ``name`` as an :func:`estimate_entry` (standard error checked)."""
+        return estimate_entry(self.values[name], self.stderr.get(name), self.stderr_reasons.get(name))
+
+    def derived_estimates(self, fn: Callable[[dict[str, float]], dict[str, float]]) -> dict[str, dict]:
+        """Quantities ``fn(values)`` derived from the fitted parameters (a mount stiffness c/tau)
+        as :func:`estimate_entry` with a first-order (delta-method) standard error; none when a
+        parameter they depend on has no valid standard error."""
+        base = fn(self.values)
+        names = [f.name for f in self.free]
+        grads = {n: np.zeros(len(names)) for n in base}
+        for j, name in enumerate(names):
+            h = 1e-6 * max(abs(self.values[name]), self.free[j].scale)
+            bumped = fn({**self.values, name: self.values[name] + h})
+            for n in base:
+                grads[n][j] = (bumped.get(n, base[n]) - base[n]) / h
+        out = {}
+        for n, v in base.items():
+            used = [names[j] for j in np.flatnonzero(grads[n])]
+            bad = [u for u in used if u in self.stderr_reasons]
+            if self.covariance is None or bad or not used:
+                why = f"derived from {', '.join(bad or used) or 'no fitted parameter'}, " + (
+                    "which has no standard error" if bad else "no covariance")
+                out[n] = {**estimate_entry(v, None, why), "derived": True}
+                continue
+            se = float(np.sqrt(max(grads[n] @ self.covariance @ grads[n], 0.0)))
+            out[n] = {**estimate_entry(v, se, None if se > SE_FLOOR * abs(v) else
+                                       "below the numerical resolution of the fit"), "derived": True}
+        return out
+
 
 def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Per channel RMSE divided by the measured standard deviation, on the samples in ``mask``."""
@@ -282,25 +318,8 @@ def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarr
     return np.sqrt(np.mean(r**2, axis=1)) / np.maximum(Y[:, mask].std(axis=1), 1e-300)
 
 
-def autocorrelation_time(r: np.ndarray, max_lag: int = 400) -> float:
-    """Integrated autocorrelation time [samples] of a residual (Sokal's window), >= 1."""
-    r = r - r.mean()
-    n = r.size
-    if n < 8 or not np.any(r):
-        return 1.0
-    f = np.fft.rfft(r, 2 * n)
-    acf = np.fft.irfft(f * np.conj(f))[: min(max_lag, n - 1)]
-    acf = acf / acf[0]
-    tau = 1.0
-    for lag in range(1, acf.size):
-        tau += 2 * acf[lag]
-        if lag >= 5 * tau:
-            break
-    return float(np.clip(tau, 1.0, max_lag))
-
-
 def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.ndarray,
-        *, max_iter: int = 25, tol: float = 1e-7) -> FitResult:
+        *, max_iter: int = 25, tol: float = 1e-7) -> PlantFit:
     """Bounded Levenberg-Marquardt on the scaled residuals over ``mask``; FD Jacobian in one call."""
     data = plant.data
     idx = [plant.param_names.index(f.name) for f in free]
@@ -354,8 +373,8 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
     if free:
         J = _jacobian(plant, free, full(z), z, Y, mask, w)
     values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
-    stderr = _stderr(J, r, scale, data, Y, mask, [f.name for f in free])
-    return FitResult(plant, full(z), list(free), values, stderr, Y, cost, it, converged)
+    stderr, reasons, cov = _stderr(J, r, free, init + scale * z, data, Y, mask)
+    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged, reasons, cov)
 
 
 def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
@@ -390,17 +409,48 @@ def _jacobian(plant: Plant, free: Sequence[FreeParam], p: np.ndarray, z: np.ndar
     return np.nan_to_num(cols)
 
 
-def _stderr(J: np.ndarray, r: np.ndarray, scale: np.ndarray, data: FitData, Y: np.ndarray,
-            mask: np.ndarray, names: list[str]) -> dict[str, float]:
-    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time."""
-    if not names:
-        return {}
+def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.ndarray,
+            data: FitData, Y: np.ndarray, mask: np.ndarray
+            ) -> tuple[dict[str, float], dict[str, str], np.ndarray | None]:
+    """Gauss-Newton standard errors, inflated by the residual's autocorrelation time, the
+    reasons of those that are not valid (their error is ``inf``; see :func:`stderr_validity`),
+    and the covariance of the fitted parameters in their units (None without a pseudo-inverse)."""
+    if not free:
+        return {}, {}, None
+    names = [f.name for f in free]
+    scale = np.array([f.scale for f in free])
     n, k = J.shape
     s2 = float(r @ r) / max(n - k, 1)
     tau = np.mean([autocorrelation_time(row[mask]) for row in (data.Y - Y)])
-    try:
-        cov = np.linalg.pinv(J.T @ J) * s2 * tau
+    reasons = stderr_validity(J, names, values, scale, [(f.lower, f.upper) for f in free])
+    d = np.linalg.norm(J, axis=0)
+    d[~(d > 0)] = 1.0
+    try:  # in column-normalised variables: the parameters' scales do not limit the precision
+        Jn = J / d
+        cov = np.linalg.pinv(Jn.T @ Jn) / np.outer(d, d) * s2 * tau * np.outer(scale, scale)
+        se = np.sqrt(np.maximum(np.diag(cov), 0))
     except np.linalg.LinAlgError:
-        return dict.fromkeys(names, float("nan"))
-    se = scale * np.sqrt(np.maximum(np.diag(cov), 0))
-    return dict(zip(names, se.tolist(), strict=True))
+        cov, se = None, np.full(k, np.inf)
+        for nm in names:
+            reasons.setdefault(nm, "not identifiable: the Jacobian has no pseudo-inverse")
+    for nm, e, v, sc in zip(names, se, values, scale, strict=True):
+        if nm not in reasons and not (np.isfinite(e) and e > SE_FLOOR * max(abs(v), sc)):
+            reasons[nm] = (f"not identifiable: a standard error of {e:.1e} is below the numerical "
+                           f"resolution of the fit ({SE_FLOOR:g} relative)")
+    return ({nm: (np.inf if nm in reasons else float(e)) for nm, e in zip(names, se, strict=True)},
+            reasons, cov)
+
+
+def estimate_entry(value: float, stderr: float | None, reason: str | None = None) -> dict:
+    """A fitted value for a report: ``value``, ``stderr`` (None when not valid) and
+    ``stderr_status`` ("ok" or why the standard error is not given)."""
+    ok = reason is None and stderr is not None and bool(np.isfinite(stderr))
+    return {"value": float(value), "stderr": float(stderr) if ok else None,
+            "stderr_status": "ok" if ok else (reason or "not available")}
+
+
+def format_estimate(entry: dict, digits: int = 4) -> str:
+    """``3.79 ± 0.003`` or ``3.79 (standard error: at bound ...)`` for an :func:`estimate_entry`."""
+    if entry.get("stderr") is not None:
+        return f"{entry['value']:.{digits}g} ± {entry['stderr']:.2g}"
+    return f"{entry['value']:.{digits}g} (no standard error: {entry['stderr_status']})"

@@ -2,7 +2,8 @@
 
 Given measured channels, a prediction and the motion variables of the model's elements, this
 module estimates each channel's noise floor (the white level of the residual's spectrum in the
-top of the band, where a vehicle model's errors do not reach), and reports
+top of the band, where a vehicle model's errors do not reach; for a quantised channel at least
+its rounding noise q/sqrt(12)), and reports
 
 - channels whose residual stands above that floor (excess variance ratio),
 - time windows where the normalised residual power is high,
@@ -21,13 +22,21 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
+from halfcar_opt.engine.recording import quantisation_step
+
 #: Fraction of the Nyquist band, from the top, taken as noise only.
 NOISE_BAND = (0.6, 0.95)
 
 
 @dataclass
-class Location:
-    """The residual analysis of one fit (all quantities SI; ratios dimensionless)."""
+class ResidualAnalysis:
+    """The residual analysis of one fit (all quantities SI; ratios dimensionless).
+
+    ``analysed``: every channel analysed (conditioning ``channel`` indices point into it);
+    ``channels``: those whose residual stands above the noise floor.
+    """
+
+    analysed: list[str]
 
     noise_std: dict[str, float]
     excess: dict[str, float]
@@ -67,6 +76,13 @@ def noise_floor(r: np.ndarray, fs: float) -> float:
     band = (f >= NOISE_BAND[0] * fs / 2) & (f <= NOISE_BAND[1] * fs / 2)
     level = float(np.median(P[band])) if band.any() else float(np.median(P))
     return float(np.sqrt(max(level * fs / 2, 0.0)))
+
+
+def channel_floor(r: np.ndarray, y: np.ndarray, fs: float) -> float:
+    """Noise floor [channel unit] of residual ``r`` of measured channel ``y``: the white level
+    (:func:`noise_floor`), at least the rounding noise ``q/sqrt(12)`` of a quantised channel
+    (:func:`~halfcar_opt.engine.recording.quantisation_step`) and at least 1e-12 of its std."""
+    return max(noise_floor(r, fs), quantisation_step(y) / np.sqrt(12.0), 1e-12 * max(float(np.std(y)), 1e-300))
 
 
 def _window_scores(R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, n_win: int) -> tuple[np.ndarray, np.ndarray]:
@@ -188,11 +204,10 @@ def _whiteness(R: np.ndarray, mask: np.ndarray, channels: list[str], lags: int =
     out = {}
     for name, r in zip(channels, R, strict=True):
         x = r[mask] - r[mask].mean()
-        n = x.size
-        acf = np.correlate(x[: min(n, 20000)], x[: min(n, 20000)], "full")
-        mid = acf.size // 2
-        acf = acf[mid + 1: mid + 1 + lags] / acf[mid]
-        bound = 1.96 / np.sqrt(min(n, 20000))
+        x = x[: min(x.size, 20000)]
+        # the first ``lags`` autocorrelations only: O(N lags), not the O(N^2) full correlation
+        acf = np.array([x[: x.size - k] @ x[k:] for k in range(1, lags + 1)]) / max(float(x @ x), 1e-300)
+        bound = 1.96 / np.sqrt(x.size)
         out[name] = {"fraction_outside": float(np.mean(np.abs(acf) > bound)),
                      "lag1": float(acf[0]), "white": bool(np.mean(np.abs(acf) > bound) <= 0.1)}
     return out
@@ -224,22 +239,22 @@ def _input_correlation(R: np.ndarray, mask: np.ndarray, channels: list[str],
 
 def locate(t: np.ndarray, Y: np.ndarray, Yhat: np.ndarray, channels: list[str], mask: np.ndarray,
            inputs: dict[str, np.ndarray], variables: dict[str, np.ndarray],
-           window_s: float = 0.5) -> Location:
+           window_s: float = 0.5) -> ResidualAnalysis:
     """Analyse the residual ``Y - Yhat`` on ``mask`` (see module docstring)."""
     fs = 1.0 / float(t[1] - t[0])
     R = Y - Yhat
     R = np.where(mask[None, :], R, 0.0)
     first = int(np.argmax(mask))
     Rm = R[:, first:]
-    sigma = np.array([max(noise_floor(r, fs), 1e-12 * max(np.std(y), 1e-300))
-                      for r, y in zip(Rm, Y, strict=True)])
+    sigma = np.array([channel_floor(r, y, fs) for r, y in zip(Rm, Y, strict=True)])
     var = R[:, mask].var(axis=1)
     excess = {c: float(v / s**2 - 1.0) for c, v, s in zip(channels, var, sigma, strict=True)}
     located = [c for c in sorted(excess, key=lambda c: -excess[c]) if excess[c] > 0.5]
     n_win = max(round(window_s * fs), 16)
     windows, score = _windows(t, R, sigma, mask, channels, n_win)
     bands, peak, spectra = _bands(Rm, sigma, channels, fs)
-    return Location(
+    return ResidualAnalysis(
+        analysed=list(channels),
         noise_std=dict(zip(channels, sigma.tolist(), strict=True)),
         excess=excess,
         channels=located,

@@ -20,13 +20,13 @@ from halfcar_opt.diagnose.decide import (
     evidence,
     unexplained,
 )
-from halfcar_opt.diagnose.fitting import FitData, FitResult, FreeParam, Plant, channel_nrmse, fit
-from halfcar_opt.diagnose.locate import Location, locate
+from halfcar_opt.diagnose.fitting import FitData, FreeParam, Plant, PlantFit, channel_nrmse, fit
+from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
 from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
 from halfcar_opt.diagnose.specedit import model_of, read_spec_data
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.recording import Recording
-from halfcar_opt.errors import UserError
+from halfcar_opt.errors import UserError, numerical_warnings
 
 MIN_SAMPLES = 300
 COND_MAX = 1e4
@@ -38,7 +38,7 @@ class CandidateFit:
 
     effect: str
     aug: cands.Augmentation
-    result: FitResult | None
+    result: PlantFit | None
     spec_path: Path | None
     val_nrmse: np.ndarray | None
     val_mse: np.ndarray | None
@@ -55,13 +55,14 @@ class Diagnosis:
 
     data: FitData
     base_spec: Path
-    nominal: FitResult
-    baseline: FitResult
-    location: Location
+    nominal: PlantFit
+    baseline: PlantFit
+    location: ResidualAnalysis
     variables: dict[str, np.ndarray]
     candidates: list[CandidateFit]
     verdict: Verdict
     seconds: float
+    numerical: list[str] = field(default_factory=list)
 
 
 def _masks(n: int, burn: int, est_window: tuple[int, int] | None, val_window: tuple[int, int] | None,
@@ -213,9 +214,26 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
 
     ``estimate_x0``: fit the initial state with the baseline's parameters (and score from the
     first sample); otherwise start at static equilibrium and leave the first 0.2 s out.
+    Floating-point warnings of trial steps and diverging candidates are gathered into
+    :attr:`Diagnosis.numerical`, not shown raw.
     """
+    notes: list[str] = []
+    with numerical_warnings(notes):
+        d = _diagnose(rec, spec, law, channels=channels, est_window=est_window, val_window=val_window,
+                      effects=effects, fit_names=fit_names, estimate_x0=estimate_x0, progress=progress)
+    d.numerical = notes
+    return d
+
+
+def _diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channels: list[str] | None,
+              est_window: tuple[float, float] | None, val_window: tuple[float, float] | None,
+              effects: list[str] | None, fit_names: list[str] | None, estimate_x0: bool,
+              progress) -> Diagnosis:
     start = time.perf_counter()
     say = progress or (lambda *_: None)
+    unknown = [e for e in effects or [] if e not in cands.REGISTRY]
+    if unknown:
+        raise UserError(f"unknown effect(s) {unknown} (expected some of: {', '.join(cands.EFFECTS)})")
     raw, _ = read_spec_data(spec)
     base_data, _added = cands.baseline_spec(raw, law)
     base_model, base_path = model_of(base_data, header=f"diagnose baseline of {spec}")
@@ -261,11 +279,12 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
     base_free = [FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
     fits = []
-    for effect in effects or list(cands.EFFECTS):
-        if not cands.applicable(base_data, effect):
+    for effect in cands.EFFECTS if effects is None else effects:
+        entry = cands.REGISTRY[effect]
+        if not entry.applies(base_data):
             continue
         say(f"candidate {effect}")
-        fits.append(_fit_candidate(cands.BUILDERS[effect](base_data, ctx), ctx, base_free, x0, data, sub))
+        fits.append(_fit_candidate(entry.build(base_data, ctx), ctx, base_free, x0, data, sub))
         fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
     verdict = decide(data, nominal, baseline, fits, loc, free)
     if verdict.effect in ("none", "parameter_error") and unexplained(data, baseline, loc) >= FALLBACK_EXCESS:
@@ -276,7 +295,7 @@ def diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channel
                      time.perf_counter() - start)
 
 
-def _fallback(base_data: dict, ctx: cands.Context, baseline: FitResult, base_free: list[FreeParam],
+def _fallback(base_data: dict, ctx: cands.Context, baseline: PlantFit, base_free: list[FreeParam],
               x0: dict[str, float], data: FitData, sub: int) -> tuple[SindyResult, CandidateFit | None]:
     """Sparse regression, the nonlinear refit of its terms, and one more refit without the terms
     whose refitted coefficient is within two standard errors of zero."""
