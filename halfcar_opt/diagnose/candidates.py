@@ -4,8 +4,8 @@ Each candidate takes the *baseline* spec data (damper ports already closed with 
 :func:`baseline_spec`) and a :class:`Context` (baseline fit values, deflection statistics of its
 elements, the frequency band the residual points to) and returns an :class:`Augmentation`: new
 elements, coordinates, bodies or inputs written into the spec (derived and code-generated like
-any spec), stateful port laws where the physics needs a first-order internal state (series top
-mount, Dahl hysteresis), or measurement terms (bias, gain, delay) for sensor effects, plus the
+any spec, including elements with first-order internal states: series top mount, Dahl
+hysteresis), or measurement terms (bias, gain, delay) for sensor effects, plus the
 added parameters to fit with their start values and scales.
 
 Element effects act at every element of the relevant type (each damper, each spring, each
@@ -23,10 +23,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
-from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm, PortState
+from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm
 from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.specedit import add_parameter, clone, two_point_elements
 from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper
@@ -63,12 +62,11 @@ class Context:
 
 @dataclass
 class Augmentation:
-    """A candidate model: spec data, stateful port laws, measurement terms, parameters to fit."""
+    """A candidate model: spec data, measurement terms, parameters to fit."""
 
     effect: str
     data: dict[str, Any]
     free: list[FreeParam]
-    port_states: list[PortState] = field(default_factory=list)
     measurement: list[MeasurementTerm] = field(default_factory=list)
     where: list[str] = field(default_factory=list)
     derived_values: Callable[[dict[str, float]], dict[str, float]] | None = None
@@ -218,24 +216,21 @@ def tyre_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
 def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
     """A spring in series with each linear damper (Maxwell element): ``F' = (c v - F)/tau``.
 
-    The damper becomes a port whose force is an internal state; ``tau = c/k_m`` [s] is fitted
-    (the mount stiffness ``k_m`` is reported).  Needs dampers of the form ``c*v``.
+    The damper's force becomes its internal state ``F`` (a spec ``states`` entry); ``tau = c/k_m``
+    [s] is fitted (the mount stiffness ``k_m`` is reported).  Needs dampers of the form ``c*v``.
     """
-    data, free, states, where = clone(base), [], [], []
+    data, free, where = clone(base), [], []
     h = ctx.step
     for e in two_point_elements(base, "damper"):
         c_name = _damper_coefficient(base, e)
         if c_name is None:
             continue
-        entry = data["elements"][e]
-        entry.pop("force")
-        entry["port"] = True
         tau = f"taum_{e}"
-
-        def law(d, v, z, P, c_name=c_name, tau=tau):
-            return z[0], [(P[c_name] * v - z[0]) / P[tau]]
-
-        states.append(PortState(e, (f"F_{e}",), {tau: 3 * h}, law))
+        add_parameter(data, tau, 3 * h, "s", f"mount time constant c/k_m at {e}")
+        entry = data["elements"][e]
+        entry["force"] = "F"
+        entry["states"] = {"F": {"rate": f"({c_name}*v - F)/{tau}", "unit": "N",
+                                 "description": "force through the damper and its series mount"}}
         free.append(FreeParam(tau, 3 * h, 3 * h, 2 * h, 0.5))
         where.append(e)
     if not where:
@@ -246,33 +241,30 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
         return {f"km_{e}": values[c] / values[f"taum_{e}"] for e in where
                 if (c := _damper_coefficient(base, e)) in values and f"taum_{e}" in values}
 
-    return Augmentation("mount_compliance", data, free, port_states=states, where=where,
-                        derived_values=derived)
+    return Augmentation("mount_compliance", data, free, where=where, derived_values=derived)
 
 
 def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
-    """A Dahl element in parallel with each damper: ``F = F_h w``, ``w' = v/d_h (1 - w tanh(v/v_e))``."""
-    data, free, states, where = clone(base), [], [], []
+    """A Dahl element in parallel with each damper: ``F = F_h w``, ``w' = v/d_h (1 - w tanh(v/v_e))``
+    (``w`` a spec ``states`` entry of the new element)."""
+    data, free, where = clone(base), [], []
     for e in two_point_elements(base, "damper"):
         s = ctx.elements[e]
-        port = f"dahl_{e}"
-        data["elements"][port] = {"type": "damper", "top": data["elements"][e]["top"],
-                                  "bottom": data["elements"][e]["bottom"], "port": True,
-                                  "description": f"diagnose candidate: Dahl hysteresis at {e}"}
-        fh, dh = f"Fh_{e}", f"dh_{e}"
-        veps = max(0.02 * s.v_std, 1e-12)
-
-        def law(d, v, z, P, fh=fh, dh=dh, veps=veps):
-            return P[fh] * z[0], [v / P[dh] * (1 - z[0] * ca.tanh(v / veps))]
-
+        fh, dh, ve = f"Fh_{e}", f"dh_{e}", f"vh_{e}"
         dh_min = 10 * ctx.step * s.v_std  # keeps the state's rate |v|/d_h within RK4's reach
         dh0 = max(0.2 * s.d_std, 3 * dh_min)
-        states.append(PortState(port, (f"w_{e}",), {fh: 0.0, dh: dh0}, law))
+        add_parameter(data, fh, 0.0, "N", f"Dahl hysteresis force at {e}")
+        add_parameter(data, dh, dh0, "m", f"Dahl deflection scale at {e}")
+        add_parameter(data, ve, max(0.02 * s.v_std, 1e-12), "m/s", "Dahl smoothing velocity (fixed)")
+        add_parallel(data, e, f"dahl_{e}", f"{fh}*w")
+        data["elements"][f"dahl_{e}"]["states"] = {
+            "w": {"rate": f"v/{dh}*(1 - w*tanh(v/{ve}))", "unit": "1",
+                  "description": "Dahl state (force / F_h)"}}
         free += [FreeParam(fh, 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0),
                  FreeParam(dh, dh0, dh0, dh_min, 10 * s.d_std + dh0)]
         where.append(e)
     _name(data, "dahl")
-    return Augmentation("hysteresis", data, free, port_states=states, where=where)
+    return Augmentation("hysteresis", data, free, where=where)
 
 
 def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:

@@ -1,15 +1,15 @@
 """Output-error fits of a spec (and its augmentations) to a recording, built for many fast refits.
 
-A :class:`Plant` is a derived model plus optional *stateful port laws* (force elements with
-first-order internal states, which the spec format has no room for: a series top mount, a Dahl
-hysteresis element) and a *measurement model* (per-channel bias, gain and delay).  Its
+A :class:`Plant` is a derived model (internal states of elements included: they are spec
+``states``) plus a *measurement model* (per-channel bias, gain and delay).  Its
 simulation is one CasADi Function (classic RK4, inputs linearly interpolated between samples,
 ``mapaccum`` over the record) mapped over several parameter sets at once, so a finite-difference
 Jacobian costs one call.  :func:`fit` is a bounded Levenberg-Marquardt on channel residuals
 scaled by each channel's measured standard deviation, over the *estimation* samples only.
 
 The simulation starts at the static equilibrium of the current parameters plus an initial-state
-offset: the trailing parameters ``x0_<state>`` (0 by default; internal states start at 0), which
+offset: the trailing parameters ``x0_<state>`` (0 by default; internal states start at their
+``initial``), which
 :func:`fit` can estimate like any parameter, so records that do not start at rest (Silverbox) need
 no burn-in.
 """
@@ -26,19 +26,6 @@ from halfcar_opt.engine.estimation import SE_FLOOR, autocorrelation_time, stderr
 from halfcar_opt.engine.integrators import compile_function, rk4_step
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
-
-#: (d [m], v [m/s], z internal states, P parameters by name) -> (force [N], z')
-LawFn = Callable[[ca.SX, ca.SX, ca.SX, dict[str, ca.SX]], tuple[ca.SX, list[ca.SX]]]
-
-
-@dataclass(frozen=True)
-class PortState:
-    """A port force law with internal states: ``F = law(d, v, z, P)[0]``, ``z' = law(...)[1]``."""
-
-    port: str
-    states: tuple[str, ...]
-    params: dict[str, float]
-    law: LawFn
 
 
 @dataclass(frozen=True)
@@ -89,13 +76,12 @@ class FitData:
 
 
 class Plant:
-    """``model`` + stateful port laws + measurement terms, simulated on ``data``'s time grid."""
+    """``model`` + measurement terms, simulated on ``data``'s time grid."""
 
-    def __init__(self, model: Model, data: FitData, *, port_states: Sequence[PortState] = (),
+    def __init__(self, model: Model, data: FitData, *,
                  measurement: Sequence[MeasurementTerm] = (), substeps: int = 2,
                  inputs: dict[str, np.ndarray] | None = None):
         self.model, self.data = model, data
-        self.port_states = list(port_states)
         self.measurement = list(measurement)
         self.substeps = int(substeps)
         missing = [c for c in data.channels if c not in model.outputs]
@@ -103,16 +89,12 @@ class Plant:
             raise UserError(f"the spec '{model.name}' cannot predict channel(s) {missing} "
                             f"(its outputs: {', '.join(model.outputs)})")
         self.out_idx = [model.outputs.index(c) for c in data.channels]
-        extra = [n for ps in self.port_states for n in ps.params]
         self.x0_names = [f"x0_{s}" for s in model.states]
-        self.param_names = [*model.param_names, *extra, *(m.name for m in self.measurement),
-                            *self.x0_names]
-        self.defaults = np.array([*model.param_defaults,
-                                  *(v for ps in self.port_states for v in ps.params.values()),
-                                  *(m.default for m in self.measurement), *np.zeros(model.nx)])
-        self.n_dyn = model.np + len(extra)
+        self.param_names = [*model.param_names, *(m.name for m in self.measurement), *self.x0_names]
+        self.defaults = np.array([*model.param_defaults, *(m.default for m in self.measurement),
+                                  *np.zeros(model.nx)])
+        self.n_dyn = model.np
         self.i_x0 = self.n_dyn + len(self.measurement)
-        self.nz = sum(len(ps.states) for ps in self.port_states)
         self.U = self._inputs(inputs or data.inputs)
         self._build()
 
@@ -126,27 +108,15 @@ class Plant:
 
     def _symbolic(self, x: ca.SX, u: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]:
         m = self.model
-        q, z = x[: m.nx], x[m.nx:]
-        pm = p[: m.np]
-        named = {n: p[i] for i, n in enumerate(self.param_names[: self.n_dyn])}
-        dv = ca.vertcat(*m.module.port_kinematics(q, u, pm, ca)) if m.nf else ca.SX(0, 1)
-        forces: list[ca.SX] = [ca.SX(0)] * m.nf
-        zdots: list[ca.SX] = []
-        k = 0
-        for ps in self.port_states:
-            i = m.ports.index(ps.port)
-            zi = z[k: k + len(ps.states)]
-            f, zd = ps.law(dv[2 * i], dv[2 * i + 1], zi, named)
-            forces[i] = f
-            zdots += list(zd)
-            k += len(ps.states)
-        F = ca.vertcat(*forces) if m.nf else ca.SX(0, 1)
-        e = m.casadi_expressions(q, u, F, pm)
-        return ca.vertcat(e["rhs"], *zdots), e["outputs"][self.out_idx]
+        if m.nf:
+            raise UserError(f"the spec '{m.name}' has open force ports {m.ports}: diagnose needs "
+                            "every force in the spec (give a damper law)")
+        e = m.casadi_expressions(x, u, ca.SX(0, 1), p)
+        return e["rhs"], e["outputs"][self.out_idx]
 
     def _build(self) -> None:
         m = self.model
-        nx = m.nx + self.nz
+        nx = m.nx
         x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", m.nu), ca.SX.sym("p", self.n_dyn)
         rhs, out = self._symbolic(x, u, p)
         f = ca.Function("f", [x, u, p], [rhs])
@@ -190,8 +160,8 @@ class Plant:
 
     # -- evaluation --------------------------------------------------------------------
     def x_equilibrium(self, p: np.ndarray) -> np.ndarray:
-        """Static equilibrium of the model (internal states zero) for full parameters ``p``."""
-        return np.concatenate([self.model.x_equilibrium(p[: self.model.np]), np.zeros(self.nz)])
+        """Static equilibrium of the model (internal states at their ``initial``) for full parameters ``p``."""
+        return self.model.x_equilibrium(p[: self.model.np])
 
     def x_start(self, p: np.ndarray) -> np.ndarray:
         """Initial state: the equilibrium plus the offsets ``x0_<state>`` of full parameters ``p``."""
@@ -223,7 +193,7 @@ class Plant:
         return self.simulate_many(np.asarray(p, dtype=float)[:, None])[0]
 
     def states(self, p: np.ndarray) -> np.ndarray:
-        """State trajectory (nx + nz, N) for full parameters ``p``."""
+        """State trajectory (nx, N) for full parameters ``p``."""
         x0 = self.x_start(p)
         U0, Um, U1, H = self.step_inputs
         return np.array(self.sim(x0, U0, Um, U1, H, self.U, p[: self.n_dyn])[1])

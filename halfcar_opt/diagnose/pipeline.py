@@ -343,7 +343,7 @@ def _fit_candidate(aug: cands.Augmentation, ctx: cands.Context, base_free: list[
     effect = aug.effect
     try:
         model, path = model_of(aug.data, header=f"diagnose candidate {effect}")
-        plant = Plant(model, data, port_states=aug.port_states, measurement=aug.measurement, substeps=sub)
+        plant = Plant(model, data, measurement=aug.measurement, substeps=sub)
         p = plant.parameters({**ctx.values, **x0})
         for f in aug.free:
             p[plant.param_names.index(f.name)] = f.init

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from derive.spec_writer import spec_to_toml
 from halfcar_opt.diagnose.pipeline import Diagnosis
+from halfcar_opt.diagnose.specedit import clone, read_spec_data
 from halfcar_opt.plots.figures import save_figure, subplots
 
 
@@ -93,6 +94,38 @@ def numerical_line(d: Diagnosis) -> str:
             "reported fits are finite): " + "; ".join(d.numerical))
 
 
+def fitted_spec_text(d: Diagnosis) -> str | None:
+    """The chosen model as a spec with the **fitted** values (None without a fit).
+
+    Every spec parameter holds its fitted value; the measurement terms (sensor bias, gain and
+    delay are not model physics) and the fitted initial state are written in the header, with the
+    ``simulate`` options that start from that state.
+    """
+    v = d.verdict
+    fitted = v.after
+    if fitted is None:
+        return None
+    data = clone(v.chosen.aug.data) if v.chosen is not None else read_spec_data(d.base_spec)[0]
+    plant = fitted.plant
+    p = fitted.p
+    for name, entry in data.get("parameters", {}).items():
+        if name in plant.param_names:
+            entry["value"] = float(p[plant.param_names.index(name)])
+    lines = [f"diagnose: {v.effect}; parameters hold the values fitted to {d.data.t.size} samples "
+             "(not the start values)."]
+    if plant.measurement:
+        lines.append("Measurement terms (not in the model: apply them to its outputs): "
+                     "y_measured(t) = gain * y(t - delay) + bias, with")
+        lines += [f"  {m.name} = {float(p[plant.param_names.index(m.name)])!r}" for m in plant.measurement]
+    x_start = plant.x_start(p)
+    moved = [(s, x_start[i]) for i, s in enumerate(plant.model.states)
+             if p[plant.i_x0 + i] != 0.0]
+    if moved:
+        lines.append("Fitted initial state (the fit started there, not at rest): simulate with "
+                     + " ".join(f"--initial {s}={float(x)!r}" for s, x in moved))
+    return spec_to_toml(data, "\n".join(lines))
+
+
 def write_json(d: Diagnosis, path: Path) -> None:
     path.write_text(json.dumps(to_json(d), indent=1, default=float), encoding="utf-8")
 
@@ -156,9 +189,10 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     for name, fig in figs:
         save_figure(fig, folder / name, dpi=100)
     spec_name = None
-    if v.chosen is not None and v.chosen.spec_path is not None:
+    text = fitted_spec_text(d)
+    if text is not None:
         spec_name = "augmented_spec.toml"
-        shutil.copyfile(v.chosen.spec_path, folder / spec_name)
+        (folder / spec_name).write_text(text, encoding="utf-8")
     js = to_json(d)
     lines = [f"# Diagnosis: `{v.effect}`", "", v.summary, "",
              f"Validation NRMSE (mean over channels of RMSE / measured std): before "
