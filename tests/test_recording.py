@@ -83,6 +83,28 @@ def test_time_must_increase_uniformly(tmp_path: Path) -> None:
     assert read_recording(_write(tmp_path, "t,a\n" + rows, "round.csv")).fs == pytest.approx(3.0, rel=1e-4)
 
 
+def test_jittered_time_stamps_are_accepted_within_the_tolerance(tmp_path: Path) -> None:
+    """A logger's 24 ns jitter on a 1 ms grid is accepted (and regridded, with the deviation
+    reported); jitter above 1e-3 dt is refused."""
+    rng = np.random.default_rng(0)
+    n = 2000
+    jitter = rng.uniform(-24e-9, 24e-9, n)
+    jitter[777] = 24e-9
+    rows = "".join(f"{1e-3 * i + jitter[i]:.12f},{np.sin(i / 50)}\n" for i in range(n))
+    rec = read_recording(_write(tmp_path, "t,a\n" + rows, "jitter.csv"))
+    g = rec.time_grid
+    assert g["regridded"] and g["tolerance_s"] == pytest.approx(1e-6)
+    assert 20e-9 < g["max_deviation_s"] < 26e-9  # the largest jitter, about the fitted grid
+    assert np.ptp(np.diff(rec.t)) < 1e-15 and rec.dt == pytest.approx(1e-3, rel=1e-7)  # the grid replaces it
+    rows = "".join(f"{1e-3 * i + (3e-6 if i == 500 else 0.0):.12f},{i}\n" for i in range(n))
+    with pytest.raises(UserError, match=r"line 502 .*tolerance 1e-06 s"):
+        read_recording(_write(tmp_path, "t,a\n" + rows, "late.csv"))
+    # a rounded, uniform column is not regridded (its values are kept as read)
+    rows = "".join(f"{i / 3.0:.3f},{i}\n" for i in range(200))
+    rec = read_recording(_write(tmp_path, "t,a\n" + rows, "round.csv"))
+    assert not rec.time_grid["regridded"] and rec.t[1] == 0.333
+
+
 def test_window_and_parsers() -> None:
     rec = Recording(t=np.arange(11) * 0.1, channels={"a": np.arange(11.0)}, source="r.csv")
     w = rec.window(0.2, 0.5)

@@ -63,6 +63,8 @@ class Diagnosis:
     verdict: Verdict
     seconds: float
     numerical: list[str] = field(default_factory=list)
+    #: how the record's time column sits on its uniform grid (:attr:`Recording.time_grid`)
+    time_grid: dict = field(default_factory=dict)
 
 
 def _masks(n: int, burn: int, est_window: tuple[int, int] | None, val_window: tuple[int, int] | None,
@@ -292,7 +294,7 @@ def _diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channe
         found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
         verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
     return Diagnosis(data, base_path, nominal, baseline, loc, variables, fits, verdict,
-                     time.perf_counter() - start)
+                     time.perf_counter() - start, time_grid=dict(rec.time_grid))
 
 
 def _fallback(base_data: dict, ctx: cands.Context, baseline: PlantFit, base_free: list[FreeParam],

@@ -57,6 +57,7 @@ def to_json(d: Diagnosis) -> dict:
                 "baseline_parameters": {n: d.baseline.estimate(n) for n in d.baseline.values},
                 "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
+        "time_grid": d.time_grid,
         "seconds": d.seconds,
         "numerical_warnings": d.numerical,
     }
@@ -204,6 +205,10 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
                  for c, u in js["fit"]["units"].items()) + ".", ""]
     if d.numerical:
         lines += [numerical_line(d), ""]
+    if d.time_grid.get("regridded"):
+        g = d.time_grid
+        lines += [f"Time stamps: up to {g['max_deviation_s']:.3g} s off a uniform {g['dt_s']:.6g} s grid "
+                  f"(tolerance {g['tolerance_s']:.3g} s); the grid is used.", ""]
     if v.fallback is not None:
         lines += ["## Sparse regression (fallback)", "",
                   f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.", ""]

@@ -16,10 +16,12 @@ Reading rules:
 * files above :data:`~halfcar_opt.limits.MAX_RECORDING_BYTES` or
   :data:`~halfcar_opt.limits.MAX_RECORDING_ROWS` are refused before any work, with the size and
   the limit;
-* time must increase and be uniform: with ``tol = 1e-6 dt + one unit of the typical last
-  printed decimal of t`` (files round their time stamps), every sample lies within ``tol`` of the
-  least-squares grid ``t0 + n dt`` and every step within ``tol`` of ``dt`` (two roundings
-  differ by at most one unit).
+* time must increase and be uniform: with ``tol = max(1e-3 dt, 1e-6 dt + one unit of the
+  typical last printed decimal of t)`` (files round their time stamps; loggers jitter, e.g.
+  24 ns on a 1 ms grid), every sample lies within ``tol`` of the least-squares grid
+  ``t0 + n dt`` and every step within ``2 tol`` of the median step.  Time stamps off the grid by
+  more than their printed precision (jitter) are replaced by the grid; the tolerance and the
+  largest deviation are kept in :attr:`Recording.time_grid`.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ from halfcar_opt.limits import (
 
 #: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
 TIME_RTOL = 1e-6
+#: Largest accepted time-stamp jitter about the uniform grid, relative to the step.
+TIME_JITTER = 1e-3
 #: A column with at least this share of empty samples is metadata, not a channel.
 SPARSE_SHARE = 0.5
 
@@ -54,6 +58,9 @@ class Recording:
     channels: dict[str, np.ndarray]
     source: str = "<memory>"
     metadata: dict[str, float] = field(default_factory=dict)
+    #: how the file's time column sits on its uniform grid (a file with a ``t`` column):
+    #: ``dt_s``, ``max_deviation_s``, ``tolerance_s``, ``regridded`` (jitter replaced by the grid)
+    time_grid: dict[str, float | bool] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.t = np.asarray(self.t, dtype=float)
@@ -96,6 +103,7 @@ class Recording:
             channels={k: v[keep] for k, v in self.channels.items()},
             source=f"{self.source}[{t0:g}:{t1:g}]",
             metadata=dict(self.metadata),
+            time_grid=dict(self.time_grid),
         )
 
     def to_frame(self) -> pd.DataFrame:
@@ -171,8 +179,9 @@ def _line(row: int) -> int:
     return row + 2
 
 
-def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
-    """UserError unless ``t`` increases strictly and uniformly (see module docstring)."""
+def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> tuple[np.ndarray, dict[str, float | bool]]:
+    """The uniform time base of ``t`` and how ``t`` sits on it; UserError unless ``t`` increases
+    strictly and lies within the tolerance of a uniform grid (see module docstring)."""
     steps = np.diff(t)
     bad = np.flatnonzero(~(steps > 0))
     if bad.size:
@@ -183,24 +192,32 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
         )
     n = np.arange(t.size)
     dt, t0 = np.polyfit(n, t, 1)  # the grid (robust to rounded time stamps)
-    tol = TIME_RTOL * dt + _printed_unit(t_text)
+    printed = TIME_RTOL * dt + _printed_unit(t_text)
+    tol = max(TIME_JITTER * dt, printed)
+    what = (f"tolerance {tol:.3g} s: the larger of {TIME_JITTER:g} dt (time-stamp jitter) and "
+            "1e-6 dt + the printed precision")
     # steps against the median step, so the first odd step is the one reported
-    step_off = np.flatnonzero(np.abs(steps - np.median(steps)) > tol)
-    grid_off = np.flatnonzero(np.abs(t - (t0 + dt * n)) > tol)
+    step_off = np.flatnonzero(np.abs(steps - np.median(steps)) > 2 * tol)
+    deviation = np.abs(t - (t0 + dt * n))
+    grid_off = np.flatnonzero(deviation > tol)
     if step_off.size:
         i = int(step_off[0]) + 1
         raise UserError(
             f"{path}: column 't' is not uniformly sampled: at line {_line(i)} the step is "
             f"{t[i] - t[i - 1]:.6g} s (t = {t[i - 1]:.9g} then {t[i]:.9g} s), the usual step is "
-            f"{np.median(steps):.6g} s (tolerance {tol:.3g} s: 1e-6 dt + the printed precision)"
+            f"{np.median(steps):.6g} s ({what}; a step may differ by twice that)"
         )
     if grid_off.size:
         i = int(grid_off[0])
         raise UserError(
             f"{path}: column 't' drifts off a uniform grid: at line {_line(i)} t = {t[i]:.9g} s, "
-            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s (tolerance {tol:.3g} s: 1e-6 dt + the "
-            "printed precision)"
+            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s ({what})"
         )
+    worst = float(deviation.max())
+    regrid = worst > printed
+    info: dict[str, float | bool] = {"dt_s": float(dt), "max_deviation_s": worst, "tolerance_s": float(tol),
+                                     "regridded": bool(regrid)}
+    return (t0 + dt * n if regrid else t), info
 
 
 def one_line(exc: BaseException) -> str:
@@ -317,9 +334,10 @@ def read_recording(
     else:
         wanted = available
 
+    time_grid: dict[str, float | bool] = {}
     if "t" in raw.columns:
         t = _numeric(path, "t", raw["t"])
-        _check_time(path, raw["t"], t)
+        t, time_grid = _check_time(path, raw["t"], t)
         if fs is not None and abs((t.size - 1) / (t[-1] - t[0]) / fs - 1) > 1e-3:
             raise UserError(
                 f"{path}: --fs {fs:g} Hz disagrees with column 't' "
@@ -351,4 +369,5 @@ def read_recording(
                 metadata[str(name)] = float(first.iloc[0])
             continue
         channels[str(name)] = _numeric(path, str(name), col)
-    return Recording(t=t, channels=channels, source=path, metadata=metadata)
+    return Recording(t=t, channels=channels, source=path, metadata=metadata,
+                     time_grid=time_grid)
