@@ -121,6 +121,33 @@ def test_silverbox_names_the_progressive_spring():
 
 @pytest.mark.slow
 @pytest.mark.skipif(not SILVERBOX.exists(), reason="Silverbox data not present")
+def test_silverbox_with_raw_means_names_both_effects(tmp_path):
+    """Two effects at once (issue 13): without the means removed the first round names the sensor
+    offset; the next round, on its residual, the hardening spring."""
+    from halfcar_opt.diagnose.report import write_report
+    from halfcar_opt.engine.recording import read_recording
+
+    rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"}).window(66.6, 208.73)
+    spec = Path(__file__).resolve().parents[1] / "docs" / "examples" / "oscillator_linear.toml"
+    d = diagnose(rec, spec, None, est_window=(66.6, 173.2), val_window=(173.2, 208.73),
+                 effects=["sensor_offset", "progressive_spring"])
+    js = to_json(d)
+    assert_trustworthy(js)
+    words = [e["effect"] for e in js["verdict"]["effects"]]
+    assert sorted(words) == ["progressive_spring", "sensor_offset"]
+    assert js["verdict"]["effect"] == words[0]
+    removed = [e["error_removed"] for e in js["verdict"]["effects"]]
+    assert removed == sorted(removed, reverse=True) and min(removed) > 0.05
+    spring = next(e for e in js["verdict"]["effects"] if e["effect"] == "progressive_spring")
+    assert spring["parameters"]["k3_spring"]["value"] == pytest.approx(3.79, rel=0.05)
+    assert js["fit"]["after"]["val_rmse_per_channel"]["y"] < 1.2e-3  # both effects: ~1.0 mV (the linear fit ~7)
+    write_report(d, tmp_path)
+    text = (tmp_path / "augmented_spec.toml").read_text()
+    assert "k3_spring" in text and "bias_y" in text  # the model and the sensor term, fitted
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SILVERBOX.exists(), reason="Silverbox data not present")
 def test_silverbox_parameter_from_zero_is_named_with_its_share(monkeypatch):
     """The shipped oscillator spec (k3 = 0 by default): the refit moves k3 from zero to the cubic
     stiffness, and the summary names it by value, standard error and share of the improvement."""

@@ -51,6 +51,20 @@ class Verdict:
     after: PlantFit | None = None
     confidence: str = "high"
     fallback: dict | None = None
+    #: every accepted effect, most important first (see :func:`effect_entry`); the first is ``effect``
+    effects: list[dict] = field(default_factory=list)
+
+
+def effect_entry(cf, data: FitData, before: PlantFit, first_before: PlantFit) -> dict:
+    """One accepted effect for ``verdict.effects``: word, location, fitted parameters, and the
+    validation error it removed (NRMSE before -> after its round; share of the first baseline's
+    validation MSE, averaged over channels, that it removed)."""
+    mse0 = _mse(data, first_before.Y)
+    removed = float(np.mean((_mse(data, before.Y) - cf.val_mse) / mse0))
+    return {"effect": cf.effect, "where": cf.aug.where,
+            "parameters": _param_table(cf.result, [f.name for f in cf.aug.free], cf.aug.derived_values),
+            "val_nrmse_before": float(np.mean(before.nrmse(data.val))),
+            "val_nrmse_after": float(np.mean(cf.val_nrmse)), "error_removed": removed}
 
 
 def _mse(data: FitData, Y: np.ndarray) -> np.ndarray:

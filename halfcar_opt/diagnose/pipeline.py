@@ -17,19 +17,30 @@ from halfcar_opt.diagnose.decide import (
     Verdict,
     decide,
     decide_fallback,
+    effect_entry,
     evidence,
     unexplained,
 )
-from halfcar_opt.diagnose.fitting import FitData, FreeParam, Plant, PlantFit, channel_nrmse, fit
+from halfcar_opt.diagnose.fitting import (
+    FitData,
+    FreeParam,
+    MeasurementTerm,
+    Plant,
+    PlantFit,
+    channel_nrmse,
+    fit,
+)
 from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
 from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
-from halfcar_opt.diagnose.specedit import model_of, read_spec_data
+from halfcar_opt.diagnose.specedit import clone, model_of, read_spec_data
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.recording import Recording
 from halfcar_opt.errors import UserError, numerical_warnings
 
 MIN_SAMPLES = 300
 COND_MAX = 1e4
+#: Most effects accepted one after another (rounds of accept, refit, look again).
+MAX_ROUNDS = 4
 
 
 @dataclass
@@ -280,21 +291,89 @@ def _diagnose(rec: Recording, spec: str | Path, law: DamperLaw | None, *, channe
                         heaviest_body=_heaviest(base_data, ctx_values=dict(zip(base_model.param_names, baseline.p.tolist(), strict=False))))
     base_free = [FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
-    fits = []
-    for effect in cands.EFFECTS if effects is None else effects:
-        entry = cands.REGISTRY[effect]
-        if not entry.applies(base_data):
-            continue
-        say(f"candidate {effect}")
-        fits.append(_fit_candidate(entry.build(base_data, ctx), ctx, base_free, x0, data, sub))
-        fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
+    names_all = list(cands.EFFECTS if effects is None else effects)
+    fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
     verdict = decide(data, nominal, baseline, fits, loc, free)
+    if verdict.chosen is not None:
+        _more_effects(verdict, names_all, base_free, x0, ctx, data, sub, base_model, variables, free, say)
     if verdict.effect in ("none", "parameter_error") and unexplained(data, baseline, loc) >= FALLBACK_EXCESS:
         say("no named effect explains the residual: sparse regression on the element library")
         found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
         verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
     return Diagnosis(data, base_path, nominal, baseline, loc, variables, fits, verdict,
                      time.perf_counter() - start, time_grid=dict(rec.time_grid))
+
+
+def _fit_all(names: list[str], base: dict, ctx: cands.Context, base_free: list[FreeParam],
+             values: dict[str, float], data: FitData, sub: int, loc: ResidualAnalysis,
+             carried: list[MeasurementTerm], say=None) -> list[CandidateFit]:
+    """Fit every applicable candidate of ``names`` on top of ``base`` (with the measurement terms
+    ``carried`` of effects already accepted); candidates that cannot be built on it are left out."""
+    fits = []
+    for effect in names:
+        entry = cands.REGISTRY[effect]
+        if not entry.applies(base):
+            continue
+        try:
+            aug = entry.build(base, ctx)
+        except UserError:  # e.g. its parameters exist already: an effect accepted before
+            continue
+        if say:
+            say(f"candidate {effect}")
+        fits.append(_fit_candidate(aug, ctx, base_free, values, data, sub, carried))
+        fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
+    return fits
+
+
+def _more_effects(verdict: Verdict, names: list[str], base_free: list[FreeParam], x0: dict[str, float],
+                  ctx: cands.Context, data: FitData, sub: int, base_model, variables: dict,
+                  free: list[FreeParam], say) -> None:
+    """Accept the verdict's effect, refit, look again on the new residual; repeat until nothing
+    passes the validation test, the residual is noise, or :data:`MAX_ROUNDS` effects.  Fills
+    ``verdict.effects`` (most important first); ``verdict.chosen``/``after`` become the model
+    with every accepted effect."""
+    first_before = verdict.before
+    chosen, before = verdict.chosen, verdict.before
+    entries = [effect_entry(chosen, data, before, first_before)]
+    left = [n for n in names if n != chosen.effect]
+    while len(entries) < MAX_ROUNDS and left:
+        res = chosen.result
+        carry = dict(zip(res.plant.param_names, res.p.tolist(), strict=True))
+        base = fitted_data(chosen.aug.data, carry)
+        carried = list(res.plant.measurement)
+        base_free = [FreeParam(f.name, carry[f.name], f.scale, f.lower, f.upper)
+                     for f in [*base_free, *chosen.aug.free] if f.name in carry]
+        mask = data.est | data.val
+        loc = locate(data.t, data.Y, res.Y, data.channels, mask,
+                     {k: v for k, v in data.inputs.items() if k in base_model.inputs and k != cands.DRIFT_INPUT},
+                     variables)
+        if unexplained(data, res, loc) < FALLBACK_EXCESS:
+            break  # the residual is consistent with the noise
+        say(f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}")
+        fits = _fit_all(left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say)
+        nxt = decide(data, res, res, fits, loc, free) if fits else None
+        if nxt is None or nxt.chosen is None:
+            break
+        before, chosen = res, nxt.chosen
+        entries.append(effect_entry(chosen, data, before, first_before))
+        left = [n for n in left if n != chosen.effect]
+    entries.sort(key=lambda e: -e["error_removed"])
+    verdict.effects = entries
+    if len(entries) > 1:
+        verdict.chosen, verdict.after = chosen, chosen.result
+        verdict.summary += " Further effects, each accepted on the residual of the ones before: " + "; ".join(
+            f"{e['effect'].replace('_', ' ')} at {', '.join(e['where'])} (validation NRMSE "
+            f"{e['val_nrmse_before']:.4f} -> {e['val_nrmse_after']:.4f})"
+            for e in entries if e["effect"] != verdict.effect) + "."
+
+
+def fitted_data(spec_data: dict, values: dict[str, float]) -> dict:
+    """A copy of spec data with every parameter that ``values`` has set to it."""
+    out = clone(spec_data)
+    for name, entry in out.get("parameters", {}).items():
+        if name in values:
+            entry["value"] = float(values[name])
+    return out
 
 
 def _fallback(base_data: dict, ctx: cands.Context, baseline: PlantFit, base_free: list[FreeParam],
@@ -340,12 +419,13 @@ def _heaviest(data: dict[str, Any], ctx_values: dict[str, float]) -> str:
 
 
 def _fit_candidate(aug: cands.Augmentation, ctx: cands.Context, base_free: list[FreeParam],
-                   x0: dict[str, float], data: FitData, sub: int) -> CandidateFit:
+                   x0: dict[str, float], data: FitData, sub: int,
+                   carried: list[MeasurementTerm] | None = None) -> CandidateFit:
     t0 = time.perf_counter()
     effect = aug.effect
     try:
         model, path = model_of(aug.data, header=f"diagnose candidate {effect}")
-        plant = Plant(model, data, measurement=aug.measurement, substeps=sub)
+        plant = Plant(model, data, measurement=[*(carried or []), *aug.measurement], substeps=sub)
         p = plant.parameters({**ctx.values, **x0})
         for f in aug.free:
             p[plant.param_names.index(f.name)] = f.init

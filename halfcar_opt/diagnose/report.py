@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from derive.spec_writer import spec_to_toml
-from halfcar_opt.diagnose.pipeline import Diagnosis
-from halfcar_opt.diagnose.specedit import clone, read_spec_data
+from halfcar_opt.diagnose.pipeline import Diagnosis, fitted_data
+from halfcar_opt.diagnose.specedit import read_spec_data
 from halfcar_opt.plots.figures import save_figure, subplots
 
 
@@ -43,7 +43,7 @@ def to_json(d: Diagnosis) -> dict:
         return None if x is None or not np.isfinite(x) else float(x)
 
     return {
-        "verdict": {"effect": v.effect, "summary": v.summary, "parameters": v.parameters,
+        "verdict": {"effect": v.effect, "effects": v.effects, "summary": v.summary, "parameters": v.parameters,
                     "confidence": v.confidence, "sindy": v.fallback},
         "location": d.location.to_json(),
         "candidates": [{"effect": c.effect, "score": finite(c.score), "where": c.aug.where,
@@ -106,13 +106,11 @@ def fitted_spec_text(d: Diagnosis) -> str | None:
     fitted = v.after
     if fitted is None:
         return None
-    data = clone(v.chosen.aug.data) if v.chosen is not None else read_spec_data(d.base_spec)[0]
-    plant = fitted.plant
-    p = fitted.p
-    for name, entry in data.get("parameters", {}).items():
-        if name in plant.param_names:
-            entry["value"] = float(p[plant.param_names.index(name)])
-    lines = [f"diagnose: {v.effect}; parameters hold the values fitted to {d.data.t.size} samples "
+    plant, p = fitted.plant, fitted.p
+    data = fitted_data(v.chosen.aug.data if v.chosen is not None else read_spec_data(d.base_spec)[0],
+                       dict(zip(plant.param_names, p.tolist(), strict=True)))
+    words = [e["effect"] for e in v.effects] or [v.effect]
+    lines = [f"diagnose: {', '.join(words)}; parameters hold the values fitted to {d.data.t.size} samples "
              "(not the start values)."]
     if plant.measurement:
         lines.append("Measurement terms (not in the model: apply them to its outputs): "
