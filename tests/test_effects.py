@@ -163,3 +163,14 @@ def test_recipe_new_diagnosis_effect(monkeypatch, base):
     with pytest.raises(UserError, match=r"--effects: unknown effect\(s\) \['free_plays'\].*free_play"):
         args.func(args)
     assert "free_play" in {c.name for c in prove.cases(np.random.default_rng(0), 1.0)}
+
+
+def test_spring_effects_build_on_top_of_each_other(base):
+    """A later diagnosis round builds a candidate on an accepted one: the spring effects share
+    their fixed static deflection instead of clashing on it."""
+    ctx = _context(base)
+    cubic = cands.REGISTRY["progressive_spring"].build(base, ctx).data
+    both = cands.REGISTRY["bump_stop"].build(cubic, ctx).data
+    for e in two_point_elements(base, "spring"):
+        assert f"cubic_{e}" in both["elements"] and f"stop_{e}" in both["elements"]
+        assert both["parameters"][f"d0_{e}"] == cubic["parameters"][f"d0_{e}"]

@@ -125,10 +125,22 @@ def add_parallel(data: dict[str, Any], element: str, new: str, force: str, etype
                              "force": force, "description": f"diagnose candidate at {element}"}
 
 
+def _targets(base: dict[str, Any], ctx: Context, etype: str) -> list[str]:
+    """The elements of type ``etype`` an effect acts on: those of the baseline (not the elements
+    an effect accepted in an earlier diagnosis round added in parallel)."""
+    return [e for e in two_point_elements(base, etype) if e in ctx.elements]
+
+
+def _static_deflection(data: dict[str, Any], element: str, s: ElementStats) -> None:
+    """The fixed parameter ``d0_<element>`` [m], shared by the spring effects (added once)."""
+    if f"d0_{element}" not in data.get("parameters", {}):
+        add_parameter(data, f"d0_{element}", s.d0, "m", f"static deflection of {element} (fixed)")
+
+
 def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Dry friction ``F_c tanh(v/v_eps)`` in parallel with each damper."""
     data, free, where = clone(base), [], []
-    for e in two_point_elements(base, "damper"):
+    for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         add_parameter(data, f"Fc_{e}", 0.0, "N", f"Coulomb friction force at {e}")
         add_parameter(data, f"veps_{e}", max(0.02 * s.v_std, 1e-12), "m/s", "friction smoothing velocity")
@@ -142,7 +154,7 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
 def asymmetric_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Extra compression damping ``dc max(v, 0)`` (negative: rebound stiffer) at each damper."""
     data, free, where = clone(base), [], []
-    for e in two_point_elements(base, "damper"):
+    for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
         add_parameter(data, f"dc_{e}", 0.0, "N*s/m", f"compression minus rebound damping at {e}")
@@ -156,12 +168,12 @@ def asymmetric_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
 def progressive_spring(base: dict[str, Any], ctx: Context) -> Augmentation:
     """A cubic term ``k3 (d - d0)^3`` about the static deflection ``d0`` at each spring."""
     data, free, where = clone(base), [], []
-    for e in two_point_elements(base, "spring"):
+    for e in _targets(base, ctx, "spring"):
         s = ctx.elements[e]
         k_eq = s.force_scale / max(s.d_std, 1e-12)
         reach = max(abs(s.d_max), abs(s.d_min), 1e-12)
         add_parameter(data, f"k3_{e}", 0.0, "N/m^3", f"cubic stiffness of {e}")
-        add_parameter(data, f"d0_{e}", s.d0, "m", f"static deflection of {e} (fixed)")
+        _static_deflection(data, e, s)
         add_parallel(data, e, f"cubic_{e}", f"k3_{e}*(d - d0_{e})^3")
         free.append(FreeParam(f"k3_{e}", 0.0, 0.2 * k_eq / reach**2, -0.5 * k_eq / reach**2))
         where.append(e)
@@ -172,14 +184,14 @@ def progressive_spring(base: dict[str, Any], ctx: Context) -> Augmentation:
 def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Travel limiters: ``k_b`` beyond a compression gap and an extension gap at each spring."""
     data, free, where = clone(base), [], []
-    for e in two_point_elements(base, "spring"):
+    for e in _targets(base, ctx, "spring"):
         s = ctx.elements[e]
         k_eq = s.force_scale / max(s.d_std, 1e-12)
         gc, ge = 0.7 * max(s.d_max, 1e-9), 0.7 * max(-s.d_min, 1e-9)
         add_parameter(data, f"kb_{e}", 0.0, "N/m", f"travel limiter stiffness at {e}")
         add_parameter(data, f"gc_{e}", gc, "m", "compression gap from static")
         add_parameter(data, f"ge_{e}", ge, "m", "extension gap from static")
-        add_parameter(data, f"d0_{e}", s.d0, "m", f"static deflection of {e} (fixed)")
+        _static_deflection(data, e, s)
         add_parallel(data, e, f"stop_{e}", f"kb_{e}*max(d - d0_{e} - gc_{e}, 0) + kb_{e}*min(d - d0_{e} + ge_{e}, 0)")
         free += [FreeParam(f"kb_{e}", 0.2 * k_eq, 0.5 * k_eq, 0.0, 200 * k_eq),
                  FreeParam(f"gc_{e}", gc, 0.2 * gc, 0.2 * gc, 3 * gc),
@@ -192,7 +204,7 @@ def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
 def tyre_liftoff(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Unilateral contact: each tyre's force ``max(F, 0)`` (the spec's tyre forces are absolute)."""
     data = clone(base)
-    where = two_point_elements(base, "tyre")
+    where = _targets(base, ctx, "tyre")
     for e in where:
         data["elements"][e]["force"] = f"max({data['elements'][e]['force']}, 0)"
     _name(data, "liftoff")
@@ -202,7 +214,7 @@ def tyre_liftoff(base: dict[str, Any], ctx: Context) -> Augmentation:
 def tyre_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Viscous tyre damping ``c_t v`` in parallel with each tyre (uses the road rates)."""
     data, free, where = clone(base), [], []
-    for e in two_point_elements(base, "tyre"):
+    for e in _targets(base, ctx, "tyre"):
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
         add_parameter(data, f"ct_{e}", 0.0, "N*s/m", f"tyre damping at {e}")
@@ -221,7 +233,7 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
     """
     data, free, where = clone(base), [], []
     h = ctx.step
-    for e in two_point_elements(base, "damper"):
+    for e in _targets(base, ctx, "damper"):
         c_name = _damper_coefficient(base, e)
         if c_name is None:
             continue
@@ -248,7 +260,7 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
     """A Dahl element in parallel with each damper: ``F = F_h w``, ``w' = v/d_h (1 - w tanh(v/v_e))``
     (``w`` a spec ``states`` entry of the new element)."""
     data, free, where = clone(base), [], []
-    for e in two_point_elements(base, "damper"):
+    for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         fh, dh, ve = f"Fh_{e}", f"dh_{e}", f"vh_{e}"
         dh_min = 10 * ctx.step * s.v_std  # keeps the state's rate |v|/d_h within RK4's reach
@@ -313,7 +325,7 @@ def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Damping that drifts linearly with time: ``c_d (t - t_mid) v`` at each damper."""
     data, free, where = clone(base), [], []
     data.setdefault("inputs", {})[DRIFT_INPUT] = {"unit": "s", "description": "time from the middle of the record"}
-    for e in two_point_elements(base, "damper"):
+    for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
         add_parameter(data, f"cd_{e}", 0.0, "N*s/m/s", f"damping drift rate at {e}")
