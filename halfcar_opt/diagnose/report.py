@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -123,10 +122,6 @@ def fitted_spec_text(d: Diagnosis) -> str | None:
         lines.append("Fitted initial state (the fit started there, not at rest): simulate with "
                      + " ".join(f"--initial {s}={float(x)!r}" for s, x in moved))
     return spec_to_toml(data, "\n".join(lines))
-
-
-def write_json(d: Diagnosis, path: Path) -> None:
-    path.write_text(json.dumps(to_json(d), indent=1, default=float), encoding="utf-8")
 
 
 def write_report(d: Diagnosis, folder: Path) -> Path:

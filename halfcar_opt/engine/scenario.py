@@ -21,7 +21,7 @@ from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
 from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation, wheelbase
 from halfcar_opt.engine.integrators import Simulator, rms_metric
 from halfcar_opt.engine.model import Model, load_model
-from halfcar_opt.engine.recording import read_recording
+from halfcar_opt.engine.recording import parse_map, read_recording
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.sensitivity import Metric
 from halfcar_opt.engine.sensitivity import sensitivity as run_sensitivity
@@ -99,14 +99,19 @@ def check_bounds(model: Model, overrides: dict[str, float]) -> None:
 
 
 def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
-    """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law)."""
+    """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law).
+
+    With ``sc.inputs`` the recording (any format of :mod:`.formats`; ``road_options["rename"]``, the
+    ``--map``, renames its channels) drives the model instead of the road."""
     check_numbers(sc.speed, sc.dt, sc.duration)
     model = load_model(sc.spec)
     p = model.params(sc.params)
     check_bounds(model, sc.params)
     if sc.road_options.get("phases") is not None and sc.road.strip().lower() != "sine":
         raise UserError(f"--phases applies to the sine road only, not to '{sc.road}'")
-    road = parse_road(sc.road, **sc.road_options)
+    road_options = dict(sc.road_options)
+    rename = road_options.pop("rename", None) if sc.inputs is not None else None
+    road = parse_road(sc.road, **road_options)
     law = load_law(sc.damper)
     lo, hi = law.velocity_range
     v = np.linspace(max(lo, -2.0), min(hi, 2.0), 401)
@@ -116,7 +121,9 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
                       "(it injects energy)", stacklevel=2)
     system = ClosedLoop(model, law)
     if sc.inputs is not None:
-        rec = read_recording(sc.inputs)
+        rec = read_recording(sc.inputs, rename=parse_map(rename) if rename else None)
+        for note in rec.notes:  # e.g. how a multi-rate MDF4 file was resampled
+            warnings.warn(note, stacklevel=2)
         signals = {n: rec.channels[n] for n in model.inputs if n in rec.channels}
         return Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator), p, law
     duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
