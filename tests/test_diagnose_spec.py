@@ -4,12 +4,11 @@ the record's inputs, gives the validation error diagnose printed (issue 11 item 
 import re
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from halfcar_opt.cli import main
 from halfcar_opt.diagnose import prove_truth as pt
-from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.recording import Recording, read_recording
 
 
 def _record(case, T=6.0, fs=200.0, seed=3):
@@ -44,17 +43,17 @@ def test_simulate_on_the_written_spec_reproduces_the_after_error(tmp_path, capsy
     assert main(["simulate", "--spec", str(spec), "--inputs", str(rec_path), "--integrator", "cvodes",
                  "--dt", str(1 / 200.0), "--out", str(sim),
                  *[a for i in initial for a in ("--initial", i)]]) == 0
-    rec, y = pd.read_csv(rec_path), pd.read_csv(sim)
-    n = min(len(rec), len(y))
+    rec, y = read_recording(rec_path).channels, read_recording(sim).channels  # headers may carry units
+    n = min(len(rec["road_front"]), len(y["road_front"]))
     after = js["fit"]["after"]["val_nrmse_per_channel"]
     # the validation samples: the pipeline's interleaved blocks (every third of nine)
-    edges = np.linspace(0, len(rec), 10).astype(int)
-    val = np.zeros(len(rec), bool)
+    edges = np.linspace(0, len(rec["road_front"]), 10).astype(int)
+    val = np.zeros(len(rec["road_front"]), bool)
     for b in range(2, 9, 3):
         val[edges[b]: edges[b + 1]] = True
     val = val[:n]
     got = []
     for c in after:
-        m, s = rec[c].to_numpy()[:n], y[c].to_numpy()[:n]
+        m, s = rec[c][:n], y[c][:n]
         got.append(np.sqrt(np.mean((m - s)[val] ** 2)) / np.std(m[val]))  # NRMSE as diagnose's
     assert np.mean(got) == pytest.approx(js["fit"]["after"]["val_nrmse"], rel=0.01)
