@@ -173,3 +173,20 @@ def test_simulate_csv_has_units_and_reads_back_as_a_recording(tmp_path):
     rec = read_recording(out)
     assert "body_acc" in rec.channels and rec.units["body_acc"] == "m/s^2" and rec.units["t"] == "s"
     assert math.isclose(rec.dt, 1e-3)
+
+
+@pytest.mark.parametrize("argv", [
+    ["study", "speed", "--spec", "quartercar", "--speeds", "5,10", "--duration", "2", "--dt", "0.005",
+     "--window-start", "1"],
+    ["study", "frequency", "--spec", "quartercar", "--input", "road", "--outputs", "body_acc",
+     "--freqs", "0.5:10:5"],
+], ids=lambda a: " ".join(a[:2]))
+def test_study_json_validates(argv, tmp_path):
+    """The newer study commands write strict JSON that validates against their shipped schema."""
+    from halfcar_opt import cli
+
+    out = tmp_path / "r.json"
+    assert cli.main([*argv, "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["command"] == " ".join(argv[:2])
+    results.validate(doc)

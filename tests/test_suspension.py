@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from halfcar_opt import results
 from halfcar_opt.engine.dampers import LinearDamper
 from halfcar_opt.engine.formats import split_unit
 from halfcar_opt.engine.model import load_model
@@ -21,7 +22,9 @@ def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("susp") / "s.json"
     assert _cli(["optimize", "suspension", "--spec", "quartercar", "--scenarios", "iso8608:C@20",
                  "--dt", "0.01", "--duration", "4", "--front", "4", "--json", str(out)]) == 0
-    return json.loads(out.read_text())
+    doc = json.loads(out.read_text())
+    results.validate(doc)  # halfcar_opt/schemas/optimize_suspension.schema.json
+    return doc
 
 
 def test_front_dominates_the_default_design(result):
