@@ -120,7 +120,7 @@ def test_paper_study_end_to_end(tmp_path: Path):
     assert sorted(files(tmp_path / "paper_out-2")) == sorted(first)
     proc, out = runs[0], tmp_path / "paper_out"
     report = (out / "report.md").read_text()
-    for name in ("damper_laws.png", "bump_time_histories.png", "irregular_time_histories.png",
+    for name in ("road_profiles.png", "damper_laws.png", "bump_time_histories.png", "irregular_time_histories.png",
                  "rms_vs_speed.png", "psd_body_acc.png", "rms_vs_speed.csv", "bump_summary.csv"):
         assert (out / name).exists(), name
     assert "12.5 m/s" in report and "assumption" in report

@@ -15,6 +15,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Simulate a spec over a road at constant forward speed with a damper "
                        "law. Writes column t then every output channel (docs/conventions.md §2).")
     add_scenario_options(p)
+    p.add_argument("--seat", default=None, metavar="SEAT:FLOOR",
+                   help="also print ISO 2631-1 Wk a_w, VDV, MTVV of the acceleration output SEAT "
+                   "and its SEAT value [%%] against FLOOR (an input or output height, or a *_acc "
+                   "channel), e.g. seat_acc:floor")
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (.png, .pdf, .svg, ...)")
     add_force_option(p)
@@ -86,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     plot = check_plot(args.plot, args.overwrite)
     sc = scenario_from_args(args)
     from halfcar_opt.engine.metrics import channel_summary
-    from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages
+    from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages, seat_metrics
     from halfcar_opt.engine.scenario import build_simulator, start_state
     from halfcar_opt.results import write_csv
 
@@ -107,7 +111,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s")
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
-    for name, value in headline_metrics(result, sim.model, p, road, sc.speed).items():
+    headline = headline_metrics(result, sim.model, p, road, sc.speed)
+    if args.seat:
+        seat, _, floor = args.seat.partition(":")
+        headline |= seat_metrics(result, sim.model, seat.strip(), floor.strip())
+    for name, value in headline.items():
         print(f"{name}: {value:.4g}")
     if out:
         write_csv(out, frame, {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))})

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from halfcar_opt.diagnose.pipeline import Diagnosis
+from derive.spec_writer import spec_to_toml
+from halfcar_opt.diagnose.pipeline import Diagnosis, fitted_data
+from halfcar_opt.diagnose.specedit import read_spec_data
 from halfcar_opt.plots.figures import save_figure, subplots
 
 
@@ -41,7 +42,7 @@ def to_json(d: Diagnosis) -> dict:
         return None if x is None or not np.isfinite(x) else float(x)
 
     return {
-        "verdict": {"effect": v.effect, "summary": v.summary, "parameters": v.parameters,
+        "verdict": {"effect": v.effect, "effects": v.effects, "summary": v.summary, "parameters": v.parameters,
                     "confidence": v.confidence, "sindy": v.fallback},
         "location": d.location.to_json(),
         "candidates": [{"effect": c.effect, "score": finite(c.score), "where": c.aug.where,
@@ -55,6 +56,7 @@ def to_json(d: Diagnosis) -> dict:
                 "baseline_parameters": {n: d.baseline.estimate(n) for n in d.baseline.values},
                 "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
+        "time_grid": d.time_grid,
         "seconds": d.seconds,
         "numerical_warnings": d.numerical,
     }
@@ -90,6 +92,36 @@ def numerical_line(d: Diagnosis) -> str:
         return ""
     return ("numerical warnings during the fits (trial points that overflowed were rejected; the "
             "reported fits are finite): " + "; ".join(d.numerical))
+
+
+def fitted_spec_text(d: Diagnosis) -> str | None:
+    """The chosen model as a spec with the **fitted** values (None without a fit).
+
+    Every spec parameter holds its fitted value; the measurement terms (sensor bias, gain and
+    delay are not model physics) and the fitted initial state are written in the header, with the
+    ``simulate`` options that start from that state.
+    """
+    v = d.verdict
+    fitted = v.after
+    if fitted is None:
+        return None
+    plant, p = fitted.plant, fitted.p
+    data = fitted_data(v.chosen.aug.data if v.chosen is not None else read_spec_data(d.base_spec)[0],
+                       dict(zip(plant.param_names, p.tolist(), strict=True)))
+    words = [e["effect"] for e in v.effects] or [v.effect]
+    lines = [f"diagnose: {', '.join(words)}; parameters hold the values fitted to {d.data.t.size} samples "
+             "(not the start values)."]
+    if plant.measurement:
+        lines.append("Measurement terms (not in the model: apply them to its outputs): "
+                     "y_measured(t) = gain * y(t - delay) + bias, with")
+        lines += [f"  {m.name} = {float(p[plant.param_names.index(m.name)])!r}" for m in plant.measurement]
+    x_start = plant.x_start(p)
+    moved = [(s, x_start[i]) for i, s in enumerate(plant.model.states)
+             if p[plant.i_x0 + i] != 0.0]
+    if moved:
+        lines.append("Fitted initial state (the fit started there, not at rest): simulate with "
+                     + " ".join(f"--initial {s}={float(x)!r}" for s, x in moved))
+    return spec_to_toml(data, "\n".join(lines))
 
 
 def write_report(d: Diagnosis, folder: Path) -> Path:
@@ -151,9 +183,10 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     for name, fig in figs:
         save_figure(fig, folder / name, dpi=100)
     spec_name = None
-    if v.chosen is not None and v.chosen.spec_path is not None:
+    text = fitted_spec_text(d)
+    if text is not None:
         spec_name = "augmented_spec.toml"
-        shutil.copyfile(v.chosen.spec_path, folder / spec_name)
+        (folder / spec_name).write_text(text, encoding="utf-8")
     js = to_json(d)
     lines = [f"# Diagnosis: `{v.effect}`", "", v.summary, "",
              f"Validation NRMSE (mean over channels of RMSE / measured std): before "
@@ -165,6 +198,10 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
                  for c, u in js["fit"]["units"].items()) + ".", ""]
     if d.numerical:
         lines += [numerical_line(d), ""]
+    if d.time_grid.get("regridded"):
+        g = d.time_grid
+        lines += [f"Time stamps: up to {g['max_deviation_s']:.3g} s off a uniform {g['dt_s']:.6g} s grid "
+                  f"(tolerance {g['tolerance_s']:.3g} s); the grid is used.", ""]
     if v.fallback is not None:
         lines += ["## Sparse regression (fallback)", "",
                   f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.", ""]

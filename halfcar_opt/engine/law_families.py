@@ -14,7 +14,11 @@ computed here is what a simulation of the saved law reports.
 - :class:`TableFamily`: a piecewise-linear law through (0, 0) on a velocity grid over the valid
   range, theta = the segment slopes [N s/m], bounded below by 0: monotone and passive by
   construction (and outside the range, continued with the end slopes);
-- :class:`FixedFamily`: one given law, no parameters.
+- :class:`CoefficientFamily`: one coefficient of a polynomial law, theta = [a_K];
+- :class:`FixedFamily`: one given law, no parameters;
+- :class:`PerPortFamily`: one law of a base family per damper port, theta = the ports' thetas
+  one after another; its :meth:`~PerPortFamily.law` is a mapping port name -> law, which
+  :class:`~halfcar_opt.engine.system.ClosedLoop` takes.
 """
 
 from __future__ import annotations
@@ -50,6 +54,10 @@ class LawFamily(ABC):
     @abstractmethod
     def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
         """The ordinary damper law for numeric parameters theta."""
+
+    def port_casadi(self, j: int, v: Any, theta: Any) -> Any:
+        """F [N] of the j-th damper port (every port the same law unless a family says otherwise)."""
+        return self.casadi(v, theta)
 
     @property
     def names(self) -> list[str]:
@@ -144,6 +152,43 @@ class ScaledFamily(LawFamily):
                                     outside=b.outside)
         raise UserError(f"damper law '{b.name}' of type \"{b.type}\": scaling is supported for "
                         "linear and polynomial laws")
+
+
+@dataclass(frozen=True)
+class CoefficientFamily(LawFamily):
+    """A polynomial base law with its coefficient ``index`` (highest power first) free: theta = [a].
+
+    Every range rule is linear in the coefficients, so F = F_base + (a - a_base) F_monomial with
+    the monomial under the base's range and rule: the law :meth:`law` returns, exactly.
+    """
+
+    base: PolynomialDamper
+    index: int
+    n = 1
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return f"{self.base.name}:a_{self.index + 1}"
+
+    @property
+    def scale(self) -> np.ndarray:
+        return np.array([abs(self.base.coefficients[self.index]) or 1.0])
+
+    def _monomial(self) -> PolynomialDamper:
+        unit = tuple(1.0 if i == self.index else 0.0 for i in range(len(self.base.coefficients)))
+        return PolynomialDamper(unit, velocity_range=self.base.velocity_range,
+                                outside=self.base.outside)
+
+    def casadi(self, v: Any, theta: Any) -> Any:
+        a0 = self.base.coefficients[self.index]
+        return self.base.casadi(v) + (theta[0] - a0) * self._monomial().casadi(v)
+
+    def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
+        coeffs = list(self.base.coefficients)
+        coeffs[self.index] = float(np.ravel(theta)[0])
+        desc = f"{self.base.name} with a_{self.index + 1} = {coeffs[self.index]:.6g}"
+        return PolynomialDamper(tuple(coeffs), name=name or desc, description=desc,
+                                velocity_range=self.base.velocity_range, outside=self.base.outside)
 
 
 @dataclass(frozen=True)
@@ -321,6 +366,50 @@ class TableFamily(LawFamily):
                 "velocity": self.knots.tolist(), "outside": "linear"}
 
 
+@dataclass(frozen=True)
+class PerPortFamily(LawFamily):
+    """One law of ``base`` per damper port (``ports``, in the model's order): theta stacks them."""
+
+    base: PolynomialFamily | TableFamily
+    ports: tuple[str, ...]
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return f"{self.base.name} per port"
+
+    @property
+    def n(self) -> int:  # type: ignore[override]
+        return self.base.n * len(self.ports)
+
+    def part(self, j: int, theta: Any) -> Any:
+        """theta of the j-th port."""
+        return theta[j * self.base.n:(j + 1) * self.base.n]
+
+    def casadi(self, v: Any, theta: Any) -> Any:
+        raise TypeError("a per-port family has one law per port: use port_casadi")
+
+    def port_casadi(self, j: int, v: Any, theta: Any) -> Any:
+        return self.base.casadi(v, self.part(j, theta))
+
+    @property
+    def scale(self) -> np.ndarray:
+        return np.tile(self.base.scale, len(self.ports))
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.tile(self.base.lower, len(self.ports))
+
+    def law(self, theta: np.ndarray, name: str = "") -> dict[str, DamperLaw]:  # type: ignore[override]
+        theta = np.ravel(theta)
+        return {port: self.base.law(self.part(j, theta), name=f"{name or 'optimal'}_{port}")
+                for j, port in enumerate(self.ports)}
+
+    def embed(self, law: DamperLaw) -> np.ndarray:
+        """The same law on every port."""
+        return np.tile(self.base.embed(law), len(self.ports))
+
+    def describe(self) -> dict[str, Any]:
+        return self.base.describe() | {"per_port": list(self.ports)}
 def family_of(law: DamperLaw) -> tuple[LawFamily, np.ndarray]:
     """The family that reproduces ``law`` exactly, and the law's own parameters theta.
 

@@ -16,10 +16,12 @@ Reading rules:
 * files above :data:`~halfcar_opt.limits.MAX_RECORDING_BYTES` or
   :data:`~halfcar_opt.limits.MAX_RECORDING_ROWS` are refused before any work, with the size and
   the limit;
-* time must increase and be uniform: with ``tol = 1e-6 dt + one unit of the typical last
-  printed decimal of t`` (files round their time stamps), every sample lies within ``tol`` of the
-  least-squares grid ``t0 + n dt`` and every step within ``tol`` of ``dt`` (two roundings
-  differ by at most one unit).
+* time must increase and be uniform: with ``tol = max(1e-3 dt, 1e-6 dt + one unit of the
+  typical last printed decimal of t)`` (files round their time stamps; loggers jitter, e.g.
+  24 ns on a 1 ms grid), every sample lies within ``tol`` of the least-squares grid
+  ``t0 + n dt`` and every step within ``2 tol`` of the median step.  Time stamps off the grid by
+  more than their printed precision (jitter) are replaced by the grid; the tolerance and the
+  largest deviation are kept in :attr:`Recording.time_grid`.
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ from halfcar_opt.results import join_unit
 
 #: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
 TIME_RTOL = 1e-6
+#: Largest accepted time-stamp jitter about the uniform grid, relative to the step.
+TIME_JITTER = 1e-3
 #: A column with at least this share of empty samples is metadata, not a channel.
 SPARSE_SHARE = 0.5
 
@@ -56,6 +60,9 @@ class Recording:
     channels: dict[str, np.ndarray]
     source: str = "<memory>"
     metadata: dict[str, float] = field(default_factory=dict)
+    #: how the file's time column sits on its uniform grid (a file with a ``t`` column):
+    #: ``dt_s``, ``max_deviation_s``, ``tolerance_s``, ``regridded`` (jitter replaced by the grid)
+    time_grid: dict[str, float | bool] = field(default_factory=dict)
     #: Units the file gave (``name [unit]`` headers, Parquet/MDF4 metadata); channel -> unit.
     units: dict[str, str] = field(default_factory=dict)
     #: What the reader did to the data (e.g. resampling of a multi-rate MDF4 file), for the user.
@@ -102,6 +109,7 @@ class Recording:
             channels={k: v[keep] for k, v in self.channels.items()},
             source=f"{self.source}[{t0:g}:{t1:g}]",
             metadata=dict(self.metadata),
+            time_grid=dict(self.time_grid),
             units=dict(self.units),
             notes=list(self.notes),
         )
@@ -194,8 +202,9 @@ def _line(row: int) -> int:
     return row + 2
 
 
-def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
-    """UserError unless ``t`` increases strictly and uniformly (see module docstring)."""
+def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> tuple[np.ndarray, dict[str, float | bool]]:
+    """The uniform time base of ``t`` and how ``t`` sits on it; UserError unless ``t`` increases
+    strictly and lies within the tolerance of a uniform grid (see module docstring)."""
     steps = np.diff(t)
     bad = np.flatnonzero(~(steps > 0))
     if bad.size:
@@ -206,24 +215,32 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> None:
         )
     n = np.arange(t.size)
     dt, t0 = np.polyfit(n, t, 1)  # the grid (robust to rounded time stamps)
-    tol = TIME_RTOL * dt + _printed_unit(t_text)
+    printed = TIME_RTOL * dt + _printed_unit(t_text)
+    tol = max(TIME_JITTER * dt, printed)
+    what = (f"tolerance {tol:.3g} s: the larger of {TIME_JITTER:g} dt (time-stamp jitter) and "
+            "1e-6 dt + the printed precision")
     # steps against the median step, so the first odd step is the one reported
-    step_off = np.flatnonzero(np.abs(steps - np.median(steps)) > tol)
-    grid_off = np.flatnonzero(np.abs(t - (t0 + dt * n)) > tol)
+    step_off = np.flatnonzero(np.abs(steps - np.median(steps)) > 2 * tol)
+    deviation = np.abs(t - (t0 + dt * n))
+    grid_off = np.flatnonzero(deviation > tol)
     if step_off.size:
         i = int(step_off[0]) + 1
         raise UserError(
             f"{path}: column 't' is not uniformly sampled: at line {_line(i)} the step is "
             f"{t[i] - t[i - 1]:.6g} s (t = {t[i - 1]:.9g} then {t[i]:.9g} s), the usual step is "
-            f"{np.median(steps):.6g} s (tolerance {tol:.3g} s: 1e-6 dt + the printed precision)"
+            f"{np.median(steps):.6g} s ({what}; a step may differ by twice that)"
         )
     if grid_off.size:
         i = int(grid_off[0])
         raise UserError(
             f"{path}: column 't' drifts off a uniform grid: at line {_line(i)} t = {t[i]:.9g} s, "
-            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s (tolerance {tol:.3g} s: 1e-6 dt + the "
-            "printed precision)"
+            f"expected {t0 + dt * i:.9g} s for dt = {dt:.6g} s ({what})"
         )
+    worst = float(deviation.max())
+    regrid = worst > printed
+    info: dict[str, float | bool] = {"dt_s": float(dt), "max_deviation_s": worst, "tolerance_s": float(tol),
+                                     "regridded": bool(regrid)}
+    return (t0 + dt * n if regrid else t), info
 
 
 def one_line(exc: BaseException) -> str:
@@ -343,9 +360,10 @@ def read_recording(
     else:
         wanted = available
 
+    time_grid: dict[str, float | bool] = {}
     if "t" in raw.columns:
         t = _numeric(path, "t", raw["t"])
-        _check_time(path, raw["t"], t)
+        t, time_grid = _check_time(path, raw["t"], t)
         if fs is not None and abs((t.size - 1) / (t[-1] - t[0]) / fs - 1) > 1e-3:
             raise UserError(
                 f"{path}: --fs {fs:g} Hz disagrees with column 't' "
@@ -379,7 +397,7 @@ def read_recording(
         channels[str(name)] = _numeric(path, str(name), col)
     return Recording(t=t, channels=channels, source=path, metadata=metadata,
                      units={k: v for k, v in units.items() if k in channels or k == "t"},
-                     notes=list(table.notes))
+                     notes=list(table.notes), time_grid=time_grid)
 
 
 def _read_csv(path: str) -> formats.Table:
