@@ -129,6 +129,11 @@ def test_paper_study_end_to_end(tmp_path: Path):
     lin = sweep[sweep.damper == "linear"]
     assert 13.0 <= lin.speed_m_s.iloc[lin.rms_body_disp.argmax()] <= 16.0
     _check_headline_numbers(sweep, pd.read_csv(out / "bump_summary.csv"), proc.stdout)
+    # the report's verdicts follow its numbers: lower displacement at resonance, faster decay at 4 of 4
+    rows = {line.split("|")[1].strip(): line.split("|")[-2].strip() for line in report.splitlines()
+            if line.startswith("| ") and line.count("|") == 4}
+    assert rows["the nonlinear damper gives lower RMS body displacement at resonance"] == "yes"
+    assert rows["faster decay after the bump with the nonlinear damper"] == "yes"
 
 
 #: The seed study's headline numbers as documented (README, docs/paper.md), with tolerances: a
