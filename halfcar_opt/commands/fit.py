@@ -157,11 +157,11 @@ def run_model(args: argparse.Namespace) -> int:
     import warnings
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.estimation import Estimator, FitOptions
+    from halfcar_opt.engine.estimation import Estimator, FitNotConverged, FitOptions
     from halfcar_opt.engine.model import load_model
     from halfcar_opt.engine.recording import parse_map, read_recording
     from halfcar_opt.engine.system import ClosedLoop
-    from halfcar_opt.errors import UserError
+    from halfcar_opt.errors import UserError, numerical_warnings
     from halfcar_opt.fit import model_report as report
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
 
@@ -199,8 +199,13 @@ def run_model(args: argparse.Namespace) -> int:
     options = FitOptions(interval=args.shooting_interval, substeps=args.substeps,
                          max_iter=args.max_iter, init_samples=args.init_samples)
     estimator = Estimator(system, channels, free, options)
-    result = estimator.fit(rec, train, test, p=p0, bounds=_bounds(args.bounds),
-                           noise=_values(args.noise, "--noise"))
+    numerics: list[str] = []
+    with numerical_warnings(numerics):
+        result = estimator.fit(rec, train, test, p=p0, bounds=_bounds(args.bounds),
+                               noise=_values(args.noise, "--noise"))
+    if numerics:
+        result.warnings.append("numerical warnings during the fit (rejected trial points): "
+                               + "; ".join(numerics))
     print(report.format_report(result))
     if json_out:
         with atomic_file(json_out) as tmp:
@@ -215,4 +220,6 @@ def run_model(args: argparse.Namespace) -> int:
         with atomic_file(out) as tmp:
             report.write_parameters(tmp, result, str(args.recording))
         print(f"wrote {out}")
+    if not result.converged:
+        raise FitNotConverged(result.stop_reason)
     return 0

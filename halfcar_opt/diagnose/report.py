@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,24 +38,59 @@ def to_json(d: Diagnosis) -> dict:
     v = d.verdict
     before = v.before or d.baseline
     after = v.after or d.baseline
+    def finite(x: float | None) -> float | None:
+        return None if x is None or not np.isfinite(x) else float(x)
+
     return {
         "verdict": {"effect": v.effect, "summary": v.summary, "parameters": v.parameters,
                     "confidence": v.confidence, "sindy": v.fallback},
         "location": d.location.to_json(),
-        "candidates": [{"effect": c.effect, "score": c.score, "where": c.aug.where,
-                        "parameters": ({n: {"value": c.result.values[n], "stderr": c.result.stderr.get(n)}
-                                        for n in (f.name for f in c.aug.free)} if c.result else {}),
+        "candidates": [{"effect": c.effect, "score": finite(c.score), "where": c.aug.where,
+                        "parameters": ({n: c.result.estimate(n) for n in (f.name for f in c.aug.free)}
+                                       if c.result else {}),
                         "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
-                        "excess_removed": getattr(c, "excess_removed", None),
+                        "excess_removed": finite(getattr(c, "excess_removed", None)),
                         "evidence": c.evidence, "seconds": c.seconds, "error": c.error}
                        for c in d.candidates],
         "fit": {"nominal": _nrmse(d, d.nominal), "baseline": _nrmse(d, d.baseline),
-                "baseline_parameters": {n: {"value": d.baseline.values[n], "stderr": d.baseline.stderr[n]}
-                                        for n in d.baseline.values},
+                "baseline_parameters": {n: d.baseline.estimate(n) for n in d.baseline.values},
                 "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
         "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
         "seconds": d.seconds,
+        "numerical_warnings": d.numerical,
     }
+
+
+#: Smallest standard error relative to its value that a report may print.
+SE_RELATIVE_MIN = 1e-12
+
+
+def report_problems(obj: Any, path: str = "$") -> list[str]:
+    """Every non-finite number and every too-small standard error in a JSON-like object."""
+    out: list[str] = []
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            out.append(f"{path} = {obj}")
+    elif isinstance(obj, dict):
+        se = obj.get("stderr")
+        value = obj.get("value", obj.get("coefficient"))
+        if isinstance(se, int | float) and isinstance(value, int | float) and math.isfinite(se) \
+                and se <= SE_RELATIVE_MIN * abs(value):
+            out.append(f"{path}: stderr {se:g} below {SE_RELATIVE_MIN:g} of the value {value:g}")
+        for k, v in obj.items():
+            out += report_problems(v, f"{path}.{k}")
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            out += report_problems(v, f"{path}[{i}]")
+    return out
+
+
+def numerical_line(d: Diagnosis) -> str:
+    """The diagnosis' floating-point warnings in one line (empty when there were none)."""
+    if not d.numerical:
+        return ""
+    return ("numerical warnings during the fits (trial points that overflowed were rejected; the "
+            "reported fits are finite): " + "; ".join(d.numerical))
 
 
 def write_json(d: Diagnosis, path: Path) -> None:
@@ -131,6 +168,8 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
                  f"{c} {format_rmse(js['fit']['before']['val_rmse_per_channel'][c], u)} -> "
                  f"{format_rmse(js['fit']['after']['val_rmse_per_channel'][c], u)}"
                  for c, u in js["fit"]["units"].items()) + ".", ""]
+    if d.numerical:
+        lines += [numerical_line(d), ""]
     if v.fallback is not None:
         lines += ["## Sparse regression (fallback)", "",
                   f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.", ""]
@@ -141,7 +180,8 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
               "| effect | score | val NRMSE | evidence |", "|---|---|---|---|"]
     for c in js["candidates"]:
         vn = "failed" if c["val_nrmse"] is None else f"{c['val_nrmse']:.4f}"
-        lines.append(f"| {c['effect']} | {c['score']:.4f} | {vn} | {c['evidence'].get('signature', '')} |")
+        sc = "-" if c["score"] is None else f"{c['score']:.4f}"
+        lines.append(f"| {c['effect']} | {sc} | {vn} | {c['evidence'].get('signature', '')} |")
     lines += [""] + [f"![{n}]({n})" for n, _ in figs]
     if spec_name:
         lines += ["", f"Augmented spec: [{spec_name}]({spec_name})"]
