@@ -5,7 +5,7 @@ each one the working tree (tracked and untracked, not ignored files) is copied i
 folder, the snippet is replaced (it must occur exactly once), ``generated/`` is regenerated in the
 copy when ``derive/`` is mutated, and the named tests run there with ``pytest -x -q`` under a
 per-mutant timeout and a fresh ``HALFCAR_OPT_CACHE``.  A mutant is caught when the tests fail.
-The real worktree is never written to (checked with ``git diff --quiet`` at the end).
+The real worktree is never written to (its ``git status`` and ``git diff`` are compared before and after).
 
     python benchmarks/mutation.py                  # every mutant, writes benchmarks/results/mutation.json
     python benchmarks/mutation.py --only rk4 roads # mutants whose name contains one of the words
@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,18 +112,18 @@ MUTANTS: list[Mutant] = [
            "every 1/2 in generated Python (energies) would print as 2"),
     # --- integrators (CasADi RK4, compiled kernel, exported C) ---
     Mutant("integrators: RK4 weights 2/6 -> 1/6, 3/6", "halfcar_opt/engine/integrators.py",
-           "x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)",
-           "x + h / 6 * (k1 + 1 * k2 + 3 * k3 + k4)",
+           "x + h / 6 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])",
+           "x + h / 6 * (ks[0] + 1 * ks[1] + 3 * ks[2] + ks[3])",
            (f"{SIM}::test_rk4_converges_at_order_four",),
            "weights still sum to 1 (consistent) but the order drops from 4"),
     Mutant("integrators: stage offset h/2 -> h", "halfcar_opt/engine/integrators.py",
-           "k2 = f(x + h / 2 * k1, um, p)",
-           "k2 = f(x + h * k1, um, p)",
+           "((0.0, u0), (0.5, um), (0.5, um), (1.0, u1))",
+           "((0.0, u0), (1.0, um), (0.5, um), (1.0, u1))",
            (f"{SIM}::test_rk4_converges_at_order_four",),
            "the second stage would sample the wrong point"),
     Mutant("integrators: last stage input at midpoint", "halfcar_opt/engine/integrators.py",
-           "k4 = f(x + h * k3, u1, p)",
-           "k4 = f(x + h * k3, um, p)",
+           "((0.0, u0), (0.5, um), (0.5, um), (1.0, u1))",
+           "((0.0, u0), (0.5, um), (0.5, um), (1.0, um))",
            (f"{SIM}::test_rk4_converges_at_order_four", f"{SIM}::test_steady_state_matches_frequency_response"),
            "the road would be sampled at t + h/2 instead of t + h in stage 4"),
     Mutant("native: RK4 weights", "halfcar_opt/engine/native.py",
@@ -234,6 +235,12 @@ def tree_files() -> list[str]:
     return [f for f in out.split("\0") if f and (ROOT / f).is_file()]
 
 
+def worktree_state() -> str:
+    """``git status`` and ``git diff`` of the worktree: equal before and after when nothing was mutated."""
+    return "".join(subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True).stdout
+                   for cmd in (["git", "status", "--porcelain"], ["git", "diff"]))
+
+
 def copy_tree(dest: Path, files: list[str]) -> None:
     """Copy ``files`` of the worktree into ``dest`` (no .git: nothing there can touch the repo)."""
     for f in files:
@@ -292,6 +299,7 @@ def run_mutant(m: Mutant | None, files: list[str], tests: tuple[str, ...], work:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", nargs="*", default=None, help="run mutants whose name contains a word")
+    ap.add_argument("--jobs", type=int, default=1, help="mutants run at once (default 1)")
     ap.add_argument("--list", action="store_true", help="print the mutants and exit")
     ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run of every test used")
     ap.add_argument("--json", default=str(RESULT), help="result file (default benchmarks/results/mutation.json)")
@@ -301,7 +309,7 @@ def main() -> int:
         for m in chosen:
             print(f"{m.name:48s} {m.file:42s} {' '.join(m.tests)}")
         return 0
-    files = tree_files()
+    files, before = tree_files(), worktree_state()
     rows = []
     with tempfile.TemporaryDirectory(prefix="halfcar-mutation-") as tmp:
         work = Path(tmp)
@@ -313,19 +321,21 @@ def main() -> int:
             if base["caught"]:
                 print("the unmutated tree fails the selected tests: fix that first", file=sys.stderr)
                 return 1
-        for m in chosen:
-            row = run_mutant(m, files, m.tests, work)
-            rows.append(row)
-            print(f"{'caught  ' if row['caught'] else 'SURVIVED'} {row['seconds']:6.1f} s  {m.name}  "
-                  f"[{row['status']}]", flush=True)
-    clean = subprocess.run(["git", "diff", "--quiet"], cwd=ROOT).returncode == 0
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [pool.submit(run_mutant, m, files, m.tests, work) for m in chosen]
+            for m, fut in zip(chosen, futures, strict=True):
+                row = fut.result()
+                rows.append(row)
+                print(f"{'caught  ' if row['caught'] else 'SURVIVED'} {row['seconds']:6.1f} s  {m.name}  "
+                      f"[{row['status']}]", flush=True)
+    clean = worktree_state() == before
     caught = sum(r["caught"] for r in rows)
     score = caught / len(rows) if rows else 0.0
     print(f"\nscore: {caught} of {len(rows)} mutants caught ({100 * score:.0f} %); "
           f"worktree untouched: {clean}")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     result = {"date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "commit": commit,
-              "load_average": [round(x, 2) for x in os.getloadavg()], "cpus": os.cpu_count(),
+              "load_average": [round(x, 2) for x in os.getloadavg()], "cpus": os.cpu_count(), "jobs": args.jobs,
               "caught": caught, "mutants": len(rows), "score": round(score, 3),
               "worktree_untouched": clean, "rows": rows}
     if args.only is None:
