@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from halfcar_opt.cli import main
+from halfcar_opt.engine.formats import split_unit
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,9 +26,9 @@ def test_simulate_writes_conventions_csv_and_plot(tmp_path: Path):
     assert main(["simulate", "--road", "sine", "--speed", "12.5", "--duration", "2", "--integrator", "rk4",
                  "--out", str(out), "--plot", str(png)]) == 0
     frame = pd.read_csv(out)
-    assert frame.columns[0] == "t"
-    assert {"body_acc", "defl_front", "damper_force_rear", "tyre_force_front"} <= set(frame.columns)
-    assert frame["t"].iloc[-1] == pytest.approx(2.0)
+    assert frame.columns[0] == "t [s]"  # units in the header (docs/results.md)
+    assert {"body_acc [m/s^2]", "defl_front [m]", "damper_force_rear [N]", "tyre_force_front [N]"} <= set(frame.columns)
+    assert frame["t [s]"].iloc[-1] == pytest.approx(2.0)
     assert png.stat().st_size > 10_000
 
 
@@ -123,17 +124,25 @@ def test_paper_study_end_to_end(tmp_path: Path):
                  "rms_vs_speed.png", "psd_body_acc.png", "rms_vs_speed.csv", "bump_summary.csv"):
         assert (out / name).exists(), name
     assert "12.5 m/s" in report and "assumption" in report
-    sweep = pd.read_csv(out / "rms_vs_speed.csv")
+    sweep = _read_table(out / "rms_vs_speed.csv")
     assert len(sweep) == 2 * 26
     # the body modes (~1.5 Hz) meet the 0.1 cycles/m road component near 15 m/s
     lin = sweep[sweep.damper == "linear"]
-    assert 13.0 <= lin.speed_m_s.iloc[lin.rms_body_disp.argmax()] <= 16.0
-    _check_headline_numbers(sweep, pd.read_csv(out / "bump_summary.csv"), proc.stdout)
+    assert 13.0 <= lin.speed.iloc[lin.rms_body_disp.argmax()] <= 16.0
+    _check_headline_numbers(sweep, _read_table(out / "bump_summary.csv"), proc.stdout)
     # the report's verdicts follow its numbers: lower displacement at resonance, faster decay at 4 of 4
     rows = {line.split("|")[1].strip(): line.split("|")[-2].strip() for line in report.splitlines()
             if line.startswith("| ") and line.count("|") == 4}
     assert rows["the nonlinear damper gives lower RMS body displacement at resonance"] == "yes"
     assert rows["faster decay after the bump with the nonlinear damper"] == "yes"
+
+
+def _read_table(path: Path) -> pd.DataFrame:
+    """A paper table: its header carries units (docs/results.md), stripped here to the names."""
+    table = pd.read_csv(path)
+    assert list(table.columns[:2]) == ["damper", "speed [m/s]"], list(table.columns)
+    table.columns = [split_unit(c)[0] for c in table.columns]
+    return table
 
 
 #: The seed study's headline numbers as documented (README, docs/paper.md), with tolerances: a
@@ -145,7 +154,7 @@ PCT_TOL = 0.3
 
 def _check_headline_numbers(sweep: pd.DataFrame, bump: pd.DataFrame, stdout: str) -> None:
     """Recompute the headline numbers from the written tables, independently of paper_report."""
-    table = sweep.pivot(index="speed_m_s", columns="damper")
+    table = sweep.pivot(index="speed", columns="damper")
     resonance = float(table["rms_body_disp"]["linear"].idxmax())
     assert resonance == HEADLINE["resonance_speed"]
     disp = table["rms_body_disp"].loc[resonance]
@@ -154,7 +163,7 @@ def _check_headline_numbers(sweep: pd.DataFrame, bump: pd.DataFrame, stdout: str
     acc = table["rms_body_acc"].loc[30.0]
     assert 100 * (acc["paper"] / acc["linear"] - 1) == pytest.approx(HEADLINE["acc_at_30_pct"],
                                                                        abs=PCT_TOL)
-    settle = bump.pivot(index="speed_m_s", columns="damper", values="settling_time_s")
+    settle = bump.pivot(index="speed", columns="damper", values="settling_time")
     assert len(settle) == 4
     assert int((settle["paper"] < settle["linear"]).sum()) == HEADLINE["faster_settling"]
     # the command prints the same numbers

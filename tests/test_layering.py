@@ -5,7 +5,7 @@
   (``errors``, ``limits``, ``outputs``, ``results``), ``derive`` and ``generated``.
 - ``halfcar_opt.plots`` imports only the engine and ``errors``.
 - A workflow package (fit, optimize, diagnose, paper, bench, export_c) imports only itself, the
-  engine, plots, errors and derive: never another workflow.
+  engine, plots, the shared utilities and derive: never another workflow.
 - ``halfcar_opt.commands`` may import anything; nothing imports commands except the command line
   (``cli``, which loads them by name).
 - ``derive/`` never imports ``halfcar_opt``; ``generated/`` is data and pure functions: it imports

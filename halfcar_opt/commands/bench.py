@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from halfcar_opt.outputs import add_force_option
@@ -32,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
     """Run and print the benchmark; write the JSON."""
     from halfcar_opt.bench.benchmark import RESULTS, TARGETS, run_benchmark
     from halfcar_opt.errors import UserError
-    from halfcar_opt.outputs import check_file, write_text
+    from halfcar_opt.outputs import check_file
+    from halfcar_opt.results import write_json
 
     json_out = check_file(args.json, args.overwrite, "--json")
     if args.repeats < 1:
@@ -61,6 +61,6 @@ def run(args: argparse.Namespace) -> int:
           f"{r['load_average_1min'][1]:.1f} on {r['machine']['cpus']} cores")
     out = json_out or RESULTS
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_text(out, json.dumps(r, indent=2) + "\n")
+    write_json(out, "bench", r)
     print(f"wrote {out}")
     return 0

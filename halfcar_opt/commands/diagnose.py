@@ -47,21 +47,19 @@ def _list(text: str | None) -> list[str] | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the diagnosis; user mistakes raise UserError (exit code 2)."""
+    import warnings
+
     import numpy as np
 
     from halfcar_opt.diagnose.candidates import EFFECTS
     from halfcar_opt.diagnose.pipeline import diagnose
-    from halfcar_opt.diagnose.report import (
-        format_rmse,
-        numerical_line,
-        to_json,
-        write_json,
-        write_report,
-    )
+    from halfcar_opt.diagnose.report import format_rmse, numerical_line, to_json, write_report
     from halfcar_opt.engine.dampers import load_law
+    from halfcar_opt.engine.model import load_model
     from halfcar_opt.engine.recording import parse_map, parse_window, read_recording
     from halfcar_opt.errors import UserError
-    from halfcar_opt.outputs import atomic_file, check_file, check_folder, staged_folder
+    from halfcar_opt.outputs import check_file, check_folder, staged_folder
+    from halfcar_opt.results import write_json
 
     json_out = check_file(args.json, args.overwrite, "--json")
     report_dir = check_folder(args.report, args.overwrite, "--report") if args.report is not None else None
@@ -70,6 +68,13 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise UserError(f"--effects: unknown effect(s) {bad} (expected some of: {', '.join(EFFECTS)})")
     rec = read_recording(args.recording, fs=args.fs, rename=parse_map(args.map) if args.map else None)
+    for note in rec.notes:
+        print(f"note: {note}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "deriving into the cache" notices
+        model = load_model(args.spec)
+    for message in rec.unit_warnings(dict(zip(model.outputs, model.output_units, strict=True))):
+        print(f"warning: {message}")
     for name in _list(args.remove_mean) or []:
         if name not in rec.channels:
             raise UserError(f"--remove-mean: {args.recording} has no column {name!r} "
@@ -108,8 +113,7 @@ def run(args: argparse.Namespace) -> int:
         print(numerical_line(d))
     print(f"({d.seconds:.1f} s)")
     if json_out:
-        with atomic_file(json_out) as tmp:
-            write_json(d, tmp)
+        write_json(json_out, "diagnose", to_json(d))
         print(f"wrote {json_out}")
     if report_dir:
         with staged_folder(report_dir) as stage:

@@ -50,9 +50,10 @@ def run(args: argparse.Namespace) -> int:
 
     from halfcar_opt.errors import UserError
     from halfcar_opt.limits import check_runs
-    from halfcar_opt.optimize.report import markdown_table, plot_sweep, write_json
+    from halfcar_opt.optimize.report import markdown_table, plot_sweep
     from halfcar_opt.optimize.ride_options import grid_step, ride_spec
     from halfcar_opt.optimize.sweep import (
+        UNITS,
         SweepSpec,
         best_per_speed,
         parse_range,
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         run_local,
     )
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
+    from halfcar_opt.results import write_csv, write_json
 
     out = check_file(args.out, args.overwrite, "--out")
     plot = check_plot(args.plot, args.overwrite)
@@ -85,20 +87,18 @@ def run(args: argparse.Namespace) -> int:
           f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}")
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
     if out:
-        with atomic_file(out) as tmp:
-            df.to_csv(tmp, index=False)
+        write_csv(out, df, UNITS)
         print(f"wrote {out}")
     if plot:
         with atomic_file(plot) as tmp:
             plot_sweep(df, best, args.parameter, tmp)
         print(f"wrote {plot}")
     if json_out:
-        with atomic_file(json_out) as tmp:
-            write_json(tmp, {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
-                                   "elapsed_s": elapsed, "spec": sweep.spec.describe(),
-                                   "dt": sweep.dt, "values": list(sweep.values),
-                                   "speeds": list(sweep.speeds), "roads": list(roads),
-                                   "best_per_speed": best.to_dict(orient="records"),
-                                   "pareto_runs": int(df["pareto"].sum()),
-                                   "feasible_runs": int(df["feasible"].sum())})
+        write_json(json_out, "study damping", {"parameter": args.parameter, "runs": sweep.size, "runner": runner,
+                                               "elapsed_s": elapsed, "spec": sweep.spec.describe(),
+                                               "dt": sweep.dt, "values": list(sweep.values),
+                                               "speeds": list(sweep.speeds), "roads": list(roads),
+                                               "best_per_speed": best.to_dict(orient="records"),
+                                               "pareto_runs": int(df["pareto"].sum()),
+                                               "feasible_runs": int(df["feasible"].sum())})
     return 0

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from halfcar_opt.engine import formats
 from halfcar_opt.errors import UserError
 from halfcar_opt.limits import (
     MAX_ABS_VALUE,
@@ -39,6 +40,7 @@ from halfcar_opt.limits import (
     MAX_RECORDING_ROWS,
     human_bytes,
 )
+from halfcar_opt.results import join_unit
 
 #: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
 TIME_RTOL = 1e-6
@@ -54,6 +56,10 @@ class Recording:
     channels: dict[str, np.ndarray]
     source: str = "<memory>"
     metadata: dict[str, float] = field(default_factory=dict)
+    #: Units the file gave (``name [unit]`` headers, Parquet/MDF4 metadata); channel -> unit.
+    units: dict[str, str] = field(default_factory=dict)
+    #: What the reader did to the data (e.g. resampling of a multi-rate MDF4 file), for the user.
+    notes: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.t = np.asarray(self.t, dtype=float)
@@ -96,15 +102,32 @@ class Recording:
             channels={k: v[keep] for k, v in self.channels.items()},
             source=f"{self.source}[{t0:g}:{t1:g}]",
             metadata=dict(self.metadata),
+            units=dict(self.units),
+            notes=list(self.notes),
         )
+
+    def unit_warnings(self, expected: dict[str, str]) -> list[str]:
+        """One message per channel whose unit in the file differs from ``expected[channel]`` (the
+        spec's unit); channels the file gives no unit for are not checked.  Spelling is normalised
+        (spaces, ``*``, ``·``, ``²``/``³``), the units themselves are not converted."""
+        def norm(unit: str) -> str:
+            return unit.replace("²", "^2").replace("³", "^3").replace("·", "").replace("*", "").replace(" ", "")
+
+        return [f"{self.source}: channel {name!r} is in [{self.units[name]}] in the file, but the model "
+                f"expects [{unit}]; the values are used as they are (convert them, or check the channel map)"
+                for name, unit in expected.items()
+                if self.units.get(name) and unit and norm(self.units[name]) != norm(unit)]
 
     def to_frame(self) -> pd.DataFrame:
         """A DataFrame with ``t`` first, then the channels in order."""
         return pd.DataFrame({"t": self.t, **self.channels})
 
     def save(self, path: str | Path) -> None:
-        """Write the recording as CSV (header row, ``t`` first, full float precision)."""
-        self.to_frame().to_csv(path, index=False, float_format="%.10g")
+        """Write the recording as CSV (header row ``name [unit]`` where the unit is known, ``t [s]``
+        first, 10 significant digits)."""
+        frame = self.to_frame()
+        frame.columns = [join_unit(c, "s" if c == "t" else self.units.get(c)) for c in frame.columns]
+        frame.to_csv(path, index=False, float_format="%.10g")
 
 
 def quantisation_step(y: np.ndarray) -> float:
@@ -277,22 +300,24 @@ def read_recording(
     rename: dict[str, str] | None = None,
     columns: list[str] | None = None,
 ) -> Recording:
-    """Read a recording CSV.
+    """Read a recording: CSV, or Parquet, MATLAB ``.mat`` or MDF4 by extension (:mod:`.formats`).
 
+    Headers ``name [unit]`` are read as channel ``name`` with its unit (:attr:`Recording.units`).
     ``fs`` [Hz] gives the time base of a file without a ``t`` column (``t = n / fs``); with a
     ``t`` column it must agree with it (0.1 %). ``rename`` maps file names to new names before
     ``columns`` (new names) selects the channels to keep; ``None`` keeps every data column.
     """
     path = str(path)
-    check_csv_file(path)
-    try:
-        raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
-                          na_values=[""], encoding="utf-8-sig")
-    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
-        raise UserError(f"{path}: not a readable CSV file ({one_line(exc)})") from None
+    if formats.is_other_format(path):
+        table = formats.read_table(path)
+    else:
+        check_csv_file(path)
+        table = _read_csv(path)
+    raw = table.frame
     check_rows(path, len(raw))
     empty = [c for c in raw.columns if raw[c].isna().all() and str(c).startswith("Unnamed")]
     raw = raw.drop(columns=empty)
+    units = dict(table.units)
     rename = dict(rename or {})
     unknown = [old for old in rename if old not in raw.columns]
     if unknown:
@@ -300,6 +325,7 @@ def read_recording(
             f"{path}: cannot rename column(s) {unknown}: the file has {list(raw.columns)}"
         )
     raw = raw.rename(columns=rename)
+    units = {rename.get(k, k): v for k, v in units.items()}
     if raw.columns.duplicated().any():
         dup = sorted({c for c in raw.columns if list(raw.columns).count(c) > 1})
         raise UserError(f"{path}: column name(s) {dup} occur twice (after renaming)")
@@ -351,4 +377,19 @@ def read_recording(
                 metadata[str(name)] = float(first.iloc[0])
             continue
         channels[str(name)] = _numeric(path, str(name), col)
-    return Recording(t=t, channels=channels, source=path, metadata=metadata)
+    return Recording(t=t, channels=channels, source=path, metadata=metadata,
+                     units={k: v for k, v in units.items() if k in channels or k == "t"},
+                     notes=list(table.notes))
+
+
+def _read_csv(path: str) -> formats.Table:
+    """The CSV as text columns, ``name [unit]`` headers split into names and units."""
+    try:
+        raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
+                          na_values=[""], encoding="utf-8-sig")
+    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+        raise UserError(f"{path}: not a readable CSV file ({one_line(exc)})") from None
+    headers = [formats.split_unit(c) if not str(c).startswith("Unnamed") else (str(c), "")
+               for c in raw.columns]
+    raw.columns = [name for name, _ in headers]
+    return formats.Table(raw, {name: unit for name, unit in headers if unit})

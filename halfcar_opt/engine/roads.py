@@ -193,24 +193,35 @@ class CsvRoad(Road):
 
     name = "csv"
 
-    def __init__(self, path: str | Path) -> None:
-        """path to the CSV file (header row with at least ``x`` and ``w``)."""
+    def __init__(self, path: str | Path, rename: dict[str, str] | None = None) -> None:
+        """path to the road file (CSV with a header row, or Parquet / MATLAB / MDF4 as recordings)
+        with at least ``x`` and ``w`` (``name [unit]`` headers allowed); ``rename`` maps its column
+        names first."""
         import casadi
         import pandas
 
+        from halfcar_opt.engine import formats
         from halfcar_opt.engine.recording import check_csv_file, check_rows, one_line
 
         self.path = Path(path)
         if not self.path.is_file():
             raise UserError(f"road file '{self.path}': no such file")
-        check_csv_file(self.path)
-        try:
-            frame = pandas.read_csv(self.path, encoding="utf-8-sig", dtype=str)
-        except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise UserError(f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
-                            ) from None
+        if formats.is_other_format(self.path):
+            frame = formats.read_table(self.path).frame
+        else:
+            check_csv_file(self.path)
+            try:
+                frame = pandas.read_csv(self.path, encoding="utf-8-sig", dtype=str)
+            except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
+                raise UserError(f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
+                                ) from None
         check_rows(str(self.path), len(frame))
-        frame.columns = [str(c).strip() for c in frame.columns]
+        frame.columns = [formats.split_unit(c)[0] for c in frame.columns]
+        unknown = [old for old in (rename or {}) if old not in frame.columns]
+        if unknown:
+            raise UserError(f"road file '{self.path}': cannot rename column(s) {unknown}: the file has "
+                            f"{list(frame.columns)}")
+        frame = frame.rename(columns=rename or {})
         missing = [c for c in ("x", "w") if c not in frame.columns]
         if missing:
             raise UserError(f"road file '{self.path}': missing column(s) {missing}; expected a header "
@@ -287,16 +298,20 @@ def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndar
 
 def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
                bump_position: float = 5.0, phases: str | Sequence[float] | None = None,
-               seed: int = 0) -> Road:
-    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>" | <path to CSV>``.
+               seed: int = 0, rename: str | None = None) -> Road:
+    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>" | <path to a road file>``.
 
     bump_* in metres; phases for "sine": None (zeros), "random" (seeded uniform [0, 2 pi)) or five
-    numbers [rad]; seed drives random sine phases and the ISO 8608 phases.
+    numbers [rad]; seed drives random sine phases and the ISO 8608 phases; rename (``"a=x,b=w"``,
+    ``--map``) renames a road file's columns.
     """
     spec = str(text).strip()
     key = spec.lower()
     if not 0 <= seed < 2**63:
         raise UserError(f"--seed {seed}: expected an integer from 0 to 2^63 - 1")
+    if rename is not None and not Path(spec).is_file():
+        raise UserError(f"--map renames the columns of a road file (or of simulate --inputs), but road "
+                        f"'{spec}' is not a file")
     if key == "bump":
         return BumpRoad(bump_height, bump_width, bump_position)
     if key == "sine":
@@ -309,6 +324,8 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
         return ISO8608Road(letter, seed)
     path = Path(spec)
     if path.is_file():
-        return CsvRoad(path)
+        from halfcar_opt.engine.recording import parse_map
+
+        return CsvRoad(path, parse_map(rename) if rename else None)
     raise UserError(f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') "
                     "and no such CSV file")
