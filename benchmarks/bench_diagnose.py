@@ -25,8 +25,10 @@ def main() -> None:
     start = time.perf_counter()
     d = diagnose(rec, "halfcar", load_law("linear"))
     total = time.perf_counter() - start
-    print(f"verdict {d.verdict.effect}; {total:.1f} s for 30 s at 500 Hz, {len(d.data.channels)} channels, "
-          f"{len(d.candidates)} candidates")
+    print(
+        f"verdict {d.verdict.effect}; {total:.1f} s for 30 s at 500 Hz, {len(d.data.channels)} channels, "
+        f"{len(d.candidates)} candidates"
+    )
     for c in d.candidates:
         print(f"  {c.effect:22s} {c.seconds:6.1f} s  score {c.score:.4f}")
 

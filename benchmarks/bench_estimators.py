@@ -43,20 +43,29 @@ def main(repeats: int = 5) -> None:
         t0 = time.perf_counter()
         r = est.fit(rec, (0, n_train))
         times_e.append(time.perf_counter() - t0)
-        data = pipeline.prepare(rec, model.inputs, model.outputs, ["y"], (66.6, 173.2), (173.2, 208.73),
-                                burn_s=0.0)
+        data = pipeline.prepare(
+            rec, model.inputs, model.outputs, ["y"], (66.6, 173.2), (173.2, 208.73), burn_s=0.0
+        )
         t0 = time.perf_counter()
         plant = Plant(model, data, substeps=2)
         p0 = plant.defaults.copy()
-        free = [FreeParam(n, p0[plant.param_names.index(n)], max(abs(p0[plant.param_names.index(n)]), 1e-9))
-                for n in NAMES]
+        free = [
+            FreeParam(
+                n, p0[plant.param_names.index(n)], max(abs(p0[plant.param_names.index(n)]), 1e-9)
+            )
+            for n in NAMES
+        ]
         f = fit(plant, p0, [*free, *pipeline._x0_free(plant, p0)], data.est)
         times_p.append(time.perf_counter() - t0)
     rmse_p = float(np.sqrt(np.mean(f.residual[:, data.est] ** 2)))
-    print(f"Estimator (fit model):    median {statistics.median(times_e):.2f} s, k3 {r.values[3]:.5f}, "
-          f"train RMSE {1e3 * r.train.rmse['y']:.4f} mV, {r.iterations} iterations")
-    print(f"fitting.fit (diagnose):   median {statistics.median(times_p):.2f} s (plant build included), "
-          f"k3 {f.values['k3']:.5f}, estimation RMSE {1e3 * rmse_p:.4f} mV, {f.iterations} iterations")
+    print(
+        f"Estimator (fit model):    median {statistics.median(times_e):.2f} s, k3 {r.values[3]:.5f}, "
+        f"train RMSE {1e3 * r.train.rmse['y']:.4f} mV, {r.iterations} iterations"
+    )
+    print(
+        f"fitting.fit (diagnose):   median {statistics.median(times_p):.2f} s (plant build included), "
+        f"k3 {f.values['k3']:.5f}, estimation RMSE {1e3 * rmse_p:.4f} mV, {f.iterations} iterations"
+    )
     print(f"ratio {statistics.median(times_p) / statistics.median(times_e):.2f}")
 
 

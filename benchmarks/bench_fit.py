@@ -29,8 +29,14 @@ from halfcar_opt.engine.system import ClosedLoop
 
 ROOT = Path(__file__).resolve().parents[1]
 SILVERBOX = ROOT.parent / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
-HALFCAR_CHANNELS = ["body_acc", "pitch_acc", "defl_front", "defl_rear", "wheel_acc_front",
-                    "wheel_acc_rear"]
+HALFCAR_CHANNELS = [
+    "body_acc",
+    "pitch_acc",
+    "defl_front",
+    "defl_rear",
+    "wheel_acc_front",
+    "wheel_acc_rear",
+]
 HALFCAR_FREE = ["M", "I", "M_w", "k", "k_t"]
 
 
@@ -44,8 +50,10 @@ def halfcar_record(duration: float = 30.0, fs: float = 500.0) -> tuple[Recording
     inputs = {"road_front": road[0], "road_rear": road[1]}
     run = Simulator(system, SampledExcitation(m, t, inputs), t, "cvodes").run(p_true)
     rng = np.random.default_rng(2)
-    data = {c: run.channel(c) + 0.02 * np.std(run.channel(c)) * rng.normal(size=t.size)
-            for c in HALFCAR_CHANNELS}
+    data = {
+        c: run.channel(c) + 0.02 * np.std(run.channel(c)) * rng.normal(size=t.size)
+        for c in HALFCAR_CHANNELS
+    }
     return Recording(t, {**inputs, **data}, source="simulated half-car"), p_true
 
 
@@ -63,13 +71,16 @@ def bench_halfcar(repeat: int) -> dict:
     truth = p_true[[m.index("params", p) for p in HALFCAR_FREE]]
     return {
         "problem": "half-car, 5 parameters (M, I, M_w, k, k_t), 6 channels, 30 s at 500 Hz, "
-                   "train 24 s / test 6 s, from the spec defaults",
-        "seconds_median": statistics.median(times), "seconds_all": times, "target_seconds": 30,
+        "train 24 s / test 6 s, from the spec defaults",
+        "seconds_median": statistics.median(times),
+        "seconds_all": times,
+        "target_seconds": 30,
         "iterations": result.iterations,
         "estimates": dict(zip(HALFCAR_FREE, result.values.tolist(), strict=True)),
         "truth": dict(zip(HALFCAR_FREE, truth.tolist(), strict=True)),
-        "z_scores": dict(zip(HALFCAR_FREE, ((result.values - truth) / result.stderr).tolist(),
-                             strict=True)),
+        "z_scores": dict(
+            zip(HALFCAR_FREE, ((result.values - truth) / result.stderr).tolist(), strict=True)
+        ),
         "test_nrmse": result.test.nrmse,
     }
 
@@ -88,15 +99,21 @@ def bench_silverbox(repeat: int) -> dict:
             result = est.fit(rec, (40650, 105712), (105712, 127400))
             times.append(time.perf_counter() - start)
         out[label] = {
-            "free": free, "seconds_median": statistics.median(times), "seconds_all": times,
+            "free": free,
+            "seconds_median": statistics.median(times),
+            "seconds_all": times,
             "iterations": result.iterations,
             "test_rmse_mV": result.test.rmse["y"] * 1e3,
             "train_rmse_mV": result.train.rmse["y"] * 1e3,
             "parameters": result.parameters(),
         }
     out["cubic"]["target_seconds"] = 60
-    out["reference_mV"] = {"linear_OE": 7.0, "physical_cubic": 0.96, "LSTM_GRU": 1.5,
-                           "source": "../shared/data/README.md; Wigren & Schoukens, ECC 2013"}
+    out["reference_mV"] = {
+        "linear_OE": 7.0,
+        "physical_cubic": 0.96,
+        "LSTM_GRU": 1.5,
+        "source": "../shared/data/README.md; Wigren & Schoukens, ECC 2013",
+    }
     return out
 
 
@@ -105,15 +122,25 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     warnings.simplefilter("ignore")
-    results = {"machine": {"python": platform.python_version(), "processor": platform.processor(),
-                           "machine": platform.machine()},
-               "halfcar": bench_halfcar(args.repeat), "silverbox": bench_silverbox(args.repeat)}
+    results = {
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor(),
+            "machine": platform.machine(),
+        },
+        "halfcar": bench_halfcar(args.repeat),
+        "silverbox": bench_silverbox(args.repeat),
+    }
     hc, sb = results["halfcar"], results["silverbox"]
-    print(f"half-car 5 parameters, 30 s at 500 Hz: {hc['seconds_median']:.2f} s "
-          f"(target < 30 s), z-scores {np.round(list(hc['z_scores'].values()), 2).tolist()}")
+    print(
+        f"half-car 5 parameters, 30 s at 500 Hz: {hc['seconds_median']:.2f} s "
+        f"(target < 30 s), z-scores {np.round(list(hc['z_scores'].values()), 2).tolist()}"
+    )
     for label in ("linear", "cubic"):
-        print(f"Silverbox {label}: {sb[label]['seconds_median']:.2f} s, multisine test RMSE "
-              f"{sb[label]['test_rmse_mV']:.4f} mV (train {sb[label]['train_rmse_mV']:.4f} mV)")
+        print(
+            f"Silverbox {label}: {sb[label]['seconds_median']:.2f} s, multisine test RMSE "
+            f"{sb[label]['test_rmse_mV']:.4f} mV (train {sb[label]['train_rmse_mV']:.4f} mV)"
+        )
     out = ROOT / "benchmarks" / "results" / "fit.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")

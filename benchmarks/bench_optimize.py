@@ -59,17 +59,32 @@ def bench_force(model, p, repeats: int) -> dict:
     t_semi = time.perf_counter() - t0
     rates = lambda X: model.port_kinematics(X, d.U, p)[1::2]  # noqa: E731
     lin = semi_opt.warm_start(d, load_law("linear"))
-    plot_forces(sc.t, {"semi-active optimum": (semi.F, rates(semi.X)),
-                       "paper law": (warm.F, rates(warm.X)),
-                       "linear law": (lin.F, rates(lin.X))}, model.ports,
-                FIG / "optimize_force.png", "bump 0.03 m at 5 m/s: semi-active optimum vs passive")
-    return {"scenario": sc.describe(), "intervals": sc.n_steps,
-            "active_wall_s_median": statistics.median(times), "active_wall_s_all": times,
-            "active_resolve_s": t_resolve, "active_iterations": result.iterations,
-            "active_objective": result.objective, "paper_objective": warm.law_objective,
-            "linear_objective": lin.law_objective,
-            "semi_active_wall_s": t_semi, "semi_active_iterations": semi.iterations,
-            "semi_active_status": semi.status, "semi_active_objective": semi.objective}
+    plot_forces(
+        sc.t,
+        {
+            "semi-active optimum": (semi.F, rates(semi.X)),
+            "paper law": (warm.F, rates(warm.X)),
+            "linear law": (lin.F, rates(lin.X)),
+        },
+        model.ports,
+        FIG / "optimize_force.png",
+        "bump 0.03 m at 5 m/s: semi-active optimum vs passive",
+    )
+    return {
+        "scenario": sc.describe(),
+        "intervals": sc.n_steps,
+        "active_wall_s_median": statistics.median(times),
+        "active_wall_s_all": times,
+        "active_resolve_s": t_resolve,
+        "active_iterations": result.iterations,
+        "active_objective": result.objective,
+        "paper_objective": warm.law_objective,
+        "linear_objective": lin.law_objective,
+        "semi_active_wall_s": t_semi,
+        "semi_active_iterations": semi.iterations,
+        "semi_active_status": semi.status,
+        "semi_active_objective": semi.objective,
+    }
 
 
 def bench_damper(model, p, dt: float, chain: bool) -> dict:
@@ -80,19 +95,46 @@ def bench_damper(model, p, dt: float, chain: bool) -> dict:
     t0 = time.perf_counter()
     design = design_damper(model, p, scs, spec, fam, load_law("paper"), n_random=2)
     wall = time.perf_counter() - t0
-    v_seen = max(v for s in design.optimal.scenarios for k, v in s.summary.items()
-                 if k.startswith("peak_defl_vel"))
-    plot_optimal_laws([design.optimal.law, load_law("paper"), design.linear.law], 0.9,
-              FIG / "optimize_damper.png", "optimal passive law (8 seed scenarios)", v_seen)
-    out = {"scenarios": [s.label for s in scs], "dt": dt, "wall_s": wall,
-           "objective": {"optimal": design.optimal.total, "paper": design.paper.total,
-                         "best_linear": design.linear.total},
-           "best_linear_c": design.best_linear_c,
-           "coefficients": list(design.optimal.law.coefficients), "starts": design.optimum.starts,
-           "per_scenario": [{"scenario": a.scenario.label, "optimal": a.objective,
-                             "paper": b.objective, "best_linear": c.objective}
-                            for a, b, c in zip(design.optimal.scenarios, design.paper.scenarios,
-                                               design.linear.scenarios, strict=True)]}
+    v_seen = max(
+        v
+        for s in design.optimal.scenarios
+        for k, v in s.summary.items()
+        if k.startswith("peak_defl_vel")
+    )
+    plot_optimal_laws(
+        [design.optimal.law, load_law("paper"), design.linear.law],
+        0.9,
+        FIG / "optimize_damper.png",
+        "optimal passive law (8 seed scenarios)",
+        v_seen,
+    )
+    out = {
+        "scenarios": [s.label for s in scs],
+        "dt": dt,
+        "wall_s": wall,
+        "objective": {
+            "optimal": design.optimal.total,
+            "paper": design.paper.total,
+            "best_linear": design.linear.total,
+        },
+        "best_linear_c": design.best_linear_c,
+        "coefficients": list(design.optimal.law.coefficients),
+        "starts": design.optimum.starts,
+        "per_scenario": [
+            {
+                "scenario": a.scenario.label,
+                "optimal": a.objective,
+                "paper": b.objective,
+                "best_linear": c.objective,
+            }
+            for a, b, c in zip(
+                design.optimal.scenarios,
+                design.paper.scenarios,
+                design.linear.scenarios,
+                strict=True,
+            )
+        ],
+    }
     if chain:
         rows, built = [], {}
         t0 = time.perf_counter()
@@ -105,24 +147,39 @@ def bench_damper(model, p, dt: float, chain: bool) -> dict:
             warm = built[(sc.n_steps, "semi-active")].warm_start(d, design.optimal.law)
             semi = built[(sc.n_steps, "semi-active")].solve(d, warm)
             act = built[(sc.n_steps, "active")].solve(
-                d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
-            rows.append({"scenario": sc.label, "active": act.objective,
-                         "semi_active": semi.objective, "optimal_passive": warm.law_objective,
-                         "semi_active_status": semi.status, "semi_active_iterations": semi.iterations})
+                d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective)
+            )
+            rows.append(
+                {
+                    "scenario": sc.label,
+                    "active": act.objective,
+                    "semi_active": semi.objective,
+                    "optimal_passive": warm.law_objective,
+                    "semi_active_status": semi.status,
+                    "semi_active_iterations": semi.iterations,
+                }
+            )
             print(rows[-1], flush=True)
         tot = {k: sum(r[k] for r in rows) for k in ("active", "semi_active", "optimal_passive")}
         tot |= {"paper": design.paper.total, "best_linear": design.linear.total}
-        out["chain"] = {"per_scenario": rows, "total": tot, "wall_s": time.perf_counter() - t0,
-                        "holds": tot["active"] <= tot["semi_active"] <= tot["optimal_passive"]
-                        <= min(tot["paper"], tot["best_linear"])}
+        out["chain"] = {
+            "per_scenario": rows,
+            "total": tot,
+            "wall_s": time.perf_counter() - t0,
+            "holds": tot["active"]
+            <= tot["semi_active"]
+            <= tot["optimal_passive"]
+            <= min(tot["paper"], tot["best_linear"]),
+        }
     return out
 
 
 def bench_sweep() -> dict:
     """10,000 runs: 2500 linear coefficients x the seed's 4 bump speeds, default grids."""
     model = load_model("halfcar")
-    sweep = SweepSpec("c", tuple(np.linspace(300.0, 10000.0, 2500).tolist()),
-                      (2.5, 5.0, 7.5, 10.0), ("bump",))
+    sweep = SweepSpec(
+        "c", tuple(np.linspace(300.0, 10000.0, 2500).tolist()), (2.5, 5.0, 7.5, 10.0), ("bump",)
+    )
     run_local(sweep, progress=False)  # compile once (cached .so) before timing
     times = []
     for _ in range(3):
@@ -130,14 +187,24 @@ def bench_sweep() -> dict:
         df = run_local(sweep, progress=False)
         times.append(time.perf_counter() - t0)
     best = best_per_speed(sweep, df)
-    small = SweepSpec("c", tuple(np.linspace(300.0, 10000.0, 60).tolist()),
-                      (2.5, 5.0, 7.5, 10.0), ("bump", "sine"))
+    small = SweepSpec(
+        "c",
+        tuple(np.linspace(300.0, 10000.0, 60).tolist()),
+        (2.5, 5.0, 7.5, 10.0),
+        ("bump", "sine"),
+    )
     sdf = run_local(small, progress=False)
     plot_sweep(sdf, best_per_speed(small, sdf), "c", FIG / "study_damping.png")
-    return {"runs": sweep.size, "wall_s_median": statistics.median(times), "wall_s_all": times,
-            "rk4_steps_total": len(sweep.values) * sum(
-                make_ride_scenario(model, model.param_defaults, "bump", v).n_steps for v in sweep.speeds),
-            "best_per_speed": best.to_dict(orient="records")}
+    return {
+        "runs": sweep.size,
+        "wall_s_median": statistics.median(times),
+        "wall_s_all": times,
+        "rk4_steps_total": len(sweep.values)
+        * sum(
+            make_ride_scenario(model, model.param_defaults, "bump", v).n_steps for v in sweep.speeds
+        ),
+        "best_per_speed": best.to_dict(orient="records"),
+    }
 
 
 def main() -> None:
@@ -147,8 +214,13 @@ def main() -> None:
     model = load_model("halfcar")
     p = model.param_defaults
     FIG.mkdir(parents=True, exist_ok=True)
-    results = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                           "processor": platform.processor() or platform.machine()}}
+    results = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+        }
+    }
     results["sweep"] = bench_sweep()
     print("sweep", results["sweep"]["wall_s_median"], flush=True)
     results["force"] = bench_force(model, p, repeats=5)

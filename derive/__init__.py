@@ -25,5 +25,7 @@ def resolve_spec_path(name_or_path: str | Path) -> Path:
     shipped = SPEC_DIR / f"{name_or_path}.toml"
     if not shipped.exists():
         names = ", ".join(sorted(p.stem for p in SPEC_DIR.glob("*.toml")))
-        raise SpecError(f"unknown spec '{name_or_path}': expected a path to a .toml file or one of: {names}")
+        raise SpecError(
+            f"unknown spec '{name_or_path}': expected a path to a .toml file or one of: {names}"
+        )
     return shipped

@@ -51,25 +51,51 @@ class ElementType:
 
     def kinematics_names(self, element: str) -> tuple[str, str]:
         """Names of a port's kinematics in generated code: deflection and rate, or height and rate."""
-        return (f"d_{element}", f"v_{element}") if self.two_point else (f"z_{element}", f"z_dot_{element}")
+        return (
+            (f"d_{element}", f"v_{element}")
+            if self.two_point
+            else (f"z_{element}", f"z_dot_{element}")
+        )
 
     def output_prefixes(self) -> tuple[str, ...]:
         """Per-element output names: ``d_<e>``, ``v_<e>``, ``F_<e>`` (``F_<e>`` only at a point)."""
         return ("d", "v", "F") if self.two_point else ("F",)
 
 
-ELEMENT_TYPES: dict[str, ElementType] = {t.name: t for t in (
-    ElementType("spring", "two-point element whose force is given as a law F(d, v)", two_point=True),
-    ElementType("damper", "two-point element; without 'force' a port whose law is chosen at run time",
-                two_point=True, port_by_default=True),
-    ElementType("tyre", "two-point element from a wheel to a road input (its bottom)", two_point=True,
-                bottom_must_be_input=True, warn_one_sided_load=False),
-    ElementType("force", "force F(d, v) pushing point 'at' up (d: its height, v: its rate)",
-                two_point=False, may_store_energy=False),
-    ElementType("actuator", "two-point force port (active suspension): its force is chosen at run "
-                "time (zero by default, the optimiser's control in `optimize force`)",
-                two_point=True, port_by_default=True),
-)}
+ELEMENT_TYPES: dict[str, ElementType] = {
+    t.name: t
+    for t in (
+        ElementType(
+            "spring", "two-point element whose force is given as a law F(d, v)", two_point=True
+        ),
+        ElementType(
+            "damper",
+            "two-point element; without 'force' a port whose law is chosen at run time",
+            two_point=True,
+            port_by_default=True,
+        ),
+        ElementType(
+            "tyre",
+            "two-point element from a wheel to a road input (its bottom)",
+            two_point=True,
+            bottom_must_be_input=True,
+            warn_one_sided_load=False,
+        ),
+        ElementType(
+            "force",
+            "force F(d, v) pushing point 'at' up (d: its height, v: its rate)",
+            two_point=False,
+            may_store_energy=False,
+        ),
+        ElementType(
+            "actuator",
+            "two-point force port (active suspension): its force is chosen at run "
+            "time (zero by default, the optimiser's control in `optimize force`)",
+            two_point=True,
+            port_by_default=True,
+        ),
+    )
+}
 
 
 def element_type(name: str) -> ElementType:

@@ -65,27 +65,37 @@ def parse_expression(text: str | int | float, namespace: Mapping[str, sp.Expr]) 
     if isinstance(text, int | float):
         return _number(text, None, repr(text))
     if not isinstance(text, str):
-        raise ExpressionError(f"expected a number or an expression string, got {type(text).__name__}")
+        raise ExpressionError(
+            f"expected a number or an expression string, got {type(text).__name__}"
+        )
     if len(text) > MAX_EXPRESSION_CHARS:
-        raise ExpressionError(f"expression of {len(text)} characters: at most {MAX_EXPRESSION_CHARS} "
-                              "(derive.limits.MAX_EXPRESSION_CHARS)")
+        raise ExpressionError(
+            f"expression of {len(text)} characters: at most {MAX_EXPRESSION_CHARS} "
+            "(derive.limits.MAX_EXPRESSION_CHARS)"
+        )
     source = text.strip()
     depth = _bracket_depth(source)
     if depth > MAX_EXPRESSION_DEPTH:
-        raise ExpressionError(f"brackets nested {depth} deep: at most {MAX_EXPRESSION_DEPTH} "
-                              "(derive.limits.MAX_EXPRESSION_DEPTH)")
+        raise ExpressionError(
+            f"brackets nested {depth} deep: at most {MAX_EXPRESSION_DEPTH} "
+            "(derive.limits.MAX_EXPRESSION_DEPTH)"
+        )
     # '^' is a power with the precedence of '**' (Python's '^' would bind looser than '+');
     # columns in messages are mapped back to the text as written.
     python_text = source.replace("^", "**")
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", SyntaxWarning)  # e.g. '1and': refused below or parsed as is
+            warnings.simplefilter(
+                "ignore", SyntaxWarning
+            )  # e.g. '1and': refused below or parsed as is
             tree = ast.parse(python_text, mode="eval")
     except SyntaxError as exc:
         col = _original_column(source, exc.offset - 1) if exc.offset else None
         raise ExpressionError(f"cannot parse expression {text!r}: {exc.msg}", col) from None
     except (RecursionError, MemoryError):
-        raise ExpressionError(f"expression nested too deeply to parse (at most {MAX_EXPRESSION_DEPTH} levels)") from None
+        raise ExpressionError(
+            f"expression nested too deeply to parse (at most {MAX_EXPRESSION_DEPTH} levels)"
+        ) from None
     _check_size(tree.body)
     try:
         return _convert(tree.body, namespace, python_text)
@@ -110,14 +120,21 @@ def _check_size(root: ast.AST) -> None:
         node, depth = stack.pop()
         nodes += 1
         if depth > MAX_EXPRESSION_DEPTH:
-            raise ExpressionError(f"expression nested more than {MAX_EXPRESSION_DEPTH} operators deep "
-                                  "(derive.limits.MAX_EXPRESSION_DEPTH): split it with points or parameters",
-                                  getattr(node, "col_offset", None))
+            raise ExpressionError(
+                f"expression nested more than {MAX_EXPRESSION_DEPTH} operators deep "
+                "(derive.limits.MAX_EXPRESSION_DEPTH): split it with points or parameters",
+                getattr(node, "col_offset", None),
+            )
         if nodes > MAX_EXPRESSION_NODES:
-            raise ExpressionError(f"expression of more than {MAX_EXPRESSION_NODES} terms "
-                                  "(derive.limits.MAX_EXPRESSION_NODES)")
-        stack += [(child, depth + 1) for child in ast.iter_child_nodes(node)
-                  if not isinstance(child, ast.expr_context | ast.operator | ast.unaryop)]
+            raise ExpressionError(
+                f"expression of more than {MAX_EXPRESSION_NODES} terms "
+                "(derive.limits.MAX_EXPRESSION_NODES)"
+            )
+        stack += [
+            (child, depth + 1)
+            for child in ast.iter_child_nodes(node)
+            if not isinstance(child, ast.expr_context | ast.operator | ast.unaryop)
+        ]
 
 
 def _number(value: object, col: int | None, text: str) -> sp.Expr:
@@ -126,8 +143,11 @@ def _number(value: object, col: int | None, text: str) -> sp.Expr:
         raise ExpressionError(f"only numeric constants are allowed, found {value!r}", col)
     if isinstance(value, int):
         if abs(value) > MAX_INTEGER:
-            raise ExpressionError(f"integer {text} is too large: at most 2^53 = {MAX_INTEGER} in magnitude "
-                                  "(write a float such as 1e20 for larger numbers)", col)
+            raise ExpressionError(
+                f"integer {text} is too large: at most 2^53 = {MAX_INTEGER} in magnitude "
+                "(write a float such as 1e20 for larger numbers)",
+                col,
+            )
         return sp.Integer(value)
     if not math.isfinite(value):
         raise ExpressionError(f"constant {text} is not a finite number", col)
@@ -142,7 +162,9 @@ def _check_constant(expr: sp.Expr, col: int | None, text: str) -> sp.Expr:
         return expr
     if expr.is_Integer:
         if abs(int(expr)) > MAX_INTEGER:
-            raise ExpressionError(f"'{text}' is an integer larger than 2^53 = {MAX_INTEGER} in magnitude", col)
+            raise ExpressionError(
+                f"'{text}' is an integer larger than 2^53 = {MAX_INTEGER} in magnitude", col
+            )
         return expr
     value = complex(sp.N(expr, 17)) if expr.has(sp.I) else None
     try:
@@ -150,7 +172,9 @@ def _check_constant(expr: sp.Expr, col: int | None, text: str) -> sp.Expr:
     except (TypeError, OverflowError):
         magnitude = math.inf
     if not magnitude <= MAX_CONSTANT:
-        raise ExpressionError(f"'{text}' is not a finite number below {MAX_CONSTANT:g} in magnitude", col)
+        raise ExpressionError(
+            f"'{text}' is not a finite number below {MAX_CONSTANT:g} in magnitude", col
+        )
     return expr
 
 
@@ -183,12 +207,17 @@ def _convert(node: ast.AST, ns: Mapping[str, sp.Expr], text: str) -> sp.Expr:
         left, right = _convert(node.left, ns, text), _convert(node.right, ns, text)
         if isinstance(node.op, ast.Pow):
             if right.is_number and (not right.is_real or abs(right) > MAX_EXPONENT):
-                raise ExpressionError(f"exponent {right} is too large (at most {MAX_EXPONENT} in magnitude, "
-                                      "derive.limits.MAX_EXPONENT)", col)
+                raise ExpressionError(
+                    f"exponent {right} is too large (at most {MAX_EXPONENT} in magnitude, "
+                    "derive.limits.MAX_EXPONENT)",
+                    col,
+                )
             if left.is_number and left.is_zero and right.is_negative:
                 raise ExpressionError("zero to a negative power is not finite", col)
         if isinstance(node.op, ast.Div) and right.is_number and right.is_zero:
-            raise ExpressionError("division by zero: the expression must be a finite real number", col)
+            raise ExpressionError(
+                "division by zero: the expression must be a finite real number", col
+            )
         result = _BINOPS[type(node.op)](left, right)
         return _check_constant(result, col, ast.get_source_segment(text, node) or "")
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
@@ -200,7 +229,9 @@ def _convert(node: ast.AST, ns: Mapping[str, sp.Expr], text: str) -> sp.Expr:
             allowed = ", ".join(sorted(FUNCTIONS))
             raise ExpressionError(f"function '{name}' is not allowed (allowed: {allowed})", col)
         if node.keywords:
-            raise ExpressionError(f"keyword arguments are not allowed in '{node.func.id}(...)'", col)
+            raise ExpressionError(
+                f"keyword arguments are not allowed in '{node.func.id}(...)'", col
+            )
         func, nargs = FUNCTIONS[node.func.id]
         if len(node.args) != nargs:
             raise ExpressionError(
@@ -209,5 +240,8 @@ def _convert(node: ast.AST, ns: Mapping[str, sp.Expr], text: str) -> sp.Expr:
         result = func(*(_convert(a, ns, text) for a in node.args))
         return _check_constant(result, col, ast.get_source_segment(text, node) or "")
     snippet = ast.get_source_segment(text, node) or type(node).__name__
-    raise ExpressionError(f"'{snippet}' is not allowed in an expression (only numbers, "
-                          "known symbols, + - * / ** ^ and the allowed functions)", col)
+    raise ExpressionError(
+        f"'{snippet}' is not allowed in an expression (only numbers, "
+        "known symbols, + - * / ** ^ and the allowed functions)",
+        col,
+    )

@@ -52,13 +52,16 @@ def generate(spec_path: str | Path) -> Generation:
     spec = load_spec(spec_path)
     derived = derive(spec)
     spec_file = spec.path.name
-    files = {f"{spec.name}/__init__.py":
-             f'"""Generated model `{spec.name}`: do not edit."""\n\n# spec file: {py_comment(spec_file)}\n'}
+    files = {
+        f"{spec.name}/__init__.py": f'"""Generated model `{spec.name}`: do not edit."""\n\n# spec file: {py_comment(spec_file)}\n'
+    }
     for backend in BACKENDS:
         try:
             rendered = backend.render(derived, spec_file)
         except NonFiniteExpression as exc:
-            raise SpecError(f"{spec.path}: {exc}: check divisions and constants of the spec") from None
+            raise SpecError(
+                f"{spec.path}: {exc}: check divisions and constants of the spec"
+            ) from None
         for name, text in rendered.items():
             files[f"{spec.name}/{name}"] = text
     return Generation(spec, derived, files, time.perf_counter() - start)
@@ -86,6 +89,9 @@ def stale_files(gen: Generation, out_dir: Path = GENERATED_DIR) -> list[Path]:
     model_dir = out_dir / gen.spec.name
     if model_dir.is_dir():
         expected = {out_dir / rel for rel in gen.files}
-        stale += sorted(p for p in model_dir.iterdir()
-                        if p.is_file() and p not in expected and p.suffix in {".py", ".c", ".h", ".md"})
+        stale += sorted(
+            p
+            for p in model_dir.iterdir()
+            if p.is_file() and p not in expected and p.suffix in {".py", ".c", ".h", ".md"}
+        )
     return stale

@@ -89,8 +89,11 @@ class _Kinematics:
 
     def dt(self, expr: sp.Expr) -> sp.Expr:
         """Total time derivative of an expression of q, q' and u (inputs' rates are symbols)."""
-        pairs = [*zip(self.q, self.qd, strict=True), *zip(self.qd, self.qdd, strict=True),
-                 *zip(self.u, self.ud, strict=True)]
+        pairs = [
+            *zip(self.q, self.qd, strict=True),
+            *zip(self.qd, self.qdd, strict=True),
+            *zip(self.u, self.ud, strict=True),
+        ]
         return sp.Add(*(sp.diff(expr, a) * b for a, b in pairs if expr.has(a)))
 
 
@@ -150,7 +153,9 @@ def derive(spec: Spec) -> Derived:
         else:
             assert e.force is not None, "the spec reader gives every non-port element a law"
             force = e.force.subs({local_d: d, local_v: v})
-            if e.kind.warn_one_sided_load and e.force.has(sp.Max, sp.Min, sp.Piecewise, sp.Heaviside):
+            if e.kind.warn_one_sided_load and e.force.has(
+                sp.Max, sp.Min, sp.Piecewise, sp.Heaviside
+            ):
                 one_sided[e.name] = force
         for st in e.states:
             z.append(sym(st.name))
@@ -173,10 +178,14 @@ def derive(spec: Spec) -> Derived:
 
     lagrangian = kinetic - potential
     n = len(kin.q)
-    eom = sp.Matrix(n, 1, [
-        kin.dt(sp.diff(lagrangian, qdi)) - sp.diff(lagrangian, qi) - gen_forces[i]
-        for i, (qi, qdi) in enumerate(zip(kin.q, kin.qd, strict=True))
-    ])
+    eom = sp.Matrix(
+        n,
+        1,
+        [
+            kin.dt(sp.diff(lagrangian, qdi)) - sp.diff(lagrangian, qi) - gen_forces[i]
+            for i, (qi, qdi) in enumerate(zip(kin.q, kin.qd, strict=True))
+        ],
+    )
     # a bench (no coordinates) has an empty mass matrix: only its elements' internal states move
     mass_matrix = eom.jacobian(sp.Matrix(kin.qdd)) if n else sp.zeros(0, 0)
     zero_acc = dict.fromkeys(kin.qdd, 0)
@@ -190,9 +199,15 @@ def derive(spec: Spec) -> Derived:
     rhs = sp.Matrix([*kin.qd, *qdd, *z_rates])
 
     outputs = _outputs(spec, kin, qdd, element_subs)
-    static = forcing.subs({**dict.fromkeys(kin.qd, 0), **dict.fromkeys(kin.u, 0),
-                           **dict.fromkeys(kin.ud, 0), **dict.fromkeys(ports, 0),
-                           **dict(zip(z, z_initial, strict=True))})
+    static = forcing.subs(
+        {
+            **dict.fromkeys(kin.qd, 0),
+            **dict.fromkeys(kin.u, 0),
+            **dict.fromkeys(kin.ud, 0),
+            **dict.fromkeys(ports, 0),
+            **dict(zip(z, z_initial, strict=True)),
+        }
+    )
     free = _free_coordinates(spec, kin, static)
     static, equilibrium = _rest(spec, kin, static, free)
     used_inputs = _used_inputs(kin, [rhs, outputs, sp.Matrix(port_kin)])
@@ -237,14 +252,17 @@ def _check_mass_matrix(spec: Spec, kin: _Kinematics, mass_matrix: sp.Matrix) -> 
     if sv[-1] > 1e-12 * max(sv[0], 1e-300):
         return
     names = [c.name for c, w in zip(spec.coordinates, vt[-1], strict=True) if abs(w) > 1e-6]
-    raise spec.error(f"coordinates.{names[0]}",
-                     f"coordinates {', '.join(repr(n) for n in names)} are not independent: the mass matrix is "
-                     "singular at the default parameters (do two coordinates move one body the same way?); "
-                     "give each coordinate its own body or rotation")
+    raise spec.error(
+        f"coordinates.{names[0]}",
+        f"coordinates {', '.join(repr(n) for n in names)} are not independent: the mass matrix is "
+        "singular at the default parameters (do two coordinates move one body the same way?); "
+        "give each coordinate its own body or rotation",
+    )
 
 
-def _outputs(spec: Spec, kin: _Kinematics, qdd: sp.Matrix,
-             element_subs: dict[sp.Symbol, sp.Expr]) -> sp.Matrix:
+def _outputs(
+    spec: Spec, kin: _Kinematics, qdd: sp.Matrix, element_subs: dict[sp.Symbol, sp.Expr]
+) -> sp.Matrix:
     acc = dict(zip(kin.qdd, qdd, strict=True))
     subs: dict[sp.Symbol, sp.Expr] = dict(acc)
     for p in spec.points:
@@ -277,7 +295,9 @@ def _null_names(kin: _Kinematics, matrix: np.ndarray, columns: list[int]) -> str
     if sv[-1] > 1e-9 * max(sv[0], 1e-300):
         return None
     vec = vt[-1]
-    moved = [kin.q[columns[i]].name for i in range(len(vec)) if abs(vec[i]) > 1e-6 * np.max(np.abs(vec))]
+    moved = [
+        kin.q[columns[i]].name for i in range(len(vec)) if abs(vec[i]) > 1e-6 * np.max(np.abs(vec))
+    ]
     return ", ".join(f"'{n}'" for n in moved)
 
 
@@ -293,18 +313,23 @@ def _free_coordinates(spec: Spec, kin: _Kinematics, static: sp.Matrix) -> list[b
     for i, c in enumerate(spec.coordinates):
         unheld = all(sp.expand(jac[r, i]) == 0 for r in range(jac.rows))
         if unheld and not c.free and spec.gravity is not None:
-            pull = sum((b.mass * spec.gravity * sp.diff(b.z, kin.q[i]) for b in spec.bodies), sp.Integer(0))
+            pull = sum(
+                (b.mass * spec.gravity * sp.diff(b.z, kin.q[i]) for b in spec.bodies), sp.Integer(0)
+            )
             if sp.expand(pull) != 0:
-                raise spec.error(f"coordinates.{c.name}",
-                                f"coordinate '{c.name}' is held by nothing (no element's force depends on it) "
-                                "and gravity pulls it: a floating body has no rest state. Add an element that "
-                                "holds it, or declare it `free = true` to start it from a given state")
+                raise spec.error(
+                    f"coordinates.{c.name}",
+                    f"coordinate '{c.name}' is held by nothing (no element's force depends on it) "
+                    "and gravity pulls it: a floating body has no rest state. Add an element that "
+                    "holds it, or declare it `free = true` to start it from a given state",
+                )
         free.append(c.free or unheld)
     return free
 
 
-def _rest(spec: Spec, kin: _Kinematics, static: sp.Matrix,
-          free: list[bool]) -> tuple[sp.Matrix, sp.Matrix | None]:
+def _rest(
+    spec: Spec, kin: _Kinematics, static: sp.Matrix, free: list[bool]
+) -> tuple[sp.Matrix, sp.Matrix | None]:
     """The rest residual and its closed-form root (None: solve numerically at run time).
 
     Rows of free coordinates are replaced by the coordinate itself: a free coordinate is held at
@@ -323,10 +348,12 @@ def _rest(spec: Spec, kin: _Kinematics, static: sp.Matrix,
         moved = _null_names(kin, _numeric(spec, jac, kin), held)
         if moved is not None:
             first = moved.split(", ")[0].strip("'")
-            raise spec.error(f"coordinates.{first}",
-                            f"no static equilibrium: a motion of coordinate(s) {moved} is resisted by no "
-                            "element (the static stiffness is singular at the default parameters). Add an "
-                            "element that holds it, or declare one of them `free = true`")
+            raise spec.error(
+                f"coordinates.{first}",
+                f"no static equilibrium: a motion of coordinate(s) {moved} is resisted by no "
+                "element (the static stiffness is singular at the default parameters). Add an "
+                "element that holds it, or declare one of them `free = true`",
+            )
     solved = _linear_equilibrium(sub, [kin.q[i] for i in held])
     if solved is None:
         return residual, None

@@ -18,23 +18,113 @@ from derive.limits import MAX_IDENTIFIER_CHARS, MAX_NAME_CHARS
 _IDENTIFIER = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 #: C99 keywords, plus ``entry`` (reserved by SymPy's C printer, which would rename it).
-C_KEYWORDS = frozenset({
-    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "entry",
-    "enum", "extern", "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict",
-    "return", "short", "signed", "sizeof", "static", "struct", "switch", "typedef", "union", "unsigned",
-    "void", "volatile", "while", "_Bool", "_Complex", "_Imaginary", "bool", "complex", "imaginary",
-})
+C_KEYWORDS = frozenset(
+    {
+        "auto",
+        "break",
+        "case",
+        "char",
+        "const",
+        "continue",
+        "default",
+        "do",
+        "double",
+        "else",
+        "entry",
+        "enum",
+        "extern",
+        "float",
+        "for",
+        "goto",
+        "if",
+        "inline",
+        "int",
+        "long",
+        "register",
+        "restrict",
+        "return",
+        "short",
+        "signed",
+        "sizeof",
+        "static",
+        "struct",
+        "switch",
+        "typedef",
+        "union",
+        "unsigned",
+        "void",
+        "volatile",
+        "while",
+        "_Bool",
+        "_Complex",
+        "_Imaginary",
+        "bool",
+        "complex",
+        "imaginary",
+    }
+)
 #: Names the generated and exported C uses next to a spec's names (libm, stdio, macros, locals).
-C_LIBRARY = frozenset({
-    "main", "exp", "log", "pow", "fabs", "fmax", "fmin", "sqrt", "sin", "cos", "tan", "atan", "tanh",
-    "NAN", "INFINITY", "HUGE_VAL", "NULL", "EOF", "FILE", "errno", "assert", "isfinite", "isnan",
-    "M_PI", "M_E", "stdin", "stdout", "stderr", "printf", "fprintf", "remove", "rename", "size_t",
-})
+C_LIBRARY = frozenset(
+    {
+        "main",
+        "exp",
+        "log",
+        "pow",
+        "fabs",
+        "fmax",
+        "fmin",
+        "sqrt",
+        "sin",
+        "cos",
+        "tan",
+        "atan",
+        "tanh",
+        "NAN",
+        "INFINITY",
+        "HUGE_VAL",
+        "NULL",
+        "EOF",
+        "FILE",
+        "errno",
+        "assert",
+        "isfinite",
+        "isnan",
+        "M_PI",
+        "M_E",
+        "stdin",
+        "stdout",
+        "stderr",
+        "printf",
+        "fprintf",
+        "remove",
+        "rename",
+        "size_t",
+    }
+)
 #: Names the generated Python uses next to a spec's names (the array library argument).
 PY_RESERVED = frozenset({"fn", *keyword.kwlist})
 #: Names with a meaning in spec expressions or endpoints.
-SPEC_RESERVED = frozenset({"pi", "d", "v", "t", "ground", "sin", "cos", "tan", "atan", "exp", "log",
-                           "sqrt", "tanh", "abs", "sign", "max", "min"})
+SPEC_RESERVED = frozenset(
+    {
+        "pi",
+        "d",
+        "v",
+        "t",
+        "ground",
+        "sin",
+        "cos",
+        "tan",
+        "atan",
+        "exp",
+        "log",
+        "sqrt",
+        "tanh",
+        "abs",
+        "sign",
+        "max",
+        "min",
+    }
+)
 #: Upper-case suffixes the C header uses after ``<MODEL>_X_`` etc. (``HALFCAR_P_DEFAULT``).
 C_SUFFIXES = frozenset({"NAMES", "DEFAULT", "FROM_EQUILIBRIUM"})
 
@@ -42,15 +132,19 @@ C_SUFFIXES = frozenset({"NAMES", "DEFAULT", "FROM_EQUILIBRIUM"})
 def name_problem(name: str, max_chars: int = MAX_NAME_CHARS) -> str | None:
     """Why ``name`` cannot name a parameter, coordinate, input, point, element or output; None if it can."""
     if not isinstance(name, str) or not _IDENTIFIER.fullmatch(name):
-        return ("is not valid: use ASCII letters, digits and '_', starting with a letter "
-                "(generated Python and C use it as an identifier)")
+        return (
+            "is not valid: use ASCII letters, digits and '_', starting with a letter "
+            "(generated Python and C use it as an identifier)"
+        )
     if len(name) > max_chars:
         return f"is {len(name)} characters long: at most {max_chars} (C identifiers built from it must stay short)"
     if "__" in name:
         return "contains '__': double underscores are reserved in C"
-    for what, words in (("a Python keyword or a name the generated Python uses", PY_RESERVED),
-                        ("a C keyword or a name the generated C uses", C_KEYWORDS | C_LIBRARY),
-                        ("a function, constant or local name of spec expressions", SPEC_RESERVED)):
+    for what, words in (
+        ("a Python keyword or a name the generated Python uses", PY_RESERVED),
+        ("a C keyword or a name the generated C uses", C_KEYWORDS | C_LIBRARY),
+        ("a function, constant or local name of spec expressions", SPEC_RESERVED),
+    ):
         if name in words:
             return f"is reserved ({what}): rename it"
     if name.upper() in C_SUFFIXES:
@@ -73,8 +167,10 @@ _LINE_BREAKS = frozenset("\t\n\v\f\r\x1c\x1d\x1e\x85\u2028\u2029")
 def printable(text: str) -> str:
     """``text`` on one line: tabs and line breaks (also U+2028, U+2029) become spaces, every other
     control, format (bidi), separator or unprintable character (NUL, U+202E, ...) ``<U+XXXX>``."""
-    return "".join(ch if ch.isprintable() else " " if ch in _LINE_BREAKS else f"<U+{ord(ch):04X}>"
-                   for ch in text)
+    return "".join(
+        ch if ch.isprintable() else " " if ch in _LINE_BREAKS else f"<U+{ord(ch):04X}>"
+        for ch in text
+    )
 
 
 def py_comment(text: str) -> str:

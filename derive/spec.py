@@ -175,7 +175,9 @@ def sym(name: str) -> sp.Symbol:
     return sp.Symbol(name, real=True)
 
 
-def located_error(path: Path, lines: list[str] | tuple[str, ...], key: str, message: str) -> SpecError:
+def located_error(
+    path: Path, lines: list[str] | tuple[str, ...], key: str, message: str
+) -> SpecError:
     """``<file>:<line>: [<key>] <message>`` as a :class:`SpecError` (the line when it can be found)."""
     line = _line_of(lines, key)
     where = f"{path}:{line}" if line else str(path)
@@ -209,7 +211,13 @@ def _non_finite(value: Any, key: str) -> tuple[str, float] | None:
     """The dotted key and value of the first NaN or infinite float anywhere in parsed TOML."""
     if isinstance(value, float) and not math.isfinite(value):
         return key, value
-    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    items = (
+        value.items()
+        if isinstance(value, dict)
+        else enumerate(value)
+        if isinstance(value, list)
+        else ()
+    )
     for k, v in items:
         found = _non_finite(v, f"{key}.{k}" if isinstance(k, str) else key)
         if found is not None:
@@ -260,7 +268,9 @@ class _Reader:
         if not isinstance(value, dict):
             raise self.fail(key, f"expected a table, got {type(value).__name__}")
         if len(value) > MAX_SECTION_ENTRIES:
-            raise self.fail(key, f"{len(value)} entries: at most {MAX_SECTION_ENTRIES} (derive.limits)")
+            raise self.fail(
+                key, f"{len(value)} entries: at most {MAX_SECTION_ENTRIES} (derive.limits)"
+            )
         return value
 
     def check_name(self, key: str, name: str) -> None:
@@ -272,10 +282,15 @@ class _Reader:
         self.check_name(key, name)
         if name in self.kinds:
             raise self.fail(key, f"duplicate name '{name}': already used as a {self.kinds[name]}")
-        twin = next((n for n, k in self.kinds.items() if k == kind and n.upper() == name.upper()), None)
+        twin = next(
+            (n for n, k in self.kinds.items() if k == kind and n.upper() == name.upper()), None
+        )
         if twin is not None:
-            raise self.fail(key, f"name '{name}' differs from the {kind} '{twin}' only in case; generated C "
-                            "constants are upper case, so use distinct names")
+            raise self.fail(
+                key,
+                f"name '{name}' differs from the {kind} '{twin}' only in case; generated C "
+                "constants are upper case, so use distinct names",
+            )
         self.kinds[name] = kind
         self.symbols[name] = sym(name)
         return self.symbols[name]
@@ -284,11 +299,17 @@ class _Reader:
     def check_keys(reader: _Reader, key: str, entry: dict[str, Any], allowed: set[str]) -> None:
         for k in entry:
             if k not in allowed:
-                raise reader.fail(f"{key}.{k}", f"unknown key '{k}' (expected one of: {', '.join(sorted(allowed))})")
+                raise reader.fail(
+                    f"{key}.{k}",
+                    f"unknown key '{k}' (expected one of: {', '.join(sorted(allowed))})",
+                )
 
     def entry(self, key: str, value: Any, allowed: set[str]) -> dict[str, Any]:
         if not isinstance(value, dict):
-            raise self.fail(key, f"expected a table such as {{ unit = \"m\", description = \"...\" }}, got {value!r}")
+            raise self.fail(
+                key,
+                f'expected a table such as {{ unit = "m", description = "..." }}, got {value!r}',
+            )
         self.check_keys(self, key, value, allowed)
         return value
 
@@ -298,25 +319,46 @@ class _Reader:
         if not isinstance(value, str):
             raise self.fail(key, f"expected a string, got {value!r}")
         if len(value) > MAX_TEXT_CHARS:
-            raise self.fail(key, f"text of {len(value)} characters: at most {MAX_TEXT_CHARS} (derive.limits)")
+            raise self.fail(
+                key, f"text of {len(value)} characters: at most {MAX_TEXT_CHARS} (derive.limits)"
+            )
         return value
 
     # -- sections ------------------------------------------------------------------
     def read(self) -> Spec:
         bad = _non_finite(self.data, "")
         if bad is not None:
-            raise self.fail(bad[0].lstrip("."), f"expected a finite number, got {bad[1]!r}: every number in a spec "
-                            "must be finite (NaN and infinity are refused at parse time)")
-        self.check_keys(self, "(top level)", self.data,
-                        {"model", "parameters", "coordinates", "inputs", "points", "bodies",
-                         "gravity", "elements", "outputs"})
+            raise self.fail(
+                bad[0].lstrip("."),
+                f"expected a finite number, got {bad[1]!r}: every number in a spec "
+                "must be finite (NaN and infinity are refused at parse time)",
+            )
+        self.check_keys(
+            self,
+            "(top level)",
+            self.data,
+            {
+                "model",
+                "parameters",
+                "coordinates",
+                "inputs",
+                "points",
+                "bodies",
+                "gravity",
+                "elements",
+                "outputs",
+            },
+        )
         model = self.table("model")
         self.check_keys(self, "model", model, {"name", "description", "notes"})
         name = self.string("model.name", model.get("name"))
         if not _MODEL_NAME.fullmatch(name) or "__" in name or len(name) > MAX_MODEL_NAME_CHARS:
-            raise self.fail("model.name", f"{name!r} must be ASCII lower-case letters, digits and single '_', "
-                            f"starting with a letter, at most {MAX_MODEL_NAME_CHARS} characters "
-                            "(it names generated files and prefixes every C symbol)")
+            raise self.fail(
+                "model.name",
+                f"{name!r} must be ASCII lower-case letters, digits and single '_', "
+                f"starting with a letter, at most {MAX_MODEL_NAME_CHARS} characters "
+                "(it names generated files and prefixes every C symbol)",
+            )
         parameters = self.read_parameters()
         # an empty [coordinates] table is a bench: every element between prescribed ends
         coordinates = self.read_quantities("coordinates", "coordinate", required=True)
@@ -360,16 +402,29 @@ class _Reader:
                 raise self.fail(f"{key}.value", f"expected a finite number, got {val!r}")
             bounds = entry.get("bounds")
             if bounds is not None:
-                ok = (isinstance(bounds, list) and len(bounds) == 2
-                      and all(isinstance(b, int | float) and not isinstance(b, bool) for b in bounds))
+                ok = (
+                    isinstance(bounds, list)
+                    and len(bounds) == 2
+                    and all(isinstance(b, int | float) and not isinstance(b, bool) for b in bounds)
+                )
                 if not ok or not bounds[0] < bounds[1]:
-                    raise self.fail(f"{key}.bounds", f"expected [lower, upper] with lower < upper, got {bounds!r}")
+                    raise self.fail(
+                        f"{key}.bounds",
+                        f"expected [lower, upper] with lower < upper, got {bounds!r}",
+                    )
                 if not bounds[0] <= val <= bounds[1]:
                     raise self.fail(f"{key}.value", f"value {val} lies outside its bounds {bounds}")
                 bounds = (float(bounds[0]), float(bounds[1]))
             self.declare(key, pname, "parameter")
-            out.append(Parameter(pname, float(val), self.string(f"{key}.unit", entry.get("unit"), ""),
-                                 self.string(f"{key}.description", entry.get("description"), ""), bounds))
+            out.append(
+                Parameter(
+                    pname,
+                    float(val),
+                    self.string(f"{key}.unit", entry.get("unit"), ""),
+                    self.string(f"{key}.description", entry.get("description"), ""),
+                    bounds,
+                )
+            )
         return out
 
     def read_quantities(self, section: str, kind: str, required: bool) -> list[Quantity]:
@@ -377,13 +432,23 @@ class _Reader:
         out = []
         for qname, value in table.items():
             key = f"{section}.{qname}"
-            entry = self.entry(key, value, {"unit", "description"} | ({"free"} if section == "coordinates" else set()))
+            entry = self.entry(
+                key,
+                value,
+                {"unit", "description"} | ({"free"} if section == "coordinates" else set()),
+            )
             free = entry.get("free", False)
             if not isinstance(free, bool):
                 raise self.fail(f"{key}.free", f"expected true or false, got {free!r}")
             self.declare(key, qname, kind)
-            out.append(Quantity(qname, self.string(f"{key}.unit", entry.get("unit"), ""),
-                                self.string(f"{key}.description", entry.get("description"), ""), free))
+            out.append(
+                Quantity(
+                    qname,
+                    self.string(f"{key}.unit", entry.get("unit"), ""),
+                    self.string(f"{key}.description", entry.get("description"), ""),
+                    free,
+                )
+            )
         if section == "coordinates":
             for q in out:
                 self.declare(f"{section}.{q.name}", f"{q.name}_dot", "coordinate rate")
@@ -399,10 +464,14 @@ class _Reader:
             key = f"points.{pname}"
             entry = self.entry(key, value, {"expr", "description"})
             if "expr" not in entry:
-                raise self.fail(key, "missing 'expr' (the point's height as an expression of the coordinates)")
+                raise self.fail(
+                    key, "missing 'expr' (the point's height as an expression of the coordinates)"
+                )
             expr = self.expr(f"{key}.expr", entry["expr"], {**ns, **{p.name: p.expr for p in out}})
             self.declare(key, pname, "point")
-            out.append(Point(pname, expr, self.string(f"{key}.description", entry.get("description"), "")))
+            out.append(
+                Point(pname, expr, self.string(f"{key}.description", entry.get("description"), ""))
+            )
         self.point_exprs = {p.name: p.expr for p in out}
         return out
 
@@ -416,9 +485,13 @@ class _Reader:
             raise self.fail(key, f"{what} must be made of parameters only, got '{expr}'")
         value = sp.N(value)
         if not (value.is_real and value.is_finite):
-            raise self.fail(key, f"{what} must be a finite real number, got {value} at the default parameters")
+            raise self.fail(
+                key, f"{what} must be a finite real number, got {value} at the default parameters"
+            )
         if not float(value) > 0:
-            raise self.fail(key, f"{what} must be positive, got {float(value):g} at the default parameters")
+            raise self.fail(
+                key, f"{what} must be positive, got {float(value):g} at the default parameters"
+            )
 
     def read_bodies(self) -> list[Body]:
         self.param_values = {n: v["value"] for n, v in self.table("parameters").items()}
@@ -427,8 +500,11 @@ class _Reader:
         out = []
         bodies = self.table("bodies", required=not self.bench)
         if self.bench and bodies:
-            raise self.fail("bodies", "a spec without coordinates (a bench whose elements all sit between "
-                            "prescribed ends) has no bodies: declare the coordinates the bodies move with")
+            raise self.fail(
+                "bodies",
+                "a spec without coordinates (a bench whose elements all sit between "
+                "prescribed ends) has no bodies: declare the coordinates the bodies move with",
+            )
         if not bodies and not self.bench:
             raise self.fail("bodies", "at least one body is required")
         for bname, value in bodies.items():
@@ -444,11 +520,16 @@ class _Reader:
             rotations = []
             rot_list = entry.get("rotations", [])
             if not isinstance(rot_list, list):
-                raise self.fail(f"{key}.rotations", "expected a list of { angle = ..., inertia = ... }")
+                raise self.fail(
+                    f"{key}.rotations", "expected a list of { angle = ..., inertia = ... }"
+                )
             for i, rot in enumerate(rot_list):
                 rkey = f"{key}.rotations"
                 if not isinstance(rot, dict) or set(rot) != {"angle", "inertia"}:
-                    raise self.fail(rkey, f"entry {i + 1}: expected {{ angle = \"...\", inertia = \"...\" }}, got {rot!r}")
+                    raise self.fail(
+                        rkey,
+                        f'entry {i + 1}: expected {{ angle = "...", inertia = "..." }}, got {rot!r}',
+                    )
                 inertia = self.expr(rkey, rot["inertia"], params)
                 self.positive_at_defaults(rkey, inertia, f"inertia of rotation {i + 1}")
                 rotations.append(Rotation(self.expr(rkey, rot["angle"], geo), inertia))
@@ -468,7 +549,9 @@ class _Reader:
         if allow_inputs:
             allowed |= {n for n, k in self.kinds.items() if k == "input"}
         if not isinstance(value, str) or value not in allowed:
-            raise self.fail(key, f"unknown point {value!r}: expected one of {', '.join(sorted(allowed))}")
+            raise self.fail(
+                key, f"unknown point {value!r}: expected one of {', '.join(sorted(allowed))}"
+            )
         return value
 
     def read_elements(self, table: dict[str, Any]) -> list[Element]:
@@ -479,63 +562,112 @@ class _Reader:
             key = f"elements.{ename}"
             etype = value.get("type") if isinstance(value, dict) else None
             if etype not in ELEMENT_TYPES:
-                self.entry(key, value, {"type"} | {k for t in ELEMENT_TYPES.values() for k in t.keys})
-                raise self.fail(f"{key}.type", f"expected one of {', '.join(ELEMENT_TYPES)}, got {etype!r}")
+                self.entry(
+                    key, value, {"type"} | {k for t in ELEMENT_TYPES.values() for k in t.keys}
+                )
+                raise self.fail(
+                    f"{key}.type", f"expected one of {', '.join(ELEMENT_TYPES)}, got {etype!r}"
+                )
             kind = ELEMENT_TYPES[etype]
             entry = self.entry(key, value, set(kind.keys))
             port = entry.get("port", kind.port_by_default and "force" not in entry)
             if not isinstance(port, bool):
                 raise self.fail(f"{key}.port", f"expected true or false, got {port!r}")
             if port and "force" in entry:
-                raise self.fail(key, "a port element takes its force at run time: give either 'force' or 'port = true'")
+                raise self.fail(
+                    key,
+                    "a port element takes its force at run time: give either 'force' or 'port = true'",
+                )
             if not port and "force" not in entry:
-                raise self.fail(key, "missing 'force' (an expression in d [m] and v [m/s]) or 'port = true'")
+                raise self.fail(
+                    key, "missing 'force' (an expression in d [m] and v [m/s]) or 'port = true'"
+                )
             top = bottom = at = None
             if not kind.two_point:
                 if "at" not in entry:
-                    raise self.fail(key, f"a '{etype}' element needs 'at' (the point it pushes up), not top/bottom")
+                    raise self.fail(
+                        key,
+                        f"a '{etype}' element needs 'at' (the point it pushes up), not top/bottom",
+                    )
                 at = self.endpoint(f"{key}.at", entry["at"], allow_inputs=False)
             else:
                 for end in ("top", "bottom"):
                     if end not in entry:
-                        raise self.fail(key, f"missing '{end}' (a point, coordinate, ground or input)")
+                        raise self.fail(
+                            key, f"missing '{end}' (a point, coordinate, ground or input)"
+                        )
                 # either end may be a driven point: an input is a prescribed height [m]
                 top = self.endpoint(f"{key}.top", entry["top"], allow_inputs=True)
                 bottom = self.endpoint(f"{key}.bottom", entry["bottom"], allow_inputs=True)
                 if top == bottom:
                     raise self.fail(key, f"top and bottom are the same point '{top}'")
                 if kind.bottom_must_be_input and self.kinds.get(bottom) != "input":
-                    raise self.fail(f"{key}.bottom", f"a {etype}'s bottom must be a road input, got '{bottom}'")
-                if not self.bench and all(self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)):
-                    raise self.fail(key, f"both ends ('{top}', '{bottom}') are prescribed (inputs or ground): "
-                                    "the element would act on no coordinate (only a bench spec, with an "
-                                    "empty [coordinates] table, holds such elements)")
+                    raise self.fail(
+                        f"{key}.bottom", f"a {etype}'s bottom must be a road input, got '{bottom}'"
+                    )
+                if not self.bench and all(
+                    self.kinds.get(end) == "input" or end == "ground" for end in (top, bottom)
+                ):
+                    raise self.fail(
+                        key,
+                        f"both ends ('{top}', '{bottom}') are prescribed (inputs or ground): "
+                        "the element would act on no coordinate (only a bench spec, with an "
+                        "empty [coordinates] table, holds such elements)",
+                    )
             states, local_states = self.read_states(key, ename, entry.get("states"), ns, port)
-            force = self.expr(f"{key}.force", entry["force"], {**ns, **local_states}) if "force" in entry else None
+            force = (
+                self.expr(f"{key}.force", entry["force"], {**ns, **local_states})
+                if "force" in entry
+                else None
+            )
             self.declare(key, ename, "element")
             if port and f"F_{ename}" in self.kinds:
-                raise self.fail(key, f"the port force of '{ename}' is called 'F_{ename}', which is already a "
-                                f"{self.kinds[f'F_{ename}']}: rename one of them")
-            out.append(Element(ename, etype, top, bottom, at, force, port,
-                               self.string(f"{key}.description", entry.get("description"), ""), states))
+                raise self.fail(
+                    key,
+                    f"the port force of '{ename}' is called 'F_{ename}', which is already a "
+                    f"{self.kinds[f'F_{ename}']}: rename one of them",
+                )
+            out.append(
+                Element(
+                    ename,
+                    etype,
+                    top,
+                    bottom,
+                    at,
+                    force,
+                    port,
+                    self.string(f"{key}.description", entry.get("description"), ""),
+                    states,
+                )
+            )
         return out
 
-    def read_states(self, key: str, element: str, table: Any, ns: dict[str, sp.Expr],
-                    port: bool) -> tuple[tuple[InternalState, ...], dict[str, sp.Expr]]:
+    def read_states(
+        self, key: str, element: str, table: Any, ns: dict[str, sp.Expr], port: bool
+    ) -> tuple[tuple[InternalState, ...], dict[str, sp.Expr]]:
         """An element's ``states`` table: local name -> { rate, initial, unit, description }."""
         if table is None:
             return (), {}
         key = f"{key}.states"
         if not isinstance(table, dict) or not table:
-            raise self.fail(key, "expected a table of states such as { F = { rate = \"k*(v - F/c)\", unit = \"N\" } }")
+            raise self.fail(
+                key,
+                'expected a table of states such as { F = { rate = "k*(v - F/c)", unit = "N" } }',
+            )
         if port:
-            raise self.fail(key, "a port element's force is chosen at run time: internal states belong to "
-                            "elements with a 'force' law")
+            raise self.fail(
+                key,
+                "a port element's force is chosen at run time: internal states belong to "
+                "elements with a 'force' law",
+            )
         local = {}
         for sname in table:
             if not isinstance(sname, str) or name_problem(sname) is not None or sname in ns:
-                raise self.fail(f"{key}.{sname}", f"state name '{sname}' must be a name that is not 'd', 'v', "
-                                "a parameter or an input")
+                raise self.fail(
+                    f"{key}.{sname}",
+                    f"state name '{sname}' must be a name that is not 'd', 'v', "
+                    "a parameter or an input",
+                )
             local[sname] = self.declare(f"{key}.{sname}", f"{element}_{sname}", "internal state")
         states = []
         scope = {**ns, **local}
@@ -544,17 +676,27 @@ class _Reader:
             skey = f"{key}.{sname}"
             entry = self.entry(skey, value, {"rate", "initial", "unit", "description"})
             if "rate" not in entry:
-                raise self.fail(skey, "missing 'rate' (the state's time derivative: an expression in d, v, "
-                                "parameters, inputs and the element's states)")
-            states.append(InternalState(
-                local[sname].name, sname, self.expr(f"{skey}.rate", entry["rate"], scope),
-                self.expr(f"{skey}.initial", entry.get("initial", 0), params),
-                self.string(f"{skey}.unit", entry.get("unit"), ""),
-                self.string(f"{skey}.description", entry.get("description"), "")))
+                raise self.fail(
+                    skey,
+                    "missing 'rate' (the state's time derivative: an expression in d, v, "
+                    "parameters, inputs and the element's states)",
+                )
+            states.append(
+                InternalState(
+                    local[sname].name,
+                    sname,
+                    self.expr(f"{skey}.rate", entry["rate"], scope),
+                    self.expr(f"{skey}.initial", entry.get("initial", 0), params),
+                    self.string(f"{skey}.unit", entry.get("unit"), ""),
+                    self.string(f"{skey}.description", entry.get("description"), ""),
+                )
+            )
         return tuple(states), local
 
     def read_outputs(self, elements: list[Element]) -> list[Output]:
-        ns = dict(self.namespace("parameter", "coordinate", "input", "coordinate rate", "internal state"))
+        ns = dict(
+            self.namespace("parameter", "coordinate", "input", "coordinate rate", "internal state")
+        )
         ns.update(self.point_exprs)
         for q in (n for n, k in self.kinds.items() if k in ("coordinate", "point", "input")):
             ns[f"{q}_dot"] = sym(f"{q}_dot")
@@ -574,14 +716,23 @@ class _Reader:
             self.check_name(key, oname)
             twin = next((o.name for o in out if o.name.upper() == oname.upper()), None)
             if twin is not None:
-                raise self.fail(key, f"output '{oname}' differs from the output '{twin}' only in case; generated C "
-                                "constants are upper case, so use distinct names")
+                raise self.fail(
+                    key,
+                    f"output '{oname}' differs from the output '{twin}' only in case; generated C "
+                    "constants are upper case, so use distinct names",
+                )
             feq = entry.get("from_equilibrium", True)
             if not isinstance(feq, bool):
                 raise self.fail(f"{key}.from_equilibrium", f"expected true or false, got {feq!r}")
-            out.append(Output(oname, self.expr(f"{key}.expr", entry["expr"], ns),
-                              self.string(f"{key}.unit", entry.get("unit"), ""),
-                              self.string(f"{key}.description", entry.get("description"), ""), feq))
+            out.append(
+                Output(
+                    oname,
+                    self.expr(f"{key}.expr", entry["expr"], ns),
+                    self.string(f"{key}.unit", entry.get("unit"), ""),
+                    self.string(f"{key}.description", entry.get("description"), ""),
+                    feq,
+                )
+            )
         return out
 
     def check_coordinates_in_energy(self, spec: Spec) -> None:
@@ -592,6 +743,8 @@ class _Reader:
                 moving |= r.angle.free_symbols
         for q in spec.coordinates:
             if self.symbols[q.name] not in moving:
-                raise self.fail(f"coordinates.{q.name}",
-                                f"coordinate '{q.name}' appears in no kinetic energy term: no body's 'z' or "
-                                "rotation angle depends on it (its mass matrix row would be zero)")
+                raise self.fail(
+                    f"coordinates.{q.name}",
+                    f"coordinate '{q.name}' appears in no kinetic energy term: no body's 'z' or "
+                    "rotation angle depends on it (its mass matrix row would be zero)",
+                )

@@ -16,8 +16,17 @@ from typing import Any
 #: Tables whose entries are written as ``[table.entry]`` sections (the rest as inline tables).
 SECTION_TABLES = ("bodies", "elements")
 #: Top-level tables in the order of the spec format (others follow in their given order).
-ORDER = ("model", "parameters", "coordinates", "inputs", "points", "bodies", "gravity", "elements",
-         "outputs")
+ORDER = (
+    "model",
+    "parameters",
+    "coordinates",
+    "inputs",
+    "points",
+    "bodies",
+    "gravity",
+    "elements",
+    "outputs",
+)
 
 
 def toml_value(value: Any, *, finite: bool = False) -> str:
@@ -37,7 +46,11 @@ def toml_value(value: Any, *, finite: bool = False) -> str:
     if isinstance(value, list | tuple):
         return "[" + ", ".join(toml_value(x, finite=finite) for x in value) + "]"
     if isinstance(value, Mapping):
-        return "{ " + ", ".join(f"{k} = {toml_value(x, finite=finite)}" for k, x in value.items()) + " }"
+        return (
+            "{ "
+            + ", ".join(f"{k} = {toml_value(x, finite=finite)}" for k, x in value.items())
+            + " }"
+        )
     raise TypeError(f"cannot write {type(value).__name__} to TOML: {value!r}")
 
 

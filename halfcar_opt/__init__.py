@@ -3,10 +3,11 @@
 The public API, flat, for notebooks and scripts (``docs/api.md``)::
 
     import halfcar_opt as hc
+
     sc = hc.Scenario(road="bump", speed=10.0, damper="paper")
-    df = hc.simulate(sc)                      # column t [s] + every channel, df.attrs["units"]
-    hc.rms(df["body_acc"])                    # RMS body acceleration [m/s^2]
-    hc.sensitivity(sc, ["a_7", "M"])          # exact d RMS / d (law coefficient, spec parameter)
+    df = hc.simulate(sc)  # column t [s] + every channel, df.attrs["units"]
+    hc.rms(df["body_acc"])  # RMS body acceleration [m/s^2]
+    hc.sensitivity(sc, ["a_7", "M"])  # exact d RMS / d (law coefficient, spec parameter)
 
 Names load on first use (PEP 562): ``import halfcar_opt`` imports none of CasADi, SymPy, SciPy,
 pandas or matplotlib (``tests/test_imports.py``).

@@ -54,8 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = int(args.func(args) or 0)
         # one honest wall-clock time for the whole command (model loading, compiling, writing)
-        print(f"{args.command}{' ' + args.what if getattr(args, 'what', None) else ''}: "
-              f"{time.perf_counter() - t0:.1f} s in all", file=sys.stderr)
+        print(
+            f"{args.command}{' ' + args.what if getattr(args, 'what', None) else ''}: "
+            f"{time.perf_counter() - t0:.1f} s in all",
+            file=sys.stderr,
+        )
         return code
     except (UserError, SpecError) as exc:
         print(f"error: {exc}", file=sys.stderr)

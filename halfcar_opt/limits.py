@@ -37,20 +37,26 @@ def check_samples(samples: float, values_per_sample: int, what: str) -> None:
     """Refuse a run of more than :data:`MAX_SAMPLES_PER_RUN` samples; ``what`` names the options."""
     if not samples <= MAX_SAMPLES_PER_RUN:  # also catches nan
         memory = samples * values_per_sample * BYTES_PER_VALUE
-        raise UserError(f"{what} gives {samples:.4g} samples ({human_bytes(memory)} for "
-                        f"{values_per_sample} values per sample); the limit is "
-                        f"{MAX_SAMPLES_PER_RUN:,} samples per run (halfcar_opt.limits)")
+        raise UserError(
+            f"{what} gives {samples:.4g} samples ({human_bytes(memory)} for "
+            f"{values_per_sample} values per sample); the limit is "
+            f"{MAX_SAMPLES_PER_RUN:,} samples per run (halfcar_opt.limits)"
+        )
 
 
 def check_runs(runs: int, what: str) -> None:
     """Refuse a sweep of more than :data:`MAX_SWEEP_RUNS` runs."""
     if runs > MAX_SWEEP_RUNS:
-        raise UserError(f"{what} asks for {runs:,} runs; the limit is {MAX_SWEEP_RUNS:,} runs per "
-                        "study (halfcar_opt.limits); split the grid")
+        raise UserError(
+            f"{what} asks for {runs:,} runs; the limit is {MAX_SWEEP_RUNS:,} runs per "
+            "study (halfcar_opt.limits); split the grid"
+        )
 
 
 def check_magnitude(value: float, what: str, unit: str = "") -> None:
     """Refuse a non-finite number or one above :data:`MAX_ABS_VALUE` in magnitude."""
     if not abs(value) <= MAX_ABS_VALUE:
-        raise UserError(f"{what} = {value:g}{' ' + unit if unit else ''} is not a finite number of "
-                        f"magnitude <= {MAX_ABS_VALUE:g} (halfcar_opt.limits)")
+        raise UserError(
+            f"{what} = {value:g}{' ' + unit if unit else ''} is not a finite number of "
+            f"magnitude <= {MAX_ABS_VALUE:g} (halfcar_opt.limits)"
+        )

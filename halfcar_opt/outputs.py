@@ -28,13 +28,18 @@ from halfcar_opt.errors import UserError
 PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp")
 
 
-def add_force_option(p: argparse.ArgumentParser, names: tuple[str, ...] = ("--force", "--overwrite")
-                     ) -> None:
+def add_force_option(
+    p: argparse.ArgumentParser, names: tuple[str, ...] = ("--force", "--overwrite")
+) -> None:
     """Add ``--force`` (alias ``--overwrite``; ``fit damper``, whose ``--force`` names the force
     column, has only ``--overwrite``) as ``args.overwrite``: allow replacing existing outputs."""
-    p.add_argument(*names, dest="overwrite", action="store_true",
-                   help="overwrite existing output files / write into a non-empty output folder "
-                   "(default: refuse, nothing is lost)")
+    p.add_argument(
+        *names,
+        dest="overwrite",
+        action="store_true",
+        help="overwrite existing output files / write into a non-empty output folder "
+        "(default: refuse, nothing is lost)",
+    )
 
 
 def _nonempty_dir(path: Path) -> bool:
@@ -52,8 +57,9 @@ def _check_parent(path: Path, option: str) -> None:
         raise UserError(f"{option} {path}: folder {parent} is not writable")
 
 
-def check_file(path: str | Path | None, force: bool, option: str,
-               suffixes: tuple[str, ...] | None = None) -> Path | None:
+def check_file(
+    path: str | Path | None, force: bool, option: str, suffixes: tuple[str, ...] | None = None
+) -> Path | None:
     """Validate an output file before any work; ``None`` passes through.
 
     ``suffixes`` (without dots) restricts the extension, e.g. :data:`PLOT_FORMATS`.
@@ -64,14 +70,20 @@ def check_file(path: str | Path | None, force: bool, option: str,
         raise UserError(f"{option} '': give a file name")
     out = Path(path)
     if out.is_dir():
-        raise UserError(f"{option} {out}: is a folder; give a file name"
-                        + (f" ending in one of .{', .'.join(suffixes)}" if suffixes else ""))
+        raise UserError(
+            f"{option} {out}: is a folder; give a file name"
+            + (f" ending in one of .{', .'.join(suffixes)}" if suffixes else "")
+        )
     if suffixes is not None and out.suffix.lower().lstrip(".") not in suffixes:
-        raise UserError(f"{option} {out}: unsupported format '{out.suffix or '(none)'}'; "
-                        f"supported: .{', .'.join(suffixes)}")
+        raise UserError(
+            f"{option} {out}: unsupported format '{out.suffix or '(none)'}'; "
+            f"supported: .{', .'.join(suffixes)}"
+        )
     if out.exists() and not force:
-        raise UserError(f"{option} {out}: file exists; choose another name or add --force (--overwrite) "
-                        "to replace it")
+        raise UserError(
+            f"{option} {out}: file exists; choose another name or add --force (--overwrite) "
+            "to replace it"
+        )
     _check_parent(out, option)
     return out
 
@@ -89,8 +101,10 @@ def check_folder(path: str | Path, force: bool, option: str) -> Path:
     if out.exists() and not out.is_dir():
         raise UserError(f"{option} {out}: is a file; {option} must be a directory")
     if _nonempty_dir(out) and not force:
-        raise UserError(f"{option} {out}: folder exists and is not empty; choose another folder or "
-                        "add --force (--overwrite) to replace the files of the same name in it")
+        raise UserError(
+            f"{option} {out}: folder exists and is not empty; choose another folder or "
+            "add --force (--overwrite) to replace the files of the same name in it"
+        )
     _check_parent(out, option)
     return out
 
@@ -106,14 +120,20 @@ def default_folder(command: str, where: Path | None = None) -> Path:
     return candidate
 
 
-def choose_folder(path: str | Path | None, command: str, force: bool, option: str = "--out"
-                  ) -> tuple[Path, str]:
+def choose_folder(
+    path: str | Path | None, command: str, force: bool, option: str = "--out"
+) -> tuple[Path, str]:
     """The output folder to use and a note for the user: ``path`` checked, or the default."""
     if path is not None:
         return check_folder(path, force, option), ""
     folder = default_folder(command)
-    note = "" if folder.name == f"{command}_out" else (
-        f"note: {command}_out/ is not empty; writing into {folder}/ instead (nothing is overwritten)")
+    note = (
+        ""
+        if folder.name == f"{command}_out"
+        else (
+            f"note: {command}_out/ is not empty; writing into {folder}/ instead (nothing is overwritten)"
+        )
+    )
     return folder, note
 
 

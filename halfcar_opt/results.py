@@ -52,8 +52,11 @@ def jsonable(obj: Any) -> Any:
 
 def document(command: str, data: Mapping[str, Any]) -> dict[str, Any]:
     """The JSON result of ``command`` (e.g. ``"fit model"``): version and command first, then ``data``."""
-    return {"schema_version": SCHEMA_VERSION, "command": command,
-            **jsonable({k: v for k, v in data.items() if k not in ("schema_version", "command")})}
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "command": command,
+        **jsonable({k: v for k, v in data.items() if k not in ("schema_version", "command")}),
+    }
 
 
 def dumps(command: str, data: Mapping[str, Any]) -> str:
@@ -78,7 +81,11 @@ def schema_name(command: str) -> str:
 
 def schema(command: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of ``command``'s result, from the package data."""
-    text = resources.files("halfcar_opt").joinpath("schemas", schema_name(command)).read_text(encoding="utf-8")
+    text = (
+        resources.files("halfcar_opt")
+        .joinpath("schemas", schema_name(command))
+        .read_text(encoding="utf-8")
+    )
     return json.loads(text)
 
 
@@ -97,12 +104,18 @@ def join_unit(name: str, unit: str | None) -> str:
     return f"{name} [{unit or '-'}]"
 
 
-def write_csv(path: str | Path, frame: pd.DataFrame, units: Mapping[str, str | None],
-              float_format: str = "%.10g") -> Path:
+def write_csv(
+    path: str | Path,
+    frame: pd.DataFrame,
+    units: Mapping[str, str | None],
+    float_format: str = "%.10g",
+) -> Path:
     """Write ``frame`` with ``name [unit]`` headers, atomically; every column needs an entry in ``units``."""
     missing = [c for c in frame.columns if c not in units]
     if missing:
-        raise KeyError(f"no unit for CSV column(s) {missing}")  # a bug in the caller, not user input
+        raise KeyError(
+            f"no unit for CSV column(s) {missing}"
+        )  # a bug in the caller, not user input
     path = Path(path)
     out = frame.rename(columns={c: join_unit(str(c), units[c]) for c in frame.columns})
     try:

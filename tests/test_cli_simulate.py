@@ -17,17 +17,41 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(args: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "halfcar_opt", *args], capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "halfcar_opt", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_simulate_writes_conventions_csv_and_plot(tmp_path: Path):
     out, png = tmp_path / "run.csv", tmp_path / "run.png"
-    assert main(["simulate", "--road", "sine", "--speed", "12.5", "--duration", "2", "--integrator", "rk4",
-                 "--out", str(out), "--plot", str(png)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--road",
+                "sine",
+                "--speed",
+                "12.5",
+                "--duration",
+                "2",
+                "--integrator",
+                "rk4",
+                "--out",
+                str(out),
+                "--plot",
+                str(png),
+            ]
+        )
+        == 0
+    )
     frame = pd.read_csv(out)
     assert frame.columns[0] == "t [s]"  # units in the header (docs/results.md)
-    assert {"body_acc [m/s^2]", "defl_front [m]", "damper_force_rear [N]", "tyre_force_front [N]"} <= set(frame.columns)
+    assert {
+        "body_acc [m/s^2]",
+        "defl_front [m]",
+        "damper_force_rear [N]",
+        "tyre_force_front [N]",
+    } <= set(frame.columns)
     assert frame["t [s]"].iloc[-1] == pytest.approx(2.0)
     assert png.stat().st_size > 10_000
 
@@ -39,19 +63,22 @@ def test_range_warning_is_printed_for_a_sharp_bump(capsys):
     assert "wk_rms_body_acc_m_s2" in out and "settling_time_s" in out
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--road", "gravel"], "road 'gravel'"),
-    (["--damper", "magic"], "magic"),
-    (["--road", "/nonexistent/road.csv"], "road.csv"),
-    (["--speed", "0"], "--speed"),
-    (["--speed", "-3"], "--speed"),
-    (["--dt", "2", "--duration", "1"], "--dt"),
-    (["--param", "Q=3"], "no parameter 'Q'"),
-    (["--road", "iso8608:Z"], "Z"),
-    (["--param", "I=-5"], "outside the spec's bounds"),
-    (["--phases", "1,2,3,4,5"], "--phases applies to the sine road only"),
-    (["--out", "/proc/halfcar-test/run.csv", "--duration", "0.5"], "/proc/halfcar-test"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--road", "gravel"], "road 'gravel'"),
+        (["--damper", "magic"], "magic"),
+        (["--road", "/nonexistent/road.csv"], "road.csv"),
+        (["--speed", "0"], "--speed"),
+        (["--speed", "-3"], "--speed"),
+        (["--dt", "2", "--duration", "1"], "--dt"),
+        (["--param", "Q=3"], "no parameter 'Q'"),
+        (["--road", "iso8608:Z"], "Z"),
+        (["--param", "I=-5"], "outside the spec's bounds"),
+        (["--phases", "1,2,3,4,5"], "--phases applies to the sine road only"),
+        (["--out", "/proc/halfcar-test/run.csv", "--duration", "0.5"], "/proc/halfcar-test"),
+    ],
+)
 def test_bad_input_gives_one_clear_error(args, needle, capsys):
     assert main(["simulate", *args]) == 2
     err = capsys.readouterr().err
@@ -89,11 +116,29 @@ def test_no_traceback_from_the_real_command_line():
 def test_integrator_failure_says_when_and_where(tmp_path: Path, capsys):
     """The raw polynomial (rule 'formula') damps negatively beyond 0.85 m/s: the run diverges."""
     law = tmp_path / "raw.toml"
-    law.write_text("[damper]\ntype = \"polynomial\"\nname = \"raw\"\nvelocity_range = [-0.68, 0.68]\n"
-                   "outside = \"formula\"\ncoefficients = [-3.032e4, 3.373, 3.154e4, -2.175e-11, -1.14e4, "
-                   "3.685e-12, 3135, -1.039e-13]\n")
-    assert main(["simulate", "--damper", str(law), "--bump-height", "0.08", "--bump-width", "0.3",
-                 "--speed", "8", "--integrator", "rk4"]) == 2
+    law.write_text(
+        '[damper]\ntype = "polynomial"\nname = "raw"\nvelocity_range = [-0.68, 0.68]\n'
+        'outside = "formula"\ncoefficients = [-3.032e4, 3.373, 3.154e4, -2.175e-11, -1.14e4, '
+        "3.685e-12, 3135, -1.039e-13]\n"
+    )
+    assert (
+        main(
+            [
+                "simulate",
+                "--damper",
+                str(law),
+                "--bump-height",
+                "0.08",
+                "--bump-width",
+                "0.3",
+                "--speed",
+                "8",
+                "--integrator",
+                "rk4",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "near t =" in err and "state there" in err and "Try:" in err
 
@@ -101,10 +146,16 @@ def test_integrator_failure_says_when_and_where(tmp_path: Path, capsys):
 @pytest.mark.slow
 def test_paper_study_end_to_end(tmp_path: Path):
     """The main job with its default output, twice: the second run keeps the first's results."""
+
     def paper() -> subprocess.CompletedProcess:
-        proc = subprocess.run([sys.executable, "-m", "halfcar_opt", "paper"], cwd=tmp_path,
-                              capture_output=True, text=True, timeout=600,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+        proc = subprocess.run(
+            [sys.executable, "-m", "halfcar_opt", "paper"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )
         assert proc.returncode == 0, proc.stderr
         return proc
 
@@ -120,8 +171,16 @@ def test_paper_study_end_to_end(tmp_path: Path):
     assert sorted(files(tmp_path / "paper_out-2")) == sorted(first)
     proc, out = runs[0], tmp_path / "paper_out"
     report = (out / "report.md").read_text()
-    for name in ("road_profiles.png", "damper_laws.png", "bump_time_histories.png", "irregular_time_histories.png",
-                 "rms_vs_speed.png", "psd_body_acc.png", "rms_vs_speed.csv", "bump_summary.csv"):
+    for name in (
+        "road_profiles.png",
+        "damper_laws.png",
+        "bump_time_histories.png",
+        "irregular_time_histories.png",
+        "rms_vs_speed.png",
+        "psd_body_acc.png",
+        "rms_vs_speed.csv",
+        "bump_summary.csv",
+    ):
         assert (out / name).exists(), name
     assert "12.5 m/s" in report and "assumption" in report
     sweep = _read_table(out / "rms_vs_speed.csv")
@@ -131,8 +190,11 @@ def test_paper_study_end_to_end(tmp_path: Path):
     assert 13.0 <= lin.speed.iloc[lin.rms_body_disp.argmax()] <= 16.0
     _check_headline_numbers(sweep, _read_table(out / "bump_summary.csv"), proc.stdout)
     # the report's verdicts follow its numbers: lower displacement at resonance, faster decay at 4 of 4
-    rows = {line.split("|")[1].strip(): line.split("|")[-2].strip() for line in report.splitlines()
-            if line.startswith("| ") and line.count("|") == 4}
+    rows = {
+        line.split("|")[1].strip(): line.split("|")[-2].strip()
+        for line in report.splitlines()
+        if line.startswith("| ") and line.count("|") == 4
+    }
     assert rows["the nonlinear damper gives lower RMS body displacement at resonance"] == "yes"
     assert rows["faster decay after the bump with the nonlinear damper"] == "yes"
 
@@ -147,8 +209,12 @@ def _read_table(path: Path) -> pd.DataFrame:
 
 #: The seed study's headline numbers as documented (README, docs/paper.md), with tolerances: a
 #: sign flip, a changed damper or a shifted resonance fails.
-HEADLINE = {"resonance_speed": 15.0, "disp_at_resonance_pct": -11.4, "acc_at_30_pct": 9.3,
-            "faster_settling": 4}
+HEADLINE = {
+    "resonance_speed": 15.0,
+    "disp_at_resonance_pct": -11.4,
+    "acc_at_30_pct": 9.3,
+    "faster_settling": 4,
+}
 PCT_TOL = 0.3
 
 
@@ -159,10 +225,12 @@ def _check_headline_numbers(sweep: pd.DataFrame, bump: pd.DataFrame, stdout: str
     assert resonance == HEADLINE["resonance_speed"]
     disp = table["rms_body_disp"].loc[resonance]
     assert 100 * (disp["paper"] / disp["linear"] - 1) == pytest.approx(
-        HEADLINE["disp_at_resonance_pct"], abs=PCT_TOL)
+        HEADLINE["disp_at_resonance_pct"], abs=PCT_TOL
+    )
     acc = table["rms_body_acc"].loc[30.0]
-    assert 100 * (acc["paper"] / acc["linear"] - 1) == pytest.approx(HEADLINE["acc_at_30_pct"],
-                                                                       abs=PCT_TOL)
+    assert 100 * (acc["paper"] / acc["linear"] - 1) == pytest.approx(
+        HEADLINE["acc_at_30_pct"], abs=PCT_TOL
+    )
     settle = bump.pivot(index="speed", columns="damper", values="settling_time")
     assert len(settle) == 4
     assert int((settle["paper"] < settle["linear"]).sum()) == HEADLINE["faster_settling"]

@@ -37,8 +37,9 @@ def _run(*argv: str) -> int:
     return args.func(args)
 
 
-def _noise_motion(fs: float = 2000.0, seconds: float = 10.0, rms: float = 0.004,
-                  band: float = 15.0, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def _noise_motion(
+    fs: float = 2000.0, seconds: float = 10.0, rms: float = 0.004, band: float = 15.0, seed: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Band-limited random displacement [m] and its time base [s]."""
     rng = np.random.default_rng(seed)
     n = int(seconds * fs)
@@ -49,8 +50,14 @@ def _noise_motion(fs: float = 2000.0, seconds: float = 10.0, rms: float = 0.004,
 def _series(t: np.ndarray, x: np.ndarray, force: np.ndarray | None = None) -> dfit.BenchData:
     fs = 1.0 / (t[1] - t[0])
     v = np.gradient(x, 1 / fs)
-    return dfit.BenchData(v, np.zeros_like(v) if force is None else force, "synthetic", t=t,
-                          displacement=x, acceleration=np.gradient(v, 1 / fs))
+    return dfit.BenchData(
+        v,
+        np.zeros_like(v) if force is None else force,
+        "synthetic",
+        t=t,
+        displacement=x,
+        acceleration=np.gradient(v, 1 / fs),
+    )
 
 
 def test_recovers_seed_polynomial_from_bench_time_series(tmp_path: Path) -> None:
@@ -62,9 +69,11 @@ def test_recovers_seed_polynomial_from_bench_time_series(tmp_path: Path) -> None
     v_true = np.gradient(x, t, edge_order=2)
     f = np.polyval(SEED, v_true) + np.random.default_rng(0).normal(0, 5.0, t.size)
     pd.DataFrame({"time": t, "disp": x * 1e3, "force": f / 1e3}).to_csv(
-        tmp_path / "bench.csv", index=False)
-    bench = dfit.load_bench(tmp_path / "bench.csv", displacement_unit="mm", force_unit="kN",
-                            cutoff=50.0)
+        tmp_path / "bench.csv", index=False
+    )
+    bench = dfit.load_bench(
+        tmp_path / "bench.csv", displacement_unit="mm", force_unit="kN", cutoff=50.0
+    )
     assert bench.is_series and "d/dt of column 'disp'" in " ".join(bench.notes)
     inner = slice(200, -200)  # filter edge transients
     assert np.max(np.abs(bench.velocity - v_true)[inner]) < 2e-3 * np.max(np.abs(v_true))
@@ -80,8 +89,9 @@ def test_pairs_exact_and_linear_average_by_hand(tmp_path: Path) -> None:
     pd.DataFrame({"V": v * 100, "F": np.polyval(SEED, v)}).to_csv(tmp_path / "p.csv", index=False)
     bench = dfit.load_bench(tmp_path / "p.csv", velocity_unit="cm/s")
     assert not bench.is_series
-    np.testing.assert_allclose(dfit.fit_polynomial(bench.velocity, bench.force, 7), SEED,
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        dfit.fit_polynomial(bench.velocity, bench.force, 7), SEED, rtol=1e-6, atol=1e-6
+    )
     # mean of F/v over |v| >= 0.1 max|v|: the 0.01 m/s point is skipped
     vv, ff = np.array([0.1, 0.2, -0.4, 0.01]), np.array([250.0, 400.0, -1200.0, 90.0])
     assert dfit.linear_average(vv, ff) == pytest.approx((2500 + 2000 + 3000) / 3)
@@ -145,15 +155,23 @@ def test_bouc_wen_state_matches_an_ode_solver() -> None:
     def vel(s: np.ndarray | float) -> np.ndarray:
         return 0.04 * np.pi * np.cos(4 * np.pi * s) + 0.042 * np.pi * np.cos(14 * np.pi * s)
 
-    bench = dfit.BenchData(vel(t), np.zeros_like(t), "s", t=t, displacement=np.zeros_like(t),
-                           acceleration=np.zeros_like(t))
+    bench = dfit.BenchData(
+        vel(t),
+        np.zeros_like(t),
+        "s",
+        t=t,
+        displacement=np.zeros_like(t),
+        acceleration=np.zeros_like(t),
+    )
     for rho, sigma in [(300.0, 1.0), (1000.0, 0.5), (500.0, 3.0)]:
+
         def rhs(s: float, w: np.ndarray, rho: float = rho, sigma: float = sigma) -> np.ndarray:
             v = vel(s)
             return rho * (v - sigma * abs(v) * abs(w) * w + (sigma - 1) * v * w * w)
 
-        ref = solve_ivp(rhs, (0, t[-1]), [0.0], t_eval=t, rtol=1e-9, atol=1e-12,
-                        max_step=2.5e-4).y[0]
+        ref = solve_ivp(rhs, (0, t[-1]), [0.0], t_eval=t, rtol=1e-9, atol=1e-12, max_step=2.5e-4).y[
+            0
+        ]
         assert np.max(np.abs(dfit.simulate_w(bench, rho, sigma) - ref)) < 1e-3
 
 
@@ -188,14 +206,17 @@ def test_non_physical_bouc_wen_is_flagged_and_a_passive_one_offered() -> None:
     models = {m.name: m for m in result.models}
     assert models["bouc_wen"].dynamic.k0 == pytest.approx(-6000.0, rel=0.1)
     assert dfit.non_physical(models["bouc_wen"].dynamic) == [
-        f"stiffness k0 = {models['bouc_wen'].dynamic.k0:.5g} N/m < 0"]
+        f"stiffness k0 = {models['bouc_wen'].dynamic.k0:.5g} N/m < 0"
+    ]
     passive = models["bouc_wen_passive"].dynamic
     assert passive.c0 >= 0 and passive.k0 >= 0 and dfit.non_physical(passive) == []
     assert models["bouc_wen_passive"].rmse >= models["bouc_wen"].rmse
     assert any("bouc_wen is not physical" in n and "k0 = " in n for n in result.notes)
     # a physical law is not flagged: no constrained twin
     ok = _series(t, x)
-    ok.force = dfit.BoucWen(1200.0, 4000.0, 700.0, 0.0, 400.0, 1.5).force(ok) + rng.normal(0, 10, t.size)
+    ok.force = dfit.BoucWen(1200.0, 4000.0, 700.0, 0.0, 400.0, 1.5).force(ok) + rng.normal(
+        0, 10, t.size
+    )
     assert "bouc_wen_passive" not in [m.name for m in dfit.fit_damper(ok, order=5).models]
 
 
@@ -203,8 +224,22 @@ def test_cli_outputs_and_law_file(tmp_path: Path, capsys: pytest.CaptureFixture[
     v = np.linspace(-0.5, 0.5, 101)
     pd.DataFrame({"v": v, "F": np.polyval(SEED, v)}).to_csv(tmp_path / "p.csv", index=False)
     out = tmp_path / "o"
-    assert _run(tmp_path / "p.csv", "--constraint", "monotone", "--out-law", f"{out}.toml",
-                "--json", f"{out}.json", "--table", f"{out}.csv", "--plot", f"{out}.png") == 0
+    assert (
+        _run(
+            tmp_path / "p.csv",
+            "--constraint",
+            "monotone",
+            "--out-law",
+            f"{out}.toml",
+            "--json",
+            f"{out}.json",
+            "--table",
+            f"{out}.csv",
+            "--plot",
+            f"{out}.png",
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "polynomial_7_monotone" in printed and "not testable" in printed
     doc = json.loads(Path(f"{out}.json").read_text())
@@ -224,11 +259,13 @@ def test_cli_outputs_and_law_file(tmp_path: Path, capsys: pytest.CaptureFixture[
 
 def test_bad_input_is_a_user_error(tmp_path: Path) -> None:
     pd.DataFrame({"v": [0.1, np.nan, 0.3, 0.4], "F": [1.0, 2, 3, 4]}).to_csv(
-        tmp_path / "nan.csv", index=False)
+        tmp_path / "nan.csv", index=False
+    )
     with pytest.raises(UserError, match=r"column 'v' has an empty sample at line 3"):
         _run(tmp_path / "nan.csv")
     pd.DataFrame({"v": np.linspace(-1, 1, 5), "F": np.arange(5.0)}).to_csv(
-        tmp_path / "few.csv", index=False)
+        tmp_path / "few.csv", index=False
+    )
     with pytest.raises(UserError, match=r"order 7 needs at least 9 points.*the data have 5"):
         _run(tmp_path / "few.csv")
     with pytest.raises(UserError, match=r"no column 'speed' for the velocity"):
@@ -260,5 +297,7 @@ def test_real_mr_damper_cross_record(tmp_path: Path) -> None:
     # the voltage-dependent law (--voltage Y) beats the plain one on both records
     # (measured: 137.7 N against 280.5 N on ranran_50, 412.3 N against 472.7 N on ransim_u)
     assert models["bouc_wen_voltage"].rmse < 0.6 * models["bouc_wen"].rmse
-    assert result.validation["bouc_wen_voltage"]["rmse"] < 0.95 * result.validation["bouc_wen"]["rmse"]
+    assert (
+        result.validation["bouc_wen_voltage"]["rmse"] < 0.95 * result.validation["bouc_wen"]["rmse"]
+    )
     assert_trustworthy(report.to_json(result))

@@ -42,8 +42,17 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mr_damper_dyke
 def _fit(tmp_path: Path, *extra: str) -> int:
     parser = argparse.ArgumentParser()
     register_damper(parser.add_subparsers())
-    args = parser.parse_args(["damper", str(DATA / "ranran_50_converted.csv"), "--velocity-unit", "cm/s",
-                              "--displacement-unit", "cm", *extra])
+    args = parser.parse_args(
+        [
+            "damper",
+            str(DATA / "ranran_50_converted.csv"),
+            "--velocity-unit",
+            "cm/s",
+            "--displacement-unit",
+            "cm",
+            *extra,
+        ]
+    )
     return args.func(args)
 
 
@@ -54,7 +63,9 @@ def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     assert _fit(tmp_path, "--out-spec", str(spec)) == 0
     report = capsys.readouterr().out
     assert f"wrote {spec}" in report
-    bench = dfit.load_bench(DATA / "ranran_50_converted.csv", velocity_unit="cm/s", displacement_unit="cm")
+    bench = dfit.load_bench(
+        DATA / "ranran_50_converted.csv", velocity_unit="cm/s", displacement_unit="cm"
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = load_model(spec)
@@ -83,7 +94,9 @@ def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     n, dt = 600, 2e-6
     signals = {"stroke": bench.displacement[:n], "stroke_dot": bench.velocity[:n]}
     export_c(spec, "linear", tmp_path / "c")
-    t_c = np.arange(n) / 3004.8  # the record's t is rounded to 4 digits; the C example wants uniform
+    t_c = (
+        np.arange(n) / 3004.8
+    )  # the record's t is rounded to 4 digits; the C example wants uniform
     write_inputs(tmp_path / "c" / "in.csv", t_c, signals)
     exe = build(tmp_path / "c", model.name, SANITIZE, "example_asan")
     out = run_example(exe, tmp_path / "c" / "in.csv", tmp_path / "c" / "out.csv", dt)
@@ -101,40 +114,67 @@ def test_voltage_bouc_wen_spec_replays_the_reported_force_through_simulate(tmp_p
     spec = tmp_path / "mr_voltage.toml"
     assert _fit(tmp_path, "--voltage", "Y", "--out-spec", str(spec)) == 0
     report = capsys.readouterr().out
-    rmse = {name: float(re.search(rf"^\s*{name}\s+([0-9.]+)", report, re.M).group(1))
-            for name in ("bouc_wen", "bouc_wen_voltage")}
+    rmse = {
+        name: float(re.search(rf"^\s*{name}\s+([0-9.]+)", report, re.M).group(1))
+        for name in ("bouc_wen", "bouc_wen_voltage")
+    }
     assert rmse["bouc_wen_voltage"] < 0.6 * rmse["bouc_wen"]  # measured: 137.7 N against 280.5 N
-    bench = dfit.load_bench(DATA / "ranran_50_converted.csv", velocity_unit="cm/s", displacement_unit="cm",
-                            voltage="Y")
+    bench = dfit.load_bench(
+        DATA / "ranran_50_converted.csv", velocity_unit="cm/s", displacement_unit="cm", voltage="Y"
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = load_model(spec)
     assert sorted(model.states) == ["damper_u", "damper_w"] and model.coordinates == []
     named = dict(zip(model.param_names, model.param_defaults, strict=True))
-    law = dfit.VoltageBoucWen(**{k: named[k] for k in
-                                 ("c0", "c0_u", "k0", "alpha", "alpha_u", "f0", "rho", "sigma", "eta")})
+    law = dfit.VoltageBoucWen(
+        **{
+            k: named[k]
+            for k in ("c0", "c0_u", "k0", "alpha", "alpha_u", "f0", "rho", "sigma", "eta")
+        }
+    )
     reported = law.force(bench)
     assert rms(bench.force - reported) == pytest.approx(rmse["bouc_wen_voltage"], abs=0.05)
     # the effective voltage: the exact step of u' = -eta (u - Y) against an independent ODE solve
     from scipy.integrate import solve_ivp
+
     n, h = 3000, float((bench.t[-1] - bench.t[0]) / (bench.t.size - 1))
-    t_u = h * np.arange(bench.t.size)  # the fit's uniform step (the record's t is rounded to 4 digits)
-    ref = solve_ivp(lambda s, u: -law.eta * (u - np.interp(s, t_u[:n], bench.voltage[:n])), (0.0, t_u[n - 1]),
-                    [0.0], t_eval=t_u[:n], rtol=1e-10, atol=1e-12, max_step=h)
+    t_u = h * np.arange(
+        bench.t.size
+    )  # the fit's uniform step (the record's t is rounded to 4 digits)
+    ref = solve_ivp(
+        lambda s, u: -law.eta * (u - np.interp(s, t_u[:n], bench.voltage[:n])),
+        (0.0, t_u[n - 1]),
+        [0.0],
+        t_eval=t_u[:n],
+        rtol=1e-10,
+        atol=1e-12,
+        max_step=h,
+    )
     np.testing.assert_allclose(dfit.effective_voltage(bench, law.eta)[:n], ref.y[0], atol=1e-6)
 
     inputs = tmp_path / "rec.csv"
-    pd.DataFrame({"t": t_u, "stroke": bench.displacement, "stroke_dot": bench.velocity,
-                  "voltage": bench.voltage}).to_csv(inputs, index=False, float_format="%.17g")
+    pd.DataFrame(
+        {
+            "t": t_u,
+            "stroke": bench.displacement,
+            "stroke_dot": bench.velocity,
+            "voltage": bench.voltage,
+        }
+    ).to_csv(inputs, index=False, float_format="%.17g")
     out = tmp_path / "replay.csv"
-    assert cli.main(["simulate", "--spec", str(spec), "--inputs", str(inputs), "--out", str(out)]) == 0
+    assert (
+        cli.main(["simulate", "--spec", str(spec), "--inputs", str(inputs), "--out", str(out)]) == 0
+    )
     run = pd.read_csv(out)
     run.columns = [split_unit(c)[0] for c in run.columns]  # headers carry units (docs/results.md)
     np.testing.assert_allclose(run["t"], t_u, rtol=0, atol=1e-8)  # written to 10 digits
     replay = run["damper_force"].to_numpy()
     err = rms(replay - reported)
-    print(f"replay: RMSE {rms(bench.force - replay):.1f} N, reported {rmse['bouc_wen_voltage']:.1f} N, "
-          f"replay - reported {err:.1f} N RMS")
+    print(
+        f"replay: RMSE {rms(bench.force - replay):.1f} N, reported {rmse['bouc_wen_voltage']:.1f} N, "
+        f"replay - reported {err:.1f} N RMS"
+    )
     # measured: replay RMSE 136.9 N against the reported 137.7 N; the two forces differ by 6.0 N RMS
     # (0.8 % of the force RMS, correlation 0.99997): w per sample vs w' on the interpolated motion
     assert rms(bench.force - replay) == pytest.approx(rmse["bouc_wen_voltage"], rel=0.02)
@@ -142,7 +182,11 @@ def test_voltage_bouc_wen_spec_replays_the_reported_force_through_simulate(tmp_p
     assert np.corrcoef(replay, reported)[0, 1] > 0.9999
 
     n, dt = 600, 2e-6  # the exported C (RK4, stiff w: DT well below the record's step, as above)
-    signals = {"stroke": bench.displacement[:n], "stroke_dot": bench.velocity[:n], "voltage": bench.voltage[:n]}
+    signals = {
+        "stroke": bench.displacement[:n],
+        "stroke_dot": bench.velocity[:n],
+        "voltage": bench.voltage[:n],
+    }
     export_c(spec, "linear", tmp_path / "c")
     t_c = np.arange(n) / 3004.8
     write_inputs(tmp_path / "c" / "in.csv", t_c, signals)
@@ -155,7 +199,9 @@ def test_voltage_bouc_wen_spec_replays_the_reported_force_through_simulate(tmp_p
 
 def test_voltage_option_errors_name_the_column_and_the_data(tmp_path, capsys):
     """``--voltage`` with a column the file lacks, or on velocity/force pairs: a clear UserError."""
-    with pytest.raises(UserError, match=r"no column 'U' for the voltage; the file has \['A', 'D', 'Y'"):
+    with pytest.raises(
+        UserError, match=r"no column 'U' for the voltage; the file has \['A', 'D', 'Y'"
+    ):
         dfit.load_bench(DATA / "ranran_50_converted.csv", voltage="U")
     pairs = tmp_path / "pairs.csv"
     pairs.write_text("v,F,Y\n0.1,100,1\n0.2,210,1\n-0.1,-90,0\n", encoding="utf-8")

@@ -30,8 +30,7 @@ from halfcar_opt.errors import UserError
 SEED_A = [-3.032e4, 3.373, 3.154e4, -2.175e-11, -1.14e4, 3.685e-12, 3135, -1.039e-13]
 SEED_C = 2417.42
 
-TABLE = TableDamper((-1.0, -0.2, 0.0, 0.3, 1.2), (-900.0, -400.0, 0.0, 700.0, 1500.0),
-                    name="bench")
+TABLE = TableDamper((-1.0, -0.2, 0.0, 0.3, 1.2), (-900.0, -400.0, 0.0, 700.0, 1500.0), name="bench")
 
 
 def _with_rule(law, rule):
@@ -100,7 +99,8 @@ def test_continuity_at_range_ends(key, rule):
             assert law.slope(end + math.copysign(0.3, end)) == pytest.approx(s_end)
             # finite difference just outside the end equals the end slope
             fd = (law.force(end + math.copysign(2e-6, end)) - law.force(end)) / math.copysign(
-                2e-6, end)
+                2e-6, end
+            )
             assert fd == pytest.approx(s_end, rel=1e-5, abs=1e-3)
 
 
@@ -129,8 +129,9 @@ def test_passivity():
 
 def test_table_matches_interp_inside_and_extends_linearly():
     v = np.linspace(-1.0, 1.2, 441)
-    np.testing.assert_allclose(TABLE.force(v), np.interp(v, TABLE.velocity, TABLE.forces),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        TABLE.force(v), np.interp(v, TABLE.velocity, TABLE.forces), atol=1e-9
+    )
     s_end = (1500.0 - 700.0) / 0.9
     assert TABLE.force(2.0) == pytest.approx(1500.0 + s_end * 0.8)
     assert TABLE.slope(2.0) == pytest.approx(s_end)
@@ -149,8 +150,9 @@ def test_numpy_and_casadi_agree(key, rule, sym):
     got = np.array(fun.map(v.size)(v.reshape(1, -1))).ravel()
     np.testing.assert_allclose(got, law.force(v), rtol=1e-12, atol=1e-8)
     # AD slope agrees away from kinks / range ends
-    ends = np.array([e for e in law.velocity_range if math.isfinite(e)]
-                    + list(getattr(law, "velocity", ())))
+    ends = np.array(
+        [e for e in law.velocity_range if math.isfinite(e)] + list(getattr(law, "velocity", ()))
+    )
     smooth = v[np.all(np.abs(v[:, None] - ends[None, :]) > 1e-6, axis=1)] if ends.size else v
     dgot = np.array(dfun.map(smooth.size)(smooth.reshape(1, -1))).ravel()
     np.testing.assert_allclose(dgot, law.slope(smooth), rtol=1e-10, atol=1e-6)
@@ -162,19 +164,31 @@ def test_polynomial_force_symbolic_coefficients():
     f = polynomial_force(v, a, ca)
     grad = ca.Function("g", [a, v], [ca.jacobian(f, a)])
     np.testing.assert_allclose(np.array(grad([1, 2, 3], 0.5)).ravel(), [0.25, 0.5, 1.0])
-    np.testing.assert_allclose(polynomial_force(np.array([0.3, -2.0]), SEED_A, np),
-                               np.polyval(SEED_A, [0.3, -2.0]), rtol=1e-13)
+    np.testing.assert_allclose(
+        polynomial_force(np.array([0.3, -2.0]), SEED_A, np),
+        np.polyval(SEED_A, [0.3, -2.0]),
+        rtol=1e-13,
+    )
 
 
-@pytest.mark.parametrize("law", [
-    PRESETS["paper"],
-    PRESETS["linear"],
-    LinearDamper(1200.5, name="soft", velocity_range=(-0.5, 0.7), outside="hold"),
-    LinearDamper(800.0, velocity_range=(-math.inf, 0.9)),
-    PolynomialDamper((12.0, 1500.0, 0.0), name='fit "q"', description="line\nbreak ü",
-                     velocity_range=(-0.3, 0.4), outside="formula"),
-    TABLE,
-], ids=lambda law: law.name)
+@pytest.mark.parametrize(
+    "law",
+    [
+        PRESETS["paper"],
+        PRESETS["linear"],
+        LinearDamper(1200.5, name="soft", velocity_range=(-0.5, 0.7), outside="hold"),
+        LinearDamper(800.0, velocity_range=(-math.inf, 0.9)),
+        PolynomialDamper(
+            (12.0, 1500.0, 0.0),
+            name='fit "q"',
+            description="line\nbreak ü",
+            velocity_range=(-0.3, 0.4),
+            outside="formula",
+        ),
+        TABLE,
+    ],
+    ids=lambda law: law.name,
+)
 def test_save_load_round_trip(tmp_path, law):
     path = tmp_path / "law.toml"
     law.save(path, meta={"source": "test", "rms": 0.12})
@@ -187,8 +201,11 @@ def test_save_load_round_trip(tmp_path, law):
 
 def test_preset_files_are_the_format():
     for name in ("paper", "linear"):
-        assert read_law_file(Path(__file__).parents[1] / "halfcar_opt/presets" / f"{name}.toml") \
-            == PRESETS[name] == load_law(name)
+        assert (
+            read_law_file(Path(__file__).parents[1] / "halfcar_opt/presets" / f"{name}.toml")
+            == PRESETS[name]
+            == load_law(name)
+        )
 
 
 def test_load_law_c_override():
@@ -233,7 +250,7 @@ GOOD_POLY = 'type = "polynomial"\nvelocity_range = [-0.5, 0.5]\ncoefficients = [
 BAD_FILES = {
     "syntax": ("[damper\ntype = 1", "not valid TOML"),
     "no_table": ('type = "linear"\n', "'type'"),
-    "damper_not_table": ('damper = 3\n', "'damper'"),
+    "damper_not_table": ("damper = 3\n", "'damper'"),
     "unknown_top": ("[damper]\n" + GOOD_POLY + "[extra]\nx = 1\n", "'extra'"),
     "missing_type": ("[damper]\nc = 3.0\n", "'type'"),
     "unknown_type": ('[damper]\ntype = "spline"\n', "'type'"),
@@ -244,29 +261,47 @@ BAD_FILES = {
     "c_bool": ('[damper]\ntype = "linear"\nc = true\n', "'c'"),
     "c_inf": ('[damper]\ntype = "linear"\nc = inf\n', "'c'"),
     "missing_range": ('[damper]\ntype = "polynomial"\ncoefficients = [1.0]\n', "'velocity_range'"),
-    "range_len": ('[damper]\ntype = "polynomial"\ncoefficients = [1.0]\nvelocity_range = [0, 1, 2]\n',
-                  "'velocity_range'"),
-    "range_order": ('[damper]\ntype = "polynomial"\ncoefficients = [1.0]\n'
-                    'velocity_range = [0.5, -0.5]\n', "'velocity_range'"),
-    "range_strings": ('[damper]\ntype = "polynomial"\ncoefficients = [1.0]\n'
-                      'velocity_range = ["a", "b"]\n', "'velocity_range'"),
-    "coeff_empty": ('[damper]\ntype = "polynomial"\ncoefficients = []\n'
-                    'velocity_range = [-1, 1]\n', "'coefficients'"),
-    "coeff_string": ('[damper]\ntype = "polynomial"\ncoefficients = [1.0, "x"]\n'
-                     'velocity_range = [-1, 1]\n', "'coefficients'"),
-    "coeff_nan": ('[damper]\ntype = "polynomial"\ncoefficients = [1.0, nan]\n'
-                  'velocity_range = [-1, 1]\n', "'coefficients'"),
+    "range_len": (
+        '[damper]\ntype = "polynomial"\ncoefficients = [1.0]\nvelocity_range = [0, 1, 2]\n',
+        "'velocity_range'",
+    ),
+    "range_order": (
+        '[damper]\ntype = "polynomial"\ncoefficients = [1.0]\nvelocity_range = [0.5, -0.5]\n',
+        "'velocity_range'",
+    ),
+    "range_strings": (
+        '[damper]\ntype = "polynomial"\ncoefficients = [1.0]\nvelocity_range = ["a", "b"]\n',
+        "'velocity_range'",
+    ),
+    "coeff_empty": (
+        '[damper]\ntype = "polynomial"\ncoefficients = []\nvelocity_range = [-1, 1]\n',
+        "'coefficients'",
+    ),
+    "coeff_string": (
+        '[damper]\ntype = "polynomial"\ncoefficients = [1.0, "x"]\nvelocity_range = [-1, 1]\n',
+        "'coefficients'",
+    ),
+    "coeff_nan": (
+        '[damper]\ntype = "polynomial"\ncoefficients = [1.0, nan]\nvelocity_range = [-1, 1]\n',
+        "'coefficients'",
+    ),
     "outside_bad": ("[damper]\n" + GOOD_POLY + 'outside = "clip"\n', "'outside'"),
     "name_not_string": ("[damper]\n" + GOOD_POLY + "name = 5\n", "'name'"),
-    "table_not_increasing": ('[damper]\ntype = "table"\nvelocity = [-1, 0.5, 0.5, 1]\n'
-                             'force = [-1, 0, 1, 2]\n', "'velocity'"),
-    "table_decreasing": ('[damper]\ntype = "table"\nvelocity = [1, 0, -1]\n'
-                         'force = [1, 0, -1]\n', "'velocity'"),
+    "table_not_increasing": (
+        '[damper]\ntype = "table"\nvelocity = [-1, 0.5, 0.5, 1]\nforce = [-1, 0, 1, 2]\n',
+        "'velocity'",
+    ),
+    "table_decreasing": (
+        '[damper]\ntype = "table"\nvelocity = [1, 0, -1]\nforce = [1, 0, -1]\n',
+        "'velocity'",
+    ),
     "table_len": ('[damper]\ntype = "table"\nvelocity = [-1, 0, 1]\nforce = [1, 0]\n', "'force'"),
     "table_one_point": ('[damper]\ntype = "table"\nvelocity = [0]\nforce = [0]\n', "'velocity'"),
     "table_missing_force": ('[damper]\ntype = "table"\nvelocity = [-1, 1]\n', "'force'"),
-    "table_with_range": ('[damper]\ntype = "table"\nvelocity = [-1, 1]\nforce = [-1, 1]\n'
-                         'velocity_range = [-1, 1]\n', "'velocity_range'"),
+    "table_with_range": (
+        '[damper]\ntype = "table"\nvelocity = [-1, 1]\nforce = [-1, 1]\nvelocity_range = [-1, 1]\n',
+        "'velocity_range'",
+    ),
 }
 
 

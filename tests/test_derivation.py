@@ -42,26 +42,34 @@ def halfcar_by_hand(x, u, F, p):
     y_c, th, y_f, y_r, vy_c, vth, vy_f, vy_r = x
     w_f, w_r = u
     F_f, F_r = F
-    M, J, M_w, k, k_t, l_1, l_2, g = (p[n] for n in ("M", "I", "M_w", "k", "k_t", "l_1", "l_2", "g"))
+    M, J, M_w, k, k_t, l_1, l_2, g = (
+        p[n] for n in ("M", "I", "M_w", "k", "k_t", "l_1", "l_2", "g")
+    )
     z_f, z_r = y_c + l_1 * th, y_c - l_2 * th
     S_f = k * (y_f - z_f) + F_f  # pushes the body up and the wheel down
     S_r = k * (y_r - z_r) + F_r
     T_f, T_r = k_t * (w_f - y_f), k_t * (w_r - y_r)
-    acc = np.array([
-        (S_f + S_r - M * g) / M,
-        (l_1 * S_f - l_2 * S_r) / J,
-        (-S_f + T_f - M_w * g) / M_w,
-        (-S_r + T_r - M_w * g) / M_w,
-    ])
+    acc = np.array(
+        [
+            (S_f + S_r - M * g) / M,
+            (l_1 * S_f - l_2 * S_r) / J,
+            (-S_f + T_f - M_w * g) / M_w,
+            (-S_r + T_r - M_w * g) / M_w,
+        ]
+    )
     mag_f = k * (abs(y_f) + abs(y_c) + l_1 * abs(th)) + abs(F_f)
     mag_r = k * (abs(y_r) + abs(y_c) + l_2 * abs(th)) + abs(F_r)
-    scale = np.array([
-        (mag_f + mag_r + M * g) / M,
-        (l_1 * mag_f + l_2 * mag_r) / J,
-        (mag_f + k_t * (abs(w_f) + abs(y_f)) + M_w * g) / M_w,
-        (mag_r + k_t * (abs(w_r) + abs(y_r)) + M_w * g) / M_w,
-    ])
-    return np.concatenate([[vy_c, vth, vy_f, vy_r], acc]), np.concatenate([np.abs([vy_c, vth, vy_f, vy_r]), scale])
+    scale = np.array(
+        [
+            (mag_f + mag_r + M * g) / M,
+            (l_1 * mag_f + l_2 * mag_r) / J,
+            (mag_f + k_t * (abs(w_f) + abs(y_f)) + M_w * g) / M_w,
+            (mag_r + k_t * (abs(w_r) + abs(y_r)) + M_w * g) / M_w,
+        ]
+    )
+    return np.concatenate([[vy_c, vth, vy_f, vy_r], acc]), np.concatenate(
+        [np.abs([vy_c, vth, vy_f, vy_r]), scale]
+    )
 
 
 def quartercar_by_hand(x, u, F, p):
@@ -93,7 +101,12 @@ CORNERS = ("fl", "fr", "rl", "rr")
 def _fullcar_arms(p):
     """Per corner (longitudinal arm, lateral arm): z_corner = y_c + a theta + s phi."""
     half = p["b"] / 2
-    return {"fl": (p["l_1"], half), "fr": (p["l_1"], -half), "rl": (-p["l_2"], half), "rr": (-p["l_2"], -half)}
+    return {
+        "fl": (p["l_1"], half),
+        "fr": (p["l_1"], -half),
+        "rl": (-p["l_2"], half),
+        "rr": (-p["l_2"], -half),
+    }
 
 
 def fullcar_by_hand(x, u, F, p):
@@ -113,7 +126,11 @@ def fullcar_by_hand(x, u, F, p):
         force_body += S
         moment_pitch += a * S
         moment_roll += s * S
-        mag_body, mag_pitch, mag_roll = mag_body + mag, mag_pitch + abs(a) * mag, mag_roll + abs(s) * mag
+        mag_body, mag_pitch, mag_roll = (
+            mag_body + mag,
+            mag_pitch + abs(a) * mag,
+            mag_roll + abs(s) * mag,
+        )
         acc[3 + i] = (-S + k_t * (u[i] - y_w) - M_w * g) / M_w
         scale[3 + i] = (mag + k_t * (abs(u[i]) + abs(y_w)) + M_w * g) / M_w
     acc[:3] = [(force_body - M * g) / M, moment_pitch / I_y, moment_roll / I_x]
@@ -121,8 +138,12 @@ def fullcar_by_hand(x, u, F, p):
     return np.concatenate([qd, acc]), np.concatenate([np.abs(qd), scale])
 
 
-HAND = {"halfcar": halfcar_by_hand, "quartercar": quartercar_by_hand,
-        "oscillator": oscillator_by_hand, "fullcar": fullcar_by_hand}
+HAND = {
+    "halfcar": halfcar_by_hand,
+    "quartercar": quartercar_by_hand,
+    "oscillator": oscillator_by_hand,
+    "fullcar": fullcar_by_hand,
+}
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -147,8 +168,10 @@ def test_rhs_detects_a_wrong_moment_arm():
     u, F = np.zeros(2), np.array([100.0, -50.0])
     ref, _ = halfcar_by_hand(x, u, F, _named(model, p))
     named = _named(model, p)
-    typo = (named["l_1"] * (named["k"] * (x[2] - x[0] - named["l_1"] * x[1]) + F[0])
-            + named["l_2"] * (named["k"] * (x[3] - x[0] + named["l_2"] * x[1]) + F[1])) / named["I"]
+    typo = (
+        named["l_1"] * (named["k"] * (x[2] - x[0] - named["l_1"] * x[1]) + F[0])
+        + named["l_2"] * (named["k"] * (x[3] - x[0] + named["l_2"] * x[1]) + F[1])
+    ) / named["I"]
     got = model.rhs(x, u, F, p)
     assert got[5] == pytest.approx(ref[5], rel=1e-12)
     assert abs(got[5] - typo) > 1e-3 * abs(ref[5])
@@ -161,8 +184,16 @@ def test_undamped_unforced_halfcar_conserves_energy():
     x_eq = model.x_equilibrium(p)
     x0 = x_eq + np.array([0.02, 0.01, -0.005, 0.008, 0.0, 0.0, 0.0, 0.0])
     zu, zf = np.zeros(model.nu), np.zeros(model.nf)
-    sol = solve_ivp(lambda t, x: model.rhs(x, zu, zf, p), (0.0, 3.0), x0, method="DOP853",
-                    rtol=1e-12, atol=1e-14, dense_output=False, t_eval=np.linspace(0, 3.0, 301))
+    sol = solve_ivp(
+        lambda t, x: model.rhs(x, zu, zf, p),
+        (0.0, 3.0),
+        x0,
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-14,
+        dense_output=False,
+        t_eval=np.linspace(0, 3.0, 301),
+    )
     assert sol.success
     energy = model.energy(sol.y, np.zeros((model.nu, sol.y.shape[1])), p)
     oscillation = model.energy(x0, zu, p) - model.energy(x_eq, zu, p)
@@ -179,8 +210,13 @@ def test_energy_is_kinetic_plus_potential_by_hand():
     p = _named(model, model.param_defaults)
     x, u = np.array([0.01, -0.02, 0.3, -0.4]), np.array([0.005])
     y_b, y_w, v_b, v_w = x
-    by_hand = (0.5 * p["M"] * v_b**2 + 0.5 * p["M_w"] * v_w**2 + p["g"] * (p["M"] * y_b + p["M_w"] * y_w)
-               + 0.5 * p["k"] * (y_w - y_b) ** 2 + 0.5 * p["k_t"] * (u[0] - y_w) ** 2)
+    by_hand = (
+        0.5 * p["M"] * v_b**2
+        + 0.5 * p["M_w"] * v_w**2
+        + p["g"] * (p["M"] * y_b + p["M_w"] * y_w)
+        + 0.5 * p["k"] * (y_w - y_b) ** 2
+        + 0.5 * p["k_t"] * (u[0] - y_w) ** 2
+    )
     assert model.energy(x, u, model.param_defaults) == pytest.approx(by_hand, rel=1e-12)
 
 
@@ -188,8 +224,12 @@ def test_energy_is_kinetic_plus_potential_by_hand():
 def _stiffness_by_hand(name: str, p: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
     """(M, K) built from spring geometry: K = sum k a a^T with d = a . q for each spring/tyre."""
     if name == "halfcar":
-        springs = [(p["k"], [-1, -p["l_1"], 1, 0]), (p["k"], [-1, p["l_2"], 0, 1]),
-                   (p["k_t"], [0, 0, 1, 0]), (p["k_t"], [0, 0, 0, 1])]
+        springs = [
+            (p["k"], [-1, -p["l_1"], 1, 0]),
+            (p["k"], [-1, p["l_2"], 0, 1]),
+            (p["k_t"], [0, 0, 1, 0]),
+            (p["k_t"], [0, 0, 0, 1]),
+        ]
         mass = np.diag([p["M"], p["I"], p["M_w"], p["M_w"]])
     else:
         springs = []
@@ -234,7 +274,9 @@ def test_halfcar_static_tyre_loads_by_hand():
     front = (n["M"] * n["l_2"] / (n["l_1"] + n["l_2"]) + n["M_w"]) * n["g"]
     rear = (n["M"] * n["l_1"] / (n["l_1"] + n["l_2"]) + n["M_w"]) * n["g"]
     idx = model.outputs.index
-    np.testing.assert_allclose([y[idx("tyre_force_front")], y[idx("tyre_force_rear")]], [front, rear], rtol=1e-12)
+    np.testing.assert_allclose(
+        [y[idx("tyre_force_front")], y[idx("tyre_force_rear")]], [front, rear], rtol=1e-12
+    )
     reported = model.output_values(model.x_equilibrium(p), np.zeros(2), np.zeros(2), p)
     assert np.max(np.abs(reported)) < 1e-9  # dynamic channels are zero at rest
 
@@ -305,11 +347,18 @@ def test_nonlinear_spring_equilibrium_newton_matches_root_by_hand(tmp_path, monk
     q = model.equilibrium(p)
     named = _named(model, p)
     # the spring's compression d carries the body: k d + k3 d^3 = M g (a hardening spring)
-    d = brentq(lambda d: named["k"] * d + named["k3"] * d**3 - named["M"] * named["g"], 0.0, 1.0, xtol=1e-15)
+    d = brentq(
+        lambda d: named["k"] * d + named["k3"] * d**3 - named["M"] * named["g"],
+        0.0,
+        1.0,
+        xtol=1e-15,
+    )
     y_w = -(named["M"] + named["M_w"]) * named["g"] / named["k_t"]
     np.testing.assert_allclose(q, [y_w - d, y_w], rtol=1e-10)
     assert d < named["M"] * named["g"] / named["k"]  # hardening: less sag than the linear spring
-    np.testing.assert_allclose(model.rhs(model.x_equilibrium(p), np.zeros(1), np.zeros(1), p), 0.0, atol=1e-9)
+    np.testing.assert_allclose(
+        model.rhs(model.x_equilibrium(p), np.zeros(1), np.zeros(1), p), 0.0, atol=1e-9
+    )
 
 
 # -- CasADi against NumPy -----------------------------------------------------------------------
@@ -320,13 +369,26 @@ def test_casadi_functions_agree_with_numpy(name):
     fun = model.casadi
     for _ in range(5):
         p = _random_params(model, rng)
-        x, u, F = rng.normal(0, 0.05, model.nx), rng.normal(0, 0.05, model.nu), rng.normal(0, 500, model.nf)
-        np.testing.assert_allclose(np.array(fun["rhs"](x, u, F, p)).ravel(), model.rhs(x, u, F, p),
-                                   rtol=1e-13, atol=1e-10)
-        np.testing.assert_allclose(np.array(fun["outputs"](x, u, F, p)).ravel(),
-                                   model.outputs_absolute(x, u, F, p), rtol=1e-13, atol=1e-10)
-        np.testing.assert_allclose(np.array(fun["ports"](x, u, p)).ravel(), model.port_kinematics(x, u, p),
-                                   rtol=1e-13, atol=1e-15)
+        x, u, F = (
+            rng.normal(0, 0.05, model.nx),
+            rng.normal(0, 0.05, model.nu),
+            rng.normal(0, 500, model.nf),
+        )
+        np.testing.assert_allclose(
+            np.array(fun["rhs"](x, u, F, p)).ravel(), model.rhs(x, u, F, p), rtol=1e-13, atol=1e-10
+        )
+        np.testing.assert_allclose(
+            np.array(fun["outputs"](x, u, F, p)).ravel(),
+            model.outputs_absolute(x, u, F, p),
+            rtol=1e-13,
+            atol=1e-10,
+        )
+        np.testing.assert_allclose(
+            np.array(fun["ports"](x, u, p)).ravel(),
+            model.port_kinematics(x, u, p),
+            rtol=1e-13,
+            atol=1e-15,
+        )
         np.testing.assert_allclose(float(fun["energy"](x, u, p)), model.energy(x, u, p), rtol=1e-13)
 
 
@@ -339,5 +401,8 @@ def test_port_kinematics_follow_the_deflection_convention():
     v_f = x[6] - (x[4] + p["l_1"] * x[5])
     d_r = x[3] - (x[0] - p["l_2"] * x[1])
     v_r = x[7] - (x[4] - p["l_2"] * x[5])
-    np.testing.assert_allclose(model.port_kinematics(x, np.zeros(2), model.param_defaults),
-                               [d_f, v_f, d_r, v_r], rtol=1e-14)
+    np.testing.assert_allclose(
+        model.port_kinematics(x, np.zeros(2), model.param_defaults),
+        [d_f, v_f, d_r, v_r],
+        rtol=1e-14,
+    )

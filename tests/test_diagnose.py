@@ -37,8 +37,12 @@ def test_noise_floor_and_correlation_ratio():
 
 @pytest.mark.slow
 def test_names_friction_and_recovers_its_size():
-    d = diagnose(_record(pt.TruthCase("coulomb_friction", effect_params={"Fc": 50.0})), "halfcar",
-                 load_law("linear"), effects=EFFECTS)
+    d = diagnose(
+        _record(pt.TruthCase("coulomb_friction", effect_params={"Fc": 50.0})),
+        "halfcar",
+        load_law("linear"),
+        effects=EFFECTS,
+    )
     assert d.verdict.effect == "coulomb_friction"
     assert_trustworthy(to_json(d))
     assert d.verdict.parameters["Fc_damper_front"]["value"] == pytest.approx(50.0, rel=0.25)
@@ -80,18 +84,29 @@ def test_stlsq_recovers_a_sparse_support():
 def test_sindy_fallback_finds_quadratic_damping():
     """v|v| damping is not in the catalogue: the fallback names the term, its place and size."""
     c2 = 3000.0  # N s^2/m^2 in both dampers of the independent truth simulator
-    d = diagnose(_record(pt.TruthCase("quadratic_damping", effect_params={"c2": c2})), "halfcar",
-                 load_law("linear"), effects=EFFECTS)
+    d = diagnose(
+        _record(pt.TruthCase("quadratic_damping", effect_params={"c2": c2})),
+        "halfcar",
+        load_law("linear"),
+        effects=EFFECTS,
+    )
     fb = d.verdict.fallback
     assert fb is not None and fb["formula"], d.verdict.summary
     assert_trustworthy(to_json(d))
     terms = {(t["location"], t["term"]): t for t in fb["terms"]}
-    assert set(terms) == {("spring_front/damper_front", "v|v|"), ("spring_rear/damper_rear", "v|v|")}
+    assert set(terms) == {
+        ("spring_front/damper_front", "v|v|"),
+        ("spring_rear/damper_rear", "v|v|"),
+    }
     for t in terms.values():
         assert t["coefficient"] == pytest.approx(c2, rel=0.1)
         assert t["unit"] == "N/((m/s)^2)"
-    assert d.verdict.effect == "other"  # no named §3 effect has this form: docs/conventions.md §3 "other"
-    assert np.mean(d.verdict.after.nrmse(d.data.val)) < 0.5 * np.mean(d.verdict.before.nrmse(d.data.val))
+    assert (
+        d.verdict.effect == "other"
+    )  # no named §3 effect has this form: docs/conventions.md §3 "other"
+    assert np.mean(d.verdict.after.nrmse(d.data.val)) < 0.5 * np.mean(
+        d.verdict.before.nrmse(d.data.val)
+    )
 
 
 SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
@@ -108,8 +123,14 @@ def test_silverbox_names_the_progressive_spring():
         rec.channels[c] = rec.channels[c] - rec.channels[c].mean()
     rec = rec.window(66.6, 208.73)
     spec = Path(__file__).resolve().parents[1] / "docs" / "examples" / "oscillator_linear.toml"
-    d = diagnose(rec, spec, None, est_window=(66.6, 173.2), val_window=(173.2, 208.73),
-                 effects=["progressive_spring", "bump_stop"])
+    d = diagnose(
+        rec,
+        spec,
+        None,
+        est_window=(66.6, 173.2),
+        val_window=(173.2, 208.73),
+        effects=["progressive_spring", "bump_stop"],
+    )
     assert d.verdict.effect == "progressive_spring"
     assert_trustworthy(to_json(d))
     assert d.location.conditioning["d_spring"]["tail_power_ratio"] > 2  # large amplitudes
@@ -127,10 +148,18 @@ def test_silverbox_with_raw_means_names_both_effects(tmp_path):
     from halfcar_opt.diagnose.report import write_report
     from halfcar_opt.engine.recording import read_recording
 
-    rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"}).window(66.6, 208.73)
+    rec = read_recording(SILVERBOX, fs=10**7 / 2**14, rename={"V1": "u", "V2": "y"}).window(
+        66.6, 208.73
+    )
     spec = Path(__file__).resolve().parents[1] / "docs" / "examples" / "oscillator_linear.toml"
-    d = diagnose(rec, spec, None, est_window=(66.6, 173.2), val_window=(173.2, 208.73),
-                 effects=["sensor_offset", "progressive_spring"])
+    d = diagnose(
+        rec,
+        spec,
+        None,
+        est_window=(66.6, 173.2),
+        val_window=(173.2, 208.73),
+        effects=["sensor_offset", "progressive_spring"],
+    )
     js = to_json(d)
     assert_trustworthy(js)
     words = [e["effect"] for e in js["verdict"]["effects"]]
@@ -140,7 +169,9 @@ def test_silverbox_with_raw_means_names_both_effects(tmp_path):
     assert removed == sorted(removed, reverse=True) and min(removed) > 0.05
     spring = next(e for e in js["verdict"]["effects"] if e["effect"] == "progressive_spring")
     assert spring["parameters"]["k3_spring"]["value"] == pytest.approx(3.79, rel=0.05)
-    assert js["fit"]["after"]["val_rmse_per_channel"]["y"] < 1.2e-3  # both effects: ~1.0 mV (the linear fit ~7)
+    assert (
+        js["fit"]["after"]["val_rmse_per_channel"]["y"] < 1.2e-3
+    )  # both effects: ~1.0 mV (the linear fit ~7)
     write_report(d, tmp_path)
     text = (tmp_path / "augmented_spec.toml").read_text()
     assert "k3_spring" in text and "bias_y" in text  # the model and the sensor term, fitted
@@ -158,14 +189,18 @@ def test_silverbox_parameter_from_zero_is_named_with_its_share(monkeypatch):
         rec.channels[c] = rec.channels[c] - rec.channels[c].mean()
     rec = rec.window(66.6, 208.73)
     monkeypatch.setattr(pipeline, "FALLBACK_EXCESS", np.inf)  # the verdict of the refit alone
-    d = diagnose(rec, "oscillator", None, est_window=(66.6, 173.2), val_window=(173.2, 208.73), effects=[])
+    d = diagnose(
+        rec, "oscillator", None, est_window=(66.6, 173.2), val_window=(173.2, 208.73), effects=[]
+    )
     assert d.verdict.effect == "parameter_error"
     assert_trustworthy(to_json(d))
     k3 = to_json(d)["verdict"]["parameters"]["k3"]
     assert k3["nominal"] == 0 and k3["relative_change"] is None
     assert k3["value"] == pytest.approx(3.79, rel=0.02)  # fit model with the cubic spec: 3.7906
     assert 0 < k3["stderr"] < 0.01 * k3["value"] and k3["stderr_status"] == "ok"
-    assert 0.2 < k3["share"] < 1 and k3["val_nrmse_reset"] > 10 * np.mean(d.baseline.nrmse(d.data.val))
+    assert 0.2 < k3["share"] < 1 and k3["val_nrmse_reset"] > 10 * np.mean(
+        d.baseline.nrmse(d.data.val)
+    )
     shares = [p["share"] for p in d.verdict.parameters.values()]
     assert shares == sorted(shares, reverse=True) and sum(shares) <= 1 + 1e-9
     assert f"k3 0 -> {k3['value']:.4g} ± {k3['stderr']:.2g} V/V^3 (from zero" in d.verdict.summary
@@ -202,12 +237,19 @@ def test_quantised_encoder_channel_gets_its_rounding_floor():
 
     q, fs = 1e-6, 500.0
     t = np.arange(5000) / fs
-    x = 3e-6 * np.sin(2 * np.pi * 0.1 * t) + 0.1234567  # m, at most 2 um/s: a step every 0.5 s or more
+    x = (
+        3e-6 * np.sin(2 * np.pi * 0.1 * t) + 0.1234567
+    )  # m, at most 2 um/s: a step every 0.5 s or more
     y = np.round(x / q) * q
     assert quantisation_step(y) == pytest.approx(q, rel=1e-6)
-    assert quantisation_step(x) == 0.0 and quantisation_step(np.random.default_rng(0).normal(size=999)) == 0.0
+    assert (
+        quantisation_step(x) == 0.0
+        and quantisation_step(np.random.default_rng(0).normal(size=999)) == 0.0
+    )
     r = y - x
-    assert noise_floor(r - r.mean(), fs) < 0.2 * q / np.sqrt(12)  # the white estimate alone: scores > 25
+    assert noise_floor(r - r.mean(), fs) < 0.2 * q / np.sqrt(
+        12
+    )  # the white estimate alone: scores > 25
     mask = np.ones(t.size, bool)
     loc = locate(t, y[None], x[None], ["defl_front"], mask, {"road_front": np.sin(t)}, {})
     assert loc.noise_std["defl_front"] == pytest.approx(q / np.sqrt(12), rel=1e-9)
@@ -237,8 +279,19 @@ def test_derived_quantity_gets_a_delta_method_standard_error():
     c, tau = 2400.0, 0.016
     C = np.array([[30.0**2, 0.5 * 30 * 0.001], [0.5 * 30 * 0.001, 0.001**2]])
     free = [FreeParam("c", c, c), FreeParam("tau", tau, tau)]
-    fit = PlantFit(None, np.zeros(2), free, {"c": c, "tau": tau}, {"c": 30.0, "tau": 0.001}, None, 0.0, 1,
-                   True, {}, C)
+    fit = PlantFit(
+        None,
+        np.zeros(2),
+        free,
+        {"c": c, "tau": tau},
+        {"c": 30.0, "tau": 0.001},
+        None,
+        0.0,
+        1,
+        True,
+        {},
+        C,
+    )
     km = fit.derived_estimates(lambda v: {"km": v["c"] / v["tau"]})["km"]
     g = np.array([1 / tau, -c / tau**2])
     assert km["value"] == pytest.approx(c / tau)

@@ -19,18 +19,37 @@ def _record(case, T=6.0, fs=200.0, seed=3):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("case", "effect"), [
-    (pt.TruthCase("mount_compliance", effect_params={"k_m": 1.5e5}), "mount_compliance"),
-    (pt.TruthCase("coulomb_friction", effect_params={"Fc": 50.0}), "coulomb_friction"),
-])
+@pytest.mark.parametrize(
+    ("case", "effect"),
+    [
+        (pt.TruthCase("mount_compliance", effect_params={"k_m": 1.5e5}), "mount_compliance"),
+        (pt.TruthCase("coulomb_friction", effect_params={"Fc": 50.0}), "coulomb_friction"),
+    ],
+)
 def test_simulate_on_the_written_spec_reproduces_the_after_error(tmp_path, capsys, case, effect):
     import json
 
     rec_path, out = tmp_path / "rec.csv", tmp_path / "report"
     _record(case).save(rec_path)
-    assert main(["diagnose", str(rec_path), "--spec", "halfcar", "--damper", "linear",
-                 "--effects", f"{effect},progressive_spring", "--json", str(tmp_path / "d.json"),
-                 "--report", str(out)]) == 0
+    assert (
+        main(
+            [
+                "diagnose",
+                str(rec_path),
+                "--spec",
+                "halfcar",
+                "--damper",
+                "linear",
+                "--effects",
+                f"{effect},progressive_spring",
+                "--json",
+                str(tmp_path / "d.json"),
+                "--report",
+                str(out),
+            ]
+        )
+        == 0
+    )
     js = json.loads((tmp_path / "d.json").read_text())
     assert js["verdict"]["effect"] == effect
     spec = out / "augmented_spec.toml"
@@ -40,17 +59,36 @@ def test_simulate_on_the_written_spec_reproduces_the_after_error(tmp_path, capsy
     initial = re.findall(r"--initial (\S+)", text)
     sim = tmp_path / "sim.csv"
     capsys.readouterr()
-    assert main(["simulate", "--spec", str(spec), "--inputs", str(rec_path), "--integrator", "cvodes",
-                 "--dt", str(1 / 200.0), "--out", str(sim),
-                 *[a for i in initial for a in ("--initial", i)]]) == 0
-    rec, y = read_recording(rec_path).channels, read_recording(sim).channels  # headers may carry units
+    assert (
+        main(
+            [
+                "simulate",
+                "--spec",
+                str(spec),
+                "--inputs",
+                str(rec_path),
+                "--integrator",
+                "cvodes",
+                "--dt",
+                str(1 / 200.0),
+                "--out",
+                str(sim),
+                *[a for i in initial for a in ("--initial", i)],
+            ]
+        )
+        == 0
+    )
+    rec, y = (
+        read_recording(rec_path).channels,
+        read_recording(sim).channels,
+    )  # headers may carry units
     n = min(len(rec["road_front"]), len(y["road_front"]))
     after = js["fit"]["after"]["val_nrmse_per_channel"]
     # the validation samples: the pipeline's interleaved blocks (every third of nine)
     edges = np.linspace(0, len(rec["road_front"]), 10).astype(int)
     val = np.zeros(len(rec["road_front"]), bool)
     for b in range(2, 9, 3):
-        val[edges[b]: edges[b + 1]] = True
+        val[edges[b] : edges[b + 1]] = True
     val = val[:n]
     got = []
     for c in after:

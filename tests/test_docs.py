@@ -38,7 +38,7 @@ def test_skip_markers_give_a_reason():
         for line, code in python_blocks(page):
             for text in code.splitlines():
                 if text.strip().startswith(SKIP):
-                    reason = text.strip()[len(SKIP):].strip(" :-—")
+                    reason = text.strip()[len(SKIP) :].strip(" :-—")
                     assert len(reason) > 10, f"{page.name}:{line}: '{SKIP}' needs a reason"
 
 
@@ -54,20 +54,32 @@ def test_page_examples_run(page: Path, tmp_path: Path, monkeypatch: pytest.Monke
             try:
                 exec(compile(code, f"{page.relative_to(ROOT)}:{line}", "exec"), namespace)
             except Exception as exc:  # name the page and the block's line
-                raise AssertionError(f"{page.relative_to(ROOT)}, block at line {line}: "
-                                     f"{type(exc).__name__}: {exc}") from exc
+                raise AssertionError(
+                    f"{page.relative_to(ROOT)}, block at line {line}: {type(exc).__name__}: {exc}"
+                ) from exc
     assert os.getcwd() == str(tmp_path)
 
 
 def test_conventions_are_cited_from_the_repository():
     """The project's conventions live in docs/conventions.md; nothing cites a file outside the repo."""
     outside = "shared/" + "CONVENTIONS"  # split so this file does not match itself
-    hits = [f"{path.relative_to(ROOT)}" for top in ("halfcar_opt", "derive", "tests", "docs", "benchmarks")
-            for path in (ROOT / top).rglob("*") if path.is_file() and path.suffix in (".py", ".md", ".toml", ".in")
-            and outside in path.read_text(encoding="utf-8", errors="ignore")]
+    hits = [
+        f"{path.relative_to(ROOT)}"
+        for top in ("halfcar_opt", "derive", "tests", "docs", "benchmarks")
+        for path in (ROOT / top).rglob("*")
+        if path.is_file()
+        and path.suffix in (".py", ".md", ".toml", ".in")
+        and outside in path.read_text(encoding="utf-8", errors="ignore")
+    ]
     hits += ["README.md"] if outside in (ROOT / "README.md").read_text(encoding="utf-8") else []
     assert hits == []
     text = (ROOT / "docs" / "conventions.md").read_text(encoding="utf-8")
-    for word in ("free_play", "`other`", "verdict.effects", "compression positive", "body_acc",
-                 "median of at least five"):
+    for word in (
+        "free_play",
+        "`other`",
+        "verdict.effects",
+        "compression positive",
+        "body_acc",
+        "median of at least five",
+    ):
         assert word in text, word

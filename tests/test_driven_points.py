@@ -50,13 +50,21 @@ def test_seat_transmissibility_matches_the_analytic_one(f):
     periods = 12
     t = np.linspace(0, periods / f + 8.0, 40001)
     floor = 1e-3 * np.sin(2 * np.pi * f * t)
-    sim = Simulator(ClosedLoop(seat, None),
-                    SampledExcitation(seat, t, {"floor": floor,
-                                                "floor_dot": 2e-3 * np.pi * f * np.cos(2 * np.pi * f * t)}),
-                    t, "cvodes", rtol=1e-10, atol=1e-13)
+    sim = Simulator(
+        ClosedLoop(seat, None),
+        SampledExcitation(
+            seat, t, {"floor": floor, "floor_dot": 2e-3 * np.pi * f * np.cos(2 * np.pi * f * t)}
+        ),
+        t,
+        "cvodes",
+        rtol=1e-10,
+        atol=1e-13,
+    )
     z = sim.run(p).channel("seat_disp")
     steady = t > 8.0
-    ratio = _amplitude_phase(t[steady], z[steady], f) / _amplitude_phase(t[steady], floor[steady], f)
+    ratio = _amplitude_phase(t[steady], z[steady], f) / _amplitude_phase(
+        t[steady], floor[steady], f
+    )
     w = 2 * np.pi * f
     ref = (k + 1j * c * w) / (k - m * w**2 + 1j * c * w)
     # the floor samples are linearly interpolated: an O(h^2) error, 1.2e-5 at 8 Hz on this grid
@@ -78,7 +86,9 @@ def test_seat_matches_scipy_on_a_recorded_floor_whose_rate_is_differentiated():
         w, wd = np.interp(s, t, floor), np.interp(s, t, floor_dot)
         return [x[1], (-m * g + k * (w - x[0]) + c * (wd - x[1])) / m]
 
-    ref = solve_ivp(rhs, (0, t[-1]), [-m * g / k, 0.0], t_eval=t, rtol=1e-10, atol=1e-13, max_step=1e-3)
+    ref = solve_ivp(
+        rhs, (0, t[-1]), [-m * g / k, 0.0], t_eval=t, rtol=1e-10, atol=1e-13, max_step=1e-3
+    )
     np.testing.assert_allclose(run.channel("seat_disp"), ref.y[0] + m * g / k, atol=2e-8)
 
 
@@ -92,9 +102,13 @@ def test_damper_rig_load_cell_sees_the_rod_compliance_in_series(f):
     t = np.linspace(0, 30 / f, 30 * 200 + 1)
     stroke = 1e-3 * np.sin(w * t)
     exc = SampledExcitation(rig, t, {"stroke": stroke, "stroke_dot": 1e-3 * w * np.cos(w * t)})
-    run = Simulator(ClosedLoop(rig, LinearDamper(c)), exc, t, "cvodes", rtol=1e-10, atol=1e-14).run(p)
+    run = Simulator(ClosedLoop(rig, LinearDamper(c)), exc, t, "cvodes", rtol=1e-10, atol=1e-14).run(
+        p
+    )
     late = t > 10 / f
-    ratio = _amplitude_phase(t[late], run.channel("load_cell")[late], f) / _amplitude_phase(t[late], stroke[late], f)
+    ratio = _amplitude_phase(t[late], run.channel("load_cell")[late], f) / _amplitude_phase(
+        t[late], stroke[late], f
+    )
     ref = k_r * c * 1j * w / (k_r - m_t * w**2 + c * 1j * w)
     assert abs(ratio - ref) < 1e-4 * abs(ref)
     # a stiff rod (low f) passes the damper force through; a compliant one (high f) does not
@@ -104,7 +118,10 @@ def test_damper_rig_load_cell_sees_the_rod_compliance_in_series(f):
 
 def test_element_between_two_prescribed_ends_is_refused(tmp_path: Path):
     text = (Path(__file__).resolve().parents[1] / "derive" / "specs" / "seat.toml").read_text()
-    text = text.replace('top = "z"\nbottom = "floor"\nforce = "c*v"', 'top = "ground"\nbottom = "floor"\nforce = "c*v"')
+    text = text.replace(
+        'top = "z"\nbottom = "floor"\nforce = "c*v"',
+        'top = "ground"\nbottom = "floor"\nforce = "c*v"',
+    )
     path = tmp_path / "seat.toml"
     path.write_text(text)
     with pytest.raises(SpecError, match=r"\[elements.cushion_damper\] both ends .* are prescribed"):
@@ -122,10 +139,18 @@ def test_fit_model_recovers_the_cushion_from_seat_acceleration_on_a_recorded_flo
     rng = np.random.default_rng(3)
     floor = 0.05 * lfilter(*butter(2, 10 / 250), rng.normal(size=t.size))
     truth = {"k": 30000.0, "c": 700.0}
-    sim = Simulator(ClosedLoop(seat, None), SampledExcitation(seat, t, {"floor": floor}), t, "cvodes",
-                    rtol=1e-10, atol=1e-12)
+    sim = Simulator(
+        ClosedLoop(seat, None),
+        SampledExcitation(seat, t, {"floor": floor}),
+        t,
+        "cvodes",
+        rtol=1e-10,
+        atol=1e-12,
+    )
     acc = sim.run(seat.params(truth)).channel("seat_acc")
-    rec = Recording(t, {"floor": floor, "seat_acc": acc + 0.01 * acc.std() * rng.normal(size=t.size)})
+    rec = Recording(
+        t, {"floor": floor, "seat_acc": acc + 0.01 * acc.std() * rng.normal(size=t.size)}
+    )
     est = Estimator(ClosedLoop(seat, None), ["seat_acc"], list(truth), FitOptions(substeps=2))
     result = est.fit(rec, (0, t.size), p=seat.params(k=25000.0, c=550.0))
     z = (result.values - np.array(list(truth.values()))) / result.stderr
@@ -147,9 +172,18 @@ def test_fit_model_recovers_rod_compliance_and_top_mass_from_the_load_cell():
     law = LinearDamper(2.0e4)
     truth = {"k_r": 3.0e6, "m_t": 1.5}
     signals = {"stroke": stroke, "stroke_dot": np.gradient(stroke, t)}
-    sim = Simulator(ClosedLoop(rig, law), SampledExcitation(rig, t, signals), t, "cvodes", rtol=1e-10, atol=1e-14)
+    sim = Simulator(
+        ClosedLoop(rig, law),
+        SampledExcitation(rig, t, signals),
+        t,
+        "cvodes",
+        rtol=1e-10,
+        atol=1e-14,
+    )
     force = sim.run(rig.params(truth)).channel("load_cell")
-    rec = Recording(t, {**signals, "load_cell": force + 0.005 * force.std() * rng.normal(size=t.size)})
+    rec = Recording(
+        t, {**signals, "load_cell": force + 0.005 * force.std() * rng.normal(size=t.size)}
+    )
     est = Estimator(ClosedLoop(rig, law), ["load_cell"], list(truth), FitOptions(substeps=6))
     result = est.fit(rec, (0, t.size), p=rig.params(k_r=5.0e6, m_t=2.0))
     z = (result.values - np.array(list(truth.values()))) / result.stderr

@@ -20,8 +20,10 @@ from halfcar_opt.engine.dampers import load_law
 def _section_3_words() -> list[str]:
     """The verdict words of docs/conventions.md §3 (its table's first column): the reference the
     registry is checked against."""
-    text = (Path(__file__).resolve().parents[1] / "docs" / "conventions.md").read_text(encoding="utf-8")
-    section = text[text.index("\n## 3."):]
+    text = (Path(__file__).resolve().parents[1] / "docs" / "conventions.md").read_text(
+        encoding="utf-8"
+    )
+    section = text[text.index("\n## 3.") :]
     section = section[: section.index("\n## ", 1)]
     return re.findall(r"^\| `(\w+)` \|", section, flags=re.M)
 
@@ -38,8 +40,9 @@ def base():
 def _context(base) -> cands.Context:
     stats = {e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0) for e in base["elements"]}
     values = {n: p["value"] for n, p in base["parameters"].items()}
-    return cands.Context(values, stats, list(pt.CHANNELS), {c: 1.0 for c in pt.CHANNELS}, 10.0, 0.002,
-                         5.0, "body")
+    return cands.Context(
+        values, stats, list(pt.CHANNELS), {c: 1.0 for c in pt.CHANNELS}, 10.0, 0.002, 5.0, "body"
+    )
 
 
 def _analysis(base, hot: str) -> ResidualAnalysis:
@@ -48,15 +51,27 @@ def _analysis(base, hot: str) -> ResidualAnalysis:
     for e in base["elements"]:
         for pre in ("d_", "v_", "sign_v_", "load_"):
             k = pre + e
-            cond[k] = {"eta2": 0.6 if k == hot else 0.01, "channel": 1,
-                       "tail_power_ratio": 8.0 if k == hot else 1.1}
+            cond[k] = {
+                "eta2": 0.6 if k == hot else 0.01,
+                "channel": 1,
+                "tail_power_ratio": 8.0 if k == hot else 1.1,
+            }
     cond["time"] = {"eta2": 0.0, "channel": 0, "tail_power_ratio": 1.0}
     chans = list(pt.CHANNELS)
-    return ResidualAnalysis(analysed=chans, noise_std=dict.fromkeys(chans, 1.0), excess={}, channels=[],
-                            windows=[], window_score=(np.zeros(0), np.zeros(0)), bands=[], coherence={},
-                            peak_frequency=2.0, conditioning=cond, whiteness={},
-                            input_correlation={"road_front": {"channel": "defl_front", "max_abs_rho": 0.4,
-                                                              "lag": 3}})
+    return ResidualAnalysis(
+        analysed=chans,
+        noise_std=dict.fromkeys(chans, 1.0),
+        excess={},
+        channels=[],
+        windows=[],
+        window_score=(np.zeros(0), np.zeros(0)),
+        bands=[],
+        coherence={},
+        peak_frequency=2.0,
+        conditioning=cond,
+        whiteness={},
+        input_correlation={"road_front": {"channel": "defl_front", "max_abs_rho": 0.4, "lag": 3}},
+    )
 
 
 def test_registry_covers_the_vocabulary_and_every_entry_is_complete(base):
@@ -79,18 +94,24 @@ def test_each_entry_builds_an_augmentation_at_its_elements(base):
         assert aug.effect == name and aug.where, name
         if effect.acts_on:
             assert set(aug.where) <= set(two_point_elements(base, effect.acts_on)), name
-    spring_only = {**base, "elements": {k: v for k, v in base["elements"].items() if v["type"] == "spring"}}
+    spring_only = {
+        **base,
+        "elements": {k: v for k, v in base["elements"].items() if v["type"] == "spring"},
+    }
     assert not cands.REGISTRY["coulomb_friction"].applies(spring_only)
     assert cands.REGISTRY["progressive_spring"].applies(spring_only)
 
 
-@pytest.mark.parametrize(("effect", "hot", "words"), [
-    ("coulomb_friction", "sign_v_damper_rear", "sign of the deflection rate of damper_rear"),
-    ("asymmetric_damping", "v_damper_front", "deflection rate of damper_front"),
-    ("progressive_spring", "d_spring_rear", "largest deflections of spring_rear"),
-    ("bump_stop", "d_spring_front", "largest deflections of spring_front"),
-    ("tyre_liftoff", "load_tyre_front", "tyre loads of tyre_front"),
-])
+@pytest.mark.parametrize(
+    ("effect", "hot", "words"),
+    [
+        ("coulomb_friction", "sign_v_damper_rear", "sign of the deflection rate of damper_rear"),
+        ("asymmetric_damping", "v_damper_front", "deflection rate of damper_front"),
+        ("progressive_spring", "d_spring_rear", "largest deflections of spring_rear"),
+        ("bump_stop", "d_spring_front", "largest deflections of spring_front"),
+        ("tyre_liftoff", "load_tyre_front", "tyre loads of tyre_front"),
+    ],
+)
 def test_evidence_names_the_element_and_variable_of_the_spec(base, effect, hot, words):
     where = cands.REGISTRY[effect].build(base, _context(base)).where
     # a spring's deflection rate equals its damper's, but damper evidence names the damper only
@@ -116,8 +137,9 @@ def test_every_truth_switch_changes_the_simulated_record():
     assert set(made) == {"none", "parameter_error", *cands.EFFECTS}
     for name in cands.EFFECTS:
         case = made[name].truth
-        meas = pt.measure(pt.simulate_truth(case, t, front, rear, oversample=4), case,
-                          np.random.default_rng(0))
+        meas = pt.measure(
+            pt.simulate_truth(case, t, front, rear, oversample=4), case, np.random.default_rng(0)
+        )
         change = max(np.max(np.abs(meas[c] - base_meas[c])) / pt.NOISE[c] for c in pt.CHANNELS)
         assert change > 3, f"{name}: the truth switch changes no channel beyond 3 noise levels"
 
@@ -135,14 +157,21 @@ def test_recipe_new_diagnosis_effect(monkeypatch, base):
         data, free, where = clone(base_data), [], []
         for e in two_point_elements(base_data, "damper"):
             add_parameter(data, f"vb_{e}", 0.01, "m/s", f"dead band of {e}")
-            cands.add_parallel(data, e, f"band_{e}", f"-c_{e}*(v - max(v - vb_{e}, 0) - min(v + vb_{e}, 0))")
+            cands.add_parallel(
+                data, e, f"band_{e}", f"-c_{e}*(v - max(v - vb_{e}, 0) - min(v + vb_{e}, 0))"
+            )
             free.append(FreeParam(f"vb_{e}", 0.01, 0.01, 0.0, 1.0))
             where.append(e)
         return cands.Augmentation("free_play", data, free, where=where)
 
     # step 3 for a throwaway: an existing truth parameter stands in for hand-written physics
-    entry = cands.Effect("free_play", "damper", dead_band, cands._eta("sign_v_", "steps with"),  # steps 2, 4
-                         lambda nom, E: cands.TruthSwitch({"Fc": 20.0}, recover=("vb_damper_front", 0.0)))
+    entry = cands.Effect(
+        "free_play",
+        "damper",
+        dead_band,
+        cands._eta("sign_v_", "steps with"),  # steps 2, 4
+        lambda nom, E: cands.TruthSwitch({"Fc": 20.0}, recover=("vb_damper_front", 0.0)),
+    )
     monkeypatch.setitem(cands.REGISTRY, "free_play", entry)
     monkeypatch.setattr(cands, "EFFECTS", (*cands.EFFECTS, "free_play"))
     monkeypatch.setattr(cands, "UNBUILT_WORDS", ("other",))
@@ -156,11 +185,17 @@ def test_recipe_new_diagnosis_effect(monkeypatch, base):
     # the command line and prove read the registry
     parser = argparse.ArgumentParser()
     cmd.register(parser.add_subparsers())
-    args = parser.parse_args(["diagnose", "missing.csv", "--spec", "halfcar", "--effects", "free_play"])
-    with pytest.raises(UserError, match=r"missing\.csv"):  # past the --effects check, at reading the file
+    args = parser.parse_args(
+        ["diagnose", "missing.csv", "--spec", "halfcar", "--effects", "free_play"]
+    )
+    with pytest.raises(
+        UserError, match=r"missing\.csv"
+    ):  # past the --effects check, at reading the file
         args.func(args)
     args.effects = "free_plays"
-    with pytest.raises(UserError, match=r"--effects: unknown effect\(s\) \['free_plays'\].*free_play"):
+    with pytest.raises(
+        UserError, match=r"--effects: unknown effect\(s\) \['free_plays'\].*free_play"
+    ):
         args.func(args)
     assert "free_play" in {c.name for c in prove.cases(np.random.default_rng(0), 1.0)}
 

@@ -37,8 +37,9 @@ def _model(name: str):
         return load_model(name)
 
 
-def _oscillator_record(n: int, seed: int, sigma: float, k3: float = 2.0) -> tuple[Recording,
-                                                                                  np.ndarray]:
+def _oscillator_record(
+    n: int, seed: int, sigma: float, k3: float = 2.0
+) -> tuple[Recording, np.ndarray]:
     """Silverbox-like record: filtered-noise input, CVODES output (tight tolerances) + noise."""
     m = _model("oscillator")
     t = np.arange(n) / FS_SILVERBOX
@@ -124,11 +125,19 @@ def test_recovers_five_halfcar_parameters_within_standard_errors() -> None:
     inputs = {"road_front": road[0], "road_rear": road[1]}
     sim = Simulator(system, SampledExcitation(m, t, inputs), t, "cvodes")
     run = sim.run(p_true)
-    channels = ["body_acc", "pitch_acc", "defl_front", "defl_rear", "wheel_acc_front",
-                "wheel_acc_rear"]
+    channels = [
+        "body_acc",
+        "pitch_acc",
+        "defl_front",
+        "defl_rear",
+        "wheel_acc_front",
+        "wheel_acc_rear",
+    ]
     rng = np.random.default_rng(2)
-    data = {c: run.channel(c) + 0.02 * np.std(run.channel(c)) * rng.normal(size=t.size)
-            for c in channels}
+    data = {
+        c: run.channel(c) + 0.02 * np.std(run.channel(c)) * rng.normal(size=t.size)
+        for c in channels
+    }
     rec = Recording(t, {**inputs, **data})
     free = ["M", "I", "M_w", "k", "k_t"]
     est = Estimator(system, channels, free)
@@ -151,10 +160,33 @@ def test_cli_writes_json_parameters_and_plot(tmp_path: Path) -> None:
     path = tmp_path / "osc.csv"
     frame.to_csv(path, index=False, float_format="%.10g")
     out_json, out_toml, out_png = tmp_path / "fit.json", tmp_path / "p.toml", tmp_path / "fit.png"
-    code = _run(["fit", "model", str(path), "--spec", "oscillator", "--fs", str(FS_SILVERBOX),
-                 "--map", "V1=u,V2=y", "--free", "m,c,k,k3", "--train-samples", "0:900",
-                 "--test-samples", "900:1200", "--substeps", "4", "--json", str(out_json),
-                 "--out", str(out_toml), "--plot", str(out_png)])
+    code = _run(
+        [
+            "fit",
+            "model",
+            str(path),
+            "--spec",
+            "oscillator",
+            "--fs",
+            str(FS_SILVERBOX),
+            "--map",
+            "V1=u,V2=y",
+            "--free",
+            "m,c,k,k3",
+            "--train-samples",
+            "0:900",
+            "--test-samples",
+            "900:1200",
+            "--substeps",
+            "4",
+            "--json",
+            str(out_json),
+            "--out",
+            str(out_toml),
+            "--plot",
+            str(out_png),
+        ]
+    )
     assert code == 0
     doc = json.loads(out_json.read_text())
     assert_trustworthy(doc)
@@ -177,8 +209,14 @@ def test_window_in_seconds_selects_the_same_samples(tmp_path: Path) -> None:
     a, b = 100, 500
     args = ["fit", "model", str(path), "--spec", "oscillator", "--free", "k", "--json"]
     _run([*args, str(tmp_path / "s.json"), "--train-samples", f"{a}:{b}"])
-    _run([*args, str(tmp_path / "t.json"), "--train-window",
-          f"{a / FS_SILVERBOX!r}:{(b - 1) / FS_SILVERBOX!r}"])
+    _run(
+        [
+            *args,
+            str(tmp_path / "t.json"),
+            "--train-window",
+            f"{a / FS_SILVERBOX!r}:{(b - 1) / FS_SILVERBOX!r}",
+        ]
+    )
     s, t = (json.loads((tmp_path / f).read_text()) for f in ("s.json", "t.json"))
     assert s["train"]["samples"] == t["train"]["samples"] == [a, b]
     assert s["parameters"]["k"]["value"] == t["parameters"]["k"]["value"]
@@ -190,17 +228,20 @@ def osc_csv(tmp_path: Path) -> Path:
     return _write_csv(tmp_path / "osc.csv", rec)
 
 
-@pytest.mark.parametrize(("extra", "message"), [
-    (["--outputs", "z"], r"no output 'z'"),
-    (["--map", "y=V2"], r"no column is an output of model 'oscillator'"),
-    (["--map", "u=V1"], r"no channel 'u' .*--map OLD=NEW"),
-    (["--train-samples", "0:401"], r"outside the record"),
-    (["--test-window", "0.1:5"], r"outside the record"),
-    (["--train-samples", "0:12"], r"too short"),
-    (["--bounds", "k=2:3"], r"outside its bounds"),
-    (["--noise", "q=0.1"], r"not fitted channels"),
-    (["--start", "c=1"], r"not in --free"),
-])
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--outputs", "z"], r"no output 'z'"),
+        (["--map", "y=V2"], r"no column is an output of model 'oscillator'"),
+        (["--map", "u=V1"], r"no channel 'u' .*--map OLD=NEW"),
+        (["--train-samples", "0:401"], r"outside the record"),
+        (["--test-window", "0.1:5"], r"outside the record"),
+        (["--train-samples", "0:12"], r"too short"),
+        (["--bounds", "k=2:3"], r"outside its bounds"),
+        (["--noise", "q=0.1"], r"not fitted channels"),
+        (["--start", "c=1"], r"not in --free"),
+    ],
+)
 def test_bad_options_give_clear_errors(osc_csv: Path, extra: list[str], message: str) -> None:
     with pytest.raises(UserError, match=message):
         _run(["fit", "model", str(osc_csv), "--spec", "oscillator", "--free", "m,k", *extra])
@@ -220,17 +261,33 @@ def test_bad_records_give_clear_errors(tmp_path: Path) -> None:
     back.write_text("\n".join([*lines[:30], "0.27,0.1,0.2", *lines[31:]]) + "\n")
     with pytest.raises(UserError, match=r"does not increase"):
         _run(["fit", "model", str(back), "--spec", "oscillator", "--free", "k"])
-    nan_mem = Recording(np.arange(100) * 0.01, {"u": np.zeros(100), "y": np.r_[np.nan, np.ones(99)]})
+    nan_mem = Recording(
+        np.arange(100) * 0.01, {"u": np.zeros(100), "y": np.r_[np.nan, np.ones(99)]}
+    )
     est = Estimator(ClosedLoop(_model("oscillator"), None), ["y"], ["k"])
     with pytest.raises(UserError, match=r"'y' has 1 missing or non-finite"):
         est.fit(nan_mem, (0, 100))
 
 
-def test_non_convergence_reports_best_point_and_exit_code_2(osc_csv: Path, monkeypatch,
-                                                            capsys) -> None:
+def test_non_convergence_reports_best_point_and_exit_code_2(
+    osc_csv: Path, monkeypatch, capsys
+) -> None:
     out = osc_csv.parent / "stopped.json"
-    argv = ["fit", "model", str(osc_csv), "--spec", "oscillator", "--free", "m,c,k,k3",
-            "--start", "k=0.5,m=1e-5", "--max-iter", "2", "--json", str(out)]
+    argv = [
+        "fit",
+        "model",
+        str(osc_csv),
+        "--spec",
+        "oscillator",
+        "--free",
+        "m,c,k,k3",
+        "--start",
+        "k=0.5,m=1e-5",
+        "--max-iter",
+        "2",
+        "--json",
+        str(out),
+    ]
     with pytest.raises(FitNotConverged, match=r"Best point found \(lowest merit\): m=.*Try:"):
         _run(argv)
     # the stopped fit still reports: its best point, its scores, and that it did not converge
@@ -242,17 +299,40 @@ def test_non_convergence_reports_best_point_and_exit_code_2(osc_csv: Path, monke
     assert_trustworthy(doc)
     assert "NOT CONVERGED" in capsys.readouterr().out
     if "halfcar_opt.commands.fit" not in cli.COMMAND_MODULES:
-        monkeypatch.setattr(cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"])
+        monkeypatch.setattr(
+            cli, "COMMAND_MODULES", [*cli.COMMAND_MODULES, "halfcar_opt.commands.fit"]
+        )
     assert cli.main([*argv, "--force"]) == 2  # the JSON of the first run exists
     assert "iteration limit (2)" in capsys.readouterr().err
 
 
 def _silverbox(free: str, tmp_path: Path) -> dict:
     out = tmp_path / "sb.json"
-    code = _run(["fit", "model", str(SILVERBOX), "--spec", "oscillator", "--fs", str(FS_SILVERBOX),
-                 "--map", "V1=u,V2=y", "--remove-mean", "u,y", "--free", free,
-                 "--train-samples", "40650:105712", "--test-samples", "105712:127400",
-                 "--substeps", "2", "--json", str(out)])
+    code = _run(
+        [
+            "fit",
+            "model",
+            str(SILVERBOX),
+            "--spec",
+            "oscillator",
+            "--fs",
+            str(FS_SILVERBOX),
+            "--map",
+            "V1=u,V2=y",
+            "--remove-mean",
+            "u,y",
+            "--free",
+            free,
+            "--train-samples",
+            "40650:105712",
+            "--test-samples",
+            "105712:127400",
+            "--substeps",
+            "2",
+            "--json",
+            str(out),
+        ]
+    )
     assert code == 0
     doc = json.loads(out.read_text())
     assert_trustworthy(doc)

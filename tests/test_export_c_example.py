@@ -22,8 +22,18 @@ from halfcar_opt.cli import main
 CC = shutil.which("gcc") or shutil.which("cc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler on PATH")
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
-SANITIZE = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O1", "-g", "-fno-omit-frame-pointer",
-            "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
+SANITIZE = [
+    "-std=c99",
+    "-Wall",
+    "-Wextra",
+    "-Werror",
+    "-pedantic",
+    "-O1",
+    "-g",
+    "-fno-omit-frame-pointer",
+    "-fsanitize=address,undefined",
+    "-fno-sanitize-recover=all",
+]
 
 
 def _csv(path: Path, t: np.ndarray, front: np.ndarray, rear: np.ndarray) -> Path:
@@ -40,18 +50,24 @@ def example(tmp_path_factory):
     exes = {}
     for name, flags in (("strict", STRICT), ("asan", SANITIZE)):
         exe = folder / f"example_{name}"
-        proc = subprocess.run([CC, *flags, "-o", str(exe), "example.c", "halfcar_sim.c", "halfcar.c", "-lm"],
-                              cwd=folder / "c", capture_output=True, text=True)
+        proc = subprocess.run(
+            [CC, *flags, "-o", str(exe), "example.c", "halfcar_sim.c", "halfcar.c", "-lm"],
+            cwd=folder / "c",
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode == 0, proc.stderr
         exes[name] = exe
     t = np.round(np.arange(0.0, 20.0 + 5e-4, 1e-3), 12)
-    bump = 0.01 * np.exp(-((t - 1.0) / 0.1) ** 2)
+    bump = 0.01 * np.exp(-(((t - 1.0) / 0.1) ** 2))
     good = _csv(folder / "good.csv", t, bump, np.zeros_like(t))
     return {"dir": folder, "exe": exes, "good": good, "t": t}
 
 
 def _run(exe: Path, *args: object, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [str(exe), *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def _no_temporary_left(folder: Path) -> None:
@@ -68,7 +84,9 @@ def test_good_run_writes_out_atomically(example, tmp_path):
     _no_temporary_left(tmp_path)
     umask = os.umask(0)
     os.umask(umask)
-    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as fopen would create it, not mkstemp's 0600
+    assert (
+        out.stat().st_mode & 0o777 == 0o666 & ~umask
+    )  # as fopen would create it, not mkstemp's 0600
 
 
 def test_out_equal_to_in_is_refused_and_in_survives(example, tmp_path):
@@ -85,13 +103,16 @@ def test_out_equal_to_in_is_refused_and_in_survives(example, tmp_path):
     _no_temporary_left(tmp_path)
 
 
-@pytest.mark.parametrize(("cell", "message"), [
-    ("nan", "line 3, column 2 ('road_front'): expected a finite number, got 'nan'"),
-    ("0x10", "line 3, column 2 ('road_front'): expected a finite number, got '0x10'"),
-    ("inf", "expected a finite number, got 'inf'"),
-    ("1e999", "expected a finite number, got '1e999'"),
-    ("1,2", "line 3: 4 field(s), expected 3"),
-])
+@pytest.mark.parametrize(
+    ("cell", "message"),
+    [
+        ("nan", "line 3, column 2 ('road_front'): expected a finite number, got 'nan'"),
+        ("0x10", "line 3, column 2 ('road_front'): expected a finite number, got '0x10'"),
+        ("inf", "expected a finite number, got 'inf'"),
+        ("1e999", "expected a finite number, got '1e999'"),
+        ("1,2", "line 3: 4 field(s), expected 3"),
+    ],
+)
 def test_existing_out_survives_a_bad_in(example, tmp_path, cell, message):
     bad = tmp_path / "bad.csv"
     bad.write_text(f"t,road_front,road_rear\n0,0,0\n0.001,{cell},0\n0.002,0,0\n")
@@ -109,7 +130,9 @@ def test_non_uniform_time_is_refused_naming_the_line(example, tmp_path):
     bad.write_text("t,road_front,road_rear\n0,0,0\n0.001,0,0\n0.002,0,0\n0.0035,0,0\n0.0045,0,0\n")
     result = _run(example["exe"]["strict"], bad, tmp_path / "out.csv")
     assert result.returncode == 2
-    assert "line 5: time step 0.0015" in result.stderr and "must be uniform" in result.stderr, result.stderr
+    assert "line 5: time step 0.0015" in result.stderr and "must be uniform" in result.stderr, (
+        result.stderr
+    )
     assert not (tmp_path / "out.csv").exists()
 
 
@@ -173,7 +196,9 @@ def test_diverging_run_stops_at_the_first_non_finite_state(example, tmp_path):
     out = tmp_path / "out.csv"
     result = _run(example["exe"]["strict"], src, out)
     assert result.returncode == 1, result.stderr
-    assert "the run diverged:" in result.stderr and "is not finite at t = 0.101" in result.stderr, result.stderr
+    assert "the run diverged:" in result.stderr and "is not finite at t = 0.101" in result.stderr, (
+        result.stderr
+    )
     rows = out.read_text().splitlines()[1:]
     assert 100 <= len(rows) < len(t)
     assert all("nan" not in r and "inf" not in r for r in rows)
@@ -188,11 +213,18 @@ def test_sanitizers_clean_on_the_refusals(example, tmp_path):
     bad.write_text("t,road_front,road_rear\n0,0,0\n0.001,0x10,0\n")
     out = tmp_path / "out.csv"
     out.write_text("keep\n")
-    cases = [((src, tmp_path / "ok.csv"), 0), ((src, src), 2), ((bad, out), 2), ((src, out, "1e-300"), 2),
-             ((src, tmp_path / "ok_dt.csv", "0.004"), 0)]
+    cases = [
+        ((src, tmp_path / "ok.csv"), 0),
+        ((src, src), 2),
+        ((bad, out), 2),
+        ((src, out, "1e-300"), 2),
+        ((src, tmp_path / "ok_dt.csv", "0.004"), 0),
+    ]
     for args, code in cases:
         result = _run(exe, *args, timeout=120)
         assert result.returncode == code, (args, result.stderr)
-        assert "Sanitizer" not in result.stderr and "runtime error" not in result.stderr, result.stderr
+        assert "Sanitizer" not in result.stderr and "runtime error" not in result.stderr, (
+            result.stderr
+        )
     assert out.read_text() == "keep\n" and src.read_bytes() == example["good"].read_bytes()
     _no_temporary_left(tmp_path)

@@ -42,7 +42,7 @@ from halfcar_opt.export_c.fmu import export_fmu, fmi2_headers  # noqa: E402
 CC = shutil.which("cc") or shutil.which("gcc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler: cannot build the FMU binary")
 TOL = 1e-6  # the issue's bar: relative RMS of every channel
-DT = 1e-3   # sample interval of the recorded road [s]
+DT = 1e-3  # sample interval of the recorded road [s]
 
 
 def relative_rms(want: np.ndarray, got: np.ndarray) -> float:
@@ -50,7 +50,9 @@ def relative_rms(want: np.ndarray, got: np.ndarray) -> float:
     return float(np.sqrt(np.mean((got - want) ** 2)) / np.sqrt(np.mean(want**2)))
 
 
-def bump_recording(spec: str, duration: float, speed: float = 5.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def bump_recording(
+    spec: str, duration: float, speed: float = 5.0
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The default bump (0.03 m high, 1 m wide at 5 m) sampled at DT: the recorded road of the run."""
     model = load_model(spec)
     t = np.round(np.arange(0.0, duration + DT / 2, DT), 12)
@@ -58,15 +60,28 @@ def bump_recording(spec: str, duration: float, speed: float = 5.0) -> tuple[np.n
     return t, {n: u[i] for i, n in enumerate(model.inputs)}
 
 
-def simulate_recording(spec: str, damper: str, t: np.ndarray, signals: dict[str, np.ndarray],
-                       method: str = "cvodes", params: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+def simulate_recording(
+    spec: str,
+    damper: str,
+    t: np.ndarray,
+    signals: dict[str, np.ndarray],
+    method: str = "cvodes",
+    params: dict[str, float] | None = None,
+) -> dict[str, np.ndarray]:
     """``simulate --inputs``: the Python run driven by the recording (linear interpolation)."""
     model = load_model(spec)
     p = model.params(params)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = Simulator(ClosedLoop(model, load_law(damper)), SampledExcitation(model, t, signals), t, method,
-                        rtol=1e-11, atol=1e-13, compile_c=False)
+        sim = Simulator(
+            ClosedLoop(model, load_law(damper)),
+            SampledExcitation(model, t, signals),
+            t,
+            method,
+            rtol=1e-11,
+            atol=1e-13,
+            compile_c=False,
+        )
         frame = sim.run(p, check_range=False).frame()
     return {n: frame[n].to_numpy() for n in model.outputs}
 
@@ -78,10 +93,17 @@ class Driver:
         """Instantiate and initialise; ``params`` by FMU variable name (``p.k``, ``cs_step_max``)."""
         self.md = read_model_description(str(path))
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
-        cls, ident = ((FMU2Model, self.md.modelExchange.modelIdentifier) if kind == "ME"
-                      else (FMU2Slave, self.md.coSimulation.modelIdentifier))
-        self.fmu = cls(guid=self.md.guid, unzipDirectory=extract(str(path)), modelIdentifier=ident,
-                       instanceName=kind)
+        cls, ident = (
+            (FMU2Model, self.md.modelExchange.modelIdentifier)
+            if kind == "ME"
+            else (FMU2Slave, self.md.coSimulation.modelIdentifier)
+        )
+        self.fmu = cls(
+            guid=self.md.guid,
+            unzipDirectory=extract(str(path)),
+            modelIdentifier=ident,
+            instanceName=kind,
+        )
         self.fmu.instantiate()
         self.fmu.setupExperiment(startTime=0.0)
         self.fmu.enterInitializationMode()
@@ -97,8 +119,13 @@ class Driver:
         self.fmu.freeInstance()
 
 
-def run_me(path: Path, spec: str, t: np.ndarray, signals: dict[str, np.ndarray],
-           params: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+def run_me(
+    path: Path,
+    spec: str,
+    t: np.ndarray,
+    signals: dict[str, np.ndarray],
+    params: dict[str, float] | None = None,
+) -> dict[str, np.ndarray]:
     """Model Exchange: scipy's DOP853 on fmi2GetDerivatives, inputs interpolated at every call."""
     model = load_model(spec)
     d = Driver(path, "ME", params)
@@ -120,7 +147,9 @@ def run_me(path: Path, spec: str, t: np.ndarray, signals: dict[str, np.ndarray],
 
     x0 = (fmpy.fmi2.fmi2Real * nx)()
     fmu.getContinuousStates(x0, nx)
-    sol = solve_ivp(rhs, (t[0], t[-1]), np.array(x0), method="DOP853", t_eval=t, rtol=1e-12, atol=1e-14)
+    sol = solve_ivp(
+        rhs, (t[0], t[-1]), np.array(x0), method="DOP853", t_eval=t, rtol=1e-12, atol=1e-14
+    )
     assert sol.success, sol.message
     out = np.empty((t.size, len(yvr)))
     for k in range(t.size):
@@ -132,8 +161,13 @@ def run_me(path: Path, spec: str, t: np.ndarray, signals: dict[str, np.ndarray],
     return {n: out[:, i] for i, n in enumerate(model.outputs)}
 
 
-def run_cs(path: Path, spec: str, t: np.ndarray, signals: dict[str, np.ndarray],
-           params: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+def run_cs(
+    path: Path,
+    spec: str,
+    t: np.ndarray,
+    signals: dict[str, np.ndarray],
+    params: dict[str, float] | None = None,
+) -> dict[str, np.ndarray]:
     """Co-Simulation: one doStep per sample, inputs as value and first derivative (linear in the step)."""
     model = load_model(spec)
     d = Driver(path, "CS", params)
@@ -169,20 +203,36 @@ def test_fmu_validates_and_describes_the_spec(halfcar_fmu):
     assert md.modelExchange and md.coSimulation
     by_name = {v.name: v for v in md.modelVariables}
     model = load_model("halfcar")
-    assert [v.name for v in md.modelVariables if v.causality == "input"] == [f"u.{n}" for n in model.inputs]
-    assert [v.name for v in md.modelVariables if v.causality == "output"] == [f"y.{n}" for n in model.outputs]
+    assert [v.name for v in md.modelVariables if v.causality == "input"] == [
+        f"u.{n}" for n in model.inputs
+    ]
+    assert [v.name for v in md.modelVariables if v.causality == "output"] == [
+        f"y.{n}" for n in model.outputs
+    ]
     assert by_name["y.body_acc"].unit == "m/s^2" and by_name["u.road_front"].unit == "m"
     assert by_name["y.damper_force_front"].description == "front damper force"
     k = by_name["p.k"]
-    assert (k.causality, k.variability, float(k.start), k.unit) == ("parameter", "tunable", 52250.0, "N/m")
+    assert (k.causality, k.variability, float(k.start), k.unit) == (
+        "parameter",
+        "tunable",
+        52250.0,
+        "N/m",
+    )
     assert by_name["der(x.y_c)"].derivative is by_name["x.y_c"]
     with zipfile.ZipFile(halfcar_fmu) as z:
         names = set(z.namelist())
         binary = z.extract("binaries/linux64/halfcar.so", halfcar_fmu.parent / "unzipped")
-    assert {"binaries/linux64/halfcar.so", "sources/halfcar_fmi2.c", "sources/halfcar_sim.c"} <= names
-    if shutil.which("nm"):  # the binary exports the FMI functions and nothing else (no clashes in a master)
-        symbols = subprocess.run(["nm", "-D", "--defined-only", binary], capture_output=True, text=True,
-                                 check=True).stdout.split()
+    assert {
+        "binaries/linux64/halfcar.so",
+        "sources/halfcar_fmi2.c",
+        "sources/halfcar_sim.c",
+    } <= names
+    if shutil.which(
+        "nm"
+    ):  # the binary exports the FMI functions and nothing else (no clashes in a master)
+        symbols = subprocess.run(
+            ["nm", "-D", "--defined-only", binary], capture_output=True, text=True, check=True
+        ).stdout.split()
         exported = {s for s in symbols if s.startswith("fmi2") or s.startswith("halfcar")}
         assert exported and all(s.startswith("fmi2") for s in exported), exported
 
@@ -194,7 +244,9 @@ def bump_run() -> dict:
 
 
 def test_model_exchange_matches_simulate(halfcar_fmu, bump_run):
-    err, name = worst(bump_run["ref"], run_me(halfcar_fmu, "halfcar", bump_run["t"], bump_run["signals"]))
+    err, name = worst(
+        bump_run["ref"], run_me(halfcar_fmu, "halfcar", bump_run["t"], bump_run["signals"])
+    )
     assert err < TOL, (err, name)
 
 
@@ -213,7 +265,9 @@ def test_parameters_are_tunable(halfcar_fmu):
     t, signals = bump_recording("halfcar", 1.5)
     params = {"k": 60000.0, "M": 900.0}
     ref = simulate_recording("halfcar", "paper", t, signals, params=params)
-    err, name = worst(ref, run_cs(halfcar_fmu, "halfcar", t, signals, {f"p.{k}": v for k, v in params.items()}))
+    err, name = worst(
+        ref, run_cs(halfcar_fmu, "halfcar", t, signals, {f"p.{k}": v for k, v in params.items()})
+    )
     assert err < TOL, (err, name)
     default = simulate_recording("halfcar", "paper", t, signals)
     assert relative_rms(default["body_acc"], ref["body_acc"]) > 1e-2  # the change is visible
@@ -221,8 +275,10 @@ def test_parameters_are_tunable(halfcar_fmu):
 
 def test_quartercar_table_damper_and_simulate_fmu_smoke(tmp_path):
     law = tmp_path / "table.toml"
-    law.write_text('[damper]\ntype = "table"\nname = "t"\noutside = "linear"\n'
-                   "velocity = [-1.0, -0.3, 0.0, 0.2, 1.0]\nforce = [-1500.0, -700.0, 0.0, 900.0, 1800.0]\n")
+    law.write_text(
+        '[damper]\ntype = "table"\nname = "t"\noutside = "linear"\n'
+        "velocity = [-1.0, -0.3, 0.0, 0.2, 1.0]\nforce = [-1500.0, -700.0, 0.0, 900.0, 1800.0]\n"
+    )
     path = export_fmu("quartercar", str(law), tmp_path / "q.fmu").path
     assert validate_fmu(str(path)) == []
     t, signals = bump_recording("quartercar", 2.0)
@@ -233,10 +289,18 @@ def test_quartercar_table_damper_and_simulate_fmu_smoke(tmp_path):
     err, name = worst(ref, run_cs(path, "quartercar", t, signals, {"cs_step_max": 2.5e-4}))
     assert err < TOL, ("CS", err, name)
     # fmpy's own loop runs the FMU (inputs held between output points: O(dt) agreement only)
-    inp = np.array(list(zip(t, signals["road"], strict=True)), dtype=[("time", float), ("u.road", float)])
+    inp = np.array(
+        list(zip(t, signals["road"], strict=True)), dtype=[("time", float), ("u.road", float)]
+    )
     for kind in ("ModelExchange", "CoSimulation"):
-        res = fmpy.simulate_fmu(str(path), fmi_type=kind, stop_time=2.0, output_interval=DT, input=inp,
-                                output=["y.body_disp"])
+        res = fmpy.simulate_fmu(
+            str(path),
+            fmi_type=kind,
+            stop_time=2.0,
+            output_interval=DT,
+            input=inp,
+            output=["y.body_disp"],
+        )
         assert relative_rms(ref["body_disp"], res["y.body_disp"]) < 2e-2, kind
 
 
@@ -322,14 +386,37 @@ def test_sanitizers_clean(tmp_path):
         (tmp_path / name).write_text(text)
     md_vars = export_fmu("halfcar", "paper", tmp_path / "h.fmu").path
     vr = {v.name: v.valueReference for v in read_model_description(str(md_vars)).modelVariables}
-    (tmp_path / "driver.c").write_text(DRIVER % {"VR_U": vr["u.road_front"], "VR_Y": vr["y.body_acc"],
-                                                 "VR_K": vr["p.k"], "NX": 8})
+    (tmp_path / "driver.c").write_text(
+        DRIVER % {"VR_U": vr["u.road_front"], "VR_Y": vr["y.body_acc"], "VR_K": vr["p.k"], "NX": 8}
+    )
     exe = tmp_path / "driver"
-    flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O1", "-g", "-fno-omit-frame-pointer",
-             "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
+    flags = [
+        "-std=c99",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-O1",
+        "-g",
+        "-fno-omit-frame-pointer",
+        "-fsanitize=address,undefined",
+        "-fno-sanitize-recover=all",
+    ]
     c_files = [str(tmp_path / n) for n in sources if n.endswith(".c")]
-    built = subprocess.run([CC, *flags, f"-I{fmi2_headers()}", f"-I{tmp_path}", "-o", str(exe),
-                            str(tmp_path / "driver.c"), *c_files, "-lm"], capture_output=True, text=True)
+    built = subprocess.run(
+        [
+            CC,
+            *flags,
+            f"-I{fmi2_headers()}",
+            f"-I{tmp_path}",
+            "-o",
+            str(exe),
+            str(tmp_path / "driver.c"),
+            *c_files,
+            "-lm",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert built.returncode == 0, built.stderr
     result = subprocess.run([str(exe), guid], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -337,8 +424,10 @@ def test_sanitizers_clean(tmp_path):
     assert np.isfinite(float(result.stdout))
     assert "GUID mismatch" in result.stderr
     # leaving the damper law's range is logged, once when it happens and with counts at fmi2Terminate
-    assert "damper law \"paper\" left its valid range" not in result.stderr  # the name is a C string
-    assert "damper law paper left its valid range; it continues by its rule 'linear'" in result.stderr
+    assert 'damper law "paper" left its valid range' not in result.stderr  # the name is a C string
+    assert (
+        "damper law paper left its valid range; it continues by its rule 'linear'" in result.stderr
+    )
     assert "was evaluated outside its valid range [-0.68, 0.68] m/s at" in result.stderr
 
 
@@ -350,11 +439,17 @@ def _cli(argv: list[str]) -> argparse.Namespace:
 
 def test_command_and_bad_input(tmp_path, capsys):
     out = tmp_path / "q.fmu"
-    assert export_command.run(_cli(["--spec", "quartercar", "--damper", "linear", "--out", str(out)])) == 0
+    assert (
+        export_command.run(_cli(["--spec", "quartercar", "--damper", "linear", "--out", str(out)]))
+        == 0
+    )
     text = capsys.readouterr().out
     assert str(out) in text and "linux64" in text and "u.road" in text
-    for argv, message in ((["--damper", "magic"], "magic"), (["--spec", "nosuchcar"], "nosuchcar"),
-                          (["--out", str(tmp_path / "x.zip")], "must name a .fmu file")):
+    for argv, message in (
+        (["--damper", "magic"], "magic"),
+        (["--spec", "nosuchcar"], "nosuchcar"),
+        (["--out", str(tmp_path / "x.zip")], "must name a .fmu file"),
+    ):
         args = _cli(["--spec", "quartercar", "--out", str(tmp_path / "x.fmu"), *argv])
         with pytest.raises(UserError, match=message):
             export_command.run(args)
@@ -373,7 +468,7 @@ def test_spec_text_cannot_break_the_model_description(tmp_path):
     path = export_fmu(spec, "linear", tmp_path / "h.fmu").path
     assert validate_fmu(str(path)) == []
     md = read_model_description(str(path), validate=True)
-    assert "<b> & \"c\"" in md.description
+    assert '<b> & "c"' in md.description
     assert {v.name: v for v in md.modelVariables}["p.M_w"].description.startswith("a <b> &")
 
 
@@ -385,9 +480,17 @@ def test_stateful_bouc_wen_quarter_car(tmp_path):
     assert validate_fmu(str(path)) == []
     md = read_model_description(str(path))
     names = [v.name for v in md.modelVariables]
-    assert md.numberOfContinuousStates == 6 and {"x.mr_z", "der(x.mr_z)", "x.mount_F", "u.u_V"} <= set(names)
+    assert md.numberOfContinuousStates == 6 and {
+        "x.mr_z",
+        "der(x.mr_z)",
+        "x.mount_F",
+        "u.u_V",
+    } <= set(names)
     t = np.round(np.arange(0.0, 2.0 + DT / 2, DT), 12)
-    signals = {"road": 0.03 * np.exp(-(((t - 0.6) / 0.08) ** 2)), "u_V": 0.5 + 0.5 * np.sin(2 * np.pi * t)}
+    signals = {
+        "road": 0.03 * np.exp(-(((t - 0.6) / 0.08) ** 2)),
+        "u_V": 0.5 + 0.5 * np.sin(2 * np.pi * t),
+    }
     ref = simulate_recording(spec, "linear", t, signals)
     err, name = worst(ref, run_me(path, spec, t, signals))
     assert err < TOL, ("ME", err, name)

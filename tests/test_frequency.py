@@ -47,9 +47,27 @@ def test_transmissibility_is_the_simulated_steady_state(f):
 
 
 def test_cli_frequency(tmp_path, capsys):
-    assert _cli(["study", "frequency", "--spec", "fullcar", "--input", "road_fl",
-                 "--outputs", "body_acc,roll_acc", "--freqs", "0.5:20:50",
-                 "--out", str(tmp_path / "f.csv"), "--plot", str(tmp_path / "f.png")]) == 0
+    assert (
+        _cli(
+            [
+                "study",
+                "frequency",
+                "--spec",
+                "fullcar",
+                "--input",
+                "road_fl",
+                "--outputs",
+                "body_acc,roll_acc",
+                "--freqs",
+                "0.5:20:50",
+                "--out",
+                str(tmp_path / "f.csv"),
+                "--plot",
+                str(tmp_path / "f.png"),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "f.png").exists()
     assert _cli(["study", "frequency", "--spec", "quartercar", "--input", "floor"]) == 2
     assert _cli(["study", "frequency", "--spec", "quartercar", "--freqs", "0:10:5"]) == 2

@@ -81,9 +81,23 @@ def test_generation_is_byte_identical_across_hash_seeds(tmp_path):
     procs = []
     for seed in ("0", "4242"):
         env = {**os.environ, "PYTHONHASHSEED": seed}
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "halfcar_opt", "derive", *names, "--out", str(tmp_path / seed)],
-            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "halfcar_opt",
+                    "derive",
+                    *names,
+                    "--out",
+                    str(tmp_path / seed),
+                ],
+                cwd=ROOT,
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+            )
+        )
     for proc in procs:
         _, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, err
@@ -118,16 +132,42 @@ needs_gcc = pytest.mark.skipif(GCC is None, reason="no C compiler (gcc) on PATH"
 @needs_gcc
 @pytest.mark.parametrize("name", SHIPPED)
 def test_c_compiles_without_warnings(tmp_path, name):
-    proc = subprocess.run([GCC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-c",
-                           str(GENERATED_DIR / name / f"{name}.c"), "-o", str(tmp_path / f"{name}.o")],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            GCC,
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-c",
+            str(GENERATED_DIR / name / f"{name}.c"),
+            "-o",
+            str(tmp_path / f"{name}.o"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
 
 
 def _c_library(tmp_path: Path, name: str) -> ctypes.CDLL:
     lib = tmp_path / f"lib{name}.so"
-    subprocess.run([GCC, "-std=c99", "-O2", "-shared", "-fPIC", str(GENERATED_DIR / name / f"{name}.c"),
-                    "-o", str(lib), "-lm"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            GCC,
+            "-std=c99",
+            "-O2",
+            "-shared",
+            "-fPIC",
+            str(GENERATED_DIR / name / f"{name}.c"),
+            "-o",
+            str(lib),
+            "-lm",
+        ],
+        check=True,
+        capture_output=True,
+    )
     return ctypes.CDLL(str(lib))
 
 
@@ -149,7 +189,7 @@ def test_c_agrees_with_python(tmp_path, name):
         p = model.param_defaults * rng.uniform(0.5, 2.0, model.np) + (model.param_defaults == 0)
         x = rng.normal(0, 0.05, model.nx)
         u, F = rng.normal(0, 0.05, max(model.nu, 1)), rng.normal(0, 1000, max(model.nf, 1))
-        u, F = u[:model.nu], F[:model.nf]
+        u, F = u[: model.nu], F[: model.nf]
         for fun, n, args, ref in [
             ("rhs", model.nx, (x, u, F, p), model.rhs(x, u, F, p)),
             ("outputs", model.ny, (x, u, F, p), model.outputs_absolute(x, u, F, p)),
@@ -157,9 +197,15 @@ def test_c_agrees_with_python(tmp_path, name):
             ("energy", 1, (x, u, p), [model.energy(x, u, p)]),
         ]:
             got = _call(getattr(lib, f"{name}_{fun}"), n, *args)
-            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * (1 + np.max(np.abs(ref), initial=0)),
-                                       err_msg=f"{name}_{fun}")
+            np.testing.assert_allclose(
+                got,
+                ref,
+                rtol=1e-12,
+                atol=1e-12 * (1 + np.max(np.abs(ref), initial=0)),
+                err_msg=f"{name}_{fun}",
+            )
     if model.module.EQUILIBRIUM_CLOSED_FORM:
         p = model.param_defaults
-        np.testing.assert_allclose(_call(lib[f"{name}_equilibrium"], model.nq, p), model.equilibrium(p),
-                                   rtol=1e-12)
+        np.testing.assert_allclose(
+            _call(lib[f"{name}_equilibrium"], model.nq, p), model.equilibrium(p), rtol=1e-12
+        )

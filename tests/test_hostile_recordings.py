@@ -24,7 +24,10 @@ def _rig(path: Path, scale: float = 1.0) -> Path:
     t = np.arange(N) / FS
     road = 0.01 * np.sin(2 * np.pi * 1.3 * t) * scale
     rows = ["t,road_front,road_rear,body_acc,pitch_acc"]
-    rows += [f"{a:.6g},{b:.6g},{b:.6g},{0.1 * b:.6g},{0.05 * b:.6g}" for a, b in zip(t, road, strict=True)]
+    rows += [
+        f"{a:.6g},{b:.6g},{b:.6g},{0.1 * b:.6g},{0.05 * b:.6g}"
+        for a, b in zip(t, road, strict=True)
+    ]
     path.write_text("\n".join(rows) + "\n")
     return path
 
@@ -43,10 +46,12 @@ def _road(path: Path) -> Path:
 
 def _commands(path: Path) -> dict[str, list[str]]:
     """The command line reading ``path`` for each reader."""
-    return {"road": ["simulate", "--road", str(path), "--duration", "0.5"],
-            "fit_model": ["fit", "model", str(path), "--spec", "halfcar", "--free", "k"],
-            "diagnose": ["diagnose", str(path), "--spec", "halfcar"],
-            "fit_damper": ["fit", "damper", str(path)]}
+    return {
+        "road": ["simulate", "--road", str(path), "--duration", "0.5"],
+        "fit_model": ["fit", "model", str(path), "--spec", "halfcar", "--free", "k"],
+        "diagnose": ["diagnose", str(path), "--spec", "halfcar"],
+        "fit_damper": ["fit", "damper", str(path)],
+    }
 
 
 MAKERS = {"road": _road, "fit_model": _rig, "diagnose": _rig, "fit_damper": _bench}
@@ -126,8 +131,21 @@ def test_fit_damper_non_finite_fit_is_not_written(tmp_path, capsys, monkeypatch)
 
     monkeypatch.setattr(damper_fit, "fit_polynomial", broken)
     law = tmp_path / "law.toml"
-    err = _error(["fit", "damper", str(_bench(tmp_path / "b.csv")), "--order", "3",
-                  "--constraint", "none", "--no-dynamic", "--out-law", str(law)], capsys)
+    err = _error(
+        [
+            "fit",
+            "damper",
+            str(_bench(tmp_path / "b.csv")),
+            "--order",
+            "3",
+            "--constraint",
+            "none",
+            "--no-dynamic",
+            "--out-law",
+            str(law),
+        ],
+        capsys,
+    )
     assert "not finite" in err and "nothing written" in err
     assert not law.exists()
 
@@ -151,8 +169,12 @@ def test_too_large_file_is_refused_up_front(reader, tmp_path):
         fh.write(b"t,v,F,x,w,road_front\n")
         fh.truncate(200 * 1024**2)
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "halfcar_opt", *_commands(path)[reader]],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "halfcar_opt", *_commands(path)[reader]],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2, proc.stderr
     assert "200 MiB" in proc.stderr and f"{MAX_RECORDING_BYTES // 1024**2} MiB" in proc.stderr
     assert proc.stderr.count("\n") == 1

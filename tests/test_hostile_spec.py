@@ -44,16 +44,24 @@ needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler on PATH")
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
+
 def _with_text(payload: str) -> str:
     """The base spec with ``payload`` in every free-text field."""
     s = toml_string(payload)
-    text = BASE.replace('description = "Base of the hostile corpus: a 1-DOF mass on a spring, a damper port and '
-                        'a force input."', f"description = {s}\nnotes = {s}")
-    text = text.replace('m = { value = 2.0, unit = "kg" }', f"m = {{ value = 2.0, unit = {s}, description = {s} }}")
+    text = BASE.replace(
+        'description = "Base of the hostile corpus: a 1-DOF mass on a spring, a damper port and '
+        'a force input."',
+        f"description = {s}\nnotes = {s}",
+    )
+    text = text.replace(
+        'm = { value = 2.0, unit = "kg" }', f"m = {{ value = 2.0, unit = {s}, description = {s} }}"
+    )
     text = text.replace('y = { unit = "m" }\n', f"y = {{ unit = {s}, description = {s} }}\n", 1)
     text = text.replace('u = { unit = "N" }', f"u = {{ unit = {s}, description = {s} }}")
     text = text.replace('force = "k*d"', f'force = "k*d"\ndescription = {s}')
-    text = text.replace('y = { expr = "y", unit = "m" }', f'y = {{ expr = "y", unit = {s}, description = {s} }}')
+    text = text.replace(
+        'y = { expr = "y", unit = "m" }', f'y = {{ expr = "y", unit = {s}, description = {s} }}'
+    )
     assert text.count(s) >= 10, "every free-text field carries the payload"
     return text
 
@@ -84,16 +92,19 @@ def _derive(path: Path, out: Path) -> dict[str, str]:
 
 def _import_and_call(model_py: Path, cwd: Path) -> str:
     """Import a generated model.py in a fresh interpreter (cwd = ``cwd``), evaluate rhs; its DESCRIPTION."""
-    code = ("import importlib.util, sys, numpy\n"
-            f"s = importlib.util.spec_from_file_location('m', {str(model_py)!r})\n"
-            "m = importlib.util.module_from_spec(s); s.loader.exec_module(m)\n"
-            "x = [0.01] * len(m.STATES); u = [0.1] * len(m.INPUTS); F = [1.0] * len(m.PORTS)\n"
-            "p = [q[1] for q in m.PARAMETERS]\n"
-            "r = m.rhs(x, u, F, p, numpy); y = m.outputs(x, u, F, p, numpy); m.jacobians(x, u, F, p, numpy)\n"
-            "assert all(numpy.isfinite(float(v)) for v in [*r, *y]), (r, y)\n"
-            "sys.stdout.write(repr(m.DESCRIPTION))\n")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=ENV, capture_output=True, text=True,
-                          timeout=120)
+    code = (
+        "import importlib.util, sys, numpy\n"
+        f"s = importlib.util.spec_from_file_location('m', {str(model_py)!r})\n"
+        "m = importlib.util.module_from_spec(s); s.loader.exec_module(m)\n"
+        "x = [0.01] * len(m.STATES); u = [0.1] * len(m.INPUTS); F = [1.0] * len(m.PORTS)\n"
+        "p = [q[1] for q in m.PARAMETERS]\n"
+        "r = m.rhs(x, u, F, p, numpy); y = m.outputs(x, u, F, p, numpy); m.jacobians(x, u, F, p, numpy)\n"
+        "assert all(numpy.isfinite(float(v)) for v in [*r, *y]), (r, y)\n"
+        "sys.stdout.write(repr(m.DESCRIPTION))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     return ast.literal_eval(proc.stdout)
 
@@ -103,9 +114,13 @@ def _compile(folder: Path, sources: list[str], out: Path) -> str:
     symbols = []
     for src in sources:
         obj = out / (Path(src).stem + ".o")
-        proc = subprocess.run([CC, *STRICT, "-c", "-o", str(obj), src], cwd=folder, capture_output=True, text=True)
+        proc = subprocess.run(
+            [CC, *STRICT, "-c", "-o", str(obj), src], cwd=folder, capture_output=True, text=True
+        )
         assert proc.returncode == 0, proc.stderr
-        nm = subprocess.run(["nm", "--defined-only", str(obj)], capture_output=True, text=True, check=True)
+        nm = subprocess.run(
+            ["nm", "--defined-only", str(obj)], capture_output=True, text=True, check=True
+        )
         symbols += sorted(line.split()[-1] for line in nm.stdout.splitlines())
     return "\n".join(symbols)
 
@@ -134,7 +149,11 @@ def test_text_does_not_change_generated_code(tmp_path, payload):
     assert syms[0] == syms[1] and "injected" not in syms[1]
     md = files_hostile["equations.md"]
     assert "<script>" not in md and "\n#define" not in md and "\n# ruff" not in md
-    assert not list(tmp_path.rglob("CANARY")) and not (ROOT / "CANARY").exists() and not Path("CANARY").exists()
+    assert (
+        not list(tmp_path.rglob("CANARY"))
+        and not (ROOT / "CANARY").exists()
+        and not Path("CANARY").exists()
+    )
 
 
 @needs_cc
@@ -144,27 +163,55 @@ def test_file_name_cannot_inject_code(tmp_path):
     spec.write_text(BASE, encoding="utf-8")
     files = _derive(spec, tmp_path / "out")
     _import_and_call(tmp_path / "out" / "fuzzbase" / "model.py", tmp_path)
-    init = subprocess.run([sys.executable, "-c", "import fuzzbase"], cwd=tmp_path / "out",
-                          env={**ENV, "PYTHONPATH": str(tmp_path / "out")}, capture_output=True, text=True, timeout=60)
+    init = subprocess.run(
+        [sys.executable, "-c", "import fuzzbase"],
+        cwd=tmp_path / "out",
+        env={**ENV, "PYTHONPATH": str(tmp_path / "out")},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert init.returncode == 0, init.stderr
     syms = _compile(tmp_path / "out" / "fuzzbase", ["fuzzbase.c"], tmp_path)
     assert "injected" not in syms
     assert "SPEC_FILE = " + repr(name) in files["model.py"]
-    assert not list(tmp_path.rglob("CANARY")) and not (ROOT / "CANARY").exists() and not Path("CANARY").exists()
+    assert (
+        not list(tmp_path.rglob("CANARY"))
+        and not (ROOT / "CANARY").exists()
+        and not Path("CANARY").exists()
+    )
 
 
 @needs_cc
 def test_exported_c_is_not_steered_by_spec_text_or_damper_law_name(tmp_path):
     """export-c with a hostile spec and a damper law whose name carries C: same code, no symbol."""
     exported = {}
-    for kind, payload in (("plain", "plain"), ("hostile", '*/ int injected_law = 1; /*\n#define x 0 ??/ "\\')):
+    for kind, payload in (
+        ("plain", "plain"),
+        ("hostile", '*/ int injected_law = 1; /*\n#define x 0 ??/ "\\'),
+    ):
         folder = tmp_path / kind
         folder.mkdir()
         (folder / "spec.toml").write_text(_with_text(payload), encoding="utf-8")
         law = folder / "law.toml"
-        law.write_text(f'[damper]\ntype = "linear"\nc = 1500.0\nname = {toml_string(payload)}\n', encoding="utf-8")
-        assert main(["export-c", "--spec", str(folder / "spec.toml"), "--damper", str(law),
-                     "--out", str(folder / "c")]) == 0
+        law.write_text(
+            f'[damper]\ntype = "linear"\nc = 1500.0\nname = {toml_string(payload)}\n',
+            encoding="utf-8",
+        )
+        assert (
+            main(
+                [
+                    "export-c",
+                    "--spec",
+                    str(folder / "spec.toml"),
+                    "--damper",
+                    str(law),
+                    "--out",
+                    str(folder / "c"),
+                ]
+            )
+            == 0
+        )
         exported[kind] = {p.name: _strip_c(p.read_text()) for p in (folder / "c").glob("*.[ch]")}
         syms = _compile(folder / "c", ["fuzzbase.c", "fuzzbase_sim.c", "example.c"], folder)
         assert "injected" not in syms
@@ -189,18 +236,35 @@ def test_escapers_neutralise_every_terminator():
 
 
 BAD_NAMES = {
-    "entry": "C keyword", "int": "C keyword", "default": "C keyword", "lambda": "Python keyword",
-    "None": "Python keyword", "fn": "generated Python uses", "exp": "C keyword or a name the generated C",
-    "M_PI": "generated C uses", "NAMES": "reserved", "Default": "reserved", "a__b": "double underscores",
-    "_x": "ASCII letters", "_c0": "ASCII letters", "x" * 25: "at most 24", "\u00e9t\u00e9": "ASCII letters",
-    "a-b": "ASCII letters", "a\nb": "ASCII letters", "1a": "ASCII letters",
+    "entry": "C keyword",
+    "int": "C keyword",
+    "default": "C keyword",
+    "lambda": "Python keyword",
+    "None": "Python keyword",
+    "fn": "generated Python uses",
+    "exp": "C keyword or a name the generated C",
+    "M_PI": "generated C uses",
+    "NAMES": "reserved",
+    "Default": "reserved",
+    "a__b": "double underscores",
+    "_x": "ASCII letters",
+    "_c0": "ASCII letters",
+    "x" * 25: "at most 24",
+    "\u00e9t\u00e9": "ASCII letters",
+    "a-b": "ASCII letters",
+    "a\nb": "ASCII letters",
+    "1a": "ASCII letters",
 }
 
 
-@pytest.mark.parametrize(("name", "reason"), BAD_NAMES.items(), ids=[repr(n)[:20] for n in BAD_NAMES])
+@pytest.mark.parametrize(
+    ("name", "reason"), BAD_NAMES.items(), ids=[repr(n)[:20] for n in BAD_NAMES]
+)
 def test_bad_parameter_name_is_refused_with_key_line_and_reason(tmp_path, name, reason):
     key = toml_string(name)
-    text = BASE.replace('k = { value = 100.0, unit = "N/m" }', f'{key} = {{ value = 100.0, unit = "N/m" }}')
+    text = BASE.replace(
+        'k = { value = 100.0, unit = "N/m" }', f'{key} = {{ value = 100.0, unit = "N/m" }}'
+    )
     text = text.replace('force = "k*d"', 'force = "100*d"')
     path = tmp_path / "bad.toml"
     path.write_text(text, encoding="utf-8")
@@ -222,14 +286,20 @@ def test_one_rule_accepts_every_shipped_name():
 
 
 def test_port_force_name_clash_is_refused(tmp_path):
-    text = BASE.replace('c = { value = 3.0, unit = "N s/m" }', 'F_damper = { value = 3.0, unit = "N s/m" }')
+    text = BASE.replace(
+        'c = { value = 3.0, unit = "N s/m" }', 'F_damper = { value = 3.0, unit = "N s/m" }'
+    )
     (tmp_path / "clash.toml").write_text(text)
-    with pytest.raises(SpecError, match=r"\[elements.damper\].*'F_damper', which is already a parameter"):
+    with pytest.raises(
+        SpecError, match=r"\[elements.damper\].*'F_damper', which is already a parameter"
+    ):
         load_spec(tmp_path / "clash.toml")
 
 
 def test_output_names_differing_in_case_are_refused(tmp_path):
-    text = BASE.replace('y = { expr = "y", unit = "m" }', 'y = { expr = "y", unit = "m" }\nY = "y_dot"')
+    text = BASE.replace(
+        'y = { expr = "y", unit = "m" }', 'y = { expr = "y", unit = "m" }\nY = "y_dot"'
+    )
     (tmp_path / "case.toml").write_text(text)
     with pytest.raises(SpecError, match=r"\[outputs.Y\].*only in case"):
         load_spec(tmp_path / "case.toml")
@@ -243,7 +313,9 @@ def _generated_python_imports(model_py: Path) -> None:
 
 
 @needs_cc
-@pytest.mark.parametrize("spec", [*(p.stem for p in shipped_specs()), "constants", "injection_description", "nonsmooth"])
+@pytest.mark.parametrize(
+    "spec", [*(p.stem for p in shipped_specs()), "constants", "injection_description", "nonsmooth"]
+)
 def test_generated_code_compiles_strict_and_imports(tmp_path, spec):
     if spec in {p.stem for p in shipped_specs()}:
         folder = GENERATED / spec
@@ -273,42 +345,105 @@ def _spec_with(old: str, new: str) -> str:
 
 
 LIMIT_CASES = {
-    "nan-force": (_spec_with('force = "k*d"', "force = nan"), "elements.spring.force", "finite number"),
-    "inf-force": (_spec_with('force = "u"', "force = -inf"), "elements.drive.force", "finite number"),
-    "inf-value": (_spec_with("value = 100.0", "value = inf"), "parameters.k.value", "finite number"),
-    "inf-bound": (_spec_with('k = { value = 100.0, unit = "N/m" }', 'k = { value = 100.0, bounds = [0.0, inf] }'),
-                  "parameters.k.bounds", "finite number"),
-    "inf-gravity": (BASE + '\n[gravity]\ng = inf\n', "gravity.g", "finite number"),
-    "exponent-2^6": (_spec_with('force = "k*d"', 'force = "k*d^(2^6)"'), "elements.spring.force", "too large"),
-    "power-of-power": (_spec_with('force = "k*d"', 'force = "k*d*(10**64)**64"'), "elements.spring.force",
-                       "too large"),
-    "integer-power": (_spec_with('force = "k*d"', 'force = "k*d*(10^15)^4"'), "elements.spring.force",
-                      "larger than 2^53"),
-    "exp-overflow": (_spec_with('force = "k*d"', 'force = "exp(1000)*m*d"'), "elements.spring.force",
-                     "not a finite number"),
-    "huge-integer": (_spec_with('force = "k*d"', 'force = "99999999999999999999*d"'), "elements.spring.force",
-                     "too large"),
-    "division-by-zero": (_spec_with('force = "k*d"', 'force = "k*d/0"'), "elements.spring.force",
-                         "division by zero"),
-    "nested-100": (_spec_with('force = "k*d"', 'force = "' + "(" * 100 + "k*d" + ")" * 100 + '"'),
-                   "elements.spring.force", "nested"),
-    "nested-10000": (_spec_with('force = "k*d"', 'force = "' + "(" * 10000 + "k*d" + ")" * 10000 + '"'),
-                     "elements.spring.force", "characters"),
-    "chain-1000": (_spec_with('force = "k*d"', 'force = "' + "+".join(["d"] * 900) + '"'),
-                   "elements.spring.force", "nested more than"),
-    "unary-1000": (_spec_with('force = "k*d"', 'force = "' + "-" * 1000 + 'd"'), "elements.spring.force",
-                   "nested more than"),
+    "nan-force": (
+        _spec_with('force = "k*d"', "force = nan"),
+        "elements.spring.force",
+        "finite number",
+    ),
+    "inf-force": (
+        _spec_with('force = "u"', "force = -inf"),
+        "elements.drive.force",
+        "finite number",
+    ),
+    "inf-value": (
+        _spec_with("value = 100.0", "value = inf"),
+        "parameters.k.value",
+        "finite number",
+    ),
+    "inf-bound": (
+        _spec_with(
+            'k = { value = 100.0, unit = "N/m" }', "k = { value = 100.0, bounds = [0.0, inf] }"
+        ),
+        "parameters.k.bounds",
+        "finite number",
+    ),
+    "inf-gravity": (BASE + "\n[gravity]\ng = inf\n", "gravity.g", "finite number"),
+    "exponent-2^6": (
+        _spec_with('force = "k*d"', 'force = "k*d^(2^6)"'),
+        "elements.spring.force",
+        "too large",
+    ),
+    "power-of-power": (
+        _spec_with('force = "k*d"', 'force = "k*d*(10**64)**64"'),
+        "elements.spring.force",
+        "too large",
+    ),
+    "integer-power": (
+        _spec_with('force = "k*d"', 'force = "k*d*(10^15)^4"'),
+        "elements.spring.force",
+        "larger than 2^53",
+    ),
+    "exp-overflow": (
+        _spec_with('force = "k*d"', 'force = "exp(1000)*m*d"'),
+        "elements.spring.force",
+        "not a finite number",
+    ),
+    "huge-integer": (
+        _spec_with('force = "k*d"', 'force = "99999999999999999999*d"'),
+        "elements.spring.force",
+        "too large",
+    ),
+    "division-by-zero": (
+        _spec_with('force = "k*d"', 'force = "k*d/0"'),
+        "elements.spring.force",
+        "division by zero",
+    ),
+    "nested-100": (
+        _spec_with('force = "k*d"', 'force = "' + "(" * 100 + "k*d" + ")" * 100 + '"'),
+        "elements.spring.force",
+        "nested",
+    ),
+    "nested-10000": (
+        _spec_with('force = "k*d"', 'force = "' + "(" * 10000 + "k*d" + ")" * 10000 + '"'),
+        "elements.spring.force",
+        "characters",
+    ),
+    "chain-1000": (
+        _spec_with('force = "k*d"', 'force = "' + "+".join(["d"] * 900) + '"'),
+        "elements.spring.force",
+        "nested more than",
+    ),
+    "unary-1000": (
+        _spec_with('force = "k*d"', 'force = "' + "-" * 1000 + 'd"'),
+        "elements.spring.force",
+        "nested more than",
+    ),
     # without gravity these are free coordinates (issue 11); under gravity, floating bodies
-    "no-elements": (re.sub(r"\[elements\..*?(?=\[outputs\])", "[gravity]\ng = 9.81\n\n", BASE, flags=re.S),
-                    "coordinates.y", "coordinate 'y' is held by nothing"),
-    "springless": (_spec_with('type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*d"',
-                              'type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*v"')
-                   .replace("[elements.spring]", "[gravity]\ng = 9.81\n\n[elements.spring]"),
-                   "coordinates.y", "coordinate 'y' is held by nothing"),
-    "two-coordinates-one-body": (_spec_with('y = { unit = "m" }\n', 'y = { unit = "m" }\ny2 = { unit = "m" }\n')
-                                 .replace('z = "y"', 'z = "y + y2"'), "coordinates.y", "'y', 'y2' are not independent"),
-    "coordinate-without-mass": (_spec_with('y = { unit = "m" }\n', 'y = { unit = "m" }\nq = { unit = "m" }\n'),
-                                "coordinates.q", "appears in no kinetic energy term"),
+    "no-elements": (
+        re.sub(r"\[elements\..*?(?=\[outputs\])", "[gravity]\ng = 9.81\n\n", BASE, flags=re.S),
+        "coordinates.y",
+        "coordinate 'y' is held by nothing",
+    ),
+    "springless": (
+        _spec_with(
+            'type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*d"',
+            'type = "spring"\ntop = "ground"\nbottom = "y"\nforce = "k*v"',
+        ).replace("[elements.spring]", "[gravity]\ng = 9.81\n\n[elements.spring]"),
+        "coordinates.y",
+        "coordinate 'y' is held by nothing",
+    ),
+    "two-coordinates-one-body": (
+        _spec_with('y = { unit = "m" }\n', 'y = { unit = "m" }\ny2 = { unit = "m" }\n').replace(
+            'z = "y"', 'z = "y + y2"'
+        ),
+        "coordinates.y",
+        "'y', 'y2' are not independent",
+    ),
+    "coordinate-without-mass": (
+        _spec_with('y = { unit = "m" }\n', 'y = { unit = "m" }\nq = { unit = "m" }\n'),
+        "coordinates.q",
+        "appears in no kinetic energy term",
+    ),
 }
 
 

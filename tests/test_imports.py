@@ -14,8 +14,9 @@ HEAVY = ("casadi", "matplotlib", "pandas", "scipy", "sympy")
 
 
 def _run(code: str) -> str:
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
@@ -28,31 +29,40 @@ def test_import_halfcar_opt_is_light():
 
 def test_no_module_imports_matplotlib_at_import_time():
     """Every runtime module imports without matplotlib; figures import it when they are built."""
-    names = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
-                   for p in (ROOT / "halfcar_opt").rglob("*.py") if p.name != "__main__.py")
-    code = ("import importlib, sys\n"
-            f"for name in {names!r}:\n"
-            "    importlib.import_module(name)\n"
-            "    assert 'matplotlib' not in sys.modules, name\n"
-            "print(len(sys.modules))")
+    names = sorted(
+        ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        for p in (ROOT / "halfcar_opt").rglob("*.py")
+        if p.name != "__main__.py"
+    )
+    code = (
+        "import importlib, sys\n"
+        f"for name in {names!r}:\n"
+        "    importlib.import_module(name)\n"
+        "    assert 'matplotlib' not in sys.modules, name\n"
+        "print(len(sys.modules))"
+    )
     assert int(_run(code)) > 0
 
 
 def test_saving_a_figure_keeps_the_backend():
     """Building and saving a figure neither switches the backend nor registers it with pyplot."""
-    code = ("import matplotlib, tempfile, pathlib\n"
-            "matplotlib.use('svg')\n"
-            "import matplotlib.pyplot as plt\n"
-            "from halfcar_opt.plots.figures import save_figure, subplots\n"
-            "fig, ax = subplots(figsize=(2, 2)); ax.plot([0, 1], [0, 1])\n"
-            "out = save_figure(fig, pathlib.Path(tempfile.mkdtemp()) / 'f.png')\n"
-            "assert out.read_bytes()[:4] == b'\\x89PNG'\n"
-            "print(matplotlib.get_backend(), plt.get_fignums())")
+    code = (
+        "import matplotlib, tempfile, pathlib\n"
+        "matplotlib.use('svg')\n"
+        "import matplotlib.pyplot as plt\n"
+        "from halfcar_opt.plots.figures import save_figure, subplots\n"
+        "fig, ax = subplots(figsize=(2, 2)); ax.plot([0, 1], [0, 1])\n"
+        "out = save_figure(fig, pathlib.Path(tempfile.mkdtemp()) / 'f.png')\n"
+        "assert out.read_bytes()[:4] == b'\\x89PNG'\n"
+        "print(matplotlib.get_backend(), plt.get_fignums())"
+    )
     assert _run(code) == "svg []"
 
 
 def test_a_shipped_model_runs_without_the_derivation():
     """Loading a model whose generated code is fresh needs neither SymPy nor pandas (~1 s saved)."""
-    loaded = _run("import sys, halfcar_opt as hc; hc.load_model('halfcar'); "
-                  "print([m for m in ('sympy', 'pandas', 'matplotlib') if m in sys.modules])")
+    loaded = _run(
+        "import sys, halfcar_opt as hc; hc.load_model('halfcar'); "
+        "print([m for m in ('sympy', 'pandas', 'matplotlib') if m in sys.modules])"
+    )
     assert loaded == "[]"

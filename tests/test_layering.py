@@ -98,7 +98,9 @@ def violations(path: Path, source: str | None = None) -> list[str]:
         if other == "commands" and own != "top" and (name, target) not in COMMAND_EXCEPTIONS:
             bad.append(f"{name} imports {target}: nothing but the command line imports commands")
         elif own in ALLOWED and other not in ALLOWED[own]:
-            bad.append(f"{name} ({own}) imports {target} ({other}); allowed: {sorted(ALLOWED[own])}")
+            bad.append(
+                f"{name} ({own}) imports {target} ({other}); allowed: {sorted(ALLOWED[own])}"
+            )
     return bad
 
 
@@ -114,8 +116,12 @@ def test_every_runtime_module_has_a_known_layer():
 
 
 def test_derive_never_imports_the_runtime():
-    bad = [f"{module_name(p)} imports {t}" for p in modules("derive") for t in imported(p)
-           if t.split(".")[0] == "halfcar_opt"]
+    bad = [
+        f"{module_name(p)} imports {t}"
+        for p in modules("derive")
+        for t in imported(p)
+        if t.split(".")[0] == "halfcar_opt"
+    ]
     assert bad == []
 
 
@@ -128,19 +134,36 @@ def test_generated_holds_no_logic():
         if "do not edit" not in doc:
             bad.append(f"{path}: no 'do not edit' docstring")
         for node in ast.walk(tree):
-            if isinstance(node, ast.Import | ast.ImportFrom | ast.ClassDef | ast.Global | ast.Nonlocal):
+            if isinstance(
+                node, ast.Import | ast.ImportFrom | ast.ClassDef | ast.Global | ast.Nonlocal
+            ):
                 bad.append(f"{path}:{node.lineno}: {type(node).__name__}")
-        allowed = (ast.Expr,) if path.name == "__init__.py" else (ast.Expr, ast.Assign, ast.FunctionDef)
-        bad += [f"{path}:{n.lineno}: top-level {type(n).__name__}" for n in tree.body
-                if not isinstance(n, allowed)]
+        allowed = (
+            (ast.Expr,) if path.name == "__init__.py" else (ast.Expr, ast.Assign, ast.FunctionDef)
+        )
+        bad += [
+            f"{path}:{n.lineno}: top-level {type(n).__name__}"
+            for n in tree.body
+            if not isinstance(n, allowed)
+        ]
     assert bad == []
 
 
 def test_checker_sees_a_violation():
     """The checker is not vacuous: an engine module importing a workflow or a command is caught."""
     engine = ROOT / "halfcar_opt" / "engine" / "model.py"
-    assert any("optimize" in v for v in violations(engine, "from halfcar_opt.optimize import force\n"))
-    assert any("commands" in v for v in violations(engine, "def f():\n    import halfcar_opt.commands.fit\n"))
-    assert any("paper" in v for v in violations(ROOT / "halfcar_opt" / "bench" / "benchmark.py",
-                                                "from ..paper.study import SWEEP_SPEEDS\n"))
+    assert any(
+        "optimize" in v for v in violations(engine, "from halfcar_opt.optimize import force\n")
+    )
+    assert any(
+        "commands" in v
+        for v in violations(engine, "def f():\n    import halfcar_opt.commands.fit\n")
+    )
+    assert any(
+        "paper" in v
+        for v in violations(
+            ROOT / "halfcar_opt" / "bench" / "benchmark.py",
+            "from ..paper.study import SWEEP_SPEEDS\n",
+        )
+    )
     assert violations(engine, "from halfcar_opt.engine import roads\nimport numpy\n") == []

@@ -17,9 +17,29 @@ from halfcar_opt.errors import UserError
 # from the standard as reproduced in public copies; the filter parameters come from ISO 8041:2005
 # Table 3 (reproduced in the Larson Davis HVM200 reference manual, Table 3.1).
 ISO2631_WK_TABLE = {
-    -3: 418, -2: 459, -1: 477, 0: 482, 1: 484, 2: 494, 3: 531, 4: 631, 5: 804, 6: 967,
-    7: 1039, 8: 1054, 9: 1036, 10: 988, 11: 902, 12: 768, 13: 636, 14: 513, 15: 405,
-    16: 314, 17: 246, 18: 186, 19: 132,
+    -3: 418,
+    -2: 459,
+    -1: 477,
+    0: 482,
+    1: 484,
+    2: 494,
+    3: 531,
+    4: 631,
+    5: 804,
+    6: 967,
+    7: 1039,
+    8: 1054,
+    9: 1036,
+    10: 988,
+    11: 902,
+    12: 768,
+    13: 636,
+    14: 513,
+    15: 405,
+    16: 314,
+    17: 246,
+    18: 186,
+    19: 132,
 }
 
 
@@ -28,12 +48,19 @@ def test_rms_peak_trivial():
     assert metrics.rms([1.0, 2.0, 3.0]) == pytest.approx(math.sqrt(14 / 3))
     assert metrics.peak([1.0, -4.0, 2.0]) == 4.0
     t = np.linspace(0, 1, 10001)
-    assert metrics.rms(2.0 * np.sin(2 * np.pi * 5 * t[:-1])) == pytest.approx(math.sqrt(2), rel=1e-9)
+    assert metrics.rms(2.0 * np.sin(2 * np.pi * 5 * t[:-1])) == pytest.approx(
+        math.sqrt(2), rel=1e-9
+    )
 
 
 def test_channel_summary():
-    df = pd.DataFrame({"t": [0.0, 0.1, 0.2, 0.3], "body_acc": [1.0, -1.0, 1.0, -1.0],
-                       "defl_front": [0.0, 0.02, 0.04, 0.02]})
+    df = pd.DataFrame(
+        {
+            "t": [0.0, 0.1, 0.2, 0.3],
+            "body_acc": [1.0, -1.0, 1.0, -1.0],
+            "defl_front": [0.0, 0.02, 0.04, 0.02],
+        }
+    )
     out = metrics.channel_summary(df)
     assert list(out.index) == ["body_acc", "defl_front"]
     assert out.loc["body_acc", "rms"] == pytest.approx(1.0)
@@ -100,9 +127,12 @@ def test_settling_time_of_exponential_decay():
     tau, t_event = 0.3, 1.0
     t = np.arange(0.0, 5.0, 1e-3)
     x = np.where(t >= t_event, 0.05 * np.exp(-(t - t_event) / tau), 0.0)
-    assert metrics.settling_time(t, x, t_event=t_event) == pytest.approx(tau * math.log(20), rel=1e-3)
+    assert metrics.settling_time(t, x, t_event=t_event) == pytest.approx(
+        tau * math.log(20), rel=1e-3
+    )
     assert metrics.settling_time(t, x, t_event=t_event, band=0.05 * 0.01) == pytest.approx(
-        tau * math.log(100), rel=1e-3)
+        tau * math.log(100), rel=1e-3
+    )
     # still outside the band at the end of the record: nan
     short = t < 1.5
     assert math.isnan(metrics.settling_time(t[short], x[short], t_event=t_event, band=1e-4))
@@ -142,9 +172,29 @@ def test_non_uniform_time_is_user_error():
 # at hand: the 10 Hz entry was first written 212 and is 202 here (the neighbours and the 1/f slope
 # above the 2 Hz a-v transition give 0.2); check this table against a copy of the standard.
 ISO2631_WD_TABLE = {
-    -3: 853, -2: 944, -1: 992, 0: 1011, 1: 1008, 2: 968, 3: 890, 4: 776, 5: 642, 6: 512,
-    7: 409, 8: 323, 9: 253, 10: 202, 11: 161, 12: 125, 13: 100, 14: 80.0, 15: 63.2,
-    16: 49.4, 17: 38.8, 18: 29.5, 19: 21.1,
+    -3: 853,
+    -2: 944,
+    -1: 992,
+    0: 1011,
+    1: 1008,
+    2: 968,
+    3: 890,
+    4: 776,
+    5: 642,
+    6: 512,
+    7: 409,
+    8: 323,
+    9: 253,
+    10: 202,
+    11: 161,
+    12: 125,
+    13: 100,
+    14: 80.0,
+    15: 63.2,
+    16: 49.4,
+    17: 38.8,
+    18: 29.5,
+    19: 21.1,
 }
 
 

@@ -42,8 +42,11 @@ def halfcar():
     return load_model("halfcar")
 
 
-@pytest.mark.parametrize("road", [SineRoad(phases=[0.1, 0.2, 0.3, 0.4, 0.5]), BumpRoad(), ISO8608Road("D", 3)],
-                         ids=["sine", "bump", "iso8608"])
+@pytest.mark.parametrize(
+    "road",
+    [SineRoad(phases=[0.1, 0.2, 0.3, 0.4, 0.5]), BumpRoad(), ISO8608Road("D", 3)],
+    ids=["sine", "bump", "iso8608"],
+)
 def test_kernel_equals_virtual_machine(halfcar, road):
     system = ClosedLoop(halfcar, load_law("paper"))
     t = np.arange(2001) * 1e-3
@@ -64,10 +67,15 @@ def test_sampled_inputs_and_csv_road(halfcar, tmp_path):
     t = np.arange(1001) * 2e-3
     system = ClosedLoop(halfcar, load_law("linear"))
     signals = {"road_front": 0.01 * np.sin(3 * t), "road_rear": 0.005 * np.cos(2 * t)}
-    for ex in (RoadExcitation(halfcar, CsvRoad(tmp_path / "road.csv")), SampledExcitation(halfcar, t, signals)):
+    for ex in (
+        RoadExcitation(halfcar, CsvRoad(tmp_path / "road.csv")),
+        SampledExcitation(halfcar, t, signals),
+    ):
         fast = Simulator(system, ex, t, "rk4")
         assert fast._native is not None and fast._native.kind == native.ROAD_TABLE
-        assert_same(fast.run(speed=10.0), Simulator(system, ex, t, "rk4", compile_c=False).run(speed=10.0))
+        assert_same(
+            fast.run(speed=10.0), Simulator(system, ex, t, "rk4", compile_c=False).run(speed=10.0)
+        )
 
 
 def test_batch_equals_single_runs(halfcar):
@@ -90,9 +98,13 @@ def test_batch_equals_single_runs(halfcar):
 def test_divergence_is_located(halfcar):
     """A run that blows up (sharp bump, the raw seed polynomial damps negatively) raises with a time."""
     paper = load_law("paper")
-    raw = PolynomialDamper(coefficients=paper.coefficients, velocity_range=(-0.68, 0.68), outside="formula")
+    raw = PolynomialDamper(
+        coefficients=paper.coefficients, velocity_range=(-0.68, 0.68), outside="formula"
+    )
     t = np.arange(4001) * 1e-3
-    sim = Simulator(ClosedLoop(halfcar, raw), RoadExcitation(halfcar, BumpRoad(0.08, 0.3, 5.0)), t, "rk4")
+    sim = Simulator(
+        ClosedLoop(halfcar, raw), RoadExcitation(halfcar, BumpRoad(0.08, 0.3, 5.0)), t, "rk4"
+    )
     assert sim._native is not None
     with warnings.catch_warnings(), pytest.raises(IntegrationError, match="near t ="):
         warnings.simplefilter("ignore")
@@ -108,11 +120,15 @@ def test_cache_key_and_concurrent_processes(tmp_path, monkeypatch):
     assert native.compile_cached(src, "t") == a
     assert native.compile_cached(src, "t", (*native.CFLAGS, "-DX")) != a
     other = "double g(double x) { return x; }\n"
-    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from halfcar_opt.engine import native; "
-            f"print(native.compile_cached({other!r}, 'c'))")
+    code = (
+        f"import sys; sys.path.insert(0, {str(ROOT)!r}); from halfcar_opt.engine import native; "
+        f"print(native.compile_cached({other!r}, 'c'))"
+    )
     env = {**os.environ, "HALFCAR_OPT_CACHE": str(tmp_path / "shared")}
-    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)
-             for _ in range(4)]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)
+        for _ in range(4)
+    ]
     outs = {p.communicate()[0].strip() for p in procs}
     assert len(outs) == 1 and Path(outs.pop()).exists()
     assert list((tmp_path / "shared" / "compiled" / "tmp").iterdir()) == []

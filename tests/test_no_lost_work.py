@@ -21,10 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 # -- the helper ---------------------------------------------------------------------------------
+
 
 def test_check_file_refuses_an_existing_file_unless_forced(tmp_path):
     target = tmp_path / "a.csv"
@@ -89,6 +92,7 @@ def test_staged_folder_moves_in_at_the_end_and_keeps_other_files(tmp_path):
 
 # -- every command, run twice ---------------------------------------------------------------------
 
+
 def _twice(argv: list[str], target: Path, capsys) -> None:
     """First run writes ``target``; the same run again exits 2 and leaves it byte for byte."""
     assert main(argv) == 0
@@ -103,23 +107,47 @@ def _twice(argv: list[str], target: Path, capsys) -> None:
 def test_explicit_outputs_are_never_overwritten(tmp_path, capsys):
     csv, png = tmp_path / "run.csv", tmp_path / "run.png"
     _twice(["simulate", "--duration", "0.5", "--integrator", "rk4", "--out", str(csv)], csv, capsys)
-    _twice(["simulate", "--duration", "0.5", "--integrator", "rk4", "--plot", str(png)], png, capsys)
+    _twice(
+        ["simulate", "--duration", "0.5", "--integrator", "rk4", "--plot", str(png)], png, capsys
+    )
     bench = tmp_path / "bench.csv"
     bench.write_text("v,F\n" + "".join(f"{v / 10:g},{2400 * v / 10:g}\n" for v in range(-6, 7)))
     law = tmp_path / "law.toml"
     _twice(["fit", "damper", str(bench), "--order", "3", "--out-law", str(law)], law, capsys)
-    assert main(["fit", "damper", str(bench), "--order", "1", "--out-law", str(law),
-                 "--overwrite"]) == 0
+    assert (
+        main(["fit", "damper", str(bench), "--order", "1", "--out-law", str(law), "--overwrite"])
+        == 0
+    )
     study = tmp_path / "study.json"
-    _twice(["study", "damping", "--values", "1000,3000", "--speeds", "5", "--json", str(study)],
-           study, capsys)
+    _twice(
+        ["study", "damping", "--values", "1000,3000", "--speeds", "5", "--json", str(study)],
+        study,
+        capsys,
+    )
     export = tmp_path / "c"
-    assert main(["export-c", "--spec", "quartercar", "--damper", "linear", "--out", str(export)]) == 0
+    assert (
+        main(["export-c", "--spec", "quartercar", "--damper", "linear", "--out", str(export)]) == 0
+    )
     before = _snapshot(export)
-    assert main(["export-c", "--spec", "quartercar", "--damper", "paper", "--out", str(export)]) == 2
+    assert (
+        main(["export-c", "--spec", "quartercar", "--damper", "paper", "--out", str(export)]) == 2
+    )
     assert "not empty" in capsys.readouterr().err and _snapshot(export) == before
-    assert main(["export-c", "--spec", "quartercar", "--damper", "paper", "--out", str(export),
-                 "--force"]) == 0
+    assert (
+        main(
+            [
+                "export-c",
+                "--spec",
+                "quartercar",
+                "--damper",
+                "paper",
+                "--out",
+                str(export),
+                "--force",
+            ]
+        )
+        == 0
+    )
     assert _snapshot(export) != before
 
 
@@ -127,10 +155,12 @@ def test_output_folder_is_checked_before_any_computation(tmp_path, capsys):
     """optimize and study used to compute everything first; now a bad path fails at once."""
     blocker = tmp_path / "file"
     blocker.write_text("")
-    for argv in (["optimize", "damper", "--out-law", str(blocker / "law.toml")],
-                 ["optimize", "force", "--json", str(blocker / "o.json")],
-                 ["study", "damping", "--plot", str(blocker / "s.png")],
-                 ["paper", "--out", str(blocker)]):
+    for argv in (
+        ["optimize", "damper", "--out-law", str(blocker / "law.toml")],
+        ["optimize", "force", "--json", str(blocker / "o.json")],
+        ["study", "damping", "--plot", str(blocker / "s.png")],
+        ["paper", "--out", str(blocker)],
+    ):
         start = time.perf_counter()
         assert main(argv) == 2, argv
         assert str(blocker) in capsys.readouterr().err
@@ -139,8 +169,20 @@ def test_output_folder_is_checked_before_any_computation(tmp_path, capsys):
 
 def test_default_outputs_run_twice_lose_nothing(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    argv = ["optimize", "damper", "--scenarios", "sine@20", "--duration", "2", "--dt", "0.01",
-            "--starts", "0", "--order", "3"]
+    argv = [
+        "optimize",
+        "damper",
+        "--scenarios",
+        "sine@20",
+        "--duration",
+        "2",
+        "--dt",
+        "0.01",
+        "--starts",
+        "0",
+        "--order",
+        "3",
+    ]
     assert main(argv) == 0
     first = tmp_path / "optimize_damper_out" / "optimal_damper.toml"
     kept = first.read_bytes()
@@ -152,11 +194,14 @@ def test_default_outputs_run_twice_lose_nothing(tmp_path, capsys, monkeypatch):
     assert (tmp_path / "optimize_damper_out-2" / "optimal_damper.toml").is_file()
     # paper, the main job, run twice with its default output: test_cli_simulate.py
     # nothing else in the working folder: no JIT scratch files (jit_tmp*.c, *.so)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["optimize_damper_out",
-                                                          "optimize_damper_out-2"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "optimize_damper_out",
+        "optimize_damper_out-2",
+    ]
 
 
 # -- derive ---------------------------------------------------------------------------------------
+
 
 def test_derive_writes_into_the_user_cache_outside_a_checkout(tmp_path, monkeypatch, capsys):
     from derive import generate
@@ -192,17 +237,33 @@ def test_jit_compile_leaves_the_working_folder_clean(tmp_path, kill):
     """An optimize-style JIT compile, even SIGKILLed, leaves no jit_tmp*.c or *.so in the cwd."""
     work, cache = tmp_path / "work", tmp_path / "cache"
     work.mkdir()
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "HALFCAR_OPT_CACHE": str(cache),
-           **({"KILL": "1"} if kill else {})}
-    proc = subprocess.run([sys.executable, "-c", JIT_SCRIPT], cwd=work, env=env,
-                          capture_output=True, text=True, timeout=120)
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "HALFCAR_OPT_CACHE": str(cache),
+        **({"KILL": "1"} if kill else {}),
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", JIT_SCRIPT],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == (-9 if kill else 0), proc.stderr
     assert float(proc.stdout) == pytest.approx(14 * 0.8414709848, rel=1e-9)
     assert list(work.iterdir()) == []
     assert (cache / "jit").is_dir()
     # the next run removes the folder the killed process left behind
-    subprocess.run([sys.executable, "-c", JIT_SCRIPT], cwd=work, capture_output=True, timeout=120,
-                   env={**env, "KILL": ""}, check=True)
+    subprocess.run(
+        [sys.executable, "-c", JIT_SCRIPT],
+        cwd=work,
+        capture_output=True,
+        timeout=120,
+        env={**env, "KILL": ""},
+        check=True,
+    )
     assert len(list((cache / "jit").iterdir())) <= 1
 
 

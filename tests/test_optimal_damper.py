@@ -47,23 +47,27 @@ def test_gradient_against_finite_differences_of_simulation():
     theta = FAMILY.embed(load_law("paper"))
     out = prob.evaluate(prob.scaled(theta))
     grad = np.array(out[3]).ravel() / FAMILY.scale  # d J / d theta
-    assert float(out[0]) == pytest.approx(score_law(MODEL, P, load_law("paper"), scs, spec).total,
-                                          rel=1e-10)
+    assert float(out[0]) == pytest.approx(
+        score_law(MODEL, P, load_law("paper"), scs, spec).total, rel=1e-10
+    )
     for i in (0, 4, 6):  # v^7, v^3 and v coefficients
         h = 1e-4 * FAMILY.scale[i]
         up, dn = theta.copy(), theta.copy()
         up[i] += h
         dn[i] -= h
-        fd = (score_law(MODEL, P, FAMILY.law(up), scs, spec).total
-              - score_law(MODEL, P, FAMILY.law(dn), scs, spec).total) / (2 * h)
+        fd = (
+            score_law(MODEL, P, FAMILY.law(up), scs, spec).total
+            - score_law(MODEL, P, FAMILY.law(dn), scs, spec).total
+        ) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-12 * FAMILY.scale[i])
 
 
 @pytest.fixture(scope="module")
 def design():
     scs = _scenarios(("bump", 5.0), ("sine", 20.0))
-    return scs, design_damper(MODEL, P, scs, RideSpec(force_max=3000.0), FAMILY,
-                              load_law("paper"), n_random=1)
+    return scs, design_damper(
+        MODEL, P, scs, RideSpec(force_max=3000.0), FAMILY, load_law("paper"), n_random=1
+    )
 
 
 def test_design_beats_references_and_is_passive(design):
@@ -98,9 +102,27 @@ def test_no_passive_law_meets_a_tiny_rattle_space():
 
 def test_cli_damper_chain(tmp_path):
     out, law = tmp_path / "d.json", tmp_path / "law.toml"
-    rc = _cli(["optimize", "damper", "--scenarios", "bump@10", "--dt", "0.01", "--duration", "1.5",
-               "--starts", "0", "--chain", "--json", str(out), "--out-law", str(law),
-               "--plot", str(tmp_path / "d.png")])
+    rc = _cli(
+        [
+            "optimize",
+            "damper",
+            "--scenarios",
+            "bump@10",
+            "--dt",
+            "0.01",
+            "--duration",
+            "1.5",
+            "--starts",
+            "0",
+            "--chain",
+            "--json",
+            str(out),
+            "--out-law",
+            str(law),
+            "--plot",
+            str(tmp_path / "d.png"),
+        ]
+    )
     assert rc == 0
     data = json.loads(out.read_text())
     validate(data)  # against halfcar_opt/schemas/optimize_damper.schema.json
@@ -109,8 +131,12 @@ def test_cli_damper_chain(tmp_path):
     assert data["scenarios"][0]["road"] == "bump" and data["scenarios"][0]["speed"] == 10.0
     assert data["chain"]["holds"]
     tot = data["chain"]["total"]
-    assert tot["active"] <= tot["semi-active"] <= tot["optimal_passive"] \
+    assert (
+        tot["active"]
+        <= tot["semi-active"]
+        <= tot["optimal_passive"]
         <= min(tot["paper"], tot["best_linear"])
+    )
     assert read_law_file(law).coefficients == tuple(data["coefficients"])
 
 
@@ -150,17 +176,61 @@ def test_cli_table_law_is_monotone_passive_and_reproduced_by_simulate(tmp_path, 
     from halfcar_opt.cli import main
 
     law_file, out_json = tmp_path / "table.toml", tmp_path / "table.json"
-    assert main(["optimize", "damper", "--law", "table:6", "--scenarios", "sine@20", "--duration", "2",
-                 "--dt", "0.01", "--starts", "0", "--out-law", str(law_file), "--json", str(out_json)]) == 0
+    assert (
+        main(
+            [
+                "optimize",
+                "damper",
+                "--law",
+                "table:6",
+                "--scenarios",
+                "sine@20",
+                "--duration",
+                "2",
+                "--dt",
+                "0.01",
+                "--starts",
+                "0",
+                "--out-law",
+                str(law_file),
+                "--json",
+                str(out_json),
+            ]
+        )
+        == 0
+    )
     result = json.loads(out_json.read_text())
     validate(result)
-    assert result["law"] == "table" and result["objective"]["optimal"] <= result["objective"]["best_linear"] + 1e-9
+    assert (
+        result["law"] == "table"
+        and result["objective"]["optimal"] <= result["objective"]["best_linear"] + 1e-9
+    )
     law = read_law_file(law_file)
     forces = np.array(law.forces)
     assert np.all(np.diff(forces) >= -1e-9) and is_passive(law, np.linspace(-2, 2, 801))
     capsys.readouterr()
-    assert main(["simulate", "--road", "sine", "--speed", "20", "--damper", str(law_file), "--integrator", "rk4",
-                 "--dt", "0.01", "--duration", "2"]) == 0
-    line = next(s for s in capsys.readouterr().out.splitlines() if s.startswith("rms_body_acc_m_s2"))
+    assert (
+        main(
+            [
+                "simulate",
+                "--road",
+                "sine",
+                "--speed",
+                "20",
+                "--damper",
+                str(law_file),
+                "--integrator",
+                "rk4",
+                "--dt",
+                "0.01",
+                "--duration",
+                "2",
+            ]
+        )
+        == 0
+    )
+    line = next(
+        s for s in capsys.readouterr().out.splitlines() if s.startswith("rms_body_acc_m_s2")
+    )
     assert float(line.split()[-1]) == pytest.approx(result["scenarios"][0]["objective"], rel=1e-3)
     assert main(["optimize", "damper", "--law", "spline:3"]) == 2

@@ -54,8 +54,9 @@ def test_law_rollout_is_the_engine_rk4(bump):
     sc, d = bump
     for law in (load_law("paper"), load_law("linear")):
         Y, _ = LawRollout(MODEL, FixedFamily(law), sc.n_steps).channels(ca.DM(0, 1), d, P)
-        np.testing.assert_allclose(np.array(Y), simulate_law(MODEL, P, law, sc).Y,
-                                   rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(
+            np.array(Y), simulate_law(MODEL, P, law, sc).Y, rtol=1e-12, atol=1e-9
+        )
 
 
 def test_polynomial_family_is_the_saved_law():
@@ -64,8 +65,9 @@ def test_polynomial_family_is_the_saved_law():
     v = ca.SX.sym("v")
     f = ca.Function("f", [v], [fam.casadi(v, ca.DM(theta))])
     grid = np.linspace(-1.5, 1.5, 301)  # inside and outside the range
-    np.testing.assert_allclose(np.array(f(grid[None, :])).ravel(), fam.law(theta).force(grid),
-                               rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(
+        np.array(f(grid[None, :])).ravel(), fam.law(theta).force(grid), rtol=1e-12, atol=1e-9
+    )
 
 
 def test_wk_recursion_is_scipy_sosfilt():
@@ -73,8 +75,9 @@ def test_wk_recursion_is_scipy_sosfilt():
     a = np.random.default_rng(1).normal(size=500)
     wk = wk_step(fs).mapaccum(a.size)
     _, y = wk(np.zeros(wk.size1_in(0)), a[None, :])
-    np.testing.assert_allclose(np.array(y).ravel(), sosfilt(iso2631_wk_sos(fs), a), rtol=1e-10,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.array(y).ravel(), sosfilt(iso2631_wk_sos(fs), a), rtol=1e-10, atol=1e-12
+    )
 
 
 def test_mode_ordering_and_passivity(solved, bump):
@@ -114,7 +117,9 @@ def test_infeasible_rattle_names_the_shortfall(bump):
     assert short > 1e-4
     # independent check: with the rattle space the diagnosis says is needed, it is feasible
     needed = 0.01 + max(info.value.shortfalls.values()) + 2e-4
-    ok = ForceOptimizer(MODEL, P, sc.n_steps, DT, RideSpec(rattle=needed, force_max=200.0), "active")
+    ok = ForceOptimizer(
+        MODEL, P, sc.n_steps, DT, RideSpec(rattle=needed, force_max=200.0), "active"
+    )
     sol = ok.solve(d, ok.warm_start(d, load_law("linear")))
     assert np.max(np.abs(sol.Y[MODEL.index("outputs", "defl_front")])) <= needed * (1 + 1e-6)
 
@@ -134,24 +139,46 @@ def _cli(argv):
 
 def test_cli_force_json(tmp_path):
     out = tmp_path / "f.json"
-    rc = _cli(["optimize", "force", "--road", "bump", "--speed", "10", "--dt", "0.01",
-               "--duration", "1.5", "--json", str(out), "--plot", str(tmp_path / "f.png"),
-               "--out", str(tmp_path / "f.csv")])
+    rc = _cli(
+        [
+            "optimize",
+            "force",
+            "--road",
+            "bump",
+            "--speed",
+            "10",
+            "--dt",
+            "0.01",
+            "--duration",
+            "1.5",
+            "--json",
+            str(out),
+            "--plot",
+            str(tmp_path / "f.png"),
+            "--out",
+            str(tmp_path / "f.csv"),
+        ]
+    )
     assert rc == 0
     data = json.loads(out.read_text())
     validate(data)  # against halfcar_opt/schemas/optimize_force.schema.json
     assert data["mode"] == "active"
     assert set(data["objective"]) == {"optimal", "linear", "paper"}
-    assert data["objective"]["optimal"] <= min(data["objective"]["linear"], data["objective"]["paper"])
+    assert data["objective"]["optimal"] <= min(
+        data["objective"]["linear"], data["objective"]["paper"]
+    )
     assert (tmp_path / "f.png").stat().st_size > 0
 
 
-@pytest.mark.parametrize("argv", [
-    ["optimize", "force", "--speed", "-3"],
-    ["optimize", "force", "--rattle", "0"],
-    ["optimize", "force", "--dt", "0.01", "--duration", "0.01"],
-    ["optimize", "force", "--road", "nowhere.csv"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["optimize", "force", "--speed", "-3"],
+        ["optimize", "force", "--rattle", "0"],
+        ["optimize", "force", "--dt", "0.01", "--duration", "0.01"],
+        ["optimize", "force", "--road", "nowhere.csv"],
+    ],
+)
 def test_cli_bad_input_exit_2(argv, capsys):
     assert _cli(argv) == 2
     assert "error:" in capsys.readouterr().err

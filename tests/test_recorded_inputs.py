@@ -19,8 +19,12 @@ M, K, C, G = 80.0, 60000.0, 900.0, 9.81
 
 def _floor(tmp_path: Path, column: str = "floor") -> tuple[Path, np.ndarray, np.ndarray]:
     t = np.arange(0, 4.0 + 1e-9, 0.002)
-    w = (0.01 * np.sin(2 * np.pi * 1.3 * t) + 0.004 * np.sin(2 * np.pi * 4.1 * t + 1)
-         + 0.002 * np.sin(2 * np.pi * 9 * t + 2) + 0.005)  # not at zero at t = 0
+    w = (
+        0.01 * np.sin(2 * np.pi * 1.3 * t)
+        + 0.004 * np.sin(2 * np.pi * 4.1 * t + 1)
+        + 0.002 * np.sin(2 * np.pi * 9 * t + 2)
+        + 0.005
+    )  # not at zero at t = 0
     path = tmp_path / "floor.csv"
     pd.DataFrame({"t": t, column: w}).to_csv(path, index=False)
     return path, t, w
@@ -38,8 +42,16 @@ def test_seat_on_a_recorded_floor_matches_scipy(tmp_path):
         return [x[1], (-M * G + K * (floor - x[0]) + C * (floor_dot - x[1])) / M]
 
     y0 = w[0] - M * G / K  # at rest on the floor's first height
-    sol = solve_ivp(rhs, (0, run["t"].iloc[-1]), [y0, 0.0], method="DOP853", t_eval=run["t"],
-                    rtol=1e-11, atol=1e-13, max_step=0.002)
+    sol = solve_ivp(
+        rhs,
+        (0, run["t"].iloc[-1]),
+        [y0, 0.0],
+        method="DOP853",
+        t_eval=run["t"],
+        rtol=1e-11,
+        atol=1e-13,
+        max_step=0.002,
+    )
     y, yd = sol.y
     acc = (-M * G + K * (np.interp(sol.t, tr, w) - y) + C * (np.interp(sol.t, tr, w_dot) - yd)) / M
     disp = y + M * G / K  # from static equilibrium
@@ -64,12 +76,50 @@ def test_road_inputs_from_a_recording(tmp_path, integrator):
     rec = tmp_path / "road.csv"
     pd.DataFrame({"t": t, "road": w}).to_csv(rec, index=False)
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
-    assert _cli(["simulate", "--spec", "quartercar", "--inputs", str(rec), "--integrator", integrator,
-                 "--damper", "linear", "--out", str(a)]) == 0
-    assert _cli(["simulate", "--spec", "quartercar", "--road", "bump", "--speed", "5", "--duration",
-                 "3", "--integrator", integrator, "--damper", "linear", "--out", str(b)]) == 0
+    assert (
+        _cli(
+            [
+                "simulate",
+                "--spec",
+                "quartercar",
+                "--inputs",
+                str(rec),
+                "--integrator",
+                integrator,
+                "--damper",
+                "linear",
+                "--out",
+                str(a),
+            ]
+        )
+        == 0
+    )
+    assert (
+        _cli(
+            [
+                "simulate",
+                "--spec",
+                "quartercar",
+                "--road",
+                "bump",
+                "--speed",
+                "5",
+                "--duration",
+                "3",
+                "--integrator",
+                integrator,
+                "--damper",
+                "linear",
+                "--out",
+                str(b),
+            ]
+        )
+        == 0
+    )
     ra, rb = _read(a), _read(b)
-    err = np.sqrt(np.mean((ra["body_acc"] - rb["body_acc"]) ** 2)) / np.sqrt(np.mean(rb["body_acc"] ** 2))
+    err = np.sqrt(np.mean((ra["body_acc"] - rb["body_acc"]) ** 2)) / np.sqrt(
+        np.mean(rb["body_acc"] ** 2)
+    )
     assert err < 1e-3  # linear interpolation of a 1 kHz recording
 
 
@@ -84,13 +134,31 @@ def test_seat_value_is_the_seat_transmissibility_at_one_frequency(tmp_path, caps
     t = np.arange(0, 30.0 + 1e-9, 0.002)
     path = tmp_path / "floor.csv"
     pd.DataFrame({"t": t, "floor": 0.005 * np.sin(2 * np.pi * f * t)}).to_csv(path, index=False)
-    assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--integrator", "rk4",
-                 "--seat", "seat_acc:floor"]) == 0
+    assert (
+        _cli(
+            [
+                "simulate",
+                "--spec",
+                str(SEAT),
+                "--inputs",
+                str(path),
+                "--integrator",
+                "rk4",
+                "--seat",
+                "seat_acc:floor",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     seat = float(out.split("seat_rms_percent:")[1].split()[0])
     model = load_model(str(SEAT))
-    H = frequency_response(model, model.param_defaults, load_law("linear"), "floor", ["seat_acc"],
-                           np.array([f]))[0, 0] / (2 * np.pi * f) ** 2
+    H = (
+        frequency_response(
+            model, model.param_defaults, load_law("linear"), "floor", ["seat_acc"], np.array([f])
+        )[0, 0]
+        / (2 * np.pi * f) ** 2
+    )
     assert seat == pytest.approx(100 * abs(H), rel=5e-3)
     assert _cli(["simulate", "--spec", str(SEAT), "--inputs", str(path), "--seat", "x:floor"]) == 2
 

@@ -21,8 +21,12 @@ def _write(tmp_path: Path, text: str, name: str = "rec.csv") -> Path:
 
 def test_save_and_read_round_trip(tmp_path: Path) -> None:
     t = np.arange(50) * 0.01
-    rec = Recording(t=t, channels={"body_acc": np.sin(t), "defl_front": t**2}, source="x",
-                    units={"body_acc": "m/s^2"})
+    rec = Recording(
+        t=t,
+        channels={"body_acc": np.sin(t), "defl_front": t**2},
+        source="x",
+        units={"body_acc": "m/s^2"},
+    )
     rec.save(tmp_path / "r.csv")
     back = read_recording(tmp_path / "r.csv")
     assert list(back.channels) == ["body_acc", "defl_front"]
@@ -62,7 +66,9 @@ def test_empty_and_bad_samples_name_line_and_column(tmp_path: Path) -> None:
     with pytest.raises(UserError, match=r"column 'a' has an empty sample at line 3"):
         read_recording(path)
     path = _write(tmp_path, "t,a\n0,1\n1,oops\n2,3\n", "bad.csv")
-    with pytest.raises(UserError, match=r"column 'a' has a non-numeric \('oops'\) sample at line 3"):
+    with pytest.raises(
+        UserError, match=r"column 'a' has a non-numeric \('oops'\) sample at line 3"
+    ):
         read_recording(path)
 
 
@@ -79,11 +85,16 @@ def test_time_must_increase_uniformly(tmp_path: Path) -> None:
     with pytest.raises(UserError, match=r"does not increase at line 4"):
         read_recording(path)
     rows = "".join(f"{0.01 * i:.3f},{i}\n" for i in range(40) if i != 17)  # one sample lost
-    with pytest.raises(UserError, match=r"not uniformly sampled: at line 19 the step is 0.02 s.*usual step is 0.01 s"):
+    with pytest.raises(
+        UserError,
+        match=r"not uniformly sampled: at line 19 the step is 0.02 s.*usual step is 0.01 s",
+    ):
         read_recording(_write(tmp_path, "t,a\n" + rows, "gap.csv"))
     # rounding to the printed precision is not an error
     rows = "".join(f"{i / 3.0:.3f},{i}\n" for i in range(200))
-    assert read_recording(_write(tmp_path, "t,a\n" + rows, "round.csv")).fs == pytest.approx(3.0, rel=1e-4)
+    assert read_recording(_write(tmp_path, "t,a\n" + rows, "round.csv")).fs == pytest.approx(
+        3.0, rel=1e-4
+    )
 
 
 def test_jittered_time_stamps_are_accepted_within_the_tolerance(tmp_path: Path) -> None:
@@ -98,7 +109,9 @@ def test_jittered_time_stamps_are_accepted_within_the_tolerance(tmp_path: Path) 
     g = rec.time_grid
     assert g["regridded"] and g["tolerance_s"] == pytest.approx(1e-6)
     assert 20e-9 < g["max_deviation_s"] < 26e-9  # the largest jitter, about the fitted grid
-    assert np.ptp(np.diff(rec.t)) < 1e-15 and rec.dt == pytest.approx(1e-3, rel=1e-7)  # the grid replaces it
+    assert np.ptp(np.diff(rec.t)) < 1e-15 and rec.dt == pytest.approx(
+        1e-3, rel=1e-7
+    )  # the grid replaces it
     rows = "".join(f"{1e-3 * i + (3e-6 if i == 500 else 0.0):.12f},{i}\n" for i in range(n))
     with pytest.raises(UserError, match=r"line 502 .*tolerance 1e-06 s"):
         read_recording(_write(tmp_path, "t,a\n" + rows, "late.csv"))

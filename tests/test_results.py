@@ -21,19 +21,41 @@ import pytest
 from halfcar_opt import cli, results
 from halfcar_opt.engine.recording import read_recording
 
-COMMANDS = ["fit model", "fit damper", "diagnose", "optimize force", "optimize damper", "study damping",
-            "bench", "prove"]
+COMMANDS = [
+    "fit model",
+    "fit damper",
+    "diagnose",
+    "optimize force",
+    "optimize damper",
+    "study damping",
+    "bench",
+    "prove",
+]
 
 
 def test_nan_and_numpy_become_plain_json(tmp_path):
-    data = {"a": float("nan"), "b": [np.float64(1.5), np.inf, -np.inf], "c": np.arange(3), "d": (np.bool_(True),),
-            "e": {1: np.int64(4)}, "f": tmp_path}
+    data = {
+        "a": float("nan"),
+        "b": [np.float64(1.5), np.inf, -np.inf],
+        "c": np.arange(3),
+        "d": (np.bool_(True),),
+        "e": {1: np.int64(4)},
+        "f": tmp_path,
+    }
     path = results.write_json(tmp_path / "x.json", "bench", data)
     text = path.read_text()
     assert "NaN" not in text and "Infinity" not in text
     doc = json.loads(text)
-    assert doc == {"schema_version": results.SCHEMA_VERSION, "command": "bench", "a": None, "b": [1.5, None, None],
-                   "c": [0, 1, 2], "d": [True], "e": {"1": 4}, "f": str(tmp_path)}
+    assert doc == {
+        "schema_version": results.SCHEMA_VERSION,
+        "command": "bench",
+        "a": None,
+        "b": [1.5, None, None],
+        "c": [0, 1, 2],
+        "d": [True],
+        "e": {"1": 4},
+        "f": str(tmp_path),
+    }
     assert list(doc)[:2] == ["schema_version", "command"]
     with pytest.raises(TypeError, match="cannot write object"):
         results.jsonable(object())
@@ -42,12 +64,17 @@ def test_nan_and_numpy_become_plain_json(tmp_path):
 def test_one_json_writer():
     """No command module or workflow writes JSON itself: json.dumps lives in results.py only."""
     root = Path(__file__).resolve().parents[1] / "halfcar_opt"
-    writers = [str(p.relative_to(root)) for p in root.rglob("*.py")
-               if "json.dump(" in p.read_text() or "json.dumps(" in p.read_text()]
+    writers = [
+        str(p.relative_to(root))
+        for p in root.rglob("*.py")
+        if "json.dump(" in p.read_text() or "json.dumps(" in p.read_text()
+    ]
     # damper_report.py quotes a TOML string with json.dumps, it writes no JSON result (TOML files go
     # through derive.spec_writer); bench/export_c_speed.py writes the benchmark's own file under
     # benchmarks/results/ (not yet moved onto results.py: it has no schema)
-    assert sorted(writers) == ["bench/export_c_speed.py", "fit/damper_report.py", "results.py"], writers
+    assert sorted(writers) == ["bench/export_c_speed.py", "fit/damper_report.py", "results.py"], (
+        writers
+    )
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -60,14 +87,36 @@ def test_every_schema_is_a_valid_draft_2020_12_schema(command):
 
 
 def test_schemas_catch_a_wrong_document():
-    good = {"schema_version": 1, "command": "study damping", "parameter": "c", "runs": 1, "runner": "threads",
-            "elapsed_s": 0.1, "spec": {"weighting": "iso2631", "pitch_weight_m": 0.0, "rattle_m": 0.1,
-                                       "tyre_contact": True, "force_max_N": None, "c_max_Ns_per_m": 1e4},
-            "dt": 0.01, "values": [1.0], "speeds": [5.0], "roads": ["bump"], "best_per_speed": [],
-            "pareto_runs": 1, "feasible_runs": 1}
+    good = {
+        "schema_version": 1,
+        "command": "study damping",
+        "parameter": "c",
+        "runs": 1,
+        "runner": "threads",
+        "elapsed_s": 0.1,
+        "spec": {
+            "weighting": "iso2631",
+            "pitch_weight_m": 0.0,
+            "rattle_m": 0.1,
+            "tyre_contact": True,
+            "force_max_N": None,
+            "c_max_Ns_per_m": 1e4,
+        },
+        "dt": 0.01,
+        "values": [1.0],
+        "speeds": [5.0],
+        "roads": ["bump"],
+        "best_per_speed": [],
+        "pareto_runs": 1,
+        "feasible_runs": 1,
+    }
     results.validate(good)
-    for broken in ({**good, "schema_version": 2}, {k: v for k, v in good.items() if k != "runs"},
-                   {**good, "runs": "one"}, {**good, "command": "bench"}):
+    for broken in (
+        {**good, "schema_version": 2},
+        {k: v for k, v in good.items() if k != "runs"},
+        {**good, "runs": "one"},
+        {**good, "command": "bench"},
+    ):
         with pytest.raises(jsonschema.ValidationError):
             results.validate(broken)
 
@@ -87,9 +136,17 @@ def _oscillator_csv(path: Path, n: int = 1500, fs: float = 500.0) -> Path:
     rng = np.random.default_rng(5)
     t = np.arange(n) / fs
     u = np.convolve(rng.normal(size=n + 10), np.ones(10) / 10, mode="valid")[:n]
-    y = Simulator(ClosedLoop(m, None), SampledExcitation(m, t, {"u": u}), t, "cvodes").run(m.params()).channel("y")
-    results.write_csv(path, pd.DataFrame({"t": t, "u": u, "y": y + 1e-3 * np.std(y) * rng.normal(size=n)}),
-                      {"t": "s", "u": "V", "y": "V"}, float_format="%.17g")
+    y = (
+        Simulator(ClosedLoop(m, None), SampledExcitation(m, t, {"u": u}), t, "cvodes")
+        .run(m.params())
+        .channel("y")
+    )
+    results.write_csv(
+        path,
+        pd.DataFrame({"t": t, "u": u, "y": y + 1e-3 * np.std(y) * rng.normal(size=n)}),
+        {"t": "s", "u": "V", "y": "V"},
+        float_format="%.17g",
+    )
     return path
 
 
@@ -98,8 +155,21 @@ def diagnosis(tmp_path_factory) -> dict:
     folder = tmp_path_factory.mktemp("diag")
     rec = _oscillator_csv(folder / "osc.csv")
     out = folder / "d.json"
-    assert cli.main(["diagnose", str(rec), "--spec", "oscillator", "--effects", "progressive_spring",
-                     "--json", str(out)]) == 0
+    assert (
+        cli.main(
+            [
+                "diagnose",
+                str(rec),
+                "--spec",
+                "oscillator",
+                "--effects",
+                "progressive_spring",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return json.loads(out.read_text())
 
 
@@ -122,8 +192,10 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
         def map(self, fn, *iterables, **kwargs):
             return map(fn, *iterables)
 
-    made = [(prove.Case("none", pt.TruthCase("none")), tmp_path / "none.csv"),
-            (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0)), tmp_path / "stiff.csv")]
+    made = [
+        (prove.Case("none", pt.TruthCase("none")), tmp_path / "none.csv"),
+        (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0)), tmp_path / "stiff.csv"),
+    ]
     monkeypatch.setattr(prove, "make_records", lambda out, duration, fs, seed: made)
     monkeypatch.setattr(prove, "_diagnose_one", lambda path: diagnosis)
     monkeypatch.setattr(prove, "ProcessPoolExecutor", Inline)
@@ -147,8 +219,12 @@ def test_bench_json_validates(tmp_path, monkeypatch):
 
 
 def test_csv_headers_carry_units_and_read_back(tmp_path):
-    frame = pd.DataFrame({"t": [0.0, 0.1], "body_acc": [1.0, 2.0], "ratio": [0.5, 0.25], "law": ["a", "b"]})
-    path = results.write_csv(tmp_path / "x.csv", frame, {"t": "s", "body_acc": "m/s^2", "ratio": "", "law": None})
+    frame = pd.DataFrame(
+        {"t": [0.0, 0.1], "body_acc": [1.0, 2.0], "ratio": [0.5, 0.25], "law": ["a", "b"]}
+    )
+    path = results.write_csv(
+        tmp_path / "x.csv", frame, {"t": "s", "body_acc": "m/s^2", "ratio": "", "law": None}
+    )
     assert path.read_text().splitlines()[0] == "t [s],body_acc [m/s^2],ratio [-],law"
     with pytest.raises(KeyError, match="no unit for CSV column"):
         results.write_csv(tmp_path / "y.csv", frame, {"t": "s"})
@@ -164,8 +240,20 @@ def test_simulate_csv_has_units_and_reads_back_as_a_recording(tmp_path):
     from halfcar_opt.commands import simulate
 
     out = tmp_path / "run.csv"
-    args = _parse(simulate, ["simulate", "--spec", "quartercar", "--damper", "linear", "--duration", "0.5",
-                             "--out", str(out)])
+    args = _parse(
+        simulate,
+        [
+            "simulate",
+            "--spec",
+            "quartercar",
+            "--damper",
+            "linear",
+            "--duration",
+            "0.5",
+            "--out",
+            str(out),
+        ],
+    )
     assert simulate.run(args) == 0
     head = out.read_text().splitlines()[0].split(",")
     assert head[0] == "t [s]" and "body_acc [m/s^2]" in head and "damper_force [N]" in head
@@ -175,12 +263,38 @@ def test_simulate_csv_has_units_and_reads_back_as_a_recording(tmp_path):
     assert math.isclose(rec.dt, 1e-3)
 
 
-@pytest.mark.parametrize("argv", [
-    ["study", "speed", "--spec", "quartercar", "--speeds", "5,10", "--duration", "2", "--dt", "0.005",
-     "--window-start", "1"],
-    ["study", "frequency", "--spec", "quartercar", "--input", "road", "--outputs", "body_acc",
-     "--freqs", "0.5:10:5"],
-], ids=lambda a: " ".join(a[:2]))
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [
+            "study",
+            "speed",
+            "--spec",
+            "quartercar",
+            "--speeds",
+            "5,10",
+            "--duration",
+            "2",
+            "--dt",
+            "0.005",
+            "--window-start",
+            "1",
+        ],
+        [
+            "study",
+            "frequency",
+            "--spec",
+            "quartercar",
+            "--input",
+            "road",
+            "--outputs",
+            "body_acc",
+            "--freqs",
+            "0.5:10:5",
+        ],
+    ],
+    ids=lambda a: " ".join(a[:2]),
+)
 def test_study_json_validates(argv, tmp_path):
     """The newer study commands write strict JSON that validates against their shipped schema."""
     from halfcar_opt import cli

@@ -70,8 +70,10 @@ def test_sine_components_are_spatial():
     road = SineRoad()
     # zero phases: w(x) = sum A_i sin(2 pi f_i x); at x = 0.25 m the 1 cycle/m term is at its crest
     x = 0.25
-    expected = sum(a * math.sin(2 * math.pi * f * x) for a, f in
-                   zip([0.005, 0.003, 0.002, 0.001, 0.0005], [0.1, 0.5, 1, 2, 10], strict=True))
+    expected = sum(
+        a * math.sin(2 * math.pi * f * x)
+        for a, f in zip([0.005, 0.003, 0.002, 0.001, 0.0005], [0.1, 0.5, 1, 2, 10], strict=True)
+    )
     assert road.height(x) == pytest.approx(expected, rel=1e-14)
     assert road.height(0.0) == 0.0
 
@@ -136,8 +138,9 @@ def test_csv_road_interpolation_hold_and_casadi(tmp_path):
     assert isinstance(road, CsvRoad)
     xs = np.array([-1.0, 0.0, 0.5, 1.5, 3.0, 4.0, 9.0])
     np.testing.assert_allclose(road.height(xs), [0, 0, 0.005, 0.005, 0.01, 0.02, 0.02])
-    np.testing.assert_allclose(road.slope(np.array([-1.0, 0.5, 1.5, 3.0, 9.0])),
-                               [0, 0.01, -0.01, 0.01, 0])
+    np.testing.assert_allclose(
+        road.slope(np.array([-1.0, 0.5, 1.5, 3.0, 9.0])), [0, 0.01, -0.01, 0.01, 0]
+    )
     for sym in (casadi.SX, casadi.MX):
         x = sym.sym("x")
         fun = casadi.Function("f", [x], [road.height(x, casadi), road.slope(x, casadi)])
@@ -153,20 +156,29 @@ def test_csv_road_integrates_in_cvodes(tmp_path):
     road = CsvRoad(path)
     t = casadi.SX.sym("t")
     y = casadi.SX.sym("y")
-    integ = casadi.integrator("I", "cvodes", {"x": y, "t": t, "ode": road.height(t, casadi)},
-                              0.0, 5.0, {"abstol": 1e-10, "reltol": 1e-10})
+    integ = casadi.integrator(
+        "I",
+        "cvodes",
+        {"x": y, "t": t, "ode": road.height(t, casadi)},
+        0.0,
+        5.0,
+        {"abstol": 1e-10, "reltol": 1e-10},
+    )
     area = 0.5 + 0.5 + 1.0 + 2.0 * 2.0
     assert float(integ(x0=0)["xf"]) == pytest.approx(area, rel=1e-6)
 
 
-@pytest.mark.parametrize(("text", "match"), [
-    ("x,w\n0,0\n1,nan\n", r"line 3, column 'w'"),
-    ("x,w\n0,0\n1,abc\n", r"line 3, column 'w'"),
-    ("x,w\n0,0\n2,0\n1,0\n", r"line 4, column 'x'.*strictly increasing"),
-    ("x,w\n0,0\n0,1\n", r"line 3, column 'x'"),
-    ("y,w\n0,0\n1,0\n", r"missing column\(s\) \['x'\]"),  # (t, w is a time-based road)
-    ("x,w\n0,0\n", r"at least 2 data rows"),
-])
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("x,w\n0,0\n1,nan\n", r"line 3, column 'w'"),
+        ("x,w\n0,0\n1,abc\n", r"line 3, column 'w'"),
+        ("x,w\n0,0\n2,0\n1,0\n", r"line 4, column 'x'.*strictly increasing"),
+        ("x,w\n0,0\n0,1\n", r"line 3, column 'x'"),
+        ("y,w\n0,0\n1,0\n", r"missing column\(s\) \['x'\]"),  # (t, w is a time-based road)
+        ("x,w\n0,0\n", r"at least 2 data rows"),
+    ],
+)
 def test_csv_road_bad_input(tmp_path, text, match):
     path = _write_csv(tmp_path, text)
     with pytest.raises(UserError, match=match):
@@ -191,7 +203,9 @@ def test_road_inputs_rear_delay(halfcar):
     np.testing.assert_allclose(front, road.height(speed * t))
     np.testing.assert_allclose(rear, road.height(speed * t - wheelbase))
     # rear sees the front's profile wheelbase/speed later
-    assert t[int(np.argmax(rear))] - t[int(np.argmax(front))] == pytest.approx(wheelbase / speed, abs=0.011)
+    assert t[int(np.argmax(rear))] - t[int(np.argmax(front))] == pytest.approx(
+        wheelbase / speed, abs=0.011
+    )
     ts, ps = casadi.SX.sym("t"), casadi.SX.sym("p", halfcar.np)
     fun = casadi.Function("u", [ts, ps], [excitation.casadi(ts, speed, ps)])
     assert float(fun(1.5, p)[1]) == pytest.approx(road.height(speed * 1.5 - wheelbase))
@@ -200,7 +214,9 @@ def test_road_inputs_rear_delay(halfcar):
 def test_road_rate_inputs_are_the_time_derivative(tmp_path):
     """A spec with tyre damping takes road_dot = V w'(V t) as an input (analytic slope)."""
     text = (SPEC_DIR / "quartercar.toml").read_text()
-    text = text.replace('g = { value = 9.81', 'c_t = { value = 100.0, unit = "N*s/m" }\ng = { value = 9.81', 1)
+    text = text.replace(
+        "g = { value = 9.81", 'c_t = { value = 100.0, unit = "N*s/m" }\ng = { value = 9.81', 1
+    )
     text = text.replace('force = "k_t*d"', 'force = "k_t*d + c_t*v"', 1)
     spec = tmp_path / "quartercar_tyre_damping.toml"
     spec.write_text(text)

@@ -59,8 +59,14 @@ def test_steady_state_matches_frequency_response(halfcar, speed, n):
     u_phasor = np.array([1.0, np.exp(-1j * omega * L / speed)])  # w(Vt) = Im(amp e^{j w t})
     H = C @ np.linalg.solve(1j * omega * np.eye(halfcar.nx) - A, B @ u_phasor) + D @ u_phasor
     t = np.arange(0, 30.0, 2e-3)
-    sim = Simulator(ClosedLoop(halfcar, LinearDamper(C_LIN)), RoadExcitation(halfcar, road), t, "cvodes",
-                    rtol=1e-10, atol=1e-12)
+    sim = Simulator(
+        ClosedLoop(halfcar, LinearDamper(C_LIN)),
+        RoadExcitation(halfcar, road),
+        t,
+        "cvodes",
+        rtol=1e-10,
+        atol=1e-12,
+    )
     res = sim.run(p, speed=speed)
     tail = t > 20.0
     basis = np.column_stack([np.sin(omega * t[tail]), np.cos(omega * t[tail])])
@@ -91,8 +97,10 @@ def test_integrators_agree(halfcar):
     system = ClosedLoop(halfcar, load_law("paper"))
     ex = RoadExcitation(halfcar, BumpRoad())
     t = np.arange(0, 2.5 + 1e-9, 1e-3)
-    runs = {m: Simulator(system, ex, t, m, substeps=(4 if m == "rk4" else 1)).run(p, speed=5.0)
-            for m in ("cvodes", "rk4", "rk45")}
+    runs = {
+        m: Simulator(system, ex, t, m, substeps=(4 if m == "rk4" else 1)).run(p, speed=5.0)
+        for m in ("cvodes", "rk4", "rk45")
+    }
     scale = np.max(np.abs(runs["cvodes"].Y), axis=1, keepdims=True) + 1e-12
     for m in ("rk4", "rk45"):
         assert np.max(np.abs(runs[m].Y - runs["cvodes"].Y) / scale) < 2e-5, m
@@ -109,8 +117,16 @@ def _hand_halfcar(p: dict, law, road, speed):
         df, dr = yf - zf, yr - zr
         vdf, vdr = vf - (vc + l1 * om), vr - (vc - l2 * om)
         Ff, Fr = k * df + law.force(vdf), k * dr + law.force(vdr)  # push body up, wheel down
-        return [vc, om, vf, vr, (Ff + Fr) / M, (l1 * Ff - l2 * Fr) / inertia,
-                (kt * (wf - yf) - Ff) / Mw, (kt * (wr - yr) - Fr) / Mw]
+        return [
+            vc,
+            om,
+            vf,
+            vr,
+            (Ff + Fr) / M,
+            (l1 * Ff - l2 * Fr) / inertia,
+            (kt * (wf - yf) - Ff) / Mw,
+            (kt * (wr - yr) - Fr) / Mw,
+        ]
 
     return f
 
@@ -121,13 +137,17 @@ def test_bump_run_matches_hand_written_reference(halfcar):
     road = BumpRoad()
     speed = 7.5
     t = np.arange(0, 3.0 + 1e-9, 1e-3)
-    res = Simulator(ClosedLoop(halfcar, law), RoadExcitation(halfcar, road), t, "cvodes",
-                    rtol=1e-10, atol=1e-12).run(p, speed=speed)
+    res = Simulator(
+        ClosedLoop(halfcar, law), RoadExcitation(halfcar, road), t, "cvodes", rtol=1e-10, atol=1e-12
+    ).run(p, speed=speed)
     f = _hand_halfcar(dict(zip(halfcar.param_names, p, strict=True)), law, road, speed)
     ref = solve_ivp(f, (0, t[-1]), np.zeros(8), method="DOP853", t_eval=t, rtol=1e-11, atol=1e-13)
     acc = np.array([f(tt, s)[4] for tt, s in zip(t, ref.y.T, strict=True)])
-    for got, want in ((res.channel("body_disp"), ref.y[0]), (res.channel("pitch"), ref.y[1]),
-                      (res.channel("body_acc"), acc)):
+    for got, want in (
+        (res.channel("body_disp"), ref.y[0]),
+        (res.channel("pitch"), ref.y[1]),
+        (res.channel("body_acc"), acc),
+    ):
         assert np.max(np.abs(got - want)) < 1e-6 * np.max(np.abs(want))
 
 
@@ -140,9 +160,11 @@ def test_sensitivities_agree_with_rk_plugin_and_finite_differences(halfcar, meth
     wrt = ["M", "I", "k", "k_t"]  # four joint directions: the case of casadi issue 4383
     metric = rms_metric(halfcar, "body_acc")
     value, fwd = Simulator(system, ex, t, method, rtol=1e-10, atol=1e-12).sensitivity(
-        metric, p, wrt, speed=5.0, mode="forward")
+        metric, p, wrt, speed=5.0, mode="forward"
+    )
     _, adj = Simulator(system, ex, t, method, rtol=1e-10, atol=1e-12).sensitivity(
-        metric, p, wrt, speed=5.0, mode="adjoint")
+        metric, p, wrt, speed=5.0, mode="adjoint"
+    )
     _, rk_plugin = Simulator(system, ex, t, "rk", substeps=4).sensitivity(metric, p, wrt, speed=5.0)
     rk4 = Simulator(system, ex, t, "rk4", compile_c=False)
     _, rk4_ad = rk4.sensitivity(metric, p, wrt, speed=5.0)
@@ -155,8 +177,13 @@ def test_sensitivities_agree_with_rk_plugin_and_finite_differences(halfcar, meth
         dn[i] -= h
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fd.append((np.sqrt(np.mean(rk4.run(up, 5.0).channel("body_acc") ** 2))
-                       - np.sqrt(np.mean(rk4.run(dn, 5.0).channel("body_acc") ** 2))) / (2 * h))
+            fd.append(
+                (
+                    np.sqrt(np.mean(rk4.run(up, 5.0).channel("body_acc") ** 2))
+                    - np.sqrt(np.mean(rk4.run(dn, 5.0).channel("body_acc") ** 2))
+                )
+                / (2 * h)
+            )
     fd = np.array(fd)
     assert value > 0
     np.testing.assert_allclose(rk4_ad, fd, rtol=1e-5)  # AD = FD on the same fixed-step path
@@ -175,32 +202,66 @@ def test_sampled_excitation_reproduces_road_run(halfcar):
     sampled = SampledExcitation(halfcar, t, dict(zip(halfcar.inputs, U, strict=True)))
     a = Simulator(system, road_ex, t, "cvodes").run(p, speed=5.0)
     b = Simulator(system, sampled, t, "cvodes").run(p, speed=5.0)
-    assert np.max(np.abs(a.channel("body_acc") - b.channel("body_acc"))) < 2e-3 * np.max(np.abs(a.channel("body_acc")))
+    assert np.max(np.abs(a.channel("body_acc") - b.channel("body_acc"))) < 2e-3 * np.max(
+        np.abs(a.channel("body_acc"))
+    )
 
 
 def test_channels_follow_conventions(halfcar):
-    expected = {"road_front", "road_rear", "body_disp", "body_vel", "body_acc", "pitch", "pitch_rate",
-                "pitch_acc", "body_acc_front", "body_acc_rear", "wheel_disp_front", "wheel_disp_rear",
-                "wheel_acc_front", "wheel_acc_rear", "defl_front", "defl_rear", "defl_vel_front",
-                "defl_vel_rear", "damper_force_front", "damper_force_rear", "damper_power_front",
-                "damper_power_rear", "tyre_force_front", "tyre_force_rear"}
+    expected = {
+        "road_front",
+        "road_rear",
+        "body_disp",
+        "body_vel",
+        "body_acc",
+        "pitch",
+        "pitch_rate",
+        "pitch_acc",
+        "body_acc_front",
+        "body_acc_rear",
+        "wheel_disp_front",
+        "wheel_disp_rear",
+        "wheel_acc_front",
+        "wheel_acc_rear",
+        "defl_front",
+        "defl_rear",
+        "defl_vel_front",
+        "defl_vel_rear",
+        "damper_force_front",
+        "damper_force_rear",
+        "damper_power_front",
+        "damper_power_rear",
+        "tyre_force_front",
+        "tyre_force_rear",
+    }
     assert expected <= set(halfcar.outputs)
     p = halfcar.params()
     t = np.arange(0, 1.0, 1e-3)
-    r = Simulator(ClosedLoop(halfcar, load_law("linear")), RoadExcitation(halfcar, BumpRoad()), t, "rk4",
-                  compile_c=False).run(p, speed=10.0)
+    r = Simulator(
+        ClosedLoop(halfcar, load_law("linear")),
+        RoadExcitation(halfcar, BumpRoad()),
+        t,
+        "rk4",
+        compile_c=False,
+    ).run(p, speed=10.0)
     frame = r.frame()
     assert list(frame.columns[:1]) == ["t"]
     # consistency of channels with each other: power = F v, body acc above the front axle
-    np.testing.assert_allclose(r.channel("damper_power_front"),
-                               r.channel("damper_force_front") * r.channel("defl_vel_front"), atol=1e-9)
+    np.testing.assert_allclose(
+        r.channel("damper_power_front"),
+        r.channel("damper_force_front") * r.channel("defl_vel_front"),
+        atol=1e-9,
+    )
     l1 = p[halfcar.param_names.index("l_1")]
-    np.testing.assert_allclose(r.channel("body_acc_front"), r.channel("body_acc") + l1 * r.channel("pitch_acc"),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        r.channel("body_acc_front"), r.channel("body_acc") + l1 * r.channel("pitch_acc"), atol=1e-9
+    )
     # compression positive: the wheel rising into the body compresses the suspension
-    np.testing.assert_allclose(r.channel("defl_front"),
-                               r.channel("wheel_disp_front") - r.channel("body_disp") - l1 * r.channel("pitch"),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        r.channel("defl_front"),
+        r.channel("wheel_disp_front") - r.channel("body_disp") - l1 * r.channel("pitch"),
+        atol=1e-12,
+    )
 
 
 @pytest.mark.parametrize("method", ["cvodes", "rk4"])

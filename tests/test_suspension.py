@@ -20,8 +20,27 @@ from tests.test_optimal_force import _cli
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("susp") / "s.json"
-    assert _cli(["optimize", "suspension", "--spec", "quartercar", "--scenarios", "iso8608:C@20",
-                 "--dt", "0.01", "--duration", "4", "--front", "4", "--json", str(out)]) == 0
+    assert (
+        _cli(
+            [
+                "optimize",
+                "suspension",
+                "--spec",
+                "quartercar",
+                "--scenarios",
+                "iso8608:C@20",
+                "--dt",
+                "0.01",
+                "--duration",
+                "4",
+                "--front",
+                "4",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     doc = json.loads(out.read_text())
     results.validate(doc)  # halfcar_opt/schemas/optimize_suspension.schema.json
     return doc
@@ -30,8 +49,12 @@ def result(tmp_path_factory):
 def test_front_dominates_the_default_design(result):
     d0 = result["default"]
     front = result["front"]
-    assert any(p["comfort"] <= d0["comfort"] and p["holding"] <= d0["holding"]
-               and (p["comfort"] < d0["comfort"] or p["holding"] < d0["holding"]) for p in front)
+    assert any(
+        p["comfort"] <= d0["comfort"]
+        and p["holding"] <= d0["holding"]
+        and (p["comfort"] < d0["comfort"] or p["holding"] < d0["holding"])
+        for p in front
+    )
     comfort = [p["comfort"] for p in front]
     holding = [p["holding"] for p in front]
     assert all(np.diff(holding) > 0) and all(np.diff(comfort) < 0)  # a trade-off, not a point
@@ -44,9 +67,32 @@ def test_every_front_point_meets_its_limits_when_simulate_runs_it(result, tmp_pa
         law = tmp_path / f"c{k}.toml"
         LinearDamper(values["c"]).save(law)
         csv = tmp_path / f"run{k}.csv"
-        assert _cli(["simulate", "--spec", "quartercar", "--road", "iso8608:C", "--speed", "20",
-                     "--integrator", "rk4", "--dt", "0.01", "--duration", "4",
-                     "--param", f"k={values['k']!r}", "--damper", str(law), "--out", str(csv)]) == 0
+        assert (
+            _cli(
+                [
+                    "simulate",
+                    "--spec",
+                    "quartercar",
+                    "--road",
+                    "iso8608:C",
+                    "--speed",
+                    "20",
+                    "--integrator",
+                    "rk4",
+                    "--dt",
+                    "0.01",
+                    "--duration",
+                    "4",
+                    "--param",
+                    f"k={values['k']!r}",
+                    "--damper",
+                    str(law),
+                    "--out",
+                    str(csv),
+                ]
+            )
+            == 0
+        )
         run = _read(csv)
         p = model.params({"k": values["k"]})
         offset = model.output_offset(p)

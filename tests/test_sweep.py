@@ -48,8 +48,10 @@ def test_metrics_are_the_simulated_run(local):
         assert row["comfort"] == pytest.approx(ch.objective_numpy(run.Y, 100.0), rel=1e-12)
         travel = max(np.max(np.abs(run.channel(n))) for n in ("defl_front", "defl_rear"))
         assert row["travel"] == pytest.approx(travel, rel=1e-12)
-        holding = max(np.sqrt(np.mean(run.channel(n) ** 2)) / s for n, s in
-                      zip(("tyre_force_front", "tyre_force_rear"), ch.static_load, strict=True))
+        holding = max(
+            np.sqrt(np.mean(run.channel(n) ** 2)) / s
+            for n, s in zip(("tyre_force_front", "tyre_force_rear"), ch.static_load, strict=True)
+        )
         assert row["road_holding"] == pytest.approx(holding, rel=1e-12)
 
 
@@ -91,9 +93,29 @@ def test_bad_ranges(text):
 
 def test_cli_study(tmp_path, capsys):
     out = tmp_path / "s.json"
-    assert _cli(["study", "damping", "--values", "1000:4000:4", "--speeds", "5,10",
-                 "--dt", "0.01", "--duration", "1.5", "--json", str(out),
-                 "--plot", str(tmp_path / "s.png"), "--out", str(tmp_path / "s.csv")]) == 0
+    assert (
+        _cli(
+            [
+                "study",
+                "damping",
+                "--values",
+                "1000:4000:4",
+                "--speeds",
+                "5,10",
+                "--dt",
+                "0.01",
+                "--duration",
+                "1.5",
+                "--json",
+                str(out),
+                "--plot",
+                str(tmp_path / "s.png"),
+                "--out",
+                str(tmp_path / "s.csv"),
+            ]
+        )
+        == 0
+    )
     data = json.loads(out.read_text())
     validate(data)  # against halfcar_opt/schemas/study_damping.schema.json
     assert data["runs"] == 8 and len(data["best_per_speed"]) == 2

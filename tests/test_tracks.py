@@ -31,8 +31,9 @@ def test_coherence_is_the_isotropic_surface_integral():
         kappa = 2 * math.pi * n
         cross = quad(_isotropic_psd, 0, np.inf, args=(kappa,), weight="cos", wvar=b)[0]
         direct = quad(_isotropic_psd, 0, np.inf, args=(kappa,))[0]
-        assert isotropic_coherence(np.array([n]), b)[0] == pytest.approx(cross / direct, rel=1e-6,
-                                                                         abs=1e-7)
+        assert isotropic_coherence(np.array([n]), b)[0] == pytest.approx(
+            cross / direct, rel=1e-6, abs=1e-7
+        )
     assert isotropic_coherence(np.array([0.0]), b)[0] == 1.0
 
 
@@ -56,8 +57,13 @@ def _fullcar_run(road_text: str, speed: float = 20.0):
     model = load_model("fullcar")
     p = model.param_defaults
     t = np.arange(0, 4.0001, 0.002)
-    sim = Simulator(ClosedLoop(model, load_law("linear")), RoadExcitation(model, parse_road(road_text)),
-                    t, "rk4", compile_c=False)
+    sim = Simulator(
+        ClosedLoop(model, load_law("linear")),
+        RoadExcitation(model, parse_road(road_text)),
+        t,
+        "rk4",
+        compile_c=False,
+    )
     return sim.run(p, speed=speed, check_range=False)
 
 
@@ -80,8 +86,13 @@ def test_iso_road_fades_in_so_no_lift_off_at_t0():
 
     def run(text: str):
         road = parse_road(text)
-        sim = Simulator(ClosedLoop(model, load_law("paper")), RoadExcitation(model, road),
-                        np.arange(0, 1.0001, 0.001), "rk4", compile_c=False)
+        sim = Simulator(
+            ClosedLoop(model, load_law("paper")),
+            RoadExcitation(model, road),
+            np.arange(0, 1.0001, 0.001),
+            "rk4",
+            compile_c=False,
+        )
         return road, liftoff_messages(sim.run(p, speed=10.0, check_range=False), model, p)
 
     stepped, messages = run("iso8608:D:fade=0")  # the case: -43 mm under the front tyre
@@ -91,8 +102,11 @@ def test_iso_road_fades_in_so_no_lift_off_at_t0():
     assert faded.height(0.0) == 0.0 and faded.height(-2.3) == 0.0
     assert messages == []
     x = np.linspace(-1, 12, 2601)
-    np.testing.assert_allclose(faded.slope(x)[1:-1], np.gradient(faded.height(x), x)[1:-1],
-                               atol=2e-3 * np.max(np.abs(faded.slope(x))))
+    np.testing.assert_allclose(
+        faded.slope(x)[1:-1],
+        np.gradient(faded.height(x), x)[1:-1],
+        atol=2e-3 * np.max(np.abs(faded.slope(x))),
+    )
     np.testing.assert_array_equal(faded.height(x[x >= 10]), stepped.height(x[x >= 10]))
 
 

@@ -33,7 +33,11 @@ class _Printer(C99CodePrinter):
 
     def _print_Add(self, expr: sp.Add, order: str | None = None) -> str:
         late = [a for a in expr.args if a.free_symbols & self.late]
-        if not late or len(late) == len(expr.args) or (len(late) > 1 and not all(a.is_Symbol for a in late)):
+        if (
+            not late
+            or len(late) == len(expr.args)
+            or (len(late) > 1 and not all(a.is_Symbol for a in late))
+        ):
             # several late products (force times lever arm): SymPy's order measured faster
             return super()._print_Add(expr, order)
         early = self._print(sp.Add(*[a for a in expr.args if a not in late]))
@@ -49,8 +53,10 @@ class _Printer(C99CodePrinter):
         if not inverse or not expr.free_symbols & self.late:
             return super()._print_Mul(expr)
         rest = sp.Mul(*[f for f in expr.args if f not in inverse])
-        return "*".join([self.parenthesize(rest, PRECEDENCE["Mul"])] +
-                        [f"(1.0/{self._print(f.base)})" for f in inverse])
+        return "*".join(
+            [self.parenthesize(rest, PRECEDENCE["Mul"])]
+            + [f"(1.0/{self._print(f.base)})" for f in inverse]
+        )
 
     def _print_Pi(self, expr: sp.Expr) -> str:
         return PI_LITERAL
@@ -61,7 +67,9 @@ class _Printer(C99CodePrinter):
     def _print_Integer(self, expr: sp.Integer) -> str:
         return str(int(expr)) if abs(int(expr)) < 2**31 else repr(float(expr))
 
-    _print_NaN = _print_Infinity = _print_NegativeInfinity = _print_ComplexInfinity = refuse_non_finite
+    _print_NaN = _print_Infinity = _print_NegativeInfinity = _print_ComplexInfinity = (
+        refuse_non_finite
+    )
 
     def _print_Pow(self, expr: sp.Pow) -> str:
         if expr.exp.is_Integer and 2 <= int(expr.exp) <= 3:
@@ -75,8 +83,14 @@ class _Printer(C99CodePrinter):
 _PRINTER = _Printer()
 
 
-def _c_function(prefix: str, name: str, doc: str, args: list[tuple[str, list[sp.Symbol]]],
-                exprs: list[sp.Expr], out: str) -> tuple[str, str]:
+def _c_function(
+    prefix: str,
+    name: str,
+    doc: str,
+    args: list[tuple[str, list[sp.Symbol]]],
+    exprs: list[sp.Expr],
+    out: str,
+) -> tuple[str, str]:
     """(prototype, definition) of ``void <prefix>_<name>(const double *a, ..., double *out)``."""
     replacements, reduced = cse(exprs, "_c")
     used = used_symbols(replacements, reduced)
@@ -112,27 +126,73 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     x, u, f, p = derived.states, derived.inputs, derived.ports, derived.params
     xufp = [("_x", x), ("_u", u), ("_f", f), ("_p", p)]
     functions = [
-        _c_function(prefix, "rhs", "State derivative _xdot[NX] = f(x, u, F; p), SI units.", xufp,
-                    list(derived.rhs), "_xdot"),
-        _c_function(prefix, "outputs", "Output channels _y[NY] (absolute, not relative to equilibrium).",
-                    xufp, list(derived.outputs), "_y"),
-        _c_function(prefix, "port_kinematics", "Per port: deflection [m] and rate [m/s], _dv[2*NF].",
-                    [("_x", x), ("_u", u), ("_p", p)], list(derived.port_kinematics), "_dv"),
-        _c_function(prefix, "energy", "Mechanical energy T + V [J] into _e[1].",
-                    [("_x", x), ("_u", u), ("_p", p)], [derived.kinetic + derived.potential], "_e"),
-        _c_function(prefix, "internal_initial", "Initial values _z0[NZ] of the elements' internal states.",
-                    [("_p", p)], list(derived.z_initial), "_z0"),
-        _c_function(prefix, "static_residual", "Static generalised forces _r[NQ] at rest, zero inputs.",
-                    [("_q", derived.q), ("_p", p)], list(derived.static_residual), "_r"),
+        _c_function(
+            prefix,
+            "rhs",
+            "State derivative _xdot[NX] = f(x, u, F; p), SI units.",
+            xufp,
+            list(derived.rhs),
+            "_xdot",
+        ),
+        _c_function(
+            prefix,
+            "outputs",
+            "Output channels _y[NY] (absolute, not relative to equilibrium).",
+            xufp,
+            list(derived.outputs),
+            "_y",
+        ),
+        _c_function(
+            prefix,
+            "port_kinematics",
+            "Per port: deflection [m] and rate [m/s], _dv[2*NF].",
+            [("_x", x), ("_u", u), ("_p", p)],
+            list(derived.port_kinematics),
+            "_dv",
+        ),
+        _c_function(
+            prefix,
+            "energy",
+            "Mechanical energy T + V [J] into _e[1].",
+            [("_x", x), ("_u", u), ("_p", p)],
+            [derived.kinetic + derived.potential],
+            "_e",
+        ),
+        _c_function(
+            prefix,
+            "internal_initial",
+            "Initial values _z0[NZ] of the elements' internal states.",
+            [("_p", p)],
+            list(derived.z_initial),
+            "_z0",
+        ),
+        _c_function(
+            prefix,
+            "static_residual",
+            "Static generalised forces _r[NQ] at rest, zero inputs.",
+            [("_q", derived.q), ("_p", p)],
+            list(derived.static_residual),
+            "_r",
+        ),
     ]
     if derived.equilibrium is not None:
-        functions.append(_c_function(prefix, "equilibrium", "Static equilibrium _qs[NQ] under gravity.",
-                                     [("_p", p)], list(derived.equilibrium), "_qs"))
+        functions.append(
+            _c_function(
+                prefix,
+                "equilibrium",
+                "Static equilibrium _qs[NQ] under gravity.",
+                [("_p", p)],
+                list(derived.equilibrium),
+                "_qs",
+            )
+        )
 
     def enum(kind: str, names: list[str]) -> list[str]:
         if not names:
             return []
-        items = ",\n".join(f"    {up}_{kind}_{identifier(n).upper()} = {i}" for i, n in enumerate(names))
+        items = ",\n".join(
+            f"    {up}_{kind}_{identifier(n).upper()} = {i}" for i, n in enumerate(names)
+        )
         return [f"enum {{\n{items}\n}};"]
 
     def names_array(kind: str, names: list[str]) -> str:

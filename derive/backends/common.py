@@ -8,7 +8,9 @@ from collections.abc import Sequence
 import sympy as sp
 
 
-def cse(exprs: Sequence[sp.Expr], prefix: str) -> tuple[list[tuple[sp.Symbol, sp.Expr]], list[sp.Expr]]:
+def cse(
+    exprs: Sequence[sp.Expr], prefix: str
+) -> tuple[list[tuple[sp.Symbol, sp.Expr]], list[sp.Expr]]:
     """Common subexpressions of ``exprs`` as ``(name, value)`` pairs named ``prefix0, prefix1, ...``.
 
     SymPy's ``cse`` with a fixed symbol generator and canonical ordering; the result does not
@@ -41,10 +43,13 @@ def almost_everywhere(expr: sp.Expr) -> sp.Expr:
     if not expr.has(sp.DiracDelta, sp.Heaviside):
         return expr
     return expr.replace(sp.DiracDelta, lambda *args: sp.Integer(0)).replace(
-        sp.Heaviside, lambda x, *h0: (sp.sign(x) + 1) / 2)
+        sp.Heaviside, lambda x, *h0: (sp.sign(x) + 1) / 2
+    )
 
 
-def used_symbols(replacements: list[tuple[sp.Symbol, sp.Expr]], reduced: Sequence[sp.Expr]) -> set[sp.Symbol]:
+def used_symbols(
+    replacements: list[tuple[sp.Symbol, sp.Expr]], reduced: Sequence[sp.Expr]
+) -> set[sp.Symbol]:
     """Every symbol that the CSE'd block reads."""
     free: set[sp.Symbol] = set()
     for _, value in replacements:

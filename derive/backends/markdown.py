@@ -8,8 +8,29 @@ import sympy as sp
 from derive.lagrange import Derived
 from derive.names import identifier, md_block, md_text
 
-_GREEK = {"alpha", "beta", "gamma", "delta", "epsilon", "zeta", "eta", "theta", "iota", "kappa",
-          "lambda", "mu", "nu", "xi", "rho", "sigma", "tau", "phi", "chi", "psi", "omega"}
+_GREEK = {
+    "alpha",
+    "beta",
+    "gamma",
+    "delta",
+    "epsilon",
+    "zeta",
+    "eta",
+    "theta",
+    "iota",
+    "kappa",
+    "lambda",
+    "mu",
+    "nu",
+    "xi",
+    "rho",
+    "sigma",
+    "tau",
+    "phi",
+    "chi",
+    "psi",
+    "omega",
+}
 
 
 def tex_name(name: str) -> str:
@@ -48,9 +69,13 @@ def _natural_frequencies(derived: Derived) -> list[float]:
     if derived.equilibrium is None or not derived.q:
         return []
     q_eq = derived.equilibrium.subs(defaults)
-    at = {**dict(zip(derived.q, q_eq, strict=True)), **dict.fromkeys(derived.qd, 0),
-          **dict.fromkeys(derived.inputs, 0), **dict.fromkeys(derived.ports, 0),
-          **dict(zip(derived.z, derived.z_initial, strict=True))}
+    at = {
+        **dict(zip(derived.q, q_eq, strict=True)),
+        **dict.fromkeys(derived.qd, 0),
+        **dict.fromkeys(derived.inputs, 0),
+        **dict.fromkeys(derived.ports, 0),
+        **dict(zip(derived.z, derived.z_initial, strict=True)),
+    }
     stiffness = -derived.forcing.jacobian(sp.Matrix(derived.q)).subs(at).subs(defaults)
     mass = derived.mass_matrix.subs(at).subs(defaults)
     k = np.array(stiffness.tolist(), dtype=float)
@@ -73,23 +98,53 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     ]
     if spec.notes.strip():
         lines += ["## Notes from the spec", "", md_block(spec.notes.strip()), ""]
-    lines += ["## Parameters", "", "| name | symbol | default | unit | description |", "|---|---|---|---|---|"]
-    lines += [f"| `{identifier(p.name)}` | ${tex_name(p.name)}$ | {p.value:g} | {md_text(p.unit)} | {md_text(p.description)} |"
-              for p in spec.parameters]
-    lines += ["", "## Coordinates and inputs", "", "| name | symbol | unit | description |", "|---|---|---|---|"]
-    lines += [f"| `{identifier(q.name)}` | ${tex_name(q.name)}$ | {md_text(q.unit)} | {md_text(q.description)} |"
-              for q in [*spec.coordinates, *spec.inputs]]
-    lines += ["", "## Energies", "", "Kinetic energy:", "", f"$$T = {_latex(derived.kinetic)}$$", "",
-              "Potential energy (gravity" + (", " + ", ".join(f"`{n}`" for n in derived.conservative)
-                                             if derived.conservative else "") + "):", "",
-              f"$$V = {_latex(derived.potential)}$$", ""]
+    lines += [
+        "## Parameters",
+        "",
+        "| name | symbol | default | unit | description |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| `{identifier(p.name)}` | ${tex_name(p.name)}$ | {p.value:g} | {md_text(p.unit)} | {md_text(p.description)} |"
+        for p in spec.parameters
+    ]
+    lines += [
+        "",
+        "## Coordinates and inputs",
+        "",
+        "| name | symbol | unit | description |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| `{identifier(q.name)}` | ${tex_name(q.name)}$ | {md_text(q.unit)} | {md_text(q.description)} |"
+        for q in [*spec.coordinates, *spec.inputs]
+    ]
+    lines += [
+        "",
+        "## Energies",
+        "",
+        "Kinetic energy:",
+        "",
+        f"$$T = {_latex(derived.kinetic)}$$",
+        "",
+        "Potential energy (gravity"
+        + (", " + ", ".join(f"`{n}`" for n in derived.conservative) if derived.conservative else "")
+        + "):",
+        "",
+        f"$$V = {_latex(derived.potential)}$$",
+        "",
+    ]
     lines += ["## Generalised forces of the non-conservative elements (virtual work)", ""]
     for qi, Q in zip(derived.q, derived.gen_forces, strict=True):
         lines.append(f"$$Q_{{{tex_name(qi.name)}}} = {_latex(Q)}$$")
         lines.append("")
-    lines += ["## Equations of motion", "",
-              r"Lagrange: $\frac{d}{dt}\frac{\partial L}{\partial \dot q} - \frac{\partial L}{\partial q} = Q$,"
-              r" $L = T - V$, in the form $M \ddot q = f$:", ""]
+    lines += [
+        "## Equations of motion",
+        "",
+        r"Lagrange: $\frac{d}{dt}\frac{\partial L}{\partial \dot q} - \frac{\partial L}{\partial q} = Q$,"
+        r" $L = T - V$, in the form $M \ddot q = f$:",
+        "",
+    ]
     m = derived.mass_matrix
     if m.is_diagonal():
         for i, qi in enumerate(derived.q):
@@ -98,36 +153,64 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     else:
         lines += [f"$$M = {_latex(m)}$$", "", f"$$f = {_latex(derived.forcing)}$$", ""]
     if derived.z:
-        lines += ["## Internal states of elements", "",
-                  "First-order states declared by elements, after $[q; \\dot q]$ in the state vector "
-                  "(rates with the element's $d$, $v$ substituted):", ""]
+        lines += [
+            "## Internal states of elements",
+            "",
+            "First-order states declared by elements, after $[q; \\dot q]$ in the state vector "
+            "(rates with the element's $d$, $v$ substituted):",
+            "",
+        ]
         for zi, rate, z0 in zip(derived.z, derived.z_rates, derived.z_initial, strict=True):
-            lines += [f"$$\\dot{{{tex_name(zi.name)}}} = {_latex(rate)}, \\quad "
-                      f"{tex_name(zi.name)}(0) = {_latex(z0)}$$", ""]
+            lines += [
+                f"$$\\dot{{{tex_name(zi.name)}}} = {_latex(rate)}, \\quad "
+                f"{tex_name(zi.name)}(0) = {_latex(z0)}$$",
+                "",
+            ]
     lines += ["## Port elements (force chosen at run time)", ""]
     for i, e in enumerate(spec.ports):
         d, v = derived.port_kinematics[2 * i], derived.port_kinematics[2 * i + 1]
-        lines.append(f"- `{identifier(e.name)}` ({e.type}): force $F_{{{_sub(e.name)}}}$, "
-                     f"$d = {_latex(d)}$, $v = {_latex(v)}$")
+        lines.append(
+            f"- `{identifier(e.name)}` ({e.type}): force $F_{{{_sub(e.name)}}}$, "
+            f"$d = {_latex(d)}$, $v = {_latex(v)}$"
+        )
     if not spec.ports:
         lines.append("(none)")
     lines += ["", "## Static equilibrium under gravity", ""]
     if derived.free:
-        lines += ["Free coordinates (no element holds them, so they have no static equilibrium; a run "
-                  "starts them from a given state, the equilibrium below holds them at 0): "
-                  + ", ".join(f"${tex_name(n)}$" for n in derived.free) + ".", ""]
+        lines += [
+            "Free coordinates (no element holds them, so they have no static equilibrium; a run "
+            "starts them from a given state, the equilibrium below holds them at 0): "
+            + ", ".join(f"${tex_name(n)}$" for n in derived.free)
+            + ".",
+            "",
+        ]
     if not derived.q:
         lines += ["No coordinates (a bench: every element sits between prescribed ends).", ""]
     elif derived.equilibrium is not None:
         for qi, val in zip(derived.q, derived.equilibrium, strict=True):
             lines += [f"$${tex_name(qi.name)}^* = {_latex(val)}$$", ""]
         freqs = _natural_frequencies(derived)
-        lines += ["Undamped natural frequencies of the linearisation at the default parameters "
-                  "(port forces zero): " + ", ".join(f"{f:.4g} Hz" for f in freqs) + "."
-                  + (" A free coordinate contributes a 0 Hz (rigid-body) mode." if derived.free else ""), ""]
+        lines += [
+            "Undamped natural frequencies of the linearisation at the default parameters "
+            "(port forces zero): "
+            + ", ".join(f"{f:.4g} Hz" for f in freqs)
+            + "."
+            + (" A free coordinate contributes a 0 Hz (rigid-body) mode." if derived.free else ""),
+            "",
+        ]
     else:
-        lines += ["No closed form (the static forces are nonlinear in q): solved numerically at run time.", ""]
-    lines += ["## Outputs", "", "| channel | unit | expression | about equilibrium |", "|---|---|---|---|"]
-    lines += [f"| `{identifier(o.name)}` | {md_text(o.unit)} | ${_latex(e)}$ | {'yes' if o.from_equilibrium else 'no'} |"
-              for o, e in zip(spec.outputs, derived.outputs, strict=True)]
+        lines += [
+            "No closed form (the static forces are nonlinear in q): solved numerically at run time.",
+            "",
+        ]
+    lines += [
+        "## Outputs",
+        "",
+        "| channel | unit | expression | about equilibrium |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| `{identifier(o.name)}` | {md_text(o.unit)} | ${_latex(e)}$ | {'yes' if o.from_equilibrium else 'no'} |"
+        for o, e in zip(spec.outputs, derived.outputs, strict=True)
+    ]
     return {"equations.md": "\n".join(lines) + "\n"}

@@ -49,7 +49,9 @@ class _LibPrinter(PythonCodePrinter):
     def _print_Exp1(self, expr: sp.Expr) -> str:
         return E_LITERAL
 
-    _print_NaN = _print_Infinity = _print_NegativeInfinity = _print_ComplexInfinity = refuse_non_finite
+    _print_NaN = _print_Infinity = _print_NegativeInfinity = _print_ComplexInfinity = (
+        refuse_non_finite
+    )
 
     def _print_Rational(self, expr: sp.Rational) -> str:
         return f"({expr.p}/{expr.q})"
@@ -61,8 +63,13 @@ class _LibPrinter(PythonCodePrinter):
 _PRINTER = _LibPrinter({"fully_qualified_modules": False, "standard": "python3"})
 
 
-def _function(name: str, doc: str, args: list[tuple[str, list[sp.Symbol]]],
-              exprs: list[sp.Expr], shape: list[tuple[str, int, int]] | None = None) -> str:
+def _function(
+    name: str,
+    doc: str,
+    args: list[tuple[str, list[sp.Symbol]]],
+    exprs: list[sp.Expr],
+    shape: list[tuple[str, int, int]] | None = None,
+) -> str:
     """Source of one generated function returning ``exprs`` (a list, or named matrices)."""
     replacements, reduced = cse(exprs, "_c")
     used = used_symbols(replacements, reduced)
@@ -85,7 +92,7 @@ def _function(name: str, doc: str, args: list[tuple[str, list[sp.Symbol]]],
         for mname, rows, cols in shape:
             lines.append(f"        {mname!r}: [")
             for _ in range(rows):
-                lines.append(f"            [{', '.join(items[pos:pos + cols])}],")
+                lines.append(f"            [{', '.join(items[pos : pos + cols])}],")
                 pos += cols
             lines.append("        ],")
         lines.append("    }")
@@ -100,8 +107,11 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     parameters = tuple((q.name, q.value, q.unit, q.description, q.bounds) for q in spec.parameters)
     outputs = tuple((o.name, o.unit, o.description, o.from_equilibrium) for o in spec.outputs)
     internal = [st for e in spec.elements for st in e.states]
-    state_units = tuple(c.unit for c in spec.coordinates) + tuple(
-        f"{c.unit}/s" if c.unit else "1/s" for c in spec.coordinates) + tuple(st.unit for st in internal)
+    state_units = (
+        tuple(c.unit for c in spec.coordinates)
+        + tuple(f"{c.unit}/s" if c.unit else "1/s" for c in spec.coordinates)
+        + tuple(st.unit for st in internal)
+    )
     input_units = {i.name: i.unit for i in spec.inputs}
     port_kin_names: list[str] = []
     for e in spec.ports:
@@ -152,29 +162,72 @@ def render(derived: Derived, spec_file: str) -> dict[str, str]:
     shape = [(k, m.rows, m.cols) for k, m in jac.items()]
     flat = [e for m in jac.values() for e in m]
     blocks = [
-        _function("rhs", "State derivative x' = f(x, u, F; p), SI units.", args_xufp, list(derived.rhs)),
-        _function("outputs", "Output channels y(x, u, F; p), absolute (not yet relative to equilibrium).",
-                  args_xufp, list(derived.outputs)),
-        _function("port_kinematics", "Per port element: deflection [m] and its rate [m/s].",
-                  [("_x", x), ("_u", u), ("_p", p)], list(derived.port_kinematics)),
-        _function("energy", "Total mechanical energy T + V [J] (gravity and conservative elements).",
-                  [("_x", x), ("_u", u), ("_p", p)], [derived.kinetic + derived.potential]),
-        _function("one_sided_forces", "Forces [N] of the ONE_SIDED elements.", [("_x", x), ("_u", u), ("_p", p)],
-                  list(derived.one_sided_forces)),
-        _function("internal_initial", "Initial values of the internal states (also their values at rest).",
-                  [("_p", p)], list(derived.z_initial)),
-        _function("static_residual", "Generalised static forces at rest, zero inputs and port forces [N or N m]; a free "
-                  "coordinate's row is the coordinate itself (held at 0).",
-                  [("_q", derived.q), ("_p", p)], list(derived.static_residual)),
-        _function("mass_matrix", "Mass matrix M(q) as a flat row-major list [kg or kg m^2].",
-                  [("_q", derived.q), ("_p", p)], list(derived.mass_matrix)),
-        _function("jacobians", "A, B_u, B_F (of rhs) and C, D_u, D_F (of outputs) as nested lists.",
-                  args_xufp, flat, shape),
+        _function(
+            "rhs", "State derivative x' = f(x, u, F; p), SI units.", args_xufp, list(derived.rhs)
+        ),
+        _function(
+            "outputs",
+            "Output channels y(x, u, F; p), absolute (not yet relative to equilibrium).",
+            args_xufp,
+            list(derived.outputs),
+        ),
+        _function(
+            "port_kinematics",
+            "Per port element: deflection [m] and its rate [m/s].",
+            [("_x", x), ("_u", u), ("_p", p)],
+            list(derived.port_kinematics),
+        ),
+        _function(
+            "energy",
+            "Total mechanical energy T + V [J] (gravity and conservative elements).",
+            [("_x", x), ("_u", u), ("_p", p)],
+            [derived.kinetic + derived.potential],
+        ),
+        _function(
+            "one_sided_forces",
+            "Forces [N] of the ONE_SIDED elements.",
+            [("_x", x), ("_u", u), ("_p", p)],
+            list(derived.one_sided_forces),
+        ),
+        _function(
+            "internal_initial",
+            "Initial values of the internal states (also their values at rest).",
+            [("_p", p)],
+            list(derived.z_initial),
+        ),
+        _function(
+            "static_residual",
+            "Generalised static forces at rest, zero inputs and port forces [N or N m]; a free "
+            "coordinate's row is the coordinate itself (held at 0).",
+            [("_q", derived.q), ("_p", p)],
+            list(derived.static_residual),
+        ),
+        _function(
+            "mass_matrix",
+            "Mass matrix M(q) as a flat row-major list [kg or kg m^2].",
+            [("_q", derived.q), ("_p", p)],
+            list(derived.mass_matrix),
+        ),
+        _function(
+            "jacobians",
+            "A, B_u, B_F (of rhs) and C, D_u, D_F (of outputs) as nested lists.",
+            args_xufp,
+            flat,
+            shape,
+        ),
     ]
     if derived.equilibrium is not None:
-        blocks.append(_function("equilibrium", "Static equilibrium q* under gravity, closed form [m or rad].",
-                                [("_p", p)], list(derived.equilibrium)))
+        blocks.append(
+            _function(
+                "equilibrium",
+                "Static equilibrium q* under gravity, closed form [m or rad].",
+                [("_p", p)],
+                list(derived.equilibrium),
+            )
+        )
     else:
-        blocks.append('def equilibrium(_p, fn):\n    """No closed form: solve static_residual(q, p) = 0 numerically."""\n'
-                      "    return None\n")
+        blocks.append(
+            'def equilibrium(_p, fn):\n    """No closed form: solve static_residual(q, p) = 0 numerically."""\n'
+            "    return None\n"
+        )
     return {"model.py": "\n".join(header) + "\n\n" + "\n\n".join(blocks)}

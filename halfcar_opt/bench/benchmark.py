@@ -47,7 +47,12 @@ DT = 1e-3
 ROOT = Path(__file__).resolve().parents[2]
 #: Where ``bench`` saves its figures by default.
 RESULTS = ROOT / "benchmarks" / "results" / "bench.json"
-TARGETS = {"rk4_warm_s": 2e-3, "sweep_s": 0.15, "simulate_cold_s": 1.5, "exported_c_steps_per_s": 10e6}
+TARGETS = {
+    "rk4_warm_s": 2e-3,
+    "sweep_s": 0.15,
+    "simulate_cold_s": 1.5,
+    "exported_c_steps_per_s": 10e6,
+}
 
 
 def load() -> float:
@@ -64,12 +69,17 @@ def timed(fn: Callable[[], object], repeats: int) -> tuple[dict, object]:
         result = fn()
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
-    return {"seconds": statistics.median(walls), "cpu_seconds": statistics.median(cpus), "runs": walls,
-            "load_average": [load_before, load()]}, result
+    return {
+        "seconds": statistics.median(walls),
+        "cpu_seconds": statistics.median(cpus),
+        "runs": walls,
+        "load_average": [load_before, load()],
+    }, result
 
 
-def timed_process(argv: list[str], repeats: int, env: dict | None = None,
-                  fresh_cache: bool = False) -> dict:
+def timed_process(
+    argv: list[str], repeats: int, env: dict | None = None, fresh_cache: bool = False
+) -> dict:
     """Median wall and CPU seconds of a fresh process ``argv`` (optionally with an empty cache each time)."""
     walls, cpus = [], []
     load_before = load()
@@ -86,8 +96,13 @@ def timed_process(argv: list[str], repeats: int, env: dict | None = None,
             cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
             if proc.returncode != 0:
                 raise RuntimeError(f"{' '.join(argv)} failed: {proc.stderr[-500:]}")
-    return {"seconds": statistics.median(walls), "cpu_seconds": statistics.median(cpus), "runs": walls,
-            "load_average": [load_before, load()], "command": " ".join(argv)}
+    return {
+        "seconds": statistics.median(walls),
+        "cpu_seconds": statistics.median(cpus),
+        "runs": walls,
+        "load_average": [load_before, load()],
+        "command": " ".join(argv),
+    }
 
 
 def lambdify_baseline(model: Model, law: DamperLaw, road: SineRoad, t: np.ndarray, p: np.ndarray):
@@ -99,8 +114,12 @@ def lambdify_baseline(model: Model, law: DamperLaw, road: SineRoad, t: np.ndarra
     from derive.spec import load_spec
 
     derived = derive(load_spec(model.spec_path))
-    f = sp.lambdify([derived.states, derived.inputs, derived.ports, derived.params], list(derived.rhs), "numpy")
-    ports = sp.lambdify([derived.states, derived.inputs, derived.params], list(derived.port_kinematics), "numpy")
+    f = sp.lambdify(
+        [derived.states, derived.inputs, derived.ports, derived.params], list(derived.rhs), "numpy"
+    )
+    ports = sp.lambdify(
+        [derived.states, derived.inputs, derived.params], list(derived.port_kinematics), "numpy"
+    )
     L = p[model.param_names.index("l_1")] + p[model.param_names.index("l_2")]
     x0 = model.x_equilibrium(p)
 
@@ -115,15 +134,24 @@ def lambdify_baseline(model: Model, law: DamperLaw, road: SineRoad, t: np.ndarra
     return run
 
 
-def run_benchmark(repeats: int = 5, log: Callable[[str], None] = print, export_c: bool = True) -> dict:
+def run_benchmark(
+    repeats: int = 5, log: Callable[[str], None] = print, export_c: bool = True
+) -> dict:
     """All figures of the benchmark as a JSON-ready dict (see the module docstring)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RangeWarning)
         return _measure(repeats, log, export_c)
 
 
-def _pick(name: str, settings: list, build: Callable, baseline_error: float, repeats: int,
-          error_of: Callable, log: Callable[[str], None]) -> dict:
+def _pick(
+    name: str,
+    settings: list,
+    build: Callable,
+    baseline_error: float,
+    repeats: int,
+    error_of: Callable,
+    log: Callable[[str], None],
+) -> dict:
     """Time ``build(setting)`` runs for each setting until one reaches the baseline's accuracy."""
     tried = []
     for label, sim_run in ((label, build(setting)) for label, setting in settings):
@@ -131,12 +159,16 @@ def _pick(name: str, settings: list, build: Callable, baseline_error: float, rep
         timing, X = timed(sim_run, repeats)
         entry = {"setting": label, "error": error_of(X), **timing}
         tried.append(entry)
-        log(f"  {name} {label}: {entry['seconds'] * 1e3:.2f} ms (CPU {entry['cpu_seconds'] * 1e3:.2f} ms), "
-            f"error {entry['error']:.2e}")
+        log(
+            f"  {name} {label}: {entry['seconds'] * 1e3:.2f} ms (CPU {entry['cpu_seconds'] * 1e3:.2f} ms), "
+            f"error {entry['error']:.2e}"
+        )
         if entry["error"] <= baseline_error:
             return {**entry, "reaches_baseline_accuracy": True, "tried": tried}
     best = min(tried, key=lambda e: e["error"])
-    log(f"  {name}: NO setting reaches the baseline's accuracy {baseline_error:.2e} (best {best['error']:.2e})")
+    log(
+        f"  {name}: NO setting reaches the baseline's accuracy {baseline_error:.2e} (best {best['error']:.2e})"
+    )
     return {**best, "reaches_baseline_accuracy": False, "tried": tried}
 
 
@@ -151,7 +183,9 @@ def _measure(repeats: int, log: Callable[[str], None], with_export_c: bool) -> d
     acc = model.outputs.index("body_acc")
     load_start = load()
 
-    reference = Simulator(system, excitation, t, "cvodes", rtol=1e-12, atol=1e-14).run(p, SPEED).Y[acc]
+    reference = (
+        Simulator(system, excitation, t, "cvodes", rtol=1e-12, atol=1e-14).run(p, SPEED).Y[acc]
+    )
     peak = float(np.max(np.abs(reference)))
 
     def error_of(X: np.ndarray) -> float:
@@ -160,7 +194,11 @@ def _measure(repeats: int, log: Callable[[str], None], with_export_c: bool) -> d
 
     log("baseline: solve_ivp RK45 + sympy.lambdify (rtol 1e-8, atol 1e-10) ...")
     base_timing, X_base = timed(lambdify_baseline(model, law, road, t, p), repeats)
-    baseline = {"setting": "RK45 rtol 1e-8 atol 1e-10, lambdify", "error": error_of(X_base), **base_timing}
+    baseline = {
+        "setting": "RK45 rtol 1e-8 atol 1e-10, lambdify",
+        "error": error_of(X_base),
+        **base_timing,
+    }
     log(f"  {baseline['seconds']:.3f} s, error {baseline['error']:.2e}")
     base_s, base_err = baseline["seconds"], baseline["error"]
 
@@ -177,55 +215,114 @@ def _measure(repeats: int, log: Callable[[str], None], with_export_c: bool) -> d
 
     log("warm, in process (built once; median of runs after a first call):")
     paths = {
-        "cvodes": _pick("cvodes", [(f"rtol {r:g}, atol {r * 1e-2:g}", r) for r in (1e-8, 1e-9, 1e-10, 1e-11)],
-                        cvodes, base_err, repeats, error_of, log),
-        "rk4_warm": _pick("rk4", [(f"h = {DT / s * 1e3:g} ms", s) for s in (1, 2, 4, 8)], rk4, base_err,
-                          repeats, error_of, log),
+        "cvodes": _pick(
+            "cvodes",
+            [(f"rtol {r:g}, atol {r * 1e-2:g}", r) for r in (1e-8, 1e-9, 1e-10, 1e-11)],
+            cvodes,
+            base_err,
+            repeats,
+            error_of,
+            log,
+        ),
+        "rk4_warm": _pick(
+            "rk4",
+            [(f"h = {DT / s * 1e3:g} ms", s) for s in (1, 2, 4, 8)],
+            rk4,
+            base_err,
+            repeats,
+            error_of,
+            log,
+        ),
     }
     substeps = round(DT * 1e3 / float(paths["rk4_warm"]["setting"].split()[2]))
-    paths["rk4_previous_casadi"] = _pick("rk4 (previous CasADi path)", [(paths["rk4_warm"]["setting"], substeps)],
-                                         lambda s: rk4(s, native=False), base_err, repeats, error_of, log)
+    paths["rk4_previous_casadi"] = _pick(
+        "rk4 (previous CasADi path)",
+        [(paths["rk4_warm"]["setting"], substeps)],
+        lambda s: rk4(s, native=False),
+        base_err,
+        repeats,
+        error_of,
+        log,
+    )
 
     log("cold, fresh processes:")
-    one_run = ("import numpy as np; from halfcar_opt.engine.dampers import load_law; "
-               "from halfcar_opt.engine.excitation import RoadExcitation; "
-               "from halfcar_opt.engine.integrators import Simulator; "
-               "from halfcar_opt.engine.model import load_model; from halfcar_opt.engine.roads import SineRoad; "
-               "from halfcar_opt.engine.system import ClosedLoop; m = load_model('halfcar'); "
-               f"t = np.arange({t.size}) * {DT!r}; "
-               "s = Simulator(ClosedLoop(m, load_law('paper')), RoadExcitation(m, SineRoad()), t, 'rk4', "
-               f"substeps={substeps}); s.run(m.params(), {SPEED!r})")
-    paths["rk4_cold"] = {**timed_process([sys.executable, "-c", one_run], repeats),
-                         "includes": "Python start-up, imports, model load, kernel loaded from the compiled "
-                                     "cache (no compile), one run with range check"}
-    paths["rk4_first_run"] = {**timed_process([sys.executable, "-c", one_run], repeats, fresh_cache=True),
-                              "includes": "as rk4_cold with an empty cache: the kernel's C compile included"}
+    one_run = (
+        "import numpy as np; from halfcar_opt.engine.dampers import load_law; "
+        "from halfcar_opt.engine.excitation import RoadExcitation; "
+        "from halfcar_opt.engine.integrators import Simulator; "
+        "from halfcar_opt.engine.model import load_model; from halfcar_opt.engine.roads import SineRoad; "
+        "from halfcar_opt.engine.system import ClosedLoop; m = load_model('halfcar'); "
+        f"t = np.arange({t.size}) * {DT!r}; "
+        "s = Simulator(ClosedLoop(m, load_law('paper')), RoadExcitation(m, SineRoad()), t, 'rk4', "
+        f"substeps={substeps}); s.run(m.params(), {SPEED!r})"
+    )
+    paths["rk4_cold"] = {
+        **timed_process([sys.executable, "-c", one_run], repeats),
+        "includes": "Python start-up, imports, model load, kernel loaded from the compiled "
+        "cache (no compile), one run with range check",
+    }
+    paths["rk4_first_run"] = {
+        **timed_process([sys.executable, "-c", one_run], repeats, fresh_cache=True),
+        "includes": "as rk4_cold with an empty cache: the kernel's C compile included",
+    }
     for key, integrator in (("simulate_cli_rk4", "rk4"), ("simulate_cli_cvodes", "cvodes")):
-        argv = [sys.executable, "-m", "halfcar_opt", "simulate", "--road", "sine", "--speed", str(SPEED),
-                "--duration", str(DURATION), "--integrator", integrator]
+        argv = [
+            sys.executable,
+            "-m",
+            "halfcar_opt",
+            "simulate",
+            "--road",
+            "sine",
+            "--speed",
+            str(SPEED),
+            "--duration",
+            str(DURATION),
+            "--integrator",
+            integrator,
+        ]
         timed_process(argv, 1)  # fills the compiled cache of this machine
-        paths[key] = {**timed_process(argv, repeats),
-                      "includes": "the whole command from a shell (second and later invocations: compiled "
-                                  "cache filled), printing the channel summary"}
+        paths[key] = {
+            **timed_process(argv, repeats),
+            "includes": "the whole command from a shell (second and later invocations: compiled "
+            "cache filled), printing the channel summary",
+        }
     for key in ("rk4_cold", "rk4_first_run", "simulate_cli_rk4", "simulate_cli_cvodes"):
         log(f"  {key}: {paths[key]['seconds']:.3f} s wall, CPU {paths[key]['cpu_seconds']:.3f} s")
 
     from halfcar_opt.engine.scenario import IRREGULAR_DURATION, SWEEP_SPEEDS
 
     sweep_t = np.arange(round(IRREGULAR_DURATION / DT) + 1) * DT
-    sims = [Simulator(ClosedLoop(model, load_law(name)), excitation, sweep_t, "rk4") for name in ("linear", "paper")]
+    sims = [
+        Simulator(ClosedLoop(model, load_law(name)), excitation, sweep_t, "rk4")
+        for name in ("linear", "paper")
+    ]
     speeds = list(SWEEP_SPEEDS)
     sweep = {}
     for threads in (1, 2):
-        timing, _ = timed(lambda th=threads: [s.run_many(p, speeds, threads=th) for s in sims], repeats)
+        timing, _ = timed(
+            lambda th=threads: [s.run_many(p, speeds, threads=th) for s in sims], repeats
+        )
         sweep[f"threads_{threads}"] = timing
-        log(f"RMS sweep ({len(speeds)} speeds x 2 dampers, {IRREGULAR_DURATION:g} s each, rk4 1 ms, "
-            f"{threads} thread(s)): {timing['seconds']:.3f} s (CPU {timing['cpu_seconds']:.3f} s)")
-    paths["sweep"] = {**min(sweep.values(), key=lambda e: e["seconds"]), "by_threads": sweep,
-                      "runs_count": 2 * len(speeds), "duration_s": IRREGULAR_DURATION}
+        log(
+            f"RMS sweep ({len(speeds)} speeds x 2 dampers, {IRREGULAR_DURATION:g} s each, rk4 1 ms, "
+            f"{threads} thread(s)): {timing['seconds']:.3f} s (CPU {timing['cpu_seconds']:.3f} s)"
+        )
+    paths["sweep"] = {
+        **min(sweep.values(), key=lambda e: e["seconds"]),
+        "by_threads": sweep,
+        "runs_count": 2 * len(speeds),
+        "duration_s": IRREGULAR_DURATION,
+    }
 
-    for key in ("cvodes", "rk4_warm", "rk4_previous_casadi", "rk4_cold", "rk4_first_run",
-                "simulate_cli_rk4", "simulate_cli_cvodes"):
+    for key in (
+        "cvodes",
+        "rk4_warm",
+        "rk4_previous_casadi",
+        "rk4_cold",
+        "rk4_first_run",
+        "simulate_cli_rk4",
+        "simulate_cli_cvodes",
+    ):
         entry = paths[key]
         ok = entry.get("reaches_baseline_accuracy", True)
         entry["speedup"] = base_s / entry["seconds"] if ok else None
@@ -233,8 +330,12 @@ def _measure(repeats: int, log: Callable[[str], None], with_export_c: bool) -> d
         entry["speedup_cpu"] = baseline["cpu_seconds"] / entry["cpu_seconds"] if ok else None
     result = {
         "problem": f"half-car, paper damper, irregular road (Eq. 9) at {SPEED} m/s, {DURATION} s, output dt {DT} s",
-        "repeats": repeats, "baseline": baseline, **paths, "targets": TARGETS,
-        "machine": machine_info(), "load_average_1min": [load_start, load()],
+        "repeats": repeats,
+        "baseline": baseline,
+        **paths,
+        "targets": TARGETS,
+        "machine": machine_info(),
+        "load_average_1min": [load_start, load()],
         "command": "python -m halfcar_opt bench",
     }
     if with_export_c:
@@ -243,8 +344,10 @@ def _measure(repeats: int, log: Callable[[str], None], with_export_c: bool) -> d
         log("exported C (steps/s, median of 5):")
         result["exported_c"] = measure()
         for label, entry in result["exported_c"]["results"].items():
-            log(f"  {label} ({entry['flags']}): {entry['steps_per_s_wall'] / 1e6:.2f} M steps/s wall, "
-                f"{entry['steps_per_s_cpu'] / 1e6:.2f} M steps/s CPU")
+            log(
+                f"  {label} ({entry['flags']}): {entry['steps_per_s_wall'] / 1e6:.2f} M steps/s wall, "
+                f"{entry['steps_per_s_cpu'] / 1e6:.2f} M steps/s CPU"
+            )
     return result
 
 
@@ -257,8 +360,19 @@ def machine_info() -> dict:
     from halfcar_opt.bench.export_c_speed import cpu_name
 
     cc = shutil.which("gcc") or shutil.which("cc")
-    return {"platform": platform.platform(), "processor": cpu_name(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "casadi": casadi.__version__, "numpy": np.__version__,
-            "scipy": scipy.__version__, "sympy": sympy.__version__,
-            "cc": subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split("\n")[0] if cc
-            else None, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    return {
+        "platform": platform.platform(),
+        "processor": cpu_name(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "casadi": casadi.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "sympy": sympy.__version__,
+        "cc": subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split("\n")[
+            0
+        ]
+        if cc
+        else None,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }

@@ -99,19 +99,32 @@ def bench_c(folder: Path, u: np.ndarray, flags: list[str]) -> tuple[dict[str, fl
     (folder / "bench.c").write_text(DRIVER)
     exe = folder / "bench"
     cc = shutil.which("cc") or shutil.which("gcc")
-    subprocess.run([cc, *flags, "-o", str(exe), "bench.c", "halfcar_sim.c", "halfcar.c", "-lm"], cwd=folder,
-                   check=True)
+    subprocess.run(
+        [cc, *flags, "-o", str(exe), "bench.c", "halfcar_sim.c", "halfcar.c", "-lm"],
+        cwd=folder,
+        check=True,
+    )
     rows = "\n".join(" ".join(repr(float(x)) for x in col) for col in u.T)
-    out = subprocess.run([str(exe), str(N_STEPS), str(REPEATS), repr(DT)], input=rows, capture_output=True,
-                         text=True, check=True).stdout.split()
-    times = np.array(out[:2 * REPEATS], dtype=float).reshape(REPEATS, 2)
-    return _medians(times), np.array(out[2 * REPEATS:], dtype=float)
+    out = subprocess.run(
+        [str(exe), str(N_STEPS), str(REPEATS), repr(DT)],
+        input=rows,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    times = np.array(out[: 2 * REPEATS], dtype=float).reshape(REPEATS, 2)
+    return _medians(times), np.array(out[2 * REPEATS :], dtype=float)
 
 
 def bench_casadi(model, law, t: np.ndarray, u: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
     """Median wall and CPU seconds for the compiled CasADi mapaccum rollout of N_STEPS steps, final state."""
-    sim = Simulator(ClosedLoop(model, law), SampledExcitation(model, t, dict(zip(model.inputs, u, strict=True))),
-                    t, "rk4", compile_c=False)
+    sim = Simulator(
+        ClosedLoop(model, law),
+        SampledExcitation(model, t, dict(zip(model.inputs, u, strict=True))),
+        t,
+        "rk4",
+        compile_c=False,
+    )
     rollout = compile_function(sim.step_function.mapaccum("halfcar_rk4_sim", N_STEPS, [0], [0]))
     if rollout is None:
         raise SystemExit("no C compiler: the CasADi compiled path is not available")
@@ -130,8 +143,12 @@ def bench_casadi(model, law, t: np.ndarray, u: np.ndarray) -> tuple[dict[str, fl
 def _medians(times: np.ndarray) -> dict[str, float]:
     """Median wall-clock and CPU seconds of (repeats, 2) timings, and the steps/s they give."""
     wall, cpu = np.median(times, axis=0)
-    return {"wall_s": float(wall), "cpu_s": float(cpu),
-            "steps_per_s_wall": N_STEPS / float(wall), "steps_per_s_cpu": N_STEPS / float(cpu)}
+    return {
+        "wall_s": float(wall),
+        "cpu_s": float(cpu),
+        "steps_per_s_wall": N_STEPS / float(wall),
+        "steps_per_s_cpu": N_STEPS / float(cpu),
+    }
 
 
 def measure() -> dict:
@@ -143,14 +160,30 @@ def measure() -> dict:
         warnings.simplefilter("ignore")
         folder = Path(tmp)
         # the shipped command, in its own process (the bench workflow does not import the export workflow)
-        subprocess.run([sys.executable, "-m", "halfcar_opt", "export-c", "--spec", "halfcar", "--damper", "paper",
-                        "--out", str(folder)], check=True, capture_output=True,
-                       env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "halfcar_opt",
+                "export-c",
+                "--spec",
+                "halfcar",
+                "--damper",
+                "paper",
+                "--out",
+                str(folder),
+            ],
+            check=True,
+            capture_output=True,
+            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+        )
         load_before = os.getloadavg()[0]
         timing, x_casadi = bench_casadi(model, law, t, u)
         results["casadi_compiled"] = {"flags": "-O3 (compile_function)", **timing}
-        for label, flags in (("exported_c_shipped", shipped_flags(folder)),
-                             ("exported_c_O3_native", ["-std=c99", "-O3", "-march=native"])):
+        for label, flags in (
+            ("exported_c_shipped", shipped_flags(folder)),
+            ("exported_c_O3_native", ["-std=c99", "-O3", "-march=native"]),
+        ):
             timing, x_c = bench_c(folder, u, flags)
             diff = float(np.max(np.abs(x_c - x_casadi) / (np.abs(x_casadi) + 1e-12)))
             results[label] = {"flags": " ".join(flags), **timing, "final_state_rel_diff": diff}
@@ -161,9 +194,15 @@ def measure() -> dict:
     cc = shutil.which("cc") or shutil.which("gcc")
     return {
         "problem": f"halfcar, paper damper, RK4 h = {DT} s, {N_STEPS} steps storing every state, median of {REPEATS}",
-        "machine": {"cpu": cpu_name(), "cores": os.cpu_count(), "python": platform.python_version(),
-                    "load_average_1min": [load_before, os.getloadavg()[0]],
-                    "cc": subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split("\n")[0]},
+        "machine": {
+            "cpu": cpu_name(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average_1min": [load_before, os.getloadavg()[0]],
+            "cc": subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split(
+                "\n"
+            )[0],
+        },
         "results": results,
     }
 
@@ -172,20 +211,30 @@ def shipped_flags(folder: Path) -> list[str]:
     """The CFLAGS of the exported Makefile (what a user's ``make`` builds with)."""
     for line in (folder / "Makefile").read_text().splitlines():
         if line.startswith("CFLAGS ?="):
-            return [f for f in line.split("=", 1)[1].split() if not f.startswith("-W") and f != "-pedantic"]
+            return [
+                f
+                for f in line.split("=", 1)[1].split()
+                if not f.startswith("-W") and f != "-pedantic"
+            ]
     raise RuntimeError("the exported Makefile has no CFLAGS line")
 
 
 def main() -> None:
     summary = {**measure(), "command": "python benchmarks/bench_export_c.py"}
     results = summary["results"]
-    print(f"{'path':22s} {'flags':38s} {'steps/s CPU':>12s} {'steps/s wall':>13s} {'vs CasADi (CPU)':>16s}")
+    print(
+        f"{'path':22s} {'flags':38s} {'steps/s CPU':>12s} {'steps/s wall':>13s} {'vs CasADi (CPU)':>16s}"
+    )
     for label, entry in results.items():
-        print(f"{label:22s} {entry['flags']:38s} {entry['steps_per_s_cpu']:12.3e} "
-              f"{entry['steps_per_s_wall']:13.3e} {entry['vs_casadi_cpu']:16.2f}")
+        print(
+            f"{label:22s} {entry['flags']:38s} {entry['steps_per_s_cpu']:12.3e} "
+            f"{entry['steps_per_s_wall']:13.3e} {entry['vs_casadi_cpu']:16.2f}"
+        )
     load = summary["machine"]["load_average_1min"]
-    print(f"1-minute load average {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores "
-          "(wall-clock rates fall when other processes share the cores; CPU-time rates do not)")
+    print(
+        f"1-minute load average {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores "
+        "(wall-clock rates fall when other processes share the cores; CPU-time rates do not)"
+    )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {RESULTS}")

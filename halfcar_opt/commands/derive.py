@@ -16,16 +16,29 @@ from halfcar_opt.outputs import add_force_option
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``derive`` sub-command."""
-    p = sub.add_parser("derive", help="derive equations from specs and regenerate generated/",
-                       description="Derive the equations of motion of each spec (Lagrange, SymPy) and "
-                       "write the Python, C and Markdown backends into generated/<model>/.")
-    p.add_argument("specs", nargs="*", metavar="SPEC",
-                   help="spec names (halfcar, quartercar, ...) or .toml paths; default: every shipped spec")
-    p.add_argument("--check", action="store_true",
-                   help="write nothing; exit 1 naming the stale files if generated/ does not match its specs")
-    p.add_argument("--out", default=None,
-                   help="output folder (default: generated/ in a source checkout, else the user cache "
-                   "$HALFCAR_OPT_CACHE/generated); a non-empty --out folder needs --force")
+    p = sub.add_parser(
+        "derive",
+        help="derive equations from specs and regenerate generated/",
+        description="Derive the equations of motion of each spec (Lagrange, SymPy) and "
+        "write the Python, C and Markdown backends into generated/<model>/.",
+    )
+    p.add_argument(
+        "specs",
+        nargs="*",
+        metavar="SPEC",
+        help="spec names (halfcar, quartercar, ...) or .toml paths; default: every shipped spec",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="write nothing; exit 1 naming the stale files if generated/ does not match its specs",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output folder (default: generated/ in a source checkout, else the user cache "
+        "$HALFCAR_OPT_CACHE/generated); a non-empty --out folder needs --force",
+    )
     add_force_option(p)
     p.set_defaults(func=run)
 
@@ -42,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
         out_dir = GENERATED_DIR
     else:
         out_dir = cache_dir() / "generated"
-        print(f"note: installed package, writing into the user cache {out_dir} (use --out to choose)")
+        print(
+            f"note: installed package, writing into the user cache {out_dir} (use --out to choose)"
+        )
     specs = args.specs or shipped_specs()
     stale_all = []
     for spec in specs:
@@ -54,8 +69,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"{gen.spec.name}: {state}")
         else:
             written = write(gen, out_dir)
-            print(f"{gen.spec.name}: derived and generated in {gen.seconds:.2f} s, "
-                  f"{len(written)} of {len(gen.files)} file(s) changed in {out_dir / gen.spec.name}")
+            print(
+                f"{gen.spec.name}: derived and generated in {gen.seconds:.2f} s, "
+                f"{len(written)} of {len(gen.files)} file(s) changed in {out_dir / gen.spec.name}"
+            )
     if stale_all:
         print("stale generated files (run `python -m halfcar_opt derive` and commit):")
         for path in stale_all:

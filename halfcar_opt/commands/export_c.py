@@ -9,18 +9,31 @@ from halfcar_opt.outputs import add_force_option
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``export-c`` sub-command."""
-    p = sub.add_parser("export-c", help="export a spec as standalone C99 (RK4 step, channels, example)",
-                       description="Write a standalone C99 library for a spec and a damper law: the generated "
-                       "equations, a documented API (parameters, equilibrium start, one RK4 step, every "
-                       "output channel, the damper law), an example program (input CSV -> channel CSV), "
-                       "a Makefile and a CMakeLists.txt. Only the C standard library and libm are needed.")
-    p.add_argument("--spec", default="halfcar",
-                   help="shipped spec name or path to a .toml spec (default halfcar)")
-    p.add_argument("--damper", default="paper",
-                   help="linear | paper | path to a damper-law TOML (default paper)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="folder to write (created if missing; a non-empty folder needs --force, "
-                   "which replaces the export's files)")
+    p = sub.add_parser(
+        "export-c",
+        help="export a spec as standalone C99 (RK4 step, channels, example)",
+        description="Write a standalone C99 library for a spec and a damper law: the generated "
+        "equations, a documented API (parameters, equilibrium start, one RK4 step, every "
+        "output channel, the damper law), an example program (input CSV -> channel CSV), "
+        "a Makefile and a CMakeLists.txt. Only the C standard library and libm are needed.",
+    )
+    p.add_argument(
+        "--spec",
+        default="halfcar",
+        help="shipped spec name or path to a .toml spec (default halfcar)",
+    )
+    p.add_argument(
+        "--damper",
+        default="paper",
+        help="linear | paper | path to a damper-law TOML (default paper)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder to write (created if missing; a non-empty folder needs --force, "
+        "which replaces the export's files)",
+    )
     add_force_option(p)
     p.set_defaults(func=run)
 

@@ -8,17 +8,28 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``export-fmu`` sub-command."""
-    p = sub.add_parser("export-fmu", help="export a spec as an FMI 2.0 FMU (Model Exchange + Co-Simulation)",
-                       description="Build an FMI 2.0 FMU for a spec and a damper law from the same C as "
-                       "export-c: Model Exchange and Co-Simulation (RK4 substeps in doStep) in one file, "
-                       "every spec parameter a tunable FMU parameter, inputs and outputs with the spec's "
-                       "units and descriptions. The binary is compiled with the system C compiler for "
-                       "this platform (linux64); the C sources ship inside the FMU too.")
-    p.add_argument("--spec", default="halfcar",
-                   help="shipped spec name or path to a .toml spec (default halfcar)")
-    p.add_argument("--damper", default="paper",
-                   help="linear | paper | path to a damper-law TOML (default paper)")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.fmu", help="the FMU file to write")
+    p = sub.add_parser(
+        "export-fmu",
+        help="export a spec as an FMI 2.0 FMU (Model Exchange + Co-Simulation)",
+        description="Build an FMI 2.0 FMU for a spec and a damper law from the same C as "
+        "export-c: Model Exchange and Co-Simulation (RK4 substeps in doStep) in one file, "
+        "every spec parameter a tunable FMU parameter, inputs and outputs with the spec's "
+        "units and descriptions. The binary is compiled with the system C compiler for "
+        "this platform (linux64); the C sources ship inside the FMU too.",
+    )
+    p.add_argument(
+        "--spec",
+        default="halfcar",
+        help="shipped spec name or path to a .toml spec (default halfcar)",
+    )
+    p.add_argument(
+        "--damper",
+        default="paper",
+        help="linear | paper | path to a damper-law TOML (default paper)",
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, metavar="FILE.fmu", help="the FMU file to write"
+    )
     p.set_defaults(func=run)
 
 
@@ -27,11 +38,19 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.export_c.fmu import CS_STEP_MAX, export_fmu
 
     export = export_fmu(args.spec, args.damper, args.out)
-    print(f"wrote {export.path}: FMI 2.0 Model Exchange + Co-Simulation FMU of '{export.identifier}' "
-          f"with damper law '{export.law.name}', binary for {export.platform}")
-    print(f"inputs:      {', '.join(f'u.{q.name} [{q.unit}]' for q in export.spec.inputs) or 'none'}")
-    print(f"outputs:     y.<channel> for {len(export.spec.outputs)} channels "
-          f"({', '.join(y.name for y in export.spec.outputs[:4])}, ...)")
-    print(f"parameters:  p.<name> (tunable), cs_step_max = {CS_STEP_MAX:g} s (RK4 substep bound of doStep)")
+    print(
+        f"wrote {export.path}: FMI 2.0 Model Exchange + Co-Simulation FMU of '{export.identifier}' "
+        f"with damper law '{export.law.name}', binary for {export.platform}"
+    )
+    print(
+        f"inputs:      {', '.join(f'u.{q.name} [{q.unit}]' for q in export.spec.inputs) or 'none'}"
+    )
+    print(
+        f"outputs:     y.<channel> for {len(export.spec.outputs)} channels "
+        f"({', '.join(y.name for y in export.spec.outputs[:4])}, ...)"
+    )
+    print(
+        f"parameters:  p.<name> (tunable), cs_step_max = {CS_STEP_MAX:g} s (RK4 substep bound of doStep)"
+    )
     print(f"check it:    python -c \"import fmpy; fmpy.dump('{export.path}')\"")
     return 0

@@ -13,13 +13,18 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     from halfcar_opt.outputs import add_force_option
 
     p = subparsers.add_parser(
-        "prove", help="benchmark diagnose on simulated records with concealed effects",
+        "prove",
+        help="benchmark diagnose on simulated records with concealed effects",
         description="Simulate half-car rig records with an independent simulator, one concealed "
         "effect each (plus none and parameter errors), diagnose them without the truth, and "
-        "print the confusion matrix, parameter recovery and fit improvement.")
-    p.add_argument("--out", default=None,
-                   help="folder for records and results (default prove_out/, or prove_out-2/ ... "
-                   "when that is not empty)")
+        "print the confusion matrix, parameter recovery and fit improvement.",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="folder for records and results (default prove_out/, or prove_out-2/ ... "
+        "when that is not empty)",
+    )
     p.add_argument("--duration", type=float, default=15.0, help="record length [s]")
     p.add_argument("--fs", type=float, default=250.0, help="sampling frequency [Hz]")
     p.add_argument("--seed", type=int, default=7)

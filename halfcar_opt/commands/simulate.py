@@ -11,14 +11,21 @@ from halfcar_opt.outputs import add_force_option
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
-    p = sub.add_parser("simulate", help="simulate one run (road, speed, damper) and write channels",
-                       description="Simulate a spec over a road at constant forward speed with a damper "
-                       "law. Writes column t then every output channel (docs/conventions.md §2).")
+    p = sub.add_parser(
+        "simulate",
+        help="simulate one run (road, speed, damper) and write channels",
+        description="Simulate a spec over a road at constant forward speed with a damper "
+        "law. Writes column t then every output channel (docs/conventions.md §2).",
+    )
     add_scenario_options(p)
-    p.add_argument("--seat", default=None, metavar="SEAT:FLOOR",
-                   help="also print ISO 2631-1 Wk a_w, VDV, MTVV of the acceleration output SEAT "
-                   "and its SEAT value [%%] against FLOOR (an input or output height, or a *_acc "
-                   "channel), e.g. seat_acc:floor")
+    p.add_argument(
+        "--seat",
+        default=None,
+        metavar="SEAT:FLOOR",
+        help="also print ISO 2631-1 Wk a_w, VDV, MTVV of the acceleration output SEAT "
+        "and its SEAT value [%%] against FLOOR (an input or output height, or a *_acc "
+        "channel), e.g. seat_acc:floor",
+    )
     p.add_argument("--out", type=Path, help="write the channels to this CSV file")
     p.add_argument("--plot", type=Path, help="write a time-history plot (.png, .pdf, .svg, ...)")
     add_force_option(p)
@@ -27,32 +34,81 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """Options shared by commands that describe one run."""
-    p.add_argument("--spec", default="halfcar", help="shipped spec name or path to a .toml spec (default halfcar)")
-    p.add_argument("--road", default="bump", help="bump | sine | iso8608:CLASS (A-H) | path to a road file with "
-                   "x,w columns: CSV, Parquet, MATLAB .mat or MDF4 (default bump)")
-    p.add_argument("--map", metavar="OLD=NEW,...", default=None,
-                   help="rename the columns of the road file (or of the --inputs recording) first, "
-                   "e.g. distance=x,height=w")
+    p.add_argument(
+        "--spec",
+        default="halfcar",
+        help="shipped spec name or path to a .toml spec (default halfcar)",
+    )
+    p.add_argument(
+        "--road",
+        default="bump",
+        help="bump | sine | iso8608:CLASS (A-H) | path to a road file with "
+        "x,w columns: CSV, Parquet, MATLAB .mat or MDF4 (default bump)",
+    )
+    p.add_argument(
+        "--map",
+        metavar="OLD=NEW,...",
+        default=None,
+        help="rename the columns of the road file (or of the --inputs recording) first, "
+        "e.g. distance=x,height=w",
+    )
     p.add_argument("--bump-height", type=float, default=0.03, help="bump height [m] (default 0.03)")
     p.add_argument("--bump-width", type=float, default=1.0, help="bump width [m] (default 1.0)")
-    p.add_argument("--bump-position", type=float, default=5.0, help="bump centre along the road [m] (default 5)")
-    p.add_argument("--phases", default=None, help="sine road phases [rad]: comma list of 5 values, or 'random' "
-                   "(seeded by --seed); default all zero")
-    p.add_argument("--seed", type=int, default=0, help="seed for random phases and ISO 8608 roads (default 0)")
+    p.add_argument(
+        "--bump-position",
+        type=float,
+        default=5.0,
+        help="bump centre along the road [m] (default 5)",
+    )
+    p.add_argument(
+        "--phases",
+        default=None,
+        help="sine road phases [rad]: comma list of 5 values, or 'random' "
+        "(seeded by --seed); default all zero",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed for random phases and ISO 8608 roads (default 0)"
+    )
     p.add_argument("--speed", type=float, default=5.0, help="forward speed [m/s] (default 5)")
-    p.add_argument("--damper", default="paper", help="linear | paper | path to a damper-law TOML (default paper)")
-    p.add_argument("--duration", type=float, default=None,
-                   help="simulated time [s] (default: bump: until the rear wheel is past it + 3 s; else 10 s)")
+    p.add_argument(
+        "--damper",
+        default="paper",
+        help="linear | paper | path to a damper-law TOML (default paper)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="simulated time [s] (default: bump: until the rear wheel is past it + 3 s; else 10 s)",
+    )
     p.add_argument("--dt", type=float, default=1e-3, help="output step [s] (default 0.001)")
-    p.add_argument("--integrator", default="cvodes", choices=["cvodes", "rk4", "rk45"],
-                   help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)")
-    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a spec parameter (repeatable), e.g. --param I=1300")
-    p.add_argument("--inputs", default=None, metavar="FILE.csv",
-                   help="run on a recording of the model's inputs (columns t and the input names; "
-                   "a driven point's rate is differentiated when missing) instead of a road")
-    p.add_argument("--initial", action="append", default=[], metavar="STATE=VALUE",
-                   help="start with a state entry set (repeatable), e.g. a free coordinate --initial x=0.1")
+    p.add_argument(
+        "--integrator",
+        default="cvodes",
+        choices=["cvodes", "rk4", "rk45"],
+        help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a spec parameter (repeatable), e.g. --param I=1300",
+    )
+    p.add_argument(
+        "--inputs",
+        default=None,
+        metavar="FILE.csv",
+        help="run on a recording of the model's inputs (columns t and the input names; "
+        "a driven point's rate is differentiated when missing) instead of a road",
+    )
+    p.add_argument(
+        "--initial",
+        action="append",
+        default=[],
+        metavar="STATE=VALUE",
+        help="start with a state entry set (repeatable), e.g. a free coordinate --initial x=0.1",
+    )
 
 
 def scenario_from_args(args: argparse.Namespace):
@@ -67,19 +123,35 @@ def scenario_from_args(args: argparse.Namespace):
             try:
                 out[name.strip()] = float(value)
             except ValueError:
-                raise UserError(f"{option} expects NAME=VALUE with a number, got '{item}'") from None
+                raise UserError(
+                    f"{option} expects NAME=VALUE with a number, got '{item}'"
+                ) from None
             if not eq:
                 raise UserError(f"{option} expects NAME=VALUE, got '{item}'")
         return out
 
     params = pairs(args.param, "--param")
     check_numbers(args.speed, args.dt, args.duration)
-    return Scenario(spec=args.spec, road=args.road, speed=args.speed, damper=args.damper,
-                    duration=args.duration, dt=args.dt, integrator=args.integrator, params=params,
-                    road_options={"bump_height": args.bump_height, "bump_width": args.bump_width,
-                                  "bump_position": args.bump_position, "phases": args.phases,
-                                  "seed": args.seed, "rename": args.map},
-                    inputs=args.inputs, initial=pairs(args.initial, "--initial"))
+    return Scenario(
+        spec=args.spec,
+        road=args.road,
+        speed=args.speed,
+        damper=args.damper,
+        duration=args.duration,
+        dt=args.dt,
+        integrator=args.integrator,
+        params=params,
+        road_options={
+            "bump_height": args.bump_height,
+            "bump_width": args.bump_width,
+            "bump_position": args.bump_position,
+            "phases": args.phases,
+            "seed": args.seed,
+            "rename": args.map,
+        },
+        inputs=args.inputs,
+        initial=pairs(args.initial, "--initial"),
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,7 +180,9 @@ def run(args: argparse.Namespace) -> int:
     where = f"inputs {sc.inputs}" if sc.inputs else f"road {sc.road} at {sc.speed:g} m/s"
     step = float(result.t[1] - result.t[0])
     damper = f"damper {law.name}" if "damper" in sim.model.port_types else "no damper port"
-    print(f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s")
+    print(
+        f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s"
+    )
     summary = channel_summary(frame)
     print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
     headline = headline_metrics(result, sim.model, p, road, sc.speed)
@@ -118,13 +192,16 @@ def run(args: argparse.Namespace) -> int:
     for name, value in headline.items():
         print(f"{name}: {value:.4g}")
     if out:
-        write_csv(out, frame, {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))})
+        write_csv(
+            out,
+            frame,
+            {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))},
+        )
         print(f"wrote {out}")
     if plot:
         from halfcar_opt.plots.run import plot_runs  # matplotlib: only when a plot is asked for
 
         with atomic_file(plot) as tmp:
-            plot_runs({law.name: result}, tmp,
-                      title=f"{sim.model.name}, {where}")
+            plot_runs({law.name: result}, tmp, title=f"{sim.model.name}, {where}")
         print(f"wrote {plot}")
     return 0

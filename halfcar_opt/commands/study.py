@@ -10,35 +10,72 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from halfcar_opt.optimize.ride_options import add_ride_options
     from halfcar_opt.outputs import add_force_option
 
-    st = subparsers.add_parser("study", help="parameter studies (damping sweeps)",
-                               description="Sweeps over damper-law parameters, speeds and roads.")
+    st = subparsers.add_parser(
+        "study",
+        help="parameter studies (damping sweeps)",
+        description="Sweeps over damper-law parameters, speeds and roads.",
+    )
     sub = st.add_subparsers(dest="what", metavar="WHAT", required=True)
-    d = sub.add_parser("damping", help="comfort / road holding / travel over a damping grid",
-                       description="RK4 runs over parameter x speed x road, in parallel (CasADi "
-                       "thread map) or on a Dask cluster: carpet plots, Pareto fronts and the best "
-                       "parameter per speed.")
-    d.add_argument("--parameter", default="c", metavar="c|scale|law:a_K|NAME",
-                   help="c: linear damper F = c v [N s/m]; scale: s * BASE law [-]; law:a_K: the "
-                   "K-th coefficient of a polynomial BASE law (a_1 multiplies the highest power); "
-                   "NAME: a parameter of the spec (k, M, k_t, ...) with the BASE law [default c]")
-    d.add_argument("--base-law", default="paper", metavar="LAW",
-                   help="the law of --parameter scale, law:a_K or NAME: paper, linear or a TOML "
-                   "file [default paper]")
-    d.add_argument("--values", default="500:8000:16", metavar="A:B:N|LIST",
-                   help="parameter values [default 500:8000:16]")
-    d.add_argument("--speeds", default="2.5,5,7.5,10", metavar="A:B:N|LIST",
-                   help="speeds [m/s] [default 2.5,5,7.5,10]")
-    d.add_argument("--roads", default="bump", metavar="LIST",
-                   help="comma-separated roads: bump, sine, iso8608:<A..H>, CSV [default bump]")
+    d = sub.add_parser(
+        "damping",
+        help="comfort / road holding / travel over a damping grid",
+        description="RK4 runs over parameter x speed x road, in parallel (CasADi "
+        "thread map) or on a Dask cluster: carpet plots, Pareto fronts and the best "
+        "parameter per speed.",
+    )
+    d.add_argument(
+        "--parameter",
+        default="c",
+        metavar="c|scale|law:a_K|NAME",
+        help="c: linear damper F = c v [N s/m]; scale: s * BASE law [-]; law:a_K: the "
+        "K-th coefficient of a polynomial BASE law (a_1 multiplies the highest power); "
+        "NAME: a parameter of the spec (k, M, k_t, ...) with the BASE law [default c]",
+    )
+    d.add_argument(
+        "--base-law",
+        default="paper",
+        metavar="LAW",
+        help="the law of --parameter scale, law:a_K or NAME: paper, linear or a TOML "
+        "file [default paper]",
+    )
+    d.add_argument(
+        "--values",
+        default="500:8000:16",
+        metavar="A:B:N|LIST",
+        help="parameter values [default 500:8000:16]",
+    )
+    d.add_argument(
+        "--speeds",
+        default="2.5,5,7.5,10",
+        metavar="A:B:N|LIST",
+        help="speeds [m/s] [default 2.5,5,7.5,10]",
+    )
+    d.add_argument(
+        "--roads",
+        default="bump",
+        metavar="LIST",
+        help="comma-separated roads: bump, sine, iso8608:<A..H>, CSV [default bump]",
+    )
     add_ride_options(d)
     r = d.add_argument_group("runner")
-    r.add_argument("--runner", choices=("threads", "dask"), default="threads",
-                   help="threads: this process, CasADi thread map; dask: a Dask cluster "
-                   "[default threads]")
-    r.add_argument("--scheduler", metavar="ADDRESS",
-                   help="existing Dask scheduler (implies --runner dask), e.g. tcp://host:8786")
-    r.add_argument("--workers", type=int, default=0, metavar="N",
-                   help="threads, or local Dask worker processes [default: CPU count]")
+    r.add_argument(
+        "--runner",
+        choices=("threads", "dask"),
+        default="threads",
+        help="threads: this process, CasADi thread map; dask: a Dask cluster [default threads]",
+    )
+    r.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="existing Dask scheduler (implies --runner dask), e.g. tcp://host:8786",
+    )
+    r.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="threads, or local Dask worker processes [default: CPU count]",
+    )
     o = d.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help="one row per run")
     o.add_argument("--plot", metavar="FILE.png", help="carpet plots and Pareto fronts")
@@ -48,23 +85,47 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     from halfcar_opt.optimize.ride_options import add_spec_options
 
-    s = sub.add_parser("speed", help="RMS of ride channels against forward speed (paper Figs. 10-11)",
-                       description="Each damper law over one road at every speed (compiled RK4, "
-                       "from rest on the road's initial heights), RMS of ride channels after the "
-                       "start transient, for any spec.")
+    s = sub.add_parser(
+        "speed",
+        help="RMS of ride channels against forward speed (paper Figs. 10-11)",
+        description="Each damper law over one road at every speed (compiled RK4, "
+        "from rest on the road's initial heights), RMS of ride channels after the "
+        "start transient, for any spec.",
+    )
     add_spec_options(s)
-    s.add_argument("--road", default="sine", help="bump | sine | iso8608:<A..H> | CSV [default sine]")
+    s.add_argument(
+        "--road", default="sine", help="bump | sine | iso8608:<A..H> | CSV [default sine]"
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of ISO 8608 phases [default 0]")
-    s.add_argument("--speeds", default="5:30:26", metavar="A:B:N|LIST",
-                   help="speeds [m/s] [default 5:30:26, the seed's RMS study]")
-    s.add_argument("--dampers", default="linear,paper", metavar="LAW,...",
-                   help="damper laws: linear, paper or TOML files [default linear,paper]")
-    s.add_argument("--channels", default=None, metavar="NAME,...",
-                   help="output channels [default: body_acc, body_disp, pitch_acc, roll_acc, "
-                   "defl*, tyre_force* where the spec has them]")
-    s.add_argument("--duration", type=float, default=13.0, metavar="S", help="run length [default 13 s]")
-    s.add_argument("--window-start", type=float, default=3.0, metavar="S",
-                   help="RMS over t >= this [default 3 s]")
+    s.add_argument(
+        "--speeds",
+        default="5:30:26",
+        metavar="A:B:N|LIST",
+        help="speeds [m/s] [default 5:30:26, the seed's RMS study]",
+    )
+    s.add_argument(
+        "--dampers",
+        default="linear,paper",
+        metavar="LAW,...",
+        help="damper laws: linear, paper or TOML files [default linear,paper]",
+    )
+    s.add_argument(
+        "--channels",
+        default=None,
+        metavar="NAME,...",
+        help="output channels [default: body_acc, body_disp, pitch_acc, roll_acc, "
+        "defl*, tyre_force* where the spec has them]",
+    )
+    s.add_argument(
+        "--duration", type=float, default=13.0, metavar="S", help="run length [default 13 s]"
+    )
+    s.add_argument(
+        "--window-start",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="RMS over t >= this [default 3 s]",
+    )
     s.add_argument("--dt", type=float, default=1e-3, metavar="S", help="RK4 step [default 0.001 s]")
     o = s.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help="one row per damper and speed")
@@ -73,23 +134,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_force_option(o)
     s.set_defaults(func=run_speed)
 
-    fr = sub.add_parser("frequency", help="transmissibility / Bode plots from the linearisation",
-                        description="Frequency response of outputs to one input of any spec, "
-                        "from the linearisation at static equilibrium with the damper laws' "
-                        "slopes at v = 0; optionally checked against time simulation.")
+    fr = sub.add_parser(
+        "frequency",
+        help="transmissibility / Bode plots from the linearisation",
+        description="Frequency response of outputs to one input of any spec, "
+        "from the linearisation at static equilibrium with the damper laws' "
+        "slopes at v = 0; optionally checked against time simulation.",
+    )
     add_spec_options(fr)
-    fr.add_argument("--input", default=None, metavar="NAME",
-                    help="input of the spec [default: its first input]")
-    fr.add_argument("--outputs", default=None, metavar="NAME,...",
-                    help="output channels [default: body_acc, body_disp, defl*, tyre_force* "
-                    "where the spec has them]")
-    fr.add_argument("--damper", default="linear", metavar="LAW",
-                    help="damper law on every damper port, linearised at v = 0 [default linear]")
-    fr.add_argument("--freqs", default="0.1:50:400", metavar="A:B:N|LIST",
-                    help="frequencies [Hz]: A:B:N log-spaced, or a list [default 0.1:50:400]")
-    fr.add_argument("--check", default=None, metavar="F,...",
-                    help="also simulate a sinusoidal input at these frequencies [Hz] and compare "
-                    "the steady-state amplitude ratio (RK4, 10 s settling)")
+    fr.add_argument(
+        "--input", default=None, metavar="NAME", help="input of the spec [default: its first input]"
+    )
+    fr.add_argument(
+        "--outputs",
+        default=None,
+        metavar="NAME,...",
+        help="output channels [default: body_acc, body_disp, defl*, tyre_force* "
+        "where the spec has them]",
+    )
+    fr.add_argument(
+        "--damper",
+        default="linear",
+        metavar="LAW",
+        help="damper law on every damper port, linearised at v = 0 [default linear]",
+    )
+    fr.add_argument(
+        "--freqs",
+        default="0.1:50:400",
+        metavar="A:B:N|LIST",
+        help="frequencies [Hz]: A:B:N log-spaced, or a list [default 0.1:50:400]",
+    )
+    fr.add_argument(
+        "--check",
+        default=None,
+        metavar="F,...",
+        help="also simulate a sinusoidal input at these frequencies [Hz] and compare "
+        "the steady-state amplitude ratio (RK4, 10 s settling)",
+    )
     o = fr.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help="f, then |H| and phase [deg] per output")
     o.add_argument("--plot", metavar="FILE.png", help="Bode plot")
@@ -125,12 +206,22 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
     roads = tuple(r.strip() for r in args.roads.split(",") if r.strip())
     model_and_params(args.spec, args.param)  # unknown spec, parameter or out-of-bounds: exit 2
-    sweep = SweepSpec(args.parameter, parse_range(args.values, "--values"),
-                      parse_range(args.speeds, "--speeds"), roads, base_law=args.base_law,
-                      dt=grid_step(args), t_end=args.duration, spec=ride_spec(args),
-                      model=args.spec, params=tuple(parse_param_items(args.param).items()))
-    check_runs(sweep.size, f"--values ({len(sweep.values)}) x --speeds ({len(sweep.speeds)}) x "
-               f"--roads ({len(roads)})")
+    sweep = SweepSpec(
+        args.parameter,
+        parse_range(args.values, "--values"),
+        parse_range(args.speeds, "--speeds"),
+        roads,
+        base_law=args.base_law,
+        dt=grid_step(args),
+        t_end=args.duration,
+        spec=ride_spec(args),
+        model=args.spec,
+        params=tuple(parse_param_items(args.param).items()),
+    )
+    check_runs(
+        sweep.size,
+        f"--values ({len(sweep.values)}) x --speeds ({len(sweep.speeds)}) x --roads ({len(roads)})",
+    )
     t0 = time.perf_counter()
     if args.runner == "dask" or args.scheduler:
         df = run_dask(sweep, args.scheduler, args.workers)
@@ -140,8 +231,10 @@ def run(args: argparse.Namespace) -> int:
         runner = "threads"
     elapsed = time.perf_counter() - t0
     best = best_per_speed(sweep, df)
-    print(f"study damping: {args.spec}, {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
-          f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}")
+    print(
+        f"study damping: {args.spec}, {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
+        f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}"
+    )
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
     if out:
         write_csv(out, df, UNITS)
@@ -151,13 +244,25 @@ def run(args: argparse.Namespace) -> int:
             plot_sweep(df, best, args.parameter, tmp)
         print(f"wrote {plot}")
     if json_out:
-        write_json(json_out, "study damping", {"model": args.spec, "parameter": args.parameter, "runs": sweep.size, "runner": runner,
-                                               "elapsed_s": elapsed, "spec": sweep.spec.describe(),
-                                               "dt": sweep.dt, "values": list(sweep.values),
-                                               "speeds": list(sweep.speeds), "roads": list(roads),
-                                               "best_per_speed": best.to_dict(orient="records"),
-                                               "pareto_runs": int(df["pareto"].sum()),
-                                               "feasible_runs": int(df["feasible"].sum())})
+        write_json(
+            json_out,
+            "study damping",
+            {
+                "model": args.spec,
+                "parameter": args.parameter,
+                "runs": sweep.size,
+                "runner": runner,
+                "elapsed_s": elapsed,
+                "spec": sweep.spec.describe(),
+                "dt": sweep.dt,
+                "values": list(sweep.values),
+                "speeds": list(sweep.speeds),
+                "roads": list(roads),
+                "best_per_speed": best.to_dict(orient="records"),
+                "pareto_runs": int(df["pareto"].sum()),
+                "feasible_runs": int(df["feasible"].sum()),
+            },
+        )
     return 0
 
 
@@ -184,10 +289,14 @@ def run_speed(args: argparse.Namespace) -> int:
     plot = check_plot(args.plot, args.overwrite)
     json_out = check_file(args.json, args.overwrite, "--json")
     model, p = spec_model(args)
-    channels = tuple(c.strip() for c in args.channels.split(",") if c.strip()) if args.channels \
+    channels = (
+        tuple(c.strip() for c in args.channels.split(",") if c.strip())
+        if args.channels
         else tuple(default_channels(model))
-    sweep = SpeedSweep(parse_range(args.speeds, "--speeds"), channels, args.duration,
-                       args.window_start, args.dt)
+    )
+    sweep = SpeedSweep(
+        parse_range(args.speeds, "--speeds"), channels, args.duration, args.window_start, args.dt
+    )
     road = parse_road(args.road, seed=args.seed)
     laws = [load_law(n.strip()) for n in args.dampers.split(",") if n.strip()]
     df = run_speed_sweep(model, p, road, laws, sweep)
@@ -199,20 +308,34 @@ def run_speed(args: argparse.Namespace) -> int:
     if plot:
         units = dict(zip(model.outputs, model.output_units, strict=True))
         with atomic_file(plot) as tmp:
-            plot_speed_sweep(df, channels, units, tmp,
-                             f"{model.name}: RMS against speed on {args.road}")
+            plot_speed_sweep(
+                df, channels, units, tmp, f"{model.name}: RMS against speed on {args.road}"
+            )
         print(f"wrote {plot}")
     elapsed = time.perf_counter() - t0
-    print(f"study speed: {model.name}, {len(laws)} dampers x {len(sweep.speeds)} speeds on "
-          f"{args.road}, RMS over t >= {sweep.window_start:g} s, {elapsed:.1f} s")
+    print(
+        f"study speed: {model.name}, {len(laws)} dampers x {len(sweep.speeds)} speeds on "
+        f"{args.road}, RMS over t >= {sweep.window_start:g} s, {elapsed:.1f} s"
+    )
     print(markdown_table(list(peaks.columns), peaks.to_numpy().tolist()))
     if json_out:
-        write_json(json_out, "study speed", {"model": model.name, "road": args.road, "speeds": list(sweep.speeds),
-                               "dampers": [law.name for law in laws], "channels": list(channels),
-                               "dt": sweep.dt, "duration": sweep.duration,
-                               "window_start": sweep.window_start, "elapsed_s": elapsed,
-                               "peaks": peaks.to_dict(orient="records"),
-                               "rows": df.to_dict(orient="records")})
+        write_json(
+            json_out,
+            "study speed",
+            {
+                "model": model.name,
+                "road": args.road,
+                "speeds": list(sweep.speeds),
+                "dampers": [law.name for law in laws],
+                "channels": list(channels),
+                "dt": sweep.dt,
+                "duration": sweep.duration,
+                "window_start": sweep.window_start,
+                "elapsed_s": elapsed,
+                "peaks": peaks.to_dict(orient="records"),
+                "rows": df.to_dict(orient="records"),
+            },
+        )
     return 0
 
 
@@ -239,8 +362,11 @@ def run_frequency(args: argparse.Namespace) -> int:
     if not model.inputs:
         raise UserError(f"model '{model.name}' has no inputs")
     inp = args.input or model.inputs[0]
-    outputs = [c.strip() for c in args.outputs.split(",") if c.strip()] if args.outputs else \
-        [c for c in default_channels(model) if c not in ("pitch_acc", "roll_acc")]
+    outputs = (
+        [c.strip() for c in args.outputs.split(",") if c.strip()]
+        if args.outputs
+        else [c for c in default_channels(model) if c not in ("pitch_acc", "roll_acc")]
+    )
     values = np.array(parse_range(args.freqs, "--freqs"))
     if not np.all(values > 0):
         raise UserError(f"--freqs '{args.freqs}': frequencies must be > 0 Hz")
@@ -248,10 +374,14 @@ def run_frequency(args: argparse.Namespace) -> int:
     law = load_law(args.damper)
     H = frequency_response(model, p, law, inp, outputs, f)
     units = dict(zip(model.outputs, model.output_units, strict=True))
-    peaks = [[o, float(f[np.argmax(np.abs(h))]), float(np.max(np.abs(h)))]
-             for o, h in zip(outputs, H, strict=True)]
-    print(f"study frequency: {model.name}, {', '.join(outputs)} against {inp}, damper {law.name} "
-          f"(slope at 0: {float(law.slope(0.0)):.5g} N s/m), {f.size} frequencies")
+    peaks = [
+        [o, float(f[np.argmax(np.abs(h))]), float(np.max(np.abs(h)))]
+        for o, h in zip(outputs, H, strict=True)
+    ]
+    print(
+        f"study frequency: {model.name}, {', '.join(outputs)} against {inp}, damper {law.name} "
+        f"(slope at 0: {float(law.slope(0.0)):.5g} N s/m), {f.size} frequencies"
+    )
     print(markdown_table(["output", "peak at [Hz]", "peak |H|"], peaks))
     checks = []
     items = [item for item in (args.check or "").split(",") if item.strip()]
@@ -263,11 +393,22 @@ def run_frequency(args: argparse.Namespace) -> int:
         Hk = frequency_response(model, p, law, inp, outputs, np.array([fk]))[:, 0]
         simulated = steady_state_ratio(model, p, law, inp, outputs, fk)
         for o, h, sim in zip(outputs, Hk, simulated, strict=True):
-            checks.append({"f_Hz": fk, "output": o, "H": abs(h), "simulated": abs(sim),
-                           "relative_difference": abs(sim - h) / abs(h)})
+            checks.append(
+                {
+                    "f_Hz": fk,
+                    "output": o,
+                    "H": abs(h),
+                    "simulated": abs(sim),
+                    "relative_difference": abs(sim - h) / abs(h),
+                }
+            )
     if checks:
-        print(markdown_table(["f [Hz]", "output", "|H| linearisation", "|H| simulation", "rel. diff"],
-                             [list(c.values()) for c in checks]))
+        print(
+            markdown_table(
+                ["f [Hz]", "output", "|H| linearisation", "|H| simulation", "rel. diff"],
+                [list(c.values()) for c in checks],
+            )
+        )
     if out:
         cols = {"f_Hz": f}
         for o, h in zip(outputs, H, strict=True):
@@ -278,9 +419,26 @@ def run_frequency(args: argparse.Namespace) -> int:
         print(f"wrote {out}")
     if plot:
         with atomic_file(plot) as tmp:
-            plot_bode(f, H, outputs, units, inp, tmp,
-                  f"{model.name}: frequency response to {inp} (damper {law.name}, linearised)")
+            plot_bode(
+                f,
+                H,
+                outputs,
+                units,
+                inp,
+                tmp,
+                f"{model.name}: frequency response to {inp} (damper {law.name}, linearised)",
+            )
     if json_out:
-        write_json(json_out, "study frequency", {"model": model.name, "input": inp, "outputs": outputs,
-                               "damper": law.name, "peaks": peaks, "checks": checks})
+        write_json(
+            json_out,
+            "study frequency",
+            {
+                "model": model.name,
+                "input": inp,
+                "outputs": outputs,
+                "damper": law.name,
+                "peaks": peaks,
+                "checks": checks,
+            },
+        )
     return 0

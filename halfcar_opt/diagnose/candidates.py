@@ -86,22 +86,35 @@ def baseline_spec(data: dict[str, Any], law: DamperLaw | None) -> tuple[dict[str
         if not is_port or e.get("type") != "damper":
             continue
         if law is None:
-            raise UserError(f"the spec's damper port '{name}' needs a damper law: give --damper "
-                            "(linear, paper or a law file)")
+            raise UserError(
+                f"the spec's damper port '{name}' needs a damper law: give --damper "
+                "(linear, paper or a law file)"
+            )
         if isinstance(law, LinearDamper):
             pname = f"c_{name}"
-            add_parameter(out, pname, law.c, "N*s/m", f"damping coefficient of {name} ({law.name})",
-                          (0.0, 50.0 * law.c + 1.0))
+            add_parameter(
+                out,
+                pname,
+                law.c,
+                "N*s/m",
+                f"damping coefficient of {name} ({law.name})",
+                (0.0, 50.0 * law.c + 1.0),
+            )
             e["force"] = f"{pname}*v"
         elif isinstance(law, PolynomialDamper):
             pname = f"g_{name}"
-            add_parameter(out, pname, 1.0, "1", f"force gain of {name}'s law '{law.name}'", (0.0, 10.0))
-            terms = " + ".join(f"({c!r})*v^{len(law.coefficients) - 1 - i}"
-                               for i, c in enumerate(law.coefficients))
+            add_parameter(
+                out, pname, 1.0, "1", f"force gain of {name}'s law '{law.name}'", (0.0, 10.0)
+            )
+            terms = " + ".join(
+                f"({c!r})*v^{len(law.coefficients) - 1 - i}" for i, c in enumerate(law.coefficients)
+            )
             e["force"] = f"{pname}*({terms})"
         else:
-            raise UserError(f"diagnose supports linear and polynomial damper laws; '{law.name}' is "
-                            f"of type {law.type}")
+            raise UserError(
+                f"diagnose supports linear and polynomial damper laws; '{law.name}' is "
+                f"of type {law.type}"
+            )
         e.pop("port", None)
         added.append(pname)
     return out, added
@@ -119,10 +132,17 @@ def _damper_coefficient(data: dict[str, Any], element: str) -> str | None:
     return None
 
 
-def add_parallel(data: dict[str, Any], element: str, new: str, force: str, etype: str | None = None) -> None:
+def add_parallel(
+    data: dict[str, Any], element: str, new: str, force: str, etype: str | None = None
+) -> None:
     e = data["elements"][element]
-    data["elements"][new] = {"type": etype or e["type"], "top": e["top"], "bottom": e["bottom"],
-                             "force": force, "description": f"diagnose candidate at {element}"}
+    data["elements"][new] = {
+        "type": etype or e["type"],
+        "top": e["top"],
+        "bottom": e["bottom"],
+        "force": force,
+        "description": f"diagnose candidate at {element}",
+    }
 
 
 def _targets(base: dict[str, Any], ctx: Context, etype: str) -> list[str]:
@@ -143,7 +163,9 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
     for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         add_parameter(data, f"Fc_{e}", 0.0, "N", f"Coulomb friction force at {e}")
-        add_parameter(data, f"veps_{e}", max(0.02 * s.v_std, 1e-12), "m/s", "friction smoothing velocity")
+        add_parameter(
+            data, f"veps_{e}", max(0.02 * s.v_std, 1e-12), "m/s", "friction smoothing velocity"
+        )
         add_parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
         free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
         where.append(e)
@@ -192,10 +214,17 @@ def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(data, f"gc_{e}", gc, "m", "compression gap from static")
         add_parameter(data, f"ge_{e}", ge, "m", "extension gap from static")
         _static_deflection(data, e, s)
-        add_parallel(data, e, f"stop_{e}", f"kb_{e}*max(d - d0_{e} - gc_{e}, 0) + kb_{e}*min(d - d0_{e} + ge_{e}, 0)")
-        free += [FreeParam(f"kb_{e}", 0.2 * k_eq, 0.5 * k_eq, 0.0, 200 * k_eq),
-                 FreeParam(f"gc_{e}", gc, 0.2 * gc, 0.2 * gc, 3 * gc),
-                 FreeParam(f"ge_{e}", ge, 0.2 * ge, 0.2 * ge, 3 * ge)]
+        add_parallel(
+            data,
+            e,
+            f"stop_{e}",
+            f"kb_{e}*max(d - d0_{e} - gc_{e}, 0) + kb_{e}*min(d - d0_{e} + ge_{e}, 0)",
+        )
+        free += [
+            FreeParam(f"kb_{e}", 0.2 * k_eq, 0.5 * k_eq, 0.0, 200 * k_eq),
+            FreeParam(f"gc_{e}", gc, 0.2 * gc, 0.2 * gc, 3 * gc),
+            FreeParam(f"ge_{e}", ge, 0.2 * ge, 0.2 * ge, 3 * ge),
+        ]
         where.append(e)
     _name(data, "stop")
     return Augmentation("bump_stop", data, free, where=where)
@@ -241,8 +270,13 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(data, tau, 3 * h, "s", f"mount time constant c/k_m at {e}")
         entry = data["elements"][e]
         entry["force"] = "F"
-        entry["states"] = {"F": {"rate": f"({c_name}*v - F)/{tau}", "unit": "N",
-                                 "description": "force through the damper and its series mount"}}
+        entry["states"] = {
+            "F": {
+                "rate": f"({c_name}*v - F)/{tau}",
+                "unit": "N",
+                "description": "force through the damper and its series mount",
+            }
+        }
         free.append(FreeParam(tau, 3 * h, 3 * h, 2 * h, 0.5))
         where.append(e)
     if not where:
@@ -250,8 +284,11 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
     _name(data, "mount")
 
     def derived(values: dict[str, float]) -> dict[str, float]:
-        return {f"km_{e}": values[c] / values[f"taum_{e}"] for e in where
-                if (c := _damper_coefficient(base, e)) in values and f"taum_{e}" in values}
+        return {
+            f"km_{e}": values[c] / values[f"taum_{e}"]
+            for e in where
+            if (c := _damper_coefficient(base, e)) in values and f"taum_{e}" in values
+        }
 
     return Augmentation("mount_compliance", data, free, where=where, derived_values=derived)
 
@@ -267,13 +304,21 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
         dh0 = max(0.2 * s.d_std, 3 * dh_min)
         add_parameter(data, fh, 0.0, "N", f"Dahl hysteresis force at {e}")
         add_parameter(data, dh, dh0, "m", f"Dahl deflection scale at {e}")
-        add_parameter(data, ve, max(0.02 * s.v_std, 1e-12), "m/s", "Dahl smoothing velocity (fixed)")
+        add_parameter(
+            data, ve, max(0.02 * s.v_std, 1e-12), "m/s", "Dahl smoothing velocity (fixed)"
+        )
         add_parallel(data, e, f"dahl_{e}", f"{fh}*w")
         data["elements"][f"dahl_{e}"]["states"] = {
-            "w": {"rate": f"v/{dh}*(1 - w*tanh(v/{ve}))", "unit": "1",
-                  "description": "Dahl state (force / F_h)"}}
-        free += [FreeParam(fh, 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0),
-                 FreeParam(dh, dh0, dh0, dh_min, 10 * s.d_std + dh0)]
+            "w": {
+                "rate": f"v/{dh}*(1 - w*tanh(v/{ve}))",
+                "unit": "1",
+                "description": "Dahl state (force / F_h)",
+            }
+        }
+        free += [
+            FreeParam(fh, 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0),
+            FreeParam(dh, dh0, dh0, dh_min, 10 * s.d_std + dh0),
+        ]
         where.append(e)
     _name(data, "dahl")
     return Augmentation("hysteresis", data, free, where=where)
@@ -295,9 +340,11 @@ def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:
     add_parameter(data, "m_x", m0, "kg", "extra mass on mounts")
     add_parameter(data, "k_x", k0, "N/m", "mount stiffness of the extra mass")
     add_parameter(data, "c_x", c0, "N*s/m", "mount damping of the extra mass")
-    free = [FreeParam("m_x", m0, 0.5 * m0, 0.002 * scale_m, 0.5 * scale_m),
-            FreeParam("k_x", k0, 0.5 * k0, 0.01 * k0, 100 * k0),
-            FreeParam("c_x", c0, 0.5 * c0, 0.0, 100 * c0)]
+    free = [
+        FreeParam("m_x", m0, 0.5 * m0, 0.002 * scale_m, 0.5 * scale_m),
+        FreeParam("k_x", k0, 0.5 * k0, 0.01 * k0, 100 * k0),
+        FreeParam("c_x", c0, 0.5 * c0, 0.0, 100 * c0),
+    ]
     z = str(body["z"])
     rot = body.get("rotations", [])
     if rot:
@@ -309,8 +356,18 @@ def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:
     data["coordinates"]["y_x"] = {"unit": "m", "description": "extra mass heave"}
     data.setdefault("points", {})["z_x"] = {"expr": z, "description": "mount point on the body"}
     data["bodies"]["extra_mass"] = {"mass": "m_x", "z": "y_x"}
-    data["elements"]["mount_x"] = {"type": "spring", "top": "y_x", "bottom": "z_x", "force": "k_x*d"}
-    data["elements"]["mount_x_damper"] = {"type": "damper", "top": "y_x", "bottom": "z_x", "force": "c_x*v"}
+    data["elements"]["mount_x"] = {
+        "type": "spring",
+        "top": "y_x",
+        "bottom": "z_x",
+        "force": "k_x*d",
+    }
+    data["elements"]["mount_x_damper"] = {
+        "type": "damper",
+        "top": "y_x",
+        "bottom": "z_x",
+        "force": "c_x*v",
+    }
     _name(data, "mode")
 
     def derived(values: dict[str, float]) -> dict[str, float]:
@@ -318,13 +375,18 @@ def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:
             return {"f_x_Hz": float(np.sqrt(values["k_x"] / values["m_x"]) / (2 * np.pi))}
         return {}
 
-    return Augmentation("unmodelled_mode", data, free, where=[ctx.heaviest_body], derived_values=derived)
+    return Augmentation(
+        "unmodelled_mode", data, free, where=[ctx.heaviest_body], derived_values=derived
+    )
 
 
 def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
     """Damping that drifts linearly with time: ``c_d (t - t_mid) v`` at each damper."""
     data, free, where = clone(base), [], []
-    data.setdefault("inputs", {})[DRIFT_INPUT] = {"unit": "s", "description": "time from the middle of the record"}
+    data.setdefault("inputs", {})[DRIFT_INPUT] = {
+        "unit": "s",
+        "description": "time from the middle of the record",
+    }
     for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         c_eq = s.force_scale / max(s.v_std, 1e-12)
@@ -339,8 +401,12 @@ def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
 def sensor_delay(base: dict[str, Any], ctx: Context) -> Augmentation:
     """A delay per measured channel (relative to the inputs)."""
     terms = [MeasurementTerm("delay", c) for c in ctx.channels]
-    free = [FreeParam(t.name, 0.0, 2 * ctx.step, -0.2 * ctx.duration, 0.2 * ctx.duration) for t in terms]
-    return Augmentation("sensor_delay", clone(base), free, measurement=terms, where=list(ctx.channels))
+    free = [
+        FreeParam(t.name, 0.0, 2 * ctx.step, -0.2 * ctx.duration, 0.2 * ctx.duration) for t in terms
+    ]
+    return Augmentation(
+        "sensor_delay", clone(base), free, measurement=terms, where=list(ctx.channels)
+    )
 
 
 def sensor_offset(base: dict[str, Any], ctx: Context) -> Augmentation:
@@ -349,65 +415,98 @@ def sensor_offset(base: dict[str, Any], ctx: Context) -> Augmentation:
     for c in ctx.channels:
         b, g = MeasurementTerm("bias", c), MeasurementTerm("gain", c)
         terms += [b, g]
-        free += [FreeParam(b.name, 0.0, 0.1 * ctx.channel_std[c]), FreeParam(g.name, 1.0, 0.05, 0.2, 5.0)]
-    return Augmentation("sensor_offset", clone(base), free, measurement=terms, where=list(ctx.channels))
+        free += [
+            FreeParam(b.name, 0.0, 0.1 * ctx.channel_std[c]),
+            FreeParam(g.name, 1.0, 0.05, 0.2, 5.0),
+        ]
+    return Augmentation(
+        "sensor_offset", clone(base), free, measurement=terms, where=list(ctx.channels)
+    )
 
 
 # -- evidence rules: the residual signature that points to an effect --------------------------
 #: What the pipeline's motion variables are, in words (prefix of the variable name -> phrase).
-VARIABLE_WORDS = {"d_": "deflection", "v_": "deflection rate", "sign_v_": "sign of the deflection rate",
-                  "load_": "tyre load"}
+VARIABLE_WORDS = {
+    "d_": "deflection",
+    "v_": "deflection rate",
+    "sign_v_": "sign of the deflection rate",
+    "load_": "tyre load",
+}
 
 
 def _best(loc: ResidualAnalysis, prefix: str, where: list[str], key: str) -> tuple[float, str, str]:
     """Largest ``key`` of the conditioning variables ``prefix + element`` over the ``where``
     elements: (value, element, channel); (0, '', '') when none was analysed."""
     cond = loc.conditioning
-    items = [(cond[prefix + e][key], e, loc.analysed[cond[prefix + e]["channel"]])
-             for e in where if prefix + e in cond]
+    items = [
+        (cond[prefix + e][key], e, loc.analysed[cond[prefix + e]["channel"]])
+        for e in where
+        if prefix + e in cond
+    ]
     return max(items) if items else (0.0, "", "")
 
 
 def _eta(prefix: str, text: str) -> Callable[[ResidualAnalysis, list[str]], dict]:
     """Evidence from the correlation ratio of the residual with a motion variable of ``where``."""
+
     def rule(loc: ResidualAnalysis, where: list[str]) -> dict:
         s, e, ch = _best(loc, prefix, where, "eta2")
-        what = f"the {VARIABLE_WORDS[prefix]} of {e}" if e else f"the {VARIABLE_WORDS[prefix]} (not analysed)"
+        what = (
+            f"the {VARIABLE_WORDS[prefix]} of {e}"
+            if e
+            else f"the {VARIABLE_WORDS[prefix]} (not analysed)"
+        )
         return {"strength": s, "signature": f"{ch or 'the'} residual {text} {what} (eta^2 {s:.2f})"}
+
     return rule
 
 
 def _tail(prefix: str, text: str) -> Callable[[ResidualAnalysis, list[str]], dict]:
     """Evidence from the residual power in the 5% largest values of a motion variable of ``where``
     (``text``: where, in words, e.g. 'in the 5% largest deflections')."""
+
     def rule(loc: ResidualAnalysis, where: list[str]) -> dict:
         s, e, ch = _best(loc, prefix, where, "tail_power_ratio")
         if not e:
             return {"strength": 0.0, "signature": f"no {VARIABLE_WORDS[prefix]} analysed"}
-        return {"strength": (s - 1) / 10, "signature": f"{ch} residual power {s:.1f}x larger {text} of {e}"}
+        return {
+            "strength": (s - 1) / 10,
+            "signature": f"{ch} residual power {s:.1f}x larger {text} of {e}",
+        }
+
     return rule
 
 
 def _band(loc: ResidualAnalysis, where: list[str]) -> dict:
     """Evidence from the residual spectrum: the band that stands highest above the noise floor."""
     band = loc.bands[0] if loc.bands else None
-    text = (f"residual spectrum above the noise in {band['f0']:.3g}-{band['f1']:.3g} Hz, peak "
-            f"{loc.peak_frequency:.3g} Hz" if band else "no band above the noise")
+    text = (
+        f"residual spectrum above the noise in {band['f0']:.3g}-{band['f1']:.3g} Hz, peak "
+        f"{loc.peak_frequency:.3g} Hz"
+        if band
+        else "no band above the noise"
+    )
     return {"strength": (band["excess"] / 100) if band else 0.0, "signature": text}
 
 
 def _drift(loc: ResidualAnalysis, where: list[str]) -> dict:
     s = loc.conditioning.get("time", {}).get("eta2", 0.0)
-    return {"strength": s, "signature": f"residual changes along the record (eta^2 on time {s:.2f})"}
+    return {
+        "strength": s,
+        "signature": f"residual changes along the record (eta^2 on time {s:.2f})",
+    }
 
 
 def _lag(loc: ResidualAnalysis, where: list[str]) -> dict:
-    name, worst = max(loc.input_correlation.items(), key=lambda kv: abs(kv[1]["max_abs_rho"]),
-                      default=("", {}))
+    name, worst = max(
+        loc.input_correlation.items(), key=lambda kv: abs(kv[1]["max_abs_rho"]), default=("", {})
+    )
     rho = worst.get("max_abs_rho", 0.0)
-    return {"strength": abs(rho),
-            "signature": f"{worst.get('channel') or 'the'} residual correlates with input {name or '-'} "
-                         f"at lag {worst.get('lag', 0)} samples (rho {rho:.2f})"}
+    return {
+        "strength": abs(rho),
+        "signature": f"{worst.get('channel') or 'the'} residual correlates with input {name or '-'} "
+        f"at lag {worst.get('lag', 0)} samples (rho {rho:.2f})",
+    }
 
 
 def _sensor(loc: ResidualAnalysis, where: list[str]) -> dict:
@@ -455,37 +554,107 @@ class Effect:
 def _mode_truth(nom: dict[str, float], energy: float) -> TruthSwitch:
     m, f = 60.0, 12.0
     k = m * (2 * np.pi * f) ** 2
-    return TruthSwitch({"m_e": m, "k_e": k, "c_e": 2 * 0.1 * np.sqrt(k * m), "l_e": 0.9}, recover=("m_x", m))
+    return TruthSwitch(
+        {"m_e": m, "k_e": k, "c_e": 2 * 0.1 * np.sqrt(k * m), "l_e": 0.9}, recover=("m_x", m)
+    )
 
 
 _ENTRIES = (
-    Effect("coulomb_friction", "damper", coulomb_friction, _eta("sign_v_", "steps with"),
-           lambda nom, E: TruthSwitch({"Fc": 30.0}, recover=("Fc_damper_front", 30.0))),
-    Effect("bump_stop", "spring", bump_stop, _tail("d_", "in the 5% largest deflections"),
-           lambda nom, E: TruthSwitch({"k_bs": 3 * nom["k_f"], "gap": 0.035}, recover=("gc_spring_front", 0.035))),
-    Effect("tyre_liftoff", "tyre", tyre_liftoff, _tail("load_", "at the 5% most extreme tyre loads"),
-           lambda nom, E: TruthSwitch({"liftoff": 1.0})),
-    Effect("mount_compliance", "damper", mount_compliance, _band,
-           lambda nom, E: TruthSwitch({"k_m": 1.5e5}, recover=("km_damper_front", 1.5e5)),
-           needs=lambda base: any(_damper_coefficient(base, e) for e in two_point_elements(base, "damper"))),
-    Effect("asymmetric_damping", "damper", asymmetric_damping, _eta("v_", "depends on"),
-           lambda nom, E: TruthSwitch({"asym": 0.4}, recover=("dc_damper_front", -0.4 * nom["c_f"]))),
-    Effect("progressive_spring", "spring", progressive_spring, _tail("d_", "in the 5% largest deflections"),
-           lambda nom, E: TruthSwitch({"k3": 2.0e6}, recover=("k3_spring_front", 2.0e6))),
-    Effect("tyre_damping", "tyre", tyre_damping, _band,
-           lambda nom, E: TruthSwitch({"c_t": 300.0}, recover=("ct_tyre_front", 300.0))),
-    Effect("hysteresis", "damper", hysteresis, _band,
-           lambda nom, E: TruthSwitch({"F_h": 40.0, "sigma_h": 40.0 / 0.002}, recover=("Fh_damper_front", 40.0))),
+    Effect(
+        "coulomb_friction",
+        "damper",
+        coulomb_friction,
+        _eta("sign_v_", "steps with"),
+        lambda nom, E: TruthSwitch({"Fc": 30.0}, recover=("Fc_damper_front", 30.0)),
+    ),
+    Effect(
+        "bump_stop",
+        "spring",
+        bump_stop,
+        _tail("d_", "in the 5% largest deflections"),
+        lambda nom, E: TruthSwitch(
+            {"k_bs": 3 * nom["k_f"], "gap": 0.035}, recover=("gc_spring_front", 0.035)
+        ),
+    ),
+    Effect(
+        "tyre_liftoff",
+        "tyre",
+        tyre_liftoff,
+        _tail("load_", "at the 5% most extreme tyre loads"),
+        lambda nom, E: TruthSwitch({"liftoff": 1.0}),
+    ),
+    Effect(
+        "mount_compliance",
+        "damper",
+        mount_compliance,
+        _band,
+        lambda nom, E: TruthSwitch({"k_m": 1.5e5}, recover=("km_damper_front", 1.5e5)),
+        needs=lambda base: any(
+            _damper_coefficient(base, e) for e in two_point_elements(base, "damper")
+        ),
+    ),
+    Effect(
+        "asymmetric_damping",
+        "damper",
+        asymmetric_damping,
+        _eta("v_", "depends on"),
+        lambda nom, E: TruthSwitch({"asym": 0.4}, recover=("dc_damper_front", -0.4 * nom["c_f"])),
+    ),
+    Effect(
+        "progressive_spring",
+        "spring",
+        progressive_spring,
+        _tail("d_", "in the 5% largest deflections"),
+        lambda nom, E: TruthSwitch({"k3": 2.0e6}, recover=("k3_spring_front", 2.0e6)),
+    ),
+    Effect(
+        "tyre_damping",
+        "tyre",
+        tyre_damping,
+        _band,
+        lambda nom, E: TruthSwitch({"c_t": 300.0}, recover=("ct_tyre_front", 300.0)),
+    ),
+    Effect(
+        "hysteresis",
+        "damper",
+        hysteresis,
+        _band,
+        lambda nom, E: TruthSwitch(
+            {"F_h": 40.0, "sigma_h": 40.0 / 0.002}, recover=("Fh_damper_front", 40.0)
+        ),
+    ),
     Effect("unmodelled_mode", None, unmodelled_mode, _band, _mode_truth),
-    Effect("time_varying_damping", "damper", time_varying_damping, _drift,
-           lambda nom, E: TruthSwitch({"beta": np.log(1 / 0.75) / max(E, 1e-9)})),
-    Effect("sensor_delay", None, sensor_delay, _lag,
-           lambda nom, E: TruthSwitch(delay={c: 0.006 for c in ("body_acc_front", "body_acc_rear",
-                                                                "wheel_acc_front", "wheel_acc_rear")},
-                                      recover=("delay_body_acc_front", 0.006))),
-    Effect("sensor_offset", None, sensor_offset, _sensor,
-           lambda nom, E: TruthSwitch(bias={"defl_rear": 0.0015}, gain={"body_acc_rear": 1.06},
-                                      recover=("bias_defl_rear", 0.0015))),
+    Effect(
+        "time_varying_damping",
+        "damper",
+        time_varying_damping,
+        _drift,
+        lambda nom, E: TruthSwitch({"beta": np.log(1 / 0.75) / max(E, 1e-9)}),
+    ),
+    Effect(
+        "sensor_delay",
+        None,
+        sensor_delay,
+        _lag,
+        lambda nom, E: TruthSwitch(
+            delay={
+                c: 0.006
+                for c in ("body_acc_front", "body_acc_rear", "wheel_acc_front", "wheel_acc_rear")
+            },
+            recover=("delay_body_acc_front", 0.006),
+        ),
+    ),
+    Effect(
+        "sensor_offset",
+        None,
+        sensor_offset,
+        _sensor,
+        lambda nom, E: TruthSwitch(
+            bias={"defl_rear": 0.0015},
+            gain={"body_acc_rear": 1.06},
+            recover=("bias_defl_rear", 0.0015),
+        ),
+    ),
 )
 #: The candidate effects by §3 word, in catalogue order.
 REGISTRY: dict[str, Effect] = {e.name: e for e in _ENTRIES}

@@ -61,10 +61,14 @@ def effect_entry(cf, data: FitData, before: PlantFit, first_before: PlantFit) ->
     validation MSE, averaged over channels, that it removed)."""
     mse0 = _mse(data, first_before.Y)
     removed = float(np.mean((_mse(data, before.Y) - cf.val_mse) / mse0))
-    return {"effect": cf.effect, "where": cf.aug.where,
-            "parameters": _param_table(cf.result, [f.name for f in cf.aug.free], cf.aug.derived_values),
-            "val_nrmse_before": float(np.mean(before.nrmse(data.val))),
-            "val_nrmse_after": float(np.mean(cf.val_nrmse)), "error_removed": removed}
+    return {
+        "effect": cf.effect,
+        "where": cf.aug.where,
+        "parameters": _param_table(cf.result, [f.name for f in cf.aug.free], cf.aug.derived_values),
+        "val_nrmse_before": float(np.mean(before.nrmse(data.val))),
+        "val_nrmse_after": float(np.mean(cf.val_nrmse)),
+        "error_removed": removed,
+    }
 
 
 def _mse(data: FitData, Y: np.ndarray) -> np.ndarray:
@@ -90,7 +94,9 @@ def _score(cf, data: FitData, baseline: PlantFit, loc: ResidualAnalysis) -> None
     mse_b = _mse(data, baseline.Y)
     excess_b = np.maximum(mse_b - _noise(data, loc), 0)
     cf.score = float(np.mean((mse_b - cf.val_mse) / mse_b) - PENALTY * cf.n_added)
-    cf.excess_removed = float(np.sum(np.clip(mse_b - cf.val_mse, 0, None)) / max(np.sum(excess_b), 1e-300))
+    cf.excess_removed = float(
+        np.sum(np.clip(mse_b - cf.val_mse, 0, None)) / max(np.sum(excess_b), 1e-300)
+    )
 
 
 def _accepted(cf) -> bool:
@@ -102,15 +108,22 @@ def unexplained(data: FitData, baseline: PlantFit, loc: ResidualAnalysis) -> flo
     return float(np.mean(_mse(data, baseline.Y) / np.maximum(_noise(data, loc), 1e-300) - 1))
 
 
-def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, refit, loc: ResidualAnalysis) -> Verdict:
+def decide_fallback(
+    data: FitData, baseline: PlantFit, verdict: Verdict, found, refit, loc: ResidualAnalysis
+) -> Verdict:
     """The verdict after the sparse regression ``found`` (and the nonlinear ``refit`` of its terms).
 
     The formula is reported when its refit passes the same validation test as a named candidate;
     the verdict word is then the §3 word of its leading term, or ``other`` (docs/conventions.md §3:
     physics outside the list, the formula reported with it) when no named effect has that form.
     """
-    info = {"method": "sindy (STLSQ on output sensitivities)", "formula": None, "terms": [],
-            "val_gain_linearised": found.gain, "path": found.path}
+    info = {
+        "method": "sindy (STLSQ on output sensitivities)",
+        "formula": None,
+        "terms": [],
+        "val_gain_linearised": found.gain,
+        "path": found.path,
+    }
     if refit is None:
         verdict.fallback = info
         return verdict
@@ -120,22 +133,41 @@ def decide_fallback(data: FitData, baseline: PlantFit, verdict: Verdict, found, 
         verdict.fallback = info
         return verdict
     res = refit.result
-    kept = [(lo.name, t, res.values[q], res.stderr.get(q, np.inf), share)
-            for lo, t, q, _, share in found.kept]
-    info.update(formula=formula([k[:4] for k in kept], found.units), val_nrmse=float(np.mean(refit.val_nrmse)),
-                score=refit.score,
-                terms=[{"location": lo.name, "term": t.name, "coefficient": res.values[q],
-                        "stderr": res.estimate(q)["stderr"], "stderr_status": res.estimate(q)["stderr_status"],
-                        "unit": coefficient_unit(t, found.units), "effect": t.effect, "share": share}
-                       for lo, t, q, _, share in found.kept])
+    kept = [
+        (lo.name, t, res.values[q], res.stderr.get(q, np.inf), share)
+        for lo, t, q, _, share in found.kept
+    ]
+    info.update(
+        formula=formula([k[:4] for k in kept], found.units),
+        val_nrmse=float(np.mean(refit.val_nrmse)),
+        score=refit.score,
+        terms=[
+            {
+                "location": lo.name,
+                "term": t.name,
+                "coefficient": res.values[q],
+                "stderr": res.estimate(q)["stderr"],
+                "stderr_status": res.estimate(q)["stderr_status"],
+                "unit": coefficient_unit(t, found.units),
+                "effect": t.effect,
+                "share": share,
+            }
+            for lo, t, q, _, share in found.kept
+        ],
+    )
     before = float(np.mean(baseline.nrmse(data.val)))
     word = found.effect
-    named = (f"its leading term has the form of {word.replace('_', ' ')}" if word else
-             "no effect of docs/conventions.md §3 has this form, so the verdict word is 'other': the "
-             "residual is not noise, read the formula")
-    summary = (f"No named candidate explains the residual; sparse regression of the residual force on "
-               f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "
-               f"the validation NRMSE {before:.4f} -> {info['val_nrmse']:.4f}; {named}.")
+    named = (
+        f"its leading term has the form of {word.replace('_', ' ')}"
+        if word
+        else "no effect of docs/conventions.md §3 has this form, so the verdict word is 'other': the "
+        "residual is not noise, read the formula"
+    )
+    summary = (
+        f"No named candidate explains the residual; sparse regression of the residual force on "
+        f"the element library finds {info['formula']}. Refitted as a spec augmentation it lowers "
+        f"the validation NRMSE {before:.4f} -> {info['val_nrmse']:.4f}; {named}."
+    )
     params = {q: res.estimate(q) for _, _, q, _, _ in found.kept}
     return Verdict(word or "other", summary, params, refit, baseline, res, "medium", info)
 
@@ -148,8 +180,9 @@ def _param_table(res: PlantFit, names: list[str], derived=None) -> dict:
     return out
 
 
-def parameter_changes(data: FitData, nominal: PlantFit, baseline: PlantFit,
-                      base_free: list[FreeParam]) -> dict[str, dict]:
+def parameter_changes(
+    data: FitData, nominal: PlantFit, baseline: PlantFit, base_free: list[FreeParam]
+) -> dict[str, dict]:
     """What each refitted spec parameter did, by name, most important first.
 
     Per parameter: nominal and fitted value (with its checked standard error), the absolute change
@@ -178,24 +211,44 @@ def parameter_changes(data: FitData, nominal: PlantFit, baseline: PlantFit,
     out = {}
     for f, r, sh in zip(base_free, reset, share, strict=True):
         v = baseline.values[f.name]
-        out[f.name] = {**baseline.estimate(f.name), "unit": units.get(f.name, ""), "nominal": f.init,
-                       "change": v - f.init, "relative_change": (v - f.init) / f.init if f.init else None,
-                       "val_nrmse_reset": float(r) if np.isfinite(r) else None, "share": float(sh)}
+        out[f.name] = {
+            **baseline.estimate(f.name),
+            "unit": units.get(f.name, ""),
+            "nominal": f.init,
+            "change": v - f.init,
+            "relative_change": (v - f.init) / f.init if f.init else None,
+            "val_nrmse_reset": float(r) if np.isfinite(r) else None,
+            "share": float(sh),
+        }
     return dict(sorted(out.items(), key=lambda kv: -kv[1]["share"]))
 
 
 def _change_text(n: str, c: dict) -> str:
     """``k3 0 -> 3.79 ± 0.003 V/V^3 (from zero; 71% of the improvement, ...)``."""
-    size = "from zero" if c["relative_change"] is None else (
-        "to zero" if c["value"] == 0 else f"{100 * c['relative_change']:+.1f}%")
-    reset = ("diverges with it reset" if c["val_nrmse_reset"] is None else
-             f"validation NRMSE {c['val_nrmse_reset']:.4f} with it reset")
-    return (f"{n} {c['nominal']:.4g} -> {format_estimate(c)} {c['unit']} ({size}, change {c['change']:+.4g}; "
-            f"{100 * c['share']:.0f}% of the improvement: {reset})")
+    size = (
+        "from zero"
+        if c["relative_change"] is None
+        else ("to zero" if c["value"] == 0 else f"{100 * c['relative_change']:+.1f}%")
+    )
+    reset = (
+        "diverges with it reset"
+        if c["val_nrmse_reset"] is None
+        else f"validation NRMSE {c['val_nrmse_reset']:.4f} with it reset"
+    )
+    return (
+        f"{n} {c['nominal']:.4g} -> {format_estimate(c)} {c['unit']} ({size}, change {c['change']:+.4g}; "
+        f"{100 * c['share']:.0f}% of the improvement: {reset})"
+    )
 
 
-def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc: ResidualAnalysis,
-           base_free: list[FreeParam]) -> Verdict:
+def decide(
+    data: FitData,
+    nominal: PlantFit,
+    baseline: PlantFit,
+    fits: list,
+    loc: ResidualAnalysis,
+    base_free: list[FreeParam],
+) -> Verdict:
     """Score and rank ``fits`` in place; return the verdict."""
     for cf in fits:
         _score(cf, data, baseline, loc)
@@ -207,31 +260,45 @@ def decide(data: FitData, nominal: PlantFit, baseline: PlantFit, fits: list, loc
         before = float(np.mean(baseline.nrmse(data.val)))
         after = float(np.mean(best.val_nrmse))
         main = ", ".join(f"{n} = {format_estimate(p)}" for n, p in list(params.items())[:4])
-        summary = (f"{best.effect.replace('_', ' ')} at {', '.join(best.aug.where)}: {main}; validation "
-                   f"NRMSE {before:.4f} -> {after:.4f} ({100 * best.score:.1f}% of the validation MSE "
-                   f"explained after the parameter penalty). Evidence: {best.evidence.get('signature', '')}.")
+        summary = (
+            f"{best.effect.replace('_', ' ')} at {', '.join(best.aug.where)}: {main}; validation "
+            f"NRMSE {before:.4f} -> {after:.4f} ({100 * best.score:.1f}% of the validation MSE "
+            f"explained after the parameter penalty). Evidence: {best.evidence.get('signature', '')}."
+        )
         return Verdict(best.effect, summary, params, best, baseline, best.result)
     # no structural candidate: refit alone?
     mse_b, noise = _mse(data, baseline.Y), _noise(data, loc)
     mse_n = _mse(data, nominal.Y)
     gain = float(np.mean((mse_n - mse_b) / mse_n))
     changes = parameter_changes(data, nominal, baseline, base_free)
-    moved = {n: c for n, c in changes.items()
-             if c["stderr"] is not None and abs(c["change"]) > 3 * c["stderr"]
-             and ((c["relative_change"] is not None and abs(c["relative_change"]) > PARAM_CHANGE)
-                  or c["share"] >= SHARE_MIN)}
+    moved = {
+        n: c
+        for n, c in changes.items()
+        if c["stderr"] is not None
+        and abs(c["change"]) > 3 * c["stderr"]
+        and (
+            (c["relative_change"] is not None and abs(c["relative_change"]) > PARAM_CHANGE)
+            or c["share"] >= SHARE_MIN
+        )
+    }
     if gain >= NOMINAL_GAIN and moved:
         text = ", ".join(_change_text(n, c) for n, c in moved.items())
-        summary = (f"the structure fits; parameter values are off: {text}. Refitting them lowers the "
-                   f"validation NRMSE from {np.mean(nominal.nrmse(data.val)):.4f} to "
-                   f"{np.mean(baseline.nrmse(data.val)):.4f}; no candidate of the catalogue improves it further.")
+        summary = (
+            f"the structure fits; parameter values are off: {text}. Refitting them lowers the "
+            f"validation NRMSE from {np.mean(nominal.nrmse(data.val)):.4f} to "
+            f"{np.mean(baseline.nrmse(data.val)):.4f}; no candidate of the catalogue improves it further."
+        )
         return Verdict("parameter_error", summary, moved, None, nominal, baseline)
     excess = float(np.mean(mse_b / np.maximum(noise, 1e-300) - 1))
     confidence = "high" if excess < 1.0 else "low"
-    summary = (f"nothing missing: after refitting the spec's parameters the validation residual is "
-               f"{np.mean(mse_b / np.maximum(noise, 1e-300)):.2f} times the noise variance on average and "
-               f"no candidate explains more than {100 * max((c.score for c in fits), default=0):.1f}% of it.")
+    summary = (
+        f"nothing missing: after refitting the spec's parameters the validation residual is "
+        f"{np.mean(mse_b / np.maximum(noise, 1e-300)):.2f} times the noise variance on average and "
+        f"no candidate explains more than {100 * max((c.score for c in fits), default=0):.1f}% of it."
+    )
     if confidence == "low":
-        summary += (" The residual stands above the noise floor, but none of the catalogue's effects "
-                    "explains it; see the sparse-regression formula.")
+        summary += (
+            " The residual stands above the noise floor, but none of the catalogue's effects "
+            "explains it; see the sparse-regression formula."
+        )
     return Verdict("none", summary, {}, None, nominal, baseline, confidence)

@@ -78,21 +78,30 @@ class FitData:
 class Plant:
     """``model`` + measurement terms, simulated on ``data``'s time grid."""
 
-    def __init__(self, model: Model, data: FitData, *,
-                 measurement: Sequence[MeasurementTerm] = (), substeps: int = 2,
-                 inputs: dict[str, np.ndarray] | None = None):
+    def __init__(
+        self,
+        model: Model,
+        data: FitData,
+        *,
+        measurement: Sequence[MeasurementTerm] = (),
+        substeps: int = 2,
+        inputs: dict[str, np.ndarray] | None = None,
+    ):
         self.model, self.data = model, data
         self.measurement = list(measurement)
         self.substeps = int(substeps)
         missing = [c for c in data.channels if c not in model.outputs]
         if missing:
-            raise UserError(f"the spec '{model.name}' cannot predict channel(s) {missing} "
-                            f"(its outputs: {', '.join(model.outputs)})")
+            raise UserError(
+                f"the spec '{model.name}' cannot predict channel(s) {missing} "
+                f"(its outputs: {', '.join(model.outputs)})"
+            )
         self.out_idx = [model.outputs.index(c) for c in data.channels]
         self.x0_names = [f"x0_{s}" for s in model.states]
         self.param_names = [*model.param_names, *(m.name for m in self.measurement), *self.x0_names]
-        self.defaults = np.array([*model.param_defaults, *(m.default for m in self.measurement),
-                                  *np.zeros(model.nx)])
+        self.defaults = np.array(
+            [*model.param_defaults, *(m.default for m in self.measurement), *np.zeros(model.nx)]
+        )
         self.n_dyn = model.np
         self.i_x0 = self.n_dyn + len(self.measurement)
         self.U = self._inputs(inputs or data.inputs)
@@ -102,15 +111,19 @@ class Plant:
     def _inputs(self, signals: dict[str, np.ndarray]) -> np.ndarray:
         missing = [n for n in self.model.inputs if n not in signals]
         if missing:
-            raise UserError(f"the spec '{self.model.name}' needs input(s) {missing}; the recording "
-                            f"gives {sorted(signals)}")
+            raise UserError(
+                f"the spec '{self.model.name}' needs input(s) {missing}; the recording "
+                f"gives {sorted(signals)}"
+            )
         return np.stack([np.asarray(signals[n], dtype=float) for n in self.model.inputs])
 
     def _symbolic(self, x: ca.SX, u: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]:
         m = self.model
         if m.nf:
-            raise UserError(f"the spec '{m.name}' has open force ports {m.ports}: diagnose needs "
-                            "every force in the spec (give a damper law)")
+            raise UserError(
+                f"the spec '{m.name}' has open force ports {m.ports}: diagnose needs "
+                "every force in the spec (give a damper law)"
+            )
         e = m.casadi_expressions(x, u, ca.SX(0, 1), p)
         return e["rhs"], e["outputs"][self.out_idx]
 
@@ -130,7 +143,7 @@ class Plant:
         U0, Um, U1 = (ca.MX.sym(k, m.nu, (n - 1) * s) for k in ("U0", "Um", "U1"))
         H = ca.MX.sym("H", 1, (n - 1) * s)
         Xs = acc(x0s, U0, Um, U1, ps, H)
-        X = ca.horzcat(x0s, Xs[:, s - 1:: s])
+        X = ca.horzcat(x0s, Xs[:, s - 1 :: s])
         Us = ca.MX.sym("Us", m.nu, n)
         Y = self.out_fun.map(n)(X, Us, ps)
         sim = ca.Function("diagnose_sim", [x0s, U0, Um, U1, H, Us, ps], [Y, X])
@@ -142,8 +155,12 @@ class Plant:
         fine = np.append((t[:-1, None] + np.diff(t)[:, None] * frac).ravel(), t[-1])
         mid = (fine[:-1] + fine[1:]) / 2
         uf = np.stack([np.interp(fine, t, r) for r in self.U])
-        self.step_inputs = (uf[:, :-1], np.stack([np.interp(mid, t, r) for r in self.U]), uf[:, 1:],
-                            np.diff(fine)[None, :])
+        self.step_inputs = (
+            uf[:, :-1],
+            np.stack([np.interp(mid, t, r) for r in self.U]),
+            uf[:, 1:],
+            np.diff(fine)[None, :],
+        )
 
     def _batch(self, k: int) -> ca.Function:
         if k not in self._maps:
@@ -166,7 +183,7 @@ class Plant:
     def x_start(self, p: np.ndarray) -> np.ndarray:
         """Initial state: the equilibrium plus the offsets ``x0_<state>`` of full parameters ``p``."""
         x0 = self.x_equilibrium(p)
-        x0[: self.model.nx] += p[self.i_x0: self.i_x0 + self.model.nx]
+        x0[: self.model.nx] += p[self.i_x0 : self.i_x0 + self.model.nx]
         return x0
 
     def simulate_many(self, P: np.ndarray) -> list[np.ndarray]:
@@ -181,7 +198,7 @@ class Plant:
         out = []
         feq = self.model.from_equilibrium[self.out_idx]
         for j in range(k):
-            y = Yabs[:, j * n: (j + 1) * n]
+            y = Yabs[:, j * n : (j + 1) * n]
             x_eq = self.x_equilibrium(P[:, j])
             off = np.array(self.out_fun(x_eq, np.zeros(self.model.nu), P[: self.n_dyn, j])).ravel()
             y = y - np.where(feq, off, 0.0)[:, None]
@@ -253,9 +270,13 @@ class PlantFit:
 
     def estimate(self, name: str) -> dict:
         """The fitted parameter ``name`` as an :func:`estimate_entry` (standard error checked)."""
-        return estimate_entry(self.values[name], self.stderr.get(name), self.stderr_reasons.get(name))
+        return estimate_entry(
+            self.values[name], self.stderr.get(name), self.stderr_reasons.get(name)
+        )
 
-    def derived_estimates(self, fn: Callable[[dict[str, float]], dict[str, float]]) -> dict[str, dict]:
+    def derived_estimates(
+        self, fn: Callable[[dict[str, float]], dict[str, float]]
+    ) -> dict[str, dict]:
         """Quantities ``fn(values)`` derived from the fitted parameters (a mount stiffness c/tau)
         as :func:`estimate_entry` with a first-order (delta-method) standard error; none when a
         parameter they depend on has no valid standard error."""
@@ -273,12 +294,19 @@ class PlantFit:
             bad = [u for u in used if u in self.stderr_reasons]
             if self.covariance is None or bad or not used:
                 why = f"derived from {', '.join(bad or used) or 'no fitted parameter'}, " + (
-                    "which has no standard error" if bad else "no covariance")
+                    "which has no standard error" if bad else "no covariance"
+                )
                 out[n] = {**estimate_entry(v, None, why), "derived": True}
                 continue
             se = float(np.sqrt(max(grads[n] @ self.covariance @ grads[n], 0.0)))
-            out[n] = {**estimate_entry(v, se, None if se > SE_FLOOR * abs(v) else
-                                       "below the numerical resolution of the fit"), "derived": True}
+            out[n] = {
+                **estimate_entry(
+                    v,
+                    se,
+                    None if se > SE_FLOOR * abs(v) else "below the numerical resolution of the fit",
+                ),
+                "derived": True,
+            }
         return out
 
 
@@ -288,8 +316,15 @@ def channel_nrmse(Y: np.ndarray, Yhat: np.ndarray, mask: np.ndarray) -> np.ndarr
     return np.sqrt(np.mean(r**2, axis=1)) / np.maximum(Y[:, mask].std(axis=1), 1e-300)
 
 
-def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.ndarray,
-        *, max_iter: int = 25, tol: float = 1e-7) -> PlantFit:
+def fit(
+    plant: Plant,
+    p_start: np.ndarray,
+    free: Sequence[FreeParam],
+    mask: np.ndarray,
+    *,
+    max_iter: int = 25,
+    tol: float = 1e-7,
+) -> PlantFit:
     """Bounded Levenberg-Marquardt on the scaled residuals over ``mask``; FD Jacobian in one call."""
     data = plant.data
     idx = [plant.param_names.index(f.name) for f in free]
@@ -344,7 +379,9 @@ def fit(plant: Plant, p_start: np.ndarray, free: Sequence[FreeParam], mask: np.n
         J = _jacobian(plant, free, full(z), z, Y, mask, w)
     values = dict(zip([f.name for f in free], (init + scale * z).tolist(), strict=True))
     stderr, reasons, cov = _stderr(J, r, free, init + scale * z, data, Y, mask)
-    return PlantFit(plant, full(z), list(free), values, stderr, Y, cost, it, converged, reasons, cov)
+    return PlantFit(
+        plant, full(z), list(free), values, stderr, Y, cost, it, converged, reasons, cov
+    )
 
 
 def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
@@ -355,8 +392,9 @@ def _safe_sim(plant: Plant, p: np.ndarray) -> np.ndarray:
     return Y
 
 
-def sensitivities(plant: Plant, p: np.ndarray, names: Sequence[str], steps: np.ndarray,
-                  Y0: np.ndarray) -> np.ndarray:
+def sensitivities(
+    plant: Plant, p: np.ndarray, names: Sequence[str], steps: np.ndarray, Y0: np.ndarray
+) -> np.ndarray:
     """Forward differences dY/dp_j (k, ny, N) of the reported channels at full parameters ``p``
     (prediction ``Y0``), steps ``steps`` in the parameters' units, in one batched simulation."""
     idx = [plant.param_names.index(n) for n in names]
@@ -370,18 +408,33 @@ def sensitivities(plant: Plant, p: np.ndarray, names: Sequence[str], steps: np.n
     return (Ys - Y0[None]) / steps[:, None, None]
 
 
-def _jacobian(plant: Plant, free: Sequence[FreeParam], p: np.ndarray, z: np.ndarray, Y: np.ndarray,
-              mask: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _jacobian(
+    plant: Plant,
+    free: Sequence[FreeParam],
+    p: np.ndarray,
+    z: np.ndarray,
+    Y: np.ndarray,
+    mask: np.ndarray,
+    w: np.ndarray,
+) -> np.ndarray:
     """Jacobian of the scaled residuals over ``mask`` in the scaled variables ``z``."""
     scale = np.array([f.scale for f in free])
-    S = sensitivities(plant, p, [f.name for f in free], 1e-6 * np.maximum(1.0, np.abs(z)) * scale, Y)
+    S = sensitivities(
+        plant, p, [f.name for f in free], 1e-6 * np.maximum(1.0, np.abs(z)) * scale, Y
+    )
     cols = -(S * w[None])[:, :, mask].reshape(len(free), -1).T * scale
     return np.nan_to_num(cols)
 
 
-def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.ndarray,
-            data: FitData, Y: np.ndarray, mask: np.ndarray
-            ) -> tuple[dict[str, float], dict[str, str], np.ndarray | None]:
+def _stderr(
+    J: np.ndarray,
+    r: np.ndarray,
+    free: Sequence[FreeParam],
+    values: np.ndarray,
+    data: FitData,
+    Y: np.ndarray,
+    mask: np.ndarray,
+) -> tuple[dict[str, float], dict[str, str], np.ndarray | None]:
     """Gauss-Newton standard errors, inflated by the residual's autocorrelation time, the
     reasons of those that are not valid (their error is ``inf``; see :func:`stderr_validity`),
     and the covariance of the fitted parameters in their units (None without a pseudo-inverse)."""
@@ -405,18 +458,26 @@ def _stderr(J: np.ndarray, r: np.ndarray, free: Sequence[FreeParam], values: np.
             reasons.setdefault(nm, "not identifiable: the Jacobian has no pseudo-inverse")
     for nm, e, v, sc in zip(names, se, values, scale, strict=True):
         if nm not in reasons and not (np.isfinite(e) and e > SE_FLOOR * max(abs(v), sc)):
-            reasons[nm] = (f"not identifiable: a standard error of {e:.1e} is below the numerical "
-                           f"resolution of the fit ({SE_FLOOR:g} relative)")
-    return ({nm: (np.inf if nm in reasons else float(e)) for nm, e in zip(names, se, strict=True)},
-            reasons, cov)
+            reasons[nm] = (
+                f"not identifiable: a standard error of {e:.1e} is below the numerical "
+                f"resolution of the fit ({SE_FLOOR:g} relative)"
+            )
+    return (
+        {nm: (np.inf if nm in reasons else float(e)) for nm, e in zip(names, se, strict=True)},
+        reasons,
+        cov,
+    )
 
 
 def estimate_entry(value: float, stderr: float | None, reason: str | None = None) -> dict:
     """A fitted value for a report: ``value``, ``stderr`` (None when not valid) and
     ``stderr_status`` ("ok" or why the standard error is not given)."""
     ok = reason is None and stderr is not None and bool(np.isfinite(stderr))
-    return {"value": float(value), "stderr": float(stderr) if ok else None,
-            "stderr_status": "ok" if ok else (reason or "not available")}
+    return {
+        "value": float(value),
+        "stderr": float(stderr) if ok else None,
+        "stderr_status": "ok" if ok else (reason or "not available"),
+    }
 
 
 def format_estimate(entry: dict, digits: int = 4) -> str:

@@ -82,10 +82,16 @@ def channel_floor(r: np.ndarray, y: np.ndarray, fs: float) -> float:
     """Noise floor [channel unit] of residual ``r`` of measured channel ``y``: the white level
     (:func:`noise_floor`), at least the rounding noise ``q/sqrt(12)`` of a quantised channel
     (:func:`~halfcar_opt.engine.recording.quantisation_step`) and at least 1e-12 of its std."""
-    return max(noise_floor(r, fs), quantisation_step(y) / np.sqrt(12.0), 1e-12 * max(float(np.std(y)), 1e-300))
+    return max(
+        noise_floor(r, fs),
+        quantisation_step(y) / np.sqrt(12.0),
+        1e-12 * max(float(np.std(y)), 1e-300),
+    )
 
 
-def _window_scores(R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, n_win: int) -> tuple[np.ndarray, np.ndarray]:
+def _window_scores(
+    R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, n_win: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean over channels of (residual power / noise power) in consecutive windows."""
     z = (R / sigma[:, None]) ** 2
     z[:, ~mask] = np.nan
@@ -97,8 +103,14 @@ def _window_scores(R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, n_win: in
     return starts, score
 
 
-def _windows(t: np.ndarray, R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, channels: list[str],
-             n_win: int) -> tuple[list[dict], tuple[np.ndarray, np.ndarray]]:
+def _windows(
+    t: np.ndarray,
+    R: np.ndarray,
+    sigma: np.ndarray,
+    mask: np.ndarray,
+    channels: list[str],
+    n_win: int,
+) -> tuple[list[dict], tuple[np.ndarray, np.ndarray]]:
     starts, score = _window_scores(R, sigma, mask, n_win)
     finite = np.isfinite(score)
     if not finite.any():
@@ -119,14 +131,22 @@ def _windows(t: np.ndarray, R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, 
         seg = R[:, a:b] / sigma[:, None]
         per = np.sqrt(np.mean(seg**2, axis=1))
         top = [channels[k] for k in np.argsort(per)[::-1] if per[k] ** 2 > thresh][:3]
-        out.append({"t0": float(t[a]), "t1": float(t[b]), "score": float(np.nanmax(score[i:j + 1])),
-                    "channels": top})
+        out.append(
+            {
+                "t0": float(t[a]),
+                "t1": float(t[b]),
+                "score": float(np.nanmax(score[i : j + 1])),
+                "channels": top,
+            }
+        )
         i = j + 1
     out.sort(key=lambda w: -w["score"])
     return out[:12], (t[starts], score)
 
 
-def _bands(R: np.ndarray, sigma: np.ndarray, channels: list[str], fs: float) -> tuple[list[dict], float, dict]:
+def _bands(
+    R: np.ndarray, sigma: np.ndarray, channels: list[str], fs: float
+) -> tuple[list[dict], float, dict]:
     spectra = {}
     total = None
     for name, r, s in zip(channels, R, sigma, strict=True):
@@ -142,7 +162,9 @@ def _bands(R: np.ndarray, sigma: np.ndarray, channels: list[str], fs: float) -> 
     for lo, hi in itertools.pairwise(edges):
         sel = (f >= lo) & (f < hi)
         if sel.any():
-            bands.append({"f0": float(lo), "f1": float(hi), "excess": float(np.mean(total[sel]) - 1.0)})
+            bands.append(
+                {"f0": float(lo), "f1": float(hi), "excess": float(np.mean(total[sel]) - 1.0)}
+            )
     low = f > 0.2
     peak = float(f[low][np.argmax(total[low])]) if low.any() else 1.0
     bands = [b for b in bands if b["excess"] > 1.0]
@@ -150,7 +172,9 @@ def _bands(R: np.ndarray, sigma: np.ndarray, channels: list[str], fs: float) -> 
     return bands[:6], peak, spectra
 
 
-def _coherence(R: np.ndarray, channels: list[str], inputs: dict[str, np.ndarray], fs: float) -> dict:
+def _coherence(
+    R: np.ndarray, channels: list[str], inputs: dict[str, np.ndarray], fs: float
+) -> dict:
     out = {}
     for iname, u in inputs.items():
         if np.std(u) == 0:
@@ -183,7 +207,9 @@ def correlation_ratio(r: np.ndarray, x: np.ndarray, bins: int = 12) -> float:
     return float(max(eta - (ok.sum() - 1) / r.size, 0.0))
 
 
-def _conditioning(R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, variables: dict[str, np.ndarray]) -> dict:
+def _conditioning(
+    R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, variables: dict[str, np.ndarray]
+) -> dict:
     """Per conditioning variable: best eta^2 over channels, and the power ratio in its tails."""
     out = {}
     Z = R[:, mask] / sigma[:, None]
@@ -194,7 +220,11 @@ def _conditioning(R: np.ndarray, sigma: np.ndarray, mask: np.ndarray, variables:
         ax = np.abs(xs - np.median(xs))
         tail = ax >= np.quantile(ax, 0.95)
         core = ax <= np.quantile(ax, 0.5)
-        ratio = float(np.mean(power[tail]) / max(np.mean(power[core]), 1e-300)) if tail.any() and core.any() else 1.0
+        ratio = (
+            float(np.mean(power[tail]) / max(np.mean(power[core]), 1e-300))
+            if tail.any() and core.any()
+            else 1.0
+        )
         k = int(np.argmax(etas))
         out[name] = {"eta2": float(etas[k]), "channel": int(k), "tail_power_ratio": ratio}
     return out
@@ -206,15 +236,25 @@ def _whiteness(R: np.ndarray, mask: np.ndarray, channels: list[str], lags: int =
         x = r[mask] - r[mask].mean()
         x = x[: min(x.size, 20000)]
         # the first ``lags`` autocorrelations only: O(N lags), not the O(N^2) full correlation
-        acf = np.array([x[: x.size - k] @ x[k:] for k in range(1, lags + 1)]) / max(float(x @ x), 1e-300)
+        acf = np.array([x[: x.size - k] @ x[k:] for k in range(1, lags + 1)]) / max(
+            float(x @ x), 1e-300
+        )
         bound = 1.96 / np.sqrt(x.size)
-        out[name] = {"fraction_outside": float(np.mean(np.abs(acf) > bound)),
-                     "lag1": float(acf[0]), "white": bool(np.mean(np.abs(acf) > bound) <= 0.1)}
+        out[name] = {
+            "fraction_outside": float(np.mean(np.abs(acf) > bound)),
+            "lag1": float(acf[0]),
+            "white": bool(np.mean(np.abs(acf) > bound) <= 0.1),
+        }
     return out
 
 
-def _input_correlation(R: np.ndarray, mask: np.ndarray, channels: list[str],
-                       inputs: dict[str, np.ndarray], lags: int = 50) -> dict:
+def _input_correlation(
+    R: np.ndarray,
+    mask: np.ndarray,
+    channels: list[str],
+    inputs: dict[str, np.ndarray],
+    lags: int = 50,
+) -> dict:
     out = {}
     for iname, u in inputs.items():
         us = u[mask] - u[mask].mean()
@@ -227,8 +267,8 @@ def _input_correlation(R: np.ndarray, mask: np.ndarray, channels: list[str],
             if denom == 0:
                 continue
             for lag in range(-lags, lags + 1, 2):
-                a = x[max(lag, 0): x.size + min(lag, 0)]
-                b = us[max(-lag, 0): us.size + min(-lag, 0)]
+                a = x[max(lag, 0) : x.size + min(lag, 0)]
+                b = us[max(-lag, 0) : us.size + min(-lag, 0)]
                 rho = float(np.sum(a * b) / denom)
                 if abs(rho) > abs(worst["max_abs_rho"]):
                     worst = {"channel": name, "max_abs_rho": rho, "lag": lag}
@@ -237,9 +277,16 @@ def _input_correlation(R: np.ndarray, mask: np.ndarray, channels: list[str],
     return out
 
 
-def locate(t: np.ndarray, Y: np.ndarray, Yhat: np.ndarray, channels: list[str], mask: np.ndarray,
-           inputs: dict[str, np.ndarray], variables: dict[str, np.ndarray],
-           window_s: float = 0.5) -> ResidualAnalysis:
+def locate(
+    t: np.ndarray,
+    Y: np.ndarray,
+    Yhat: np.ndarray,
+    channels: list[str],
+    mask: np.ndarray,
+    inputs: dict[str, np.ndarray],
+    variables: dict[str, np.ndarray],
+    window_s: float = 0.5,
+) -> ResidualAnalysis:
     """Analyse the residual ``Y - Yhat`` on ``mask`` (see module docstring)."""
     fs = 1.0 / float(t[1] - t[0])
     R = Y - Yhat

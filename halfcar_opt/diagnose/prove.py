@@ -40,12 +40,24 @@ def cases(rng: np.random.Generator, energy: float) -> list[Case]:
     """
     nom = dict(pt.NOMINAL)
     c_err = dict(nom, c_r=nom["c_r"] * 1.3)
-    out = [Case("none", pt.TruthCase("none", params=dict(nom))),
-           Case("parameter_error", pt.TruthCase("parameter_error", params=c_err), ("c_damper_rear", c_err["c_r"]))]
+    out = [
+        Case("none", pt.TruthCase("none", params=dict(nom))),
+        Case(
+            "parameter_error",
+            pt.TruthCase("parameter_error", params=c_err),
+            ("c_damper_rear", c_err["c_r"]),
+        ),
+    ]
     for effect in REGISTRY.values():
         sw = effect.truth(nom, energy)
-        truth = pt.TruthCase(effect.name, params=dict(nom), effect_params=dict(sw.effect_params),
-                             delay=dict(sw.delay), bias=dict(sw.bias), gain=dict(sw.gain))
+        truth = pt.TruthCase(
+            effect.name,
+            params=dict(nom),
+            effect_params=dict(sw.effect_params),
+            delay=dict(sw.delay),
+            bias=dict(sw.bias),
+            gain=dict(sw.gain),
+        )
         out.append(Case(effect.name, truth, sw.recover))
     return out
 
@@ -64,9 +76,11 @@ def make_records(out: Path, duration: float, fs: float, seed: int) -> list[tuple
     for case in cases(rng, energy):
         clean = pt.simulate_truth(case.truth, t, front, rear)
         meas = pt.measure(clean, case.truth, rng)
-        chans = {"road_front": front + pt.NOISE["road_front"] * rng.standard_normal(t.size),
-                 "road_rear": rear + pt.NOISE["road_rear"] * rng.standard_normal(t.size),
-                 **{c: meas[c] for c in pt.CHANNELS}}
+        chans = {
+            "road_front": front + pt.NOISE["road_front"] * rng.standard_normal(t.size),
+            "road_rear": rear + pt.NOISE["road_rear"] * rng.standard_normal(t.size),
+            **{c: meas[c] for c in pt.CHANNELS},
+        }
         path = out / f"{case.name}.csv"
         Recording(t, chans, source=str(path)).save(path)
         made.append((case, path))
@@ -83,7 +97,9 @@ def _diagnose_one(path: str) -> dict:
     return to_json(d)
 
 
-def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, workers: int = 2) -> dict:
+def run(
+    out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, workers: int = 2
+) -> dict:
     """Generate the benchmark, diagnose every record blind, score; results saved into ``out``."""
     made = make_records(out, duration, fs, seed)
     with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -91,24 +107,40 @@ def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, wor
     rows = []
     for (case, path), res in zip(made, results, strict=True):
         got = res["verdict"]["effect"]
-        row = {"record": path.name, "truth": case.truth.effect, "verdict": got,
-               "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
-               "after_val_nrmse": res["fit"]["after"]["val_nrmse"], "seconds": res["seconds"],
-               "numerical_warnings": res["numerical_warnings"], "report_problems": report_problems(res)}
+        row = {
+            "record": path.name,
+            "truth": case.truth.effect,
+            "verdict": got,
+            "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
+            "after_val_nrmse": res["fit"]["after"]["val_nrmse"],
+            "seconds": res["seconds"],
+            "numerical_warnings": res["numerical_warnings"],
+            "report_problems": report_problems(res),
+        }
         if case.recover:
             name, true = case.recover
             fitted = res["verdict"]["parameters"].get(name, {}).get("value")
-            row["parameter"] = {"name": name, "true": true, "fitted": fitted,
-                                "relative_error": None if fitted is None else (fitted - true) / true}
+            row["parameter"] = {
+                "name": name,
+                "true": true,
+                "fitted": fitted,
+                "relative_error": None if fitted is None else (fitted - true) / true,
+            }
         rows.append(row)
         write_json(out / f"{case.name}.diagnosis.json", "diagnose", res)
     labels = list(VERDICT_WORDS)
     matrix = np.zeros((len(labels), len(labels)), int)
     for r in rows:
         matrix[labels.index(r["truth"]), labels.index(r["verdict"])] += 1
-    summary = {"records": rows, "labels": labels, "confusion": matrix.tolist(),
-               "accuracy": float(np.trace(matrix) / max(len(rows), 1)),
-               "duration_s": duration, "fs_Hz": fs, "seed": seed}
+    summary = {
+        "records": rows,
+        "labels": labels,
+        "confusion": matrix.tolist(),
+        "accuracy": float(np.trace(matrix) / max(len(rows), 1)),
+        "duration_s": duration,
+        "fs_Hz": fs,
+        "seed": seed,
+    }
     write_json(out / "prove.json", "prove", summary)
     _plot_confusion(matrix, labels, out / "confusion.png")
     return summary
@@ -116,23 +148,34 @@ def run(out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, wor
 
 def format_summary(summary: dict) -> str:
     """The results as a plain-text table."""
-    lines = [f"{'truth':22s} {'verdict':22s} {'val NRMSE before':>17s} {'after':>8s}  parameter recovery"]
+    lines = [
+        f"{'truth':22s} {'verdict':22s} {'val NRMSE before':>17s} {'after':>8s}  parameter recovery"
+    ]
     for r in summary["records"]:
         rec = ""
         if "parameter" in r and r["parameter"]["fitted"] is not None:
             p = r["parameter"]
             rec = f"{p['name']}: true {p['true']:.4g}, fitted {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
-        lines.append(f"{r['truth']:22s} {r['verdict']:22s} {r['before_val_nrmse']:17.4f} "
-                     f"{r['after_val_nrmse']:8.4f}  {rec}")
+        lines.append(
+            f"{r['truth']:22s} {r['verdict']:22s} {r['before_val_nrmse']:17.4f} "
+            f"{r['after_val_nrmse']:8.4f}  {rec}"
+        )
     bad = [r["record"] for r in summary["records"] if r.get("report_problems")]
-    lines.append(f"reports: {len(summary['records']) - len(bad)}/{len(summary['records'])} without NaN, "
-                 f"inf or a standard error below 1e-12 relative" + (f" (not: {', '.join(bad)})" if bad else ""))
+    lines.append(
+        f"reports: {len(summary['records']) - len(bad)}/{len(summary['records'])} without NaN, "
+        f"inf or a standard error below 1e-12 relative"
+        + (f" (not: {', '.join(bad)})" if bad else "")
+    )
     noisy = [r["record"] for r in summary["records"] if r.get("numerical_warnings")]
     if noisy:
-        lines.append(f"numerical warnings (overflowing trial points, rejected) in {len(noisy)} record(s): "
-                     f"{', '.join(noisy)}; see their .diagnosis.json")
-    lines.append(f"accuracy {100 * summary['accuracy']:.0f}% ({sum(r['truth'] == r['verdict'] for r in summary['records'])}"
-                 f"/{len(summary['records'])})")
+        lines.append(
+            f"numerical warnings (overflowing trial points, rejected) in {len(noisy)} record(s): "
+            f"{', '.join(noisy)}; see their .diagnosis.json"
+        )
+    lines.append(
+        f"accuracy {100 * summary['accuracy']:.0f}% ({sum(r['truth'] == r['verdict'] for r in summary['records'])}"
+        f"/{len(summary['records'])})"
+    )
     return "\n".join(lines)
 
 

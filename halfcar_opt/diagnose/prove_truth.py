@@ -36,18 +36,50 @@ import numpy as np
 
 G = 9.81
 #: Nominal half-car (docs/conventions.md §1, seed values) with the linear damper of Table 1.
-NOMINAL = {"M": 835.0, "I": 1102.2, "M_w": 50.0, "k_f": 52250.0, "k_r": 52250.0, "k_t": 120000.0,
-           "c_f": 2417.42, "c_r": 2417.42, "l_1": 1.1, "l_2": 1.2}
+NOMINAL = {
+    "M": 835.0,
+    "I": 1102.2,
+    "M_w": 50.0,
+    "k_f": 52250.0,
+    "k_r": 52250.0,
+    "k_t": 120000.0,
+    "c_f": 2417.42,
+    "c_r": 2417.42,
+    "l_1": 1.1,
+    "l_2": 1.2,
+}
 #: Measured channels of a rig record (docs/conventions.md §2) and their sensor noise standard deviation.
-NOISE = {"road_front": 2e-5, "road_rear": 2e-5,
-         "body_acc_front": 0.015, "body_acc_rear": 0.015,
-         "wheel_acc_front": 0.05, "wheel_acc_rear": 0.05,
-         "defl_front": 5e-5, "defl_rear": 5e-5}
+NOISE = {
+    "road_front": 2e-5,
+    "road_rear": 2e-5,
+    "body_acc_front": 0.015,
+    "body_acc_rear": 0.015,
+    "wheel_acc_front": 0.05,
+    "wheel_acc_rear": 0.05,
+    "defl_front": 5e-5,
+    "defl_rear": 5e-5,
+}
 CHANNELS = tuple(c for c in NOISE if not c.startswith("road"))
 #: Effect parameters: zero (or neutral) when the effect is off.
-EFFECT_DEFAULTS = {"Fc": 0.0, "veps": 0.002, "k_bs": 0.0, "gap": 1.0, "liftoff": 0.0, "k_m": 0.0,
-                   "asym": 0.0, "k3": 0.0, "c_t": 0.0, "F_h": 0.0, "sigma_h": 1e5, "m_e": 0.0,
-                   "k_e": 1.0, "c_e": 0.0, "l_e": 0.0, "beta": 0.0, "c2": 0.0}
+EFFECT_DEFAULTS = {
+    "Fc": 0.0,
+    "veps": 0.002,
+    "k_bs": 0.0,
+    "gap": 1.0,
+    "liftoff": 0.0,
+    "k_m": 0.0,
+    "asym": 0.0,
+    "k3": 0.0,
+    "c_t": 0.0,
+    "F_h": 0.0,
+    "sigma_h": 1e5,
+    "m_e": 0.0,
+    "k_e": 1.0,
+    "c_e": 0.0,
+    "l_e": 0.0,
+    "beta": 0.0,
+    "c2": 0.0,
+}
 CORNER = ("f", "r")
 
 
@@ -100,7 +132,11 @@ def _rhs(x: ca.SX, w: ca.SX, wd: ca.SX, P: dict[str, float]) -> tuple[ca.SX, dic
     susp, tyre, dots = {}, {}, {}
     for c in CORNER:
         dc, vc_ = d[c], v[c]
-        spring = P[f"k_{c}"] * dc + P[f"k3_{c}"] * dc**3 + P[f"k_bs_{c}"] * ca.fmax(dc - P[f"gap_{c}"], 0.0)
+        spring = (
+            P[f"k_{c}"] * dc
+            + P[f"k3_{c}"] * dc**3
+            + P[f"k_bs_{c}"] * ca.fmax(dc - P[f"gap_{c}"], 0.0)
+        )
         c0 = P[f"c_{c}"] * ca.exp(-P[f"beta_{c}"] * E[c])
         c_lin = c0 * (1.0 + P[f"asym_{c}"] * (vc_ < 0))
         if P[f"k_m_{c}"] > 0:  # Maxwell element: F' = k_m (v - F/c)
@@ -111,7 +147,9 @@ def _rhs(x: ca.SX, w: ca.SX, wd: ca.SX, P: dict[str, float]) -> tuple[ca.SX, dic
             dots[f"Fm_{c}"] = ca.SX(0)
         fric = P[f"Fc_{c}"] * ca.tanh(vc_ / P[f"veps_{c}"])
         if P[f"F_h_{c}"] > 0:
-            dots[f"Fh_{c}"] = P[f"sigma_h_{c}"] * vc_ * (1 - Fh[c] / P[f"F_h_{c}"] * ca.tanh(vc_ / 1e-3))
+            dots[f"Fh_{c}"] = (
+                P[f"sigma_h_{c}"] * vc_ * (1 - Fh[c] / P[f"F_h_{c}"] * ca.tanh(vc_ / 1e-3))
+            )
         else:
             dots[f"Fh_{c}"] = ca.SX(0)
         dots[f"E_{c}"] = fd * vc_ if P[f"beta_{c}"] > 0 else ca.SX(0)
@@ -131,15 +169,39 @@ def _rhs(x: ca.SX, w: ca.SX, wd: ca.SX, P: dict[str, float]) -> tuple[ca.SX, dic
     acc_t = (l1 * susp["f"] - l2 * susp["r"] - P["l_e"] * fe) / Ib
     acc_f = (tyre["f"] - susp["f"]) / P["M_w"]
     acc_r = (tyre["r"] - susp["r"]) / P["M_w"]
-    xdot = ca.vertcat(vc, vt, vf, vr, acc_c, acc_t, acc_f, acc_r, *eng, dots["Fm_f"], dots["Fm_r"],
-                      dots["Fh_f"], dots["Fh_r"], dots["E_f"], dots["E_r"])
-    channels = ca.vertcat(acc_c + l1 * acc_t, acc_c - l2 * acc_t, acc_f, acc_r, d["f"], d["r"],
-                          tyre["f"], tyre["r"])
+    xdot = ca.vertcat(
+        vc,
+        vt,
+        vf,
+        vr,
+        acc_c,
+        acc_t,
+        acc_f,
+        acc_r,
+        *eng,
+        dots["Fm_f"],
+        dots["Fm_r"],
+        dots["Fh_f"],
+        dots["Fh_r"],
+        dots["E_f"],
+        dots["E_r"],
+    )
+    channels = ca.vertcat(
+        acc_c + l1 * acc_t, acc_c - l2 * acc_t, acc_f, acc_r, d["f"], d["r"], tyre["f"], tyre["r"]
+    )
     return xdot, channels
 
 
-FINE_CHANNELS = ("body_acc_front", "body_acc_rear", "wheel_acc_front", "wheel_acc_rear",
-                 "defl_front", "defl_rear", "tyre_force_front", "tyre_force_rear")
+FINE_CHANNELS = (
+    "body_acc_front",
+    "body_acc_rear",
+    "wheel_acc_front",
+    "wheel_acc_rear",
+    "defl_front",
+    "defl_rear",
+    "tyre_force_front",
+    "tyre_force_rear",
+)
 
 
 def _case_params(case: TruthCase) -> dict[str, float]:
@@ -153,8 +215,13 @@ def _case_params(case: TruthCase) -> dict[str, float]:
     return P
 
 
-def simulate_truth(case: TruthCase, t: np.ndarray, road_front: np.ndarray, road_rear: np.ndarray,
-                   oversample: int = 8) -> dict[str, np.ndarray]:
+def simulate_truth(
+    case: TruthCase,
+    t: np.ndarray,
+    road_front: np.ndarray,
+    road_rear: np.ndarray,
+    oversample: int = 8,
+) -> dict[str, np.ndarray]:
     """Noise-free channels on the uniform grid ``t`` [s] for one case, from rest at equilibrium.
 
     Classical RK4 at ``oversample`` steps per sample; road heights linearly interpolated, road
@@ -173,7 +240,9 @@ def simulate_truth(case: TruthCase, t: np.ndarray, road_front: np.ndarray, road_
     k2 = f(x + h / 2 * k1, wm, dm)
     k3 = f(x + h / 2 * k2, wm, dm)
     k4 = f(x + h * k3, w1, d1)
-    step = ca.Function("truth_step", [x, w0, wm, w1, d0, dm, d1], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    step = ca.Function(
+        "truth_step", [x, w0, wm, w1, d0, dm, d1], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)]
+    )
     n_fine = (t.size - 1) * oversample + 1
     tf = t[0] + np.arange(n_fine) * h
     tm = tf[:-1] + h / 2
@@ -194,7 +263,9 @@ def simulate_truth(case: TruthCase, t: np.ndarray, road_front: np.ndarray, road_
 
 
 # -- rig inputs ------------------------------------------------------------------------------
-def rig_road(duration: float, fs: float, rng: np.random.Generator, wheelbase: float = 2.3) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+def rig_road(
+    duration: float, fs: float, rng: np.random.Generator, wheelbase: float = 2.3
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
     """Rig displacement inputs [m] with events: random-road segments, bumps, potholes, a heave sweep.
 
     Returns t, road_front, road_rear and the list of events (kind, t0, t1).  Road segments are
@@ -205,7 +276,18 @@ def rig_road(duration: float, fs: float, rng: np.random.Generator, wheelbase: fl
     front = np.zeros_like(t)
     rear = np.zeros_like(t)
     events = []
-    kinds = ["random", "bump", "sweep", "pothole", "random", "heave", "bump", "pitch", "random", "pothole"]
+    kinds = [
+        "random",
+        "bump",
+        "sweep",
+        "pothole",
+        "random",
+        "heave",
+        "bump",
+        "pitch",
+        "random",
+        "pothole",
+    ]
     seg = duration / (len(kinds) + 1)
     for i, kind in enumerate(kinds):
         t0 = 0.5 + i * seg
@@ -228,8 +310,10 @@ def rig_road(duration: float, fs: float, rng: np.random.Generator, wheelbase: fl
             h = rng.uniform(0.035, 0.05) * (1 if kind == "bump" else -1)
             length = rng.uniform(0.4, 0.7)
             dur = length / speed
-            ff, rr = (np.where((x > 0) & (x < dur), 0.5 * h * (1 - np.cos(2 * np.pi * x / dur)), 0.0)
-                      for x in (tt - 0.3, tt - 0.3 - delay))
+            ff, rr = (
+                np.where((x > 0) & (x < dur), 0.5 * h * (1 - np.cos(2 * np.pi * x / dur)), 0.0)
+                for x in (tt - 0.3, tt - 0.3 - delay)
+            )
         elif kind == "sweep":
             f0, f1 = 0.5, 12.0
             ph = 2 * np.pi * (f0 * tt + (f1 - f0) * tt**2 / (2 * seg))
@@ -246,11 +330,17 @@ def rig_road(duration: float, fs: float, rng: np.random.Generator, wheelbase: fl
     return t, front, rear, events
 
 
-def measure(clean: dict[str, np.ndarray], case: TruthCase, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def measure(
+    clean: dict[str, np.ndarray], case: TruthCase, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
     """Sampled channels with sensor gain, bias and white noise."""
     out = {}
     for name, y in clean.items():
         if name not in NOISE:
             continue
-        out[name] = case.gain.get(name, 1.0) * y + case.bias.get(name, 0.0) + NOISE[name] * rng.standard_normal(y.size)
+        out[name] = (
+            case.gain.get(name, 1.0) * y
+            + case.bias.get(name, 0.0)
+            + NOISE[name] * rng.standard_normal(y.size)
+        )
     return out

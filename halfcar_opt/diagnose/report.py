@@ -16,10 +16,14 @@ from halfcar_opt.plots.figures import save_figure, subplots
 
 def _nrmse(d: Diagnosis, res) -> dict:
     rmse = np.sqrt(np.mean(res.residual[:, d.data.val] ** 2, axis=1))
-    return {"val_nrmse": float(np.mean(res.nrmse(d.data.val))),
-            "est_nrmse": float(np.mean(res.nrmse(d.data.est))),
-            "val_nrmse_per_channel": dict(zip(d.data.channels, res.nrmse(d.data.val).tolist(), strict=True)),
-            "val_rmse_per_channel": dict(zip(d.data.channels, rmse.tolist(), strict=True))}
+    return {
+        "val_nrmse": float(np.mean(res.nrmse(d.data.val))),
+        "est_nrmse": float(np.mean(res.nrmse(d.data.est))),
+        "val_nrmse_per_channel": dict(
+            zip(d.data.channels, res.nrmse(d.data.val).tolist(), strict=True)
+        ),
+        "val_rmse_per_channel": dict(zip(d.data.channels, rmse.tolist(), strict=True)),
+    }
 
 
 def channel_units(d: Diagnosis) -> dict[str, str]:
@@ -38,24 +42,50 @@ def to_json(d: Diagnosis) -> dict:
     v = d.verdict
     before = v.before or d.baseline
     after = v.after or d.baseline
+
     def finite(x: float | None) -> float | None:
         return None if x is None or not np.isfinite(x) else float(x)
 
     return {
-        "verdict": {"effect": v.effect, "effects": v.effects, "summary": v.summary, "parameters": v.parameters,
-                    "confidence": v.confidence, "sindy": v.fallback},
+        "verdict": {
+            "effect": v.effect,
+            "effects": v.effects,
+            "summary": v.summary,
+            "parameters": v.parameters,
+            "confidence": v.confidence,
+            "sindy": v.fallback,
+        },
         "location": d.location.to_json(),
-        "candidates": [{"effect": c.effect, "score": finite(c.score), "where": c.aug.where,
-                        "parameters": ({n: c.result.estimate(n) for n in (f.name for f in c.aug.free)}
-                                       if c.result else {}),
-                        "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
-                        "excess_removed": finite(getattr(c, "excess_removed", None)),
-                        "evidence": c.evidence, "seconds": c.seconds, "error": c.error}
-                       for c in d.candidates],
-        "fit": {"nominal": _nrmse(d, d.nominal), "baseline": _nrmse(d, d.baseline),
-                "baseline_parameters": {n: d.baseline.estimate(n) for n in d.baseline.values},
-                "before": _nrmse(d, before), "after": _nrmse(d, after), "units": channel_units(d)},
-        "split": {"estimation_samples": int(d.data.est.sum()), "validation_samples": int(d.data.val.sum())},
+        "candidates": [
+            {
+                "effect": c.effect,
+                "score": finite(c.score),
+                "where": c.aug.where,
+                "parameters": (
+                    {n: c.result.estimate(n) for n in (f.name for f in c.aug.free)}
+                    if c.result
+                    else {}
+                ),
+                "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
+                "excess_removed": finite(getattr(c, "excess_removed", None)),
+                "evidence": c.evidence,
+                "seconds": c.seconds,
+                "error": c.error,
+            }
+            for c in d.candidates
+        ],
+        "fit": {
+            "nominal": _nrmse(d, d.nominal),
+            "baseline": _nrmse(d, d.baseline),
+            "baseline_parameters": {n: d.baseline.estimate(n) for n in d.baseline.values},
+            "before": _nrmse(d, before),
+            "after": _nrmse(d, after),
+            "units": channel_units(d),
+        },
+        "split": {
+            "estimation_samples": int(d.data.est.sum()),
+            "validation_samples": int(d.data.val.sum()),
+        },
         "time_grid": d.time_grid,
         "seconds": d.seconds,
         "numerical_warnings": d.numerical,
@@ -75,8 +105,12 @@ def report_problems(obj: Any, path: str = "$") -> list[str]:
     elif isinstance(obj, dict):
         se = obj.get("stderr")
         value = obj.get("value", obj.get("coefficient"))
-        if isinstance(se, int | float) and isinstance(value, int | float) and math.isfinite(se) \
-                and se <= SE_RELATIVE_MIN * abs(value):
+        if (
+            isinstance(se, int | float)
+            and isinstance(value, int | float)
+            and math.isfinite(se)
+            and se <= SE_RELATIVE_MIN * abs(value)
+        ):
             out.append(f"{path}: stderr {se:g} below {SE_RELATIVE_MIN:g} of the value {value:g}")
         for k, v in obj.items():
             out += report_problems(v, f"{path}.{k}")
@@ -90,8 +124,10 @@ def numerical_line(d: Diagnosis) -> str:
     """The diagnosis' floating-point warnings in one line (empty when there were none)."""
     if not d.numerical:
         return ""
-    return ("numerical warnings during the fits (trial points that overflowed were rejected; the "
-            "reported fits are finite): " + "; ".join(d.numerical))
+    return (
+        "numerical warnings during the fits (trial points that overflowed were rejected; the "
+        "reported fits are finite): " + "; ".join(d.numerical)
+    )
 
 
 def fitted_spec_text(d: Diagnosis) -> str | None:
@@ -106,21 +142,30 @@ def fitted_spec_text(d: Diagnosis) -> str | None:
     if fitted is None:
         return None
     plant, p = fitted.plant, fitted.p
-    data = fitted_data(v.chosen.aug.data if v.chosen is not None else read_spec_data(d.base_spec)[0],
-                       dict(zip(plant.param_names, p.tolist(), strict=True)))
+    data = fitted_data(
+        v.chosen.aug.data if v.chosen is not None else read_spec_data(d.base_spec)[0],
+        dict(zip(plant.param_names, p.tolist(), strict=True)),
+    )
     words = [e["effect"] for e in v.effects] or [v.effect]
-    lines = [f"diagnose: {', '.join(words)}; parameters hold the values fitted to {d.data.t.size} samples "
-             "(not the start values)."]
+    lines = [
+        f"diagnose: {', '.join(words)}; parameters hold the values fitted to {d.data.t.size} samples "
+        "(not the start values)."
+    ]
     if plant.measurement:
-        lines.append("Measurement terms (not in the model: apply them to its outputs): "
-                     "y_measured(t) = gain * y(t - delay) + bias, with")
-        lines += [f"  {m.name} = {float(p[plant.param_names.index(m.name)])!r}" for m in plant.measurement]
+        lines.append(
+            "Measurement terms (not in the model: apply them to its outputs): "
+            "y_measured(t) = gain * y(t - delay) + bias, with"
+        )
+        lines += [
+            f"  {m.name} = {float(p[plant.param_names.index(m.name)])!r}" for m in plant.measurement
+        ]
     x_start = plant.x_start(p)
-    moved = [(s, x_start[i]) for i, s in enumerate(plant.model.states)
-             if p[plant.i_x0 + i] != 0.0]
+    moved = [(s, x_start[i]) for i, s in enumerate(plant.model.states) if p[plant.i_x0 + i] != 0.0]
     if moved:
-        lines.append("Fitted initial state (the fit started there, not at rest): simulate with "
-                     + " ".join(f"--initial {s}={float(x)!r}" for s, x in moved))
+        lines.append(
+            "Fitted initial state (the fit started there, not at rest): simulate with "
+            + " ".join(f"--initial {s}={float(x)!r}" for s, x in moved)
+        )
     return spec_to_toml(data, "\n".join(lines))
 
 
@@ -133,7 +178,9 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     R = data.Y - d.baseline.Y
     figs = []
     # residual over time with the located windows
-    fig, axes = subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
+    fig, axes = subplots(
+        len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True
+    )
     for ax, name, r in zip(np.atleast_1d(axes), data.channels, R, strict=True):
         ax.plot(t, r, lw=0.5)
         s = loc.noise_std[name]
@@ -161,7 +208,9 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     before = v.before or d.baseline
     w = loc.windows[0] if loc.windows else {"t0": t[0], "t1": t[min(t.size - 1, int(2 / data.dt))]}
     sel = (t >= w["t0"] - 0.5) & (t <= w["t1"] + 0.5)
-    fig, axes = subplots(len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True)
+    fig, axes = subplots(
+        len(data.channels), 1, figsize=(10, 1.6 * len(data.channels) + 1), sharex=True
+    )
     for i, ax in enumerate(np.atleast_1d(axes)):
         ax.plot(t[sel], data.Y[i, sel], "k", lw=0.8, label="measured")
         ax.plot(t[sel], before.Y[i, sel], "tab:orange", lw=0.8, label="before")
@@ -188,28 +237,57 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
         spec_name = "augmented_spec.toml"
         (folder / spec_name).write_text(text, encoding="utf-8")
     js = to_json(d)
-    lines = [f"# Diagnosis: `{v.effect}`", "", v.summary, "",
-             f"Validation NRMSE (mean over channels of RMSE / measured std): before "
-             f"{js['fit']['before']['val_nrmse']:.4f}, after {js['fit']['after']['val_nrmse']:.4f} "
-             f"(nominal spec {js['fit']['nominal']['val_nrmse']:.4f}).", "",
-             "Validation RMSE per channel: " + ", ".join(
-                 f"{c} {format_rmse(js['fit']['before']['val_rmse_per_channel'][c], u)} -> "
-                 f"{format_rmse(js['fit']['after']['val_rmse_per_channel'][c], u)}"
-                 for c, u in js["fit"]["units"].items()) + ".", ""]
+    lines = [
+        f"# Diagnosis: `{v.effect}`",
+        "",
+        v.summary,
+        "",
+        f"Validation NRMSE (mean over channels of RMSE / measured std): before "
+        f"{js['fit']['before']['val_nrmse']:.4f}, after {js['fit']['after']['val_nrmse']:.4f} "
+        f"(nominal spec {js['fit']['nominal']['val_nrmse']:.4f}).",
+        "",
+        "Validation RMSE per channel: "
+        + ", ".join(
+            f"{c} {format_rmse(js['fit']['before']['val_rmse_per_channel'][c], u)} -> "
+            f"{format_rmse(js['fit']['after']['val_rmse_per_channel'][c], u)}"
+            for c, u in js["fit"]["units"].items()
+        )
+        + ".",
+        "",
+    ]
     if d.numerical:
         lines += [numerical_line(d), ""]
     if d.time_grid.get("regridded"):
         g = d.time_grid
-        lines += [f"Time stamps: up to {g['max_deviation_s']:.3g} s off a uniform {g['dt_s']:.6g} s grid "
-                  f"(tolerance {g['tolerance_s']:.3g} s); the grid is used.", ""]
+        lines += [
+            f"Time stamps: up to {g['max_deviation_s']:.3g} s off a uniform {g['dt_s']:.6g} s grid "
+            f"(tolerance {g['tolerance_s']:.3g} s); the grid is used.",
+            "",
+        ]
     if v.fallback is not None:
-        lines += ["## Sparse regression (fallback)", "",
-                  f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.", ""]
-    lines += ["## Where", "", f"Channels above the noise floor: {', '.join(loc.channels) or 'none'}.", ""]
-    lines += [f"- {w['t0']:.2f}-{w['t1']:.2f} s, score {w['score']:.1f} ({', '.join(w['channels'])})"
-              for w in loc.windows[:6]]
-    lines += ["", "## Candidates (ranked on validation data)", "",
-              "| effect | score | val NRMSE | evidence |", "|---|---|---|---|"]
+        lines += [
+            "## Sparse regression (fallback)",
+            "",
+            f"Formula: {v.fallback['formula'] or 'no term passes the validation test'}.",
+            "",
+        ]
+    lines += [
+        "## Where",
+        "",
+        f"Channels above the noise floor: {', '.join(loc.channels) or 'none'}.",
+        "",
+    ]
+    lines += [
+        f"- {w['t0']:.2f}-{w['t1']:.2f} s, score {w['score']:.1f} ({', '.join(w['channels'])})"
+        for w in loc.windows[:6]
+    ]
+    lines += [
+        "",
+        "## Candidates (ranked on validation data)",
+        "",
+        "| effect | score | val NRMSE | evidence |",
+        "|---|---|---|---|",
+    ]
     for c in js["candidates"]:
         vn = "failed" if c["val_nrmse"] is None else f"{c['val_nrmse']:.4f}"
         sc = "-" if c["score"] is None else f"{c['score']:.4f}"

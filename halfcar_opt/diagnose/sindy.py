@@ -82,7 +82,9 @@ class SindyResult:
     """The sparse formula: kept terms per location with (linearised) coefficients and scores."""
 
     locations: list[LibrarySite]
-    kept: list[tuple[LibrarySite, Term, str, float, float]]  # location, term, parameter, coefficient,
+    kept: list[
+        tuple[LibrarySite, Term, str, float, float]
+    ]  # location, term, parameter, coefficient,
     # share of the explained (linearised) residual
     gain: float  # validation reduction of the scaled mean square (linearised)
     path: list[dict]
@@ -95,8 +97,13 @@ class SindyResult:
 
     def without(self, params: set[str]) -> SindyResult:
         """The formula with the terms of coefficients ``params`` left out."""
-        return SindyResult(self.locations, [k for k in self.kept if k[2] not in params], self.gain,
-                           self.path, self.units)
+        return SindyResult(
+            self.locations,
+            [k for k in self.kept if k[2] not in params],
+            self.gain,
+            self.path,
+            self.units,
+        )
 
     def augmentation(self, base: dict) -> Augmentation:
         """The kept terms as an augmentation of the baseline spec (start: linearised coefficients)."""
@@ -117,8 +124,12 @@ def formula(kept: list[tuple[str, Term, float, float]], units: tuple[str, str]) 
     """``F_<location> = c1 term1 + ...`` with units; ``kept`` = (location, term, value, stderr)."""
     out = []
     for loc in dict.fromkeys(k[0] for k in kept):
-        parts = [f"{v:+.4g}{'' if not np.isfinite(se) else f' (±{se:.2g})'} [{coefficient_unit(t, units)}]"
-                 f" * {t.name}" for lo, t, v, se in kept if lo == loc]
+        parts = [
+            f"{v:+.4g}{'' if not np.isfinite(se) else f' (±{se:.2g})'} [{coefficient_unit(t, units)}]"
+            f" * {t.name}"
+            for lo, t, v, se in kept
+            if lo == loc
+        ]
         out.append(f"F_extra at {loc} = " + " ".join(parts))
     return "; ".join(out)
 
@@ -155,30 +166,48 @@ def _locations(base: dict, ctx: Context) -> list[LibrarySite]:
     out = []
     for names in groups.values():
         terms = library(_merged(ctx, names))
-        out.append(LibrarySite("/".join(names), names, ctx.elements[names[0]].d0, terms,
-                            [f"sx{k}_{names[0]}" for k in range(len(terms))]))
+        out.append(
+            LibrarySite(
+                "/".join(names),
+                names,
+                ctx.elements[names[0]].d0,
+                terms,
+                [f"sx{k}_{names[0]}" for k in range(len(terms))],
+            )
+        )
     return out
 
 
 def _merged(ctx: Context, names: list[str]):
     """The motion statistics of a location (its elements share deflection; force: the largest)."""
     s = ctx.elements[names[0]]
-    return type(s)(s.d0, s.d_std, s.d_max, s.d_min, s.v_std,
-                   max(ctx.elements[n].force_scale for n in names))
+    return type(s)(
+        s.d0, s.d_std, s.d_max, s.d_min, s.v_std, max(ctx.elements[n].force_scale for n in names)
+    )
 
 
-def _add_location(data: dict, loc: LibrarySite, terms: list[Term], params: list[str],
-                  units: tuple[str, str]) -> None:
+def _add_location(
+    data: dict, loc: LibrarySite, terms: list[Term], params: list[str], units: tuple[str, str]
+) -> None:
     d0 = f"d0x_{loc.elements[0]}"
     add_parameter(data, d0, loc.d0, units[0], f"static deflection at {loc.name} (fixed)")
     for t, p in zip(terms, params, strict=True):
-        add_parameter(data, p, 0.0, coefficient_unit(t, units), f"sparse-regression coefficient of "
-                      f"{t.name} at {loc.name}")
-    force = " + ".join(f"{p}*({t.expr.replace('D', f'(d - {d0})')})" for t, p in zip(terms, params, strict=True))
+        add_parameter(
+            data,
+            p,
+            0.0,
+            coefficient_unit(t, units),
+            f"sparse-regression coefficient of {t.name} at {loc.name}",
+        )
+    force = " + ".join(
+        f"{p}*({t.expr.replace('D', f'(d - {d0})')})" for t, p in zip(terms, params, strict=True)
+    )
     add_parallel(data, loc.elements[0], f"sindy_{loc.elements[0]}", force)
 
 
-def stlsq(A: np.ndarray, b: np.ndarray, keep: np.ndarray, threshold: float, iters: int = 10) -> np.ndarray:
+def stlsq(
+    A: np.ndarray, b: np.ndarray, keep: np.ndarray, threshold: float, iters: int = 10
+) -> np.ndarray:
     """Sequentially thresholded least squares: ``A x ~ b``; columns in ``keep`` are never dropped."""
     active = np.ones(A.shape[1], bool)
     x = np.zeros(A.shape[1])
@@ -192,8 +221,15 @@ def stlsq(A: np.ndarray, b: np.ndarray, keep: np.ndarray, threshold: float, iter
     return x
 
 
-def sparse_regression(base: dict, ctx: Context, baseline: PlantFit, base_free: list[FreeParam],
-                      x0: dict[str, float], data: FitData, sub: int) -> SindyResult:
+def sparse_regression(
+    base: dict,
+    ctx: Context,
+    baseline: PlantFit,
+    base_free: list[FreeParam],
+    x0: dict[str, float],
+    data: FitData,
+    sub: int,
+) -> SindyResult:
     """Regress the baseline residual on the library at every location (see module docstring)."""
     locs = _locations(base, ctx)
     units = spec_units(base)
@@ -221,7 +257,7 @@ def sparse_regression(base: dict, ctx: Context, baseline: PlantFit, base_free: l
     A_val, b_val = rows(data.val)
     norm = np.maximum(np.linalg.norm(A_est, axis=0), 1e-300)
     keep = np.zeros(A_est.shape[1], bool)
-    keep[len(lib):] = True
+    keep[len(lib) :] = True
     usable = np.linalg.norm(A_est, axis=0) > 0
     A_est, A_val = A_est / norm, A_val / norm
     ms0 = float(b_val @ b_val) / b_val.size

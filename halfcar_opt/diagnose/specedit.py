@@ -55,8 +55,14 @@ def clone(data: dict[str, Any]) -> dict[str, Any]:
     return copy.deepcopy(data)
 
 
-def add_parameter(data: dict[str, Any], name: str, value: float, unit: str, description: str,
-                  bounds: tuple[float, float] | None = None) -> None:
+def add_parameter(
+    data: dict[str, Any],
+    name: str,
+    value: float,
+    unit: str,
+    description: str,
+    bounds: tuple[float, float] | None = None,
+) -> None:
     """Add a parameter (UserError if the name is taken)."""
     params = data.setdefault("parameters", {})
     if name in params:

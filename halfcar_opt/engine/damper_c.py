@@ -49,9 +49,11 @@ def _formula(law: DamperLaw, v: str) -> tuple[str, str]:
             return "", expr
         decl = _c_array("knot", knots, "interior table velocities [m/s]")
         decl += _c_array("dslope", [float(x) for x in ds], "slope change at each knot [N s/m]")
-        decl += (f"    double f = {expr};\n    int i;\n"
-                 f"    for (i = 0; i < {len(knots)}; ++i) {{\n"
-                 f"        f += dslope[i] * ({v} > knot[i] ? {v} - knot[i] : 0.0);  /* hinge */\n    }}\n")
+        decl += (
+            f"    double f = {expr};\n    int i;\n"
+            f"    for (i = 0; i < {len(knots)}; ++i) {{\n"
+            f"        f += dslope[i] * ({v} > knot[i] ? {v} - knot[i] : 0.0);  /* hinge */\n    }}\n"
+        )
         return decl, "f"
     raise TypeError(f"no C backend for damper law type {type(law).__name__}")
 
@@ -66,8 +68,10 @@ def _estrin(coeffs: list[str], v: str) -> tuple[str, str]:
     terms, power = coeffs, v
     decls: list[str] = []
     while len(terms) > 1:
-        terms = [f"({terms[i]} + {power} * {terms[i + 1]})" if i + 1 < len(terms) else terms[i]
-                 for i in range(0, len(terms), 2)]
+        terms = [
+            f"({terms[i]} + {power} * {terms[i + 1]})" if i + 1 < len(terms) else terms[i]
+            for i in range(0, len(terms), 2)
+        ]
         if len(terms) > 1:
             square = f"{v}{2 ** (len(decls) + 1)}"
             decls.append(f"    const double {square} = {power} * {power};\n")
@@ -87,8 +91,11 @@ def describe(law: DamperLaw) -> str:
         what = f"piecewise-linear table of {len(law.velocity)} points"
     else:
         what = type(law).__name__
-    rule = {"linear": "continued with the end slope", "hold": "held at the end force",
-            "formula": "the raw formula"}[law.outside]
+    rule = {
+        "linear": "continued with the end slope",
+        "hold": "held at the end force",
+        "formula": "the raw formula",
+    }[law.outside]
     return f"'{law.name}': {what}; valid range [{lo:g}, {hi:g}] m/s; outside: {rule} (rule '{law.outside}')"
 
 
@@ -110,9 +117,13 @@ def law_function(law: DamperLaw, name: str = "damper_law") -> str:
     ends = [(b, cmp) for b, cmp in ((hi, ">"), (lo, "<")) if math.isfinite(b)]
     if law.outside == "linear" and ends:
         # the end-slope terms are summed first and added once: one add after the formula, not two
-        extra = [f"{c_double(float(law.slope(b)))} * (v {cmp} {c_double(b)} ? v - {c_double(b)} : 0.0)"
-                 for b, cmp in ends]
-        body.append(f"    const double beyond = {' + '.join(extra)};  /* end slopes outside the range */")
+        extra = [
+            f"{c_double(float(law.slope(b)))} * (v {cmp} {c_double(b)} ? v - {c_double(b)} : 0.0)"
+            for b, cmp in ends
+        ]
+        body.append(
+            f"    const double beyond = {' + '.join(extra)};  /* end slopes outside the range */"
+        )
         body.append(f"    return {expr} + beyond;")
     else:
         body.append(f"    return {expr};")
@@ -129,7 +140,9 @@ static inline double {name}(double v)
 def render(law: DamperLaw, prefix: str) -> str:
     """C definitions of ``damper_law`` and ``<prefix>_damper_force``, ``_damper_in_range``, ``_damper_range``."""
     lo, hi = law.velocity_range
-    return law_function(law) + f"""
+    return (
+        law_function(law)
+        + f"""
 double {prefix}_damper_force(double v)
 {{
     return damper_law(v);
@@ -146,3 +159,4 @@ void {prefix}_damper_range(double *v_min, double *v_max)
     *v_max = {c_double(hi)};
 }}
 """
+    )

@@ -72,8 +72,10 @@ def polynomial_force(v: Any, coefficients: Any, lib: Any = np) -> Any:
         raise ValueError("polynomial_force needs at least one coefficient")
     terms, power = terms[::-1], v
     while len(terms) > 1:
-        terms = [terms[i] + power * terms[i + 1] if i + 1 < len(terms) else terms[i]
-                 for i in range(0, len(terms), 2)]
+        terms = [
+            terms[i] + power * terms[i + 1] if i + 1 < len(terms) else terms[i]
+            for i in range(0, len(terms), 2)
+        ]
         if len(terms) > 1:
             power = power * power
     return terms[0] + 0 * v
@@ -375,8 +377,11 @@ _TYPE_KEYS = {
     "polynomial": ("coefficients", "velocity_range"),
     "table": ("velocity", "force"),
 }
-_REQUIRED = {"linear": ("c",), "polynomial": ("coefficients", "velocity_range"),
-             "table": ("velocity", "force")}
+_REQUIRED = {
+    "linear": ("c",),
+    "polynomial": ("coefficients", "velocity_range"),
+    "table": ("velocity", "force"),
+}
 
 
 def _is_number(x: Any) -> TypeGuard[float]:
@@ -409,8 +414,11 @@ class _Checker:
 
     def numbers(self, key: str, min_len: int, what: str = "") -> list[float]:
         value = self.table.get(key)
-        if (not isinstance(value, list) or len(value) < min_len
-                or not all(_is_number(x) for x in value)):
+        if (
+            not isinstance(value, list)
+            or len(value) < min_len
+            or not all(_is_number(x) for x in value)
+        ):
             raise self.fail(key, what or f"a list of at least {min_len} numbers")
         return [float(x) for x in value]
 
@@ -422,12 +430,15 @@ def law_from_dict(table: Mapping[str, Any], source: str = "<dict>") -> DamperLaw
     allowed = _COMMON_KEYS + _TYPE_KEYS[kind]
     for key in table:
         if key not in allowed:
-            raise UserError(f"{source}: [damper] key '{key}' is not known for type \"{kind}\"; "
-                            f"expected keys: {', '.join(allowed)}")
+            raise UserError(
+                f"{source}: [damper] key '{key}' is not known for type \"{kind}\"; "
+                f"expected keys: {', '.join(allowed)}"
+            )
     for key in _REQUIRED[kind]:
         if key not in table:
-            raise UserError(f"{source}: [damper] key '{key}' is missing (required for "
-                            f"type \"{kind}\")")
+            raise UserError(
+                f"{source}: [damper] key '{key}' is missing (required for type \"{kind}\")"
+            )
     common: dict[str, Any] = {
         "name": chk.string("name", kind),
         "description": chk.string("description", ""),
@@ -441,8 +452,9 @@ def law_from_dict(table: Mapping[str, Any], source: str = "<dict>") -> DamperLaw
     if kind == "linear":
         return LinearDamper(chk.number("c"), **common)
     if kind == "polynomial":
-        coeffs = chk.numbers("coefficients", 1, "a non-empty list of numbers "
-                             "(highest power first, N and m/s)")
+        coeffs = chk.numbers(
+            "coefficients", 1, "a non-empty list of numbers (highest power first, N and m/s)"
+        )
         if not all(math.isfinite(c) for c in coeffs):
             raise chk.fail("coefficients", "finite numbers")
         return PolynomialDamper(tuple(coeffs), **common)
@@ -470,12 +482,16 @@ def read_law_file(path: str | Path) -> DamperLaw:
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
     except UnicodeDecodeError as exc:
-        raise UserError(f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason}); a damper "
-                        "law file is TOML text") from None
+        raise UserError(
+            f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason}); a damper "
+            "law file is TOML text"
+        ) from None
     for key in doc:
         if key not in ("damper", "meta"):
-            raise UserError(f"{path}: top-level key '{key}' is not known; expected a "
-                            "[damper] table (and optionally [meta])")
+            raise UserError(
+                f"{path}: top-level key '{key}' is not known; expected a "
+                "[damper] table (and optionally [meta])"
+            )
     if not isinstance(doc.get("damper"), dict):
         raise UserError(f"{path}: key 'damper': expected a [damper] table")
     return law_from_dict(doc["damper"], source=str(path))
@@ -496,14 +512,23 @@ def load_law(name_or_path: str, c: float | None = None) -> DamperLaw:
     elif Path(name_or_path).is_file():
         law = read_law_file(name_or_path)
     else:
-        raise UserError(f"{name_or_path}: damper law is neither a preset "
-                        f"({', '.join(PRESETS)}) nor an existing TOML file")
+        raise UserError(
+            f"{name_or_path}: damper law is neither a preset "
+            f"({', '.join(PRESETS)}) nor an existing TOML file"
+        )
     if c is None:
         return law
     if not isinstance(law, LinearDamper):
-        raise UserError(f"{name_or_path}: a damping coefficient c applies only to a linear "
-                        f"damper law, but this law is of type \"{law.type}\"")
+        raise UserError(
+            f"{name_or_path}: a damping coefficient c applies only to a linear "
+            f'damper law, but this law is of type "{law.type}"'
+        )
     if not math.isfinite(c):
         raise UserError(f"{name_or_path}: c must be a finite number in N s/m, got {c}")
-    return LinearDamper(c, name=law.name, description=f"linear damper, c = {c:g} N s/m",
-                        velocity_range=law.velocity_range, outside=law.outside)
+    return LinearDamper(
+        c,
+        name=law.name,
+        description=f"linear damper, c = {c:g} N s/m",
+        velocity_range=law.velocity_range,
+        outside=law.outside,
+    )

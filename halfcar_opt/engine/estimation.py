@@ -127,11 +127,17 @@ class FitResult:
         """Free parameters: name -> value, stderr (None where not valid), stderr_status ("ok" or
         why not), start, unit."""
         out = {}
-        for n, v, s, s0, u in zip(self.free, self.values, self.stderr, self.start_values,
-                                  self.free_units, strict=True):
+        for n, v, s, s0, u in zip(
+            self.free, self.values, self.stderr, self.start_values, self.free_units, strict=True
+        ):
             why = self.stderr_reasons.get(n)
-            out[n] = {"value": float(v), "stderr": None if why else float(s),
-                      "stderr_status": why or "ok", "start": float(s0), "unit": u}
+            out[n] = {
+                "value": float(v),
+                "stderr": None if why else float(s),
+                "stderr_status": why or "ok",
+                "start": float(s0),
+                "unit": u,
+            }
         return out
 
 
@@ -144,8 +150,13 @@ SE_FLOOR = 1e-12
 WHITE_TAU_MAX = 3.0
 
 
-def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, scales: np.ndarray,
-                    bounds: Sequence[tuple[float, float]]) -> dict[str, str]:
+def stderr_validity(
+    J: np.ndarray,
+    names: Sequence[str],
+    values: np.ndarray,
+    scales: np.ndarray,
+    bounds: Sequence[tuple[float, float]],
+) -> dict[str, str]:
     """Why a parameter's Gauss-Newton standard error is not valid, by name (valid ones absent).
 
     ``J``: residual Jacobian (rows: residuals, columns: ``names``); a parameter is *at bound*
@@ -157,9 +168,13 @@ def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, sca
     for n, v, sc, (lo, hi) in zip(names, values, scales, bounds, strict=True):
         tol = 1e-9 * max(abs(v), sc, 1e-300)
         if (np.isfinite(lo) and v <= lo + tol) or (np.isfinite(hi) and v >= hi - tol):
-            reasons[n] = f"at bound ({lo:g}, {hi:g}): the error of an unconstrained optimum does not apply"
+            reasons[n] = (
+                f"at bound ({lo:g}, {hi:g}): the error of an unconstrained optimum does not apply"
+            )
     norms = np.linalg.norm(J, axis=0) if J.size else np.zeros(len(names))
-    dead = ~np.isfinite(norms) | (norms <= 1e-12 * max(float(np.nanmax(norms, initial=0.0)), 1e-300))
+    dead = ~np.isfinite(norms) | (
+        norms <= 1e-12 * max(float(np.nanmax(norms, initial=0.0)), 1e-300)
+    )
     for n in np.array(names)[dead]:
         reasons.setdefault(str(n), "not identifiable: no effect on the fitted channels")
     live = np.flatnonzero(~dead)
@@ -169,8 +184,11 @@ def stderr_validity(J: np.ndarray, names: Sequence[str], values: np.ndarray, sca
             group = [names[live[j]] for j in np.flatnonzero(np.abs(Vt[k]) > 0.2)]
             cond = sv[0] / max(sv[k], 1e-300)
             for n in group:
-                reasons.setdefault(n, f"not identifiable: the data fix only a combination of "
-                                      f"{', '.join(group)} (condition number {cond:.1e})")
+                reasons.setdefault(
+                    n,
+                    f"not identifiable: the data fix only a combination of "
+                    f"{', '.join(group)} (condition number {cond:.1e})",
+                )
     return reasons
 
 
@@ -200,16 +218,20 @@ def noise_level(y: np.ndarray, max_order: int = 4) -> float:
     well below the Nyquist frequency.
     """
     y = np.asarray(y, dtype=float)
-    levels = [math.sqrt(np.mean(np.diff(y, k) ** 2) / math.comb(2 * k, k))
-              for k in range(1, max_order + 1) if y.size > k + 1]
+    levels = [
+        math.sqrt(np.mean(np.diff(y, k) ** 2) / math.comb(2 * k, k))
+        for k in range(1, max_order + 1)
+        if y.size > k + 1
+    ]
     return float(min(levels)) if levels else 0.0
 
 
 class _ShootingProblem:
     """CasADi Functions of one interval of ``K`` samples (built once) and the condensed LM."""
 
-    def __init__(self, system: ClosedLoop, channels: list[int], free: list[int], K: int,
-                 substeps: int):
+    def __init__(
+        self, system: ClosedLoop, channels: list[int], free: list[int], K: int, substeps: int
+    ):
         m = system.model
         self.model, self.channels, self.free = m, channels, free
         self.K, self.S = K, substeps
@@ -233,13 +255,15 @@ class _ShootingProblem:
         self.interval = ca.Function("ms_interval", [s, U0, Um, U1, H, theta, pfix], [x, Y, jac])
         u = ca.SX.sym("u", m.nu)
         y0 = out(s, u, p)[channels]
-        self.node_output = ca.Function("ms_node_output", [s, u, theta, pfix],
-                                       [y0, ca.jacobian(y0, z)])
+        self.node_output = ca.Function(
+            "ms_node_output", [s, u, theta, pfix], [y0, ca.jacobian(y0, z)]
+        )
         self.offset = _offset_function(m, channels, free)
 
     # -- evaluation ------------------------------------------------------------------------
-    def evaluate(self, data: _Segments, nodes: np.ndarray, theta: np.ndarray,
-                 pfix: np.ndarray) -> dict[str, np.ndarray]:
+    def evaluate(
+        self, data: _Segments, nodes: np.ndarray, theta: np.ndarray, pfix: np.ndarray
+    ) -> dict[str, np.ndarray]:
         """Weighted residuals, defects and Jacobian blocks at ``(nodes, theta)``."""
         nx, ny, K, M = self.nx, self.ny, self.K, data.M
         xend, Y, jac = data.mapped(nodes, data.U0, data.Um, data.U1, data.H, theta, pfix)
@@ -256,12 +280,22 @@ class _ShootingProblem:
         J0 = np.array(j0).reshape(ny, self.nz)
         J0[:, nx:] -= doff
         xend = np.array(xend)
-        return {"e_int": e_int, "e0": e0, "c": xend[:, :-1] - nodes[:, 1:], "G": jac[:, :nx, :nx],
-                "P": jac[:, :nx, nx:], "JYs": JYs, "JYt": JYt, "J0": J0, "w_rows": w_rows,
-                "w0": data.weights}
+        return {
+            "e_int": e_int,
+            "e0": e0,
+            "c": xend[:, :-1] - nodes[:, 1:],
+            "G": jac[:, :nx, :nx],
+            "P": jac[:, :nx, nx:],
+            "JYs": JYs,
+            "JYt": JYt,
+            "J0": J0,
+            "w_rows": w_rows,
+            "w0": data.weights,
+        }
 
-    def condense(self, ev: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                          np.ndarray]:
+    def condense(
+        self, ev: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Condensed weighted Jacobian ``J`` and residual ``b`` (``e_lin = b + J dz``), and the
         node-step maps ``A`` (M, nx, nz), ``a`` (M, nx) with ``ds_i = A_i dz + a_i``."""
         nx, nz = self.nx, self.nz
@@ -284,9 +318,16 @@ class _ShootingProblem:
         return J, b, A, a
 
     # -- the Levenberg-Marquardt iteration on the condensed problem -------------------------
-    def solve(self, data: _Segments, nodes: np.ndarray, theta: np.ndarray, pfix: np.ndarray,
-              bounds: list[tuple[float, float]], options: FitOptions, names: list[str]
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, str | None]:
+    def solve(
+        self,
+        data: _Segments,
+        nodes: np.ndarray,
+        theta: np.ndarray,
+        pfix: np.ndarray,
+        bounds: list[tuple[float, float]],
+        options: FitOptions,
+        names: list[str],
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, str | None]:
         """Minimise from ``(nodes, theta)``; returns nodes, theta, J, e (at the optimum or the
         best point), iterations, and None when converged or else why it stopped (with the best
         point and what to try).  A simulation that diverges raises :class:`FitNotConverged`."""
@@ -299,15 +340,22 @@ class _ShootingProblem:
         def merit(ev: dict[str, np.ndarray], rho: float) -> tuple[float, float, float]:
             sse = 0.5 * (np.sum(ev["e_int"] ** 2) + np.sum(ev["e0"] ** 2))
             viol = np.abs(ev["c"] / x_scale)
-            return sse + rho * float(np.sum(viol)), float(np.sum(viol)), \
-                float(np.max(viol)) if viol.size else 0.0
+            return (
+                sse + rho * float(np.sum(viol)),
+                float(np.sum(viol)),
+                float(np.max(viol)) if viol.size else 0.0,
+            )
 
         ev = self.evaluate(data, nodes, theta, pfix)
         for iteration in range(1, options.max_iter + 1):
             J, b, A, a = self.condense(ev)
             if not (np.all(np.isfinite(J)) and np.all(np.isfinite(b))):
-                raise self._failure(names, theta, iteration, "the model or its Jacobian became "
-                                    "non-finite (the simulation diverged)")
+                raise self._failure(
+                    names,
+                    theta,
+                    iteration,
+                    "the model or its Jacobian became non-finite (the simulation diverged)",
+                )
             d = np.linalg.norm(J, axis=0)
             d[d == 0] = 1.0
             Q, R = np.linalg.qr(J / d)
@@ -321,14 +369,13 @@ class _ShootingProblem:
                 model_val = 0.5 * (float(np.sum((R @ y + qb) ** 2)) + rest)
                 if l1 > 0:
                     lam = self._multipliers(ev, b + J @ dz) * x_scale.T
-                    rho = max(rho, 1.1 * float(np.max(np.abs(lam))),
-                              (model_val - sse) / (0.5 * l1))
+                    rho = max(rho, 1.1 * float(np.max(np.abs(lam))), (model_val - sse) / (0.5 * l1))
                 phi, l1, vmax = merit(ev, rho)
                 pred = phi - model_val
                 if pred <= options.tol * max(phi, 1e-300) and vmax < DEFECT_TOL:
                     return nodes, theta, J, b, iteration, None
                 dnodes = (A @ dz + a).T
-                trial_nodes, trial_theta = nodes + dnodes, np.clip(theta + dz[self.nx:], lo, hi)
+                trial_nodes, trial_theta = nodes + dnodes, np.clip(theta + dz[self.nx :], lo, hi)
                 trial = self.evaluate(data, trial_nodes, trial_theta, pfix)
                 phi_new = merit(trial, rho)[0]
                 ratio = (phi - phi_new) / pred if np.isfinite(phi_new) and pred > 0 else -1.0
@@ -341,20 +388,45 @@ class _ShootingProblem:
                 mu *= nu
                 nu *= 2.0
                 if mu > 1e16:
-                    return (nodes, theta, J, b, iteration,
-                            str(self._failure(names, theta, iteration, "no step reduces the cost any "
-                                              "more (Levenberg-Marquardt damping exhausted)")))
+                    return (
+                        nodes,
+                        theta,
+                        J,
+                        b,
+                        iteration,
+                        str(
+                            self._failure(
+                                names,
+                                theta,
+                                iteration,
+                                "no step reduces the cost any "
+                                "more (Levenberg-Marquardt damping exhausted)",
+                            )
+                        ),
+                    )
         J, b, _, _ = self.condense(ev)
-        return (nodes, theta, J, b, options.max_iter,
-                str(self._failure(names, theta, options.max_iter,
-                                  f"the iteration limit ({options.max_iter}) was reached")))
+        return (
+            nodes,
+            theta,
+            J,
+            b,
+            options.max_iter,
+            str(
+                self._failure(
+                    names,
+                    theta,
+                    options.max_iter,
+                    f"the iteration limit ({options.max_iter}) was reached",
+                )
+            ),
+        )
 
     def _multipliers(self, ev: dict[str, np.ndarray], e_lin: np.ndarray) -> np.ndarray:
         """Multipliers (M-1, nx) of the linearised continuity constraints at the step whose
         linearised weighted residuals are ``e_lin`` (backward adjoint recursion)."""
         G = ev["G"]
         M = G.shape[0]
-        e_int = (e_lin[self.ny:].reshape(M, -1) * ev["w_rows"][None, :])
+        e_int = e_lin[self.ny :].reshape(M, -1) * ev["w_rows"][None, :]
         g = -np.einsum("mrk,mr->mk", ev["JYs"], e_int)
         lam = np.zeros((M - 1, self.nx))
         if M > 1:
@@ -364,8 +436,15 @@ class _ShootingProblem:
         return lam
 
     @staticmethod
-    def _lm_step(R: np.ndarray, qb: np.ndarray, mu: float, d: np.ndarray, theta: np.ndarray,
-                 lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def _lm_step(
+        R: np.ndarray,
+        qb: np.ndarray,
+        mu: float,
+        d: np.ndarray,
+        theta: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+    ) -> np.ndarray:
         """Scaled step ``y = d * dz`` minimising ``|R y + qb|^2 + mu |y|^2`` within the bounds."""
         nz = R.shape[1]
         npf = theta.size
@@ -373,22 +452,27 @@ class _ShootingProblem:
         ylo = np.full(nz, -np.inf)
         yhi = np.full(nz, np.inf)
         if npf:
-            ylo[nz - npf:] = (lo - theta) * d[nz - npf:]
-            yhi[nz - npf:] = (hi - theta) * d[nz - npf:]
+            ylo[nz - npf :] = (lo - theta) * d[nz - npf :]
+            yhi[nz - npf :] = (hi - theta) * d[nz - npf :]
         if np.all(y >= ylo) and np.all(y <= yhi):
             return y
         A = np.vstack([R, math.sqrt(mu) * np.eye(nz)])
         rhs = -np.concatenate([qb, np.zeros(nz)])
         return lsq_linear(A, rhs, bounds=(ylo, np.maximum(yhi, ylo))).x
 
-    def _failure(self, names: list[str], theta: np.ndarray, iteration: int,
-                 reason: str) -> FitNotConverged:
-        point = ", ".join(f"{n}={v:.6g}" for n, v in zip(names, theta, strict=True)) or "(no parameters)"
+    def _failure(
+        self, names: list[str], theta: np.ndarray, iteration: int, reason: str
+    ) -> FitNotConverged:
+        point = (
+            ", ".join(f"{n}={v:.6g}" for n, v in zip(names, theta, strict=True))
+            or "(no parameters)"
+        )
         return FitNotConverged(
             f"fit did not converge after {iteration} iteration(s): {reason}. Best point found "
             f"(lowest merit): {point}. Try: starting values closer to the truth (--start NAME=VALUE, e.g. from a "
             "fit with fewer free parameters), fewer free parameters, bounds (--bounds NAME=LO:HI), "
-            "a shorter --shooting-interval, more --substeps, or a larger --max-iter")
+            "a shorter --shooting-interval, more --substeps, or a larger --max-iter"
+        )
 
 
 @dataclass
@@ -426,7 +510,9 @@ def _offset_function(model, channels: list[int], free: list[int]) -> ca.Function
             q = ca.vertcat(*model.module.equilibrium(p, ca))
         else:
             qs, ps = ca.MX.sym("q", model.nq), ca.MX.sym("p", model.np)
-            g = ca.Function("static", [qs, ps], [ca.vertcat(*model.module.static_residual(qs, ps, ca))])
+            g = ca.Function(
+                "static", [qs, ps], [ca.vertcat(*model.module.static_residual(qs, ps, ca))]
+            )
             q = ca.rootfinder("equilibrium", "newton", g)(ca.DM.zeros(model.nq), p)
         x_eq = model.state_at_rest(q, p)
         F0, u0 = ca.MX.zeros(model.nf), ca.MX.zeros(model.nu)
@@ -435,21 +521,32 @@ def _offset_function(model, channels: list[int], free: list[int]) -> ca.Function
     return ca.Function("ms_offset", [theta, pfix], [off, ca.jacobian(off, theta)])
 
 
-def _segments(problem: _ShootingProblem, sim: Simulator, Y: np.ndarray, weights: np.ndarray,
-              pfix: np.ndarray) -> _Segments:
+def _segments(
+    problem: _ShootingProblem, sim: Simulator, Y: np.ndarray, weights: np.ndarray, pfix: np.ndarray
+) -> _Segments:
     """Cut a window (simulator grid ``sim.t``, measurements ``Y``) into whole intervals."""
     K, S = problem.K, problem.S
     M = (Y.shape[1] - 1) // K
     U0, Um, U1, H = sim.rk4_inputs(1.0, pfix)
     n = M * K * S
     U_first = sim.excitation.values(sim.t[:1], 1.0, pfix)[:, 0]
-    return _Segments(M=M, U0=U0[:, :n], Um=Um[:, :n], U1=U1[:, :n], H=H[:, :n], u_first=U_first,
-                     y_first=Y[:, 0], Y_int=Y[:, 1:M * K + 1].T.reshape(M, K * Y.shape[0]),
-                     weights=weights, mapped=problem.interval.map(M))
+    return _Segments(
+        M=M,
+        U0=U0[:, :n],
+        Um=Um[:, :n],
+        U1=U1[:, :n],
+        H=H[:, :n],
+        u_first=U_first,
+        y_first=Y[:, 0],
+        Y_int=Y[:, 1 : M * K + 1].T.reshape(M, K * Y.shape[0]),
+        weights=weights,
+        mapped=problem.interval.map(M),
+    )
 
 
-def _simulate_channels(sim: Simulator, channels: list[str], p: np.ndarray,
-                       x0: np.ndarray) -> np.ndarray:
+def _simulate_channels(
+    sim: Simulator, channels: list[str], p: np.ndarray, x0: np.ndarray
+) -> np.ndarray:
     """Free-run simulation of the reported ``channels`` (ny, N) from ``x0``."""
     run = sim.run(p, x0=x0)
     return np.stack([run.channel(c) for c in channels])
@@ -460,7 +557,9 @@ def _statistics(J: np.ndarray, e: np.ndarray, nx: int) -> tuple[np.ndarray, floa
     n_res, nz = J.shape
     d = np.linalg.norm(J, axis=0)
     d[d == 0] = 1.0
-    R = cast(np.ndarray, np.linalg.qr(J / d, mode="r"))  # mode "r": R alone (numpy's stubs say a tuple)
+    R = cast(
+        np.ndarray, np.linalg.qr(J / d, mode="r")
+    )  # mode "r": R alone (numpy's stubs say a tuple)
     sv = np.linalg.svd(R, compute_uv=False)
     full_rank = bool(sv.size and sv[-1] > 1e-10 * sv[0])
     s2 = float(e @ e) / max(n_res - nz, 1)
@@ -475,8 +574,13 @@ def _statistics(J: np.ndarray, e: np.ndarray, nx: int) -> tuple[np.ndarray, floa
 class Estimator:
     """Output-error fit of parameters ``free`` of ``system`` to the outputs ``channels``."""
 
-    def __init__(self, system: ClosedLoop, channels: Sequence[str], free: Sequence[str],
-                 options: FitOptions = FitOptions()):
+    def __init__(
+        self,
+        system: ClosedLoop,
+        channels: Sequence[str],
+        free: Sequence[str],
+        options: FitOptions = FitOptions(),
+    ):
         m = system.model
         self.system, self.model, self.options = system, m, options
         self.channels = list(channels)
@@ -489,54 +593,84 @@ class Estimator:
         self.ifree = [m.index("params", n) for n in self.free]
         if len(set(self.free)) != len(self.free):
             raise UserError(f"--free lists a parameter twice: {', '.join(self.free)}")
-        self.fit_problem = _ShootingProblem(system, self.ich, self.ifree, options.interval,
-                                            options.substeps)
-        self.init_problem = _ShootingProblem(system, self.ich, [], options.init_samples - 1,
-                                             options.substeps)
+        self.fit_problem = _ShootingProblem(
+            system, self.ich, self.ifree, options.interval, options.substeps
+        )
+        self.init_problem = _ShootingProblem(
+            system, self.ich, [], options.init_samples - 1, options.substeps
+        )
 
     # -- windows ---------------------------------------------------------------------------
     def _window(self, rec: Recording, start: int, stop: int) -> tuple[Simulator, np.ndarray]:
         t = rec.t[start:stop]
         signals = {n: rec.channels[n][start:stop] for n in self.model.inputs if n in rec.channels}
-        sim = Simulator(self.system, SampledExcitation(self.model, t, signals), t, "rk4",
-                        substeps=self.options.substeps, compile_c=False)
+        sim = Simulator(
+            self.system,
+            SampledExcitation(self.model, t, signals),
+            t,
+            "rk4",
+            substeps=self.options.substeps,
+            compile_c=False,
+        )
         Y = np.stack([rec.channels[c][start:stop] for c in self.channels])
         return sim, Y
 
-    def _initial_state(self, sim: Simulator, Y: np.ndarray, p: np.ndarray,
-                       weights: np.ndarray) -> np.ndarray:
+    def _initial_state(
+        self, sim: Simulator, Y: np.ndarray, p: np.ndarray, weights: np.ndarray
+    ) -> np.ndarray:
         """State at the window start from its first ``init_samples`` samples, ``p`` fixed."""
         n = self.options.init_samples
-        sim_init = Simulator(self.system, sim.excitation, sim.t[:n], "rk45",
-                             substeps=self.options.substeps)
+        sim_init = Simulator(
+            self.system, sim.excitation, sim.t[:n], "rk45", substeps=self.options.substeps
+        )
         data = _segments(self.init_problem, sim_init, Y[:, :n], weights, p)
         nodes = self.model.x_equilibrium(p)[:, None]
         nodes, *_ = self.init_problem.solve(data, nodes, np.zeros(0), p, [], self.options, [])
         return nodes[:, 0]  # converged or not: the best fit of the first samples
 
-    def score(self, rec: Recording, name: str, start: int, stop: int, p: np.ndarray,
-              weights: np.ndarray, x0: np.ndarray | None = None) -> WindowScore:
+    def score(
+        self,
+        rec: Recording,
+        name: str,
+        start: int,
+        stop: int,
+        p: np.ndarray,
+        weights: np.ndarray,
+        x0: np.ndarray | None = None,
+    ) -> WindowScore:
         """Free-run simulation over ``[start, stop)`` from ``x0`` (estimated when None)."""
         sim, Y = self._window(rec, start, stop)
         scored_from = 0
         if x0 is None:
             if stop - start <= self.options.init_samples:
-                raise UserError(f"{rec.source}: the {name} window has {stop - start} samples; it "
-                                f"needs more than --init-samples ({self.options.init_samples})")
+                raise UserError(
+                    f"{rec.source}: the {name} window has {stop - start} samples; it "
+                    f"needs more than --init-samples ({self.options.init_samples})"
+                )
             x0 = self._initial_state(sim, Y, p, weights)
             scored_from = self.options.init_samples
         Ysim = _simulate_channels(sim, self.channels, p, x0)
         err = (Y - Ysim)[:, scored_from:]
         rmse = {c: rms(err[i]) for i, c in enumerate(self.channels)}
-        nrmse = {c: rmse[c] / max(float(np.std(Y[i, scored_from:])), 1e-300)
-                 for i, c in enumerate(self.channels)}
-        return WindowScore(name, start, stop, sim.t, Y, Ysim, scored_from, np.asarray(x0), rmse,
-                           nrmse)
+        nrmse = {
+            c: rmse[c] / max(float(np.std(Y[i, scored_from:])), 1e-300)
+            for i, c in enumerate(self.channels)
+        }
+        return WindowScore(
+            name, start, stop, sim.t, Y, Ysim, scored_from, np.asarray(x0), rmse, nrmse
+        )
 
     # -- the fit ---------------------------------------------------------------------------
-    def fit(self, rec: Recording, train: tuple[int, int], test: tuple[int, int] | None = None,
-            *, p: np.ndarray | None = None, bounds: Mapping[str, tuple[float, float]] | None = None,
-            noise: Mapping[str, float] | None = None) -> FitResult:
+    def fit(
+        self,
+        rec: Recording,
+        train: tuple[int, int],
+        test: tuple[int, int] | None = None,
+        *,
+        p: np.ndarray | None = None,
+        bounds: Mapping[str, tuple[float, float]] | None = None,
+        noise: Mapping[str, float] | None = None,
+    ) -> FitResult:
         """Fit on samples ``train = (start, stop)`` of ``rec`` and score ``train`` and ``test``.
 
         ``p``: starting parameter vector (free entries) and fixed values (others); default the
@@ -554,7 +688,7 @@ class Estimator:
         sigma = self._noise(noise, Y, rec.source)
         theta0 = p[self.ifree].copy()
         guess = sim.run(p, x0=m.x_equilibrium(p), check_range=False)
-        nodes = guess.X[:, :(Y.shape[1] - 1) // opts.interval * opts.interval:opts.interval]
+        nodes = guess.X[:, : (Y.shape[1] - 1) // opts.interval * opts.interval : opts.interval]
         theta, iterations, p_hat = theta0, 0, p.copy()
         # pass 1 weights by the differencing noise levels; with several channels whose noise is
         # not given, pass 2 re-weights by each channel's residual RMS (maximum likelihood for
@@ -563,74 +697,115 @@ class Estimator:
         for pass_ in range(2 if reweight else 1):
             if pass_:
                 res = Y - _simulate_channels(sim, self.channels, p_hat, nodes[:, 0])
-                sigma = {c: (sigma[c] if c in noise else max(rms(res[i]), 1e-300))
-                         for i, c in enumerate(self.channels)}
+                sigma = {
+                    c: (sigma[c] if c in noise else max(rms(res[i]), 1e-300))
+                    for i, c in enumerate(self.channels)
+                }
             weights = 1.0 / np.array([sigma[c] for c in self.channels])
             data = _segments(self.fit_problem, sim, Y, weights, p)
-            nodes, theta, J, e, its, stop = self.fit_problem.solve(data, nodes.copy(), theta, p, box,
-                                                                   opts, self.free)
+            nodes, theta, J, e, its, stop = self.fit_problem.solve(
+                data, nodes.copy(), theta, p, box, opts, self.free
+            )
             iterations += its
             p_hat = p.copy()
             p_hat[self.ifree] = theta
             if stop is not None:  # report the best point with its scores, flagged
                 break
         cov, scale, full_rank = _statistics(J, e, m.nx)
-        warns = self._warnings(theta, box, full_rank, data.M * opts.interval + 1,
-                               train[1] - train[0])
-        cov_t = cov[m.nx:, m.nx:]
+        warns = self._warnings(
+            theta, box, full_rank, data.M * opts.interval + 1, train[1] - train[0]
+        )
+        cov_t = cov[m.nx :, m.nx :]
         stderr = np.sqrt(np.maximum(np.diag(cov_t), 0.0))
         names_all = [f"x0_{x}" for x in m.states] + self.free
         values_all = np.concatenate([nodes[:, 0], theta])
-        scale_all = np.concatenate([np.maximum(np.abs(nodes[:, 0]), 1e-300), np.maximum(np.abs(theta0), 1e-300)])
-        reasons = stderr_validity(J, names_all, values_all, scale_all, [(-math.inf, math.inf)] * m.nx + box)
+        scale_all = np.concatenate(
+            [np.maximum(np.abs(nodes[:, 0]), 1e-300), np.maximum(np.abs(theta0), 1e-300)]
+        )
+        reasons = stderr_validity(
+            J, names_all, values_all, scale_all, [(-math.inf, math.inf)] * m.nx + box
+        )
         for name, se, v in zip(self.free, stderr, theta, strict=True):
             if name not in reasons and not se > SE_FLOOR * abs(v):
-                reasons[name] = (f"not identifiable: a standard error of {se:.1e} is below the "
-                                 f"numerical resolution of the fit ({SE_FLOOR:g} relative)")
+                reasons[name] = (
+                    f"not identifiable: a standard error of {se:.1e} is below the "
+                    f"numerical resolution of the fit ({SE_FLOOR:g} relative)"
+                )
         reasons = {n: r for n, r in reasons.items() if n in self.free}
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov_t / np.outer(stderr, stderr)
         train_score = self.score(rec, "train", *train, p_hat, weights, x0=nodes[:, 0])
-        tau = {c: autocorrelation_time(train_score.measured[i] - train_score.simulated[i])
-               for i, c in enumerate(self.channels)}
+        tau = {
+            c: autocorrelation_time(train_score.measured[i] - train_score.simulated[i])
+            for i, c in enumerate(self.channels)
+        }
         worst = max(tau, key=lambda c: tau[c])
         if tau[worst] > WHITE_TAU_MAX:
-            warns.append(f"the training residual is not white (integrated autocorrelation time "
-                         f"{tau[worst]:.1f} samples on {worst}): the standard errors assume white noise "
-                         f"and are too small by about sqrt(tau) = {math.sqrt(tau[worst]):.1f}x")
+            warns.append(
+                f"the training residual is not white (integrated autocorrelation time "
+                f"{tau[worst]:.1f} samples on {worst}): the standard errors assume white noise "
+                f"and are too small by about sqrt(tau) = {math.sqrt(tau[worst]):.1f}x"
+            )
         test_score = self.score(rec, "test", *test, p_hat, weights) if test else None
         return FitResult(
-            model=m.name, channels=self.channels,
-            channel_units=[m.output_units[i] for i in self.ich], free=self.free,
-            free_units=[m.param_units[i] for i in self.ifree], values=theta, stderr=stderr,
-            correlation=corr, start_values=theta0, bounds=box, p=p_hat,
-            param_names=list(m.param_names), noise=sigma, residual_scale=scale,
-            train=train_score, test=test_score, iterations=iterations,
-            seconds=time.perf_counter() - t_start, options=opts, warnings=warns,
-            stderr_reasons=reasons, converged=stop is None, stop_reason=stop or "",
-            residual_tau=tau)
+            model=m.name,
+            channels=self.channels,
+            channel_units=[m.output_units[i] for i in self.ich],
+            free=self.free,
+            free_units=[m.param_units[i] for i in self.ifree],
+            values=theta,
+            stderr=stderr,
+            correlation=corr,
+            start_values=theta0,
+            bounds=box,
+            p=p_hat,
+            param_names=list(m.param_names),
+            noise=sigma,
+            residual_scale=scale,
+            train=train_score,
+            test=test_score,
+            iterations=iterations,
+            seconds=time.perf_counter() - t_start,
+            options=opts,
+            warnings=warns,
+            stderr_reasons=reasons,
+            converged=stop is None,
+            stop_reason=stop or "",
+            residual_tau=tau,
+        )
 
-    def _check_record(self, rec: Recording, train: tuple[int, int],
-                      test: tuple[int, int] | None) -> None:
+    def _check_record(
+        self, rec: Recording, train: tuple[int, int], test: tuple[int, int] | None
+    ) -> None:
         n = rec.t.size
         # a driven point's rate is differentiated from its motion when the record lacks it
-        needed = [n for n in self.model.inputs if not (n.endswith("_dot") and n[:-4] in rec.channels)]
+        needed = [
+            n for n in self.model.inputs if not (n.endswith("_dot") and n[:-4] in rec.channels)
+        ]
         for name in [*needed, *self.channels]:
             if name not in rec.channels:
-                raise UserError(f"{rec.source}: no channel {name!r} (channels: "
-                                f"{', '.join(rec.channels)}); rename columns with --map OLD=NEW")
+                raise UserError(
+                    f"{rec.source}: no channel {name!r} (channels: "
+                    f"{', '.join(rec.channels)}); rename columns with --map OLD=NEW"
+                )
             bad = np.flatnonzero(~np.isfinite(rec.channels[name]))
             if bad.size:
-                raise UserError(f"{rec.source}: channel {name!r} has {bad.size} missing or "
-                                f"non-finite samples (first at sample {bad[0]})")
+                raise UserError(
+                    f"{rec.source}: channel {name!r} has {bad.size} missing or "
+                    f"non-finite samples (first at sample {bad[0]})"
+                )
         steps = np.diff(rec.t)
         if not np.all(steps > 0) or np.ptp(steps) > 1e-6 * np.mean(steps):
-            raise UserError(f"{rec.source}: time must increase uniformly (steps from "
-                            f"{steps.min():.6g} to {steps.max():.6g} s)")
+            raise UserError(
+                f"{rec.source}: time must increase uniformly (steps from "
+                f"{steps.min():.6g} to {steps.max():.6g} s)"
+            )
         for label, win in (("train", train), ("test", test)):
             if win is not None and not (0 <= win[0] < win[1] <= n):
-                raise UserError(f"{rec.source}: {label} window samples {win[0]}:{win[1]} are "
-                                f"outside the record (0:{n})")
+                raise UserError(
+                    f"{rec.source}: {label} window samples {win[0]}:{win[1]} are "
+                    f"outside the record (0:{n})"
+                )
         n_unknown = self.model.nx + len(self.free)
         need = MIN_RESIDUALS_PER_UNKNOWN * n_unknown
         have = (train[1] - train[0]) * len(self.channels)
@@ -639,50 +814,71 @@ class Estimator:
                 f"{rec.source}: the training window is too short: {train[1] - train[0]} samples x "
                 f"{len(self.channels)} channel(s) = {have} residuals for {n_unknown} unknowns "
                 f"({len(self.free)} parameters + {self.model.nx} initial states); need at least "
-                f"{need} residuals and one shooting interval ({self.options.interval + 1} samples)")
+                f"{need} residuals and one shooting interval ({self.options.interval + 1} samples)"
+            )
 
-    def _bounds(self, given: Mapping[str, tuple[float, float]], p: np.ndarray
-                ) -> list[tuple[float, float]]:
+    def _bounds(
+        self, given: Mapping[str, tuple[float, float]], p: np.ndarray
+    ) -> list[tuple[float, float]]:
         unknown = sorted(set(given) - set(self.free))
         if unknown:
-            raise UserError(f"--bounds names {unknown}, which are not free parameters "
-                            f"(--free {','.join(self.free)})")
+            raise UserError(
+                f"--bounds names {unknown}, which are not free parameters "
+                f"(--free {','.join(self.free)})"
+            )
         box = []
         for name, j in zip(self.free, self.ifree, strict=True):
             lo, hi = given.get(name) or self.model.param_bounds[j] or (-math.inf, math.inf)
             if not lo < hi:
                 raise UserError(f"bounds of {name}: need LO < HI, got {lo}:{hi}")
             if not lo <= p[j] <= hi:
-                raise UserError(f"the starting value {name} = {p[j]:g} is outside its bounds "
-                                f"{lo:g}:{hi:g}; give --start {name}=VALUE inside them")
+                raise UserError(
+                    f"the starting value {name} = {p[j]:g} is outside its bounds "
+                    f"{lo:g}:{hi:g}; give --start {name}=VALUE inside them"
+                )
             box.append((float(lo), float(hi)))
         return box
 
     def _noise(self, given: Mapping[str, float], Y: np.ndarray, source: str) -> dict[str, float]:
         unknown = sorted(set(given) - set(self.channels))
         if unknown:
-            raise UserError(f"--noise names {unknown}, which are not fitted channels "
-                            f"({', '.join(self.channels)})")
+            raise UserError(
+                f"--noise names {unknown}, which are not fitted channels "
+                f"({', '.join(self.channels)})"
+            )
         sigma = {}
         for i, c in enumerate(self.channels):
-            s = float(given[c]) if c in given else max(noise_level(Y[i]), quantisation_step(Y[i]) / math.sqrt(12))
+            s = (
+                float(given[c])
+                if c in given
+                else max(noise_level(Y[i]), quantisation_step(Y[i]) / math.sqrt(12))
+            )
             if not (s > 0 and math.isfinite(s)):
-                raise UserError(f"{source}: channel {c!r} has noise level {s:g} (a constant or "
-                                f"noise-free channel?); give --noise {c}=SIGMA")
+                raise UserError(
+                    f"{source}: channel {c!r} has noise level {s:g} (a constant or "
+                    f"noise-free channel?); give --noise {c}=SIGMA"
+                )
             sigma[c] = s
         return sigma
 
-    def _warnings(self, theta: np.ndarray, box: list[tuple[float, float]], full_rank: bool,
-                  used: int, n: int) -> list[str]:
+    def _warnings(
+        self, theta: np.ndarray, box: list[tuple[float, float]], full_rank: bool, used: int, n: int
+    ) -> list[str]:
         warns = []
         for name, v, (lo, hi) in zip(self.free, theta, box, strict=True):
             if v <= lo or v >= hi:
-                warns.append(f"{name} = {v:g} is at its bound {lo:g}:{hi:g}; its standard error "
-                             "assumes an unconstrained optimum")
+                warns.append(
+                    f"{name} = {v:g} is at its bound {lo:g}:{hi:g}; its standard error "
+                    "assumes an unconstrained optimum"
+                )
         if not full_rank:
-            warns.append("the Jacobian is rank deficient: some parameters (or initial states) "
-                         "are not identifiable from these channels; standard errors are unreliable")
+            warns.append(
+                "the Jacobian is rank deficient: some parameters (or initial states) "
+                "are not identifiable from these channels; standard errors are unreliable"
+            )
         if used < n:
-            warns.append(f"the parameters were fitted on the first {used} of {n} training samples (whole "
-                         f"shooting intervals of {self.options.interval}); the training score covers all {n}")
+            warns.append(
+                f"the parameters were fitted on the first {used} of {n} training samples (whole "
+                f"shooting intervals of {self.options.interval}); the training score covers all {n}"
+            )
         return warns

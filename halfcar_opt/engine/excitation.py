@@ -95,14 +95,22 @@ class RoadExcitation(Excitation):
         self.road = road
         self.roles = [_road_role(n) for n in model.inputs]
         if not any(self.roles):
-            raise UserError(f"model '{model.name}' has no road input (inputs: {model.inputs}); "
-                            "give a recording of its inputs instead")
+            raise UserError(
+                f"model '{model.name}' has no road input (inputs: {model.inputs}); "
+                "give a recording of its inputs instead"
+            )
         width = track_width(model, model.param_defaults)
         sides = {role[2] for role in self.roles if role is not None and role[2]}
-        if "right" in sides and width is None and getattr(road, "track_width", None) is None \
-                and road is not track_of(road, "right", 1.0):
-            raise UserError(f"model '{model.name}' has right wheels but no parameter track_width "
-                            "or b: give the track width in the road text, e.g. iso8608:C:track=1.5")
+        if (
+            "right" in sides
+            and width is None
+            and getattr(road, "track_width", None) is None
+            and road is not track_of(road, "right", 1.0)
+        ):
+            raise UserError(
+                f"model '{model.name}' has right wheels but no parameter track_width "
+                "or b: give the track width in the road text, e.g. iso8608:C:track=1.5"
+            )
         self.tracks = {side: track_of(road, side, width or 0.0) for side in sides | {"left"}}
         self.tracks[""] = road
         self.time_based = bool(getattr(road, "time_based", False))
@@ -126,8 +134,12 @@ class RoadExcitation(Excitation):
         if not speed > 0:
             raise UserError(f"speed must be > 0 m/s, got {speed}")
         t = np.asarray(t, dtype=float)
-        return np.stack([np.broadcast_to(np.asarray(v, dtype=float), t.shape)
-                         for v in self._signal(t, speed, p, np)])
+        return np.stack(
+            [
+                np.broadcast_to(np.asarray(v, dtype=float), t.shape)
+                for v in self._signal(t, speed, p, np)
+            ]
+        )
 
     def casadi(self, t: Any, speed: Any, p: Any) -> Any:
         return ca.vertcat(*self._signal(t, speed, p, ca))
@@ -140,8 +152,11 @@ class RoadExcitation(Excitation):
 def _rates(model: Model, t: np.ndarray, signals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Rates ``<input>_dot`` the model needs and the record lacks, differentiated from ``<input>``
     (central differences, one-sided at the ends) [unit/s]."""
-    return {n: np.gradient(np.asarray(signals[n[:-4]], dtype=float), np.asarray(t, dtype=float))
-            for n in model.inputs if n.endswith("_dot") and n not in signals and n[:-4] in signals}
+    return {
+        n: np.gradient(np.asarray(signals[n[:-4]], dtype=float), np.asarray(t, dtype=float))
+        for n in model.inputs
+        if n.endswith("_dot") and n not in signals and n[:-4] in signals
+    }
 
 
 class SampledExcitation(Excitation):
@@ -152,12 +167,16 @@ class SampledExcitation(Excitation):
         signals = {**_rates(model, t, signals), **signals}
         missing = [n for n in model.inputs if n not in signals]
         if missing:
-            raise UserError(f"model '{model.name}' needs input(s) {missing}; the recording has "
-                            f"{sorted(signals)}")
+            raise UserError(
+                f"model '{model.name}' needs input(s) {missing}; the recording has "
+                f"{sorted(signals)}"
+            )
         self.t = np.asarray(t, dtype=float)
         self.U = np.stack([np.asarray(signals[n], dtype=float) for n in model.inputs])
-        self._interp = [ca.interpolant(f"u_{n}", "linear", [self.t], self.U[i])
-                        for i, n in enumerate(model.inputs)]
+        self._interp = [
+            ca.interpolant(f"u_{n}", "linear", [self.t], self.U[i])
+            for i, n in enumerate(model.inputs)
+        ]
 
     def values(self, t: np.ndarray, speed: float, p: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)

@@ -31,7 +31,13 @@ import pandas as pd
 from halfcar_opt.errors import UserError
 
 #: Extension -> format name; ``read_recording`` reads ``.csv`` and anything not listed as CSV.
-SUFFIXES = {".parquet": "Parquet", ".pq": "Parquet", ".mat": "MATLAB", ".mf4": "MDF4", ".mdf": "MDF4"}
+SUFFIXES = {
+    ".parquet": "Parquet",
+    ".pq": "Parquet",
+    ".mat": "MATLAB",
+    ".mf4": "MDF4",
+    ".mdf": "MDF4",
+}
 #: Relative tolerance on a uniform time base (as recording.TIME_RTOL) plus rounding of ``t``.
 TIME_RTOL = 1e-6
 _UNIT = re.compile(r"^\s*(.*?)\s*\[([^\[\]]*)\]\s*$")
@@ -57,8 +63,13 @@ def is_other_format(path: str | Path) -> bool:
     return Path(path).suffix.lower() in SUFFIXES
 
 
-def _table(path: str, columns: dict[str, np.ndarray], units: dict[str, str], notes: list[str] | None = None,
-           what: str = "sample") -> Table:
+def _table(
+    path: str,
+    columns: dict[str, np.ndarray],
+    units: dict[str, str],
+    notes: list[str] | None = None,
+    what: str = "sample",
+) -> Table:
     """Validate numeric, finite, equally long columns; ``t`` strictly increasing and uniform."""
     names: dict[str, str] = {}
     clean: dict[str, np.ndarray] = {}
@@ -66,23 +77,31 @@ def _table(path: str, columns: dict[str, np.ndarray], units: dict[str, str], not
     for raw_name, values in columns.items():
         name, unit = split_unit(raw_name)
         if name in names:
-            raise UserError(f"{path}: channel {name!r} occurs twice ({names[name]!r} and {raw_name!r})")
+            raise UserError(
+                f"{path}: channel {name!r} occurs twice ({names[name]!r} and {raw_name!r})"
+            )
         names[name] = raw_name
         arr = np.asarray(values)
         if arr.dtype.kind not in "biuf":
-            raise UserError(f"{path}: channel {name!r} is not numeric (type {arr.dtype}); expected numbers")
+            raise UserError(
+                f"{path}: channel {name!r} is not numeric (type {arr.dtype}); expected numbers"
+            )
         arr = arr.astype(float)
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
-            raise UserError(f"{path}: channel {name!r} has a non-finite value ({arr[bad[0]]}) at {what} "
-                            f"{int(bad[0])} ({bad.size} such samples); expected finite numbers")
+            raise UserError(
+                f"{path}: channel {name!r} has a non-finite value ({arr[bad[0]]}) at {what} "
+                f"{int(bad[0])} ({bad.size} such samples); expected finite numbers"
+            )
         clean[name] = arr
         if units.get(raw_name) or unit:
             out_units[name] = units.get(raw_name) or unit
     lengths = {n: a.size for n, a in clean.items()}
     if len(set(lengths.values())) > 1:
-        raise UserError(f"{path}: channels have different lengths {lengths}; expected one sample count "
-                        "(a multi-rate recording needs a format with time bases per channel, e.g. MDF4)")
+        raise UserError(
+            f"{path}: channels have different lengths {lengths}; expected one sample count "
+            "(a multi-rate recording needs a format with time bases per channel, e.g. MDF4)"
+        )
     if "t" in clean:
         _check_uniform(path, clean["t"], what)
         clean = {"t": clean["t"], **{n: a for n, a in clean.items() if n != "t"}}
@@ -97,22 +116,28 @@ def _check_uniform(path: str, t: np.ndarray, what: str, channel: str = "t") -> N
     bad = np.flatnonzero(~(steps > 0))
     if bad.size:
         i = int(bad[0]) + 1
-        raise UserError(f"{path}: time {channel!r} does not increase at {what} {i} (t = {t[i - 1]:g} then "
-                        f"{t[i]:g} s)")
+        raise UserError(
+            f"{path}: time {channel!r} does not increase at {what} {i} (t = {t[i - 1]:g} then "
+            f"{t[i]:g} s)"
+        )
     dt = (t[-1] - t[0]) / (t.size - 1)
     tol = TIME_RTOL * dt + 8 * np.finfo(float).eps * float(np.max(np.abs(t)))
     off = np.flatnonzero(np.abs(t - (t[0] + dt * np.arange(t.size))) > tol)
     if off.size:
         i = int(off[0])
-        raise UserError(f"{path}: time {channel!r} is not uniformly sampled: at {what} {i} t = {t[i]:.9g} s, "
-                        f"expected {t[0] + dt * i:.9g} s for dt = {dt:.6g} s (tolerance {tol:.3g} s)")
+        raise UserError(
+            f"{path}: time {channel!r} is not uniformly sampled: at {what} {i} t = {t[i]:.9g} s, "
+            f"expected {t[0] + dt * i:.9g} s for dt = {dt:.6g} s (tolerance {tol:.3g} s)"
+        )
 
 
 def _parquet(path: str) -> Table:
     try:
         import pyarrow.parquet as pq
     except ImportError:
-        raise UserError(f"{path}: reading Parquet needs pyarrow: pip install 'halfcar_opt[formats]'") from None
+        raise UserError(
+            f"{path}: reading Parquet needs pyarrow: pip install 'halfcar_opt[formats]'"
+        ) from None
     try:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises several types for a damaged file
@@ -139,11 +164,18 @@ def _mat(path: str) -> Table:
     columns = {}
     for name, value in variables.items():
         arr = np.asarray(value)
-        if arr.dtype.kind in "biuf" and arr.size >= 2 and arr.ndim >= 1 and max(arr.shape) == arr.size:
+        if (
+            arr.dtype.kind in "biuf"
+            and arr.size >= 2
+            and arr.ndim >= 1
+            and max(arr.shape) == arr.size
+        ):
             columns[name] = arr.reshape(-1)
     if not columns:
-        raise UserError(f"{path}: MATLAB {version} file has no numeric vector variables; expected one "
-                        f"vector per channel (and t) at the top level, found {sorted(variables)}")
+        raise UserError(
+            f"{path}: MATLAB {version} file has no numeric vector variables; expected one "
+            f"vector per channel (and t) at the top level, found {sorted(variables)}"
+        )
     return _table(path, columns, {})
 
 
@@ -151,7 +183,9 @@ def _mat73(path: str) -> dict[str, np.ndarray]:
     try:
         import h5py
     except ImportError:
-        raise UserError(f"{path}: reading MATLAB v7.3 needs h5py: pip install 'halfcar_opt[formats]'") from None
+        raise UserError(
+            f"{path}: reading MATLAB v7.3 needs h5py: pip install 'halfcar_opt[formats]'"
+        ) from None
     out = {}
     try:
         with h5py.File(path, "r") as f:
@@ -167,7 +201,9 @@ def _mdf(path: str) -> Table:
     try:
         from asammdf import MDF
     except ImportError:
-        raise UserError(f"{path}: reading MDF4 needs asammdf: pip install 'halfcar_opt[formats]'") from None
+        raise UserError(
+            f"{path}: reading MDF4 needs asammdf: pip install 'halfcar_opt[formats]'"
+        ) from None
     try:
         mdf = MDF(path)
     except Exception as exc:  # asammdf raises several types for a damaged file
@@ -190,7 +226,9 @@ def _mdf(path: str) -> Table:
     eps = 1e-9 * (fastest[1] - fastest[0])
     grid = fastest[(fastest >= lo - eps) & (fastest <= hi + eps)]
     if grid.size < 2:
-        raise UserError(f"{path}: the channel groups' time spans do not overlap (common span {lo:g}..{hi:g} s)")
+        raise UserError(
+            f"{path}: the channel groups' time spans do not overlap (common span {lo:g}..{hi:g} s)"
+        )
     columns: dict[str, np.ndarray] = {"t": grid}
     moved: list[str] = []
     for s in signals:
@@ -201,9 +239,11 @@ def _mdf(path: str) -> Table:
             columns[s.name] = np.interp(grid, ts, np.asarray(s.samples, dtype=float))
             moved.append(f"{s.name} ({(ts.size - 1) / (ts[-1] - ts[0]):.6g} Hz)")
     fs = (fastest.size - 1) / (fastest[-1] - fastest[0])
-    note = (f"{path}: {len(bases)} time bases: resampled {', '.join(moved)} onto the fastest grid "
-            f"({fs:.6g} Hz) by linear interpolation, over the span all channels cover, "
-            f"{grid[0]:g}..{grid[-1]:g} s")
+    note = (
+        f"{path}: {len(bases)} time bases: resampled {', '.join(moved)} onto the fastest grid "
+        f"({fs:.6g} Hz) by linear interpolation, over the span all channels cover, "
+        f"{grid[0]:g}..{grid[-1]:g} s"
+    )
     return _table(path, columns, units, [note])
 
 
@@ -215,7 +255,9 @@ def read_table(path: str | Path) -> Table:
     path = str(path)
     kind = SUFFIXES.get(Path(path).suffix.lower())
     if kind is None:
-        raise UserError(f"{path}: unknown recording format; expected .csv or one of {', '.join(SUFFIXES)}")
+        raise UserError(
+            f"{path}: unknown recording format; expected .csv or one of {', '.join(SUFFIXES)}"
+        )
     if not Path(path).is_file():
         raise UserError(f"{path}: no such file")
     return _READERS[kind](path)

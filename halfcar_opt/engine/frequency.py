@@ -33,34 +33,44 @@ from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
 
-def _port_gains(model: Model, laws: DamperLaw | Mapping[str, DamperLaw | None] | None) -> np.ndarray:
+def _port_gains(
+    model: Model, laws: DamperLaw | Mapping[str, DamperLaw | None] | None
+) -> np.ndarray:
     """Linear damping c_i = dF/dv at v = 0 [N s/m] per port (0 for ports without a law)."""
     loop = ClosedLoop(model, laws)
-    return np.array([float(law.slope(0.0)) if law is not None else 0.0
-                     for law in loop.laws.values()])
+    return np.array(
+        [float(law.slope(0.0)) if law is not None else 0.0 for law in loop.laws.values()]
+    )
 
 
-def closed_loop_matrices(model: Model, p: np.ndarray,
-                         laws: DamperLaw | Mapping[str, DamperLaw | None] | None
-                         ) -> dict[str, np.ndarray]:
+def closed_loop_matrices(
+    model: Model, p: np.ndarray, laws: DamperLaw | Mapping[str, DamperLaw | None] | None
+) -> dict[str, np.ndarray]:
     """A, B, C, D of the model closed with the laws' slopes at v = 0, at static equilibrium."""
     lin = model.linearize(p)
     K = np.diag(_port_gains(model, laws)) if model.nf else np.zeros((0, 0))
     Pv, Puv = lin["P"][1::2], lin["P_u"][1::2]
-    return {"A": lin["A"] + lin["B_F"] @ K @ Pv, "B": lin["B_u"] + lin["B_F"] @ K @ Puv,
-            "C": lin["C"] + lin["D_F"] @ K @ Pv, "D": lin["D_u"] + lin["D_F"] @ K @ Puv}
+    return {
+        "A": lin["A"] + lin["B_F"] @ K @ Pv,
+        "B": lin["B_u"] + lin["B_F"] @ K @ Puv,
+        "C": lin["C"] + lin["D_F"] @ K @ Pv,
+        "D": lin["D_u"] + lin["D_F"] @ K @ Puv,
+    }
 
 
-def frequency_response(model: Model, p: np.ndarray, laws: Any, input_name: str,
-                       outputs: Sequence[str], f: np.ndarray) -> np.ndarray:
+def frequency_response(
+    model: Model, p: np.ndarray, laws: Any, input_name: str, outputs: Sequence[str], f: np.ndarray
+) -> np.ndarray:
     """H (len(outputs), len(f)) complex, output unit per input unit, at frequencies f [Hz]."""
     if input_name not in model.inputs:
-        raise UserError(f"model '{model.name}' has no input '{input_name}' (inputs: "
-                        f"{', '.join(model.inputs)})")
+        raise UserError(
+            f"model '{model.name}' has no input '{input_name}' (inputs: {', '.join(model.inputs)})"
+        )
     missing = [o for o in outputs if o not in model.outputs]
     if missing:
-        raise UserError(f"model '{model.name}' has no output(s) {missing} (outputs: "
-                        f"{', '.join(model.outputs)})")
+        raise UserError(
+            f"model '{model.name}' has no output(s) {missing} (outputs: {', '.join(model.outputs)})"
+        )
     f = np.asarray(f, dtype=float)
     if not np.all(np.isfinite(f) & (f > 0)):
         raise UserError("frequencies must be finite numbers > 0 Hz")
@@ -105,9 +115,18 @@ class SineExcitation(Excitation):
         return ca.vertcat(*self._rows(t, ca))
 
 
-def steady_state_ratio(model: Model, p: np.ndarray, laws: Any, input_name: str,
-                       outputs: Sequence[str], frequency: float, amplitude: float = 1e-3,
-                       settle: float = 10.0, periods: int = 10, dt: float = 2e-4) -> np.ndarray:
+def steady_state_ratio(
+    model: Model,
+    p: np.ndarray,
+    laws: Any,
+    input_name: str,
+    outputs: Sequence[str],
+    frequency: float,
+    amplitude: float = 1e-3,
+    settle: float = 10.0,
+    periods: int = 10,
+    dt: float = 2e-4,
+) -> np.ndarray:
     """Complex output / input amplitude ratios (one per output) from an RK4 run in steady state.
 
     The run lasts ``settle`` s plus ``periods`` whole periods; each output over those periods is
@@ -116,13 +135,15 @@ def steady_state_ratio(model: Model, p: np.ndarray, laws: Any, input_name: str,
     period = 1.0 / frequency
     t_end = settle + periods * period
     t = np.arange(round(t_end / dt) + 1) * dt
-    sim = Simulator(ClosedLoop(model, laws), SineExcitation(model, input_name, frequency, amplitude),
-                    t, "rk4")
+    sim = Simulator(
+        ClosedLoop(model, laws), SineExcitation(model, input_name, frequency, amplitude), t, "rk4"
+    )
     run = sim.run(p, check_range=False)
     window = t >= t[-1] - periods * period - 1e-12
     w = 2 * math.pi * frequency
-    basis = np.column_stack([np.sin(w * t[window]), np.cos(w * t[window]),
-                             np.ones(int(window.sum()))])
+    basis = np.column_stack(
+        [np.sin(w * t[window]), np.cos(w * t[window]), np.ones(int(window.sum()))]
+    )
     Y = np.column_stack([run.channel(o)[window] for o in outputs])
     coef = np.linalg.lstsq(basis, Y, rcond=None)[0]
     return (coef[0] + 1j * coef[1]) / amplitude

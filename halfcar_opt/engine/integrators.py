@@ -62,8 +62,17 @@ class SimResult:
     def until(self, t_end: float) -> SimResult:
         """The run cut at ``t_end`` [s]."""
         keep = self.t <= t_end + 1e-12
-        return SimResult(self.t[keep], self.X[:, keep], self.U[:, keep], self.F[:, keep], self.Y[:, keep],
-                         self.outputs, self.units, self.method, self.range_reports)
+        return SimResult(
+            self.t[keep],
+            self.X[:, keep],
+            self.U[:, keep],
+            self.F[:, keep],
+            self.Y[:, keep],
+            self.outputs,
+            self.units,
+            self.method,
+            self.range_reports,
+        )
 
     def channel(self, name: str) -> np.ndarray:
         """One output channel by name."""
@@ -88,9 +97,19 @@ def _check_grid(t: np.ndarray) -> np.ndarray:
 class Simulator:
     """Simulate ``system`` under ``excitation`` on the output grid ``t`` [s] with one method."""
 
-    def __init__(self, system: ClosedLoop, excitation: Excitation, t: np.ndarray,
-                 method: str = "cvodes", *, rtol: float = 1e-8, atol: float = 1e-10,
-                 substeps: int = 1, compile_c: bool = True, max_step: float | None = None):
+    def __init__(
+        self,
+        system: ClosedLoop,
+        excitation: Excitation,
+        t: np.ndarray,
+        method: str = "cvodes",
+        *,
+        rtol: float = 1e-8,
+        atol: float = 1e-10,
+        substeps: int = 1,
+        compile_c: bool = True,
+        max_step: float | None = None,
+    ):
         if method not in METHODS:
             raise UserError(f"unknown integrator '{method}': expected one of {', '.join(METHODS)}")
         self.system, self.excitation, self.method = system, excitation, method
@@ -119,14 +138,26 @@ class Simulator:
         ode = self.system.expressions(x, u, p)["rhs"]
         if plugin == "cvodes":
             self.integrator_options = {
-                "abstol": self.atol, "reltol": self.rtol, "max_num_steps": 200000,
-                "fsens_err_con": True, "quad_err_con": True,
-                "max_step_size": float(max_step) if max_step else float(np.median(np.diff(self.t))) * 20}
+                "abstol": self.atol,
+                "reltol": self.rtol,
+                "max_num_steps": 200000,
+                "fsens_err_con": True,
+                "quad_err_con": True,
+                "max_step_size": float(max_step)
+                if max_step
+                else float(np.median(np.diff(self.t))) * 20,
+            }
         else:
             self.integrator_options = {"number_of_finite_elements": self.substeps}
         dae = {"x": x, "p": ca.vertcat(p, speed), "t": tt, "ode": ode}
-        return ca.integrator(f"{plugin}_sim", plugin, dae, float(self.t[0]), self.t[1:].tolist(),
-                             self.integrator_options)
+        return ca.integrator(
+            f"{plugin}_sim",
+            plugin,
+            dae,
+            float(self.t[0]),
+            self.t[1:].tolist(),
+            self.integrator_options,
+        )
 
     @cached_property
     def step_function(self) -> ca.Function:
@@ -144,8 +175,13 @@ class Simulator:
         xk = x
         for k in range(s):
             xk = self.step_function(xk, u0[:, k], um[:, k], u1[:, k], p, h[k])
-        return ca.Function("halfcar_rk4_block", [x, u0, um, u1, p, h], [xk],
-                           ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
+        return ca.Function(
+            "halfcar_rk4_block",
+            [x, u0, um, u1, p, h],
+            [xk],
+            ["x", "u0", "um", "u1", "p", "h"],
+            ["xnext"],
+        )
 
     def _build_rk4(self, compile_c: bool) -> ca.Function:
         # one call per output interval: x accumulates, inputs and step sizes are split by columns
@@ -161,16 +197,24 @@ class Simulator:
         """``speed`` [m/s] checked: required (> 0) when the excitation is a road; else unused (0)."""
         if speed is None:
             if self.excitation.needs_speed:
-                raise UserError("this run drives over a road: give its forward speed in m/s "
-                                "(for example run(p, speed=10.0)); there is no default speed")
+                raise UserError(
+                    "this run drives over a road: give its forward speed in m/s "
+                    "(for example run(p, speed=10.0)); there is no default speed"
+                )
             return 0.0
         speed = float(speed)
         if self.excitation.needs_speed and not (np.isfinite(speed) and speed > 0):
             raise UserError(f"speed must be a positive number of m/s, got {speed}")
         return speed
 
-    def run(self, p: np.ndarray | None = None, speed: float | None = None, x0: np.ndarray | None = None,
-            *, check_range: bool = True) -> SimResult:
+    def run(
+        self,
+        p: np.ndarray | None = None,
+        speed: float | None = None,
+        x0: np.ndarray | None = None,
+        *,
+        check_range: bool = True,
+    ) -> SimResult:
         """Simulate from ``x0`` (default: static equilibrium) with parameters ``p`` at ``speed`` [m/s].
 
         A road needs ``speed``; a recording (sampled inputs) does not use it.
@@ -191,11 +235,20 @@ class Simulator:
         with np.errstate(all="ignore"):
             F, Y = self.system.trajectory(X, U, p)
         self._check_finite(X, F, Y, speed)
-        reports = self.system.range_reports(X, U, p, where=f"{self.method} run") if check_range else []
-        return SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), self.method, reports)
+        reports = (
+            self.system.range_reports(X, U, p, where=f"{self.method} run") if check_range else []
+        )
+        return SimResult(
+            self.t, X, U, F, Y, list(m.outputs), list(m.output_units), self.method, reports
+        )
 
-    def run_many(self, p: np.ndarray | None, speeds: list[float], threads: int = 2,
-                 x0: np.ndarray | None = None) -> list[SimResult]:
+    def run_many(
+        self,
+        p: np.ndarray | None,
+        speeds: list[float],
+        threads: int = 2,
+        x0: np.ndarray | None = None,
+    ) -> list[SimResult]:
         """Runs at several speeds from one initial state (default: static equilibrium).
 
         The engine kernel runs all speeds in C, split over ``threads`` calls that run in parallel
@@ -207,7 +260,9 @@ class Simulator:
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float)
         x0 = m.x_equilibrium(p) if x0 is None else np.asarray(x0, dtype=float)
         if self._native is not None:
-            return self.run_batch(np.tile(p, (len(speeds), 1)), speeds, np.tile(x0, (len(speeds), 1)), threads)
+            return self.run_batch(
+                np.tile(p, (len(speeds), 1)), speeds, np.tile(x0, (len(speeds), 1)), threads
+            )
         if self.method != "rk4" or self._rk4_native is not None:
             return [self.run(p, speed=v, x0=x0) for v in speeds]
         n = len(speeds)
@@ -215,11 +270,13 @@ class Simulator:
             self._batched[n] = self._rk4.map(n, "thread", threads)
         parts = [self.rk4_inputs(v, p) for v in speeds]
         args = [np.hstack([part[k] for part in parts]) for k in range(4)]
-        X_all = np.array(self._batched[n](np.tile(x0[:, None], n), *args[:3], np.tile(p[:, None], n), args[3]))
+        X_all = np.array(
+            self._batched[n](np.tile(x0[:, None], n), *args[:3], np.tile(p[:, None], n), args[3])
+        )
         steps = self.t.size - 1
         results = []
         for j, v in enumerate(speeds):
-            X = np.column_stack([x0, X_all[:, j * steps:(j + 1) * steps]])
+            X = np.column_stack([x0, X_all[:, j * steps : (j + 1) * steps]])
             if not np.all(np.isfinite(X)):
                 raise self._failure(x0, p, v, "the state became non-finite", X)
             U = self.excitation.values(self.t, v, p)
@@ -227,11 +284,20 @@ class Simulator:
                 F, Y = self.system.trajectory(X, U, p)
             self._check_finite(X, F, Y, v)
             reports = self.system.range_reports(X, U, p, where=f"rk4 run at {v:g} m/s")
-            results.append(SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), "rk4", reports))
+            results.append(
+                SimResult(self.t, X, U, F, Y, list(m.outputs), list(m.output_units), "rk4", reports)
+            )
         return results
 
-    def run_batch(self, P: np.ndarray, speeds: list[float] | np.ndarray, X0: np.ndarray | None = None,
-                  threads: int = 1, *, check_range: bool = True) -> list[SimResult]:
+    def run_batch(
+        self,
+        P: np.ndarray,
+        speeds: list[float] | np.ndarray,
+        X0: np.ndarray | None = None,
+        threads: int = 1,
+        *,
+        check_range: bool = True,
+    ) -> list[SimResult]:
         """Runs with parameter rows ``P`` (n, np) at ``speeds`` [m/s] from ``X0`` (n, nx; default rest).
 
         The compiled ``rk4`` kernel does all runs in C (``threads`` parallel calls); other methods
@@ -240,23 +306,38 @@ class Simulator:
         m = self.model
         P = np.atleast_2d(np.asarray(P, dtype=float))
         speeds = np.array([self.forward_speed(v) for v in np.ravel(speeds)])
-        X0 = np.stack([m.x_equilibrium(p) for p in P]) if X0 is None else np.atleast_2d(np.asarray(X0, float))
+        X0 = (
+            np.stack([m.x_equilibrium(p) for p in P])
+            if X0 is None
+            else np.atleast_2d(np.asarray(X0, float))
+        )
         if not (P.shape[0] == speeds.size == X0.shape[0]):
-            raise UserError(f"run_batch: {P.shape[0]} parameter rows, {speeds.size} speeds and "
-                            f"{X0.shape[0]} initial states must match")
+            raise UserError(
+                f"run_batch: {P.shape[0]} parameter rows, {speeds.size} speeds and "
+                f"{X0.shape[0]} initial states must match"
+            )
         if self._native is None:
-            return [self.run(p, float(v), x0, check_range=check_range) for p, v, x0 in zip(P, speeds, X0, strict=True)]
+            return [
+                self.run(p, float(v), x0, check_range=check_range)
+                for p, v, x0 in zip(P, speeds, X0, strict=True)
+            ]
         parts = np.array_split(np.arange(speeds.size), max(1, min(int(threads), speeds.size)))
         if len(parts) == 1:
             return self._run_native(P, speeds, X0, [check_range] * speeds.size)
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(len(parts)) as pool:
-            chunks = pool.map(lambda idx: self._run_native(P[idx], speeds[idx], X0[idx],
-                                                           [check_range] * idx.size), parts)
+            chunks = pool.map(
+                lambda idx: self._run_native(
+                    P[idx], speeds[idx], X0[idx], [check_range] * idx.size
+                ),
+                parts,
+            )
             return [r for chunk in chunks for r in chunk]
 
-    def _run_native(self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]) -> list[SimResult]:
+    def _run_native(
+        self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]
+    ) -> list[SimResult]:
         """Runs of the compiled kernel as results (failure located and explained, ranges checked)."""
         m = self.model
         assert self._native is not None, "the compiled kernel is not available"
@@ -266,9 +347,22 @@ class Simulator:
             if status[j] >= 0:
                 raise self._failure(X0[j], P[j], float(v), "the state became non-finite", X[j].T)
             where = f"rk4 run at {v:g} m/s" if len(speeds) > 1 else "rk4 run"
-            reports = self.system.range_reports(X[j].T, U[j].T, P[j], where=where) if check[j] else []
-            results.append(SimResult(self.t, X[j].T, U[j].T, F[j].T, Y[j].T, list(m.outputs),
-                                     list(m.output_units), "rk4", reports))
+            reports = (
+                self.system.range_reports(X[j].T, U[j].T, P[j], where=where) if check[j] else []
+            )
+            results.append(
+                SimResult(
+                    self.t,
+                    X[j].T,
+                    U[j].T,
+                    F[j].T,
+                    Y[j].T,
+                    list(m.outputs),
+                    list(m.output_units),
+                    "rk4",
+                    reports,
+                )
+            )
         return results
 
     def _run_cvodes(self, x0: np.ndarray, p: np.ndarray, speed: float) -> np.ndarray:
@@ -284,7 +378,9 @@ class Simulator:
         fine = np.append((self.t[:-1, None] + np.diff(self.t)[:, None] * frac).ravel(), self.t[-1])
         return fine, (fine[:-1] + fine[1:]) / 2
 
-    def rk4_inputs(self, speed: float | None, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def rk4_inputs(
+        self, speed: float | None, p: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per-step inputs at step start, midpoint and end, and the step sizes [s]."""
         speed = self.forward_speed(speed)
         fine, mid = self.stage_times()
@@ -309,51 +405,73 @@ class Simulator:
             u = self.excitation.values(np.array([t]), speed, p)[:, 0]
             return self.system.rhs_numpy(x, u, p)
 
-        sol = solve_ivp(fun, (self.t[0], self.t[-1]), x0, method="RK45", t_eval=self.t,
-                        rtol=self.rtol, atol=self.atol)
+        sol = solve_ivp(
+            fun,
+            (self.t[0], self.t[-1]),
+            x0,
+            method="RK45",
+            t_eval=self.t,
+            rtol=self.rtol,
+            atol=self.atol,
+        )
         if sol.status != 0:
             raise self._failure(x0, p, speed, sol.message)
         return sol.y
 
     def _check_finite(self, X: np.ndarray, F: np.ndarray, Y: np.ndarray, speed: float) -> None:
         """IntegrationError at the first sample where a state, port force or channel is not finite."""
-        names = ([f"state {s}" for s in self.model.states]
-                 + [f"force of port {n}" for n in self.model.ports]
-                 + [f"channel {n}" for n in self.model.outputs])
+        names = (
+            [f"state {s}" for s in self.model.states]
+            + [f"force of port {n}" for n in self.model.ports]
+            + [f"channel {n}" for n in self.model.outputs]
+        )
         rows = np.vstack([X, F, Y])
         bad = ~np.isfinite(rows)
         if not bad.any():
             return
         k = int(np.argmax(bad.any(axis=0)))
         first = [names[i] for i in np.flatnonzero(bad[:, k])]
-        state = ", ".join(f"{n}={v:.4g}" for n, v in zip(self.model.states, X[:, max(k - 1, 0)],
-                                                          strict=True))
+        state = ", ".join(
+            f"{n}={v:.4g}" for n, v in zip(self.model.states, X[:, max(k - 1, 0)], strict=True)
+        )
         raise IntegrationError(
             f"{self.method} run at {speed:g} m/s blew up: {', '.join(first[:4])}"
             f"{' and more' if len(first) > 4 else ''} not finite at t = {self.t[k]:.4g} s; "
             f"state one step before: {state}. Check the excitation's size and the damper law's "
-            "valid range")
+            "valid range"
+        )
 
-    def _failure(self, x0: np.ndarray, p: np.ndarray, speed: float, reason: str,
-                 X: np.ndarray | None = None) -> IntegrationError:
+    def _failure(
+        self, x0: np.ndarray, p: np.ndarray, speed: float, reason: str, X: np.ndarray | None = None
+    ) -> IntegrationError:
         """Locate a failure with a fixed-step rerun and say when, where and what to try."""
         if X is None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                rerun = Simulator(self.system, self.excitation, self.t, "rk4", substeps=4, compile_c=False)
+                rerun = Simulator(
+                    self.system, self.excitation, self.t, "rk4", substeps=4, compile_c=False
+                )
                 u0, um, u1, h = rerun.rk4_inputs(speed, p)
                 X = np.column_stack([x0, np.array(rerun._rk4(x0, u0, um, u1, p, h))])
         big = ~np.isfinite(X).all(axis=0) | (np.abs(X) > 1e3).any(axis=0)
         k = int(np.argmax(big)) if big.any() else X.shape[1] - 1
         k_state = max(k - 1, 0)
-        state = ", ".join(f"{n}={v:.4g}" for n, v in zip(self.model.states, X[:, k_state], strict=True))
-        dv = self.model.port_kinematics(X[:, k_state:k_state + 1], self.excitation.values(
-            self.t[k_state:k_state + 1], speed, p), p)[1::2, 0]
-        hint = ("check the damper law's valid range (a polynomial used far outside its data can damp "
-                "negatively), reduce the excitation, or try --integrator rk4 with a smaller --dt")
+        state = ", ".join(
+            f"{n}={v:.4g}" for n, v in zip(self.model.states, X[:, k_state], strict=True)
+        )
+        dv = self.model.port_kinematics(
+            X[:, k_state : k_state + 1],
+            self.excitation.values(self.t[k_state : k_state + 1], speed, p),
+            p,
+        )[1::2, 0]
+        hint = (
+            "check the damper law's valid range (a polynomial used far outside its data can damp "
+            "negatively), reduce the excitation, or try --integrator rk4 with a smaller --dt"
+        )
         return IntegrationError(
             f"{self.method} integration failed ({reason}) near t = {self.t[k]:.4g} s; state there: {state}; "
-            f"port velocities {np.round(dv, 4).tolist()} m/s. Try: {hint}")
+            f"port velocities {np.round(dv, 4).tolist()} m/s. Try: {hint}"
+        )
 
     # -- sensitivities -------------------------------------------------------------------
     def initial_state(self, p: ca.MX, p_value: np.ndarray) -> ca.MX | ca.DM:
@@ -379,8 +497,12 @@ class Simulator:
             fine, mid = self.stage_times()
             u_fine = self.excitation.symbolic_values(fine, speed, p, p_value)
             u_mid = self.excitation.symbolic_values(mid, speed, p, p_value)
-            X = ca.horzcat(x0, self.block_function.mapaccum(self.t.size - 1)(
-                x0, u_fine[:, :-1], u_mid, u_fine[:, 1:], p, np.diff(fine)[None, :]))
+            X = ca.horzcat(
+                x0,
+                self.block_function.mapaccum(self.t.size - 1)(
+                    x0, u_fine[:, :-1], u_mid, u_fine[:, 1:], p, np.diff(fine)[None, :]
+                ),
+            )
         else:
             raise UserError("sensitivities need the cvodes, rk4 or rk integrator")
         U = self.excitation.symbolic_values(self.t, speed, p, p_value)
@@ -390,8 +512,14 @@ class Simulator:
         offset = out(x0, u_zero, p) * ca.DM(m.from_equilibrium.astype(float))
         return Y - ca.repmat(offset, 1, self.t.size)
 
-    def sensitivity(self, metric: Callable[[ca.MX], ca.MX], p: np.ndarray, wrt: list[str],
-                    speed: float | None = None, mode: str = "forward") -> tuple[float, np.ndarray]:
+    def sensitivity(
+        self,
+        metric: Callable[[ca.MX], ca.MX],
+        p: np.ndarray,
+        wrt: list[str],
+        speed: float | None = None,
+        mode: str = "forward",
+    ) -> tuple[float, np.ndarray]:
         """Value of ``metric(Y)`` (Y: MX channels) and its gradient w.r.t. parameters ``wrt``.
 
         ``mode="forward"`` propagates one parameter direction at a time (CVODES forward
@@ -439,7 +567,9 @@ def rk4_step(f: ca.Function, name: str = "halfcar_rk4_step") -> ca.Function:
     x, p, h = ca.SX.sym("x", f.size1_in(0)), ca.SX.sym("p", f.size1_in(2)), ca.SX.sym("h")
     u0, um, u1 = (ca.SX.sym(n, f.size1_in(1)) for n in ("u0", "um", "u1"))
     xnext = rk4(x, u0, um, u1, h, lambda _, xs, u: f(xs, u, p))
-    return ca.Function(name, [x, u0, um, u1, p, h], [xnext], ["x", "u0", "um", "u1", "p", "h"], ["xnext"])
+    return ca.Function(
+        name, [x, u0, um, u1, p, h], [xnext], ["x", "u0", "um", "u1", "p", "h"], ["xnext"]
+    )
 
 
 def rms_metric(model: Model, channel: str) -> Callable[[ca.MX], ca.MX]:
@@ -471,14 +601,20 @@ class NativeFunction:
         self.n_out = fun.n_out()
         self.in_shapes = [fun.sparsity_in(i).shape for i in range(fun.n_in())]
         self.out_shapes = [fun.sparsity_out(i).shape for i in range(fun.n_out())]
-        if not all(fun.sparsity_in(i).is_dense() for i in range(fun.n_in())) or \
-                not all(fun.sparsity_out(i).is_dense() for i in range(fun.n_out())):
+        if not all(fun.sparsity_in(i).is_dense() for i in range(fun.n_in())) or not all(
+            fun.sparsity_out(i).is_dense() for i in range(fun.n_out())
+        ):
             raise ValueError("NativeFunction needs dense inputs and outputs")
         self._lib = ctypes.CDLL(str(lib))
         self._eval = getattr(self._lib, fun.name())
         dptr = ctypes.POINTER(ctypes.c_double)
-        self._eval.argtypes = [ctypes.POINTER(dptr), ctypes.POINTER(dptr), ctypes.POINTER(ctypes.c_longlong),
-                               dptr, ctypes.c_int]
+        self._eval.argtypes = [
+            ctypes.POINTER(dptr),
+            ctypes.POINTER(dptr),
+            ctypes.POINTER(ctypes.c_longlong),
+            dptr,
+            ctypes.c_int,
+        ]
         self._eval.restype = ctypes.c_int
         sizes = [ctypes.c_longlong() for _ in range(4)]
         getattr(self._lib, f"{fun.name()}_work")(*(ctypes.byref(v) for v in sizes))
@@ -493,15 +629,22 @@ class NativeFunction:
         held = []
         for i, (value, shape) in enumerate(zip(inputs, self.in_shapes, strict=True)):
             arr = np.asarray(value, dtype=float)
-            arr = arr.reshape(shape) if arr.size == shape[0] * shape[1] else arr.reshape(shape[0], -1)
+            arr = (
+                arr.reshape(shape) if arr.size == shape[0] * shape[1] else arr.reshape(shape[0], -1)
+            )
             arr = np.asfortranarray(np.broadcast_to(arr, shape))  # columns repeat, as CasADi does
             held.append(arr)
             self._args[i] = arr.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
         outs = [np.zeros(shape, order="F") for shape in self.out_shapes]
         for i, out in enumerate(outs):
             self._res[i] = out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
-        status = self._eval(self._args, self._res, self._iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
-                            self._w.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), 0)
+        status = self._eval(
+            self._args,
+            self._res,
+            self._iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
+            self._w.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+            0,
+        )
         if status != 0:
             raise RuntimeError(f"compiled function returned status {status}")
         return outs

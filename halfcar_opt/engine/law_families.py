@@ -118,7 +118,9 @@ class LinearFamily(LawFamily):
 
     def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
         c = float(np.ravel(theta)[0])
-        return LinearDamper(c, name=name or "linear", description=f"linear damper, c = {c:.6g} N s/m")
+        return LinearDamper(
+            c, name=name or "linear", description=f"linear damper, c = {c:.6g} N s/m"
+        )
 
 
 @dataclass(frozen=True)
@@ -144,14 +146,25 @@ class ScaledFamily(LawFamily):
         b = self.base
         desc = f"{b.name} scaled by {s:.6g}"
         if isinstance(b, LinearDamper):
-            return LinearDamper(s * b.c, name=name or desc, description=desc,
-                                velocity_range=b.velocity_range, outside=b.outside)
+            return LinearDamper(
+                s * b.c,
+                name=name or desc,
+                description=desc,
+                velocity_range=b.velocity_range,
+                outside=b.outside,
+            )
         if isinstance(b, PolynomialDamper):
-            return PolynomialDamper(tuple(s * c for c in b.coefficients), name=name or desc,
-                                    description=desc, velocity_range=b.velocity_range,
-                                    outside=b.outside)
-        raise UserError(f"damper law '{b.name}' of type \"{b.type}\": scaling is supported for "
-                        "linear and polynomial laws")
+            return PolynomialDamper(
+                tuple(s * c for c in b.coefficients),
+                name=name or desc,
+                description=desc,
+                velocity_range=b.velocity_range,
+                outside=b.outside,
+            )
+        raise UserError(
+            f"damper law '{b.name}' of type \"{b.type}\": scaling is supported for "
+            "linear and polynomial laws"
+        )
 
 
 @dataclass(frozen=True)
@@ -176,8 +189,9 @@ class CoefficientFamily(LawFamily):
 
     def _monomial(self) -> PolynomialDamper:
         unit = tuple(1.0 if i == self.index else 0.0 for i in range(len(self.base.coefficients)))
-        return PolynomialDamper(unit, velocity_range=self.base.velocity_range,
-                                outside=self.base.outside)
+        return PolynomialDamper(
+            unit, velocity_range=self.base.velocity_range, outside=self.base.outside
+        )
 
     def casadi(self, v: Any, theta: Any) -> Any:
         a0 = self.base.coefficients[self.index]
@@ -187,8 +201,13 @@ class CoefficientFamily(LawFamily):
         coeffs = list(self.base.coefficients)
         coeffs[self.index] = float(np.ravel(theta)[0])
         desc = f"{self.base.name} with a_{self.index + 1} = {coeffs[self.index]:.6g}"
-        return PolynomialDamper(tuple(coeffs), name=name or desc, description=desc,
-                                velocity_range=self.base.velocity_range, outside=self.base.outside)
+        return PolynomialDamper(
+            tuple(coeffs),
+            name=name or desc,
+            description=desc,
+            velocity_range=self.base.velocity_range,
+            outside=self.base.outside,
+        )
 
 
 @dataclass(frozen=True)
@@ -209,8 +228,10 @@ class PolynomialFamily(LawFamily):
     def __post_init__(self) -> None:
         lo, hi = self.velocity_range
         if not (np.isfinite(lo) and np.isfinite(hi) and lo < 0 < hi):
-            raise UserError(f"polynomial damper: the valid velocity range must satisfy lo < 0 < hi "
-                            f"(finite, m/s), got [{lo}, {hi}]")
+            raise UserError(
+                f"polynomial damper: the valid velocity range must satisfy lo < 0 < hi "
+                f"(finite, m/s), got [{lo}, {hi}]"
+            )
         if not 1 <= int(self.order) <= 15:
             raise UserError(f"polynomial damper: order must be 1..15, got {self.order}")
 
@@ -246,28 +267,41 @@ class PolynomialFamily(LawFamily):
         return f + self.raw_slope(lo, theta) * ca.fmin(v - lo, 0.0)
 
     def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
-        return PolynomialDamper(tuple(float(c) for c in np.ravel(theta)), name=name or "optimal",
-                                description=f"optimal passive polynomial, order {self.order}",
-                                velocity_range=self.velocity_range, outside="linear")
+        return PolynomialDamper(
+            tuple(float(c) for c in np.ravel(theta)),
+            name=name or "optimal",
+            description=f"optimal passive polynomial, order {self.order}",
+            velocity_range=self.velocity_range,
+            outside="linear",
+        )
 
     def embed(self, law: DamperLaw) -> np.ndarray:
         """theta of a linear or polynomial law of lower or equal order with the same range rule."""
         if isinstance(law, LinearDamper):
             coeffs = [law.c, 0.0]
-        elif isinstance(law, PolynomialDamper) and law.velocity_range == self.velocity_range \
-                and law.outside == "linear":
+        elif (
+            isinstance(law, PolynomialDamper)
+            and law.velocity_range == self.velocity_range
+            and law.outside == "linear"
+        ):
             coeffs = list(law.coefficients)
         else:
-            raise UserError(f"damper law '{law.name}' cannot seed a polynomial of order {self.order} "
-                            f"over {list(self.velocity_range)} m/s (needs a linear law or a "
-                            "polynomial with the same range and rule 'linear')")
+            raise UserError(
+                f"damper law '{law.name}' cannot seed a polynomial of order {self.order} "
+                f"over {list(self.velocity_range)} m/s (needs a linear law or a "
+                "polynomial with the same range and rule 'linear')"
+            )
         if len(coeffs) > self.n:
             raise UserError(f"damper law '{law.name}' has order {len(coeffs) - 1} > {self.order}")
         return np.concatenate([np.zeros(self.n - len(coeffs)), coeffs])
 
     def describe(self) -> dict[str, Any]:
-        return {"family": self.name, "order": int(self.order),
-                "velocity_range": list(self.velocity_range), "outside": "linear"}
+        return {
+            "family": self.name,
+            "order": int(self.order),
+            "velocity_range": list(self.velocity_range),
+            "outside": "linear",
+        }
 
 
 @dataclass(frozen=True)
@@ -289,11 +323,14 @@ class TableFamily(LawFamily):
     def __post_init__(self) -> None:
         lo, hi = self.velocity_range
         if not (np.isfinite(lo) and np.isfinite(hi) and lo < 0 < hi):
-            raise UserError(f"table damper: the valid velocity range must satisfy lo < 0 < hi "
-                            f"(finite, m/s), got [{lo}, {hi}]")
+            raise UserError(
+                f"table damper: the valid velocity range must satisfy lo < 0 < hi "
+                f"(finite, m/s), got [{lo}, {hi}]"
+            )
         if not 2 <= int(self.segments) <= 200:
-            raise UserError(f"table damper: the number of segments must be 2..200, got "
-                            f"{self.segments}")
+            raise UserError(
+                f"table damper: the number of segments must be 2..200, got {self.segments}"
+            )
 
     @property
     def n(self) -> int:  # type: ignore[override]
@@ -316,8 +353,9 @@ class TableFamily(LawFamily):
         """The velocity grid [m/s], lo ... 0 ... hi (segments + 1 points)."""
         lo, hi = self.velocity_range
         n_neg = min(max(round(self.n * -lo / (hi - lo)), 1), self.n - 1)
-        return np.concatenate([np.linspace(lo, 0.0, n_neg + 1)[:-1],
-                               np.linspace(0.0, hi, self.n - n_neg + 1)])
+        return np.concatenate(
+            [np.linspace(lo, 0.0, n_neg + 1)[:-1], np.linspace(0.0, hi, self.n - n_neg + 1)]
+        )
 
     @property
     def zero_knot(self) -> int:
@@ -350,10 +388,13 @@ class TableFamily(LawFamily):
 
     def law(self, theta: np.ndarray, name: str = "") -> DamperLaw:
         slopes = np.maximum(np.ravel(np.asarray(theta, dtype=float)), 0.0)
-        return TableDamper(velocity=tuple(self.knots.tolist()),
-                           forces=tuple(self.knot_forces(slopes).tolist()),
-                           name=name or "optimal", outside="linear",
-                           description=f"optimal monotone passive table, {self.n} segments")
+        return TableDamper(
+            velocity=tuple(self.knots.tolist()),
+            forces=tuple(self.knot_forces(slopes).tolist()),
+            name=name or "optimal",
+            outside="linear",
+            description=f"optimal monotone passive table, {self.n} segments",
+        )
 
     def embed(self, law: DamperLaw) -> np.ndarray:
         """Slopes of the chords of ``law`` between the knots, clipped at 0 (a monotone start)."""
@@ -362,8 +403,13 @@ class TableFamily(LawFamily):
         return np.maximum(np.diff(f) / np.diff(k), 0.0)
 
     def describe(self) -> dict[str, Any]:
-        return {"family": self.name, "segments": self.n, "velocity_range": list(self.velocity_range),
-                "velocity": self.knots.tolist(), "outside": "linear"}
+        return {
+            "family": self.name,
+            "segments": self.n,
+            "velocity_range": list(self.velocity_range),
+            "velocity": self.knots.tolist(),
+            "outside": "linear",
+        }
 
 
 @dataclass(frozen=True)
@@ -383,7 +429,7 @@ class PerPortFamily(LawFamily):
 
     def part(self, j: int, theta: Any) -> Any:
         """theta of the j-th port."""
-        return theta[j * self.base.n:(j + 1) * self.base.n]
+        return theta[j * self.base.n : (j + 1) * self.base.n]
 
     def casadi(self, v: Any, theta: Any) -> Any:
         raise TypeError("a per-port family has one law per port: use port_casadi")
@@ -401,8 +447,10 @@ class PerPortFamily(LawFamily):
 
     def law(self, theta: np.ndarray, name: str = "") -> dict[str, DamperLaw]:  # type: ignore[override]
         theta = np.ravel(theta)
-        return {port: self.base.law(self.part(j, theta), name=f"{name or 'optimal'}_{port}")
-                for j, port in enumerate(self.ports)}
+        return {
+            port: self.base.law(self.part(j, theta), name=f"{name or 'optimal'}_{port}")
+            for j, port in enumerate(self.ports)
+        }
 
     def embed(self, law: DamperLaw) -> np.ndarray:
         """The same law on every port."""
@@ -410,6 +458,8 @@ class PerPortFamily(LawFamily):
 
     def describe(self) -> dict[str, Any]:
         return self.base.describe() | {"per_port": list(self.ports)}
+
+
 def family_of(law: DamperLaw) -> tuple[LawFamily, np.ndarray]:
     """The family that reproduces ``law`` exactly, and the law's own parameters theta.
 
@@ -421,6 +471,8 @@ def family_of(law: DamperLaw) -> tuple[LawFamily, np.ndarray]:
     if isinstance(law, PolynomialDamper) and law.outside == "linear":
         family = PolynomialFamily(len(law.coefficients) - 1, law.velocity_range)
         return family, np.array(law.coefficients, dtype=float)
-    raise UserError(f"damper law '{law.name}' ({law.type}, outside rule '{law.outside}'): "
-                    "coefficient sensitivities exist for linear laws and for polynomial laws with "
-                    "outside = \"linear\"")
+    raise UserError(
+        f"damper law '{law.name}' ({law.type}, outside rule '{law.outside}'): "
+        "coefficient sensitivities exist for linear laws and for polynomial laws with "
+        'outside = "linear"'
+    )

@@ -16,8 +16,17 @@ from halfcar_opt.errors import UserError
 
 #: Wk (vertical, seated) parameters: band limits f1, f2 [Hz] (Q = 1/sqrt 2), a-v transition f3, f4
 #: [Hz], Q4, upward step f5, f6 [Hz], Q5, Q6. Gain K = 1.
-WK_PARAMS = {"f1": 0.4, "f2": 100.0, "f3": 12.5, "f4": 12.5, "Q4": 0.63,
-             "f5": 2.37, "Q5": 0.91, "f6": 3.35, "Q6": 0.91}
+WK_PARAMS = {
+    "f1": 0.4,
+    "f2": 100.0,
+    "f3": 12.5,
+    "f4": 12.5,
+    "Q4": 0.63,
+    "f5": 2.37,
+    "Q5": 0.91,
+    "f6": 3.35,
+    "Q6": 0.91,
+}
 #: ISO 2631-1:1997 Table A.2 (ISO 8041): W_d, horizontal seat and whole-body x/y (a-v transition
 #: at 2 Hz, no upward step).
 WD_PARAMS = {"f1": 0.4, "f2": 100.0, "f3": 2.0, "f4": 2.0, "Q4": 0.63}
@@ -41,7 +50,9 @@ def peak(x: Any) -> float:
 def channel_summary(df: pd.DataFrame) -> pd.DataFrame:
     """Per channel (every column except 't'): rms, peak (max |x|) and mean, indexed by channel."""
     cols = [c for c in df.columns if c != "t"]
-    rows = {c: {"rms": rms(df[c]), "peak": peak(df[c]), "mean": float(np.mean(df[c]))} for c in cols}
+    rows = {
+        c: {"rms": rms(df[c]), "peak": peak(df[c]), "mean": float(np.mean(df[c]))} for c in cols
+    }
     return pd.DataFrame.from_dict(rows, orient="index", columns=["rms", "peak", "mean"])
 
 
@@ -54,13 +65,16 @@ def sample_rate(t: Any) -> float:
     step = float(np.median(dt))
     if not step > 0 or np.max(np.abs(dt - step)) > 1e-6 * step + 1e-12:
         i = int(np.argmax(np.abs(dt - step)))
-        raise UserError(f"time column 't' must be uniformly sampled and increasing: step {dt[i]} s "
-                        f"at sample {i + 1} differs from the median step {step} s")
+        raise UserError(
+            f"time column 't' must be uniformly sampled and increasing: step {dt[i]} s "
+            f"at sample {i + 1} differs from the median step {step} s"
+        )
     return 1.0 / step
 
 
-def settling_time(t: Any, x: Any, *, t_event: float, band: float | None = None,
-                  fraction: float = 0.05) -> float:
+def settling_time(
+    t: Any, x: Any, *, t_event: float, band: float | None = None, fraction: float = 0.05
+) -> float:
     """Time [s] after t_event from which |x| stays inside ``band`` until the end of the record.
 
     band defaults to ``fraction * max|x|`` over t >= t_event. x must settle towards zero (pass the
@@ -72,8 +86,9 @@ def settling_time(t: Any, x: Any, *, t_event: float, band: float | None = None,
     xa = np.abs(np.asarray(x, dtype=float))
     after = ta >= t_event
     if not np.any(after):
-        raise UserError(f"settling_time: t_event = {t_event} s is after the end of the record "
-                        f"({ta[-1]} s)")
+        raise UserError(
+            f"settling_time: t_event = {t_event} s is after the end of the record ({ta[-1]} s)"
+        )
     ts, xs = ta[after], xa[after]
     if band is None:
         band = fraction * float(np.max(xs))
@@ -92,14 +107,17 @@ def _analog_sections(p: dict[str, float]) -> list[tuple[list[float], list[float]
     """An ISO 2631-1 weighting as (numerator, denominator) polynomials in s, one per section."""
     w = {k: 2.0 * math.pi * v for k, v in p.items() if k.startswith("f")}
     sections = [
-        ([1.0, 0.0, 0.0], [1.0, w["f1"] / _Q_BAND, w["f1"] ** 2]),             # high pass 0.4 Hz
-        ([w["f2"] ** 2], [1.0, w["f2"] / _Q_BAND, w["f2"] ** 2]),              # low pass 100 Hz
-        ([w["f4"] ** 2 / w["f3"], w["f4"] ** 2],                               # a-v transition
-         [1.0, w["f4"] / p["Q4"], w["f4"] ** 2]),
+        ([1.0, 0.0, 0.0], [1.0, w["f1"] / _Q_BAND, w["f1"] ** 2]),  # high pass 0.4 Hz
+        ([w["f2"] ** 2], [1.0, w["f2"] / _Q_BAND, w["f2"] ** 2]),  # low pass 100 Hz
+        (
+            [w["f4"] ** 2 / w["f3"], w["f4"] ** 2],  # a-v transition
+            [1.0, w["f4"] / p["Q4"], w["f4"] ** 2],
+        ),
     ]
     if "f5" in p:  # upward step (Wk)
-        sections.append(([1.0, w["f5"] / p["Q5"], w["f5"] ** 2],
-                         [1.0, w["f6"] / p["Q6"], w["f6"] ** 2]))
+        sections.append(
+            ([1.0, w["f5"] / p["Q5"], w["f5"] ** 2], [1.0, w["f6"] / p["Q6"], w["f6"] ** 2])
+        )
     return sections
 
 
@@ -111,7 +129,9 @@ def _wk_analog_sections() -> list[tuple[list[float], list[float]]]:
 def weighting_response(f: Any, weighting: str = "wk") -> np.ndarray:
     """Complex analytic ISO 2631-1 weighting ``wk`` or ``wd`` at frequencies f [Hz]."""
     if weighting not in WEIGHTING_PARAMS:
-        raise UserError(f"weighting must be one of {', '.join(WEIGHTING_PARAMS)}, got {weighting!r}")
+        raise UserError(
+            f"weighting must be one of {', '.join(WEIGHTING_PARAMS)}, got {weighting!r}"
+        )
     s = 2j * np.pi * np.asarray(f, dtype=float)
     h = np.ones_like(s)
     for num, den in _analog_sections(WEIGHTING_PARAMS[weighting]):
@@ -145,8 +165,9 @@ def mtvv(t: Any, a_w: Any, tau: float = MTVV_TAU) -> float:
     return float(np.sqrt(np.max(window)))
 
 
-def seat_value(t: Any, floor_acc: Any, seat_acc: Any, weighting: str = "wk",
-               kind: str = "rms") -> float:
+def seat_value(
+    t: Any, floor_acc: Any, seat_acc: Any, weighting: str = "wk", kind: str = "rms"
+) -> float:
     """SEAT [%]: weighted seat over weighted floor vibration, by RMS or VDV (Griffin)."""
     if kind not in ("rms", "vdv"):
         raise UserError(f"SEAT kind must be rms or vdv, got {kind!r}")
@@ -235,8 +256,15 @@ def welch_psd(t: Any, x: Any, nperseg: int | None = None) -> tuple[np.ndarray, n
     if nperseg is None:
         nperseg = max(16, 2 ** math.floor(math.log2(xa.size / 4)))
     nperseg = min(int(nperseg), xa.size)
-    return signal.welch(xa, fs=fs, window="hann", nperseg=nperseg, noverlap=nperseg // 2,
-                        detrend="constant", scaling="density")
+    return signal.welch(
+        xa,
+        fs=fs,
+        window="hann",
+        nperseg=nperseg,
+        noverlap=nperseg // 2,
+        detrend="constant",
+        scaling="density",
+    )
 
 
 def damper_power(force: Any, velocity: Any) -> np.ndarray:

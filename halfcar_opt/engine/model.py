@@ -73,8 +73,10 @@ class Model:
         p = self.param_defaults.copy()
         for name, value in {**(values or {}), **overrides}.items():
             if name not in self.param_names:
-                raise UserError(f"model '{self.name}' has no parameter '{name}' "
-                                f"(parameters: {', '.join(self.param_names)})")
+                raise UserError(
+                    f"model '{self.name}' has no parameter '{name}' "
+                    f"(parameters: {', '.join(self.param_names)})"
+                )
             p[self.param_names.index(name)] = float(value)
         return p
 
@@ -82,7 +84,9 @@ class Model:
         """Position of ``name`` among ``states``, ``inputs``, ``ports``, ``outputs`` or ``params``."""
         names = self.param_names if kind == "params" else getattr(self, kind)
         if name not in names:
-            raise UserError(f"model '{self.name}' has no {kind[:-1]} '{name}' (has: {', '.join(names)})")
+            raise UserError(
+                f"model '{self.name}' has no {kind[:-1]} '{name}' (has: {', '.join(names)})"
+            )
         return names.index(name)
 
     # -- NumPy evaluation (elementwise over trailing axes) -----------------------------
@@ -90,11 +94,15 @@ class Model:
         """x' [SI] for states x (nx, ...), inputs u (nu, ...), port forces F (nf, ...)."""
         return _stack(self.module.rhs(x, u, F, p, np), np.shape(x)[1:])
 
-    def outputs_absolute(self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def outputs_absolute(
+        self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray
+    ) -> np.ndarray:
         """Output channels before the equilibrium offset is removed, shape (ny, ...)."""
         return _stack(self.module.outputs(x, u, F, p, np), np.shape(x)[1:])
 
-    def output_values(self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def output_values(
+        self, x: np.ndarray, u: np.ndarray, F: np.ndarray, p: np.ndarray
+    ) -> np.ndarray:
         """Output channels as reported: change from static equilibrium where the spec says so."""
         y = self.outputs_absolute(x, u, F, p)
         offset = self.output_offset(p).reshape((-1,) + (1,) * (y.ndim - 1))
@@ -134,17 +142,21 @@ class Model:
                 return q
             q = q + np.linalg.lstsq(jac, -acc.ravel(), rcond=None)[0]
             acc, jac = (np.array(a) for a in self._rest_newton(q, u, p))
-        raise UserError(f"model '{self.name}': no static equilibrium found (Newton did not converge "
-                        f"from q = {np.round(q, 6).tolist()} under inputs {np.asarray(u).tolist()}; "
-                        f"largest acceleration {np.max(np.abs(acc)):.3g}); check the springs and gravity")
+        raise UserError(
+            f"model '{self.name}': no static equilibrium found (Newton did not converge "
+            f"from q = {np.round(q, 6).tolist()} under inputs {np.asarray(u).tolist()}; "
+            f"largest acceleration {np.max(np.abs(acc)):.3g}); check the springs and gravity"
+        )
 
     @cached_property
     def _rest_newton(self) -> ca.Function:
         q, u, p = ca.SX.sym("q", self.nq), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
         x = self.state_at_rest(q, p)
-        acc = self.casadi_expressions(x, u, ca.SX.zeros(self.nf), p)["rhs"][self.nq:]
+        acc = self.casadi_expressions(x, u, ca.SX.zeros(self.nf), p)["rhs"][self.nq :]
         # a free coordinate has no rest position: hold it at 0 while the others settle
-        acc = ca.vertcat(*(q[i] if n in self.free else acc[i] for i, n in enumerate(self.coordinates)))
+        acc = ca.vertcat(
+            *(q[i] if n in self.free else acc[i] for i, n in enumerate(self.coordinates))
+        )
         return ca.Function("rest_newton", [q, u, p], [acc, ca.jacobian(acc, q)])
 
     def rest_state(self, p: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -174,12 +186,17 @@ class Model:
         if not self.module.ONE_SIDED:
             return []
         x = self.x_equilibrium(p)
-        forces = np.array(self.module.one_sided_forces(x, np.zeros(self.nu), p, np), dtype=float).ravel()
-        return [f"model '{self.name}': element '{name}' has a one-sided law and carries {force:.6g} N at rest "
-                "(static equilibrium, zero inputs); its deflection d is measured from the free length "
-                "(every coordinate 0), not from the rest position: if it is meant to be unloaded at rest "
-                "(a bump stop with a gap from ride height), shift its law by the static deflection"
-                for name, force in zip(self.module.ONE_SIDED, forces, strict=True) if abs(force) > 1e-9]
+        forces = np.array(
+            self.module.one_sided_forces(x, np.zeros(self.nu), p, np), dtype=float
+        ).ravel()
+        return [
+            f"model '{self.name}': element '{name}' has a one-sided law and carries {force:.6g} N at rest "
+            "(static equilibrium, zero inputs); its deflection d is measured from the free length "
+            "(every coordinate 0), not from the rest position: if it is meant to be unloaded at rest "
+            "(a bump stop with a gap from ride height), shift its law by the static deflection"
+            for name, force in zip(self.module.ONE_SIDED, forces, strict=True)
+            if abs(force) > 1e-9
+        ]
 
     def output_offset(self, p: np.ndarray) -> np.ndarray:
         """Output values at static equilibrium (zero where the output is reported absolute)."""
@@ -190,14 +207,23 @@ class Model:
         """A, B_u, B_F, C, D_u, D_F at static equilibrium, plus P = d(port kinematics)/dx, P_u."""
         x0 = self.x_equilibrium(p)
         jac = self.module.jacobians(x0, np.zeros(self.nu), np.zeros(self.nf), p, np)
-        shapes = {"A": (self.nx, self.nx), "B_u": (self.nx, self.nu), "B_F": (self.nx, self.nf),
-                  "C": (self.ny, self.nx), "D_u": (self.ny, self.nu), "D_F": (self.ny, self.nf)}
+        shapes = {
+            "A": (self.nx, self.nx),
+            "B_u": (self.nx, self.nu),
+            "B_F": (self.nx, self.nf),
+            "C": (self.ny, self.nx),
+            "D_u": (self.ny, self.nu),
+            "D_F": (self.ny, self.nf),
+        }
         out = {k: np.array(jac[k], dtype=float).reshape(s) for k, s in shapes.items()}
         xs, us, ps = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("p", self.np)
         pk = ca.vertcat(*self.module.port_kinematics(xs, us, ps, ca)) if self.nf else ca.SX(0, 1)
         f = ca.Function("pk_jac", [xs, us, ps], [ca.jacobian(pk, xs), ca.jacobian(pk, us)])
         P, P_u = f(x0, np.zeros(self.nu), p)
-        out["P"], out["P_u"] = np.array(P).reshape(2 * self.nf, self.nx), np.array(P_u).reshape(2 * self.nf, self.nu)
+        out["P"], out["P_u"] = (
+            np.array(P).reshape(2 * self.nf, self.nx),
+            np.array(P_u).reshape(2 * self.nf, self.nu),
+        )
         return out
 
     # -- CasADi ------------------------------------------------------------------------
@@ -219,18 +245,28 @@ class Model:
         F, p = ca.SX.sym("F", self.nf), ca.SX.sym("p", self.np)
         e = self.casadi_expressions(x, u, F, p)
         return {
-            "rhs": ca.Function(f"{self.name}_rhs", [x, u, F, p], [e["rhs"]], ["x", "u", "F", "p"], ["xdot"]),
-            "outputs": ca.Function(f"{self.name}_outputs", [x, u, F, p], [e["outputs"]],
-                                   ["x", "u", "F", "p"], ["y"]),
-            "ports": ca.Function(f"{self.name}_ports", [x, u, p], [e["ports"]], ["x", "u", "p"], ["dv"]),
-            "energy": ca.Function(f"{self.name}_energy", [x, u, p], [e["energy"]], ["x", "u", "p"], ["E"]),
+            "rhs": ca.Function(
+                f"{self.name}_rhs", [x, u, F, p], [e["rhs"]], ["x", "u", "F", "p"], ["xdot"]
+            ),
+            "outputs": ca.Function(
+                f"{self.name}_outputs", [x, u, F, p], [e["outputs"]], ["x", "u", "F", "p"], ["y"]
+            ),
+            "ports": ca.Function(
+                f"{self.name}_ports", [x, u, p], [e["ports"]], ["x", "u", "p"], ["dv"]
+            ),
+            "energy": ca.Function(
+                f"{self.name}_energy", [x, u, p], [e["energy"]], ["x", "u", "p"], ["E"]
+            ),
         }
 
 
 def _stack(items: list, shape: tuple[int, ...]) -> np.ndarray:
     """Stack a generated function's list output, broadcasting constant entries."""
-    return np.stack([np.broadcast_to(np.asarray(v, dtype=float), shape) for v in items]) if items \
+    return (
+        np.stack([np.broadcast_to(np.asarray(v, dtype=float), shape) for v in items])
+        if items
         else np.zeros((0, *shape))
+    )
 
 
 _LOADED: dict[tuple[str, str], Model] = {}
@@ -263,8 +299,11 @@ def _import_generated(path: Path, digest: str) -> ModuleType:
             module = None
         if module is not None and digest == module.SPEC_SHA256:
             return module
-        warnings.warn(f"generated code for '{path.stem}' is missing or stale; deriving it into the cache "
-                      "(run `python -m halfcar_opt derive` to refresh generated/)", stacklevel=3)
+        warnings.warn(
+            f"generated code for '{path.stem}' is missing or stale; deriving it into the cache "
+            "(run `python -m halfcar_opt derive` to refresh generated/)",
+            stacklevel=3,
+        )
     return _derive_into_cache(path, digest)
 
 
@@ -278,8 +317,9 @@ def _derive_into_cache(path: Path, digest: str) -> ModuleType:
     module_file = out / gen.spec.name / "model.py"
     if not module_file.exists():
         write(gen, out)
-    mod_spec = importlib.util.spec_from_file_location(f"_halfcar_generated_{gen.spec.name}_{digest[:16]}",
-                                                      module_file)
+    mod_spec = importlib.util.spec_from_file_location(
+        f"_halfcar_generated_{gen.spec.name}_{digest[:16]}", module_file
+    )
     if mod_spec is None or mod_spec.loader is None:
         raise UserError(f"cannot import the model derived into {module_file}")
     module = importlib.util.module_from_spec(mod_spec)

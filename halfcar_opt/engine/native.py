@@ -239,14 +239,27 @@ def kernel_source(system: ClosedLoop) -> str | None:
             return None
         forces.append(f"    F[{i}] = law_{i}(dv[{2 * i + 1}]);  /* port {port} */")
     if model.nf:
-        forces.insert(0, f"    double dv[2 * {name.upper()}_NF];\n    {name}_port_kinematics(x, u, p, dv);")
+        forces.insert(
+            0, f"    double dv[2 * {name.upper()}_NF];\n    {name}_port_kinematics(x, u, p, dv);"
+        )
     else:
         forces = ["    (void)x; (void)u; (void)p; (void)F;"]
-    model_c = "\n".join(line for line in source.read_text().splitlines() if not line.startswith('#include "'))
-    values = {"NAME": name, "PREFIX": name.upper(), "VERSION": str(GENERATOR_VERSION), "ANCHOR": str(ANCHOR),
-              "MODEL_H": header.read_text(), "MODEL_C": model_c, "LAWS": "\n".join(laws),
-              "PORT_FORCES": "\n".join(forces), "ROAD_BUMP": str(ROAD_BUMP), "ROAD_TABLE": str(ROAD_TABLE),
-              "INPUT_FILL": _input_fill(system)}
+    model_c = "\n".join(
+        line for line in source.read_text().splitlines() if not line.startswith('#include "')
+    )
+    values = {
+        "NAME": name,
+        "PREFIX": name.upper(),
+        "VERSION": str(GENERATOR_VERSION),
+        "ANCHOR": str(ANCHOR),
+        "MODEL_H": header.read_text(),
+        "MODEL_C": model_c,
+        "LAWS": "\n".join(laws),
+        "PORT_FORCES": "\n".join(forces),
+        "ROAD_BUMP": str(ROAD_BUMP),
+        "ROAD_TABLE": str(ROAD_TABLE),
+        "INPUT_FILL": _input_fill(system),
+    }
     text = _KERNEL
     for key, value in values.items():
         text = text.replace(f"@{key}@", value)
@@ -264,8 +277,10 @@ def _input_fill(system: ClosedLoop) -> str:
             continue  # inputs other than the road stay 0
         where, rate = role[:2]
         off = "off[r]" if where == "rear" else "0.0"
-        lines.append(f"            road_fill(kind, rp, n_harm, {int(rate)}, n_ts, ts, speed[r], {off}, uniform, "
-                     f"Wr + {i}, NU, sc, sc + n_harm, sc + 2 * n_harm, sc + 3 * n_harm);  /* {input_name} */")
+        lines.append(
+            f"            road_fill(kind, rp, n_harm, {int(rate)}, n_ts, ts, speed[r], {off}, uniform, "
+            f"Wr + {i}, NU, sc, sc + n_harm, sc + 2 * n_harm, sc + 3 * n_harm);  /* {input_name} */"
+        )
     return "\n".join(lines)
 
 
@@ -275,7 +290,9 @@ def _compiler() -> tuple[str, str] | None:
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         return None
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split("\n")[0]
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split("\n")[
+        0
+    ]
     return cc, version
 
 
@@ -288,7 +305,9 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
     if found is None:
         return None
     cc, version = found
-    key = hashlib.sha256("\0".join([source, cc, version, *flags, str(GENERATOR_VERSION)]).encode()).hexdigest()
+    key = hashlib.sha256(
+        "\0".join([source, cc, version, *flags, str(GENERATOR_VERSION)]).encode()
+    ).hexdigest()
     folder = cache_dir() / "compiled"
     lib = folder / f"{stem}_{key[:20]}.so"
     if lib.exists():
@@ -298,12 +317,16 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
     part = f"{stem}_{key[:20]}.{os.getpid()}"
     src, partial = tmp / f"{part}.c", tmp / f"{part}.so"
     src.write_text(source)
-    result = subprocess.run([cc, *flags, str(src), "-o", str(partial), "-lm"], capture_output=True, text=True)
+    result = subprocess.run(
+        [cc, *flags, str(src), "-o", str(partial), "-lm"], capture_output=True, text=True
+    )
     src.unlink(missing_ok=True)
     if result.returncode != 0:
         partial.unlink(missing_ok=True)
-        warnings.warn(f"C compilation of {stem} failed, falling back to CasADi: {result.stderr[:300]}",
-                      stacklevel=3)
+        warnings.warn(
+            f"C compilation of {stem} failed, falling back to CasADi: {result.stderr[:300]}",
+            stacklevel=3,
+        )
         return None
     os.replace(partial, lib)  # atomic: another process sees no library or a whole one
     return lib
@@ -318,7 +341,9 @@ class NativeRollout:
     Build with :meth:`create` (None when there is no compiler or a law has no C form).
     """
 
-    def __init__(self, system: ClosedLoop, excitation: Excitation, t: np.ndarray, substeps: int, lib: Path):
+    def __init__(
+        self, system: ClosedLoop, excitation: Excitation, t: np.ndarray, substeps: int, lib: Path
+    ):
         self.system, self.excitation, self.model = system, excitation, system.model
         self.t, self.substeps = t, int(substeps)
         frac = np.arange(self.substeps) / self.substeps
@@ -329,8 +354,12 @@ class NativeRollout:
         self.n_steps = self.h.size
         self.kind, self.road_params, self.n_harm = _road_kind(excitation)
         # the recurrence needs equally spaced stage times (to rounding): otherwise sin/cos at every point
-        even = self.ts[0] + np.arange(self.ts.size) * ((self.ts[-1] - self.ts[0]) / (self.ts.size - 1))
-        self.uniform = int(np.max(np.abs(self.ts - even)) <= 8 * np.finfo(float).eps * np.max(np.abs(self.ts)))
+        even = self.ts[0] + np.arange(self.ts.size) * (
+            (self.ts[-1] - self.ts[0]) / (self.ts.size - 1)
+        )
+        self.uniform = int(
+            np.max(np.abs(self.ts - even)) <= 8 * np.finfo(float).eps * np.max(np.abs(self.ts))
+        )
         self._lib = ctypes.CDLL(str(lib))
         self._fn = getattr(self._lib, f"{self.model.module.NAME}_engine_rollout")
         i, d = ctypes.c_int, ctypes.c_void_p
@@ -338,8 +367,9 @@ class NativeRollout:
         self._fn.restype = None
 
     @classmethod
-    def create(cls, system: ClosedLoop, excitation: Excitation, t: np.ndarray,
-               substeps: int) -> NativeRollout | None:
+    def create(
+        cls, system: ClosedLoop, excitation: Excitation, t: np.ndarray, substeps: int
+    ) -> NativeRollout | None:
         """The compiled rollout, or None (no C compiler, a law without a C form, no derived C)."""
         source = kernel_source(system)
         if source is None:
@@ -361,8 +391,14 @@ class NativeRollout:
         off = np.ascontiguousarray([float(wheelbase(m, p)) for p in P])
         yoff = np.ascontiguousarray([m.output_offset(p) for p in P], dtype=float).reshape(n, m.ny)
         if self.kind == ROAD_TABLE:
-            u_in = np.ascontiguousarray(np.stack([self.excitation.values(self.ts, v, p).T
-                                                  for v, p in zip(speeds, P, strict=True)]))
+            u_in = np.ascontiguousarray(
+                np.stack(
+                    [
+                        self.excitation.values(self.ts, v, p).T
+                        for v, p in zip(speeds, P, strict=True)
+                    ]
+                )
+            )
         else:
             u_in = np.zeros(1)
         X = np.empty((n, n_out, m.nx))
@@ -370,9 +406,50 @@ class NativeRollout:
         F = np.empty((n, n_out, max(m.nf, 1)))
         Y = np.empty((n, n_out, m.ny))
         status = np.empty(n, dtype=np.intc)
-        work = np.empty(self.ts.size * max(m.nu, 1) + 4 * max(self.n_harm, 1))  # per call: calls may overlap
-        a = [arr.ctypes.data for arr in (self.ts, self.h, X0, P, speeds, off, self.road_params, u_in, yoff,
-                                         X, U, F, Y, status, work)]
-        self._fn(n, self.n_steps, self.substeps, a[0], a[1], self.uniform, a[2], a[3], a[4], a[5], self.kind,
-                 a[6], self.n_harm, a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14])
-        return X, U[:, :, :m.nu], F[:, :, :m.nf], Y, status
+        work = np.empty(
+            self.ts.size * max(m.nu, 1) + 4 * max(self.n_harm, 1)
+        )  # per call: calls may overlap
+        a = [
+            arr.ctypes.data
+            for arr in (
+                self.ts,
+                self.h,
+                X0,
+                P,
+                speeds,
+                off,
+                self.road_params,
+                u_in,
+                yoff,
+                X,
+                U,
+                F,
+                Y,
+                status,
+                work,
+            )
+        ]
+        self._fn(
+            n,
+            self.n_steps,
+            self.substeps,
+            a[0],
+            a[1],
+            self.uniform,
+            a[2],
+            a[3],
+            a[4],
+            a[5],
+            self.kind,
+            a[6],
+            self.n_harm,
+            a[7],
+            a[8],
+            a[9],
+            a[10],
+            a[11],
+            a[12],
+            a[13],
+            a[14],
+        )
+        return X, U[:, :, : m.nu], F[:, :, : m.nf], Y, status

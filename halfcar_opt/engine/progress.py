@@ -13,13 +13,25 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 
-def bar(total: int | None = None, desc: str = "", unit: str = "it", enabled: bool = True,
-        file: Any = None) -> Any:
+def bar(
+    total: int | None = None,
+    desc: str = "",
+    unit: str = "it",
+    enabled: bool = True,
+    file: Any = None,
+) -> Any:
     """A tqdm bar on ``file`` (default stderr), None-disabled off a terminal or when not ``enabled``."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, file=file or sys.stderr,
-                disable=None if enabled else True, dynamic_ncols=True, mininterval=0.5)
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        file=file or sys.stderr,
+        disable=None if enabled else True,
+        dynamic_ncols=True,
+        mininterval=0.5,
+    )
 
 
 def track(items: Iterable[T], desc: str, unit: str = "it", total: int | None = None) -> Iterator[T]:

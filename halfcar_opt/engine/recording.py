@@ -118,13 +118,22 @@ class Recording:
         """One message per channel whose unit in the file differs from ``expected[channel]`` (the
         spec's unit); channels the file gives no unit for are not checked.  Spelling is normalised
         (spaces, ``*``, ``·``, ``²``/``³``), the units themselves are not converted."""
-        def norm(unit: str) -> str:
-            return unit.replace("²", "^2").replace("³", "^3").replace("·", "").replace("*", "").replace(" ", "")
 
-        return [f"{self.source}: channel {name!r} is in [{self.units[name]}] in the file, but the model "
-                f"expects [{unit}]; the values are used as they are (convert them, or check the channel map)"
-                for name, unit in expected.items()
-                if self.units.get(name) and unit and norm(self.units[name]) != norm(unit)]
+        def norm(unit: str) -> str:
+            return (
+                unit.replace("²", "^2")
+                .replace("³", "^3")
+                .replace("·", "")
+                .replace("*", "")
+                .replace(" ", "")
+            )
+
+        return [
+            f"{self.source}: channel {name!r} is in [{self.units[name]}] in the file, but the model "
+            f"expects [{unit}]; the values are used as they are (convert them, or check the channel map)"
+            for name, unit in expected.items()
+            if self.units.get(name) and unit and norm(self.units[name]) != norm(unit)
+        ]
 
     def to_frame(self) -> pd.DataFrame:
         """A DataFrame with ``t`` first, then the channels in order."""
@@ -134,7 +143,9 @@ class Recording:
         """Write the recording as CSV (header row ``name [unit]`` where the unit is known, ``t [s]``
         first, 10 significant digits)."""
         frame = self.to_frame()
-        frame.columns = [join_unit(c, "s" if c == "t" else self.units.get(c)) for c in frame.columns]
+        frame.columns = [
+            join_unit(c, "s" if c == "t" else self.units.get(c)) for c in frame.columns
+        ]
         frame.to_csv(path, index=False, float_format="%.10g")
 
 
@@ -202,7 +213,9 @@ def _line(row: int) -> int:
     return row + 2
 
 
-def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> tuple[np.ndarray, dict[str, float | bool]]:
+def _check_time(
+    path: str, t_text: pd.Series, t: np.ndarray
+) -> tuple[np.ndarray, dict[str, float | bool]]:
     """The uniform time base of ``t`` and how ``t`` sits on it; UserError unless ``t`` increases
     strictly and lies within the tolerance of a uniform grid (see module docstring)."""
     steps = np.diff(t)
@@ -217,8 +230,10 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> tuple[np.ndarray
     dt, t0 = np.polyfit(n, t, 1)  # the grid (robust to rounded time stamps)
     printed = TIME_RTOL * dt + _printed_unit(t_text)
     tol = max(TIME_JITTER * dt, printed)
-    what = (f"tolerance {tol:.3g} s: the larger of {TIME_JITTER:g} dt (time-stamp jitter) and "
-            "1e-6 dt + the printed precision")
+    what = (
+        f"tolerance {tol:.3g} s: the larger of {TIME_JITTER:g} dt (time-stamp jitter) and "
+        "1e-6 dt + the printed precision"
+    )
     # steps against the median step, so the first odd step is the one reported
     step_off = np.flatnonzero(np.abs(steps - np.median(steps)) > 2 * tol)
     deviation = np.abs(t - (t0 + dt * n))
@@ -238,8 +253,12 @@ def _check_time(path: str, t_text: pd.Series, t: np.ndarray) -> tuple[np.ndarray
         )
     worst = float(deviation.max())
     regrid = worst > printed
-    info: dict[str, float | bool] = {"dt_s": float(dt), "max_deviation_s": worst, "tolerance_s": float(tol),
-                                     "regridded": bool(regrid)}
+    info: dict[str, float | bool] = {
+        "dt_s": float(dt),
+        "max_deviation_s": worst,
+        "tolerance_s": float(tol),
+        "regridded": bool(regrid),
+    }
     return (t0 + dt * n if regrid else t), info
 
 
@@ -259,23 +278,28 @@ def check_csv_file(path: str | Path) -> list[str]:
         raise UserError(f"{path}: no such file")
     size = p.stat().st_size
     if size > MAX_RECORDING_BYTES:
-        raise UserError(f"{path}: {human_bytes(size)} is larger than the limit of "
-                        f"{human_bytes(MAX_RECORDING_BYTES)} per recording (halfcar_opt.limits); "
-                        "cut the record (a time window, fewer channels) before reading it")
+        raise UserError(
+            f"{path}: {human_bytes(size)} is larger than the limit of "
+            f"{human_bytes(MAX_RECORDING_BYTES)} per recording (halfcar_opt.limits); "
+            "cut the record (a time window, fewer channels) before reading it"
+        )
     try:
         with p.open(encoding="utf-8-sig", newline="") as fh:
             header = next(csv.reader(fh), [])
     except UnicodeDecodeError as exc:
-        raise UserError(f"{path}: not a UTF-8 text CSV file (byte {exc.start}: {exc.reason})"
-                        ) from None
+        raise UserError(
+            f"{path}: not a UTF-8 text CSV file (byte {exc.start}: {exc.reason})"
+        ) from None
     except csv.Error as exc:
         raise UserError(f"{path}: not a readable CSV file ({one_line(exc)})") from None
     names = [h.strip() for h in header]
     seen: dict[str, int] = {}
     for i, name in enumerate(names):
         if name and name in seen:
-            raise UserError(f"{path}: column {name!r} occurs twice in the header (columns "
-                            f"{seen[name] + 1} and {i + 1}); rename one of them")
+            raise UserError(
+                f"{path}: column {name!r} occurs twice in the header (columns "
+                f"{seen[name] + 1} and {i + 1}); rename one of them"
+            )
         seen[name] = i
     return names
 
@@ -283,8 +307,10 @@ def check_csv_file(path: str | Path) -> list[str]:
 def check_rows(path: str, rows: int) -> None:
     """UserError when a recording has more than :data:`MAX_RECORDING_ROWS` data rows."""
     if rows > MAX_RECORDING_ROWS:
-        raise UserError(f"{path}: {rows:,} data rows is more than the limit of "
-                        f"{MAX_RECORDING_ROWS:,} per recording (halfcar_opt.limits)")
+        raise UserError(
+            f"{path}: {rows:,} data rows is more than the limit of "
+            f"{MAX_RECORDING_ROWS:,} per recording (halfcar_opt.limits)"
+        )
 
 
 def _numeric(path: str, name: str, raw: pd.Series) -> np.ndarray:
@@ -301,8 +327,10 @@ def _numeric(path: str, name: str, raw: pd.Series) -> np.ndarray:
         elif np.isnan(values[i]) and text.lower() not in ("nan", "+nan", "-nan"):
             what = f"a non-numeric ({text!r})"
         else:
-            what = (f"a non-finite or absurd ({text!r}; the limit is |value| <= "
-                    f"{MAX_ABS_VALUE:g}, halfcar_opt.limits)")
+            what = (
+                f"a non-finite or absurd ({text!r}; the limit is |value| <= "
+                f"{MAX_ABS_VALUE:g}, halfcar_opt.limits)"
+            )
         raise UserError(
             f"{path}: column {name!r} has {what} sample at line {_line(i)} "
             f"({bad.size} bad samples in this column)"
@@ -371,8 +399,10 @@ def read_recording(
             )
     elif fs is not None:
         if not 0 < fs <= MAX_ABS_VALUE:
-            raise UserError(f"{path}: --fs must be a positive number of Hz, at most "
-                            f"{MAX_ABS_VALUE:g}, got {fs:g}")
+            raise UserError(
+                f"{path}: --fs must be a positive number of Hz, at most "
+                f"{MAX_ABS_VALUE:g}, got {fs:g}"
+            )
         t = np.arange(len(raw)) / fs
     else:
         raise UserError(
@@ -395,19 +425,33 @@ def read_recording(
                 metadata[str(name)] = float(first.iloc[0])
             continue
         channels[str(name)] = _numeric(path, str(name), col)
-    return Recording(t=t, channels=channels, source=path, metadata=metadata,
-                     units={k: v for k, v in units.items() if k in channels or k == "t"},
-                     notes=list(table.notes), time_grid=time_grid)
+    return Recording(
+        t=t,
+        channels=channels,
+        source=path,
+        metadata=metadata,
+        units={k: v for k, v in units.items() if k in channels or k == "t"},
+        notes=list(table.notes),
+        time_grid=time_grid,
+    )
 
 
 def _read_csv(path: str) -> formats.Table:
     """The CSV as text columns, ``name [unit]`` headers split into names and units."""
     try:
-        raw = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False,
-                          na_values=[""], encoding="utf-8-sig")
+        raw = pd.read_csv(
+            path,
+            dtype=str,
+            skipinitialspace=True,
+            keep_default_na=False,
+            na_values=[""],
+            encoding="utf-8-sig",
+        )
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise UserError(f"{path}: not a readable CSV file ({one_line(exc)})") from None
-    headers = [formats.split_unit(c) if not str(c).startswith("Unnamed") else (str(c), "")
-               for c in raw.columns]
+    headers = [
+        formats.split_unit(c) if not str(c).startswith("Unnamed") else (str(c), "")
+        for c in raw.columns
+    ]
     raw.columns = [name for name, _ in headers]
     return formats.Table(raw, {name: unit for name, unit in headers if unit})

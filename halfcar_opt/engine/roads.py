@@ -63,16 +63,21 @@ class BumpRoad(Road):
 
     def __init__(self, height: float = 0.03, width: float = 1.0, position: float = 5.0) -> None:
         """height bh [m], width bw [m] (= 2 standard deviations), position bp [m]."""
-        for label, value in (("bump_height", height), ("bump_width", width),
-                             ("bump_position", position)):
+        for label, value in (
+            ("bump_height", height),
+            ("bump_width", width),
+            ("bump_position", position),
+        ):
             check_magnitude(value, f"road 'bump': {label} (--{label.replace('_', '-')})", "m")
         if width <= 0:
             raise UserError(f"road 'bump': bump_width must be > 0 m, got {width!r}")
         self.bump_height = float(height)
         self.bump_width = float(width)
         self.bump_position = float(position)
-        self.description = (f"Gaussian bump (seed Eq. 8), {self.bump_height} m high, "
-                            f"{self.bump_width} m wide, at x = {self.bump_position} m")
+        self.description = (
+            f"Gaussian bump (seed Eq. 8), {self.bump_height} m high, "
+            f"{self.bump_width} m wide, at x = {self.bump_position} m"
+        )
 
     def _sigma2(self) -> float:
         return (self.bump_width / 2.0) ** 2
@@ -84,8 +89,12 @@ class BumpRoad(Road):
         return -(x - self.bump_position) / self._sigma2() * self.height(x, lib)
 
     def describe(self) -> dict[str, Any]:
-        return {"road": self.name, "bump_height_m": self.bump_height,
-                "bump_width_m": self.bump_width, "bump_position_m": self.bump_position}
+        return {
+            "road": self.name,
+            "bump_height_m": self.bump_height,
+            "bump_width_m": self.bump_width,
+            "bump_position_m": self.bump_position,
+        }
 
 
 class HarmonicRoad(Road):
@@ -100,8 +109,9 @@ class HarmonicRoad(Road):
     name = "harmonic"
     description = "sum of sinusoids"
 
-    def __init__(self, amplitudes: ArrayLike, frequencies: ArrayLike, phases: ArrayLike,
-                 fade_in: float = 0.0) -> None:
+    def __init__(
+        self, amplitudes: ArrayLike, frequencies: ArrayLike, phases: ArrayLike, fade_in: float = 0.0
+    ) -> None:
         """amplitudes A_i [m], spatial frequencies n_i [cycles/m], phases phi_i [rad], fade-in [m]."""
         self.amplitudes = numpy.asarray(amplitudes, dtype=float)
         self.frequencies = numpy.asarray(frequencies, dtype=float)
@@ -111,8 +121,12 @@ class HarmonicRoad(Road):
         self.fade_in = float(fade_in)
 
     def _terms(self):
-        return zip(self.amplitudes.tolist(), (2.0 * math.pi * self.frequencies).tolist(),
-                   self.phases.tolist(), strict=True)
+        return zip(
+            self.amplitudes.tolist(),
+            (2.0 * math.pi * self.frequencies).tolist(),
+            self.phases.tolist(),
+            strict=True,
+        )
 
     def _sum(self, x: Any, lib: ModuleType) -> Any:
         # One term at a time: works for casadi scalars and keeps numpy memory at O(len(x)).
@@ -130,7 +144,9 @@ class HarmonicRoad(Road):
     def _ramp(self, x: Any, lib: ModuleType) -> tuple[Any, Any]:
         """h(x) and dh/dx of the fade-in."""
         s = lib.fmin(lib.fmax(x / self.fade_in, 0.0), 1.0)
-        return 0.5 * (1.0 - lib.cos(math.pi * s)), 0.5 * math.pi / self.fade_in * lib.sin(math.pi * s)
+        return 0.5 * (1.0 - lib.cos(math.pi * s)), 0.5 * math.pi / self.fade_in * lib.sin(
+            math.pi * s
+        )
 
     def height(self, x: Any, lib: ModuleType = numpy) -> Any:
         if not self.fade_in:
@@ -144,9 +160,13 @@ class HarmonicRoad(Road):
         return h * self._sum_slope(x, lib) + dh * self._sum(x, lib)
 
     def describe(self) -> dict[str, Any]:
-        return {"road": self.name, "amplitudes_m": self.amplitudes.tolist(),
-                "spatial_frequencies_cycles_per_m": self.frequencies.tolist(),
-                "phases_rad": self.phases.tolist(), "fade_in_m": self.fade_in}
+        return {
+            "road": self.name,
+            "amplitudes_m": self.amplitudes.tolist(),
+            "spatial_frequencies_cycles_per_m": self.frequencies.tolist(),
+            "phases_rad": self.phases.tolist(),
+            "fade_in_m": self.fade_in,
+        }
 
 
 class SineRoad(HarmonicRoad):
@@ -156,15 +176,23 @@ class SineRoad(HarmonicRoad):
 
     def __init__(self, phases: ArrayLike | None = None) -> None:
         """phases phi_i [rad], one per component; None means all zero (the documented default)."""
-        super().__init__(SINE_AMPLITUDES, SINE_FREQUENCIES,
-                         numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases)
-        self.description = ("irregular sinusoid (seed Eq. 9), spatial frequencies "
-                            f"{list(SINE_FREQUENCIES)} cycles/m")
+        super().__init__(
+            SINE_AMPLITUDES,
+            SINE_FREQUENCIES,
+            numpy.zeros(len(SINE_AMPLITUDES)) if phases is None else phases,
+        )
+        self.description = (
+            "irregular sinusoid (seed Eq. 9), spatial frequencies "
+            f"{list(SINE_FREQUENCIES)} cycles/m"
+        )
 
     def describe(self) -> dict[str, Any]:
-        return {"road": self.name, "amplitudes_m": self.amplitudes.tolist(),
-                "spatial_frequencies_cycles_per_m": self.frequencies.tolist(),
-                "phases_rad": self.phases.tolist()}
+        return {
+            "road": self.name,
+            "amplitudes_m": self.amplitudes.tolist(),
+            "spatial_frequencies_cycles_per_m": self.frequencies.tolist(),
+            "phases_rad": self.phases.tolist(),
+        }
 
 
 class ISO8608Road(HarmonicRoad):
@@ -178,15 +206,23 @@ class ISO8608Road(HarmonicRoad):
 
     name = "iso8608"
 
-    def __init__(self, road_class: str = "C", seed: int = 0, *, band: tuple[float, float] = ISO_BAND,
-                 components: int = ISO_COMPONENTS, fade_in: float = ISO_FADE_IN,
-                 track_width: float | None = None) -> None:
+    def __init__(
+        self,
+        road_class: str = "C",
+        seed: int = 0,
+        *,
+        band: tuple[float, float] = ISO_BAND,
+        components: int = ISO_COMPONENTS,
+        fade_in: float = ISO_FADE_IN,
+        track_width: float | None = None,
+    ) -> None:
         """road_class 'A'..'H'; seed for the phases; band [cycles/m]; number of components;
         fade-in length [m] (0: none); track width [m] of the second track (None: the vehicle's)."""
         letter = str(road_class).strip().upper()
         if letter not in ISO_CLASS_GD:
-            raise UserError(f"road 'iso8608:{road_class}': class must be one letter A..H, "
-                            f"got {road_class!r}")
+            raise UserError(
+                f"road 'iso8608:{road_class}': class must be one letter A..H, got {road_class!r}"
+            )
         n_min, n_max = (float(v) for v in band)
         if not 0 < n_min < n_max:
             raise UserError(f"road 'iso8608': band must satisfy 0 < n_min < n_max, got {band!r}")
@@ -202,11 +238,15 @@ class ISO8608Road(HarmonicRoad):
         phases = numpy.random.default_rng(self.seed).uniform(0.0, 2.0 * math.pi, centres.size)
         super().__init__(numpy.sqrt(2.0 * variance), centres, phases, fade_in)
         if track_width is not None and not (math.isfinite(track_width) and track_width > 0):
-            raise UserError(f"road 'iso8608:{letter}': track width must be > 0 m, got {track_width!r}")
+            raise UserError(
+                f"road 'iso8608:{letter}': track width must be > 0 m, got {track_width!r}"
+            )
         self.track_width = track_width
-        self.description = (f"ISO 8608 class {letter} random road, Gd(n0) = {self.gd_n0:.4g} m^3, "
-                            f"{centres.size} harmonics over {n_min}..{n_max} cycles/m, seed {seed}"
-                            + (f", faded in over {self.fade_in:g} m" if self.fade_in else ""))
+        self.description = (
+            f"ISO 8608 class {letter} random road, Gd(n0) = {self.gd_n0:.4g} m^3, "
+            f"{centres.size} harmonics over {n_min}..{n_max} cycles/m, seed {seed}"
+            + (f", faded in over {self.fade_in:g} m" if self.fade_in else "")
+        )
 
     def psd(self, n: Any) -> numpy.ndarray:
         """Target one-sided displacement PSD Gd(n) [m^3] at spatial frequency n [cycles/m]."""
@@ -217,11 +257,17 @@ class ISO8608Road(HarmonicRoad):
         return float(numpy.sum(self.amplitudes**2) / 2.0)
 
     def describe(self) -> dict[str, Any]:
-        return {"road": f"{self.name}:{self.road_class}", "gd_n0_m3": self.gd_n0,
-                "n0_cycles_per_m": ISO_N0, "band_cycles_per_m": list(self.band),
-                "components": int(self.frequencies.size), "seed": self.seed,
-                "rms_m": math.sqrt(self.variance()), "fade_in_m": self.fade_in,
-                "track_width_m": self.track_width}
+        return {
+            "road": f"{self.name}:{self.road_class}",
+            "gd_n0_m3": self.gd_n0,
+            "n0_cycles_per_m": ISO_N0,
+            "band_cycles_per_m": list(self.band),
+            "components": int(self.frequencies.size),
+            "seed": self.seed,
+            "rms_m": math.sqrt(self.variance()),
+            "fade_in_m": self.fade_in,
+            "track_width_m": self.track_width,
+        }
 
 
 class CsvRoad(Road):
@@ -260,23 +306,32 @@ class CsvRoad(Road):
             check_csv_file(self.path)
             try:
                 frame = pandas.read_csv(self.path, encoding="utf-8-sig", dtype=str)
-            except (pandas.errors.ParserError, pandas.errors.EmptyDataError, UnicodeDecodeError) as exc:
-                raise UserError(f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
-                                ) from None
+            except (
+                pandas.errors.ParserError,
+                pandas.errors.EmptyDataError,
+                UnicodeDecodeError,
+            ) as exc:
+                raise UserError(
+                    f"road file '{self.path}': cannot read as CSV ({one_line(exc)})"
+                ) from None
         check_rows(str(self.path), len(frame))
         frame.columns = [formats.split_unit(c)[0] for c in frame.columns]
         unknown = [old for old in (rename or {}) if old not in frame.columns]
         if unknown:
-            raise UserError(f"road file '{self.path}': cannot rename column(s) {unknown}: the file has "
-                            f"{list(frame.columns)}")
+            raise UserError(
+                f"road file '{self.path}': cannot rename column(s) {unknown}: the file has "
+                f"{list(frame.columns)}"
+            )
         frame = frame.rename(columns=rename or {})
         self.time_based = "x" not in frame.columns and "t" in frame.columns
         along = "t" if self.time_based else "x"
         missing = [c for c in (along, "w") if c not in frame.columns]
         if missing:
-            raise UserError(f"road file '{self.path}': missing column(s) {missing}; expected a header "
-                            f"with 'x' [m] (or 't' [s], a time-based profile) and 'w' [m], found "
-                            f"{list(frame.columns)}")
+            raise UserError(
+                f"road file '{self.path}': missing column(s) {missing}; expected a header "
+                f"with 'x' [m] (or 't' [s], a time-based profile) and 'w' [m], found "
+                f"{list(frame.columns)}"
+            )
         columns = {}
         frame = frame.rename(columns={along: "x"})
         for col in ("x", "w"):
@@ -285,10 +340,12 @@ class CsvRoad(Road):
                 bad = numpy.flatnonzero(~(numpy.abs(values) <= MAX_ABS_VALUE))
             if bad.size:
                 line = int(bad[0]) + 2  # header is line 1
-                raise UserError(f"road file '{self.path}': line {line}, column "
-                                f"'{along if col == 'x' else col}': value "
-                                f"{frame[col].iloc[bad[0]]!r} is not a finite number of magnitude "
-                                f"<= {MAX_ABS_VALUE:g} m (halfcar_opt.limits)")
+                raise UserError(
+                    f"road file '{self.path}': line {line}, column "
+                    f"'{along if col == 'x' else col}': value "
+                    f"{frame[col].iloc[bad[0]]!r} is not a finite number of magnitude "
+                    f"<= {MAX_ABS_VALUE:g} m (halfcar_opt.limits)"
+                )
             columns[col] = values
         x, w = columns["x"], columns["w"]
         if x.size < 2:
@@ -296,20 +353,25 @@ class CsvRoad(Road):
         step = numpy.diff(x)
         if numpy.any(step <= 0):
             i = int(numpy.flatnonzero(step <= 0)[0]) + 1
-            raise UserError(f"road file '{self.path}': line {i + 2}, column '{along}': {x[i]} "
-                            f"does not increase (previous {x[i - 1]}); '{along}' must be strictly "
-                            "increasing")
+            raise UserError(
+                f"road file '{self.path}': line {i + 2}, column '{along}': {x[i]} "
+                f"does not increase (previous {x[i - 1]}); '{along}' must be strictly "
+                "increasing"
+            )
         self.x, self.w = x, w
         self._slope_knots = numpy.append(numpy.diff(w) / step, 0.0)
         sym = casadi.MX.sym("x")
         clamped = casadi.fmin(casadi.fmax(sym, x[0]), x[-1])
         interp = casadi.interpolant("road_csv", "linear", [x.tolist()], w.tolist())
         self._cas_height = casadi.Function("road_csv_w", [sym], [interp(clamped)])
-        self._cas_slope = casadi.Function("road_csv_dw", [sym],
-                                          [casadi.jacobian(interp(clamped), sym)])
+        self._cas_slope = casadi.Function(
+            "road_csv_dw", [sym], [casadi.jacobian(interp(clamped), sym)]
+        )
         unit = "s (time-based)" if self.time_based else "m"
-        self.description = (f"measured road from {self.path.name}: {x.size} samples, "
-                            f"{along} = {x[0]}..{x[-1]} {unit}, linear interpolation, ends held")
+        self.description = (
+            f"measured road from {self.path.name}: {x.size} samples, "
+            f"{along} = {x[0]}..{x[-1]} {unit}, linear interpolation, ends held"
+        )
 
     def height(self, x: Any, lib: ModuleType = numpy) -> Any:
         if lib is numpy:
@@ -326,9 +388,15 @@ class CsvRoad(Road):
 
     def describe(self) -> dict[str, Any]:
         key = "t_range_s" if self.time_based else "x_range_m"
-        return {"road": self.name, "path": str(self.path), "samples": int(self.x.size),
-                key: [float(self.x[0]), float(self.x[-1])], "time_based": self.time_based,
-                "interpolation": "linear", "outside_range": "hold end values"}
+        return {
+            "road": self.name,
+            "path": str(self.path),
+            "samples": int(self.x.size),
+            key: [float(self.x[0]), float(self.x[-1])],
+            "time_based": self.time_based,
+            "interpolation": "linear",
+            "outside_range": "hold end values",
+        }
 
 
 def _iso_options(spec: str, options: Sequence[str]) -> dict[str, float]:
@@ -342,8 +410,10 @@ def _iso_options(spec: str, options: Sequence[str]) -> dict[str, float]:
         except ValueError:
             number = math.nan
         if key.strip() not in names or not eq or not math.isfinite(number):
-            raise UserError(f"road '{spec}': option '{item}' is not fade=METRES or track=METRES "
-                            "(e.g. iso8608:C:fade=20:track=1.5)")
+            raise UserError(
+                f"road '{spec}': option '{item}' is not fade=METRES or track=METRES "
+                "(e.g. iso8608:C:fade=20:track=1.5)"
+            )
         out[names[key.strip()]] = number
     return out
 
@@ -361,17 +431,27 @@ def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndar
     try:
         values = numpy.array([float(p) for p in parts], dtype=float)
     except (TypeError, ValueError) as exc:
-        raise UserError(f"road 'sine': phases must be 'random' or {count} numbers [rad], "
-                        f"got {phases!r}") from exc
+        raise UserError(
+            f"road 'sine': phases must be 'random' or {count} numbers [rad], got {phases!r}"
+        ) from exc
     if values.size != count or not numpy.all(numpy.isfinite(values)):
-        raise UserError(f"road 'sine': phases must be 'random' or {count} finite numbers [rad] "
-                        f"(one per component, f = {list(SINE_FREQUENCIES)} cycles/m), got {phases!r}")
+        raise UserError(
+            f"road 'sine': phases must be 'random' or {count} finite numbers [rad] "
+            f"(one per component, f = {list(SINE_FREQUENCIES)} cycles/m), got {phases!r}"
+        )
     return values
 
 
-def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
-               bump_position: float = 5.0, phases: str | Sequence[float] | None = None,
-               seed: int = 0, rename: str | None = None) -> Road:
+def parse_road(
+    text: str,
+    *,
+    bump_height: float = 0.03,
+    bump_width: float = 1.0,
+    bump_position: float = 5.0,
+    phases: str | Sequence[float] | None = None,
+    seed: int = 0,
+    rename: str | None = None,
+) -> Road:
     """Build a road from ``"bump" | "sine" | "iso8608:<A..H>[:fade=M][:track=M]" | <path to a road file>``.
 
     ISO roads fade in over ``fade`` m (default :data:`ISO_FADE_IN`, 0: none) and give a second,
@@ -387,8 +467,10 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
     if not 0 <= seed < 2**63:
         raise UserError(f"--seed {seed}: expected an integer from 0 to 2^63 - 1")
     if rename is not None and not Path(spec).is_file():
-        raise UserError(f"--map renames the columns of a road file (or of simulate --inputs), but road "
-                        f"'{spec}' is not a file")
+        raise UserError(
+            f"--map renames the columns of a road file (or of simulate --inputs), but road "
+            f"'{spec}' is not a file"
+        )
     if key == "bump":
         return BumpRoad(bump_height, bump_width, bump_position)
     if key == "sine":
@@ -397,15 +479,22 @@ def parse_road(text: str, *, bump_height: float = 0.03, bump_width: float = 1.0,
         _, _, rest = spec.partition(":")
         letter, *options = rest.split(":")
         if not letter:
-            raise UserError(f"road '{spec}': give the ISO 8608 class as 'iso8608:<A..H>', "
-                            "for example 'iso8608:C'")
+            raise UserError(
+                f"road '{spec}': give the ISO 8608 class as 'iso8608:<A..H>', "
+                "for example 'iso8608:C'"
+            )
         opts = _iso_options(spec, options)
-        return ISO8608Road(letter, seed, fade_in=opts.get("fade_in", ISO_FADE_IN),
-                           track_width=opts.get("track_width"))
+        return ISO8608Road(
+            letter,
+            seed,
+            fade_in=opts.get("fade_in", ISO_FADE_IN),
+            track_width=opts.get("track_width"),
+        )
     path = Path(spec)
     if path.is_file():
         from halfcar_opt.engine.recording import parse_map
 
         return CsvRoad(path, parse_map(rename) if rename else None)
-    raise UserError(f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') "
-                    "and no such CSV file")
+    raise UserError(
+        f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') and no such CSV file"
+    )

@@ -13,7 +13,9 @@ from halfcar_opt.engine.roads import BumpRoad, Road
 SETTLING_FRACTION = 0.05  # of the bump height, on body displacement
 
 
-def headline_metrics(result: SimResult, model: Model, p: np.ndarray, road: Road | None, speed: float) -> dict[str, float]:
+def headline_metrics(
+    result: SimResult, model: Model, p: np.ndarray, road: Road | None, speed: float
+) -> dict[str, float]:
     """Wk-weighted RMS body acceleration [m/s^2], mean damper power per port [W], bump settling time [s]."""
     out: dict[str, float] = {}
     if "body_acc" in result.outputs:
@@ -27,8 +29,12 @@ def headline_metrics(result: SimResult, model: Model, p: np.ndarray, road: Road 
     if isinstance(road, BumpRoad) and "body_disp" in result.outputs:
         t_rear = (road.bump_position + float(wheelbase(model, p))) / speed
         if t_rear < result.t[-1]:
-            out["settling_time_s"] = settling_time(result.t, result.channel("body_disp"), t_event=t_rear,
-                                                   band=SETTLING_FRACTION * road.bump_height)
+            out["settling_time_s"] = settling_time(
+                result.t,
+                result.channel("body_disp"),
+                t_event=t_rear,
+                band=SETTLING_FRACTION * road.bump_height,
+            )
     return out
 
 
@@ -47,12 +53,14 @@ def liftoff_messages(result: SimResult, model: Model, p: np.ndarray) -> list[str
                 f"{name}: the tyre would lift off during {100 * pulling.mean():.1f} % of the run (first at "
                 f"t = {first:.3g} s; least total force {total.min():.0f} N against a static load of "
                 f"{offset[i]:.0f} N); the model's tyre is bilateral and pulls the wheel down there "
-                "(physics left out: tyre_liftoff)")
+                "(physics left out: tyre_liftoff)"
+            )
     return messages
 
 
-def seat_metrics(result: SimResult, model: Model, seat: str, floor: str,
-                 weighting: str = "wk") -> dict[str, float]:
+def seat_metrics(
+    result: SimResult, model: Model, seat: str, floor: str, weighting: str = "wk"
+) -> dict[str, float]:
     """ISO 2631-1 comfort of a seat channel and its SEAT [%] against a floor input or channel.
 
     ``seat``: an acceleration output [m/s^2]; ``floor``: an input or output of the run, a floor
@@ -64,18 +72,24 @@ def seat_metrics(result: SimResult, model: Model, seat: str, floor: str,
     from halfcar_opt.errors import UserError
 
     if seat not in result.outputs:
-        raise UserError(f"--seat {seat}:{floor}: no output {seat!r} (outputs: {', '.join(result.outputs)})")
+        raise UserError(
+            f"--seat {seat}:{floor}: no output {seat!r} (outputs: {', '.join(result.outputs)})"
+        )
     if floor in result.outputs:
         signal = result.channel(floor)
     elif floor in model.inputs:
         signal = result.U[model.index("inputs", floor)]
     else:
         raise UserError(f"--seat {seat}:{floor}: no input or output {floor!r}")
-    floor_acc = signal if floor.endswith("_acc") else np.gradient(np.gradient(signal, result.t),
-                                                                   result.t)
+    floor_acc = (
+        signal if floor.endswith("_acc") else np.gradient(np.gradient(signal, result.t), result.t)
+    )
     seat_acc = result.channel(seat)
     a_w = weighted(result.t, seat_acc, weighting)
-    return {f"{weighting}_rms_{seat}_m_s2": rms(a_w), f"vdv_{seat}_m_s1.75": vdv(result.t, a_w),
-            f"mtvv_{seat}_m_s2": mtvv(result.t, a_w),
-            "seat_rms_percent": seat_value(result.t, floor_acc, seat_acc, weighting, "rms"),
-            "seat_vdv_percent": seat_value(result.t, floor_acc, seat_acc, weighting, "vdv")}
+    return {
+        f"{weighting}_rms_{seat}_m_s2": rms(a_w),
+        f"vdv_{seat}_m_s1.75": vdv(result.t, a_w),
+        f"mtvv_{seat}_m_s2": mtvv(result.t, a_w),
+        "seat_rms_percent": seat_value(result.t, floor_acc, seat_acc, weighting, "rms"),
+        "seat_vdv_percent": seat_value(result.t, floor_acc, seat_acc, weighting, "vdv"),
+    }

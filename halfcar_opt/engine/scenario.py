@@ -94,8 +94,10 @@ def check_bounds(model: Model, overrides: dict[str, float]) -> None:
         bounds = model.param_bounds[model.index("params", name)]
         if bounds is not None and not bounds[0] <= value <= bounds[1]:
             unit = model.param_units[model.index("params", name)]
-            raise UserError(f"--param {name}={value:g}: outside the spec's bounds [{bounds[0]:g}, {bounds[1]:g}] "
-                            f"{unit} ({model.spec_path.name})")
+            raise UserError(
+                f"--param {name}={value:g}: outside the spec's bounds [{bounds[0]:g}, {bounds[1]:g}] "
+                f"{unit} ({model.spec_path.name})"
+            )
 
 
 def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
@@ -116,22 +118,37 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     lo, hi = law.velocity_range
     v = np.linspace(max(lo, -2.0), min(hi, 2.0), 401)
     if not is_passive(law, v):
-        warnings.warn(f"damper law '{law.name}' is not passive inside its valid range: F v < 0 at "
-                      f"{np.sum(law.force(v) * v < 0)} of {v.size} velocities in [{v[0]:g}, {v[-1]:g}] m/s "
-                      "(it injects energy)", stacklevel=2)
+        warnings.warn(
+            f"damper law '{law.name}' is not passive inside its valid range: F v < 0 at "
+            f"{np.sum(law.force(v) * v < 0)} of {v.size} velocities in [{v[0]:g}, {v[-1]:g}] m/s "
+            "(it injects energy)",
+            stacklevel=2,
+        )
     system = ClosedLoop(model, law)
     if sc.inputs is not None:
         rec = read_recording(sc.inputs, rename=parse_map(rename) if rename else None)
         for note in rec.notes:  # e.g. how a multi-rate MDF4 file was resampled
             warnings.warn(note, stacklevel=2)
         signals = {n: rec.channels[n] for n in model.inputs if n in rec.channels}
-        return Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator), p, law
-    duration = sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
+        return (
+            Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator),
+            p,
+            law,
+        )
+    duration = (
+        sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
+    )
     check_numbers(sc.speed, sc.dt, duration)
-    what = (f"--duration {duration:g} s" if sc.duration is not None else
-            f"the default duration {duration:g} s (for road '{sc.road}' at {sc.speed:g} m/s)")
-    check_samples(duration / sc.dt + 1, 1 + model.nx + model.nu + 2 * model.nf + len(model.outputs),
-                  f"{what} at --dt {sc.dt:g} s")
+    what = (
+        f"--duration {duration:g} s"
+        if sc.duration is not None
+        else f"the default duration {duration:g} s (for road '{sc.road}' at {sc.speed:g} m/s)"
+    )
+    check_samples(
+        duration / sc.dt + 1,
+        1 + model.nx + model.nu + 2 * model.nf + len(model.outputs),
+        f"{what} at --dt {sc.dt:g} s",
+    )
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
     sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
@@ -161,8 +178,9 @@ def simulate(sc: Scenario) -> pd.DataFrame:
     return sim.run(p, speed=sc.speed, x0=start_state(sim, p, sc)).frame()
 
 
-def sensitivity(sc: Scenario, wrt: Sequence[str], metric: str | Metric = "body_acc",
-                mode: str = "forward") -> tuple[float, dict[str, float]]:
+def sensitivity(
+    sc: Scenario, wrt: Sequence[str], metric: str | Metric = "body_acc", mode: str = "forward"
+) -> tuple[float, dict[str, float]]:
     """``metric`` of the run and its exact gradient: {name: d metric / d name} over ``wrt``.
 
     ``metric``: a channel name (its RMS over the run, in the channel's unit) or a function of the

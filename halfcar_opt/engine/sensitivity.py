@@ -30,29 +30,44 @@ def law_of(sim: Simulator) -> DamperLaw:
     """The one damper law the simulator's damper ports share (UserError when there is none or several)."""
     laws = {id(law): law for law in sim.system.laws.values() if law is not None}
     if len(laws) != 1:
-        raise UserError(f"law-coefficient sensitivities need one damper law shared by the damper ports; "
-                        f"this run has {sim.system.describe() or 'no ports'}")
+        raise UserError(
+            f"law-coefficient sensitivities need one damper law shared by the damper ports; "
+            f"this run has {sim.system.describe() or 'no ports'}"
+        )
     return next(iter(laws.values()))
 
 
-def _law_functions(sim: Simulator, law: DamperLaw, family: LawFamily) -> tuple[ca.Function, ca.Function]:
+def _law_functions(
+    sim: Simulator, law: DamperLaw, family: LawFamily
+) -> tuple[ca.Function, ca.Function]:
     """Closed-loop ``rhs(x, u, z)`` and absolute ``outputs(x, u, z)`` with z = [p; theta]."""
     m = sim.model
     x, u, z = ca.SX.sym("x", m.nx), ca.SX.sym("u", m.nu), ca.SX.sym("z", m.np + family.n)
-    p, theta = z[:m.np], z[m.np:]
+    p, theta = z[: m.np], z[m.np :]
     dv = ca.vertcat(*m.module.port_kinematics(x, u, p, ca))
     forces = []
     for i, port_law in enumerate(sim.system.laws.values()):
         v = dv[2 * i + 1]
-        forces.append(family.casadi(v, theta) if port_law is law else
-                      (port_law.casadi(v) if port_law is not None else 0 * v))
+        forces.append(
+            family.casadi(v, theta)
+            if port_law is law
+            else (port_law.casadi(v) if port_law is not None else 0 * v)
+        )
     e = m.casadi_expressions(x, u, ca.vertcat(*forces), p)
-    return (ca.Function("law_rhs", [x, u, z], [e["rhs"]], ["x", "u", "p"], ["xdot"]),
-            ca.Function("law_outputs", [x, u, z], [e["outputs"]], ["x", "u", "p"], ["y"]))
+    return (
+        ca.Function("law_rhs", [x, u, z], [e["rhs"]], ["x", "u", "p"], ["xdot"]),
+        ca.Function("law_outputs", [x, u, z], [e["outputs"]], ["x", "u", "p"], ["y"]),
+    )
 
 
-def law_channels(sim: Simulator, law: DamperLaw, family: LawFamily, z: ca.MX, speed: float | None,
-                 p_value: np.ndarray) -> ca.MX:
+def law_channels(
+    sim: Simulator,
+    law: DamperLaw,
+    family: LawFamily,
+    z: ca.MX,
+    speed: float | None,
+    p_value: np.ndarray,
+) -> ca.MX:
     """Reported channels (ny, N+1) on ``sim``'s grid as an MX expression of z = [p; theta].
 
     ``law`` (on the ports it drives) is replaced by ``family`` at parameters theta; ``p_value``
@@ -60,15 +75,25 @@ def law_channels(sim: Simulator, law: DamperLaw, family: LawFamily, z: ca.MX, sp
     """
     m = sim.model
     speed = sim.forward_speed(speed)
-    p = z[:m.np]
+    p = z[: m.np]
     rhs, outputs = _law_functions(sim, law, family)
     x0 = sim.initial_state(p, p_value)
     if sim.method in ("cvodes", "rk"):
-        xs, zs, vs, ts = ca.SX.sym("x", m.nx), ca.SX.sym("z", z.numel()), ca.SX.sym("V"), ca.SX.sym("t")
-        dae = {"x": xs, "p": ca.vertcat(zs, vs), "t": ts,
-               "ode": rhs(xs, sim.excitation.casadi(ts, vs, zs[:m.np]), zs)}
-        integrator = ca.integrator("law_sim", sim.method, dae, float(sim.t[0]), sim.t[1:].tolist(),
-                                   sim.integrator_options)
+        xs, zs, vs, ts = (
+            ca.SX.sym("x", m.nx),
+            ca.SX.sym("z", z.numel()),
+            ca.SX.sym("V"),
+            ca.SX.sym("t"),
+        )
+        dae = {
+            "x": xs,
+            "p": ca.vertcat(zs, vs),
+            "t": ts,
+            "ode": rhs(xs, sim.excitation.casadi(ts, vs, zs[: m.np]), zs),
+        }
+        integrator = ca.integrator(
+            "law_sim", sim.method, dae, float(sim.t[0]), sim.t[1:].tolist(), sim.integrator_options
+        )
         X = ca.horzcat(x0, integrator(x0=x0, p=ca.vertcat(z, speed))["xf"])
     elif sim.method == "rk4":
         fine, mid = sim.stage_times()
@@ -82,12 +107,20 @@ def law_channels(sim: Simulator, law: DamperLaw, family: LawFamily, z: ca.MX, sp
     U = sim.excitation.symbolic_values(sim.t, speed, p, p_value)
     Y = outputs.map(sim.t.size)(X, U, z)
     # reported about the static equilibrium with zero port forces, as Simulator.run reports
-    offset = m.casadi["outputs"](x0, np.zeros(m.nu), np.zeros(m.nf), p) * ca.DM(m.from_equilibrium.astype(float))
+    offset = m.casadi["outputs"](x0, np.zeros(m.nu), np.zeros(m.nf), p) * ca.DM(
+        m.from_equilibrium.astype(float)
+    )
     return Y - ca.repmat(offset, 1, sim.t.size)
 
 
-def sensitivity(sim: Simulator, metric: Metric, p: np.ndarray, wrt: Sequence[str],
-                speed: float | None = None, mode: str = "forward") -> tuple[float, np.ndarray]:
+def sensitivity(
+    sim: Simulator,
+    metric: Metric,
+    p: np.ndarray,
+    wrt: Sequence[str],
+    speed: float | None = None,
+    mode: str = "forward",
+) -> tuple[float, np.ndarray]:
     """``metric(Y)`` of a run and its gradient w.r.t. ``wrt``: spec parameters and/or coefficients
     of the run's damper law (see the module docstring for the names).
 
@@ -108,11 +141,14 @@ def sensitivity(sim: Simulator, metric: Metric, p: np.ndarray, wrt: Sequence[str
         elif name in family.names:
             idx.append(m.np + family.names.index(name))
         else:
-            raise UserError(f"cannot differentiate with respect to '{name}': it is neither a parameter of "
-                            f"model '{m.name}' ({', '.join(m.param_names)}) nor a coefficient of damper "
-                            f"law '{law.name}' ({', '.join(family.names)})")
+            raise UserError(
+                f"cannot differentiate with respect to '{name}': it is neither a parameter of "
+                f"model '{m.name}' ({', '.join(m.param_names)}) nor a coefficient of damper "
+                f"law '{law.name}' ({', '.join(family.names)})"
+            )
     z = ca.MX.sym("z", m.np + family.n)
     J = metric(law_channels(sim, law, family, z, speed, p))
     value, grad = ca.Function("law_sens", [z], [J, gradient_expression(J, z, idx, mode)])(
-        np.concatenate([p, theta]))
+        np.concatenate([p, theta])
+    )
     return float(value), np.array(grad).ravel()

@@ -25,12 +25,16 @@ class ClosedLoop:
     def __init__(self, model: Model, laws: DamperLaw | Mapping[str, DamperLaw | None] | None):
         self.model = model
         if laws is None or isinstance(laws, DamperLaw):
-            self.laws = {name: (laws if kind == "damper" else None)
-                         for name, kind in zip(model.ports, model.port_types, strict=True)}
+            self.laws = {
+                name: (laws if kind == "damper" else None)
+                for name, kind in zip(model.ports, model.port_types, strict=True)
+            }
         else:
             unknown = set(laws) - set(model.ports)
             if unknown:
-                raise UserError(f"model '{model.name}' has no port(s) {sorted(unknown)} (ports: {model.ports})")
+                raise UserError(
+                    f"model '{model.name}' has no port(s) {sorted(unknown)} (ports: {model.ports})"
+                )
             self.laws = {name: laws.get(name) for name in model.ports}
 
     def describe(self) -> str:
@@ -39,14 +43,24 @@ class ClosedLoop:
 
     def port_forces_casadi(self, dv: ca.SX | ca.MX) -> list:
         """Port forces [N] from port kinematics (d0, v0, d1, v1, ...), symbolic."""
-        return [law.casadi(dv[2 * i + 1]) if law is not None else 0 * dv[2 * i + 1]
-                for i, law in enumerate(self.laws.values())]
+        return [
+            law.casadi(dv[2 * i + 1]) if law is not None else 0 * dv[2 * i + 1]
+            for i, law in enumerate(self.laws.values())
+        ]
 
     def port_forces(self, dv: np.ndarray) -> np.ndarray:
         """Port forces [N], shape (nf, N), from port kinematics (2 nf, N)."""
         n = dv.shape[1:]
-        return np.stack([law.force(dv[2 * i + 1]) if law is not None else np.zeros(n)
-                         for i, law in enumerate(self.laws.values())]) if self.laws else np.zeros((0, *n))
+        return (
+            np.stack(
+                [
+                    law.force(dv[2 * i + 1]) if law is not None else np.zeros(n)
+                    for i, law in enumerate(self.laws.values())
+                ]
+            )
+            if self.laws
+            else np.zeros((0, *n))
+        )
 
     def expressions(self, x: Sym, u: Sym, p: Sym) -> dict[str, Sym]:
         """Symbolic closed-loop ``rhs``, ``outputs`` (absolute) and port ``forces``."""
@@ -64,7 +78,9 @@ class ClosedLoop:
         e = self.expressions(x, u, p)
         return {
             "rhs": ca.Function("closed_loop_rhs", [x, u, p], [e["rhs"]], ["x", "u", "p"], ["xdot"]),
-            "outputs": ca.Function("closed_loop_outputs", [x, u, p], [e["outputs"]], ["x", "u", "p"], ["y"]),
+            "outputs": ca.Function(
+                "closed_loop_outputs", [x, u, p], [e["outputs"]], ["x", "u", "p"], ["y"]
+            ),
         }
 
     def rhs_numpy(self, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -75,14 +91,21 @@ class ClosedLoop:
         F = self.port_forces(m.port_kinematics(xs, us, p))
         return m.rhs(xs, us, F, p).reshape(np.shape(x))
 
-    def trajectory(self, X: np.ndarray, U: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def trajectory(
+        self, X: np.ndarray, U: np.ndarray, p: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Port forces (nf, N) and reported output channels (ny, N) along a trajectory."""
         m = self.model
         F = self.port_forces(m.port_kinematics(X, U, p))
         return F, m.output_values(X, U, F, p)
 
-    def range_reports(self, X: np.ndarray, U: np.ndarray, p: np.ndarray, where: str = "") -> list[RangeReport]:
+    def range_reports(
+        self, X: np.ndarray, U: np.ndarray, p: np.ndarray, where: str = ""
+    ) -> list[RangeReport]:
         """Warn (and report) where a damper law was used outside its valid velocity range."""
         dv = self.model.port_kinematics(X, U, p)
-        return [warn_if_outside(law, dv[2 * i + 1], where=f"{where}{' ' if where else ''}port {name}")
-                for i, (name, law) in enumerate(self.laws.items()) if law is not None]
+        return [
+            warn_if_outside(law, dv[2 * i + 1], where=f"{where}{' ' if where else ''}port {name}")
+            for i, (name, law) in enumerate(self.laws.items())
+            if law is not None
+        ]

@@ -51,8 +51,10 @@ def right_track(road: HarmonicRoad, track_width: float, seed: int) -> HarmonicRo
     z = rho * np.exp(1j * road.phases) + np.sqrt(np.clip(1 - rho**2, 0, None)) * np.exp(1j * psi)
     out = HarmonicRoad(road.amplitudes * np.abs(z), road.frequencies, np.angle(z), road.fade_in)
     out.name = f"{road.name} (right track)"
-    out.description = (f"right track of {road.description}, {track_width:g} m to the side, "
-                       "isotropic coherence (Dodds & Robson 1973)")
+    out.description = (
+        f"right track of {road.description}, {track_width:g} m to the side, "
+        "isotropic coherence (Dodds & Robson 1973)"
+    )
     return out
 
 

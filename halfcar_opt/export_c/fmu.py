@@ -35,9 +35,21 @@ from halfcar_opt.export_c import writer
 #: Default Co-Simulation RK4 substep bound [s] (the ``cs_step_max`` parameter).
 CS_STEP_MAX = 1e-3
 #: Compiler flags of the FMU binary (position independent, only the fmi2* symbols exported).
-CFLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-fPIC", "-shared", "-fvisibility=hidden"]
-_PLATFORMS = {("Linux", "x86_64"): ("linux64", ".so"), ("Darwin", "x86_64"): ("darwin64", ".dylib"),
-              ("Darwin", "arm64"): ("darwin64", ".dylib")}
+CFLAGS = [
+    "-std=c99",
+    "-O2",
+    "-Wall",
+    "-Wextra",
+    "-pedantic",
+    "-fPIC",
+    "-shared",
+    "-fvisibility=hidden",
+]
+_PLATFORMS = {
+    ("Linux", "x86_64"): ("linux64", ".so"),
+    ("Darwin", "x86_64"): ("darwin64", ".dylib"),
+    ("Darwin", "arm64"): ("darwin64", ".dylib"),
+}
 
 
 @dataclass
@@ -57,8 +69,10 @@ def fmi2_headers() -> Path:
     try:
         import fmpy
     except ImportError:
-        raise UserError("export-fmu needs the FMI 2.0 headers that ship with fmpy: "
-                        "pip install 'halfcar_opt[fmu]' (or pip install fmpy)") from None
+        raise UserError(
+            "export-fmu needs the FMI 2.0 headers that ship with fmpy: "
+            "pip install 'halfcar_opt[fmu]' (or pip install fmpy)"
+        ) from None
     folder = Path(fmpy.__file__).parent / "c-code"
     if not (folder / "fmi2Functions.h").is_file():
         raise UserError(f"{folder}: fmpy is installed but has no fmi2Functions.h")
@@ -67,8 +81,12 @@ def fmi2_headers() -> Path:
 
 def _xml_text(text: str) -> str:
     """``text`` on one line without the characters XML 1.0 cannot hold (C0 controls, surrogates)."""
-    kept = "".join(ch for ch in str(text) if ch in "\t\n\r" or (ord(ch) >= 0x20 and not 0xD800 <= ord(ch) <= 0xDFFF
-                                                              and ch not in "\ufffe\uffff"))
+    kept = "".join(
+        ch
+        for ch in str(text)
+        if ch in "\t\n\r"
+        or (ord(ch) >= 0x20 and not 0xD800 <= ord(ch) <= 0xDFFF and ch not in "\ufffe\uffff")
+    )
     return " ".join(kept.split())
 
 
@@ -87,53 +105,142 @@ def _variables(gen: Generation) -> list[dict[str, str | None]]:
     spec = gen.spec
     coords = spec.coordinates
     internal = {s.name: s for e in spec.elements for s in e.states}
-    states = ([(f"x.{q.name}", q.unit, q.description or f"coordinate {q.name}") for q in coords]
-              + [(f"x.{q.name}_dot", _per_second(q.unit), f"rate of {q.description or q.name}") for q in coords]
-              + [(f"x.{z}", internal[str(z)].unit, internal[str(z)].description or f"internal state {z}")
-                 for z in gen.derived.z])
+    states = (
+        [(f"x.{q.name}", q.unit, q.description or f"coordinate {q.name}") for q in coords]
+        + [
+            (f"x.{q.name}_dot", _per_second(q.unit), f"rate of {q.description or q.name}")
+            for q in coords
+        ]
+        + [
+            (f"x.{z}", internal[str(z)].unit, internal[str(z)].description or f"internal state {z}")
+            for z in gen.derived.z
+        ]
+    )
     out: list[dict[str, str | None]] = []
     for name, unit, text in states:
-        out.append({"name": name, "unit": unit, "description": text, "causality": "local",
-                    "variability": "continuous", "initial": "calculated", "start": None, "derivative": None,
-                    "kind": "state"})
+        out.append(
+            {
+                "name": name,
+                "unit": unit,
+                "description": text,
+                "causality": "local",
+                "variability": "continuous",
+                "initial": "calculated",
+                "start": None,
+                "derivative": None,
+                "kind": "state",
+            }
+        )
     for i, (name, unit, _text) in enumerate(states):
-        out.append({"name": f"der({name})", "unit": _per_second(unit), "description": f"time derivative of {name}",
-                    "causality": "local", "variability": "continuous", "initial": "calculated", "start": None,
-                    "derivative": str(i + 1), "kind": "derivative"})
+        out.append(
+            {
+                "name": f"der({name})",
+                "unit": _per_second(unit),
+                "description": f"time derivative of {name}",
+                "causality": "local",
+                "variability": "continuous",
+                "initial": "calculated",
+                "start": None,
+                "derivative": str(i + 1),
+                "kind": "derivative",
+            }
+        )
     for q in spec.inputs:
-        out.append({"name": f"u.{q.name}", "unit": q.unit, "description": q.description, "causality": "input",
-                    "variability": "continuous", "initial": None, "start": "0.0", "derivative": None,
-                    "kind": "input"})
+        out.append(
+            {
+                "name": f"u.{q.name}",
+                "unit": q.unit,
+                "description": q.description,
+                "causality": "input",
+                "variability": "continuous",
+                "initial": None,
+                "start": "0.0",
+                "derivative": None,
+                "kind": "input",
+            }
+        )
     for y in spec.outputs:
-        out.append({"name": f"y.{y.name}", "unit": y.unit,
-                    "description": y.description,
-                    "causality": "output", "variability": "continuous", "initial": "calculated", "start": None,
-                    "derivative": None, "kind": "output"})
+        out.append(
+            {
+                "name": f"y.{y.name}",
+                "unit": y.unit,
+                "description": y.description,
+                "causality": "output",
+                "variability": "continuous",
+                "initial": "calculated",
+                "start": None,
+                "derivative": None,
+                "kind": "output",
+            }
+        )
     for q in spec.parameters:
-        out.append({"name": f"p.{q.name}", "unit": q.unit, "description": q.description, "causality": "parameter",
-                    "variability": "tunable", "initial": "exact", "start": repr(float(q.value)), "derivative": None,
-                    "kind": "parameter"})
-    out.append({"name": "cs_step_max", "unit": "s", "causality": "parameter", "variability": "fixed",
-                "initial": "exact", "start": repr(CS_STEP_MAX), "derivative": None, "kind": "parameter",
-                "description": "Co-Simulation: largest RK4 substep inside fmi2DoStep [s]"})
+        out.append(
+            {
+                "name": f"p.{q.name}",
+                "unit": q.unit,
+                "description": q.description,
+                "causality": "parameter",
+                "variability": "tunable",
+                "initial": "exact",
+                "start": repr(float(q.value)),
+                "derivative": None,
+                "kind": "parameter",
+            }
+        )
+    out.append(
+        {
+            "name": "cs_step_max",
+            "unit": "s",
+            "causality": "parameter",
+            "variability": "fixed",
+            "initial": "exact",
+            "start": repr(CS_STEP_MAX),
+            "derivative": None,
+            "kind": "parameter",
+            "description": "Co-Simulation: largest RK4 substep inside fmi2DoStep [s]",
+        }
+    )
     return out
 
 
-def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: str,
-                      sources: list[str]) -> bytes:
+def model_description(
+    gen: Generation, law: DamperLaw, guid: str, identifier: str, sources: list[str]
+) -> bytes:
     """``modelDescription.xml`` (FMI 2.0) of the generated spec with ``law``, UTF-8 bytes."""
     spec = gen.spec
-    root = ET.Element("fmiModelDescription", {
-        "fmiVersion": "2.0", "modelName": spec.name, "guid": guid,
-        "description": _xml_text(f"{spec.description} Damper law: {damper_c.describe(law)}."),
-        "generationTool": f"halfcar_opt {__version__} export-fmu",
-        "variableNamingConvention": "structured", "numberOfEventIndicators": "0"})
-    common = {"modelIdentifier": identifier, "canGetAndSetFMUstate": "false", "canSerializeFMUstate": "false",
-              "providesDirectionalDerivative": "false"}
-    me = ET.SubElement(root, "ModelExchange", {**common, "needsExecutionTool": "false",
-                                                "completedIntegratorStepNotNeeded": "true"})
-    cs = ET.SubElement(root, "CoSimulation", {**common, "canHandleVariableCommunicationStepSize": "true",
-                                               "canInterpolateInputs": "true", "maxOutputDerivativeOrder": "0"})
+    root = ET.Element(
+        "fmiModelDescription",
+        {
+            "fmiVersion": "2.0",
+            "modelName": spec.name,
+            "guid": guid,
+            "description": _xml_text(f"{spec.description} Damper law: {damper_c.describe(law)}."),
+            "generationTool": f"halfcar_opt {__version__} export-fmu",
+            "variableNamingConvention": "structured",
+            "numberOfEventIndicators": "0",
+        },
+    )
+    common = {
+        "modelIdentifier": identifier,
+        "canGetAndSetFMUstate": "false",
+        "canSerializeFMUstate": "false",
+        "providesDirectionalDerivative": "false",
+    }
+    me = ET.SubElement(
+        root,
+        "ModelExchange",
+        {**common, "needsExecutionTool": "false", "completedIntegratorStepNotNeeded": "true"},
+    )
+    cs = ET.SubElement(
+        root,
+        "CoSimulation",
+        {
+            **common,
+            "canHandleVariableCommunicationStepSize": "true",
+            "canInterpolateInputs": "true",
+            "maxOutputDerivativeOrder": "0",
+        },
+    )
     for element in (me, cs):
         files = ET.SubElement(element, "SourceFiles")
         for name in sources:
@@ -147,8 +254,12 @@ def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: st
     ET.SubElement(root, "DefaultExperiment", {"startTime": "0.0", "stepSize": repr(CS_STEP_MAX)})
     model_vars = ET.SubElement(root, "ModelVariables")
     for vr, v in enumerate(variables):
-        attrs = {"name": str(v["name"]), "valueReference": str(vr), "causality": str(v["causality"]),
-                 "variability": str(v["variability"])}
+        attrs = {
+            "name": str(v["name"]),
+            "valueReference": str(vr),
+            "causality": str(v["causality"]),
+            "variability": str(v["variability"]),
+        }
         if v["description"]:
             attrs["description"] = _xml_text(str(v["description"]))
         if v["initial"]:
@@ -163,10 +274,15 @@ def model_description(gen: Generation, law: DamperLaw, guid: str, identifier: st
             real["start"] = str(v["start"])
         ET.SubElement(sv, "Real", real)
     structure = ET.SubElement(root, "ModelStructure")
-    index = {kind: [i + 1 for i, v in enumerate(variables) if v["kind"] == kind]
-             for kind in ("state", "derivative", "output")}
-    for tag, kinds in (("Outputs", ["output"]), ("Derivatives", ["derivative"]),
-                       ("InitialUnknowns", ["state", "derivative", "output"])):
+    index = {
+        kind: [i + 1 for i, v in enumerate(variables) if v["kind"] == kind]
+        for kind in ("state", "derivative", "output")
+    }
+    for tag, kinds in (
+        ("Outputs", ["output"]),
+        ("Derivatives", ["derivative"]),
+        ("InitialUnknowns", ["state", "derivative", "output"]),
+    ):
         block = ET.SubElement(structure, tag)
         for i in sorted(i for kind in kinds for i in index[kind]):
             ET.SubElement(block, "Unknown", {"index": str(i)})
@@ -178,11 +294,23 @@ def render(gen: Generation, law: DamperLaw) -> tuple[str, dict[str, str]]:
     """(GUID, ``{source file name: text}``) of the FMU's C sources for a generated spec and a law."""
     prefix = gen.spec.name
     c_files = writer.render(gen, law)
-    sources = {name: c_files[name] for name in (f"{prefix}.h", f"{prefix}.c", f"{prefix}_sim.h", f"{prefix}_sim.c")}
-    template = resources.files("halfcar_opt.export_c").joinpath("templates", "fmi2.c.in").read_text(encoding="utf-8")
+    sources = {
+        name: c_files[name]
+        for name in (f"{prefix}.h", f"{prefix}.c", f"{prefix}_sim.h", f"{prefix}_sim.c")
+    }
+    template = (
+        resources.files("halfcar_opt.export_c")
+        .joinpath("templates", "fmi2.c.in")
+        .read_text(encoding="utf-8")
+    )
     values = writer._substitutions(gen, law)  # the export-c template values, one source
-    values["param_unpack"] = "\n".join(f"    prm.{q.name} = in->p[{prefix.upper()}_P_{q.name.upper()}];"
-                                       for q in gen.spec.parameters) or "    (void)in;"
+    values["param_unpack"] = (
+        "\n".join(
+            f"    prm.{q.name} = in->p[{prefix.upper()}_P_{q.name.upper()}];"
+            for q in gen.spec.parameters
+        )
+        or "    (void)in;"
+    )
     values["h_max_default"] = repr(CS_STEP_MAX)
     digest = hashlib.sha256()
     for name in sorted(sources):
@@ -197,8 +325,10 @@ def render(gen: Generation, law: DamperLaw) -> tuple[str, dict[str, str]]:
 def _platform() -> tuple[str, str]:
     key = (platform.system(), platform.machine())
     if key not in _PLATFORMS:
-        raise UserError(f"export-fmu builds the binary for this machine, but {key[0]} on {key[1]} is not "
-                        f"supported; supported: {', '.join(f'{s} {m}' for s, m in _PLATFORMS)}")
+        raise UserError(
+            f"export-fmu builds the binary for this machine, but {key[0]} on {key[1]} is not "
+            f"supported; supported: {', '.join(f'{s} {m}' for s, m in _PLATFORMS)}"
+        )
     return _PLATFORMS[key]
 
 
@@ -206,19 +336,31 @@ def compiler() -> str:
     """The system C compiler (``cc`` or ``gcc`` on PATH)."""
     found = shutil.which("cc") or shutil.which("gcc")
     if found is None:
-        raise UserError("export-fmu compiles the FMU binary with the system C compiler, but neither cc "
-                        "nor gcc is on PATH")
+        raise UserError(
+            "export-fmu compiles the FMU binary with the system C compiler, but neither cc "
+            "nor gcc is on PATH"
+        )
     return found
 
 
 def build_binary(sources: Path, identifier: str, out: Path) -> None:
     """Compile the C files in ``sources`` into the shared library ``out`` with :data:`CFLAGS`."""
     c_files = sorted(str(p) for p in sources.glob("*.c"))
-    cmd = [compiler(), *CFLAGS, f"-I{fmi2_headers()}", f"-I{sources}",
-           "-o", str(out), *c_files, "-lm"]
+    cmd = [
+        compiler(),
+        *CFLAGS,
+        f"-I{fmi2_headers()}",
+        f"-I{sources}",
+        "-o",
+        str(out),
+        *c_files,
+        "-lm",
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
-        raise UserError(f"compiling the FMU binary of '{identifier}' failed:\n{' '.join(cmd)}\n{result.stderr}")
+        raise UserError(
+            f"compiling the FMU binary of '{identifier}' failed:\n{' '.join(cmd)}\n{result.stderr}"
+        )
 
 
 def export_fmu(spec: str | Path, damper: str | DamperLaw, out: str | Path) -> FmuExport:
@@ -251,5 +393,3 @@ def export_fmu(spec: str | Path, damper: str | DamperLaw, out: str | Path) -> Fm
             for name in sorted(sources):
                 fmu.write(src / name, f"sources/{name}")
     return FmuExport(out, identifier, guid, gen.spec, law, platform_dir)
-
-

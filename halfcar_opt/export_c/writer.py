@@ -24,8 +24,13 @@ from halfcar_opt.engine.dampers import DamperLaw, load_law
 from halfcar_opt.errors import UserError
 
 _PLACEHOLDER = re.compile(r"\$\{(\w+)\}")
-_TEMPLATES = {"sim.h.in": "{prefix}_sim.h", "sim.c.in": "{prefix}_sim.c", "example.c.in": "example.c",
-              "Makefile.in": "Makefile", "CMakeLists.txt.in": "CMakeLists.txt"}
+_TEMPLATES = {
+    "sim.h.in": "{prefix}_sim.h",
+    "sim.c.in": "{prefix}_sim.c",
+    "example.c.in": "example.c",
+    "Makefile.in": "Makefile",
+    "CMakeLists.txt.in": "CMakeLists.txt",
+}
 
 
 @dataclass
@@ -41,6 +46,7 @@ class Export:
 
 def fill(template: str, values: Mapping[str, str]) -> str:
     """Replace every ``${name}`` in ``template``; an unknown name is a KeyError (a template bug)."""
+
     def value(match: re.Match[str]) -> str:
         if match.group(1) not in values:
             raise KeyError(f"template placeholder {match.group(0)} has no value")
@@ -56,12 +62,16 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
     for q in spec.parameters:
         unit = f"[{q.unit}] " if q.unit else ""
         name = identifier(q.name)
-        fields.append(f"    double {name};  /**< {c_comment(unit + q.description)} (default {q.value!r}) */")
+        fields.append(
+            f"    double {name};  /**< {c_comment(unit + q.description)} (default {q.value!r}) */"
+        )
         defaults.append(f"    prm.{name} = {up}_P_DEFAULT[{up}_P_{name.upper()}];")
         pack.append(f"    p[{up}_P_{name.upper()}] = prm->{name};")
     if spec.ports:
-        forces = [f"    double dv[2 * {up}_NF];  /* per port: deflection [m], deflection velocity [m/s] */",
-                  f"    {prefix}_port_kinematics(x, u, p, dv);"]
+        forces = [
+            f"    double dv[2 * {up}_NF];  /* per port: deflection [m], deflection velocity [m/s] */",
+            f"    {prefix}_port_kinematics(x, u, p, dv);",
+        ]
         for e in spec.ports:
             idx = f"{up}_F_{identifier(e.name).upper()}"
             if e.type == "damper":
@@ -69,9 +79,16 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
             else:
                 forces.append(f"    F[{idx}] = 0.0;  /* {e.type} port: zero force */")
     else:
-        forces = ["    (void)x;", "    (void)u;", "    (void)p;", "    (void)F;  /* the model has no ports */"]
+        forces = [
+            "    (void)x;",
+            "    (void)u;",
+            "    (void)p;",
+            "    (void)F;  /* the model has no ports */",
+        ]
     inputs = ", ".join(q.name for q in spec.inputs) or "none"
-    functions = re.findall(rf"^void ({prefix}_\w+)\(", gen.files[f"{prefix}/{prefix}.h"], flags=re.M)
+    functions = re.findall(
+        rf"^void ({prefix}_\w+)\(", gen.files[f"{prefix}/{prefix}.h"], flags=re.M
+    )
     private = [f"#define {name} {name}_in_sim_" for name in functions] + [f'#include "{prefix}.c"']
     return {
         "prefix": prefix,
@@ -89,7 +106,8 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
         "port_forces": "\n".join(forces),
         "port_names": ", ".join(c_string(e.name) for e in spec.ports) or '""',
         "port_is_damper": ", ".join(str(int(e.type == "damper")) for e in spec.ports) or "0",
-        "equilibrium_method": "closed form" if gen.derived.equilibrium is not None
+        "equilibrium_method": "closed form"
+        if gen.derived.equilibrium is not None
         else "Newton's method from q = 0, at most 50 iterations",
         "input_columns": c_comment(inputs),
         "private_model": "\n".join(private),
@@ -100,10 +118,15 @@ def render(gen: Generation, law: DamperLaw) -> dict[str, str]:
     """``{file name: text}`` of the whole export for a generated spec and a damper law."""
     prefix = gen.spec.name
     values = _substitutions(gen, law)
-    files = {f"{prefix}.h": gen.files[f"{prefix}/{prefix}.h"], f"{prefix}.c": gen.files[f"{prefix}/{prefix}.c"]}
+    files = {
+        f"{prefix}.h": gen.files[f"{prefix}/{prefix}.h"],
+        f"{prefix}.c": gen.files[f"{prefix}/{prefix}.c"],
+    }
     folder = resources.files("halfcar_opt.export_c").joinpath("templates")
     for template, name in _TEMPLATES.items():
-        files[name.format(prefix=prefix)] = fill(folder.joinpath(template).read_text(encoding="utf-8"), values)
+        files[name.format(prefix=prefix)] = fill(
+            folder.joinpath(template).read_text(encoding="utf-8"), values
+        )
     return files
 
 

@@ -149,8 +149,10 @@ def bench_from_recording(
     src = rec.source
     f_col = guess_column(names, "force", force, src)
     if f_col is None:
-        raise UserError(f"{src}: no force column found (tried {GUESSES['force']}); give --force COL"
-                        f"; the file has {names}")
+        raise UserError(
+            f"{src}: no force column found (tried {GUESSES['force']}); give --force COL"
+            f"; the file has {names}"
+        )
     v_col = guess_column(names, "velocity", velocity, src)
     d_col = guess_column(names, "displacement", displacement, src)
     vel_scale = _unit(VELOCITY_UNITS, velocity_unit, "velocity")
@@ -163,9 +165,11 @@ def bench_from_recording(
         if voltage is not None:
             raise UserError(f"{src}: --voltage needs a time series (a time column or --fs)")
         if v_col is None:
-            raise UserError(f"{src}: velocity/force pairs need a velocity column (tried "
-                            f"{GUESSES['velocity']}); give --velocity COL, or --time/--fs for a "
-                            f"time series; the file has {names}")
+            raise UserError(
+                f"{src}: velocity/force pairs need a velocity column (tried "
+                f"{GUESSES['velocity']}); give --velocity COL, or --time/--fs for a "
+                f"time series; the file has {names}"
+            )
         notes.append(f"velocity from column {v_col!r} [{velocity_unit}]; rows are v/F pairs")
         bench = BenchData(rec.channels[v_col] * vel_scale, frc, src, notes=notes)
     else:
@@ -175,17 +179,28 @@ def bench_from_recording(
             notes.append(f"velocity from column {v_col!r} [{velocity_unit}]")
         elif disp is not None:
             vel = differentiate(disp, rec.fs, cutoff)
-            notes.append(f"velocity = d/dt of column {d_col!r} [{displacement_unit}] "
-                         f"(zero-phase Butterworth low-pass {cutoff:g} Hz + central differences)")
+            notes.append(
+                f"velocity = d/dt of column {d_col!r} [{displacement_unit}] "
+                f"(zero-phase Butterworth low-pass {cutoff:g} Hz + central differences)"
+            )
         else:
-            raise UserError(f"{src}: need a velocity column or a displacement column to "
-                            f"differentiate (give --velocity COL or --displacement COL); the file "
-                            f"has {names}")
+            raise UserError(
+                f"{src}: need a velocity column or a displacement column to "
+                f"differentiate (give --velocity COL or --displacement COL); the file "
+                f"has {names}"
+            )
         if disp is None:
             disp = np.concatenate([[0.0], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * rec.dt)])
             notes.append("displacement = trapezoidal integral of velocity (no displacement column)")
-        bench = BenchData(vel, frc, src, t=rec.t, displacement=disp,
-                          acceleration=differentiate(vel, rec.fs, cutoff), notes=notes)
+        bench = BenchData(
+            vel,
+            frc,
+            src,
+            t=rec.t,
+            displacement=disp,
+            acceleration=differentiate(vel, rec.fs, cutoff),
+            notes=notes,
+        )
         if voltage is not None:
             bench.voltage = rec.channels[guess_column(names, "voltage", voltage, src)]  # type: ignore[index]
             notes.append(f"voltage from column {voltage!r} [V]")
@@ -195,8 +210,10 @@ def bench_from_recording(
     if vmax == 0.0:
         raise UserError(f"{src}: the velocity is zero everywhere; nothing to fit")
     if np.ptp(bench.velocity) == 0.0:
-        raise UserError(f"{src}: the velocity is constant ({bench.velocity[0]:g} m/s in every row); "
-                        "a force-velocity law needs at least two different velocities")
+        raise UserError(
+            f"{src}: the velocity is constant ({bench.velocity[0]:g} m/s in every row); "
+            "a force-velocity law needs at least two different velocities"
+        )
     return bench
 
 
@@ -264,9 +281,15 @@ def cycle_peaks(bench: BenchData, min_share: float = 0.05) -> BenchData:
     keep = np.abs(v_arr) >= min_share * np.abs(v_arr).max()
     if keep.sum() < 2:
         raise UserError(f"{bench.source}: --cycles found fewer than two usable half cycles")
-    return BenchData(v_arr[keep], f_arr[keep], bench.source,
-                     notes=[*bench.notes, f"reduced to {int(keep.sum())} per-half-cycle peaks "
-                            f"(peak force against peak velocity)"])
+    return BenchData(
+        v_arr[keep],
+        f_arr[keep],
+        bench.source,
+        notes=[
+            *bench.notes,
+            f"reduced to {int(keep.sum())} per-half-cycle peaks (peak force against peak velocity)",
+        ],
+    )
 
 
 # ----------------------------------------------------------------------------- memoryless fits
@@ -355,16 +378,18 @@ def fit_polynomial(
     if constraint == "split":
         pos = u >= 0
         if min(pos.sum(), (~pos).sum()) < order + 1:
-            raise UserError(f"{source}: --constraint split with order {order} needs at least "
-                            f"{order + 1} points of each sign of velocity")
+            raise UserError(
+                f"{source}: --constraint split with order {order} needs at least "
+                f"{order + 1} points of each sign of velocity"
+            )
         vander = np.vander(u, order + 1)
         a = np.zeros((u.size, 2 * order + 1))
         a[pos, :order] = vander[pos, :-1]
-        a[~pos, order:2 * order] = vander[~pos, :-1]
+        a[~pos, order : 2 * order] = vander[~pos, :-1]
         a[:, -1] = 1.0
         x = np.linalg.lstsq(a, y, rcond=None)[0]
         comp = np.append(x[:order], x[-1]) * unscale
-        reb = np.append(x[order:2 * order], x[-1]) * unscale
+        reb = np.append(x[order : 2 * order], x[-1]) * unscale
         return comp, reb
     a = np.vander(u, order + 1)
     if constraint == "none":
@@ -399,8 +424,9 @@ def cross_validate_order(
     v, f = bench.velocity, bench.force
     n = v.size
     if n < 2 * folds:
-        raise UserError(f"{bench.source}: --order auto needs at least {2 * folds} points, "
-                        f"the data have {n}")
+        raise UserError(
+            f"{bench.source}: --order auto needs at least {2 * folds} points, the data have {n}"
+        )
     if bench.is_series:
         fold_of = np.arange(n) * folds // n
         scheme = "contiguous blocks"
@@ -458,13 +484,17 @@ def loop_area_ratio(v: np.ndarray, f: np.ndarray) -> tuple[float, int]:
     up = np.flatnonzero((v[:-1] < 0) & (v[1:] >= 0)) + 1
     if up.size < 2:
         return math.nan, 0
-    seg_v, seg_f = v[up[0]:up[-1] + 1], f[up[0]:up[-1] + 1]
+    seg_v, seg_f = v[up[0] : up[-1] + 1], f[up[0] : up[-1] + 1]
     starts = up[:-1] - up[0]
     pieces = 0.5 * (seg_f[1:] + seg_f[:-1]) * np.diff(seg_v)
     area = np.abs(np.add.reduceat(pieces, starts))
     ends = np.append(starts[1:], seg_v.size - 1)  # each cycle includes its closing sample
-    box = np.array([np.ptp(seg_f[a:b + 1]) * np.ptp(seg_v[a:b + 1])
-                    for a, b in zip(starts, ends, strict=True)])
+    box = np.array(
+        [
+            np.ptp(seg_f[a : b + 1]) * np.ptp(seg_v[a : b + 1])
+            for a, b in zip(starts, ends, strict=True)
+        ]
+    )
     total = float(box.sum())
     return (float(area.sum()) / total if total > 0 else math.nan), int(up.size - 1)
 
@@ -508,19 +538,25 @@ def detect_hysteresis(bench: BenchData, order: int, permutations: int = 20) -> H
     share = r2_hist * float(np.var(resid) / np.var(bench.force))
     ratio, cycles = loop_area_ratio(v, bench.force)
     rng = np.random.default_rng(0)
-    null = max(loop_area_ratio(v, fitted_poly + rng.permutation(resid))[0]
-               for _ in range(permutations))
+    null = max(
+        loop_area_ratio(v, fitted_poly + rng.permutation(resid))[0] for _ in range(permutations)
+    )
     by_loop = bool(ratio >= null + LOOP_EXCESS)
     by_resid = bool(r2_hist >= HYSTERESIS_R2 and share >= HYSTERESIS_SHARE)
     detected = by_loop or by_resid
-    verdict = ("hysteresis: the force is not a single function of velocity" if detected else
-               "no hysteresis found: the force behaves as a single function of velocity")
+    verdict = (
+        "hysteresis: the force is not a single function of velocity"
+        if detected
+        else "no hysteresis found: the force behaves as a single function of velocity"
+    )
     x = feats[:, 1]
     return HysteresisCheck(
         detected=detected,
-        reason=(f"{verdict} (F-v loop area ratio {ratio:.3f} over {cycles} cycles against a "
-                f"noise floor of {null:.3f}; history terms explain {100 * r2_hist:.1f}% of the "
-                f"order-{order} polynomial's residual, {100 * share:.1f}% of the force variance)"),
+        reason=(
+            f"{verdict} (F-v loop area ratio {ratio:.3f} over {cycles} cycles against a "
+            f"noise floor of {null:.3f}; history terms explain {100 * r2_hist:.1f}% of the "
+            f"order-{order} polynomial's residual, {100 * share:.1f}% of the force variance)"
+        ),
         loop_area_ratio=ratio,
         loop_area_ratio_null=float(null),
         residual_r2_history=r2_hist,
@@ -567,13 +603,18 @@ class BoucWen:
 
     def classic(self) -> dict[str, float]:
         """The parameters of the classic form (A = 1)."""
-        return {"A": 1.0, "beta": self.sigma * self.rho**self.n,
-                "gamma": (1 - self.sigma) * self.rho**self.n, "alpha_z": self.alpha * self.rho}
+        return {
+            "A": 1.0,
+            "beta": self.sigma * self.rho**self.n,
+            "gamma": (1 - self.sigma) * self.rho**self.n,
+            "alpha_z": self.alpha * self.rho,
+        }
 
     def parameters(self) -> dict[str, float]:
         """The fitted parameters by name (SI)."""
-        return {k: float(getattr(self, k)) for k in
-                ("c0", "k0", "alpha", "f0", "rho", "sigma", "n")}
+        return {
+            k: float(getattr(self, k)) for k in ("c0", "k0", "alpha", "f0", "rho", "sigma", "n")
+        }
 
     def force(self, bench: BenchData) -> np.ndarray:
         """Predicted force [N] along the time series of ``bench`` (w starts at 0)."""
@@ -628,15 +669,18 @@ def simulate_w(bench: BenchData, rho: float, sigma: float) -> np.ndarray:
     return np.concatenate([[0.0], out.ravel()])
 
 
-def _bouc_wen_linear(bench: BenchData, w: np.ndarray, passive: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _bouc_wen_linear(
+    bench: BenchData, w: np.ndarray, passive: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """(c0, k0, alpha, f0) by linear least squares for the state ``w``, with ``c0, k0 >= 0`` when
     ``passive``; and the force residual [N]."""
     x = _require_series(bench)
     design = np.column_stack([bench.velocity, x - x.mean(), w, np.ones_like(w)])
     if passive:
         norm = np.maximum(np.linalg.norm(design, axis=0), 1e-300)
-        sol = optimize.lsq_linear(design / norm, bench.force,
-                                  bounds=([0.0, 0.0, -np.inf, -np.inf], np.inf))
+        sol = optimize.lsq_linear(
+            design / norm, bench.force, bounds=([0.0, 0.0, -np.inf, -np.inf], np.inf)
+        )
         coef = sol.x / norm
     else:
         coef = np.linalg.lstsq(design, bench.force, rcond=None)[0]
@@ -645,9 +689,14 @@ def _bouc_wen_linear(bench: BenchData, w: np.ndarray, passive: bool = False) -> 
 
 def non_physical(bw: BoucWen) -> list[str]:
     """The passive-damper terms of a Bouc-Wen law that are negative, in words (empty: none)."""
-    return [f"{what} {name} = {value:.5g} {unit} < 0" for name, value, what, unit in
-            (("c0", bw.c0, "viscous damping", "N s/m"), ("k0", bw.k0, "stiffness", "N/m"))
-            if value < 0]
+    return [
+        f"{what} {name} = {value:.5g} {unit} < 0"
+        for name, value, what, unit in (
+            ("c0", bw.c0, "viscous damping", "N s/m"),
+            ("k0", bw.k0, "stiffness", "N/m"),
+        )
+        if value < 0
+    ]
 
 
 def fit_bouc_wen(bench: BenchData, passive: bool = False) -> BoucWen:
@@ -661,15 +710,28 @@ def fit_bouc_wen(bench: BenchData, passive: bool = False) -> BoucWen:
     def resid(theta: np.ndarray) -> np.ndarray:
         return _bouc_wen_linear(bench, simulate_w(bench, math.exp(theta[0]), theta[1]), passive)[1]
 
-    grid = [(math.log(s / x_rms), sig) for s in (0.3, 1.0, 3.0, 10.0, 30.0)
-            for sig in (0.5, 1.0, 2.0)]
+    grid = [
+        (math.log(s / x_rms), sig) for s in (0.3, 1.0, 3.0, 10.0, 30.0) for sig in (0.5, 1.0, 2.0)
+    ]
     start = min(grid, key=lambda th: float(np.sum(resid(np.array(th)) ** 2)))
-    sol = optimize.least_squares(resid, np.array(start), bounds=([-np.inf, 0.5], [np.inf, 20.0]),
-                                 x_scale=[1.0, 0.5], diff_step=1e-4, max_nfev=40)
+    sol = optimize.least_squares(
+        resid,
+        np.array(start),
+        bounds=([-np.inf, 0.5], [np.inf, 20.0]),
+        x_scale=[1.0, 0.5],
+        diff_step=1e-4,
+        max_nfev=40,
+    )
     rho, sigma = math.exp(sol.x[0]), float(sol.x[1])
     coef, _ = _bouc_wen_linear(bench, simulate_w(bench, rho, sigma), passive)
-    return BoucWen(c0=float(coef[0]), k0=float(coef[1]), alpha=float(coef[2]), f0=float(coef[3]),
-                   rho=rho, sigma=sigma)
+    return BoucWen(
+        c0=float(coef[0]),
+        k0=float(coef[1]),
+        alpha=float(coef[2]),
+        f0=float(coef[3]),
+        rho=rho,
+        sigma=sigma,
+    )
 
 
 def effective_voltage(bench: BenchData, eta: float) -> np.ndarray:
@@ -677,7 +739,9 @@ def effective_voltage(bench: BenchData, eta: float) -> np.ndarray:
     with Y [V] linearly interpolated between samples (the step is exact for that, so it equals what
     an ODE solver gives on the same interpolated input); ``eta`` [1/s]."""
     if bench.voltage is None or bench.t is None:
-        raise UserError(f"{bench.source}: the voltage-dependent law needs --voltage COL and a time series")
+        raise UserError(
+            f"{bench.source}: the voltage-dependent law needs --voltage COL and a time series"
+        )
     y = bench.voltage
     h = float((bench.t[-1] - bench.t[0]) / (bench.t.size - 1))
     a = math.exp(-eta * h)
@@ -714,41 +778,69 @@ class VoltageBoucWen:
 
     def parameters(self) -> dict[str, float]:
         """The fitted parameters by name (SI, volts)."""
-        return {k: float(getattr(self, k)) for k in
-                ("c0", "c0_u", "k0", "alpha", "alpha_u", "f0", "rho", "sigma", "eta", "n")}
+        return {
+            k: float(getattr(self, k))
+            for k in ("c0", "c0_u", "k0", "alpha", "alpha_u", "f0", "rho", "sigma", "eta", "n")
+        }
 
     def force(self, bench: BenchData) -> np.ndarray:
         """Predicted force [N] along the time series of ``bench`` (its voltage drives u)."""
         coef = np.array([self.c0, self.c0_u, self.k0, self.alpha, self.alpha_u, self.f0])
-        return _voltage_design(bench, simulate_w(bench, self.rho, self.sigma),
-                               effective_voltage(bench, self.eta)) @ coef
+        return (
+            _voltage_design(
+                bench, simulate_w(bench, self.rho, self.sigma), effective_voltage(bench, self.eta)
+            )
+            @ coef
+        )
 
 
 def _voltage_design(bench: BenchData, w: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Columns multiplying (c0, c0_u, k0, alpha, alpha_u, f0)."""
     x = _require_series(bench)
-    return np.column_stack([bench.velocity, u * bench.velocity, x - x.mean(), w, u * w,
-                            np.ones_like(w)])
+    return np.column_stack(
+        [bench.velocity, u * bench.velocity, x - x.mean(), w, u * w, np.ones_like(w)]
+    )
 
 
 def fit_voltage_bouc_wen(bench: BenchData, start: BoucWen) -> VoltageBoucWen:
     """Fit :class:`VoltageBoucWen` by variable projection over (log rho, sigma, log eta): the linear
     coefficients by least squares, eta started on a grid (20, 100, 500 /s) at the voltage-free
     fit's (rho, sigma) ``start``, then all three refined by ``scipy.optimize.least_squares``."""
+
     def resid(theta: np.ndarray) -> np.ndarray:
-        design = _voltage_design(bench, simulate_w(bench, math.exp(theta[0]), theta[1]),
-                                 effective_voltage(bench, math.exp(theta[2])))
+        design = _voltage_design(
+            bench,
+            simulate_w(bench, math.exp(theta[0]), theta[1]),
+            effective_voltage(bench, math.exp(theta[2])),
+        )
         return bench.force - design @ np.linalg.lstsq(design, bench.force, rcond=None)[0]
 
-    grid = [np.array([math.log(start.rho), start.sigma, math.log(eta)]) for eta in (20.0, 100.0, 500.0)]
+    grid = [
+        np.array([math.log(start.rho), start.sigma, math.log(eta)]) for eta in (20.0, 100.0, 500.0)
+    ]
     theta0 = min(grid, key=lambda th: float(np.sum(resid(th) ** 2)))
-    sol = optimize.least_squares(resid, theta0, bounds=([-np.inf, 0.5, 0.0], [np.inf, 20.0, 12.0]),
-                                 x_scale=[1.0, 0.5, 1.0], diff_step=1e-4, max_nfev=40)
+    sol = optimize.least_squares(
+        resid,
+        theta0,
+        bounds=([-np.inf, 0.5, 0.0], [np.inf, 20.0, 12.0]),
+        x_scale=[1.0, 0.5, 1.0],
+        diff_step=1e-4,
+        max_nfev=40,
+    )
     rho, sigma, eta = math.exp(sol.x[0]), float(sol.x[1]), math.exp(sol.x[2])
     design = _voltage_design(bench, simulate_w(bench, rho, sigma), effective_voltage(bench, eta))
     c = np.linalg.lstsq(design, bench.force, rcond=None)[0]
-    return VoltageBoucWen(c0=float(c[0]), c0_u=float(c[1]), k0=float(c[2]), alpha=float(c[3]),
-                          alpha_u=float(c[4]), f0=float(c[5]), rho=rho, sigma=sigma, eta=eta)
+    return VoltageBoucWen(
+        c0=float(c[0]),
+        c0_u=float(c[1]),
+        k0=float(c[2]),
+        alpha=float(c[3]),
+        alpha_u=float(c[4]),
+        f0=float(c[5]),
+        rho=rho,
+        sigma=sigma,
+        eta=eta,
+    )
 
 
 # ----------------------------------------------------------------------------- the whole fit
@@ -780,8 +872,13 @@ class ModelFit:
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready summary; polynomials carry ``coefficients`` (highest power first)."""
-        out: dict[str, object] = {"name": self.name, "kind": self.kind, "rmse": self.rmse,
-                                  "r2": self.r2, "velocity_range": list(self.velocity_range)}
+        out: dict[str, object] = {
+            "name": self.name,
+            "kind": self.kind,
+            "rmse": self.rmse,
+            "r2": self.r2,
+            "velocity_range": list(self.velocity_range),
+        }
         out.update(self.parameters)
         if self.dynamic is not None:
             out["classic_parameters"] = self.dynamic.classic()
@@ -804,8 +901,13 @@ class DamperFit:
     validation_source: str = ""
 
 
-def _memoryless(name: str, kind: str, law: object, fit_data: BenchData,
-                parameters: dict[str, float | list[float]]) -> ModelFit:
+def _memoryless(
+    name: str,
+    kind: str,
+    law: object,
+    fit_data: BenchData,
+    parameters: dict[str, float | list[float]],
+) -> ModelFit:
     predicted = np.asarray(law.force(fit_data.velocity))  # type: ignore[attr-defined]
     rmse, r2 = rmse_r2(fit_data.force, predicted)
     return ModelFit(name, kind, rmse, r2, fit_data.velocity_range, parameters, law=law)
@@ -834,36 +936,78 @@ def fit_damper(
     desc = f"fitted to {Path(src).name} ({v.size} points, v in [{lo:.4g}, {hi:.4g}] m/s)"
     models: list[ModelFit] = []
     c_avg = linear_average(v, f)
-    models.append(_memoryless("linear_average", "linear",
-                              LinearDamper(c_avg, name="linear_average", description=desc),
-                              fit_data, {"c": c_avg}))
+    models.append(
+        _memoryless(
+            "linear_average",
+            "linear",
+            LinearDamper(c_avg, name="linear_average", description=desc),
+            fit_data,
+            {"c": c_avg},
+        )
+    )
     c_ls = linear_ls(v, f)
-    models.append(_memoryless("linear_ls", "linear",
-                              LinearDamper(c_ls, name="linear_ls", description=desc),
-                              fit_data, {"c": c_ls}))
+    models.append(
+        _memoryless(
+            "linear_ls",
+            "linear",
+            LinearDamper(c_ls, name="linear_ls", description=desc),
+            fit_data,
+            {"c": c_ls},
+        )
+    )
     coef = fit_polynomial(v, f, order, source=src)
     poly_name = f"polynomial_{order}"
-    models.append(_memoryless(
-        poly_name, "polynomial",
-        PolynomialDamper(tuple(coef), name=poly_name, description=desc, velocity_range=(lo, hi)),
-        fit_data, {"order": order, "coefficients": [float(c) for c in coef]}))
+    models.append(
+        _memoryless(
+            poly_name,
+            "polynomial",
+            PolynomialDamper(
+                tuple(coef), name=poly_name, description=desc, velocity_range=(lo, hi)
+            ),
+            fit_data,
+            {"order": order, "coefficients": [float(c) for c in coef]},
+        )
+    )
     if constraint == "split":
         comp, reb = fit_polynomial(v, f, order, "split", source=src)
         grid = np.linspace(lo, hi, 201)
         name = f"polynomial_{order}_split"
-        law = TableDamper(tuple(grid), tuple(split_force(comp, reb, grid)), name=name,
-                          description=desc + "; compression (v >= 0) and rebound polynomials")
-        models.append(_memoryless(name, "split", law, fit_data, {
-            "order": order, "compression_coefficients": [float(c) for c in comp],
-            "rebound_coefficients": [float(c) for c in reb]}))
+        law = TableDamper(
+            tuple(grid),
+            tuple(split_force(comp, reb, grid)),
+            name=name,
+            description=desc + "; compression (v >= 0) and rebound polynomials",
+        )
+        models.append(
+            _memoryless(
+                name,
+                "split",
+                law,
+                fit_data,
+                {
+                    "order": order,
+                    "compression_coefficients": [float(c) for c in comp],
+                    "rebound_coefficients": [float(c) for c in reb],
+                },
+            )
+        )
     elif constraint != "none":
         ccoef = fit_polynomial(v, f, order, constraint, source=src)
         name = f"polynomial_{order}_{constraint}"
-        models.append(_memoryless(
-            name, "polynomial",
-            PolynomialDamper(tuple(ccoef), name=name, description=f"{desc}; {constraint}",
-                             velocity_range=(lo, hi)),
-            fit_data, {"order": order, "coefficients": [float(c) for c in ccoef]}))
+        models.append(
+            _memoryless(
+                name,
+                "polynomial",
+                PolynomialDamper(
+                    tuple(ccoef),
+                    name=name,
+                    description=f"{desc}; {constraint}",
+                    velocity_range=(lo, hi),
+                ),
+                fit_data,
+                {"order": order, "coefficients": [float(c) for c in ccoef]},
+            )
+        )
     primary = models[-1]
     notes = list(fit_data.notes) + _law_warnings(primary)
     if series is not None:
@@ -873,25 +1017,47 @@ def fit_damper(
     if hyst.detected and bouc_wen and series is not None:
         bw = fit_bouc_wen(series)
         rmse, r2 = rmse_r2(series.force, bw.force(series))
-        models.append(ModelFit("bouc_wen", "bouc_wen", rmse, r2, series.velocity_range,
-                               bw.parameters(), dynamic=bw))
+        models.append(
+            ModelFit(
+                "bouc_wen", "bouc_wen", rmse, r2, series.velocity_range, bw.parameters(), dynamic=bw
+            )
+        )
         bad = non_physical(bw)
         if bad:  # not a passive damper: offer the constrained law next to it
             bwp = fit_bouc_wen(series, passive=True)
             rmse_p, r2_p = rmse_r2(series.force, bwp.force(series))
-            models.append(ModelFit("bouc_wen_passive", "bouc_wen", rmse_p, r2_p, series.velocity_range,
-                                   bwp.parameters(), dynamic=bwp))
-            notes.append(f"warning: bouc_wen is not physical for a passive damper ({'; '.join(bad)}); "
-                         f"bouc_wen_passive (c0, k0 >= 0) is fitted too: RMSE {rmse_p:.4g} N vs "
-                         f"{rmse:.4g} N unconstrained")
+            models.append(
+                ModelFit(
+                    "bouc_wen_passive",
+                    "bouc_wen",
+                    rmse_p,
+                    r2_p,
+                    series.velocity_range,
+                    bwp.parameters(),
+                    dynamic=bwp,
+                )
+            )
+            notes.append(
+                f"warning: bouc_wen is not physical for a passive damper ({'; '.join(bad)}); "
+                f"bouc_wen_passive (c0, k0 >= 0) is fitted too: RMSE {rmse_p:.4g} N vs "
+                f"{rmse:.4g} N unconstrained"
+            )
         if series.voltage is not None:
             mr = fit_voltage_bouc_wen(series, bw)
             rmse_v, r2_v = rmse_r2(series.force, mr.force(series))
             mr_params: dict[str, float | list[float]] = dict(mr.parameters())
-            models.append(ModelFit("bouc_wen_voltage", "bouc_wen_voltage", rmse_v, r2_v,
-                                   series.velocity_range, mr_params, dynamic=mr))
-    return DamperFit(src, int(v.size), notes, force_offset(v, f), models,
-                     primary, hyst, choice)
+            models.append(
+                ModelFit(
+                    "bouc_wen_voltage",
+                    "bouc_wen_voltage",
+                    rmse_v,
+                    r2_v,
+                    series.velocity_range,
+                    mr_params,
+                    dynamic=mr,
+                )
+            )
+    return DamperFit(src, int(v.size), notes, force_offset(v, f), models, primary, hyst, choice)
 
 
 def _law_warnings(model: ModelFit) -> list[str]:
@@ -904,14 +1070,18 @@ def _law_warnings(model: ModelFit) -> list[str]:
     power = force * grid
     if np.any(power < -tol * max(abs(lo), abs(hi))):
         bad = grid[power < -tol * max(abs(lo), abs(hi))]
-        out.append(f"warning: {model.name} is not passive (F v < 0) for v in "
-                   f"[{bad.min():.3g}, {bad.max():.3g}] m/s; --constraint passive avoids it")
+        out.append(
+            f"warning: {model.name} is not passive (F v < 0) for v in "
+            f"[{bad.min():.3g}, {bad.max():.3g}] m/s; --constraint passive avoids it"
+        )
     slope = np.diff(force)
     if np.any(slope < -tol):
         bad = grid[1:][slope < -tol]
-        out.append(f"warning: {model.name} decreases (dF/dv < 0) for some v in "
-                   f"[{bad.min():.3g}, {bad.max():.3g}] m/s ({100 * np.mean(slope < -tol):.0f}% of "
-                   f"the range); --constraint monotone avoids it")
+        out.append(
+            f"warning: {model.name} decreases (dF/dv < 0) for some v in "
+            f"[{bad.min():.3g}, {bad.max():.3g}] m/s ({100 * np.mean(slope < -tol):.0f}% of "
+            f"the range); --constraint monotone avoids it"
+        )
     return out
 
 
@@ -936,8 +1106,10 @@ def validate(result: DamperFit, bench: BenchData) -> None:
         rmse, r2 = rmse_r2(bench.force, predicted)
         lo, hi = model.velocity_range
         inside = (bench.velocity >= lo) & (bench.velocity <= hi)
-        rmse_in = (rms((bench.force - predicted)[inside])
-                   if inside.any() else math.nan)
-        result.validation[model.name] = {"rmse": rmse, "r2": r2,
-                                         "share_outside_range": float(1 - inside.mean()),
-                                         "rmse_inside_range": rmse_in}
+        rmse_in = rms((bench.force - predicted)[inside]) if inside.any() else math.nan
+        result.validation[model.name] = {
+            "rmse": rmse,
+            "r2": r2,
+            "share_outside_range": float(1 - inside.mean()),
+            "rmse_inside_range": rmse_in,
+        }

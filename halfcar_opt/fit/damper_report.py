@@ -25,8 +25,18 @@ def _fmt(value: Any) -> str:
 
 
 #: Units of the fit table's columns ("" dimensionless, None text), for its CSV header.
-TABLE_UNITS = {"model": None, "rmse": "N", "r2": "", "v_min": "m/s", "v_max": "m/s", "val_rmse": "N",
-               "val_r2": "", "val_share_outside": "", "val_rmse_inside": "N", "parameters": None}
+TABLE_UNITS = {
+    "model": None,
+    "rmse": "N",
+    "r2": "",
+    "v_min": "m/s",
+    "v_max": "m/s",
+    "val_rmse": "N",
+    "val_r2": "",
+    "val_share_outside": "",
+    "val_rmse_inside": "N",
+    "parameters": None,
+}
 
 
 def fit_table(result: DamperFit) -> pd.DataFrame:
@@ -34,8 +44,13 @@ def fit_table(result: DamperFit) -> pd.DataFrame:
     parameters (SI, polynomial coefficients highest power first); units in :data:`TABLE_UNITS`."""
     rows = []
     for m in result.models:
-        row: dict[str, Any] = {"model": m.name, "rmse": m.rmse, "r2": m.r2,
-                               "v_min": m.velocity_range[0], "v_max": m.velocity_range[1]}
+        row: dict[str, Any] = {
+            "model": m.name,
+            "rmse": m.rmse,
+            "r2": m.r2,
+            "v_min": m.velocity_range[0],
+            "v_max": m.velocity_range[1],
+        }
         if result.validation:
             val = result.validation.get(m.name, {})
             row["val_rmse"] = val.get("rmse", math.nan)
@@ -54,8 +69,10 @@ def format_report(result: DamperFit) -> str:
     lines.append(f"  force offset (intercept of F = c v + f0): {result.force_offset:.1f} N")
     if result.order_choice is not None:
         oc = result.order_choice
-        lines.append(f"  order chosen by {oc.folds}-fold CV ({oc.scheme}, one-standard-error "
-                     f"rule): {oc.order}")
+        lines.append(
+            f"  order chosen by {oc.folds}-fold CV ({oc.scheme}, one-standard-error "
+            f"rule): {oc.order}"
+        )
     lines.append(f"  {result.hysteresis.reason}")
     if result.validation:
         lines.append(f"  cross-record validation on {result.validation_source}")
@@ -74,8 +91,12 @@ def to_json(result: DamperFit) -> dict[str, Any]:
         "source": result.source,
         "n_points": result.n_points,
         "notes": result.notes,
-        "units": {"velocity": "m/s", "force": "N", "rmse": "N", "coefficients":
-                  "highest power first, F in N for v in m/s (numpy.polyval)"},
+        "units": {
+            "velocity": "m/s",
+            "force": "N",
+            "rmse": "N",
+            "coefficients": "highest power first, F in N for v in m/s (numpy.polyval)",
+        },
         "force_offset": result.force_offset,
         "primary_law": result.primary.name,
         "models": [m.to_dict() for m in result.models],
@@ -91,20 +112,31 @@ def to_json(result: DamperFit) -> dict[str, Any]:
 def write_law(path: str | Path, result: DamperFit) -> None:
     """Write the primary memoryless law as a damper TOML file (``halfcar_opt.engine.dampers``)."""
     m = result.primary
-    m.law.save(path, meta={"source": result.source, "rmse_N": m.rmse,  # type: ignore[attr-defined]
-                           "r2": m.r2, "hysteresis_detected": bool(result.hysteresis.detected)})
+    m.law.save(
+        path,
+        meta={
+            "source": result.source,
+            "rmse_N": m.rmse,  # type: ignore[attr-defined]
+            "r2": m.r2,
+            "hysteresis_detected": bool(result.hysteresis.detected),
+        },
+    )
 
 
 def write_dynamic(path: str | Path, model: ModelFit) -> None:
     """Write a fitted dynamic law as TOML: a ``[dynamic]`` table (type, equations, parameters).
     simulate and the optimiser read only memoryless ``[damper]`` laws; this file is a record."""
     assert model.dynamic is not None
-    table = {"type": "bouc_wen",
-             "equations": "F = c0 v + k0 (x - mean x) + alpha w + f0; "
-                          "dw/dt = rho (v - sigma |v| |w|^(n-1) w + (sigma - 1) v |w|^n)",
-             "units": "c0 N s/m, k0 N/m, alpha N, f0 N, rho 1/m, sigma and n dimensionless",
-             "velocity_range": list(model.velocity_range), "rmse_N": model.rmse, "r2": model.r2,
-             **model.dynamic.parameters()}
+    table = {
+        "type": "bouc_wen",
+        "equations": "F = c0 v + k0 (x - mean x) + alpha w + f0; "
+        "dw/dt = rho (v - sigma |v| |w|^(n-1) w + (sigma - 1) v |w|^n)",
+        "units": "c0 N s/m, k0 N/m, alpha N, f0 N, rho 1/m, sigma and n dimensionless",
+        "velocity_range": list(model.velocity_range),
+        "rmse_N": model.rmse,
+        "r2": model.r2,
+        **model.dynamic.parameters(),
+    }
     Path(path).write_text("[dynamic]\n" + toml_table(table), encoding="utf-8")
 
 
@@ -159,21 +191,19 @@ hysteresis = {{ expr = "damper_w", unit = "1", description = "Bouc-Wen hysteresi
 #: driver's lagged voltage u a second internal state.
 _VOLTAGE_SPEC_CHANGES = {
     "the fitted Bouc-Wen law as a bench": "the fitted voltage-dependent Bouc-Wen law (Spencer et al. 1997) as a bench",
-    "    F = c0 v + k0 (d - x_mean) + alpha w + f0\n":
-        "    F = (c0 + c0_u u) v + k0 (d - x_mean) + (alpha + alpha_u u) w + f0\n"
-        "#     u' = -eta (u - voltage)   (the current driver's lag; u = 0 at the start)\n",
+    "    F = c0 v + k0 (d - x_mean) + alpha w + f0\n": "    F = (c0 + c0_u u) v + k0 (d - x_mean) + (alpha + alpha_u u) w + f0\n"
+    "#     u' = -eta (u - voltage)   (the current driver's lag; u = 0 at the start)\n",
     "differentiated from stroke).": "differentiated from stroke); voltage [V] is the recorded control voltage.",
     'description = "Bouc-Wen damper': 'description = "Voltage-dependent Bouc-Wen MR damper',
     "alpha = {{": 'c0_u = {{ value = {c0_u!r}, unit = "N s/(m V)", description = "viscous coefficient per volt of u" }}\n'
-                  'alpha_u = {{ value = {alpha_u!r}, unit = "N/V", description = "hysteretic force per volt of u" }}\n'
-                  'eta = {{ value = {eta!r}, unit = "1/s", description = "current-driver rate: u follows the voltage with time constant 1/eta" }}\n'
-                  "alpha = {{",
-    'description = "damper displacement (compression positive, as recorded)" }}\n':
-        'description = "damper displacement (compression positive, as recorded)" }}\n'
-        'voltage = {{ unit = "V", description = "control voltage to the damper circuit (a signal input)" }}\n',
+    'alpha_u = {{ value = {alpha_u!r}, unit = "N/V", description = "hysteretic force per volt of u" }}\n'
+    'eta = {{ value = {eta!r}, unit = "1/s", description = "current-driver rate: u follows the voltage with time constant 1/eta" }}\n'
+    "alpha = {{",
+    'description = "damper displacement (compression positive, as recorded)" }}\n': 'description = "damper displacement (compression positive, as recorded)" }}\n'
+    'voltage = {{ unit = "V", description = "control voltage to the damper circuit (a signal input)" }}\n',
     'force = "c0*v + k0*(d - x_mean) + alpha*w + f0"': 'force = "(c0 + c0_u*u)*v + k0*(d - x_mean) + (alpha + alpha_u*u)*w + f0"',
     '(n = 2)"\n': '(n = 2) with voltage-dependent c0 and alpha"\n'
-                  'states.u = {{ rate = "-eta*(u - voltage)", unit = "V", description = "lagged (effective) voltage of the current driver" }}\n',
+    'states.u = {{ rate = "-eta*(u - voltage)", unit = "V", description = "lagged (effective) voltage of the current driver" }}\n',
 }
 
 
@@ -183,31 +213,58 @@ def _voltage_template() -> str:
     for old, new in _VOLTAGE_SPEC_CHANGES.items():
         assert old in text, old
         text = text.replace(old, new, 1)
-    return text + ('effective_voltage = {{ expr = "damper_u", unit = "V", description = '
-                   '"lagged voltage u", from_equilibrium = false }}\n')
+    return text + (
+        'effective_voltage = {{ expr = "damper_u", unit = "V", description = '
+        '"lagged voltage u", from_equilibrium = false }}\n'
+    )
 
 
-def write_dynamic_spec(path: str | Path, model: ModelFit, series: BenchData, source: str,
-                       stem: str | None = None) -> None:
+def write_dynamic_spec(
+    path: str | Path, model: ModelFit, series: BenchData, source: str, stem: str | None = None
+) -> None:
     """Write a fitted Bouc-Wen law (plain, or voltage-dependent with inputs ``stroke`` and
     ``voltage`` and states ``w``, ``u``) as a runnable bench spec: ``simulate --spec FILE --inputs
     REC`` replays it on a recorded motion and ``export-c`` exports it (its force is what the fit
     reports). The model is named after ``stem`` (default: the file's), made a valid model name."""
     assert model.dynamic is not None and series.displacement is not None
     bw = model.dynamic
-    stem = re.sub(r"_+", "_", re.sub(r"[^a-z0-9_]", "_", (stem or Path(path).stem).lower()))[:24].strip("_")
+    stem = re.sub(r"_+", "_", re.sub(r"[^a-z0-9_]", "_", (stem or Path(path).stem).lower()))[
+        :24
+    ].strip("_")
     name = stem if re.fullmatch(r"[a-z][a-z0-9_]*", stem) else "bouc_wen_damper"
     template = _voltage_template() if isinstance(bw, VoltageBoucWen) else _BOUC_WEN_SPEC
-    extra = ({"c0_u": bw.c0_u, "alpha_u": bw.alpha_u, "eta": bw.eta}
-             if isinstance(bw, VoltageBoucWen) else {})
-    Path(path).write_text(template.format(
-        source=" ".join(source.split()), source_name=json.dumps(Path(source).name)[1:-1], name=name,
-        rmse=model.rmse, r2=model.r2, c0=bw.c0, k0=bw.k0, alpha=bw.alpha, f0=bw.f0, rho=bw.rho,
-        sigma=bw.sigma, x_mean=float(np.mean(series.displacement)), **extra), encoding="utf-8")
+    extra = (
+        {"c0_u": bw.c0_u, "alpha_u": bw.alpha_u, "eta": bw.eta}
+        if isinstance(bw, VoltageBoucWen)
+        else {}
+    )
+    Path(path).write_text(
+        template.format(
+            source=" ".join(source.split()),
+            source_name=json.dumps(Path(source).name)[1:-1],
+            name=name,
+            rmse=model.rmse,
+            r2=model.r2,
+            c0=bw.c0,
+            k0=bw.k0,
+            alpha=bw.alpha,
+            f0=bw.f0,
+            rho=bw.rho,
+            sigma=bw.sigma,
+            x_mean=float(np.mean(series.displacement)),
+            **extra,
+        ),
+        encoding="utf-8",
+    )
 
 
-def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
-             series: BenchData | None = None, max_points: int = 6000) -> Path:
+def plot_fit(
+    path: str | Path,
+    result: DamperFit,
+    bench: BenchData,
+    series: BenchData | None = None,
+    max_points: int = 6000,
+) -> Path:
     """Force against velocity (like the seed's Figure 5): data, the linear and polynomial fits
     (and a constrained one); with a dynamic law, a second panel compares measured and predicted
     force over a short stretch of the time series."""
@@ -218,14 +275,26 @@ def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
     fig, axes = subplots(1, ncols, figsize=(6.4 * ncols, 4.6), squeeze=False)
     ax = axes[0, 0]
     step = max(1, bench.velocity.size // max_points)
-    ax.plot(bench.velocity[::step], bench.force[::step], ".", ms=2, color="0.6", alpha=0.5,
-            label=f"data ({bench.velocity.size} points)")
+    ax.plot(
+        bench.velocity[::step],
+        bench.force[::step],
+        ".",
+        ms=2,
+        color="0.6",
+        alpha=0.5,
+        label=f"data ({bench.velocity.size} points)",
+    )
     lo, hi = bench.velocity_range
     grid = np.linspace(lo, hi, 400)
     styles = ["--", "-.", "-", ":"]
     for i, m in enumerate(x for x in result.models if x.dynamic is None):
-        ax.plot(grid, m.law.force(grid), styles[i % len(styles)], lw=1.8,  # type: ignore[attr-defined]
-                label=f"{m.name} (RMSE {m.rmse:.0f} N, R² {m.r2:.3f})")
+        ax.plot(
+            grid,
+            m.law.force(grid),
+            styles[i % len(styles)],
+            lw=1.8,  # type: ignore[attr-defined]
+            label=f"{m.name} (RMSE {m.rmse:.0f} N, R² {m.r2:.3f})",
+        )
     ax.set_xlabel("velocity v [m/s] (compression +)")
     ax.set_ylabel("damper force F [N]")
     ax.set_title(f"{Path(result.source).name}: force against velocity")
@@ -241,10 +310,16 @@ def plot_fit(path: str | Path, result: DamperFit, bench: BenchData,
         sl = slice(a, a + n)
         poly = result.primary
         ax2.plot(t[sl], series.force[sl], color="0.3", lw=1.2, label="measured")
-        ax2.plot(t[sl], poly.predict(series)[sl], "--", lw=1.2,
-                 label=f"{poly.name} (RMSE {poly.rmse:.0f} N)")
-        ax2.plot(t[sl], dyn.predict(series)[sl], "-", lw=1.2,
-                 label=f"{dyn.name} (RMSE {dyn.rmse:.0f} N)")
+        ax2.plot(
+            t[sl],
+            poly.predict(series)[sl],
+            "--",
+            lw=1.2,
+            label=f"{poly.name} (RMSE {poly.rmse:.0f} N)",
+        )
+        ax2.plot(
+            t[sl], dyn.predict(series)[sl], "-", lw=1.2, label=f"{dyn.name} (RMSE {dyn.rmse:.0f} N)"
+        )
         ax2.set_xlabel("time t [s]")
         ax2.set_ylabel("damper force F [N]")
         ax2.set_title("memory: measured vs memoryless and dynamic law")

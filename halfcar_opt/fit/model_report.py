@@ -13,9 +13,15 @@ from halfcar_opt.plots.figures import save_figure, subplots
 
 
 def _window_dict(w: WindowScore, fs: float) -> dict[str, Any]:
-    return {"samples": [w.start, w.stop], "t": [float(w.t[0]), float(w.t[-1])],
-            "scored_from_sample": w.start + w.scored_from, "rmse": w.rmse, "nrmse": w.nrmse,
-            "initial_state": w.x0.tolist(), "fs": fs}
+    return {
+        "samples": [w.start, w.stop],
+        "t": [float(w.t[0]), float(w.t[-1])],
+        "scored_from_sample": w.start + w.scored_from,
+        "rmse": w.rmse,
+        "nrmse": w.nrmse,
+        "initial_state": w.x0.tolist(),
+        "fs": fs,
+    }
 
 
 def to_json(result: FitResult, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -55,8 +61,10 @@ def _scaled(value: float, unit: str) -> str:
 
 def format_report(result: FitResult) -> str:
     """The text ``fit model`` prints: parameters with standard errors, correlations, scores."""
-    lines = [f"fit model: {result.model}, {len(result.free)} free parameter(s), channels "
-             f"{', '.join(result.channels)}; {result.iterations} iterations, {result.seconds:.1f} s"]
+    lines = [
+        f"fit model: {result.model}, {len(result.free)} free parameter(s), channels "
+        f"{', '.join(result.channels)}; {result.iterations} iterations, {result.seconds:.1f} s"
+    ]
     lines.append(f"  {'parameter':<12}{'value':>14}{'stderr':>12}{'rel.':>9}{'start':>14}  unit")
     if not result.converged:
         lines.append(f"  NOT CONVERGED: {result.stop_reason}")
@@ -76,16 +84,20 @@ def format_report(result: FitResult) -> str:
         for i, name in enumerate(result.free):
             row = " ".join(f"{result.correlation[i, j]:6.3f}" for j in range(len(result.free)))
             lines.append(f"    {name:<10}{row}")
-    lines.append("  noise levels (weights): "
-                 + ", ".join(f"{c}={_scaled(s, u)}" for (c, s), u in
-                             zip(result.noise.items(), result.channel_units, strict=True))
-                 + f"; residual scale {result.residual_scale:.3g}")
+    lines.append(
+        "  noise levels (weights): "
+        + ", ".join(
+            f"{c}={_scaled(s, u)}"
+            for (c, s), u in zip(result.noise.items(), result.channel_units, strict=True)
+        )
+        + f"; residual scale {result.residual_scale:.3g}"
+    )
     for w in (result.train, result.test):
         if w is None:
             continue
-        head = (f"  {w.name} samples {w.start}:{w.stop} ({w.t[0]:.6g}:{w.t[-1]:.6g} s)"
-                + (f", scored after the first {w.scored_from} (initial state)" if w.scored_from
-                   else ""))
+        head = f"  {w.name} samples {w.start}:{w.stop} ({w.t[0]:.6g}:{w.t[-1]:.6g} s)" + (
+            f", scored after the first {w.scored_from} (initial state)" if w.scored_from else ""
+        )
         lines.append(head)
         for c, u in zip(result.channels, result.channel_units, strict=True):
             lines.append(f"    {c:<20} RMSE {_scaled(w.rmse[c], u):>16}   NRMSE {w.nrmse[c]:.4f}")
@@ -95,14 +107,22 @@ def format_report(result: FitResult) -> str:
 
 def write_parameters(path: str | Path, result: FitResult, source: str) -> None:
     """The full parameter set (fitted values replacing the starting ones) as TOML."""
-    head = [f"# parameters of model '{result.model}' fitted by `fit model` to {source}",
-            "# free: " + ", ".join(result.free)]
+    head = [
+        f"# parameters of model '{result.model}' fitted by `fit model` to {source}",
+        "# free: " + ", ".join(result.free),
+    ]
     if not result.converged:
-        head.append("# NOT CONVERGED (best point found): " + result.stop_reason.splitlines()[0][:200])
+        head.append(
+            "# NOT CONVERGED (best point found): " + result.stop_reason.splitlines()[0][:200]
+        )
     valid = {n: d["stderr"] for n, d in result.parameters().items() if d["stderr"] is not None}
-    text = ("\n".join(head) + "\n[parameters]\n"
-            + toml_table(dict(zip(result.param_names, map(float, result.p), strict=True)))
-            + "\n[stderr]\n" + toml_table(valid))
+    text = (
+        "\n".join(head)
+        + "\n[parameters]\n"
+        + toml_table(dict(zip(result.param_names, map(float, result.p), strict=True)))
+        + "\n[stderr]\n"
+        + toml_table(valid)
+    )
     Path(path).write_text(text)
 
 
@@ -121,15 +141,21 @@ def plot_overlay(path: str | Path, result: FitResult, zoom: float | None = None)
         ax.plot(main.t[n0:n1], main.measured[i, n0:n1], "k", lw=1.2, label="measured")
         ax.plot(main.t[n0:n1], main.simulated[i, n0:n1], "C1--", lw=1.2, label="model (free run)")
         ax.set_ylabel(f"{c} [{u}]")
-        ax.set_title(f"{main.name}: RMSE {_scaled(main.rmse[c], u)}, NRMSE {main.nrmse[c]:.3f}",
-                     fontsize=9)
+        ax.set_title(
+            f"{main.name}: RMSE {_scaled(main.rmse[c], u)}, NRMSE {main.nrmse[c]:.3f}", fontsize=9
+        )
         ax.legend(fontsize=8, loc="upper right")
         ax = axes[i, 1]
         for w, color in ((result.train, "C0"), (result.test, "C3")):
             if w is not None:
                 k = w.scored_from
-                ax.plot(w.t[k:], (w.measured[i] - w.simulated[i])[k:], color, lw=0.4,
-                        label=f"{w.name} error")
+                ax.plot(
+                    w.t[k:],
+                    (w.measured[i] - w.simulated[i])[k:],
+                    color,
+                    lw=0.4,
+                    label=f"{w.name} error",
+                )
         ax.set_ylabel(f"error [{u}]")
         ax.legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")

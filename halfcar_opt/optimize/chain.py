@@ -19,9 +19,14 @@ from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
 from halfcar_opt.optimize.ride_problem import RideScenario, RideSpec, scenario_data
 
 
-def consistency_chain(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
-                      design: DamperDesign, progress: Callable[[str], None] | None = None
-                      ) -> dict[str, Any]:
+def consistency_chain(
+    model: Model,
+    p: np.ndarray,
+    scenarios: list[RideScenario],
+    spec: RideSpec,
+    design: DamperDesign,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Semi-active (warm-started from the optimal law) then active optima per scenario [m/s^2].
 
     Returns ``per_scenario`` rows, summed ``total`` objectives and whether the chain ``holds``;
@@ -42,18 +47,35 @@ def consistency_chain(model: Model, p: np.ndarray, scenarios: list[RideScenario]
         warm = semi_opt.warm_start(d, design.optimal.law)
         semi = semi_opt.solve(d, warm)
         act = optimizer(sc, "active").solve(
-            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective))
-        per.append({"scenario": sc.label, "active": act.objective, "semi-active": semi.objective,
-                    "optimal_passive": warm.law_objective,
-                    "optimal_passive_replayed": warm.objective,
-                    "active_status": act.status, "semi-active_status": semi.status})
+            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective)
+        )
+        per.append(
+            {
+                "scenario": sc.label,
+                "active": act.objective,
+                "semi-active": semi.objective,
+                "optimal_passive": warm.law_objective,
+                "optimal_passive_replayed": warm.objective,
+                "active_status": act.status,
+                "semi-active_status": semi.status,
+            }
+        )
         if progress is not None:
-            progress(f"chain {sc.label}: active {act.objective:.5g} <= semi-active "
-                     f"{semi.objective:.5g} <= optimal passive {warm.law_objective:.5g}")
-    total = {"active": sum(r["active"] for r in per),
-             "semi-active": sum(r["semi-active"] for r in per),
-             "optimal_passive": sum(r["optimal_passive"] for r in per),
-             "paper": design.paper.total, "best_linear": design.linear.total}
-    holds = total["active"] <= total["semi-active"] <= total["optimal_passive"] \
+            progress(
+                f"chain {sc.label}: active {act.objective:.5g} <= semi-active "
+                f"{semi.objective:.5g} <= optimal passive {warm.law_objective:.5g}"
+            )
+    total = {
+        "active": sum(r["active"] for r in per),
+        "semi-active": sum(r["semi-active"] for r in per),
+        "optimal_passive": sum(r["optimal_passive"] for r in per),
+        "paper": design.paper.total,
+        "best_linear": design.linear.total,
+    }
+    holds = (
+        total["active"]
+        <= total["semi-active"]
+        <= total["optimal_passive"]
         <= min(total["paper"], total["best_linear"])
+    )
     return {"per_scenario": per, "total": total, "holds": bool(holds)}

@@ -54,9 +54,16 @@ from halfcar_opt.optimize.ride_problem import (
 KS_RHO = 400.0
 #: Compile the RK4 step of the law and its derivatives with the C compiler (when there is one).
 JIT = shutil.which("gcc") is not None or shutil.which("cc") is not None
-IPOPT_OPTIONS = {"print_level": 0, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 5,
-                 "acceptable_obj_change_tol": 1e-7, "max_iter": 150,
-                 "hessian_approximation": "limited-memory", "sb": "yes"}
+IPOPT_OPTIONS = {
+    "print_level": 0,
+    "tol": 1e-8,
+    "acceptable_tol": 1e-5,
+    "acceptable_iter": 5,
+    "acceptable_obj_change_tol": 1e-7,
+    "max_iter": 150,
+    "hessian_approximation": "limited-memory",
+    "sb": "yes",
+}
 #: Default bound on |F(v)| over the valid range [N] for a designed law: without it the
 #: polynomial is free wherever no scenario reaches and its coefficients run away.
 DEFAULT_LAW_FORCE_MAX = 3000.0
@@ -93,15 +100,22 @@ class LawScore:
         return not any(s.violations for s in self.scenarios)
 
 
-def score_law(model: Model, p: np.ndarray, law: DamperLaw, scenarios: list[RideScenario],
-              spec: RideSpec) -> LawScore:
+def score_law(
+    model: Model, p: np.ndarray, law: DamperLaw, scenarios: list[RideScenario], spec: RideSpec
+) -> LawScore:
     """Objective of ``law`` on every scenario by the engine's RK4 simulator (as ``simulate``)."""
     ch = RideChannels(model, p, spec)
     scores = []
     for sc in scenarios:
         run = simulate_law(model, p, law, sc)
-        scores.append(ScenarioScore(sc, ch.objective_numpy(run.Y, 1.0 / sc.dt),
-                                    ch.violations(sc.t, run.Y), ch.summary(sc.t, run.Y)))
+        scores.append(
+            ScenarioScore(
+                sc,
+                ch.objective_numpy(run.Y, 1.0 / sc.dt),
+                ch.violations(sc.t, run.Y),
+                ch.summary(sc.t, run.Y),
+            )
+        )
     return LawScore(law, float(sum(s.objective for s in scores)), scores)
 
 
@@ -125,11 +139,24 @@ class FamilyOptimum:
 class DamperProblem:
     """Summed ride objective of a law family over scenarios, with limits and passivity (built once)."""
 
-    def __init__(self, model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
-                 family: LawFamily, n_passivity: int = 801):
+    def __init__(
+        self,
+        model: Model,
+        p: np.ndarray,
+        scenarios: list[RideScenario],
+        spec: RideSpec,
+        family: LawFamily,
+        n_passivity: int = 801,
+    ):
         if not scenarios:
             raise UserError("no scenarios: give at least one road@speed")
-        self.model, self.p, self.scenarios, self.spec, self.family = model, p, scenarios, spec, family
+        self.model, self.p, self.scenarios, self.spec, self.family = (
+            model,
+            p,
+            scenarios,
+            spec,
+            family,
+        )
         self.ch = RideChannels(model, p, spec)
         self.data: list[ScenarioData] = [scenario_data(model, p, sc) for sc in scenarios]
         self.n_passivity = n_passivity
@@ -147,16 +174,25 @@ class DamperProblem:
             limits += [ca.vec(travel), -ca.vec(travel), -ca.vec(tyre)]
         # one Function node: its Jacobian costs two reverse sweeps through the rollouts
         # one Function node with two outputs: its Jacobian is two reverse sweeps
-        self.rollout = ca.Function("damper_rollouts", [ts],
-                                   [ca.sum1(ca.vertcat(*per)), ks_max(ca.vertcat(*limits))],
-                                   ["theta_s"], ["J", "limit"], {"ad_weight": 1.0})
+        self.rollout = ca.Function(
+            "damper_rollouts",
+            [ts],
+            [ca.sum1(ca.vertcat(*per)), ks_max(ca.vertcat(*limits))],
+            ["theta_s"],
+            ["J", "limit"],
+            {"ad_weight": 1.0},
+        )
         self.scenario_objectives = ca.Function("damper_scenarios", [ts], [ca.vertcat(*per)])
         self.theta_s = ca.MX.sym("theta_s", family.n)
         self.total, self.limits = self.rollout(self.theta_s)  # limits: <= 1
         theta = self.theta_s * ca.DM(family.scale)
         if isinstance(family, PerPortFamily):  # each port's law passive on its own
-            self.passivity = ca.vertcat(*[self._passivity(family.base, family.part(j, theta))
-                                          for j in range(len(family.ports))])
+            self.passivity = ca.vertcat(
+                *[
+                    self._passivity(family.base, family.part(j, theta))
+                    for j in range(len(family.ports))
+                ]
+            )
         else:
             self.passivity = self._passivity(family, theta)  # each >= 0
 
@@ -169,8 +205,9 @@ class DamperProblem:
             if self.spec.force_max is None:
                 return ca.MX(0, 1)
             forces = family.knot_forces(theta)
-            return ca.vertcat(1 - forces[family.n] / self.spec.force_max,
-                              1 + forces[0] / self.spec.force_max)
+            return ca.vertcat(
+                1 - forces[family.n] / self.spec.force_max, 1 + forces[0] / self.spec.force_max
+            )
         if not isinstance(family, PolynomialFamily):
             return ca.MX(0, 1)
         lo, hi = family.velocity_range
@@ -180,8 +217,12 @@ class DamperProblem:
         power = ca.vertcat(*[family.raw(float(vi), theta) * vi for vi in v]) / (f_ref * v_ref)
         slopes = ca.vertcat(family.raw_slope(lo, theta), family.raw_slope(hi, theta))
         # F(0) = 0 (a continuous passive law), then F v >= 0 on the grid and end slopes >= 0
-        rows = [theta[family.n - 1] / f_ref, -theta[family.n - 1] / f_ref, power,
-                slopes * v_ref / f_ref]
+        rows = [
+            theta[family.n - 1] / f_ref,
+            -theta[family.n - 1] / f_ref,
+            power,
+            slopes * v_ref / f_ref,
+        ]
         if self.spec.force_max is not None:
             # |F(v)| <= F_max on the grid: (F_max - F)(F_max + F) >= 0, scaled
             f = ca.vertcat(*[family.raw(float(vi), theta) for vi in v]) / self.spec.force_max
@@ -192,9 +233,13 @@ class DamperProblem:
     def evaluate(self) -> ca.Function:
         """``theta_s -> (total, limit aggregate, passivity, d total / d theta_s)``."""
         grad = ca.gradient(self.total, self.theta_s)
-        return ca.Function("damper_objective", [self.theta_s],
-                           [self.total, self.limits, self.passivity, grad],
-                           ["theta_s"], ["J", "limit", "passivity", "grad"])
+        return ca.Function(
+            "damper_objective",
+            [self.theta_s],
+            [self.total, self.limits, self.passivity, grad],
+            ["theta_s"],
+            ["J", "limit", "passivity", "grad"],
+        )
 
     @cached_property
     def solver(self) -> ca.Function:
@@ -206,9 +251,11 @@ class DamperProblem:
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""
         n_l, n_p = self.limits.numel(), self.passivity.numel()
-        return {"lbg": np.concatenate([np.full(n_l, -np.inf), np.zeros(n_p)]),
-                "ubg": np.concatenate([np.ones(n_l), np.full(n_p, np.inf)]),
-                "lbx": self.family.lower / self.family.scale}
+        return {
+            "lbg": np.concatenate([np.full(n_l, -np.inf), np.zeros(n_p)]),
+            "ubg": np.concatenate([np.ones(n_l), np.full(n_p, np.inf)]),
+            "lbx": self.family.lower / self.family.scale,
+        }
 
     def scaled(self, theta: np.ndarray) -> np.ndarray:
         """theta / scale."""
@@ -217,8 +264,11 @@ class DamperProblem:
     def feasible(self, theta: np.ndarray, tol: float = 1e-6) -> bool:
         """True when theta meets every aggregate limit and the passivity conditions."""
         out = self.evaluate(self.scaled(theta))
-        return bool(np.all(np.array(out[1]) <= 1 + tol) and np.all(np.array(out[2]) >= -tol)
-                    and np.all(np.asarray(theta) >= self.family.lower))
+        return bool(
+            np.all(np.array(out[1]) <= 1 + tol)
+            and np.all(np.array(out[2]) >= -tol)
+            and np.all(np.asarray(theta) >= self.family.lower)
+        )
 
     def value(self, theta: np.ndarray) -> float:
         """Summed objective at theta [m/s^2]."""
@@ -248,35 +298,50 @@ class DamperProblem:
         status = str(self.solver.stats()["return_status"])
         # IPOPT may end a hair outside a bound (relaxed bounds); project back onto them
         theta = np.maximum(np.array(sol["x"]).ravel() * self.family.scale, self.family.lower)
-        return [(f"{name} (start)", np.asarray(theta0, dtype=float), "start"),
-                (f"{name} -> ipopt", theta, status)]
+        return [
+            (f"{name} (start)", np.asarray(theta0, dtype=float), "start"),
+            (f"{name} -> ipopt", theta, status),
+        ]
 
-    def _infeasible(self, starts: list[tuple[str, np.ndarray]], tried: list[dict[str, Any]],
-                    status: str) -> UserError:
+    def _infeasible(
+        self, starts: list[tuple[str, np.ndarray]], tried: list[dict[str, Any]], status: str
+    ) -> UserError:
         """Name the scenarios and limits the least-violating point breaks."""
         theta = min(((t, self._violation(t)) for _, t in starts), key=lambda x: x[1])[0]
         parts = []
         for sc in self.scenarios:
             run = simulate_law(self.model, self.p, self.family.law(theta), sc)
-            parts += [f"{sc.road_text} at {sc.speed:g} m/s: {v}"
-                      for v in self.ch.violations(sc.t, run.Y)]
+            parts += [
+                f"{sc.road_text} at {sc.speed:g} m/s: {v}" for v in self.ch.violations(sc.t, run.Y)
+            ]
         if parts:
-            return UserError("no passive law of this family meets the limits on every scenario "
-                             f"(IPOPT status {status}); at the least-violating start: "
-                             + "; ".join(parts))
-        return OptimizationFailed(f"IPOPT found no feasible point (last status {status}) although "
-                                  "a start meets the sampled limits; best point: "
-                                  f"{np.round(theta, 6).tolist()}", status,
-                                  {"theta": theta.tolist(), "tried": tried})
+            return UserError(
+                "no passive law of this family meets the limits on every scenario "
+                f"(IPOPT status {status}); at the least-violating start: " + "; ".join(parts)
+            )
+        return OptimizationFailed(
+            f"IPOPT found no feasible point (last status {status}) although "
+            "a start meets the sampled limits; best point: "
+            f"{np.round(theta, 6).tolist()}",
+            status,
+            {"theta": theta.tolist(), "tried": tried},
+        )
 
     def _violation(self, theta: np.ndarray) -> float:
         out = self.evaluate(self.scaled(theta))
-        return float(np.sum(np.maximum(np.array(out[1]) - 1, 0))
-                     + np.sum(np.maximum(-np.array(out[2]), 0)))
+        return float(
+            np.sum(np.maximum(np.array(out[1]) - 1, 0)) + np.sum(np.maximum(-np.array(out[2]), 0))
+        )
 
 
-def best_linear(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
-                c_range: tuple[float, float] = (200.0, 20000.0), n_scan: int = 25) -> FamilyOptimum:
+def best_linear(
+    model: Model,
+    p: np.ndarray,
+    scenarios: list[RideScenario],
+    spec: RideSpec,
+    c_range: tuple[float, float] = (200.0, 20000.0),
+    n_scan: int = 25,
+) -> FamilyOptimum:
     """The best ``F = c v`` [N s/m]: a log-spaced scan of c, then IPOPT from the best scanned c."""
     prob = DamperProblem(model, p, scenarios, spec, LinearFamily())
     grid = np.geomspace(*c_range, n_scan)
@@ -287,16 +352,19 @@ def best_linear(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec
     return prob.optimise([(f"c = {c0:.5g}", np.array([c0]))])
 
 
-def random_starts(family: PolynomialFamily | TableFamily, c_lin: float, count: int, seed: int = 0
-                  ) -> list[tuple[str, np.ndarray]]:
+def random_starts(
+    family: PolynomialFamily | TableFamily, c_lin: float, count: int, seed: int = 0
+) -> list[tuple[str, np.ndarray]]:
     """Seeded random passive laws near a linear law of coefficient c [N s/m].
 
     Polynomial: softening cubics; table: each segment slope c exp(U(-0.7, 0.7)).
     """
     rng = np.random.default_rng(seed)
     if isinstance(family, TableFamily):
-        return [(f"random {k + 1}", c_lin * np.exp(rng.uniform(-0.7, 0.7, family.n)))
-                for k in range(count)]
+        return [
+            (f"random {k + 1}", c_lin * np.exp(rng.uniform(-0.7, 0.7, family.n)))
+            for k in range(count)
+        ]
     lo, hi = family.velocity_range
     v_ref = max(-lo, hi)
     out = []
@@ -326,9 +394,16 @@ class DamperDesign:
     solve_time: float
 
 
-def design_damper(model: Model, p: np.ndarray, scenarios: list[RideScenario], spec: RideSpec,
-                  family: PolynomialFamily | TableFamily | PerPortFamily, paper: DamperLaw,
-                  n_random: int = 2, seed: int = 0) -> DamperDesign:
+def design_damper(
+    model: Model,
+    p: np.ndarray,
+    scenarios: list[RideScenario],
+    spec: RideSpec,
+    family: PolynomialFamily | TableFamily | PerPortFamily,
+    paper: DamperLaw,
+    n_random: int = 2,
+    seed: int = 0,
+) -> DamperDesign:
     """Best linear, then the optimal law from best linear, ``paper`` and random starts.
 
     A :class:`PerPortFamily` starts every port from the same law (best linear, paper, each
@@ -342,11 +417,15 @@ def design_damper(model: Model, p: np.ndarray, scenarios: list[RideScenario], sp
     copies = len(family.ports) if isinstance(family, PerPortFamily) else 1
     starts = [(f"best linear c = {c_best:.5g}", family.embed(lin.law))]
     if isinstance(base, TableFamily) or (
-            isinstance(paper, PolynomialDamper) and paper.velocity_range == base.velocity_range
-            and len(paper.coefficients) <= base.n):
+        isinstance(paper, PolynomialDamper)
+        and paper.velocity_range == base.velocity_range
+        and len(paper.coefficients) <= base.n
+    ):
         starts.append((paper.name, family.embed(paper)))
-    starts += [(name, np.tile(theta, copies)) for name, theta in
-               random_starts(base, c_best, n_random, seed)]
+    starts += [
+        (name, np.tile(theta, copies))
+        for name, theta in random_starts(base, c_best, n_random, seed)
+    ]
     opt = prob.optimise(starts)
     law = family.law(opt.theta, name="optimal")
     lo, hi = base.velocity_range
@@ -356,6 +435,10 @@ def design_damper(model: Model, p: np.ndarray, scenarios: list[RideScenario], sp
         optimal=score_law(model, p, law, scenarios, spec),
         paper=score_law(model, p, paper, scenarios, spec),
         linear=score_law(model, p, lin.law, scenarios, spec),
-        best_linear_c=c_best, optimum=opt, linear_optimum=lin, nlp_objective=opt.objective,
+        best_linear_c=c_best,
+        optimum=opt,
+        linear_optimum=lin,
+        nlp_objective=opt.objective,
         passive_dense=all(is_passive(x, dense, atol=1e-6) for x in laws),
-        solve_time=time.perf_counter() - t0)
+        solve_time=time.perf_counter() - t0,
+    )

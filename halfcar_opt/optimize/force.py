@@ -59,14 +59,24 @@ V_SMALL = 1e-6
 #: Weight of the mean squared node-to-node force change [(m/s^2)^2 per (1000 N)^2]: keeps the
 #: forces between samples from oscillating where the objective does not see them.
 REGULARISATION = 1e-6
-IPOPT_OPTIONS = {"print_level": 0, "tol": 1e-8, "acceptable_tol": 1e-6, "max_iter": 1000,
-                 "mu_strategy": "adaptive", "sb": "yes"}
+IPOPT_OPTIONS = {
+    "print_level": 0,
+    "tol": 1e-8,
+    "acceptable_tol": 1e-6,
+    "max_iter": 1000,
+    "mu_strategy": "adaptive",
+    "sb": "yes",
+}
 #: The semi-active problem is nonconvex with a flat valley at its end. Measured on the 10 s bump
 #: at 1000 intervals from the paper law (docs/optimize_force.md): exact Hessian, tol 1e-6: 218
 #: iterations, 30 s, J 0.12535; exact, tol 1e-5: 83 iterations, 14 s, J 0.12540; L-BFGS, tol
 #: 1e-5: 84 iterations, 7.5 s, J 0.12984 (iterations half the cost; below every passive law).
-SEMI_ACTIVE_OPTIONS = {"tol": 1e-5, "acceptable_tol": 1e-3, "acceptable_iter": 3,
-                       "hessian_approximation": "limited-memory"}
+SEMI_ACTIVE_OPTIONS = {
+    "tol": 1e-5,
+    "acceptable_tol": 1e-3,
+    "acceptable_iter": 3,
+    "hessian_approximation": "limited-memory",
+}
 
 
 class OptimizationFailed(UserError):
@@ -111,8 +121,13 @@ def foh_step(model: Model) -> ca.Function:
     fa, fb = ca.SX.sym("Fa", model.nf), ca.SX.sym("Fb", model.nf)
     stage_forces = (fa, (fa + fb) / 2, (fa + fb) / 2, fb)
     xn, _, _ = rk4_with_stage_forces(model, x, u0, um, u1, p, h, lambda s, v: stage_forces[s])
-    return ca.Function("force_rk4_step", [x, u0, um, u1, fa, fb, p, h], [xn],
-                       ["x", "u0", "um", "u1", "Fa", "Fb", "p", "h"], ["xnext"])
+    return ca.Function(
+        "force_rk4_step",
+        [x, u0, um, u1, fa, fb, p, h],
+        [xn],
+        ["x", "u0", "um", "u1", "Fa", "Fb", "p", "h"],
+        ["xnext"],
+    )
 
 
 @dataclass
@@ -131,14 +146,29 @@ class WarmStart:
 class ForceOptimizer:
     """The optimal-force NLP for one model, parameters, N-step grid of step dt [s], spec and mode."""
 
-    def __init__(self, model: Model, p: np.ndarray, n_steps: int, dt: float, spec: RideSpec,
-                 mode: str = "active", ports: Sequence[str] | None = None,
-                 fixed_law: DamperLaw | None = None):
+    def __init__(
+        self,
+        model: Model,
+        p: np.ndarray,
+        n_steps: int,
+        dt: float,
+        spec: RideSpec,
+        mode: str = "active",
+        ports: Sequence[str] | None = None,
+        fixed_law: DamperLaw | None = None,
+    ):
         if mode not in MODES:
             raise UserError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if n_steps < 2:
             raise UserError(f"the force grid needs at least 2 intervals, got {n_steps}")
-        self.model, self.p, self.N, self.dt, self.spec, self.mode = model, p, n_steps, dt, spec, mode
+        self.model, self.p, self.N, self.dt, self.spec, self.mode = (
+            model,
+            p,
+            n_steps,
+            dt,
+            spec,
+            mode,
+        )
         #: 1 for a port whose force is optimised, 0 for one held by ``fixed_law`` (or zero)
         self.free = free_ports(model, ports)
         if fixed_law is None and not self.free.all():
@@ -155,15 +185,20 @@ class ForceOptimizer:
     def _build(self, relaxed: bool = False) -> tuple[ca.Opti, dict[str, Any]]:
         m, N, spec, ch = self.model, self.N, self.spec, self.ch
         opti = ca.Opti()
-        v: dict[str, Any] = {"Xs": opti.variable(m.nx, N + 1), "ctrl": opti.variable(m.nf, N + 1),
-                             "x0": opti.parameter(m.nx), "U": opti.parameter(m.nu, N + 1)}
+        v: dict[str, Any] = {
+            "Xs": opti.variable(m.nx, N + 1),
+            "ctrl": opti.variable(m.nf, N + 1),
+            "x0": opti.parameter(m.nx),
+            "U": opti.parameter(m.nu, N + 1),
+        }
         for name in ("U0", "Um", "U1"):
             v[name] = opti.parameter(m.nu, N)
         if self.mode == "semi-active":
             opti.subject_to(opti.bounded(0, ca.vec(v["ctrl"]), spec.c_max / C_REF))
         F, rows, travel, tyre = self.node_function.map(N + 1)(v["Xs"], v["x0"], v["U"], v["ctrl"])
-        defect = self.interval_function.map(N)(v["Xs"][:, :-1], v["Xs"][:, 1:], v["x0"], v["U0"],
-                                               v["Um"], v["U1"], F[:, :-1], F[:, 1:])
+        defect = self.interval_function.map(N)(
+            v["Xs"][:, :-1], v["Xs"][:, 1:], v["x0"], v["U0"], v["Um"], v["U1"], F[:, :-1], F[:, 1:]
+        )
         opti.subject_to(v["Xs"][:, 0] == 0)
         opti.subject_to(ca.vec(defect) == 0)
         v["X"] = ca.repmat(v["x0"], 1, N + 1) + ca.repmat(ca.DM(self.x_scale), 1, N + 1) * v["Xs"]
@@ -182,11 +217,16 @@ class ForceOptimizer:
             if ch.tyre:
                 opti.subject_to(ca.vec(tyre) >= -1)
         if spec.force_max is not None:
-            opti.subject_to(opti.bounded(-spec.force_max / F_REF, ca.vec(F) / F_REF,
-                                         spec.force_max / F_REF))
+            opti.subject_to(
+                opti.bounded(-spec.force_max / F_REF, ca.vec(F) / F_REF, spec.force_max / F_REF)
+            )
         v["J2"] = objective
-        objective = objective + REGULARISATION * (ca.sumsqr(ca.diff(F, 1, 1) / F_REF)
-                                                  + ca.sumsqr(ca.diff(v["ctrl"], 1, 1))) / N
+        objective = (
+            objective
+            + REGULARISATION
+            * (ca.sumsqr(ca.diff(F, 1, 1) / F_REF) + ca.sumsqr(ca.diff(v["ctrl"], 1, 1)))
+            / N
+        )
         if relaxed:
             opti.minimize(ca.sum1(ca.vertcat(v["s_travel"], v["s_tyre"])) + 1e-6 * objective)
         else:
@@ -218,8 +258,13 @@ class ForceOptimizer:
         Y = m.casadi["outputs"](x, u, F, self.p) - ca.DM(ch.offset)
         rows = ca.vertcat(*[Y[i] for i in ch.row_indices])
         travel, tyre = ch.limit_rows(Y)
-        return ca.Function("force_node", [xs, x0, u, ctrl], [F, rows, travel, tyre],
-                           ["xs", "x0", "u", "ctrl"], ["F", "rows", "travel", "tyre"])
+        return ca.Function(
+            "force_node",
+            [xs, x0, u, ctrl],
+            [F, rows, travel, tyre],
+            ["xs", "x0", "u", "ctrl"],
+            ["F", "rows", "travel", "tyre"],
+        )
 
     @cached_property
     def interval_function(self) -> ca.Function:
@@ -230,8 +275,9 @@ class ForceOptimizer:
         fa, fb = ca.SX.sym("Fa", m.nf), ca.SX.sym("Fb", m.nf)
         scale = ca.DM(self.x_scale)
         xn = self.step(x0 + scale * xa, u0, um, u1, fa, fb, self.p, self.dt)
-        return ca.Function("force_interval", [xa, xb, x0, u0, um, u1, fa, fb],
-                           [xb - (xn - x0) / scale])
+        return ca.Function(
+            "force_interval", [xa, xb, x0, u0, um, u1, fa, fb], [xb - (xn - x0) / scale]
+        )
 
     def _objective(self, opti: ca.Opti, v: dict[str, Any], node_rows: Any) -> Any:
         """J^2; with Wk weighting the filter states are decision variables (sparse)."""
@@ -271,8 +317,12 @@ class ForceOptimizer:
         rates = self.model.port_kinematics(run.X, run.U, self.p)[1::2]
         small = np.abs(rates) < V_SMALL
         laws = law if isinstance(law, dict) else dict.fromkeys(self.model.ports, law)
-        c_small = np.array([[laws[n].linear_equivalent() if laws.get(n) is not None else 0.0]
-                            for n in self.model.ports])
+        c_small = np.array(
+            [
+                [laws[n].linear_equivalent() if laws.get(n) is not None else 0.0]
+                for n in self.model.ports
+            ]
+        )
         c = np.where(small, c_small, run.F / np.where(small, 1.0, rates))
         name = law.name if not isinstance(law, dict) else "per-port laws"
         return WarmStart(X, run.F, name, J, self.ch.objective_numpy(run.Y, 1.0 / self.dt), c)
@@ -281,8 +331,10 @@ class ForceOptimizer:
     def _set(self, opti: ca.Opti, v: dict[str, Any], d: ScenarioData, warm: WarmStart) -> None:
         sc = d.scenario
         if sc.n_steps != self.N or abs(sc.dt - self.dt) > 1e-12 * self.dt:
-            raise UserError(f"scenario {sc.label} has {sc.n_steps} steps of {sc.dt} s; this "
-                            f"problem was built for {self.N} of {self.dt} s")
+            raise UserError(
+                f"scenario {sc.label} has {sc.n_steps} steps of {sc.dt} s; this "
+                f"problem was built for {self.N} of {self.dt} s"
+            )
         for name in ("U0", "Um", "U1", "U"):
             opti.set_value(v[name], getattr(d, name))
         opti.set_value(v["x0"], d.x0)
@@ -314,9 +366,18 @@ class ForceOptimizer:
         status = str(stats.get("return_status", "unknown"))
         F = np.array(sol.value(self.v["F"])).reshape(self.model.nf, self.N + 1)
         X, Y, J = self.replay_forces(d, F)
-        result = ForceSolution(self.mode, status, J, d.scenario.t, X, F, Y,
-                               int(stats.get("iter_count", 0)), elapsed,
-                               {"warm_start": warm.source, "warm_objective": warm.objective})
+        result = ForceSolution(
+            self.mode,
+            status,
+            J,
+            d.scenario.t,
+            X,
+            F,
+            Y,
+            int(stats.get("iter_count", 0)),
+            elapsed,
+            {"warm_start": warm.source, "warm_objective": warm.objective},
+        )
         if status in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             return result
         if status == "Infeasible_Problem_Detected":
@@ -328,7 +389,9 @@ class ForceOptimizer:
             f"peak force {np.max(np.abs(F)):.4g} N"
             + (f", limits broken there: {'; '.join(viol)}" if viol else ", limits met there")
             + ". Try a coarser grid (--dt), a force bound, or the other mode.",
-            status, {"objective": J, "iterations": result.iterations, "violations": viol})
+            status,
+            {"objective": J, "iterations": result.iterations, "violations": viol},
+        )
 
     def diagnose(self, d: ScenarioData, warm: WarmStart) -> InfeasibleProblem:
         """Solve with the limits relaxed by slacks; name the limits that cannot be met, by how much."""
@@ -338,27 +401,38 @@ class ForceOptimizer:
         opti.set_initial(v["s_tyre"], 1.0)
         sol, _ = _solve(opti)
         s_tr = np.atleast_1d(np.array(sol.value(v["s_travel"]), dtype=float))
-        s_ty = np.atleast_1d(np.array(sol.value(v["s_tyre"]), dtype=float)) if self.ch.tyre \
+        s_ty = (
+            np.atleast_1d(np.array(sol.value(v["s_tyre"]), dtype=float))
+            if self.ch.tyre
             else np.zeros(0)
+        )
         names, rattle = self.model.outputs, self.spec.rattle
         shortfalls: dict[str, float] = {}
         parts = []
         for i, s in zip(self.ch.travel, s_tr, strict=True):
             if s > 1e-6:
                 shortfalls[f"rattle:{names[i]}"] = float(s * rattle)
-                parts.append(f"rattle space on {names[i]}: the least achievable peak is "
-                             f"{(1 + s) * rattle:.4g} m > {rattle:g} m (short by {s * rattle:.3g} m)")
+                parts.append(
+                    f"rattle space on {names[i]}: the least achievable peak is "
+                    f"{(1 + s) * rattle:.4g} m > {rattle:g} m (short by {s * rattle:.3g} m)"
+                )
         for i, load, s in zip(self.ch.tyre, self.ch.static_load, s_ty, strict=True):
             if s > 1e-6:
                 shortfalls[f"tyre:{names[i]}"] = float(s * load)
-                parts.append(f"tyre contact on {names[i]}: the dynamic force must fall to "
-                             f"{-(1 + s) * load:.4g} N < -{load:.4g} N (lift-off by {s * load:.3g} N)")
+                parts.append(
+                    f"tyre contact on {names[i]}: the dynamic force must fall to "
+                    f"{-(1 + s) * load:.4g} N < -{load:.4g} N (lift-off by {s * load:.3g} N)"
+                )
         if not parts:
-            parts.append("no single limit is short with the others relaxed; the combination "
-                         f"({self.mode}{', force bound' if self.spec.force_max else ''}) is infeasible")
-        return InfeasibleProblem(f"the {self.mode} force problem on {d.scenario.road_text} at "
-                                 f"{d.scenario.speed:g} m/s is infeasible: " + "; ".join(parts),
-                                 shortfalls)
+            parts.append(
+                "no single limit is short with the others relaxed; the combination "
+                f"({self.mode}{', force bound' if self.spec.force_max else ''}) is infeasible"
+            )
+        return InfeasibleProblem(
+            f"the {self.mode} force problem on {d.scenario.road_text} at "
+            f"{d.scenario.speed:g} m/s is infeasible: " + "; ".join(parts),
+            shortfalls,
+        )
 
 
 def free_ports(model: Model, ports: Sequence[str] | None) -> np.ndarray:
@@ -367,8 +441,10 @@ def free_ports(model: Model, ports: Sequence[str] | None) -> np.ndarray:
         return np.ones(model.nf)
     unknown = [n for n in ports if n not in model.ports]
     if unknown or not ports:
-        raise UserError(f"--ports {','.join(ports)}: model '{model.name}' has the force ports "
-                        f"{', '.join(model.ports)}" + (f" (no {', '.join(unknown)})" if unknown else ""))
+        raise UserError(
+            f"--ports {','.join(ports)}: model '{model.name}' has the force ports "
+            f"{', '.join(model.ports)}" + (f" (no {', '.join(unknown)})" if unknown else "")
+        )
     return np.array([1.0 if n in ports else 0.0 for n in model.ports])
 
 
@@ -397,8 +473,14 @@ class ForceProblem:
         return self.optimizer.solve(self.data, self.warm)
 
 
-def force_problem(model: Model, p: np.ndarray, scenario: RideScenario, spec: RideSpec,
-                  mode: str = "active", ports: Sequence[str] | None = None) -> ForceProblem:
+def force_problem(
+    model: Model,
+    p: np.ndarray,
+    scenario: RideScenario,
+    spec: RideSpec,
+    mode: str = "active",
+    ports: Sequence[str] | None = None,
+) -> ForceProblem:
     """Build the optimal-force problem of ``scenario`` and warm-start it from a passive law.
 
     ``ports``: only these are controls; the other damper ports keep the warm-start law.
@@ -412,6 +494,7 @@ def force_problem(model: Model, p: np.ndarray, scenario: RideScenario, spec: Rid
         run = simulate_law(model, p, load_law(name), scenario)
         passive[name] = (run, channels.objective_numpy(run.Y, 1.0 / scenario.dt))
     start = min(passive, key=lambda n: passive[n][1])
-    optimizer = ForceOptimizer(model, p, scenario.n_steps, scenario.dt, spec, mode, ports,
-                               load_law(start))
+    optimizer = ForceOptimizer(
+        model, p, scenario.n_steps, scenario.dt, spec, mode, ports, load_law(start)
+    )
     return ForceProblem(optimizer, data, passive, optimizer.warm_start(data, load_law(start)))

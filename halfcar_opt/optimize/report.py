@@ -22,8 +22,13 @@ def _save(fig: Any, path: str | Path) -> None:
         raise UserError(f"{path}: cannot write the figure ({exc.strerror})") from None
 
 
-def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]],
-                ports: Sequence[str], path: str | Path, title: str) -> None:
+def plot_forces(
+    t: np.ndarray,
+    runs: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    ports: Sequence[str],
+    path: str | Path,
+    title: str,
+) -> None:
     """Force [N] against time and against deflection velocity [m/s], one column per port.
 
     ``runs``: label -> (forces (nf, N), deflection velocities (nf, N)).
@@ -46,8 +51,13 @@ def plot_forces(t: np.ndarray, runs: Mapping[str, tuple[np.ndarray, np.ndarray]]
     _save(fig, path)
 
 
-def plot_optimal_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path, title: str,
-              v_seen: float | None = None) -> None:
+def plot_optimal_laws(
+    laws: Sequence[DamperLaw],
+    v_max: float,
+    path: str | Path,
+    title: str,
+    v_seen: float | None = None,
+) -> None:
     """F(v) of the laws over [-v_max, v_max] m/s; ``v_seen``: largest |v| the scenarios reach."""
     fig, ax = subplots(figsize=(7, 4.5))
     v = np.linspace(-v_max, v_max, 801)
@@ -65,6 +75,7 @@ def plot_optimal_laws(laws: Sequence[DamperLaw], v_max: float, path: str | Path,
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     """A GitHub-flavoured Markdown table; floats with 4 significant digits."""
+
     def cell(x: Any) -> str:
         return f"{x:.4g}" if isinstance(x, float) else str(x)
 
@@ -81,8 +92,13 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
         sub = df[df["road"] == road]
         grid = sub.pivot_table(index="speed", columns=parameter, values="comfort")
         ax = axes[r, 0]
-        mesh = ax.pcolormesh(grid.columns.to_numpy(), grid.index.to_numpy(), grid.to_numpy(),
-                             shading="nearest", cmap="viridis")
+        mesh = ax.pcolormesh(
+            grid.columns.to_numpy(),
+            grid.index.to_numpy(),
+            grid.to_numpy(),
+            shading="nearest",
+            cmap="viridis",
+        )
         fig.colorbar(mesh, ax=ax, label="comfort J [m/s^2]")
         b = best[best["road"] == road]
         ax.plot(b[parameter], b["speed"], "w*-", ms=9, label="best per speed")
@@ -97,10 +113,18 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
         for speed, g in sub.groupby("speed"):
             front = g[g["pareto"]].sort_values("comfort")
             ax.plot(g["road_holding"], g["comfort"], ".", ms=2, color="0.7")
-            sc = ax.scatter(front["road_holding"], front["comfort"], c=front["travel"] * 1000,
-                            s=8, cmap="plasma")
-            ax.annotate(f"{speed:g} m/s", (front["road_holding"].iloc[0], front["comfort"].iloc[0]),
-                        fontsize=7)
+            sc = ax.scatter(
+                front["road_holding"],
+                front["comfort"],
+                c=front["travel"] * 1000,
+                s=8,
+                cmap="plasma",
+            )
+            ax.annotate(
+                f"{speed:g} m/s",
+                (front["road_holding"].iloc[0], front["comfort"].iloc[0]),
+                fontsize=7,
+            )
         fig.colorbar(sc, ax=ax, label="peak travel [mm]")
         ax.set_xlabel("road holding: RMS dynamic tyre force / static load [-]")
         ax.set_ylabel("comfort J [m/s^2]")
@@ -108,8 +132,13 @@ def plot_sweep(df: pd.DataFrame, best: pd.DataFrame, parameter: str, path: str |
     _save(fig, path)
 
 
-def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[str, str],
-                     path: str | Path, title: str) -> None:
+def plot_speed_sweep(
+    df: pd.DataFrame,
+    channels: Sequence[str],
+    units: Mapping[str, str],
+    path: str | Path,
+    title: str,
+) -> None:
     """RMS of each channel against speed, one panel per channel, one line per damper."""
     n = len(channels)
     cols = min(n, 3)
@@ -130,16 +159,24 @@ def plot_speed_sweep(df: pd.DataFrame, channels: Sequence[str], units: Mapping[s
     _save(fig, path)
 
 
-def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], path: str | Path,
-                          title: str) -> None:
+def plot_suspension_front(
+    front: pd.DataFrame, default: Mapping[str, float], path: str | Path, title: str
+) -> None:
     """Comfort [m/s^2] against road holding [-]: the Pareto front and the default design."""
     fig, ax = subplots(figsize=(7, 4.8))
-    ax.plot(front["holding"], front["comfort"], "o-", label="Pareto front (optimal springs and dampers)")
+    ax.plot(
+        front["holding"], front["comfort"], "o-", label="Pareto front (optimal springs and dampers)"
+    )
     design = [c for c in front.columns if c.startswith("design_")]
     for _, row in front.iterrows():
         text = ", ".join(f"{c.removeprefix('design_')}={row[c]:.4g}" for c in design)
-        ax.annotate(text, (row["holding"], row["comfort"]), fontsize=7, xytext=(4, 4),
-                    textcoords="offset points")
+        ax.annotate(
+            text,
+            (row["holding"], row["comfort"]),
+            fontsize=7,
+            xytext=(4, 4),
+            textcoords="offset points",
+        )
     ax.plot([default["holding"]], [default["comfort"]], "r*", ms=12, label="spec default")
     ax.set_xlabel("road holding: RMS dynamic tyre load / static load [-]")
     ax.set_ylabel("comfort J [m/s^2]")
@@ -149,8 +186,15 @@ def plot_suspension_front(front: pd.DataFrame, default: Mapping[str, float], pat
     _save(fig, path)
 
 
-def plot_bode(f: np.ndarray, H: np.ndarray, outputs: Sequence[str], units: Mapping[str, str],
-              input_label: str, path: str | Path, title: str) -> None:
+def plot_bode(
+    f: np.ndarray,
+    H: np.ndarray,
+    outputs: Sequence[str],
+    units: Mapping[str, str],
+    input_label: str,
+    path: str | Path,
+    title: str,
+) -> None:
     """Magnitude (log-log) and phase [deg] of each output against one input."""
     fig, axes = subplots(2, 1, figsize=(7.5, 6.5), sharex=True)
     for name, h in zip(outputs, H, strict=True):

@@ -48,8 +48,16 @@ BUMP_SETTLE = 3.0
 #: Default duration on a road that is not a bump [s].
 DEFAULT_DURATION = 8.0
 #: Default scenario set: the seed's bump and irregular-road speeds [m/s].
-DEFAULT_SCENARIOS = ("bump@2.5", "bump@5", "bump@7.5", "bump@10",
-                     "sine@5", "sine@12.5", "sine@20", "sine@27.5")
+DEFAULT_SCENARIOS = (
+    "bump@2.5",
+    "bump@5",
+    "bump@7.5",
+    "bump@10",
+    "sine@5",
+    "sine@12.5",
+    "sine@20",
+    "sine@27.5",
+)
 WEIGHTINGS = ("plain", "wk")
 
 
@@ -83,12 +91,23 @@ class RideScenario:
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready: road, speed, grid."""
-        return {"road": self.road_text, "speed": self.speed, "dt": self.dt,
-                "t_end": self.n_steps * self.dt, "steps": self.n_steps}
+        return {
+            "road": self.road_text,
+            "speed": self.speed,
+            "dt": self.dt,
+            "t_end": self.n_steps * self.dt,
+            "steps": self.n_steps,
+        }
 
 
-def make_ride_scenario(model: Model, p: np.ndarray, road_text: str, speed: float,
-                  dt: float = DEFAULT_DT, t_end: float | None = None) -> RideScenario:
+def make_ride_scenario(
+    model: Model,
+    p: np.ndarray,
+    road_text: str,
+    speed: float,
+    dt: float = DEFAULT_DT,
+    t_end: float | None = None,
+) -> RideScenario:
     """A scenario; ``t_end`` default: a bump until ``BUMP_SETTLE`` s after the rear wheel left it."""
     if not (math.isfinite(speed) and speed > 0):
         raise UserError(f"scenario '{road_text}@{speed}': speed must be a finite number > 0 m/s")
@@ -97,25 +116,39 @@ def make_ride_scenario(model: Model, p: np.ndarray, road_text: str, speed: float
     road = parse_road(road_text)
     if t_end is None:
         if isinstance(road, BumpRoad):
-            t_end = (road.bump_position + road.bump_width + float(wheelbase(model, p))) / speed + BUMP_SETTLE
+            t_end = (
+                road.bump_position + road.bump_width + float(wheelbase(model, p))
+            ) / speed + BUMP_SETTLE
         else:
             t_end = DEFAULT_DURATION
     if not (math.isfinite(t_end) and t_end >= 2 * dt):
-        raise UserError(f"scenario '{road_text}@{speed:g}': duration {t_end} s must be at least "
-                        f"two time steps ({2 * dt} s)")
-    check_samples(t_end / dt + 1, model.nx + model.nu + len(model.outputs),
-                  f"scenario '{road_text}@{speed:g}': --duration {t_end:g} s at --dt {dt:g} s")
+        raise UserError(
+            f"scenario '{road_text}@{speed:g}': duration {t_end} s must be at least "
+            f"two time steps ({2 * dt} s)"
+        )
+    check_samples(
+        t_end / dt + 1,
+        model.nx + model.nu + len(model.outputs),
+        f"scenario '{road_text}@{speed:g}': --duration {t_end:g} s at --dt {dt:g} s",
+    )
     t_end = round(t_end / dt) * dt
     return RideScenario(road_text, float(speed), float(dt), float(t_end), road)
 
 
-def parse_ride_scenarios(model: Model, p: np.ndarray, texts: Sequence[str] | None, dt: float = DEFAULT_DT,
-                    t_end: float | None = None) -> list[RideScenario]:
+def parse_ride_scenarios(
+    model: Model,
+    p: np.ndarray,
+    texts: Sequence[str] | None,
+    dt: float = DEFAULT_DT,
+    t_end: float | None = None,
+) -> list[RideScenario]:
     """``road@speed`` items (comma-separated or a list; empty/None: :data:`DEFAULT_SCENARIOS`)."""
     items = [s.strip() for text in (texts or DEFAULT_SCENARIOS) for s in str(text).split(",")]
     items = [s for s in items if s]
     if not items:
-        raise UserError("no scenarios given: expected items like 'bump@5,sine@12.5' (road@speed m/s)")
+        raise UserError(
+            "no scenarios given: expected items like 'bump@5,sine@12.5' (road@speed m/s)"
+        )
     out = []
     for item in items:
         road_text, sep, speed_text = item.rpartition("@")
@@ -124,7 +157,9 @@ def parse_ride_scenarios(model: Model, p: np.ndarray, texts: Sequence[str] | Non
         try:
             speed = float(speed_text)
         except ValueError:
-            raise UserError(f"scenario '{item}': speed '{speed_text}' is not a number (m/s)") from None
+            raise UserError(
+                f"scenario '{item}': speed '{speed_text}' is not a number (m/s)"
+            ) from None
         out.append(make_ride_scenario(model, p, road_text, speed, dt, t_end))
     return out
 
@@ -147,30 +182,43 @@ class RideSpec:
 
     def __post_init__(self) -> None:
         if self.weighting not in WEIGHTINGS:
-            raise UserError(f"weighting must be one of {', '.join(WEIGHTINGS)}, got {self.weighting!r}")
+            raise UserError(
+                f"weighting must be one of {', '.join(WEIGHTINGS)}, got {self.weighting!r}"
+            )
         if not (math.isfinite(self.pitch_weight) and self.pitch_weight >= 0):
             raise UserError(f"pitch weight must be a finite number >= 0 m, got {self.pitch_weight}")
         if not (math.isfinite(self.rattle) and self.rattle > 0):
             raise UserError(f"rattle space must be a finite number > 0 m, got {self.rattle}")
-        if self.force_max is not None and not (math.isfinite(self.force_max) and self.force_max > 0):
+        if self.force_max is not None and not (
+            math.isfinite(self.force_max) and self.force_max > 0
+        ):
             raise UserError(f"force bound must be a finite number > 0 N, got {self.force_max}")
         if not (math.isfinite(self.c_max) and self.c_max > 0):
-            raise UserError(f"semi-active damping bound must be a finite number > 0 N s/m, "
-                            f"got {self.c_max}")
+            raise UserError(
+                f"semi-active damping bound must be a finite number > 0 N s/m, got {self.c_max}"
+            )
         for name, weight in self.comfort:
             if not (math.isfinite(weight) and weight > 0):
-                raise UserError(f"comfort channel '{name}': weight must be a finite number > 0, "
-                                f"got {weight}")
+                raise UserError(
+                    f"comfort channel '{name}': weight must be a finite number > 0, got {weight}"
+                )
         if self.comfort and self.pitch_weight > 0:
-            raise UserError("give the pitch term either as --pitch-weight or as pitch_acc:L in "
-                            "--comfort, not both")
+            raise UserError(
+                "give the pitch term either as --pitch-weight or as pitch_acc:L in "
+                "--comfort, not both"
+            )
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready objective definition."""
-        return {"weighting": self.weighting, "pitch_weight_m": self.pitch_weight,
-                "rattle_m": self.rattle, "tyre_contact": self.tyre_contact,
-                "force_max_N": self.force_max, "c_max_Ns_per_m": self.c_max,
-                "comfort": [list(c) for c in self.comfort] or None}
+        return {
+            "weighting": self.weighting,
+            "pitch_weight_m": self.pitch_weight,
+            "rattle_m": self.rattle,
+            "tyre_contact": self.tyre_contact,
+            "force_max_N": self.force_max,
+            "c_max_Ns_per_m": self.c_max,
+            "comfort": [list(c) for c in self.comfort] or None,
+        }
 
 
 def wk_step(fs: float) -> ca.Function:
@@ -203,27 +251,38 @@ class RideChannels:
         self.model, self.spec = model, spec
         #: (output index, weight) of each comfort row: J^2 = sum w^2 mean(y^2)
         self.rows = self._comfort_rows(model, spec)
-        self.travel = [i for i, n in enumerate(model.outputs)
-                       if n.startswith("defl") and not n.startswith("defl_vel")]
+        self.travel = [
+            i
+            for i, n in enumerate(model.outputs)
+            if n.startswith("defl") and not n.startswith("defl_vel")
+        ]
         self.rates = [i for i, n in enumerate(model.outputs) if n.startswith("defl_vel")]
-        self.tyre = [i for i, n in enumerate(model.outputs) if n.startswith("tyre_force")] \
-            if spec.tyre_contact else []
+        self.tyre = (
+            [i for i, n in enumerate(model.outputs) if n.startswith("tyre_force")]
+            if spec.tyre_contact
+            else []
+        )
         self.offset = model.output_offset(p)
         #: static load per tyre channel [N]: the absolute tyre force at equilibrium
         self.static_load = np.abs(self.offset[self.tyre])
         if self.tyre and np.any(self.static_load <= 0):
-            raise UserError(f"model '{model.name}': a tyre channel has no static load at equilibrium; "
-                            "use --no-tyre-contact")
+            raise UserError(
+                f"model '{model.name}': a tyre channel has no static load at equilibrium; "
+                "use --no-tyre-contact"
+            )
 
     @staticmethod
     def _comfort_rows(model: Model, spec: RideSpec) -> list[tuple[int, float]]:
         wanted = list(spec.comfort) or [("body_acc", 1.0)] + (
-            [("pitch_acc", spec.pitch_weight)] if spec.pitch_weight > 0 else [])
+            [("pitch_acc", spec.pitch_weight)] if spec.pitch_weight > 0 else []
+        )
         missing = [n for n, _ in wanted if n not in model.outputs]
         if missing:
-            raise UserError(f"model '{model.name}' ({model.spec_path.name}) has no output(s) "
-                            f"{missing} for the comfort objective; name its channels with "
-                            f"--comfort NAME[:WEIGHT],... (outputs: {', '.join(model.outputs)})")
+            raise UserError(
+                f"model '{model.name}' ({model.spec_path.name}) has no output(s) "
+                f"{missing} for the comfort objective; name its channels with "
+                f"--comfort NAME[:WEIGHT],... (outputs: {', '.join(model.outputs)})"
+            )
         return [(model.index("outputs", n), float(w)) for n, w in wanted]
 
     @property
@@ -235,8 +294,16 @@ class RideChannels:
         """J^2 = sum w^2 sum(row^2) / n over the comfort rows (CasADi or NumPy rows)."""
         total = 0
         for r, (_, w) in zip(rows, self.rows, strict=True):
-            total = total + w**2 * (ca.sumsqr(r) if isinstance(r, (ca.SX, ca.MX, ca.DM))
-                                    else float(np.sum(np.asarray(r) ** 2))) / n
+            total = (
+                total
+                + w**2
+                * (
+                    ca.sumsqr(r)
+                    if isinstance(r, (ca.SX, ca.MX, ca.DM))
+                    else float(np.sum(np.asarray(r) ** 2))
+                )
+                / n
+            )
         return total
 
     # -- objective -----------------------------------------------------------------------------
@@ -270,14 +337,18 @@ class RideChannels:
             k = int(np.argmax(np.abs(Y[i])))
             excess = abs(Y[i, k]) - self.spec.rattle
             if excess > tol * self.spec.rattle:
-                out.append(f"rattle space: |{self.model.outputs[i]}| reaches {abs(Y[i, k]):.4g} m "
-                           f"> {self.spec.rattle:g} m (by {excess:.3g} m) at t = {t[k]:.3g} s")
+                out.append(
+                    f"rattle space: |{self.model.outputs[i]}| reaches {abs(Y[i, k]):.4g} m "
+                    f"> {self.spec.rattle:g} m (by {excess:.3g} m) at t = {t[k]:.3g} s"
+                )
         for i, s in zip(self.tyre, self.static_load, strict=True):
             k = int(np.argmin(Y[i]))
             excess = -s - Y[i, k]
             if excess > tol * s:
-                out.append(f"tyre contact: {self.model.outputs[i]} falls to {Y[i, k]:.4g} N, below "
-                           f"minus the static load -{s:.4g} N (by {excess:.3g} N) at t = {t[k]:.3g} s")
+                out.append(
+                    f"tyre contact: {self.model.outputs[i]} falls to {Y[i, k]:.4g} N, below "
+                    f"minus the static load -{s:.4g} N (by {excess:.3g} N) at t = {t[k]:.3g} s"
+                )
         return out
 
     def summary(self, t: np.ndarray, Y: np.ndarray) -> dict[str, float]:
@@ -294,8 +365,9 @@ class RideChannels:
 ForceAt = Callable[[int, Any], Any]
 
 
-def rk4_with_stage_forces(model: Model, x: Any, u0: Any, um: Any, u1: Any, p: Any, h: Any,
-                          force_at: ForceAt) -> tuple[Any, list, list]:
+def rk4_with_stage_forces(
+    model: Model, x: Any, u0: Any, um: Any, u1: Any, p: Any, h: Any, force_at: ForceAt
+) -> tuple[Any, list, list]:
     """One RK4 step; ``force_at(stage, v)`` gives the port forces at a stage from its port rates.
 
     Returns x_next and, per stage, the forces and the port deflection rates (CasADi columns).
@@ -356,9 +428,11 @@ def jit_options() -> dict[str, Any]:
         if pid.isdigit() and not _process_alive(int(pid)):
             shutil.rmtree(old, ignore_errors=True)
     scratch = tempfile.mkdtemp(prefix=f"p{os.getpid()}-", dir=folder)
-    options: dict[str, Any] = {"jit": True, "compiler": "shell",
-                               "jit_options": {"flags": ["-O2"], "verbose": False,
-                                               "directory": scratch + os.sep}}
+    options: dict[str, Any] = {
+        "jit": True,
+        "compiler": "shell",
+        "jit_options": {"flags": ["-O2"], "verbose": False, "directory": scratch + os.sep},
+    }
     options["der_options"] = dict(options)
     return options
 
@@ -376,8 +450,14 @@ def law_step(model: Model, family: LawFamily, options: dict[str, Any] | None = N
         return law_forces(model, family, v, theta)
 
     xn, forces, _ = rk4_with_stage_forces(model, x, u0, um, u1, p, h, force_at)
-    return ca.Function("law_rk4_step", [x, u0, um, u1, theta, p, h], [xn, ca.vertcat(*forces)],
-                       ["x", "u0", "um", "u1", "theta", "p", "h"], ["xnext", "F4"], options or {})
+    return ca.Function(
+        "law_rk4_step",
+        [x, u0, um, u1, theta, p, h],
+        [xn, ca.vertcat(*forces)],
+        ["x", "u0", "um", "u1", "theta", "p", "h"],
+        ["xnext", "F4"],
+        options or {},
+    )
 
 
 def law_outputs(model: Model, family: LawFamily) -> ca.Function:
@@ -386,8 +466,13 @@ def law_outputs(model: Model, family: LawFamily) -> ca.Function:
     theta = ca.SX.sym("theta", family.n)
     v = model.casadi["ports"](x, u, p)[1::2]
     f = law_forces(model, family, v, theta)
-    return ca.Function("law_outputs", [x, u, theta, p], [model.casadi["outputs"](x, u, f, p), f],
-                       ["x", "u", "theta", "p"], ["y", "F"])
+    return ca.Function(
+        "law_outputs",
+        [x, u, theta, p],
+        [model.casadi["outputs"](x, u, f, p), f],
+        ["x", "u", "theta", "p"],
+        ["y", "F"],
+    )
 
 
 @dataclass
@@ -413,8 +498,9 @@ def scenario_data(model: Model, p: np.ndarray, sc: RideScenario) -> ScenarioData
 
 def reference_simulator(model: Model, law: Any, sc: RideScenario) -> Simulator:
     """The engine's RK4 simulator (not compiled) of ``model`` with ``law`` on the scenario grid."""
-    return Simulator(ClosedLoop(model, law), RoadExcitation(model, sc.road), sc.t, "rk4",
-                     compile_c=False)
+    return Simulator(
+        ClosedLoop(model, law), RoadExcitation(model, sc.road), sc.t, "rk4", compile_c=False
+    )
 
 
 def simulate_law(model: Model, p: np.ndarray, law: Any, sc: RideScenario) -> SimResult:
@@ -429,8 +515,9 @@ class LawRollout:
     :func:`law_step`) may be shared between rollouts of different lengths.
     """
 
-    def __init__(self, model: Model, family: LawFamily, n_steps: int,
-                 step: ca.Function | None = None):
+    def __init__(
+        self, model: Model, family: LawFamily, n_steps: int, step: ca.Function | None = None
+    ):
         self.model, self.family, self.n_steps = model, family, n_steps
         self.step = step or law_step(model, family)
         self.accum = self.step.mapaccum("law_rollout", n_steps, [0], [0])

@@ -36,9 +36,13 @@ DT = 1e-3
 def default_channels(model: Model) -> list[str]:
     """The ride channels of ``model`` (see the module docstring), in output order."""
     named = {"body_acc", "body_disp", "pitch_acc", "roll_acc"}
-    return [n for n in model.outputs
-            if n in named or (n.startswith("defl") and not n.startswith("defl_vel"))
-            or n.startswith("tyre_force")]
+    return [
+        n
+        for n in model.outputs
+        if n in named
+        or (n.startswith("defl") and not n.startswith("defl_vel"))
+        or n.startswith("tyre_force")
+    ]
 
 
 @dataclass(frozen=True)
@@ -58,19 +62,29 @@ class SpeedSweep:
             if not (math.isfinite(value) and value > 0):
                 raise UserError(f"{label} must be a finite number > 0 s, got {value}")
         if not 0 <= self.window_start < self.duration - self.dt:
-            raise UserError(f"--window-start {self.window_start} s must be >= 0 and leave at least "
-                            f"two samples before the end of the run ({self.duration} s)")
+            raise UserError(
+                f"--window-start {self.window_start} s must be >= 0 and leave at least "
+                f"two samples before the end of the run ({self.duration} s)"
+            )
 
     def check_channels(self, model: Model) -> None:
         """Every channel is an output of ``model`` (clear error otherwise)."""
         missing = [c for c in self.channels if c not in model.outputs]
         if missing:
-            raise UserError(f"model '{model.name}' has no output(s) {missing} "
-                            f"(outputs: {', '.join(model.outputs)})")
+            raise UserError(
+                f"model '{model.name}' has no output(s) {missing} "
+                f"(outputs: {', '.join(model.outputs)})"
+            )
 
 
-def run_speed_sweep(model: Model, p: np.ndarray, road: Road, laws: Sequence[DamperLaw],
-                    sweep: SpeedSweep, progress: bool = True) -> pd.DataFrame:
+def run_speed_sweep(
+    model: Model,
+    p: np.ndarray,
+    road: Road,
+    laws: Sequence[DamperLaw],
+    sweep: SpeedSweep,
+    progress: bool = True,
+) -> pd.DataFrame:
     """One row per (damper, speed): ``damper``, ``speed_m_s``, ``rms_<channel>`` for each channel."""
     sweep.check_channels(model)
     t = np.arange(round(sweep.duration / sweep.dt) + 1) * sweep.dt
@@ -83,8 +97,13 @@ def run_speed_sweep(model: Model, p: np.ndarray, road: Road, laws: Sequence[Damp
         for speed in sweep.speeds:
             x0 = model.rest_state(p, excitation.values(np.zeros(1), speed, p)[:, 0])
             r = sim.run(p, speed=speed, x0=x0)
-            rows.append({"damper": law.name, "speed_m_s": float(speed),
-                         **{f"rms_{c}": rms(r.channel(c)[window]) for c in sweep.channels}})
+            rows.append(
+                {
+                    "damper": law.name,
+                    "speed_m_s": float(speed),
+                    **{f"rms_{c}": rms(r.channel(c)[window]) for c in sweep.channels},
+                }
+            )
             runs.update(1)
     runs.close()
     return pd.DataFrame(rows)
@@ -96,6 +115,12 @@ def peak_speeds(df: pd.DataFrame, channels: Sequence[str]) -> pd.DataFrame:
     for damper, g in df.groupby("damper", sort=False):
         for c in channels:
             k = g[f"rms_{c}"].idxmax()
-            rows.append({"damper": damper, "channel": c, "peak_speed_m_s": g.loc[k, "speed_m_s"],
-                         "peak_rms": g.loc[k, f"rms_{c}"]})
+            rows.append(
+                {
+                    "damper": damper,
+                    "channel": c,
+                    "peak_speed_m_s": g.loc[k, "speed_m_s"],
+                    "peak_rms": g.loc[k, f"rms_{c}"],
+                }
+            )
     return pd.DataFrame(rows)

@@ -57,7 +57,13 @@ TRAVEL_KINDS = ("rms", "peak")
 C_BOUNDS = (100.0, 20000.0)
 #: Relative margin the NLP keeps inside every limit, so a design re-simulated meets it exactly.
 MARGIN = 1e-6
-IPOPT_OPTIONS = {"print_level": 0, "tol": 1e-9, "acceptable_tol": 1e-7, "max_iter": 300, "sb": "yes"}
+IPOPT_OPTIONS = {
+    "print_level": 0,
+    "tol": 1e-9,
+    "acceptable_tol": 1e-7,
+    "max_iter": 300,
+    "sb": "yes",
+}
 
 
 @dataclass(frozen=True)
@@ -77,8 +83,10 @@ class SuspensionLimits:
         if not (math.isfinite(self.sag) and self.sag > 0):
             raise UserError(f"--sag must be a finite number > 0 m, got {self.sag}")
         if self.holding is not None and not (math.isfinite(self.holding) and self.holding > 0):
-            raise UserError(f"--holding must be a finite number > 0 (a fraction of the static "
-                            f"load), got {self.holding}")
+            raise UserError(
+                f"--holding must be a finite number > 0 (a fraction of the static "
+                f"load), got {self.holding}"
+            )
 
 
 @dataclass
@@ -100,7 +108,7 @@ def symbolic_equilibrium(model: Model, p: Any) -> Any:
         return ca.vertcat(*closed)
     q, ps = ca.MX.sym("q", model.nq), ca.MX.sym("p", model.np)
     x = ca.vertcat(q, ca.MX.zeros(model.nq))
-    acc = model.casadi["rhs"](x, ca.MX.zeros(model.nu), ca.MX.zeros(model.nf), ps)[model.nq:]
+    acc = model.casadi["rhs"](x, ca.MX.zeros(model.nu), ca.MX.zeros(model.nf), ps)[model.nq :]
     root = ca.rootfinder("static_equilibrium", "newton", {"x": q, "p": ps, "g": acc})
     return root(model.equilibrium(model.param_defaults), p)
 
@@ -108,25 +116,42 @@ def symbolic_equilibrium(model: Model, p: Any) -> Any:
 class SuspensionProblem:
     """Comfort, road holding and travel of (spring parameters, c) over scenarios, built once."""
 
-    def __init__(self, model: Model, p: np.ndarray, scenarios: Sequence[RideScenario], ride: RideSpec,
-                 design: Sequence[str], limits: SuspensionLimits):
+    def __init__(
+        self,
+        model: Model,
+        p: np.ndarray,
+        scenarios: Sequence[RideScenario],
+        ride: RideSpec,
+        design: Sequence[str],
+        limits: SuspensionLimits,
+    ):
         if not scenarios:
             raise UserError("no scenarios: give at least one road@speed")
         design = list(design)
         unknown = [n for n in design if n != "c" and n not in model.param_names]
         if unknown or not design or len(set(design)) != len(design):
-            raise UserError(f"--design {','.join(design)}: expected distinct names among c (the "
-                            f"linear damper) and the parameters of '{model.name}' "
-                            f"({', '.join(model.param_names)})")
+            raise UserError(
+                f"--design {','.join(design)}: expected distinct names among c (the "
+                f"linear damper) and the parameters of '{model.name}' "
+                f"({', '.join(model.param_names)})"
+            )
         if "c" in design and "damper" not in model.port_types:
             raise UserError(f"--design c: model '{model.name}' has no damper port")
-        self.model, self.p, self.scenarios, self.ride, self.limits = model, p, list(scenarios), ride, limits
+        self.model, self.p, self.scenarios, self.ride, self.limits = (
+            model,
+            p,
+            list(scenarios),
+            ride,
+            limits,
+        )
         self.design = design
         self.ch = RideChannels(model, p, ride)
         if limits.holding is not None and not self.ch.tyre:
             raise UserError(f"--holding: model '{model.name}' has no tyre_force* output")
         self.c0 = load_law("linear").c
-        self.start = np.array([self.c0 if n == "c" else p[model.index("params", n)] for n in design])
+        self.start = np.array(
+            [self.c0 if n == "c" else p[model.index("params", n)] for n in design]
+        )
         self.lower, self.upper = self._bounds()
         self.z = ca.MX.sym("z", len(design))  # scaled: value = z * start
         value = self.z * ca.DM(self.start)
@@ -140,8 +165,10 @@ class SuspensionProblem:
             else:
                 b = self.model.param_bounds[self.model.index("params", n)]
                 if b is None:
-                    raise UserError(f"--design {n}: the spec gives no bounds for {n}; add "
-                                    f"bounds = [lo, hi] to it in {self.model.spec_path.name}")
+                    raise UserError(
+                        f"--design {n}: the spec gives no bounds for {n}; add "
+                        f"bounds = [lo, hi] to it in {self.model.spec_path.name}"
+                    )
             lo.append(b[0])
             hi.append(b[1])
         return np.array(lo, dtype=float), np.array(hi, dtype=float)
@@ -168,7 +195,9 @@ class SuspensionProblem:
             Y, _ = ro.out_map(ca.horzcat(x0, X), d.U, theta, p)
             Y = Y - ca.repmat(offset, 1, n + 1)
             comfort.append(ca.sqrt(ch.objective_sq(Y, 1.0 / sc.dt)))
-            holding += [ca.sqrt(ca.sumsqr(Y[i, :]) / (n + 1)) / loads[j] for j, i in enumerate(ch.tyre)]
+            holding += [
+                ca.sqrt(ca.sumsqr(Y[i, :]) / (n + 1)) / loads[j] for j, i in enumerate(ch.tyre)
+            ]
             if self.limits.travel_kind == "rms":
                 travel += [ca.sqrt(ca.sumsqr(Y[i, :]) / (n + 1)) for i in ch.travel]
             else:
@@ -185,10 +214,19 @@ class SuspensionProblem:
         sag = ca.vertcat(*[offset[i] for i in ch.travel]) / self.limits.sag
         self.travel_rows = ca.vertcat(rows, sag)  # each <= 1
         self.evaluate = ca.Function(
-            "suspension_eval", [self.z],
-            [self.J, ca.mmax(self.holding_rows) if holding else ca.MX(0), self.travel_value,
-             self.holding_rows, self.travel_rows, ca.gradient(self.J, self.z)],
-            ["z"], ["J", "holding", "travel", "holding_rows", "travel_rows", "grad"])
+            "suspension_eval",
+            [self.z],
+            [
+                self.J,
+                ca.mmax(self.holding_rows) if holding else ca.MX(0),
+                self.travel_value,
+                self.holding_rows,
+                self.travel_rows,
+                ca.gradient(self.J, self.z),
+            ],
+            ["z"],
+            ["J", "holding", "travel", "holding_rows", "travel_rows", "grad"],
+        )
         self._solvers: dict[str, ca.Function] = {}
 
     # -- solving ---------------------------------------------------------------------------------
@@ -201,12 +239,14 @@ class SuspensionProblem:
             else:  # least road holding: the sum of the holding rows, within the travel limit
                 f, g = ca.sum1(self.holding_rows), self.travel_rows
             nlp = {"x": self.z, "p": eps, "f": f, "g": g}
-            self._solvers[goal] = ca.nlpsol(f"suspension_{goal}", "ipopt", nlp,
-                                            {"ipopt": IPOPT_OPTIONS, "print_time": False})
+            self._solvers[goal] = ca.nlpsol(
+                f"suspension_{goal}", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False}
+            )
         return self._solvers[goal]
 
-    def solve(self, goal: str = "comfort", holding: float | None = None,
-              start: np.ndarray | None = None) -> Design:
+    def solve(
+        self, goal: str = "comfort", holding: float | None = None, start: np.ndarray | None = None
+    ) -> Design:
         """Optimal design for ``goal`` with road holding <= ``holding`` (None: unconstrained)."""
         solver = self._solver(goal)
         n_h = self.holding_rows.numel()
@@ -218,8 +258,14 @@ class SuspensionProblem:
         eps = holding * (1 - MARGIN) if holding is not None else 1e6
         z0 = (start if start is not None else self.start) / self.start
         t0 = time.perf_counter()
-        sol = solver(x0=z0, p=eps, lbx=self.lower / self.start, ubx=self.upper / self.start,
-                     lbg=-np.inf, ubg=ubg)
+        sol = solver(
+            x0=z0,
+            p=eps,
+            lbx=self.lower / self.start,
+            ubx=self.upper / self.start,
+            lbg=-np.inf,
+            ubg=ubg,
+        )
         status = str(solver.stats()["return_status"])
         z = np.clip(np.array(sol["x"]).ravel(), self.lower / self.start, self.upper / self.start)
         design = self.design_at(z * self.start, status)
@@ -229,19 +275,28 @@ class SuspensionProblem:
     def design_at(self, values: np.ndarray, status: str = "") -> Design:
         """Numbers of a design (parameter values in --design order) by the NLP's rollout."""
         out = self.evaluate(np.asarray(values, dtype=float) / self.start)
-        return Design(dict(zip(self.design, (float(v) for v in values), strict=True)),
-                      float(out[0]), float(out[1]), float(out[2]), status)
+        return Design(
+            dict(zip(self.design, (float(v) for v in values), strict=True)),
+            float(out[0]),
+            float(out[1]),
+            float(out[2]),
+            status,
+        )
 
     def best_comfort(self, holding: float | None = None) -> Design:
         """Least J from the default and from a softer start (the problem is not convex)."""
-        soft = np.array([0.5 * v if n == "c" else 0.4 * v for n, v in zip(self.design, self.start,
-                                                                           strict=True)])
+        soft = np.array(
+            [0.5 * v if n == "c" else 0.4 * v for n, v in zip(self.design, self.start, strict=True)]
+        )
         tries = [self.solve("comfort", holding, start) for start in (None, soft)]
         ok = [d for d in tries if d.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")]
         if not ok:
-            raise UserError("IPOPT found no design meeting the limits (statuses "
-                            + ", ".join(d.status for d in tries) + "); relax --travel, --sag or "
-                            "--holding")
+            raise UserError(
+                "IPOPT found no design meeting the limits (statuses "
+                + ", ".join(d.status for d in tries)
+                + "); relax --travel, --sag or "
+                "--holding"
+            )
         return min(ok, key=lambda d: d.comfort)
 
     def default(self) -> Design:
@@ -253,8 +308,10 @@ class SuspensionProblem:
         if points < 2:
             raise UserError(f"--front needs at least 2 points, got {points}")
         if not self.ch.tyre:
-            raise UserError(f"model '{self.model.name}' has no tyre_force* output: no road holding "
-                            "to trade comfort against")
+            raise UserError(
+                f"model '{self.model.name}' has no tyre_force* output: no road holding "
+                "to trade comfort against"
+            )
         best = self.best_comfort()
         least = self.solve("holding", start=np.array(list(best.values.values())))
         lo, hi = least.holding, best.holding
@@ -285,13 +342,19 @@ class SuspensionProblem:
             for i, s in zip(ch.tyre, ch.static_load, strict=True):
                 holding = max(holding, float(np.sqrt(np.mean(run.Y[i] ** 2)) / s))
             for i in ch.travel:
-                value = (np.sqrt(np.mean(run.Y[i] ** 2)) if self.limits.travel_kind == "rms"
-                         else np.max(np.abs(run.Y[i])))
+                value = (
+                    np.sqrt(np.mean(run.Y[i] ** 2))
+                    if self.limits.travel_kind == "rms"
+                    else np.max(np.abs(run.Y[i]))
+                )
                 travel = max(travel, float(value))
         return {"comfort": comfort, "holding": holding, "travel": travel, "sag": sag}
 
 
 def dominates(a: Design, b: Design) -> bool:
     """a is no worse than b in comfort and road holding and better in one."""
-    return (a.comfort <= b.comfort and a.holding <= b.holding
-            and (a.comfort < b.comfort or a.holding < b.holding))
+    return (
+        a.comfort <= b.comfort
+        and a.holding <= b.holding
+        and (a.comfort < b.comfort or a.holding < b.holding)
+    )

@@ -53,8 +53,18 @@ from halfcar_opt.optimize.ride_problem import (
 PARAMETERS = ("c", "scale")
 METRICS = ("comfort", "road_holding", "travel", "tyre_min")
 #: Units of the sweep table's columns ("" dimensionless, None text or boolean), for its CSV header.
-UNITS = {"c": "N s/m", "scale": "", "speed": "m/s", "road": None, "comfort": "m/s^2", "road_holding": "",
-         "travel": "m", "tyre_min": "", "feasible": None, "pareto": None}
+UNITS = {
+    "c": "N s/m",
+    "scale": "",
+    "speed": "m/s",
+    "road": None,
+    "comfort": "m/s^2",
+    "road_holding": "",
+    "travel": "m",
+    "tyre_min": "",
+    "feasible": None,
+    "pareto": None,
+}
 #: Parameter values per threaded map call.
 CHUNK = 250
 
@@ -81,25 +91,34 @@ class SweepSpec:
     params: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
-        for label, items in (("parameter values", self.values), ("speeds", self.speeds),
-                             ("roads", self.roads)):
+        for label, items in (
+            ("parameter values", self.values),
+            ("speeds", self.speeds),
+            ("roads", self.roads),
+        ):
             if not items:
                 raise UserError(f"the sweep grid is empty: no {label} given")
         for v in self.values:
             check_magnitude(v, f"sweep value of {self.parameter}")
         kind = self.kind
         if kind in ("c", "scale") and any(v < 0 for v in self.values):
-            raise UserError(f"sweep values must be >= 0 (a negative {self.parameter} is an active, "
-                            f"energy-supplying damper), got min {min(self.values)}")
+            raise UserError(
+                f"sweep values must be >= 0 (a negative {self.parameter} is an active, "
+                f"energy-supplying damper), got min {min(self.values)}"
+            )
         if kind == "spec":
             model = load_model(self.model)
             if self.parameter not in model.param_names:
-                raise UserError(f"sweep parameter {self.parameter!r}: expected c, scale, law:a_K or "
-                                f"a parameter of '{model.name}' ({', '.join(model.param_names)})")
+                raise UserError(
+                    f"sweep parameter {self.parameter!r}: expected c, scale, law:a_K or "
+                    f"a parameter of '{model.name}' ({', '.join(model.param_names)})"
+                )
             bounds = model.param_bounds[model.index("params", self.parameter)]
             if bounds is not None and not all(bounds[0] <= v <= bounds[1] for v in self.values):
-                raise UserError(f"sweep values of {self.parameter} must lie inside the spec's bounds "
-                                f"[{bounds[0]:g}, {bounds[1]:g}] ({model.spec_path.name})")
+                raise UserError(
+                    f"sweep values of {self.parameter} must lie inside the spec's bounds "
+                    f"[{bounds[0]:g}, {bounds[1]:g}] ({model.spec_path.name})"
+                )
         if kind == "law":
             _coefficient_index(self)
 
@@ -121,13 +140,17 @@ def _coefficient_index(sweep: SweepSpec) -> int:
     law = load_law(sweep.base_law)
     name = sweep.parameter.removeprefix("law:")
     if not isinstance(law, PolynomialDamper):
-        raise UserError(f"sweep parameter {sweep.parameter!r}: the base law '{law.name}' is not a "
-                        "polynomial (law:a_K sweeps a coefficient of a polynomial --base-law)")
+        raise UserError(
+            f"sweep parameter {sweep.parameter!r}: the base law '{law.name}' is not a "
+            "polynomial (law:a_K sweeps a coefficient of a polynomial --base-law)"
+        )
     n = len(law.coefficients)
     k = name.removeprefix("a_")
     if not (name.startswith("a_") and k.isdigit() and 1 <= int(k) <= n):
-        raise UserError(f"sweep parameter {sweep.parameter!r}: expected law:a_K with K in 1..{n} "
-                        f"(a_1 multiplies v^{n - 1}, a_{n} is the constant)")
+        raise UserError(
+            f"sweep parameter {sweep.parameter!r}: expected law:a_K with K in 1..{n} "
+            f"(a_1 multiplies v^{n - 1}, a_{n} is the constant)"
+        )
     return int(k) - 1
 
 
@@ -141,8 +164,10 @@ def parse_range(text: str, name: str) -> tuple[float, ...]:
             if count < 1:
                 raise UserError(f"{name} '{text}': the count must be >= 1")
             if count > MAX_SWEEP_RUNS:
-                raise UserError(f"{name} '{text}': {count:,} values; the limit is "
-                                f"{MAX_SWEEP_RUNS:,} runs per study (halfcar_opt.limits)")
+                raise UserError(
+                    f"{name} '{text}': {count:,} values; the limit is "
+                    f"{MAX_SWEEP_RUNS:,} runs per study (halfcar_opt.limits)"
+                )
             if count > 1 and not lo < hi:
                 raise UserError(f"{name} '{text}': the range start must be below its end")
             return tuple(np.linspace(lo, hi, count).tolist())
@@ -155,8 +180,9 @@ def parse_range(text: str, name: str) -> tuple[float, ...]:
 
 
 @lru_cache(maxsize=16)
-def _metrics_function(model_name: str, family_key: tuple, n_steps: int, dt: float,
-                      spec: RideSpec) -> ca.Function:
+def _metrics_function(
+    model_name: str, family_key: tuple, n_steps: int, dt: float, spec: RideSpec
+) -> ca.Function:
     """``(theta, p, x0, offset, load, U0, Um, U1, U, h) -> metrics (4)`` on an N-step grid.
 
     The parameters, start state, output offset and static tyre loads are inputs, so one compiled
@@ -177,14 +203,22 @@ def _metrics_function(model_name: str, family_key: tuple, n_steps: int, dt: floa
     Y = Y - ca.repmat(off, 1, n_steps + 1)
     comfort = ca.sqrt(ch.objective_sq(Y, 1.0 / dt))
     travel = ca.mmax(ca.fabs(ca.vertcat(*[Y[i, :] for i in ch.travel]))) if ch.travel else 0
-    holding = [ca.sqrt(ca.sumsqr(Y[i, :]) / (n_steps + 1)) / load[j]
-               for j, i in enumerate(ch.tyre)]
+    holding = [ca.sqrt(ca.sumsqr(Y[i, :]) / (n_steps + 1)) / load[j] for j, i in enumerate(ch.tyre)]
     lowest = [ca.mmin(Y[i, :]) / load[j] for j, i in enumerate(ch.tyre)]
-    out = ca.vertcat(comfort, ca.mmax(ca.vertcat(*holding)) if holding else 0,
-                     travel, ca.mmin(ca.vertcat(*lowest)) if lowest else 0)
+    out = ca.vertcat(
+        comfort,
+        ca.mmax(ca.vertcat(*holding)) if holding else 0,
+        travel,
+        ca.mmin(ca.vertcat(*lowest)) if lowest else 0,
+    )
     names = ["theta", "p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h"]
-    fun = ca.Function(f"sweep_metrics_{n_steps}", [theta, p, x0, off, load, U0, Um, U1, U, h],
-                      [out], names, ["metrics"])
+    fun = ca.Function(
+        f"sweep_metrics_{n_steps}",
+        [theta, p, x0, off, load, U0, Um, U1, U, h],
+        [out],
+        names,
+        ["metrics"],
+    )
     return compile_function(fun) or fun
 
 
@@ -225,20 +259,33 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
     padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
     spec: RideSpec = task["spec"]
     tyre = RideChannels(model, model.param_defaults, spec).tyre
-    cols: dict[str, list] = {k: [] for k in ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")}
+    cols: dict[str, list] = {
+        k: [] for k in ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")
+    }
     per_value = task["family"][0] == "spec"
     n_steps, dt = None, None
-    for value in (padded if per_value else padded[:1]):
+    for value in padded if per_value else padded[:1]:
         p = _run_parameters(task, model, value)
         sc = make_ride_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
         d = scenario_data(model, p, sc)
         n_steps, dt = sc.n_steps, sc.dt
         offset = model.output_offset(p)
-        for key, val in (("p", p), ("x0", d.x0), ("offset", offset),
-                         ("load", np.abs(offset[tyre])), ("U0", d.U0), ("Um", d.Um),
-                         ("U1", d.U1), ("U", d.U), ("h", d.h)):
-            cols[key].append(np.reshape(val, (-1, 1)) if key in ("p", "x0", "offset", "load")
-                             else np.atleast_2d(val))
+        for key, val in (
+            ("p", p),
+            ("x0", d.x0),
+            ("offset", offset),
+            ("load", np.abs(offset[tyre])),
+            ("U0", d.U0),
+            ("Um", d.Um),
+            ("U1", d.U1),
+            ("U", d.U),
+            ("h", d.h),
+        ):
+            cols[key].append(
+                np.reshape(val, (-1, 1))
+                if key in ("p", "x0", "offset", "load")
+                else np.atleast_2d(val)
+            )
     fun_key = (task["model"], task["family"], n_steps, dt, spec)
     mapped = _mapped(fun_key, task["chunk"], task["threads"])
     args = [np.hstack(v) for v in cols.values()]
@@ -263,21 +310,42 @@ def tasks(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK) -> list[dict[s
         for speed in sweep.speeds:
             t_end = sweep.t_end
             if sweep.kind == "spec" and t_end is None:
-                t_end = max(make_ride_scenario(model, _run_parameters(
-                    {"p": p, "family": family, "parameter": sweep.parameter}, model, v),
-                    road, speed, sweep.dt).t_end for v in sweep.values)
+                t_end = max(
+                    make_ride_scenario(
+                        model,
+                        _run_parameters(
+                            {"p": p, "family": family, "parameter": sweep.parameter}, model, v
+                        ),
+                        road,
+                        speed,
+                        sweep.dt,
+                    ).t_end
+                    for v in sweep.values
+                )
             make_ride_scenario(model, p, road, speed, sweep.dt, t_end)  # validate early
             for k in range(0, len(sweep.values), chunk):
-                out.append({"model": sweep.model, "p": tuple(float(x) for x in p),
-                            "family": family, "parameter": sweep.parameter,
-                            "road": road, "speed": float(speed), "dt": sweep.dt,
-                            "t_end": t_end, "spec": sweep.spec, "chunk": chunk,
-                            "threads": threads, "values": sweep.values[k:k + chunk]})
+                out.append(
+                    {
+                        "model": sweep.model,
+                        "p": tuple(float(x) for x in p),
+                        "family": family,
+                        "parameter": sweep.parameter,
+                        "road": road,
+                        "speed": float(speed),
+                        "dt": sweep.dt,
+                        "t_end": t_end,
+                        "spec": sweep.spec,
+                        "chunk": chunk,
+                        "threads": threads,
+                        "values": sweep.values[k : k + chunk],
+                    }
+                )
     return out
 
 
-def _frame(task_list: Sequence[dict[str, Any]], results: Iterable[np.ndarray],
-           parameter: str) -> pd.DataFrame:
+def _frame(
+    task_list: Sequence[dict[str, Any]], results: Iterable[np.ndarray], parameter: str
+) -> pd.DataFrame:
     rows = []
     for task, res in zip(task_list, results, strict=True):
         frame = pd.DataFrame(res, columns=list(METRICS))
@@ -293,8 +361,9 @@ def _progress(total: int, desc: str) -> Any:
     return bar(total, desc, "run", file=sys.stderr)
 
 
-def run_local(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK,
-              progress: bool = True) -> pd.DataFrame:
+def run_local(
+    sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK, progress: bool = True
+) -> pd.DataFrame:
     """The sweep in this process, each chunk a CasADi ``thread`` map over ``threads`` threads."""
     task_list = tasks(sweep, threads, chunk)
     results = []
@@ -308,14 +377,20 @@ def run_local(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK,
     return finish(sweep, _frame(task_list, results, sweep.parameter))
 
 
-def run_dask(sweep: SweepSpec, scheduler: str | None = None, workers: int = 0,
-             chunk: int = CHUNK, progress: bool = True) -> pd.DataFrame:
+def run_dask(
+    sweep: SweepSpec,
+    scheduler: str | None = None,
+    workers: int = 0,
+    chunk: int = CHUNK,
+    progress: bool = True,
+) -> pd.DataFrame:
     """The sweep as Dask tasks: a ``LocalCluster`` (``workers`` processes) or ``scheduler``."""
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
-        raise UserError("the Dask runner needs dask[distributed]: pip install 'halfcar_opt[dask]'"
-                        ) from None
+        raise UserError(
+            "the Dask runner needs dask[distributed]: pip install 'halfcar_opt[dask]'"
+        ) from None
     n_workers = workers or os.cpu_count() or 1
     cluster = None
     try:
@@ -323,10 +398,13 @@ def run_dask(sweep: SweepSpec, scheduler: str | None = None, workers: int = 0,
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError) as exc:
-                raise UserError(f"cannot reach the Dask scheduler at {scheduler!r} ({exc})") from None
+                raise UserError(
+                    f"cannot reach the Dask scheduler at {scheduler!r} ({exc})"
+                ) from None
         else:
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+            cluster = LocalCluster(
+                n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
+            )
             client = Client(cluster)
         threads = 1  # one thread per task; Dask parallelises across tasks
         task_list = tasks(sweep, threads, chunk)
@@ -384,11 +462,26 @@ def best_per_speed(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
     for (road, speed), group in df.groupby(["road", "speed"], sort=True):
         ok = group[group["feasible"]]
         if ok.empty:
-            rows.append({"road": road, "speed": speed, sweep.parameter: math.nan,
-                         "comfort": math.nan, "road_holding": math.nan, "travel": math.nan})
+            rows.append(
+                {
+                    "road": road,
+                    "speed": speed,
+                    sweep.parameter: math.nan,
+                    "comfort": math.nan,
+                    "road_holding": math.nan,
+                    "travel": math.nan,
+                }
+            )
             continue
         best = ok.loc[ok["comfort"].idxmin()]
-        rows.append({"road": road, "speed": speed, sweep.parameter: best[sweep.parameter],
-                     "comfort": best["comfort"], "road_holding": best["road_holding"],
-                     "travel": best["travel"]})
+        rows.append(
+            {
+                "road": road,
+                "speed": speed,
+                sweep.parameter: best[sweep.parameter],
+                "comfort": best["comfort"],
+                "road_holding": best["road_holding"],
+                "travel": best["travel"],
+            }
+        )
     return pd.DataFrame(rows)

@@ -29,10 +29,21 @@ STYLE = {"linear": {"color": "C0", "ls": "-"}, "paper": {"color": "C3", "ls": "-
 LABEL = {"linear": "linear (c = 2417 N s/m)", "paper": "polynomial (seed Table 2)"}
 
 
-def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], channels: list[tuple[str, str]],
-                      title: str, path: Path) -> Path:
-    fig, axes = subplots(len(channels), len(speeds), figsize=(3.2 * len(speeds), 2.3 * len(channels)),
-                             sharex="col", squeeze=False)
+def _time_grid_figure(
+    study: PaperStudy,
+    runs: dict,
+    speeds: tuple[float, ...],
+    channels: list[tuple[str, str]],
+    title: str,
+    path: Path,
+) -> Path:
+    fig, axes = subplots(
+        len(channels),
+        len(speeds),
+        figsize=(3.2 * len(speeds), 2.3 * len(channels)),
+        sharex="col",
+        squeeze=False,
+    )
     for j, speed in enumerate(speeds):
         for i, (ch, label) in enumerate(channels):
             ax = axes[i, j]
@@ -53,24 +64,43 @@ def _time_grid_figure(study: PaperStudy, runs: dict, speeds: tuple[float, ...], 
 
 def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
     """Every PNG of the study into ``out``."""
-    figs = {"damper_laws": plot_laws(list(study.laws.values()), out / "damper_laws.png", v_max=1.0),
-            # the seed's Fig. 4: both road profiles against distance
-            "roads": plot_roads([study.bump_road, study.sine_road], out / "road_profiles.png",
-                                x_max=20.0)}
-    bump_ch = [("body_acc", "body acc [m/s²]"), ("body_disp", "body disp [m]"),
-               ("damper_force_front", "front damper force [N]")]
-    figs["bump"] = _time_grid_figure(study, study.bump, BUMP_SPEEDS, bump_ch,
-                                     f"Bump (Eq. 8, {study.bump_road.bump_height:g} m high, "
-                                     f"{study.bump_road.bump_width:g} m wide): linear vs polynomial damper",
-                                     out / "bump_time_histories.png")
-    figs["irregular"] = _time_grid_figure(study, study.irregular, IRREGULAR_SPEEDS, bump_ch,
-                                          "Irregular sinusoidal road (Eq. 9): linear vs polynomial damper",
-                                          out / "irregular_time_histories.png")
+    figs = {
+        "damper_laws": plot_laws(list(study.laws.values()), out / "damper_laws.png", v_max=1.0),
+        # the seed's Fig. 4: both road profiles against distance
+        "roads": plot_roads(
+            [study.bump_road, study.sine_road], out / "road_profiles.png", x_max=20.0
+        ),
+    }
+    bump_ch = [
+        ("body_acc", "body acc [m/s²]"),
+        ("body_disp", "body disp [m]"),
+        ("damper_force_front", "front damper force [N]"),
+    ]
+    figs["bump"] = _time_grid_figure(
+        study,
+        study.bump,
+        BUMP_SPEEDS,
+        bump_ch,
+        f"Bump (Eq. 8, {study.bump_road.bump_height:g} m high, "
+        f"{study.bump_road.bump_width:g} m wide): linear vs polynomial damper",
+        out / "bump_time_histories.png",
+    )
+    figs["irregular"] = _time_grid_figure(
+        study,
+        study.irregular,
+        IRREGULAR_SPEEDS,
+        bump_ch,
+        "Irregular sinusoidal road (Eq. 9): linear vs polynomial damper",
+        out / "irregular_time_histories.png",
+    )
     sweep = study.sweep_table
-    panels = [("rms_body_disp", "body displacement [m]"), ("rms_body_acc", "body acceleration [m/s²]"),
-              ("rms_defl_front", "front suspension deflection [m]"),
-              ("rms_damper_force_front", "front damper force [N]"),
-              ("rms_damper_power_front", "front damper power [W]")]
+    panels = [
+        ("rms_body_disp", "body displacement [m]"),
+        ("rms_body_acc", "body acceleration [m/s²]"),
+        ("rms_defl_front", "front suspension deflection [m]"),
+        ("rms_damper_force_front", "front damper force [N]"),
+        ("rms_damper_power_front", "front damper power [W]"),
+    ]
     fig, axes = subplots(1, len(panels), figsize=(3.3 * len(panels), 3.2))
     for ax, (col, label) in zip(axes, panels, strict=True):
         for name in study.laws:
@@ -96,23 +126,39 @@ def write_figures(study: PaperStudy, out: Path) -> dict[str, Path]:
 
 #: CSV header names and units of the tables' columns whose names carry a unit suffix; ``rms_<channel>``
 #: columns take the channel's unit.
-TABLE_COLUMNS = {"damper": ("damper", None), "speed_m_s": ("speed", "m/s"),
-                 "peak_body_acc_m_s2": ("peak_body_acc", "m/s^2"), "peak_body_disp_m": ("peak_body_disp", "m"),
-                 "peak_damper_force_front_N": ("peak_damper_force_front", "N"),
-                 "peak_defl_vel_front_m_s": ("peak_defl_vel_front", "m/s"),
-                 "rms_body_acc_m_s2": ("rms_body_acc", "m/s^2"), "settling_time_s": ("settling_time", "s")}
+TABLE_COLUMNS = {
+    "damper": ("damper", None),
+    "speed_m_s": ("speed", "m/s"),
+    "peak_body_acc_m_s2": ("peak_body_acc", "m/s^2"),
+    "peak_body_disp_m": ("peak_body_disp", "m"),
+    "peak_damper_force_front_N": ("peak_damper_force_front", "N"),
+    "peak_defl_vel_front_m_s": ("peak_defl_vel_front", "m/s"),
+    "rms_body_acc_m_s2": ("rms_body_acc", "m/s^2"),
+    "settling_time_s": ("settling_time", "s"),
+}
 
 
 def write_tables(study: PaperStudy, out: Path) -> dict[str, Path]:
     """CSV tables (bump summary, irregular summary, RMS sweep)."""
-    paths = {"bump": out / "bump_summary.csv", "irregular": out / "irregular_summary.csv",
-             "rms": out / "rms_vs_speed.csv"}
+    paths = {
+        "bump": out / "bump_summary.csv",
+        "irregular": out / "irregular_summary.csv",
+        "rms": out / "rms_vs_speed.csv",
+    }
     model = load_model("halfcar")
     channel_units = dict(zip(model.outputs, model.output_units, strict=True))
-    for key, table in (("bump", study.bump_table), ("irregular", study.irregular_table), ("rms", study.sweep_table)):
+    for key, table in (
+        ("bump", study.bump_table),
+        ("irregular", study.irregular_table),
+        ("rms", study.sweep_table),
+    ):
         names = {c: TABLE_COLUMNS.get(c, (c, None))[0] for c in table.columns}
-        units = {names[c]: TABLE_COLUMNS[c][1] if c in TABLE_COLUMNS else channel_units[c.removeprefix("rms_")]
-                 for c in table.columns}
+        units = {
+            names[c]: TABLE_COLUMNS[c][1]
+            if c in TABLE_COLUMNS
+            else channel_units[c.removeprefix("rms_")]
+            for c in table.columns
+        }
         write_csv(paths[key], table.rename(columns=names), units, float_format="%.6g")
     return paths
 
@@ -128,10 +174,16 @@ def quantities(study: PaperStudy) -> dict[str, float]:
     roots = np.roots(paper.coefficients)
     positive = sorted(r.real for r in roots if abs(r.imag) < 1e-9 and r.real > hi)
     return {
-        "n0": float(sine.frequencies[k]), "A0_mm": 1e3 * float(sine.amplitudes[k]),
-        "slope0": paper.linear_equivalent(), "c_linear": study.laws["linear"].linear_equivalent(),
-        "v_hi": hi, "F_hi": float(paper.force(hi)), "v_negative": positive[0] if positive else float("nan"),
-        "bump_h": bump.bump_height, "bump_w": bump.bump_width, "bump_x": bump.bump_position,
+        "n0": float(sine.frequencies[k]),
+        "A0_mm": 1e3 * float(sine.amplitudes[k]),
+        "slope0": paper.linear_equivalent(),
+        "c_linear": study.laws["linear"].linear_equivalent(),
+        "v_hi": hi,
+        "F_hi": float(paper.force(hi)),
+        "v_negative": positive[0] if positive else float("nan"),
+        "bump_h": bump.bump_height,
+        "bump_w": bump.bump_width,
+        "bump_x": bump.bump_position,
     }
 
 
@@ -179,9 +231,12 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         f"| resonance at {SEED_RESONANCE:g} m/s on the irregular road | RMS body displacement peaks at "
         f"{f['resonance_speed_linear']:g} m/s (linear) and {f['resonance_speed_paper']:g} m/s (polynomial); "
         f"RMS body acceleration peaks at {f['resonance_speed_acc_linear']:g} m/s (linear) | "
-        + ("yes |" if abs(f["resonance_speed_linear"] - SEED_RESONANCE) <= 1.5 else
-           f"no: a 1 m/s sweep peaks at {f['resonance_speed_linear']:g} m/s; {SEED_RESONANCE:g} m/s is the nearest of the "
-           "seed's four speeds (explained below) |"),
+        + (
+            "yes |"
+            if abs(f["resonance_speed_linear"] - SEED_RESONANCE) <= 1.5
+            else f"no: a 1 m/s sweep peaks at {f['resonance_speed_linear']:g} m/s; {SEED_RESONANCE:g} m/s is the nearest of the "
+            "seed's four speeds (explained below) |"
+        ),
         f"| the nonlinear damper gives lower RMS body displacement at resonance | "
         f"{f['disp_diff_at_resonance_pct']:+.1f} % (polynomial vs linear at {f['resonance_speed_linear']:g} m/s); "
         f"RMS body acceleration {f['acc_diff_at_resonance_pct']:+.1f} % | "
@@ -194,9 +249,11 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "Where the resonance comes from: linearised with the linear damper, the half-car's modes are "
         + ", ".join(f"{fn:.2f} Hz (ζ = {z:.2f})" for fn, z in study.modes)
         + f". The road's longest component, {q['n0']:g} cycles/m with {q['A0_mm']:g} mm amplitude, meets the "
-        "body modes at " + " and ".join(f"{fn / q['n0']:.1f} m/s" for fn, _ in study.modes[:2])
+        "body modes at "
+        + " and ".join(f"{fn / q['n0']:.1f} m/s" for fn, _ in study.modes[:2])
         + ": the peak of our sweep. Of the seed's irregular-road speeds ("
-        + ", ".join(f"{v:g}" for v in IRREGULAR_SPEEDS) + f" m/s), {SEED_RESONANCE:g} m/s is the one nearest "
+        + ", ".join(f"{v:g}" for v in IRREGULAR_SPEEDS)
+        + f" m/s), {SEED_RESONANCE:g} m/s is the one nearest "
         "to it, which is what the seed reports; a 1 m/s sweep puts it higher.",
         "",
         f"Why the polynomial damps the resonance harder: its slope at v = 0 is a_7 = {q['slope0']:.0f} N s/m, "
@@ -213,8 +270,10 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         "|---|---|---|---|---|---|---|",
     ]
     for r in bt.itertuples():
-        lines.append(f"| {r.speed_m_s:g} | {r.damper} | {r.peak_body_acc_m_s2:.3f} | {1e3 * r.peak_body_disp_m:.2f} | "
-                     f"{r.peak_damper_force_front_N:.0f} | {r.peak_defl_vel_front_m_s:.3f} | {_fmt(r.settling_time_s)} |")
+        lines.append(
+            f"| {r.speed_m_s:g} | {r.damper} | {r.peak_body_acc_m_s2:.3f} | {1e3 * r.peak_body_disp_m:.2f} | "
+            f"{r.peak_damper_force_front_N:.0f} | {r.peak_defl_vel_front_m_s:.3f} | {_fmt(r.settling_time_s)} |"
+        )
     lines += [
         "",
         f"Settling time: from the moment the rear wheel is over the bump centre until the body displacement "
@@ -228,15 +287,18 @@ def write_report(study: PaperStudy, out: Path, seconds: float) -> Path:
         f"Runs of {IRREGULAR_DURATION:g} s from rest under the road heights at t = 0; RMS over "
         f"t ≥ {RMS_WINDOW_START:g} s (the start-up transient excluded). Sweep: {len(SWEEP_SPEEDS)} speeds from {SWEEP_SPEEDS[0]:g} to {SWEEP_SPEEDS[-1]:g} m/s, "
         f"compiled RK4 at 1 ms; its RMS body acceleration at {CHECK_SPEED:g} m/s differs from CVODES (rtol 1e-8) by "
-        + ", ".join(f"{100 * v:.2g} % ({k})" for k, v in study.cross_check.items()) + ".",
+        + ", ".join(f"{100 * v:.2g} % ({k})" for k, v in study.cross_check.items())
+        + ".",
         "",
         "| speed [m/s] | damper | RMS body disp [mm] | RMS body acc [m/s²] | RMS front defl [mm] | "
         "RMS front damper force [N] | RMS front damper power [W] |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in study.irregular_table.itertuples():
-        lines.append(f"| {r.speed_m_s:g} | {r.damper} | {1e3 * r.rms_body_disp:.3f} | {r.rms_body_acc:.3f} | "
-                     f"{1e3 * r.rms_defl_front:.3f} | {r.rms_damper_force_front:.1f} | {r.rms_damper_power_front:.2f} |")
+        lines.append(
+            f"| {r.speed_m_s:g} | {r.damper} | {1e3 * r.rms_body_disp:.3f} | {r.rms_body_acc:.3f} | "
+            f"{1e3 * r.rms_defl_front:.3f} | {r.rms_damper_force_front:.1f} | {r.rms_damper_power_front:.2f} |"
+        )
     lines += [
         "",
         "## Where ours differ from the seed, and why",

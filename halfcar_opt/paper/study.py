@@ -33,8 +33,17 @@ SETTLING_BAND = 0.05  # fraction of the bump height, on body displacement
 PHASE_CHECK_SEED = 1
 CHECK_SPEED = 12.0  # m/s, where the RK4 sweep is checked against CVODES
 PSD_SPEED = 12.5  # m/s
-RMS_CHANNELS = ("body_disp", "body_acc", "defl_front", "defl_rear", "damper_force_front",
-                "damper_force_rear", "damper_power_front", "damper_power_rear", "pitch_acc")
+RMS_CHANNELS = (
+    "body_disp",
+    "body_acc",
+    "defl_front",
+    "defl_rear",
+    "damper_force_front",
+    "damper_force_rear",
+    "damper_power_front",
+    "damper_power_rear",
+    "pitch_acc",
+)
 
 
 @dataclass
@@ -67,15 +76,22 @@ def _collect(caught: list, notes: list[str]) -> None:
             notes.append(str(w.message))
 
 
-def run_study(progress: Callable[[str], None] = lambda _: None, sine: SineRoad | None = None,
-              model: Model | None = None) -> PaperStudy:
+def run_study(
+    progress: Callable[[str], None] = lambda _: None,
+    sine: SineRoad | None = None,
+    model: Model | None = None,
+) -> PaperStudy:
     """Run the whole study; ``progress(label)`` is called after each task (for a progress bar)."""
     model = model or load_model("halfcar")
     p = model.params()
     laws = {name: load_law(name) for name in DAMPERS}
-    study = PaperStudy(laws=laws, bump_road=BumpRoad(), sine_road=sine or SineRoad(),
-                       params=dict(zip(model.param_names, p.tolist(), strict=True)),
-                       modes=closed_loop_modes(model, p, laws["linear"].linear_equivalent()))
+    study = PaperStudy(
+        laws=laws,
+        bump_road=BumpRoad(),
+        sine_road=sine or SineRoad(),
+        params=dict(zip(model.param_names, p.tolist(), strict=True)),
+        modes=closed_loop_modes(model, p, laws["linear"].linear_equivalent()),
+    )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RangeWarning)
         _bump_runs(study, model, p, progress)
@@ -86,7 +102,9 @@ def run_study(progress: Callable[[str], None] = lambda _: None, sine: SineRoad |
     return study
 
 
-def _bump_runs(study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]) -> None:
+def _bump_runs(
+    study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]
+) -> None:
     """One CVODES simulator per law on the slowest run's grid; faster runs are cut to length."""
     bump = study.bump_road
     L = float(wheelbase(model, p))
@@ -101,15 +119,22 @@ def _bump_runs(study: PaperStudy, model: Model, p: np.ndarray, progress: Callabl
             study.bump[(name, speed)] = r
             z = r.channel("body_disp")
             t_rear = (bump.bump_position + L) / speed
-            rows.append({
-                "damper": name, "speed_m_s": speed,
-                "peak_body_acc_m_s2": float(np.max(np.abs(r.channel("body_acc")))),
-                "peak_body_disp_m": float(np.max(np.abs(z))),
-                "peak_damper_force_front_N": float(np.max(np.abs(r.channel("damper_force_front")))),
-                "peak_defl_vel_front_m_s": float(np.max(np.abs(r.channel("defl_vel_front")))),
-                "rms_body_acc_m_s2": rms(r.channel("body_acc")),
-                "settling_time_s": settling_time(r.t, z, t_event=t_rear, band=SETTLING_BAND * bump.bump_height),
-            })
+            rows.append(
+                {
+                    "damper": name,
+                    "speed_m_s": speed,
+                    "peak_body_acc_m_s2": float(np.max(np.abs(r.channel("body_acc")))),
+                    "peak_body_disp_m": float(np.max(np.abs(z))),
+                    "peak_damper_force_front_N": float(
+                        np.max(np.abs(r.channel("damper_force_front")))
+                    ),
+                    "peak_defl_vel_front_m_s": float(np.max(np.abs(r.channel("defl_vel_front")))),
+                    "rms_body_acc_m_s2": rms(r.channel("body_acc")),
+                    "settling_time_s": settling_time(
+                        r.t, z, t_event=t_rear, band=SETTLING_BAND * bump.bump_height
+                    ),
+                }
+            )
     study.bump_table = pd.DataFrame(rows)
 
 
@@ -118,8 +143,9 @@ def _rest_start(model: Model, p: np.ndarray, excitation: RoadExcitation) -> np.n
     return model.rest_state(p, excitation.values(np.zeros(1), 1.0, p)[:, 0])
 
 
-def _irregular_runs(study: PaperStudy, model: Model, p: np.ndarray,
-                    progress: Callable[[str], None]) -> dict[str, Simulator]:
+def _irregular_runs(
+    study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]
+) -> dict[str, Simulator]:
     """CVODES runs at the seed's four speeds; returns the simulators (reused for the cross-check)."""
     t = _grid(IRREGULAR_DURATION)
     window = t >= RMS_WINDOW_START
@@ -132,8 +158,13 @@ def _irregular_runs(study: PaperStudy, model: Model, p: np.ndarray,
             r = sims[name].run(p, speed=speed, x0=x0)
             progress(f"irregular {name} {speed:g} m/s")
             study.irregular[(name, speed)] = r
-            rows.append({"damper": name, "speed_m_s": speed,
-                         **{f"rms_{c}": rms(r.channel(c)[window]) for c in RMS_CHANNELS}})
+            rows.append(
+                {
+                    "damper": name,
+                    "speed_m_s": speed,
+                    **{f"rms_{c}": rms(r.channel(c)[window]) for c in RMS_CHANNELS},
+                }
+            )
     study.irregular_table = pd.DataFrame(rows)
     for name in study.laws:
         r = study.irregular[(name, PSD_SPEED)]
@@ -141,8 +172,13 @@ def _irregular_runs(study: PaperStudy, model: Model, p: np.ndarray,
     return sims
 
 
-def _sweep(study: PaperStudy, model: Model, p: np.ndarray, references: dict[str, Simulator],
-           progress: Callable[[str], None]) -> None:
+def _sweep(
+    study: PaperStudy,
+    model: Model,
+    p: np.ndarray,
+    references: dict[str, Simulator],
+    progress: Callable[[str], None],
+) -> None:
     """RMS against speed with compiled RK4, all speeds in one mapped call, checked against CVODES."""
     t = _grid(IRREGULAR_DURATION)
     window = t >= RMS_WINDOW_START
@@ -153,17 +189,25 @@ def _sweep(study: PaperStudy, model: Model, p: np.ndarray, references: dict[str,
         sim = Simulator(ClosedLoop(model, law), excitation, t, "rk4")
         runs = sim.run_many(p, list(SWEEP_SPEEDS), x0=x0)
         for speed, r in zip(SWEEP_SPEEDS, runs, strict=True):
-            rows.append({"damper": name, "speed_m_s": speed,
-                         **{f"rms_{c}": rms(r.channel(c)[window]) for c in RMS_CHANNELS}})
+            rows.append(
+                {
+                    "damper": name,
+                    "speed_m_s": speed,
+                    **{f"rms_{c}": rms(r.channel(c)[window]) for c in RMS_CHANNELS},
+                }
+            )
         ref = references[name].run(p, speed=CHECK_SPEED, x0=x0)
         fixed = runs[SWEEP_SPEEDS.index(CHECK_SPEED)]
-        study.cross_check[name] = abs(rms(fixed.channel("body_acc")[window]) /
-                                      rms(ref.channel("body_acc")[window]) - 1)
+        study.cross_check[name] = abs(
+            rms(fixed.channel("body_acc")[window]) / rms(ref.channel("body_acc")[window]) - 1
+        )
         progress(f"RMS sweep {name} ({len(SWEEP_SPEEDS)} speeds, rk4)")
     study.sweep_table = pd.DataFrame(rows)
 
 
-def _phase_check(study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]) -> None:
+def _phase_check(
+    study: PaperStudy, model: Model, p: np.ndarray, progress: Callable[[str], None]
+) -> None:
     """How much the unknown phases matter: the polynomial-damper sweep again with seeded random phases.
 
     (For the linear damper the steady RMS does not depend on the phases: the response is a sum of
@@ -172,7 +216,9 @@ def _phase_check(study: PaperStudy, model: Model, p: np.ndarray, progress: Calla
     t = _grid(IRREGULAR_DURATION)
     window = t >= RMS_WINDOW_START
     sine = study.sine_road
-    other = SineRoad(np.random.default_rng(PHASE_CHECK_SEED).uniform(0, 2 * np.pi, len(sine.phases)))
+    other = SineRoad(
+        np.random.default_rng(PHASE_CHECK_SEED).uniform(0, 2 * np.pi, len(sine.phases))
+    )
     excitation = RoadExcitation(model, other)
     sim = Simulator(ClosedLoop(model, study.laws["paper"]), excitation, t, "rk4")
     runs = sim.run_many(p, list(SWEEP_SPEEDS), x0=_rest_start(model, p, excitation))

@@ -26,13 +26,13 @@ def plot_laws(laws: Sequence[DamperLaw], path: str | Path, v_max: float = 1.0) -
     fig, ax = subplots(figsize=(7.0, 4.5))
     for i, law in enumerate(laws):
         color = f"C{i}"
-        ax.plot(v, law.force(v), color=color, lw=2,
-                label=f"{law.name} (outside: {law.outside})")
+        ax.plot(v, law.force(v), color=color, lw=2, label=f"{law.name} (outside: {law.outside})")
         lo, hi = law.velocity_range
         if not (math.isfinite(lo) and math.isfinite(hi)):
             continue
-        ax.axvspan(lo, hi, color=color, alpha=0.12,
-                   label=f"{law.name} valid range [{lo:g}, {hi:g}] m/s")
+        ax.axvspan(
+            lo, hi, color=color, alpha=0.12, label=f"{law.name} valid range [{lo:g}, {hi:g}] m/s"
+        )
         if law.outside != "formula":
             raw = np.where((v < lo) | (v > hi), law.raw_force(v), np.nan)
             ax.plot(v, raw, color=color, ls="--", lw=1, label=f"{law.name} raw formula")

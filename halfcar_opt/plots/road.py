@@ -14,8 +14,9 @@ from halfcar_opt.plots.figures import save_figure, subplots
 DOC_ROADS = ("bump", "sine", "iso8608:C", "docs/examples/pothole_road.csv")
 
 
-def plot_roads(roads: Sequence[Road], path: str | Path, *, x_max: float = 20.0,
-               dx: float = 0.01) -> Path:
+def plot_roads(
+    roads: Sequence[Road], path: str | Path, *, x_max: float = 20.0, dx: float = 0.01
+) -> Path:
     """Plot each road's height [mm] over 0..x_max [m] in its own panel; save to path; return it."""
     x = np.arange(0.0, x_max + dx / 2, dx)
     fig, axes = subplots(len(roads), 1, figsize=(8, 2.0 * len(roads)), sharex=True)

@@ -29,8 +29,13 @@ def toml_string(text: str) -> str:
     for ch in text:
         if ch in '"\\':
             out.append("\\" + ch)
-        elif ord(ch) < 0x20 or ch == "\x7f" or 0x80 <= ord(ch) < 0xA0 or ch in "\u2028\u2029\u202e" \
-                or 0xD800 <= ord(ch) < 0xE000:
+        elif (
+            ord(ch) < 0x20
+            or ch == "\x7f"
+            or 0x80 <= ord(ch) < 0xA0
+            or ch in "\u2028\u2029\u202e"
+            or 0xD800 <= ord(ch) < 0xE000
+        ):
             out.append(f"\\u{ord(ch):04x}" if not 0xD800 <= ord(ch) < 0xE000 else "?")
         else:
             out.append(ch)

@@ -32,8 +32,13 @@ COMMAND_CASES = 400 if LONG else 25
 #: Wall-clock budget per case [s]: a reader, a quick command, diagnose end to end.
 READER_BUDGET, COMMAND_BUDGET, DIAGNOSE_BUDGET = 10.0, 60.0, 300.0
 
-FUZZ = settings(max_examples=READER_CASES, deadline=None, database=None, derandomize=not LONG,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=READER_CASES,
+    deadline=None,
+    database=None,
+    derandomize=not LONG,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 #: Outcomes per test (printed with ``pytest -s``; the figures in docs/fuzz_recordings.md).
@@ -47,6 +52,7 @@ class Hang(Exception):
 @contextmanager
 def budget(seconds: float) -> Iterator[None]:
     """Raise :class:`Hang` if the block runs longer than ``seconds`` (SIGALRM, main thread)."""
+
     def on_alarm(signum: int, frame: object) -> None:
         raise Hang(f"case ran past its budget of {seconds:g} s")
 
@@ -61,19 +67,22 @@ def budget(seconds: float) -> Iterator[None]:
 
 # -- base records -------------------------------------------------------------------------------
 
+
 def _rig_rows(n: int) -> list[list[str]]:
     t = np.arange(n) / 200.0
     road = 0.01 * np.sin(2 * np.pi * 1.3 * t)
     return [["t", "road_front", "road_rear", "body_acc", "pitch_acc"]] + [
         [f"{a:.6g}", f"{b:.6g}", f"{b:.6g}", f"{0.1 * b:.6g}", f"{0.05 * b:.6g}"]
-        for a, b in zip(t, road, strict=True)]
+        for a, b in zip(t, road, strict=True)
+    ]
 
 
 def _bench_rows(n: int) -> list[list[str]]:
     t = np.arange(n) / 100.0
     v = 0.5 * np.sin(2 * np.pi * 1.0 * t)
-    return [["t", "v", "F"]] + [[f"{a:.6g}", f"{b:.6g}", f"{2400 * b:.6g}"]
-                                for a, b in zip(t, v, strict=True)]
+    return [["t", "v", "F"]] + [
+        [f"{a:.6g}", f"{b:.6g}", f"{2400 * b:.6g}"] for a, b in zip(t, v, strict=True)
+    ]
 
 
 def _road_rows(n: int) -> list[list[str]]:
@@ -81,11 +90,33 @@ def _road_rows(n: int) -> list[list[str]]:
     return [["x", "w"]] + [[f"{a:g}", f"{0.01 * np.sin(a):.6g}"] for a in x]
 
 
-BASES: dict[str, Callable[[int], list[list[str]]]] = {"rig": _rig_rows, "bench": _bench_rows,
-                                                      "road": _road_rows}
+BASES: dict[str, Callable[[int], list[list[str]]]] = {
+    "rig": _rig_rows,
+    "bench": _bench_rows,
+    "road": _road_rows,
+}
 
-CELLS = st.sampled_from(["nan", "NaN", "inf", "-inf", "1e300", "-1e300", "1e150", "", " ", "abc",
-                         "0x10", "1,5", "1e-320", "--1", "\x00", "1e308", "9" * 400])
+CELLS = st.sampled_from(
+    [
+        "nan",
+        "NaN",
+        "inf",
+        "-inf",
+        "1e300",
+        "-1e300",
+        "1e150",
+        "",
+        " ",
+        "abc",
+        "0x10",
+        "1,5",
+        "1e-320",
+        "--1",
+        "\x00",
+        "1e308",
+        "9" * 400,
+    ]
+)
 
 
 @st.composite
@@ -94,8 +125,21 @@ def mutated(draw: st.DrawFn, kind: str, rows_max: int = 120, rows_min: int = 0) 
     as file bytes."""
     rows = [list(r) for r in BASES[kind](draw(st.integers(rows_min, rows_max)))]
     for _ in range(draw(st.integers(0, 3))):
-        op = draw(st.sampled_from(["cell", "dup_header", "drop_column", "rename", "jitter_time",
-                                   "decrease_time", "repeat_row", "ragged", "scale"]))
+        op = draw(
+            st.sampled_from(
+                [
+                    "cell",
+                    "dup_header",
+                    "drop_column",
+                    "rename",
+                    "jitter_time",
+                    "decrease_time",
+                    "repeat_row",
+                    "ragged",
+                    "scale",
+                ]
+            )
+        )
         header, body = rows[0], rows[1:]
         if op == "cell" and body:
             r = draw(st.integers(0, len(body) - 1))
@@ -113,7 +157,8 @@ def mutated(draw: st.DrawFn, kind: str, rows_max: int = 120, rows_min: int = 0) 
                     del row[c]
         elif op == "rename" and header:
             header[draw(st.integers(0, len(header) - 1))] = draw(
-                st.sampled_from(["", "t", "x", "v", "F", "w", "road_front", "tíme", "a b"]))
+                st.sampled_from(["", "t", "x", "v", "F", "w", "road_front", "tíme", "a b"])
+            )
         elif op == "jitter_time" and len(body) > 2:
             r = draw(st.integers(1, len(body) - 1))
             shift = draw(st.floats(-0.01, 0.01))
@@ -127,7 +172,9 @@ def mutated(draw: st.DrawFn, kind: str, rows_max: int = 120, rows_min: int = 0) 
             body.insert(r, list(body[r]))
         elif op == "ragged" and body:
             r = draw(st.integers(0, len(body) - 1))
-            body[r] = body[r][: draw(st.integers(0, len(body[r])))] + ["1"] * draw(st.integers(0, 2))
+            body[r] = body[r][: draw(st.integers(0, len(body[r])))] + ["1"] * draw(
+                st.integers(0, 2)
+            )
         elif op == "scale" and body:
             factor = draw(st.sampled_from([1e150, 1e-300, -1.0, 0.0]))
             c = draw(st.integers(0, len(header) - 1))
@@ -159,6 +206,7 @@ def _write(data: bytes, folder: str) -> Path:
 
 # -- readers ------------------------------------------------------------------------------------
 
+
 def _read(kind: str, path: Path) -> None:
     from halfcar_opt.engine.recording import read_recording
     from halfcar_opt.engine.roads import CsvRoad
@@ -180,6 +228,7 @@ def _read(kind: str, path: Path) -> None:
 def test_readers_accept_or_refuse_cleanly(kind: str) -> None:
     """Every mutated file is read into finite, increasing data, or refused with a UserError."""
     with tempfile.TemporaryDirectory() as folder:
+
         @FUZZ
         @given(data=mutated(kind))
         def case(data: bytes) -> None:
@@ -198,15 +247,47 @@ def test_readers_accept_or_refuse_cleanly(kind: str) -> None:
 
 # -- commands -----------------------------------------------------------------------------------
 
+
 def _argv(kind: str, path: Path, out: Path) -> list[str]:
     if kind == "bench":
-        return ["fit", "damper", str(path), "--order", "3", "--no-dynamic",
-                "--out-law", str(out / "law.toml"), "--overwrite"]
+        return [
+            "fit",
+            "damper",
+            str(path),
+            "--order",
+            "3",
+            "--no-dynamic",
+            "--out-law",
+            str(out / "law.toml"),
+            "--overwrite",
+        ]
     if kind == "road":
-        return ["simulate", "--road", str(path), "--duration", "0.3", "--integrator", "rk4",
-                "--out", str(out / "run.csv"), "--overwrite"]
-    return ["fit", "model", str(path), "--spec", "halfcar", "--free", "k", "--max-iter", "3",
-            "--json", str(out / "fit.json"), "--overwrite"]
+        return [
+            "simulate",
+            "--road",
+            str(path),
+            "--duration",
+            "0.3",
+            "--integrator",
+            "rk4",
+            "--out",
+            str(out / "run.csv"),
+            "--overwrite",
+        ]
+    return [
+        "fit",
+        "model",
+        str(path),
+        "--spec",
+        "halfcar",
+        "--free",
+        "k",
+        "--max-iter",
+        "3",
+        "--json",
+        str(out / "fit.json"),
+        "--overwrite",
+    ]
 
 
 def _check_outputs_finite(out: Path) -> None:
@@ -218,8 +299,12 @@ def _check_outputs_finite(out: Path) -> None:
     law = out / "law.toml"
     if law.exists():
         damper = tomllib.loads(law.read_text())["damper"]
-        numbers = [*damper.get("coefficients", []), *damper.get("velocity", []),
-                   *damper.get("force", []), *damper.get("velocity_range", [])]
+        numbers = [
+            *damper.get("coefficients", []),
+            *damper.get("velocity", []),
+            *damper.get("force", []),
+            *damper.get("velocity_range", []),
+        ]
         numbers += [damper["c"]] if "c" in damper else []
         assert numbers and np.all(np.isfinite(numbers)), damper
     run = out / "run.csv"
@@ -258,13 +343,15 @@ def test_commands_exit_0_or_2_without_traceback(kind: str, capsys: pytest.Captur
 @pytest.mark.skipif(not LONG, reason="long mode only (HALFCAR_FUZZ_LONG=1): ~15 s per case")
 def test_diagnose_exits_0_or_2_without_traceback(capsys: pytest.CaptureFixture) -> None:
     with tempfile.TemporaryDirectory() as folder:
+
         @settings(FUZZ, max_examples=40)
         @given(data=mutated("rig", rows_max=500, rows_min=300))
         def case(data: bytes) -> None:
             path = _write(data, folder)
             with budget(DIAGNOSE_BUDGET):
-                code = main(["diagnose", str(path), "--spec", "halfcar", "--effects",
-                             "coulomb_friction"])
+                code = main(
+                    ["diagnose", str(path), "--spec", "halfcar", "--effects", "coulomb_friction"]
+                )
             err = capsys.readouterr().err
             assert code in (0, 2), err
             assert "Traceback" not in err

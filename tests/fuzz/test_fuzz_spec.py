@@ -61,6 +61,7 @@ class CaseTimeout(Exception):
 @contextlib.contextmanager
 def time_limit(seconds: int):
     """Raise CaseTimeout in the main thread after ``seconds``."""
+
     def on_alarm(signum, frame):
         raise CaseTimeout(f"case ran past {seconds} s")
 
@@ -84,43 +85,164 @@ def _tree_digest(folder: Path) -> str:
 
 # ------------------------------------------------------------------------------- strategies
 
-KEYWORDS = sorted({*keyword.kwlist, "entry", "int", "double", "default", "NAMES", "fn", "main", "exp", "pi",
-                   "_x", "_c0", "_p", "e", "E", "M_PI", "NAN", "sin", "ground", "d", "v", "t", "y_dot", "F_damper"})
-identifiers = st.one_of(st.sampled_from(KEYWORDS),
-                        st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,30}", fullmatch=True),
-                        st.text(min_size=1, max_size=12))
-payload_text = st.one_of(st.sampled_from(PAYLOADS),
-                         st.lists(st.sampled_from([*PAYLOADS, "*/", "/*", '"""', "'''", "\\", "\n", "??/", "\x00",
-                                                   "\u2028", "#define X 1", "`", "|", "$"]), max_size=6).map("".join),
-                         st.text(max_size=40))
-numbers = st.one_of(st.sampled_from(["nan", "inf", "-inf", "1e308", "-1e308", "1e-320", "0", "-0.0",
-                                     "99999999999999999999", "9007199254740993", "0x10", "1e999"]),
-                    st.floats(allow_nan=False, allow_infinity=False).map(repr),
-                    st.integers(min_value=-10**30, max_value=10**30).map(str))
-atoms = st.one_of(st.sampled_from(["k", "m", "c", "d", "v", "u", "y", "pi", "exp(1)", "q", "__import__", "k.real",
-                                   "1e308", "10**64", "2^6", "0", "1/0"]),
-                  st.integers(min_value=-10**20, max_value=10**20).map(str),
-                  st.floats(allow_nan=False, allow_infinity=False, width=32).map(repr))
+KEYWORDS = sorted(
+    {
+        *keyword.kwlist,
+        "entry",
+        "int",
+        "double",
+        "default",
+        "NAMES",
+        "fn",
+        "main",
+        "exp",
+        "pi",
+        "_x",
+        "_c0",
+        "_p",
+        "e",
+        "E",
+        "M_PI",
+        "NAN",
+        "sin",
+        "ground",
+        "d",
+        "v",
+        "t",
+        "y_dot",
+        "F_damper",
+    }
+)
+identifiers = st.one_of(
+    st.sampled_from(KEYWORDS),
+    st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,30}", fullmatch=True),
+    st.text(min_size=1, max_size=12),
+)
+payload_text = st.one_of(
+    st.sampled_from(PAYLOADS),
+    st.lists(
+        st.sampled_from(
+            [
+                *PAYLOADS,
+                "*/",
+                "/*",
+                '"""',
+                "'''",
+                "\\",
+                "\n",
+                "??/",
+                "\x00",
+                "\u2028",
+                "#define X 1",
+                "`",
+                "|",
+                "$",
+            ]
+        ),
+        max_size=6,
+    ).map("".join),
+    st.text(max_size=40),
+)
+numbers = st.one_of(
+    st.sampled_from(
+        [
+            "nan",
+            "inf",
+            "-inf",
+            "1e308",
+            "-1e308",
+            "1e-320",
+            "0",
+            "-0.0",
+            "99999999999999999999",
+            "9007199254740993",
+            "0x10",
+            "1e999",
+        ]
+    ),
+    st.floats(allow_nan=False, allow_infinity=False).map(repr),
+    st.integers(min_value=-(10**30), max_value=10**30).map(str),
+)
+atoms = st.one_of(
+    st.sampled_from(
+        [
+            "k",
+            "m",
+            "c",
+            "d",
+            "v",
+            "u",
+            "y",
+            "pi",
+            "exp(1)",
+            "q",
+            "__import__",
+            "k.real",
+            "1e308",
+            "10**64",
+            "2^6",
+            "0",
+            "1/0",
+        ]
+    ),
+    st.integers(min_value=-(10**20), max_value=10**20).map(str),
+    st.floats(allow_nan=False, allow_infinity=False, width=32).map(repr),
+)
 
 
 def _combine(children: st.SearchStrategy[str]) -> st.SearchStrategy[str]:
-    binary = st.tuples(children, st.sampled_from(["+", "-", "*", "/", "^", "**", "%", "<", "and"]), children)
-    call = st.tuples(st.sampled_from(["sin", "cos", "exp", "log", "sqrt", "abs", "tanh", "sign", "atan", "eval",
-                                      "max", "min"]), children)
-    return st.one_of(binary.map(lambda t: f"{t[0]}{t[1]}{t[2]}"), call.map(lambda t: f"{t[0]}({t[1]})"),
-                     children.map(lambda c: f"({c})"), children.map(lambda c: f"-{c}"))
+    binary = st.tuples(
+        children, st.sampled_from(["+", "-", "*", "/", "^", "**", "%", "<", "and"]), children
+    )
+    call = st.tuples(
+        st.sampled_from(
+            [
+                "sin",
+                "cos",
+                "exp",
+                "log",
+                "sqrt",
+                "abs",
+                "tanh",
+                "sign",
+                "atan",
+                "eval",
+                "max",
+                "min",
+            ]
+        ),
+        children,
+    )
+    return st.one_of(
+        binary.map(lambda t: f"{t[0]}{t[1]}{t[2]}"),
+        call.map(lambda t: f"{t[0]}({t[1]})"),
+        children.map(lambda c: f"({c})"),
+        children.map(lambda c: f"-{c}"),
+    )
 
 
-expressions = st.one_of(st.recursive(atoms, _combine, max_leaves=30),
-                        st.tuples(st.sampled_from(["(", "-", "sin("]), st.integers(50, 3000))
-                        .map(lambda t: t[0] * t[1] + "d" + (")" * t[1] if t[0] != "-" else "")),
-                        st.integers(50, 2000).map(lambda n: "+".join(["d"] * n)))
+expressions = st.one_of(
+    st.recursive(atoms, _combine, max_leaves=30),
+    st.tuples(st.sampled_from(["(", "-", "sin("]), st.integers(50, 3000)).map(
+        lambda t: t[0] * t[1] + "d" + (")" * t[1] if t[0] != "-" else "")
+    ),
+    st.integers(50, 2000).map(lambda n: "+".join(["d"] * n)),
+)
 
-TEXT_FIELDS = ['description = "Base of the hostile corpus: a 1-DOF mass on a spring, a damper port and a force input."',
-               'm = { value = 2.0, unit = "kg" }', 'y = { unit = "m" }\n', 'u = { unit = "N" }',
-               'y = { expr = "y", unit = "m" }']
-NAMES = [("k = { value", "k*d", "k"), ("y = { unit", None, "y"), ("[elements.damper]", None, "damper"),
-         ("[outputs]\ny = {", None, "y_out"), ("u = { unit", "force = \"u\"", "u")]
+TEXT_FIELDS = [
+    'description = "Base of the hostile corpus: a 1-DOF mass on a spring, a damper port and a force input."',
+    'm = { value = 2.0, unit = "kg" }',
+    'y = { unit = "m" }\n',
+    'u = { unit = "N" }',
+    'y = { expr = "y", unit = "m" }',
+]
+NAMES = [
+    ("k = { value", "k*d", "k"),
+    ("y = { unit", None, "y"),
+    ("[elements.damper]", None, "damper"),
+    ("[outputs]\ny = {", None, "y_out"),
+    ("u = { unit", 'force = "u"', "u"),
+]
 EXPR_FIELDS = ['force = "k*d"', 'mass = "m"', 'force = "u"', 'expr = "y"', 'z = "y"']
 NUMBER_FIELDS = ["value = 2.0", "value = 100.0", "value = 3.0"]
 
@@ -133,25 +255,34 @@ def mutated_spec(draw) -> tuple[str, str, str]:
     if kind in ("text", "combo"):
         field = draw(st.sampled_from(TEXT_FIELDS))
         if field.startswith("description"):
-            text = text.replace(field, f"description = {toml_string(payload)}\nnotes = {toml_string(payload)}")
+            text = text.replace(
+                field, f"description = {toml_string(payload)}\nnotes = {toml_string(payload)}"
+            )
         elif field.startswith("y = { expr"):
-            text = text.replace(field, f'y = {{ expr = "y", unit = {toml_string(payload)}, '
-                                       f'description = {toml_string(payload)} }}')
+            text = text.replace(
+                field,
+                f'y = {{ expr = "y", unit = {toml_string(payload)}, '
+                f"description = {toml_string(payload)} }}",
+            )
         else:
             head = field.rstrip("\n")[:-1].rstrip()
-            text = text.replace(field.rstrip("\n"), f"{head}, description = {toml_string(payload)} }}", 1)
+            text = text.replace(
+                field.rstrip("\n"), f"{head}, description = {toml_string(payload)} }}", 1
+            )
     if kind in ("name", "combo"):
         new = draw(identifiers)
         key = toml_string(new)
         which = draw(st.sampled_from(["parameter", "coordinate", "element", "output"]))
         if which == "parameter":
-            text = text.replace("k = { value", f"{key} = {{ value", 1).replace('force = "k*d"', 'force = "100*d"')
+            text = text.replace("k = { value", f"{key} = {{ value", 1).replace(
+                'force = "k*d"', 'force = "100*d"'
+            )
         elif which == "coordinate":
             text = text.replace('y = { unit = "m" }\n', f'{key} = {{ unit = "m" }}\n', 1)
         elif which == "element":
             text = text.replace("[elements.damper]", f"[elements.{key}]")
         else:
-            text = text.replace('[outputs]\ny = {', f"[outputs]\n{key} = {{")
+            text = text.replace("[outputs]\ny = {", f"[outputs]\n{key} = {{")
     if kind in ("expression", "combo"):
         field = draw(st.sampled_from(EXPR_FIELDS))
         key = field.split(" = ")[0]
@@ -191,7 +322,9 @@ def _import_model(model_py: Path) -> None:
 
 def _compile(folder: Path, sources: list[str]) -> None:
     for src in sources:
-        proc = subprocess.run([CC, *STRICT, "-c", "-o", os.devnull, src], cwd=folder, capture_output=True, text=True)
+        proc = subprocess.run(
+            [CC, *STRICT, "-c", "-o", os.devnull, src], cwd=folder, capture_output=True, text=True
+        )
         if proc.returncode != 0:
             COUNTS["compile_failures"] += 1
             raise AssertionError(f"{folder / src} does not compile:\n{proc.stderr}")
@@ -240,9 +373,22 @@ def run_case(workdir: Path, file_name: str, text: str, payload_name: str, export
                 _compile(folder, [f"{folder.name}.c"])
                 if export:
                     law = case / "law.toml"
-                    law.write_text(f'[damper]\ntype = "linear"\nc = 1500.0\nname = {toml_string(payload_name)}\n',
-                                   encoding="utf-8", errors="surrogatepass")
-                    code, err = _cli(["export-c", "--spec", str(spec), "--damper", str(law), "--out", str(case / "c")])
+                    law.write_text(
+                        f'[damper]\ntype = "linear"\nc = 1500.0\nname = {toml_string(payload_name)}\n',
+                        encoding="utf-8",
+                        errors="surrogatepass",
+                    )
+                    code, err = _cli(
+                        [
+                            "export-c",
+                            "--spec",
+                            str(spec),
+                            "--damper",
+                            str(law),
+                            "--out",
+                            str(case / "c"),
+                        ]
+                    )
                     assert code == 0, err
                     _compile(case / "c", [f"{folder.name}_sim.c", "example.c"])
                     COUNTS["exported"] += 1
@@ -253,7 +399,9 @@ def run_case(workdir: Path, file_name: str, text: str, payload_name: str, export
     if canaries:
         COUNTS["canaries"] += 1
         raise AssertionError(f"canary file in {canaries}")
-    unexpected = [p.name for p in case.iterdir() if p.name not in {file_name, "out", "law.toml", "c"}]
+    unexpected = [
+        p.name for p in case.iterdir() if p.name not in {file_name, "out", "law.toml", "c"}
+    ]
     if unexpected:
         COUNTS["writes_outside"] += 1
         raise AssertionError(f"unexpected files {unexpected}")
@@ -279,11 +427,18 @@ def workdir(tmp_path_factory):
 @pytest.mark.parametrize("path", sorted(CORPUS.glob("*.toml")), ids=lambda p: p.stem)
 def test_corpus_spec_is_refused_cleanly_or_compiles(workdir, path):
     COUNTS["cases"] += 1
-    COUNTS[run_case(workdir, path.name, path.read_text(encoding="utf-8"), "corpus", export=True)] += 1
+    COUNTS[
+        run_case(workdir, path.name, path.read_text(encoding="utf-8"), "corpus", export=True)
+    ] += 1
 
 
-@settings(max_examples=LONG_CASES if LONG else QUICK_CASES, deadline=None, database=None,
-          derandomize=not LONG, suppress_health_check=list(HealthCheck))
+@settings(
+    max_examples=LONG_CASES if LONG else QUICK_CASES,
+    deadline=None,
+    database=None,
+    derandomize=not LONG,
+    suppress_health_check=list(HealthCheck),
+)
 @given(case=mutated_spec())
 def test_mutated_spec_is_refused_cleanly_or_compiles(workdir, case):
     kind, file_name, text = case
