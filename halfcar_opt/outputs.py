@@ -24,6 +24,14 @@ from pathlib import Path
 
 from halfcar_opt.errors import UserError
 
+
+def cache_dir() -> Path:
+    """The user cache (``$HALFCAR_OPT_CACHE`` or ``~/.cache/halfcar_opt``): models derived from user
+    specs, compiled kernels, JIT scratch files, ``derive`` output outside a source checkout."""
+    root = os.environ.get("HALFCAR_OPT_CACHE") or Path.home() / ".cache" / "halfcar_opt"
+    return Path(root)
+
+
 #: Figure formats matplotlib can write (by file extension), checked before a run.
 PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp")
 

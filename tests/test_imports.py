@@ -66,3 +66,13 @@ def test_a_shipped_model_runs_without_the_derivation():
         "print([m for m in ('sympy', 'pandas', 'matplotlib') if m in sys.modules])"
     )
     assert loaded == "[]"
+
+
+def test_derive_check_needs_no_runtime_dependencies():
+    """``derive --check`` (CI's first step) runs with CasADi, pandas and matplotlib unavailable."""
+    blocked = "casadi", "matplotlib", "pandas"
+    out = _run(
+        f"import sys; sys.modules.update(dict.fromkeys({blocked!r}));"
+        " from halfcar_opt.cli import main; print(main(['derive', '--check']))"
+    )
+    assert out.splitlines()[-1] == "0"

@@ -46,8 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Generate or check; returns 1 when ``--check`` finds stale files."""
     from derive.generate import GENERATED_DIR, generate, shipped_specs, stale_files, write
-    from halfcar_opt.engine.model import cache_dir
-    from halfcar_opt.outputs import check_folder
+    from halfcar_opt.outputs import cache_dir, check_folder
 
     if args.out is not None:
         out_dir = Path(args.out) if args.check else check_folder(args.out, args.overwrite, "--out")

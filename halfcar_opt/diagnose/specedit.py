@@ -14,8 +14,9 @@ from typing import Any
 
 from derive.spec import resolve_spec_path
 from derive.spec_writer import spec_to_toml
-from halfcar_opt.engine.model import Model, cache_dir, load_model
+from halfcar_opt.engine.model import Model, load_model
 from halfcar_opt.errors import UserError
+from halfcar_opt.outputs import cache_dir
 
 
 def read_spec_data(spec: str | Path) -> tuple[dict[str, Any], Path]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
-import os
 import warnings
 from functools import cached_property
 from pathlib import Path
@@ -22,15 +21,10 @@ import numpy as np
 
 from derive import resolve_spec_path
 from halfcar_opt.errors import UserError
+from halfcar_opt.outputs import cache_dir
 
 #: A CasADi symbolic type: functions that build the same expression for SX and MX take this.
 Sym = TypeVar("Sym", ca.SX, ca.MX)
-
-
-def cache_dir() -> Path:
-    """Where models derived from user specs are kept (``$HALFCAR_OPT_CACHE`` or ``~/.cache``)."""
-    root = os.environ.get("HALFCAR_OPT_CACHE") or Path.home() / ".cache" / "halfcar_opt"
-    return Path(root)
 
 
 class RestLoadWarning(UserWarning):

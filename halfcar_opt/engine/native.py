@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from halfcar_opt.engine.excitation import Excitation, RoadExcitation, wheelbase
-from halfcar_opt.engine.model import cache_dir
 from halfcar_opt.engine.roads import BumpRoad, HarmonicRoad
 from halfcar_opt.engine.system import ClosedLoop
+from halfcar_opt.outputs import cache_dir
 
 #: Bump this when the kernel's C changes meaning: it is part of every compiled library's name.
 GENERATOR_VERSION = 3

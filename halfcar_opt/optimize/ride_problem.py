@@ -36,11 +36,12 @@ from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
 from halfcar_opt.engine.integrators import SimResult, Simulator, rk4
 from halfcar_opt.engine.law_families import LawFamily
 from halfcar_opt.engine.metrics import iso2631_wk_sos
-from halfcar_opt.engine.model import Model, cache_dir
+from halfcar_opt.engine.model import Model
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 from halfcar_opt.limits import check_samples
+from halfcar_opt.outputs import cache_dir
 
 #: Default grid step [s] and settling time after the rear wheel leaves a bump [s].
 DEFAULT_DT = 0.005
