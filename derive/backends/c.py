@@ -21,8 +21,9 @@ class _Printer(C99CodePrinter):
     integers beyond int range as doubles, and no NaN or infinity ever.
 
     ``late``: symbols known last when the function runs inside an integrator (the port forces, and
-    the temporaries computed from them).  A sum adds its one late term last, or its late
-    temporaries grouped, and a late product divides by a symbol as a multiplication by its
+    the temporaries computed from them).  A sum adds its one late term last, or its late terms
+    grouped (forces times lever arms: 1.09x more DP5 steps per second in the engine kernel), and a
+    late product divides by a symbol as a multiplication by its
     reciprocal (computed off the chain), so that the dependency chain from a damper force to an
     acceleration is short: with Estrin's damper polynomial, about 1.5x more RK4 steps per second
     for the half-car (docs/benchmarks.md).
@@ -33,12 +34,7 @@ class _Printer(C99CodePrinter):
 
     def _print_Add(self, expr: sp.Add, order: str | None = None) -> str:
         late = [a for a in expr.args if a.free_symbols & self.late]
-        if (
-            not late
-            or len(late) == len(expr.args)
-            or (len(late) > 1 and not all(a.is_Symbol for a in late))
-        ):
-            # several late products (force times lever arm): SymPy's order measured faster
+        if not late or len(late) == len(expr.args):
             return super()._print_Add(expr, order)
         early = self._print(sp.Add(*[a for a in expr.args if a not in late]))
         if len(late) > 1:

@@ -64,8 +64,8 @@ void fullcar_rhs(const double *_x, const double *_u, const double *_f, const dou
     _xdot[5] = y_rl_dot;
     _xdot[6] = y_rr_dot;
     _xdot[7] = (-M*g - 4*_c0 - 2*_c1*l_1 + 2*_c2 + (_c3 + _c5 + _c7 + _c9))*(1.0/M);
-    _xdot[8] = (F_damper_fl*l_1 + F_damper_fr*l_1 - F_damper_rl*l_2 - F_damper_rr*l_2 - 2*_c0*l_1 - _c10*l_1*l_1 - _c10*l_2*l_2 - _c6*l_2 - _c8*l_2 + k*l_1*y_fl + k*l_1*y_fr + 2*k*l_2*y_c)*(1.0/I_y);
-    _xdot[9] = ((1.0/2.0)*F_damper_fl*b - F_damper_fr*_c11 + (1.0/2.0)*F_damper_rl*b - F_damper_rr*_c11 - _c11*_c4 - _c11*_c8 - _c12*b*b + (1.0/2.0)*b*k*y_fl + (1.0/2.0)*b*k*y_rl)*(1.0/I_x);
+    _xdot[8] = (-2*_c0*l_1 - _c10*l_1*l_1 - _c10*l_2*l_2 - _c6*l_2 - _c8*l_2 + k*l_1*y_fl + k*l_1*y_fr + 2*k*l_2*y_c + (F_damper_fl*l_1 + F_damper_fr*l_1 - F_damper_rl*l_2 - F_damper_rr*l_2))*(1.0/I_y);
+    _xdot[9] = (-_c11*_c4 - _c11*_c8 - _c12*b*b + (1.0/2.0)*b*k*y_fl + (1.0/2.0)*b*k*y_rl + ((1.0/2.0)*F_damper_fl*b - F_damper_fr*_c11 + (1.0/2.0)*F_damper_rl*b - F_damper_rr*_c11))*(1.0/I_x);
     _xdot[10] = _c13*(-_c15 - _c17 + k_t*road_fl - k_t*y_fl - _c3);
     _xdot[11] = _c13*(-_c14 - _c17 + k_t*road_fr - k_t*y_fr - _c5);
     _xdot[12] = _c13*(-_c15 - _c18 + k_t*road_rl - k_t*y_rl - _c7);
@@ -121,10 +121,10 @@ void fullcar_outputs(const double *_x, const double *_u, const double *_f, const
     const double _c12 = -M*g - 4*_c1 - 2*_c2*k + 2*_c4 + (_c11 + _c5 + _c7 + _c9);
     const double _c13 = _c0*_c12;
     const double _c14 = 2*k*theta;
-    const double _c15 = (F_damper_fl*l_1 + F_damper_fr*l_1 - F_damper_rl*l_2 - F_damper_rr*l_2 - 2*_c1*l_1 - _c10*l_2 - _c14*l_1*l_1 - _c14*l_2*l_2 - _c8*l_2 + k*l_1*y_fl + k*l_1*y_fr + 2*k*l_2*y_c)*(1.0/I_y);
+    const double _c15 = (-2*_c1*l_1 - _c10*l_2 - _c14*l_1*l_1 - _c14*l_2*l_2 - _c8*l_2 + k*l_1*y_fl + k*l_1*y_fr + 2*k*l_2*y_c + (F_damper_fl*l_1 + F_damper_fr*l_1 - F_damper_rl*l_2 - F_damper_rr*l_2))*(1.0/I_y);
     const double _c16 = (1.0/2.0)*b;
     const double _c17 = k*phi;
-    const double _c18 = ((1.0/2.0)*F_damper_fl*b - F_damper_fr*_c16 + (1.0/2.0)*F_damper_rl*b - F_damper_rr*_c16 - _c10*_c16 - _c16*_c6 - _c17*b*b + (1.0/2.0)*b*k*y_fl + (1.0/2.0)*b*k*y_rl)*(1.0/I_x);
+    const double _c18 = (-_c10*_c16 - _c16*_c6 - _c17*b*b + (1.0/2.0)*b*k*y_fl + (1.0/2.0)*b*k*y_rl + ((1.0/2.0)*F_damper_fl*b - F_damper_fr*_c16 + (1.0/2.0)*F_damper_rl*b - F_damper_rr*_c16))*(1.0/I_x);
     const double _c19 = _c16*_c18;
     const double _c20 = _c13 + _c15*l_1;
     const double _c21 = _c15*l_2;

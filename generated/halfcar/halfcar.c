@@ -37,7 +37,7 @@ void halfcar_rhs(const double *_x, const double *_u, const double *_f, const dou
     _xdot[2] = y_f_dot;
     _xdot[3] = y_r_dot;
     _xdot[4] = (-M*g - 2*_c0 + (_c2 + _c4))*(1.0/M);
-    _xdot[5] = (F_damper_front*l_1 - F_damper_rear*l_2 - _c0*l_1 - _c1*l_1*l_1 - _c1*l_2*l_2 - _c3*l_2 + k*l_1*y_f + k*l_2*y_c)*(1.0/I);
+    _xdot[5] = (-_c0*l_1 - _c1*l_1*l_1 - _c1*l_2*l_2 - _c3*l_2 + k*l_1*y_f + k*l_2*y_c + (F_damper_front*l_1 - F_damper_rear*l_2))*(1.0/I);
     _xdot[6] = _c5*(-_c6 + k_t*road_front - k_t*y_f - _c2);
     _xdot[7] = _c5*(-_c6 + k_t*road_rear - k_t*y_r - _c4);
 }
@@ -72,7 +72,7 @@ void halfcar_outputs(const double *_x, const double *_u, const double *_f, const
     const double _c5 = _c3 + _c4*k + F_damper_rear;
     const double _c6 = (-M*g - 2*_c0 + (_c2 + _c5))*(1.0/M);
     const double _c7 = k*theta;
-    const double _c8 = (F_damper_front*l_1 - F_damper_rear*l_2 - _c0*l_1 - _c3*l_2 - _c7*l_1*l_1 - _c7*l_2*l_2 + k*l_1*y_f + k*l_2*y_c)*(1.0/I);
+    const double _c8 = (-_c0*l_1 - _c3*l_2 - _c7*l_1*l_1 - _c7*l_2*l_2 + k*l_1*y_f + k*l_2*y_c + (F_damper_front*l_1 - F_damper_rear*l_2))*(1.0/I);
     const double _c9 = 1.0/M_w;
     const double _c10 = M_w*g - k*y_c;
     const double _c11 = -y_f;

@@ -11,6 +11,10 @@ then run for any parameters, speed and initial state: the CasADi integrator (or 
   derived C, road and channels in C, many runs in one call, cached across processes); where a
   law has no C form, the CasADi step rolled out with ``mapaccum`` and compiled; without a
   compiler, that rollout on CasADi's virtual machine.
+- ``dp5``: the Dormand-Prince 5th-order formula (the seed's RK45 pair) at a fixed step,
+  ``substeps`` steps per output interval, six right-hand sides per step: in the engine kernel
+  only (a C compiler and damper laws with a C form are needed).  At 1 ms it is about 20x more
+  accurate than ``rk4`` at 0.5 ms for the bench problem, with 25 % fewer right-hand sides.
 - ``rk45``: ``scipy.integrate.solve_ivp`` Dormand-Prince on the NumPy right-hand side, the
   seed's method, for comparison.
 - ``rk``: CasADi's own ``rk`` integrator plugin (fixed-step RK4, ``substeps`` per output
@@ -34,11 +38,11 @@ import pandas as pd
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.native import NativeRollout, compile_cached
+from halfcar_opt.engine.native import TABLEAUS, NativeRollout, compile_cached
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
-METHODS = ("cvodes", "rk4", "rk45", "rk")
+METHODS = ("cvodes", "rk4", "dp5", "rk45", "rk")
 
 
 class IntegrationError(UserError):
@@ -129,6 +133,15 @@ class Simulator:
                 self._native = NativeRollout.create(system, excitation, self.t, self.substeps)
             if self._native is None:
                 self._rk4 = self._build_rk4(compile_c)
+        elif method == "dp5":
+            self._native = NativeRollout.create(
+                system, excitation, self.t, self.substeps, TABLEAUS["dp5"]
+            )
+            if self._native is None:
+                raise UserError(
+                    "integrator dp5 runs in the compiled engine kernel only: it needs a C compiler "
+                    "and damper laws with a C form; use rk4 or cvodes"
+                )
 
     # -- builders (once) ---------------------------------------------------------------
     def _build_casadi_integrator(self, plugin: str, max_step: float | None) -> ca.Function:
@@ -346,7 +359,7 @@ class Simulator:
         for j, v in enumerate(speeds):
             if status[j] >= 0:
                 raise self._failure(X0[j], P[j], float(v), "the state became non-finite", X[j].T)
-            where = f"rk4 run at {v:g} m/s" if len(speeds) > 1 else "rk4 run"
+            where = f"{self.method} run" + (f" at {v:g} m/s" if len(speeds) > 1 else "")
             reports = (
                 self.system.range_reports(X[j].T, U[j].T, P[j], where=where) if check[j] else []
             )
@@ -359,7 +372,7 @@ class Simulator:
                     Y[j].T,
                     list(m.outputs),
                     list(m.output_units),
-                    "rk4",
+                    self.method,
                     reports,
                 )
             )

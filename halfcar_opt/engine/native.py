@@ -27,6 +27,7 @@ import os
 import shutil
 import subprocess
 import warnings
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
@@ -47,7 +48,7 @@ ANCHOR = 32
 ROAD_TABLE, ROAD_HARMONIC, ROAD_BUMP = 0, 1, 2
 
 _KERNEL = r"""
-/* Engine kernel for '@NAME@' (generator version @VERSION@): derived model C, damper laws, road, RK4. */
+/* Engine kernel for '@NAME@' (generator version @VERSION@): derived model C, damper laws, road, @METHOD@. */
 #include <math.h>
 #include <string.h>
 
@@ -60,6 +61,8 @@ _KERNEL = r"""
 #define NU_DIM (NU > 0 ? NU : 1)
 #define NP_DIM (@PREFIX@_NP > 0 ? @PREFIX@_NP : 1)
 #define ANCHOR @ANCHOR@
+/* distinct stage times per step (fractions OFFSETS of the step); the step's end is the next start */
+#define S @N_OFFSETS@
 
 @LAWS@
 static inline void port_forces(const double *x, const double *u, const double *p, double *F)
@@ -74,123 +77,221 @@ static inline void closed_rhs(const double *x, const double *u, const double *p,
     @NAME@_rhs(x, u, F, p, xdot);
 }
 
-/* One classical RK4 step of size hj from x (in place); w: inputs at the start, midpoint, end. */
-static void rk4_step(double *x, const double *w, const double *p, double hj)
+/* One step of size hj from x (in place); w: inputs at the S stage times and the step's end.
+ * Each stage adds its newest slope last, so the dependency chain from one slope to the next
+ * stage is one multiply-add. */
+static inline void rk_step(double *restrict x, const double *restrict w, const double *restrict p,
+                           double hj)
 {
-    double xs[NX], k1[NX], k2[NX], k3[NX], k4[NX];
-    int i;
-    closed_rhs(x, w, p, k1);
-    for (i = 0; i < NX; ++i) xs[i] = x[i] + hj / 2 * k1[i];
-    closed_rhs(xs, w + NU, p, k2);
-    for (i = 0; i < NX; ++i) xs[i] = x[i] + hj / 2 * k2[i];
-    closed_rhs(xs, w + NU, p, k3);
-    for (i = 0; i < NX; ++i) xs[i] = x[i] + hj * k3[i];
-    closed_rhs(xs, w + 2 * NU, p, k4);
-    for (i = 0; i < NX; ++i) x[i] = x[i] + hj / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]);
+@STEP@
 }
 
-/* Road height (rate = 0) or its time rate V dw/dx (rate = 1) at x_j = V t_j - off into out[j*stride].
- * kind 1: sum of A_i sin(k_i x + phi_i), rp = [A; k; phi] (n_harm each); kind 2: Gaussian bump,
- * rp = [height, position, sigma^2].  uniform: t_j equally spaced (the recurrence may be used). */
-static void road_fill(int kind, const double *rp, int n_harm, int rate, int n, const double *t, double V,
-                      double off, int uniform, double *out, int stride, double *s, double *c, double *cd,
-                      double *sd)
+/* Road height (rate = 0) or its time rate V dw/dx (rate = 1) at x = V t - off: kind 1 a sum of
+ * A_i sin(k_i x + phi_i), rp = [A; k; phi] (n_harm each), kind 2 a Gaussian bump,
+ * rp = [height, position, sigma^2]. */
+static double road_point(int kind, const double *rp, int n_harm, int rate, double V, double x)
 {
-    int j, i;
+    int i;
+    double total = 0.0;
     if (kind == @ROAD_BUMP@) {
-        const double bh = rp[0], bp = rp[1], s2 = rp[2];
-        for (j = 0; j < n; ++j) {
-            const double x = V * t[j] - off;
-            const double w = bh * exp(-((x - bp) * (x - bp)) / (2.0 * s2));
-            out[(long)j * stride] = rate ? V * (-(x - bp) / s2 * w) : w;
-        }
+        const double bp = rp[1], s2 = rp[2], z = ((x - bp) * (x - bp)) / (2.0 * s2);
+        const double w = z > 746.0 ? 0.0 : rp[0] * exp(-z);  /* exp(-z) is exactly 0 beyond 745.2 */
+        return rate ? V * (-(x - bp) / s2 * w) : w;
+    }
+    for (i = 0; i < n_harm; ++i) {
+        const double a = rp[n_harm + i] * x + rp[2 * n_harm + i];
+        total = rate ? total + rp[i] * rp[n_harm + i] * cos(a) : total + rp[i] * sin(a);
+    }
+    return rate ? V * total : total;
+}
+
+/* Inputs of one road input at the stage times of step j into out[i * NU], i = first..S.
+ * A sum of sinusoids on a uniform grid: sin/cos of each term at the step start by rotation
+ * (exact every ANCHOR steps), and at the stages as fixed rotations of it (al, be: the stage
+ * offsets' cos/sin folded with the amplitudes).  st: 4 n_harm + 2 (S + 1) n_harm doubles. */
+static void road_stages(int kind, const double *rp, int n_harm, int rate, int j, int first,
+                        const double *restrict ts, double hs, double V, double off, int uniform,
+                        double *restrict out, double *restrict st)
+{
+    int i, k;
+    if (kind != @ROAD_HARMONIC@ || !uniform) {
+        for (i = first; i <= S; ++i) out[i * NU] = road_point(kind, rp, n_harm, rate, V, V * ts[(long)j * S + i] - off);
         return;
     }
     {
         const double *A = rp, *K = rp + n_harm, *PHI = rp + 2 * n_harm;
-        const double dx = uniform && n > 1 ? V * (t[n - 1] - t[0]) / (n - 1) : 0.0;
-        for (i = 0; i < n_harm; ++i) {
-            cd[i] = cos(K[i] * dx);
-            sd[i] = sin(K[i] * dx);
+        double *s = st, *c = st + n_harm, *cd = st + 2 * n_harm, *sd = st + 3 * n_harm;
+        double *al = st + 4 * n_harm, *be = al + (S + 1) * n_harm;
+        if (j == 0) {
+            for (k = 0; k < n_harm; ++k) {
+                cd[k] = cos(K[k] * V * hs);
+                sd[k] = sin(K[k] * V * hs);
+                for (i = 0; i <= S; ++i) {
+                    const double d = K[k] * V * (ts[i] - ts[0]);
+                    const double amp = rate ? V * A[k] * K[k] : A[k];
+                    al[k * (S + 1) + i] = rate ? -amp * sin(d) : amp * cos(d);
+                    be[k * (S + 1) + i] = rate ? amp * cos(d) : amp * sin(d);
+                }
+            }
         }
-        for (j = 0; j < n; ++j) {
-            double total = 0.0;
-            if (!uniform || j % ANCHOR == 0) {
-                const double x = V * t[j] - off;
-                for (i = 0; i < n_harm; ++i) {
-                    s[i] = sin(K[i] * x + PHI[i]);
-                    c[i] = cos(K[i] * x + PHI[i]);
-                }
-            } else {
-                for (i = 0; i < n_harm; ++i) {
-                    const double s1 = s[i] * cd[i] + c[i] * sd[i];
-                    c[i] = c[i] * cd[i] - s[i] * sd[i];
-                    s[i] = s1;
-                }
+        if (j % ANCHOR == 0) {
+            const double x = V * ts[(long)j * S] - off;
+            for (k = 0; k < n_harm; ++k) {
+                s[k] = sin(K[k] * x + PHI[k]);
+                c[k] = cos(K[k] * x + PHI[k]);
             }
-            if (rate) {
-                for (i = 0; i < n_harm; ++i) total = total + A[i] * K[i] * c[i];
-                out[(long)j * stride] = V * total;
-            } else {
-                for (i = 0; i < n_harm; ++i) total = total + A[i] * s[i];
-                out[(long)j * stride] = total;
+        } else {
+            for (k = 0; k < n_harm; ++k) {
+                const double s1 = s[k] * cd[k] + c[k] * sd[k];
+                c[k] = c[k] * cd[k] - s[k] * sd[k];
+                s[k] = s1;
             }
+        }
+        {
+            double total[S + 1] = {0.0};  /* the stages side by side: a fixed-length inner loop */
+            for (k = 0; k < n_harm; ++k) {
+                for (i = 0; i <= S; ++i) total[i] = total[i] + al[k * (S + 1) + i] * s[k] + be[k * (S + 1) + i] * c[k];
+            }
+            for (i = first; i <= S; ++i) out[i * NU] = total[i];
         }
     }
 }
 
-/* Runs r < n_runs.  Stage times ts[2 n_steps + 1] (step starts at even, midpoints at odd indices),
- * step sizes h[n_steps], output j at step start j * sub (the last at the end).  Per run: x0 (NX),
- * p (NP), speed, rear offset; yoff (NY): equilibrium offsets of the channels.  Inputs: the road
- * (kind, rp, n_harm) or, for kind 0, u_in (n_runs x n_ts x NU).  Out: X (n_out x NX), U (n_out x NU),
- * F (n_out x NF), Y (n_out x NY) per run; status[r] = first output index with a non-finite state, -1
- * if none.  work: n_ts x NU + 4 n_harm doubles. */
-void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *ts, const double *h, int uniform,
-                           const double *x0, const double *p, const double *speed, const double *off,
-                           int kind, const double *rp, int n_harm, const double *u_in, const double *yoff,
-                           double *X, double *U, double *F, double *Y, int *status, double *work)
+/* The output at state x, inputs u: states, inputs, port forces and channels (less their offsets). */
+static inline void emit(const double *restrict x, const double *restrict u, const double *restrict p,
+                        const double *restrict yoff, double *restrict Xo, double *restrict Uo,
+                        double *restrict Fo, double *restrict Yo, int o, int *restrict status)
 {
-    const int n_ts = 2 * n_steps + 1, n_out = n_steps / sub + 1;
+    int i;
+    for (i = 0; i < NX; ++i) {
+        Xo[i] = x[i];
+        if (!isfinite(x[i]) && *status < 0) *status = o;
+    }
+    for (i = 0; i < NU; ++i) Uo[i] = u[i];
+    port_forces(x, u, p, Fo);
+    @NAME@_outputs(x, u, Fo, p, Yo);
+    for (i = 0; i < NY; ++i) Yo[i] -= yoff[i];
+}
+
+/* Runs r < n_runs.  Stage times ts[S n_steps + 1] (step j's stages at j S + i, its end at (j + 1) S),
+ * step sizes h[n_steps], output o at step start o * sub (the last at the end).  Per run: x0 (NX),
+ * p (NP), speed, rear offset; yoff (NY): equilibrium offsets of the channels.  Inputs: the road
+ * (kind, rp, n_harm), evaluated step by step beside the steps, or, for kind 0, u_in
+ * (n_runs x n_ts x NU).  Out: X (n_out x NX), U (n_out x NU), F (n_out x NF), Y (n_out x NY) per
+ * run, each output computed as soon as its state is known; status[r] = first output index with a
+ * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles. */
+void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restrict ts,
+                           const double *restrict h, int uniform, const double *restrict x0,
+                           const double *restrict p, const double *restrict speed,
+                           const double *restrict off, int kind, const double *restrict rp, int n_harm,
+                           const double *restrict u_in, const double *restrict yoff,
+                           double *restrict X, double *restrict U, double *restrict F,
+                           double *restrict Y, int *restrict status, double *restrict work)
+{
+    const long n_ts = (long)S * n_steps + 1, n_out = n_steps / sub + 1;
+    const double hs = n_steps > 0 ? (ts[n_ts - 1] - ts[0]) / n_steps : 0.0;
+    const long per_input = (long)(4 + 2 * (S + 1)) * n_harm;
     int r;
     for (r = 0; r < n_runs; ++r) {
-        double pr[NP_DIM];  /* a local copy: the compiler may keep it in registers (outputs cannot alias it) */
+        double pr[NP_DIM];  /* local copies: the compiler may keep them in registers */
+        double yo[NY], x[NX], wbuf[(S + 1) * NU_DIM];
         double *Xr = X + (long)r * n_out * NX, *Ur = U + (long)r * n_out * NU_DIM;
         double *Fr = F + (long)r * n_out * NF_DIM, *Yr = Y + (long)r * n_out * NY;
-        const double *W;
-        double x[NX];
+        const double *W = kind == @ROAD_TABLE@ ? u_in + (long)r * n_ts * NU : wbuf;
+        const double *w = W;
         int i, j, o;
-        if (kind == @ROAD_TABLE@) {
-            W = u_in + (long)r * n_ts * NU;
-        } else {
-            double *Wr = work, *sc = work + (long)n_ts * NU_DIM;
-            for (i = 0; i < (long)n_ts * NU; ++i) Wr[i] = 0.0;
-@INPUT_FILL@
-            W = Wr;
-        }
         memcpy(x, x0 + (long)r * NX, sizeof x);
         memcpy(pr, p + (long)r * @PREFIX@_NP, sizeof(double) * @PREFIX@_NP);
+        memcpy(yo, yoff + (long)r * NY, sizeof yo);
+        memset(wbuf, 0, sizeof wbuf);
         status[r] = -1;
-        /* the steps first (a tight loop: states at the output times only), then the channels */
         for (j = 0, o = 0, i = 0; j < n_steps; ++j) {
-            if (i == 0) memcpy(Xr + (long)o++ * NX, x, sizeof x);
-            i = i + 1 == sub ? 0 : i + 1;
-            rk4_step(x, W + (long)2 * j * NU, pr, h[j]);
-        }
-        memcpy(Xr + (long)o * NX, x, sizeof x);
-        for (o = 0; o < n_out; ++o) {
-            const double *xo = Xr + (long)o * NX, *uo = W + (long)2 * o * sub * NU;
-            double *yo = Yr + (long)o * NY, *fo = Fr + (long)o * NF_DIM;
-            for (i = 0; i < NX; ++i) {
-                if (!isfinite(xo[i]) && status[r] < 0) status[r] = o;
+            if (kind == @ROAD_TABLE@) {
+                w = W + (long)j * S * NU;
+            } else {
+                if (j > 0) memcpy(wbuf, wbuf + S * NU, sizeof(double) * NU);  /* end -> start */
+@INPUT_FILL@
             }
-            for (i = 0; i < NU; ++i) Ur[(long)o * NU_DIM + i] = uo[i];
-            port_forces(xo, uo, pr, fo);
-            @NAME@_outputs(xo, uo, fo, pr, yo);
-            for (i = 0; i < NY; ++i) yo[i] -= yoff[(long)r * NY + i];
+            if (i == 0) {
+                emit(x, w, pr, yo, Xr + (long)o * NX, Ur + (long)o * NU_DIM, Fr + (long)o * NF_DIM,
+                     Yr + (long)o * NY, o, status + r);
+                ++o;
+            }
+            i = i + 1 == sub ? 0 : i + 1;
+            rk_step(x, w, pr, h[j]);
         }
+        w = kind == @ROAD_TABLE@ ? W + (long)n_steps * S * NU : wbuf + S * NU;
+        emit(x, w, pr, yo, Xr + (long)o * NX, Ur + (long)o * NU_DIM, Fr + (long)o * NF_DIM,
+             Yr + (long)o * NY, o, status + r);
     }
 }
 """
+
+
+@dataclass(frozen=True)
+class Tableau:
+    """An explicit Runge-Kutta method: stage time offsets, coefficients and weights.
+
+    ``offsets``: the distinct stage times as fractions of the step, from 0, without 1 (the step's
+    end, which is the next step's start); ``stages``: (offset index, ``a`` row) per stage, offset
+    index ``len(offsets)`` meaning the end; ``weights``: ``b``.
+    """
+
+    name: str
+    offsets: tuple[float, ...]
+    stages: tuple[tuple[int, tuple[float, ...]], ...]
+    weights: tuple[float, ...]
+
+    def times(self) -> np.ndarray:
+        """Stage offsets with the end: fractions of a step."""
+        return np.array([*self.offsets, 1.0])
+
+
+#: Classical RK4: inputs at the step start, midpoint (twice) and end.
+RK4 = Tableau(
+    "rk4",
+    (0.0, 0.5),
+    ((0, ()), (1, (0.5,)), (1, (0.0, 0.5)), (2, (0.0, 0.0, 1.0))),
+    (1 / 6, 1 / 3, 1 / 3, 1 / 6),
+)
+#: Dormand-Prince 5(4) (the seed's RK45 pair) used at a fixed step: its 5th-order solution, six
+#: right-hand sides per step (Hairer, Norsett & Wanner, Table II.5.2).
+DP5 = Tableau(
+    "dp5",
+    (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9),
+    (
+        (0, ()),
+        (1, (1 / 5,)),
+        (2, (3 / 40, 9 / 40)),
+        (3, (44 / 45, -56 / 15, 32 / 9)),
+        (4, (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729)),
+        (5, (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656)),
+    ),
+    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+)
+TABLEAUS = {t.name: t for t in (RK4, DP5)}
+
+
+def _combination(coefficients: tuple[float, ...], base: str) -> str:
+    """C of ``base[i] + hj * (older terms) + (hj * a_newest) * k_newest[i]`` (zero terms left out)."""
+    terms = [(c, j) for j, c in enumerate(coefficients) if c != 0.0]
+    *older, (a_new, j_new) = terms
+    expr = base
+    if older:
+        expr = f"{base} + hj * ({' + '.join(f'{c!r} * k{j}[i]' for c, j in older)})"
+    return f"{expr} + (hj * {a_new!r}) * k{j_new}[i]"
+
+
+def _step_c(tableau: Tableau) -> str:
+    """C body of ``rk_step`` for ``tableau``: stages unrolled, constants as 17-digit literals."""
+    n = len(tableau.stages)
+    lines = [f"    double xs[NX], {', '.join(f'k{s}[NX]' for s in range(n))};", "    int i;"]
+    for s, (where, a) in enumerate(tableau.stages):
+        if s:
+            lines.append(f"    for (i = 0; i < NX; ++i) xs[i] = {_combination(a, 'x[i]')};")
+        lines.append(f"    closed_rhs({'x' if s == 0 else 'xs'}, w + {where} * NU, p, k{s});")
+    lines.append(f"    for (i = 0; i < NX; ++i) x[i] = {_combination(tableau.weights, 'x[i]')};")
+    return "\n".join(lines)
 
 
 def _road_kind(excitation: Excitation) -> tuple[int, np.ndarray, int]:
@@ -218,8 +319,9 @@ def _kernel_road(excitation: Excitation) -> bool:
     return all(track is road for track in excitation.tracks.values())
 
 
-def kernel_source(system: ClosedLoop) -> str | None:
-    """C source of the engine kernel for ``system``, or None when a port law has no C form."""
+def kernel_source(system: ClosedLoop, tableau: Tableau = RK4) -> str | None:
+    """C source of the engine kernel for ``system`` stepping by ``tableau``, or None when a port
+    law has no C form."""
     from halfcar_opt.engine import damper_c
 
     model = system.model
@@ -244,19 +346,31 @@ def kernel_source(system: ClosedLoop) -> str | None:
         )
     else:
         forces = ["    (void)x; (void)u; (void)p; (void)F;"]
+    # the model's functions private to the kernel (static inline, prototypes dropped): otherwise
+    # gcc keeps the six right-hand sides of a step as calls (measured 1.3x slower)
+    public = f"void {name}_"
+    model_h = "\n".join(
+        line for line in header.read_text().splitlines() if not line.startswith(public)
+    )
     model_c = "\n".join(
-        line for line in source.read_text().splitlines() if not line.startswith('#include "')
+        f"static inline {line}" if line.startswith(public) else line
+        for line in source.read_text().splitlines()
+        if not line.startswith('#include "')
     )
     values = {
         "NAME": name,
         "PREFIX": name.upper(),
         "VERSION": str(GENERATOR_VERSION),
         "ANCHOR": str(ANCHOR),
-        "MODEL_H": header.read_text(),
+        "MODEL_H": model_h,
         "MODEL_C": model_c,
         "LAWS": "\n".join(laws),
         "PORT_FORCES": "\n".join(forces),
+        "METHOD": tableau.name,
+        "N_OFFSETS": str(len(tableau.offsets)),
+        "STEP": _step_c(tableau),
         "ROAD_BUMP": str(ROAD_BUMP),
+        "ROAD_HARMONIC": str(ROAD_HARMONIC),
         "ROAD_TABLE": str(ROAD_TABLE),
         "INPUT_FILL": _input_fill(system),
     }
@@ -267,7 +381,7 @@ def kernel_source(system: ClosedLoop) -> str | None:
 
 
 def _input_fill(system: ClosedLoop) -> str:
-    """C lines filling the stage-time inputs of one run from the road, per input role."""
+    """C lines filling one step's stage-time inputs of a run from the road, per input role."""
     from halfcar_opt.engine.excitation import _road_role
 
     lines = []
@@ -278,8 +392,8 @@ def _input_fill(system: ClosedLoop) -> str:
         where, rate = role[:2]
         off = "off[r]" if where == "rear" else "0.0"
         lines.append(
-            f"            road_fill(kind, rp, n_harm, {int(rate)}, n_ts, ts, speed[r], {off}, uniform, "
-            f"Wr + {i}, NU, sc, sc + n_harm, sc + 2 * n_harm, sc + 3 * n_harm);  /* {input_name} */"
+            f"                road_stages(kind, rp, n_harm, {int(rate)}, j, j > 0, ts, hs, speed[r], {off}, "
+            f"uniform, wbuf + {i}, work + {i} * per_input);  /* {input_name} */"
         )
     return "\n".join(lines)
 
@@ -336,30 +450,37 @@ _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 
 
 class NativeRollout:
-    """RK4 runs of ``system`` under ``excitation`` on the output grid ``t`` [s], compiled C.
+    """Runs of ``system`` under ``excitation`` on the output grid ``t`` [s] by ``tableau`` (RK4 or
+    DP5) with ``substeps`` steps per output interval, compiled C.
 
     Build with :meth:`create` (None when there is no compiler or a law has no C form).
     """
 
     def __init__(
-        self, system: ClosedLoop, excitation: Excitation, t: np.ndarray, substeps: int, lib: Path
+        self,
+        system: ClosedLoop,
+        excitation: Excitation,
+        t: np.ndarray,
+        substeps: int,
+        lib: Path,
+        tableau: Tableau = RK4,
     ):
         self.system, self.excitation, self.model = system, excitation, system.model
-        self.t, self.substeps = t, int(substeps)
+        self.t, self.substeps, self.tableau = t, int(substeps), tableau
         frac = np.arange(self.substeps) / self.substeps
         fine = np.append((t[:-1, None] + np.diff(t)[:, None] * frac).ravel(), t[-1])
         self.h = np.ascontiguousarray(np.diff(fine))
-        self.ts = np.empty(2 * fine.size - 1)
-        self.ts[0::2], self.ts[1::2] = fine, (fine[:-1] + fine[1:]) / 2
         self.n_steps = self.h.size
+        n_off = len(tableau.offsets)
+        stage = fine[:-1, None] + self.h[:, None] * np.array(tableau.offsets)
+        self.ts = np.append(stage.ravel(), fine[-1])  # step j's stages at j * n_off + i
         self.kind, self.road_params, self.n_harm = _road_kind(excitation)
-        # the recurrence needs equally spaced stage times (to rounding): otherwise sin/cos at every point
-        even = self.ts[0] + np.arange(self.ts.size) * (
-            (self.ts[-1] - self.ts[0]) / (self.ts.size - 1)
-        )
+        # the road's recurrence needs equal steps (to rounding): otherwise sin/cos at every point
+        even = fine[0] + np.arange(fine.size) * ((fine[-1] - fine[0]) / (fine.size - 1))
         self.uniform = int(
-            np.max(np.abs(self.ts - even)) <= 8 * np.finfo(float).eps * np.max(np.abs(self.ts))
+            np.max(np.abs(fine - even)) <= 8 * np.finfo(float).eps * np.max(np.abs(fine))
         )
+        self._work_size = max(1, self.model.nu * (4 + 2 * (n_off + 1)) * self.n_harm)
         self._lib = ctypes.CDLL(str(lib))
         self._fn = getattr(self._lib, f"{self.model.module.NAME}_engine_rollout")
         i, d = ctypes.c_int, ctypes.c_void_p
@@ -368,14 +489,19 @@ class NativeRollout:
 
     @classmethod
     def create(
-        cls, system: ClosedLoop, excitation: Excitation, t: np.ndarray, substeps: int
+        cls,
+        system: ClosedLoop,
+        excitation: Excitation,
+        t: np.ndarray,
+        substeps: int,
+        tableau: Tableau = RK4,
     ) -> NativeRollout | None:
         """The compiled rollout, or None (no C compiler, a law without a C form, no derived C)."""
-        source = kernel_source(system)
+        source = kernel_source(system, tableau)
         if source is None:
             return None
-        lib = compile_cached(source, f"{system.model.module.NAME}_engine")
-        return None if lib is None else cls(system, excitation, t, substeps, lib)
+        lib = compile_cached(source, f"{system.model.module.NAME}_engine_{tableau.name}")
+        return None if lib is None else cls(system, excitation, t, substeps, lib, tableau)
 
     def run(self, P: np.ndarray, speeds: np.ndarray, X0: np.ndarray) -> tuple[np.ndarray, ...]:
         """Runs with parameters ``P`` (n, np), speeds [m/s] (n) and initial states ``X0`` (n, nx).
@@ -406,50 +532,14 @@ class NativeRollout:
         F = np.empty((n, n_out, max(m.nf, 1)))
         Y = np.empty((n, n_out, m.ny))
         status = np.empty(n, dtype=np.intc)
-        work = np.empty(
-            self.ts.size * max(m.nu, 1) + 4 * max(self.n_harm, 1)
-        )  # per call: calls may overlap
+        work = np.empty(self._work_size)  # per call: calls may overlap
         a = [
             arr.ctypes.data
-            for arr in (
-                self.ts,
-                self.h,
-                X0,
-                P,
-                speeds,
-                off,
-                self.road_params,
-                u_in,
-                yoff,
-                X,
-                U,
-                F,
-                Y,
-                status,
-                work,
-            )
+            for arr in (self.ts, self.h, X0, P, speeds, off, self.road_params, u_in, yoff)
         ]
+        b = [arr.ctypes.data for arr in (X, U, F, Y, status, work)]
         self._fn(
-            n,
-            self.n_steps,
-            self.substeps,
-            a[0],
-            a[1],
-            self.uniform,
-            a[2],
-            a[3],
-            a[4],
-            a[5],
-            self.kind,
-            a[6],
-            self.n_harm,
-            a[7],
-            a[8],
-            a[9],
-            a[10],
-            a[11],
-            a[12],
-            a[13],
-            a[14],
-        )
+            n, self.n_steps, self.substeps, a[0], a[1], self.uniform, *a[2:6], self.kind, a[6],
+            self.n_harm, a[7], a[8], *b,
+        )  # fmt: skip
         return X, U[:, :, : m.nu], F[:, :, : m.nf], Y, status
