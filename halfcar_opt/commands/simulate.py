@@ -85,8 +85,9 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--integrator",
         default="cvodes",
-        choices=["cvodes", "rk4", "rk45"],
-        help="cvodes (adaptive, default), rk4 (fixed step = dt), rk45 (SciPy, the seed's method)",
+        choices=["cvodes", "rk4", "dp5", "rk45"],
+        help="cvodes (adaptive, default), rk4 (fixed step = dt), dp5 (Dormand-Prince 5th order, "
+        "fixed step = dt, compiled), rk45 (SciPy, the seed's method)",
     )
     p.add_argument(
         "--param",

@@ -354,14 +354,16 @@ class Simulator:
         """Runs of the compiled kernel as results (failure located and explained, ranges checked)."""
         m = self.model
         assert self._native is not None, "the compiled kernel is not available"
-        X, U, F, Y, status = self._native.run(P, np.asarray(speeds, dtype=float), X0)
+        X, U, F, R, Y, status = self._native.run(P, np.asarray(speeds, dtype=float), X0)
         results = []
         for j, v in enumerate(speeds):
             if status[j] >= 0:
                 raise self._failure(X0[j], P[j], float(v), "the state became non-finite", X[j].T)
             where = f"{self.method} run" + (f" at {v:g} m/s" if len(speeds) > 1 else "")
             reports = (
-                self.system.range_reports(X[j].T, U[j].T, P[j], where=where) if check[j] else []
+                self.system.range_reports(X[j].T, U[j].T, P[j], where=where, rates=R[j].T)
+                if check[j]
+                else []
             )
             results.append(
                 SimResult(

@@ -39,7 +39,7 @@ from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.outputs import cache_dir
 
 #: Bump this when the kernel's C changes meaning: it is part of every compiled library's name.
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 #: Compiler flags of the engine's kernels (no -ffast-math: IEEE arithmetic, results reproducible).
 CFLAGS = ("-std=c99", "-O3", "-fPIC", "-shared")
 #: Points between exact sin/cos evaluations of a sinusoid (the recurrence in between).
@@ -65,7 +65,8 @@ _KERNEL = r"""
 #define S @N_OFFSETS@
 
 @LAWS@
-static inline void port_forces(const double *x, const double *u, const double *p, double *F)
+/* Port forces F at state x, inputs u; the port rates [m/s] into R unless R is 0 (the steps). */
+static inline void port_forces(const double *x, const double *u, const double *p, double *F, double *R)
 {
 @PORT_FORCES@
 }
@@ -73,7 +74,7 @@ static inline void port_forces(const double *x, const double *u, const double *p
 static inline void closed_rhs(const double *x, const double *u, const double *p, double *xdot)
 {
     double F[NF_DIM] = {0.0};
-    port_forces(x, u, p, F);
+    port_forces(x, u, p, F, 0);
     @NAME@_rhs(x, u, F, p, xdot);
 }
 
@@ -157,10 +158,11 @@ static void road_stages(int kind, const double *rp, int n_harm, int rate, int j,
     }
 }
 
-/* The output at state x, inputs u: states, inputs, port forces and channels (less their offsets). */
+/* The output at state x, inputs u: states, inputs, port forces and rates, channels (less their offsets). */
 static inline void emit(const double *restrict x, const double *restrict u, const double *restrict p,
                         const double *restrict yoff, double *restrict Xo, double *restrict Uo,
-                        double *restrict Fo, double *restrict Yo, int o, int *restrict status)
+                        double *restrict Fo, double *restrict Ro, double *restrict Yo, int o,
+                        int *restrict status)
 {
     int i;
     for (i = 0; i < NX; ++i) {
@@ -168,7 +170,7 @@ static inline void emit(const double *restrict x, const double *restrict u, cons
         if (!isfinite(x[i]) && *status < 0) *status = o;
     }
     for (i = 0; i < NU; ++i) Uo[i] = u[i];
-    port_forces(x, u, p, Fo);
+    port_forces(x, u, p, Fo, Ro);
     @NAME@_outputs(x, u, Fo, p, Yo);
     for (i = 0; i < NY; ++i) Yo[i] -= yoff[i];
 }
@@ -178,7 +180,7 @@ static inline void emit(const double *restrict x, const double *restrict u, cons
  * p (NP), speed, rear offset; yoff (NY): equilibrium offsets of the channels.  Inputs: the road
  * (kind, rp, n_harm), evaluated step by step beside the steps, or, for kind 0, u_in
  * (n_runs x n_ts x NU).  Out: X (n_out x NX), U (n_out x NU), F (n_out x NF), Y (n_out x NY) per
- * run, each output computed as soon as its state is known; status[r] = first output index with a
+ * run and the port rates R (n_out x NF), each output computed as soon as its state is known; status[r] = first output index with a
  * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles. */
 void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restrict ts,
                            const double *restrict h, int uniform, const double *restrict x0,
@@ -186,7 +188,8 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
                            const double *restrict off, int kind, const double *restrict rp, int n_harm,
                            const double *restrict u_in, const double *restrict yoff,
                            double *restrict X, double *restrict U, double *restrict F,
-                           double *restrict Y, int *restrict status, double *restrict work)
+                           double *restrict R, double *restrict Y, int *restrict status,
+                           double *restrict work)
 {
     const long n_ts = (long)S * n_steps + 1, n_out = n_steps / sub + 1;
     const double hs = n_steps > 0 ? (ts[n_ts - 1] - ts[0]) / n_steps : 0.0;
@@ -196,7 +199,8 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
         double pr[NP_DIM];  /* local copies: the compiler may keep them in registers */
         double yo[NY], x[NX], wbuf[(S + 1) * NU_DIM];
         double *Xr = X + (long)r * n_out * NX, *Ur = U + (long)r * n_out * NU_DIM;
-        double *Fr = F + (long)r * n_out * NF_DIM, *Yr = Y + (long)r * n_out * NY;
+        double *Fr = F + (long)r * n_out * NF_DIM, *Rr = R + (long)r * n_out * NF_DIM;
+        double *Yr = Y + (long)r * n_out * NY;
         const double *W = kind == @ROAD_TABLE@ ? u_in + (long)r * n_ts * NU : wbuf;
         const double *w = W;
         int i, j, o;
@@ -214,7 +218,7 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
             }
             if (i == 0) {
                 emit(x, w, pr, yo, Xr + (long)o * NX, Ur + (long)o * NU_DIM, Fr + (long)o * NF_DIM,
-                     Yr + (long)o * NY, o, status + r);
+                     Rr + (long)o * NF_DIM, Yr + (long)o * NY, o, status + r);
                 ++o;
             }
             i = i + 1 == sub ? 0 : i + 1;
@@ -222,7 +226,7 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
         }
         w = kind == @ROAD_TABLE@ ? W + (long)n_steps * S * NU : wbuf + S * NU;
         emit(x, w, pr, yo, Xr + (long)o * NX, Ur + (long)o * NU_DIM, Fr + (long)o * NF_DIM,
-             Yr + (long)o * NY, o, status + r);
+             Rr + (long)o * NF_DIM, Yr + (long)o * NY, o, status + r);
     }
 }
 """
@@ -344,8 +348,10 @@ def kernel_source(system: ClosedLoop, tableau: Tableau = RK4) -> str | None:
         forces.insert(
             0, f"    double dv[2 * {name.upper()}_NF];\n    {name}_port_kinematics(x, u, p, dv);"
         )
+        rates = " ".join(f"R[{i}] = dv[{2 * i + 1}];" for i in range(model.nf))
+        forces.append(f"    if (R) {{ {rates} }}")
     else:
-        forces = ["    (void)x; (void)u; (void)p; (void)F;"]
+        forces = ["    (void)x; (void)u; (void)p; (void)F; (void)R;"]
     # the model's functions private to the kernel (static inline, prototypes dropped): otherwise
     # gcc keeps the six right-hand sides of a step as calls (measured 1.3x slower)
     public = f"void {name}_"
@@ -480,11 +486,12 @@ class NativeRollout:
         self.uniform = int(
             np.max(np.abs(fine - even)) <= 8 * np.finfo(float).eps * np.max(np.abs(fine))
         )
+        self._offset_memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self._work_size = max(1, self.model.nu * (4 + 2 * (n_off + 1)) * self.n_harm)
         self._lib = ctypes.CDLL(str(lib))
         self._fn = getattr(self._lib, f"{self.model.module.NAME}_engine_rollout")
         i, d = ctypes.c_int, ctypes.c_void_p
-        self._fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d]
+        self._fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d, d]
         self._fn.restype = None
 
     @classmethod
@@ -503,19 +510,31 @@ class NativeRollout:
         lib = compile_cached(source, f"{system.model.module.NAME}_engine_{tableau.name}")
         return None if lib is None else cls(system, excitation, t, substeps, lib, tableau)
 
+    def _offsets(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, remembered
+        for the last parameter sets (a repeated run skips the channels at equilibrium in NumPy)."""
+        key = P.tobytes()
+        if key not in self._offset_memo:
+            m = self.model
+            if len(self._offset_memo) >= 64:
+                self._offset_memo.clear()
+            off = np.ascontiguousarray([float(wheelbase(m, p)) for p in P])
+            yoff = np.ascontiguousarray([m.output_offset(p) for p in P], dtype=float)
+            self._offset_memo[key] = (off, yoff.reshape(P.shape[0], m.ny))
+        return self._offset_memo[key]
+
     def run(self, P: np.ndarray, speeds: np.ndarray, X0: np.ndarray) -> tuple[np.ndarray, ...]:
         """Runs with parameters ``P`` (n, np), speeds [m/s] (n) and initial states ``X0`` (n, nx).
 
-        Returns X (n, n_out, nx), U (n, n_out, nu), F (n, n_out, nf), Y (n, n_out, ny) and the
-        per-run index of the first non-finite state (-1 if none).
+        Returns X (n, n_out, nx), U (n, n_out, nu), F (n, n_out, nf), the port rates R (n, n_out,
+        nf) [m/s], Y (n, n_out, ny) and the per-run index of the first non-finite state (-1 if none).
         """
         m = self.model
         P = np.ascontiguousarray(P, dtype=float)
         X0 = np.ascontiguousarray(X0, dtype=float)
         speeds = np.ascontiguousarray(speeds, dtype=float)
         n, n_out = speeds.size, self.t.size
-        off = np.ascontiguousarray([float(wheelbase(m, p)) for p in P])
-        yoff = np.ascontiguousarray([m.output_offset(p) for p in P], dtype=float).reshape(n, m.ny)
+        off, yoff = self._offsets(P)
         if self.kind == ROAD_TABLE:
             u_in = np.ascontiguousarray(
                 np.stack(
@@ -530,6 +549,7 @@ class NativeRollout:
         X = np.empty((n, n_out, m.nx))
         U = np.empty((n, n_out, max(m.nu, 1)))
         F = np.empty((n, n_out, max(m.nf, 1)))
+        R = np.empty((n, n_out, max(m.nf, 1)))
         Y = np.empty((n, n_out, m.ny))
         status = np.empty(n, dtype=np.intc)
         work = np.empty(self._work_size)  # per call: calls may overlap
@@ -537,9 +557,9 @@ class NativeRollout:
             arr.ctypes.data
             for arr in (self.ts, self.h, X0, P, speeds, off, self.road_params, u_in, yoff)
         ]
-        b = [arr.ctypes.data for arr in (X, U, F, Y, status, work)]
+        b = [arr.ctypes.data for arr in (X, U, F, R, Y, status, work)]
         self._fn(
             n, self.n_steps, self.substeps, a[0], a[1], self.uniform, *a[2:6], self.kind, a[6],
             self.n_harm, a[7], a[8], *b,
         )  # fmt: skip
-        return X, U[:, :, : m.nu], F[:, :, : m.nf], Y, status
+        return X, U[:, :, : m.nu], F[:, :, : m.nf], R[:, :, : m.nf], Y, status

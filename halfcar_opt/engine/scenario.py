@@ -47,7 +47,7 @@ class Scenario:
     ``iso8608:C``, a CSV path) with ``road_options`` (``bump_height``, ``bump_width``,
     ``bump_position`` [m], ``phases``, ``seed``); ``damper`` a preset (``paper``, ``linear``) or a
     law TOML path; ``duration`` [s] (None: bump until the rear wheel has passed it + 3 s, other
-    roads 10 s); ``dt`` output step [s]; ``integrator`` ``cvodes`` | ``rk4`` | ``rk45`` | ``rk``;
+    roads 10 s); ``dt`` output step [s]; ``integrator`` ``cvodes`` | ``rk4`` | ``dp5`` | ``rk45`` | ``rk``;
     ``params`` spec-parameter overrides by name.
     """
 

@@ -100,12 +100,22 @@ class ClosedLoop:
         return F, m.output_values(X, U, F, p)
 
     def range_reports(
-        self, X: np.ndarray, U: np.ndarray, p: np.ndarray, where: str = ""
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        p: np.ndarray,
+        where: str = "",
+        rates: np.ndarray | None = None,
     ) -> list[RangeReport]:
-        """Warn (and report) where a damper law was used outside its valid velocity range."""
-        dv = self.model.port_kinematics(X, U, p)
+        """Warn (and report) where a damper law was used outside its valid velocity range.
+
+        ``rates`` (nf, N) [m/s]: the port rates along the run when known (the compiled kernel
+        returns them), else computed from the states ``X`` and inputs ``U``.
+        """
+        if rates is None:
+            rates = self.model.port_kinematics(X, U, p)[1::2]
         return [
-            warn_if_outside(law, dv[2 * i + 1], where=f"{where}{' ' if where else ''}port {name}")
+            warn_if_outside(law, rates[i], where=f"{where}{' ' if where else ''}port {name}")
             for i, (name, law) in enumerate(self.laws.items())
             if law is not None
         ]
