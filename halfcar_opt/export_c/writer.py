@@ -86,10 +86,14 @@ def _substitutions(gen: Generation, law: DamperLaw) -> dict[str, str]:
             "    (void)F;  /* the model has no ports */",
         ]
     inputs = ", ".join(q.name for q in spec.inputs) or "none"
-    functions = re.findall(
-        rf"^void ({prefix}_\w+)\(", gen.files[f"{prefix}/{prefix}.h"], flags=re.M
+    prototypes = re.findall(
+        rf"^void ({prefix}_\w+)(\(.*\));$", gen.files[f"{prefix}/{prefix}.h"], flags=re.M
     )
-    private = [f"#define {name} {name}_in_sim_" for name in functions] + [f'#include "{prefix}.c"']
+    # renamed, and declared static inline before their definitions (which then have internal
+    # linkage, C99 6.2.2): gcc inlines them into the RK4 step instead of calling them four times
+    private = [f"#define {name} {name}_in_sim_" for name, _ in prototypes]
+    private += [f"static inline void {name}{args};" for name, args in prototypes]
+    private.append(f'#include "{prefix}.c"')
     return {
         "prefix": prefix,
         "PREFIX": up,
