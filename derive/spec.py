@@ -25,6 +25,7 @@ from derive.errors import SpecError
 from derive.expressions import ExpressionError, parse_expression
 from derive.limits import MAX_MODEL_NAME_CHARS, MAX_SECTION_ENTRIES, MAX_TEXT_CHARS
 from derive.names import name_problem
+from derive.spec_writer import TABLES
 
 _MODEL_NAME = re.compile(r"[a-z][a-z0-9_]*")
 
@@ -337,17 +338,7 @@ class _Reader:
             self,
             "(top level)",
             self.data,
-            {
-                "model",
-                "parameters",
-                "coordinates",
-                "inputs",
-                "points",
-                "bodies",
-                "gravity",
-                "elements",
-                "outputs",
-            },
+            set(TABLES),
         )
         model = self.table("model")
         self.check_keys(self, "model", model, {"name", "description", "notes"})

@@ -15,8 +15,8 @@ from typing import Any
 
 #: Tables whose entries are written as ``[table.entry]`` sections (the rest as inline tables).
 SECTION_TABLES = ("bodies", "elements")
-#: Top-level tables in the order of the spec format (others follow in their given order).
-ORDER = (
+#: Top-level tables of the spec format, in order; the reader (``derive.spec``) accepts exactly these.
+TABLES = (
     "model",
     "parameters",
     "coordinates",
@@ -62,7 +62,7 @@ def toml_table(table: Mapping[str, Any], *, finite: bool = False) -> str:
 def spec_to_toml(data: Mapping[str, Any], header: str = "") -> str:
     """TOML text of spec data (numbers must be finite); ``header`` becomes ``#`` comment lines."""
     lines = [f"# {h}" for h in header.splitlines()] if header else []
-    keys = [k for k in ORDER if k in data] + [k for k in data if k not in ORDER]
+    keys = [k for k in TABLES if k in data] + [k for k in data if k not in TABLES]
     for key in keys:
         table = data[key]
         if key in SECTION_TABLES:
