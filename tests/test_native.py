@@ -132,3 +132,86 @@ def test_cache_key_and_concurrent_processes(tmp_path, monkeypatch):
     outs = {p.communicate()[0].strip() for p in procs}
     assert len(outs) == 1 and Path(outs.pop()).exists()
     assert list((tmp_path / "shared" / "compiled" / "tmp").iterdir()) == []
+
+
+def _dp5_reference(system, excitation, t, p, speed, x0):
+    """DP5 at one step per output interval with SciPy's RK45 tableau (an independent source of the
+    coefficients), CasADi's closed-loop right-hand side and the road in NumPy at the stage times."""
+    import casadi as ca
+    from scipy.integrate._ivp.rk import RK45
+
+    f, m = system.functions["rhs"], system.model
+    x, h = ca.SX.sym("x", m.nx), ca.SX.sym("h")
+    us = [ca.SX.sym(f"u{i}", m.nu) for i in range(6)]
+    ks = []
+    for i in range(6):
+        xs = x + h * sum((RK45.A[i, j] * ks[j] for j in range(i)), ca.SX.zeros(m.nx))
+        ks.append(f(xs, us[i], p))
+    step = ca.Function("dp5", [x, h, *us], [x + h * sum(RK45.B[i] * ks[i] for i in range(6))])
+    hs = np.diff(t)
+    U = [excitation.values(t[:-1] + c * hs, speed, p) for c in RK45.C]
+    X = np.array(step.mapaccum("dp5_roll", hs.size)(x0, hs[None, :], *U))
+    return np.column_stack([x0, X])
+
+
+@pytest.mark.parametrize(
+    "road, grid",
+    [
+        (SineRoad(phases=[0.1, 0.2, 0.3, 0.4, 0.5]), "uniform"),
+        (SineRoad(), "uneven"),
+        (BumpRoad(), "uniform"),
+    ],
+    ids=["sine", "sine-uneven-grid", "bump"],
+)
+def test_dp5_kernel_equals_independent_dp5(halfcar, road, grid):
+    """The dp5 kernel (road by fixed rotations on a uniform grid, sin/cos per point otherwise) is
+    the Dormand-Prince 5th-order formula with SciPy's coefficients, to 1e-12 of each state's peak."""
+    t = np.arange(2001) * 1e-3
+    if grid == "uneven":
+        t = np.cumsum(np.r_[0.0, np.tile([0.7e-3, 1.3e-3], 1000)])
+    system = ClosedLoop(halfcar, load_law("paper"))
+    ex = RoadExcitation(halfcar, road)
+    sim = Simulator(system, ex, t, "dp5")
+    assert sim._native is not None and sim._native.uniform == (grid == "uniform")
+    p = halfcar.params(l_1=1.3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RangeWarning)
+        run = sim.run(p, 9.0)
+    X = _dp5_reference(system, ex, t, p, 9.0, halfcar.x_equilibrium(p))
+    peak = np.max(np.abs(X), axis=1, keepdims=True)
+    assert np.max(np.abs(run.X - X) / peak) <= 1e-12
+    _, Y = system.trajectory(X, ex.values(t, 9.0, p), p)
+    assert np.max(np.abs(run.Y - Y) / (np.max(np.abs(Y), axis=1, keepdims=True) + 1e-300)) <= 1e-12
+    assert run.method == "dp5"
+
+
+def test_dp5_is_fifth_order(halfcar):
+    """Against CVODES at rtol 1e-12: halving the step divides dp5's error by about 2^5 (rk4: 2^4),
+    and dp5 at 1 ms beats rk4 at 0.5 ms (why bench picks it)."""
+    t = np.arange(3001) * 1e-3
+    system = ClosedLoop(halfcar, load_law("paper"))
+    ex = RoadExcitation(halfcar, SineRoad())
+    acc = halfcar.outputs.index("body_acc")
+    ref = Simulator(system, ex, t, "cvodes", rtol=1e-12, atol=1e-14).run(speed=12.5).Y[acc]
+
+    def error(method: str, substeps: int) -> float:
+        y = Simulator(system, ex, t, method, substeps=substeps).run(speed=12.5).Y[acc]
+        return float(np.max(np.abs(y - ref)))
+
+    dp5_1, dp5_2 = error("dp5", 1), error("dp5", 2)
+    assert 20 < dp5_1 / dp5_2 < 45
+    assert dp5_1 < error("rk4", 2) / 5
+
+
+def test_kernel_returns_port_rates(halfcar):
+    """The rates the range check uses are the port kinematics of the returned states."""
+    t = np.arange(501) * 1e-3
+    sim = Simulator(
+        ClosedLoop(halfcar, load_law("paper")), RoadExcitation(halfcar, BumpRoad()), t, "dp5"
+    )
+    p = halfcar.params()
+    X, U, _, R, _, status = sim._native.run(
+        p[None, :], np.array([5.0]), halfcar.x_equilibrium(p)[None, :]
+    )
+    dv = halfcar.port_kinematics(X[0].T, U[0].T, p)
+    assert np.allclose(R[0].T, dv[1::2], rtol=0, atol=1e-15) and status[0] == -1

@@ -29,7 +29,6 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -397,16 +396,6 @@ def format_table(r: dict) -> str:
         "targets are for a quiet machine; ratios against the baseline measured in this run"
     )
     return "\n".join(lines)
-
-
-def results_path(folder: Path = RESULTS) -> Path:
-    """A new file ``bench-<UTC date and time>.json`` in ``folder`` (never an existing one)."""
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    out, n = folder / f"bench-{stamp}.json", 1
-    while out.exists():
-        n += 1
-        out = folder / f"bench-{stamp}-{n}.json"
-    return out
 
 
 def machine_info() -> dict:

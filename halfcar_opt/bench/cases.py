@@ -144,3 +144,13 @@ def run_case(case: Case, ctx: Context) -> dict:
         ref = entry["reference"]
         entry["vs_reference"] = ref["seconds"] / entry["seconds"] if entry["seconds"] else None
     return entry
+
+
+def results_path(folder: Path, stem: str = "bench") -> Path:
+    """A new file ``<stem>-<UTC date and time>.json`` in ``folder`` (never an existing one)."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    out, n = folder / f"{stem}-{stamp}.json", 1
+    while out.exists():
+        n += 1
+        out = folder / f"{stem}-{stamp}-{n}.json"
+    return out

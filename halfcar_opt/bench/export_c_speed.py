@@ -11,7 +11,7 @@ step over the same sampled road inputs, storing every state:
 Median of 5 repetitions each, run side by side (docs/conventions.md §4), as wall-clock time and as CPU
 time of the process (the machine is shared: CPU time does not count time spent descheduled).
 :func:`measure` is part of ``python -m halfcar_opt bench``; ``python benchmarks/bench_export_c.py``
-runs it alone, prints a table and writes ``benchmarks/results/export_c.json``.
+runs it alone, prints a table and writes a new ``benchmarks/results/export_c-<UTC time>.json``.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ from halfcar_opt.engine.system import ClosedLoop
 N_STEPS = 200_000
 DT = 1e-3
 REPEATS = 5
-RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "export_c.json"
+#: Where ``main`` writes: a new ``export_c-<UTC time>.json`` there each run (never overwritten).
+RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"
 
 DRIVER = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -235,9 +236,12 @@ def main() -> None:
         f"1-minute load average {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores "
         "(wall-clock rates fall when other processes share the cores; CPU-time rates do not)"
     )
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+    from halfcar_opt.bench.cases import results_path
+
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = results_path(RESULTS, "export_c")
+    out.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out}")
 
 
 def cpu_name() -> str:

@@ -44,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run and print the benchmark; write the JSON."""
-    from halfcar_opt.bench.benchmark import RESULTS, format_table, results_path, run_benchmark
+    from halfcar_opt.bench.benchmark import RESULTS, format_table, run_benchmark
+    from halfcar_opt.bench.cases import results_path
     from halfcar_opt.errors import UserError
     from halfcar_opt.outputs import check_file
     from halfcar_opt.results import write_json
