@@ -514,14 +514,15 @@ class NativeRollout:
         """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, remembered
         for the last parameter sets (a repeated run skips the channels at equilibrium in NumPy)."""
         key = P.tobytes()
-        if key not in self._offset_memo:
+        found = self._offset_memo.get(key)  # runs of a batch may call this from several threads
+        if found is None:
             m = self.model
             if len(self._offset_memo) >= 64:
                 self._offset_memo.clear()
             off = np.ascontiguousarray([float(wheelbase(m, p)) for p in P])
             yoff = np.ascontiguousarray([m.output_offset(p) for p in P], dtype=float)
-            self._offset_memo[key] = (off, yoff.reshape(P.shape[0], m.ny))
-        return self._offset_memo[key]
+            found = self._offset_memo[key] = (off, yoff.reshape(P.shape[0], m.ny))
+        return found
 
     def run(self, P: np.ndarray, speeds: np.ndarray, X0: np.ndarray) -> tuple[np.ndarray, ...]:
         """Runs with parameters ``P`` (n, np), speeds [m/s] (n) and initial states ``X0`` (n, nx).
