@@ -1,21 +1,25 @@
-"""Compiled RK4 rollouts from the derived C: many runs, road and output channels in one C call.
+"""Compiled rollouts from the derived C: many runs, road and output channels in one C call.
 
 The kernel is one C translation unit made of the model's derived C (``generated/<model>/<model>.c``,
-the derive pipeline's C backend, never re-typed), the damper laws of
-:mod:`halfcar_opt.engine.damper_c`, the road evaluated in C (Gaussian bump; sums of sinusoids by
-angle-addition recurrence, re-anchored with ``sin``/``cos`` every ``ANCHOR`` points) and a loop
-over runs: for each run the inputs at every RK4 stage time, the classical RK4 steps (``substeps``
-per output interval, inputs at the step start, midpoint and end, as :func:`~.integrators.rk4_step`)
-and, at every output time, the inputs, port forces and reported channels.  Python calls it once
-through ``ctypes`` with preallocated NumPy arrays; a batch of runs (speeds, parameter sets,
-initial states) is one call.  Other excitations (a measured road, a recording) are sampled in
-NumPy at the stage times and handed to the same kernel.
+the derive pipeline's C backend, never re-typed; its functions made ``static inline`` so that
+the steps inline them), the damper laws of :mod:`halfcar_opt.engine.damper_c`, an explicit
+Runge-Kutta step (:data:`RK4`, the classical method with inputs at the step start, midpoint and
+end as :func:`~.integrators.rk4_step`, or :data:`DP5`, the Dormand-Prince 5th-order formula at
+a fixed step), the road evaluated in C and a loop over runs.  For each run and step the kernel
+evaluates the road at the stage times (Gaussian bump exactly; a sum of sinusoids on a uniform
+grid by rotating each term's sin/cos from step to step, re-anchored with ``sin``/``cos`` every
+``ANCHOR`` steps, the stage values as fixed rotations of the step start's), takes the step, and
+at every output time stores the state, inputs, port forces and rates and the reported channels
+as soon as the state is known (the road and the outputs overlap with the steps' dependency
+chain).  Python calls it once through ``ctypes`` with preallocated NumPy arrays; a batch of runs
+(speeds, parameter sets, initial states) is one call.  Other excitations (a measured road, a
+recording) are sampled in NumPy at the stage times and handed to the same kernel.
 
 Compiled libraries are cached across processes in ``<cache>/compiled`` (``$HALFCAR_OPT_CACHE`` or
 ``~/.cache/halfcar_opt``), named by the SHA-256 of the kernel source (which holds the model's
-derived C, the spec hash and the laws), the compiler, its flags and :data:`GENERATOR_VERSION`;
-each process compiles to its own temporary name and renames atomically, so concurrent processes
-never see a partial library.
+derived C, the spec hash, the laws and the method), the compiler, its flags and
+:data:`GENERATOR_VERSION`; each process compiles to its own temporary name and renames
+atomically, so concurrent processes never see a partial library.
 """
 
 from __future__ import annotations
