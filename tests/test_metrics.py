@@ -168,9 +168,9 @@ def test_non_uniform_time_is_user_error():
 
 
 # ISO 2631-1:1997 Table 3, weighting Wd (x1000) at the one-third-octave bands 0.5..80 Hz
-# (band numbers -3..19), from the same table as ISO2631_WK_TABLE. Transcribed without the standard
-# at hand: the 10 Hz entry was first written 212 and is 202 here (the neighbours and the 1/f slope
-# above the 2 Hz a-v transition give 0.2); check this table against a copy of the standard.
+# (band numbers -3..19), from the same public reproductions as ISO2631_WK_TABLE, not a licensed
+# copy. The 10 Hz entry was first transcribed 212; test_iso_tables_are_the_analytic_weightings
+# shows every entry is the standard's analytic definition rounded, and 10 Hz is 202 (201.7).
 ISO2631_WD_TABLE = {
     -3: 853,
     -2: 944,
@@ -196,6 +196,66 @@ ISO2631_WD_TABLE = {
     18: 29.5,
     19: 21.1,
 }
+#: Nominal (preferred) one-third-octave frequencies [Hz] of bands -3..19 (IEC 61260).
+NOMINAL_THIRD_OCTAVES = (
+    0.5, 0.63, 0.8, 1, 1.25, 1.6, 2, 2.5, 3.15, 4, 5, 6.3,
+    8, 10, 12.5, 16, 20, 25, 31.5, 40, 50, 63, 80,
+)  # fmt: skip
+# The standard's parameters (ISO 8041:2005 Table 3 = ISO 2631-1:1997 Annex A, as reproduced in
+# the Larson Davis HVM200 reference manual, Table 3.1), typed here independently of
+# metrics.WK_PARAMS / WD_PARAMS: f1, f2, f3, f4, Q4, f5, Q5, f6, Q6 (None: no upward step).
+ANNEX_A = {
+    "wk": (0.4, 100.0, 12.5, 12.5, 0.63, 2.37, 0.91, 3.35, 0.91),
+    "wd": (0.4, 100.0, 2.0, 2.0, 0.63, None, None, None, None),
+}
+
+
+def annex_a_gain(f: float, weighting: str) -> float:
+    """|W(j 2 pi f)| from the Annex A section magnitudes in real arithmetic (Q1 = Q2 = 1/sqrt 2).
+
+    |H_h| = f^2 / |f1^2 - f^2 + j sqrt2 f1 f|, |H_l| = f2^2 / |f2^2 - f^2 + j sqrt2 f2 f|,
+    |H_t| = |1 + j f/f3| / |1 - (f/f4)^2 + j f/(Q4 f4)|,
+    |H_s| = (f5/f6)^2 |1 - (f/f5)^2 + j f/(Q5 f5)| / |1 - (f/f6)^2 + j f/(Q6 f6)|.
+    """
+    f1, f2, f3, f4, q4, f5, q5, f6, q6 = ANNEX_A[weighting]
+    r2 = math.sqrt(2.0)
+    gain = f**2 / math.hypot(f1**2 - f**2, r2 * f1 * f)
+    gain *= f2**2 / math.hypot(f2**2 - f**2, r2 * f2 * f)
+    gain *= math.hypot(1.0, f / f3) / math.hypot(1.0 - (f / f4) ** 2, f / (q4 * f4))
+    if f5 is not None:
+        gain *= (f5 / f6) ** 2 * math.hypot(1.0 - (f / f5) ** 2, f / (q5 * f5))
+        gain /= math.hypot(1.0 - (f / f6) ** 2, f / (q6 * f6))
+    return gain
+
+
+@pytest.mark.parametrize("weighting", ["wk", "wd"])
+def test_weightings_equal_annex_a_definition(weighting):
+    # the implementation (complex polynomials) against the section magnitudes typed above, at
+    # the exact and nominal one-third-octave centres and far outside the band
+    bands = [10.0 ** (n / 10.0) for n in range(-10, 31)]
+    for f in [*bands, *NOMINAL_THIRD_OCTAVES]:
+        got = abs(complex(metrics.weighting_response(f, weighting)))
+        assert got == pytest.approx(annex_a_gain(f, weighting), rel=1e-12), f
+    # asymptotes of the definition: Wd -> f^2/f1^2 below 0.4 Hz, -> f3/f (1/f, velocity
+    # proportional: f4^2 / (f3 f)) between 2 and 100 Hz; Wk -> (f5/f6)^2 f^2/f1^2 below 0.4 Hz
+    low = abs(complex(metrics.weighting_response(0.004, weighting)))
+    step = (2.37 / 3.35) ** 2 if weighting == "wk" else 1.0
+    assert low == pytest.approx(step * (0.004 / 0.4) ** 2, rel=1e-3)
+    if weighting == "wd":
+        mid = abs(complex(metrics.weighting_response(20.0, weighting)))
+        assert mid == pytest.approx(2.0 / 20.0, rel=0.005)
+
+
+@pytest.mark.parametrize("name", ["wk", "wd"])
+def test_iso_tables_are_the_analytic_weightings(name):
+    # The standard's Table 3 is its analytic definition at the nominal frequencies, x1000,
+    # rounded to 3 significant figures (4 above 1000): each transcribed entry is within one unit
+    # of its last digit of annex_a_gain. 212 at 10 Hz (Wd) would be 5 % off and fail.
+    table = ISO2631_WK_TABLE if name == "wk" else ISO2631_WD_TABLE
+    for (band, value), f in zip(sorted(table.items()), NOMINAL_THIRD_OCTAVES, strict=True):
+        exact = 1000.0 * annex_a_gain(f, name)
+        unit = 10.0 ** (math.floor(math.log10(value)) - (3 if value >= 1000 else 2))
+        assert abs(value - exact) <= unit, (band, f, value, exact)
 
 
 @pytest.mark.parametrize("band_num", sorted(ISO2631_WD_TABLE))
