@@ -13,7 +13,8 @@ from halfcar_opt.engine import metrics
 from halfcar_opt.errors import UserError
 
 # ISO 2631-1:1997 Table 3, weighting Wk (x1000) at the one-third-octave bands 0.5..80 Hz
-# (band numbers -3..19; the table is computed at the exact centres 10^(n/10) Hz). Transcribed
+# (band numbers -3..19; the values are the analytic weighting at the nominal centres 0.5, 0.63,
+# ..., 80 Hz, rounded: test_iso_tables_are_the_analytic_weightings). Transcribed
 # from the standard as reproduced in public copies; the filter parameters come from ISO 8041:2005
 # Table 3 (reproduced in the Larson Davis HVM200 reference manual, Table 3.1).
 ISO2631_WK_TABLE = {
