@@ -11,7 +11,7 @@ array library fn (numpy to evaluate, casadi to build expressions); they return l
 # ruff: noqa
 NAME = 'seat'
 SPEC_FILE = 'seat.toml'
-SPEC_SHA256 = '1f50f6099eaa8110971fe0f3b1ef1086cdff6c8484546d210d6597a903b11320'
+SPEC_SHA256 = '7e96114ed69f76edac80f01916442f71c79149c66f25bfb490c0b7d935d5d4d2'
 DESCRIPTION = 'Seat and occupant (mass m) on a cushion (spring k, damper c) on a vibrating floor input, gravity.'
 #: (name, default value, unit, description, bounds or None)
 PARAMETERS = (
@@ -31,10 +31,10 @@ INTERNAL_STATES = ()
 ONE_SIDED = ()
 INPUTS = ('floor', 'floor_dot')
 INPUT_UNITS = ('m', 'm/s')
-PORTS = ()
-PORT_TYPES = ()
+PORTS = ('seat_damper',)
+PORT_TYPES = ('damper',)
 #: port_kinematics() returns, per port, deflection [m] and its rate [m/s] (a point force: height and rate)
-PORT_KINEMATICS = ()
+PORT_KINEMATICS = ('d_seat_damper', 'v_seat_damper')
 #: (name, unit, description, reported as change from static equilibrium)
 OUTPUTS = (
     ('floor', 'm', 'floor height', True),
@@ -42,6 +42,9 @@ OUTPUTS = (
     ('seat_acc', 'm/s^2', 'seat acceleration', True),
     ('cushion_defl', 'm', 'cushion compression (change from rest)', True),
     ('cushion_force', 'N', 'cushion force (change from rest)', True),
+    ('seat_damper_force', 'N', "seat damper force (the port's law)", True),
+    ('defl_seat', 'm', 'seat travel: compression of the seat suspension from rest (the travel channel of optimize suspension)', True),
+    ('defl_vel_seat', 'm/s', 'seat travel rate', True),
 )
 EQUILIBRIUM_CLOSED_FORM = True
 
@@ -52,13 +55,14 @@ def rhs(_x, _u, _F, _p, fn):
     z_dot = _x[1]
     floor = _u[0]
     floor_dot = _u[1]
+    F_seat_damper = _F[0]
     m = _p[0]
     k = _p[1]
     c = _p[2]
     g = _p[3]
     return [
         z_dot,
-        (c*floor_dot - c*z_dot + floor*k - g*m - k*z)/m,
+        (F_seat_damper + c*floor_dot - c*z_dot + floor*k - g*m - k*z)/m,
     ]
 
 
@@ -68,23 +72,34 @@ def outputs(_x, _u, _F, _p, fn):
     z_dot = _x[1]
     floor = _u[0]
     floor_dot = _u[1]
+    F_seat_damper = _F[0]
     m = _p[0]
     k = _p[1]
     c = _p[2]
     g = _p[3]
     _c0 = floor - z
+    _c1 = floor_dot - z_dot
     return [
         floor,
         z,
-        (c*floor_dot - c*z_dot + floor*k - g*m - k*z)/m,
+        (F_seat_damper + c*floor_dot - c*z_dot + floor*k - g*m - k*z)/m,
         _c0,
-        _c0*k + c*(floor_dot - z_dot),
+        _c0*k + _c1*c,
+        F_seat_damper,
+        _c0,
+        _c1,
     ]
 
 
 def port_kinematics(_x, _u, _p, fn):
     """Per port element: deflection [m] and its rate [m/s]."""
+    z = _x[0]
+    z_dot = _x[1]
+    floor = _u[0]
+    floor_dot = _u[1]
     return [
+        floor - z,
+        floor_dot - z_dot,
     ]
 
 
@@ -153,8 +168,8 @@ def jacobians(_x, _u, _F, _p, fn):
             [_c1, _c3],
         ],
         'B_F': [
-            [],
-            [],
+            [0],
+            [_c0],
         ],
         'C': [
             [0, 0],
@@ -162,6 +177,9 @@ def jacobians(_x, _u, _F, _p, fn):
             [_c2, _c4],
             [-1, 0],
             [-k, -c],
+            [0, 0],
+            [-1, 0],
+            [0, -1],
         ],
         'D_u': [
             [1, 0],
@@ -169,13 +187,19 @@ def jacobians(_x, _u, _F, _p, fn):
             [_c1, _c3],
             [1, 0],
             [k, c],
+            [0, 0],
+            [1, 0],
+            [0, 1],
         ],
         'D_F': [
-            [],
-            [],
-            [],
-            [],
-            [],
+            [0],
+            [0],
+            [_c0],
+            [0],
+            [0],
+            [1],
+            [0],
+            [0],
         ],
     }
 

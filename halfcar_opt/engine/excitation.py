@@ -90,7 +90,9 @@ class RoadExcitation(Excitation):
 
     needs_speed = True
 
-    def __init__(self, model: Model, road: Road):
+    def __init__(self, model: Model, road: Road, p: np.ndarray | None = None):
+        """``p``: the run's parameters, whose track width (``track_width`` or ``b``) sets the
+        coherence of a second ISO track (None: the spec's defaults)."""
         super().__init__(model)
         self.road = road
         self.roles = [_road_role(n) for n in model.inputs]
@@ -99,7 +101,7 @@ class RoadExcitation(Excitation):
                 f"model '{model.name}' has no road input (inputs: {model.inputs}); "
                 "give a recording of its inputs instead"
             )
-        width = track_width(model, model.param_defaults)
+        width = track_width(model, model.param_defaults if p is None else p)
         sides = {role[2] for role in self.roles if role is not None and role[2]}
         if (
             "right" in sides
@@ -162,6 +164,9 @@ def _rates(model: Model, t: np.ndarray, signals: dict[str, np.ndarray]) -> dict[
 class SampledExcitation(Excitation):
     """Inputs given as samples (a recording), linearly interpolated, held beyond the ends."""
 
+    #: the recording's file, when the samples came from one (a scenario's source)
+    path: str | None = None
+
     def __init__(self, model: Model, t: np.ndarray, signals: dict[str, np.ndarray]):
         super().__init__(model)
         signals = {**_rates(model, t, signals), **signals}
@@ -185,3 +190,31 @@ class SampledExcitation(Excitation):
     def casadi(self, t: Any, speed: Any, p: Any) -> Any:
         tc = ca.fmin(ca.fmax(t, self.t[0]), self.t[-1])
         return ca.vertcat(*(f(tc) for f in self._interp))
+
+
+def recorded_excitation(
+    model: Model, path: str, rename: str | None = None, warn: bool = True
+) -> SampledExcitation:
+    """The model's inputs from a recording file (any format of :mod:`.formats`, ``rename`` as
+    ``--map``), as ``simulate --inputs`` reads it; ``warn``: pass on the reader's notes."""
+    import warnings
+
+    from halfcar_opt.engine.recording import parse_map, read_recording
+
+    rec = read_recording(path, rename=parse_map(rename) if rename else None)
+    if warn:
+        for note in rec.notes:  # e.g. how a multi-rate MDF4 file was resampled
+            warnings.warn(note, stacklevel=3)
+    exc = SampledExcitation(
+        model, rec.t, {n: rec.channels[n] for n in model.inputs if n in rec.channels}
+    )
+    exc.path = str(path)
+    return exc
+
+
+def source_excitation(
+    model: Model, source: Road | SampledExcitation, p: np.ndarray | None = None
+) -> Excitation:
+    """The excitation of a scenario's source: a road driven over (track width from ``p``), or a
+    recording's inputs as they are."""
+    return source if isinstance(source, Excitation) else RoadExcitation(model, source, p)

@@ -399,6 +399,35 @@ class CsvRoad(Road):
         }
 
 
+class TwoTrackRoad(Road):
+    """Two measured tracks (road files): ``left`` under the left wheels, ``right`` under the right.
+
+    Inputs without a side (a half car's ``road_front``) take the left track.  Both files must be
+    of the same kind (both distance-based or both time-based).
+    """
+
+    name = "two tracks"
+
+    def __init__(self, left: CsvRoad, right: CsvRoad) -> None:
+        if left.time_based != right.time_based:
+            raise UserError(
+                f"road files '{left.path}' and '{right.path}': one is time-based (t, w) and the "
+                "other distance-based (x, w); give both tracks the same kind"
+            )
+        self.left, self.right = left, right
+        self.time_based = left.time_based
+        self.description = f"two tracks: left {left.description}; right {right.description}"
+
+    def height(self, x: Any, lib: ModuleType = numpy) -> Any:
+        return self.left.height(x, lib)
+
+    def slope(self, x: Any, lib: ModuleType = numpy) -> Any:
+        return self.left.slope(x, lib)
+
+    def describe(self) -> dict[str, Any]:
+        return {"road": self.name, "left": self.left.describe(), "right": self.right.describe()}
+
+
 def _iso_options(spec: str, options: Sequence[str]) -> dict[str, float]:
     """``fade=M`` and ``track=M`` of an ISO road text (metres)."""
     names = {"fade": "fade_in", "track": "track_width"}
@@ -442,6 +471,13 @@ def _parse_phases(phases: str | Sequence[float] | None, seed: int) -> numpy.ndar
     return values
 
 
+def _rename(rename: str | None) -> dict[str, str] | None:
+    """The column renaming of ``--map`` text (None: none)."""
+    from halfcar_opt.engine.recording import parse_map
+
+    return parse_map(rename) if rename else None
+
+
 def parse_road(
     text: str,
     *,
@@ -452,7 +488,8 @@ def parse_road(
     seed: int = 0,
     rename: str | None = None,
 ) -> Road:
-    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>[:fade=M][:track=M]" | <path to a road file>``.
+    """Build a road from ``"bump" | "sine" | "iso8608:<A..H>[:fade=M][:track=M]" | <path to a road
+    file> | "tracks:<left file>:<right file>"`` (two measured tracks, :class:`TwoTrackRoad`).
 
     ISO roads fade in over ``fade`` m (default :data:`ISO_FADE_IN`, 0: none) and give a second,
     coherent track ``track`` m to the side (default: the vehicle's track width) to vehicles
@@ -466,7 +503,7 @@ def parse_road(
     key = spec.lower()
     if not 0 <= seed < 2**63:
         raise UserError(f"--seed {seed}: expected an integer from 0 to 2^63 - 1")
-    if rename is not None and not Path(spec).is_file():
+    if rename is not None and not Path(spec).is_file() and not key.startswith("tracks:"):
         raise UserError(
             f"--map renames the columns of a road file (or of simulate --inputs), but road "
             f"'{spec}' is not a file"
@@ -490,11 +527,20 @@ def parse_road(
             fade_in=opts.get("fade_in", ISO_FADE_IN),
             track_width=opts.get("track_width"),
         )
+    if key.startswith("tracks:"):
+        _, left, right = [*spec.split(":", 2), "", ""][:3]
+        for side, name in (("left", left), ("right", right)):
+            if not name or not Path(name).is_file():
+                raise UserError(
+                    f"road '{spec}': expected tracks:LEFT_FILE:RIGHT_FILE with two road files; "
+                    f"the {side} track '{name}' is not a file"
+                )
+        columns = _rename(rename)
+        return TwoTrackRoad(CsvRoad(left, columns), CsvRoad(right, columns))
     path = Path(spec)
     if path.is_file():
-        from halfcar_opt.engine.recording import parse_map
-
-        return CsvRoad(path, parse_map(rename) if rename else None)
+        return CsvRoad(path, _rename(rename))
     raise UserError(
-        f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>') and no such CSV file"
+        f"road '{spec}': not a known road ('bump', 'sine', 'iso8608:<A..H>', "
+        "'tracks:LEFT:RIGHT') and no such CSV file"
     )

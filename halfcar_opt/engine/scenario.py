@@ -18,10 +18,14 @@ import numpy as np
 import pandas as pd
 
 from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
-from halfcar_opt.engine.excitation import RoadExcitation, SampledExcitation, wheelbase
+from halfcar_opt.engine.excitation import (
+    RoadExcitation,
+    SampledExcitation,
+    recorded_excitation,
+    wheelbase,
+)
 from halfcar_opt.engine.integrators import Simulator, rms_metric
 from halfcar_opt.engine.model import Model, load_model
-from halfcar_opt.engine.recording import parse_map, read_recording
 from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
 from halfcar_opt.engine.sensitivity import Metric
 from halfcar_opt.engine.sensitivity import sensitivity as run_sensitivity
@@ -64,6 +68,21 @@ class Scenario:
     inputs: str | None = None
     #: state entries by name (a free coordinate's start, an internal state) over the rest state
     initial: dict[str, float] = field(default_factory=dict)
+
+
+#: A scenario item ``inputs:FILE`` takes the model's inputs from a recording instead of a road.
+RECORDING_PREFIX = "inputs:"
+
+
+def parse_source(model: Model, text: str, rename: str | None = None) -> Road | SampledExcitation:
+    """A scenario's inputs from its text: ``inputs:FILE`` (a recording of the model's inputs, as
+    ``simulate --inputs FILE``; ``rename`` as ``--map``) or a road text (:func:`parse_road`)."""
+    if text.strip().startswith(RECORDING_PREFIX):
+        path = text.strip()[len(RECORDING_PREFIX) :]
+        if not path:
+            raise UserError(f"scenario '{text}': expected inputs:FILE, a recording of the inputs")
+        return recorded_excitation(model, path, rename)
+    return parse_road(text)
 
 
 def default_duration(road: Road, speed: float, model: Model, p: np.ndarray) -> float:
@@ -126,15 +145,8 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
         )
     system = ClosedLoop(model, law)
     if sc.inputs is not None:
-        rec = read_recording(sc.inputs, rename=parse_map(rename) if rename else None)
-        for note in rec.notes:  # e.g. how a multi-rate MDF4 file was resampled
-            warnings.warn(note, stacklevel=2)
-        signals = {n: rec.channels[n] for n in model.inputs if n in rec.channels}
-        return (
-            Simulator(system, SampledExcitation(model, rec.t, signals), rec.t, sc.integrator),
-            p,
-            law,
-        )
+        exc = recorded_excitation(model, sc.inputs, rename)
+        return Simulator(system, exc, exc.t, sc.integrator), p, law
     duration = (
         sc.duration if sc.duration is not None else default_duration(road, sc.speed, model, p)
     )
@@ -151,7 +163,7 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     )
     n = round(duration / sc.dt)
     t = np.arange(n + 1) * sc.dt
-    sim = Simulator(system, RoadExcitation(model, road), t, sc.integrator)
+    sim = Simulator(system, RoadExcitation(model, road, p), t, sc.integrator)
     return sim, p, law
 
 

@@ -18,7 +18,8 @@ n b = 0.2, ~0.03 at n b = 1.  Measured roads are often less coherent at long wav
 isotropic ones (Bogsjö, "Coherence of road roughness in left and right wheel-path", Vehicle
 System Dynamics 46 (2008) 599-609, proposes a parametric fit); the isotropic model is the
 standard closed form without fitted constants.  Deterministic roads (bump, sine, a CSV) are the
-same across the road: both tracks are the one profile.
+same across the road: both tracks are the one profile; two measured tracks
+(``tracks:LEFT:RIGHT``, :class:`~halfcar_opt.engine.roads.TwoTrackRoad`) are used as given.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import math
 
 import numpy as np
 
-from halfcar_opt.engine.roads import HarmonicRoad, ISO8608Road, Road
+from halfcar_opt.engine.roads import HarmonicRoad, ISO8608Road, Road, TwoTrackRoad
 from halfcar_opt.errors import UserError
 
 #: Seed offset of the right track's independent phases (so they differ from the left's).
@@ -60,7 +61,10 @@ def right_track(road: HarmonicRoad, track_width: float, seed: int) -> HarmonicRo
 
 def track_of(road: Road, side: str, track_width: float) -> Road:
     """The profile under the ``side`` ('left' | 'right') wheels: an ISO 8608 road gets a second,
-    coherent track (``road.track_width`` if the road text gave one, else ``track_width``)."""
+    coherent track (``road.track_width`` if the road text gave one, else ``track_width``); two
+    measured tracks give their own."""
+    if isinstance(road, TwoTrackRoad):
+        return road.right if side == "right" else road.left
     if side != "right" or not isinstance(road, ISO8608Road):
         return road
     return right_track(road, road.track_width or track_width, road.seed)

@@ -32,12 +32,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from halfcar_opt.engine.excitation import RoadExcitation, wheelbase
+from halfcar_opt.engine.excitation import SampledExcitation, source_excitation, wheelbase
 from halfcar_opt.engine.integrators import SimResult, Simulator, rk4
 from halfcar_opt.engine.law_families import LawFamily
 from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.roads import BumpRoad, Road, parse_road
+from halfcar_opt.engine.roads import BumpRoad, Road
+from halfcar_opt.engine.scenario import RECORDING_PREFIX, parse_source
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 from halfcar_opt.limits import check_samples
@@ -66,6 +67,8 @@ WEIGHTINGS = ("plain", "wk")
 class RideScenario:
     """A road driven at a speed [m/s] on the RK4 grid t = 0, dt, ..., t_end [s] of the ride problem.
 
+    ``road`` may be a recording of the model's inputs instead (``inputs:FILE``; speed unused).
+
     (A user's run of `simulate` is :class:`halfcar_opt.engine.scenario.Scenario`.)
     """
 
@@ -73,12 +76,17 @@ class RideScenario:
     speed: float
     dt: float
     t_end: float
-    road: Road = field(compare=False, repr=False)
+    road: Road | SampledExcitation = field(compare=False, repr=False)
 
     @property
     def label(self) -> str:
-        """``road@speed`` as on the command line."""
-        return f"{self.road_text}@{self.speed:g}"
+        """``road@speed`` (``inputs:FILE``) as on the command line."""
+        return self.road_text if self.recorded else f"{self.road_text}@{self.speed:g}"
+
+    @property
+    def recorded(self) -> bool:
+        """True when the inputs come from a recording."""
+        return isinstance(self.road, SampledExcitation)
 
     @property
     def n_steps(self) -> int:
@@ -114,9 +122,11 @@ def make_ride_scenario(
         raise UserError(f"scenario '{road_text}@{speed}': speed must be a finite number > 0 m/s")
     if not (math.isfinite(dt) and dt > 0):
         raise UserError(f"time step must be a finite number > 0 s, got {dt}")
-    road = parse_road(road_text)
+    road = parse_source(model, road_text)
     if t_end is None:
-        if isinstance(road, BumpRoad):
+        if isinstance(road, SampledExcitation):  # the recording's length
+            t_end = float(road.t[-1])
+        elif isinstance(road, BumpRoad):
             t_end = (
                 road.bump_position + road.bump_width + float(wheelbase(model, p))
             ) / speed + BUMP_SETTLE
@@ -153,6 +163,8 @@ def parse_ride_scenarios(
     out = []
     for item in items:
         road_text, sep, speed_text = item.rpartition("@")
+        if item.startswith(RECORDING_PREFIX) and not sep:  # a recording: no speed
+            road_text, sep, speed_text = item, "@", "1"
         if not sep or not road_text:
             raise UserError(f"scenario '{item}': expected road@speed, for example bump@5")
         try:
@@ -491,22 +503,30 @@ class ScenarioData:
 
 def scenario_data(model: Model, p: np.ndarray, sc: RideScenario) -> ScenarioData:
     """Stage inputs as the engine's RK4 simulator uses them, and the equilibrium start."""
-    sim = reference_simulator(model, None, sc)
+    sim = reference_simulator(model, None, sc, p)
     u0, um, u1, h = sim.rk4_inputs(sc.speed, p)
     U = sim.excitation.values(sim.t, sc.speed, p)
-    return ScenarioData(sc, u0, um, u1, h, U, model.x_equilibrium(p))
+    x0 = model.rest_state(p, U[:, 0]) if sc.recorded else model.x_equilibrium(p)
+    return ScenarioData(sc, u0, um, u1, h, U, x0)
 
 
-def reference_simulator(model: Model, law: Any, sc: RideScenario) -> Simulator:
+def reference_simulator(
+    model: Model, law: Any, sc: RideScenario, p: np.ndarray | None = None
+) -> Simulator:
     """The engine's RK4 simulator (not compiled) of ``model`` with ``law`` on the scenario grid."""
-    return Simulator(
-        ClosedLoop(model, law), RoadExcitation(model, sc.road), sc.t, "rk4", compile_c=False
-    )
+    exc = source_excitation(model, sc.road, p)
+    return Simulator(ClosedLoop(model, law), exc, sc.t, "rk4", compile_c=False)
 
 
 def simulate_law(model: Model, p: np.ndarray, law: Any, sc: RideScenario) -> SimResult:
     """A run of ``law`` on the scenario by the engine's simulator (what ``simulate`` does)."""
-    return reference_simulator(model, law, sc).run(p, sc.speed, check_range=False)
+    sim = reference_simulator(model, law, sc, p)
+    x0 = (
+        model.rest_state(p, sim.excitation.values(sim.t[:1], sc.speed, p)[:, 0])
+        if sc.recorded
+        else None
+    )
+    return sim.run(p, sc.speed, x0=x0, check_range=False)
 
 
 class LawRollout:
