@@ -13,7 +13,7 @@ from halfcar_opt.diagnose import prove
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.decide import evidence
 from halfcar_opt.diagnose.locate import ResidualAnalysis
-from halfcar_opt.diagnose.specedit import read_spec_data, two_point_elements
+from halfcar_opt.engine.specedit import read_spec_data, two_point_elements
 from halfcar_opt.engine.dampers import load_law
 
 
@@ -150,7 +150,7 @@ def test_recipe_new_diagnosis_effect(monkeypatch, base):
 
     from halfcar_opt.commands import diagnose as cmd
     from halfcar_opt.diagnose.fitting import FreeParam
-    from halfcar_opt.diagnose.specedit import add_parameter, clone
+    from halfcar_opt.engine.specedit import add_parameter, clone
     from halfcar_opt.errors import UserError
 
     def dead_band(base_data, ctx):  # step 1: the builder

@@ -10,7 +10,7 @@ import numpy as np
 
 from derive.spec_writer import spec_to_toml
 from halfcar_opt.diagnose.pipeline import Diagnosis, fitted_data
-from halfcar_opt.diagnose.specedit import read_spec_data
+from halfcar_opt.engine.specedit import read_spec_data
 from halfcar_opt.plots.figures import save_figure, subplots
 
 

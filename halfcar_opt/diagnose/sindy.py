@@ -27,7 +27,7 @@ import numpy as np
 
 from halfcar_opt.diagnose.candidates import Augmentation, Context, add_parallel
 from halfcar_opt.diagnose.fitting import FitData, FreeParam, Plant, PlantFit, sensitivities
-from halfcar_opt.diagnose.specedit import add_parameter, clone, model_of
+from halfcar_opt.engine.specedit import add_parameter, clone, model_of
 
 #: Validation penalty per library term kept (share of the baseline's scaled mean square).
 TERM_PENALTY = 0.005

@@ -85,6 +85,11 @@ def _road_role(name: str) -> tuple[str, bool, str] | None:
     return None
 
 
+def road_roles(model: Model) -> list[tuple[str, bool, str] | None]:
+    """Per input: ('front'|'rear', is_rate, 'left'|'right'|'') for road inputs, None for others."""
+    return [_road_role(n) for n in model.inputs]
+
+
 class RoadExcitation(Excitation):
     """A road profile driven over at constant forward speed [m/s], starting at x = 0 at t = 0."""
 
@@ -95,7 +100,7 @@ class RoadExcitation(Excitation):
         coherence of a second ISO track (None: the spec's defaults)."""
         super().__init__(model)
         self.road = road
-        self.roles = [_road_role(n) for n in model.inputs]
+        self.roles = road_roles(model)
         if not any(self.roles):
             raise UserError(
                 f"model '{model.name}' has no road input (inputs: {model.inputs}); "

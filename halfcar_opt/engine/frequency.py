@@ -8,7 +8,9 @@ u``), so
 
 for the input column b of ``B_u + B_F K P_uv`` (and the same for d).  An input with a rate
 partner ``<name>_dot`` among the spec's inputs (tyre damping) is driven as ``(u, s u)``.
-``H`` of a displacement output against a displacement input is the transmissibility.  A
+``H`` of a displacement output against a displacement input is the transmissibility.
+:func:`road_response` drives every road input with one profile, the rear wheels a wheelbase / speed
+later (``exp(-s L / V)``): the transmissibility from the road a half or full car sees.  A
 nonlinear law (the seed's polynomial) enters with its slope at 0: small-amplitude behaviour.
 
 :class:`SineExcitation` drives one input with a sinusoid for the time-domain check
@@ -26,9 +28,10 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw
-from halfcar_opt.engine.excitation import Excitation
+from halfcar_opt.engine.excitation import Excitation, RoadExcitation, road_roles, wheelbase
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.roads import HarmonicRoad
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -66,6 +69,52 @@ def frequency_response(
         raise UserError(
             f"model '{model.name}' has no input '{input_name}' (inputs: {', '.join(model.inputs)})"
         )
+    j = model.index("inputs", input_name)
+    rate = f"{input_name}_dot"
+    jr = model.index("inputs", rate) if rate in model.inputs else None
+
+    def drive(s: complex) -> np.ndarray:
+        u = np.zeros(model.nu, dtype=complex)
+        u[j] = 1.0
+        if jr is not None:
+            u[jr] = s
+        return u
+
+    return _response(model, p, laws, drive, outputs, f)
+
+
+def road_response(
+    model: Model, p: np.ndarray, laws: Any, outputs: Sequence[str], f: np.ndarray, speed: float
+) -> np.ndarray:
+    """H (len(outputs), len(f)) to one road profile w(x) driven at ``speed`` [m/s], per m of w.
+
+    Every road input of the spec (:func:`~halfcar_opt.engine.excitation.road_roles`) sees w: the
+    front ones w(V t), the rear ones w(V t - L), L the wheelbase, so their phasor is
+    ``exp(-s L / V)``; a rate input ``_dot`` is ``s`` times its partner's.  Left and right wheels
+    see the same profile (a single track).
+    """
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"--speed must be a positive number of m/s, got {speed}")
+    roles = road_roles(model)
+    if not any(roles):
+        raise UserError(f"model '{model.name}' has no road input (inputs: {model.inputs})")
+    delay = float(wheelbase(model, p)) / speed
+
+    def drive(s: complex) -> np.ndarray:
+        u = np.zeros(model.nu, dtype=complex)
+        for i, role in enumerate(roles):
+            if role is not None:
+                where, rate, _ = role
+                u[i] = (s if rate else 1.0) * (np.exp(-s * delay) if where == "rear" else 1.0)
+        return u
+
+    return _response(model, p, laws, drive, outputs, f)
+
+
+def _response(
+    model: Model, p: np.ndarray, laws: Any, drive: Any, outputs: Sequence[str], f: np.ndarray
+) -> np.ndarray:
+    """C_cl (s I - A_cl)^-1 B_cl u(s) + D_cl u(s) for the input phasors ``drive(s)`` (nu,)."""
     missing = [o for o in outputs if o not in model.outputs]
     if missing:
         raise UserError(
@@ -75,18 +124,14 @@ def frequency_response(
     if not np.all(np.isfinite(f) & (f > 0)):
         raise UserError("frequencies must be finite numbers > 0 Hz")
     m = closed_loop_matrices(model, p, laws)
-    j = model.index("inputs", input_name)
-    rate = f"{input_name}_dot"
-    jr = model.index("inputs", rate) if rate in model.inputs else None
     rows = [model.index("outputs", o) for o in outputs]
     C, D = m["C"][rows], m["D"][rows]
     out = np.empty((len(rows), f.size), dtype=complex)
     eye = np.eye(model.nx)
     for k, fk in enumerate(f):
         s = 2j * math.pi * fk
-        b = m["B"][:, j] + (s * m["B"][:, jr] if jr is not None else 0)
-        d = D[:, j] + (s * D[:, jr] if jr is not None else 0)
-        out[:, k] = C @ np.linalg.solve(s * eye - m["A"], b) + d
+        u = drive(s)
+        out[:, k] = C @ np.linalg.solve(s * eye - m["A"], m["B"] @ u) + D @ u
     return out
 
 
@@ -126,19 +171,24 @@ def steady_state_ratio(
     settle: float = 10.0,
     periods: int = 10,
     dt: float = 2e-4,
+    speed: float | None = None,
 ) -> np.ndarray:
     """Complex output / input amplitude ratios (one per output) from an RK4 run in steady state.
 
     The run lasts ``settle`` s plus ``periods`` whole periods; each output over those periods is
     fitted by least squares with ``a sin + b cos + offset``: ratio = (a + i b) / amplitude.
+    With ``speed`` [m/s] (``input_name`` ignored) the run drives the road inputs with one
+    sinusoidal road profile ``amplitude sin(2 pi (f / V) x)`` (the check of :func:`road_response`).
     """
     period = 1.0 / frequency
     t_end = settle + periods * period
     t = np.arange(round(t_end / dt) + 1) * dt
-    sim = Simulator(
-        ClosedLoop(model, laws), SineExcitation(model, input_name, frequency, amplitude), t, "rk4"
-    )
-    run = sim.run(p, check_range=False)
+    if speed is None:
+        exc: Excitation = SineExcitation(model, input_name, frequency, amplitude)
+    else:
+        exc = RoadExcitation(model, HarmonicRoad([amplitude], [frequency / speed], [0.0]), p)
+    sim = Simulator(ClosedLoop(model, laws), exc, t, "rk4")
+    run = sim.run(p, speed, check_range=False)
     window = t >= t[-1] - periods * period - 1e-12
     w = 2 * math.pi * frequency
     basis = np.column_stack(

@@ -1,7 +1,14 @@
 """Springs and dampers together: the ride trade-off (``optimize suspension``).
 
-Design variables: spec parameters (springs by default, ``k``; any parameter of the spec may be
-named) and the coefficient ``c`` [N s/m] of a linear damper on every damper port.  For each
+Design variables (``--design``): spec parameters (springs by default, ``k``; any parameter of the
+spec may be named), ``c`` [N s/m], one linear damper on every damper port, and springs and
+dampers *per element*: a spring or damper element's name (``spring_front``, ``damper_rr``), or
+``springs`` / ``dampers`` for every one of the spec.  Each such element gets its own parameter in
+a variant of the spec (:func:`per_element_spec`): a linear spring ``P*d`` becomes
+``k_<element>*d``, a linear damper ``P*v`` becomes ``c_<element>*v``, a damper port becomes the
+linear damper ``c_<element>*v`` (starting from the seed's linear c), each with the bounds of its
+source; the variant is derived like any spec (so ``simulate --spec VARIANT --param
+k_spring_front=...`` re-runs a design exactly).  For each
 scenario the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation,
 what ``simulate --integrator rk4`` runs) is built with the parameters symbolic: the start state
 is the static equilibrium of the designed parameters (the spec's closed form, or a CasADi
@@ -28,9 +35,11 @@ limit and the road holding of the comfort optimum.
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -38,8 +47,9 @@ import numpy as np
 
 from halfcar_opt.engine.dampers import LinearDamper, load_law
 from halfcar_opt.engine.law_families import LinearFamily
-from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.model import Model, load_model
 from halfcar_opt.engine.progress import track
+from halfcar_opt.engine.specedit import add_parameter, clone, read_spec_data, write_spec
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import ks_max
 from halfcar_opt.optimize.ride_problem import (
@@ -51,6 +61,7 @@ from halfcar_opt.optimize.ride_problem import (
     scenario_data,
     simulate_law,
 )
+from halfcar_opt.outputs import cache_dir
 
 TRAVEL_KINDS = ("rms", "peak")
 #: Bounds of the damper coefficient c [N s/m] when the spec gives none.
@@ -87,6 +98,99 @@ class SuspensionLimits:
                 f"--holding must be a finite number > 0 (a fraction of the static "
                 f"load), got {self.holding}"
             )
+
+
+#: --design words for every spring / every damper element of the spec.
+ALL_OF = {"springs": "spring", "dampers": "damper"}
+#: A linear element force: one parameter times d (springs) or v (dampers), either order.
+_LINEAR = re.compile(r"^\s*(?:([A-Za-z_]\w*)\s*\*\s*([dv])|([dv])\s*\*\s*([A-Za-z_]\w*))\s*$")
+
+
+def per_element_spec(
+    model: Model, p: np.ndarray, elements: Sequence[str]
+) -> tuple[Model, np.ndarray, list[str]]:
+    """A variant of ``model``'s spec with a parameter of its own for each spring/damper element
+    named; returns (variant model, its parameters from ``p``, the new parameter names).
+
+    Spring ``P*d`` -> ``k_<element>*d``, damper ``P*v`` -> ``c_<element>*v`` (value and bounds of
+    ``P`` in ``p``); a damper port -> ``c_<element>*v`` at the seed's linear c, bounds C_BOUNDS.
+    """
+    data, _ = read_spec_data(model.spec_path)
+    data = clone(data)
+    table = data.get("elements", {})
+    new = []
+    for name in elements:
+        e = table[name]
+        kind = e.get("type")
+        prefix = "k" if kind == "spring" else "c"
+        param = f"{prefix}_{name}"
+        force = e.get("force")
+        if force is None or e.get("port"):
+            if kind != "damper":
+                raise UserError(f"--design {name}: a {kind} port has no force law to design")
+            value, unit, bounds = load_law("linear").c, "N s/m", C_BOUNDS
+            e.pop("port", None)
+        else:
+            match = _LINEAR.match(str(force))
+            source = match and (match.group(1) or match.group(4))
+            rate = match and (match.group(2) or match.group(3))
+            if (
+                not source
+                or source not in model.param_names
+                or rate != ("d" if prefix == "k" else "v")
+            ):
+                raise UserError(
+                    f"--design {name}: its force '{force}' ({model.spec_path.name}) is not a linear "
+                    f"{kind} P*{'d' if prefix == 'k' else 'v'} with a parameter P; only those can "
+                    "be designed per element"
+                )
+            i = model.index("params", source)
+            value, unit, bounds = float(p[i]), model.param_units[i], model.param_bounds[i]
+            if bounds is None:
+                raise UserError(
+                    f"--design {name}: the spec gives no bounds for {source}; add bounds = [lo, "
+                    f"hi] to it in {model.spec_path.name}"
+                )
+        if param in data.get("parameters", {}):
+            raise UserError(f"--design {name}: the spec already has a parameter '{param}'")
+        add_parameter(data, param, value, unit, f"{kind} {name}: its own coefficient", bounds)
+        e["force"] = f"{param}*{'d' if prefix == 'k' else 'v'}"
+        new.append(param)
+    data["model"]["name"] = f"{data['model']['name']}_per_element"
+    header = (
+        f"# {model.spec_path.name} with its own parameter for {', '.join(elements)} "
+        "(optimize suspension --design)"
+    )
+    variant = load_model(write_spec(data, header, cache_dir() / "suspension_specs"))
+    values = {n: float(p[model.index("params", n)]) for n in model.param_names}
+    values.update({n: float(data["parameters"][n]["value"]) for n in new})
+    return variant, variant.params(values), new
+
+
+def design_names(model: Model, design: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split ``--design`` words into (parameter names and ``c``, element names), expanding
+    ``springs`` / ``dampers``; UserError for unknown or repeated words."""
+    data, _ = read_spec_data(model.spec_path)
+    kinds = {n: str(e.get("type")) for n, e in data.get("elements", {}).items()}
+    params, elements = [], []
+    for word in design:
+        if word in ALL_OF:
+            elements += [n for n, k in kinds.items() if k == ALL_OF[word] and n not in elements]
+        elif word == "c" or word in model.param_names:
+            params.append(word)
+        elif kinds.get(word) in ("spring", "damper"):
+            elements.append(word)
+        else:
+            named = [n for n, k in kinds.items() if k in ("spring", "damper")]
+            raise UserError(
+                f"--design {','.join(design)}: '{word}' is none of c (the linear damper), "
+                f"springs, dampers, the parameters of '{model.name}' "
+                f"({', '.join(model.param_names)}) or its spring/damper elements "
+                f"({', '.join(named)})"
+            )
+    if not (params or elements) or len(set(params + elements)) != len(params) + len(elements):
+        raise UserError(f"--design {','.join(design)}: expected distinct names, at least one")
+    return params, elements
 
 
 @dataclass
@@ -127,14 +231,13 @@ class SuspensionProblem:
     ):
         if not scenarios:
             raise UserError("no scenarios: give at least one road@speed")
-        design = list(design)
-        unknown = [n for n in design if n != "c" and n not in model.param_names]
-        if unknown or not design or len(set(design)) != len(design):
-            raise UserError(
-                f"--design {','.join(design)}: expected distinct names among c (the "
-                f"linear damper) and the parameters of '{model.name}' "
-                f"({', '.join(model.param_names)})"
-            )
+        design, elements = design_names(model, list(design))
+        #: the spec the designs are for: the given one, or its per-element variant
+        self.spec_path: Path = model.spec_path
+        if elements:
+            model, p, own = per_element_spec(model, p, elements)
+            design = [n for n in design if n not in own] + own
+            self.spec_path = model.spec_path
         if "c" in design and "damper" not in model.port_types:
             raise UserError(f"--design c: model '{model.name}' has no damper port")
         self.model, self.p, self.scenarios, self.ride, self.limits = (

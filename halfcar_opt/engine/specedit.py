@@ -2,6 +2,7 @@
 
 Augmented specs go through the same reader, Lagrange derivation and code generation as any
 user spec (:func:`halfcar_opt.engine.model.load_model` on a written file); nothing is patched by hand.
+Used by ``diagnose`` (candidate effects) and ``optimize suspension`` (a parameter per element).
 """
 
 from __future__ import annotations
