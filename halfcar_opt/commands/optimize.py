@@ -144,7 +144,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--design",
         default=None,
         metavar="NAME,...",
-        help="spec parameters to design and c (linear damper on every damper port) [default k,c]",
+        help="spec parameters to design, c (one linear damper on every damper port), "
+        "spring/damper element names (each its own k_<element> / c_<element>), or springs, "
+        "dampers (every one) [default k,c]",
     )
     s.add_argument(
         "--holding",
@@ -555,6 +557,8 @@ def run_suspension(args: argparse.Namespace) -> int:
     print(
         f"  {int(table['dominates_default'].sum())} of {len(table)} front points dominate the default"
     )
+    if prob.spec_path != model.spec_path:  # springs/dampers per element: the variant spec
+        print(f"  designs are parameters of {prob.spec_path} (simulate --spec it --param ...)")
     if table_out:
         with atomic_file(table_out) as tmp:
             table.to_csv(tmp, index=False)
@@ -587,6 +591,7 @@ def run_suspension(args: argparse.Namespace) -> int:
             {
                 "model": model.name,
                 "design": design,
+                "spec": str(prob.spec_path),
                 "scenarios": [s.describe() for s in scenarios],
                 "limits": {
                     "holding": args.holding,

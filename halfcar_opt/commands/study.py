@@ -146,6 +146,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--input", default=None, metavar="NAME", help="input of the spec [default: its first input]"
     )
     fr.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        metavar="V",
+        help="respond to one road profile at V m/s instead of --input: every road input, "
+        "the rear ones a wheelbase / V later",
+    )
+    fr.add_argument(
         "--outputs",
         default=None,
         metavar="NAME,...",
@@ -345,7 +353,7 @@ def run_frequency(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.frequency import frequency_response, steady_state_ratio
+    from halfcar_opt.engine.frequency import frequency_response, road_response, steady_state_ratio
     from halfcar_opt.engine.progress import track
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_bode
@@ -362,6 +370,14 @@ def run_frequency(args: argparse.Namespace) -> int:
     if not model.inputs:
         raise UserError(f"model '{model.name}' has no inputs")
     inp = args.input or model.inputs[0]
+    if args.speed is not None:  # the road profile, every road input (rear delayed)
+        inp = f"road profile at {args.speed:g} m/s"
+
+    def response(freqs: np.ndarray) -> np.ndarray:
+        if args.speed is None:
+            return frequency_response(model, p, law, inp, outputs, freqs)
+        return road_response(model, p, law, outputs, freqs, args.speed)
+
     outputs = (
         [c.strip() for c in args.outputs.split(",") if c.strip()]
         if args.outputs
@@ -372,7 +388,7 @@ def run_frequency(args: argparse.Namespace) -> int:
         raise UserError(f"--freqs '{args.freqs}': frequencies must be > 0 Hz")
     f = np.geomspace(values[0], values[-1], values.size) if ":" in args.freqs else values
     law = load_law(args.damper)
-    H = frequency_response(model, p, law, inp, outputs, f)
+    H = response(f)
     units = dict(zip(model.outputs, model.output_units, strict=True))
     peaks = [
         [o, float(f[np.argmax(np.abs(h))]), float(np.max(np.abs(h)))]
@@ -390,8 +406,8 @@ def run_frequency(args: argparse.Namespace) -> int:
             fk = float(item)
         except ValueError:
             raise UserError(f"--check '{item}': expected frequencies in Hz") from None
-        Hk = frequency_response(model, p, law, inp, outputs, np.array([fk]))[:, 0]
-        simulated = steady_state_ratio(model, p, law, inp, outputs, fk)
+        Hk = response(np.array([fk]))[:, 0]
+        simulated = steady_state_ratio(model, p, law, inp, outputs, fk, speed=args.speed)
         for o, h, sim in zip(outputs, Hk, simulated, strict=True):
             checks.append(
                 {

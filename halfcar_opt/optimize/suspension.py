@@ -48,7 +48,7 @@ import numpy as np
 from halfcar_opt.engine.dampers import LinearDamper, load_law
 from halfcar_opt.engine.law_families import LinearFamily
 from halfcar_opt.engine.model import Model, load_model
-from halfcar_opt.engine.progress import track
+from halfcar_opt.engine.progress import bar
 from halfcar_opt.engine.specedit import add_parameter, clone, read_spec_data, write_spec
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.damper import ks_max
@@ -386,12 +386,17 @@ class SuspensionProblem:
             status,
         )
 
-    def best_comfort(self, holding: float | None = None) -> Design:
-        """Least J from the default and from a softer start (the problem is not convex)."""
+    def best_comfort(self, holding: float | None = None, progress: Any = None) -> Design:
+        """Least J from the default and from a softer start (the problem is not convex);
+        ``progress``: a bar advanced once per solve."""
         soft = np.array(
             [0.5 * v if n == "c" else 0.4 * v for n, v in zip(self.design, self.start, strict=True)]
         )
-        tries = [self.solve("comfort", holding, start) for start in (None, soft)]
+        tries = []
+        for start in (None, soft):
+            tries.append(self.solve("comfort", holding, start))
+            if progress is not None:
+                progress.update(1)
         ok = [d for d in tries if d.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")]
         if not ok:
             raise UserError(
@@ -415,19 +420,22 @@ class SuspensionProblem:
                 f"model '{self.model.name}' has no tyre_force* output: no road holding "
                 "to trade comfort against"
             )
-        best = self.best_comfort()
-        least = self.solve("holding", start=np.array(list(best.values.values())))
-        lo, hi = least.holding, best.holding
-        if not hi > lo:
-            return [best]
-        out, start = [], np.array(list(least.values.values()))
-        limits = np.linspace(lo * (1 + 4 * MARGIN), hi, points)[:-1]
-        for eps in track(limits, "Pareto front", "point"):
-            d = self.solve("comfort", float(eps), start)
-            d.extra["holding_limit"] = float(eps)
-            out.append(d)
-            start = np.array(list(d.values.values()))
-        best.extra["holding_limit"] = None  # the comfort optimum: road holding free
+        # one bar over every IPOPT solve: 2 comfort starts, the least road holding, the points
+        with bar(points + 2, "Pareto front", "solve") as progress:
+            best = self.best_comfort(progress=progress)
+            least = self.solve("holding", start=np.array(list(best.values.values())))
+            progress.update(1)
+            lo, hi = least.holding, best.holding
+            best.extra["holding_limit"] = None  # the comfort optimum: road holding free
+            if not hi > lo:
+                return [best]
+            out, start = [], np.array(list(least.values.values()))
+            for eps in np.linspace(lo * (1 + 4 * MARGIN), hi, points)[:-1]:
+                d = self.solve("comfort", float(eps), start)
+                d.extra["holding_limit"] = float(eps)
+                out.append(d)
+                start = np.array(list(d.values.values()))
+                progress.update(1)
         return [*out, best]
 
     # -- checks -----------------------------------------------------------------------------------
