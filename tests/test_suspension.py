@@ -115,3 +115,114 @@ def _read(path):
     frame = pd.read_csv(path)
     frame.columns = [split_unit(c)[0] for c in frame.columns]
     return frame
+
+
+# -- springs and dampers per element (issue 12, closing note item 2) --------------------------
+def _halfcar_problem(design: list[str]):
+    from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
+    from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem
+
+    model = load_model("halfcar")
+    p = model.param_defaults
+    scenarios = parse_ride_scenarios(model, p, ["iso8608:C@20"], 0.01, 3.0)
+    return SuspensionProblem(
+        model, p, scenarios, RideSpec(), design, SuspensionLimits(None, 0.075, "peak", 0.25)
+    )
+
+
+@pytest.fixture(scope="module")
+def per_element():
+    return _halfcar_problem(["springs", "dampers"])
+
+
+def test_per_element_variant_reproduces_the_shared_design_at_its_defaults(per_element):
+    shared = _halfcar_problem(["k", "c"])
+    assert per_element.design == [
+        "k_spring_front",
+        "k_spring_rear",
+        "c_damper_front",
+        "c_damper_rear",
+    ]
+    assert per_element.model.port_types == []  # both damper ports became linear dampers
+    a, b = per_element.default(), shared.default()
+    for name in ("comfort", "holding", "travel"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-10), name
+
+
+def test_per_element_gradient_is_exact(per_element):
+    # CasADi's gradient against central differences of the same rollout, at an asymmetric point
+    z = np.array([0.8, 1.1, 0.7, 1.3])
+    grad = np.array(per_element.evaluate(z)[5]).ravel()
+    for i in range(z.size):
+        h = np.zeros(z.size)
+        h[i] = 1e-6
+        fd = (float(per_element.evaluate(z + h)[0]) - float(per_element.evaluate(z - h)[0])) / 2e-6
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-9), i
+
+
+def test_per_axle_optimum_beats_the_shared_one_and_simulate_reproduces_it(per_element, tmp_path):
+    shared = _halfcar_problem(["k", "c"]).best_comfort(holding=0.15)
+    best = per_element.best_comfort(holding=0.15)
+    # the shared design is one point of the per-axle design space: never better
+    assert best.comfort <= shared.comfort * (1 + 1e-6)
+    assert best.holding <= 0.15 * (1 + 1e-6)
+    v = best.values
+    assert v["k_spring_front"] != pytest.approx(v["k_spring_rear"], rel=1e-3)  # axles differ
+    # the design is parameters of the variant spec: `simulate` runs it as it is
+    csv = tmp_path / "run.csv"
+    args = ["simulate", "--spec", str(per_element.spec_path), "--road", "iso8608:C"]
+    args += ["--speed", "20", "--integrator", "rk4", "--dt", "0.01", "--duration", "3"]
+    for name, value in v.items():
+        args += ["--param", f"{name}={value!r}"]
+    assert _cli([*args, "--out", str(csv)]) == 0
+    run = _read(csv)
+    assert np.sqrt(np.mean(run["body_acc"] ** 2)) == pytest.approx(best.comfort, rel=1e-6)
+    model = per_element.model
+    p = model.params(v)
+    offset = model.output_offset(p)
+    for tyre in ("tyre_force_front", "tyre_force_rear"):
+        load = abs(offset[model.index("outputs", tyre)])
+        assert np.sqrt(np.mean(run[tyre] ** 2)) / load <= 0.15 * (1 + 1e-6)
+    for defl in ("defl_front", "defl_rear"):
+        assert np.max(np.abs(run[defl])) <= 0.075
+
+
+def test_named_elements_and_unknown_words():
+    from halfcar_opt.errors import UserError
+
+    prob = _halfcar_problem(["spring_rear", "c"])
+    assert prob.design == ["c", "k_spring_rear"]
+    assert prob.model.port_types == ["damper", "damper"]
+    with pytest.raises(UserError, match="tyre_front"):  # a tyre is not a spring/damper word
+        _halfcar_problem(["tyre_front"])
+
+
+# -- a scenario from a recording (closing note item 1) ---------------------------------------
+def test_suspension_on_a_recorded_road_is_what_simulate_inputs_runs(tmp_path):
+    from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
+    from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem
+
+    t = np.arange(0, 3.0 + 1e-9, 0.005)
+    w = 0.01 * np.sin(2 * np.pi * 1.7 * t) + 0.004 * np.sin(2 * np.pi * 6.1 * t) + 0.003
+    rec = tmp_path / "road.csv"
+    pd.DataFrame({"t": t, "road": w}).to_csv(rec, index=False)  # not at 0 at t = 0
+    model = load_model("quartercar")
+    p = model.param_defaults
+    scenarios = parse_ride_scenarios(model, p, [f"inputs:{rec}"], 0.005)
+    assert scenarios[0].label == f"inputs:{rec}" and scenarios[0].t[-1] == pytest.approx(3.0)
+    prob = SuspensionProblem(
+        model, p, scenarios, RideSpec(), ["k", "c"], SuspensionLimits(0.5, 0.075, "peak", 0.25)
+    )
+    best = prob.best_comfort(holding=0.1)
+    law = tmp_path / "c.toml"
+    LinearDamper(best.values["c"]).save(law)
+    csv = tmp_path / "run.csv"
+    args = ["simulate", "--spec", "quartercar", "--inputs", str(rec), "--integrator", "rk4"]
+    args += ["--param", f"k={best.values['k']!r}", "--damper", str(law), "--out", str(csv)]
+    assert _cli(args) == 0
+    run = _read(csv)
+    assert np.sqrt(np.mean(run["body_acc"] ** 2)) == pytest.approx(best.comfort, rel=1e-6)
+    offset = model.output_offset(model.params({"k": best.values["k"]}))
+    load = abs(offset[model.index("outputs", "tyre_force")])
+    holding = np.sqrt(np.mean(run["tyre_force"] ** 2)) / load
+    assert holding == pytest.approx(best.holding, rel=1e-6) and holding <= 0.1 * (1 + 1e-6)

@@ -205,16 +205,20 @@ class Design:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def symbolic_equilibrium(model: Model, p: Any) -> Any:
-    """Static equilibrium q*(p) as a CasADi expression (closed form, else a Newton rootfinder)."""
-    closed = model.module.equilibrium(p, ca)
+def symbolic_equilibrium(model: Model, p: Any, u: np.ndarray | None = None) -> Any:
+    """Static rest q*(p) as a CasADi expression under constant inputs ``u`` (their rates taken as
+    0; None: zero inputs, the closed form where the spec has one), else a Newton rootfinder."""
+    loaded = u is not None and bool(np.any(u))
+    closed = None if loaded else model.module.equilibrium(p, ca)
     if closed is not None:
         return ca.vertcat(*closed)
+    u_rest = np.zeros(model.nu) if u is None else np.array(u, dtype=float)
+    u_rest[[i for i, n in enumerate(model.inputs) if n.endswith("_dot")]] = 0.0
     q, ps = ca.MX.sym("q", model.nq), ca.MX.sym("p", model.np)
     x = ca.vertcat(q, ca.MX.zeros(model.nq))
-    acc = model.casadi["rhs"](x, ca.MX.zeros(model.nu), ca.MX.zeros(model.nf), ps)[model.nq :]
+    acc = model.casadi["rhs"](x, ca.DM(u_rest), ca.MX.zeros(model.nf), ps)[model.nq :]
     root = ca.rootfinder("static_equilibrium", "newton", {"x": q, "p": ps, "g": acc})
-    return root(model.equilibrium(model.param_defaults), p)
+    return root(model.rest_state(model.param_defaults, u_rest)[: model.nq], p)
 
 
 class SuspensionProblem:
@@ -294,8 +298,14 @@ class SuspensionProblem:
             d = scenario_data(m, self.p, sc)
             n = sc.n_steps
             ro = rollouts.setdefault(n, LawRollout(m, LinearFamily(), n, step))
-            X, _ = ro.accum(x0, d.U0, d.Um, d.U1, theta, p, d.h)
-            Y, _ = ro.out_map(ca.horzcat(x0, X), d.U, theta, p)
+            # a recording starts at rest under its first input sample (as simulate --inputs)
+            xs = (
+                ca.vertcat(symbolic_equilibrium(m, p, d.U[:, 0]), ca.MX.zeros(m.nq))
+                if sc.recorded
+                else x0
+            )
+            X, _ = ro.accum(xs, d.U0, d.Um, d.U1, theta, p, d.h)
+            Y, _ = ro.out_map(ca.horzcat(xs, X), d.U, theta, p)
             Y = Y - ca.repmat(offset, 1, n + 1)
             comfort.append(ca.sqrt(ch.objective_sq(Y, 1.0 / sc.dt)))
             holding += [
