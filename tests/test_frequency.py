@@ -72,3 +72,37 @@ def test_cli_frequency(tmp_path, capsys):
     assert _cli(["study", "frequency", "--spec", "quartercar", "--input", "floor"]) == 2
     assert _cli(["study", "frequency", "--spec", "quartercar", "--freqs", "0:10:5"]) == 2
     assert "no input 'floor'" in capsys.readouterr().err
+
+
+HALF = load_model("halfcar")
+
+
+@pytest.mark.parametrize("f", [1.0, 2.7, 9.0])
+def test_road_response_with_the_rear_delay_is_the_simulated_steady_state(f):
+    """One road profile under both axles, the rear a wheelbase / speed later: the linearised
+    response against an RK4 run on a sinusoidal road (the engine's road excitation, not the
+    phasor formula)."""
+    from halfcar_opt.engine.frequency import road_response
+
+    p, law, outs = HALF.param_defaults, load_law("linear"), ["body_disp", "pitch", "defl_rear"]
+    H = road_response(HALF, p, law, outs, np.array([f]), 15.0)[:, 0]
+    simulated = steady_state_ratio(HALF, p, law, "", outs, f, speed=15.0)
+    for h, sim in zip(H, simulated, strict=True):
+        assert abs(sim - h) <= 1e-4 * abs(h)  # measured 5e-9 .. 2e-7
+    # the delay matters: without it (both axles in phase) the pitch would be another number
+    front = frequency_response(HALF, p, law, "road_front", ["pitch"], np.array([f]))[0, 0]
+    rear = frequency_response(HALF, p, law, "road_rear", ["pitch"], np.array([f]))[0, 0]
+    assert abs(H[1] - (front + rear)) > 0.05 * abs(H[1])
+    tau = 2.3 / 15.0  # l_1 + l_2 over the speed
+    assert H[1] == pytest.approx(front + rear * np.exp(-2j * math.pi * f * tau), rel=1e-12)
+
+
+def test_cli_frequency_road_profile(tmp_path, capsys):
+    args = ["study", "frequency", "--spec", "halfcar", "--speed", "15", "--outputs", "pitch"]
+    assert (
+        _cli([*args, "--freqs", "0.5:5:20", "--check", "1.2", "--json", str(tmp_path / "f.json")])
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "road profile at 15 m/s" in out
+    assert _cli(["study", "frequency", "--spec", "seat", "--speed", "15"]) == 2

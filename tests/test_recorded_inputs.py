@@ -168,3 +168,36 @@ def _read(path):
     frame = pd.read_csv(path)
     frame.columns = [split_unit(c)[0] for c in frame.columns]
     return frame
+
+
+def test_optimize_damper_designs_the_seat_damper_on_a_floor_recording(tmp_path):
+    """optimize damper on the shipped seat (its port seat_damper) with the scenario inputs:FILE:
+    the law it writes, run by simulate --inputs on the same recording, gives its objective; the
+    designed damper beats no seat damper and the paper law."""
+    import json
+
+    from halfcar_opt.engine.dampers import LinearDamper
+
+    t = np.arange(0, 6.0 + 1e-9, 0.005)
+    w = 0.004 * np.sin(2 * np.pi * 1.1 * t) + 0.003 * np.sin(2 * np.pi * 2.9 * t + 1.0)
+    w += 0.001 * np.sin(2 * np.pi * 8.5 * t + 2.0) + 0.002  # not at zero at t = 0
+    floor = tmp_path / "floor.csv"
+    pd.DataFrame({"t": t, "floor": w}).to_csv(floor, index=False)
+    law, doc = tmp_path / "seat_law.toml", tmp_path / "d.json"
+    args = ["optimize", "damper", "--spec", "seat", "--scenarios", f"inputs:{floor}"]
+    args += ["--comfort", "seat_acc", "--rattle", "0.05", "--starts", "0", "--law", "table:4"]
+    assert _cli([*args, "--range=-0.3:0.3", "--out-law", str(law), "--json", str(doc)]) == 0
+    result = json.loads(doc.read_text())
+    objective = result["objective"]
+    assert objective["optimal"] <= objective["best_linear"] * (1 + 1e-9) < objective["paper"]
+
+    def seat_rms(damper: Path) -> float:
+        out = tmp_path / f"{damper.stem}.csv"
+        run = ["simulate", "--spec", "seat", "--inputs", str(floor), "--integrator", "rk4"]
+        assert _cli([*run, "--damper", str(damper), "--out", str(out)]) == 0
+        return float(np.sqrt(np.mean(_read(out)["seat_acc"] ** 2)))
+
+    assert seat_rms(law) == pytest.approx(objective["optimal"], rel=1e-6)
+    none = tmp_path / "none.toml"
+    LinearDamper(0.0).save(none)
+    assert objective["optimal"] < 0.8 * seat_rms(none)  # measured 1.243 against 1.863 m/s^2

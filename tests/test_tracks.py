@@ -123,3 +123,47 @@ def test_time_based_profile_is_the_same_under_the_front_wheel_at_any_speed(tmp_p
     np.testing.assert_allclose(slow[0], np.interp(grid, t, 0.01 * np.sin(6 * t)))
     delay = 2.3 / 5.0
     np.testing.assert_allclose(slow[1], np.interp(grid - delay, t, 0.01 * np.sin(6 * t)))
+
+
+def test_track_width_parameter_sets_the_coherence():
+    """--param b (the spec's track width) gives the right track of that width, not the default's."""
+    model = load_model("fullcar")
+    road = parse_road("iso8608:C:fade=0")
+    x = np.linspace(0.0, 60.0, 601)
+    fr = model.inputs.index("road_fr")
+    narrow = model.params({"b": 1.0})
+    got = RoadExcitation(model, road, narrow).values(x / 20.0, 20.0, narrow)[fr]
+    want = right_track(road, 1.0, road.seed).height(x)
+    np.testing.assert_allclose(got, want, atol=1e-15)
+    default = RoadExcitation(model, road).values(x / 20.0, 20.0, model.param_defaults)[fr]
+    assert np.max(np.abs(default - got)) > 1e-4  # the default 1.5 m is another track
+
+
+def test_two_measured_tracks(tmp_path):
+    """tracks:LEFT:RIGHT: the left file under the left wheels, the right file under the right,
+    the rear wheels a wheelbase behind."""
+    import pandas as pd
+
+    x = np.linspace(0.0, 50.0, 501)
+    left, right = 0.01 * np.sin(0.7 * x), 0.02 * np.cos(0.3 * x)
+    pd.DataFrame({"x": x, "w": left}).to_csv(tmp_path / "l.csv", index=False)
+    pd.DataFrame({"x": x, "w": right}).to_csv(tmp_path / "r.csv", index=False)
+    road = parse_road(f"tracks:{tmp_path / 'l.csv'}:{tmp_path / 'r.csv'}")
+    model = load_model("fullcar")
+    p = model.param_defaults
+    t = np.linspace(0.5, 2.0, 31)
+    u = RoadExcitation(model, road).values(t, 10.0, p)
+    wb = 2.3
+    for name, profile, back in (
+        ("road_fl", left, 0),
+        ("road_fr", right, 0),
+        ("road_rl", left, wb),
+        ("road_rr", right, wb),
+    ):
+        np.testing.assert_allclose(
+            u[model.inputs.index(name)], np.interp(10 * t - back, x, profile)
+        )
+    run = _fullcar_run(f"tracks:{tmp_path / 'l.csv'}:{tmp_path / 'r.csv'}")
+    assert np.max(np.abs(run.channel("roll"))) > 1e-4  # different tracks: the car rolls
+    with pytest.raises(UserError, match="right track"):
+        parse_road(f"tracks:{tmp_path / 'l.csv'}:{tmp_path / 'missing.csv'}")
