@@ -422,14 +422,17 @@ class SuspensionProblem:
         return self.design_at(self.start, "default")
 
     def front(self, points: int) -> list[Design]:
-        """The comfort / road holding Pareto front (epsilon-constraint), least holding first."""
+        """The comfort / road holding Pareto front (epsilon-constraint), least holding first.
+
+        A model without tyre channels (a seat) has no road holding to trade: its "front" is the
+        one comfort optimum within the travel and sag limits."""
         if points < 2:
             raise UserError(f"--front needs at least 2 points, got {points}")
         if not self.ch.tyre:
-            raise UserError(
-                f"model '{self.model.name}' has no tyre_force* output: no road holding "
-                "to trade comfort against"
-            )
+            with bar(2, "comfort optimum", "solve") as progress:
+                best = self.best_comfort(progress=progress)
+            best.extra["holding_limit"] = None
+            return [best]
         # one bar over every IPOPT solve: 2 comfort starts, the least road holding, the points
         with bar(points + 2, "Pareto front", "solve") as progress:
             best = self.best_comfort(progress=progress)
