@@ -13,8 +13,8 @@ from halfcar_opt.diagnose import prove
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.decide import evidence
 from halfcar_opt.diagnose.locate import ResidualAnalysis
-from halfcar_opt.engine.specedit import read_spec_data, two_point_elements
 from halfcar_opt.engine.dampers import load_law
+from halfcar_opt.engine.specedit import read_spec_data, two_point_elements
 
 
 def _section_3_words() -> list[str]:

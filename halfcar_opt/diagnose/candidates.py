@@ -27,8 +27,8 @@ import numpy as np
 
 from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm
 from halfcar_opt.diagnose.locate import ResidualAnalysis
-from halfcar_opt.engine.specedit import add_parameter, clone, two_point_elements
 from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper
+from halfcar_opt.engine.specedit import add_parameter, clone, two_point_elements
 from halfcar_opt.errors import UserError
 
 DRIFT_INPUT = "drift_time"

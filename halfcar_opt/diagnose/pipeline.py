@@ -32,9 +32,9 @@ from halfcar_opt.diagnose.fitting import (
 )
 from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
 from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
-from halfcar_opt.engine.specedit import clone, model_of, read_spec_data
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.recording import Recording
+from halfcar_opt.engine.specedit import clone, model_of, read_spec_data
 from halfcar_opt.errors import UserError, numerical_warnings
 
 MIN_SAMPLES = 300
