@@ -158,7 +158,7 @@ def per_element_spec(
         new.append(param)
     data["model"]["name"] = f"{data['model']['name']}_per_element"
     header = (
-        f"# {model.spec_path.name} with its own parameter for {', '.join(elements)} "
+        f"{model.spec_path.name} with its own parameter for {', '.join(elements)} "
         "(optimize suspension --design)"
     )
     variant = load_model(write_spec(data, header, cache_dir() / "suspension_specs"))
