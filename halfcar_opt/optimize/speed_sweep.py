@@ -89,7 +89,7 @@ def run_speed_sweep(
     sweep.check_channels(model)
     t = np.arange(round(sweep.duration / sweep.dt) + 1) * sweep.dt
     window = t >= sweep.window_start
-    excitation = RoadExcitation(model, road)
+    excitation = RoadExcitation(model, road, p)  # p: the track width of a second ISO track
     rows = []
     runs = bar(len(laws) * len(sweep.speeds), "study speed", "run", enabled=progress)
     for law in laws:
