@@ -226,3 +226,28 @@ def test_suspension_on_a_recorded_road_is_what_simulate_inputs_runs(tmp_path):
     load = abs(offset[model.index("outputs", "tyre_force")])
     holding = np.sqrt(np.mean(run["tyre_force"] ** 2)) / load
     assert holding == pytest.approx(best.holding, rel=1e-6) and holding <= 0.1 * (1 + 1e-6)
+
+
+def test_seat_on_a_floor_recording_has_one_comfort_optimum(tmp_path):
+    """No tyre: no road holding to trade, the "front" is the comfort optimum within travel and
+    sag; simulate --inputs of the design (cushion k, a linear seat damper) gives its comfort."""
+    t = np.arange(0, 6.0 + 1e-9, 0.005)
+    w = 0.004 * np.sin(2 * np.pi * 1.1 * t) + 0.003 * np.sin(2 * np.pi * 2.9 * t + 1.0)
+    floor = tmp_path / "floor.csv"
+    pd.DataFrame({"t": t, "floor": w}).to_csv(floor, index=False)
+    out = tmp_path / "s.json"
+    args = ["optimize", "suspension", "--spec", "seat", "--scenarios", f"inputs:{floor}"]
+    args += ["--comfort", "seat_acc", "--design", "k,c", "--travel", "peak:0.02", "--sag", "0.05"]
+    assert _cli([*args, "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    results.validate(doc)
+    (point,) = doc["front"]
+    assert point["comfort"] < doc["default"]["comfort"] and point["travel"] <= 0.02
+    assert point["simulated"]["sag"] <= 0.05 * (1 + 1e-6)
+    law, csv = tmp_path / "c.toml", tmp_path / "run.csv"
+    LinearDamper(point["values"]["c"]).save(law)
+    run = ["simulate", "--spec", "seat", "--inputs", str(floor), "--integrator", "rk4"]
+    run += ["--param", f"k={point['values']['k']!r}", "--damper", str(law), "--out", str(csv)]
+    assert _cli(run) == 0
+    acc = _read(csv)["seat_acc"]
+    assert np.sqrt(np.mean(acc**2)) == pytest.approx(point["comfort"], rel=1e-6)
