@@ -195,6 +195,8 @@ def test_named_elements_and_unknown_words():
     assert prob.model.port_types == ["damper", "damper"]
     with pytest.raises(UserError, match="tyre_front"):  # a tyre is not a spring/damper word
         _halfcar_problem(["tyre_front"])
+    with pytest.raises(UserError, match="k would have no effect"):  # both springs have their own
+        _halfcar_problem(["springs", "k"])
 
 
 # -- a scenario from a recording (closing note item 1) ---------------------------------------

@@ -107,13 +107,15 @@ _LINEAR = re.compile(r"^\s*(?:([A-Za-z_]\w*)\s*\*\s*([dv])|([dv])\s*\*\s*([A-Za-
 
 
 def per_element_spec(
-    model: Model, p: np.ndarray, elements: Sequence[str]
+    model: Model, p: np.ndarray, elements: Sequence[str], designed: Sequence[str] = ()
 ) -> tuple[Model, np.ndarray, list[str]]:
     """A variant of ``model``'s spec with a parameter of its own for each spring/damper element
     named; returns (variant model, its parameters from ``p``, the new parameter names).
 
     Spring ``P*d`` -> ``k_<element>*d``, damper ``P*v`` -> ``c_<element>*v`` (value and bounds of
     ``P`` in ``p``); a damper port -> ``c_<element>*v`` at the seed's linear c, bounds C_BOUNDS.
+    A parameter of ``designed`` that no longer appears in the variant (every element using it
+    got its own) is a UserError: it would be a design variable without effect.
     """
     data, _ = read_spec_data(model.spec_path)
     data = clone(data)
@@ -156,6 +158,17 @@ def per_element_spec(
         add_parameter(data, param, value, unit, f"{kind} {name}: its own coefficient", bounds)
         e["force"] = f"{param}*{'d' if prefix == 'k' else 'v'}"
         new.append(param)
+    rest = " ".join(_expressions({k: v for k, v in data.items() if k != "parameters"}))
+    idle = [
+        n
+        for n in designed
+        if n != "c" and n in model.param_names and not re.search(rf"\b{n}\b", rest)
+    ]
+    if idle:
+        raise UserError(
+            f"--design: {', '.join(idle)} would have no effect: every element using it is "
+            f"designed per element ({', '.join(elements)}); drop it from --design"
+        )
     data["model"]["name"] = f"{data['model']['name']}_per_element"
     header = (
         f"{model.spec_path.name} with its own parameter for {', '.join(elements)} "
@@ -165,6 +178,20 @@ def per_element_spec(
     values = {n: float(p[model.index("params", n)]) for n in model.param_names}
     values.update({n: float(data["parameters"][n]["value"]) for n in new})
     return variant, variant.params(values), new
+
+
+def _expressions(table: Any) -> list[str]:
+    """Every string of spec data that can hold an expression (not names, units, prose)."""
+    if isinstance(table, dict):
+        return [
+            text
+            for key, value in table.items()
+            if key not in ("description", "notes", "name", "unit", "type")
+            for text in _expressions(value)
+        ]
+    if isinstance(table, list):
+        return [text for value in table for text in _expressions(value)]
+    return [table] if isinstance(table, str) else []
 
 
 def design_names(model: Model, design: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -239,7 +266,7 @@ class SuspensionProblem:
         #: the spec the designs are for: the given one, or its per-element variant
         self.spec_path: Path = model.spec_path
         if elements:
-            model, p, own = per_element_spec(model, p, elements)
+            model, p, own = per_element_spec(model, p, elements, design)
             design = [n for n in design if n not in own] + own
             self.spec_path = model.spec_path
         if "c" in design and "damper" not in model.port_types:
