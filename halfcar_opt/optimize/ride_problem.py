@@ -502,7 +502,8 @@ class ScenarioData:
 
 
 def scenario_data(model: Model, p: np.ndarray, sc: RideScenario) -> ScenarioData:
-    """Stage inputs as the engine's RK4 simulator uses them, and the equilibrium start."""
+    """Stage inputs as the engine's RK4 simulator uses them, and the start: static equilibrium
+    (a recording: at rest under its first sample, as ``simulate --inputs``)."""
     sim = reference_simulator(model, None, sc, p)
     u0, um, u1, h = sim.rk4_inputs(sc.speed, p)
     U = sim.excitation.values(sim.t, sc.speed, p)
