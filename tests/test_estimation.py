@@ -366,3 +366,57 @@ def test_autocorrelation_time_of_white_and_ar1_noise() -> None:
     assert autocorrelation_time(e) == pytest.approx(1.0, abs=0.1)
     assert autocorrelation_time(e) < WHITE_TAU_MAX
     assert autocorrelation_time(lfilter([1.0], [1.0, -0.9], e)) == pytest.approx(19.0, rel=0.1)
+
+
+def test_several_records_share_parameters_with_their_own_start_and_sensor_bias() -> None:
+    """Two records of one oscillator (different inputs, each starting away from rest, each with
+    its own sensor bias): one fit of the shared m, c, k, k3 recovers them within their standard
+    errors, and each record gets its own initial state and bias back (plain reference: the
+    values the records were made with)."""
+    from halfcar_opt.engine.estimation import FitData, FreeParam, MeasurementTerm, Plant, fit
+
+    m = _model("oscillator")
+    records, x0s, biases = [], [(0.02, -1.0), (-0.03, 2.0)], [0.004, -0.006]
+    for seed, x0, bias in zip((5, 6), x0s, biases, strict=True):
+        rec, p_true = _oscillator_record(1500, seed=seed, sigma=0.0)
+        sim = Simulator(
+            ClosedLoop(m, None),
+            SampledExcitation(m, rec.t, {"u": rec.channels["u"]}),
+            rec.t,
+            "cvodes",
+        )
+        y = sim.run(p_true, x0=np.array(x0)).channel("y")
+        y = y + bias + 1e-3 * np.random.default_rng(seed).normal(size=y.size)
+        est = np.ones(y.size, bool)
+        records.append(FitData(rec.t, {"u": rec.channels["u"]}, ["y"], y[None], est, ~est))
+    plant = Plant(
+        m,
+        records,
+        measurement=[MeasurementTerm("bias", "y")],
+        substeps=4,
+        per_record_measurement=True,
+    )
+    assert plant.x0_names == ["x0_y__rec0", "x0_y_dot__rec0", "x0_y__rec1", "x0_y_dot__rec1"]
+    start = m.params(m=5.5e-6, c=3e-4, k=0.9)
+    p0 = plant.parameters(dict(zip(m.param_names, start.tolist(), strict=True)))
+    names = ["m", "c", "k", "k3"]
+    free = [
+        FreeParam(n, p0[plant.param_names.index(n)], abs(p0[plant.param_names.index(n)]) or 1.0)
+        for n in names
+    ]
+    free += [FreeParam(n, 0.0, 0.01) for n in ["bias_y__rec0", "bias_y__rec1", *plant.x0_names]]
+    res = fit(plant, p0, free, [r.est for r in records])
+    assert res.converged
+    for n in names:
+        z = (res.values[n] - p_true[m.param_names.index(n)]) / res.stderr[n]
+        assert abs(z) < 4, (n, res.values[n], z)
+    for k, (x0, bias) in enumerate(zip(x0s, biases, strict=True)):
+        assert res.values[f"bias_y__rec{k}"] == pytest.approx(bias, abs=3e-4)
+        # the oscillator rests at 0, so the offsets are the initial state itself
+        for name, truth in zip(plant.x0_names_by_record[k], x0, strict=True):
+            assert abs(res.values[name] - truth) < 4 * res.stderr[name], (name, res.values[name])
+    scores = res.per_record()
+    assert len(scores) == 2 and all(s["est_nrmse"][0] < 0.05 for s in scores)
+    # the free run of each record is its own: residual at the added noise level
+    for rec, Y in zip(records, res.Ys, strict=True):
+        assert np.std(rec.Y - Y) == pytest.approx(1e-3, rel=0.15)
