@@ -420,3 +420,35 @@ def test_several_records_share_parameters_with_their_own_start_and_sensor_bias()
     # the free run of each record is its own: residual at the added noise level
     for rec, Y in zip(records, res.Ys, strict=True):
         assert np.std(rec.Y - Y) == pytest.approx(1e-3, rel=0.15)
+
+
+def test_fit_advances_a_progress_bar_to_its_end() -> None:
+    """``fit model``'s bar: total = the iteration limit per pass (an upper bound, for the ETA),
+    advanced per iteration, set to its end when the fit is done."""
+
+    class Bar:
+        def __init__(self) -> None:
+            self.total, self.n, self.updates, self.stages = None, 0, 0, []
+
+        def update(self, k: int) -> None:
+            self.n += k
+            self.updates += k
+
+        def refresh(self) -> None:
+            pass
+
+        def set_description(self, text: str) -> None:
+            self.stages.append(text)
+
+    rec, _ = _oscillator_record(1200, seed=1, sigma=1e-3)
+    m = _model("oscillator")
+    est = Estimator(
+        ClosedLoop(m, None), ["y"], ["m", "c", "k"], FitOptions(substeps=4, max_iter=30)
+    )
+    bar = Bar()
+    result = est.fit(
+        rec, (0, 1000), (1000, 1200), p=m.params(m=5.5e-6, c=3e-4, k=0.9), progress=bar
+    )
+    assert bar.total == 60  # one pass (one channel) plus the test window's initial state
+    assert bar.n == bar.total and 0 < bar.updates < result.iterations + 30
+    assert any("pass 1" in s for s in bar.stages)

@@ -197,6 +197,7 @@ def run_model(args: argparse.Namespace) -> int:
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.estimation import Estimator, FitNotConverged, FitOptions
     from halfcar_opt.engine.model import load_model
+    from halfcar_opt.engine.progress import bar
     from halfcar_opt.engine.recording import parse_map, read_recording
     from halfcar_opt.engine.system import ClosedLoop
     from halfcar_opt.errors import UserError, numerical_warnings
@@ -255,7 +256,8 @@ def run_model(args: argparse.Namespace) -> int:
     )
     estimator = Estimator(system, channels, free, options)
     numerics: list[str] = []
-    with numerical_warnings(numerics):
+    # a bar with the remaining time (an upper bound: the iteration limit) once it runs 5 s
+    with numerical_warnings(numerics), bar(desc="fit model", unit="it", delay=5.0) as progress:
         result = estimator.fit(
             rec,
             train,
@@ -263,6 +265,7 @@ def run_model(args: argparse.Namespace) -> int:
             p=p0,
             bounds=_bounds(args.bounds),
             noise=_values(args.noise, "--noise"),
+            progress=progress,
         )
     if numerics:
         result.warnings.append(

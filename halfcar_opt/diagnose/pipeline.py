@@ -34,6 +34,7 @@ from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
 from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
 from halfcar_opt.diagnose.specedit import clone, model_of, read_spec_data
 from halfcar_opt.engine.dampers import DamperLaw
+from halfcar_opt.engine.parallel import map_jobs
 from halfcar_opt.engine.recording import Recording
 from halfcar_opt.errors import UserError, numerical_warnings
 
@@ -443,19 +444,32 @@ def _fit_all(
 ) -> list[CandidateFit]:
     """Fit every applicable candidate of ``names`` on top of ``base`` (with the measurement terms
     ``carried`` of effects already accepted); candidates that cannot be built on it are left out."""
-    fits = []
+    augs = []
     for effect in names:
         entry = cands.REGISTRY[effect]
         if not entry.applies(base):
             continue
         try:
-            aug = entry.build(base, ctx)
+            augs.append(entry.build(base, ctx))
         except UserError:  # e.g. its parameters exist already: an effect accepted before
             continue
+
+    def job(aug: cands.Augmentation):
+        def run() -> CandidateFit:
+            cf = _fit_candidate(aug, ctx, base_free, values, data, sub, carried)
+            cf.aug = None  # its closures stay here; the caller puts it back
+            return cf
+
+        return run
+
+    def done(i: int) -> None:
         if say:
-            say(f"candidate {effect}")
-        fits.append(_fit_candidate(aug, ctx, base_free, values, data, sub, carried))
-        fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
+            say(f"candidate {augs[i].effect} ({i + 1}/{len(augs)})")
+
+    fits = map_jobs([job(aug) for aug in augs], done)
+    for cf, aug in zip(fits, augs, strict=True):
+        cf.aug = aug
+        cf.evidence = evidence(aug.effect, loc, aug.where)
     return fits
 
 

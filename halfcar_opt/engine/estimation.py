@@ -39,6 +39,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, cast
 
 import casadi as ca
@@ -448,6 +449,8 @@ class Plant:
             )
         self.measurement = list(measurement)
         self.substeps, self.K = int(substeps), int(interval)
+        self.per_record_measurement = per_record_measurement
+        self._closed = isinstance(model, ClosedLoop)
         self.out_idx = [m.outputs.index(c) for c in channels]
         R = len(self.records)
         sfx = [f"__rec{k}" if R > 1 else "" for k in range(R)]
@@ -472,15 +475,40 @@ class Plant:
         #: inputs (nu, N) at the samples of each record, and of the first
         self.U_all = [self._inputs(r) for r in self.records]
         self.U = self.U_all[0]
-        self.compiled = _Compiled(
-            system, self.out_idx, self.substeps, self.K, [r.t.size for r in self.records]
-        )
-        self.equilibrium = _Equilibrium(m, self.out_idx)
         self.step_inputs = [
             self._step_inputs(r.t, U) for r, U in zip(self.records, self.U_all, strict=True)
         ]
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickled as its spec path and records (rebuilt, and compiled on first use, where it
+        is loaded: another process's results carry their plant)."""
+        if self._closed:
+            raise TypeError("a Plant of a ClosedLoop (damper laws) is not picklable")
+        return (
+            _plant_of_spec,
+            (
+                str(self.model.spec_path),
+                self.records,
+                self.measurement,
+                self.substeps,
+                self.K,
+                self.per_record_measurement,
+            ),
+        )
+
     # -- construction ----------------------------------------------------------------
+    @cached_property
+    def compiled(self) -> _Compiled:
+        """The model's functions on these records, built (and compiled) on first use."""
+        return _Compiled(
+            self.system, self.out_idx, self.substeps, self.K, [r.t.size for r in self.records]
+        )
+
+    @cached_property
+    def equilibrium(self) -> _Equilibrium:
+        """Equilibrium state and output offsets with their parameter derivatives."""
+        return _Equilibrium(self.model, self.out_idx)
+
     def _inputs(self, rec: FitData) -> np.ndarray:
         missing = [n for n in self.model.inputs if n not in rec.inputs]
         if missing:
@@ -692,6 +720,27 @@ class Plant:
         return nodes
 
 
+def _plant_of_spec(
+    spec: str,
+    records: list[FitData],
+    measurement: list[MeasurementTerm],
+    substeps: int,
+    interval: int,
+    per_record: bool,
+) -> Plant:
+    """Unpickle a :class:`Plant` (see ``Plant.__reduce__``)."""
+    from halfcar_opt.engine.model import load_model
+
+    return Plant(
+        load_model(spec),
+        records,
+        measurement=measurement,
+        substeps=substeps,
+        interval=interval,
+        per_record_measurement=per_record,
+    )
+
+
 @dataclass
 class Solution:
     """The optimum (or best point) of :func:`solve`: full parameters, node states per record,
@@ -791,6 +840,7 @@ def solve(
     weights: Sequence[np.ndarray] | None = None,
     max_iter: int = 25,
     tol: float = 1e-7,
+    on_iteration: Callable[[], None] | None = None,
 ) -> Solution:
     """Minimise the weighted output error over the ``masks`` (one boolean array per record, or
     one array for a single record) with respect to the ``free`` parameters (names of
@@ -803,6 +853,7 @@ def solve(
     variables and judged on the merit ``1/2 |e|^2 + rho sum |c / x_scale|`` (``c`` the defects),
     so that at convergence the defects vanish and the result is the free-run (simulation) fit.
     ``weights``: per record, per channel (default: 1 / the record's channel standard deviation).
+    ``on_iteration``: called after each iteration (a progress bar).
     """
     R = len(plant.records)
     masks = (
@@ -865,6 +916,8 @@ def solve(
 
     ev = _evaluate(plant, p, nodes, masks, weights, idx)
     for iteration in range(1, max_iter + 1):
+        if on_iteration and iteration > 1:
+            on_iteration()
         J, b = ev["J"], ev["b"]
         if not (np.all(np.isfinite(J)) and np.all(np.isfinite(b))):
             raise failure(
@@ -1258,17 +1311,27 @@ class Estimator:
         p: np.ndarray | None = None,
         bounds: Mapping[str, tuple[float, float]] | None = None,
         noise: Mapping[str, float] | None = None,
-        progress: Callable[[str], None] | None = None,
+        progress: Any = None,
     ) -> FitResult:
         """Fit on samples ``train = (start, stop)`` of ``rec`` and score ``train`` and ``test``.
 
         ``p``: starting parameter vector (free entries) and fixed values (others); default the
         spec defaults.  ``bounds``: name -> (lo, hi) for free parameters (default: the spec's
         bounds, else unbounded).  ``noise``: channel -> noise standard deviation (default:
-        :func:`noise_level` of the training window).  ``progress``: called with a line per stage.
+        :func:`noise_level` of the training window).  ``progress``: a tqdm-like bar (``total``,
+        ``update``, ``set_description``) advanced per iteration; its total is the iteration limit
+        of every pass, so its remaining time is an upper bound.
         """
         t_start = time.perf_counter()
-        say = progress or (lambda _: None)
+
+        def say(stage: str) -> None:
+            if progress is not None:
+                progress.set_description(f"fit model: {stage}")
+
+        def tick() -> None:
+            if progress is not None:
+                progress.update(1)
+
         m, opts = self.model, self.options
         self._check_record(rec, train, test)
         p = m.param_defaults.copy() if p is None else np.asarray(p, dtype=float).copy()
@@ -1294,6 +1357,9 @@ class Estimator:
         # not given, pass 2 re-weights by each channel's residual RMS (maximum likelihood for
         # unknown per-channel variances), warm-started
         reweight = len(self.channels) > 1 and any(c not in noise for c in self.channels)
+        if progress is not None:
+            progress.total = opts.max_iter * (2 if reweight else 1) + (opts.max_iter if test else 0)
+            progress.refresh()
         iterations, x_guess, sol = 0, nodes0[:, 0] - plant.x_equilibrium(pf), None
         for pass_ in range(2 if reweight else 1):
             if pass_:
@@ -1311,10 +1377,20 @@ class Estimator:
             ]
             say(f"fit, pass {pass_ + 1}")
             sol = solve(
-                plant, pf, free, masks, weights=weights, max_iter=opts.max_iter, tol=opts.tol
+                plant,
+                pf,
+                free,
+                masks,
+                weights=weights,
+                max_iter=opts.max_iter,
+                tol=opts.tol,
+                on_iteration=tick,
             )
             iterations += sol.iterations
             pf = sol.p
+            if progress is not None:  # the pass is over: its unused iterations are not waited for
+                progress.n = (pass_ + 1) * opts.max_iter
+                progress.refresh()
             if sol.stop is not None:  # report the best point with its scores, flagged
                 break
         assert sol is not None
@@ -1370,8 +1446,12 @@ class Estimator:
                 weights=weights,
                 max_iter=opts.max_iter,
                 tol=opts.tol,
+                on_iteration=tick,
             )
             test_score = self._score(plant, 1, "test", *test, init.p, n_init)
+        if progress is not None:
+            progress.n = progress.total
+            progress.refresh()
         return FitResult(
             model=m.name,
             channels=self.channels,

@@ -305,14 +305,20 @@ def _derive_into_cache(path: Path, digest: str) -> ModuleType:
     """Derive a spec into the cache, keyed by the spec's and the derivation code's hashes."""
     from derive.generate import derive_code_digest, generate, write
 
-    gen = generate(path)
     digest = hashlib.sha256((digest + derive_code_digest()).encode()).hexdigest()
-    out = cache_dir() / f"{gen.spec.name}-{digest[:16]}"
-    module_file = out / gen.spec.name / "model.py"
-    if not module_file.exists():
-        write(gen, out)
+    # a hit needs no derivation (the folder name holds both hashes; the spec name is inside)
+    hits = sorted(cache_dir().glob(f"*-{digest[:16]}/*/model.py"))
+    if hits:
+        module_file, name = hits[0], hits[0].parent.name
+    else:
+        gen = generate(path)
+        name = gen.spec.name
+        out = cache_dir() / f"{name}-{digest[:16]}"
+        module_file = out / name / "model.py"
+        if not module_file.exists():
+            write(gen, out)
     mod_spec = importlib.util.spec_from_file_location(
-        f"_halfcar_generated_{gen.spec.name}_{digest[:16]}", module_file
+        f"_halfcar_generated_{name}_{digest[:16]}", module_file
     )
     if mod_spec is None or mod_spec.loader is None:
         raise UserError(f"cannot import the model derived into {module_file}")

@@ -19,8 +19,10 @@ def bar(
     unit: str = "it",
     enabled: bool = True,
     file: Any = None,
+    delay: float = 0.0,
 ) -> Any:
-    """A tqdm bar on ``file`` (default stderr), None-disabled off a terminal or when not ``enabled``."""
+    """A tqdm bar on ``file`` (default stderr), None-disabled off a terminal or when not ``enabled``;
+    shown only once the work has run ``delay`` seconds."""
     from tqdm import tqdm
 
     return tqdm(
@@ -31,6 +33,7 @@ def bar(
         disable=None if enabled else True,
         dynamic_ncols=True,
         mininterval=0.5,
+        delay=delay,
     )
 
 
