@@ -2,8 +2,9 @@
 
 The jobs are closures inherited by the forked workers (nothing is pickled on the way in); only
 their results travel back, pickled.  ``HALFCAR_OPT_WORKERS`` sets the number of workers
-(default: the CPU count, at most 4); 1, a single job, or a platform without ``fork`` runs the
-jobs in this process, in order.
+(default: the CPU count, at most 4); 1, a single job, a process that is itself a worker (``prove``
+running records in parallel) or a platform without ``fork`` runs the jobs in this process, in
+order.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ def map_jobs(
     """The results of ``jobs`` in order; ``on_done(i)`` is called as job ``i``'s result arrives."""
     global _JOBS
     n = min(workers(), len(jobs))
-    if n <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+    nested = multiprocessing.parent_process() is not None  # a worker itself: no pool in a pool
+    if n <= 1 or nested or "fork" not in multiprocessing.get_all_start_methods():
         out = []
         for i, job in enumerate(jobs):
             out.append(job())
