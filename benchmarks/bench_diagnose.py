@@ -3,12 +3,10 @@ half-car record, target under 30 s on this 2-core machine.
 
 The record comes from the independent truth simulator (``diagnose/prove_truth.py``) with 40 N
 Coulomb friction.  The machine is shared, so the time is printed with the load average before
-and after and with a same-run reference: a fixed NumPy workload (QR factorisations of a
-90000 x 24 matrix, the size of a candidate's residual Jacobian) timed just before and just after;
-``ratio`` = diagnose time / reference time compares runs under different loads; the CPU time
-(this process, its workers and gcc) is printed too.  The model
-derivations are cached across runs; ``--cold`` gives the run a fresh cache folder (every
-candidate derived and compiled, as on a new record).
+and after, the CPU time of all processes (this one, its workers, gcc) and a same-run reference,
+a fixed single-threaded Python loop timed just before and after (``ratio`` = diagnose time /
+reference time).  Derivations and compiled code are cached across runs; ``--cold`` gives the
+run a fresh cache folder (every candidate derived and compiled, as on a first record).
 
 Run: ``python benchmarks/bench_diagnose.py [--cold] [--workers N]``.
 """
@@ -34,11 +32,12 @@ from halfcar_opt.engine.recording import Recording
 
 
 def reference_seconds() -> float:
-    """A fixed CPU workload [s]: 20 QR factorisations of a 90000 x 24 matrix."""
-    a = np.random.default_rng(0).normal(size=(90000, 24))
+    """A fixed single-threaded workload [s]: a pure-Python loop of 3 million steps (about 0.2 s
+    on a quiet core; it slows with the load as the single-threaded diagnosis does)."""
     start = time.perf_counter()
-    for _ in range(20):
-        np.linalg.qr(a, mode="r")
+    total = 0
+    for i in range(3_000_000):
+        total += i * i % 7
     return time.perf_counter() - start
 
 
