@@ -1352,7 +1352,11 @@ class Estimator:
         x0_names = plant.x0_names_by_record[0]
         nodes0 = plant.initial_nodes(pf, 0)
         pf[plant.i_x0 : plant.i_x0 + m.nx] = 0.0
-        masks = [np.ones(Y.shape[1], bool)] + [np.zeros(r.t.size, bool) for r in plant.records[1:]]
+        # whole shooting intervals only (as fit model always did; the tail is scored, not fitted)
+        used = (Y.shape[1] - 1) // opts.interval * opts.interval + 1
+        masks = [np.arange(Y.shape[1]) < used] + [
+            np.zeros(r.t.size, bool) for r in plant.records[1:]
+        ]
         # pass 1 weights by the differencing noise levels; with several channels whose noise is
         # not given, pass 2 re-weights by each channel's residual RMS (maximum likelihood for
         # unknown per-channel variances), warm-started
@@ -1397,7 +1401,7 @@ class Estimator:
         theta = pf[self.ifree]
         p_hat = pf[: m.np].copy()
         cov, scale, full_rank = covariance(sol.J, sol.e)
-        warns = self._warnings(theta, box, full_rank)
+        warns = self._warnings(theta, box, full_rank, used, Y.shape[1])
         cov_t = cov[m.nx :, m.nx :]
         stderr = np.sqrt(np.maximum(np.diag(cov_t), 0.0))
         x0 = plant.x_start(pf, 0)
@@ -1572,7 +1576,7 @@ class Estimator:
         return sigma
 
     def _warnings(
-        self, theta: np.ndarray, box: list[tuple[float, float]], full_rank: bool
+        self, theta: np.ndarray, box: list[tuple[float, float]], full_rank: bool, used: int, n: int
     ) -> list[str]:
         warns = []
         for name, v, (lo, hi) in zip(self.free, theta, box, strict=True):
@@ -1585,5 +1589,10 @@ class Estimator:
             warns.append(
                 "the Jacobian is rank deficient: some parameters (or initial states) "
                 "are not identifiable from these channels; standard errors are unreliable"
+            )
+        if used < n:
+            warns.append(
+                f"the parameters were fitted on the first {used} of {n} training samples (whole "
+                f"shooting intervals of {self.options.interval}); the training score covers all {n}"
             )
         return warns
