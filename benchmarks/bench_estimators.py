@@ -33,11 +33,11 @@ from bench_fit import HALFCAR_CHANNELS, HALFCAR_FREE, halfcar_record  # noqa: E4
 
 from halfcar_opt.diagnose import candidates as cands  # noqa: E402
 from halfcar_opt.diagnose import pipeline  # noqa: E402
-from halfcar_opt.engine.specedit import model_of, read_spec_data  # noqa: E402
 from halfcar_opt.engine.dampers import load_law  # noqa: E402
 from halfcar_opt.engine.estimation import Estimator, FitOptions, FreeParam, Plant, fit  # noqa: E402
 from halfcar_opt.engine.model import load_model  # noqa: E402
 from halfcar_opt.engine.recording import read_recording  # noqa: E402
+from halfcar_opt.engine.specedit import model_of, read_spec_data  # noqa: E402
 from halfcar_opt.engine.system import ClosedLoop  # noqa: E402
 
 SILVERBOX = ROOT.parent / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
