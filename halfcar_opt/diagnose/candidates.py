@@ -293,6 +293,46 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
     return Augmentation("mount_compliance", data, free, where=where, derived_values=derived)
 
 
+def free_play(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Free play of half-width ``gp`` [m] in series with each linear damper (backlash in its eye).
+
+    The damper's stroke follows the deflection only once the clearance is taken up.  The internal
+    state ``e`` [m] is the rod's position in the clearance (0: centred, the start); the contact
+    is a stiff spring in series with the damper, time constant ``taup = c/k_contact`` fixed at
+    half an integration step (as rigid as RK4 stays stable: ``h/taup = 2 < 2.78``)::
+
+        e' = v - dz(e)/taup,   F = c dz(e)/taup,   dz(e) = max(e - gp, 0) + min(e + gp, 0)
+
+    With ``gp = 0`` this is the damper itself (lagged by ``taup``).  Needs dampers ``c*v``.
+    """
+    data, free, where = clone(base), [], []
+    for e in _targets(base, ctx, "damper"):
+        c_name = _damper_coefficient(base, e)
+        if c_name is None:
+            continue
+        s = ctx.elements[e]
+        gp, tau = f"gp_{e}", f"taup_{e}"
+        reach = max(s.d_std, 1e-12)
+        add_parameter(data, gp, 0.05 * reach, "m", f"free play (half-width of the clearance) at {e}")
+        add_parameter(data, tau, 0.5 * ctx.step, "s", f"contact time constant at {e} (fixed)")
+        dz = f"(max(e - {gp}, 0) + min(e + {gp}, 0))"
+        entry = data["elements"][e]
+        entry["force"] = f"{c_name}*{dz}/{tau}"
+        entry["states"] = {
+            "e": {
+                "rate": f"v - {dz}/{tau}",
+                "unit": "m",
+                "description": "position of the damper rod in its clearance (0: centred)",
+            }
+        }
+        free.append(FreeParam(gp, 0.05 * reach, 0.1 * reach, 0.0, 3 * reach))
+        where.append(e)
+    if not where:
+        raise UserError("free_play needs a damper of the form c*v")
+    _name(data, "play")
+    return Augmentation("free_play", data, free, where=where)
+
+
 def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
     """A Dahl element in parallel with each damper: ``F = F_h w``, ``w' = v/d_h (1 - w tanh(v/v_e))``
     (``w`` a spec ``states`` entry of the new element)."""
@@ -623,6 +663,16 @@ _ENTRIES = (
             {"F_h": 40.0, "sigma_h": 40.0 / 0.002}, recover=("Fh_damper_front", 40.0)
         ),
     ),
+    Effect(
+        "free_play",
+        "damper",
+        free_play,
+        _eta("sign_v_", "steps with"),
+        lambda nom, E: TruthSwitch({"play_rear": 0.002}, recover=("gp_damper_rear", 0.002)),
+        needs=lambda base: any(
+            _damper_coefficient(base, e) for e in two_point_elements(base, "damper")
+        ),
+    ),
     Effect("unmodelled_mode", None, unmodelled_mode, _band, _mode_truth),
     Effect(
         "time_varying_damping",
@@ -659,7 +709,6 @@ _ENTRIES = (
 #: The candidate effects by §3 word, in catalogue order.
 REGISTRY: dict[str, Effect] = {e.name: e for e in _ENTRIES}
 EFFECTS = tuple(REGISTRY)
-#: §3 words with no candidate: ``free_play`` (not built yet) and ``other`` (the sparse-regression
-#: formula that no word covers).
-UNBUILT_WORDS = ("free_play", "other")
+#: §3 words with no candidate: ``other`` (the sparse-regression formula that no word covers).
+UNBUILT_WORDS = ("other",)
 VERDICT_WORDS = ("none", "parameter_error", *EFFECTS, *UNBUILT_WORDS)
