@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from derive.limits import MAX_MODEL_NAME_CHARS
 from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm
 from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.specedit import add_parameter, clone, two_point_elements
@@ -120,8 +121,11 @@ def baseline_spec(data: dict[str, Any], law: DamperLaw | None) -> tuple[dict[str
     return out, added
 
 
-def _name(data: dict[str, Any], effect: str) -> None:
-    data["model"]["name"] = f"{data['model']['name']}_{effect}"[:60]
+def name_model(data: dict[str, Any], suffix: str) -> None:
+    """Rename the model ``<name>_<suffix>``, the name shortened to fit the spec reader's limit
+    (a user's ``mass_spring_damper`` becomes ``mass_spring_damp_coulomb``)."""
+    head = str(data["model"]["name"])[: max(MAX_MODEL_NAME_CHARS - len(suffix) - 1, 1)]
+    data["model"]["name"] = f"{head.rstrip('_')}_{suffix}"
 
 
 def _damper_coefficient(data: dict[str, Any], element: str) -> str | None:
@@ -169,7 +173,7 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
         free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
         where.append(e)
-    _name(data, "coulomb")
+    name_model(data, "coulomb")
     return Augmentation("coulomb_friction", data, free, where=where)
 
 
@@ -183,7 +187,7 @@ def asymmetric_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"asym_{e}", f"dc_{e}*max(v, 0)")
         free.append(FreeParam(f"dc_{e}", 0.0, 0.2 * c_eq, -0.95 * c_eq, 10 * c_eq))
         where.append(e)
-    _name(data, "asym")
+    name_model(data, "asym")
     return Augmentation("asymmetric_damping", data, free, where=where)
 
 
@@ -199,7 +203,7 @@ def progressive_spring(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"cubic_{e}", f"k3_{e}*(d - d0_{e})^3")
         free.append(FreeParam(f"k3_{e}", 0.0, 0.2 * k_eq / reach**2, -0.5 * k_eq / reach**2))
         where.append(e)
-    _name(data, "cubic")
+    name_model(data, "cubic")
     return Augmentation("progressive_spring", data, free, where=where)
 
 
@@ -226,7 +230,7 @@ def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
             FreeParam(f"ge_{e}", ge, 0.2 * ge, 0.2 * ge, 3 * ge),
         ]
         where.append(e)
-    _name(data, "stop")
+    name_model(data, "stop")
     return Augmentation("bump_stop", data, free, where=where)
 
 
@@ -236,7 +240,7 @@ def tyre_liftoff(base: dict[str, Any], ctx: Context) -> Augmentation:
     where = _targets(base, ctx, "tyre")
     for e in where:
         data["elements"][e]["force"] = f"max({data['elements'][e]['force']}, 0)"
-    _name(data, "liftoff")
+    name_model(data, "liftoff")
     return Augmentation("tyre_liftoff", data, [], where=where)
 
 
@@ -250,7 +254,7 @@ def tyre_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"damping_{e}", f"ct_{e}*v")
         free.append(FreeParam(f"ct_{e}", 0.01 * c_eq, 0.05 * c_eq, 0.0))
         where.append(e)
-    _name(data, "tyredamp")
+    name_model(data, "tyredamp")
     return Augmentation("tyre_damping", data, free, where=where)
 
 
@@ -281,7 +285,7 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
         where.append(e)
     if not where:
         raise UserError("mount_compliance needs a damper of the form c*v")
-    _name(data, "mount")
+    name_model(data, "mount")
 
     def derived(values: dict[str, float]) -> dict[str, float]:
         return {
@@ -313,7 +317,9 @@ def free_play(base: dict[str, Any], ctx: Context) -> Augmentation:
         s = ctx.elements[e]
         gp, tau = f"gp_{e}", f"taup_{e}"
         reach = max(s.d_std, 1e-12)
-        add_parameter(data, gp, 0.05 * reach, "m", f"free play (half-width of the clearance) at {e}")
+        add_parameter(
+            data, gp, 0.05 * reach, "m", f"free play (half-width of the clearance) at {e}"
+        )
         add_parameter(data, tau, 0.5 * ctx.step, "s", f"contact time constant at {e} (fixed)")
         dz = f"(max(e - {gp}, 0) + min(e + {gp}, 0))"
         entry = data["elements"][e]
@@ -329,7 +335,7 @@ def free_play(base: dict[str, Any], ctx: Context) -> Augmentation:
         where.append(e)
     if not where:
         raise UserError("free_play needs a damper of the form c*v")
-    _name(data, "play")
+    name_model(data, "play")
     return Augmentation("free_play", data, free, where=where)
 
 
@@ -360,7 +366,7 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
             FreeParam(dh, dh0, dh0, dh_min, 10 * s.d_std + dh0),
         ]
         where.append(e)
-    _name(data, "dahl")
+    name_model(data, "dahl")
     return Augmentation("hysteresis", data, free, where=where)
 
 
@@ -408,7 +414,7 @@ def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:
         "bottom": "z_x",
         "force": "c_x*v",
     }
-    _name(data, "mode")
+    name_model(data, "mode")
 
     def derived(values: dict[str, float]) -> dict[str, float]:
         if values.get("m_x", 0) > 0 and values.get("k_x", 0) > 0:
@@ -434,7 +440,7 @@ def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"drift_{e}", f"cd_{e}*{DRIFT_INPUT}*v")
         free.append(FreeParam(f"cd_{e}", 0.0, 0.1 * c_eq / max(ctx.duration, 1e-9)))
         where.append(e)
-    _name(data, "drift")
+    name_model(data, "drift")
     return Augmentation("time_varying_damping", data, free, where=where)
 
 

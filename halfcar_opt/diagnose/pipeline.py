@@ -13,6 +13,7 @@ import sympy as sp
 from derive.spec import load_spec
 from halfcar_opt.diagnose import candidates as cands
 from halfcar_opt.diagnose.decide import (
+    ACCEPT,
     FALLBACK_EXCESS,
     Verdict,
     decide,
@@ -408,6 +409,18 @@ def _diagnose(
         _more_effects(
             verdict, names_all, base_free, x0, ctx, data, sub, base_model, variables, free, say
         )
+        inputs = {
+            k: v
+            for k, v in data.inputs.items()
+            if k in base_model.inputs and k != cands.DRIFT_INPUT
+        }
+        first = (base_data, base_free, loc)
+        verdict = (
+            _fallback_after_effects(
+                verdict, base_free, x0, ctx, data, sub, inputs, variables, first, say
+            )
+            or verdict
+        )
     if (
         verdict.effect in ("none", "parameter_error")
         and unexplained(data, baseline, loc) >= FALLBACK_EXCESS
@@ -415,6 +428,12 @@ def _diagnose(
         say("no named effect explains the residual: sparse regression on the element library")
         found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
         verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
+    if verdict.fallback and verdict.fallback.get("formula") and not verdict.effects:
+        # the formula is the verdict: its entry in verdict.effects, with the formula
+        entry = effect_entry(verdict.chosen, data, verdict.before, verdict.before)
+        verdict.effects = [
+            {**entry, "effect": verdict.effect, "formula": verdict.fallback["formula"]}
+        ]
     return Diagnosis(
         data,
         base_path,
@@ -482,14 +501,7 @@ def _more_effects(
     left = [n for n in names if n != chosen.effect]
     while len(entries) < MAX_ROUNDS and left:
         res = chosen.result
-        carry = dict(zip(res.plant.param_names, res.p.tolist(), strict=True))
-        base = fitted_data(chosen.aug.data, carry)
-        carried = list(res.plant.measurement)
-        base_free = [
-            FreeParam(f.name, carry[f.name], f.scale, f.lower, f.upper)
-            for f in [*base_free, *chosen.aug.free]
-            if f.name in carry
-        ]
+        base, base_free, carried, carry = _accepted_model(chosen, base_free)
         mask = data.est | data.val
         loc = locate(
             data.t,
@@ -530,6 +542,76 @@ def _more_effects(
         )
 
 
+def _accepted_model(
+    chosen: CandidateFit, base_free: list[FreeParam]
+) -> tuple[dict, list[FreeParam], list[MeasurementTerm], dict[str, float]]:
+    """The model with the accepted effects as the next round's baseline: spec data with the
+    fitted values, the parameters to refit (the baseline's and the effect's, from their fitted
+    values), the measurement terms carried on, and every fitted value by name."""
+    res = chosen.result
+    carry = dict(zip(res.plant.param_names, res.p.tolist(), strict=True))
+    free = [
+        FreeParam(f.name, carry[f.name], f.scale, f.lower, f.upper)
+        for f in [*base_free, *chosen.aug.free]
+        if f.name in carry
+    ]
+    return fitted_data(chosen.aug.data, carry), free, list(res.plant.measurement), carry
+
+
+def _fallback_after_effects(
+    verdict: Verdict,
+    base_free: list[FreeParam],
+    x0: dict[str, float],
+    ctx: cands.Context,
+    data: FitData,
+    sub: int,
+    inputs: dict[str, np.ndarray],
+    variables: dict,
+    first: tuple[dict, list[FreeParam], ResidualAnalysis],
+    say,
+) -> Verdict | None:
+    """Open world: the accepted effects leave a residual above the noise, so the sparse
+    regression looks at it; a formula that passes the validation test becomes one more entry of
+    ``verdict.effects`` (``other`` when no §3 word has its form, with the formula).  ``first``:
+    the first baseline's spec data, free parameters and residual analysis.  Returns a new
+    verdict when the formula alone explains as much as with the effects accepted before."""
+    chosen = verdict.chosen
+    res = chosen.result
+    mask = data.est | data.val
+    loc = locate(data.t, data.Y, res.Y, data.channels, mask, inputs, variables)
+    if unexplained(data, res, loc) < FALLBACK_EXCESS:
+        return None
+    say(f"residual above the noise after {chosen.effect}: sparse regression on the element library")
+    base, free, carried, carry = _accepted_model(chosen, base_free)
+    found, refit = _fallback(base, ctx, res, free, {**x0, **carry}, data, sub, carried)
+    after = decide_fallback(data, res, Verdict("none", ""), found, refit, loc)
+    verdict.fallback = after.fallback
+    if after.chosen is None:
+        return None
+    # the formula alone on the first baseline: when the effects accepted before add less than the
+    # acceptance share to it, they were stand-ins for it (a cubic spring for x|v|): drop them
+    alone = _fit_candidate(found.augmentation(first[0]), ctx, first[1], x0, data, sub)
+    mse0 = np.mean((data.Y - verdict.before.Y)[:, data.val] ** 2, axis=1)
+    if (
+        alone.result is not None
+        and float(np.mean((alone.val_mse - after.chosen.val_mse) / mse0)) < ACCEPT
+    ):
+        out = decide_fallback(data, verdict.before, verdict, found, alone, first[2])
+        dropped = ", ".join(e["effect"] for e in verdict.effects)
+        out.summary += (
+            f" The effect(s) accepted before the formula ({dropped}) add less than "
+            f"{100 * ACCEPT:.0f}% of the validation error to it: stand-ins for it, dropped."
+        )
+        return out
+    entry = effect_entry(after.chosen, data, res, verdict.before)
+    entry.update(effect=after.effect, formula=after.fallback["formula"])
+    verdict.effects = sorted([*verdict.effects, entry], key=lambda e: -e["error_removed"])
+    verdict.effect = verdict.effects[0]["effect"]
+    verdict.chosen, verdict.after = after.chosen, after.after
+    verdict.summary += f" On the remaining residual: {after.summary}"
+    return None
+
+
 def fitted_data(spec_data: dict, values: dict[str, float]) -> dict:
     """A copy of spec data with every parameter that ``values`` has set to it."""
     out = clone(spec_data)
@@ -547,13 +629,15 @@ def _fallback(
     x0: dict[str, float],
     data: FitData,
     sub: int,
+    carried: list[MeasurementTerm] | None = None,
 ) -> tuple[SindyResult, CandidateFit | None]:
     """Sparse regression, the nonlinear refit of its terms, and one more refit without the terms
-    whose refitted coefficient is within two standard errors of zero."""
-    found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub)
+    whose refitted coefficient is within two standard errors of zero (``carried``: measurement
+    terms of effects accepted before)."""
+    found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub, carried)
     if not found.kept:
         return found, None
-    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub, carried)
     if refit.result is not None:
         res = refit.result
         weak = {
@@ -561,7 +645,9 @@ def _fallback(
         }
         if weak and len(weak) < len(found.kept):
             found = found.without(weak)
-            refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+            refit = _fit_candidate(
+                found.augmentation(base_data), ctx, base_free, x0, data, sub, carried
+            )
     return found, refit
 
 

@@ -25,8 +25,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from halfcar_opt.diagnose.candidates import Augmentation, Context, add_parallel
-from halfcar_opt.diagnose.fitting import FitData, FreeParam, Plant, PlantFit, sensitivities
+from halfcar_opt.diagnose.candidates import Augmentation, Context, add_parallel, name_model
+from halfcar_opt.diagnose.fitting import (
+    FitData,
+    FreeParam,
+    MeasurementTerm,
+    Plant,
+    PlantFit,
+    sensitivities,
+)
 from halfcar_opt.diagnose.specedit import add_parameter, clone, model_of
 
 #: Validation penalty per library term kept (share of the baseline's scaled mean square).
@@ -63,6 +70,7 @@ def library(stats) -> list[Term]:
         Term("v|v|", "v*abs(v)", 0, 2, None),
         Term("v^3", "v^3", 0, 3, None),
         Term("d*v", "D*v", 1, 1, None),
+        Term("d|v|", "D*abs(v)", 1, 1, None),
     ]
 
 
@@ -116,7 +124,7 @@ class SindyResult:
             _add_location(data, loc, [t for t, _, _ in mine], [p for _, p, _ in mine], self.units)
             free += [FreeParam(p, c, max(abs(c), 1e-12)) for _, p, c in mine]
             where.append(loc.name)
-        data["model"]["name"] = f"{data['model']['name']}_sindy"[:60]
+        name_model(data, "sindy")
         return Augmentation("sindy", data, free, where=where)
 
 
@@ -229,16 +237,18 @@ def sparse_regression(
     x0: dict[str, float],
     data: FitData,
     sub: int,
+    measurement: list[MeasurementTerm] | None = None,
 ) -> SindyResult:
-    """Regress the baseline residual on the library at every location (see module docstring)."""
+    """Regress the baseline residual on the library at every location (see module docstring);
+    ``measurement``: the baseline's sensor terms (of effects accepted before), kept as fitted."""
     locs = _locations(base, ctx)
     units = spec_units(base)
     aug = clone(base)
     for loc in locs:
         _add_location(aug, loc, loc.terms, loc.params, units)
-    aug["model"]["name"] = f"{aug['model']['name']}_library"[:60]
+    name_model(aug, "library")
     model, _ = model_of(aug, header="diagnose sparse-regression library")
-    plant = Plant(model, data, substeps=sub)
+    plant = Plant(model, data, measurement=measurement or [], substeps=sub)
     p = plant.parameters({**ctx.values, **x0})
     Y0 = plant.simulate(p)
     lib = [q for loc in locs for q in loc.params]
