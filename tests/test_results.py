@@ -25,6 +25,7 @@ COMMANDS = [
     "fit model",
     "fit damper",
     "diagnose",
+    "diagnose records",
     "optimize force",
     "optimize damper",
     "study damping",

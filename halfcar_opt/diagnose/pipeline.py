@@ -284,7 +284,8 @@ def diagnose(
 
     ``estimate_x0``: fit the initial state with the baseline's parameters (and score from the
     first sample); otherwise start at static equilibrium and leave the first 0.2 s out.
-    Floating-point warnings of trial steps and diverging candidates are gathered into
+    ``progress(text, planned)`` is called as each step begins (``planned``: steps announced from
+    it on, see :class:`halfcar_opt.engine.progress.Steps`).  Floating-point warnings of trial steps and diverging candidates are gathered into
     :attr:`Diagnosis.numerical`, not shown raw.
     """
     notes: list[str] = []
@@ -319,7 +320,7 @@ def _diagnose(
     progress,
 ) -> Diagnosis:
     start = time.perf_counter()
-    say = progress or (lambda *_: None)
+    say = progress or (lambda *_: None)  # (text, planned steps): see engine.progress.Steps
     unknown = [e for e in effects or [] if e not in cands.REGISTRY]
     if unknown:
         raise UserError(
@@ -354,7 +355,9 @@ def _diagnose(
         )
     if np.max(np.std(nominal.Y[:, data.est | data.val], axis=1)) == 0:
         raise UserError(f"{rec.source}: the inputs do not excite the measured channels of the spec")
-    say("choosing identifiable parameters")
+    names_all = list(cands.EFFECTS if effects is None else effects)
+    # steps announced: this one, the baseline fit and one per candidate (progress with an ETA)
+    say("choosing identifiable parameters", 2 + len(names_all))
     names = choose_free(plant, p0, names, data.est)
     free = [
         FreeParam(
@@ -402,7 +405,6 @@ def _diagnose(
         FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free
     ]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
-    names_all = list(cands.EFFECTS if effects is None else effects)
     fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
     verdict = decide(data, nominal, baseline, fits, loc, free)
     if verdict.chosen is not None:
@@ -425,7 +427,7 @@ def _diagnose(
         verdict.effect in ("none", "parameter_error")
         and unexplained(data, baseline, loc) >= FALLBACK_EXCESS
     ):
-        say("no named effect explains the residual: sparse regression on the element library")
+        say("no named effect explains the residual: sparse regression on the element library", 1)
         found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
         verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
     if verdict.fallback and verdict.fallback.get("formula") and not verdict.effects:
@@ -518,7 +520,10 @@ def _more_effects(
         )
         if unexplained(data, res, loc) < FALLBACK_EXCESS:
             break  # the residual is consistent with the noise
-        say(f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}")
+        say(
+            f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}",
+            1 + len(left),
+        )
         fits = _fit_all(left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say)
         nxt = decide(data, res, res, fits, loc, free) if fits else None
         if nxt is None or nxt.chosen is None:
@@ -581,7 +586,10 @@ def _fallback_after_effects(
     loc = locate(data.t, data.Y, res.Y, data.channels, mask, inputs, variables)
     if unexplained(data, res, loc) < FALLBACK_EXCESS:
         return None
-    say(f"residual above the noise after {chosen.effect}: sparse regression on the element library")
+    say(
+        f"residual above the noise after {chosen.effect}: sparse regression on the element library",
+        1,
+    )
     base, free, carried, carry = _accepted_model(chosen, base_free)
     found, refit = _fallback(base, ctx, res, free, {**x0, **carry}, data, sub, carried)
     after = decide_fallback(data, res, Verdict("none", ""), found, refit, loc)

@@ -7,7 +7,7 @@ carriage-return noise; on a terminal the bar shows the count, rate and remaining
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -19,8 +19,11 @@ def bar(
     unit: str = "it",
     enabled: bool = True,
     file: Any = None,
+    delay: float = 0.0,
+    tty_only: bool = True,
 ) -> Any:
-    """A tqdm bar on ``file`` (default stderr), None-disabled off a terminal or when not ``enabled``."""
+    """A tqdm bar on ``file`` (default stderr), None-disabled off a terminal (unless not
+    ``tty_only``) or when not ``enabled``; shown only once ``delay`` seconds [s] have passed."""
     from tqdm import tqdm
 
     return tqdm(
@@ -28,10 +31,56 @@ def bar(
         desc=desc,
         unit=unit,
         file=file or sys.stderr,
-        disable=None if enabled else True,
+        disable=True if not enabled else (None if tty_only else False),
         dynamic_ncols=True,
         mininterval=0.5,
+        delay=delay,
     )
+
+
+class Steps:
+    """Progress of a run of uneven steps whose count grows as it goes (``diagnose``: baseline,
+    candidate fits, more rounds): each call begins a step (ending the one before) and may announce
+    ``planned`` more steps, this one included; the bar shows the steps done, the current one and
+    the remaining time from the mean step time, once the run has taken ``delay`` seconds [s].
+    ``echo`` also receives every step's text (the command's log lines)."""
+
+    def __init__(
+        self,
+        desc: str,
+        *,
+        delay: float = 5.0,
+        echo: Callable[[str], None] | None = None,
+        file: Any = None,
+        tty_only: bool = True,
+    ) -> None:
+        self._bar = bar(None, desc, "step", file=file, delay=delay, tty_only=tty_only)
+        self._echo = echo
+        self._begun = False
+
+    def __call__(self, text: str, planned: int = 0) -> None:
+        if self._begun:
+            self._bar.update(1)
+        self._begun = True
+        if planned:
+            self._bar.total = (self._bar.total or self._bar.n) + planned
+        if self._bar.total is not None and self._bar.n >= self._bar.total:
+            self._bar.total = self._bar.n + 1  # more steps than announced: never past 100 %
+        self._bar.set_postfix_str(text[:48], refresh=False)
+        if self._echo is not None:
+            self._echo(text)
+
+    def close(self) -> None:
+        """End the last step and the bar."""
+        if self._begun:
+            self._bar.update(1)
+        self._bar.close()
+
+    def __enter__(self) -> Steps:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def track(items: Iterable[T], desc: str, unit: str = "it", total: int | None = None) -> Iterator[T]:
