@@ -211,7 +211,7 @@ def test_two_records_on_the_command_line(tmp_path, capsys):
 STAGE_TRUTH = {"m": 2.0, "c": 15.0, "k_f": 10.0, "offset": 0.5, "F_c": 3.0, "v_s": 1e-3}
 
 
-def _stage_record(path: Path, kind: str, seed: int, T: float = 10.0, fs: float = 1000.0) -> Path:
+def _stage_record(path: Path, kind: str, seed: int, T: float = 8.0, fs: float = 1000.0) -> Path:
     """The stage m x'' = k_f u - offset - c x' - F_c tanh(x'/v_s) by solve_ivp, position and
     velocity measured, written with a logger's time column: +-24 ns jitter on the 1 ms grid."""
     P = STAGE_TRUTH

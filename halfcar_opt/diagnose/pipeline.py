@@ -32,7 +32,7 @@ from halfcar_opt.diagnose.fitting import (
     fit,
 )
 from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
-from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
+from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression, spec_units
 from halfcar_opt.diagnose.specedit import clone, model_of, read_spec_data
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.recording import Recording
@@ -329,6 +329,8 @@ def _diagnose(
     raw, _ = read_spec_data(spec)
     base_data, _added = cands.baseline_spec(raw, law)
     base_model, base_path = model_of(base_data, header=f"diagnose baseline of {spec}")
+    for q in base_model.free:  # stays free when a candidate adds terms in its deflection
+        base_data["coordinates"][q]["free"] = True
     data = prepare(
         rec,
         base_model.inputs,
@@ -430,6 +432,8 @@ def _diagnose(
         say("no named effect explains the residual: sparse regression on the element library", 1)
         found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
         verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
+        if found.error:
+            verdict.fallback["rejected"] = found.error
     if verdict.fallback and verdict.fallback.get("formula") and not verdict.effects:
         # the formula is the verdict: its entry in verdict.effects, with the formula
         entry = effect_entry(verdict.chosen, data, verdict.before, verdict.before)
@@ -594,6 +598,8 @@ def _fallback_after_effects(
     found, refit = _fallback(base, ctx, res, free, {**x0, **carry}, data, sub, carried)
     after = decide_fallback(data, res, Verdict("none", ""), found, refit, loc)
     verdict.fallback = after.fallback
+    if found.error:
+        verdict.fallback["rejected"] = found.error
     if after.chosen is None:
         return None
     # the formula alone on the first baseline: when the effects accepted before add less than the
@@ -642,7 +648,10 @@ def _fallback(
     """Sparse regression, the nonlinear refit of its terms, and one more refit without the terms
     whose refitted coefficient is within two standard errors of zero (``carried``: measurement
     terms of effects accepted before)."""
-    found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub, carried)
+    try:
+        found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub, carried)
+    except (UserError, RuntimeError) as exc:  # e.g. library terms in a free coordinate
+        return SindyResult([], [], 0.0, [], spec_units(base_data), str(exc)[:300]), None
     if not found.kept:
         return found, None
     refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub, carried)

@@ -97,6 +97,8 @@ class SindyResult:
     gain: float  # validation reduction of the scaled mean square (linearised)
     path: list[dict]
     units: tuple[str, str]
+    #: why the regression could not run (the library model cannot be built or simulated)
+    error: str = ""
 
     @property
     def effect(self) -> str | None:
@@ -111,6 +113,7 @@ class SindyResult:
             self.gain,
             self.path,
             self.units,
+            self.error,
         )
 
     def augmentation(self, base: dict) -> Augmentation:
