@@ -406,6 +406,12 @@ def _diagnose(
     base_free = [
         FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free
     ]
+    # a free coordinate's position integrates every force error: its initial state is refitted
+    # with each candidate (else a sensor bias stands in for it); the other states keep the baseline's
+    held = {f"x0_{q}" for q in base_model.free} | {f"x0_{q}_dot" for q in base_model.free}
+    base_free += [
+        FreeParam(f.name, baseline.values[f.name], f.scale) for f in x0_free if f.name in held
+    ]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
     fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
     verdict = decide(data, nominal, baseline, fits, loc, free)
@@ -601,6 +607,13 @@ def _fallback_after_effects(
     if found.error:
         verdict.fallback["rejected"] = found.error
     if after.chosen is None:
+        return None
+    if after.effect in {e["effect"] for e in verdict.effects}:
+        # a refinement of an effect already named (another smoothing of the same friction):
+        # the formula is reported in verdict.sindy, the named effects stay
+        verdict.fallback["note"] = (
+            f"the formula has the form of {after.effect}, already named: reported, not added"
+        )
         return None
     # the formula alone on the first baseline: when the effects accepted before add less than the
     # acceptance share to it, they were stand-ins for it (a cubic spring for x|v|): drop them
