@@ -201,6 +201,10 @@ def test_two_records_on_the_command_line(tmp_path, capsys):
         assert set(r["initial_state"]) == {"x0_x", "x0_x_dot"}
     gp = v["effects"][0]["parameters"]["gp_damper"]
     assert len(gp["per_record"]) == 2 and gp["value"] == pytest.approx(1e-3, rel=0.15)
+    joint = v["joint_fit"]  # one clearance for both records, each its own start
+    assert joint["parameters"]["gp_damper"]["value"] == pytest.approx(1e-3, rel=0.15)
+    assert [r["source"] for r in joint["records"]] == paths
+    assert all(r["val_nrmse"] < 0.01 and "x0_x" in r["initial_state"] for r in joint["records"])
     assert (tmp_path / "rep" / "report.md").read_text().count("free_play") >= 3
     assert (tmp_path / "rep" / "record_2_play1" / "report.md").exists()
     shown = capsys.readouterr().out
@@ -263,6 +267,9 @@ def test_friction_stage_two_records_and_together(tmp_path):
     assert v["effect"] == "coulomb_friction" and v["confidence"] in ("high", "medium")
     fc = v["effects"][0]["parameters"]["Fc_drag"]
     assert fc["value"] == pytest.approx(3.0, rel=0.15) and len(fc["per_record"]) == 2
+    joint = v["joint_fit"]  # one friction force for both records, each its own start
+    assert joint["parameters"]["Fc_drag"]["value"] == pytest.approx(3.0, rel=0.15)
+    assert len(joint["records"]) == 2
     assert all(set(rec["initial_state"]) == {"x0_x", "x0_x_dot"} for rec in v["records"])
     # progress: every step announced before it begins (the ETA's total), per record
     assert calls[0][0].startswith("[1/2 multisine.csv]") and calls[0][1] > 2

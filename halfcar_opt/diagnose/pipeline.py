@@ -166,7 +166,7 @@ def prepare(
         )
 
     est, val = _masks(n, burn, idx(est_window), idx(val_window))
-    return FitData(rec.t, inputs, list(channels), Y, est, val)
+    return FitData(rec.t, inputs, list(channels), Y, est, val, source=str(rec.source))
 
 
 def _substeps(model, p: np.ndarray, dt: float) -> int:

@@ -151,6 +151,68 @@ def combine(values: list[float], stderrs: list[float | None]) -> dict:
     }
 
 
+def joint_fit(diagnoses: list[Diagnosis], word: str) -> dict | None:
+    """The model of the first record that names ``word`` first, fitted to every record at once:
+    its physical and sensor parameters shared, each record's initial state its own
+    (:class:`~halfcar_opt.engine.estimation.Plant` on several records).  Per record the
+    validation NRMSE (mean over channels) and the fitted initial state; None when no record
+    has such a model or the joint fit fails."""
+    from halfcar_opt.engine.estimation import FreeParam, Plant, fit
+
+    first = next(
+        (d for d in diagnoses if d.verdict.effect == word and d.verdict.chosen is not None), None
+    )
+    if first is None:
+        return None
+    after = first.verdict.after
+    try:
+        plant = Plant(
+            after.plant.model,
+            [d.data for d in diagnoses],
+            measurement=after.plant.measurement,
+            substeps=after.plant.substeps,
+        )
+        p = plant.parameters(
+            {
+                n: after.values.get(n, after.value(n))
+                for n in after.plant.param_names
+                if not n.startswith("x0_")
+            }
+        )
+        free = [
+            FreeParam(f.name, after.values[f.name], f.scale, f.lower, f.upper)
+            for f in after.free
+            if not f.name.startswith("x0_") and f.name in plant.param_names
+        ]
+        for k, d in enumerate(diagnoses):
+            own = {f.name: f for f in d.baseline.free if f.name.startswith("x0_")}
+            rec_after = d.verdict.after or d.baseline
+            for name in plant.x0_names_by_record[k]:
+                bare = name.removesuffix(plant.suffixes[k])
+                if bare in rec_after.plant.param_names:
+                    p[plant.param_names.index(name)] = rec_after.value(bare)
+                if bare in own:
+                    free.append(FreeParam(name, p[plant.param_names.index(name)], own[bare].scale))
+        res = fit(plant, p, free, [d.data.est for d in diagnoses], max_iter=12)
+    except (UserError, RuntimeError, ValueError, np.linalg.LinAlgError):
+        return None
+    if not all(np.all(np.isfinite(Y)) for Y in res.Ys):
+        return None
+    names = [f.name for f in first.verdict.chosen.aug.free if f.name in res.values]
+    return {
+        "model_from": first.data.source,
+        "parameters": {n: res.estimate(n) for n in names},
+        "records": [
+            {
+                "source": str(r["source"]),
+                "val_nrmse": None if r["val_nrmse"] is None else float(np.mean(r["val_nrmse"])),
+                "initial_state": {k.removesuffix(plant.suffixes[i]): v for k, v in r["x0"].items()},
+            }
+            for i, r in enumerate(res.per_record())
+        ],
+    }
+
+
 def joint_verdict(sources: list[str], diagnoses: list[Diagnosis]) -> dict:
     """The one verdict for all records.
 
@@ -244,11 +306,26 @@ def joint_verdict(sources: list[str], diagnoses: list[Diagnosis]) -> dict:
             + ". Record the machine with an excitation that separates them, or compare the "
             "per-record reports."
         )
+    joint = joint_fit(diagnoses, effect) if common else None
+    if joint is not None:
+        summary += (
+            " Fitted to all records at once (shared parameters, per-record initial states): "
+            + ", ".join(
+                f"{n} = {e['value']:.4g}" + ("" if e["stderr"] is None else f" ± {e['stderr']:.2g}")
+                for n, e in list(joint["parameters"].items())[:4]
+            )
+            + "; validation NRMSE per record "
+            + ", ".join(
+                "-" if r["val_nrmse"] is None else f"{r['val_nrmse']:.4f}" for r in joint["records"]
+            )
+            + "."
+        )
     return {
         "effect": effect,
         "effects": effects,
         "confidence": confidence,
         "summary": summary,
+        "joint_fit": joint,
         "records": [
             {
                 "source": s,
