@@ -163,10 +163,13 @@ def test_silverbox_with_raw_means_names_both_effects(tmp_path):
     js = to_json(d)
     assert_trustworthy(js)
     words = [e["effect"] for e in js["verdict"]["effects"]]
-    assert sorted(words) == ["progressive_spring", "sensor_offset"]
+    assert sorted(words[:2]) == ["progressive_spring", "sensor_offset"]
     assert js["verdict"]["effect"] == words[0]
     removed = [e["error_removed"] for e in js["verdict"]["effects"]]
-    assert removed == sorted(removed, reverse=True) and min(removed) > 0.05
+    assert removed == sorted(removed, reverse=True) and min(removed[:2]) > 0.05
+    # what the two leave, the sparse regression may still explain in part (measured: a formula
+    # in d^2, d|v|, v|v|, v^3 removing 0.4 % more): only as `other`, with its formula
+    assert all(e["effect"] == "other" and e["formula"] for e in js["verdict"]["effects"][2:])
     spring = next(e for e in js["verdict"]["effects"] if e["effect"] == "progressive_spring")
     assert spring["parameters"]["k3_spring"]["value"] == pytest.approx(3.79, rel=0.05)
     assert (
