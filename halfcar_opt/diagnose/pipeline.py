@@ -285,8 +285,8 @@ def diagnose(
     ``estimate_x0``: fit the initial state with the baseline's parameters (and score from the
     first sample); otherwise start at static equilibrium and leave the first 0.2 s out.
     ``progress(text, planned)`` is called as each step begins (``planned``: steps announced from
-    it on, see :class:`halfcar_opt.engine.progress.Steps`).  Floating-point warnings of trial steps and diverging candidates are gathered into
-    :attr:`Diagnosis.numerical`, not shown raw.
+    it on, see :class:`halfcar_opt.engine.progress.Steps`).  Floating-point warnings of trial
+    steps and diverging candidates are gathered into :attr:`Diagnosis.numerical`, not shown raw.
     """
     notes: list[str] = []
     with numerical_warnings(notes):
@@ -633,7 +633,8 @@ def _fallback_after_effects(
     entry = effect_entry(after.chosen, data, res, verdict.before)
     entry.update(effect=after.effect, formula=after.fallback["formula"])
     verdict.effects = sorted([*verdict.effects, entry], key=lambda e: -e["error_removed"])
-    verdict.effect = verdict.effects[0]["effect"]
+    if verdict.effects[0] is entry:  # the formula removed the most: it leads the verdict
+        verdict.effect, verdict.parameters = entry["effect"], entry["parameters"]
     verdict.chosen, verdict.after = after.chosen, after.after
     verdict.summary += f" On the remaining residual: {after.summary}"
     return None
