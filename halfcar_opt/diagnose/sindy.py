@@ -34,7 +34,7 @@ from halfcar_opt.diagnose.fitting import (
     PlantFit,
     sensitivities,
 )
-from halfcar_opt.diagnose.specedit import add_parameter, clone, model_of
+from halfcar_opt.engine.specedit import add_parameter, clone, model_of
 
 #: Validation penalty per library term kept (share of the baseline's scaled mean square).
 TERM_PENALTY = 0.005
