@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from derive.limits import MAX_MODEL_NAME_CHARS
 from halfcar_opt.diagnose.fitting import FreeParam, MeasurementTerm
 from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.engine.dampers import DamperLaw, LinearDamper, PolynomialDamper
@@ -120,8 +121,11 @@ def baseline_spec(data: dict[str, Any], law: DamperLaw | None) -> tuple[dict[str
     return out, added
 
 
-def _name(data: dict[str, Any], effect: str) -> None:
-    data["model"]["name"] = f"{data['model']['name']}_{effect}"[:60]
+def name_model(data: dict[str, Any], suffix: str) -> None:
+    """Rename the model ``<name>_<suffix>``, the name shortened to fit the spec reader's limit
+    (a user's ``mass_spring_damper`` becomes ``mass_spring_damp_coulomb``)."""
+    head = str(data["model"]["name"])[: max(MAX_MODEL_NAME_CHARS - len(suffix) - 1, 1)]
+    data["model"]["name"] = f"{head.rstrip('_')}_{suffix}"
 
 
 def _damper_coefficient(data: dict[str, Any], element: str) -> str | None:
@@ -169,7 +173,7 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
         free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
         where.append(e)
-    _name(data, "coulomb")
+    name_model(data, "coulomb")
     return Augmentation("coulomb_friction", data, free, where=where)
 
 
@@ -183,7 +187,7 @@ def asymmetric_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"asym_{e}", f"dc_{e}*max(v, 0)")
         free.append(FreeParam(f"dc_{e}", 0.0, 0.2 * c_eq, -0.95 * c_eq, 10 * c_eq))
         where.append(e)
-    _name(data, "asym")
+    name_model(data, "asym")
     return Augmentation("asymmetric_damping", data, free, where=where)
 
 
@@ -199,7 +203,7 @@ def progressive_spring(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"cubic_{e}", f"k3_{e}*(d - d0_{e})^3")
         free.append(FreeParam(f"k3_{e}", 0.0, 0.2 * k_eq / reach**2, -0.5 * k_eq / reach**2))
         where.append(e)
-    _name(data, "cubic")
+    name_model(data, "cubic")
     return Augmentation("progressive_spring", data, free, where=where)
 
 
@@ -226,7 +230,7 @@ def bump_stop(base: dict[str, Any], ctx: Context) -> Augmentation:
             FreeParam(f"ge_{e}", ge, 0.2 * ge, 0.2 * ge, 3 * ge),
         ]
         where.append(e)
-    _name(data, "stop")
+    name_model(data, "stop")
     return Augmentation("bump_stop", data, free, where=where)
 
 
@@ -236,7 +240,7 @@ def tyre_liftoff(base: dict[str, Any], ctx: Context) -> Augmentation:
     where = _targets(base, ctx, "tyre")
     for e in where:
         data["elements"][e]["force"] = f"max({data['elements'][e]['force']}, 0)"
-    _name(data, "liftoff")
+    name_model(data, "liftoff")
     return Augmentation("tyre_liftoff", data, [], where=where)
 
 
@@ -250,7 +254,7 @@ def tyre_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"damping_{e}", f"ct_{e}*v")
         free.append(FreeParam(f"ct_{e}", 0.01 * c_eq, 0.05 * c_eq, 0.0))
         where.append(e)
-    _name(data, "tyredamp")
+    name_model(data, "tyredamp")
     return Augmentation("tyre_damping", data, free, where=where)
 
 
@@ -281,7 +285,7 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
         where.append(e)
     if not where:
         raise UserError("mount_compliance needs a damper of the form c*v")
-    _name(data, "mount")
+    name_model(data, "mount")
 
     def derived(values: dict[str, float]) -> dict[str, float]:
         return {
@@ -291,6 +295,48 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
         }
 
     return Augmentation("mount_compliance", data, free, where=where, derived_values=derived)
+
+
+def free_play(base: dict[str, Any], ctx: Context) -> Augmentation:
+    """Free play of half-width ``gp`` [m] in series with each linear damper (backlash in its eye).
+
+    The damper's stroke follows the deflection only once the clearance is taken up.  The internal
+    state ``e`` [m] is the rod's position in the clearance (0: centred, the start); the contact
+    is a stiff spring in series with the damper, time constant ``taup = c/k_contact`` fixed at
+    half an integration step (as rigid as RK4 stays stable: ``h/taup = 2 < 2.78``)::
+
+        e' = v - dz(e)/taup,   F = c dz(e)/taup,   dz(e) = max(e - gp, 0) + min(e + gp, 0)
+
+    With ``gp = 0`` this is the damper itself (lagged by ``taup``).  Needs dampers ``c*v``.
+    """
+    data, free, where = clone(base), [], []
+    for e in _targets(base, ctx, "damper"):
+        c_name = _damper_coefficient(base, e)
+        if c_name is None:
+            continue
+        s = ctx.elements[e]
+        gp, tau = f"gp_{e}", f"taup_{e}"
+        reach = max(s.d_std, 1e-12)
+        add_parameter(
+            data, gp, 0.05 * reach, "m", f"free play (half-width of the clearance) at {e}"
+        )
+        add_parameter(data, tau, 0.5 * ctx.step, "s", f"contact time constant at {e} (fixed)")
+        dz = f"(max(e - {gp}, 0) + min(e + {gp}, 0))"
+        entry = data["elements"][e]
+        entry["force"] = f"{c_name}*{dz}/{tau}"
+        entry["states"] = {
+            "e": {
+                "rate": f"v - {dz}/{tau}",
+                "unit": "m",
+                "description": "position of the damper rod in its clearance (0: centred)",
+            }
+        }
+        free.append(FreeParam(gp, 0.05 * reach, 0.1 * reach, 0.0, 3 * reach))
+        where.append(e)
+    if not where:
+        raise UserError("free_play needs a damper of the form c*v")
+    name_model(data, "play")
+    return Augmentation("free_play", data, free, where=where)
 
 
 def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
@@ -320,7 +366,7 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
             FreeParam(dh, dh0, dh0, dh_min, 10 * s.d_std + dh0),
         ]
         where.append(e)
-    _name(data, "dahl")
+    name_model(data, "dahl")
     return Augmentation("hysteresis", data, free, where=where)
 
 
@@ -368,7 +414,7 @@ def unmodelled_mode(base: dict[str, Any], ctx: Context) -> Augmentation:
         "bottom": "z_x",
         "force": "c_x*v",
     }
-    _name(data, "mode")
+    name_model(data, "mode")
 
     def derived(values: dict[str, float]) -> dict[str, float]:
         if values.get("m_x", 0) > 0 and values.get("k_x", 0) > 0:
@@ -394,7 +440,7 @@ def time_varying_damping(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parallel(data, e, f"drift_{e}", f"cd_{e}*{DRIFT_INPUT}*v")
         free.append(FreeParam(f"cd_{e}", 0.0, 0.1 * c_eq / max(ctx.duration, 1e-9)))
         where.append(e)
-    _name(data, "drift")
+    name_model(data, "drift")
     return Augmentation("time_varying_damping", data, free, where=where)
 
 
@@ -623,6 +669,16 @@ _ENTRIES = (
             {"F_h": 40.0, "sigma_h": 40.0 / 0.002}, recover=("Fh_damper_front", 40.0)
         ),
     ),
+    Effect(
+        "free_play",
+        "damper",
+        free_play,
+        _eta("sign_v_", "steps with"),
+        lambda nom, E: TruthSwitch({"play_rear": 0.002}, recover=("gp_damper_rear", 0.002)),
+        needs=lambda base: any(
+            _damper_coefficient(base, e) for e in two_point_elements(base, "damper")
+        ),
+    ),
     Effect("unmodelled_mode", None, unmodelled_mode, _band, _mode_truth),
     Effect(
         "time_varying_damping",
@@ -659,7 +715,6 @@ _ENTRIES = (
 #: The candidate effects by §3 word, in catalogue order.
 REGISTRY: dict[str, Effect] = {e.name: e for e in _ENTRIES}
 EFFECTS = tuple(REGISTRY)
-#: §3 words with no candidate: ``free_play`` (not built yet) and ``other`` (the sparse-regression
-#: formula that no word covers).
-UNBUILT_WORDS = ("free_play", "other")
+#: §3 words with no candidate: ``other`` (the sparse-regression formula that no word covers).
+UNBUILT_WORDS = ("other",)
 VERDICT_WORDS = ("none", "parameter_error", *EFFECTS, *UNBUILT_WORDS)

@@ -13,6 +13,7 @@ import sympy as sp
 from derive.spec import load_spec
 from halfcar_opt.diagnose import candidates as cands
 from halfcar_opt.diagnose.decide import (
+    ACCEPT,
     FALLBACK_EXCESS,
     Verdict,
     decide,
@@ -31,7 +32,7 @@ from halfcar_opt.diagnose.fitting import (
     fit,
 )
 from halfcar_opt.diagnose.locate import ResidualAnalysis, locate
-from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression
+from halfcar_opt.diagnose.sindy import SindyResult, sparse_regression, spec_units
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.engine.parallel import map_jobs
 from halfcar_opt.engine.recording import Recording
@@ -166,7 +167,7 @@ def prepare(
         )
 
     est, val = _masks(n, burn, idx(est_window), idx(val_window))
-    return FitData(rec.t, inputs, list(channels), Y, est, val)
+    return FitData(rec.t, inputs, list(channels), Y, est, val, source=str(rec.source))
 
 
 def _substeps(model, p: np.ndarray, dt: float) -> int:
@@ -284,8 +285,9 @@ def diagnose(
 
     ``estimate_x0``: fit the initial state with the baseline's parameters (and score from the
     first sample); otherwise start at static equilibrium and leave the first 0.2 s out.
-    Floating-point warnings of trial steps and diverging candidates are gathered into
-    :attr:`Diagnosis.numerical`, not shown raw.
+    ``progress(text, planned)`` is called as each step begins (``planned``: steps announced from
+    it on, see :class:`halfcar_opt.engine.progress.Steps`).  Floating-point warnings of trial
+    steps and diverging candidates are gathered into :attr:`Diagnosis.numerical`, not shown raw.
     """
     notes: list[str] = []
     with numerical_warnings(notes):
@@ -319,7 +321,7 @@ def _diagnose(
     progress,
 ) -> Diagnosis:
     start = time.perf_counter()
-    say = progress or (lambda *_: None)
+    say = progress or (lambda *_: None)  # (text, planned steps): see engine.progress.Steps
     unknown = [e for e in effects or [] if e not in cands.REGISTRY]
     if unknown:
         raise UserError(
@@ -328,6 +330,8 @@ def _diagnose(
     raw, _ = read_spec_data(spec)
     base_data, _added = cands.baseline_spec(raw, law)
     base_model, base_path = model_of(base_data, header=f"diagnose baseline of {spec}")
+    for q in base_model.free:  # stays free when a candidate adds terms in its deflection
+        base_data["coordinates"][q]["free"] = True
     data = prepare(
         rec,
         base_model.inputs,
@@ -354,7 +358,9 @@ def _diagnose(
         )
     if np.max(np.std(nominal.Y[:, data.est | data.val], axis=1)) == 0:
         raise UserError(f"{rec.source}: the inputs do not excite the measured channels of the spec")
-    say("choosing identifiable parameters")
+    names_all = list(cands.EFFECTS if effects is None else effects)
+    # steps announced: this one, the baseline fit and one per candidate (progress with an ETA)
+    say("choosing identifiable parameters", 2 + len(names_all))
     names = choose_free(plant, p0, names, data.est)
     free = [
         FreeParam(
@@ -401,21 +407,46 @@ def _diagnose(
     base_free = [
         FreeParam(f.name, baseline.values[f.name], f.scale, f.lower, f.upper) for f in free
     ]
+    # a free coordinate's position integrates every force error: its initial state is refitted
+    # with each candidate (else a sensor bias stands in for it); the other states keep the baseline's
+    held = {f"x0_{q}" for q in base_model.free} | {f"x0_{q}_dot" for q in base_model.free}
+    base_free += [
+        FreeParam(f.name, baseline.values[f.name], f.scale) for f in x0_free if f.name in held
+    ]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
-    names_all = list(cands.EFFECTS if effects is None else effects)
     fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
     verdict = decide(data, nominal, baseline, fits, loc, free)
     if verdict.chosen is not None:
         _more_effects(
             verdict, names_all, base_free, x0, ctx, data, sub, base_model, variables, free, say
         )
+        inputs = {
+            k: v
+            for k, v in data.inputs.items()
+            if k in base_model.inputs and k != cands.DRIFT_INPUT
+        }
+        first = (base_data, base_free, loc)
+        verdict = (
+            _fallback_after_effects(
+                verdict, base_free, x0, ctx, data, sub, inputs, variables, first, say
+            )
+            or verdict
+        )
     if (
         verdict.effect in ("none", "parameter_error")
         and unexplained(data, baseline, loc) >= FALLBACK_EXCESS
     ):
-        say("no named effect explains the residual: sparse regression on the element library")
+        say("no named effect explains the residual: sparse regression on the element library", 1)
         found, refit = _fallback(base_data, ctx, baseline, base_free, x0, data, sub)
         verdict = decide_fallback(data, baseline, verdict, found, refit, loc)
+        if found.error:
+            verdict.fallback["rejected"] = found.error
+    if verdict.fallback and verdict.fallback.get("formula") and not verdict.effects:
+        # the formula is the verdict: its entry in verdict.effects, with the formula
+        entry = effect_entry(verdict.chosen, data, verdict.before, verdict.before)
+        verdict.effects = [
+            {**entry, "effect": verdict.effect, "formula": verdict.fallback["formula"]}
+        ]
     return Diagnosis(
         data,
         base_path,
@@ -496,14 +527,7 @@ def _more_effects(
     left = [n for n in names if n != chosen.effect]
     while len(entries) < MAX_ROUNDS and left:
         res = chosen.result
-        carry = dict(zip(res.plant.param_names, res.p.tolist(), strict=True))
-        base = fitted_data(chosen.aug.data, carry)
-        carried = list(res.plant.measurement)
-        base_free = [
-            FreeParam(f.name, carry[f.name], f.scale, f.lower, f.upper)
-            for f in [*base_free, *chosen.aug.free]
-            if f.name in carry
-        ]
+        base, base_free, carried, carry = _accepted_model(chosen, base_free)
         mask = data.est | data.val
         loc = locate(
             data.t,
@@ -520,7 +544,10 @@ def _more_effects(
         )
         if unexplained(data, res, loc) < FALLBACK_EXCESS:
             break  # the residual is consistent with the noise
-        say(f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}")
+        say(
+            f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}",
+            1 + len(left),
+        )
         fits = _fit_all(left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say)
         nxt = decide(data, res, res, fits, loc, free) if fits else None
         if nxt is None or nxt.chosen is None:
@@ -544,6 +571,89 @@ def _more_effects(
         )
 
 
+def _accepted_model(
+    chosen: CandidateFit, base_free: list[FreeParam]
+) -> tuple[dict, list[FreeParam], list[MeasurementTerm], dict[str, float]]:
+    """The model with the accepted effects as the next round's baseline: spec data with the
+    fitted values, the parameters to refit (the baseline's and the effect's, from their fitted
+    values), the measurement terms carried on, and every fitted value by name."""
+    res = chosen.result
+    carry = dict(zip(res.plant.param_names, res.p.tolist(), strict=True))
+    free = [
+        FreeParam(f.name, carry[f.name], f.scale, f.lower, f.upper)
+        for f in [*base_free, *chosen.aug.free]
+        if f.name in carry
+    ]
+    return fitted_data(chosen.aug.data, carry), free, list(res.plant.measurement), carry
+
+
+def _fallback_after_effects(
+    verdict: Verdict,
+    base_free: list[FreeParam],
+    x0: dict[str, float],
+    ctx: cands.Context,
+    data: FitData,
+    sub: int,
+    inputs: dict[str, np.ndarray],
+    variables: dict,
+    first: tuple[dict, list[FreeParam], ResidualAnalysis],
+    say,
+) -> Verdict | None:
+    """Open world: the accepted effects leave a residual above the noise, so the sparse
+    regression looks at it; a formula that passes the validation test becomes one more entry of
+    ``verdict.effects`` (``other`` when no §3 word has its form, with the formula).  ``first``:
+    the first baseline's spec data, free parameters and residual analysis.  Returns a new
+    verdict when the formula alone explains as much as with the effects accepted before."""
+    chosen = verdict.chosen
+    res = chosen.result
+    mask = data.est | data.val
+    loc = locate(data.t, data.Y, res.Y, data.channels, mask, inputs, variables)
+    if unexplained(data, res, loc) < FALLBACK_EXCESS:
+        return None
+    say(
+        f"residual above the noise after {chosen.effect}: sparse regression on the element library",
+        1,
+    )
+    base, free, carried, carry = _accepted_model(chosen, base_free)
+    found, refit = _fallback(base, ctx, res, free, {**x0, **carry}, data, sub, carried)
+    after = decide_fallback(data, res, Verdict("none", ""), found, refit, loc)
+    verdict.fallback = after.fallback
+    if found.error:
+        verdict.fallback["rejected"] = found.error
+    if after.chosen is None:
+        return None
+    if after.effect in {e["effect"] for e in verdict.effects}:
+        # a refinement of an effect already named (another smoothing of the same friction):
+        # the formula is reported in verdict.sindy, the named effects stay
+        verdict.fallback["note"] = (
+            f"the formula has the form of {after.effect}, already named: reported, not added"
+        )
+        return None
+    # the formula alone on the first baseline: when the effects accepted before add less than the
+    # acceptance share to it, they were stand-ins for it (a cubic spring for x|v|): drop them
+    alone = _fit_candidate(found.augmentation(first[0]), ctx, first[1], x0, data, sub)
+    mse0 = np.mean((data.Y - verdict.before.Y)[:, data.val] ** 2, axis=1)
+    if (
+        alone.result is not None
+        and float(np.mean((alone.val_mse - after.chosen.val_mse) / mse0)) < ACCEPT
+    ):
+        out = decide_fallback(data, verdict.before, verdict, found, alone, first[2])
+        dropped = ", ".join(e["effect"] for e in verdict.effects)
+        out.summary += (
+            f" The effect(s) accepted before the formula ({dropped}) add less than "
+            f"{100 * ACCEPT:.0f}% of the validation error to it: stand-ins for it, dropped."
+        )
+        return out
+    entry = effect_entry(after.chosen, data, res, verdict.before)
+    entry.update(effect=after.effect, formula=after.fallback["formula"])
+    verdict.effects = sorted([*verdict.effects, entry], key=lambda e: -e["error_removed"])
+    if verdict.effects[0] is entry:  # the formula removed the most: it leads the verdict
+        verdict.effect, verdict.parameters = entry["effect"], entry["parameters"]
+    verdict.chosen, verdict.after = after.chosen, after.after
+    verdict.summary += f" On the remaining residual: {after.summary}"
+    return None
+
+
 def fitted_data(spec_data: dict, values: dict[str, float]) -> dict:
     """A copy of spec data with every parameter that ``values`` has set to it."""
     out = clone(spec_data)
@@ -561,13 +671,18 @@ def _fallback(
     x0: dict[str, float],
     data: FitData,
     sub: int,
+    carried: list[MeasurementTerm] | None = None,
 ) -> tuple[SindyResult, CandidateFit | None]:
     """Sparse regression, the nonlinear refit of its terms, and one more refit without the terms
-    whose refitted coefficient is within two standard errors of zero."""
-    found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub)
+    whose refitted coefficient is within two standard errors of zero (``carried``: measurement
+    terms of effects accepted before)."""
+    try:
+        found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub, carried)
+    except (UserError, RuntimeError) as exc:  # e.g. library terms in a free coordinate
+        return SindyResult([], [], 0.0, [], spec_units(base_data), str(exc)[:300]), None
     if not found.kept:
         return found, None
-    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub, carried)
     if refit.result is not None:
         res = refit.result
         weak = {
@@ -575,7 +690,9 @@ def _fallback(
         }
         if weak and len(weak) < len(found.kept):
             found = found.without(weak)
-            refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+            refit = _fit_candidate(
+                found.augmentation(base_data), ctx, base_free, x0, data, sub, carried
+            )
     return found, refit
 
 
