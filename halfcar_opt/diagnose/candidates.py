@@ -534,7 +534,9 @@ class Effect:
     baseline spec data + :class:`Context` -> :class:`Augmentation`; ``evidence``: residual
     analysis + the augmented elements -> ``{"strength", "signature"}``; ``truth``: nominal
     half-car parameters and the energy the nominal front damper dissipates over a record [J]
-    -> its :class:`TruthSwitch`; ``needs``: an extra applicability test on the spec data.
+    -> its :class:`TruthSwitch`; ``needs``: an extra applicability test on the spec data;
+    ``separates_from``: by the §3 word of an effect that can explain nearly the same record, the
+    excitation that tells the two apart (read in either direction by ``decide``).
     """
 
     name: str
@@ -543,6 +545,7 @@ class Effect:
     evidence: Callable[[ResidualAnalysis, list[str]], dict]
     truth: Callable[[dict[str, float], float], TruthSwitch]
     needs: Callable[[dict[str, Any]], bool] | None = None
+    separates_from: dict[str, str] = field(default_factory=dict)
 
     def applies(self, base: dict[str, Any]) -> bool:
         """Whether the spec has the elements this effect acts on."""
@@ -566,6 +569,12 @@ _ENTRIES = (
         coulomb_friction,
         _eta("sign_v_", "steps with"),
         lambda nom, E: TruthSwitch({"Fc": 30.0}, recover=("Fc_damper_front", 30.0)),
+        separates_from={
+            "hysteresis": "slow reversals: a low-velocity sine or triangle stroke, once with an "
+            "amplitude well below and once well above the Dahl deflection scale d_h (dry friction "
+            "jumps to its full force at every reversal whatever the amplitude; Dahl friction "
+            "builds up over d_h, so small strokes see a spring, not a force step)",
+        },
     ),
     Effect(
         "bump_stop",
@@ -575,6 +584,12 @@ _ENTRIES = (
         lambda nom, E: TruthSwitch(
             {"k_bs": 3 * nom["k_f"], "gap": 0.035}, recover=("gc_spring_front", 0.035)
         ),
+        separates_from={
+            "progressive_spring": "large single-stroke events through the whole travel, beyond "
+            "the fitted gap (a slow ramp or one large bump), and strokes that stay inside the gap "
+            "(a stop adds nothing inside its gap and stiffens abruptly at it; a progressive "
+            "spring stiffens smoothly from the static position)",
+        },
     ),
     Effect(
         "tyre_liftoff",

@@ -86,6 +86,7 @@ class Plant:
         measurement: Sequence[MeasurementTerm] = (),
         substeps: int = 2,
         inputs: dict[str, np.ndarray] | None = None,
+        compiled: bool = True,
     ):
         self.model, self.data = model, data
         self.measurement = list(measurement)
@@ -105,7 +106,7 @@ class Plant:
         self.n_dyn = model.np
         self.i_x0 = self.n_dyn + len(self.measurement)
         self.U = self._inputs(inputs or data.inputs)
-        self._build()
+        self._build(compiled)
 
     # -- construction ----------------------------------------------------------------
     def _inputs(self, signals: dict[str, np.ndarray]) -> np.ndarray:
@@ -127,7 +128,7 @@ class Plant:
         e = m.casadi_expressions(x, u, ca.SX(0, 1), p)
         return e["rhs"], e["outputs"][self.out_idx]
 
-    def _build(self) -> None:
+    def _build(self, compiled: bool = True) -> None:
         m = self.model
         nx = m.nx
         x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", m.nu), ca.SX.sym("p", self.n_dyn)
@@ -147,7 +148,7 @@ class Plant:
         Us = ca.MX.sym("Us", m.nu, n)
         Y = self.out_fun.map(n)(X, Us, ps)
         sim = ca.Function("diagnose_sim", [x0s, U0, Um, U1, H, Us, ps], [Y, X])
-        self.sim = compile_function(sim) or sim
+        self.sim = (compile_function(sim) if compiled else None) or sim
         self._maps: dict[int, ca.Function] = {}
         # per-step inputs: linear interpolation of the samples
         frac = np.arange(s) / s

@@ -19,6 +19,7 @@ from halfcar_opt.diagnose.decide import (
     decide_fallback,
     effect_entry,
     evidence,
+    flag_inseparable,
     unexplained,
 )
 from halfcar_opt.diagnose.fitting import (
@@ -39,6 +40,14 @@ from halfcar_opt.errors import UserError, numerical_warnings
 
 MIN_SAMPLES = 300
 COND_MAX = 1e4
+#: RK4 substeps per sample: at least MIN_SUBSTEPS, at most MAX_SUBSTEPS, so that
+#: h |lambda_max| <= STEP_REACH on the fit's own linearisation (see :func:`_substeps`).
+MIN_SUBSTEPS = 2
+MAX_SUBSTEPS = 64
+STEP_REACH = 0.5
+#: Largest change of a fit's validation MSE (relative, mean over channels) when it is replayed with
+#: twice the substeps; a fit that changes more is refitted finer once, then refused.
+STEP_TOL = 0.01
 #: Most effects accepted one after another (rounds of accept, refit, look again).
 MAX_ROUNDS = 4
 
@@ -58,6 +67,10 @@ class CandidateFit:
     error: str = ""
     score: float = float("nan")
     evidence: dict = field(default_factory=dict)
+    #: RK4 substeps per sample the candidate was fitted with (from its own stiffness)
+    substeps: int = 0
+    #: the replay with twice the substeps (:func:`step_check`)
+    step_check: dict | None = None
 
 
 @dataclass
@@ -76,6 +89,8 @@ class Diagnosis:
     numerical: list[str] = field(default_factory=list)
     #: how the record's time column sits on its uniform grid (:attr:`Recording.time_grid`)
     time_grid: dict = field(default_factory=dict)
+    #: parameters fixed (with the reason), pairs the data cannot separate, the baseline's step check
+    identifiability: dict = field(default_factory=dict)
 
 
 def _masks(
@@ -169,16 +184,52 @@ def prepare(
 
 
 def _substeps(model, p: np.ndarray, dt: float) -> int:
-    """RK4 substeps so that h |lambda_max| <= 0.5 on the linearisation."""
+    """RK4 substeps per sample so that h |lambda_max| <= :data:`STEP_REACH` on the linearisation
+    of ``model`` at its parameters ``p`` (a candidate's own stiffness: a tanh friction's slope
+    F_c/v_eps is its linearisation at rest), within [:data:`MIN_SUBSTEPS`, :data:`MAX_SUBSTEPS`]."""
     try:
-        lam = np.max(np.abs(np.linalg.eigvals(model.linearize(p)["A"])))
+        lam = np.max(np.abs(np.linalg.eigvals(model.linearize(p[: model.np])["A"])))
     except Exception:
         lam = 0.0
-    return int(np.clip(np.ceil(lam * dt / 0.5), 2, 16))
+    if not np.isfinite(lam):
+        lam = 0.0
+    return int(np.clip(np.ceil(lam * dt / STEP_REACH), MIN_SUBSTEPS, MAX_SUBSTEPS))
 
 
-def choose_free(plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray) -> list[str]:
-    """Drop parameters that the data cannot separate (lengths first, then masses): condition <= COND_MAX."""
+def step_check(res: PlantFit, data: FitData) -> dict:
+    """Replay the fit ``res`` with twice its RK4 substeps (CasADi's virtual machine, no compile):
+    the relative change of its validation MSE, mean over channels, and whether it is within
+    :data:`STEP_TOL` (a non-finite replay fails)."""
+    plant = res.plant
+    fine = Plant(
+        plant.model,
+        data,
+        measurement=plant.measurement,
+        substeps=2 * plant.substeps,
+        compiled=False,
+    )
+    try:
+        Y2 = fine.simulate(res.p)
+    except (RuntimeError, UserError):
+        Y2 = np.full_like(res.Y, np.nan)
+    m1 = np.mean((data.Y - res.Y)[:, data.val] ** 2, axis=1)
+    m2 = np.mean((data.Y - Y2)[:, data.val] ** 2, axis=1)
+    change = float(np.mean(np.abs(m2 - m1) / np.maximum(m1, 1e-300)))
+    ok = bool(np.isfinite(change) and change <= STEP_TOL)
+    return {
+        "substeps": plant.substeps,
+        "check_substeps": fine.substeps,
+        "val_mse_change": change if np.isfinite(change) else None,
+        "ok": ok,
+    }
+
+
+def choose_free(
+    plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray
+) -> tuple[list[str], dict[str, str]]:
+    """Drop parameters that the data cannot separate (lengths first, then masses) until the
+    column-normalised sensitivities have condition <= COND_MAX; returns the kept names and, per
+    dropped one, the reason (the parameters of the degenerate direction it was dropped from)."""
     free = [
         FreeParam(n, p[plant.param_names.index(n)], max(abs(p[plant.param_names.index(n)]), 1e-9))
         for n in names
@@ -202,9 +253,10 @@ def choose_free(plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray)
         ),
     )
     keep = list(range(len(names)))
+    fixed: dict[str, str] = {}
     while keep:
         Jn = J[:, keep] / np.maximum(np.linalg.norm(J[:, keep], axis=0), 1e-300)
-        s = np.linalg.svd(Jn, compute_uv=False)
+        _, s, Vt = np.linalg.svd(Jn, full_matrices=False)
         if (
             s[-1] > 0
             and s[0] / s[-1] <= COND_MAX
@@ -213,8 +265,18 @@ def choose_free(plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray)
             break
         dead = [k for k in keep if np.linalg.norm(J[:, k]) == 0]
         drop = dead[0] if dead else next(k for k in order if k in keep)
+        if dead:
+            fixed[names[drop]] = "it has no effect on the measured channels"
+        else:
+            v = np.abs(Vt[-1])
+            partners = [names[keep[j]] for j in np.flatnonzero(v >= 0.1 * v.max())]
+            fixed[names[drop]] = (
+                f"with it free the column-normalised sensitivities have condition number "
+                f"{s[0] / max(s[-1], 1e-300):.2g} > {COND_MAX:g}: the data fix only a combination "
+                f"of {', '.join(partners)}, so the fitted values are relative to its spec value"
+            )
         keep.remove(drop)
-    return [names[k] for k in keep]
+    return [names[k] for k in keep], fixed
 
 
 def _element_variables(
@@ -354,7 +416,7 @@ def _diagnose(
     if np.max(np.std(nominal.Y[:, data.est | data.val], axis=1)) == 0:
         raise UserError(f"{rec.source}: the inputs do not excite the measured channels of the spec")
     say("choosing identifiable parameters")
-    names = choose_free(plant, p0, names, data.est)
+    names, fixed = choose_free(plant, p0, names, data.est)
     free = [
         FreeParam(
             n,
@@ -367,6 +429,16 @@ def _diagnose(
     say(f"baseline fit of {', '.join(names)}" + (" and the initial state" if estimate_x0 else ""))
     x0_free = _x0_free(plant, p0) if estimate_x0 else []
     baseline = fit(plant, p0, [*free, *x0_free], data.est)
+    need = _substeps(base_model, baseline.p, data.dt)
+    if need > sub:  # the fitted model is stiffer than the spec's defaults: refit on a finer step
+        sub = need
+        plant = Plant(base_model, data, substeps=sub)
+        baseline = fit(plant, baseline.p, [*free, *x0_free], data.est)
+    identifiability = {
+        "fixed": fixed,
+        "correlated": flag_inseparable(baseline),
+        "baseline_step_check": step_check(baseline, data),
+    }
     X = plant.states(baseline.p)
     U = plant.U
     variables, stats = _element_variables(base_path, base_model, X, baseline.p, U, data.dt)
@@ -403,7 +475,7 @@ def _diagnose(
     x0 = {n: baseline.value(n) for n in plant.x0_names}
     names_all = list(cands.EFFECTS if effects is None else effects)
     fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
-    verdict = decide(data, nominal, baseline, fits, loc, free)
+    verdict = decide(data, nominal, baseline, fits, loc, free, fixed)
     if verdict.chosen is not None:
         _more_effects(
             verdict, names_all, base_free, x0, ctx, data, sub, base_model, variables, free, say
@@ -426,6 +498,7 @@ def _diagnose(
         verdict,
         time.perf_counter() - start,
         time_grid=dict(rec.time_grid),
+        identifiability=identifiability,
     )
 
 
@@ -565,6 +638,29 @@ def _fallback(
     return found, refit
 
 
+def _fit_resolved(
+    plant: Plant, p: np.ndarray, aug: cands.Augmentation, base_free: list[FreeParam], data: FitData
+) -> tuple[PlantFit, Plant]:
+    """The candidate's own parameters first, then jointly with the baseline's; while the fitted
+    model is stiffer than the plant's step (:func:`_substeps` at the fitted parameters: a friction
+    force that grew), rebuild the plant on the finer step and refit (at most twice)."""
+    if aug.free:
+        p = fit(plant, p, aug.free, data.est, max_iter=12).p
+    free = [
+        FreeParam(f.name, p[plant.param_names.index(f.name)], f.scale, f.lower, f.upper)
+        for f in [*base_free, *aug.free]
+        if f.name in plant.param_names
+    ]
+    res = fit(plant, p, free, data.est, max_iter=6)
+    for _ in range(2):
+        need = _substeps(plant.model, res.p, data.dt)
+        if need <= plant.substeps:
+            break
+        plant = Plant(plant.model, data, measurement=plant.measurement, substeps=need)
+        res = fit(plant, res.p, res.free, data.est, max_iter=6)
+    return res, plant
+
+
 def _x0_free(plant: Plant, p: np.ndarray) -> list[FreeParam]:
     """Initial-state offsets to fit, scaled by each state's spread along the nominal simulation."""
     spread = np.std(plant.states(p)[: plant.model.nx], axis=1)
@@ -608,20 +704,31 @@ def _fit_candidate(
     effect = aug.effect
     try:
         model, path = model_of(aug.data, header=f"diagnose candidate {effect}")
-        plant = Plant(model, data, measurement=[*(carried or []), *aug.measurement], substeps=sub)
+        measurement = [*(carried or []), *aug.measurement]
+        start = {**ctx.values, **{f.name: f.init for f in aug.free}}
+        pm = np.array(
+            [start.get(n, v) for n, v in zip(model.param_names, model.param_defaults, strict=True)]
+        )
+        own = max(sub, _substeps(model, pm, data.dt))
+        plant = Plant(model, data, measurement=measurement, substeps=own)
         p = plant.parameters({**ctx.values, **x0})
         for f in aug.free:
             p[plant.param_names.index(f.name)] = f.init
-        if aug.free:  # the candidate's own parameters first, then jointly with the baseline's
-            p = fit(plant, p, aug.free, data.est, max_iter=12).p
-        free = [
-            FreeParam(f.name, p[plant.param_names.index(f.name)], f.scale, f.lower, f.upper)
-            for f in [*base_free, *aug.free]
-            if f.name in plant.param_names
-        ]
-        res = fit(plant, p, free, data.est, max_iter=6)
+        res, plant = _fit_resolved(plant, p, aug, base_free, data)
+        check = step_check(res, data)
+        if not check["ok"]:  # not resolved in the step: once more on twice the substeps
+            plant = Plant(model, data, measurement=measurement, substeps=2 * plant.substeps)
+            res = fit(plant, res.p, res.free, data.est, max_iter=6)
+            check = step_check(res, data)
+            if not check["ok"]:
+                raise RuntimeError(
+                    f"the fit is not resolved in the integration step: its validation MSE changes "
+                    f"by {100 * (check['val_mse_change'] or np.inf):.1f}% between "
+                    f"{check['substeps']} and {check['check_substeps']} RK4 substeps per sample"
+                )
         if not np.all(np.isfinite(res.Y)):
             raise RuntimeError("the fitted candidate diverges")
+        flag_inseparable(res)
         val_mse = np.mean((data.Y - res.Y)[:, data.val] ** 2, axis=1)
         return CandidateFit(
             effect,
@@ -632,6 +739,8 @@ def _fit_candidate(
             val_mse,
             len(aug.free),
             time.perf_counter() - t0,
+            substeps=plant.substeps,
+            step_check=check,
         )
     except (UserError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
         return CandidateFit(

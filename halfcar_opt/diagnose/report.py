@@ -53,6 +53,10 @@ def to_json(d: Diagnosis) -> dict:
             "summary": v.summary,
             "parameters": v.parameters,
             "confidence": v.confidence,
+            "confidence_basis": v.confidence_basis,
+            "near_ties": v.near_ties,
+            "scale_ambiguity": v.scale_ambiguity,
+            "identifiability": d.identifiability,
             "sindy": v.fallback,
         },
         "location": d.location.to_json(),
@@ -68,6 +72,8 @@ def to_json(d: Diagnosis) -> dict:
                 ),
                 "val_nrmse": None if c.val_nrmse is None else float(np.mean(c.val_nrmse)),
                 "excess_removed": finite(getattr(c, "excess_removed", None)),
+                "substeps": c.substeps,
+                "step_check": c.step_check,
                 "evidence": c.evidence,
                 "seconds": c.seconds,
                 "error": c.error,
@@ -117,6 +123,35 @@ def report_problems(obj: Any, path: str = "$") -> list[str]:
     elif isinstance(obj, list | tuple):
         for i, v in enumerate(obj):
             out += report_problems(v, f"{path}[{i}]")
+    return out
+
+
+def confidence_text(v) -> str:
+    """What the verdict's confidence rests on, and its near ties by name (empty without a basis)."""
+    b = v.confidence_basis
+    if not b:
+        return ""
+    rival = "the baseline" if b["effect"] == "none" else b["effect"]
+    text = (
+        f" (closest rival {rival}: the verdict removes {100 * b['lead']:.0f}% of its remaining "
+        f"validation error and is better in {b['blocks_won']} of {b['blocks']} validation blocks)"
+    )
+    if v.near_ties:
+        text += "; near ties: " + ", ".join(
+            f"{r['effect']} (score {r['score']:.3f})" for r in v.near_ties
+        )
+    return text
+
+
+def identifiability_lines(d: Diagnosis) -> list[str]:
+    """Parameters fixed or not separable by the data, each with its reason."""
+    info = d.identifiability or {}
+    out = [f"{n} fixed at its spec value: {why}" for n, why in info.get("fixed", {}).items()]
+    out += [
+        f"{c['a']} and {c['b']} are not separable (correlation {c['correlation']:+.4f}): the data "
+        f"fix {c['a']}/{c['b']} = {c['ratio']:.5g}"
+        for c in info.get("correlated", [])
+    ]
     return out
 
 
@@ -242,6 +277,8 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
         "",
         v.summary,
         "",
+        f"Confidence: {v.confidence}" + confidence_text(v) + ".",
+        "",
         f"Validation NRMSE (mean over channels of RMSE / measured std): before "
         f"{js['fit']['before']['val_nrmse']:.4f}, after {js['fit']['after']['val_nrmse']:.4f} "
         f"(nominal spec {js['fit']['nominal']['val_nrmse']:.4f}).",
@@ -257,6 +294,9 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     ]
     if d.numerical:
         lines += [numerical_line(d), ""]
+    lines += [f"- {t}" for t in identifiability_lines(d)] + (
+        [""] if identifiability_lines(d) else []
+    )
     if d.time_grid.get("regridded"):
         g = d.time_grid
         lines += [
