@@ -80,8 +80,11 @@ def test_registry_covers_the_vocabulary_and_every_entry_is_complete(base):
     assert set(cands.EFFECTS) == set(WORDS_3) - {"none", "parameter_error", *cands.UNBUILT_WORDS}
     for name, effect in cands.REGISTRY.items():
         assert effect.name == name
-        required = [f.name for f in fields(effect) if f.name not in ("acts_on", "needs")]
+        optional = ("acts_on", "needs", "separates_from")
+        required = [f.name for f in fields(effect) if f.name not in optional]
         assert all(getattr(effect, f) for f in required), f"{name} lacks a part"
+        for other, text in effect.separates_from.items():
+            assert other in WORDS_3 and other != name and len(text) > 40, (name, other)
         assert callable(effect.build) and callable(effect.evidence) and callable(effect.truth), name
         assert effect.acts_on in (None, "damper", "spring", "tyre"), name
 

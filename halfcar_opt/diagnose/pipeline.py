@@ -48,6 +48,8 @@ STEP_REACH = 0.5
 #: Largest change of a fit's validation MSE (relative, mean over channels) when it is replayed with
 #: twice the substeps; a fit that changes more is refitted finer once, then refused.
 STEP_TOL = 0.01
+#: Expected relative standard error above which a parameter is held at its spec value.
+REL_SE_MAX = 1.0
 #: Most effects accepted one after another (rounds of accept, refit, look again).
 MAX_ROUNDS = 4
 
@@ -276,6 +278,24 @@ def choose_free(
                 f"of {', '.join(partners)}, so the fitted values are relative to its spec value"
             )
         keep.remove(drop)
+    # practical identifiability: a parameter whose expected standard error (from the nominal
+    # residual, an upper bound of the noise) exceeds REL_SE_MAX of its value is not fixed by the
+    # data at all (a rod mass far above the excited band); parameters at zero have no relative scale
+    r = ((plant.data.Y - Y0) * w)[:, mask].ravel()
+    s2 = float(r @ r) / max(r.size, 1)
+    while keep:
+        Jk = J[:, keep]
+        rel = np.sqrt(np.maximum(np.diag(np.linalg.pinv(Jk.T @ Jk)), 0) * s2)
+        rel[[p[plant.param_names.index(names[k])] == 0 for k in keep]] = 0.0
+        worst = int(np.argmax(rel))
+        if not rel[worst] > REL_SE_MAX:
+            break
+        fixed[names[keep[worst]]] = (
+            f"the data do not fix it: its expected standard error is {rel[worst]:.2g} times its "
+            f"value (its effect on the measured channels is below the residual level), so it is "
+            f"held at its spec value"
+        )
+        keep.pop(worst)
     return [names[k] for k in keep], fixed
 
 
@@ -716,16 +736,16 @@ def _fit_candidate(
             p[plant.param_names.index(f.name)] = f.init
         res, plant = _fit_resolved(plant, p, aug, base_free, data)
         check = step_check(res, data)
-        if not check["ok"]:  # not resolved in the step: once more on twice the substeps
+        if not check["ok"] and 2 * plant.substeps <= MAX_SUBSTEPS:  # once more, twice finer
             plant = Plant(model, data, measurement=measurement, substeps=2 * plant.substeps)
             res = fit(plant, res.p, res.free, data.est, max_iter=6)
             check = step_check(res, data)
-            if not check["ok"]:
-                raise RuntimeError(
-                    f"the fit is not resolved in the integration step: its validation MSE changes "
-                    f"by {100 * (check['val_mse_change'] or np.inf):.1f}% between "
-                    f"{check['substeps']} and {check['check_substeps']} RK4 substeps per sample"
-                )
+        if not check["ok"]:
+            raise RuntimeError(
+                f"the fit is not resolved in the integration step: its validation MSE changes "
+                f"by {100 * (check['val_mse_change'] or np.inf):.1f}% between "
+                f"{check['substeps']} and {check['check_substeps']} RK4 substeps per sample"
+            )
         if not np.all(np.isfinite(res.Y)):
             raise RuntimeError("the fitted candidate diverges")
         flag_inseparable(res)
