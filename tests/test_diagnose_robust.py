@@ -150,7 +150,7 @@ def test_common_scale_is_named_as_the_scale_ambiguity():
 FC, C, VEPS = 150.0, 1500.0, 2e-3  # truth: dry friction [N], viscous [N s/m], smoothing [m/s]
 
 
-def _rig_record(T: float = 3.0, fs: float = 1000.0, seed: int = 0) -> Recording:
+def _rig_record(T: float = 2.5, fs: float = 1000.0, seed: int = 0) -> Recording:
     """Displacement-driven friction damper on a stiff rod: ``m y'' = -k y + F_D(s' - y')``,
     ``F_D = C v + FC tanh(v / VEPS)``, load cell ``k y`` with 2 N noise (m 2 kg, k 1e9 N/m);
     classical RK4 at 40 steps per sample, written here from the equation."""
@@ -183,11 +183,13 @@ def _rig_record(T: float = 3.0, fs: float = 1000.0, seed: int = 0) -> Recording:
 
 
 def _rig_spec(folder: Path, m_t: float) -> Path:
-    """derive/specs/damper_rig.toml with the user's guess of the top mass and a stiff rod."""
+    """derive/specs/damper_rig.toml with the user's guess of the top mass and a rod so stiff
+    (1e11 N/m) that the rod mode lies above the Nyquist frequency for 10 kg and for 1000 kg."""
     text = (ROOT / "derive" / "specs" / "damper_rig.toml").read_text(encoding="utf-8")
     text = text.replace("bounds = [0.01, 100.0]", "bounds = [0.01, 10000.0]")
+    text = text.replace("bounds = [1.0e3, 1.0e9]", "bounds = [1.0e3, 1.0e13]")
     text = re.sub(r"m_t = \{ value = [0-9.e+-]+", f"m_t = {{ value = {m_t!r}", text)
-    text = re.sub(r"k_r = \{ value = [0-9.e+-]+", "k_r = { value = 1.0e9", text)
+    text = re.sub(r"k_r = \{ value = [0-9.e+-]+", "k_r = { value = 1.0e11", text)
     path = folder / f"damper_rig_{m_t:g}kg.toml"
     path.write_text(text, encoding="utf-8")
     return path
@@ -201,18 +203,19 @@ def rig(tmp_path_factory):
     return _rig_record(), tmp_path_factory.mktemp("rig")
 
 
-def _rig_diagnosis(rig, m_t: float):
+def _rig_diagnosis(rig, m_t: float, monkeypatch):
     rec, folder = rig
+    monkeypatch.setattr(pipeline, "MAX_ROUNDS", 1)  # one effect: the verdict, not the rounds
     return diagnose(
         rec, _rig_spec(folder, m_t), load_law("linear"), channels=["load_cell"], effects=RIG_EFFECTS
     )
 
 
 @pytest.mark.slow
-def test_rig_verdict_does_not_depend_on_an_unidentifiable_mass(rig):
+def test_rig_verdict_does_not_depend_on_an_unidentifiable_mass(rig, monkeypatch):
     """10 kg or 1000 kg on a stiff rod, far above the excited band: the same verdict and the same
     friction force (before: 130.6 N with 10 kg, 100.7 N with 1000 kg, truth 150 N)."""
-    light, heavy = (_rig_diagnosis(rig, m) for m in (10.0, 1000.0))
+    light, heavy = (_rig_diagnosis(rig, m, monkeypatch) for m in (10.0, 1000.0))
     assert light.verdict.effect == heavy.verdict.effect == "coulomb_friction"
     fc = [d.verdict.parameters["Fc_damper"]["value"] for d in (light, heavy)]
     assert fc[0] == pytest.approx(FC, rel=0.1) and fc[1] == pytest.approx(fc[0], rel=0.05)
@@ -227,9 +230,9 @@ def test_rig_verdict_does_not_depend_on_an_unidentifiable_mass(rig):
 
 @pytest.mark.slow
 def test_rig_verdict_does_not_depend_on_the_step_count(rig, monkeypatch):
-    coarse = _rig_diagnosis(rig, 1000.0)
+    coarse = _rig_diagnosis(rig, 1000.0, monkeypatch)
     monkeypatch.setattr(pipeline, "MIN_SUBSTEPS", 8)
-    fine = _rig_diagnosis(rig, 1000.0)
+    fine = _rig_diagnosis(rig, 1000.0, monkeypatch)
     assert fine.baseline.plant.substeps >= 8 > coarse.baseline.plant.substeps
     assert coarse.verdict.effect == fine.verdict.effect == "coulomb_friction"
     assert coarse.verdict.confidence == fine.verdict.confidence

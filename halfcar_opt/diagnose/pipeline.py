@@ -13,6 +13,7 @@ import sympy as sp
 from derive.spec import load_spec
 from halfcar_opt.diagnose import candidates as cands
 from halfcar_opt.diagnose.decide import (
+    CORR_MAX,
     FALLBACK_EXCESS,
     Verdict,
     decide,
@@ -45,9 +46,11 @@ COND_MAX = 1e4
 MIN_SUBSTEPS = 2
 MAX_SUBSTEPS = 64
 STEP_REACH = 0.5
-#: Largest change of a fit's validation MSE (relative, mean over channels) when it is replayed with
-#: twice the substeps; a fit that changes more is refitted finer once, then refused.
-STEP_TOL = 0.01
+#: Largest change of a fit's score (validation MSE change relative to the reference fit's, mean
+#: over channels) and of its own validation MSE (relative) when it is replayed with twice the
+#: substeps; a fit that changes more is refitted finer once, then refused.
+STEP_TOL = 0.005
+STEP_TOL_OWN = 0.1
 #: Expected relative standard error above which a parameter is held at its spec value.
 REL_SE_MAX = 1.0
 #: Most effects accepted one after another (rounds of accept, refit, look again).
@@ -198,10 +201,12 @@ def _substeps(model, p: np.ndarray, dt: float) -> int:
     return int(np.clip(np.ceil(lam * dt / STEP_REACH), MIN_SUBSTEPS, MAX_SUBSTEPS))
 
 
-def step_check(res: PlantFit, data: FitData) -> dict:
+def step_check(res: PlantFit, data: FitData, ref: PlantFit | None = None) -> dict:
     """Replay the fit ``res`` with twice its RK4 substeps (CasADi's virtual machine, no compile):
-    the relative change of its validation MSE, mean over channels, and whether it is within
-    :data:`STEP_TOL` (a non-finite replay fails)."""
+    the change of its score (validation MSE change relative to the MSE of ``ref``, the model it
+    is scored against; ``res`` itself when None) and of its own validation MSE, means over
+    channels, and whether they are within :data:`STEP_TOL` and :data:`STEP_TOL_OWN` (a
+    non-finite replay fails)."""
     plant = res.plant
     fine = Plant(
         plant.model,
@@ -214,14 +219,20 @@ def step_check(res: PlantFit, data: FitData) -> dict:
         Y2 = fine.simulate(res.p)
     except (RuntimeError, UserError):
         Y2 = np.full_like(res.Y, np.nan)
-    m1 = np.mean((data.Y - res.Y)[:, data.val] ** 2, axis=1)
-    m2 = np.mean((data.Y - Y2)[:, data.val] ** 2, axis=1)
-    change = float(np.mean(np.abs(m2 - m1) / np.maximum(m1, 1e-300)))
-    ok = bool(np.isfinite(change) and change <= STEP_TOL)
+
+    def mse(Y: np.ndarray) -> np.ndarray:
+        return np.mean((data.Y - Y)[:, data.val] ** 2, axis=1)
+
+    m1, m2 = mse(res.Y), mse(Y2)
+    m_ref = m1 if ref is None else mse(ref.Y)
+    score = float(np.mean(np.abs(m2 - m1) / np.maximum(m_ref, 1e-300)))
+    own = float(np.mean(np.abs(m2 - m1) / np.maximum(m1, 1e-300)))
+    ok = bool(np.isfinite(own) and score <= STEP_TOL and own <= STEP_TOL_OWN)
     return {
         "substeps": plant.substeps,
         "check_substeps": fine.substeps,
-        "val_mse_change": change if np.isfinite(change) else None,
+        "score_change": score if np.isfinite(score) else None,
+        "val_mse_change": own if np.isfinite(own) else None,
         "ok": ok,
     }
 
@@ -277,6 +288,23 @@ def choose_free(
                 f"{s[0] / max(s[-1], 1e-300):.2g} > {COND_MAX:g}: the data fix only a combination "
                 f"of {', '.join(partners)}, so the fitted values are relative to its spec value"
             )
+        keep.remove(drop)
+    # pairs the data cannot separate: correlation of the expected estimates near +-1 (lengths
+    # first, then masses, are held: the data fix only the ratio to the partner)
+    while len(keep) > 1:
+        C = np.linalg.pinv(J[:, keep].T @ J[:, keep])
+        sd = np.sqrt(np.maximum(np.diag(C), 1e-300))
+        R = C / np.outer(sd, sd)
+        np.fill_diagonal(R, 0.0)
+        i, j = np.unravel_index(int(np.argmax(np.abs(R))), R.shape)
+        if abs(R[i, j]) < CORR_MAX:
+            break
+        a, b = keep[i], keep[j]
+        drop, other = (a, b) if order.index(a) < order.index(b) else (b, a)
+        fixed[names[drop]] = (
+            f"not separable from {names[other]} (expected correlation {R[i, j]:+.4f}): the data fix "
+            f"only their ratio, so it is held at its spec value and {names[other]} is relative to it"
+        )
         keep.remove(drop)
     # practical identifiability: a parameter whose expected standard error (from the nominal
     # residual, an upper bound of the noise) exceeds REL_SE_MAX of its value is not fixed by the
@@ -494,7 +522,7 @@ def _diagnose(
     ]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
     names_all = list(cands.EFFECTS if effects is None else effects)
-    fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
+    fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say, baseline)
     verdict = decide(data, nominal, baseline, fits, loc, free, fixed)
     if verdict.chosen is not None:
         _more_effects(
@@ -533,6 +561,7 @@ def _fit_all(
     loc: ResidualAnalysis,
     carried: list[MeasurementTerm],
     say=None,
+    ref: PlantFit | None = None,
 ) -> list[CandidateFit]:
     """Fit every applicable candidate of ``names`` on top of ``base`` (with the measurement terms
     ``carried`` of effects already accepted); candidates that cannot be built on it are left out."""
@@ -547,7 +576,7 @@ def _fit_all(
             continue
         if say:
             say(f"candidate {effect}")
-        fits.append(_fit_candidate(aug, ctx, base_free, values, data, sub, carried))
+        fits.append(_fit_candidate(aug, ctx, base_free, values, data, sub, carried, ref))
         fits[-1].evidence = evidence(effect, loc, fits[-1].aug.where)
     return fits
 
@@ -600,7 +629,9 @@ def _more_effects(
         if unexplained(data, res, loc) < FALLBACK_EXCESS:
             break  # the residual is consistent with the noise
         say(f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}")
-        fits = _fit_all(left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say)
+        fits = _fit_all(
+            left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say, res
+        )
         nxt = decide(data, res, res, fits, loc, free) if fits else None
         if nxt is None or nxt.chosen is None:
             break
@@ -646,7 +677,9 @@ def _fallback(
     found = sparse_regression(base_data, ctx, baseline, base_free, x0, data, sub)
     if not found.kept:
         return found, None
-    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+    refit = _fit_candidate(
+        found.augmentation(base_data), ctx, base_free, x0, data, sub, ref=baseline
+    )
     if refit.result is not None:
         res = refit.result
         weak = {
@@ -654,7 +687,9 @@ def _fallback(
         }
         if weak and len(weak) < len(found.kept):
             found = found.without(weak)
-            refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub)
+            refit = _fit_candidate(
+                found.augmentation(base_data), ctx, base_free, x0, data, sub, ref=baseline
+            )
     return found, refit
 
 
@@ -719,13 +754,14 @@ def _fit_candidate(
     data: FitData,
     sub: int,
     carried: list[MeasurementTerm] | None = None,
+    ref: PlantFit | None = None,
 ) -> CandidateFit:
     t0 = time.perf_counter()
     effect = aug.effect
     try:
         model, path = model_of(aug.data, header=f"diagnose candidate {effect}")
         measurement = [*(carried or []), *aug.measurement]
-        start = {**ctx.values, **{f.name: f.init for f in aug.free}}
+        start = {**ctx.values, **x0, **{f.name: f.init for f in aug.free}}
         pm = np.array(
             [start.get(n, v) for n, v in zip(model.param_names, model.param_defaults, strict=True)]
         )
@@ -735,11 +771,11 @@ def _fit_candidate(
         for f in aug.free:
             p[plant.param_names.index(f.name)] = f.init
         res, plant = _fit_resolved(plant, p, aug, base_free, data)
-        check = step_check(res, data)
+        check = step_check(res, data, ref)
         if not check["ok"] and 2 * plant.substeps <= MAX_SUBSTEPS:  # once more, twice finer
             plant = Plant(model, data, measurement=measurement, substeps=2 * plant.substeps)
             res = fit(plant, res.p, res.free, data.est, max_iter=6)
-            check = step_check(res, data)
+            check = step_check(res, data, ref)
         if not check["ok"]:
             raise RuntimeError(
                 f"the fit is not resolved in the integration step: its validation MSE changes "
