@@ -140,7 +140,7 @@ def test_common_scale_is_named_as_the_scale_ambiguity():
     }
     assert v.scale_ambiguity["share"] > 0.95
     fixed = d.identifiability["fixed"]
-    assert set(fixed) >= {"M", "l_1"} and "combination" in fixed["M"]
+    assert set(fixed) >= {"M", "l_1"} and "relative to it" in fixed["M"]
     js = to_json(d)
     assert js["verdict"]["scale_ambiguity"]["value"] == pytest.approx(1.1, rel=0.005)
     assert_trustworthy(js)
@@ -150,7 +150,7 @@ def test_common_scale_is_named_as_the_scale_ambiguity():
 FC, C, VEPS = 150.0, 1500.0, 2e-3  # truth: dry friction [N], viscous [N s/m], smoothing [m/s]
 
 
-def _rig_record(T: float = 2.5, fs: float = 1000.0, seed: int = 0) -> Recording:
+def _rig_record(T: float = 1.5, fs: float = 1000.0, seed: int = 0) -> Recording:
     """Displacement-driven friction damper on a stiff rod: ``m y'' = -k y + F_D(s' - y')``,
     ``F_D = C v + FC tanh(v / VEPS)``, load cell ``k y`` with 2 N noise (m 2 kg, k 1e9 N/m);
     classical RK4 at 40 steps per sample, written here from the equation."""
@@ -219,9 +219,10 @@ def test_rig_verdict_does_not_depend_on_an_unidentifiable_mass(rig, monkeypatch)
     assert light.verdict.effect == heavy.verdict.effect == "coulomb_friction"
     fc = [d.verdict.parameters["Fc_damper"]["value"] for d in (light, heavy)]
     assert fc[0] == pytest.approx(FC, rel=0.1) and fc[1] == pytest.approx(fc[0], rel=0.05)
-    # the light mass makes the friction candidate stiff: its step follows, checked at 2x
-    by = {c.effect: c for c in light.candidates}
-    assert by["coulomb_friction"].substeps > light.baseline.plant.substeps
+    # the light mass makes the model stiff: its step follows (rod 1e11 N/m on 10 kg: 64 RK4
+    # substeps per 1 ms sample; on 1000 kg about 21), each fit checked at twice its substeps
+    assert light.baseline.plant.substeps > 2 * heavy.baseline.plant.substeps
+    assert "m_t" in light.identifiability["fixed"] and "m_t" in heavy.identifiability["fixed"]
     for d in (light, heavy):
         for c in d.candidates:
             assert c.step_check is None or c.step_check["ok"], (c.effect, c.step_check)
@@ -229,15 +230,25 @@ def test_rig_verdict_does_not_depend_on_an_unidentifiable_mass(rig, monkeypatch)
 
 
 @pytest.mark.slow
-def test_rig_verdict_does_not_depend_on_the_step_count(rig, monkeypatch):
-    coarse = _rig_diagnosis(rig, 1000.0, monkeypatch)
-    monkeypatch.setattr(pipeline, "MIN_SUBSTEPS", 8)
-    fine = _rig_diagnosis(rig, 1000.0, monkeypatch)
-    assert fine.baseline.plant.substeps >= 8 > coarse.baseline.plant.substeps
+def test_verdict_does_not_depend_on_the_step_count(monkeypatch):
+    """The half-car with 50 N dry friction: at least 2 or at least 6 RK4 substeps per sample give
+    the same verdict, confidence, scores (within 0.01) and friction force (within 1 %)."""
+    rng = np.random.default_rng(2)
+    t, f, r, _ = pt.rig_road(6.0, 200.0, rng)
+    case = pt.TruthCase("coulomb_friction", effect_params={"Fc": 50.0})
+    meas = pt.measure(pt.simulate_truth(case, t, f, r), case, rng)
+    rec = Recording(t, {"road_front": f, "road_rear": r, **{c: meas[c] for c in pt.CHANNELS}})
+    monkeypatch.setattr(pipeline, "MAX_ROUNDS", 1)
+    runs = []
+    for least in (2, 6):
+        monkeypatch.setattr(pipeline, "MIN_SUBSTEPS", least)
+        runs.append(diagnose(rec, "halfcar", load_law("linear"), effects=RIG_EFFECTS))
+    coarse, fine = runs
+    assert coarse.baseline.plant.substeps < 6 <= fine.baseline.plant.substeps
     assert coarse.verdict.effect == fine.verdict.effect == "coulomb_friction"
     assert coarse.verdict.confidence == fine.verdict.confidence
     a, b = ({c.effect: c.score for c in d.candidates} for d in (coarse, fine))
     assert a == pytest.approx(b, abs=0.01)
-    assert fine.verdict.parameters["Fc_damper"]["value"] == pytest.approx(
-        coarse.verdict.parameters["Fc_damper"]["value"], rel=0.01
+    assert fine.verdict.parameters["Fc_damper_front"]["value"] == pytest.approx(
+        coarse.verdict.parameters["Fc_damper_front"]["value"], rel=0.01
     )

@@ -284,9 +284,14 @@ def choose_free(
             v = np.abs(Vt[-1])
             partners = [names[keep[j]] for j in np.flatnonzero(v >= 0.1 * v.max())]
             fixed[names[drop]] = (
-                f"with it free the column-normalised sensitivities have condition number "
-                f"{s[0] / max(s[-1], 1e-300):.2g} > {COND_MAX:g}: the data fix only a combination "
-                f"of {', '.join(partners)}, so the fitted values are relative to its spec value"
+                f"held at its spec value (lengths first, then masses) while the column-normalised "
+                f"sensitivities have condition number {s[0] / max(s[-1], 1e-300):.2g} > "
+                f"{COND_MAX:g}: the data fix only a combination of {', '.join(partners)}"
+                + (
+                    ", so the values fitted for the others are relative to it"
+                    if names[drop] in partners
+                    else ""
+                )
             )
         keep.remove(drop)
     # pairs the data cannot separate: correlation of the expected estimates near +-1 (lengths
