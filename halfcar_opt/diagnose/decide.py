@@ -3,9 +3,10 @@
 Scores are relative reductions of the validation mean-square error, averaged over channels,
 against the baseline refit, minus a penalty per added parameter.  A candidate is named only when
 its score clears :data:`ACCEPT` *and* it removes at least :data:`EXCESS_SHARE` of the baseline's
-validation error above the noise floor (its confidence: :func:`rank_confidence`, from its lead over
-every other candidate on the validation part and in each validation block; rivals it does not
-clearly beat are named as near ties, with the excitation that would separate them); otherwise the verdict is ``parameter_error`` when the
+validation error above the noise floor (its confidence: :func:`rank_confidence`, from its lead
+over every other candidate on the validation part and in each validation block; rivals it does
+not clearly beat are named as near ties, with the excitation that would separate them);
+otherwise the verdict is ``parameter_error`` when the
 refit of the spec's own parameters explained a clear nominal misfit (a parameter moved by more
 than three standard errors, and by more than :data:`PARAM_CHANGE` relative or carrying at least
 :data:`SHARE_MIN` of the improvement: see :func:`parameter_changes`), else ``none``.
@@ -48,6 +49,9 @@ VAL_BLOCKS = 6
 #: :func:`rival`) for "high" confidence (won in every block) and for "medium" (in 2/3 of them).
 LEAD_HIGH = 0.3
 LEAD_MEDIUM = 0.1
+#: A block counts as won unless the rival's block score is higher by more than this (blocks where
+#: neither explains anything, an intermittent effect's quiet blocks, are not coin flips).
+BLOCK_TIE = 0.01
 #: Correlation of two fitted parameters above which the data fix only their ratio.
 CORR_MAX = 0.995
 #: Share of the refit's validation improvement that one common factor on every mass, stiffness
@@ -222,12 +226,14 @@ def rival(best, other, data: FitData, baseline: PlantFit, blocks) -> dict:
 
     ``lead``: the share of ``other``'s remaining validation error (1 - its score) that ``best``
     removes, ``(s_best - s_other) / (1 - s_other)`` — 0.40 against 0.34 is a lead of 0.09, 0.98
-    against 0.94 one of 0.68; ``blocks_won``: in how many validation blocks ``best`` scores higher.
+    against 0.94 one of 0.68; ``blocks_won``: in how many validation blocks ``best`` scores no
+    less than :data:`BLOCK_TIE` below ``other``.
     """
     s_o = 0.0 if other is None else other.score
     y_o = baseline.Y if other is None else other.result.Y
-    won = block_scores(best.result.Y, data, baseline, blocks) > block_scores(
-        y_o, data, baseline, blocks
+    won = (
+        block_scores(best.result.Y, data, baseline, blocks)
+        >= block_scores(y_o, data, baseline, blocks) - BLOCK_TIE
     )
     return {
         "effect": "none" if other is None else other.effect,
