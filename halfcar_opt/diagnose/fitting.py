@@ -76,7 +76,8 @@ class FitData:
 
 
 class Plant:
-    """``model`` + measurement terms, simulated on ``data``'s time grid."""
+    """``model`` + measurement terms, simulated on ``data``'s time grid (``compiled=False``:
+    CasADi's virtual machine instead of gcc, for one-off replays such as a step check)."""
 
     def __init__(
         self,
