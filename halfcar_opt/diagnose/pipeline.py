@@ -14,12 +14,14 @@ from derive.spec import load_spec
 from halfcar_opt.diagnose import candidates as cands
 from halfcar_opt.diagnose.decide import (
     ACCEPT,
+    CORR_MAX,
     FALLBACK_EXCESS,
     Verdict,
     decide,
     decide_fallback,
     effect_entry,
     evidence,
+    flag_inseparable,
     unexplained,
 )
 from halfcar_opt.diagnose.fitting import (
@@ -41,6 +43,18 @@ from halfcar_opt.errors import UserError, numerical_warnings
 
 MIN_SAMPLES = 300
 COND_MAX = 1e4
+#: RK4 substeps per sample: at least MIN_SUBSTEPS, at most MAX_SUBSTEPS, so that
+#: h |lambda_max| <= STEP_REACH on the fit's own linearisation (see :func:`_substeps`).
+MIN_SUBSTEPS = 2
+MAX_SUBSTEPS = 64
+STEP_REACH = 0.5
+#: Largest change of a fit's score (validation MSE change relative to the reference fit's, mean
+#: over channels) and of its own validation MSE (relative) when it is replayed with twice the
+#: substeps; a fit that changes more is refitted finer once, then refused.
+STEP_TOL = 0.005
+STEP_TOL_OWN = 0.1
+#: Expected relative standard error above which a parameter is held at its spec value.
+REL_SE_MAX = 1.0
 #: Most effects accepted one after another (rounds of accept, refit, look again).
 MAX_ROUNDS = 4
 
@@ -60,6 +74,10 @@ class CandidateFit:
     error: str = ""
     score: float = float("nan")
     evidence: dict = field(default_factory=dict)
+    #: RK4 substeps per sample the candidate was fitted with (from its own stiffness)
+    substeps: int = 0
+    #: the replay with twice the substeps (:func:`step_check`)
+    step_check: dict | None = None
 
 
 @dataclass
@@ -78,6 +96,8 @@ class Diagnosis:
     numerical: list[str] = field(default_factory=list)
     #: how the record's time column sits on its uniform grid (:attr:`Recording.time_grid`)
     time_grid: dict = field(default_factory=dict)
+    #: parameters fixed (with the reason), pairs the data cannot separate, the baseline's step check
+    identifiability: dict = field(default_factory=dict)
 
 
 def _masks(
@@ -171,16 +191,60 @@ def prepare(
 
 
 def _substeps(model, p: np.ndarray, dt: float) -> int:
-    """RK4 substeps so that h |lambda_max| <= 0.5 on the linearisation."""
+    """RK4 substeps per sample so that h |lambda_max| <= :data:`STEP_REACH` on the linearisation
+    of ``model`` at its parameters ``p`` (a candidate's own stiffness: a tanh friction's slope
+    F_c/v_eps is its linearisation at rest), within [:data:`MIN_SUBSTEPS`, :data:`MAX_SUBSTEPS`]."""
     try:
-        lam = np.max(np.abs(np.linalg.eigvals(model.linearize(p)["A"])))
+        lam = np.max(np.abs(np.linalg.eigvals(model.linearize(p[: model.np])["A"])))
     except Exception:
         lam = 0.0
-    return int(np.clip(np.ceil(lam * dt / 0.5), 2, 16))
+    if not np.isfinite(lam):
+        lam = 0.0
+    return int(np.clip(np.ceil(lam * dt / STEP_REACH), MIN_SUBSTEPS, MAX_SUBSTEPS))
 
 
-def choose_free(plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray) -> list[str]:
-    """Drop parameters that the data cannot separate (lengths first, then masses): condition <= COND_MAX."""
+def step_check(res: PlantFit, data: FitData, ref: PlantFit | None = None) -> dict:
+    """Replay the fit ``res`` with twice its RK4 substeps (CasADi's virtual machine, no compile):
+    the change of its score (validation MSE change relative to the MSE of ``ref``, the model it
+    is scored against; ``res`` itself when None) and of its own validation MSE, means over
+    channels, and whether they are within :data:`STEP_TOL` and :data:`STEP_TOL_OWN` (a
+    non-finite replay fails)."""
+    plant = res.plant
+    fine = Plant(
+        plant.model,
+        data,
+        measurement=plant.measurement,
+        substeps=2 * plant.substeps,
+        compiled=False,
+    )
+    try:
+        Y2 = fine.simulate(res.p)
+    except (RuntimeError, UserError):
+        Y2 = np.full_like(res.Y, np.nan)
+
+    def mse(Y: np.ndarray) -> np.ndarray:
+        return np.mean((data.Y - Y)[:, data.val] ** 2, axis=1)
+
+    m1, m2 = mse(res.Y), mse(Y2)
+    m_ref = m1 if ref is None else mse(ref.Y)
+    score = float(np.mean(np.abs(m2 - m1) / np.maximum(m_ref, 1e-300)))
+    own = float(np.mean(np.abs(m2 - m1) / np.maximum(m1, 1e-300)))
+    ok = bool(np.isfinite(own) and score <= STEP_TOL and own <= STEP_TOL_OWN)
+    return {
+        "substeps": plant.substeps,
+        "check_substeps": fine.substeps,
+        "score_change": score if np.isfinite(score) else None,
+        "val_mse_change": own if np.isfinite(own) else None,
+        "ok": ok,
+    }
+
+
+def choose_free(
+    plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray
+) -> tuple[list[str], dict[str, str]]:
+    """Drop parameters that the data cannot separate (lengths first, then masses) until the
+    column-normalised sensitivities have condition <= COND_MAX; returns the kept names and, per
+    dropped one, the reason (the parameters of the degenerate direction it was dropped from)."""
     free = [
         FreeParam(n, p[plant.param_names.index(n)], max(abs(p[plant.param_names.index(n)]), 1e-9))
         for n in names
@@ -204,9 +268,10 @@ def choose_free(plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray)
         ),
     )
     keep = list(range(len(names)))
+    fixed: dict[str, str] = {}
     while keep:
         Jn = J[:, keep] / np.maximum(np.linalg.norm(J[:, keep], axis=0), 1e-300)
-        s = np.linalg.svd(Jn, compute_uv=False)
+        _, s, Vt = np.linalg.svd(Jn, full_matrices=False)
         if (
             s[-1] > 0
             and s[0] / s[-1] <= COND_MAX
@@ -215,8 +280,58 @@ def choose_free(plant: Plant, p: np.ndarray, names: list[str], mask: np.ndarray)
             break
         dead = [k for k in keep if np.linalg.norm(J[:, k]) == 0]
         drop = dead[0] if dead else next(k for k in order if k in keep)
+        if dead:
+            fixed[names[drop]] = "it has no effect on the measured channels"
+        else:
+            v = np.abs(Vt[-1])
+            partners = [names[keep[j]] for j in np.flatnonzero(v >= 0.1 * v.max())]
+            fixed[names[drop]] = (
+                f"held at its spec value (lengths first, then masses) while the column-normalised "
+                f"sensitivities have condition number {s[0] / max(s[-1], 1e-300):.2g} > "
+                f"{COND_MAX:g}: the data fix only a combination of {', '.join(partners)}"
+                + (
+                    ", so the values fitted for the others are relative to it"
+                    if names[drop] in partners
+                    else ""
+                )
+            )
         keep.remove(drop)
-    return [names[k] for k in keep]
+    # pairs the data cannot separate: correlation of the expected estimates near +-1 (lengths
+    # first, then masses, are held: the data fix only the ratio to the partner)
+    while len(keep) > 1:
+        C = np.linalg.pinv(J[:, keep].T @ J[:, keep])
+        sd = np.sqrt(np.maximum(np.diag(C), 1e-300))
+        R = C / np.outer(sd, sd)
+        np.fill_diagonal(R, 0.0)
+        i, j = np.unravel_index(int(np.argmax(np.abs(R))), R.shape)
+        if abs(R[i, j]) < CORR_MAX:
+            break
+        a, b = keep[i], keep[j]
+        drop, other = (a, b) if order.index(a) < order.index(b) else (b, a)
+        fixed[names[drop]] = (
+            f"not separable from {names[other]} (expected correlation {R[i, j]:+.4f}): the data fix "
+            f"only their ratio, so it is held at its spec value and {names[other]} is relative to it"
+        )
+        keep.remove(drop)
+    # practical identifiability: a parameter whose expected standard error (from the nominal
+    # residual, an upper bound of the noise) exceeds REL_SE_MAX of its value is not fixed by the
+    # data at all (a rod mass far above the excited band); parameters at zero have no relative scale
+    r = ((plant.data.Y - Y0) * w)[:, mask].ravel()
+    s2 = float(r @ r) / max(r.size, 1)
+    while keep:
+        Jk = J[:, keep]
+        rel = np.sqrt(np.maximum(np.diag(np.linalg.pinv(Jk.T @ Jk)), 0) * s2)
+        rel[[p[plant.param_names.index(names[k])] == 0 for k in keep]] = 0.0
+        worst = int(np.argmax(rel))
+        if not rel[worst] > REL_SE_MAX:
+            break
+        fixed[names[keep[worst]]] = (
+            f"the data do not fix it: its expected standard error is {rel[worst]:.2g} times its "
+            f"value (its effect on the measured channels is below the residual level), so it is "
+            f"held at its spec value"
+        )
+        keep.pop(worst)
+    return [names[k] for k in keep], fixed
 
 
 def _element_variables(
@@ -361,7 +476,7 @@ def _diagnose(
     names_all = list(cands.EFFECTS if effects is None else effects)
     # steps announced: this one, the baseline fit and one per candidate (progress with an ETA)
     say("choosing identifiable parameters", 2 + len(names_all))
-    names = choose_free(plant, p0, names, data.est)
+    names, fixed = choose_free(plant, p0, names, data.est)
     free = [
         FreeParam(
             n,
@@ -374,6 +489,16 @@ def _diagnose(
     say(f"baseline fit of {', '.join(names)}" + (" and the initial state" if estimate_x0 else ""))
     x0_free = _x0_free(plant, p0) if estimate_x0 else []
     baseline = fit(plant, p0, [*free, *x0_free], data.est)
+    need = _substeps(base_model, baseline.p, data.dt)
+    if need > sub:  # the fitted model is stiffer than the spec's defaults: refit on a finer step
+        sub = need
+        plant = Plant(base_model, data, substeps=sub)
+        baseline = fit(plant, baseline.p, [*free, *x0_free], data.est)
+    identifiability = {
+        "fixed": fixed,
+        "correlated": flag_inseparable(baseline),
+        "baseline_step_check": step_check(baseline, data),
+    }
     X = plant.states(baseline.p)
     U = plant.U
     variables, stats = _element_variables(base_path, base_model, X, baseline.p, U, data.dt)
@@ -414,8 +539,8 @@ def _diagnose(
         FreeParam(f.name, baseline.values[f.name], f.scale) for f in x0_free if f.name in held
     ]
     x0 = {n: baseline.value(n) for n in plant.x0_names}
-    fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say)
-    verdict = decide(data, nominal, baseline, fits, loc, free)
+    fits = _fit_all(names_all, base_data, ctx, base_free, x0, data, sub, loc, [], say, baseline)
+    verdict = decide(data, nominal, baseline, fits, loc, free, fixed)
     if verdict.chosen is not None:
         _more_effects(
             verdict, names_all, base_free, x0, ctx, data, sub, base_model, variables, free, say
@@ -458,6 +583,7 @@ def _diagnose(
         verdict,
         time.perf_counter() - start,
         time_grid=dict(rec.time_grid),
+        identifiability=identifiability,
     )
 
 
@@ -472,6 +598,7 @@ def _fit_all(
     loc: ResidualAnalysis,
     carried: list[MeasurementTerm],
     say=None,
+    ref: PlantFit | None = None,
 ) -> list[CandidateFit]:
     """Fit every applicable candidate of ``names`` on top of ``base`` (with the measurement terms
     ``carried`` of effects already accepted); candidates that cannot be built on it are left out."""
@@ -487,7 +614,7 @@ def _fit_all(
 
     def job(aug: cands.Augmentation):
         def run() -> CandidateFit:
-            cf = _fit_candidate(aug, ctx, base_free, values, data, sub, carried)
+            cf = _fit_candidate(aug, ctx, base_free, values, data, sub, carried, ref)
             cf.aug = None  # its closures stay here; the caller puts it back
             return cf
 
@@ -548,7 +675,9 @@ def _more_effects(
             f"round {len(entries) + 1}: looking again on the residual of {chosen.effect}",
             1 + len(left),
         )
-        fits = _fit_all(left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say)
+        fits = _fit_all(
+            left, base, ctx, base_free, {**x0, **carry}, data, sub, loc, carried, say, res
+        )
         nxt = decide(data, res, res, fits, loc, free) if fits else None
         if nxt is None or nxt.chosen is None:
             break
@@ -682,7 +811,9 @@ def _fallback(
         return SindyResult([], [], 0.0, [], spec_units(base_data), str(exc)[:300]), None
     if not found.kept:
         return found, None
-    refit = _fit_candidate(found.augmentation(base_data), ctx, base_free, x0, data, sub, carried)
+    refit = _fit_candidate(
+        found.augmentation(base_data), ctx, base_free, x0, data, sub, carried, baseline
+    )
     if refit.result is not None:
         res = refit.result
         weak = {
@@ -691,9 +822,32 @@ def _fallback(
         if weak and len(weak) < len(found.kept):
             found = found.without(weak)
             refit = _fit_candidate(
-                found.augmentation(base_data), ctx, base_free, x0, data, sub, carried
+                found.augmentation(base_data), ctx, base_free, x0, data, sub, carried, baseline
             )
     return found, refit
+
+
+def _fit_resolved(
+    plant: Plant, p: np.ndarray, aug: cands.Augmentation, base_free: list[FreeParam], data: FitData
+) -> tuple[PlantFit, Plant]:
+    """The candidate's own parameters first, then jointly with the baseline's; while the fitted
+    model is stiffer than the plant's step (:func:`_substeps` at the fitted parameters: a friction
+    force that grew), rebuild the plant on the finer step and refit (at most twice)."""
+    if aug.free:
+        p = fit(plant, p, aug.free, data.est, max_iter=12).p
+    free = [
+        FreeParam(f.name, p[plant.param_names.index(f.name)], f.scale, f.lower, f.upper)
+        for f in [*base_free, *aug.free]
+        if f.name in plant.param_names
+    ]
+    res = fit(plant, p, free, data.est, max_iter=6)
+    for _ in range(2):
+        need = _substeps(plant.model, res.p, data.dt)
+        if need <= plant.substeps:
+            break
+        plant = Plant(plant.model, data, measurement=plant.measurement, substeps=need)
+        res = fit(plant, res.p, res.free, data.est, max_iter=6)
+    return res, plant
 
 
 def _x0_free(plant: Plant, p: np.ndarray) -> list[FreeParam]:
@@ -734,25 +888,37 @@ def _fit_candidate(
     data: FitData,
     sub: int,
     carried: list[MeasurementTerm] | None = None,
+    ref: PlantFit | None = None,
 ) -> CandidateFit:
     t0 = time.perf_counter()
     effect = aug.effect
     try:
         model, path = model_of(aug.data, header=f"diagnose candidate {effect}")
-        plant = Plant(model, data, measurement=[*(carried or []), *aug.measurement], substeps=sub)
+        measurement = [*(carried or []), *aug.measurement]
+        start = {**ctx.values, **x0, **{f.name: f.init for f in aug.free}}
+        pm = np.array(
+            [start.get(n, v) for n, v in zip(model.param_names, model.param_defaults, strict=True)]
+        )
+        own = max(sub, _substeps(model, pm, data.dt))
+        plant = Plant(model, data, measurement=measurement, substeps=own)
         p = plant.parameters({**ctx.values, **x0})
         for f in aug.free:
             p[plant.param_names.index(f.name)] = f.init
-        if aug.free:  # the candidate's own parameters first, then jointly with the baseline's
-            p = fit(plant, p, aug.free, data.est, max_iter=12).p
-        free = [
-            FreeParam(f.name, p[plant.param_names.index(f.name)], f.scale, f.lower, f.upper)
-            for f in [*base_free, *aug.free]
-            if f.name in plant.param_names
-        ]
-        res = fit(plant, p, free, data.est, max_iter=6)
+        res, plant = _fit_resolved(plant, p, aug, base_free, data)
+        check = step_check(res, data, ref)
+        if not check["ok"] and 2 * plant.substeps <= MAX_SUBSTEPS:  # once more, twice finer
+            plant = Plant(model, data, measurement=measurement, substeps=2 * plant.substeps)
+            res = fit(plant, res.p, res.free, data.est, max_iter=6)
+            check = step_check(res, data, ref)
+        if not check["ok"]:
+            raise RuntimeError(
+                f"the fit is not resolved in the integration step: its validation MSE changes "
+                f"by {100 * (check['val_mse_change'] or np.inf):.1f}% between "
+                f"{check['substeps']} and {check['check_substeps']} RK4 substeps per sample"
+            )
         if not np.all(np.isfinite(res.Y)):
             raise RuntimeError("the fitted candidate diverges")
+        flag_inseparable(res)
         val_mse = np.mean((data.Y - res.Y)[:, data.val] ** 2, axis=1)
         return CandidateFit(
             effect,
@@ -763,6 +929,8 @@ def _fit_candidate(
             val_mse,
             len(aug.free),
             time.perf_counter() - t0,
+            substeps=plant.substeps,
+            step_check=check,
         )
     except (UserError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
         return CandidateFit(

@@ -299,7 +299,13 @@ class _Compiled:
     choice of fitted parameters reuses them), the node outputs, and the free run per length."""
 
     def __init__(
-        self, system: ClosedLoop, out_idx: list[int], substeps: int, K: int, lengths: list[int]
+        self,
+        system: ClosedLoop,
+        out_idx: list[int],
+        substeps: int,
+        K: int,
+        lengths: list[int],
+        native: bool = True,
     ):
         m = system.model
         nx, nu, npar, ny = m.nx, m.nu, m.np, len(out_idx)
@@ -357,7 +363,7 @@ class _Compiled:
         gen = ca.CodeGenerator("oe_functions.c", {"with_header": False})
         for f in funs.values():
             gen.add(f)
-        lib = compile_cached(gen.dump(), f"oe_{m.name}", OE_CFLAGS)
+        lib = compile_cached(gen.dump(), f"oe_{m.name}", OE_CFLAGS) if native else None
         self.native: dict[str, NativeFunction] = (
             {k: NativeFunction(f, lib) for k, f in funs.items()} if lib is not None else {}
         )
@@ -415,7 +421,8 @@ class Plant:
     Full parameter vector (``param_names``): the model's parameters, the measurement terms
     (per record when ``per_record_measurement``), then the initial-state offsets ``x0_<state>``
     of each record from the static equilibrium of the current parameters.  With several records
-    the per-record names end in ``__rec<k>`` (``k`` from 0).
+    the per-record names end in ``__rec<k>`` (``k`` from 0).  ``compiled=False``: CasADi's
+    virtual machine instead of gcc, for one-off replays such as diagnose's step check.
     """
 
     def __init__(
@@ -427,6 +434,7 @@ class Plant:
         substeps: int = 2,
         interval: int = 20,
         per_record_measurement: bool = False,
+        compiled: bool = True,
     ):
         system = model if isinstance(model, ClosedLoop) else ClosedLoop(model, None)
         m = system.model
@@ -450,6 +458,7 @@ class Plant:
         self.measurement = list(measurement)
         self.substeps, self.K = int(substeps), int(interval)
         self.per_record_measurement = per_record_measurement
+        self._native = compiled
         self._closed = isinstance(model, ClosedLoop)
         self.out_idx = [m.outputs.index(c) for c in channels]
         R = len(self.records)
@@ -501,7 +510,12 @@ class Plant:
     def compiled(self) -> _Compiled:
         """The model's functions on these records, built (and compiled) on first use."""
         return _Compiled(
-            self.system, self.out_idx, self.substeps, self.K, [r.t.size for r in self.records]
+            self.system,
+            self.out_idx,
+            self.substeps,
+            self.K,
+            [r.t.size for r in self.records],
+            self._native,
         )
 
     @cached_property
