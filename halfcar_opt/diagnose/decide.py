@@ -24,10 +24,10 @@ from halfcar_opt.diagnose.fitting import (
     FitData,
     FreeParam,
     PlantFit,
-    _stderr,
     channel_nrmse,
     estimate_entry,
     format_estimate,
+    standard_errors,
 )
 from halfcar_opt.diagnose.locate import ResidualAnalysis
 from halfcar_opt.diagnose.sindy import coefficient_unit, formula
@@ -367,10 +367,8 @@ def common_scale(
             break
     (Y,) = at([s])
     J = -(((at([s * (1 + 1e-6)])[0] - Y) * w)[:, data.est].ravel() / (1e-6 * s))[:, None]
-    r = ((data.Y - Y) * w)[:, data.est].ravel()
-    se, why, _ = _stderr(
-        J, r, [FreeParam("common_scale", s, 1.0)], np.array([s]), data, Y, data.est
-    )
+    r = ((data.Y - Y) * w)[:, data.est]
+    se, why, _ = standard_errors(J, [FreeParam("common_scale", s, 1.0)], {"common_scale": s}, [r])
     mse_n, mse_b, mse_s = _mse(data, nominal.Y), _mse(data, baseline.Y), _mse(data, Y)
     gain_b = float(np.mean((mse_n - mse_b) / mse_n))
     gain_s = float(np.mean((mse_n - mse_s) / mse_n))

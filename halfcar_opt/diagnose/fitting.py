@@ -16,6 +16,7 @@ from halfcar_opt.engine.estimation import (
     fit,
     format_estimate,
     sensitivities,
+    standard_errors,
 )
 
 __all__ = [
@@ -29,4 +30,5 @@ __all__ = [
     "fit",
     "format_estimate",
     "sensitivities",
+    "standard_errors",
 ]

@@ -1149,7 +1149,7 @@ def fit(
     res = [((r.Y - Y) * wr)[:, m] for r, Y, wr, m in zip(plant.records, Ys, w, masks, strict=True)]
     cost = float(sum(np.sum(x**2) for x in res))
     values = {f.name: float(sol.p[plant.param_names.index(f.name)]) for f in free}
-    stderr, reasons, cov = _stderr(sol, free, values, res)
+    stderr, reasons, cov = standard_errors(sol.J, free, values, res)
     return PlantFit(
         plant,
         sol.p,
@@ -1189,18 +1189,19 @@ def sensitivities(
     return (Ys - Y0[None]) / steps[:, None, None]
 
 
-def _stderr(
-    sol: Solution, free: Sequence[FreeParam], values: dict[str, float], res: list[np.ndarray]
+def standard_errors(
+    J: np.ndarray, free: Sequence[FreeParam], values: dict[str, float], res: list[np.ndarray]
 ) -> tuple[dict[str, float], dict[str, str], np.ndarray | None]:
-    """Standard errors inflated by the residuals' mean autocorrelation time, the reasons of those
-    that are not valid (``inf``; see :func:`stderr_validity`), and the covariance of the fitted
-    parameters in their units."""
+    """Gauss-Newton standard errors from the Jacobian ``J`` of the scaled residuals ``res``
+    (channels x samples per record) with respect to ``free``, inflated by the residuals' mean
+    autocorrelation time; the reasons of those that are not valid (``inf``; see
+    :func:`stderr_validity`), and the covariance of the fitted parameters in their units."""
     if not free:
         return {}, {}, None
     names = [f.name for f in free]
     scale = np.array([f.scale for f in free])
     vals = np.array([values[n] for n in names])
-    J = np.nan_to_num(sol.J)
+    J = np.nan_to_num(J)
     e = np.concatenate([x.ravel() for x in res])
     tau = float(np.mean([autocorrelation_time(row) for x in res for row in x]))
     reasons = stderr_validity(J * scale, names, vals, scale, [(f.lower, f.upper) for f in free])
