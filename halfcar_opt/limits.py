@@ -11,8 +11,13 @@ from halfcar_opt.errors import UserError
 
 #: Output samples of one simulated run (time grid points): 2,000 s at the default 1 ms step.
 MAX_SAMPLES_PER_RUN = 2_000_000
-#: Runs of one ``study damping`` grid (values x speeds x roads).
+#: Runs of one ``study damping`` grid (values x speeds x roads) held in memory (CSV output,
+#: plots, Pareto fronts).
 MAX_SWEEP_RUNS = 100_000
+#: Runs of one ``study damping`` grid streamed to Parquet (``--out FILE.parquet``). Memory does
+#: not grow with the grid there (measured flat to 10^6 runs, docs/benchmarks.md), so the limit
+#: is time and disk: 10^7 runs are about an hour at 3,000 runs/s and 0.3 GB of Parquet.
+MAX_STREAMED_RUNS = 10_000_000
 #: Size of a recording file read by ``fit model``, ``fit damper``, ``diagnose`` or a road CSV.
 MAX_RECORDING_BYTES = 100 * 1024**2
 #: Data rows of a recording.
@@ -44,12 +49,19 @@ def check_samples(samples: float, values_per_sample: int, what: str) -> None:
         )
 
 
-def check_runs(runs: int, what: str) -> None:
-    """Refuse a sweep of more than :data:`MAX_SWEEP_RUNS` runs."""
-    if runs > MAX_SWEEP_RUNS:
+def check_runs(runs: int, what: str, streamed: bool = False) -> None:
+    """Refuse a sweep of more than :data:`MAX_SWEEP_RUNS` runs in memory, or
+    :data:`MAX_STREAMED_RUNS` streamed to Parquet."""
+    if streamed and runs > MAX_STREAMED_RUNS:
+        raise UserError(
+            f"{what} asks for {runs:,} runs; the limit is {MAX_STREAMED_RUNS:,} runs per "
+            "streamed study (halfcar_opt.limits); split the grid"
+        )
+    if not streamed and runs > MAX_SWEEP_RUNS:
         raise UserError(
             f"{what} asks for {runs:,} runs; the limit is {MAX_SWEEP_RUNS:,} runs per "
-            "study (halfcar_opt.limits); split the grid"
+            f"study in memory (halfcar_opt.limits); stream them with --out FILE.parquet "
+            f"(up to {MAX_STREAMED_RUNS:,}) or split the grid"
         )
 
 

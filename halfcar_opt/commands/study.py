@@ -77,7 +77,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="threads, or local Dask worker processes [default: CPU count]",
     )
     o = d.add_argument_group("output")
-    o.add_argument("--out", metavar="FILE.csv", help="one row per run")
+    o.add_argument(
+        "--out",
+        metavar="FILE.csv|FILE.parquet",
+        help="one row per run; .parquet streams the rows to disk chunk by chunk (memory flat, "
+        "up to 10^7 runs, no pareto column)",
+    )
     o.add_argument("--plot", metavar="FILE.png", help="carpet plots and Pareto fronts")
     o.add_argument("--json", metavar="FILE", help="best parameter per speed, grid, timings")
     add_force_option(o)
@@ -184,17 +189,19 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from halfcar_opt.engine.overrides import model_and_params, parse_param_items
+    from halfcar_opt.engine.study_runner import ChunkRunner
     from halfcar_opt.errors import UserError
-    from halfcar_opt.limits import check_runs
+    from halfcar_opt.limits import MAX_STREAMED_RUNS, MAX_SWEEP_RUNS, check_runs
     from halfcar_opt.optimize.report import markdown_table, plot_sweep
     from halfcar_opt.optimize.ride_options import grid_step, ride_spec
     from halfcar_opt.optimize.sweep import (
         UNITS,
         SweepSpec,
         best_per_speed,
+        parse_grid,
         parse_range,
-        run_dask,
-        run_local,
+        run_streamed,
+        run_sweep,
     )
     from halfcar_opt.outputs import atomic_file, check_file, check_plot
     from halfcar_opt.results import write_csv, write_json
@@ -202,13 +209,19 @@ def run(args: argparse.Namespace) -> int:
     out = check_file(args.out, args.overwrite, "--out")
     plot = check_plot(args.plot, args.overwrite)
     json_out = check_file(args.json, args.overwrite, "--json")
+    streamed = out is not None and out.suffix.lower() == ".parquet"
+    if streamed and plot:
+        raise UserError(
+            "--plot draws Pareto fronts, which need every run in memory: give it with a CSV "
+            "--out (or none), not with a streamed --out FILE.parquet"
+        )
     if args.workers < 0:
         raise UserError(f"--workers must be >= 0, got {args.workers}")
     roads = tuple(r.strip() for r in args.roads.split(",") if r.strip())
     model_and_params(args.spec, args.param)  # unknown spec, parameter or out-of-bounds: exit 2
     sweep = SweepSpec(
         args.parameter,
-        parse_range(args.values, "--values"),
+        parse_grid(args.values, "--values", MAX_STREAMED_RUNS if streamed else MAX_SWEEP_RUNS),
         parse_range(args.speeds, "--speeds"),
         roads,
         base_law=args.base_law,
@@ -221,22 +234,29 @@ def run(args: argparse.Namespace) -> int:
     check_runs(
         sweep.size,
         f"--values ({len(sweep.values)}) x --speeds ({len(sweep.speeds)}) x --roads ({len(roads)})",
+        streamed,
     )
     t0 = time.perf_counter()
-    if args.runner == "dask" or args.scheduler:
-        df = run_dask(sweep, args.scheduler, args.workers)
-        runner = f"dask ({args.scheduler or 'local cluster'})"
+    runner = ChunkRunner(args.runner, args.scheduler, args.workers)
+    if streamed:
+        summary = run_streamed(sweep, out, runner)
+        best = summary.best_per_speed(args.parameter)
+        feasible_runs, pareto_runs = summary.feasible, None
     else:
-        df = run_local(sweep, args.workers)
-        runner = "threads"
+        df = run_sweep(sweep, runner)
+        best = best_per_speed(sweep, df)
+        feasible_runs, pareto_runs = int(df["feasible"].sum()), int(df["pareto"].sum())
     elapsed = time.perf_counter() - t0
-    best = best_per_speed(sweep, df)
     print(
-        f"study damping: {args.spec}, {sweep.size} runs ({len(sweep.values)} {args.parameter} x "
-        f"{len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s, {runner}"
+        f"study damping: {args.spec}, {sweep.size:,} runs ({len(sweep.values):,} "
+        f"{args.parameter} x {len(sweep.speeds)} speeds x {len(roads)} roads) in {elapsed:.2f} s "
+        f"({sweep.size / elapsed:,.0f} runs/s), {runner.describe()}"
+        + (", streamed to Parquet" if streamed else "")
     )
     print(markdown_table(list(best.columns), best.to_numpy().tolist()))
-    if out:
+    if out and streamed:
+        print(f"wrote {out} ({sweep.size:,} rows)")
+    elif out:
         write_csv(out, df, UNITS)
         print(f"wrote {out}")
     if plot:
@@ -251,16 +271,18 @@ def run(args: argparse.Namespace) -> int:
                 "model": args.spec,
                 "parameter": args.parameter,
                 "runs": sweep.size,
-                "runner": runner,
+                "runner": runner.describe(),
+                "streamed": streamed,
                 "elapsed_s": elapsed,
+                "runs_per_s": sweep.size / elapsed,
                 "spec": sweep.spec.describe(),
                 "dt": sweep.dt,
-                "values": list(sweep.values),
+                "values": sweep.values.tolist(),
                 "speeds": list(sweep.speeds),
                 "roads": list(roads),
                 "best_per_speed": best.to_dict(orient="records"),
-                "pareto_runs": int(df["pareto"].sum()),
-                "feasible_runs": int(df["feasible"].sum()),
+                "pareto_runs": pareto_runs,
+                "feasible_runs": feasible_runs,
             },
         )
     return 0

@@ -6,21 +6,25 @@ the dynamic tyre force over the static load, worst axle) [-], peak suspension tr
 the lowest dynamic tyre force over the static load [-]. That Function is compiled to C once per
 grid length and mapped over a chunk of parameter values with CasADi's ``thread`` map.
 
-Runners give identical numbers (the same compiled code on the same inputs):
+Runners give identical numbers (the same compiled code on the same inputs; chunks are run by
+:class:`halfcar_opt.engine.study_runner.ChunkRunner`):
 
 - :func:`run_local`: chunks one after another in this process, each a threaded map;
 - :func:`run_dask`: the same chunks as tasks on a Dask cluster (``dask.distributed``): a
-  ``LocalCluster`` by default, or an existing scheduler by address.
+  ``LocalCluster`` by default, or an existing scheduler by address;
+- :func:`run_streamed`: either runner, each chunk's rows appended to a Parquet file as it
+  arrives, the best run per speed reduced on the way: memory does not grow with the grid.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import sys
-from collections.abc import Iterable, Sequence
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -38,8 +42,9 @@ from halfcar_opt.engine.law_families import (
 )
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.progress import bar
+from halfcar_opt.engine.study_runner import ChunkRunner, ParquetStream
 from halfcar_opt.errors import UserError
-from halfcar_opt.limits import MAX_SWEEP_RUNS, check_magnitude
+from halfcar_opt.limits import MAX_ABS_VALUE, MAX_SWEEP_RUNS, check_magnitude
 from halfcar_opt.optimize.ride_problem import (
     DEFAULT_DT,
     LawRollout,
@@ -67,9 +72,11 @@ UNITS = {
 }
 #: Parameter values per threaded map call.
 CHUNK = 250
+#: Parameter values per call of a streamed study (fewer calls, the same numbers).
+STREAM_CHUNK = 1000
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SweepSpec:
     """A sweep: ``parameter`` values x ``speeds`` [m/s] x ``roads``, on RK4 grids of step ``dt`` [s]
     and duration ``t_end`` [s], for the spec ``model`` with parameter overrides ``params``.
@@ -77,10 +84,11 @@ class SweepSpec:
     ``parameter``: ``c`` [N s/m] of F = c v; ``scale`` [-] of ``base_law``; ``law:a_K`` the K-th
     coefficient of the polynomial ``base_law`` (K = 1 the highest power, as the seed's a_1..a_8);
     or the name of a spec parameter (``k``, ``M``, ...; the damper is then ``base_law``).
+    ``values`` is stored as a read-only float array (8 bytes per value).
     """
 
     parameter: str
-    values: tuple[float, ...]
+    values: np.ndarray
     speeds: tuple[float, ...]
     roads: tuple[str, ...]
     base_law: str = "paper"
@@ -91,20 +99,24 @@ class SweepSpec:
     params: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
+        values = np.array(self.values, dtype=float).ravel()
+        values.flags.writeable = False
+        object.__setattr__(self, "values", values)
         for label, items in (
-            ("parameter values", self.values),
+            ("parameter values", values),
             ("speeds", self.speeds),
             ("roads", self.roads),
         ):
-            if not items:
+            if not len(items):
                 raise UserError(f"the sweep grid is empty: no {label} given")
-        for v in self.values:
-            check_magnitude(v, f"sweep value of {self.parameter}")
+        bad = np.flatnonzero(~(np.abs(values) <= MAX_ABS_VALUE))
+        if bad.size:
+            check_magnitude(float(values[bad[0]]), f"sweep value of {self.parameter}")
         kind = self.kind
-        if kind in ("c", "scale") and any(v < 0 for v in self.values):
+        if kind in ("c", "scale") and values.min() < 0:
             raise UserError(
                 f"sweep values must be >= 0 (a negative {self.parameter} is an active, "
-                f"energy-supplying damper), got min {min(self.values)}"
+                f"energy-supplying damper), got min {values.min()}"
             )
         if kind == "spec":
             model = load_model(self.model)
@@ -114,7 +126,7 @@ class SweepSpec:
                     f"a parameter of '{model.name}' ({', '.join(model.param_names)})"
                 )
             bounds = model.param_bounds[model.index("params", self.parameter)]
-            if bounds is not None and not all(bounds[0] <= v <= bounds[1] for v in self.values):
+            if bounds is not None and not np.all((bounds[0] <= values) & (values <= bounds[1])):
                 raise UserError(
                     f"sweep values of {self.parameter} must lie inside the spec's bounds "
                     f"[{bounds[0]:g}, {bounds[1]:g}] ({model.spec_path.name})"
@@ -154,8 +166,9 @@ def _coefficient_index(sweep: SweepSpec) -> int:
     return int(k) - 1
 
 
-def parse_range(text: str, name: str) -> tuple[float, ...]:
-    """``a:b:n`` (n values from a to b), or a comma list; a clear UserError otherwise."""
+def parse_grid(text: str, name: str, limit: int = MAX_SWEEP_RUNS) -> np.ndarray:
+    """``a:b:n`` (n values from a to b, ``numpy.linspace``), or a comma list, as a float array;
+    a clear UserError otherwise (``limit``: the most values accepted)."""
     text = str(text).strip()
     try:
         if ":" in text:
@@ -163,20 +176,25 @@ def parse_range(text: str, name: str) -> tuple[float, ...]:
             lo, hi, count = float(a), float(b), int(n)
             if count < 1:
                 raise UserError(f"{name} '{text}': the count must be >= 1")
-            if count > MAX_SWEEP_RUNS:
+            if count > limit:
                 raise UserError(
                     f"{name} '{text}': {count:,} values; the limit is "
-                    f"{MAX_SWEEP_RUNS:,} runs per study (halfcar_opt.limits)"
+                    f"{limit:,} runs per study (halfcar_opt.limits)"
                 )
             if count > 1 and not lo < hi:
                 raise UserError(f"{name} '{text}': the range start must be below its end")
-            return tuple(np.linspace(lo, hi, count).tolist())
-        values = tuple(float(x) for x in text.split(",") if x.strip())
+            return np.linspace(lo, hi, count)
+        values = np.array([float(x) for x in text.split(",") if x.strip()])
     except ValueError:
         raise UserError(f"{name} '{text}': expected a:b:n or numbers separated by commas") from None
-    if not values:
+    if not values.size:
         raise UserError(f"{name} is empty: expected a:b:n or numbers separated by commas")
     return values
+
+
+def parse_range(text: str, name: str) -> tuple[float, ...]:
+    """:func:`parse_grid` as a tuple of floats (speeds, frequencies)."""
+    return tuple(parse_grid(text, name).tolist())
 
 
 @lru_cache(maxsize=16)
@@ -252,60 +270,82 @@ def _run_parameters(task: dict[str, Any], model: Any, value: float) -> np.ndarra
     return p
 
 
+_COLUMNS = ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")
+
+
+@lru_cache(maxsize=8)
+def _scenario_columns(
+    model_name: str,
+    p: tuple[float, ...],
+    road: str,
+    speed: float,
+    dt: float,
+    t_end: float | None,
+    spec: RideSpec,
+) -> tuple[tuple[np.ndarray, ...], int, float]:
+    """The Function's per-run inputs (as columns) for parameters ``p`` on one scenario, with its
+    step count and step [s]; cached, so the chunks of one (road, speed) build them once."""
+    model = load_model(model_name)
+    pv = np.array(p)
+    tyre = RideChannels(model, model.param_defaults, spec).tyre
+    sc = make_ride_scenario(model, pv, road, speed, dt, t_end)
+    d = scenario_data(model, pv, sc)
+    offset = model.output_offset(pv)
+    columns = tuple(
+        np.reshape(val, (-1, 1)) if key in ("p", "x0", "offset", "load") else np.atleast_2d(val)
+        for key, val in zip(
+            _COLUMNS,
+            (pv, d.x0, offset, np.abs(offset[tyre]), d.U0, d.Um, d.U1, d.U, d.h),
+            strict=True,
+        )
+    )
+    return columns, sc.n_steps, sc.dt
+
+
 def run_chunk(task: dict[str, Any]) -> np.ndarray:
     """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process)."""
     model = load_model(task["model"])
     values = np.asarray(task["values"], dtype=float)
     padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
     spec: RideSpec = task["spec"]
-    tyre = RideChannels(model, model.param_defaults, spec).tyre
-    cols: dict[str, list] = {
-        k: [] for k in ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")
-    }
     per_value = task["family"][0] == "spec"
-    n_steps, dt = None, None
-    for value in padded if per_value else padded[:1]:
-        p = _run_parameters(task, model, value)
-        sc = make_ride_scenario(model, p, task["road"], task["speed"], task["dt"], task["t_end"])
-        d = scenario_data(model, p, sc)
-        n_steps, dt = sc.n_steps, sc.dt
-        offset = model.output_offset(p)
-        for key, val in (
-            ("p", p),
-            ("x0", d.x0),
-            ("offset", offset),
-            ("load", np.abs(offset[tyre])),
-            ("U0", d.U0),
-            ("Um", d.Um),
-            ("U1", d.U1),
-            ("U", d.U),
-            ("h", d.h),
-        ):
-            cols[key].append(
-                np.reshape(val, (-1, 1))
-                if key in ("p", "x0", "offset", "load")
-                else np.atleast_2d(val)
-            )
+    parts = [
+        _scenario_columns(
+            task["model"],
+            tuple(_run_parameters(task, model, value).tolist()),
+            task["road"],
+            task["speed"],
+            task["dt"],
+            task["t_end"],
+            spec,
+        )
+        for value in (padded if per_value else padded[:1])
+    ]
+    n_steps, dt = parts[0][1], parts[0][2]
     fun_key = (task["model"], task["family"], n_steps, dt, spec)
     mapped = _mapped(fun_key, task["chunk"], task["threads"])
-    args = [np.hstack(v) for v in cols.values()]
+    args = [np.hstack([part[0][k] for part in parts]) for k in range(len(_COLUMNS))]
     theta = np.zeros((0, 1)) if per_value else padded[None, :]
     out = mapped(theta, *args)
     return np.array(out).T[: values.size]
 
 
-def tasks(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK) -> list[dict[str, Any]]:
-    """The sweep as picklable tasks: one per (road, speed, chunk of values).
+def tasks(sweep: SweepSpec, threads: int = 1, chunk: int = CHUNK) -> list[dict[str, Any]]:
+    """The sweep as a list of picklable tasks (:func:`iter_tasks`)."""
+    return list(iter_tasks(sweep, threads, chunk))
+
+
+def iter_tasks(sweep: SweepSpec, threads: int = 1, chunk: int = CHUNK) -> Iterator[dict[str, Any]]:
+    """The sweep as picklable tasks, lazily: one per (road, speed, chunk of values), in the order
+    of the result table; ``threads`` per task's call.
 
     A spec-parameter sweep runs every value on the longest default grid of its values (a bump
     lasts until the rear wheel of the longest car has left it), so one Function serves them all.
     """
     model = load_model(sweep.model)
     p = model.params(dict(sweep.params))
-    threads = threads or os.cpu_count() or 1
     chunk = min(chunk, len(sweep.values))
     family = _family_key(sweep)
-    out = []
     for road in sweep.roads:
         for speed in sweep.speeds:
             t_end = sweep.t_end
@@ -324,23 +364,20 @@ def tasks(sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK) -> list[dict[s
                 )
             make_ride_scenario(model, p, road, speed, sweep.dt, t_end)  # validate early
             for k in range(0, len(sweep.values), chunk):
-                out.append(
-                    {
-                        "model": sweep.model,
-                        "p": tuple(float(x) for x in p),
-                        "family": family,
-                        "parameter": sweep.parameter,
-                        "road": road,
-                        "speed": float(speed),
-                        "dt": sweep.dt,
-                        "t_end": t_end,
-                        "spec": sweep.spec,
-                        "chunk": chunk,
-                        "threads": threads,
-                        "values": sweep.values[k : k + chunk],
-                    }
-                )
-    return out
+                yield {
+                    "model": sweep.model,
+                    "p": tuple(float(x) for x in p),
+                    "family": family,
+                    "parameter": sweep.parameter,
+                    "road": road,
+                    "speed": float(speed),
+                    "dt": sweep.dt,
+                    "t_end": t_end,
+                    "spec": sweep.spec,
+                    "chunk": chunk,
+                    "threads": threads,
+                    "values": sweep.values[k : k + chunk],
+                }
 
 
 def _frame(
@@ -361,20 +398,48 @@ def _progress(total: int, desc: str) -> Any:
     return bar(total, desc, "run", file=sys.stderr)
 
 
+def _run(
+    sweep: SweepSpec, runner: ChunkRunner, chunk: int, progress: bool, desc: str
+) -> Iterator[tuple[dict[str, Any], np.ndarray]]:
+    """(task, metrics) of every chunk in table order, with a progress bar (count, rate, ETA)."""
+    task_list: deque[dict[str, Any]] = deque()
+
+    def remember(it: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+        for task in it:
+            task_list.append(task)
+            yield task
+
+    progress_bar = _progress(sweep.size, desc) if progress else None
+    try:
+        results = runner.map(run_chunk, remember(iter_tasks(sweep, runner.threads_per_task, chunk)))
+        for res in results:
+            task = task_list.popleft()
+            yield task, res
+            if progress_bar is not None:
+                progress_bar.update(len(task["values"]))
+    finally:
+        if progress_bar is not None:
+            progress_bar.close()
+
+
+def run_sweep(
+    sweep: SweepSpec, runner: ChunkRunner, chunk: int = CHUNK, progress: bool = True
+) -> pd.DataFrame:
+    """The sweep on ``runner``, as one table in memory with ``feasible`` and ``pareto``."""
+    task_list, results = [], []
+    with runner:
+        for task, res in _run(sweep, runner, chunk, progress, f"sweep ({runner.runner})"):
+            task_list.append(task)
+            results.append(res)
+    return finish(sweep, _frame(task_list, results, sweep.parameter))
+
+
 def run_local(
     sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK, progress: bool = True
 ) -> pd.DataFrame:
-    """The sweep in this process, each chunk a CasADi ``thread`` map over ``threads`` threads."""
-    task_list = tasks(sweep, threads, chunk)
-    results = []
-    bar = _progress(sweep.size, "sweep (threads)") if progress else None
-    for task in task_list:
-        results.append(run_chunk(task))
-        if bar is not None:
-            bar.update(len(task["values"]))
-    if bar is not None:
-        bar.close()
-    return finish(sweep, _frame(task_list, results, sweep.parameter))
+    """The sweep in this process, each chunk a CasADi ``thread`` map over ``threads`` threads
+    (0: the CPU count)."""
+    return run_sweep(sweep, ChunkRunner("threads", workers=threads), chunk, progress)
 
 
 def run_dask(
@@ -385,45 +450,104 @@ def run_dask(
     progress: bool = True,
 ) -> pd.DataFrame:
     """The sweep as Dask tasks: a ``LocalCluster`` (``workers`` processes) or ``scheduler``."""
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise UserError(
-            "the Dask runner needs dask[distributed]: pip install 'halfcar_opt[dask]'"
-        ) from None
-    n_workers = workers or os.cpu_count() or 1
-    cluster = None
-    try:
-        if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError) as exc:
-                raise UserError(
-                    f"cannot reach the Dask scheduler at {scheduler!r} ({exc})"
-                ) from None
-        else:
-            cluster = LocalCluster(
-                n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
+    return run_sweep(sweep, ChunkRunner("dask", scheduler, workers), chunk, progress)
+
+
+@dataclass
+class StreamSummary:
+    """What a streamed study keeps in memory: counts and the best run per (road, speed)."""
+
+    runs: int = 0
+    feasible: int = 0
+    best: dict[tuple[str, float], tuple[float, float, float, float]] = field(default_factory=dict)
+
+    def add(self, task: dict[str, Any], metrics: np.ndarray, feasible: np.ndarray) -> None:
+        """Count a chunk; keep its least-comfort feasible run if it beats the one kept (the first
+        of equals wins, as :func:`best_per_speed`'s ``idxmin``)."""
+        self.runs += metrics.shape[0]
+        self.feasible += int(feasible.sum())
+        key = (task["road"], task["speed"])
+        self.best.setdefault(key, (math.nan, math.inf, math.nan, math.nan))
+        if not feasible.any():
+            return
+        comfort = np.where(feasible, metrics[:, 0], np.inf)
+        i = int(np.argmin(comfort))
+        if comfort[i] < self.best[key][1]:
+            self.best[key] = (
+                float(task["values"][i]),
+                float(metrics[i, 0]),
+                float(metrics[i, 1]),
+                float(metrics[i, 2]),
             )
-            client = Client(cluster)
-        threads = 1  # one thread per task; Dask parallelises across tasks
-        task_list = tasks(sweep, threads, chunk)
-        futures = client.map(run_chunk, task_list, pure=False)
-        index = {f.key: i for i, f in enumerate(futures)}
-        results: list[np.ndarray | None] = [None] * len(task_list)
-        bar = _progress(sweep.size, "sweep (dask)") if progress else None
-        for fut in as_completed(futures):
-            i = index[fut.key]
-            results[i] = fut.result()
-            if bar is not None:
-                bar.update(len(task_list[i]["values"]))
-        if bar is not None:
-            bar.close()
-        client.close()
-    finally:
-        if cluster is not None:
-            cluster.close()
-    return finish(sweep, _frame(task_list, results, sweep.parameter))
+
+    def best_per_speed(self, parameter: str) -> pd.DataFrame:
+        """The table of :func:`best_per_speed` (sorted by road and speed)."""
+        rows = []
+        for (road, speed), (value, comfort, holding, travel) in sorted(self.best.items()):
+            found = not math.isnan(value)
+            rows.append(
+                {
+                    "road": road,
+                    "speed": speed,
+                    parameter: value,
+                    "comfort": comfort if found else math.nan,
+                    "road_holding": holding,
+                    "travel": travel,
+                }
+            )
+        return pd.DataFrame(rows)
+
+
+def run_streamed(
+    sweep: SweepSpec,
+    path: Path,
+    runner: ChunkRunner,
+    chunk: int = STREAM_CHUNK,
+    progress: bool = True,
+) -> StreamSummary:
+    """The sweep on ``runner``, every chunk's rows appended to the Parquet file ``path`` as it
+    arrives (columns of :func:`run_local`'s table but ``pareto``, which needs every run of a
+    (road, speed) at once: :func:`pareto_mask` on the file's three metric columns).
+
+    Memory holds a few chunks and one Parquet row group whatever the grid's size; the numbers
+    are those of :func:`run_local` (the same compiled Function on the same inputs).
+    """
+    summary = StreamSummary()
+    units = {k: v for k, v in UNITS.items() if k not in ("c", "scale", "pareto")}
+    units = {sweep.parameter: UNITS.get(sweep.parameter, ""), **units}
+    meta = {
+        "command": "study damping",
+        "model": sweep.model,
+        "parameter": sweep.parameter,
+        "base_law": sweep.base_law,
+        "dt": sweep.dt,
+        "spec": sweep.spec.describe(),
+    }
+    with runner, ParquetStream(path, units, meta) as out:
+        for task, res in _run(sweep, runner, chunk, progress, f"study ({runner.runner})"):
+            ok = feasible_mask(sweep.spec, res)
+            summary.add(task, res, ok)
+            out.write(
+                {
+                    sweep.parameter: np.asarray(task["values"], dtype=float),
+                    "speed": task["speed"],
+                    "road": task["road"],
+                    **{name: res[:, k] for k, name in enumerate(METRICS)},
+                    "feasible": ok,
+                }
+            )
+    return summary
+
+
+def feasible_mask(spec: RideSpec, metrics: np.ndarray) -> np.ndarray:
+    """Runs (rows of ``metrics``, columns :data:`METRICS`) that are finite and meet the limits:
+    ``travel <= rattle`` and, with tyre contact, ``tyre_min >= -1``."""
+    m = np.asarray(metrics, dtype=float)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(m).all(axis=1) & (m[:, 2] <= spec.rattle)
+        if spec.tyre_contact:
+            ok &= m[:, 3] >= -1.0
+    return ok
 
 
 def finish(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
@@ -431,12 +555,9 @@ def finish(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
 
     A run whose metrics are not finite (it blew up) is infeasible and never on the front.
     """
-    spec = sweep.spec
-    finite = np.isfinite(df[list(METRICS)].to_numpy(dtype=float)).all(axis=1)
-    feasible = (df["travel"] <= spec.rattle) & finite
-    if spec.tyre_contact:
-        feasible &= df["tyre_min"] >= -1.0
-    df["feasible"] = feasible
+    metrics = df[list(METRICS)].to_numpy(dtype=float)
+    finite = np.isfinite(metrics).all(axis=1)
+    df["feasible"] = feasible_mask(sweep.spec, metrics)
     df["pareto"] = False
     for _, group in df[finite].groupby(["road", "speed"], sort=False):
         pts = group[["comfort", "road_holding", "travel"]].to_numpy()
@@ -446,14 +567,41 @@ def finish(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
 
 
 def pareto_mask(points: np.ndarray) -> np.ndarray:
-    """True for rows not dominated (all <= and one <) by another row; minimising every column."""
+    """True for rows not dominated (all <= and one <) by another row; minimising 1 to 3 columns.
+
+    Exact, O(n log^2 n): rows are replaced by their ranks and made unique (equal rows dominate
+    no one), sorted lexicographically; a row is dominated iff an earlier row is <= in the last
+    two columns. That 2-D question is answered by halving (divide and conquer on the sorted
+    order): at block size s, every row of a right half asks for the least last-column rank among
+    the rows of its left half that are <= in the middle column, all blocks at once through one
+    sort and a cumulative minimum (shifted per block so that it restarts at each block).
+    """
     pts = np.asarray(points, dtype=float)
-    n = pts.shape[0]
-    keep = np.ones(n, dtype=bool)
-    for i in range(n):
-        dominated = np.all(pts <= pts[i], axis=1) & np.any(pts < pts[i], axis=1)
-        keep[i] = not dominated.any()
-    return keep
+    n, d = pts.shape
+    if not 1 <= d <= 3:
+        raise ValueError(f"pareto_mask: 1 to 3 columns, got {d}")
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    ranks = np.zeros((n, 3), dtype=np.int64)
+    for k in range(d):
+        ranks[:, k] = np.unique(pts[:, k], return_inverse=True)[1]
+    rows, inverse = np.unique(ranks, axis=0, return_inverse=True)
+    m = rows.shape[0]
+    mid, last = rows[:, 1], rows[:, 2]
+    idx = np.arange(m, dtype=np.int64)
+    dominated = np.zeros(m, dtype=bool)
+    shift = m + 1  # ranks are < m; m marks "no left row"
+    s = 1
+    while s < m:
+        block = idx // (2 * s)
+        right = (idx // s) % 2 == 1
+        order = np.argsort((block * m + mid) * 2 + right, kind="stable")
+        offset = block[order] * shift
+        least = np.minimum.accumulate(np.where(right, m, last)[order] - offset) + offset
+        r = right[order]
+        dominated[order[r]] |= least[r] <= last[order[r]]
+        s *= 2
+    return ~dominated[inverse.ravel()]
 
 
 def best_per_speed(sweep: SweepSpec, df: pd.DataFrame) -> pd.DataFrame:
