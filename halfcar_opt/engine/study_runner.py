@@ -140,7 +140,7 @@ class ParquetStream:
         path: Path,
         units: Mapping[str, str | None],
         metadata: Mapping[str, Any] | None = None,
-        row_group: int = ROW_GROUP,
+        row_group: int | None = None,
     ):
         try:
             import pyarrow  # noqa: F401
@@ -148,7 +148,8 @@ class ParquetStream:
             raise UserError(
                 "Parquet output needs pyarrow: pip install 'halfcar_opt[formats]'"
             ) from None
-        self.path, self.units, self.row_group = Path(path), dict(units), row_group
+        self.path, self.units = Path(path), dict(units)
+        self.row_group = row_group or ROW_GROUP
         self.metadata = {
             "halfcar_opt.units": json.dumps(self.units),
             "halfcar_opt.study": json.dumps(dict(metadata or {})),
