@@ -1,0 +1,225 @@
+"""Benchmark of ``study damping`` at scale: runs/s against workers (threads and a local Dask
+cluster), the same study on an existing scheduler (identical file), and peak memory against runs.
+
+Every measurement is a fresh ``python -m halfcar_opt study damping`` process (wall clock of the
+whole command, its CPU time and peak RSS from ``wait4``, including its children: Dask workers,
+gcc), with the 1-minute load average before and after. The reference is the one-thread run of
+the same size in the same benchmark (ratios in the table). Writes
+``benchmarks/results/scale.json`` and ``docs/figures/scaling.png``. From the repo root:
+
+    python benchmarks/bench_scale.py                      # 10^5 and 10^6 runs, ~25 min
+    python benchmarks/bench_scale.py --sizes 4000 --scheduler-sizes 4000 --memory 2000  # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from halfcar_opt.bench.benchmark import machine_info  # noqa: E402
+from halfcar_opt.plots.scaling import plot_scaling  # noqa: E402
+
+#: The study: linear c over 300..10 000 N s/m x 2 speeds on the bump, RK4 h = 10 ms over 1.5 s
+#: (151 grid points, one compiled Function for both speeds); runs = 2 x values.
+SPEEDS = "7.5,10"
+GRID = ["--speeds", SPEEDS, "--roads", "bump", "--dt", "0.01", "--duration", "1.5"]
+
+
+def study_argv(runs: int, out: Path, *extra: str) -> list[str]:
+    """The command line of a study of ``runs`` runs writing ``out`` (.parquet streams)."""
+    values = f"300:10000:{runs // 2}"
+    return [
+        sys.executable,
+        "-m",
+        "halfcar_opt",
+        "study",
+        "damping",
+        "--values",
+        values,
+        *GRID,
+        "--out",
+        str(out),
+        "--json",
+        str(out.with_suffix(".json")),
+        *extra,
+    ]
+
+
+def measure(argv: list[str], env: dict[str, str]) -> dict:
+    """Run ``argv``; wall [s], CPU [s] (its own and its children's), peak RSS [MiB], load."""
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = proc.stdout.read(), proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"{' '.join(argv)} failed:\n{out.decode()}\n{err.decode()}")
+    return {
+        "wall_s": wall,
+        "cpu_s": usage.ru_utime + usage.ru_stime,
+        "peak_rss_mib": usage.ru_maxrss / 1024,
+        "load_before": load0,
+        "load_after": os.getloadavg()[0],
+        "stdout": out.decode().strip().splitlines()[0],
+    }
+
+
+def run_config(runs: int, runner: str, workers: int, tmp: Path, env: dict, **kw) -> dict:
+    extra = ["--runner", runner, "--workers", str(workers)]
+    if kw.get("scheduler"):
+        extra = ["--scheduler", kw["scheduler"]]
+    out = (
+        tmp / f"{len(list(tmp.iterdir()))}-{runner}-{workers}-{runs}{kw.get('suffix', '.parquet')}"
+    )
+    m = measure(study_argv(runs, out, *extra), env)
+    study = json.loads(out.with_suffix(".json").read_text())
+    row = {
+        "runs": runs,
+        "runner": kw.get("label", runner),
+        "workers": workers,
+        "mode": "streamed (Parquet)" if out.suffix == ".parquet" else "in memory (CSV)",
+        "study_s": study["elapsed_s"],
+        "runs_per_s": runs / m["wall_s"],
+        "runs_per_s_study": runs / study["elapsed_s"],
+        "file": str(out),
+        **m,
+    }
+    print(
+        f"{row['runner']:>10} x{workers} {runs:>9,} runs: {m['wall_s']:7.1f} s wall "
+        f"({row['runs_per_s']:7.0f} runs/s; study alone {row['runs_per_s_study']:7.0f}), "
+        f"CPU {m['cpu_s']:7.1f} s, peak RSS {m['peak_rss_mib']:6.0f} MiB, "
+        f"load {m['load_before']:.1f}->{m['load_after']:.1f}",
+        flush=True,
+    )
+    return row
+
+
+def start_scheduler(workers: int, tmp: Path, env: dict) -> tuple[str, list[subprocess.Popen]]:
+    """A Dask scheduler and ``workers`` one-thread workers as separate processes."""
+    sched_file = tmp / "scheduler.json"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": ROOT, "env": env}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+             "--port", "0", "--no-dashboard", "--scheduler-file", str(sched_file)],
+            **quiet,
+        )
+    ]  # fmt: skip
+    while not sched_file.exists():
+        time.sleep(0.2)
+    address = json.loads(sched_file.read_text())["address"]
+    procs += [
+        subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+             "--no-dashboard", "--no-nanny"],
+            **quiet,
+        )
+        for _ in range(workers)
+    ]  # fmt: skip
+    from dask.distributed import Client
+
+    with Client(address, timeout="30s") as client:
+        client.wait_for_workers(workers, timeout=120)
+    return address, procs
+
+
+def identical(a: str, b: str) -> bool:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(a).equals(pq.read_table(b))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="100000,1000000", help="sizes on every runner")
+    ap.add_argument("--scheduler-sizes", default="100000", help="sizes on an existing scheduler")
+    ap.add_argument("--memory", default="10000", help="extra sizes for memory (streamed, CSV)")
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "scale.json"))
+    ap.add_argument("--figure", default=str(ROOT / "docs" / "figures" / "scaling.png"))
+    args = ap.parse_args()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+    env.setdefault("HALFCAR_OPT_CACHE", str(Path.home() / ".cache" / "halfcar_opt"))
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    on_scheduler = {int(s) for s in args.scheduler_sizes.split(",") if s}
+    t_start = time.perf_counter()
+    speed, memory = [], []
+    with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmpdir:
+        tmp = Path(tmpdir)
+        run_config(2000, "threads", 1, tmp, env)  # compile (cached) before any timing
+        for runs in sizes:
+            rows = [
+                run_config(runs, runner, workers, tmp, env)
+                for runner, workers in (("threads", 1), ("threads", 2), ("dask", 1), ("dask", 2))
+            ]
+            for row in rows[1:]:
+                row["identical_to_threads_1"] = identical(row["file"], rows[0]["file"])
+            if runs in on_scheduler:
+                address, procs = start_scheduler(2, tmp, env)
+                try:
+                    row = run_config(
+                        runs, "dask", 2, tmp, env, scheduler=address, label="scheduler"
+                    )
+                finally:
+                    for p in procs[::-1]:
+                        p.terminate()
+                        p.wait(timeout=30)
+                row["identical_to_threads_1"] = identical(row["file"], rows[0]["file"])
+                rows.append(row)
+            print(
+                "identical to the 1-thread file:", [r.get("identical_to_threads_1") for r in rows]
+            )
+            for r in rows:
+                os.unlink(r["file"])
+            speed += rows
+        memory = [
+            {**r, "mode": "streamed (Parquet)"}
+            for r in speed
+            if r["runner"] == "threads" and r["workers"] == 2
+        ]
+        extra = {int(s) for s in args.memory.split(",") if s}
+        for runs in sorted(extra | {r for r in sizes if r <= 100_000}):
+            if runs in extra:
+                memory.append(run_config(runs, "threads", 2, tmp, env))
+            memory.append(run_config(runs, "threads", 2, tmp, env, suffix=".csv"))
+    for rows in (speed, memory):
+        for r in rows:
+            r.pop("file", None)
+    base = {r["runs"]: r for r in speed if r["runner"] == "threads" and r["workers"] == 1}
+    for r in speed:
+        if r["runs"] in base:
+            r["speedup_vs_1_thread"] = r["runs_per_s"] / base[r["runs"]]["runs_per_s"]
+    loads = [x for r in speed + memory for x in (r["load_before"], r["load_after"])]
+    result = {
+        "benchmark": "study damping at scale (benchmarks/bench_scale.py)",
+        "study": "c 300..10000 N s/m x speeds " + SPEEDS + " m/s x bump, RK4 h = 0.01 s, 1.5 s",
+        "command": " ".join(["python -m halfcar_opt study damping --values 300:10000:N/2", *GRID]),
+        "machine": machine_info(),
+        "load_average_range": [min(loads), max(loads)],
+        "speed": speed,
+        "memory": memory,
+        "total_s": time.perf_counter() - t_start,
+    }
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    plot_scaling(
+        speed,
+        memory,
+        args.figure,
+        f"study damping, {result['study']}; {result['machine']['processor']}, "
+        f"{result['machine']['cpus']} cores, load average {min(loads):.1f}-{max(loads):.1f}",
+    )
+    print(f"wrote {args.json} and {args.figure} ({result['total_s']:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
