@@ -489,9 +489,12 @@ class ScenarioData:
     x0: np.ndarray
 
 
-def scenario_data(model: Model, p: np.ndarray, sc: RideScenario) -> ScenarioData:
-    """Stage inputs as the engine's RK4 simulator uses them, and the equilibrium start."""
-    sim = reference_simulator(model, None, sc)
+def scenario_data(
+    model: Model, p: np.ndarray, sc: RideScenario, sim: Simulator | None = None
+) -> ScenarioData:
+    """Stage inputs as the engine's RK4 simulator uses them, and the equilibrium start;
+    ``sim``: the scenario's :func:`reference_simulator` when the caller keeps one."""
+    sim = sim or reference_simulator(model, None, sc)
     u0, um, u1, h = sim.rk4_inputs(sc.speed, p)
     U = sim.excitation.values(sim.t, sc.speed, p)
     return ScenarioData(sc, u0, um, u1, h, U, model.x_equilibrium(p))

@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from halfcar_opt.engine.dampers import PolynomialDamper, load_law
-from halfcar_opt.engine.integrators import compile_function
+from halfcar_opt.engine.integrators import Simulator, compile_function
 from halfcar_opt.engine.law_families import (
     CoefficientFamily,
     FixedFamily,
@@ -49,8 +49,10 @@ from halfcar_opt.optimize.ride_problem import (
     DEFAULT_DT,
     LawRollout,
     RideChannels,
+    RideScenario,
     RideSpec,
     make_ride_scenario,
+    reference_simulator,
     scenario_data,
 )
 
@@ -274,6 +276,16 @@ _COLUMNS = ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")
 
 
 @lru_cache(maxsize=8)
+def _reference(
+    model_name: str, p: tuple[float, ...], road: str, speed: float, dt: float, t_end: float | None
+) -> tuple[RideScenario, Simulator]:
+    """The scenario and its reference simulator (``p`` sets a bump's default duration only)."""
+    model = load_model(model_name)
+    sc = make_ride_scenario(model, np.array(p), road, speed, dt, t_end)
+    return sc, reference_simulator(model, None, sc)
+
+
+@lru_cache(maxsize=8)
 def _scenario_columns(
     model_name: str,
     p: tuple[float, ...],
@@ -284,12 +296,13 @@ def _scenario_columns(
     spec: RideSpec,
 ) -> tuple[tuple[np.ndarray, ...], int, float]:
     """The Function's per-run inputs (as columns) for parameters ``p`` on one scenario, with its
-    step count and step [s]; cached, so the chunks of one (road, speed) build them once."""
+    step count and step [s]; cached, so the chunks of one (road, speed) build them once. With
+    ``t_end`` given (a spec-parameter sweep), every value shares the scenario's simulator."""
     model = load_model(model_name)
     pv = np.array(p)
     tyre = RideChannels(model, model.param_defaults, spec).tyre
-    sc = make_ride_scenario(model, pv, road, speed, dt, t_end)
-    d = scenario_data(model, pv, sc)
+    sc, sim = _reference(model_name, () if t_end is not None else p, road, speed, dt, t_end)
+    d = scenario_data(model, pv, sc, sim)
     offset = model.output_offset(pv)
     columns = tuple(
         np.reshape(val, (-1, 1)) if key in ("p", "x0", "offset", "load") else np.atleast_2d(val)
