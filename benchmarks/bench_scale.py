@@ -34,8 +34,9 @@ SPEEDS = "7.5,10"
 GRID = ["--speeds", SPEEDS, "--roads", "bump", "--dt", "0.01", "--duration", "1.5"]
 
 
-def study_argv(runs: int, out: Path, *extra: str) -> list[str]:
-    """The command line of a study of ``runs`` runs writing ``out`` (.parquet streams)."""
+def study_argv(runs: int, out: Path, *extra: str, with_json: bool = True) -> list[str]:
+    """The command line of a study of ``runs`` runs writing ``out`` (.parquet streams) and, with
+    ``with_json``, its JSON beside it (which lists every value: not for memory figures)."""
     values = f"300:10000:{runs // 2}"
     return [
         sys.executable,
@@ -48,8 +49,7 @@ def study_argv(runs: int, out: Path, *extra: str) -> list[str]:
         *GRID,
         "--out",
         str(out),
-        "--json",
-        str(out.with_suffix(".json")),
+        *(["--json", str(out.with_suffix(".json"))] if with_json else []),
         *extra,
     ]
 
@@ -81,22 +81,24 @@ def run_config(runs: int, runner: str, workers: int, tmp: Path, env: dict, **kw)
     out = (
         tmp / f"{len(list(tmp.iterdir()))}-{runner}-{workers}-{runs}{kw.get('suffix', '.parquet')}"
     )
-    m = measure(study_argv(runs, out, *extra), env)
-    study = json.loads(out.with_suffix(".json").read_text())
+    with_json = kw.get("with_json", True)
+    m = measure(study_argv(runs, out, *extra, with_json=with_json), env)
+    study_s = json.loads(out.with_suffix(".json").read_text())["elapsed_s"] if with_json else None
     row = {
         "runs": runs,
         "runner": kw.get("label", runner),
         "workers": workers,
         "mode": "streamed (Parquet)" if out.suffix == ".parquet" else "in memory (CSV)",
-        "study_s": study["elapsed_s"],
+        "study_s": study_s,
         "runs_per_s": runs / m["wall_s"],
-        "runs_per_s_study": runs / study["elapsed_s"],
+        "runs_per_s_study": runs / study_s if study_s else None,
+        "file_bytes": out.stat().st_size,
         "file": str(out),
         **m,
     }
     print(
         f"{row['runner']:>10} x{workers} {runs:>9,} runs: {m['wall_s']:7.1f} s wall "
-        f"({row['runs_per_s']:7.0f} runs/s; study alone {row['runs_per_s_study']:7.0f}), "
+        f"({row['runs_per_s']:7.0f} runs/s; study alone {row['runs_per_s_study'] or 0:7.0f}), "
         f"CPU {m['cpu_s']:7.1f} s, peak RSS {m['peak_rss_mib']:6.0f} MiB, "
         f"load {m['load_before']:.1f}->{m['load_after']:.1f}",
         flush=True,
@@ -141,9 +143,17 @@ def identical(a: str, b: str) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--sizes", default="100000,1000000", help="sizes on every runner")
+    ap.add_argument(
+        "--sizes",
+        default="100000,1000000",
+        help="sizes on every runner; empty: keep the speed rows of --json, measure memory only",
+    )
     ap.add_argument("--scheduler-sizes", default="100000", help="sizes on an existing scheduler")
-    ap.add_argument("--memory", default="10000", help="extra sizes for memory (streamed, CSV)")
+    ap.add_argument(
+        "--memory",
+        default="10000,100000,1000000",
+        help="sizes for peak memory: streamed, and in memory (CSV) up to 100,000",
+    )
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "scale.json"))
     ap.add_argument("--figure", default=str(ROOT / "docs" / "figures" / "scaling.png"))
     args = ap.parse_args()
@@ -181,21 +191,19 @@ def main() -> None:
             for r in rows:
                 os.unlink(r["file"])
             speed += rows
-        memory = [
-            {**r, "mode": "streamed (Parquet)"}
-            for r in speed
-            if r["runner"] == "threads" and r["workers"] == 2
-        ]
-        extra = {int(s) for s in args.memory.split(",") if s}
-        for runs in sorted(extra | {r for r in sizes if r <= 100_000}):
-            if runs in extra:
-                memory.append(run_config(runs, "threads", 2, tmp, env))
-            memory.append(run_config(runs, "threads", 2, tmp, env, suffix=".csv"))
+        if not sizes and Path(args.json).exists():
+            speed = json.loads(Path(args.json).read_text())["speed"]
+        for runs in sorted(int(s) for s in args.memory.split(",") if s):
+            for suffix in (".parquet", ".csv") if runs <= 100_000 else (".parquet",):
+                row = run_config(runs, "threads", 2, tmp, env, suffix=suffix, with_json=False)
+                os.unlink(row["file"])
+                memory.append(row)
     for rows in (speed, memory):
         for r in rows:
             r.pop("file", None)
     base = {r["runs"]: r for r in speed if r["runner"] == "threads" and r["workers"] == 1}
     for r in speed:
+        r.pop("file", None)
         if r["runs"] in base:
             r["speedup_vs_1_thread"] = r["runs_per_s"] / base[r["runs"]]["runs_per_s"]
     loads = [x for r in speed + memory for x in (r["load_before"], r["load_after"])]
