@@ -70,14 +70,15 @@ def test_streamed_rows_are_the_in_memory_table(tmp_path):
     assert summary.runs == SMALL.size and summary.feasible == int(local["feasible"].sum())
     import pyarrow.parquet as pq
 
-    meta = pq.ParquetFile(path).schema_arrow.metadata
-    assert json.loads(meta[b"halfcar_opt.units"])["comfort"] == "m/s^2"
+    meta = json.loads(pq.ParquetFile(path).schema_arrow.metadata[b"halfcar_opt"])
+    assert meta["command"] == "study damping" and meta["schema_version"] == 1
+    assert meta["units"]["comfort"] == "m/s^2" and meta["parameter"] == "c"
 
 
 def test_writer_holds_one_row_group_and_leaves_nothing_when_interrupted(tmp_path):
     def peak(rows: int) -> int:
         tracemalloc.start()
-        with ParquetStream(tmp_path / f"w{rows}.parquet", {"x": ""}, row_group=1000) as out:
+        with ParquetStream(tmp_path / f"w{rows}.parquet", "test", {}, row_group=1000) as out:
             for k in range(0, rows, 250):
                 out.write({"x": np.arange(k, k + 250, dtype=float), "road": "bump"})
         size = tracemalloc.get_traced_memory()[1]
@@ -88,7 +89,7 @@ def test_writer_holds_one_row_group_and_leaves_nothing_when_interrupted(tmp_path
     assert large < 1.3 * small, (small, large)  # 20 times the rows, the same memory
     assert pd.read_parquet(tmp_path / "w40000.parquet")["x"].tolist() == list(range(40_000))
     target = tmp_path / "cut.parquet"
-    with pytest.raises(KeyboardInterrupt), ParquetStream(target, {"x": ""}, row_group=10) as out:
+    with pytest.raises(KeyboardInterrupt), ParquetStream(target, "test", {}, row_group=10) as out:
         out.write({"x": np.arange(50.0)})
         raise KeyboardInterrupt
     assert list(tmp_path.glob("*cut*")) == []  # no file, no partial

@@ -9,13 +9,13 @@ bounded number of tasks in flight, so a study of any size holds only a few chunk
   processes, one thread each), or of an existing scheduler given by address.
 
 :class:`ParquetStream` writes rows (a dict of equal-length columns per chunk) to a Parquet file
-in row groups of :data:`ROW_GROUP` rows, through :func:`halfcar_opt.outputs.atomic_file` (an
-interrupted study leaves no half-written file under the real name).
+in row groups of :data:`ROW_GROUP` rows, with a JSON header in its metadata, through
+:func:`halfcar_opt.outputs.atomic_file` (an interrupted study leaves no half-written file under
+the real name).
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -28,6 +28,7 @@ import numpy as np
 
 from halfcar_opt.errors import UserError
 from halfcar_opt.outputs import atomic_file
+from halfcar_opt.results import dumps
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -131,15 +132,16 @@ class ChunkRunner:
 class ParquetStream:
     """Append chunks of rows to a Parquet file (pyarrow), atomically; a context manager.
 
-    ``units`` (column -> unit, None for text) and ``metadata`` go into the file's schema metadata
-    (keys ``halfcar_opt.units``, ``halfcar_opt.study``) as JSON.
+    ``metadata`` (for a study: ``units``, column -> unit or None for text, and what was run) goes
+    into the file's schema metadata under the key ``halfcar_opt``, as the strict JSON document
+    of ``command`` (:func:`halfcar_opt.results.dumps`).
     """
 
     def __init__(
         self,
         path: Path,
-        units: Mapping[str, str | None],
-        metadata: Mapping[str, Any] | None = None,
+        command: str,
+        metadata: Mapping[str, Any],
         row_group: int | None = None,
     ):
         try:
@@ -148,12 +150,9 @@ class ParquetStream:
             raise UserError(
                 "Parquet output needs pyarrow: pip install 'halfcar_opt[formats]'"
             ) from None
-        self.path, self.units = Path(path), dict(units)
+        self.path = Path(path)
         self.row_group = row_group or ROW_GROUP
-        self.metadata = {
-            "halfcar_opt.units": json.dumps(self.units),
-            "halfcar_opt.study": json.dumps(dict(metadata or {})),
-        }
+        self.metadata = {"halfcar_opt": dumps(command, metadata)}
         self.rows = 0
         self._buffer: list[dict[str, np.ndarray]] = []
         self._buffered = 0

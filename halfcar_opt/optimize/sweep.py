@@ -529,14 +529,14 @@ def run_streamed(
     units = {k: v for k, v in UNITS.items() if k not in ("c", "scale", "pareto")}
     units = {sweep.parameter: UNITS.get(sweep.parameter, ""), **units}
     meta = {
-        "command": "study damping",
+        "units": units,
         "model": sweep.model,
         "parameter": sweep.parameter,
         "base_law": sweep.base_law,
         "dt": sweep.dt,
         "spec": sweep.spec.describe(),
     }
-    with runner, ParquetStream(path, units, meta) as out:
+    with runner, ParquetStream(path, "study damping", meta) as out:
         for task, res in _run(sweep, runner, chunk, progress, f"study ({runner.runner})"):
             ok = feasible_mask(sweep.spec, res)
             summary.add(task, res, ok)
