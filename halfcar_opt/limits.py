@@ -16,7 +16,7 @@ MAX_SAMPLES_PER_RUN = 2_000_000
 MAX_SWEEP_RUNS = 100_000
 #: Runs of one ``study damping`` grid streamed to Parquet (``--out FILE.parquet``). Memory does
 #: not grow with the grid there (measured flat to 10^6 runs, docs/benchmarks.md), so the limit
-#: is time and disk: 10^7 runs are about an hour at 3,000 runs/s and 0.3 GB of Parquet.
+#: is time and disk: 10^7 runs are about an hour at 3,000 runs/s and 0.45 GB of Parquet.
 MAX_STREAMED_RUNS = 10_000_000
 #: Size of a recording file read by ``fit model``, ``fit damper``, ``diagnose`` or a road CSV.
 MAX_RECORDING_BYTES = 100 * 1024**2
