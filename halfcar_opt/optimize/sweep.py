@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from halfcar_opt.engine.dampers import PolynomialDamper, load_law
+from halfcar_opt.engine.excitation import track_width
 from halfcar_opt.engine.integrators import Simulator, compile_function
 from halfcar_opt.engine.law_families import (
     CoefficientFamily,
@@ -279,16 +280,18 @@ _COLUMNS = ("p", "x0", "offset", "load", "U0", "Um", "U1", "U", "h")
 def _reference(
     model_name: str, p: tuple[float, ...], road: str, speed: float, dt: float, t_end: float | None
 ) -> tuple[RideScenario, Simulator]:
-    """The scenario and its reference simulator (``p`` sets a bump's default duration only)."""
+    """The scenario and its reference simulator for parameters ``p`` (which set a bump's default
+    duration and the track width of a second road track)."""
     model = load_model(model_name)
     sc = make_ride_scenario(model, np.array(p), road, speed, dt, t_end)
-    return sc, reference_simulator(model, None, sc)
+    return sc, reference_simulator(model, None, sc, np.array(p))
 
 
 @lru_cache(maxsize=8)
 def _scenario_columns(
     model_name: str,
     p: tuple[float, ...],
+    base: tuple[float, ...],
     road: str,
     speed: float,
     dt: float,
@@ -296,12 +299,14 @@ def _scenario_columns(
     spec: RideSpec,
 ) -> tuple[tuple[np.ndarray, ...], int, float]:
     """The Function's per-run inputs (as columns) for parameters ``p`` on one scenario, with its
-    step count and step [s]; cached, so the chunks of one (road, speed) build them once. With
-    ``t_end`` given (a spec-parameter sweep), every value shares the scenario's simulator."""
+    step count and step [s]; cached, so the chunks of one (road, speed) build them once. The
+    values of a spec-parameter sweep (``t_end`` given) share the simulator of the base parameters
+    ``base`` unless the value changes the track width."""
     model = load_model(model_name)
     pv = np.array(p)
     tyre = RideChannels(model, model.param_defaults, spec).tyre
-    sc, sim = _reference(model_name, () if t_end is not None else p, road, speed, dt, t_end)
+    shared = t_end is not None and track_width(model, pv) == track_width(model, np.array(base))
+    sc, sim = _reference(model_name, base if shared else p, road, speed, dt, t_end)
     d = scenario_data(model, pv, sc, sim)
     offset = model.output_offset(pv)
     columns = tuple(
@@ -326,6 +331,7 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
         _scenario_columns(
             task["model"],
             tuple(_run_parameters(task, model, value).tolist()),
+            task["p"],
             task["road"],
             task["speed"],
             task["dt"],
