@@ -501,10 +501,13 @@ class ScenarioData:
     x0: np.ndarray
 
 
-def scenario_data(model: Model, p: np.ndarray, sc: RideScenario) -> ScenarioData:
+def scenario_data(
+    model: Model, p: np.ndarray, sc: RideScenario, sim: Simulator | None = None
+) -> ScenarioData:
     """Stage inputs as the engine's RK4 simulator uses them, and the start: static equilibrium
-    (a recording: at rest under its first sample, as ``simulate --inputs``)."""
-    sim = reference_simulator(model, None, sc, p)
+    (a recording: at rest under its first sample, as ``simulate --inputs``); ``sim``: the
+    scenario's :func:`reference_simulator` for ``p`` when the caller keeps one."""
+    sim = sim or reference_simulator(model, None, sc, p)
     u0, um, u1, h = sim.rk4_inputs(sc.speed, p)
     U = sim.excitation.values(sim.t, sc.speed, p)
     x0 = model.rest_state(p, U[:, 0]) if sc.recorded else model.x_equilibrium(p)
