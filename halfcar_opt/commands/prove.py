@@ -1,4 +1,4 @@
-"""``prove``: generate rig recordings with concealed effects and diagnose them blind.
+"""``prove``: an error-rate benchmark of ``diagnose`` on simulated rig records, diagnosed blind.
 
 See docs/prove.md.
 """
@@ -10,14 +10,18 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``prove`` sub-command."""
+    from halfcar_opt.diagnose.prove import Settings
     from halfcar_opt.outputs import add_force_option
 
+    d = Settings()
     p = subparsers.add_parser(
         "prove",
-        help="benchmark diagnose on simulated records with concealed effects",
-        description="Simulate half-car rig records with an independent simulator, one concealed "
-        "effect each (plus none and parameter errors), diagnose them without the truth, and "
-        "print the confusion matrix, parameter recovery and fit improvement.",
+        help="error-rate benchmark of diagnose on simulated records with concealed effects",
+        description="Simulate half-car rig records with an independent simulator (clean records, "
+        "a ladder of effect sizes per effect, pairs of effects, truth laws of other forms, "
+        "effects at one corner, nominal parameters off, out-of-catalogue physics), diagnose them "
+        "without the truth, and report top-1 accuracy, false positives, all-effects accuracy, "
+        "detection-rate curves and the confusion matrix (docs/prove.md).",
     )
     p.add_argument(
         "--out",
@@ -25,31 +29,107 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="folder for records and results (default prove_out/, or prove_out-2/ ... "
         "when that is not empty)",
     )
-    p.add_argument("--duration", type=float, default=15.0, help="record length [s]")
-    p.add_argument("--fs", type=float, default=250.0, help="sampling frequency [Hz]")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument(
+        "--duration", type=float, default=None, help=f"record length [s] ({d.duration:g})"
+    )
+    p.add_argument("--fs", type=float, default=None, help=f"sampling frequency [Hz] ({d.fs:g})")
+    p.add_argument("--seed", type=int, default=d.seed, help="base seed; every record has its own")
+    p.add_argument("--clean", type=int, default=None, help=f"clean records ({d.clean})")
+    p.add_argument(
+        "--ladder",
+        default=None,
+        help="sizes below the catalogue size, in multiples of the sensor noise, comma separated "
+        f"('{','.join(f'{x:g}' for x in d.ladder)}'; 'none' for no ladder)",
+    )
+    p.add_argument("--pairs", type=int, default=None, help=f"records with two effects ({d.pairs})")
+    p.add_argument("--no-forms", action="store_true", help="leave out the truth laws of other form")
+    p.add_argument(
+        "--no-extras",
+        action="store_true",
+        help="leave out one-corner, nominal-off and out-of-catalogue records",
+    )
+    p.add_argument("--only", default=None, help="comma-separated effects for the ladder (all)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="the machinery on a few short records (a clean one, friction, a pair; < 2 min)",
+    )
     p.add_argument("--workers", type=int, default=2, help="parallel diagnoses")
     add_force_option(p)
     p.set_defaults(func=run)
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the benchmark."""
+def settings_from(args: argparse.Namespace):
+    """The run's :class:`~halfcar_opt.diagnose.prove.Settings` from the options, checked."""
+    from dataclasses import replace
 
-    from halfcar_opt.diagnose.prove import format_summary
-    from halfcar_opt.diagnose.prove import run as prove
+    from halfcar_opt.diagnose.candidates import REGISTRY
+    from halfcar_opt.diagnose.prove import QUICK, Settings
     from halfcar_opt.errors import UserError
-    from halfcar_opt.outputs import choose_folder
 
-    if not (args.duration >= 5 and args.fs >= 100):
-        raise UserError("prove needs --duration >= 5 s and --fs >= 100 Hz")
+    s = QUICK if args.quick else Settings()
+    s = replace(s, seed=args.seed)
+    if args.duration is not None:
+        s = replace(s, duration=args.duration)
+    if args.fs is not None:
+        s = replace(s, fs=args.fs)
+    if not (s.duration >= 3 and s.fs >= 50):
+        raise UserError(
+            f"prove needs --duration >= 3 s and --fs >= 50 Hz (got {s.duration:g} s, {s.fs:g} Hz)"
+        )
     if args.seed < 0:
         raise UserError(f"--seed {args.seed}: expected an integer >= 0")
+    for opt in ("clean", "pairs"):
+        n = getattr(args, opt)
+        if n is not None:
+            if n < 0:
+                raise UserError(f"--{opt} {n}: expected an integer >= 0")
+            s = replace(s, **{opt: n})
+    if args.ladder is not None:
+        text = args.ladder.strip()
+        try:
+            ladder = () if text.lower() == "none" else tuple(float(x) for x in text.split(","))
+        except ValueError:
+            raise UserError(
+                f"--ladder {args.ladder!r}: expected sizes [noise multiples] such as '0.5,2', or 'none'"
+            ) from None
+        if any(not x > 0 for x in ladder):
+            raise UserError(f"--ladder {args.ladder!r}: every size must be > 0")
+        s = replace(s, ladder=ladder)
+    if args.only is not None:
+        known = ["parameter_error", *REGISTRY]
+        only = tuple(w.strip() for w in args.only.split(",") if w.strip())
+        bad = [w for w in only if w not in known]
+        if bad or not only:
+            raise UserError(
+                f"--only {args.only!r}: unknown effect(s) {bad}; expected some of {known}"
+            )
+        s = replace(s, only=only)
+    if args.no_forms:
+        s = replace(s, forms=False)
+    if args.no_extras:
+        s = replace(s, extras=False)
+    if args.workers < 1:
+        raise UserError(f"--workers {args.workers}: expected an integer >= 1")
+    return s
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark."""
+    from halfcar_opt.diagnose.prove import format_summary, plan
+    from halfcar_opt.diagnose.prove import run as prove
+    from halfcar_opt.outputs import choose_folder
+
+    settings = settings_from(args)
     out, note = choose_folder(args.out, "prove", args.overwrite)
     if note:
         print(note)
-    summary = prove(out, args.duration, args.fs, args.seed, args.workers)
+    print(
+        f"prove: {len(plan(settings))} records, {settings.duration:g} s at {settings.fs:g} Hz, {args.workers} worker(s)"
+    )
+    summary = prove(out, settings, args.workers)
     print(format_summary(summary))
-    print(f"results: {out / 'prove.json'}, {out / 'confusion.png'}")
+    figs = [out / "confusion.png"] + ([out / "detection.png"] if summary["curves"] else [])
+    print(f"results: {out / 'prove.json'}, {', '.join(map(str, figs))}")
     return 0

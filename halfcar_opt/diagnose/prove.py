@@ -1,89 +1,325 @@
-"""``prove``: a benchmark of rig recordings with concealed effects, diagnosed blind.
+"""``prove``: an error-rate benchmark of ``diagnose`` on rig recordings with concealed effects.
 
 Each case is simulated by :mod:`halfcar_opt.diagnose.prove_truth` (hand-written equations, its own
 integrator), measured with sensor noise, written as a CSV, and given to
 :func:`halfcar_opt.diagnose.pipeline.diagnose` with the nominal half-car spec and the linear
-damper, without the truth.  The confusion matrix, parameter recovery and fit improvement are
-printed and saved.
+damper, without the truth.  The plan (:func:`plan`) mixes clean records (false positives), a
+ladder of effect sizes per effect (detection-rate curves), the catalogue size (top-1 accuracy,
+confusion matrix, parameter recovery), pairs of effects (all-effects accuracy), truth laws of a
+different form from the candidates, effects at one corner, nominal parameters off by a few
+percent, and out-of-catalogue physics.  Every record has its own seed (road and noise).  The
+rates are computed from the outcome table by the pure functions :func:`score` and its helpers.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from halfcar_opt.diagnose import prove_truth as pt
-from halfcar_opt.diagnose.candidates import REGISTRY, VERDICT_WORDS
+from halfcar_opt.diagnose.candidates import REGISTRY, VERDICT_WORDS, TruthSwitch
 from halfcar_opt.diagnose.report import report_problems
-from halfcar_opt.plots.figures import save_figure, subplots
+from halfcar_opt.engine.progress import bar
+from halfcar_opt.plots.prove import plot_confusion, plot_detection
 from halfcar_opt.results import write_json
+
+#: Detection rate a size must reach (and keep at every larger rung) to count as "found" [-].
+FOUND_RATE = 0.9
+#: Targets of the issue: top-1 accuracy at the catalogue size, false positives on clean records.
+TOP1_TARGET, FP_TARGET = 0.90, 0.05
+#: Truth parameters an effect's size does not scale (shapes, widths, switches, positions).
+FIXED_KEYS = {"veps", "gap", "liftoff", "l_e", "vs", "x_bw", "d_pw", "gap_ss", "w_ss"}
+#: Truth parameters whose effect shrinks as they grow (a stiffness in series).
+INVERSE_KEYS = {"k_m"}
+#: Road inputs of the lift-off record scaled by this (at 1 the wheels of some seeds never lift).
+LIFTOFF_ROAD = 1.4
+#: Scored fitted parameters (by name prefix) that do not scale with the size, or scale inversely.
+RECOVER_FIXED, RECOVER_INVERSE = ("gc_",), ("km_",)
 
 
 @dataclass
 class Case:
-    """A benchmark record: truth and the parameter whose recovery is scored (truth name, value)."""
+    """A benchmark record: truth, the words a right verdict names, and what is scored.
+
+    ``recover``: (fitted parameter, true value) whose recovery is scored; ``group``: clean,
+    catalogue, ladder, pair, form, corner, detuned or open; ``scale``: effect size relative to
+    the catalogue size; ``rung``: the ladder's target size [noise multiples] (None off the
+    ladder); ``seed``: the record's road and noise; ``size``: the measured size, filled when
+    simulated (RMS change of the most affected channel over its noise standard deviation);
+    ``road_gain``: the rig's road inputs scaled (lift-off needs rougher roads than the rest).
+    """
 
     name: str
     truth: pt.TruthCase
     recover: tuple[str, float] | None = None
+    words: tuple[str, ...] = ()
+    group: str = "catalogue"
+    scale: float = 1.0
+    rung: float | None = None
+    seed: int = 0
+    size: float | None = None
+    road_gain: float = 1.0
+
+    def expected(self) -> tuple[str, ...]:
+        """The effect words a right verdict names (``("none",)`` for a clean record)."""
+        return self.words or (self.truth.effect,)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What a prove run simulates.  Sizes in multiples of the sensor noise (see :class:`Case`)."""
+
+    duration: float = 8.0
+    fs: float = 200.0
+    seed: int = 7
+    clean: int = 6
+    ladder: tuple[float, ...] = (1.0,)
+    pairs: int = 3
+    forms: bool = True
+    extras: bool = True
+    only: tuple[str, ...] = ()
+
+
+#: ``--quick``: the machinery on a few short records (a clean one, one effect, a pair).
+QUICK = Settings(
+    duration=5.0, fs=100.0, clean=1, ladder=(), pairs=1, forms=False, extras=False,
+    only=("coulomb_friction",),
+)  # fmt: skip
+
+#: Pairs of effects in one record, in the order they enter a run.
+PAIRS = (
+    ("coulomb_friction", "sensor_offset"),
+    ("progressive_spring", "sensor_offset"),
+    ("tyre_damping", "sensor_delay"),
+    ("asymmetric_damping", "bump_stop"),
+    ("mount_compliance", "coulomb_friction"),
+)
+
+
+def scaled(sw: TruthSwitch, s: float) -> TruthSwitch:
+    """The truth switch with its effect ``s`` times as large (amounts, delays, biases, gain
+    errors scaled; shapes of :data:`FIXED_KEYS` kept; :data:`INVERSE_KEYS` divided); the scored
+    parameter follows."""
+    params = {
+        k: v if k in FIXED_KEYS else v / s if k in INVERSE_KEYS else v * s
+        for k, v in sw.effect_params.items()
+    }
+    rec = sw.recover
+    if rec is not None and not rec[0].startswith(RECOVER_FIXED):
+        rec = (rec[0], rec[1] / s if rec[0].startswith(RECOVER_INVERSE) else rec[1] * s)
+    return TruthSwitch(
+        params,
+        delay={k: v * s for k, v in sw.delay.items()},
+        bias={k: v * s for k, v in sw.bias.items()},
+        gain={k: 1 + (v - 1) * s for k, v in sw.gain.items()},
+        recover=rec,
+    )
+
+
+def effect_case(
+    effect: str, nom: dict[str, float], energy: float, s: float = 1.0, **kw: Any
+) -> Case:
+    """One effect (or ``parameter_error``) at ``s`` times its catalogue size."""
+    if effect == "parameter_error":
+        c_r = nom["c_r"] * (1 + 0.3 * s)
+        truth = pt.TruthCase("parameter_error", params=dict(nom, c_r=c_r))
+        return Case(effect, truth, ("c_damper_rear", c_r), scale=s, **kw)
+    if effect == "tyre_liftoff" and s != 1.0:
+        raise ValueError("tyre_liftoff has no size to scale")
+    sw = scaled(REGISTRY[effect].truth(nom, energy), s)
+    truth = pt.TruthCase(
+        effect,
+        params=dict(nom),
+        effect_params=dict(sw.effect_params),
+        delay=dict(sw.delay),
+        bias=dict(sw.bias),
+        gain=dict(sw.gain),
+    )
+    road = LIFTOFF_ROAD if effect == "tyre_liftoff" else 1.0
+    return Case(effect, truth, sw.recover, scale=s, road_gain=road, **kw)
 
 
 def cases(rng: np.random.Generator, energy: float) -> list[Case]:
-    """One record per class of docs/conventions.md §3: ``none``, ``parameter_error`` and every candidate
-    effect of the registry, switched on in the truth simulator by its entry's truth switch
-    (effects sized to change the global fit modestly).
+    """One record per class of docs/conventions.md §3 at its catalogue size: ``none``,
+    ``parameter_error`` and every candidate effect of the registry, switched on in the truth
+    simulator by its entry's truth switch.
 
     ``energy`` [J] is the energy the nominal front damper dissipates over the record (for fade).
     """
     nom = dict(pt.NOMINAL)
-    c_err = dict(nom, c_r=nom["c_r"] * 1.3)
-    out = [
-        Case("none", pt.TruthCase("none", params=dict(nom))),
-        Case(
-            "parameter_error",
-            pt.TruthCase("parameter_error", params=c_err),
-            ("c_damper_rear", c_err["c_r"]),
+    out = [Case("none", pt.TruthCase("none", params=dict(nom)), group="clean")]
+    return out + [effect_case(e, nom, energy) for e in ("parameter_error", *REGISTRY)]
+
+
+def combined(name: str, parts: list[Case], group: str = "pair") -> Case:
+    """One record holding every effect of ``parts`` (their truths merged; first part scored)."""
+    t = parts[0].truth
+    truth = pt.TruthCase(
+        "+".join(p.truth.effect for p in parts),
+        params=dict(t.params),
+        effect_params={k: v for p in parts for k, v in p.truth.effect_params.items()},
+        delay={k: v for p in parts for k, v in p.truth.delay.items()},
+        bias={k: v for p in parts for k, v in p.truth.bias.items()},
+        gain={k: v for p in parts for k, v in p.truth.gain.items()},
+    )
+    words = tuple(w for p in parts for w in p.expected())
+    return Case(name, truth, parts[0].recover, words=words, group=group)
+
+
+def form_cases(nom: dict[str, float]) -> list[Case]:
+    """Truth laws of a different form from the candidates, scored as the word they belong to."""
+
+    def case(name: str, word: str, params: dict[str, float], recover=None) -> Case:
+        truth = pt.TruthCase(word, params=dict(nom), effect_params=params, note=name)
+        return Case(name, truth, recover, words=(word,), group="form")
+
+    k = nom["k_f"]
+    return [
+        case("stribeck_friction", "coulomb_friction", {"Fc": 25.0, "Fs": 45.0, "vs": 0.01}),
+        case(
+            "lugre_friction",
+            "coulomb_friction",
+            {"Fc": 30.0, "Fs": 45.0, "vs": 0.01, "lugre_s0": 1e5, "lugre_s1": 300.0},
         ),
+        case("bouc_wen", "hysteresis", {"F_bw": 40.0, "x_bw": 0.002}),
+        case("piecewise_spring", "progressive_spring", {"k_pw": 1.0 * k, "d_pw": 0.02}),
+        case("smooth_stop", "bump_stop", {"k_ss": 3 * k, "gap_ss": 0.035, "w_ss": 0.003}),
     ]
-    for effect in REGISTRY.values():
-        sw = effect.truth(nom, energy)
-        truth = pt.TruthCase(
-            effect.name,
-            params=dict(nom),
-            effect_params=dict(sw.effect_params),
-            delay=dict(sw.delay),
-            bias=dict(sw.bias),
-            gain=dict(sw.gain),
-        )
-        out.append(Case(effect.name, truth, sw.recover))
+
+
+def extra_cases(nom: dict[str, float], energy: float) -> list[Case]:
+    """Effects at one corner, nominal parameters a few percent off, out-of-catalogue physics."""
+    out = []
+    for effect in ("coulomb_friction", "progressive_spring"):
+        c = effect_case(effect, nom, energy, group="corner")
+        c.truth.corners = ("r",)
+        c.name = f"{effect}_rear_only"
+        out.append(c)
+    off = dict(nom, k_f=nom["k_f"] * 1.03, c_f=nom["c_f"] * 0.97, k_r=nom["k_r"] * 0.98)
+    for effect in ("coulomb_friction", "sensor_delay"):
+        c = effect_case(effect, off, energy, group="detuned")
+        c.name = f"{effect}_nominal_off"
+        out.append(c)
+    if "free_play" not in REGISTRY:  # else it is on the ladder with the registry's switch
+        truth = pt.TruthCase("free_play", params=dict(nom), effect_params={"play_rear": 0.002})
+        out.append(Case("free_play", truth, words=("free_play",), group="open"))
+    truth = pt.TruthCase("other", params=dict(nom), effect_params={"c2": 3000.0}, note="c2 v|v|")
+    out.append(Case("quadratic_damping", truth, words=("other",), group="open"))
     return out
 
 
-def make_records(out: Path, duration: float, fs: float, seed: int) -> list[tuple[Case, Path]]:
-    """Simulate, measure and write every case's CSV into ``out``; returns (case, path) pairs."""
+def plan(settings: Settings) -> list[Case]:
+    """Every record of a run (sizes on the ladder are set from their measured size later)."""
+    nom = dict(pt.NOMINAL)
+    effects = list(settings.only) or ["parameter_error", *REGISTRY]
+    out = [
+        Case(f"clean_{i + 1}", pt.TruthCase("none", params=dict(nom)), group="clean")
+        for i in range(settings.clean)
+    ]
+    for e in effects:  # the energy of fade is set per record in make_records
+        out.append(effect_case(e, nom, 1.0))
+        if e == "tyre_liftoff":
+            continue
+        for target in settings.ladder:
+            c = effect_case(e, nom, 1.0, group="ladder", rung=target)
+            c.name = f"{e}_at_{target:g}"
+            out.append(c)
+    pool = {e: effect_case(e, nom, 1.0) for e in REGISTRY}
+    pairs = [p for p in PAIRS if all(e in pool for e in p)][: settings.pairs]
+    out += [combined(f"{a}+{b}", [pool[a], pool[b]]) for a, b in pairs]
+    if settings.forms:
+        out += form_cases(nom)
+    if settings.extras:
+        out += extra_cases(nom, 1.0)
+    for i, c in enumerate(out):
+        c.seed = settings.seed * 1000 + i
+    return out
+
+
+def _with_energy(case: Case, energy: float) -> Case:
+    """Fade's truth switch needs the record's damper energy: rebuild it for this record."""
+    if "beta" not in case.truth.effect_params:
+        return case
+    sw = REGISTRY["time_varying_damping"].truth(pt.NOMINAL, energy)
+    params = dict(case.truth.effect_params, beta=sw.effect_params["beta"] * case.scale)
+    return replace(case, truth=replace(case.truth, effect_params=params))
+
+
+def _size(clean: dict[str, np.ndarray], ref: dict[str, np.ndarray], case: pt.TruthCase) -> float:
+    """RMS change of the most affected channel over its noise standard deviation [-]."""
+    return max(
+        float(
+            np.sqrt(
+                np.mean((case.gain.get(c, 1.0) * clean[c] + case.bias.get(c, 0.0) - ref[c]) ** 2)
+            )
+            / pt.NOISE[c]
+        )
+        for c in pt.CHANNELS
+    )
+
+
+def simulate_case(case: Case, duration: float, fs: float) -> tuple[Case, dict[str, np.ndarray]]:
+    """The record's measured channels (its own road and noise); a ladder case is first resized
+    so that its measured size is the rung's target (sizes scale about linearly)."""
+    rng = np.random.default_rng(case.seed)
+    t, front, rear, _events = pt.rig_road(duration, fs, rng)
+    front, rear = case.road_gain * front, case.road_gain * rear
+    ref = pt.simulate_truth(pt.TruthCase("none", params=dict(pt.NOMINAL)), t, front, rear)
+    energy = case_energy(ref, t)
+    case = _with_energy(case, energy)
+    clean = pt.simulate_truth(case.truth, t, front, rear)
+    size = _size(clean, ref, case.truth) if case.truth.effect != "none" else 0.0
+    if case.rung is not None and size > 0:
+        nom = dict(pt.NOMINAL)
+        for _ in range(2):  # the secant on the measured size, twice
+            s = case.scale * case.rung / size
+            resized = effect_case(case.truth.effect, nom, 1.0, s, group="ladder", rung=case.rung)
+            case = _with_energy(
+                replace(resized, name=case.name, seed=case.seed, road_gain=case.road_gain), energy
+            )
+            clean = pt.simulate_truth(case.truth, t, front, rear)
+            size = _size(clean, ref, case.truth)
+    case.size = size
+    meas = pt.measure(clean, case.truth, rng)
+    chans = {
+        "road_front": front + pt.NOISE["road_front"] * rng.standard_normal(t.size),
+        "road_rear": rear + pt.NOISE["road_rear"] * rng.standard_normal(t.size),
+        **{c: meas[c] for c in pt.CHANNELS},
+    }
+    return case, {"t": t, **chans}
+
+
+def case_energy(ref: dict[str, np.ndarray], t: np.ndarray) -> float:
+    """Energy the nominal front damper dissipates over the record [J]."""
+    v = np.gradient(ref["defl_front"], t)
+    return float(np.trapezoid(pt.NOMINAL["c_f"] * v**2, t))
+
+
+def make_records(
+    out: Path, settings: Settings, say: Callable[[str], None] = print
+) -> list[tuple[Case, Path]]:
+    """Simulate, measure and write every planned case's CSV into ``out``; (case, path) pairs."""
     from halfcar_opt.engine.recording import Recording
 
-    rng = np.random.default_rng(seed)
-    t, front, rear, _events = pt.rig_road(duration, fs, rng)
-    nominal = pt.simulate_truth(pt.TruthCase("none"), t, front, rear)
-    v = np.gradient(nominal["defl_front"], t)
-    energy = float(np.trapezoid(pt.NOMINAL["c_f"] * v**2, t))
     out.mkdir(parents=True, exist_ok=True)
     made = []
-    for case in cases(rng, energy):
-        clean = pt.simulate_truth(case.truth, t, front, rear)
-        meas = pt.measure(clean, case.truth, rng)
-        chans = {
-            "road_front": front + pt.NOISE["road_front"] * rng.standard_normal(t.size),
-            "road_rear": rear + pt.NOISE["road_rear"] * rng.standard_normal(t.size),
-            **{c: meas[c] for c in pt.CHANNELS},
-        }
-        path = out / f"{case.name}.csv"
-        Recording(t, chans, source=str(path)).save(path)
-        made.append((case, path))
+    todo = plan(settings)
+    with bar(len(todo), "simulating", "record") as b:
+        for case in todo:
+            case, chans = simulate_case(case, settings.duration, settings.fs)
+            path = out / f"{case.name}.csv"
+            t = chans.pop("t")
+            Recording(t, chans, source=str(path)).save(path)
+            made.append((case, path))
+            b.update(1)
+    say(f"prove: {len(made)} records simulated ({settings.duration:g} s at {settings.fs:g} Hz)")
     return made
 
 
@@ -97,69 +333,262 @@ def _diagnose_one(path: str) -> dict:
     return to_json(d)
 
 
+def named(res: dict) -> list[str]:
+    """The effect words a diagnosis names, most important first (``[]`` for ``none``)."""
+    v = res["verdict"]
+    words = [e["effect"] for e in v.get("effects") or []] or [v["effect"]]
+    return [w for w in words if w != "none"]
+
+
+def _fitted(res: dict, name: str) -> float | None:
+    v = res["verdict"]
+    for params in [v.get("parameters") or {}, *(e["parameters"] for e in v.get("effects") or [])]:
+        if name in params and params[name].get("value") is not None:
+            return params[name]["value"]
+    return None
+
+
+def outcome(case: Case, path: Path, res: dict) -> dict:
+    """One row of the outcome table: the truth, what diagnose named, sizes, fit, recovery."""
+    row: dict[str, Any] = {
+        "record": path.name,
+        "group": case.group,
+        "truth": case.expected()[0],
+        "truth_words": list(case.expected()),
+        "law": case.truth.note or case.truth.effect,
+        "verdict": res["verdict"]["effect"],
+        "named": named(res),
+        "scale": case.scale,
+        "rung": case.rung,
+        "size": case.size,
+        "seed": case.seed,
+        "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
+        "after_val_nrmse": res["fit"]["after"]["val_nrmse"],
+        "seconds": res["seconds"],
+        "numerical_warnings": res["numerical_warnings"],
+        "report_problems": report_problems(res),
+    }
+    if case.recover:
+        name, true = case.recover
+        fitted = _fitted(res, name)
+        row["parameter"] = {
+            "name": name,
+            "true": true,
+            "fitted": fitted,
+            "relative_error": None if fitted is None else (fitted - true) / true,
+        }
+    return row
+
+
+# -- rates from the outcome table (pure) -----------------------------------------------------
+def _rate(hits: list[bool]) -> dict:
+    n = len(hits)
+    return {"n": n, "hits": int(sum(hits)), "rate": sum(hits) / n if n else None}
+
+
+def top1(rows: list[dict]) -> dict:
+    """Top-1 accuracy on single-effect records at the catalogue size or of another form
+    (groups catalogue, form, corner, detuned): the first word named is the truth."""
+    sel = [r for r in rows if r["group"] in ("catalogue", "form", "corner", "detuned")]
+    return _rate([r["verdict"] == r["truth"] for r in sel])
+
+
+def false_positives(rows: list[dict]) -> dict:
+    """Share of clean records on which diagnose names any effect (``parameter_error`` too)."""
+    return _rate([bool(r["named"]) for r in rows if r["group"] == "clean"])
+
+
+def all_effects(rows: list[dict]) -> dict:
+    """Pairs: share of records whose named words include every truth word (``rate``), and
+    share naming exactly those words (``exact``)."""
+    sel = [r for r in rows if r["group"] == "pair"]
+    out = _rate([set(r["truth_words"]) <= set(r["named"]) for r in sel])
+    out["exact"] = _rate([set(r["truth_words"]) == set(r["named"]) for r in sel])["rate"]
+    return out
+
+
+def detection_curves(rows: list[dict]) -> dict[str, dict]:
+    """Per effect: detection rate (truth word among the named ones) per size rung, from the
+    ladder and catalogue records, and the smallest size found at least :data:`FOUND_RATE` of
+    the time at it and every larger rung (None if no rung is)."""
+    by: dict[str, dict[float, list[dict]]] = {}
+    for r in rows:
+        if r["group"] in ("ladder", "catalogue") and r["size"] is not None:
+            key = r["rung"] if r["rung"] is not None else float("inf")
+            by.setdefault(r["truth"], {}).setdefault(key, []).append(r)
+    curves = {}
+    for effect, rungs in by.items():
+        points = []
+        for key in sorted(rungs):
+            rs = rungs[key]
+            hits = [r["truth"] in r["named"] for r in rs]
+            points.append(
+                {
+                    "rung": None if key == float("inf") else key,
+                    "size": float(np.median([r["size"] for r in rs])),
+                    **_rate(hits),
+                }
+            )
+        points.sort(key=lambda p: p["size"])
+        found = None
+        for p in reversed(points):
+            if p["rate"] < FOUND_RATE:
+                break
+            found = p["size"]
+        curves[effect] = {"points": points, "found_90_size": found}
+    return curves
+
+
+def confusion(rows: list[dict], labels: list[str]) -> np.ndarray:
+    """Counts of (truth, first word named) over clean and single-effect records, rows and
+    columns in ``labels`` order; a word outside ``labels`` is counted under ``other``."""
+    m = np.zeros((len(labels), len(labels)), int)
+    for r in rows:
+        if r["group"] == "pair":
+            continue
+
+        def idx(w: str) -> int:
+            return labels.index(w if w in labels else "other")
+
+        m[idx(r["truth"]), idx(r["verdict"])] += 1
+    return m
+
+
+def recovery(rows: list[dict]) -> dict[str, dict]:
+    """Per scored parameter on catalogue and ladder records: median and worst relative error."""
+    by: dict[str, list[float]] = {}
+    for r in rows:
+        p = r.get("parameter")
+        ok = p and p["relative_error"] is not None and r["truth"] in r["named"]
+        if r["group"] in ("catalogue", "ladder") and ok:
+            by.setdefault(p["name"], []).append(abs(p["relative_error"]))
+    return {
+        k: {"n": len(v), "median_abs": float(np.median(v)), "max_abs": float(np.max(v))}
+        for k, v in by.items()
+    }
+
+
+def score(rows: list[dict]) -> dict:
+    """Every rate of the benchmark from the outcome table."""
+    labels = list(VERDICT_WORDS)
+    for r in rows:
+        for w in r["truth_words"]:
+            if w not in labels:
+                labels.append(w)
+    groups = sorted({r["group"] for r in rows})
+    return {
+        "top1": top1(rows),
+        "false_positives": false_positives(rows),
+        "all_effects": all_effects(rows),
+        "curves": detection_curves(rows),
+        "recovery": recovery(rows),
+        "by_group": {
+            g: _rate(
+                [
+                    set(r["truth_words"]) <= set(r["named"]) if r["named"] else r["truth"] == "none"
+                    for r in rows
+                    if r["group"] == g
+                ]
+            )
+            for g in groups
+        },
+        "labels": labels,
+        "confusion": confusion(rows, labels).tolist(),
+    }
+
+
 def run(
-    out: Path, duration: float = 15.0, fs: float = 250.0, seed: int = 7, workers: int = 2
+    out: Path,
+    settings: Settings = Settings(),
+    workers: int = 2,
+    say: Callable[[str], None] = print,
 ) -> dict:
     """Generate the benchmark, diagnose every record blind, score; results saved into ``out``."""
-    made = make_records(out, duration, fs, seed)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        results = list(pool.map(_diagnose_one, [str(p) for _, p in made]))
+    t0 = time.time()
+    made = make_records(out, settings, say)
+    results: dict[int, dict] = {}
+    with (
+        ProcessPoolExecutor(max_workers=workers) as pool,
+        bar(len(made), "diagnosing", "record") as b,
+    ):
+        futures = {pool.submit(_diagnose_one, str(p)): i for i, (_, p) in enumerate(made)}
+        for k, fut in enumerate(as_completed(futures), 1):
+            i = futures[fut]
+            results[i] = res = fut.result()
+            case = made[i][0]
+            write_json(out / f"{case.name}.diagnosis.json", "diagnose", res)
+            spent = time.time() - t0
+            eta = spent / k * (len(made) - k)
+            b.update(1)
+            say(
+                f"[{k}/{len(made)}] {case.name}: {', '.join(named(res)) or 'none'} "
+                f"({res['seconds']:.0f} s; elapsed {spent / 60:.1f} min, ETA {eta / 60:.1f} min)"
+            )
     rows = []
-    for (case, path), res in zip(made, results, strict=True):
-        got = res["verdict"]["effect"]
-        row = {
-            "record": path.name,
-            "truth": case.truth.effect,
-            "verdict": got,
-            "before_val_nrmse": res["fit"]["before"]["val_nrmse"],
-            "after_val_nrmse": res["fit"]["after"]["val_nrmse"],
-            "seconds": res["seconds"],
-            "numerical_warnings": res["numerical_warnings"],
-            "report_problems": report_problems(res),
-        }
-        if case.recover:
-            name, true = case.recover
-            fitted = res["verdict"]["parameters"].get(name, {}).get("value")
-            row["parameter"] = {
-                "name": name,
-                "true": true,
-                "fitted": fitted,
-                "relative_error": None if fitted is None else (fitted - true) / true,
-            }
-        rows.append(row)
-        write_json(out / f"{case.name}.diagnosis.json", "diagnose", res)
-    labels = list(VERDICT_WORDS)
-    matrix = np.zeros((len(labels), len(labels)), int)
-    for r in rows:
-        matrix[labels.index(r["truth"]), labels.index(r["verdict"])] += 1
+    for i, (case, path) in enumerate(made):
+        rows.append(outcome(case, path, results[i]))
+    rates = score(rows)
     summary = {
         "records": rows,
-        "labels": labels,
-        "confusion": matrix.tolist(),
-        "accuracy": float(np.trace(matrix) / max(len(rows), 1)),
-        "duration_s": duration,
-        "fs_Hz": fs,
-        "seed": seed,
+        **rates,
+        "accuracy": rates["top1"]["rate"],
+        "duration_s": settings.duration,
+        "fs_Hz": settings.fs,
+        "seed": settings.seed,
+        "settings": {
+            "clean": settings.clean,
+            "ladder": list(settings.ladder),
+            "pairs": settings.pairs,
+            "forms": settings.forms,
+            "extras": settings.extras,
+            "only": list(settings.only),
+            "workers": workers,
+        },
+        "wall_seconds": time.time() - t0,
+        "load_average": list(os.getloadavg()),
     }
     write_json(out / "prove.json", "prove", summary)
-    _plot_confusion(matrix, labels, out / "confusion.png")
+    plot_confusion(np.array(rates["confusion"]), rates["labels"], out / "confusion.png")
+    if rates["curves"]:
+        plot_detection(rates["curves"], out / "detection.png", FOUND_RATE)
     return summary
 
 
 def format_summary(summary: dict) -> str:
-    """The results as a plain-text table."""
-    lines = [
-        f"{'truth':22s} {'verdict':22s} {'val NRMSE before':>17s} {'after':>8s}  parameter recovery"
-    ]
+    """The results as plain text: the outcome table, the rates against their targets, curves."""
+    lines = [f"{'record':34s} {'group':9s} {'size':>7s}  {'named':34s} recovery"]
     for r in summary["records"]:
         rec = ""
-        if "parameter" in r and r["parameter"]["fitted"] is not None:
-            p = r["parameter"]
-            rec = f"{p['name']}: true {p['true']:.4g}, fitted {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
+        p = r.get("parameter")
+        if p and p["fitted"] is not None:
+            rec = f"{p['name']} {p['true']:.4g} -> {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
+        ok = "ok " if set(r["truth_words"]) <= set(r["named"] or ["none"]) else "MISS"
+        size = "" if r["size"] is None else f"{r['size']:7.2f}"
         lines.append(
-            f"{r['truth']:22s} {r['verdict']:22s} {r['before_val_nrmse']:17.4f} "
-            f"{r['after_val_nrmse']:8.4f}  {rec}"
+            f"{r['record'][:-4]:34s} {r['group']:9s} {size:>7s}  "
+            f"{ok} {', '.join(r['named']) or 'none':30s} {rec}"
         )
+
+    def pct(d: dict) -> str:
+        return "n/a" if d["rate"] is None else f"{100 * d['rate']:.0f}% ({d['hits']}/{d['n']})"
+
+    t1, fp, pa = summary["top1"], summary["false_positives"], summary["all_effects"]
+    met = lambda ok: "" if ok is None else (" - target met" if ok else " - TARGET MISSED")  # noqa: E731
+    lines += [
+        f"top-1 accuracy (catalogue size, other forms, one corner, nominal off): {pct(t1)}, "
+        f"target >= {100 * TOP1_TARGET:.0f}%"
+        + met(None if t1["rate"] is None else t1["rate"] >= TOP1_TARGET),
+        f"false positives on clean records: {pct(fp)}, target <= {100 * FP_TARGET:.0f}%"
+        + met(None if fp["rate"] is None else fp["rate"] <= FP_TARGET),
+        f"pairs, every effect named: {pct(pa)}"
+        + ("" if pa["exact"] is None else f"; exactly the two: {100 * pa['exact']:.0f}%"),
+        "by group (every truth word named): "
+        + ", ".join(f"{g} {pct(d)}" for g, d in summary["by_group"].items()),
+    ]
+    for effect, c in summary["curves"].items():
+        pts = ", ".join(f"{p['size']:.2g}:{p['hits']}/{p['n']}" for p in c["points"])
+        f90 = "not reached" if c["found_90_size"] is None else f"{c['found_90_size']:.2g} x noise"
+        lines.append(f"detection {effect}: size:found {pts}; found 90%: {f90}")
     bad = [r["record"] for r in summary["records"] if r.get("report_problems")]
     lines.append(
         f"reports: {len(summary['records']) - len(bad)}/{len(summary['records'])} without NaN, "
@@ -173,23 +602,7 @@ def format_summary(summary: dict) -> str:
             f"{', '.join(noisy)}; see their .diagnosis.json"
         )
     lines.append(
-        f"accuracy {100 * summary['accuracy']:.0f}% ({sum(r['truth'] == r['verdict'] for r in summary['records'])}"
-        f"/{len(summary['records'])})"
+        f"wall time {summary['wall_seconds'] / 60:.1f} min, load average "
+        + " ".join(f"{x:.1f}" for x in summary["load_average"])
     )
     return "\n".join(lines)
-
-
-def _plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> None:
-
-    fig, ax = subplots(figsize=(8, 7))
-    ax.imshow(matrix, cmap="Blues")
-    ax.set_xticks(range(len(labels)), labels, rotation=70, ha="right", fontsize=8)
-    ax.set_yticks(range(len(labels)), labels, fontsize=8)
-    for i in range(len(labels)):
-        for j in range(len(labels)):
-            if matrix[i, j]:
-                ax.text(j, i, str(matrix[i, j]), ha="center", va="center", fontsize=8)
-    ax.set_xlabel("verdict of diagnose")
-    ax.set_ylabel("concealed effect (truth)")
-    ax.set_title("prove: confusion matrix")
-    save_figure(fig, path)

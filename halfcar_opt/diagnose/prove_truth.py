@@ -23,6 +23,25 @@ over a batch of records).  Every effect of docs/conventions.md §3 is a switch w
 Outside the catalogue (to test the sparse-regression fallback): ``c2`` adds quadratic damping
 ``c2 v|v|`` [N s^2/m^2] to each damper.
 
+Laws of a *different form* from the candidates (scored as the word they belong to):
+
+- Stribeck friction (``coulomb_friction``): ``(F_c + (F_s - F_c) exp(-(v/v_s)^2)) tanh(v/v_eps)``
+  when ``Fs > 0``;
+- LuGre friction (``coulomb_friction``): bristle state ``z' = v - s0 |v| z / g(v)``,
+  ``g = F_c + (F_s - F_c) exp(-(v/v_s)^2)``, force ``s0 z + s1 z'`` when ``lugre_s0 > 0`` (replaces
+  the tanh law);
+- Bouc-Wen hysteresis (``hysteresis``): ``F' = (F_bw/x_bw) (v - (b |v| |F| F + g v F^2) / F_bw^2)``
+  (exponent 2, ``b = g = 1/2``) when ``F_bw > 0``;
+- a piecewise-linear spring (``progressive_spring``): ``k_pw`` added beyond ``|d| > d_pw``;
+- a smoothed stop (``bump_stop``): ``k_ss w log(1 + exp((d - gap_ss) / w))`` in compression
+  (less its tiny value at the static position).
+
+Free play (``free_play``): ``play_rear`` [m] is the half-width of a clearance in series with the
+rear damper, a play operator with an internal state: the damper's stroke follows the suspension
+deflection only once the clearance is taken up (the damper carries no force inside it).  The
+state is the offset ``e = d - s`` between deflection and stroke, ``e' = v`` inside the clearance
+and ``0`` once engaged in the direction of motion, projected onto ``[-b, b]`` after every step.
+
 Sensor noise is white Gaussian per channel (accelerometers, LVDTs); the road inputs are measured
 by the rig's actuator LVDTs with their own noise.
 """
@@ -79,7 +98,27 @@ EFFECT_DEFAULTS = {
     "l_e": 0.0,
     "beta": 0.0,
     "c2": 0.0,
+    "Fs": 0.0,
+    "vs": 0.01,
+    "lugre_s0": 0.0,
+    "lugre_s1": 0.0,
+    "F_bw": 0.0,
+    "x_bw": 0.002,
+    "k_pw": 0.0,
+    "d_pw": 0.02,
+    "k_ss": 0.0,
+    "gap_ss": 0.035,
+    "w_ss": 0.003,
+    "play_rear": 0.0,
 }
+#: Effect parameters of the whole car (not per corner).
+GLOBAL_KEYS = ("m_e", "k_e", "c_e", "l_e", "play_rear")
+#: State vector layout of :func:`_rhs`.
+STATES = (
+    "yc", "th", "yf", "yr", "vc", "vt", "vf", "vr", "ye", "ve",
+    "Fm_f", "Fm_r", "Fh_f", "Fh_r", "E_f", "E_r", "z_f", "z_r", "Fbw_f", "Fbw_r", "play_r",
+)  # fmt: skip
+N_STATES = len(STATES)
 CORNER = ("f", "r")
 
 
@@ -112,48 +151,81 @@ def _static_loads(P: dict[str, float]) -> tuple[float, float, float, float]:
     return Sf, Sr, Sf + P["M_w"] * G, Sr + P["M_w"] * G
 
 
+def _softplus(x: ca.SX) -> ca.SX:
+    """``log(1 + exp(x))`` without overflow."""
+    return ca.fmax(x, 0.0) + ca.log1p(ca.exp(-ca.fabs(x)))
+
+
+def _friction(P: dict[str, float], c: str, v: ca.SX, z: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Dry friction force [N] of corner ``c`` at rate ``v`` and the LuGre bristle rate ``z'``."""
+    Fc, Fs, vs = P[f"Fc_{c}"], P[f"Fs_{c}"], P[f"vs_{c}"]
+    s0 = P[f"lugre_s0_{c}"]
+    g = Fc + (Fs - Fc) * ca.exp(-((v / vs) ** 2)) if Fs > 0 else Fc
+    if s0 > 0:  # LuGre: bristle deflection z [m]
+        zdot = v - s0 * ca.fabs(v) * z / g
+        return s0 * z + P[f"lugre_s1_{c}"] * zdot, zdot
+    return g * ca.tanh(v / P[f"veps_{c}"]), ca.SX(0)
+
+
 def _rhs(x: ca.SX, w: ca.SX, wd: ca.SX, P: dict[str, float]) -> tuple[ca.SX, dict]:
     """State derivative of one record (numeric parameters, so switched-off effects vanish).
 
-    x = [yc, th, yf, yr, their rates, ye, ye', Fm_f, Fm_r, Fh_f, Fh_r, E_f, E_r]; w, wd: road
-    (front, rear) heights [m] and rates [m/s].  Equilibrium coordinates: gravity and the static
-    preloads cancel; nonlinear elements are written about the static position.
+    x: the states of :data:`STATES`; w, wd: road (front, rear) heights [m] and rates [m/s].
+    Equilibrium coordinates: gravity and the static preloads cancel; nonlinear elements are
+    written about the static position.
     """
+    X = {name: x[i] for i, name in enumerate(STATES)}
     yc, th, yf, yr, vc, vt, vf, vr, ye, ve = (x[i] for i in range(10))
     l1, l2 = P["l_1"], P["l_2"]
     d = {"f": yf - (yc + l1 * th), "r": yr - (yc - l2 * th)}
     v = {"f": vf - (vc + l1 * vt), "r": vr - (vc - l2 * vt)}
-    Fm = {"f": x[10], "r": x[11]}
-    Fh = {"f": x[12], "r": x[13]}
-    E = {"f": x[14], "r": x[15]}
     wheel = {"f": (yf, vf, w[0], wd[0]), "r": (yr, vr, w[1], wd[1])}
     _, _, Tf, Tr = _static_loads(P)
     static_tyre = {"f": Tf, "r": Tr}
-    susp, tyre, dots = {}, {}, {}
+    susp, tyre, dots = {}, {}, {name: ca.SX(0) for name in STATES[10:]}
     for c in CORNER:
         dc, vc_ = d[c], v[c]
         spring = (
             P[f"k_{c}"] * dc
             + P[f"k3_{c}"] * dc**3
             + P[f"k_bs_{c}"] * ca.fmax(dc - P[f"gap_{c}"], 0.0)
+            + P[f"k_pw_{c}"]
+            * (ca.fmax(dc - P[f"d_pw_{c}"], 0.0) + ca.fmin(dc + P[f"d_pw_{c}"], 0.0))
         )
-        c0 = P[f"c_{c}"] * ca.exp(-P[f"beta_{c}"] * E[c])
-        c_lin = c0 * (1.0 + P[f"asym_{c}"] * (vc_ < 0))
-        if P[f"k_m_{c}"] > 0:  # Maxwell element: F' = k_m (v - F/c)
-            fd = Fm[c]
-            dots[f"Fm_{c}"] = P[f"k_m_{c}"] * (vc_ - Fm[c] / c0)
-        else:
-            fd = c_lin * vc_ + P[f"c2_{c}"] * vc_ * ca.fabs(vc_)
-            dots[f"Fm_{c}"] = ca.SX(0)
-        fric = P[f"Fc_{c}"] * ca.tanh(vc_ / P[f"veps_{c}"])
-        if P[f"F_h_{c}"] > 0:
-            dots[f"Fh_{c}"] = (
-                P[f"sigma_h_{c}"] * vc_ * (1 - Fh[c] / P[f"F_h_{c}"] * ca.tanh(vc_ / 1e-3))
+        if P[f"k_ss_{c}"] > 0:
+            w_ss = P[f"w_ss_{c}"]
+            g_ss = P[f"gap_ss_{c}"]  # zero force at the static position
+            spring += (
+                P[f"k_ss_{c}"] * w_ss * (_softplus((dc - g_ss) / w_ss) - _softplus(-g_ss / w_ss))
             )
+        c0 = P[f"c_{c}"] * ca.exp(-P[f"beta_{c}"] * X[f"E_{c}"])
+        # free play in series with the damper: the stroke moves only once the clearance is taken up
+        vd = vc_
+        if c == "r" and P["play_rear"] > 0:
+            e, b = X["play_r"], P["play_rear"]
+            engaged = ca.logic_or(ca.logic_and(e >= b, vc_ > 0), ca.logic_and(e <= -b, vc_ < 0))
+            vd = ca.if_else(engaged, vc_, 0.0)
+            dots["play_r"] = vc_ - vd
+        c_lin = c0 * (1.0 + P[f"asym_{c}"] * (vd < 0))
+        if P[f"k_m_{c}"] > 0:  # Maxwell element: F' = k_m (v - F/c)
+            fd = X[f"Fm_{c}"]
+            dots[f"Fm_{c}"] = P[f"k_m_{c}"] * (vd - X[f"Fm_{c}"] / c0)
         else:
-            dots[f"Fh_{c}"] = ca.SX(0)
-        dots[f"E_{c}"] = fd * vc_ if P[f"beta_{c}"] > 0 else ca.SX(0)
-        susp[c] = spring + fd + fric + Fh[c]
+            fd = c_lin * vd + P[f"c2_{c}"] * vd * ca.fabs(vd)
+        fric, dots[f"z_{c}"] = _friction(P, c, vc_, X[f"z_{c}"])
+        if P[f"F_h_{c}"] > 0:
+            Fh = X[f"Fh_{c}"]
+            dots[f"Fh_{c}"] = (
+                P[f"sigma_h_{c}"] * vc_ * (1 - Fh / P[f"F_h_{c}"] * ca.tanh(vc_ / 1e-3))
+            )
+        if P[f"F_bw_{c}"] > 0:  # Bouc-Wen, exponent 2, beta = gamma = 1/2
+            F, Fb = X[f"Fbw_{c}"], P[f"F_bw_{c}"]
+            dots[f"Fbw_{c}"] = (Fb / P[f"x_bw_{c}"]) * (
+                vc_ - (0.5 * ca.fabs(vc_) * ca.fabs(F) * F + 0.5 * vc_ * F**2) / Fb**2
+            )
+        if P[f"beta_{c}"] > 0:
+            dots[f"E_{c}"] = fd * vd
+        susp[c] = spring + fd + fric + X[f"Fh_{c}"] + X[f"Fbw_{c}"]
         y, vy, wc, wdc = wheel[c]
         ft = P["k_t"] * (wc - y) + P[f"c_t_{c}"] * (wdc - vy)
         tyre[c] = ca.fmax(ft, -static_tyre[c]) if P[f"liftoff_{c}"] > 0 else ft
@@ -170,21 +242,7 @@ def _rhs(x: ca.SX, w: ca.SX, wd: ca.SX, P: dict[str, float]) -> tuple[ca.SX, dic
     acc_f = (tyre["f"] - susp["f"]) / P["M_w"]
     acc_r = (tyre["r"] - susp["r"]) / P["M_w"]
     xdot = ca.vertcat(
-        vc,
-        vt,
-        vf,
-        vr,
-        acc_c,
-        acc_t,
-        acc_f,
-        acc_r,
-        *eng,
-        dots["Fm_f"],
-        dots["Fm_r"],
-        dots["Fh_f"],
-        dots["Fh_r"],
-        dots["E_f"],
-        dots["E_r"],
+        vc, vt, vf, vr, acc_c, acc_t, acc_f, acc_r, *eng, *(dots[n] for n in STATES[10:])
     )
     channels = ca.vertcat(
         acc_c + l1 * acc_t, acc_c - l2 * acc_t, acc_f, acc_r, d["f"], d["r"], tyre["f"], tyre["r"]
@@ -207,7 +265,7 @@ FINE_CHANNELS = (
 def _case_params(case: TruthCase) -> dict[str, float]:
     P = dict(case.params)
     for key in EFFECT_DEFAULTS:
-        if key in ("m_e", "k_e", "c_e", "l_e"):
+        if key in GLOBAL_KEYS:
             P[key] = case.effect_params.get(key, EFFECT_DEFAULTS[key])
             continue
         for corner in CORNER:
@@ -224,13 +282,16 @@ def simulate_truth(
 ) -> dict[str, np.ndarray]:
     """Noise-free channels on the uniform grid ``t`` [s] for one case, from rest at equilibrium.
 
-    Classical RK4 at ``oversample`` steps per sample; road heights linearly interpolated, road
+    Classical RK4 at ``oversample`` steps per sample (more for a stiff top mount); road heights linearly interpolated, road
     rates from the samples' central differences (CasADi SX evaluates the hand-written equations).
     """
     P = _case_params(case)
     fs = 1.0 / (t[1] - t[0])
+    # a stiff Maxwell element (a nearly rigid top mount) relaxes at k_m / c: keep h k_m / c <= 1
+    relax = max(P[f"k_m_{c}"] / P[f"c_{c}"] for c in CORNER)
+    oversample = max(oversample, int(np.ceil(relax / fs)))
     h = 1.0 / (fs * oversample)
-    x, w, wd = ca.SX.sym("x", 16), ca.SX.sym("w", 2), ca.SX.sym("wd", 2)
+    x, w, wd = ca.SX.sym("x", N_STATES), ca.SX.sym("w", 2), ca.SX.sym("wd", 2)
     xdot, chan = _rhs(x, w, wd, P)
     f = ca.Function("truth_rhs", [x, w, wd], [xdot])
     g = ca.Function("truth_channels", [x, w, wd], [chan])
@@ -240,9 +301,11 @@ def simulate_truth(
     k2 = f(x + h / 2 * k1, wm, dm)
     k3 = f(x + h / 2 * k2, wm, dm)
     k4 = f(x + h * k3, w1, d1)
-    step = ca.Function(
-        "truth_step", [x, w0, wm, w1, d0, dm, d1], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)]
-    )
+    x_new = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    if P["play_rear"] > 0:  # the play operator: the offset never leaves the clearance
+        i, b = STATES.index("play_r"), P["play_rear"]
+        x_new = ca.vertcat(x_new[:i], ca.fmin(ca.fmax(x_new[i], -b), b), x_new[i + 1 :])
+    step = ca.Function("truth_step", [x, w0, wm, w1, d0, dm, d1], [x_new])
     n_fine = (t.size - 1) * oversample + 1
     tf = t[0] + np.arange(n_fine) * h
     tm = tf[:-1] + h / 2
@@ -253,8 +316,9 @@ def simulate_truth(
     df = np.stack([np.interp(tf, t, r) for r in Wd])
     dmid = np.stack([np.interp(tm, t, r) for r in Wd])
     roll = step.mapaccum("truth_roll", n_fine - 1)
-    X = np.array(roll(np.zeros(16), wf[:, :-1], wmid, wf[:, 1:], df[:, :-1], dmid, df[:, 1:]))
-    X = np.column_stack([np.zeros(16), X])
+    x0 = np.zeros(N_STATES)
+    X = np.array(roll(x0, wf[:, :-1], wmid, wf[:, 1:], df[:, :-1], dmid, df[:, 1:]))
+    X = np.column_stack([x0, X])
     C = np.array(g.map(n_fine)(X, wf, df))
     out = {}
     for i, name in enumerate(FINE_CHANNELS):
