@@ -180,7 +180,7 @@ def test_diagnose_json_validates(diagnosis):
 
 def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
     """prove.json through the real writer; the diagnoses are the one above (a full prove takes minutes)."""
-    from concurrent.futures import Executor
+    from concurrent.futures import Executor, Future
 
     from halfcar_opt.diagnose import prove
     from halfcar_opt.diagnose import prove_truth as pt
@@ -189,17 +189,20 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
         def __init__(self, max_workers: int = 1):
             pass
 
-        def map(self, fn, *iterables, **kwargs):
-            return map(fn, *iterables)
+        def submit(self, fn, *args, **kwargs):
+            fut: Future = Future()
+            fut.set_result(fn(*args, **kwargs))
+            return fut
 
     made = [
-        (prove.Case("none", pt.TruthCase("none")), tmp_path / "none.csv"),
-        (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0)), tmp_path / "stiff.csv"),
+        (prove.Case("none", pt.TruthCase("none"), group="clean", size=0.0), tmp_path / "none.csv"),
+        (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0), size=3.0), tmp_path / "stiff.csv"),
     ]
-    monkeypatch.setattr(prove, "make_records", lambda out, duration, fs, seed: made)
+    monkeypatch.setattr(prove, "make_records", lambda out, settings: iter(made))
+    monkeypatch.setattr(prove, "plan", lambda settings: made)
     monkeypatch.setattr(prove, "_diagnose_one", lambda path: diagnosis)
     monkeypatch.setattr(prove, "ProcessPoolExecutor", Inline)
-    prove.run(tmp_path, duration=1.0, fs=100.0, seed=1, workers=1)
+    prove.run(tmp_path, prove.QUICK, workers=1, say=lambda line: None)
     summary = json.loads((tmp_path / "prove.json").read_text())
     results.validate(summary)
     assert summary["records"][1]["parameter"]["name"] == "k"

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -302,25 +302,18 @@ def case_energy(ref: dict[str, np.ndarray], t: np.ndarray) -> float:
     return float(np.trapezoid(pt.NOMINAL["c_f"] * v**2, t))
 
 
-def make_records(
-    out: Path, settings: Settings, say: Callable[[str], None] = print
-) -> list[tuple[Case, Path]]:
-    """Simulate, measure and write every planned case's CSV into ``out``; (case, path) pairs."""
+def make_records(out: Path, settings: Settings) -> Iterator[tuple[Case, Path]]:
+    """Simulate, measure and write every planned case's CSV into ``out``, yielding (case, path)
+    as each is written (so diagnoses can start while the rest are simulated)."""
     from halfcar_opt.engine.recording import Recording
 
     out.mkdir(parents=True, exist_ok=True)
-    made = []
-    todo = plan(settings)
-    with bar(len(todo), "simulating", "record") as b:
-        for case in todo:
-            case, chans = simulate_case(case, settings.duration, settings.fs)
-            path = out / f"{case.name}.csv"
-            t = chans.pop("t")
-            Recording(t, chans, source=str(path)).save(path)
-            made.append((case, path))
-            b.update(1)
-    say(f"prove: {len(made)} records simulated ({settings.duration:g} s at {settings.fs:g} Hz)")
-    return made
+    for case in plan(settings):
+        case, chans = simulate_case(case, settings.duration, settings.fs)
+        path = out / f"{case.name}.csv"
+        t = chans.pop("t")
+        Recording(t, chans, source=str(path)).save(path)
+        yield case, path
 
 
 def _diagnose_one(path: str) -> dict:
@@ -505,25 +498,33 @@ def run(
 ) -> dict:
     """Generate the benchmark, diagnose every record blind, score; results saved into ``out``."""
     t0 = time.time()
-    made = make_records(out, settings, say)
+    total = len(plan(settings))
+    made: list[tuple[Case, Path]] = []
     results: dict[int, dict] = {}
-    with (
-        ProcessPoolExecutor(max_workers=workers) as pool,
-        bar(len(made), "diagnosing", "record") as b,
-    ):
-        futures = {pool.submit(_diagnose_one, str(p)): i for i, (_, p) in enumerate(made)}
-        for k, fut in enumerate(as_completed(futures), 1):
-            i = futures[fut]
+    futures: dict[Future, int] = {}
+    with ProcessPoolExecutor(max_workers=workers) as pool, bar(total, "prove", "record") as b:
+
+        def report(fut: Future) -> None:
+            i = futures.pop(fut)
             results[i] = res = fut.result()
             case = made[i][0]
             write_json(out / f"{case.name}.diagnosis.json", "diagnose", res)
-            spent = time.time() - t0
-            eta = spent / k * (len(made) - k)
+            k, spent = len(results), time.time() - t0
             b.update(1)
             say(
-                f"[{k}/{len(made)}] {case.name}: {', '.join(named(res)) or 'none'} "
-                f"({res['seconds']:.0f} s; elapsed {spent / 60:.1f} min, ETA {eta / 60:.1f} min)"
+                f"[{k}/{total}] {case.name}: {', '.join(named(res)) or 'none'} "
+                f"({res['seconds']:.0f} s; elapsed {spent / 60:.1f} min, "
+                f"ETA {spent / k * (total - k) / 60:.1f} min)"
             )
+
+        for case, path in make_records(out, settings):
+            made.append((case, path))
+            futures[pool.submit(_diagnose_one, str(path))] = len(made) - 1
+            for fut in [f for f in futures if f.done()]:
+                report(fut)
+        say(f"prove: {len(made)} records simulated ({settings.duration:g} s at {settings.fs:g} Hz)")
+        for fut in as_completed(list(futures)):
+            report(fut)
     rows = []
     for i, (case, path) in enumerate(made):
         rows.append(outcome(case, path, results[i]))

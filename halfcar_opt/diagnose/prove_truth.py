@@ -288,7 +288,7 @@ def simulate_truth(
     P = _case_params(case)
     fs = 1.0 / (t[1] - t[0])
     # a stiff Maxwell element (a nearly rigid top mount) relaxes at k_m / c: keep h k_m / c <= 1
-    relax = max(P[f"k_m_{c}"] / P[f"c_{c}"] for c in CORNER)
+    relax = max(P[f"k_m_{c}"] / P[f"c_{c}"] if P[f"k_m_{c}"] > 0 else 0.0 for c in CORNER)
     oversample = max(oversample, int(np.ceil(relax / fs)))
     h = 1.0 / (fs * oversample)
     x, w, wd = ca.SX.sym("x", N_STATES), ca.SX.sym("w", 2), ca.SX.sym("wd", 2)
