@@ -31,23 +31,36 @@ def plot_confusion(matrix: np.ndarray, labels: list[str], path: Path) -> Path:
 
 def plot_detection(curves: dict[str, dict], path: Path, found_rate: float = 0.9) -> Path:
     """Detection rate against effect size (RMS change of the most affected channel over its
-    sensor noise, log axis), one line per effect, with the ``found_rate`` level drawn."""
-    fig, ax = subplots(figsize=(8, 5))
-    markers = "osD^v<>phX*"
-    for k, (effect, c) in enumerate(sorted(curves.items())):
-        pts = c["points"]
-        ax.plot(
-            [max(p["size"], 1e-3) for p in pts],
-            [p["rate"] for p in pts],
-            marker=markers[k % len(markers)],
-            label=effect,
-        )
-    ax.axhline(found_rate, color="grey", ls="--", lw=0.8)
-    ax.set_xscale("log")
-    ax.set_ylim(-0.05, 1.05)
-    ax.set_xlabel("effect size: RMS change of the most affected channel / its sensor noise")
-    ax.set_ylabel("detection rate (word named by diagnose)")
-    ax.set_title("prove: detection rate per effect")
-    ax.legend(fontsize=7, ncol=2, loc="lower right")
-    ax.grid(True, which="both", alpha=0.3)
+    sensor noise, log axis), one panel per effect, each point labelled hits/records, with the
+    ``found_rate`` level and the smallest size found that often (dotted) drawn."""
+    names = sorted(curves)
+    ncols = min(4, len(names))
+    nrows = -(-len(names) // ncols)
+    fig, axes = subplots(nrows, ncols, figsize=(3.0 * ncols, 2.4 * nrows), squeeze=False)
+    sizes = [max(p["size"], 1e-3) for c in curves.values() for p in c["points"]]
+    lo, hi = min(sizes) / 2, max(sizes) * 2
+    for ax, effect in zip(axes.flat, names, strict=False):
+        pts = curves[effect]["points"]
+        x = [max(p["size"], 1e-3) for p in pts]
+        ax.plot(x, [p["rate"] for p in pts], marker="o")
+        for xi, p in zip(x, pts, strict=True):
+            ax.annotate(f"{p['hits']}/{p['n']}", (xi, p["rate"]), textcoords="offset points",
+                        xytext=(0, -12 if p["rate"] > 0.5 else 6), ha="center", fontsize=7)  # fmt: skip
+        ax.axhline(found_rate, color="grey", ls="--", lw=0.8)
+        found = curves[effect]["found_90_size"]
+        if found is not None:
+            ax.axvline(found, color="green", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(-0.1, 1.1)
+        ax.set_title(effect, fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(True, which="both", alpha=0.3)
+    for ax in list(axes.flat)[len(names) :]:
+        ax.set_visible(False)
+    for ax in list(axes.flat)[max(0, len(names) - ncols) : len(names)]:
+        ax.set_xlabel("size [x sensor noise]", fontsize=8)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("detection rate", fontsize=8)
+    fig.suptitle("prove: detection rate per effect (size: RMS change of the most affected channel)")
     return save_figure(fig, path)
