@@ -10,6 +10,7 @@ from halfcar_opt import cli
 from halfcar_opt.diagnose import prove
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import REGISTRY, TruthSwitch
+from halfcar_opt.diagnose.prove_settings import Settings
 
 
 def row(group, truth, named, size=None, rung=None, words=None, parameter=None):
@@ -158,7 +159,7 @@ def test_ladder_record_is_resized_to_its_rung_and_reproducible():
 
 
 def test_plan_covers_every_group_and_every_effect():
-    cases = prove.plan(prove.Settings(clean=3, ladder=(0.5, 2.0), pairs=2))
+    cases = prove.plan(Settings(clean=3, ladder=(0.5, 2.0), pairs=2))
     groups = {c.group for c in cases}
     assert groups == {"clean", "catalogue", "ladder", "pair", "form", "corner", "detuned", "open"}
     catalogue = {c.truth.effect for c in cases if c.group == "catalogue"}

@@ -184,6 +184,7 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
 
     from halfcar_opt.diagnose import prove
     from halfcar_opt.diagnose import prove_truth as pt
+    from halfcar_opt.diagnose.prove_settings import QUICK
 
     class Inline(Executor):
         def __init__(self, max_workers: int = 1):
@@ -202,7 +203,7 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
     monkeypatch.setattr(prove, "plan", lambda settings: made)
     monkeypatch.setattr(prove, "_diagnose_one", lambda path: diagnosis)
     monkeypatch.setattr(prove, "ProcessPoolExecutor", Inline)
-    prove.run(tmp_path, prove.QUICK, workers=1, say=lambda line: None)
+    prove.run(tmp_path, QUICK, workers=1, say=lambda line: None)
     summary = json.loads((tmp_path / "prove.json").read_text())
     results.validate(summary)
     assert summary["records"][1]["parameter"]["name"] == "k"

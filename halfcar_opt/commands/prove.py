@@ -10,7 +10,7 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``prove`` sub-command."""
-    from halfcar_opt.diagnose.prove import Settings
+    from halfcar_opt.diagnose.prove_settings import Settings
     from halfcar_opt.outputs import add_force_option
 
     d = Settings()
@@ -65,7 +65,7 @@ def settings_from(args: argparse.Namespace):
     from dataclasses import replace
 
     from halfcar_opt.diagnose.candidates import REGISTRY
-    from halfcar_opt.diagnose.prove import QUICK, Settings
+    from halfcar_opt.diagnose.prove_settings import QUICK, Settings
     from halfcar_opt.errors import UserError
 
     s = QUICK if args.quick else Settings()

@@ -25,6 +25,7 @@ import numpy as np
 
 from halfcar_opt.diagnose import prove_truth as pt
 from halfcar_opt.diagnose.candidates import REGISTRY, VERDICT_WORDS, TruthSwitch
+from halfcar_opt.diagnose.prove_settings import DEFAULT, Settings
 from halfcar_opt.diagnose.report import report_problems
 from halfcar_opt.engine.progress import bar
 from halfcar_opt.plots.prove import plot_confusion, plot_detection
@@ -71,27 +72,6 @@ class Case:
         """The effect words a right verdict names (``("none",)`` for a clean record)."""
         return self.words or (self.truth.effect,)
 
-
-@dataclass(frozen=True)
-class Settings:
-    """What a prove run simulates.  Sizes in multiples of the sensor noise (see :class:`Case`)."""
-
-    duration: float = 8.0
-    fs: float = 200.0
-    seed: int = 7
-    clean: int = 6
-    ladder: tuple[float, ...] = (1.0,)
-    pairs: int = 3
-    forms: bool = True
-    extras: bool = True
-    only: tuple[str, ...] = ()
-
-
-#: ``--quick``: the machinery on a few short records (a clean one, one effect, a pair).
-QUICK = Settings(
-    duration=5.0, fs=100.0, clean=1, ladder=(), pairs=1, forms=False, extras=False,
-    only=("coulomb_friction",),
-)  # fmt: skip
 
 #: Pairs of effects in one record, in the order they enter a run.
 PAIRS = (
@@ -492,7 +472,7 @@ def score(rows: list[dict]) -> dict:
 
 def run(
     out: Path,
-    settings: Settings = Settings(),
+    settings: Settings = DEFAULT,
     workers: int = 2,
     say: Callable[[str], None] = print,
 ) -> dict:

@@ -1,0 +1,30 @@
+"""What a ``prove`` run simulates (light: the command line reads the defaults without loading
+CasADi).  See :mod:`halfcar_opt.diagnose.prove` and docs/prove.md."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What a prove run simulates.  Sizes in multiples of the sensor noise (see :class:`Case`)."""
+
+    duration: float = 8.0
+    fs: float = 200.0
+    seed: int = 7
+    clean: int = 6
+    ladder: tuple[float, ...] = (1.0,)
+    pairs: int = 3
+    forms: bool = True
+    extras: bool = True
+    only: tuple[str, ...] = ()
+
+
+#: The default run (docs/prove.md: 45 records).
+DEFAULT = Settings()
+#: ``--quick``: the machinery on a few short records (a clean one, one effect, a pair).
+QUICK = Settings(
+    duration=5.0, fs=100.0, clean=1, ladder=(), pairs=1, forms=False, extras=False,
+    only=("coulomb_friction",),
+)  # fmt: skip
