@@ -181,6 +181,8 @@ def extra_cases(nom: dict[str, float], energy: float) -> list[Case]:
         c = effect_case(effect, nom, energy, group="corner")
         c.truth.corners = ("r",)
         c.name = f"{effect}_rear_only"
+        if c.recover:  # the rear corner's parameter is the one to recover
+            c.recover = (c.recover[0].replace("_front", "_rear"), c.recover[1])
         out.append(c)
     off = dict(nom, k_f=nom["k_f"] * 1.03, c_f=nom["c_f"] * 0.97, k_r=nom["k_r"] * 0.98)
     for effect in ("coulomb_friction", "sensor_delay"):
