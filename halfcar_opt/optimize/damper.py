@@ -242,11 +242,36 @@ class DamperProblem:
         )
 
     @cached_property
+    def check(self) -> ca.Function:
+        """``theta_s -> (total, limit aggregate, passivity)``: one rollout, no derivative."""
+        return ca.Function(
+            "damper_check", [self.theta_s], [self.total, self.limits, self.passivity]
+        )
+
+    @cached_property
     def solver(self) -> ca.Function:
-        """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0."""
+        """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0.
+
+        Derivatives given explicitly: the gradient of the limit aggregate by one reverse sweep
+        through the rollouts (CasADi's own Jacobian of ``g`` would take a forward sweep per
+        parameter, as ``g`` has more rows than theta has entries).
+        """
         g = ca.vertcat(self.limits, self.passivity)
-        nlp = {"x": self.theta_s, "f": self.total, "g": g}
-        return ca.nlpsol("damper_nlp", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False})
+        x, p = self.theta_s, ca.MX.sym("p", 0)
+        jac = ca.vertcat(
+            ca.gradient(self.limits, x).T,
+            ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
+        )
+        nlp = {"x": x, "f": self.total, "g": g}
+        options = {
+            "ipopt": IPOPT_OPTIONS,
+            "print_time": False,
+            "grad_f": ca.Function(
+                "damper_grad_f", [x, p], [self.total, ca.gradient(self.total, x)]
+            ),
+            "jac_g": ca.Function("damper_jac_g", [x, p], [g, jac]),
+        }
+        return ca.nlpsol("damper_nlp", "ipopt", nlp, options)
 
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""
@@ -263,8 +288,12 @@ class DamperProblem:
 
     def feasible(self, theta: np.ndarray, tol: float = 1e-6) -> bool:
         """True when theta meets every aggregate limit and the passivity conditions."""
-        out = self.evaluate(self.scaled(theta))
-        return bool(
+        return self.score(theta, tol)[1]
+
+    def score(self, theta: np.ndarray, tol: float = 1e-6) -> tuple[float, bool]:
+        """Summed objective at theta [m/s^2] and whether theta is feasible (one rollout)."""
+        out = self.check(self.scaled(theta))
+        return float(out[0]), bool(
             np.all(np.array(out[1]) <= 1 + tol)
             and np.all(np.array(out[2]) >= -tol)
             and np.all(np.asarray(theta) >= self.family.lower)
@@ -272,7 +301,7 @@ class DamperProblem:
 
     def value(self, theta: np.ndarray) -> float:
         """Summed objective at theta [m/s^2]."""
-        return float(self.evaluate(self.scaled(theta))[0])
+        return float(self.check(self.scaled(theta))[0])
 
     def optimise(self, starts: list[tuple[str, np.ndarray]]) -> FamilyOptimum:
         """IPOPT from each start; the best feasible point among results and (feasible) starts."""
@@ -282,8 +311,7 @@ class DamperProblem:
         last_status = "not run"
         for name, theta0 in track(starts, f"optimize damper ({self.family.name})", "start"):
             for label, theta, status in self._candidates(name, theta0):
-                ok = self.feasible(theta)
-                value = self.value(theta)
+                value, ok = self.score(theta)
                 tried.append({"start": label, "status": status, "objective": value, "feasible": ok})
                 last_status = status
                 if ok and (best is None or value < best[0]):
@@ -328,7 +356,7 @@ class DamperProblem:
         )
 
     def _violation(self, theta: np.ndarray) -> float:
-        out = self.evaluate(self.scaled(theta))
+        out = self.check(self.scaled(theta))
         return float(
             np.sum(np.maximum(np.array(out[1]) - 1, 0)) + np.sum(np.maximum(-np.array(out[2]), 0))
         )
@@ -345,7 +373,8 @@ def best_linear(
     """The best ``F = c v`` [N s/m]: a log-spaced scan of c, then IPOPT from the best scanned c."""
     prob = DamperProblem(model, p, scenarios, spec, LinearFamily())
     grid = np.geomspace(*c_range, n_scan)
-    values = [(prob.value(np.array([c])), c) for c in grid if prob.feasible(np.array([c]))]
+    scores = [(*prob.score(np.array([c])), c) for c in grid]
+    values = [(value, c) for value, ok, c in scores if ok]
     if not values:
         raise prob._infeasible([("scan", np.array([c])) for c in grid], [], "scan")
     c0 = min(values)[1]

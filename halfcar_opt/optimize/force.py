@@ -179,61 +179,221 @@ class ForceOptimizer:
         self.replay = self.step.mapaccum("force_replay", n_steps, [0], [0])
         nq = model.nq
         self.x_scale = np.concatenate([np.full(nq, Q_REF), np.full(model.nx - nq, QD_REF)])
-        self.opti, self.v = self._build()
+        self.solver, self.bounds = self._build()
 
     # -- NLP -------------------------------------------------------------------------------------
-    def _build(self, relaxed: bool = False) -> tuple[ca.Opti, dict[str, Any]]:
-        m, N, spec, ch = self.model, self.N, self.spec, self.ch
-        opti = ca.Opti()
-        v: dict[str, Any] = {
-            "Xs": opti.variable(m.nx, N + 1),
-            "ctrl": opti.variable(m.nf, N + 1),
-            "x0": opti.parameter(m.nx),
-            "U": opti.parameter(m.nu, N + 1),
-        }
-        for name in ("U0", "Um", "U1"):
-            v[name] = opti.parameter(m.nu, N)
-        if self.mode == "semi-active":
-            opti.subject_to(opti.bounded(0, ca.vec(v["ctrl"]), spec.c_max / C_REF))
-        F, rows, travel, tyre = self.node_function.map(N + 1)(v["Xs"], v["x0"], v["U"], v["ctrl"])
-        defect = self.interval_function.map(N)(
-            v["Xs"][:, :-1], v["Xs"][:, 1:], v["x0"], v["U0"], v["Um"], v["U1"], F[:, :-1], F[:, 1:]
+    @property
+    def nw(self) -> int:
+        """Decision variables per node: scaled state, control, Wk filter states."""
+        return self.model.nx + self.model.nf + self.n_wk * len(self.ch.rows)
+
+    @cached_property
+    def n_wk(self) -> int:
+        """Wk filter states per comfort row (0 without weighting)."""
+        return wk_step(1.0 / self.dt).size1_in(0) if self.spec.weighting == "wk" else 0
+
+    def _split(self, w: Any) -> tuple[Any, Any, list[Any]]:
+        nx, nf, nz = self.model.nx, self.model.nf, self.n_wk
+        zs = [w[nx + nf + r * nz : nx + nf + (r + 1) * nz] for r in range(len(self.ch.rows))]
+        return w[:nx], w[nx : nx + nf], zs
+
+    @cached_property
+    def stage_functions(self) -> tuple[ca.Function, ca.Function]:
+        """``node(w, x0, u) -> (obj, c, F)`` and ``pair(wa, wb, x0, ua, ub, u0, um, u1) -> (obj, d)`` (SX).
+
+        w: one node's variables (scaled state, control, Wk states); obj: its share of the
+        objective; c: limits (travel in [-1, 1], tyre >= -1, force / F_REF in the bound); d: the
+        continuity defects of one step (state, Wk filter) and obj the force-change penalty.
+        """
+        m, ch, N = self.model, self.ch, self.N
+        x0 = ca.SX.sym("x0", m.nx)
+        ws = [ca.SX.sym(n, self.nw) for n in ("w", "wb")]
+        us = [ca.SX.sym(n, m.nu) for n in ("u", "ub")]
+        node_out = []
+        for w, u in zip(ws, us, strict=True):
+            xs, ctrl, _ = self._split(w)
+            node_out.append(self.node_function(xs, x0, u, ctrl))
+        (fa, rows_a, travel, tyre), (fb, _, _, _) = node_out
+        xs_a, ctrl_a, z_a = self._split(ws[0])
+        xs_b, ctrl_b, z_b = self._split(ws[1])
+        wk = wk_step(1.0 / self.dt) if self.n_wk else None
+        weighted, z_next = [], []
+        for r in range(len(ch.rows)):
+            if wk is None:
+                weighted.append(rows_a[r])
+            else:
+                zn, a_w = wk(z_a[r], rows_a[r])
+                weighted.append(a_w)
+                z_next.append(z_b[r] - zn)
+        obj = ch.weighted_sum(weighted, N + 1)
+        limits = [travel, tyre] + ([fa / F_REF] if self.spec.force_max is not None else [])
+        node = ca.Function(
+            "force_node_stage",
+            [ws[0], x0, us[0]],
+            [obj, ca.vertcat(*limits), fa],
+            ["w", "x0", "u"],
+            ["obj", "c", "F"],
         )
-        opti.subject_to(v["Xs"][:, 0] == 0)
-        opti.subject_to(ca.vec(defect) == 0)
-        v["X"] = ca.repmat(v["x0"], 1, N + 1) + ca.repmat(ca.DM(self.x_scale), 1, N + 1) * v["Xs"]
-        v["F"] = F
-        objective = self._objective(opti, v, rows)
-        if relaxed:
-            v["s_travel"], v["s_tyre"] = opti.variable(len(ch.travel)), opti.variable(len(ch.tyre))
-            opti.subject_to(ca.vertcat(v["s_travel"], v["s_tyre"]) >= 0)
-            s_tr = ca.repmat(v["s_travel"], 1, N + 1)
-            opti.subject_to(ca.vec(travel + 1 + s_tr) >= 0)
-            opti.subject_to(ca.vec(1 + s_tr - travel) >= 0)
-            if ch.tyre:
-                opti.subject_to(ca.vec(tyre + 1 + ca.repmat(v["s_tyre"], 1, N + 1)) >= 0)
-        else:
-            opti.subject_to(opti.bounded(-1, ca.vec(travel), 1))
-            if ch.tyre:
-                opti.subject_to(ca.vec(tyre) >= -1)
-        if spec.force_max is not None:
-            opti.subject_to(
-                opti.bounded(-spec.force_max / F_REF, ca.vec(F) / F_REF, spec.force_max / F_REF)
+        u0, um, u1 = (ca.SX.sym(n, m.nu) for n in ("u0", "um", "u1"))
+        scale = ca.DM(self.x_scale)
+        xn = self.step(x0 + scale * xs_a, u0, um, u1, fa, fb, self.p, self.dt)
+        defect = ca.vertcat(xs_b - (xn - x0) / scale, *z_next)
+        penalty = REGULARISATION * (ca.sumsqr((fb - fa) / F_REF) + ca.sumsqr(ctrl_b - ctrl_a)) / N
+        pair = ca.Function(
+            "force_pair_stage",
+            [ws[0], ws[1], x0, us[0], us[1], u0, um, u1],
+            [penalty, defect],
+            ["wa", "wb", "x0", "ua", "ub", "u0", "um", "u1"],
+            ["obj", "d"],
+        )
+        return node, pair
+
+    def _build(self, relaxed: bool = False) -> tuple[ca.Function, dict[str, Any]]:
+        """IPOPT on the stagewise NLP; exact derivatives assembled from per-stage blocks.
+
+        Variables ``x = vec(W)``, W (nw, N+1) one column per node; parameters ``[x0, vec(U),
+        vec(U0), vec(Um), vec(U1)]``; constraints ``[vec(D), vec(C)]``: the step defects, then
+        the node limits. The Jacobian and the Lagrangian Hessian are the per-stage blocks
+        (one small SX Function each, mapped over the horizon) placed into their sparse pattern:
+        no derivative of the whole horizon is ever formed (``relaxed``: the limit slacks couple
+        every node, so that problem keeps CasADi's own derivatives).
+        """
+        m, N, nw = self.model, self.N, self.nw
+        node, pair = self.stage_functions
+        x = ca.MX.sym("x", nw * (N + 1))
+        p = ca.MX.sym("p", m.nx + m.nu * (N + 1) + 3 * m.nu * N)
+        W = ca.reshape(x, nw, N + 1)
+        x0 = p[: m.nx]
+        U = ca.reshape(p[m.nx : m.nx + m.nu * (N + 1)], m.nu, N + 1)
+        U0, Um, U1 = (
+            ca.reshape(
+                p[m.nx + m.nu * (N + 1 + i * N) : m.nx + m.nu * (N + 1 + (i + 1) * N)], m.nu, N
             )
-        v["J2"] = objective
-        objective = (
-            objective
-            + REGULARISATION
-            * (ca.sumsqr(ca.diff(F, 1, 1) / F_REF) + ca.sumsqr(ca.diff(v["ctrl"], 1, 1)))
-            / N
+            for i in range(3)
         )
+        node_map, pair_map = node.map(N + 1), pair.map(N)
+        pair_args = (W[:, :-1], W[:, 1:], x0, U[:, :-1], U[:, 1:], U0, Um, U1)
+        obj_n, C, _ = node_map(W, x0, U)
+        obj_p, D = pair_map(*pair_args)
+        f = ca.sum2(obj_n) + ca.sum2(obj_p)
+        nc, nd = node.size1_out(1), pair.size1_out(1)
+        ch = self.ch
+        n_tr, n_ty = len(ch.travel), len(ch.tyre)
+        lbx = np.full((nw, N + 1), -np.inf)
+        ubx = np.full((nw, N + 1), np.inf)
+        lbx[:, 0] = ubx[:, 0] = 0.0  # start at the equilibrium, filters at rest
+        lbx[m.nx : m.nx + m.nf, 0], ubx[m.nx : m.nx + m.nf, 0] = -np.inf, np.inf
+        if self.mode == "semi-active":
+            lbx[m.nx : m.nx + m.nf, :] = 0.0
+            ubx[m.nx : m.nx + m.nf, :] = self.spec.c_max / C_REF
+        c_lo = np.concatenate(
+            [np.full(n_tr, -1.0), np.full(n_ty, -1.0)]
+            + ([np.full(m.nf, -self.spec.force_max / F_REF)] if self.spec.force_max else [])
+        )
+        c_hi = np.concatenate(
+            [np.full(n_tr, 1.0), np.full(n_ty, np.inf)]
+            + ([np.full(m.nf, self.spec.force_max / F_REF)] if self.spec.force_max else [])
+        )
+        options: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+        ipopt = IPOPT_OPTIONS | (SEMI_ACTIVE_OPTIONS if self.mode == "semi-active" else {})
+        info: dict[str, Any] = {"lbx": lbx.ravel(order="F"), "ubx": ubx.ravel(order="F")}
         if relaxed:
-            opti.minimize(ca.sum1(ca.vertcat(v["s_travel"], v["s_tyre"])) + 1e-6 * objective)
-        else:
-            opti.minimize(objective)
-        options = IPOPT_OPTIONS | (SEMI_ACTIVE_OPTIONS if self.mode == "semi-active" else {})
-        opti.solver("ipopt", {"print_time": False, "error_on_fail": False}, options)
-        return opti, v
+            s = ca.MX.sym("s", n_tr + n_ty)
+            s_tr, s_ty = ca.repmat(s[:n_tr], 1, N + 1), ca.repmat(s[n_tr:], 1, N + 1)
+            travel, tyre, rest = C[:n_tr, :], C[n_tr : n_tr + n_ty, :], C[n_tr + n_ty :, :]
+            g = ca.vertcat(
+                ca.vec(D),
+                ca.vec(travel + 1 + s_tr),
+                ca.vec(1 + s_tr - travel),
+                ca.vec(tyre + 1 + s_ty),
+                ca.vec(rest),
+            )
+            n_rest = nc - n_tr - n_ty
+            info["lbg"] = np.concatenate(
+                [
+                    np.zeros(nd * N + (2 * n_tr + n_ty) * (N + 1)),
+                    np.tile(c_lo[n_tr + n_ty :], N + 1),
+                ]
+            )
+            info["ubg"] = np.concatenate(
+                [
+                    np.zeros(nd * N),
+                    np.full((2 * n_tr + n_ty) * (N + 1), np.inf),
+                    np.tile(c_hi[n_tr + n_ty :], N + 1),
+                ]
+            )
+            assert n_rest == len(c_lo) - n_tr - n_ty
+            info["lbx"] = np.concatenate([info["lbx"], np.zeros(n_tr + n_ty)])
+            info["ubx"] = np.concatenate([info["ubx"], np.full(n_tr + n_ty, np.inf)])
+            nlp = {"x": ca.vertcat(x, s), "p": p, "f": ca.sum1(s) + 1e-6 * f, "g": g}
+            return ca.nlpsol("force_relaxed", "ipopt", nlp, options | {"ipopt": ipopt}), info
+        g = ca.vertcat(ca.vec(D), ca.vec(C))
+        info["lbg"] = np.concatenate([np.zeros(nd * N), np.tile(c_lo, N + 1)])
+        info["ubg"] = np.concatenate([np.zeros(nd * N), np.tile(c_hi, N + 1)])
+        ng = g.numel()
+        # derivatives: per-stage blocks, mapped, placed by their (row, column) in x and g
+        zn, zp = ca.SX.sym("wn", nw), ca.SX.sym("wp", 2 * nw)
+        sym_n = [zn, *[ca.SX.sym(f"n{i}", s.sparsity()) for i, s in enumerate(node.sx_in()[1:])]]
+        sym_p = [
+            zp[:nw],
+            zp[nw:],
+            *[ca.SX.sym(f"a{i}", s.sparsity()) for i, s in enumerate(pair.sx_in()[2:])],
+        ]
+        obj_sn, c_sn, _ = node(*sym_n)
+        obj_sp, d_sp = pair(*sym_p)
+        sigma = ca.SX.sym("sigma")
+        lam_c, lam_d = ca.SX.sym("lam_c", nc), ca.SX.sym("lam_d", nd)
+        node_args, pair_in = sym_n[1:], [zp, *sym_p[2:]]
+        node_d = ca.Function(
+            "force_node_derivatives",
+            [zn, *node_args],
+            [ca.gradient(obj_sn, zn), ca.jacobian(c_sn, zn)],
+        ).map(N + 1)
+        node_h = ca.Function(
+            "force_node_hessian",
+            [zn, *node_args, sigma, lam_c],
+            [ca.hessian(sigma * obj_sn + ca.dot(lam_c, c_sn), zn)[0]],
+        ).map(N + 1)
+        pair_d = ca.Function(
+            "force_pair_derivatives",
+            pair_in,
+            [ca.gradient(obj_sp, zp), ca.jacobian(d_sp, zp)],
+        ).map(N)
+        pair_h = ca.Function(
+            "force_pair_hessian",
+            [*pair_in, sigma, lam_d],
+            [ca.hessian(sigma * obj_sp + ca.dot(lam_d, d_sp), zp)[0]],
+        ).map(N)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
+        Lam_d = ca.reshape(lam_g[: nd * N], nd, N)
+        Lam_c = ca.reshape(lam_g[nd * N :], nc, N + 1)
+        pair_w = ca.vertcat(W[:, :-1], W[:, 1:])
+        gn, jn = node_d(W, x0, U)
+        gp, jp = pair_d(pair_w, *pair_args[2:])
+        hn = node_h(W, x0, U, lam_f, Lam_c)
+        hp = pair_h(pair_w, *pair_args[2:], lam_f, Lam_d)
+        grad = (
+            ca.vec(gn)
+            + ca.vec(ca.horzcat(gp[:nw, :], ca.MX.zeros(nw, 1)))
+            + ca.vec(ca.horzcat(ca.MX.zeros(nw, 1), gp[nw:, :]))
+        )
+        ks_n, ks_p = np.arange(N + 1), np.arange(N)
+        jac = _place(
+            (ng, nw * (N + 1)),
+            [(jp, ks_p * nd, ks_p * nw), (jn, nd * N + ks_n * nc, ks_n * nw)],
+        )
+        hess = _place(
+            (nw * (N + 1), nw * (N + 1)),
+            [(hp, ks_p * nw, ks_p * nw), (hn, ks_n * nw, ks_n * nw)],
+            upper=True,
+        )
+        options |= {
+            "grad_f": ca.Function("force_grad_f", [x, p], [f, grad]),
+            "jac_g": ca.Function("force_jac_g", [x, p], [g, jac]),
+            "hess_lag": ca.Function("force_hess_lag", [x, p, lam_f, lam_g], [hess]),
+        }
+        nlp = {"x": x, "p": p, "f": f, "g": g}
+        return ca.nlpsol("force_nlp", "ipopt", nlp, options | {"ipopt": ipopt}), info
 
     @cached_property
     def node_function(self) -> ca.Function:
@@ -266,40 +426,6 @@ class ForceOptimizer:
             ["F", "rows", "travel", "tyre"],
         )
 
-    @cached_property
-    def interval_function(self) -> ca.Function:
-        """``(xs_a, xs_b, x0, u0, um, u1, Fa, Fb) -> defect`` of one step, scaled (SX)."""
-        m = self.model
-        xa, xb, x0 = ca.SX.sym("xs_a", m.nx), ca.SX.sym("xs_b", m.nx), ca.SX.sym("x0", m.nx)
-        u0, um, u1 = (ca.SX.sym(n, m.nu) for n in ("u0", "um", "u1"))
-        fa, fb = ca.SX.sym("Fa", m.nf), ca.SX.sym("Fb", m.nf)
-        scale = ca.DM(self.x_scale)
-        xn = self.step(x0 + scale * xa, u0, um, u1, fa, fb, self.p, self.dt)
-        return ca.Function(
-            "force_interval", [xa, xb, x0, u0, um, u1, fa, fb], [xb - (xn - x0) / scale]
-        )
-
-    def _objective(self, opti: ca.Opti, v: dict[str, Any], node_rows: Any) -> Any:
-        """J^2; with Wk weighting the filter states are decision variables (sparse)."""
-        ch, N = self.ch, self.N
-        rows = [node_rows[i, :] for i in range(node_rows.shape[0])]
-        if self.spec.weighting == "wk":
-            wk = wk_step(1.0 / self.dt)
-            v["Z"], weighted = [], []
-            for r in rows:
-                Z = opti.variable(wk.size1_in(0), N + 1)
-                z_next, a_w = wk.map(N + 1)(Z, r)
-                opti.subject_to(ca.vec(Z[:, 0]) == 0)
-                opti.subject_to(ca.vec(Z[:, 1:] - z_next[:, :-1]) == 0)
-                v["Z"].append(Z)
-                weighted.append(a_w)
-            rows = weighted
-        return ch.weighted_sum(rows, N + 1)
-
-    @cached_property
-    def _relaxed(self) -> tuple[ca.Opti, dict[str, Any]]:
-        return self._build(relaxed=True)
-
     # -- warm start ------------------------------------------------------------------------------
     def replay_forces(self, d: ScenarioData, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """States, channels and J of node forces F (nf, N+1) held linearly between nodes."""
@@ -328,43 +454,52 @@ class ForceOptimizer:
         return WarmStart(X, run.F, name, J, self.ch.objective_numpy(run.Y, 1.0 / self.dt), c)
 
     # -- solving ---------------------------------------------------------------------------------
-    def _set(self, opti: ca.Opti, v: dict[str, Any], d: ScenarioData, warm: WarmStart) -> None:
-        sc = d.scenario
+    def _inputs(self, d: ScenarioData, warm: WarmStart) -> tuple[np.ndarray, np.ndarray]:
+        """The NLP's start point (from ``warm``) and parameter vector (road inputs, x0)."""
+        sc, m = d.scenario, self.model
         if sc.n_steps != self.N or abs(sc.dt - self.dt) > 1e-12 * self.dt:
             raise UserError(
                 f"scenario {sc.label} has {sc.n_steps} steps of {sc.dt} s; this "
                 f"problem was built for {self.N} of {self.dt} s"
             )
-        for name in ("U0", "Um", "U1", "U"):
-            opti.set_value(v[name], getattr(d, name))
-        opti.set_value(v["x0"], d.x0)
-        opti.set_initial(v["Xs"], (warm.X - d.x0[:, None]) / self.x_scale[:, None])
+        p = np.concatenate(
+            [d.x0, *(np.ravel(getattr(d, n), order="F") for n in ("U", "U0", "Um", "U1"))]
+        )
+        W = np.zeros((self.nw, self.N + 1))
+        W[: m.nx] = (warm.X - d.x0[:, None]) / self.x_scale[:, None]
         if self.mode == "semi-active":
             c = warm.damping
             if c is None:
-                rates = self.model.port_kinematics(warm.X, d.U, self.p)[1::2]
+                rates = m.port_kinematics(warm.X, d.U, self.p)[1::2]
                 small = np.abs(rates) < V_SMALL
                 c = np.where(small, 0.0, warm.F / np.where(small, 1.0, rates))
-            opti.set_initial(v["ctrl"], np.clip(c, 0.0, self.spec.c_max) / C_REF)
+            W[m.nx : m.nx + m.nf] = np.clip(c, 0.0, self.spec.c_max) / C_REF
         else:
-            opti.set_initial(v["ctrl"], warm.F / F_REF)
-        if "Z" in v:
-            Y = self.model.output_values(warm.X, d.U, warm.F, self.p)
-            rows = [Y[i] for i in self.ch.row_indices]
+            W[m.nx : m.nx + m.nf] = warm.F / F_REF
+        if self.n_wk:
+            Y = m.output_values(warm.X, d.U, warm.F, self.p)
             wk = wk_step(1.0 / self.dt).mapaccum(self.N + 1)
-            nz = wk.size1_in(0)
-            for Z, r in zip(v["Z"], rows, strict=True):
-                z_traj = np.array(wk(np.zeros(nz), r)[0])
-                opti.set_initial(Z, np.column_stack([np.zeros(nz), z_traj[:, :-1]]))
+            for r, i in enumerate(self.ch.row_indices):
+                z_traj = np.array(wk(np.zeros(self.n_wk), Y[i])[0])
+                rows = slice(m.nx + m.nf + r * self.n_wk, m.nx + m.nf + (r + 1) * self.n_wk)
+                W[rows, 1:] = z_traj[:, :-1]
+        W[: m.nx, 0] = 0.0
+        return W.ravel(order="F"), p
+
+    def _forces(self, x: np.ndarray, d: ScenarioData) -> np.ndarray:
+        """Node forces (nf, N+1) [N] of the NLP point x."""
+        W = np.reshape(x, (self.nw, self.N + 1), order="F")
+        return np.array(self.stage_functions[0].map(self.N + 1)(W, d.x0, d.U)[2])
 
     def solve(self, d: ScenarioData, warm: WarmStart) -> ForceSolution:
         """Optimal node forces for the scenario, from ``warm``."""
-        self._set(self.opti, self.v, d, warm)
+        x_init, p = self._inputs(d, warm)
         t0 = time.perf_counter()
-        sol, stats = _solve(self.opti)
+        sol = self.solver(x0=x_init, p=p, **self.bounds)
         elapsed = time.perf_counter() - t0
+        stats = self.solver.stats()
         status = str(stats.get("return_status", "unknown"))
-        F = np.array(sol.value(self.v["F"])).reshape(self.model.nf, self.N + 1)
+        F = self._forces(np.array(sol["x"]).ravel(), d)
         X, Y, J = self.replay_forces(d, F)
         result = ForceSolution(
             self.mode,
@@ -393,19 +528,18 @@ class ForceOptimizer:
             {"objective": J, "iterations": result.iterations, "violations": viol},
         )
 
+    @cached_property
+    def _relaxed(self) -> tuple[ca.Function, dict[str, Any]]:
+        return self._build(relaxed=True)
+
     def diagnose(self, d: ScenarioData, warm: WarmStart) -> InfeasibleProblem:
         """Solve with the limits relaxed by slacks; name the limits that cannot be met, by how much."""
-        opti, v = self._relaxed
-        self._set(opti, v, d, warm)
-        opti.set_initial(v["s_travel"], 1.0)
-        opti.set_initial(v["s_tyre"], 1.0)
-        sol, _ = _solve(opti)
-        s_tr = np.atleast_1d(np.array(sol.value(v["s_travel"]), dtype=float))
-        s_ty = (
-            np.atleast_1d(np.array(sol.value(v["s_tyre"]), dtype=float))
-            if self.ch.tyre
-            else np.zeros(0)
-        )
+        solver, bounds = self._relaxed
+        x_init, p = self._inputs(d, warm)
+        n_tr, n_ty = len(self.ch.travel), len(self.ch.tyre)
+        sol = solver(x0=np.concatenate([x_init, np.ones(n_tr + n_ty)]), p=p, **bounds)
+        s = np.array(sol["x"]).ravel()[len(x_init) :]
+        s_tr, s_ty = s[:n_tr], s[n_tr:]
         names, rattle = self.model.outputs, self.spec.rattle
         shortfalls: dict[str, float] = {}
         parts = []
@@ -446,15 +580,6 @@ def free_ports(model: Model, ports: Sequence[str] | None) -> np.ndarray:
             f"{', '.join(model.ports)}" + (f" (no {', '.join(unknown)})" if unknown else "")
         )
     return np.array([1.0 if n in ports else 0.0 for n in model.ports])
-
-
-def _solve(opti: ca.Opti) -> tuple[Any, dict[str, Any]]:
-    """IPOPT's answer and stats; on a failed solve the last iterate (``opti.debug``)."""
-    try:
-        sol = opti.solve_limited()
-        return sol, sol.stats()
-    except RuntimeError:
-        return opti.debug, opti.stats()
 
 
 @dataclass
@@ -498,3 +623,35 @@ def force_problem(
         model, p, scenario.n_steps, scenario.dt, spec, mode, ports, load_law(start)
     )
     return ForceProblem(optimizer, data, passive, optimizer.warm_start(data, load_law(start)))
+
+
+def _place(
+    shape: tuple[int, int], blocks: list[tuple[Any, np.ndarray, np.ndarray]], upper: bool = False
+) -> Any:
+    """A sparse MX matrix from mapped blocks: each ``(B, row0, col0)`` has K blocks side by side
+    in B (r x c K, one pattern), block k at rows ``row0[k] + i`` and columns ``col0[k] + j``.
+
+    Overlapping entries add up; ``upper``: only the upper triangle (a Hessian for IPOPT).
+    """
+    rows, cols, values = [], [], []
+    for B, row0, col0 in blocks:
+        c_blk = B.shape[1] // len(row0)
+        ri, ci = B.sparsity().get_triplet()
+        ri, ci = np.asarray(ri), np.asarray(ci)
+        k = ci // c_blk
+        rows.append(row0[k] + ri)
+        cols.append(col0[k] + ci % c_blk)
+        values.append(ca.sparsity_cast(B, ca.Sparsity.dense(B.nnz(), 1)))
+    r, c, v = np.concatenate(rows), np.concatenate(cols), ca.vertcat(*values)
+    if upper:
+        keep = np.flatnonzero(r <= c)
+        r, c, v = r[keep], c[keep], v[keep.tolist()]
+    key = c.astype(np.int64) * shape[0] + r
+    unique, inverse = np.unique(key, return_inverse=True)
+    sp = ca.Sparsity.triplet(
+        shape[0], shape[1], (unique % shape[0]).tolist(), (unique // shape[0]).tolist()
+    )
+    adder = ca.DM(
+        ca.Sparsity.triplet(len(unique), len(key), inverse.tolist(), list(range(len(key)))), 1.0
+    )
+    return ca.MX(sp, ca.mtimes(adder, v))
