@@ -182,3 +182,41 @@ def test_cli_force_json(tmp_path):
 def test_cli_bad_input_exit_2(argv, capsys):
     assert _cli(argv) == 2
     assert "error:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "mode, spec",
+    [
+        ("semi-active", RideSpec(weighting="wk", pitch_weight=0.5)),
+        ("active", RideSpec(force_max=900.0)),
+    ],
+)
+def test_assembled_derivatives_are_casadi_own(mode, spec):
+    """The Jacobian and Lagrangian Hessian placed from per-stage blocks equal CasADi's AD of the
+    whole NLP (f, g) at a random point with random multipliers."""
+    opt = ForceOptimizer(MODEL, P, 12, DT, spec, mode)
+    fun = opt.nlp_functions
+    x, p = ca.MX.sym("x", fun["nlp"].size1_in(0)), ca.MX.sym("p", fun["nlp"].size1_in(1))
+    f, g = fun["nlp"](x, p)
+    lam_f, lam_g = ca.MX.sym("lf"), ca.MX.sym("lg", g.numel())
+    ref_jac = ca.Function("j", [x, p], [ca.jacobian(g, x)])
+    ref_grad = ca.Function("gr", [x, p], [ca.gradient(f, x)])
+    ref_hess = ca.Function(
+        "h", [x, p, lam_f, lam_g], [ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), x)[0])]
+    )
+    rng = np.random.default_rng(1)
+    xv = rng.normal(0, 0.3, x.numel())
+    pv = rng.normal(0, 0.01, p.numel())
+    lv = rng.normal(0, 1, g.numel())
+    np.testing.assert_allclose(
+        np.array(fun["jac_g"](xv, pv)[1].full()), ref_jac(xv, pv).full(), rtol=1e-10, atol=1e-10
+    )
+    np.testing.assert_allclose(
+        np.array(fun["grad_f"](xv, pv)[1]).ravel(),
+        np.array(ref_grad(xv, pv)).ravel(),
+        rtol=1e-10,
+        atol=1e-12,
+    )
+    H = fun["hess_lag"](xv, pv, 0.7, lv).full()
+    np.testing.assert_allclose(H, ref_hess(xv, pv, 0.7, lv).full(), rtol=1e-9, atol=1e-9)
+    assert np.max(np.abs(np.tril(H, -1))) == 0  # IPOPT gets the upper triangle

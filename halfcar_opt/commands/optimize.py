@@ -47,6 +47,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "of the linear and paper laws (the warm start) [default every port]",
     )
     f.add_argument(
+        "--hessian",
+        choices=("exact", "limited-memory"),
+        default="exact",
+        help="IPOPT's Hessian: exact (from per-stage blocks) or limited-memory (L-BFGS) "
+        "[default exact]",
+    )
+    f.add_argument(
         "--c-max",
         type=float,
         default=None,
@@ -208,7 +215,7 @@ def run_force(args: argparse.Namespace) -> int:
     spec = ride_spec(args)
     sc = make_ride_scenario(model, p, args.road, args.speed, grid_step(args), args.duration)
     ports = [n.strip() for n in args.ports.split(",") if n.strip()] if args.ports else None
-    problem = force_problem(model, p, sc, spec, args.mode, ports)
+    problem = force_problem(model, p, sc, spec, args.mode, ports, args.hessian)
     d, passive, warm, ch = problem.data, problem.passive, problem.warm, problem.optimizer.ch
     base: dict[str, Any] = {
         "model": model.name,
@@ -217,6 +224,7 @@ def run_force(args: argparse.Namespace) -> int:
         "spec": spec.describe(),
         "integrator": "rk4",
         "warm_start": warm.source,
+        "hessian": args.hessian,
         "ports": ports or list(model.ports),
     }
     try:
@@ -232,7 +240,8 @@ def run_force(args: argparse.Namespace) -> int:
     }
     print(
         f"optimize force: {model.name}, {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
-        f"({sol.status}, {sol.iterations} iterations, {sol.solve_time:.2f} s)"
+        f"({sol.status}, {sol.iterations} iterations, {args.hessian} Hessian, IPOPT "
+        f"{sol.solve_time:.2f} s; the whole command's time is printed last)"
     )
     for name, value in objective.items():
         print(f"  {name:8s} J = {value:.5g} m/s^2")
@@ -360,7 +369,8 @@ def run_damper(args: argparse.Namespace) -> int:
     label += f", one law per port ({', '.join(dampers)})" if args.per_port else ""
     print(
         f"optimize damper: {model.name}, {label} over {list(base.velocity_range)} m/s, "
-        f"{len(scenarios)} scenarios, design {design.solve_time:.1f} s"
+        f"{len(scenarios)} scenarios, design {design.solve_time:.1f} s (best linear, starts, "
+        "scoring; the whole command's time is printed last)"
     )
     print(
         markdown_table(
@@ -386,6 +396,7 @@ def run_damper(args: argparse.Namespace) -> int:
             f"{tot['semi-active']:.5g} <= optimal passive {tot['optimal_passive']:.5g} <= "
             f"min(paper {tot['paper']:.5g}, best linear {tot['best_linear']:.5g}): "
             + ("holds" if chain["holds"] else "DOES NOT HOLD")
+            + f" ({chain['seconds']:.1f} s)"
         )
     meta = {
         "objective_sum": design.optimal.total,

@@ -8,6 +8,7 @@ means an optimiser stopped early.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -29,9 +30,10 @@ def consistency_chain(
 ) -> dict[str, Any]:
     """Semi-active (warm-started from the optimal law) then active optima per scenario [m/s^2].
 
-    Returns ``per_scenario`` rows, summed ``total`` objectives and whether the chain ``holds``;
-    ``progress`` receives one line per scenario.
+    Returns ``per_scenario`` rows, summed ``total`` objectives, whether the chain ``holds`` and
+    the wall ``seconds`` it took; ``progress`` receives one line per scenario.
     """
+    t0 = time.perf_counter()
     built: dict[tuple, ForceOptimizer] = {}
 
     def optimizer(sc: RideScenario, mode: str) -> ForceOptimizer:
@@ -78,4 +80,9 @@ def consistency_chain(
         <= total["optimal_passive"]
         <= min(total["paper"], total["best_linear"])
     )
-    return {"per_scenario": per, "total": total, "holds": bool(holds)}
+    return {
+        "per_scenario": per,
+        "total": total,
+        "holds": bool(holds),
+        "seconds": time.perf_counter() - t0,
+    }

@@ -62,6 +62,10 @@ IPOPT_OPTIONS = {
     "acceptable_obj_change_tol": 1e-7,
     "max_iter": 150,
     "hessian_approximation": "limited-memory",
+    # a full-rank quasi-Newton model of the few law parameters (IPOPT's default keeps 6 pairs):
+    # from the paper start on the 8 default scenarios 132 iterations to J 3.85655 against 150
+    # (the limit) to 3.86056
+    "limited_memory_max_history": 30,
     "sb": "yes",
 }
 #: Default bound on |F(v)| over the valid range [N] for a designed law: without it the

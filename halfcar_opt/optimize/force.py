@@ -1,4 +1,4 @@
-"""Optimal damper forces on a time grid (``optimize force``): CasADi Opti + IPOPT, multiple shooting.
+"""Optimal damper forces on a time grid (``optimize force``): IPOPT, multiple shooting, exact derivatives.
 
 The controls are the forces of the generated model's ports at the grid nodes, linear in time
 between nodes (first-order hold; the RK4 midpoint stages take the mean of the two ends), the
@@ -20,8 +20,16 @@ stage-1 force flips the sign of the stage-2 velocity); forces on the nodes, held
 cannot. A passive law run by the engine's RK4 differs from its node forces replayed with the
 hold by the discretisation error only; :meth:`ForceOptimizer.warm_start` reports that gap.
 
-The NLP is built once per grid and mode; :meth:`ForceOptimizer.solve` sets the road (stage
-inputs, start state) as Opti parameters and re-solves, warm-started from a passive damper's run.
+Structure: the NLP is stagewise (one column of variables per node; every term of objective,
+defects and limits involves one node or two neighbours), so its Jacobian and Lagrangian Hessian
+are sums of small per-stage blocks. Each block is one SX Function differentiated once and mapped
+over the horizon; :func:`_place` puts the blocks into the sparse pattern IPOPT gets. CasADi's own
+derivatives of the mapped NLP cost one horizon-long sweep per colour (48 ms for the Hessian at
+1000 intervals) and ``expand=True`` builds a 430 000-node expression whose Hessian takes seconds
+to form; the blocks cost 5 ms per Hessian and no build time to speak of.
+
+The NLP is built once per grid and mode; :meth:`ForceOptimizer.solve` passes the road (stage
+inputs, start state) as parameters and re-solves, warm-started from a passive damper's run.
 """
 
 from __future__ import annotations
@@ -75,8 +83,9 @@ SEMI_ACTIVE_OPTIONS = {
     "tol": 1e-5,
     "acceptable_tol": 1e-3,
     "acceptable_iter": 3,
-    "hessian_approximation": "limited-memory",
 }
+#: IPOPT Hessian: ``exact`` (assembled from per-stage blocks, the default) or ``limited-memory``.
+HESSIANS = ("exact", "limited-memory")
 
 
 class OptimizationFailed(UserError):
@@ -156,9 +165,13 @@ class ForceOptimizer:
         mode: str = "active",
         ports: Sequence[str] | None = None,
         fixed_law: DamperLaw | None = None,
+        hessian: str = "exact",
     ):
         if mode not in MODES:
             raise UserError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        if hessian not in HESSIANS:
+            raise UserError(f"hessian must be one of {', '.join(HESSIANS)}, got {hessian!r}")
+        self.hessian = hessian
         if n_steps < 2:
             raise UserError(f"the force grid needs at least 2 intervals, got {n_steps}")
         self.model, self.p, self.N, self.dt, self.spec, self.mode = (
@@ -296,6 +309,7 @@ class ForceOptimizer:
         )
         options: dict[str, Any] = {"print_time": False, "error_on_fail": False}
         ipopt = IPOPT_OPTIONS | (SEMI_ACTIVE_OPTIONS if self.mode == "semi-active" else {})
+        ipopt |= {"hessian_approximation": self.hessian}
         info: dict[str, Any] = {"lbx": lbx.ravel(order="F"), "ubx": ubx.ravel(order="F")}
         if relaxed:
             s = ca.MX.sym("s", n_tr + n_ty)
@@ -387,11 +401,16 @@ class ForceOptimizer:
             [(hp, ks_p * nw, ks_p * nw), (hn, ks_n * nw, ks_n * nw)],
             upper=True,
         )
-        options |= {
+        #: the NLP ``(x, p) -> (f, g)`` and its assembled derivatives (tested against CasADi's own)
+        self.nlp_functions = {
+            "nlp": ca.Function("force_f_g", [x, p], [f, g]),
             "grad_f": ca.Function("force_grad_f", [x, p], [f, grad]),
             "jac_g": ca.Function("force_jac_g", [x, p], [g, jac]),
             "hess_lag": ca.Function("force_hess_lag", [x, p, lam_f, lam_g], [hess]),
         }
+        options |= {k: self.nlp_functions[k] for k in ("grad_f", "jac_g")}
+        if self.hessian == "exact":
+            options["hess_lag"] = self.nlp_functions["hess_lag"]
         nlp = {"x": x, "p": p, "f": f, "g": g}
         return ca.nlpsol("force_nlp", "ipopt", nlp, options | {"ipopt": ipopt}), info
 
@@ -605,6 +624,7 @@ def force_problem(
     spec: RideSpec,
     mode: str = "active",
     ports: Sequence[str] | None = None,
+    hessian: str = "exact",
 ) -> ForceProblem:
     """Build the optimal-force problem of ``scenario`` and warm-start it from a passive law.
 
@@ -620,7 +640,7 @@ def force_problem(
         passive[name] = (run, channels.objective_numpy(run.Y, 1.0 / scenario.dt))
     start = min(passive, key=lambda n: passive[n][1])
     optimizer = ForceOptimizer(
-        model, p, scenario.n_steps, scenario.dt, spec, mode, ports, load_law(start)
+        model, p, scenario.n_steps, scenario.dt, spec, mode, ports, load_law(start), hessian
     )
     return ForceProblem(optimizer, data, passive, optimizer.warm_start(data, load_law(start)))
 
