@@ -73,6 +73,37 @@ IPOPT_OPTIONS = {
 DEFAULT_LAW_FORCE_MAX = 3000.0
 
 
+#: IPOPT's derivative callbacks and which outputs of :attr:`DamperProblem.joint` each returns.
+ROLES = (("grad_f", (0, 1)), ("jac_g", (2, 3)))
+
+
+class _JointPart(ca.Callback):
+    """``(x, p) -> two outputs of a joint Function``, evaluated once per point for all parts."""
+
+    def __init__(self, name: str, joint: ca.Function, part: tuple[int, int], cache: dict):
+        ca.Callback.__init__(self)
+        self.joint, self.part, self.cache = joint, part, cache
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return 2
+
+    def get_n_out(self) -> int:
+        return 2
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self.joint.sparsity_in(0) if i == 0 else ca.Sparsity(0, 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self.joint.sparsity_out(self.part[i])
+
+    def eval(self, args: list[Any]) -> list[Any]:
+        key = np.array(args[0]).tobytes()
+        if self.cache.get("key") != key:
+            self.cache["key"], self.cache["out"] = key, self.joint(args[0])
+        return [self.cache["out"][i] for i in self.part]
+
+
 def ks_max(g: Any, rho: float = KS_RHO) -> Any:
     """Smooth upper bound of max(g) (Kreisselmeier-Steinhauser), CasADi."""
     g = ca.vec(g)
@@ -256,26 +287,36 @@ class DamperProblem:
     def solver(self) -> ca.Function:
         """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0.
 
-        Derivatives given explicitly: the gradient of the limit aggregate by one reverse sweep
-        through the rollouts (CasADi's own Jacobian of ``g`` would take a forward sweep per
-        parameter, as ``g`` has more rows than theta has entries).
+        Derivatives given explicitly: IPOPT asks for the objective gradient and the constraint
+        Jacobian at every iterate; both come from one call of :attr:`joint` per point (one
+        forward and one two-seed reverse sweep through the rollouts). CasADi's own Jacobian of
+        ``g`` would take a forward sweep per parameter, as ``g`` has more rows than theta.
         """
         g = ca.vertcat(self.limits, self.passivity)
-        x, p = self.theta_s, ca.MX.sym("p", 0)
-        jac = ca.vertcat(
-            ca.gradient(self.limits, x).T,
-            ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
-        )
-        nlp = {"x": x, "f": self.total, "g": g}
+        nlp = {"x": self.theta_s, "f": self.total, "g": g}
+        cache: dict[str, Any] = {}
+        self._callbacks = [
+            _JointPart(f"damper_{name}", self.joint, part, cache) for name, part in ROLES
+        ]
         options = {
             "ipopt": IPOPT_OPTIONS,
             "print_time": False,
-            "grad_f": ca.Function(
-                "damper_grad_f", [x, p], [self.total, ca.gradient(self.total, x)]
-            ),
-            "jac_g": ca.Function("damper_jac_g", [x, p], [g, jac]),
+            **{name: cb for (name, _), cb in zip(ROLES, self._callbacks, strict=True)},
         }
         return ca.nlpsol("damper_nlp", "ipopt", nlp, options)
+
+    @cached_property
+    def joint(self) -> ca.Function:
+        """``theta_s -> (J, dJ/dtheta_s, g, dg/dtheta_s)``: g = (limit aggregate, passivity)."""
+        x = self.theta_s
+        rolled = ca.vertcat(self.total, self.limits)
+        d = ca.jacobian(rolled, x)  # two rows: one reverse sweep with two seeds
+        g = ca.vertcat(self.limits, self.passivity)
+        jac = ca.vertcat(
+            d[1, :],
+            ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
+        )
+        return ca.Function("damper_joint", [x], [self.total, d[0, :].T, g, jac])
 
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""
