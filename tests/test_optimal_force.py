@@ -220,3 +220,19 @@ def test_assembled_derivatives_are_casadi_own(mode, spec):
     H = fun["hess_lag"](xv, pv, 0.7, lv).full()
     np.testing.assert_allclose(H, ref_hess(xv, pv, 0.7, lv).full(), rtol=1e-9, atol=1e-9)
     assert np.max(np.abs(np.tril(H, -1))) == 0  # IPOPT gets the upper triangle
+
+
+def test_bench_case_times_the_whole_command(monkeypatch):
+    """The bench case runs the command in a fresh process and keeps its objectives, with the
+    L-BFGS run as its same-run reference (a short grid here)."""
+    from halfcar_opt.bench import optimisation
+    from halfcar_opt.bench.cases import Context
+
+    short = ["--road", "bump", "--speed", "10", "--mode", "semi-active", "--dt", "0.02"]
+    monkeypatch.setattr(optimisation, "FORCE", [*short, "--duration", "1"])
+    entry = optimisation._force(Context(repeats=1, log=lambda _: None))
+    ref = entry["reference"]
+    assert entry["setting"] == "exact Hessian" and ref["setting"] == "limited-memory Hessian"
+    for e in (entry, ref):
+        assert e["seconds"] >= e["ipopt_s"] > 0 and len(e["runs"]) == 1
+        assert e["objective"]["optimal"] < e["objective"]["paper"]
