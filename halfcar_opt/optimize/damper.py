@@ -62,11 +62,46 @@ IPOPT_OPTIONS = {
     "acceptable_obj_change_tol": 1e-7,
     "max_iter": 150,
     "hessian_approximation": "limited-memory",
+    # a full-rank quasi-Newton model of the few law parameters (IPOPT's default keeps 6 pairs):
+    # from the paper start on the 8 default scenarios 132 iterations to J 3.85655 against 150
+    # (the limit) to 3.86056
+    "limited_memory_max_history": 30,
     "sb": "yes",
 }
 #: Default bound on |F(v)| over the valid range [N] for a designed law: without it the
 #: polynomial is free wherever no scenario reaches and its coefficients run away.
 DEFAULT_LAW_FORCE_MAX = 3000.0
+
+
+#: IPOPT's derivative callbacks and which outputs of :attr:`DamperProblem.joint` each returns.
+ROLES = (("grad_f", (0, 1)), ("jac_g", (2, 3)))
+
+
+class _JointPart(ca.Callback):
+    """``(x, p) -> two outputs of a joint Function``, evaluated once per point for all parts."""
+
+    def __init__(self, name: str, joint: ca.Function, part: tuple[int, int], cache: dict):
+        ca.Callback.__init__(self)
+        self.joint, self.part, self.cache = joint, part, cache
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return 2
+
+    def get_n_out(self) -> int:
+        return 2
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self.joint.sparsity_in(0) if i == 0 else ca.Sparsity(0, 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self.joint.sparsity_out(self.part[i])
+
+    def eval(self, args: list[Any]) -> list[Any]:
+        key = np.array(args[0]).tobytes()
+        if self.cache.get("key") != key:
+            self.cache["key"], self.cache["out"] = key, self.joint(args[0])
+        return [self.cache["out"][i] for i in self.part]
 
 
 def ks_max(g: Any, rho: float = KS_RHO) -> Any:
@@ -242,11 +277,46 @@ class DamperProblem:
         )
 
     @cached_property
+    def check(self) -> ca.Function:
+        """``theta_s -> (total, limit aggregate, passivity)``: one rollout, no derivative."""
+        return ca.Function(
+            "damper_check", [self.theta_s], [self.total, self.limits, self.passivity]
+        )
+
+    @cached_property
     def solver(self) -> ca.Function:
-        """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0."""
+        """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0.
+
+        Derivatives given explicitly: IPOPT asks for the objective gradient and the constraint
+        Jacobian at every iterate; both come from one call of :attr:`joint` per point (one
+        forward and one two-seed reverse sweep through the rollouts). CasADi's own Jacobian of
+        ``g`` would take a forward sweep per parameter, as ``g`` has more rows than theta.
+        """
         g = ca.vertcat(self.limits, self.passivity)
         nlp = {"x": self.theta_s, "f": self.total, "g": g}
-        return ca.nlpsol("damper_nlp", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False})
+        cache: dict[str, Any] = {}
+        self._callbacks = [
+            _JointPart(f"damper_{name}", self.joint, part, cache) for name, part in ROLES
+        ]
+        options = {
+            "ipopt": IPOPT_OPTIONS,
+            "print_time": False,
+            **{name: cb for (name, _), cb in zip(ROLES, self._callbacks, strict=True)},
+        }
+        return ca.nlpsol("damper_nlp", "ipopt", nlp, options)
+
+    @cached_property
+    def joint(self) -> ca.Function:
+        """``theta_s -> (J, dJ/dtheta_s, g, dg/dtheta_s)``: g = (limit aggregate, passivity)."""
+        x = self.theta_s
+        rolled = ca.vertcat(self.total, self.limits)
+        d = ca.jacobian(rolled, x)  # two rows: one reverse sweep with two seeds
+        g = ca.vertcat(self.limits, self.passivity)
+        jac = ca.vertcat(
+            d[1, :],
+            ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
+        )
+        return ca.Function("damper_joint", [x], [self.total, d[0, :].T, g, jac])
 
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""
@@ -263,8 +333,12 @@ class DamperProblem:
 
     def feasible(self, theta: np.ndarray, tol: float = 1e-6) -> bool:
         """True when theta meets every aggregate limit and the passivity conditions."""
-        out = self.evaluate(self.scaled(theta))
-        return bool(
+        return self.score(theta, tol)[1]
+
+    def score(self, theta: np.ndarray, tol: float = 1e-6) -> tuple[float, bool]:
+        """Summed objective at theta [m/s^2] and whether theta is feasible (one rollout)."""
+        out = self.check(self.scaled(theta))
+        return float(out[0]), bool(
             np.all(np.array(out[1]) <= 1 + tol)
             and np.all(np.array(out[2]) >= -tol)
             and np.all(np.asarray(theta) >= self.family.lower)
@@ -272,7 +346,7 @@ class DamperProblem:
 
     def value(self, theta: np.ndarray) -> float:
         """Summed objective at theta [m/s^2]."""
-        return float(self.evaluate(self.scaled(theta))[0])
+        return float(self.check(self.scaled(theta))[0])
 
     def optimise(self, starts: list[tuple[str, np.ndarray]]) -> FamilyOptimum:
         """IPOPT from each start; the best feasible point among results and (feasible) starts."""
@@ -282,8 +356,7 @@ class DamperProblem:
         last_status = "not run"
         for name, theta0 in track(starts, f"optimize damper ({self.family.name})", "start"):
             for label, theta, status in self._candidates(name, theta0):
-                ok = self.feasible(theta)
-                value = self.value(theta)
+                value, ok = self.score(theta)
                 tried.append({"start": label, "status": status, "objective": value, "feasible": ok})
                 last_status = status
                 if ok and (best is None or value < best[0]):
@@ -328,7 +401,7 @@ class DamperProblem:
         )
 
     def _violation(self, theta: np.ndarray) -> float:
-        out = self.evaluate(self.scaled(theta))
+        out = self.check(self.scaled(theta))
         return float(
             np.sum(np.maximum(np.array(out[1]) - 1, 0)) + np.sum(np.maximum(-np.array(out[2]), 0))
         )
@@ -345,7 +418,8 @@ def best_linear(
     """The best ``F = c v`` [N s/m]: a log-spaced scan of c, then IPOPT from the best scanned c."""
     prob = DamperProblem(model, p, scenarios, spec, LinearFamily())
     grid = np.geomspace(*c_range, n_scan)
-    values = [(prob.value(np.array([c])), c) for c in grid if prob.feasible(np.array([c]))]
+    scores = [(*prob.score(np.array([c])), c) for c in grid]
+    values = [(value, c) for value, ok, c in scores if ok]
     if not values:
         raise prob._infeasible([("scan", np.array([c])) for c in grid], [], "scan")
     c0 = min(values)[1]
