@@ -184,6 +184,14 @@ def joint_fit(diagnoses: list[Diagnosis], word: str) -> dict | None:
             for f in after.free
             if not f.name.startswith("x0_") and f.name in plant.param_names
         ]
+        # the parameters of effects accepted in earlier rounds are held by the last round's fit:
+        # refitted here too (from their fitted values), so every named effect is shared
+        named = [n for e in first.verdict.effects for n in e["parameters"]]
+        held = [n for n in dict.fromkeys(named) if n in plant.param_names]
+        for n in held:
+            if all(f.name != n for f in free):
+                v = float(p[plant.param_names.index(n)])
+                free.append(FreeParam(n, v, max(abs(v), 1e-12)))
         for k, d in enumerate(diagnoses):
             own = {f.name: f for f in d.baseline.free if f.name.startswith("x0_")}
             rec_after = d.verdict.after or d.baseline
@@ -198,7 +206,7 @@ def joint_fit(diagnoses: list[Diagnosis], word: str) -> dict | None:
         return None
     if not all(np.all(np.isfinite(Y)) for Y in res.Ys):
         return None
-    names = [f.name for f in first.verdict.chosen.aug.free if f.name in res.values]
+    names = [n for n in held if n in res.values]
     return {
         "model_from": first.data.source,
         "parameters": {n: res.estimate(n) for n in names},
