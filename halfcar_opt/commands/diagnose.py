@@ -176,8 +176,6 @@ def _check_finite(d, path: str) -> dict:
 
 def _show_one(d, path: str, json_out, report_dir) -> None:
     from halfcar_opt.diagnose.report import format_rmse, numerical_line, to_json, write_report
-    from halfcar_opt.outputs import staged_folder
-    from halfcar_opt.results import write_json
 
     fit = _check_finite(d, path)
     v = d.verdict
@@ -200,19 +198,11 @@ def _show_one(d, path: str, json_out, report_dir) -> None:
     if d.numerical:
         print(numerical_line(d))
     print(f"({d.seconds:.1f} s)")
-    if json_out:
-        write_json(json_out, "diagnose", to_json(d))
-        print(f"wrote {json_out}")
-    if report_dir:
-        with staged_folder(report_dir) as stage:
-            name = write_report(d, stage).relative_to(stage)
-        print(f"report: {report_dir / name}")
+    _write_outputs(json_out, "diagnose", to_json, report_dir, write_report, d)
 
 
 def _show_many(r, json_out, report_dir) -> None:
     from halfcar_opt.diagnose.records import to_json, write_report
-    from halfcar_opt.outputs import staged_folder
-    from halfcar_opt.results import write_json
 
     for d, path in zip(r.diagnoses, r.sources, strict=True):
         _check_finite(d, path)
@@ -232,10 +222,18 @@ def _show_many(r, json_out, report_dir) -> None:
             f"(confidence {rec['confidence']}, {rec['seconds']:.1f} s)"
         )
     print(f"({r.seconds:.1f} s)")
+    _write_outputs(json_out, "diagnose records", to_json, report_dir, write_report, r)
+
+
+def _write_outputs(json_out, command: str, to_json, report_dir, write_report, result) -> None:
+    """``--json`` (one document) and ``--report`` (a folder staged then moved into place)."""
+    from halfcar_opt.outputs import staged_folder
+    from halfcar_opt.results import write_json
+
     if json_out:
-        write_json(json_out, "diagnose records", to_json(r))
+        write_json(json_out, command, to_json(result))
         print(f"wrote {json_out}")
     if report_dir:
         with staged_folder(report_dir) as stage:
-            name = write_report(r, stage).relative_to(stage)
+            name = write_report(result, stage).relative_to(stage)
         print(f"report: {report_dir / name}")
