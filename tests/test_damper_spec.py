@@ -56,7 +56,7 @@ def _fit(tmp_path: Path, *extra: str) -> int:
     return args.func(args)
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 @pytest.mark.skipif(not DATA.is_dir(), reason="MR-damper data not present")
 def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     spec = tmp_path / "mr_bouc_wen.toml"
@@ -105,7 +105,7 @@ def test_fitted_bouc_wen_spec_replays_the_reported_force(tmp_path, capsys):
     assert_same_channels(tmp_path / "c" / "out.csv", python_rk4(spec, None, t_c, signals, grid))
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 @pytest.mark.skipif(not DATA.is_dir(), reason="MR-damper data not present")
 def test_voltage_bouc_wen_spec_replays_the_reported_force_through_simulate(tmp_path, capsys):
     """``--voltage Y``: the voltage-dependent law is fitted, beats the plain one on the training

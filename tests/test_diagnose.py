@@ -80,7 +80,7 @@ def test_stlsq_recovers_a_sparse_support():
     assert coefficient_unit(Term("d^3", "D^3", 3, 0, None), ("V", "V")) == "V/(V^3)"
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 def test_sindy_fallback_finds_quadratic_damping():
     """v|v| damping is not in the catalogue: the fallback names the term, its place and size."""
     c2 = 3000.0  # N s^2/m^2 in both dampers of the independent truth simulator
@@ -112,7 +112,7 @@ def test_sindy_fallback_finds_quadratic_damping():
 SILVERBOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "silverbox" / "SNLS80mV.csv"
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 @pytest.mark.skipif(not SILVERBOX.exists(), reason="Silverbox data not present")
 def test_silverbox_names_the_progressive_spring():
     """Real data (Wigren & Schoukens 2013): the linear oscillator misses the cubic spring."""
@@ -140,7 +140,7 @@ def test_silverbox_names_the_progressive_spring():
     assert d.verdict.parameters["k3_spring"]["value"] == pytest.approx(3.79, rel=0.03)
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 @pytest.mark.skipif(not SILVERBOX.exists(), reason="Silverbox data not present")
 def test_silverbox_with_raw_means_names_both_effects(tmp_path):
     """Two effects at once (issue 13): without the means removed the first round names the sensor

@@ -246,7 +246,7 @@ def _stage_record(path: Path, kind: str, seed: int, T: float = 8.0, fs: float = 
     return path
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 def test_friction_stage_two_records_and_together(tmp_path):
     """Issue 13, done when: the stage as a user writes it (tests/specs/stage.toml, no friction),
     two records with different excitations and jittered time stamps: coulomb_friction on each,
