@@ -211,7 +211,7 @@ def _rig_diagnosis(rig, m_t: float, monkeypatch):
     )
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 def test_rig_verdict_does_not_depend_on_an_unidentifiable_mass(rig, monkeypatch):
     """10 kg or 1000 kg on a stiff rod, far above the excited band: the same verdict and the same
     friction force within 15 % of the truth (150 N; measured 144.9 N and 133.3 N)."""

@@ -18,7 +18,7 @@ def _record(case, T=6.0, fs=200.0, seed=3):
     return Recording(t, {"road_front": f, "road_rear": r, **{c: meas[c] for c in pt.CHANNELS}})
 
 
-@pytest.mark.slow
+@pytest.mark.proof
 @pytest.mark.parametrize(
     ("case", "effect"),
     [
