@@ -214,10 +214,14 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
 def test_bench_json_validates(tmp_path, monkeypatch):
     """The real command on a 1 s problem instead of 10 s (the document has the same fields)."""
     from halfcar_opt.bench import benchmark
+    from halfcar_opt.bench.cases import load_cases
 
     monkeypatch.setattr(benchmark, "DURATION", 1.0)
     out = tmp_path / "bench.json"
-    assert cli.main(["bench", "--repeats", "1", "--no-export-c", "--json", str(out)]) == 0
+    # every case but the optimisation commands (minutes each; bench_optimisation tests time one)
+    only = ",".join(k for k, c in load_cases().items() if c.group != "optimisation")
+    argv = ["bench", "--repeats", "1", "--no-export-c", "--only", only, "--json", str(out)]
+    assert cli.main(argv) == 0
     doc = json.loads(out.read_text())
     results.validate(doc)
     assert doc["cvodes"]["speedup"] > 1
