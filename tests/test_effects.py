@@ -138,12 +138,11 @@ def test_every_truth_switch_changes_the_simulated_record():
     base_meas = pt.measure(nominal, pt.TruthCase("none"), np.random.default_rng(0))
     made = {c.name: c for c in prove.cases(np.random.default_rng(0), energy)}
     assert set(made) == {"none", "parameter_error", *cands.EFFECTS}
-    # free_play's switch (play_rear) lives on the prove branch until it is merged: until the
-    # independent simulator knows the parameter, the switch cannot be checked here
+    # every switch names parameters the independent simulator knows (free_play's play_rear too)
     known = set(pt.EFFECT_DEFAULTS)
-    pending = [n for n in cands.EFFECTS if not set(made[n].truth.effect_params) <= known]
-    assert set(pending) <= {"free_play"}, pending
-    for name in [n for n in cands.EFFECTS if n not in pending]:
+    unknown = [n for n in cands.EFFECTS if not set(made[n].truth.effect_params) <= known]
+    assert not unknown, unknown
+    for name in cands.EFFECTS:
         case = made[name].truth
         meas = pt.measure(
             pt.simulate_truth(case, t, front, rear, oversample=4), case, np.random.default_rng(0)
