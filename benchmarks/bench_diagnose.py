@@ -6,9 +6,12 @@ Coulomb friction.  The machine is shared, so the time is printed with the load a
 and after, the CPU time of all processes (this one, its workers, gcc) and a same-run reference,
 a fixed single-threaded Python loop timed just before and after (``ratio`` = diagnose time /
 reference time).  Derivations and compiled code are cached across runs; ``--cold`` gives the
-run a fresh cache folder (every candidate derived and compiled, as on a first record).
+run a fresh cache folder (every candidate derived and compiled, as on a first record);
+``--seed N`` another road and noise: after a run with the default seed, a new record of the
+same machine on a warm cache (the candidates' derivations are shared by structure, the compiled
+code by its source: see docs/diagnose.md, "Speed").
 
-Run: ``python benchmarks/bench_diagnose.py [--cold] [--workers N]``.
+Run: ``python benchmarks/bench_diagnose.py [--cold] [--workers N] [--seed N]``.
 """
 
 from __future__ import annotations
@@ -41,9 +44,10 @@ def reference_seconds() -> float:
     return time.perf_counter() - start
 
 
-def record() -> Recording:
-    """30 s at 500 Hz, six channels, 40 N Coulomb friction, from the truth simulator."""
-    rng = np.random.default_rng(11)
+def record(seed: int = 11) -> Recording:
+    """30 s at 500 Hz, six channels, 40 N Coulomb friction, from the truth simulator (road and
+    noise from ``seed``)."""
+    rng = np.random.default_rng(seed)
     t, f, r, _ = pt.rig_road(30.0, 500.0, rng)
     case = pt.TruthCase("coulomb_friction", effect_params={"Fc": 40.0})
     meas = pt.measure(pt.simulate_truth(case, t, f, r), case, rng)
@@ -60,12 +64,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cold", action="store_true", help="a fresh cache: derive and compile all")
     ap.add_argument("--workers", type=int, default=0, help="worker processes (default: engine's)")
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=11,
+        help="road and noise seed (another seed after a run: a new record on a warm cache)",
+    )
     args = ap.parse_args()
     if args.cold:
         os.environ["HALFCAR_OPT_CACHE"] = tempfile.mkdtemp(prefix="bench-diagnose-")
     if args.workers:
         os.environ["HALFCAR_OPT_WORKERS"] = str(args.workers)
-    rec = record()
+    rec = record(args.seed)
     load0, ref0 = os.getloadavg()[0], reference_seconds()
     start, cpu = time.perf_counter(), cpu_seconds()
     d = diagnose(rec, "halfcar", load_law("linear"))

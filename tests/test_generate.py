@@ -209,3 +209,41 @@ def test_c_agrees_with_python(tmp_path, name):
         np.testing.assert_allclose(
             _call(lib[f"{name}_equilibrium"], model.nq, p), model.equilibrium(p), rtol=1e-12
         )
+
+
+def test_specs_differing_only_in_values_share_one_derivation(tmp_path, monkeypatch):
+    """The derivation cache is keyed by structure: a spec that differs only in parameter values
+    is not derived again and gets its own defaults (its equilibrium is the one of the first
+    model at those parameters); values that break a check of the derivation still give the
+    derivation's error."""
+    import derive.generate
+
+    monkeypatch.setenv("HALFCAR_OPT_CACHE", str(tmp_path / "cache"))
+    text = (ROOT / "tests" / "specs" / "mass_spring_damper.toml").read_text()
+    first, other, loose, broken = (tmp_path / f"{n}.toml" for n in ("a", "b", "c", "d"))
+    first.write_text(text)
+    other.write_text("# another header\n" + text.replace("value = 1000.0", "value = 4000.0"))
+    loose.write_text(text.replace("value = 1000.0", "value = -1.0"))
+    broken.write_text(text.replace("value = 1000.0", "value = 0.0"))
+    a = load_model(first)
+    derived = []
+    real = derive.generate.generate
+    monkeypatch.setattr(derive.generate, "generate", lambda p: derived.append(p) or real(p))
+    b = load_model(other)
+    assert derived == []
+    assert b.param_defaults.tolist() == [1.0, 20.0, 4000.0]
+    assert hashlib.sha256(other.read_bytes()).hexdigest() == b.module.SPEC_SHA256
+    x = a.x_equilibrium(a.params(k=4000.0))
+    u = np.array([2.0])
+    np.testing.assert_allclose(
+        b.rest_state(b.param_defaults, u), a.rest_state(a.params(k=4000.0), u)
+    )
+    assert b.rest_state(b.param_defaults, u)[0] == pytest.approx(2.0 / 4000.0)  # u / k
+    np.testing.assert_array_equal(b.x_equilibrium(b.param_defaults), x)
+    with pytest.raises(Exception, match=r"parameters\.k\.value\] value -1.0 lies outside"):
+        load_model(loose)
+    with pytest.raises(Exception, match="no static equilibrium"):
+        load_model(broken)
+    assert [p.name for p in derived] == [
+        "d.toml"
+    ]  # the check at the new defaults failed: derived afresh

@@ -293,10 +293,12 @@ def _interp_weights(t: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray
 
 
 class _Compiled:
-    """CasADi functions of one model on given record lengths, built once and compiled together:
-    the multiple-shooting interval with exact forward sensitivities of the states and reported
-    channels with respect to the interval's start state and *every* model parameter (so any
-    choice of fitted parameters reuses them), the node outputs, and the free run per length."""
+    """CasADi functions of one model on given record lengths, in two groups each built (and
+    compiled together) on its first call: the free runs ``run<n>`` per record length, and the
+    fit's ``node`` outputs and multiple-shooting intervals ``int<M>`` with exact forward
+    sensitivities of the states and reported channels with respect to the interval's start state
+    and *every* model parameter (so any choice of fitted parameters reuses them).  A plant that
+    only simulates (a replay, a fit's result in another process) never builds the sensitivities."""
 
     def __init__(
         self,
@@ -308,22 +310,66 @@ class _Compiled:
         native: bool = True,
     ):
         m = system.model
-        nx, nu, npar, ny = m.nx, m.nu, m.np, len(out_idx)
+        self.system, self.out_idx, self.lengths, self.use_native = system, out_idx, lengths, native
+        self.nx, self.ny, self.npar, self.K, self.S = m.nx, len(out_idx), m.np, K, substeps
+        #: the functions built so far by name, and their compiled forms
+        self.funs: dict[str, ca.Function] = {}
+        self.native: dict[str, NativeFunction] = {}
+
+    @cached_property
+    def _step(self) -> ca.Function:
+        """One RK4 step of the closed loop."""
+        return rk4_step(self.system.functions["rhs"], "oe_rk4")
+
+    def _runs(self) -> dict[str, ca.Function]:
+        """``run<n>``: the free run from a start state on ``n`` samples (outputs and states)."""
+        nx, nu, npar, substeps = self.nx, self.system.model.nu, self.npar, self.S
+        x, p, h = ca.SX.sym("x", nx), ca.SX.sym("p", npar), ca.SX.sym("h")
+        u0, um, u1, u = (ca.SX.sym(n, nu) for n in ("u0", "um", "u1", "u"))
+        plain = ca.Function("oe_plain", [x, u0, um, u1, p, h], [self._step(x, u0, um, u1, p, h)])
+        yf = ca.Function(
+            "oe_y", [x, u, p], [self.system.functions["outputs"](x, u, p)[self.out_idx]]
+        )
+        pm = ca.MX.sym("p", npar)
+        funs: dict[str, ca.Function] = {}
+        for n in sorted(set(self.lengths)):
+            steps = (n - 1) * substeps
+            x0 = ca.MX.sym("x0", nx)
+            V0, Vm, V1 = (ca.MX.sym(k, nu, steps) for k in ("V0", "Vm", "V1"))
+            Hn, Un = ca.MX.sym("H", 1, steps), ca.MX.sym("U", nu, n)
+            X = ca.horzcat(
+                x0,
+                plain.mapaccum("oe_roll", steps)(x0, V0, Vm, V1, pm, Hn)[
+                    :, substeps - 1 :: substeps
+                ],
+            )
+            funs[f"run{n}"] = ca.Function(
+                f"oe_run_{n}", [x0, V0, Vm, V1, Hn, Un, pm], [yf.map(n)(X, Un, pm), X]
+            )
+        return funs
+
+    def _sensitivities(self) -> dict[str, ca.Function]:
+        """``node`` (outputs and their Jacobian at a node) and ``int<M>`` (M shooting intervals)."""
+        nx, nu, npar, ny, K, substeps = (
+            self.nx,
+            self.system.model.nu,
+            self.npar,
+            self.ny,
+            self.K,
+            self.S,
+        )
         nz = nx + npar
-        self.nx, self.ny, self.npar, self.K, self.S = nx, ny, npar, K, substeps
-        rhs, outf = system.functions["rhs"], system.functions["outputs"]
-        step = rk4_step(rhs, "oe_rk4")
         x, p, h = ca.SX.sym("x", nx), ca.SX.sym("p", npar), ca.SX.sym("h")
         u0, um, u1, u = (ca.SX.sym(n, nu) for n in ("u0", "um", "u1", "u"))
         S = ca.SX.sym("S", nx, nz)
-        xn = step(x, u0, um, u1, p, h)
+        xn = self._step(x, u0, um, u1, p, h)
         Sn = ca.jacobian(xn, x) @ S + ca.horzcat(ca.SX.zeros(nx, nx), ca.jacobian(xn, p))
         sens_step = ca.Function(
             "oe_sens_step",
             [ca.vertcat(x, ca.vec(S)), u0, um, u1, p, h],
             [ca.vertcat(xn, ca.vec(Sn))],
         )
-        y = outf(x, u, p)[out_idx]
+        y = self.system.functions["outputs"](x, u, p)[self.out_idx]
         Jy = ca.jacobian(y, x) @ S + ca.horzcat(ca.SX.zeros(ny, nx), ca.jacobian(y, p))
         out_sens = ca.Function(
             "oe_out_sens", [ca.vertcat(x, ca.vec(S)), u, p], [ca.vertcat(y, ca.vec(Jy))]
@@ -341,35 +387,30 @@ class _Compiled:
         funs: dict[str, ca.Function] = {
             "node": ca.Function("oe_node", [ss, us, p], [out_sens(xs_node, us, p)])
         }
-        plain = ca.Function("oe_plain", [x, u0, um, u1, p, h], [xn])
-        yf = ca.Function("oe_y", [x, u, p], [y])
-        for n in sorted(set(lengths)):
+        for n in sorted(set(self.lengths)):
             M = -(-(n - 1) // K)
             funs[f"int{M}"] = interval.map(f"oe_interval_{M}", "serial", M, [6], [])
-            steps = (n - 1) * substeps
-            x0 = ca.MX.sym("x0", nx)
-            V0, Vm, V1 = (ca.MX.sym(k, nu, steps) for k in ("V0", "Vm", "V1"))
-            Hn, Un = ca.MX.sym("H", 1, steps), ca.MX.sym("U", nu, n)
-            X = ca.horzcat(
-                x0,
-                plain.mapaccum("oe_roll", steps)(x0, V0, Vm, V1, pm, Hn)[
-                    :, substeps - 1 :: substeps
-                ],
-            )
-            funs[f"run{n}"] = ca.Function(
-                f"oe_run_{n}", [x0, V0, Vm, V1, Hn, Un, pm], [yf.map(n)(X, Un, pm), X]
-            )
-        self.funs = funs
+        return funs
+
+    def _build(self, name: str) -> None:
+        """Build (and compile, when native) the group of function ``name``."""
+        runs = name.startswith("run")
+        funs = self._runs() if runs else self._sensitivities()
+        self.funs.update(funs)
+        if not self.use_native:
+            return
         gen = ca.CodeGenerator("oe_functions.c", {"with_header": False})
         for f in funs.values():
             gen.add(f)
-        lib = compile_cached(gen.dump(), f"oe_{m.name}", OE_CFLAGS) if native else None
-        self.native: dict[str, NativeFunction] = (
-            {k: NativeFunction(f, lib) for k, f in funs.items()} if lib is not None else {}
-        )
+        stem = f"oe_{self.system.model.name}" + ("_run" if runs else "")
+        lib = compile_cached(gen.dump(), stem, OE_CFLAGS)
+        if lib is not None:
+            self.native.update({k: NativeFunction(f, lib) for k, f in funs.items()})
 
     def call(self, name: str, *args: np.ndarray) -> list[np.ndarray]:
         """Evaluate function ``name`` on NumPy arrays (compiled when a C compiler was found)."""
+        if name not in self.funs:
+            self._build(name)
         if name in self.native:
             return self.native[name](*(np.asarray(a, dtype=float) for a in args))
         return [np.array(r) for r in self.funs[name](*args)]

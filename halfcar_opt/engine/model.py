@@ -2,7 +2,8 @@
 
 ``load_model("halfcar")`` imports ``generated/halfcar/model.py``; a spec given by path (or a
 shipped spec whose generated code is stale) is derived once into a cache directory keyed by
-the spec's hash and imported from there, through the same derivation and Python backend.
+the spec's structure (its text without the parameter values, which are only the derived code's
+defaults) and imported from there, through the same derivation and Python backend.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
+import json
+import tomllib
 import warnings
 from functools import cached_property
 from pathlib import Path
@@ -301,27 +304,107 @@ def _import_generated(path: Path, digest: str) -> ModuleType:
     return _derive_into_cache(path, digest)
 
 
-def _derive_into_cache(path: Path, digest: str) -> ModuleType:
-    """Derive a spec into the cache, keyed by the spec's and the derivation code's hashes."""
-    from derive.generate import derive_code_digest, generate, write
+def _structure(text: str) -> tuple[str, dict[str, float] | None]:
+    """The spec's structure as canonical text: its TOML data without the parameters' values
+    (and without comments), and those values by name.  The derived code takes parameters as
+    arguments, so it depends on the structure only; the values are its defaults.  Text that is
+    not a spec with numeric values is its own structure (``None``: the derivation reports it)."""
+    try:
+        data = tomllib.loads(text)
+        values = {n: float(e["value"]) for n, e in data["parameters"].items()}
+        for entry in data["parameters"].values():
+            entry.pop("value")
+        return json.dumps(data, sort_keys=True), values
+    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError, AttributeError):
+        return text, None
 
-    digest = hashlib.sha256((digest + derive_code_digest()).encode()).hexdigest()
+
+def _derive_into_cache(path: Path, digest: str) -> ModuleType:
+    """Derive a spec into the cache, keyed by the spec's *structure* (:func:`_structure`) and the
+    derivation code's hash, and import it with this spec's parameter defaults.
+
+    Specs that differ only in parameter values (diagnose's candidates on each record, holding
+    fitted values) share one derivation.  A derivation made with other values is reused after
+    the checks that depend on values: the spec is read again (positive masses and inertias,
+    values within their bounds) and the mass matrix at q = 0 and the closed-form equilibrium
+    must be regular and finite at the new defaults; otherwise the spec is derived afresh, which
+    gives the derivation's own error message.  The cached files keep the first values.
+    """
+    from derive.generate import derive_code_digest, generate, write
+    from derive.spec import load_spec
+
+    structure, values = _structure(path.read_text(encoding="utf-8"))
+    key = hashlib.sha256(
+        (hashlib.sha256(structure.encode()).hexdigest() + derive_code_digest()).encode()
+    ).hexdigest()[:16]
     # a hit needs no derivation (the folder name holds both hashes; the spec name is inside)
-    hits = sorted(cache_dir().glob(f"*-{digest[:16]}/*/model.py"))
-    if hits:
-        module_file, name = hits[0], hits[0].parent.name
-    else:
+    hits = sorted(cache_dir().glob(f"*-{key}/*/model.py"))
+    module = _import_module(hits[0], key) if hits else None
+    if module is not None and values is not None and _values(module) != values:
+        load_spec(path)  # the value checks of reading (SpecError, as a derivation gives it)
+        _set_values(module, values)
+        if not _regular_at_defaults(module):
+            module = None
+    if module is None:
         gen = generate(path)
-        name = gen.spec.name
-        out = cache_dir() / f"{name}-{digest[:16]}"
-        module_file = out / name / "model.py"
-        if not module_file.exists():
-            write(gen, out)
+        out = cache_dir() / f"{gen.spec.name}-{key}"
+        write(gen, out)
+        module = _import_module(out / gen.spec.name / "model.py", key)
+    module.__dict__["SPEC_SHA256"] = digest
+    return module
+
+
+def _import_module(module_file: Path, key: str) -> ModuleType:
+    """Import a derived model.py under a name of its own (not kept in ``sys.modules``)."""
     mod_spec = importlib.util.spec_from_file_location(
-        f"_halfcar_generated_{name}_{digest[:16]}", module_file
+        f"_halfcar_generated_{module_file.parent.name}_{key}", module_file
     )
     if mod_spec is None or mod_spec.loader is None:
         raise UserError(f"cannot import the model derived into {module_file}")
     module = importlib.util.module_from_spec(mod_spec)
     mod_spec.loader.exec_module(module)
     return module
+
+
+def _values(module: ModuleType) -> dict[str, float]:
+    """A derived module's parameter defaults by name."""
+    return {p[0]: float(p[1]) for p in module.PARAMETERS}
+
+
+def _set_values(module: ModuleType, values: dict[str, float]) -> None:
+    """Give a derived module (of the same structure) other parameter defaults."""
+    module.__dict__["PARAMETERS"] = tuple((p[0], values[p[0]], *p[2:]) for p in module.PARAMETERS)
+
+
+def _regular_at_defaults(module: ModuleType) -> bool:
+    """Whether, at the module's parameter defaults and q = 0 (the derivation's test point), the
+    mass matrix and the static stiffness of the held coordinates are regular and the closed-form
+    equilibrium (if any) is finite: the value-dependent checks of the derivation."""
+    p = np.array([v[1] for v in module.PARAMETERS], dtype=float)
+    nq, nx = len(module.COORDINATES), len(module.STATES)
+    if nq == 0:
+        return True
+    held = [i for i, c in enumerate(module.COORDINATES) if c not in module.FREE_COORDINATES]
+    try:
+        with np.errstate(all="ignore"):
+            mass = np.array(module.mass_matrix(np.zeros(nq), p, np), dtype=float).reshape(nq, nq)
+            z0 = np.array(module.internal_initial(p, np), dtype=float).ravel()
+            x = np.concatenate([np.zeros(2 * nq), z0])
+            jac = module.jacobians(
+                x, np.zeros(len(module.INPUTS)), np.zeros(len(module.PORTS)), p, np
+            )
+            stiff = np.array(jac["A"], dtype=float).reshape(nx, nx)[nq:][held][:, held]
+            closed = module.equilibrium(p, np)
+            q = np.zeros(nq) if closed is None else np.array(closed, dtype=float)
+    except (ArithmeticError, ValueError):
+        return False
+
+    def regular(m: np.ndarray, tol: float) -> bool:
+        if m.size == 0:
+            return True
+        if not np.all(np.isfinite(m)):
+            return False
+        sv = np.linalg.svd(m, compute_uv=False)
+        return bool(sv[-1] > tol * max(sv[0], 1e-300))
+
+    return regular(mass, 1e-12) and regular(stiff, 1e-9) and bool(np.all(np.isfinite(q)))
