@@ -664,16 +664,21 @@ class Plant:
                     y[i] = y[i] + val
         return y
 
-    def linearise(self, p: np.ndarray, nodes: np.ndarray, record: int) -> dict[str, np.ndarray]:
+    def linearise(
+        self, p: np.ndarray, nodes: np.ndarray, record: int, columns: Sequence[int] | None = None
+    ) -> dict[str, np.ndarray]:
         """Multiple-shooting evaluation of ``record`` from node states ``nodes`` (nx, M) at full
         parameters ``p``, condensed: reported channels ``Y`` (N, ny), their Jacobian ``J``
-        (N, ny, nP) with respect to the full parameter vector (node 0 is the start state of the
-        parameters; the other nodes follow the linearised continuity), the constant ``Yc``
-        (N, ny) of the linearised prediction ``Y + Yc + J dP``, the continuity defects ``c``
-        (nx, M-1), the node-step maps ``A`` (M, nx, nP) and ``a`` (M, nx) with
-        ``ds_i = A_i dP + a_i``, and ``JYs`` (M, K, ny, nx) for the multipliers."""
+        (N, ny, nc) with respect to the full parameter vector's entries ``columns`` (all when
+        None; node 0 is the start state of the parameters; the other nodes follow the linearised
+        continuity), the constant ``Yc`` (N, ny) of the linearised prediction ``Y + Yc + J dP``
+        (``dP`` on ``columns``), the continuity defects ``c`` (nx, M-1), the node-step maps ``A``
+        (M, nx, nc) and ``a`` (M, nx) with ``ds_i = A_i dP + a_i``, and ``JYs`` (M, K, ny, nx)
+        for the multipliers."""
         cp, nx, ny, K = self.compiled, self.model.nx, len(self.out_idx), self.K
-        npar, nP = self.n_dyn, len(self.param_names)
+        npar = self.n_dyn
+        cols = np.arange(len(self.param_names)) if columns is None else np.asarray(columns, int)
+        nc = cols.size
         nz = nx + npar
         si = self.step_inputs[record]
         M, n = si["M"], self.records[record].t.size
@@ -683,61 +688,76 @@ class Plant:
         _, dxeq, yoff, dyoff = self.equilibrium(pd)
         Send = xend[nx:].reshape(nz, nx, M).transpose(2, 1, 0)  # (M, nx, nz)
         Jk = Yk[ny:].reshape(nz, ny, M, K).transpose(2, 3, 1, 0)  # (M, K, ny, nz)
-        G, P = Send[:, :, :nx], Send[:, :, nx:]
-        JYs, JYp = Jk[..., :nx], Jk[..., nx:]
+        # the chosen columns: model parameters (their place among the columns, and in p) and
+        # this record's start-state offsets (the other records' columns stay zero)
+        dyn = np.flatnonzero(cols < npar)
+        dyn_p = cols[dyn]
         ix0 = self.i_x0 + record * nx
-        A = np.zeros((M, nx, nP))
+        own = np.flatnonzero((cols >= ix0) & (cols < ix0 + nx))
+        G, P = Send[:, :, :nx], Send[:, :, nx:][:, :, dyn_p]
+        JYs, JYp = Jk[..., :nx], Jk[..., nx:][..., dyn_p]
+        A = np.zeros((M, nx, nc))
         a = np.zeros((M, nx))
-        A[0, :, :npar] = dxeq
-        A[0, :, ix0 : ix0 + nx] = np.eye(nx)
+        A[0][:, dyn] = dxeq[:, dyn_p]
+        A[0][cols[own] - ix0, own] = 1.0
         c = xend[:nx, :-1] - nodes[:, 1:]
         for i in range(M - 1):
             A[i + 1] = G[i] @ A[i]
-            A[i + 1, :, :npar] += P[i]
+            A[i + 1][:, dyn] += P[i]
             a[i + 1] = G[i] @ a[i] + c[:, i]
-        J = JYs @ A[:, None]  # (M, K, ny, nP)
-        J[..., :npar] += JYp
+        J = JYs @ A[:, None]  # (M, K, ny, nc)
+        J[..., dyn] += JYp
         Yc = (JYs @ a[:, None, :, None])[..., 0]
-        J0 = np.zeros((1, ny, nP))
-        J0[0, :, :npar] = (
-            node[ny:].reshape(nz, ny).T[:, nx:] + node[ny:].reshape(nz, ny).T[:, :nx] @ dxeq
-        )
-        J0[0, :, ix0 : ix0 + nx] = node[ny:].reshape(nz, ny).T[:, :nx]
+        Jnode = node[ny:].reshape(nz, ny).T  # (ny, nz): start state, then model parameters
+        J0 = (Jnode[:, :nx] @ A[0])[None]
+        J0[0][:, dyn] += Jnode[:, nx:][:, dyn_p]
         Y = np.concatenate([node[None, :ny], Yk[:ny].T[: n - 1]]) - yoff
-        J = np.concatenate([J0, J.reshape(M * K, ny, nP)[: n - 1]])
-        J[..., :npar] -= dyoff
+        J = np.concatenate([J0, J.reshape(M * K, ny, nc)[: n - 1]])
+        J[..., dyn] -= dyoff[:, dyn_p]
         Yc = np.concatenate([np.zeros((1, ny)), Yc.reshape(M * K, ny)[: n - 1]])
-        Y, J, Yc = self._measure_linear(Y, J, Yc, p, record)
+        Y, J, Yc = self._measure_linear(Y, J, Yc, p, record, cols)
         return {"Y": Y, "J": J, "Yc": Yc, "c": c, "A": A, "a": a, "JYs": JYs, "G": G}
 
     def _measure_linear(
-        self, Y: np.ndarray, J: np.ndarray, Yc: np.ndarray, p: np.ndarray, record: int
+        self,
+        Y: np.ndarray,
+        J: np.ndarray,
+        Yc: np.ndarray,
+        p: np.ndarray,
+        record: int,
+        cols: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The measurement model applied to a linearised prediction (rows: samples)."""
+        """The measurement model applied to a linearised prediction (rows: samples; the
+        Jacobian's columns are the parameter vector's entries ``cols``)."""
         terms = self._terms(p, record)
         if not terms:
             return Y, J, Yc
         Y, J, Yc = Y.copy(), J.copy(), Yc.copy()
         t = self.records[record].t
+        place = {int(j): k for k, j in enumerate(cols)}
         for order in ("delay", "gain", "bias"):
             for j, i, kind, val in terms:
                 if kind != order:
                     continue
+                k = place.get(j)
                 if kind == "delay":
                     i0, w, g = _interp_weights(t, val)
                     slope = g * (Y[i0 + 1, i] - Y[i0, i])
                     Y[:, i] = (1 - w) * Y[i0, i] + w * Y[i0 + 1, i]
                     J[:, i] = (1 - w)[:, None] * J[i0, i] + w[:, None] * J[i0 + 1, i]
                     Yc[:, i] = (1 - w) * Yc[i0, i] + w * Yc[i0 + 1, i]
-                    J[:, i, j] = slope
+                    if k is not None:
+                        J[:, i, k] = slope
                 elif kind == "gain":
                     J[:, i] *= val
-                    J[:, i, j] = Y[:, i]
+                    if k is not None:
+                        J[:, i, k] = Y[:, i]
                     Y[:, i] *= val
                     Yc[:, i] *= val
                 else:
                     Y[:, i] += val
-                    J[:, i, j] = 1.0
+                    if k is not None:
+                        J[:, i, k] = 1.0
         return Y, J, Yc
 
     def _measure_transpose(self, v: np.ndarray, p: np.ndarray, record: int) -> np.ndarray:
@@ -823,13 +843,13 @@ def _evaluate(
     for r, (mask, w) in enumerate(zip(masks, weights, strict=True)):
         if not mask.any():
             continue
-        lin = plant.linearise(p, nodes[r], r)
+        lin = plant.linearise(p, nodes[r], r, idx)
         Yd = plant.records[r].Y.T
         rows = w[None, :] * mask[:, None]
         e = (rows * (Yd - lin["Y"]))[mask]
         parts["e"].append(e.ravel())
         parts["b"].append((e - (rows * lin["Yc"])[mask]).ravel())
-        parts["J"].append(-(rows[:, :, None] * lin["J"][:, :, idx])[mask].reshape(-1, len(idx)))
+        parts["J"].append(-(rows[:, :, None] * lin["J"])[mask].reshape(-1, len(idx)))
         parts["c"].append(lin["c"])
         parts["lin"][r] = lin
     return {
@@ -949,8 +969,7 @@ def solve(
     def step_to(dzv: np.ndarray, ev: dict[str, Any]) -> tuple[np.ndarray, list[np.ndarray]]:
         p_new = p.copy()
         p_new[idx] = np.clip(p[idx] + dzv, lo, hi)
-        dP = np.zeros(p.size)
-        dP[idx] = p_new[idx] - p[idx]
+        dP = p_new[idx] - p[idx]
         new_nodes = [n.copy() for n in nodes]
         for r, lin in ev["lin"].items():
             new_nodes[r] = nodes[r] + (lin["A"] @ dP + lin["a"]).T
