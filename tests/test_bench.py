@@ -58,3 +58,44 @@ def test_results_are_never_overwritten(tmp_path):
     first.write_text("{}")
     second = results_path(tmp_path)
     assert second != first and not second.exists() and second.name.startswith("bench-")
+
+
+def test_bench_progress_counts_every_case(monkeypatch):
+    """bench's progress bar: one step per case (and the baseline when a case is compared with it),
+    all announced at the first step so the remaining time covers the whole run."""
+    from halfcar_opt.bench import benchmark, cases
+
+    def quick(ctx):
+        return {"seconds": 0.1, "cpu_seconds": 0.1, "runs": [0.1], "load_average": [0.0, 0.0]}
+
+    registry = {k: cases.Case(k, f"case {k}", "a test", quick) for k in ("a", "b", "c")}
+    monkeypatch.setattr(benchmark, "load_cases", lambda: registry)
+    steps = []
+
+    class Recorder:
+        def __init__(self, desc):
+            steps.append(("open", desc))
+
+        def __call__(self, text, planned=0):
+            steps.append((text, planned))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            steps.append(("close", 0))
+
+    monkeypatch.setattr(benchmark, "Steps", Recorder)
+    r = benchmark.run_benchmark(repeats=1, log=lambda _: None, only=["a", "c"])
+    assert r["cases"] == ["a", "c"]
+    assert steps == [("open", "bench"), ("case a", 2), ("case c", 0), ("close", 0)]
+    monkeypatch.setitem(registry, "b", cases.Case("b", "case b", "x", quick, vs_baseline=True))
+    monkeypatch.setattr(benchmark, "measure_baseline", lambda ctx: quick(ctx))
+    steps.clear()
+    benchmark.run_benchmark(repeats=1, log=lambda _: None)
+    assert [s for s in steps if s[0] not in ("open", "close")] == [
+        ("baseline", 4),
+        ("case a", 0),
+        ("case b", 0),
+        ("case c", 0),
+    ]

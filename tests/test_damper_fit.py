@@ -301,3 +301,45 @@ def test_real_mr_damper_cross_record(tmp_path: Path) -> None:
         result.validation["bouc_wen_voltage"]["rmse"] < 0.95 * result.validation["bouc_wen"]["rmse"]
     )
     assert_trustworthy(report.to_json(result))
+
+
+def test_progress_hears_of_every_bouc_wen_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``fit damper``'s progress bar: the memoryless laws, the hysteresis check, then one step per
+    run of the hysteresis state in the Bouc-Wen fit (counted against the real runs), the first
+    announcing the grid plus the expected refinement."""
+    t, x = _noise_motion(seconds=2.0)
+    bench = _series(t, x)
+    bench.force = dfit.BoucWen(1200.0, 4000.0, 700.0, 0.0, 400.0, 1.5).force(bench)
+    runs = [0]
+    real = dfit._bouc_wen_linear
+
+    def counted(*args, **kwargs):
+        runs[0] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(dfit, "_bouc_wen_linear", counted)
+    steps: list[tuple[str, int]] = []
+    result = dfit.fit_damper(
+        bench, order=5, progress=lambda text, planned=0: steps.append((text, planned))
+    )
+    assert "bouc_wen" in [m.name for m in result.models]
+    assert steps[:2] == [("memoryless laws", 2), ("hysteresis check", 0)]
+    bw = [s for s in steps[2:] if s[0].startswith("Bouc-Wen, run")]
+    assert len(bw) == len(steps) - 2 == runs[0] - 1  # every state run but the final coefficients'
+    assert bw[0][1] == 15 + dfit.REFINE_EVALS and all(p == 0 for _, p in bw[1:])
+
+
+def test_progress_is_quiet_off_a_terminal(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """In a log (stderr not a terminal) the command writes no progress-bar text."""
+    t, x = _noise_motion(seconds=2.0)
+    bench = _series(t, x)
+    f = dfit.BoucWen(1200.0, 4000.0, 700.0, 0.0, 400.0, 1.5).force(bench)
+    path = tmp_path / "rig.csv"
+    pd.DataFrame({"t": t, "D": x, "F": f}).to_csv(path, index=False)
+    assert _run(path, "--order", "5") == 0
+    captured = capsys.readouterr()
+    assert (
+        "bouc_wen" in captured.out and "\r" not in captured.err and "fit damper" not in captured.err
+    )

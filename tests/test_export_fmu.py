@@ -448,7 +448,7 @@ def test_command_and_bad_input(tmp_path, capsys):
     for argv, message in (
         (["--damper", "magic"], "magic"),
         (["--spec", "nosuchcar"], "nosuchcar"),
-        (["--out", str(tmp_path / "x.zip")], "must name a .fmu file"),
+        (["--out", str(tmp_path / "x.zip")], "supported: .fmu"),
     ):
         args = _cli(["--spec", "quartercar", "--out", str(tmp_path / "x.fmu"), *argv])
         with pytest.raises(UserError, match=message):

@@ -106,3 +106,88 @@ def test_cli_frequency_road_profile(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "road profile at 15 m/s" in out
     assert _cli(["study", "frequency", "--spec", "seat", "--speed", "15"]) == 2
+
+
+# -- two correlated tracks (the full car on an ISO 8608 road) ---------------------------------
+FULL = load_model("fullcar")
+TWO_TRACK_OUTPUTS = ["body_acc", "roll_acc", "defl_fl", "defl_rr"]
+
+
+def _iso(seed: int):
+    """A band-limited ISO road (0.05..2 cycles/m: at 10 m/s, 0.5..20 Hz) for exact RK4 runs."""
+    from halfcar_opt.engine.roads import ISO8608Road
+
+    return ISO8608Road("C", seed, band=(0.05, 2.0), components=40, fade_in=10.0)
+
+
+def _realised(road, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per harmonic of ``road`` and its right track: the output phasors per m (len(outputs), N)
+    of the linearisation, and the harmonics' temporal frequencies [Hz]."""
+    from halfcar_opt.engine.frequency import road_response
+    from halfcar_opt.engine.tracks import track_of
+
+    law = load_law("linear")
+    f = road.frequencies * speed
+    HL = road_response(FULL, FULL.param_defaults, law, TWO_TRACK_OUTPUTS, f, speed, side="left")
+    HR = road_response(FULL, FULL.param_defaults, law, TWO_TRACK_OUTPUTS, f, speed, side="right")
+    right = track_of(road, "right", 1.5)
+    assert np.allclose(right.frequencies, road.frequencies)
+    left_phasor = road.amplitudes * np.exp(1j * road.phases)
+    right_phasor = right.amplitudes * np.exp(1j * right.phases)
+    return HL * left_phasor + HR * right_phasor, f
+
+
+def test_each_track_response_is_the_simulated_two_track_run():
+    """The full car on two coherent ISO tracks (linear dampers): after the fade-in, the RK4 run
+    equals the sum over harmonics of each track's linearised response, sample by sample."""
+    from halfcar_opt.engine.excitation import RoadExcitation
+    from halfcar_opt.engine.integrators import Simulator
+    from halfcar_opt.engine.system import ClosedLoop
+
+    speed, road = 10.0, _iso(3)
+    Y, f = _realised(road, speed)
+    t = np.arange(0, 20.0 + 1e-9, 1e-3)
+    p = FULL.param_defaults
+    run = Simulator(ClosedLoop(FULL, load_law("linear")), RoadExcitation(FULL, road, p), t, "rk4")
+    result = run.run(p, speed, check_range=False)
+    late = t >= 10.0  # fade-in over the first 10 m (1 s) and 9 s of settling
+    for i, name in enumerate(TWO_TRACK_OUTPUTS):
+        predicted = np.imag(Y[i][:, None] * np.exp(2j * np.pi * f[:, None] * t[late])).sum(axis=0)
+        sim = result.channel(name)[late]
+        err = np.sqrt(np.mean((sim - predicted) ** 2)) / np.sqrt(np.mean(predicted**2))
+        assert err < 1e-4, (name, err)
+    assert np.std(result.channel("roll_acc")[late]) > 0.1 * np.std(result.channel("body_acc")[late])
+
+
+def test_two_track_psd_is_the_mean_over_random_right_tracks():
+    """The output PSD on two tracks integrated over the road's sub-bands equals the variance of
+    the realisations averaged over 300 seeds (the right track's phases are random): the coherence
+    enters as it should; a single track (coherence 1) or independent tracks (0) would not."""
+    from halfcar_opt.engine.frequency import road_response, two_track_psd
+
+    speed, law, p = 10.0, load_law("linear"), FULL.param_defaults
+    road = _iso(0)
+    edges = np.geomspace(*road.band, road.frequencies.size + 1)
+    df = np.diff(edges) * speed  # sub-band widths in Hz around the harmonics
+    S = two_track_psd(FULL, p, law, TWO_TRACK_OUTPUTS, road.frequencies * speed, speed, road)
+    expected = (S * df).sum(axis=1)
+    samples = np.array(
+        [(np.abs(_realised(_iso(k), speed)[0]) ** 2 / 2).sum(axis=1) for k in range(300)]
+    )
+    mean, sem = samples.mean(axis=0), samples.std(axis=0) / np.sqrt(len(samples))
+    assert np.all(np.abs(mean - expected) <= 4 * sem + 1e-12 * expected), (mean, expected, sem)
+    f = road.frequencies * speed
+    HL = road_response(FULL, p, law, TWO_TRACK_OUTPUTS, f, speed, side="left")
+    HR = road_response(FULL, p, law, TWO_TRACK_OUTPUTS, f, speed, side="right")
+    G = road.psd(road.frequencies) / speed * df
+    roll = TWO_TRACK_OUTPUTS.index("roll_acc")
+    one_track = (G * np.abs(HL + HR) ** 2).sum(axis=1)
+    independent = (G * (np.abs(HL) ** 2 + np.abs(HR) ** 2)).sum(axis=1)
+    for wrong in (one_track, independent):
+        assert abs(wrong[roll] - mean[roll]) > 10 * sem[roll]
+    # a half car (one track) has no right wheels: its PSD is G |H|^2 of the single-track response
+    half = load_model("halfcar")
+    ph = half.param_defaults
+    Hh = road_response(half, ph, law, ["body_acc"], f, speed)
+    Sh = two_track_psd(half, ph, law, ["body_acc"], f, speed, road)
+    assert np.allclose(Sh, road.psd(road.frequencies) / speed * np.abs(Hh) ** 2, rtol=1e-12)

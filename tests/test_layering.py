@@ -7,7 +7,8 @@
 - A workflow package (fit, optimize, diagnose, paper, bench, export_c) imports only itself, the
   engine, plots, the shared utilities and derive: never another workflow.
 - ``halfcar_opt.commands`` may import anything; nothing imports commands except the command line
-  (``cli``, which loads them by name).
+  (``cli``, which loads them by name).  Argument blocks several commands share live beside it,
+  in ``cli_options`` (the top layer, like ``cli``).
 - ``derive/`` never imports ``halfcar_opt``; ``generated/`` is data and pure functions: it imports
   nothing and defines no classes.
 """
@@ -82,7 +83,7 @@ def layer(name: str) -> str | None:
         return parts[0]
     if parts[0] != "halfcar_opt":
         return None
-    if len(parts) == 1 or parts[1] in ("cli", "__main__"):
+    if len(parts) == 1 or parts[1] in ("cli", "cli_options", "__main__"):
         return "top"
     return parts[1]
 

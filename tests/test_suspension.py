@@ -253,3 +253,59 @@ def test_seat_on_a_floor_recording_has_one_comfort_optimum(tmp_path):
     assert _cli(run) == 0
     acc = _read(csv)["seat_acc"]
     assert np.sqrt(np.mean(acc**2)) == pytest.approx(point["comfort"], rel=1e-6)
+
+
+def _progressive_quartercar(tmp_path):
+    """The shipped quarter car with a progressive spring k d + k3 d^3 (k3 with bounds)."""
+    from pathlib import Path
+
+    text = Path(load_model("quartercar").spec_path).read_text(encoding="utf-8")
+    text = text.replace('force = "k*d"', 'force = "k*d + k3*d**3"', 1)
+    text = text.replace(
+        "[parameters]\n",
+        '[parameters]\nk3 = { value = 2.0e6, unit = "N/m^3", description = "progressive term", '
+        "bounds = [0.0, 1.0e8] }\n",
+        1,
+    )
+    path = tmp_path / "qcar_progressive.toml"
+    path.write_text(text, encoding="utf-8")
+    return load_model(str(path))
+
+
+def test_a_nonlinear_spring_is_designed_per_element_with_every_coefficient(tmp_path):
+    """--design spring on a progressive spring: both k and k3 get their own copy (value and bounds
+    of the source), the variant equals the original at the defaults, and simulate of the optimum
+    reproduces its comfort; the optimum differs from the linear-only (k) design."""
+    from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
+    from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem
+
+    model = _progressive_quartercar(tmp_path)
+    p = model.param_defaults
+    scenarios = parse_ride_scenarios(model, p, ["iso8608:D@20"], 0.01, 3.0)
+    limits = SuspensionLimits(None, 0.075, "peak", 0.25)
+
+    def problem(design):
+        return SuspensionProblem(model, p, scenarios, RideSpec(), design, limits)
+
+    own, shared = problem(["spring", "c"]), problem(["k", "k3", "c"])
+    assert own.design == ["c", "k_spring", "k3_spring"]
+    i = own.model.index("params", "k3_spring")
+    assert own.model.param_bounds[i] == (0.0, 1.0e8) and own.model.param_defaults[i] == 2.0e6
+    a, b = own.default(), shared.default()
+    for name in ("comfort", "holding", "travel"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-10), name
+    best = own.best_comfort(holding=0.3)
+    linear_only = problem(["k", "c"]).best_comfort(holding=0.3)
+    assert best.comfort <= linear_only.comfort * (1 + 1e-6)  # k3 fixed is one point of it
+    assert best.values["k3_spring"] != pytest.approx(2.0e6, rel=1e-3)  # k3 was designed
+    csv = tmp_path / "run.csv"
+    args = ["simulate", "--spec", str(own.spec_path), "--road", "iso8608:D", "--speed", "20"]
+    args += ["--integrator", "rk4", "--dt", "0.01", "--duration", "3"]
+    for name, value in best.values.items():
+        if name != "c":
+            args += ["--param", f"{name}={value!r}"]
+    law = tmp_path / "c.toml"
+    LinearDamper(best.values["c"]).save(law)
+    assert _cli([*args, "--damper", str(law), "--out", str(csv)]) == 0
+    acc = _read(csv)["body_acc"]
+    assert np.sqrt(np.mean(acc**2)) == pytest.approx(best.comfort, rel=1e-6)

@@ -14,7 +14,8 @@ start-up, imports, model load, kernel from the compiled cache, one run) and the 
 (same with an empty cache: the C compile included); the ``simulate`` command from a shell; the
 seed's RMS sweep (26 speeds x 2 dampers, 13 s each); the exported C (steps per second).  Other
 modules of :data:`~halfcar_opt.bench.cases.CASE_MODULES` add theirs (optimisation problems).
-Every time is the median of ``repeats`` runs; wall and CPU time (for a fresh process: its CPU
+A progress bar (cases done, the current one, the time left from the mean case time) shows on a
+terminal once the run has taken 5 s.  Every time is the median of ``repeats`` runs; wall and CPU time (for a fresh process: its CPU
 time and its children's) and the 1-minute load average are recorded with each figure, and
 ratios to the baseline are given for both."""
 
@@ -48,6 +49,7 @@ from halfcar_opt.engine.dampers import DamperLaw, RangeWarning, load_law
 from halfcar_opt.engine.excitation import RoadExcitation
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.model import Model, load_model
+from halfcar_opt.engine.progress import Steps
 from halfcar_opt.engine.roads import SineRoad
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
@@ -330,13 +332,16 @@ def run_benchmark(
         raise UserError(f"bench --only: no case {', '.join(unknown)} (cases: {', '.join(cases)})")
     ctx = Context(repeats, log)
     load_start = load()
-    with warnings.catch_warnings():
+    baseline = any(cases[k].vs_baseline for k in keys)
+    with warnings.catch_warnings(), Steps("bench") as step:
         warnings.simplefilter("ignore", RangeWarning)
         result: dict[str, Any] = {}
-        if any(cases[k].vs_baseline for k in keys):
+        if baseline:
+            step("baseline", planned=1 + len(keys))
             ctx.baseline = measure_baseline(ctx)
             result["baseline"] = ctx.baseline
-        for key in keys:
+        for i, key in enumerate(keys):
+            step(cases[key].title, planned=0 if baseline or i else len(keys))
             log(f"{cases[key].title}:")
             result[key] = run_case(cases[key], ctx)
     return {

@@ -46,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Generate or check; returns 1 when ``--check`` finds stale files."""
     from derive.generate import GENERATED_DIR, generate, shipped_specs, stale_files, write
+    from halfcar_opt.engine.progress import bar
     from halfcar_opt.outputs import cache_dir, check_folder
 
     if args.out is not None:
@@ -59,19 +60,21 @@ def run(args: argparse.Namespace) -> int:
         )
     specs = args.specs or shipped_specs()
     stale_all = []
-    for spec in specs:
-        gen = generate(spec)
-        if args.check:
-            stale = stale_files(gen, out_dir)
-            stale_all += stale
-            state = f"STALE ({len(stale)} file(s))" if stale else "up to date"
-            print(f"{gen.spec.name}: {state}")
-        else:
-            written = write(gen, out_dir)
-            print(
-                f"{gen.spec.name}: derived and generated in {gen.seconds:.2f} s, "
-                f"{len(written)} of {len(gen.files)} file(s) changed in {out_dir / gen.spec.name}"
-            )
+    with bar(len(specs), "derive", "spec", delay=5.0) as progress:  # on a terminal, after 5 s
+        for spec in specs:
+            gen = generate(spec)
+            if args.check:
+                stale = stale_files(gen, out_dir)
+                stale_all += stale
+                state = f"STALE ({len(stale)} file(s))" if stale else "up to date"
+                print(f"{gen.spec.name}: {state}")
+            else:
+                written = write(gen, out_dir)
+                print(
+                    f"{gen.spec.name}: derived and generated in {gen.seconds:.2f} s, "
+                    f"{len(written)} of {len(gen.files)} file(s) changed in {out_dir / gen.spec.name}"
+                )
+            progress.update(1)
     if stale_all:
         print("stale generated files (run `python -m halfcar_opt derive` and commit):")
         for path in stale_all:

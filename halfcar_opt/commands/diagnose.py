@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 
+from halfcar_opt.cli_options import add_damper_option, damper_choice
+
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``diagnose`` sub-command."""
@@ -29,11 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="CSV recording(s) (docs/conventions.md §2); several: diagnosed together",
     )
     p.add_argument("--spec", required=True, help="shipped spec name or a spec .toml")
-    p.add_argument(
-        "--damper",
-        default="linear",
-        help="damper law for the spec's damper ports: linear (default), paper or a law file",
-    )
+    add_damper_option(p, car_default="linear")
     p.add_argument(
         "--fs", type=float, metavar="HZ", help="sampling frequency when there is no t column"
     )
@@ -112,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         "fit_names": _list(args.fit),
         "estimate_x0": args.x0 == "estimate",
     }
-    law = load_law(args.damper)
+    law = load_law(damper_choice(args.spec, args.damper, "linear"))
     with Steps("diagnose", echo=lambda s: print(f"  ... {s}", flush=True)) as progress:
         try:
             if len(recs) == 1:

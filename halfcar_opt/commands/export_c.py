@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from halfcar_opt.cli_options import add_damper_option, add_spec_option, damper_choice
 from halfcar_opt.outputs import add_force_option
 
 
@@ -17,16 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "output channel, the damper law), an example program (input CSV -> channel CSV), "
         "a Makefile and a CMakeLists.txt. Only the C standard library and libm are needed.",
     )
-    p.add_argument(
-        "--spec",
-        default="halfcar",
-        help="shipped spec name or path to a .toml spec (default halfcar)",
-    )
-    p.add_argument(
-        "--damper",
-        default="paper",
-        help="linear | paper | path to a damper-law TOML (default paper)",
-    )
+    add_spec_option(p)
+    add_damper_option(p)
     p.add_argument(
         "--out",
         required=True,
@@ -44,8 +37,9 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import check_folder, staged_folder
 
     out = check_folder(args.out, args.overwrite, "--out")
+    damper = damper_choice(args.spec, args.damper)
     with staged_folder(out) as stage:
-        export = export_c(args.spec, args.damper, stage)
+        export = export_c(args.spec, damper, stage)
     print(f"exported model '{export.prefix}' with damper law '{export.law.name}' to {out}:")
     for path in export.files:
         print(f"  {path.name}")

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
+
+from halfcar_opt.cli_options import add_damper_option, add_spec_option, damper_choice
+from halfcar_opt.outputs import add_force_option
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,27 +21,29 @@ def register(sub: argparse._SubParsersAction) -> None:
         "units and descriptions. The binary is compiled with the system C compiler for "
         "this platform (linux64); the C sources ship inside the FMU too.",
     )
+    add_spec_option(p)
+    add_damper_option(p)
     p.add_argument(
-        "--spec",
-        default="halfcar",
-        help="shipped spec name or path to a .toml spec (default halfcar)",
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE.fmu",
+        help="the FMU file to write (an existing file needs --force)",
     )
-    p.add_argument(
-        "--damper",
-        default="paper",
-        help="linear | paper | path to a damper-law TOML (default paper)",
-    )
-    p.add_argument(
-        "--out", type=Path, required=True, metavar="FILE.fmu", help="the FMU file to write"
-    )
+    add_force_option(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Build the FMU and print what it holds and how to run it."""
     from halfcar_opt.export_c.fmu import CS_STEP_MAX, export_fmu
+    from halfcar_opt.outputs import atomic_file, check_file
 
-    export = export_fmu(args.spec, args.damper, args.out)
+    out = check_file(args.out, args.overwrite, "--out", ("fmu",))
+    assert out is not None  # --out is required
+    damper = damper_choice(args.spec, args.damper)
+    with atomic_file(out) as tmp:  # the FMU under its name only once it is complete
+        export = replace(export_fmu(args.spec, damper, tmp), path=out)
     print(
         f"wrote {export.path}: FMI 2.0 Model Exchange + Co-Simulation FMU of '{export.identifier}' "
         f"with damper law '{export.law.name}', binary for {export.platform}"

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from halfcar_opt.cli_options import add_damper_option, damper_choice
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``fit`` command with its ``damper`` and ``model`` sub-commands."""
@@ -54,12 +56,7 @@ def register_model(fit_sub: argparse._SubParsersAction) -> argparse.ArgumentPars
     )
     p.add_argument("--start", metavar="P=V,...", help="starting values (default: spec defaults)")
     p.add_argument("--set", metavar="P=V,...", help="fixed values of other parameters")
-    p.add_argument(
-        "--damper",
-        default="linear",
-        metavar="LAW",
-        help="law of the model's damper ports: preset (linear, paper) or TOML file",
-    )
+    add_damper_option(p, car_default="linear")
     d = p.add_argument_group("data")
     d.add_argument("--fs", type=float, metavar="HZ", help="sampling frequency of a file without t")
     d.add_argument("--map", metavar="OLD=NEW,...", help="rename columns, e.g. V1=u,V2=y")
@@ -247,7 +244,8 @@ def run_model(args: argparse.Namespace) -> int:
     p0 = model.params({**fixed, **start})
     train = _window(rec, args.train_window, args.train_samples, "train") or (0, rec.t.size)
     test = _window(rec, args.test_window, args.test_samples, "test")
-    system = ClosedLoop(model, load_law(args.damper) if "damper" in model.port_types else None)
+    law = load_law(damper_choice(args.spec, args.damper, "linear"))
+    system = ClosedLoop(model, law if "damper" in model.port_types else None)
     options = FitOptions(
         interval=args.shooting_interval,
         substeps=args.substeps,

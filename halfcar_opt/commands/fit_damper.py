@@ -136,6 +136,7 @@ def run_damper(args: argparse.Namespace) -> int:
     """Run ``fit damper``; user mistakes raise UserError (exit code 2 in the CLI)."""
     import numpy as np
 
+    from halfcar_opt.engine.progress import Steps
     from halfcar_opt.engine.recording import parse_map
     from halfcar_opt.errors import UserError, numerical_warnings
     from halfcar_opt.fit import damper_report as report
@@ -167,30 +168,33 @@ def run_damper(args: argparse.Namespace) -> int:
     series = bench if bench.is_series else None
     fit_data = cycle_peaks(bench) if args.cycles else bench
     numerics: list[str] = []
-    try:
-        with numerical_warnings(numerics):
-            result = fit_damper(
-                fit_data,
-                order=args.order,
-                constraint=args.constraint,
-                series=series,
-                bouc_wen=not args.no_dynamic,
+    with Steps("fit damper") as progress:  # a bar with the time left, on a terminal after 5 s
+        try:
+            with numerical_warnings(numerics):
+                result = fit_damper(
+                    fit_data,
+                    order=args.order,
+                    constraint=args.constraint,
+                    series=series,
+                    bouc_wen=not args.no_dynamic,
+                    progress=progress,
+                )
+        except np.linalg.LinAlgError as exc:
+            raise UserError(
+                f"{args.file}: the least-squares fit failed numerically ({exc}); check the "
+                "columns' units and magnitudes"
+            ) from None
+        lo, hi = fit_data.velocity_range
+        if not np.all(np.isfinite(result.primary.law.force(np.linspace(lo, hi, 201)))):
+            raise UserError(
+                f"{args.file}: the fitted law '{result.primary.name}' is not finite over "
+                f"[{lo:g}, {hi:g}] m/s; nothing written (check the data for outliers)"
             )
-    except np.linalg.LinAlgError as exc:
-        raise UserError(
-            f"{args.file}: the least-squares fit failed numerically ({exc}); check the "
-            "columns' units and magnitudes"
-        ) from None
-    lo, hi = fit_data.velocity_range
-    if not np.all(np.isfinite(result.primary.law.force(np.linspace(lo, hi, 201)))):
-        raise UserError(
-            f"{args.file}: the fitted law '{result.primary.name}' is not finite over "
-            f"[{lo:g}, {hi:g}] m/s; nothing written (check the data for outliers)"
-        )
-    if args.validate:
-        other = load_bench(args.validate, time=args.time, fs=args.fs, rename=rename, **options)
-        with numerical_warnings(numerics):
-            validate(result, cycle_peaks(other) if args.cycles else other)
+        if args.validate:
+            progress(f"validation on {Path(args.validate).name}", 1)
+            other = load_bench(args.validate, time=args.time, fs=args.fs, rename=rename, **options)
+            with numerical_warnings(numerics):
+                validate(result, cycle_peaks(other) if args.cycles else other)
     if numerics:
         result.notes.append(
             "numerical warnings during the fit (handled; the reported numbers are "

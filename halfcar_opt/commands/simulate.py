@@ -6,6 +6,7 @@ import argparse
 import warnings
 from pathlib import Path
 
+from halfcar_opt.cli_options import add_damper_option, add_spec_option, damper_choice
 from halfcar_opt.outputs import add_force_option
 
 
@@ -34,11 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """Options shared by commands that describe one run."""
-    p.add_argument(
-        "--spec",
-        default="halfcar",
-        help="shipped spec name or path to a .toml spec (default halfcar)",
-    )
+    add_spec_option(p)
     p.add_argument(
         "--road",
         default="bump",
@@ -70,11 +67,7 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
         "--seed", type=int, default=0, help="seed for random phases and ISO 8608 roads (default 0)"
     )
     p.add_argument("--speed", type=float, default=5.0, help="forward speed [m/s] (default 5)")
-    p.add_argument(
-        "--damper",
-        default="paper",
-        help="linear | paper | path to a damper-law TOML (default paper)",
-    )
+    add_damper_option(p)
     p.add_argument(
         "--duration",
         type=float,
@@ -137,7 +130,7 @@ def scenario_from_args(args: argparse.Namespace):
         spec=args.spec,
         road=args.road,
         speed=args.speed,
-        damper=args.damper,
+        damper=damper_choice(args.spec, args.damper),
         duration=args.duration,
         dt=args.dt,
         integrator=args.integrator,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from halfcar_opt.cli_options import add_damper_option, damper_choice
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``study`` with ``damping``."""
@@ -166,11 +168,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "where the spec has them]",
     )
     fr.add_argument(
-        "--damper",
-        default="linear",
-        metavar="LAW",
-        help="damper law on every damper port, linearised at v = 0 [default linear]",
+        "--road",
+        default=None,
+        metavar="iso8608:CLASS[:...]",
+        help="with --speed: also the output PSD and RMS on this random road, on two coherent "
+        "tracks for a car with left and right wheels (isotropic coherence, Dodds & Robson)",
     )
+    add_damper_option(fr, car_default="linear")  # linearised at v = 0
     fr.add_argument(
         "--freqs",
         default="0.1:50:400",
@@ -375,8 +379,14 @@ def run_frequency(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from halfcar_opt.engine.dampers import load_law
-    from halfcar_opt.engine.frequency import frequency_response, road_response, steady_state_ratio
+    from halfcar_opt.engine.frequency import (
+        frequency_response,
+        road_response,
+        steady_state_ratio,
+        two_track_psd,
+    )
     from halfcar_opt.engine.progress import track
+    from halfcar_opt.engine.roads import ISO8608Road, parse_road
     from halfcar_opt.errors import UserError
     from halfcar_opt.optimize.report import markdown_table, plot_bode
     from halfcar_opt.optimize.ride_options import spec_model
@@ -394,6 +404,11 @@ def run_frequency(args: argparse.Namespace) -> int:
     inp = args.input or model.inputs[0]
     if args.speed is not None:  # the road profile, every road input (rear delayed)
         inp = f"road profile at {args.speed:g} m/s"
+    road = parse_road(args.road) if args.road else None
+    if road is not None and not (isinstance(road, ISO8608Road) and args.speed is not None):
+        raise UserError(
+            f"--road {args.road}: the PSD response needs a random road iso8608:CLASS and --speed"
+        )
 
     def response(freqs: np.ndarray) -> np.ndarray:
         if args.speed is None:
@@ -409,7 +424,7 @@ def run_frequency(args: argparse.Namespace) -> int:
     if not np.all(values > 0):
         raise UserError(f"--freqs '{args.freqs}': frequencies must be > 0 Hz")
     f = np.geomspace(values[0], values[-1], values.size) if ":" in args.freqs else values
-    law = load_law(args.damper)
+    law = load_law(damper_choice(args.spec, args.damper, "linear"))
     H = response(f)
     units = dict(zip(model.outputs, model.output_units, strict=True))
     peaks = [
@@ -440,6 +455,19 @@ def run_frequency(args: argparse.Namespace) -> int:
                     "relative_difference": abs(sim - h) / abs(h),
                 }
             )
+    psd, rms = None, []
+    if road is not None:
+        assert args.speed is not None
+        psd = two_track_psd(model, p, law, outputs, f, args.speed, road)
+        # expected variance over the road's band: its sub-bands (log-spaced) around each harmonic
+        edges = np.geomspace(*road.band, road.frequencies.size + 1)
+        fk = road.frequencies * args.speed
+        band = two_track_psd(model, p, law, outputs, fk, args.speed, road) @ (
+            np.diff(edges) * args.speed
+        )
+        rms = [[o, float(np.sqrt(v)), units[o]] for o, v in zip(outputs, band, strict=True)]
+        print(f"expected RMS on {road.description} at {args.speed:g} m/s (linearised):")
+        print(markdown_table(["output", "RMS", "unit"], rms))
     if checks:
         print(
             markdown_table(
@@ -452,6 +480,8 @@ def run_frequency(args: argparse.Namespace) -> int:
         for o, h in zip(outputs, H, strict=True):
             cols[f"mag_{o}"] = np.abs(h)
             cols[f"phase_deg_{o}"] = np.degrees(np.unwrap(np.angle(h)))
+        for o, row in zip(outputs, psd if psd is not None else [], strict=False):
+            cols[f"psd_{o}"] = row
         with atomic_file(out) as tmp:
             pd.DataFrame(cols).to_csv(tmp, index=False)
         print(f"wrote {out}")
@@ -477,6 +507,7 @@ def run_frequency(args: argparse.Namespace) -> int:
                 "damper": law.name,
                 "peaks": peaks,
                 "checks": checks,
+                **({"road": road.description, "rms": rms} if road is not None else {}),
             },
         )
     return 0

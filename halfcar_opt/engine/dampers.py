@@ -500,8 +500,10 @@ def read_law_file(path: str | Path) -> DamperLaw:
 PRESET_FILES: dict[str, Path] = {
     "linear": PRESET_DIR / "linear.toml",
     "paper": PRESET_DIR / "paper.toml",
+    "none": PRESET_DIR / "none.toml",
 }
-#: The shipped laws: "linear" (c = 2417.42 N s/m) and "paper" (seed Table 2 polynomial).
+#: The shipped laws: "linear" (c = 2417.42 N s/m), "paper" (seed Table 2 polynomial) and "none"
+#: (zero force, for an optional damper port).
 PRESETS: dict[str, DamperLaw] = {name: read_law_file(p) for name, p in PRESET_FILES.items()}
 
 

@@ -10,7 +10,9 @@ for the input column b of ``B_u + B_F K P_uv`` (and the same for d).  An input w
 partner ``<name>_dot`` among the spec's inputs (tyre damping) is driven as ``(u, s u)``.
 ``H`` of a displacement output against a displacement input is the transmissibility.
 :func:`road_response` drives every road input with one profile, the rear wheels a wheelbase / speed
-later (``exp(-s L / V)``): the transmissibility from the road a half or full car sees.  A
+later (``exp(-s L / V)``): the transmissibility from the road a half or full car sees; with
+``side`` one track only.  :func:`two_track_psd` combines both tracks' responses with the
+left/right coherence of a random road: the output PSD of a full car on two correlated tracks.  A
 nonlinear law (the seed's polynomial) enters with its slope at 0: small-amplitude behaviour.
 
 :class:`SineExcitation` drives one input with a sinusoid for the time-domain check
@@ -28,11 +30,18 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw
-from halfcar_opt.engine.excitation import Excitation, RoadExcitation, road_roles, wheelbase
+from halfcar_opt.engine.excitation import (
+    Excitation,
+    RoadExcitation,
+    road_roles,
+    track_width,
+    wheelbase,
+)
 from halfcar_opt.engine.integrators import Simulator
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.roads import HarmonicRoad
+from halfcar_opt.engine.roads import HarmonicRoad, ISO8608Road
 from halfcar_opt.engine.system import ClosedLoop
+from halfcar_opt.engine.tracks import isotropic_coherence
 from halfcar_opt.errors import UserError
 
 
@@ -84,15 +93,25 @@ def frequency_response(
 
 
 def road_response(
-    model: Model, p: np.ndarray, laws: Any, outputs: Sequence[str], f: np.ndarray, speed: float
+    model: Model,
+    p: np.ndarray,
+    laws: Any,
+    outputs: Sequence[str],
+    f: np.ndarray,
+    speed: float,
+    side: str | None = None,
 ) -> np.ndarray:
     """H (len(outputs), len(f)) to one road profile w(x) driven at ``speed`` [m/s], per m of w.
 
     Every road input of the spec (:func:`~halfcar_opt.engine.excitation.road_roles`) sees w: the
     front ones w(V t), the rear ones w(V t - L), L the wheelbase, so their phasor is
-    ``exp(-s L / V)``; a rate input ``_dot`` is ``s`` times its partner's.  Left and right wheels
-    see the same profile (a single track).
+    ``exp(-s L / V)``; a rate input ``_dot`` is ``s`` times its partner's.  ``side`` None: left
+    and right wheels see the same profile (a single track); ``"left"`` / ``"right"``: only that
+    track's wheels do, the other track is flat (inputs without a side, a half car's, are on the
+    left track, as :class:`~halfcar_opt.engine.roads.TwoTrackRoad` drives them).
     """
+    if side not in (None, "left", "right"):
+        raise ValueError(f"side must be None, 'left' or 'right', got {side!r}")
     if not (math.isfinite(speed) and speed > 0):
         raise UserError(f"--speed must be a positive number of m/s, got {speed}")
     roles = road_roles(model)
@@ -103,12 +122,48 @@ def road_response(
     def drive(s: complex) -> np.ndarray:
         u = np.zeros(model.nu, dtype=complex)
         for i, role in enumerate(roles):
-            if role is not None:
+            if role is not None and side in (None, role[2] or "left"):
                 where, rate, _ = role
                 u[i] = (s if rate else 1.0) * (np.exp(-s * delay) if where == "rear" else 1.0)
         return u
 
     return _response(model, p, laws, drive, outputs, f)
+
+
+def two_track_psd(
+    model: Model,
+    p: np.ndarray,
+    laws: Any,
+    outputs: Sequence[str],
+    f: np.ndarray,
+    speed: float,
+    road: ISO8608Road,
+) -> np.ndarray:
+    """One-sided PSD (len(outputs), len(f)) [output unit^2/Hz] of each output driven at ``speed``
+    [m/s] over two random tracks of ``road``'s displacement PSD Gd(n) [m^3] with the coherence
+    of :mod:`~halfcar_opt.engine.tracks` (the tracks the road's :func:`track_of` builds, a
+    track width apart: ``road.track_width`` or the spec's ``track_width`` / ``b``):
+
+        S_y(f) = G(f) (|H_L|^2 + |H_R|^2 + 2 rho(n) Re(H_L conj(H_R))),  n = f / V,  G = Gd(n) / V
+
+    with H_L, H_R the responses to each track alone (:func:`road_response` with ``side``).  A
+    single-track model (a half car) has H_R = 0: ``S_y = G |H|^2``.  The integral of S_y over a
+    band is the expected output variance there (over the right track's random phases); the
+    integral over the road's sub-bands is what its harmonic realisations give on average."""
+    f = np.asarray(f, dtype=float)
+    HL = road_response(model, p, laws, outputs, f, speed, side="left")
+    HR = road_response(model, p, laws, outputs, f, speed, side="right")
+    n = f / speed
+    sides = {role[2] for role in road_roles(model) if role is not None}
+    width = road.track_width or track_width(model, p)
+    if "right" in sides and width is None:
+        raise UserError(
+            f"model '{model.name}' has right wheels but no parameter track_width or b: give the "
+            "road a track width (iso8608:CLASS:WIDTH)"
+        )
+    rho = isotropic_coherence(n, width) if "right" in sides else np.zeros_like(n)
+    cross = 2.0 * rho * np.real(HL * np.conj(HR))
+    return road.psd(n) / speed * (np.abs(HL) ** 2 + np.abs(HR) ** 2 + cross)
 
 
 def _response(

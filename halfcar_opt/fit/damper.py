@@ -51,6 +51,18 @@ GUESSES: dict[str, tuple[str, ...]] = {
     "displacement": ("d", "x", "disp", "displacement", "defl_front", "defl_rear"),
 }
 
+#: ``progress(text, planned)``: a step of the fit begins, announcing ``planned`` more steps (this
+#: one included), as :class:`halfcar_opt.engine.progress.Steps` takes them.
+Progress = Callable[[str, int], None]
+#: Force evaluations a Bouc-Wen refinement takes, announced to the progress bar up front (the
+#: measured count varies with the record; the bar never passes 100 %).
+REFINE_EVALS = 30
+
+
+def _no_progress(text: str, planned: int = 0) -> None:
+    """The default of ``progress``: say nothing."""
+
+
 #: The seed's linear-from-average skips points with |v| below this share of max |v|.
 AVERAGE_MIN_SHARE = 0.1
 #: Velocity grid points on which polynomial constraints are imposed.
@@ -699,20 +711,38 @@ def non_physical(bw: BoucWen) -> list[str]:
     ]
 
 
-def fit_bouc_wen(bench: BenchData, passive: bool = False) -> BoucWen:
+def _counted(
+    resid: Callable[[np.ndarray], np.ndarray], text: str, planned: int, progress: Progress
+) -> Callable[[np.ndarray], np.ndarray]:
+    """``resid`` telling ``progress`` of each evaluation (the first one announces ``planned``)."""
+    calls = [0]
+
+    def run(theta: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        progress(f"{text}, run {calls[0]}", planned if calls[0] == 1 else 0)
+        return resid(theta)
+
+    return run
+
+
+def fit_bouc_wen(
+    bench: BenchData, passive: bool = False, progress: Progress = _no_progress
+) -> BoucWen:
     """Fit :class:`BoucWen` to a time series by variable projection: for each (rho, sigma) the
     state w is simulated and (c0, k0, alpha, f0) follow by linear least squares (``passive``:
     bounded to c0, k0 >= 0); (log rho, sigma in [0.5, 20]) are searched on a grid scaled by the
     displacement RMS, then refined by ``scipy.optimize.least_squares``."""
     x = _require_series(bench)
     x_rms = float(np.std(x)) or float(np.max(np.abs(x))) or 1.0
-
-    def resid(theta: np.ndarray) -> np.ndarray:
-        return _bouc_wen_linear(bench, simulate_w(bench, math.exp(theta[0]), theta[1]), passive)[1]
-
     grid = [
         (math.log(s / x_rms), sig) for s in (0.3, 1.0, 3.0, 10.0, 30.0) for sig in (0.5, 1.0, 2.0)
     ]
+
+    def w_resid(theta: np.ndarray) -> np.ndarray:
+        return _bouc_wen_linear(bench, simulate_w(bench, math.exp(theta[0]), theta[1]), passive)[1]
+
+    what = "Bouc-Wen (passive)" if passive else "Bouc-Wen"
+    resid = _counted(w_resid, what, len(grid) + REFINE_EVALS, progress)
     start = min(grid, key=lambda th: float(np.sum(resid(np.array(th)) ** 2)))
     sol = optimize.least_squares(
         resid,
@@ -802,12 +832,14 @@ def _voltage_design(bench: BenchData, w: np.ndarray, u: np.ndarray) -> np.ndarra
     )
 
 
-def fit_voltage_bouc_wen(bench: BenchData, start: BoucWen) -> VoltageBoucWen:
+def fit_voltage_bouc_wen(
+    bench: BenchData, start: BoucWen, progress: Progress = _no_progress
+) -> VoltageBoucWen:
     """Fit :class:`VoltageBoucWen` by variable projection over (log rho, sigma, log eta): the linear
     coefficients by least squares, eta started on a grid (20, 100, 500 /s) at the voltage-free
     fit's (rho, sigma) ``start``, then all three refined by ``scipy.optimize.least_squares``."""
 
-    def resid(theta: np.ndarray) -> np.ndarray:
+    def v_resid(theta: np.ndarray) -> np.ndarray:
         design = _voltage_design(
             bench,
             simulate_w(bench, math.exp(theta[0]), theta[1]),
@@ -818,6 +850,7 @@ def fit_voltage_bouc_wen(bench: BenchData, start: BoucWen) -> VoltageBoucWen:
     grid = [
         np.array([math.log(start.rho), start.sigma, math.log(eta)]) for eta in (20.0, 100.0, 500.0)
     ]
+    resid = _counted(v_resid, "voltage Bouc-Wen", len(grid) + 2 * REFINE_EVALS, progress)
     theta0 = min(grid, key=lambda th: float(np.sum(resid(th) ** 2)))
     sol = optimize.least_squares(
         resid,
@@ -920,13 +953,16 @@ def fit_damper(
     constraint: str = "none",
     series: BenchData | None = None,
     bouc_wen: bool = True,
+    progress: Progress = _no_progress,
 ) -> DamperFit:
     """Fit every model to ``fit_data``; ``order=None`` chooses it by cross-validation. The
     hysteresis check and the dynamic law use ``series`` (default ``fit_data`` when it is a time
-    series; with ``--cycles`` it is the unreduced record)."""
+    series; with ``--cycles`` it is the unreduced record).  ``progress`` hears of each step (the
+    Bouc-Wen fits: each run of the hysteresis state)."""
     from halfcar_opt.engine.dampers import LinearDamper, PolynomialDamper, TableDamper
 
     series = series if series is not None else (fit_data if fit_data.is_series else None)
+    progress("memoryless laws", 2)
     v, f, src = fit_data.velocity, fit_data.force, fit_data.source
     choice = cross_validate_order(fit_data) if order is None else None
     order = choice.order if choice is not None else order
@@ -1010,12 +1046,13 @@ def fit_damper(
         )
     primary = models[-1]
     notes = list(fit_data.notes) + _law_warnings(primary)
+    progress("hysteresis check", 0)
     if series is not None:
         hyst = detect_hysteresis(series, order)
     else:
         hyst = HysteresisCheck(None, "not testable: the data are v/F pairs, not a time series")
     if hyst.detected and bouc_wen and series is not None:
-        bw = fit_bouc_wen(series)
+        bw = fit_bouc_wen(series, progress=progress)
         rmse, r2 = rmse_r2(series.force, bw.force(series))
         models.append(
             ModelFit(
@@ -1024,7 +1061,7 @@ def fit_damper(
         )
         bad = non_physical(bw)
         if bad:  # not a passive damper: offer the constrained law next to it
-            bwp = fit_bouc_wen(series, passive=True)
+            bwp = fit_bouc_wen(series, passive=True, progress=progress)
             rmse_p, r2_p = rmse_r2(series.force, bwp.force(series))
             models.append(
                 ModelFit(
@@ -1043,7 +1080,7 @@ def fit_damper(
                 f"{rmse:.4g} N unconstrained"
             )
         if series.voltage is not None:
-            mr = fit_voltage_bouc_wen(series, bw)
+            mr = fit_voltage_bouc_wen(series, bw, progress)
             rmse_v, r2_v = rmse_r2(series.force, mr.force(series))
             mr_params: dict[str, float | list[float]] = dict(mr.parameters())
             models.append(

@@ -5,9 +5,11 @@ spec may be named), ``c`` [N s/m], one linear damper on every damper port, and s
 dampers *per element*: a spring or damper element's name (``spring_front``, ``damper_rr``), or
 ``springs`` / ``dampers`` for every one of the spec.  Each such element gets its own parameter in
 a variant of the spec (:func:`per_element_spec`): a linear spring ``P*d`` becomes
-``k_<element>*d``, a linear damper ``P*v`` becomes ``c_<element>*v``, a damper port becomes the
-linear damper ``c_<element>*v`` (starting from the seed's linear c), each with the bounds of its
-source; the variant is derived like any spec (so ``simulate --spec VARIANT --param
+``k_<element>*d``, a linear damper ``P*v`` becomes ``c_<element>*v``, a nonlinear element
+(a progressive spring ``k*d + k3*d**3``, a polynomial damper) has every spec parameter ``P`` of
+its law replaced by its own ``P_<element>``, a damper port becomes the linear damper
+``c_<element>*v`` (starting from the seed's linear c; a nonlinear law on a port is the work of
+``optimize damper``), each with the bounds of its source; the variant is derived like any spec (so ``simulate --spec VARIANT --param
 k_spring_front=...`` re-runs a design exactly).  For each
 scenario the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation,
 what ``simulate --integrator rk4`` runs) is built with the parameters symbolic: the start state
@@ -113,7 +115,9 @@ def per_element_spec(
     named; returns (variant model, its parameters from ``p``, the new parameter names).
 
     Spring ``P*d`` -> ``k_<element>*d``, damper ``P*v`` -> ``c_<element>*v`` (value and bounds of
-    ``P`` in ``p``); a damper port -> ``c_<element>*v`` at the seed's linear c, bounds C_BOUNDS.
+    ``P`` in ``p``); a nonlinear law (``k*d + k3*d**3``, a polynomial damper ``c1*v + c2*v*abs(v)``)
+    -> every spec parameter ``P`` in it becomes its own ``P_<element>`` (value and bounds of ``P``);
+    a damper port -> ``c_<element>*v`` at the seed's linear c, bounds C_BOUNDS.
     A parameter of ``designed`` that no longer appears in the variant (every element using it
     got its own) is a UserError: it would be a design variable without effect.
     """
@@ -136,27 +140,45 @@ def per_element_spec(
             match = _LINEAR.match(str(force))
             source = match and (match.group(1) or match.group(4))
             rate = match and (match.group(2) or match.group(3))
-            if (
-                not source
-                or source not in model.param_names
-                or rate != ("d" if prefix == "k" else "v")
-            ):
-                raise UserError(
-                    f"--design {name}: its force '{force}' ({model.spec_path.name}) is not a linear "
-                    f"{kind} P*{'d' if prefix == 'k' else 'v'} with a parameter P; only those can "
-                    "be designed per element"
+            if source in model.param_names and rate == ("d" if prefix == "k" else "v"):
+                own = {source: param}
+            else:  # a nonlinear law: every spec parameter in it gets its own <P>_<element>
+                own = {
+                    q: f"{q}_{name}"
+                    for q in dict.fromkeys(re.findall(r"[A-Za-z_]\w*", str(force)))
+                    if q in model.param_names
+                }
+                if not own:
+                    raise UserError(
+                        f"--design {name}: its force '{force}' ({model.spec_path.name}) has no "
+                        "spec parameter to design"
+                    )
+            for source, copy in own.items():
+                i = model.index("params", source)
+                if model.param_bounds[i] is None:
+                    raise UserError(
+                        f"--design {name}: the spec gives no bounds for {source}; add bounds = "
+                        f"[lo, hi] to it in {model.spec_path.name}"
+                    )
+                if copy in data.get("parameters", {}):
+                    raise UserError(f"--design {name}: the spec already has a parameter '{copy}'")
+                add_parameter(
+                    data,
+                    copy,
+                    float(p[i]),
+                    model.param_units[i],
+                    f"{kind} {name}: its own {source}",
+                    model.param_bounds[i],
                 )
-            i = model.index("params", source)
-            value, unit, bounds = float(p[i]), model.param_units[i], model.param_bounds[i]
-            if bounds is None:
-                raise UserError(
-                    f"--design {name}: the spec gives no bounds for {source}; add bounds = [lo, "
-                    f"hi] to it in {model.spec_path.name}"
-                )
+                new.append(copy)
+            e["force"] = re.sub(
+                r"[A-Za-z_]\w*", lambda m, own=own: own.get(m.group(0), m.group(0)), str(force)
+            )
+            continue
         if param in data.get("parameters", {}):
             raise UserError(f"--design {name}: the spec already has a parameter '{param}'")
         add_parameter(data, param, value, unit, f"{kind} {name}: its own coefficient", bounds)
-        e["force"] = f"{param}*{'d' if prefix == 'k' else 'v'}"
+        e["force"] = f"{param}*v"
         new.append(param)
     rest = " ".join(_expressions({k: v for k, v in data.items() if k != "parameters"}))
     idle = [
