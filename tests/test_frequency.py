@@ -113,28 +113,34 @@ FULL = load_model("fullcar")
 TWO_TRACK_OUTPUTS = ["body_acc", "roll_acc", "defl_fl", "defl_rr"]
 
 
-def _iso(seed: int):
+def _iso(seed: int, band: tuple[float, float] = (0.05, 2.0)):
     """A band-limited ISO road (0.05..2 cycles/m: at 10 m/s, 0.5..20 Hz) for exact RK4 runs."""
     from halfcar_opt.engine.roads import ISO8608Road
 
-    return ISO8608Road("C", seed, band=(0.05, 2.0), components=40, fade_in=10.0)
+    return ISO8608Road("C", seed, band=band, components=40, fade_in=10.0)
 
 
-def _realised(road, speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per harmonic of ``road`` and its right track: the output phasors per m (len(outputs), N)
-    of the linearisation, and the harmonics' temporal frequencies [Hz]."""
+def _responses(f: np.ndarray, speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each track's linearised response (len(outputs), len(f)) per m, left and right."""
     from halfcar_opt.engine.frequency import road_response
+
+    law, p = load_law("linear"), FULL.param_defaults
+    return tuple(
+        road_response(FULL, p, law, TWO_TRACK_OUTPUTS, f, speed, side=side)
+        for side in ("left", "right")
+    )
+
+
+def _realised(road, HL: np.ndarray, HR: np.ndarray) -> np.ndarray:
+    """Per harmonic of ``road`` and its right track: the output phasors (len(outputs), N) of the
+    linearisation, from each track's response at the harmonics' frequencies."""
     from halfcar_opt.engine.tracks import track_of
 
-    law = load_law("linear")
-    f = road.frequencies * speed
-    HL = road_response(FULL, FULL.param_defaults, law, TWO_TRACK_OUTPUTS, f, speed, side="left")
-    HR = road_response(FULL, FULL.param_defaults, law, TWO_TRACK_OUTPUTS, f, speed, side="right")
     right = track_of(road, "right", 1.5)
     assert np.allclose(right.frequencies, road.frequencies)
     left_phasor = road.amplitudes * np.exp(1j * road.phases)
     right_phasor = right.amplitudes * np.exp(1j * right.phases)
-    return HL * left_phasor + HR * right_phasor, f
+    return HL * left_phasor + HR * right_phasor
 
 
 def test_each_track_response_is_the_simulated_two_track_run():
@@ -145,7 +151,8 @@ def test_each_track_response_is_the_simulated_two_track_run():
     from halfcar_opt.engine.system import ClosedLoop
 
     speed, road = 10.0, _iso(3)
-    Y, f = _realised(road, speed)
+    f = road.frequencies * speed
+    Y = _realised(road, *_responses(f, speed))
     t = np.arange(0, 20.0 + 1e-9, 1e-3)
     p = FULL.param_defaults
     run = Simulator(ClosedLoop(FULL, load_law("linear")), RoadExcitation(FULL, road, p), t, "rk4")
@@ -161,24 +168,25 @@ def test_each_track_response_is_the_simulated_two_track_run():
 
 def test_two_track_psd_is_the_mean_over_random_right_tracks():
     """The output PSD on two tracks integrated over the road's sub-bands equals the variance of
-    the realisations averaged over 300 seeds (the right track's phases are random): the coherence
-    enters as it should; a single track (coherence 1) or independent tracks (0) would not."""
+    the realisations averaged over 600 seeds (the right track's phases are random): the coherence
+    enters as it should; a single track (coherence 1) or independent tracks (0) would not.  The
+    band 0.02..0.6 cycles/m is where the coherence falls from 0.9 to 0.1 (track width 1.5 m)."""
     from halfcar_opt.engine.frequency import road_response, two_track_psd
 
     speed, law, p = 10.0, load_law("linear"), FULL.param_defaults
-    road = _iso(0)
+    band = (0.02, 0.6)
+    road = _iso(0, band)
     edges = np.geomspace(*road.band, road.frequencies.size + 1)
     df = np.diff(edges) * speed  # sub-band widths in Hz around the harmonics
     S = two_track_psd(FULL, p, law, TWO_TRACK_OUTPUTS, road.frequencies * speed, speed, road)
     expected = (S * df).sum(axis=1)
+    f = road.frequencies * speed
+    HL, HR = _responses(f, speed)
     samples = np.array(
-        [(np.abs(_realised(_iso(k), speed)[0]) ** 2 / 2).sum(axis=1) for k in range(300)]
+        [(np.abs(_realised(_iso(k, band), HL, HR)) ** 2 / 2).sum(axis=1) for k in range(600)]
     )
     mean, sem = samples.mean(axis=0), samples.std(axis=0) / np.sqrt(len(samples))
     assert np.all(np.abs(mean - expected) <= 4 * sem + 1e-12 * expected), (mean, expected, sem)
-    f = road.frequencies * speed
-    HL = road_response(FULL, p, law, TWO_TRACK_OUTPUTS, f, speed, side="left")
-    HR = road_response(FULL, p, law, TWO_TRACK_OUTPUTS, f, speed, side="right")
     G = road.psd(road.frequencies) / speed * df
     roll = TWO_TRACK_OUTPUTS.index("roll_acc")
     one_track = (G * np.abs(HL + HR) ** 2).sum(axis=1)
@@ -191,3 +199,32 @@ def test_two_track_psd_is_the_mean_over_random_right_tracks():
     Hh = road_response(half, ph, law, ["body_acc"], f, speed)
     Sh = two_track_psd(half, ph, law, ["body_acc"], f, speed, road)
     assert np.allclose(Sh, road.psd(road.frequencies) / speed * np.abs(Hh) ** 2, rtol=1e-12)
+
+
+def test_cli_two_track_rms(tmp_path, capsys):
+    """study frequency --road: the expected RMS on two coherent tracks (the PSD over the road's
+    sub-bands), written to the JSON; a road that is not random, or no --speed, is exit 2."""
+    import json
+
+    from halfcar_opt.engine.frequency import two_track_psd
+    from halfcar_opt.engine.roads import parse_road
+
+    out = tmp_path / "f.json"
+    args = ["study", "frequency", "--spec", "fullcar", "--outputs", "body_acc,roll_acc"]
+    assert _cli([*args, "--speed", "20", "--road", "iso8608:C", "--json", str(out)]) == 0
+    assert "expected RMS" in capsys.readouterr().out
+    rms = {o: v for o, v, _ in json.loads(out.read_text())["rms"]}
+    road = parse_road("iso8608:C")
+    edges = np.geomspace(*road.band, road.frequencies.size + 1)
+    S = two_track_psd(
+        FULL,
+        FULL.param_defaults,
+        load_law("linear"),
+        ["roll_acc"],
+        road.frequencies * 20,
+        20.0,
+        road,
+    )
+    assert rms["roll_acc"] == pytest.approx(np.sqrt(S[0] @ (np.diff(edges) * 20)), rel=1e-12)
+    assert _cli([*args, "--speed", "20", "--road", "bump"]) == 2
+    assert _cli([*args, "--road", "iso8608:C"]) == 2

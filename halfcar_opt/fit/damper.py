@@ -54,9 +54,10 @@ GUESSES: dict[str, tuple[str, ...]] = {
 #: ``progress(text, planned)``: a step of the fit begins, announcing ``planned`` more steps (this
 #: one included), as :class:`halfcar_opt.engine.progress.Steps` takes them.
 Progress = Callable[[str, int], None]
-#: Force evaluations a Bouc-Wen refinement takes, announced to the progress bar up front (the
-#: measured count varies with the record; the bar never passes 100 %).
-REFINE_EVALS = 30
+#: Force evaluations a Bouc-Wen refinement takes, announced to the progress bar up front (39 on
+#: the MR-damper record of docs/fit_damper.md, plain and passive; others vary, and the bar never
+#: passes 100 %).
+REFINE_EVALS = 40
 
 
 def _no_progress(text: str, planned: int = 0) -> None:
