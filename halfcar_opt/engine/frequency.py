@@ -155,13 +155,15 @@ def two_track_psd(
     HR = road_response(model, p, laws, outputs, f, speed, side="right")
     n = f / speed
     sides = {role[2] for role in road_roles(model) if role is not None}
-    width = road.track_width or track_width(model, p)
-    if "right" in sides and width is None:
-        raise UserError(
-            f"model '{model.name}' has right wheels but no parameter track_width or b: give the "
-            "road a track width (iso8608:CLASS:WIDTH)"
-        )
-    rho = isotropic_coherence(n, width) if "right" in sides else np.zeros_like(n)
+    rho = np.zeros_like(n)  # one track (no right wheels): H_R = 0, the coherence is moot
+    if "right" in sides:
+        width = road.track_width or track_width(model, p)
+        if width is None:
+            raise UserError(
+                f"model '{model.name}' has right wheels but no parameter track_width or b: give "
+                "the road a track width (iso8608:CLASS:track=M)"
+            )
+        rho = isotropic_coherence(n, width)
     cross = 2.0 * rho * np.real(HL * np.conj(HR))
     return road.psd(n) / speed * (np.abs(HL) ** 2 + np.abs(HR) ** 2 + cross)
 
