@@ -3,7 +3,8 @@
 Command modules may not import each other (tests/test_layering.py), so options that several
 commands take in the same words live here, beside :mod:`halfcar_opt.cli`.
 
-The damper-law rule (docs/dampers.md): ``--damper`` not given means
+The damper-law rule (docs/dampers.md; :func:`halfcar_opt.engine.scenario.damper_for`, which the
+Python API's ``Scenario(damper=None)`` follows too): ``--damper`` not given means
 
 * the command's car damper (``paper``, the seed's polynomial; ``linear`` for ``fit model``,
   ``diagnose`` and ``study frequency``) on a road vehicle (a spec with road inputs: the half car,
@@ -43,21 +44,11 @@ def add_damper_option(
 
 
 def damper_choice(spec: str, damper: str | None, car_default: str = "paper") -> str:
-    """The damper law to use: ``damper`` when given, else ``car_default`` on a road vehicle or a
-    spec without damper ports; a spec with damper ports that is not a road vehicle raises a
-    UserError naming its ports."""
+    """The damper law to use for ``spec``: the rule of
+    :func:`halfcar_opt.engine.scenario.damper_for` (``damper`` when given)."""
     if damper is not None:
         return damper
-    from halfcar_opt.engine.excitation import road_roles
     from halfcar_opt.engine.model import load_model
-    from halfcar_opt.errors import UserError
+    from halfcar_opt.engine.scenario import damper_for
 
-    model = load_model(spec)
-    ports = [n for n, kind in zip(model.ports, model.port_types, strict=True) if kind == "damper"]
-    if not ports or any(road_roles(model)):
-        return car_default
-    raise UserError(
-        f"spec '{model.name}' has damper port(s) {', '.join(ports)} and is not a road vehicle, "
-        "so no damper law is assumed: give --damper none (zero force), linear, paper (the seed's "
-        "car damper) or a damper-law TOML file"
-    )
+    return damper_for(load_model(spec), None, car_default)

@@ -60,6 +60,16 @@ def test_simulate_seat_asks_for_its_damper_and_none_is_zero_force(tmp_path, caps
     assert not np.allclose(a["seat_acc"], b["seat_acc"])  # the law matters: it is a choice
 
 
+def test_the_python_api_follows_the_same_rule(tmp_path):
+    import halfcar_opt as hc
+
+    sc = hc.Scenario(speed=1.0, spec="seat", inputs=str(_floor(tmp_path)), integrator="rk4")
+    with pytest.raises(UserError, match="seat_damper"):
+        hc.simulate(sc)
+    run = hc.simulate(hc.Scenario(speed=1.0, spec="seat", inputs=sc.inputs, damper="none"))
+    assert np.all(run["seat_damper_force"] == 0.0)
+
+
 def test_simulate_halfcar_keeps_the_paper_default(capsys):
     run = ["simulate", "--road", "sine", "--speed", "12.5", "--duration", "0.2", "--integrator"]
     assert main([*run, "rk4"]) == 0

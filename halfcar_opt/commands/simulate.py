@@ -6,7 +6,7 @@ import argparse
 import warnings
 from pathlib import Path
 
-from halfcar_opt.cli_options import add_damper_option, add_spec_option, damper_choice
+from halfcar_opt.cli_options import add_damper_option, add_spec_option
 from halfcar_opt.outputs import add_force_option
 
 
@@ -130,7 +130,7 @@ def scenario_from_args(args: argparse.Namespace):
         spec=args.spec,
         road=args.road,
         speed=args.speed,
-        damper=damper_choice(args.spec, args.damper),
+        damper=args.damper,  # None: the rule of engine.scenario.damper_for
         duration=args.duration,
         dt=args.dt,
         integrator=args.integrator,

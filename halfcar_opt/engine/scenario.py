@@ -22,6 +22,7 @@ from halfcar_opt.engine.excitation import (
     RoadExcitation,
     SampledExcitation,
     recorded_excitation,
+    road_roles,
     wheelbase,
 )
 from halfcar_opt.engine.integrators import Simulator, rms_metric
@@ -49,7 +50,8 @@ class Scenario:
     ``speed`` [m/s] forward speed (required: no default for a physical quantity); ``spec`` a
     shipped spec name or a ``.toml`` path; ``road`` as ``--road`` (``bump``, ``sine``,
     ``iso8608:C``, a CSV path) with ``road_options`` (``bump_height``, ``bump_width``,
-    ``bump_position`` [m], ``phases``, ``seed``); ``damper`` a preset (``paper``, ``linear``) or a
+    ``bump_position`` [m], ``phases``, ``seed``); ``damper`` a preset (``paper``, ``linear``, ``none``;
+    None: :func:`damper_for`'s rule, ``paper`` on a car) or a
     law TOML path; ``duration`` [s] (None: bump until the rear wheel has passed it + 3 s, other
     roads 10 s); ``dt`` output step [s]; ``integrator`` ``cvodes`` | ``rk4`` | ``dp5`` | ``rk45`` | ``rk``;
     ``params`` spec-parameter overrides by name.
@@ -58,7 +60,7 @@ class Scenario:
     speed: float
     spec: str = "halfcar"
     road: str = "bump"
-    damper: str = "paper"
+    damper: str | None = None
     duration: float | None = None
     dt: float = DEFAULT_DT
     integrator: str = "cvodes"
@@ -119,6 +121,23 @@ def check_bounds(model: Model, overrides: dict[str, float]) -> None:
             )
 
 
+def damper_for(model: Model, damper: str | None, car_default: str = "paper") -> str:
+    """The damper law of a run (docs/dampers.md, *No silent default*): ``damper`` when given,
+    else ``car_default`` (a car's damper) on a road vehicle (a spec with road inputs) or a spec
+    without damper ports; any other spec with damper ports (a seat, a rig) is a UserError naming
+    them: a car's damper there would be a silent physical choice."""
+    if damper is not None:
+        return damper
+    ports = [n for n, kind in zip(model.ports, model.port_types, strict=True) if kind == "damper"]
+    if not ports or any(road_roles(model)):
+        return car_default
+    raise UserError(
+        f"spec '{model.name}' has damper port(s) {', '.join(ports)} and is not a road vehicle, "
+        "so no damper law is assumed: give --damper none (zero force), linear, paper (the seed's "
+        "car damper) or a damper-law TOML file"
+    )
+
+
 def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     """Validate ``sc`` and build its simulator; returns (simulator, parameters, damper law).
 
@@ -133,7 +152,7 @@ def build_simulator(sc: Scenario) -> tuple[Simulator, np.ndarray, DamperLaw]:
     road_options = dict(sc.road_options)
     rename = road_options.pop("rename", None) if sc.inputs is not None else None
     road = parse_road(sc.road, **road_options)
-    law = load_law(sc.damper)
+    law = load_law(damper_for(model, sc.damper))
     lo, hi = law.velocity_range
     v = np.linspace(max(lo, -2.0), min(hi, 2.0), 401)
     if not is_passive(law, v):
