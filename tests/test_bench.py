@@ -99,3 +99,18 @@ def test_bench_progress_counts_every_case(monkeypatch):
         ("case b", 0),
         ("case c", 0),
     ]
+
+
+def test_progress_lines_go_to_stdout_above_the_bar(capsys):
+    """Steps.write (bench's log): the line on stdout, the bar on its own stream, not interleaved."""
+    import io
+
+    from halfcar_opt.engine.progress import Steps
+
+    bar_out = io.StringIO()
+    with Steps("bench", delay=0, file=bar_out, tty_only=False) as step:
+        step("case a", 2)
+        step.write("  case a: 1.00 ms")
+        step("case b")
+    assert capsys.readouterr().out == "  case a: 1.00 ms\n"
+    assert "2/2" in bar_out.getvalue() and "1.00 ms" not in bar_out.getvalue()

@@ -320,21 +320,23 @@ for _case in (
 
 def run_benchmark(
     repeats: int = 5,
-    log: Callable[[str], None] = print,
+    log: Callable[[str], None] | None = None,
     export_c: bool = True,
     only: list[str] | None = None,
 ) -> dict:
-    """Every registered case (or those of ``only``) and the baseline, as a JSON-ready dict."""
+    """Every registered case (or those of ``only``) and the baseline, as a JSON-ready dict;
+    ``log`` gets the progress lines (default: printed above the progress bar)."""
     cases = load_cases()
     keys = [k for k in cases if (only is None or k in only) and (export_c or k != "exported_c")]
     unknown = sorted(set(only or []) - set(cases))
     if unknown:
         raise UserError(f"bench --only: no case {', '.join(unknown)} (cases: {', '.join(cases)})")
-    ctx = Context(repeats, log)
     load_start = load()
     baseline = any(cases[k].vs_baseline for k in keys)
     with warnings.catch_warnings(), Steps("bench") as step:
         warnings.simplefilter("ignore", RangeWarning)
+        log = log or step.write
+        ctx = Context(repeats, log)
         result: dict[str, Any] = {}
         if baseline:
             step("baseline", planned=1 + len(keys))

@@ -70,6 +70,10 @@ class Steps:
         if self._echo is not None:
             self._echo(text)
 
+    def write(self, text: str) -> None:
+        """Print a line on stdout without breaking the bar (it is redrawn below the line)."""
+        self._bar.write(text, file=sys.stdout)
+
     def close(self) -> None:
         """End the last step and the bar."""
         if self._begun:
