@@ -330,9 +330,13 @@ def test_progress_hears_of_every_bouc_wen_run(monkeypatch: pytest.MonkeyPatch) -
 
 
 def test_progress_is_quiet_off_a_terminal(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """In a log (stderr not a terminal) the command writes no progress-bar text."""
+    """In a log (stderr not a terminal) the command writes no progress-bar text, even when the
+    bar's delay has passed (here 0 s)."""
+    from halfcar_opt.engine import progress
+
+    monkeypatch.setattr(progress, "DELAY", 0.0)
     t, x = _noise_motion(seconds=2.0)
     bench = _series(t, x)
     f = dfit.BoucWen(1200.0, 4000.0, 700.0, 0.0, 400.0, 1.5).force(bench)

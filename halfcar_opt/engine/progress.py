@@ -11,6 +11,8 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+#: Seconds [s] a command runs before its :class:`Steps` bar appears (short runs stay silent).
+DELAY = 5.0
 
 
 def bar(
@@ -42,19 +44,21 @@ class Steps:
     """Progress of a run of uneven steps whose count grows as it goes (``diagnose``: baseline,
     candidate fits, more rounds): each call begins a step (ending the one before) and may announce
     ``planned`` more steps, this one included; the bar shows the steps done, the current one and
-    the remaining time from the mean step time, once the run has taken ``delay`` seconds [s].
+    the remaining time from the mean step time, once the run has taken ``delay`` seconds [s]
+    (default :data:`DELAY`).
     ``echo`` also receives every step's text (the command's log lines)."""
 
     def __init__(
         self,
         desc: str,
         *,
-        delay: float = 5.0,
+        delay: float | None = None,
         echo: Callable[[str], None] | None = None,
         file: Any = None,
         tty_only: bool = True,
     ) -> None:
-        self._bar = bar(None, desc, "step", file=file, delay=delay, tty_only=tty_only)
+        wait = DELAY if delay is None else delay
+        self._bar = bar(None, desc, "step", file=file, delay=wait, tty_only=tty_only)
         self._echo = echo
         self._begun = False
 
