@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Generate or check; returns 1 when ``--check`` finds stale files."""
     from derive.generate import GENERATED_DIR, generate, shipped_specs, stale_files, write
-    from halfcar_opt.engine.progress import bar
+    from halfcar_opt.engine.progress import DELAY, bar
     from halfcar_opt.outputs import cache_dir, check_folder
 
     if args.out is not None:
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         )
     specs = args.specs or shipped_specs()
     stale_all = []
-    with bar(len(specs), "derive", "spec", delay=5.0) as progress:  # on a terminal, after 5 s
+    with bar(len(specs), "derive", "spec", delay=DELAY) as progress:  # on a terminal, after 5 s
         for spec in specs:
             gen = generate(spec)
             if args.check:
