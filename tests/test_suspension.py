@@ -256,26 +256,31 @@ def test_seat_on_a_floor_recording_has_one_comfort_optimum(tmp_path):
 
 
 def _progressive_quartercar(tmp_path):
-    """The shipped quarter car with a progressive spring k d + k3 d^3 (k3 with bounds)."""
+    """The shipped quarter car with a progressive spring k d + k3 d^3 and, instead of its damper
+    port, a polynomial damper element c1 v + c3 v^3 (c3 starting at 0), every parameter bounded."""
     from pathlib import Path
 
     text = Path(load_model("quartercar").spec_path).read_text(encoding="utf-8")
     text = text.replace('force = "k*d"', 'force = "k*d + k3*d**3"', 1)
-    text = text.replace(
-        "[parameters]\n",
-        '[parameters]\nk3 = { value = 2.0e6, unit = "N/m^3", description = "progressive term", '
-        "bounds = [0.0, 1.0e8] }\n",
-        1,
+    text = text.replace("port = true", 'force = "c1*v + c3*v**3"', 1)
+    extra = (
+        'k3 = { value = 2.0e6, unit = "N/m^3", description = "progressive term", '
+        "bounds = [0.0, 1.0e8] }\n"
+        'c1 = { value = 2417.42, unit = "N s/m", description = "damping", bounds = [100.0, 2.0e4] }\n'
+        'c3 = { value = 0.0, unit = "N s^3/m^3", description = "cubic damping", '
+        "bounds = [0.0, 1.0e5] }\n"
     )
+    text = text.replace("[parameters]\n", "[parameters]\n" + extra, 1)
     path = tmp_path / "qcar_progressive.toml"
     path.write_text(text, encoding="utf-8")
     return load_model(str(path))
 
 
-def test_a_nonlinear_spring_is_designed_per_element_with_every_coefficient(tmp_path):
-    """--design spring on a progressive spring: both k and k3 get their own copy (value and bounds
-    of the source), the variant equals the original at the defaults, and simulate of the optimum
-    reproduces its comfort; the optimum differs from the linear-only (k) design."""
+def test_nonlinear_elements_are_designed_per_element_with_every_coefficient(tmp_path):
+    """--design spring,damper on a progressive spring and a polynomial damper: every coefficient
+    gets its own copy (value and bounds of the source; c3 starts at 0, so the NLP's scaling must
+    not divide by it), the variant equals the original at the defaults, and simulate of the
+    optimum reproduces its comfort; it is no worse than the linear-only (k, c1) design."""
     from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
     from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem
 
@@ -287,25 +292,22 @@ def test_a_nonlinear_spring_is_designed_per_element_with_every_coefficient(tmp_p
     def problem(design):
         return SuspensionProblem(model, p, scenarios, RideSpec(), design, limits)
 
-    own, shared = problem(["spring", "c"]), problem(["k", "k3", "c"])
-    assert own.design == ["c", "k_spring", "k3_spring"]
+    own, shared = problem(["spring", "damper"]), problem(["k", "k3", "c1", "c3"])
+    assert own.design == ["k_spring", "k3_spring", "c1_damper", "c3_damper"]
     i = own.model.index("params", "k3_spring")
     assert own.model.param_bounds[i] == (0.0, 1.0e8) and own.model.param_defaults[i] == 2.0e6
     a, b = own.default(), shared.default()
     for name in ("comfort", "holding", "travel"):
         assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-10), name
     best = own.best_comfort(holding=0.3)
-    linear_only = problem(["k", "c"]).best_comfort(holding=0.3)
-    assert best.comfort <= linear_only.comfort * (1 + 1e-6)  # k3 fixed is one point of it
+    linear_only = problem(["k", "c1"]).best_comfort(holding=0.3)
+    assert best.comfort <= linear_only.comfort * (1 + 1e-6)  # k3, c3 fixed is one point of it
     assert best.values["k3_spring"] != pytest.approx(2.0e6, rel=1e-3)  # k3 was designed
     csv = tmp_path / "run.csv"
     args = ["simulate", "--spec", str(own.spec_path), "--road", "iso8608:D", "--speed", "20"]
     args += ["--integrator", "rk4", "--dt", "0.01", "--duration", "3"]
     for name, value in best.values.items():
-        if name != "c":
-            args += ["--param", f"{name}={value!r}"]
-    law = tmp_path / "c.toml"
-    LinearDamper(best.values["c"]).save(law)
-    assert _cli([*args, "--damper", str(law), "--out", str(csv)]) == 0
+        args += ["--param", f"{name}={value!r}"]
+    assert _cli([*args, "--out", str(csv)]) == 0
     acc = _read(csv)["body_acc"]
     assert np.sqrt(np.mean(acc**2)) == pytest.approx(best.comfort, rel=1e-6)

@@ -309,8 +309,14 @@ class SuspensionProblem:
             [self.c0 if n == "c" else p[model.index("params", n)] for n in design]
         )
         self.lower, self.upper = self._bounds()
-        self.z = ca.MX.sym("z", len(design))  # scaled: value = z * start
-        value = self.z * ca.DM(self.start)
+        # the NLP's variables are scaled: value = z * scale, the start's size (for a parameter
+        # starting at 0, a cubic term's k3, the size of its larger bound)
+        edge = np.maximum(
+            np.abs(self.lower), np.where(np.isfinite(self.upper), np.abs(self.upper), 0)
+        )
+        self.scale = np.where(self.start != 0, np.abs(self.start), np.where(edge > 0, edge, 1.0))
+        self.z = ca.MX.sym("z", len(design))
+        value = self.z * ca.DM(self.scale)
         self._build(value)
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -418,25 +424,25 @@ class SuspensionProblem:
         else:
             ubg = np.full(n_t, 1 - MARGIN)
         eps = holding * (1 - MARGIN) if holding is not None else 1e6
-        z0 = (start if start is not None else self.start) / self.start
+        z0 = (start if start is not None else self.start) / self.scale
         t0 = time.perf_counter()
         sol = solver(
             x0=z0,
             p=eps,
-            lbx=self.lower / self.start,
-            ubx=self.upper / self.start,
+            lbx=self.lower / self.scale,
+            ubx=self.upper / self.scale,
             lbg=-np.inf,
             ubg=ubg,
         )
         status = str(solver.stats()["return_status"])
-        z = np.clip(np.array(sol["x"]).ravel(), self.lower / self.start, self.upper / self.start)
-        design = self.design_at(z * self.start, status)
+        z = np.clip(np.array(sol["x"]).ravel(), self.lower / self.scale, self.upper / self.scale)
+        design = self.design_at(z * self.scale, status)
         design.extra["solve_time_s"] = time.perf_counter() - t0
         return design
 
     def design_at(self, values: np.ndarray, status: str = "") -> Design:
         """Numbers of a design (parameter values in --design order) by the NLP's rollout."""
-        out = self.evaluate(np.asarray(values, dtype=float) / self.start)
+        out = self.evaluate(np.asarray(values, dtype=float) / self.scale)
         return Design(
             dict(zip(self.design, (float(v) for v in values), strict=True)),
             float(out[0]),
