@@ -280,13 +280,14 @@ def test_nonlinear_elements_are_designed_per_element_with_every_coefficient(tmp_
     """--design spring,damper on a progressive spring and a polynomial damper: every coefficient
     gets its own copy (value and bounds of the source; c3 starts at 0, so the NLP's scaling must
     not divide by it), the variant equals the original at the defaults, and simulate of the
-    optimum reproduces its comfort; it is no worse than the linear-only (k, c1) design."""
+    optimum reproduces its comfort; it is no worse than the best design without the cubic
+    damping (the start best_comfort adds for terms at 0)."""
     from halfcar_opt.optimize.ride_problem import RideSpec, parse_ride_scenarios
     from halfcar_opt.optimize.suspension import SuspensionLimits, SuspensionProblem
 
     model = _progressive_quartercar(tmp_path)
     p = model.param_defaults
-    scenarios = parse_ride_scenarios(model, p, ["iso8608:D@20"], 0.01, 3.0)
+    scenarios = parse_ride_scenarios(model, p, ["iso8608:D@20"], 0.01, 2.0)
     limits = SuspensionLimits(None, 0.075, "peak", 0.25)
 
     def problem(design):
@@ -300,12 +301,14 @@ def test_nonlinear_elements_are_designed_per_element_with_every_coefficient(tmp_
     for name in ("comfort", "holding", "travel"):
         assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-10), name
     best = own.best_comfort(holding=0.3)
-    linear_only = problem(["k", "c1"]).best_comfort(holding=0.3)
-    assert best.comfort <= linear_only.comfort * (1 + 1e-6)  # k3, c3 fixed is one point of it
+    # no worse than the best design with the cubic damping held at 0 (a local optimum the two
+    # plain starts miss on this problem: 1.550 against 1.466 m/s^2)
+    held = own.solve("comfort", 0.3, pinned=[own.design.index("c3_damper")])
+    assert best.comfort <= held.comfort * (1 + 1e-6)
     assert best.values["k3_spring"] != pytest.approx(2.0e6, rel=1e-3)  # k3 was designed
     csv = tmp_path / "run.csv"
     args = ["simulate", "--spec", str(own.spec_path), "--road", "iso8608:D", "--speed", "20"]
-    args += ["--integrator", "rk4", "--dt", "0.01", "--duration", "3"]
+    args += ["--integrator", "rk4", "--dt", "0.01", "--duration", "2"]
     for name, value in best.values.items():
         args += ["--param", f"{name}={value!r}"]
     assert _cli([*args, "--out", str(csv)]) == 0

@@ -413,9 +413,14 @@ class SuspensionProblem:
         return self._solvers[goal]
 
     def solve(
-        self, goal: str = "comfort", holding: float | None = None, start: np.ndarray | None = None
+        self,
+        goal: str = "comfort",
+        holding: float | None = None,
+        start: np.ndarray | None = None,
+        pinned: Sequence[int] = (),
     ) -> Design:
-        """Optimal design for ``goal`` with road holding <= ``holding`` (None: unconstrained)."""
+        """Optimal design for ``goal`` with road holding <= ``holding`` (None: unconstrained);
+        the design variables of index ``pinned`` are held at their start."""
         solver = self._solver(goal)
         n_h = self.holding_rows.numel()
         n_t = self.travel_rows.numel()
@@ -425,12 +430,14 @@ class SuspensionProblem:
             ubg = np.full(n_t, 1 - MARGIN)
         eps = holding * (1 - MARGIN) if holding is not None else 1e6
         z0 = (start if start is not None else self.start) / self.scale
+        lbx, ubx = self.lower / self.scale, self.upper / self.scale
+        lbx[list(pinned)] = ubx[list(pinned)] = z0[list(pinned)]
         t0 = time.perf_counter()
         sol = solver(
             x0=z0,
             p=eps,
-            lbx=self.lower / self.scale,
-            ubx=self.upper / self.scale,
+            lbx=lbx,
+            ubx=ubx,
             lbg=-np.inf,
             ubg=ubg,
         )
@@ -452,8 +459,10 @@ class SuspensionProblem:
         )
 
     def best_comfort(self, holding: float | None = None, progress: Any = None) -> Design:
-        """Least J from the default and from a softer start (the problem is not convex);
-        ``progress``: a bar advanced once per solve."""
+        """Least J from the default and from a softer start (the problem is not convex), and,
+        when design variables start at 0 (a nonlinear law's higher terms), the optimum with those
+        held at 0 and the one started from it (:attr:`solves` solves); ``progress``: a bar
+        advanced once per solve."""
         soft = np.array(
             [0.5 * v if n == "c" else 0.4 * v for n, v in zip(self.design, self.start, strict=True)]
         )
@@ -462,6 +471,12 @@ class SuspensionProblem:
             tries.append(self.solve("comfort", holding, start))
             if progress is not None:
                 progress.update(1)
+        zero = [i for i, v in enumerate(self.start) if v == 0]
+        if zero:  # the design without those terms (a candidate itself), then free from there
+            base = self.solve("comfort", holding, pinned=zero)
+            tries += [base, self.solve("comfort", holding, np.array(list(base.values.values())))]
+            if progress is not None:
+                progress.update(2)
         ok = [d for d in tries if d.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")]
         if not ok:
             raise UserError(
@@ -471,6 +486,11 @@ class SuspensionProblem:
                 "--holding"
             )
         return min(ok, key=lambda d: d.comfort)
+
+    @property
+    def solves(self) -> int:
+        """IPOPT solves of :meth:`best_comfort`: 2 starts, 2 more with a design variable at 0."""
+        return 4 if np.any(self.start == 0) else 2
 
     def default(self) -> Design:
         """The spec's default springs with the seed's linear damper."""
@@ -484,12 +504,12 @@ class SuspensionProblem:
         if points < 2:
             raise UserError(f"--front needs at least 2 points, got {points}")
         if not self.ch.tyre:
-            with bar(2, "comfort optimum", "solve") as progress:
+            with bar(self.solves, "comfort optimum", "solve") as progress:
                 best = self.best_comfort(progress=progress)
             best.extra["holding_limit"] = None
             return [best]
-        # one bar over every IPOPT solve: 2 comfort starts, the least road holding, the points
-        with bar(points + 2, "Pareto front", "solve") as progress:
+        # one bar over every IPOPT solve: the comfort starts, the least road holding, the points
+        with bar(points + self.solves, "Pareto front", "solve") as progress:
             best = self.best_comfort(progress=progress)
             least = self.solve("holding", start=np.array(list(best.values.values())))
             progress.update(1)
