@@ -105,7 +105,12 @@ def test_cli_frequency_road_profile(tmp_path, capsys):
     )
     out = capsys.readouterr().out
     assert "road profile at 15 m/s" in out
-    assert _cli(["study", "frequency", "--spec", "seat", "--speed", "15"]) == 2
+    capsys.readouterr()
+    seat = ["study", "frequency", "--spec", "seat", "--speed", "15"]
+    assert _cli([*seat, "--damper", "none"]) == 2  # a seat has no road input
+    assert "no road input" in capsys.readouterr().err
+    assert _cli(seat) == 2  # and its seat damper needs a law (no car damper assumed)
+    assert "seat_damper" in capsys.readouterr().err
 
 
 # -- two correlated tracks (the full car on an ISO 8608 road) ---------------------------------
