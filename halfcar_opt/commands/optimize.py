@@ -379,18 +379,17 @@ def run_damper(args: argparse.Namespace) -> int:
             ["scenario", "optimal", "paper", f"best linear c={design.best_linear_c:.5g}"], rows
         )
     )
-    chain = (
-        consistency_chain(
-            model,
-            p,
-            scenarios,
-            spec,
-            design,
-            progress=lambda line: print(f"  {line}", file=sys.stderr),
-        )
-        if args.chain
-        else None
-    )
+    chain = None
+    if args.chain:  # minutes: a bar over the scenarios with the time left (on a terminal)
+        from halfcar_opt.engine.progress import DELAY, bar
+
+        with bar(len(scenarios), "consistency chain", "scenario", delay=DELAY) as done:
+
+            def step(line: str) -> None:
+                done.write(f"  {line}", file=sys.stderr)
+                done.update(1)
+
+            chain = consistency_chain(model, p, scenarios, spec, design, progress=step)
     if chain:
         tot = chain["total"]
         print(
