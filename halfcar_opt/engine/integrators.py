@@ -38,7 +38,7 @@ import pandas as pd
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.native import TABLEAUS, NativeRollout, compile_cached
+from halfcar_opt.engine.native import TABLEAUS, NativeRollout, RunSums, compile_cached
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -347,6 +347,33 @@ class Simulator:
                 parts,
             )
             return [r for chunk in chunks for r in chunk]
+
+    def run_sums(
+        self,
+        P: np.ndarray,
+        speeds: list[float] | np.ndarray,
+        X0: np.ndarray | None = None,
+        threads: int = 1,
+    ) -> RunSums:
+        """The runs of :meth:`run_batch` reduced inside the compiled kernel (no time series):
+        per-run sums of squares, max, min of the channels and F v of the ports
+        (:class:`~halfcar_opt.engine.native.RunSums`; metrics by
+        :func:`halfcar_opt.engine.run_metrics.headline_from_sums`).  ``rk4``/``dp5`` with the
+        compiled kernel only; a run whose state became non-finite has NaN sums."""
+        if self._native is None:
+            raise UserError(
+                f"run_sums needs the compiled engine kernel (rk4 or dp5 with a C compiler and "
+                f"laws with a C form); this simulator runs {self.method} without it"
+            )
+        m = self.model
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        speeds = np.array([self.forward_speed(v) for v in np.ravel(speeds)])
+        X0 = (
+            np.stack([m.x_equilibrium(p) for p in P])
+            if X0 is None
+            else np.atleast_2d(np.asarray(X0, float))
+        )
+        return self._native.sums(P, speeds, X0, threads=threads)
 
     def _run_native(
         self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]

@@ -12,7 +12,10 @@ grid by rotating each term's sin/cos from step to step, re-anchored with ``sin``
 at every output time stores the state, inputs, port forces and rates and the reported channels
 as soon as the state is known (the road and the outputs overlap with the steps' dependency
 chain).  Python calls it once through ``ctypes`` with preallocated NumPy arrays; a batch of runs
-(speeds, parameter sets, initial states) is one call.  Other excitations (a measured road, a
+(speeds, parameter sets, initial states) is one call.  In its metrics mode (:meth:`NativeRollout.sums`)
+the kernel keeps no time series: every output is reduced as it is computed into per-run sums
+(sum of squares, max, min per channel, sum of F v per port) from which RMS, peak and mean
+power follow (:class:`RunSums`); a study's runs cost the steps alone.  Other excitations (a measured road, a
 recording) are sampled in NumPy at the stage times and handed to the same kernel.
 
 Compiled libraries are cached across processes in ``<cache>/compiled`` (``$HALFCAR_OPT_CACHE`` or
@@ -31,9 +34,11 @@ import os
 import shutil
 import subprocess
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -42,8 +47,10 @@ from halfcar_opt.engine.roads import BumpRoad, HarmonicRoad
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.outputs import cache_dir
 
+T = TypeVar("T")
+
 #: Bump this when the kernel's C changes meaning: it is part of every compiled library's name.
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 #: Compiler flags of the engine's kernels (no -ffast-math: IEEE arithmetic, results reproducible).
 CFLAGS = ("-std=c99", "-O3", "-fPIC", "-shared")
 #: Points between exact sin/cos evaluations of a sinusoid (the recurrence in between).
@@ -63,7 +70,11 @@ _KERNEL = r"""
 #define NY @PREFIX@_NY
 #define NF_DIM (@PREFIX@_NF > 0 ? @PREFIX@_NF : 1)
 #define NU_DIM (NU > 0 ? NU : 1)
-#define NP_DIM (@PREFIX@_NP > 0 ? @PREFIX@_NP : 1)
+/* parameters per run: the model's, then (scaled laws) the factor of every damper law */
+#define NPR (@PREFIX@_NP + @SCALED@)
+#define NP_DIM (NPR > 0 ? NPR : 1)
+/* per-run sums of the metrics mode: sum y^2, max y, min y per channel, sum F v per port */
+#define NACC (3 * NY + @PREFIX@_NF)
 #define ANCHOR @ANCHOR@
 /* distinct stage times per step (fractions OFFSETS of the step); the step's end is the next start */
 #define S @N_OFFSETS@
@@ -162,6 +173,20 @@ static void road_stages(int kind, const double *rp, int n_harm, int rate, int j,
     }
 }
 
+/* Reduce one output into a run's sums (metrics mode): y^2, max and min per channel, F v per port. */
+static inline void reduce(double *restrict a, const double *restrict y, const double *restrict f,
+                          const double *restrict v)
+{
+    int i;
+    for (i = 0; i < NY; ++i) {
+        a[i] += y[i] * y[i];
+        a[NY + i] = y[i] > a[NY + i] ? y[i] : a[NY + i];
+        a[2 * NY + i] = y[i] < a[2 * NY + i] ? y[i] : a[2 * NY + i];
+    }
+    for (i = 0; i < @PREFIX@_NF; ++i) a[3 * NY + i] += f[i] * v[i];
+    (void)f; (void)v;
+}
+
 /* The output at state x, inputs u: states, inputs, port forces and rates, channels (less their offsets). */
 static inline void emit(const double *restrict x, const double *restrict u, const double *restrict p,
                         const double *restrict yoff, double *restrict Xo, double *restrict Uo,
@@ -181,11 +206,12 @@ static inline void emit(const double *restrict x, const double *restrict u, cons
 
 /* Runs r < n_runs.  Stage times ts[S n_steps + 1] (step j's stages at j S + i, its end at (j + 1) S),
  * step sizes h[n_steps], output o at step start o * sub (the last at the end).  Per run: x0 (NX),
- * p (NP), speed, rear offset; yoff (NY): equilibrium offsets of the channels.  Inputs: the road
+ * p (NPR), speed, rear offset; yoff (NY): equilibrium offsets of the channels.  Inputs: the road
  * (kind, rp, n_harm), evaluated step by step beside the steps, or, for kind 0, u_in
  * (n_runs x n_ts x NU).  Out: X (n_out x NX), U (n_out x NU), F (n_out x NF), Y (n_out x NY) per
  * run and the port rates R (n_out x NF), each output computed as soon as its state is known; status[r] = first output index with a
- * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles. */
+ * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles.  Metrics mode (acc not
+ * 0): X, U, F, R, Y hold one output (overwritten), reduced into acc[r NACC ...] (see reduce). */
 void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restrict ts,
                            const double *restrict h, int uniform, const double *restrict x0,
                            const double *restrict p, const double *restrict speed,
@@ -193,26 +219,30 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
                            const double *restrict u_in, const double *restrict yoff,
                            double *restrict X, double *restrict U, double *restrict F,
                            double *restrict R, double *restrict Y, int *restrict status,
-                           double *restrict work)
+                           double *restrict work, double *restrict acc)
 {
     const long n_ts = (long)S * n_steps + 1, n_out = n_steps / sub + 1;
+    const long rows = acc ? 0 : n_out;  /* output rows kept per run (0: one, overwritten) */
     const double hs = n_steps > 0 ? (ts[n_ts - 1] - ts[0]) / n_steps : 0.0;
     const long per_input = (long)(4 + 2 * (S + 1)) * n_harm;
     int r;
     for (r = 0; r < n_runs; ++r) {
         double pr[NP_DIM];  /* local copies: the compiler may keep them in registers */
         double yo[NY], x[NX], wbuf[(S + 1) * NU_DIM];
-        double *Xr = X + (long)r * n_out * NX, *Ur = U + (long)r * n_out * NU_DIM;
-        double *Fr = F + (long)r * n_out * NF_DIM, *Rr = R + (long)r * n_out * NF_DIM;
-        double *Yr = Y + (long)r * n_out * NY;
+        double *Xr = X + (long)r * rows * NX, *Ur = U + (long)r * rows * NU_DIM;
+        double *Fr = F + (long)r * rows * NF_DIM, *Rr = R + (long)r * rows * NF_DIM;
+        double *Yr = Y + (long)r * rows * NY, *ar = acc ? acc + (long)r * NACC : 0;
         const double *W = kind == @ROAD_TABLE@ ? u_in + (long)r * n_ts * NU : wbuf;
         const double *w = W;
-        int i, j, o;
+        int i, j, o, k;
         memcpy(x, x0 + (long)r * NX, sizeof x);
-        memcpy(pr, p + (long)r * @PREFIX@_NP, sizeof(double) * @PREFIX@_NP);
+        memcpy(pr, p + (long)r * NPR, sizeof(double) * NPR);
         memcpy(yo, yoff + (long)r * NY, sizeof yo);
         memset(wbuf, 0, sizeof wbuf);
         status[r] = -1;
+        if (ar) {
+            for (k = 0; k < NACC; ++k) ar[k] = k < NY || k >= 3 * NY ? 0.0 : (k < 2 * NY ? -HUGE_VAL : HUGE_VAL);
+        }
         for (j = 0, o = 0, i = 0; j < n_steps; ++j) {
             if (kind == @ROAD_TABLE@) {
                 w = W + (long)j * S * NU;
@@ -221,16 +251,20 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
 @INPUT_FILL@
             }
             if (i == 0) {
-                emit(x, w, pr, yo, Xr + (long)o * NX, Ur + (long)o * NU_DIM, Fr + (long)o * NF_DIM,
-                     Rr + (long)o * NF_DIM, Yr + (long)o * NY, o, status + r);
+                k = ar ? 0 : o;
+                emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
+                     Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
+                if (ar) reduce(ar, Yr, Fr, Rr);
                 ++o;
             }
             i = i + 1 == sub ? 0 : i + 1;
             rk_step(x, w, pr, h[j]);
         }
         w = kind == @ROAD_TABLE@ ? W + (long)n_steps * S * NU : wbuf + S * NU;
-        emit(x, w, pr, yo, Xr + (long)o * NX, Ur + (long)o * NU_DIM, Fr + (long)o * NF_DIM,
-             Rr + (long)o * NF_DIM, Yr + (long)o * NY, o, status + r);
+        k = ar ? 0 : o;
+        emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
+             Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
+        if (ar) reduce(ar, Yr, Fr, Rr);
     }
 }
 """
@@ -327,9 +361,10 @@ def _kernel_road(excitation: Excitation) -> bool:
     return all(track is road for track in excitation.tracks.values())
 
 
-def kernel_source(system: ClosedLoop, tableau: Tableau = RK4) -> str | None:
+def kernel_source(system: ClosedLoop, tableau: Tableau = RK4, scaled: bool = False) -> str | None:
     """C source of the engine kernel for ``system`` stepping by ``tableau``, or None when a port
-    law has no C form."""
+    law has no C form.  ``scaled``: every law's force times a per-run factor, the parameter row's
+    last entry (a sweep of F = s F_law(v) in one library)."""
     from halfcar_opt.engine import damper_c
 
     model = system.model
@@ -347,7 +382,8 @@ def kernel_source(system: ClosedLoop, tableau: Tableau = RK4) -> str | None:
             laws.append(damper_c.law_function(law, f"law_{i}"))
         except TypeError:
             return None
-        forces.append(f"    F[{i}] = law_{i}(dv[{2 * i + 1}]);  /* port {port} */")
+        factor = "p[NPR - 1] * " if scaled else ""
+        forces.append(f"    F[{i}] = {factor}law_{i}(dv[{2 * i + 1}]);  /* port {port} */")
     if model.nf:
         forces.insert(
             0, f"    double dv[2 * {name.upper()}_NF];\n    {name}_port_kinematics(x, u, p, dv);"
@@ -376,7 +412,8 @@ def kernel_source(system: ClosedLoop, tableau: Tableau = RK4) -> str | None:
         "MODEL_C": model_c,
         "LAWS": "\n".join(laws),
         "PORT_FORCES": "\n".join(forces),
-        "METHOD": tableau.name,
+        "METHOD": tableau.name + (", laws scaled per run" if scaled else ""),
+        "SCALED": str(int(scaled)),
         "N_OFFSETS": str(len(tableau.offsets)),
         "STEP": _step_c(tableau),
         "ROAD_BUMP": str(ROAD_BUMP),
@@ -459,9 +496,40 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 
 
+@dataclass(frozen=True)
+class RunSums:
+    """Per-run reductions of the kernel's metrics mode over the ``n`` output samples of each run
+    (no time series kept): channels less their equilibrium offsets, as :class:`SimResult`'s Y.
+
+    ``sumsq``, ``maximum``, ``minimum``: (runs, ny) sum of y^2, max and min of each channel;
+    ``power``: (runs, nf) sum of F v per port [W] (F the port force, v its deflection rate);
+    ``finite``: (runs,) False where the state became non-finite (its sums are then NaN).
+    """
+
+    n: int
+    sumsq: np.ndarray
+    maximum: np.ndarray
+    minimum: np.ndarray
+    power: np.ndarray
+    finite: np.ndarray
+
+
+def in_threads(fn: Callable[[np.ndarray], T], n: int, threads: int) -> list[T]:
+    """``fn(indices)`` over ``threads`` contiguous parts of ``range(n)`` in parallel threads (the
+    kernel's ``ctypes`` call releases the GIL), in order; one part runs in this thread."""
+    parts = np.array_split(np.arange(n), max(1, min(int(threads), n)))
+    if len(parts) == 1:
+        return [fn(parts[0])]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(parts)) as pool:
+        return list(pool.map(fn, parts))
+
+
 class NativeRollout:
     """Runs of ``system`` under ``excitation`` on the output grid ``t`` [s] by ``tableau`` (RK4 or
-    DP5) with ``substeps`` steps per output interval, compiled C.
+    DP5) with ``substeps`` steps per output interval, compiled C.  ``scaled``: every law's force
+    is multiplied by a per-run factor (``scale`` of :meth:`run` and :meth:`sums`).
 
     Build with :meth:`create` (None when there is no compiler or a law has no C form).
     """
@@ -474,9 +542,10 @@ class NativeRollout:
         substeps: int,
         lib: Path,
         tableau: Tableau = RK4,
+        scaled: bool = False,
     ):
         self.system, self.excitation, self.model = system, excitation, system.model
-        self.t, self.substeps, self.tableau = t, int(substeps), tableau
+        self.t, self.substeps, self.tableau, self.scaled = t, int(substeps), tableau, scaled
         frac = np.arange(self.substeps) / self.substeps
         fine = np.append((t[:-1, None] + np.diff(t)[:, None] * frac).ravel(), t[-1])
         self.h = np.ascontiguousarray(np.diff(fine))
@@ -495,7 +564,7 @@ class NativeRollout:
         self._lib = ctypes.CDLL(str(lib))
         self._fn = getattr(self._lib, f"{self.model.module.NAME}_engine_rollout")
         i, d = ctypes.c_int, ctypes.c_void_p
-        self._fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d, d]
+        self._fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d, d, d]
         self._fn.restype = None
 
     @classmethod
@@ -506,13 +575,15 @@ class NativeRollout:
         t: np.ndarray,
         substeps: int,
         tableau: Tableau = RK4,
+        scaled: bool = False,
     ) -> NativeRollout | None:
         """The compiled rollout, or None (no C compiler, a law without a C form, no derived C)."""
-        source = kernel_source(system, tableau)
+        source = kernel_source(system, tableau, scaled)
         if source is None:
             return None
-        lib = compile_cached(source, f"{system.model.module.NAME}_engine_{tableau.name}")
-        return None if lib is None else cls(system, excitation, t, substeps, lib, tableau)
+        stem = f"{system.model.module.NAME}_engine_{tableau.name}" + ("_scaled" if scaled else "")
+        lib = compile_cached(source, stem)
+        return None if lib is None else cls(system, excitation, t, substeps, lib, tableau, scaled)
 
     def _offsets(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, remembered
@@ -528,18 +599,78 @@ class NativeRollout:
             found = self._offset_memo[key] = (off, yoff.reshape(P.shape[0], m.ny))
         return found
 
-    def run(self, P: np.ndarray, speeds: np.ndarray, X0: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Runs with parameters ``P`` (n, np), speeds [m/s] (n) and initial states ``X0`` (n, nx).
+    def run(
+        self, P: np.ndarray, speeds: np.ndarray, X0: np.ndarray, scale: np.ndarray | None = None
+    ) -> tuple[np.ndarray, ...]:
+        """Runs with parameters ``P`` (n, np), speeds [m/s] (n) and initial states ``X0`` (n, nx);
+        ``scale`` (n): the law factors of a ``scaled`` rollout (default 1).
 
         Returns X (n, n_out, nx), U (n, n_out, nu), F (n, n_out, nf), the port rates R (n, n_out,
         nf) [m/s], Y (n, n_out, ny) and the per-run index of the first non-finite state (-1 if none).
         """
         m = self.model
+        X, U, F, R, Y, status = self._call(P, speeds, X0, scale, None)
+        return X, U[:, :, : m.nu], F[:, :, : m.nf], R[:, :, : m.nf], Y, status
+
+    def sums(
+        self,
+        P: np.ndarray,
+        speeds: np.ndarray,
+        X0: np.ndarray,
+        scale: np.ndarray | None = None,
+        threads: int = 1,
+    ) -> RunSums:
+        """The runs of :meth:`run` reduced in the C loop (metrics mode): :class:`RunSums`, no time
+        series; ``threads`` parallel calls over contiguous parts of the runs (the sums of a run
+        do not depend on the split)."""
+        m = self.model
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        speeds, X0 = np.ravel(np.asarray(speeds, dtype=float)), np.atleast_2d(X0)
+        scale = None if scale is None else np.ravel(np.asarray(scale, dtype=float))
+        ny, nf = m.ny, m.nf
+
+        def part(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            acc = np.empty((idx.size, 3 * ny + nf))
+            status = self._call(
+                P[idx], speeds[idx], X0[idx], None if scale is None else scale[idx], acc
+            )[-1]
+            return acc, status
+
+        parts = in_threads(part, speeds.size, threads)
+        acc = np.concatenate([a for a, _ in parts])
+        finite = np.concatenate([s for _, s in parts]) < 0
+        acc[~finite] = np.nan
+        return RunSums(
+            self.t.size,
+            acc[:, :ny],
+            acc[:, ny : 2 * ny],
+            acc[:, 2 * ny : 3 * ny],
+            acc[:, 3 * ny :],
+            finite,
+        )
+
+    def _call(
+        self,
+        P: np.ndarray,
+        speeds: np.ndarray,
+        X0: np.ndarray,
+        scale: np.ndarray | None,
+        acc: np.ndarray | None,
+    ) -> tuple[np.ndarray, ...]:
+        """One kernel call: every output kept, or (``acc`` given) one output row reduced into ``acc``."""
+        m = self.model
         P = np.ascontiguousarray(P, dtype=float)
         X0 = np.ascontiguousarray(X0, dtype=float)
         speeds = np.ascontiguousarray(speeds, dtype=float)
-        n, n_out = speeds.size, self.t.size
+        n = speeds.size
         off, yoff = self._offsets(P)
+        if self.scaled:
+            factor = np.ones(n) if scale is None else np.asarray(scale, dtype=float)
+            P_run = np.ascontiguousarray(np.column_stack([P, factor]))
+        elif scale is not None:
+            raise ValueError("scale needs a rollout created with scaled=True")
+        else:
+            P_run = P
         if self.kind == ROAD_TABLE:
             u_in = np.ascontiguousarray(
                 np.stack(
@@ -551,20 +682,21 @@ class NativeRollout:
             )
         else:
             u_in = np.zeros(1)
-        X = np.empty((n, n_out, m.nx))
-        U = np.empty((n, n_out, max(m.nu, 1)))
-        F = np.empty((n, n_out, max(m.nf, 1)))
-        R = np.empty((n, n_out, max(m.nf, 1)))
-        Y = np.empty((n, n_out, m.ny))
+        runs, n_out = (n, self.t.size) if acc is None else (1, 1)
+        X = np.empty((runs, n_out, m.nx))
+        U = np.empty((runs, n_out, max(m.nu, 1)))
+        F = np.empty((runs, n_out, max(m.nf, 1)))
+        R = np.empty((runs, n_out, max(m.nf, 1)))
+        Y = np.empty((runs, n_out, m.ny))
         status = np.empty(n, dtype=np.intc)
         work = np.empty(self._work_size)  # per call: calls may overlap
         a = [
             arr.ctypes.data
-            for arr in (self.ts, self.h, X0, P, speeds, off, self.road_params, u_in, yoff)
+            for arr in (self.ts, self.h, X0, P_run, speeds, off, self.road_params, u_in, yoff)
         ]
         b = [arr.ctypes.data for arr in (X, U, F, R, Y, status, work)]
         self._fn(
             n, self.n_steps, self.substeps, a[0], a[1], self.uniform, *a[2:6], self.kind, a[6],
-            self.n_harm, a[7], a[8], *b,
+            self.n_harm, a[7], a[8], *b, None if acc is None else acc.ctypes.data,
         )  # fmt: skip
-        return X, U[:, :, : m.nu], F[:, :, : m.nf], R[:, :, : m.nf], Y, status
+        return X, U, F, R, Y, status

@@ -8,6 +8,7 @@ from halfcar_opt.engine.excitation import wheelbase
 from halfcar_opt.engine.integrators import SimResult
 from halfcar_opt.engine.metrics import mean_damper_power, rms, settling_time, wk_weighted_rms
 from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.native import RunSums
 from halfcar_opt.engine.roads import BumpRoad, Road
 
 SETTLING_FRACTION = 0.05  # of the bump height, on body displacement
@@ -35,6 +36,26 @@ def headline_metrics(
                 t_event=t_rear,
                 band=SETTLING_FRACTION * road.bump_height,
             )
+    return out
+
+
+def headline_from_sums(sums: RunSums, model: Model) -> list[dict[str, float]]:
+    """Per run of the kernel's metrics mode: RMS body acceleration [m/s^2] and mean damper power
+    per port [W], as :func:`headline_metrics` computes them from the time series.
+
+    The Wk-weighted RMS (an FFT of the whole record) and the bump settling time (the last exit
+    from a band) need the series: run :meth:`~halfcar_opt.engine.integrators.Simulator.run` for them.
+    """
+    acc = model.outputs.index("body_acc") if "body_acc" in model.outputs else None
+    dampers = [(i, port) for i, port in enumerate(model.ports) if model.port_types[i] == "damper"]
+    out = []
+    for r in range(sums.sumsq.shape[0]):
+        row: dict[str, float] = {}
+        if acc is not None:
+            row["rms_body_acc_m_s2"] = float(np.sqrt(sums.sumsq[r, acc] / sums.n))
+        for i, port in dampers:
+            row[f"mean_power_{port}_W"] = float(sums.power[r, i] / sums.n)
+        out.append(row)
     return out
 
 

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.engine.dampers import PolynomialDamper, load_law
+from halfcar_opt.engine.dampers import LinearDamper, PolynomialDamper, load_law
 from halfcar_opt.engine.excitation import track_width
 from halfcar_opt.engine.integrators import Simulator, compile_function
 from halfcar_opt.engine.law_families import (
@@ -42,8 +42,10 @@ from halfcar_opt.engine.law_families import (
     ScaledFamily,
 )
 from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.native import NativeRollout
 from halfcar_opt.engine.progress import bar
 from halfcar_opt.engine.study_runner import ChunkRunner, ParquetStream
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 from halfcar_opt.limits import MAX_ABS_VALUE, MAX_SWEEP_RUNS, check_magnitude
 from halfcar_opt.optimize.ride_problem import (
@@ -77,6 +79,9 @@ UNITS = {
 CHUNK = 250
 #: Parameter values per call of a streamed study (fewer calls, the same numbers).
 STREAM_CHUNK = 1000
+#: Run chunks in the engine kernel's metrics mode where it applies (:func:`_native_rollout`);
+#: False: always the CasADi Function (tests compare the two).
+NATIVE = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -321,12 +326,17 @@ def _scenario_columns(
 
 
 def run_chunk(task: dict[str, Any]) -> np.ndarray:
-    """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process)."""
+    """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process):
+    the engine kernel's metrics mode where it applies (:func:`_native_rollout`), else the
+    compiled CasADi Function mapped over the chunk."""
     model = load_model(task["model"])
     values = np.asarray(task["values"], dtype=float)
-    padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
     spec: RideSpec = task["spec"]
     per_value = task["family"][0] == "spec"
+    rollout = _native_rollout(task, values) if task.get("native", False) else None
+    padded = values
+    if rollout is None:
+        padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
     parts = [
         _scenario_columns(
             task["model"],
@@ -340,6 +350,8 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
         )
         for value in (padded if per_value else padded[:1])
     ]
+    if rollout is not None:
+        return _native_metrics(task, rollout, values, parts)
     n_steps, dt = parts[0][1], parts[0][2]
     fun_key = (task["model"], task["family"], n_steps, dt, spec)
     mapped = _mapped(fun_key, task["chunk"], task["threads"])
@@ -347,6 +359,85 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
     theta = np.zeros((0, 1)) if per_value else padded[None, :]
     out = mapped(theta, *args)
     return np.array(out).T[: values.size]
+
+
+def _native_rollout(task: dict[str, Any], values: np.ndarray) -> NativeRollout | None:
+    """The engine kernel of a task's runs, or None where the CasADi Function must run them:
+    plain (unweighted) comfort, the family ``c`` (F = c v: a per-run factor on F = 1 v),
+    ``scale`` or a spec parameter that leaves the track width as it is, a law with a C form and a
+    C compiler."""
+    kind = task["family"][0]
+    if task["spec"].weighting != "plain" or kind not in ("c", "scale", "spec"):
+        return None
+    if kind == "spec":
+        model = load_model(task["model"])
+        width = track_width(model, np.array(task["p"]))
+        if any(track_width(model, _run_parameters(task, model, v)) != width for v in values):
+            return None
+    return _kernel(
+        task["model"], task["family"], task["p"], task["road"], task["speed"], task["dt"],
+        task["t_end"],
+    )  # fmt: skip
+
+
+@lru_cache(maxsize=8)
+def _kernel(
+    model_name: str,
+    family_key: tuple,
+    p: tuple[float, ...],
+    road: str,
+    speed: float,
+    dt: float,
+    t_end: float | None,
+) -> NativeRollout | None:
+    """The compiled kernel (laws scaled per run unless a spec parameter is swept) on the grid and
+    excitation of the scenario's reference simulator."""
+    kind, base, _ = family_key
+    sc, sim = _reference(model_name, p, road, speed, dt, t_end)
+    law = LinearDamper(1.0) if kind == "c" else load_law(base)
+    system = ClosedLoop(load_model(model_name), law)
+    return NativeRollout.create(system, sim.excitation, sc.t, 1, scaled=kind != "spec")
+
+
+@lru_cache(maxsize=8)
+def _channels(model_name: str, spec: RideSpec) -> RideChannels:
+    model = load_model(model_name)
+    return RideChannels(model, model.param_defaults, spec)
+
+
+def _native_metrics(
+    task: dict[str, Any], rollout: NativeRollout, values: np.ndarray, parts: list[tuple]
+) -> np.ndarray:
+    """The four metrics of :func:`_metrics_function` from the kernel's per-run sums."""
+    model = load_model(task["model"])
+    ch = _channels(task["model"], task["spec"])
+    per_value = task["family"][0] == "spec"
+    P = np.stack([_run_parameters(task, model, v) for v in values])
+    x0 = np.hstack([part[0][1] for part in parts]).T
+    load = np.hstack([part[0][3] for part in parts]).T
+    if not per_value:
+        x0, load = (
+            np.broadcast_to(x0, (values.size, model.nx)),
+            np.broadcast_to(load, (values.size, load.shape[1])),
+        )
+    sums = rollout.sums(P, np.full(values.size, task["speed"]), x0, None if per_value else values,
+                        task["threads"])  # fmt: skip
+    n = sums.n
+    total = np.zeros(values.size)
+    for i, w in ch.rows:  # the order of RideChannels.weighted_sum
+        total = total + w**2 * sums.sumsq[:, i] / n
+    zero = np.zeros(values.size)
+    travel = [np.maximum(sums.maximum[:, i], -sums.minimum[:, i]) for i in ch.travel]
+    holding = [np.sqrt(sums.sumsq[:, i] / n) / load[:, j] for j, i in enumerate(ch.tyre)]
+    lowest = [sums.minimum[:, i] / load[:, j] for j, i in enumerate(ch.tyre)]
+    return np.column_stack(
+        [
+            np.sqrt(total),
+            np.max(holding, axis=0) if holding else zero,
+            np.max(travel, axis=0) if travel else zero,
+            np.min(lowest, axis=0) if lowest else zero,
+        ]
+    )
 
 
 def tasks(sweep: SweepSpec, threads: int = 1, chunk: int = CHUNK) -> list[dict[str, Any]]:
@@ -395,6 +486,7 @@ def iter_tasks(sweep: SweepSpec, threads: int = 1, chunk: int = CHUNK) -> Iterat
                     "spec": sweep.spec,
                     "chunk": chunk,
                     "threads": threads,
+                    "native": NATIVE,
                     "values": sweep.values[k : k + chunk],
                 }
 
