@@ -38,7 +38,13 @@ import pandas as pd
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.native import TABLEAUS, NativeRollout, RunSums, compile_cached
+from halfcar_opt.engine.native import (
+    TABLEAUS,
+    NativeRollout,
+    RunSums,
+    compile_cached,
+    in_threads,
+)
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -334,19 +340,12 @@ class Simulator:
                 self.run(p, float(v), x0, check_range=check_range)
                 for p, v, x0 in zip(P, speeds, X0, strict=True)
             ]
-        parts = np.array_split(np.arange(speeds.size), max(1, min(int(threads), speeds.size)))
-        if len(parts) == 1:
-            return self._run_native(P, speeds, X0, [check_range] * speeds.size)
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(len(parts)) as pool:
-            chunks = pool.map(
-                lambda idx: self._run_native(
-                    P[idx], speeds[idx], X0[idx], [check_range] * idx.size
-                ),
-                parts,
-            )
-            return [r for chunk in chunks for r in chunk]
+        chunks = in_threads(
+            lambda idx: self._run_native(P[idx], speeds[idx], X0[idx], [check_range] * idx.size),
+            speeds.size,
+            threads,
+        )
+        return [r for chunk in chunks for r in chunk]
 
     def run_sums(
         self,

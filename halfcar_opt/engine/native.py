@@ -33,6 +33,7 @@ import math
 import os
 import shutil
 import subprocess
+import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -475,7 +476,7 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
         return lib
     tmp = folder / "tmp"
     tmp.mkdir(parents=True, exist_ok=True)
-    part = f"{stem}_{key[:20]}.{os.getpid()}"
+    part = f"{stem}_{key[:20]}.{os.getpid()}-{threading.get_ident()}"
     src, partial = tmp / f"{part}.c", tmp / f"{part}.so"
     src.write_text(source)
     result = subprocess.run(

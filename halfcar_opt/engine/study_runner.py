@@ -4,7 +4,9 @@ A study is a sequence of picklable chunk tasks, each one batched call of a compi
 :class:`ChunkRunner` maps a function over them and yields the results **in task order** with a
 bounded number of tasks in flight, so a study of any size holds only a few chunks' results:
 
-- ``threads``: chunk after chunk in this process (the function parallelises inside its call);
+- ``threads``: the chunks on ``workers`` threads of this process, each chunk one call that
+  releases the GIL (the engine kernel through ``ctypes``, or a CasADi Function), so that one
+  thread's Python (inputs, metrics, Parquet) overlaps the other's compiled code;
 - ``dask``: the chunks as tasks of a ``dask.distributed`` ``LocalCluster`` (``workers``
   processes, one thread each), or of an existing scheduler given by address.
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 from types import TracebackType
@@ -36,16 +39,16 @@ R = TypeVar("R")
 RUNNERS = ("threads", "dask")
 #: Rows per Parquet row group (the writer keeps one group's rows, about 4 MB for 8 columns).
 ROW_GROUP = 65_536
-#: Chunk tasks in flight per Dask worker (enough to keep it busy while results come back).
+#: Chunk tasks in flight per worker (enough to keep it busy while results come back).
 IN_FLIGHT_PER_WORKER = 3
 
 
 class ChunkRunner:
     """Maps a function over chunk tasks on ``runner`` (``threads`` or ``dask``); a context manager.
 
-    ``workers``: with ``threads``, the threads of each chunk's call; with ``dask``, the worker
-    processes of a local cluster (one thread each; 0: the CPU count); ignored with ``scheduler``
-    (the cluster's workers are used).
+    ``workers``: with ``threads``, the threads running chunks side by side; with ``dask``, the
+    worker processes of a local cluster (one thread each); 0: the CPU count; ignored with
+    ``scheduler`` (the cluster's workers are used).
     """
 
     def __init__(self, runner: str = "threads", scheduler: str | None = None, workers: int = 0):
@@ -63,6 +66,10 @@ class ChunkRunner:
     def __enter__(self) -> ChunkRunner:
         if self.runner == "dask":
             self._client = self._stack.enter_context(self._connect())
+        elif self.workers > 1:
+            self._client = self._stack.enter_context(
+                ThreadPoolExecutor(self.workers, thread_name_prefix="chunk")
+            )
         return self
 
     def __exit__(
@@ -102,8 +109,9 @@ class ChunkRunner:
 
     @property
     def threads_per_task(self) -> int:
-        """Threads a chunk's call may use: ``workers`` in process, 1 on a Dask worker."""
-        return self.workers if self.runner == "threads" else 1
+        """Threads a chunk's call may use: 1 (the runner's threads or processes run chunks side
+        by side)."""
+        return 1
 
     def describe(self) -> str:
         """``threads``, ``dask (local cluster, N workers)`` or ``dask (ADDRESS, N workers)``."""
@@ -113,16 +121,22 @@ class ChunkRunner:
         return f"dask ({where}, {self.workers} worker{'s' if self.workers != 1 else ''})"
 
     def map(self, fn: Callable[[T], R], tasks: Iterable[T]) -> Iterator[R]:
-        """``fn(task)`` for every task, yielded in task order; ``tasks`` is consumed lazily."""
+        """``fn(task)`` for every task, yielded in task order; ``tasks`` is consumed lazily (at
+        most :data:`IN_FLIGHT_PER_WORKER` per worker submitted ahead)."""
         if self._client is None:
-            if self.runner == "dask":
-                raise RuntimeError("ChunkRunner.map with dask outside its `with` block")
+            if self.runner == "dask" or self.workers > 1:
+                raise RuntimeError(
+                    f"ChunkRunner.map with {self.describe()} outside its `with` block"
+                )
             yield from map(fn, tasks)
             return
         window = IN_FLIGHT_PER_WORKER * self.workers
+        dask = self.runner == "dask"
         pending: deque[Any] = deque()
         for task in tasks:
-            pending.append(self._client.submit(fn, task, pure=False))
+            pending.append(
+                self._client.submit(fn, task, pure=False) if dask else self._client.submit(fn, task)
+            )
             if len(pending) >= window:
                 yield pending.popleft().result()
         while pending:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -82,6 +83,7 @@ STREAM_CHUNK = 1000
 #: Run chunks in the engine kernel's metrics mode where it applies (:func:`_native_rollout`);
 #: False: always the CasADi Function (tests compare the two).
 NATIVE = True
+_BUILDING = threading.Lock()
 
 
 @dataclass(frozen=True, eq=False)
@@ -333,28 +335,30 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
     values = np.asarray(task["values"], dtype=float)
     spec: RideSpec = task["spec"]
     per_value = task["family"][0] == "spec"
-    rollout = _native_rollout(task, values) if task.get("native", False) else None
-    padded = values
-    if rollout is None:
-        padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
-    parts = [
-        _scenario_columns(
-            task["model"],
-            tuple(_run_parameters(task, model, value).tolist()),
-            task["p"],
-            task["road"],
-            task["speed"],
-            task["dt"],
-            task["t_end"],
-            spec,
-        )
-        for value in (padded if per_value else padded[:1])
-    ]
+    with _BUILDING:  # chunks may run side by side; CasADi's graphs are built one at a time
+        rollout = _native_rollout(task, values) if task.get("native", False) else None
+        padded = values
+        if rollout is None:
+            padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
+        parts = [
+            _scenario_columns(
+                task["model"],
+                tuple(_run_parameters(task, model, value).tolist()),
+                task["p"],
+                task["road"],
+                task["speed"],
+                task["dt"],
+                task["t_end"],
+                spec,
+            )
+            for value in (padded if per_value else padded[:1])
+        ]
+        if rollout is None:
+            n_steps, dt = parts[0][1], parts[0][2]
+            fun_key = (task["model"], task["family"], n_steps, dt, spec)
+            mapped = _mapped(fun_key, task["chunk"], task["threads"])
     if rollout is not None:
         return _native_metrics(task, rollout, values, parts)
-    n_steps, dt = parts[0][1], parts[0][2]
-    fun_key = (task["model"], task["family"], n_steps, dt, spec)
-    mapped = _mapped(fun_key, task["chunk"], task["threads"])
     args = [np.hstack([part[0][k] for part in parts]) for k in range(len(_COLUMNS))]
     theta = np.zeros((0, 1)) if per_value else padded[None, :]
     out = mapped(theta, *args)
@@ -412,7 +416,11 @@ def _native_metrics(
     model = load_model(task["model"])
     ch = _channels(task["model"], task["spec"])
     per_value = task["family"][0] == "spec"
-    P = np.stack([_run_parameters(task, model, v) for v in values])
+    P = (
+        np.stack([_run_parameters(task, model, v) for v in values])
+        if per_value
+        else np.tile(task["p"], (values.size, 1))
+    )
     x0 = np.hstack([part[0][1] for part in parts]).T
     load = np.hstack([part[0][3] for part in parts]).T
     if not per_value:
