@@ -19,8 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d = sub.add_parser(
         "damping",
         help="comfort / road holding / travel over a damping grid",
-        description="RK4 runs over parameter x speed x road, in parallel (CasADi "
-        "thread map) or on a Dask cluster: carpet plots, Pareto fronts and the best "
+        description="RK4 runs over parameter x speed x road, in parallel (threads "
+        "of this process) or on a Dask cluster: carpet plots, Pareto fronts and the best "
         "parameter per speed.",
     )
     d.add_argument(
@@ -62,7 +62,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--runner",
         choices=("threads", "dask"),
         default="threads",
-        help="threads: this process, CasADi thread map; dask: a Dask cluster [default threads]",
+        help="threads: chunks side by side on threads of this process; dask: a Dask cluster "
+        "[default threads]",
     )
     r.add_argument(
         "--scheduler",

@@ -1,15 +1,17 @@
 """Damping sweeps (``study damping``): law parameter x speed x road grids, in parallel.
 
 Every run is the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation)
-reduced inside one CasADi Function to four numbers: comfort J [m/s^2], road holding (RMS of
-the dynamic tyre force over the static load, worst axle) [-], peak suspension travel [m] and
-the lowest dynamic tyre force over the static load [-]. That Function is compiled to C once per
-grid length and mapped over a chunk of parameter values with CasADi's ``thread`` map.
+reduced to four numbers: comfort J [m/s^2], road holding (RMS of the dynamic tyre force over the
+static load, worst axle) [-], peak suspension travel [m] and the lowest dynamic tyre force over
+the static load [-]. A chunk of parameter values is one call of compiled code: the engine
+kernel's metrics mode (:meth:`halfcar_opt.engine.native.NativeRollout.sums`, per-run sums in the
+C loop) where it applies (:func:`_native_rollout`), else one CasADi Function with the metrics
+inside, compiled to C once per grid length and mapped over the chunk. The two agree to 1e-12.
 
 Runners give identical numbers (the same compiled code on the same inputs; chunks are run by
 :class:`halfcar_opt.engine.study_runner.ChunkRunner`):
 
-- :func:`run_local`: chunks one after another in this process, each a threaded map;
+- :func:`run_local`: chunks side by side on threads of this process;
 - :func:`run_dask`: the same chunks as tasks on a Dask cluster (``dask.distributed``): a
   ``LocalCluster`` by default, or an existing scheduler by address;
 - :func:`run_streamed`: either runner, each chunk's rows appended to a Parquet file as it
@@ -76,7 +78,7 @@ UNITS = {
     "feasible": None,
     "pareto": None,
 }
-#: Parameter values per threaded map call.
+#: Parameter values per chunk (one call of compiled code).
 CHUNK = 250
 #: Parameter values per call of a streamed study (fewer calls, the same numbers).
 STREAM_CHUNK = 1000
@@ -269,7 +271,8 @@ def _family_from_key(key: tuple) -> LawFamily:
 
 @lru_cache(maxsize=64)
 def _mapped(fun_key: tuple, chunk: int, threads: int) -> ca.Function:
-    return _metrics_function(*fun_key).map(chunk, "thread", threads)
+    fun = _metrics_function(*fun_key)
+    return fun.map(chunk, "serial") if threads <= 1 else fun.map(chunk, "thread", threads)
 
 
 def _run_parameters(task: dict[str, Any], model: Any, value: float) -> np.ndarray:
@@ -556,8 +559,7 @@ def run_sweep(
 def run_local(
     sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK, progress: bool = True
 ) -> pd.DataFrame:
-    """The sweep in this process, each chunk a CasADi ``thread`` map over ``threads`` threads
-    (0: the CPU count)."""
+    """The sweep in this process, chunks side by side on ``threads`` threads (0: the CPU count)."""
     return run_sweep(sweep, ChunkRunner("threads", workers=threads), chunk, progress)
 
 
