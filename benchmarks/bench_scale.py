@@ -7,8 +7,12 @@ gcc), with the 1-minute load average before and after. The reference is the one-
 the same size in the same benchmark (ratios in the table). Writes
 ``benchmarks/results/scale.json`` and ``docs/figures/scaling.png``. From the repo root:
 
-    python benchmarks/bench_scale.py                      # 10^5 and 10^6 runs, ~25 min
-    python benchmarks/bench_scale.py --sizes 4000 --scheduler-sizes 4000 --memory 2000  # quick
+    python benchmarks/bench_scale.py                      # 10^5 and 10^6 runs
+    python benchmarks/bench_scale.py --sizes 4000 --scheduler-sizes 4000 --memory 2000 --paths 4000
+
+``--paths N`` also times, in this process, N runs of the same study through ``run_streamed`` by
+each way of computing a chunk (the engine kernel's metrics mode and the CasADi Function) on 1
+and 2 threads, side by side: wall, CPU (of this process) and whether the file is identical.
 """
 
 from __future__ import annotations
@@ -135,6 +139,55 @@ def start_scheduler(workers: int, tmp: Path, env: dict) -> tuple[str, list[subpr
     return address, procs
 
 
+def compare_paths(runs: int, tmp: Path) -> list[dict]:
+    """``runs`` runs of the study, kernel metrics mode against the CasADi Function, 1 and 2
+    threads, in this process (the same inputs; the file of each path against its 1-thread one)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from halfcar_opt.engine.study_runner import ChunkRunner
+    from halfcar_opt.optimize import sweep as sw
+
+    speeds = tuple(float(v) for v in SPEEDS.split(","))
+    study = sw.SweepSpec(
+        "c", np.linspace(300, 10000, runs // 2), speeds, ("bump",), dt=0.01, t_end=1.5
+    )
+    warm = sw.SweepSpec("c", (1000.0,), speeds, ("bump",), dt=0.01, t_end=1.5)
+    rows = []
+    for native in (True, False):
+        sw.NATIVE = native
+        sw.run_streamed(warm, tmp / f"warm-{native}.parquet", ChunkRunner(), progress=False)
+        ref = None
+        for workers in (1, 2):
+            out = tmp / f"paths-{native}-{workers}.parquet"
+            load0 = os.getloadavg()[0]
+            t0, c0 = time.perf_counter(), time.process_time()
+            sw.run_streamed(study, out, ChunkRunner("threads", workers=workers), progress=False)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            table = pq.read_table(out)
+            row = {
+                "path": "kernel metrics mode" if native else "CasADi Function",
+                "threads": workers,
+                "runs": runs,
+                "wall_s": wall,
+                "cpu_s": cpu,
+                "runs_per_s": runs / wall,
+                "load_before": load0,
+                "load_after": os.getloadavg()[0],
+                "identical_to_1_thread": None if ref is None else table.equals(ref),
+            }
+            ref = table if ref is None else ref
+            rows.append(row)
+            print(
+                f"{row['path']:>20} x{workers} {runs:,} runs: {wall:6.2f} s wall "
+                f"({row['runs_per_s']:7.0f} runs/s), CPU {cpu:6.2f} s, "
+                f"load {load0:.1f}->{row['load_after']:.1f}, identical: {row['identical_to_1_thread']}",
+                flush=True,
+            )
+    sw.NATIVE = True
+    return rows
+
+
 def identical(a: str, b: str) -> bool:
     import pyarrow.parquet as pq
 
@@ -154,6 +207,12 @@ def main() -> None:
         default="10000,100000,1000000",
         help="sizes for peak memory: streamed, and in memory (CSV) up to 100,000",
     )
+    ap.add_argument(
+        "--paths",
+        type=int,
+        default=100_000,
+        help="runs of the in-process kernel-vs-CasADi comparison (0: none)",
+    )
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "scale.json"))
     ap.add_argument("--figure", default=str(ROOT / "docs" / "figures" / "scaling.png"))
     args = ap.parse_args()
@@ -162,9 +221,11 @@ def main() -> None:
     sizes = [int(s) for s in args.sizes.split(",") if s]
     on_scheduler = {int(s) for s in args.scheduler_sizes.split(",") if s}
     t_start = time.perf_counter()
-    speed, memory = [], []
+    speed, memory, paths = [], [], []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmpdir:
         tmp = Path(tmpdir)
+        if args.paths:
+            paths = compare_paths(args.paths, tmp)
         run_config(2000, "threads", 1, tmp, env)  # compile (cached) before any timing
         for runs in sizes:
             rows = [
@@ -206,7 +267,7 @@ def main() -> None:
         r.pop("file", None)
         if r["runs"] in base:
             r["speedup_vs_1_thread"] = r["runs_per_s"] / base[r["runs"]]["runs_per_s"]
-    loads = [x for r in speed + memory for x in (r["load_before"], r["load_after"])]
+    loads = [x for r in speed + memory + paths for x in (r["load_before"], r["load_after"])]
     result = {
         "benchmark": "study damping at scale (benchmarks/bench_scale.py)",
         "study": "c 300..10000 N s/m x speeds " + SPEEDS + " m/s x bump, RK4 h = 0.01 s, 1.5 s",
@@ -215,6 +276,7 @@ def main() -> None:
         "load_average_range": [min(loads), max(loads)],
         "speed": speed,
         "memory": memory,
+        "paths": paths,
         "total_s": time.perf_counter() - t_start,
     }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -58,6 +58,8 @@ CFLAGS = ("-std=c99", "-O3", "-fPIC", "-shared")
 ANCHOR = 32
 #: Road kinds understood by the kernel (0: inputs sampled in NumPy and passed in).
 ROAD_TABLE, ROAD_HARMONIC, ROAD_BUMP = 0, 1, 2
+#: Parameter sets whose offsets a rollout remembers.
+OFFSET_MEMO = 4096
 
 _KERNEL = r"""
 /* Engine kernel for '@NAME@' (generator version @VERSION@): derived model C, damper laws, road, @METHOD@. */
@@ -587,18 +589,30 @@ class NativeRollout:
         return None if lib is None else cls(system, excitation, t, substeps, lib, tableau, scaled)
 
     def _offsets(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, remembered
-        for the last parameter sets (a repeated run skips the channels at equilibrium in NumPy)."""
-        key = P.tobytes()
-        found = self._offset_memo.get(key)  # runs of a batch may call this from several threads
-        if found is None:
-            m = self.model
-            if len(self._offset_memo) >= 64:
-                self._offset_memo.clear()
-            off = np.ascontiguousarray([float(wheelbase(m, p)) for p in P])
-            yoff = np.ascontiguousarray([m.output_offset(p) for p in P], dtype=float)
-            found = self._offset_memo[key] = (off, yoff.reshape(P.shape[0], m.ny))
-        return found
+        """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, each
+        distinct row computed once and remembered (a repeated run, or a chunk of runs of one
+        parameter set, skips the channels at equilibrium in NumPy)."""
+        m = self.model
+        if (P[:1] == P).all():  # one parameter set (a single run, a sweep of a law): no sort
+            rows, inverse = P[:1], np.zeros(P.shape[0], dtype=np.intp)
+        else:
+            rows, inverse = np.unique(P, axis=0, return_inverse=True)
+        found = []
+        for row in rows:
+            key = row.tobytes()
+            hit = self._offset_memo.get(key)  # runs of a batch may call this from several threads
+            if hit is None:
+                if len(self._offset_memo) >= OFFSET_MEMO:
+                    self._offset_memo.clear()
+                hit = self._offset_memo[key] = (
+                    np.array([float(wheelbase(m, row))]),
+                    np.asarray(m.output_offset(row), dtype=float).reshape(1, m.ny),
+                )
+            found.append(hit)
+        index = np.ravel(inverse)
+        off = np.ascontiguousarray(np.concatenate([f[0] for f in found])[index])
+        yoff = np.ascontiguousarray(np.concatenate([f[1] for f in found])[index])
+        return off, yoff
 
     def run(
         self, P: np.ndarray, speeds: np.ndarray, X0: np.ndarray, scale: np.ndarray | None = None
