@@ -1,6 +1,7 @@
 """The engine kernel's metrics mode (``NativeRollout.sums``, ``Simulator.run_sums``): per-run sums
 reduced inside the C loop equal the same kernel's full time series reduced in NumPy, and the
-headline metrics from them equal :func:`halfcar_opt.engine.run_metrics.headline_metrics`'s.
+headline metrics from them equal :func:`halfcar_opt.engine.run_metrics.headline_metrics`'s; the
+weighted channels' sums equal ``scipy.signal.sosfilt`` of the series (ISO 2631 Wk sections).
 
 The reference is the rollout mode of the same kernel (every output kept), reduced by NumPy
 (pairwise sums): only the order of summation differs, so 1e-12 relative is the bound; a wrong
@@ -13,11 +14,13 @@ import warnings
 
 import numpy as np
 import pytest
+from scipy.signal import sosfilt
 
 from halfcar_opt.engine import native
 from halfcar_opt.engine.dampers import LinearDamper, RangeWarning, load_law
 from halfcar_opt.engine.excitation import RoadExcitation
 from halfcar_opt.engine.integrators import Simulator
+from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.roads import BumpRoad, SineRoad
 from halfcar_opt.engine.run_metrics import headline_from_sums, headline_metrics
@@ -50,7 +53,11 @@ def test_sums_and_headline_metrics_equal_the_time_series(halfcar, road, substeps
         runs = sim.run_batch(P, SPEEDS)
     sums = sim.run_sums(P, SPEEDS, threads=2)
     assert sums.n == sim.t.size and sums.finite.all()
+    fs = 1.0 / (sim.t[1] - sim.t[0])
+    rows = [halfcar.outputs.index(n) for n in ("body_acc", "pitch_acc", "defl_front")]
+    weighted = sim.run_sums(P, SPEEDS, weighted=rows, sos=iso2631_wk_sos(fs)).weighted
     for r, res in enumerate(runs):
+        _close(weighted[r], np.sum(sosfilt(iso2631_wk_sos(fs), res.Y[rows], axis=1) ** 2, axis=1))
         _close(sums.sumsq[r], np.sum(res.Y**2, axis=1))
         np.testing.assert_array_equal(sums.maximum[r], res.Y.max(axis=1))
         np.testing.assert_array_equal(sums.minimum[r], res.Y.min(axis=1))

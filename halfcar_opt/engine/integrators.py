@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -353,10 +353,13 @@ class Simulator:
         speeds: list[float] | np.ndarray,
         X0: np.ndarray | None = None,
         threads: int = 1,
+        weighted: Sequence[int] = (),
+        sos: np.ndarray | None = None,
     ) -> RunSums:
         """The runs of :meth:`run_batch` reduced inside the compiled kernel (no time series):
-        per-run sums of squares, max, min of the channels and F v of the ports
-        (:class:`~halfcar_opt.engine.native.RunSums`; metrics by
+        per-run sums of squares, max, min of the channels and F v of the ports, and of the
+        channels ``weighted`` filtered by the sections ``sos`` (:meth:`NativeRollout.sums`,
+        :class:`~halfcar_opt.engine.native.RunSums`; metrics by
         :func:`halfcar_opt.engine.run_metrics.headline_from_sums`).  ``rk4``/``dp5`` with the
         compiled kernel only; a run whose state became non-finite has NaN sums."""
         if self._native is None:
@@ -372,7 +375,7 @@ class Simulator:
             if X0 is None
             else np.atleast_2d(np.asarray(X0, float))
         )
-        return self._native.sums(P, speeds, X0, threads=threads)
+        return self._native.sums(P, speeds, X0, threads=threads, weighted=weighted, sos=sos)
 
     def _run_native(
         self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]

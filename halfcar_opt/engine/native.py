@@ -35,7 +35,7 @@ import shutil
 import subprocess
 import threading
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -76,8 +76,9 @@ _KERNEL = r"""
 /* parameters per run: the model's, then (scaled laws) the factor of every damper law */
 #define NPR (@PREFIX@_NP + @SCALED@)
 #define NP_DIM (NPR > 0 ? NPR : 1)
-/* per-run sums of the metrics mode: sum y^2, max y, min y per channel, sum F v per port */
-#define NACC (3 * NY + @PREFIX@_NF)
+/* per-run sums of the metrics mode: sum y^2, max y, min y per channel, sum F v per port, then
+ * the sum of squares of each weighted channel */
+#define NSUM (3 * NY + @PREFIX@_NF)
 #define ANCHOR @ANCHOR@
 /* distinct stage times per step (fractions OFFSETS of the step); the step's end is the next start */
 #define S @N_OFFSETS@
@@ -176,11 +177,20 @@ static void road_stages(int kind, const double *rp, int n_harm, int rate, int j,
     }
 }
 
-/* Reduce one output into a run's sums (metrics mode): y^2, max and min per channel, F v per port. */
+/* Weighting of the metrics mode: channels ch[n_ch] each through the same n_sec second-order
+ * sections sos[6 k ..] = (b0, b1, b2, 1, a1, a2), transposed direct form II from zero state. */
+typedef struct {
+    int n_ch, n_sec;
+    const int *ch;
+    const double *sos;
+} Weighting;
+
+/* Reduce one output into a run's sums a (metrics mode): y^2, max and min per channel, F v per
+ * port, and the square of each weighted channel (z: its filters' states, 2 n_sec per channel). */
 static inline void reduce(double *restrict a, const double *restrict y, const double *restrict f,
-                          const double *restrict v)
+                          const double *restrict v, const Weighting *wt, double *restrict z)
 {
-    int i;
+    int i, c, k;
     for (i = 0; i < NY; ++i) {
         a[i] += y[i] * y[i];
         a[NY + i] = y[i] > a[NY + i] ? y[i] : a[NY + i];
@@ -188,6 +198,17 @@ static inline void reduce(double *restrict a, const double *restrict y, const do
     }
     for (i = 0; i < @PREFIX@_NF; ++i) a[3 * NY + i] += f[i] * v[i];
     (void)f; (void)v;
+    for (c = 0; c < wt->n_ch; ++c) {
+        double x = y[wt->ch[c]], *zc = z + 2 * c * wt->n_sec;
+        for (k = 0; k < wt->n_sec; ++k) {
+            const double *q = wt->sos + 6 * k;
+            const double out = q[0] * x + zc[2 * k];
+            zc[2 * k] = q[1] * x - q[4] * out + zc[2 * k + 1];
+            zc[2 * k + 1] = q[2] * x - q[5] * out;
+            x = out;
+        }
+        a[NSUM + c] += x * x;
+    }
 }
 
 /* The output at state x, inputs u: states, inputs, port forces and rates, channels (less their offsets). */
@@ -214,7 +235,8 @@ static inline void emit(const double *restrict x, const double *restrict u, cons
  * (n_runs x n_ts x NU).  Out: X (n_out x NX), U (n_out x NU), F (n_out x NF), Y (n_out x NY) per
  * run and the port rates R (n_out x NF), each output computed as soon as its state is known; status[r] = first output index with a
  * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles.  Metrics mode (acc not
- * 0): X, U, F, R, Y hold one output (overwritten), reduced into acc[r NACC ...] (see reduce). */
+ * 0): X, U, F, R, Y hold one output (overwritten), reduced into acc[r (NSUM + n_wk) ...] (see
+ * reduce), channels wk_ch[n_wk] weighted by n_sec sections sos; wk_z: 2 n_sec n_wk doubles. */
 void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restrict ts,
                            const double *restrict h, int uniform, const double *restrict x0,
                            const double *restrict p, const double *restrict speed,
@@ -222,8 +244,12 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
                            const double *restrict u_in, const double *restrict yoff,
                            double *restrict X, double *restrict U, double *restrict F,
                            double *restrict R, double *restrict Y, int *restrict status,
-                           double *restrict work, double *restrict acc)
+                           double *restrict work, double *restrict acc, int n_wk,
+                           const int *restrict wk_ch, int n_sec, const double *restrict sos,
+                           double *restrict wk_z)
 {
+    const Weighting wt = {n_wk, n_sec, wk_ch, sos};
+    const long nacc = NSUM + n_wk;
     const long n_ts = (long)S * n_steps + 1, n_out = n_steps / sub + 1;
     const long rows = acc ? 0 : n_out;  /* output rows kept per run (0: one, overwritten) */
     const double hs = n_steps > 0 ? (ts[n_ts - 1] - ts[0]) / n_steps : 0.0;
@@ -234,7 +260,7 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
         double yo[NY], x[NX], wbuf[(S + 1) * NU_DIM];
         double *Xr = X + (long)r * rows * NX, *Ur = U + (long)r * rows * NU_DIM;
         double *Fr = F + (long)r * rows * NF_DIM, *Rr = R + (long)r * rows * NF_DIM;
-        double *Yr = Y + (long)r * rows * NY, *ar = acc ? acc + (long)r * NACC : 0;
+        double *Yr = Y + (long)r * rows * NY, *ar = acc ? acc + (long)r * nacc : 0;
         const double *W = kind == @ROAD_TABLE@ ? u_in + (long)r * n_ts * NU : wbuf;
         const double *w = W;
         int i, j, o, k;
@@ -244,7 +270,8 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
         memset(wbuf, 0, sizeof wbuf);
         status[r] = -1;
         if (ar) {
-            for (k = 0; k < NACC; ++k) ar[k] = k < NY || k >= 3 * NY ? 0.0 : (k < 2 * NY ? -HUGE_VAL : HUGE_VAL);
+            for (k = 0; k < nacc; ++k) ar[k] = k < NY || k >= 3 * NY ? 0.0 : (k < 2 * NY ? -HUGE_VAL : HUGE_VAL);
+            for (k = 0; k < 2 * n_sec * n_wk; ++k) wk_z[k] = 0.0;
         }
         for (j = 0, o = 0, i = 0; j < n_steps; ++j) {
             if (kind == @ROAD_TABLE@) {
@@ -257,7 +284,7 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
                 k = ar ? 0 : o;
                 emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
                      Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
-                if (ar) reduce(ar, Yr, Fr, Rr);
+                if (ar) reduce(ar, Yr, Fr, Rr, &wt, wk_z);
                 ++o;
             }
             i = i + 1 == sub ? 0 : i + 1;
@@ -267,7 +294,7 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
         k = ar ? 0 : o;
         emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
              Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
-        if (ar) reduce(ar, Yr, Fr, Rr);
+        if (ar) reduce(ar, Yr, Fr, Rr, &wt, wk_z);
     }
 }
 """
@@ -506,6 +533,7 @@ class RunSums:
 
     ``sumsq``, ``maximum``, ``minimum``: (runs, ny) sum of y^2, max and min of each channel;
     ``power``: (runs, nf) sum of F v per port [W] (F the port force, v its deflection rate);
+    ``weighted``: (runs, n) sum of squares of each weighted channel (:meth:`NativeRollout.sums`);
     ``finite``: (runs,) False where the state became non-finite (its sums are then NaN).
     """
 
@@ -514,6 +542,7 @@ class RunSums:
     maximum: np.ndarray
     minimum: np.ndarray
     power: np.ndarray
+    weighted: np.ndarray
     finite: np.ndarray
 
 
@@ -568,6 +597,7 @@ class NativeRollout:
         self._fn = getattr(self._lib, f"{self.model.module.NAME}_engine_rollout")
         i, d = ctypes.c_int, ctypes.c_void_p
         self._fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d, d, d]
+        self._fn.argtypes += [i, d, i, d, d]  # the metrics mode's weighting
         self._fn.restype = None
 
     @classmethod
@@ -634,20 +664,31 @@ class NativeRollout:
         X0: np.ndarray,
         scale: np.ndarray | None = None,
         threads: int = 1,
+        weighted: Sequence[int] = (),
+        sos: np.ndarray | None = None,
     ) -> RunSums:
         """The runs of :meth:`run` reduced in the C loop (metrics mode): :class:`RunSums`, no time
         series; ``threads`` parallel calls over contiguous parts of the runs (the sums of a run
-        do not depend on the split)."""
+        do not depend on the split).  ``weighted``: channel indices also filtered by the
+        second-order sections ``sos`` (n_sec, 6) from zero state (``scipy.signal.sosfilt``'s
+        recursion, on the output samples), their sums of squares in ``RunSums.weighted``."""
         m = self.model
         P = np.atleast_2d(np.asarray(P, dtype=float))
         speeds, X0 = np.ravel(np.asarray(speeds, dtype=float)), np.atleast_2d(X0)
         scale = None if scale is None else np.ravel(np.asarray(scale, dtype=float))
         ny, nf = m.ny, m.nf
+        channels = np.ascontiguousarray(weighted, dtype=np.intc)
+        if channels.size and (sos is None or np.ndim(sos) != 2 or np.shape(sos)[1] != 6):
+            raise ValueError("weighted channels need sos sections of shape (n_sec, 6)")
+        if channels.size and not np.all((channels >= 0) & (channels < ny)):
+            raise ValueError(f"weighted channels must be output indices 0..{ny - 1}")
+        sections = np.ascontiguousarray(np.zeros((0, 6)) if sos is None else sos, dtype=float)
+        wk = (channels, sections)
 
         def part(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            acc = np.empty((idx.size, 3 * ny + nf))
+            acc = np.empty((idx.size, 3 * ny + nf + channels.size))
             status = self._call(
-                P[idx], speeds[idx], X0[idx], None if scale is None else scale[idx], acc
+                P[idx], speeds[idx], X0[idx], None if scale is None else scale[idx], acc, wk
             )[-1]
             return acc, status
 
@@ -660,7 +701,8 @@ class NativeRollout:
             acc[:, :ny],
             acc[:, ny : 2 * ny],
             acc[:, 2 * ny : 3 * ny],
-            acc[:, 3 * ny :],
+            acc[:, 3 * ny : 3 * ny + nf],
+            acc[:, 3 * ny + nf :],
             finite,
         )
 
@@ -671,8 +713,10 @@ class NativeRollout:
         X0: np.ndarray,
         scale: np.ndarray | None,
         acc: np.ndarray | None,
+        weighting: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, ...]:
-        """One kernel call: every output kept, or (``acc`` given) one output row reduced into ``acc``."""
+        """One kernel call: every output kept, or (``acc`` given) one output row reduced into
+        ``acc``, with ``weighting`` (channels, sections) of :meth:`sums`."""
         m = self.model
         P = np.ascontiguousarray(P, dtype=float)
         X0 = np.ascontiguousarray(X0, dtype=float)
@@ -710,8 +754,12 @@ class NativeRollout:
             for arr in (self.ts, self.h, X0, P_run, speeds, off, self.road_params, u_in, yoff)
         ]
         b = [arr.ctypes.data for arr in (X, U, F, R, Y, status, work)]
+        channels, sos = weighting or (np.zeros(1, dtype=np.intc), np.zeros((1, 6)))
+        n_wk = 0 if weighting is None else channels.size
+        z = np.empty(max(1, 2 * sos.shape[0] * n_wk))  # the filters' states, per call
         self._fn(
             n, self.n_steps, self.substeps, a[0], a[1], self.uniform, *a[2:6], self.kind, a[6],
             self.n_harm, a[7], a[8], *b, None if acc is None else acc.ctypes.data,
+            n_wk, channels.ctypes.data, sos.shape[0], sos.ctypes.data, z.ctypes.data,
         )  # fmt: skip
         return X, U, F, R, Y, status

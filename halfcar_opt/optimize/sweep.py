@@ -44,6 +44,7 @@ from halfcar_opt.engine.law_families import (
     LinearFamily,
     ScaledFamily,
 )
+from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import load_model
 from halfcar_opt.engine.native import NativeRollout
 from halfcar_opt.engine.progress import bar
@@ -369,12 +370,11 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
 
 
 def _native_rollout(task: dict[str, Any], values: np.ndarray) -> NativeRollout | None:
-    """The engine kernel of a task's runs, or None where the CasADi Function must run them:
-    plain (unweighted) comfort, the family ``c`` (F = c v: a per-run factor on F = 1 v),
-    ``scale`` or a spec parameter that leaves the track width as it is, a law with a C form and a
-    C compiler."""
+    """The engine kernel of a task's runs, or None where the CasADi Function must run them: the
+    family ``c`` (F = c v: a per-run factor on F = 1 v), ``scale`` or a spec parameter that leaves
+    the track width as it is, a law with a C form and a C compiler."""
     kind = task["family"][0]
-    if task["spec"].weighting != "plain" or kind not in ("c", "scale", "spec"):
+    if kind not in ("c", "scale", "spec"):
         return None
     if kind == "spec":
         model = load_model(task["model"])
@@ -431,12 +431,14 @@ def _native_metrics(
             np.broadcast_to(x0, (values.size, model.nx)),
             np.broadcast_to(load, (values.size, load.shape[1])),
         )
+    wk = task["spec"].weighting == "wk"  # the Wk filter on the output samples, as wk_step
     sums = rollout.sums(P, np.full(values.size, task["speed"]), x0, None if per_value else values,
-                        task["threads"])  # fmt: skip
+                        task["threads"], ch.row_indices if wk else (),
+                        iso2631_wk_sos(1.0 / parts[0][2]) if wk else None)  # fmt: skip
     n = sums.n
     total = np.zeros(values.size)
-    for i, w in ch.rows:  # the order of RideChannels.weighted_sum
-        total = total + w**2 * sums.sumsq[:, i] / n
+    for k, (i, w) in enumerate(ch.rows):  # the order of RideChannels.weighted_sum
+        total = total + w**2 * (sums.weighted[:, k] if wk else sums.sumsq[:, i]) / n
     zero = np.zeros(values.size)
     travel = [np.maximum(sums.maximum[:, i], -sums.minimum[:, i]) for i in ch.travel]
     holding = [np.sqrt(sums.sumsq[:, i] / n) / load[:, j] for j, i in enumerate(ch.tyre)]
