@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 import tracemalloc
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from halfcar_opt.engine import study_runner
 from halfcar_opt.engine.study_runner import ChunkRunner, ParquetStream
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.sweep import (
@@ -120,6 +122,34 @@ def test_cli_streamed_study_rules(tmp_path, capsys):
     assert _cli([*big, "--out", str(tmp_path / "b.parquet")]) == 2
     assert "12,000,000 runs" in capsys.readouterr().err
     assert not (tmp_path / "t.parquet").exists() and not (tmp_path / "b.parquet").exists()
+
+
+def test_threads_run_chunks_side_by_side_in_order_with_few_in_flight():
+    """Two chunks run at once (each waits for the other at a barrier: one at a time would time
+    out), results come back in task order whatever order they finish in, and the runner pulls
+    at most IN_FLIGHT_PER_WORKER tasks per thread ahead of the results taken."""
+    barrier = threading.Barrier(2, timeout=20)
+    pulled = []
+
+    def tasks():
+        for k in range(12):
+            pulled.append(k)
+            yield k
+
+    def fn(k: int) -> int:
+        if k < 2:
+            barrier.wait()
+        time.sleep(0.002 * (k % 3))  # later tasks finish first
+        return k * k
+
+    with ChunkRunner("threads", workers=2) as runner:
+        got = []
+        for res in runner.map(fn, tasks()):
+            assert len(pulled) - len(got) <= study_runner.IN_FLIGHT_PER_WORKER * 2
+            got.append(res)
+    assert got == [k * k for k in range(12)]
+    with pytest.raises(RuntimeError, match="outside its `with` block"):
+        next(ChunkRunner("threads", workers=2).map(fn, iter([2])))
 
 
 def test_unreachable_scheduler_is_a_user_error():
