@@ -31,6 +31,7 @@ def _both(monkeypatch, spec: sw.SweepSpec) -> tuple[np.ndarray, np.ndarray]:
         ("c", (800.0, 2000.0, 6000.0), "halfcar", "wk"),
         ("scale", (0.5, 1.0, 2.0), "halfcar", "plain"),
         ("k", (15000.0, 20000.0, 30000.0), "halfcar", "wk"),
+        ("l_1", (1.0, 1.3), "halfcar", "plain"),
         ("c", (900.0, 3000.0), "fullcar", "plain"),
     ],
 )

@@ -618,7 +618,7 @@ class NativeRollout:
         lib = compile_cached(source, stem)
         return None if lib is None else cls(system, excitation, t, substeps, lib, tableau, scaled)
 
-    def _offsets(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def offsets(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, each
         distinct row computed once and remembered (a repeated run, or a chunk of runs of one
         parameter set, skips the channels at equilibrium in NumPy)."""
@@ -722,7 +722,7 @@ class NativeRollout:
         X0 = np.ascontiguousarray(X0, dtype=float)
         speeds = np.ascontiguousarray(speeds, dtype=float)
         n = speeds.size
-        off, yoff = self._offsets(P)
+        off, yoff = self.offsets(P)
         if self.scaled:
             factor = np.ones(n) if scale is None else np.asarray(scale, dtype=float)
             P_run = np.ascontiguousarray(np.column_stack([P, factor]))

@@ -356,6 +356,7 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
                 spec,
             )
             for value in (padded if per_value else padded[:1])
+            if rollout is None or not per_value  # the kernel needs no inputs per value
         ]
         if rollout is None:
             n_steps, dt = parts[0][1], parts[0][2]
@@ -372,25 +373,25 @@ def run_chunk(task: dict[str, Any]) -> np.ndarray:
 def _native_rollout(task: dict[str, Any], values: np.ndarray) -> NativeRollout | None:
     """The engine kernel of a task's runs, or None where the CasADi Function must run them: the
     family ``c`` (F = c v: a per-run factor on F = 1 v), ``scale`` or a spec parameter that leaves
-    the track width as it is, a law with a C form and a C compiler."""
+    the track width as it is (on a road, not a recording), a law with a C form and a C compiler."""
     kind = task["family"][0]
     if kind not in ("c", "scale", "spec"):
         return None
+    key = (task["model"], task["p"], task["road"], task["speed"], task["dt"], task["t_end"])
     if kind == "spec":
         model = load_model(task["model"])
         width = track_width(model, np.array(task["p"]))
-        if any(track_width(model, _run_parameters(task, model, v)) != width for v in values):
+        if _reference(*key)[0].recorded or any(
+            track_width(model, _run_parameters(task, model, v)) != width for v in values
+        ):
             return None
-    return _kernel(
-        task["model"], task["family"], task["p"], task["road"], task["speed"], task["dt"],
-        task["t_end"],
-    )  # fmt: skip
+    return _kernel(task["family"], *key)
 
 
 @lru_cache(maxsize=8)
 def _kernel(
-    model_name: str,
     family_key: tuple,
+    model_name: str,
     p: tuple[float, ...],
     road: str,
     speed: float,
@@ -415,26 +416,25 @@ def _channels(model_name: str, spec: RideSpec) -> RideChannels:
 def _native_metrics(
     task: dict[str, Any], rollout: NativeRollout, values: np.ndarray, parts: list[tuple]
 ) -> np.ndarray:
-    """The four metrics of :func:`_metrics_function` from the kernel's per-run sums."""
+    """The four metrics of :func:`_metrics_function` from the kernel's per-run sums. ``parts``:
+    the scenario's columns (:func:`_scenario_columns`) of a law sweep; none for a spec-parameter
+    sweep on a road, where each value starts at its static equilibrium (as
+    :func:`~halfcar_opt.optimize.ride_problem.scenario_data`) and its static tyre forces are the
+    loads."""
     model = load_model(task["model"])
     ch = _channels(task["model"], task["spec"])
-    per_value = task["family"][0] == "spec"
-    P = (
-        np.stack([_run_parameters(task, model, v) for v in values])
-        if per_value
-        else np.tile(task["p"], (values.size, 1))
-    )
-    x0 = np.hstack([part[0][1] for part in parts]).T
-    load = np.hstack([part[0][3] for part in parts]).T
-    if not per_value:
-        x0, load = (
-            np.broadcast_to(x0, (values.size, model.nx)),
-            np.broadcast_to(load, (values.size, load.shape[1])),
-        )
+    if parts:
+        P = np.tile(task["p"], (values.size, 1))
+        x0 = np.broadcast_to(parts[0][0][1].T, (values.size, model.nx))
+        load = np.broadcast_to(parts[0][0][3].T, (values.size, len(ch.tyre)))
+    else:
+        P = np.stack([_run_parameters(task, model, v) for v in values])
+        x0 = np.stack([model.x_equilibrium(p) for p in P])
+        load = np.abs(rollout.offsets(P)[1][:, ch.tyre])
     wk = task["spec"].weighting == "wk"  # the Wk filter on the output samples, as wk_step
-    sums = rollout.sums(P, np.full(values.size, task["speed"]), x0, None if per_value else values,
+    sums = rollout.sums(P, np.full(values.size, task["speed"]), x0, values if parts else None,
                         task["threads"], ch.row_indices if wk else (),
-                        iso2631_wk_sos(1.0 / parts[0][2]) if wk else None)  # fmt: skip
+                        iso2631_wk_sos(1.0 / task["dt"]) if wk else None)  # fmt: skip
     n = sums.n
     total = np.zeros(values.size)
     for k, (i, w) in enumerate(ch.rows):  # the order of RideChannels.weighted_sum
