@@ -39,7 +39,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -234,10 +234,95 @@ static inline void emit(const double *restrict x, const double *restrict u, cons
  * (kind, rp, n_harm), evaluated step by step beside the steps, or, for kind 0, u_in
  * (n_runs x n_ts x NU).  Out: X (n_out x NX), U (n_out x NU), F (n_out x NF), Y (n_out x NY) per
  * run and the port rates R (n_out x NF), each output computed as soon as its state is known; status[r] = first output index with a
- * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles.  Metrics mode (acc not
- * 0): X, U, F, R, Y hold one output (overwritten), reduced into acc[r (NSUM + n_wk) ...] (see
- * reduce), channels wk_ch[n_wk] weighted by n_sec sections sos; wk_z: 2 n_sec n_wk doubles. */
+ * non-finite state, -1 if none.  work: NU (4 + 2 (S + 1)) n_harm doubles.  Metrics mode
+ * (_engine_metrics): X, U, F, R, Y hold one output (overwritten), reduced into
+ * acc[r (NSUM + n_wk) ...] (see reduce), channels wk_ch[n_wk] weighted by n_sec sections sos;
+ * wk_z: 2 n_sec n_wk doubles. */
+#if defined(__GNUC__)
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE inline
+#endif
+
+/* The loop of both entry points; metrics (a constant in each) removes the other mode's code. */
+static ALWAYS_INLINE void run_loop(int n_runs, int n_steps, int sub, const double *restrict ts,
+                                   const double *restrict h, int uniform, const double *restrict x0,
+                                   const double *restrict p, const double *restrict speed,
+                                   const double *restrict off, int kind, const double *restrict rp,
+                                   int n_harm, const double *restrict u_in, const double *restrict yoff,
+                                   double *restrict X, double *restrict U, double *restrict F,
+                                   double *restrict R, double *restrict Y, int *restrict status,
+                                   double *restrict work, double *restrict acc, const Weighting *wt,
+                                   double *restrict wk_z, const int metrics)
+{
+    const long nacc = metrics ? NSUM + wt->n_ch : 0;
+    const long n_ts = (long)S * n_steps + 1, n_out = n_steps / sub + 1;
+    const long rows = metrics ? 0 : n_out;  /* output rows kept per run (0: one, overwritten) */
+    const double hs = n_steps > 0 ? (ts[n_ts - 1] - ts[0]) / n_steps : 0.0;
+    const long per_input = (long)(4 + 2 * (S + 1)) * n_harm;
+    int r;
+    for (r = 0; r < n_runs; ++r) {
+        double pr[NP_DIM];  /* local copies: the compiler may keep them in registers */
+        double yo[NY], x[NX], wbuf[(S + 1) * NU_DIM];
+        double *Xr = X + (long)r * rows * NX, *Ur = U + (long)r * rows * NU_DIM;
+        double *Fr = F + (long)r * rows * NF_DIM, *Rr = R + (long)r * rows * NF_DIM;
+        double *Yr = Y + (long)r * rows * NY, *ar = metrics ? acc + (long)r * nacc : 0;
+        const double *W = kind == @ROAD_TABLE@ ? u_in + (long)r * n_ts * NU : wbuf;
+        const double *w = W;
+        int i, j, o, k;
+        memcpy(x, x0 + (long)r * NX, sizeof x);
+        memcpy(pr, p + (long)r * NPR, sizeof(double) * NPR);
+        memcpy(yo, yoff + (long)r * NY, sizeof yo);
+        memset(wbuf, 0, sizeof wbuf);
+        status[r] = -1;
+        if (metrics) {
+            for (k = 0; k < nacc; ++k) ar[k] = k < NY || k >= 3 * NY ? 0.0 : (k < 2 * NY ? -HUGE_VAL : HUGE_VAL);
+            for (k = 0; k < 2 * wt->n_sec * wt->n_ch; ++k) wk_z[k] = 0.0;
+        }
+        for (j = 0, o = 0, i = 0; j < n_steps; ++j) {
+            if (kind == @ROAD_TABLE@) {
+                w = W + (long)j * S * NU;
+            } else {
+                if (j > 0) memcpy(wbuf, wbuf + S * NU, sizeof(double) * NU);  /* end -> start */
+@INPUT_FILL@
+            }
+            if (i == 0) {
+                k = metrics ? 0 : o;
+                emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
+                     Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
+                if (metrics) reduce(ar, Yr, Fr, Rr, wt, wk_z);
+                ++o;
+            }
+            i = i + 1 == sub ? 0 : i + 1;
+            rk_step(x, w, pr, h[j]);
+        }
+        w = kind == @ROAD_TABLE@ ? W + (long)n_steps * S * NU : wbuf + S * NU;
+        k = metrics ? 0 : o;
+        emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
+             Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
+        if (metrics) reduce(ar, Yr, Fr, Rr, wt, wk_z);
+    }
+}
+
+#define LOOP_ARGS n_runs, n_steps, sub, ts, h, uniform, x0, p, speed, off, kind, rp, n_harm, u_in, \
+                  yoff, X, U, F, R, Y, status, work
+
+/* One entry point per library: with both, gcc inlines the steps less (measured 7 % slower). */
+#if !@METRICS@
 void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restrict ts,
+                           const double *restrict h, int uniform, const double *restrict x0,
+                           const double *restrict p, const double *restrict speed,
+                           const double *restrict off, int kind, const double *restrict rp, int n_harm,
+                           const double *restrict u_in, const double *restrict yoff,
+                           double *restrict X, double *restrict U, double *restrict F,
+                           double *restrict R, double *restrict Y, int *restrict status,
+                           double *restrict work)
+{
+    const Weighting none = {0, 0, 0, 0};
+    run_loop(LOOP_ARGS, 0, &none, 0, 0);
+}
+#else
+void @NAME@_engine_metrics(int n_runs, int n_steps, int sub, const double *restrict ts,
                            const double *restrict h, int uniform, const double *restrict x0,
                            const double *restrict p, const double *restrict speed,
                            const double *restrict off, int kind, const double *restrict rp, int n_harm,
@@ -249,54 +334,9 @@ void @NAME@_engine_rollout(int n_runs, int n_steps, int sub, const double *restr
                            double *restrict wk_z)
 {
     const Weighting wt = {n_wk, n_sec, wk_ch, sos};
-    const long nacc = NSUM + n_wk;
-    const long n_ts = (long)S * n_steps + 1, n_out = n_steps / sub + 1;
-    const long rows = acc ? 0 : n_out;  /* output rows kept per run (0: one, overwritten) */
-    const double hs = n_steps > 0 ? (ts[n_ts - 1] - ts[0]) / n_steps : 0.0;
-    const long per_input = (long)(4 + 2 * (S + 1)) * n_harm;
-    int r;
-    for (r = 0; r < n_runs; ++r) {
-        double pr[NP_DIM];  /* local copies: the compiler may keep them in registers */
-        double yo[NY], x[NX], wbuf[(S + 1) * NU_DIM];
-        double *Xr = X + (long)r * rows * NX, *Ur = U + (long)r * rows * NU_DIM;
-        double *Fr = F + (long)r * rows * NF_DIM, *Rr = R + (long)r * rows * NF_DIM;
-        double *Yr = Y + (long)r * rows * NY, *ar = acc ? acc + (long)r * nacc : 0;
-        const double *W = kind == @ROAD_TABLE@ ? u_in + (long)r * n_ts * NU : wbuf;
-        const double *w = W;
-        int i, j, o, k;
-        memcpy(x, x0 + (long)r * NX, sizeof x);
-        memcpy(pr, p + (long)r * NPR, sizeof(double) * NPR);
-        memcpy(yo, yoff + (long)r * NY, sizeof yo);
-        memset(wbuf, 0, sizeof wbuf);
-        status[r] = -1;
-        if (ar) {
-            for (k = 0; k < nacc; ++k) ar[k] = k < NY || k >= 3 * NY ? 0.0 : (k < 2 * NY ? -HUGE_VAL : HUGE_VAL);
-            for (k = 0; k < 2 * n_sec * n_wk; ++k) wk_z[k] = 0.0;
-        }
-        for (j = 0, o = 0, i = 0; j < n_steps; ++j) {
-            if (kind == @ROAD_TABLE@) {
-                w = W + (long)j * S * NU;
-            } else {
-                if (j > 0) memcpy(wbuf, wbuf + S * NU, sizeof(double) * NU);  /* end -> start */
-@INPUT_FILL@
-            }
-            if (i == 0) {
-                k = ar ? 0 : o;
-                emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
-                     Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
-                if (ar) reduce(ar, Yr, Fr, Rr, &wt, wk_z);
-                ++o;
-            }
-            i = i + 1 == sub ? 0 : i + 1;
-            rk_step(x, w, pr, h[j]);
-        }
-        w = kind == @ROAD_TABLE@ ? W + (long)n_steps * S * NU : wbuf + S * NU;
-        k = ar ? 0 : o;
-        emit(x, w, pr, yo, Xr + (long)k * NX, Ur + (long)k * NU_DIM, Fr + (long)k * NF_DIM,
-             Rr + (long)k * NF_DIM, Yr + (long)k * NY, o, status + r);
-        if (ar) reduce(ar, Yr, Fr, Rr, &wt, wk_z);
-    }
+    run_loop(LOOP_ARGS, acc, &wt, wk_z, 1);
 }
+#endif
 """
 
 
@@ -391,10 +431,13 @@ def _kernel_road(excitation: Excitation) -> bool:
     return all(track is road for track in excitation.tracks.values())
 
 
-def kernel_source(system: ClosedLoop, tableau: Tableau = RK4, scaled: bool = False) -> str | None:
+def kernel_source(
+    system: ClosedLoop, tableau: Tableau = RK4, scaled: bool = False, metrics: bool = False
+) -> str | None:
     """C source of the engine kernel for ``system`` stepping by ``tableau``, or None when a port
     law has no C form.  ``scaled``: every law's force times a per-run factor, the parameter row's
-    last entry (a sweep of F = s F_law(v) in one library)."""
+    last entry (a sweep of F = s F_law(v) in one library); ``metrics``: the entry point of the
+    metrics mode (``<name>_engine_metrics``) instead of the rollout's."""
     from halfcar_opt.engine import damper_c
 
     model = system.model
@@ -444,6 +487,7 @@ def kernel_source(system: ClosedLoop, tableau: Tableau = RK4, scaled: bool = Fal
         "PORT_FORCES": "\n".join(forces),
         "METHOD": tableau.name + (", laws scaled per run" if scaled else ""),
         "SCALED": str(int(scaled)),
+        "METRICS": str(int(metrics)),
         "N_OFFSETS": str(len(tableau.offsets)),
         "STEP": _step_c(tableau),
         "ROAD_BUMP": str(ROAD_BUMP),
@@ -524,6 +568,16 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
 
 
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+_COMPILING = threading.Lock()
+
+
+def _stem(system: ClosedLoop, tableau: Tableau, scaled: bool, metrics: bool) -> str:
+    """Name stem of a kernel library in the cache."""
+    return (
+        f"{system.model.module.NAME}_engine_{tableau.name}"
+        + ("_scaled" if scaled else "")
+        + ("_metrics" if metrics else "")
+    )
 
 
 @dataclass(frozen=True)
@@ -575,6 +629,7 @@ class NativeRollout:
         lib: Path,
         tableau: Tableau = RK4,
         scaled: bool = False,
+        metrics: bool = False,
     ):
         self.system, self.excitation, self.model = system, excitation, system.model
         self.t, self.substeps, self.tableau, self.scaled = t, int(substeps), tableau, scaled
@@ -593,12 +648,36 @@ class NativeRollout:
         )
         self._offset_memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self._work_size = max(1, self.model.nu * (4 + 2 * (n_off + 1)) * self.n_harm)
-        self._lib = ctypes.CDLL(str(lib))
-        self._fn = getattr(self._lib, f"{self.model.module.NAME}_engine_rollout")
+        self._entries: dict[bool, tuple[ctypes.CDLL, Any]] = {metrics: self._bind(lib, metrics)}
+
+    def _bind(self, lib: Path, metrics: bool) -> tuple[ctypes.CDLL, Any]:
+        """The library and its entry point (rollout, or the metrics mode's)."""
+        handle = ctypes.CDLL(str(lib))
+        mode = "metrics" if metrics else "rollout"
+        fn = getattr(handle, f"{self.model.module.NAME}_engine_{mode}")
         i, d = ctypes.c_int, ctypes.c_void_p
-        self._fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d, d, d]
-        self._fn.argtypes += [i, d, i, d, d]  # the metrics mode's weighting
-        self._fn.restype = None
+        fn.argtypes = [i, i, i, d, d, i, d, d, d, d, i, d, i, d, d, d, d, d, d, d, d, d]
+        if metrics:
+            fn.argtypes += [d, i, d, i, d, d]  # sums, weighting
+        fn.restype = None
+        return handle, fn
+
+    def _entry(self, metrics: bool) -> Any:
+        """The entry point of a mode, its library compiled (cached) on first use."""
+        found = self._entries.get(metrics)
+        if found is None:
+            with _COMPILING:
+                found = self._entries.get(metrics)
+                if found is None:
+                    source = kernel_source(self.system, self.tableau, self.scaled, metrics)
+                    lib = None if source is None else compile_cached(source, self._stem(metrics))
+                    if lib is None:
+                        raise RuntimeError("the engine kernel's library could not be compiled")
+                    found = self._entries[metrics] = self._bind(lib, metrics)
+        return found[1]
+
+    def _stem(self, metrics: bool) -> str:
+        return _stem(self.system, self.tableau, self.scaled, metrics)
 
     @classmethod
     def create(
@@ -609,20 +688,26 @@ class NativeRollout:
         substeps: int,
         tableau: Tableau = RK4,
         scaled: bool = False,
+        metrics: bool = False,
     ) -> NativeRollout | None:
-        """The compiled rollout, or None (no C compiler, a law without a C form, no derived C)."""
-        source = kernel_source(system, tableau, scaled)
+        """The compiled rollout, or None (no C compiler, a law without a C form, no derived C).
+        ``metrics``: compile the metrics mode's library now (a study), the rollout's when first
+        used; otherwise the other way round."""
+        source = kernel_source(system, tableau, scaled, metrics)
         if source is None:
             return None
-        stem = f"{system.model.module.NAME}_engine_{tableau.name}" + ("_scaled" if scaled else "")
-        lib = compile_cached(source, stem)
-        return None if lib is None else cls(system, excitation, t, substeps, lib, tableau, scaled)
+        lib = compile_cached(source, _stem(system, tableau, scaled, metrics))
+        if lib is None:
+            return None
+        return cls(system, excitation, t, substeps, lib, tableau, scaled, metrics)
 
     def offsets(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rear-road offsets [m] (n) and channel offsets (n, ny) of parameter rows ``P``, each
         distinct row computed once and remembered (a repeated run, or a chunk of runs of one
         parameter set, skips the channels at equilibrium in NumPy)."""
         m = self.model
+        if P.shape[0] == 1 and (single := self._offset_memo.get(P.tobytes())) is not None:
+            return single  # a repeated single run: one lookup
         if (P[:1] == P).all():  # one parameter set (a single run, a sweep of a law): no sort
             rows, inverse = P[:1], np.zeros(P.shape[0], dtype=np.intp)
         else:
@@ -754,12 +839,18 @@ class NativeRollout:
             for arr in (self.ts, self.h, X0, P_run, speeds, off, self.road_params, u_in, yoff)
         ]
         b = [arr.ctypes.data for arr in (X, U, F, R, Y, status, work)]
+        common = (
+            n, self.n_steps, self.substeps, a[0], a[1], self.uniform, *a[2:6], self.kind, a[6],
+            self.n_harm, a[7], a[8], *b,
+        )  # fmt: skip
+        if acc is None:
+            self._entry(False)(*common)
+            return X, U, F, R, Y, status
         channels, sos = weighting or (np.zeros(1, dtype=np.intc), np.zeros((1, 6)))
         n_wk = 0 if weighting is None else channels.size
         z = np.empty(max(1, 2 * sos.shape[0] * n_wk))  # the filters' states, per call
-        self._fn(
-            n, self.n_steps, self.substeps, a[0], a[1], self.uniform, *a[2:6], self.kind, a[6],
-            self.n_harm, a[7], a[8], *b, None if acc is None else acc.ctypes.data,
-            n_wk, channels.ctypes.data, sos.shape[0], sos.ctypes.data, z.ctypes.data,
+        self._entry(True)(
+            *common, acc.ctypes.data, n_wk, channels.ctypes.data, sos.shape[0], sos.ctypes.data,
+            z.ctypes.data,
         )  # fmt: skip
         return X, U, F, R, Y, status

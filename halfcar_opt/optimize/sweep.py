@@ -404,7 +404,9 @@ def _kernel(
     sc, sim = _reference(model_name, p, road, speed, dt, t_end)
     law = LinearDamper(1.0) if kind == "c" else load_law(base)
     system = ClosedLoop(load_model(model_name), law)
-    return NativeRollout.create(system, sim.excitation, sc.t, 1, scaled=kind != "spec")
+    return NativeRollout.create(
+        system, sim.excitation, sc.t, 1, scaled=kind != "spec", metrics=True
+    )
 
 
 @lru_cache(maxsize=8)
