@@ -224,8 +224,6 @@ def main() -> None:
     speed, memory, paths = [], [], []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmpdir:
         tmp = Path(tmpdir)
-        if args.paths:
-            paths = compare_paths(args.paths, tmp)
         run_config(2000, "threads", 1, tmp, env)  # compile (cached) before any timing
         for runs in sizes:
             rows = [
@@ -259,6 +257,8 @@ def main() -> None:
                 row = run_config(runs, "threads", 2, tmp, env, suffix=suffix, with_json=False)
                 os.unlink(row["file"])
                 memory.append(row)
+        if args.paths:  # last: a child's peak RSS starts at this process's, which this grows
+            paths = compare_paths(args.paths, tmp)
     for rows in (speed, memory):
         for r in rows:
             r.pop("file", None)
