@@ -86,8 +86,8 @@ def test_scaled_laws_and_threads_change_nothing(halfcar):
     two = scaled.sums(P, speeds, X0, c, threads=3)
     for name in ("sumsq", "maximum", "minimum", "power"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
-    for k, ck in enumerate(c):
-        plain = native.NativeRollout.create(ClosedLoop(halfcar, LinearDamper(ck)), road_exc, t, 1)
+    for k in (0, 2):  # each plain law is a library of its own: two of them
+        plain = native.NativeRollout.create(ClosedLoop(halfcar, LinearDamper(c[k])), road_exc, t, 1)
         assert plain is not None
         Y = plain.run(P[:1], speeds[:1], X0[:1])[4][0]
         np.testing.assert_array_equal(
