@@ -15,7 +15,9 @@ chain).  Python calls it once through ``ctypes`` with preallocated NumPy arrays;
 (speeds, parameter sets, initial states) is one call.  In its metrics mode (:meth:`NativeRollout.sums`)
 the kernel keeps no time series: every output is reduced as it is computed into per-run sums
 (sum of squares, max, min per channel, sum of F v per port) from which RMS, peak and mean
-power follow (:class:`RunSums`); a study's runs cost the steps alone.  Other excitations (a measured road, a
+power follow (:class:`RunSums`), and channels may be weighted (ISO 2631 Wk) on the way; a
+study's runs cost the steps alone.  Each mode is a library of its own (compiled on first use):
+with both entry points in one translation unit gcc inlined the steps less (7 % slower).  Other excitations (a measured road, a
 recording) are sampled in NumPy at the stage times and handed to the same kernel.
 
 Compiled libraries are cached across processes in ``<cache>/compiled`` (``$HALFCAR_OPT_CACHE`` or
@@ -567,7 +569,6 @@ def compile_cached(source: str, stem: str, flags: tuple[str, ...] = CFLAGS) -> P
     return lib
 
 
-_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _COMPILING = threading.Lock()
 
 
