@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -38,7 +38,13 @@ import pandas as pd
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.native import TABLEAUS, NativeRollout, compile_cached
+from halfcar_opt.engine.native import (
+    TABLEAUS,
+    NativeRollout,
+    RunSums,
+    compile_cached,
+    in_threads,
+)
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 
@@ -334,19 +340,42 @@ class Simulator:
                 self.run(p, float(v), x0, check_range=check_range)
                 for p, v, x0 in zip(P, speeds, X0, strict=True)
             ]
-        parts = np.array_split(np.arange(speeds.size), max(1, min(int(threads), speeds.size)))
-        if len(parts) == 1:
-            return self._run_native(P, speeds, X0, [check_range] * speeds.size)
-        from concurrent.futures import ThreadPoolExecutor
+        chunks = in_threads(
+            lambda idx: self._run_native(P[idx], speeds[idx], X0[idx], [check_range] * idx.size),
+            speeds.size,
+            threads,
+        )
+        return [r for chunk in chunks for r in chunk]
 
-        with ThreadPoolExecutor(len(parts)) as pool:
-            chunks = pool.map(
-                lambda idx: self._run_native(
-                    P[idx], speeds[idx], X0[idx], [check_range] * idx.size
-                ),
-                parts,
+    def run_sums(
+        self,
+        P: np.ndarray,
+        speeds: list[float] | np.ndarray,
+        X0: np.ndarray | None = None,
+        threads: int = 1,
+        weighted: Sequence[int] = (),
+        sos: np.ndarray | None = None,
+    ) -> RunSums:
+        """The runs of :meth:`run_batch` reduced inside the compiled kernel (no time series):
+        per-run sums of squares, max, min of the channels and F v of the ports, and of the
+        channels ``weighted`` filtered by the sections ``sos`` (:meth:`NativeRollout.sums`,
+        :class:`~halfcar_opt.engine.native.RunSums`; metrics by
+        :func:`halfcar_opt.engine.run_metrics.headline_from_sums`).  ``rk4``/``dp5`` with the
+        compiled kernel only; a run whose state became non-finite has NaN sums."""
+        if self._native is None:
+            raise UserError(
+                f"run_sums needs the compiled engine kernel (rk4 or dp5 with a C compiler and "
+                f"laws with a C form); this simulator runs {self.method} without it"
             )
-            return [r for chunk in chunks for r in chunk]
+        m = self.model
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        speeds = np.array([self.forward_speed(v) for v in np.ravel(speeds)])
+        X0 = (
+            np.stack([m.x_equilibrium(p) for p in P])
+            if X0 is None
+            else np.atleast_2d(np.asarray(X0, float))
+        )
+        return self._native.sums(P, speeds, X0, threads=threads, weighted=weighted, sos=sos)
 
     def _run_native(
         self, P: np.ndarray, speeds, X0: np.ndarray, check: list[bool]
