@@ -1,15 +1,17 @@
 """Damping sweeps (``study damping``): law parameter x speed x road grids, in parallel.
 
 Every run is the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation)
-reduced inside one CasADi Function to four numbers: comfort J [m/s^2], road holding (RMS of
-the dynamic tyre force over the static load, worst axle) [-], peak suspension travel [m] and
-the lowest dynamic tyre force over the static load [-]. That Function is compiled to C once per
-grid length and mapped over a chunk of parameter values with CasADi's ``thread`` map.
+reduced to four numbers: comfort J [m/s^2], road holding (RMS of the dynamic tyre force over the
+static load, worst axle) [-], peak suspension travel [m] and the lowest dynamic tyre force over
+the static load [-]. A chunk of parameter values is one call of compiled code: the engine
+kernel's metrics mode (:meth:`halfcar_opt.engine.native.NativeRollout.sums`, per-run sums in the
+C loop) where it applies (:func:`_native_rollout`), else one CasADi Function with the metrics
+inside, compiled to C once per grid length and mapped over the chunk. The two agree to 1e-12.
 
 Runners give identical numbers (the same compiled code on the same inputs; chunks are run by
 :class:`halfcar_opt.engine.study_runner.ChunkRunner`):
 
-- :func:`run_local`: chunks one after another in this process, each a threaded map;
+- :func:`run_local`: chunks side by side on threads of this process;
 - :func:`run_dask`: the same chunks as tasks on a Dask cluster (``dask.distributed``): a
   ``LocalCluster`` by default, or an existing scheduler by address;
 - :func:`run_streamed`: either runner, each chunk's rows appended to a Parquet file as it
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -31,7 +34,7 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from halfcar_opt.engine.dampers import PolynomialDamper, load_law
+from halfcar_opt.engine.dampers import LinearDamper, PolynomialDamper, load_law
 from halfcar_opt.engine.excitation import track_width
 from halfcar_opt.engine.integrators import Simulator, compile_function
 from halfcar_opt.engine.law_families import (
@@ -41,9 +44,12 @@ from halfcar_opt.engine.law_families import (
     LinearFamily,
     ScaledFamily,
 )
+from halfcar_opt.engine.metrics import iso2631_wk_sos
 from halfcar_opt.engine.model import load_model
+from halfcar_opt.engine.native import NativeRollout
 from halfcar_opt.engine.progress import bar
 from halfcar_opt.engine.study_runner import ChunkRunner, ParquetStream
+from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 from halfcar_opt.limits import MAX_ABS_VALUE, MAX_SWEEP_RUNS, check_magnitude
 from halfcar_opt.optimize.ride_problem import (
@@ -73,10 +79,14 @@ UNITS = {
     "feasible": None,
     "pareto": None,
 }
-#: Parameter values per threaded map call.
+#: Parameter values per chunk (one call of compiled code).
 CHUNK = 250
 #: Parameter values per call of a streamed study (fewer calls, the same numbers).
 STREAM_CHUNK = 1000
+#: Run chunks in the engine kernel's metrics mode where it applies (:func:`_native_rollout`);
+#: False: always the CasADi Function (tests compare the two).
+NATIVE = True
+_BUILDING = threading.Lock()
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,7 +272,8 @@ def _family_from_key(key: tuple) -> LawFamily:
 
 @lru_cache(maxsize=64)
 def _mapped(fun_key: tuple, chunk: int, threads: int) -> ca.Function:
-    return _metrics_function(*fun_key).map(chunk, "thread", threads)
+    fun = _metrics_function(*fun_key)
+    return fun.map(chunk, "serial") if threads <= 1 else fun.map(chunk, "thread", threads)
 
 
 def _run_parameters(task: dict[str, Any], model: Any, value: float) -> np.ndarray:
@@ -321,32 +332,127 @@ def _scenario_columns(
 
 
 def run_chunk(task: dict[str, Any]) -> np.ndarray:
-    """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process)."""
+    """Metrics (len(values), 4) of one scenario for a chunk of parameter values (any process):
+    the engine kernel's metrics mode where it applies (:func:`_native_rollout`), else the
+    compiled CasADi Function mapped over the chunk."""
     model = load_model(task["model"])
     values = np.asarray(task["values"], dtype=float)
-    padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
     spec: RideSpec = task["spec"]
     per_value = task["family"][0] == "spec"
-    parts = [
-        _scenario_columns(
-            task["model"],
-            tuple(_run_parameters(task, model, value).tolist()),
-            task["p"],
-            task["road"],
-            task["speed"],
-            task["dt"],
-            task["t_end"],
-            spec,
-        )
-        for value in (padded if per_value else padded[:1])
-    ]
-    n_steps, dt = parts[0][1], parts[0][2]
-    fun_key = (task["model"], task["family"], n_steps, dt, spec)
-    mapped = _mapped(fun_key, task["chunk"], task["threads"])
+    with _BUILDING:  # chunks may run side by side; CasADi's graphs are built one at a time
+        rollout = _native_rollout(task, values) if task.get("native", False) else None
+        padded = values
+        if rollout is None:
+            padded = np.concatenate([values, np.full(task["chunk"] - values.size, values[-1])])
+        parts = [
+            _scenario_columns(
+                task["model"],
+                tuple(_run_parameters(task, model, value).tolist()),
+                task["p"],
+                task["road"],
+                task["speed"],
+                task["dt"],
+                task["t_end"],
+                spec,
+            )
+            for value in (padded if per_value else padded[:1])
+            if rollout is None or not per_value  # the kernel needs no inputs per value
+        ]
+        if rollout is None:
+            n_steps, dt = parts[0][1], parts[0][2]
+            fun_key = (task["model"], task["family"], n_steps, dt, spec)
+            mapped = _mapped(fun_key, task["chunk"], task["threads"])
+    if rollout is not None:
+        return _native_metrics(task, rollout, values, parts)
     args = [np.hstack([part[0][k] for part in parts]) for k in range(len(_COLUMNS))]
     theta = np.zeros((0, 1)) if per_value else padded[None, :]
     out = mapped(theta, *args)
     return np.array(out).T[: values.size]
+
+
+def _native_rollout(task: dict[str, Any], values: np.ndarray) -> NativeRollout | None:
+    """The engine kernel of a task's runs, or None where the CasADi Function must run them: the
+    family ``c`` (F = c v: a per-run factor on F = 1 v), ``scale`` or a spec parameter that leaves
+    the track width as it is (on a road, not a recording), a law with a C form and a C compiler."""
+    kind = task["family"][0]
+    if kind not in ("c", "scale", "spec"):
+        return None
+    key = (task["model"], task["p"], task["road"], task["speed"], task["dt"], task["t_end"])
+    if kind == "spec":
+        model = load_model(task["model"])
+        width = track_width(model, np.array(task["p"]))
+        if _reference(*key)[0].recorded or any(
+            track_width(model, _run_parameters(task, model, v)) != width for v in values
+        ):
+            return None
+    return _kernel(task["family"], *key)
+
+
+@lru_cache(maxsize=8)
+def _kernel(
+    family_key: tuple,
+    model_name: str,
+    p: tuple[float, ...],
+    road: str,
+    speed: float,
+    dt: float,
+    t_end: float | None,
+) -> NativeRollout | None:
+    """The compiled kernel (laws scaled per run unless a spec parameter is swept) on the grid and
+    excitation of the scenario's reference simulator."""
+    kind, base, _ = family_key
+    sc, sim = _reference(model_name, p, road, speed, dt, t_end)
+    law = LinearDamper(1.0) if kind == "c" else load_law(base)
+    system = ClosedLoop(load_model(model_name), law)
+    return NativeRollout.create(
+        system, sim.excitation, sc.t, 1, scaled=kind != "spec", metrics=True
+    )
+
+
+@lru_cache(maxsize=8)
+def _channels(model_name: str, spec: RideSpec) -> RideChannels:
+    model = load_model(model_name)
+    return RideChannels(model, model.param_defaults, spec)
+
+
+def _native_metrics(
+    task: dict[str, Any], rollout: NativeRollout, values: np.ndarray, parts: list[tuple]
+) -> np.ndarray:
+    """The four metrics of :func:`_metrics_function` from the kernel's per-run sums. ``parts``:
+    the scenario's columns (:func:`_scenario_columns`) of a law sweep; none for a spec-parameter
+    sweep on a road, where each value starts at its static equilibrium (as
+    :func:`~halfcar_opt.optimize.ride_problem.scenario_data`) and its static tyre forces are the
+    loads."""
+    model = load_model(task["model"])
+    ch = _channels(task["model"], task["spec"])
+    if parts:
+        P = np.tile(task["p"], (values.size, 1))
+        x0 = np.broadcast_to(parts[0][0][1].T, (values.size, model.nx))
+        load = np.broadcast_to(parts[0][0][3].T, (values.size, len(ch.tyre)))
+    else:
+        P = np.stack([_run_parameters(task, model, v) for v in values])
+        x0 = np.stack([model.x_equilibrium(p) for p in P])
+        load = np.abs(rollout.offsets(P)[1][:, ch.tyre])
+    wk = task["spec"].weighting == "wk"  # the Wk filter on the output samples, as wk_step
+    sums = rollout.sums(P, np.full(values.size, task["speed"]), x0, values if parts else None,
+                        task["threads"], ch.row_indices if wk else (),
+                        iso2631_wk_sos(1.0 / task["dt"]) if wk else None)  # fmt: skip
+    n = sums.n
+    total = np.zeros(values.size)
+    for k, (i, w) in enumerate(ch.rows):  # the order of RideChannels.weighted_sum
+        total = total + w**2 * (sums.weighted[:, k] if wk else sums.sumsq[:, i]) / n
+    zero = np.zeros(values.size)
+    travel = [np.maximum(sums.maximum[:, i], -sums.minimum[:, i]) for i in ch.travel]
+    holding = [np.sqrt(sums.sumsq[:, i] / n) / load[:, j] for j, i in enumerate(ch.tyre)]
+    lowest = [sums.minimum[:, i] / load[:, j] for j, i in enumerate(ch.tyre)]
+    return np.column_stack(
+        [
+            np.sqrt(total),
+            np.max(holding, axis=0) if holding else zero,
+            np.max(travel, axis=0) if travel else zero,
+            np.min(lowest, axis=0) if lowest else zero,
+        ]
+    )
 
 
 def tasks(sweep: SweepSpec, threads: int = 1, chunk: int = CHUNK) -> list[dict[str, Any]]:
@@ -395,6 +501,7 @@ def iter_tasks(sweep: SweepSpec, threads: int = 1, chunk: int = CHUNK) -> Iterat
                     "spec": sweep.spec,
                     "chunk": chunk,
                     "threads": threads,
+                    "native": NATIVE,
                     "values": sweep.values[k : k + chunk],
                 }
 
@@ -456,8 +563,7 @@ def run_sweep(
 def run_local(
     sweep: SweepSpec, threads: int = 0, chunk: int = CHUNK, progress: bool = True
 ) -> pd.DataFrame:
-    """The sweep in this process, each chunk a CasADi ``thread`` map over ``threads`` threads
-    (0: the CPU count)."""
+    """The sweep in this process, chunks side by side on ``threads`` threads (0: the CPU count)."""
     return run_sweep(sweep, ChunkRunner("threads", workers=threads), chunk, progress)
 
 
