@@ -236,3 +236,24 @@ def test_bench_case_times_the_whole_command(monkeypatch):
     for e in (entry, ref):
         assert e["seconds"] >= e["ipopt_s"] > 0 and len(e["runs"]) == 1
         assert e["objective"]["optimal"] < e["objective"]["paper"]
+
+
+def test_a_recorded_scenario_has_no_speed(tmp_path, capsys):
+    """Issue 12: `optimize force` on a recording prints no "m/s" with it and its JSON scenario has
+    speed null (a recording has no speed; it used to list 1.0)."""
+    import pandas as pd
+
+    t = np.arange(0, 1.0 + 1e-9, 0.01)
+    floor = tmp_path / "floor.csv"
+    pd.DataFrame({"t": t, "floor": 0.004 * np.sin(2 * np.pi * 1.3 * t)}).to_csv(floor, index=False)
+    out = tmp_path / "f.json"
+    argv = ["optimize", "force", "--spec", "seat", "--road", f"inputs:{floor}", "--dt", "0.01"]
+    argv += ["--comfort", "seat_acc", "--no-tyre-contact", "--json", str(out)]
+    assert _cli(argv) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert f"on inputs:{floor}, 100 intervals" in first and "m/s" not in first
+    data = json.loads(out.read_text())
+    validate(data)
+    assert data["scenario"]["speed"] is None and data["scenario"]["road"] == f"inputs:{floor}"
+    sc = make_ride_scenario(MODEL, P, "bump", 5.0, dt=DT, t_end=1.0)
+    assert sc.title == "bump@5 m/s" and sc.describe()["speed"] == 5.0

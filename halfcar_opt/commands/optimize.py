@@ -241,7 +241,7 @@ def run_force(args: argparse.Namespace) -> int:
         "paper": passive["paper"][1],
     }
     print(
-        f"optimize force: {model.name}, {args.mode} on {sc.label} m/s, {sc.n_steps} intervals of {sc.dt:g} s "
+        f"optimize force: {model.name}, {args.mode} on {sc.title}, {sc.n_steps} intervals of {sc.dt:g} s "
         f"({sol.status}, {sol.iterations} iterations, {args.hessian} Hessian, IPOPT "
         f"{sol.solve_time:.2f} s; the whole command's time is printed last)"
     )
@@ -262,7 +262,7 @@ def run_force(args: argparse.Namespace) -> int:
             runs[name] = (run.F, model.port_kinematics(run.X, run.U, p)[1::2])
         with atomic_file(plot) as tmp:
             plot_forces(
-                sc.t, runs, model.ports, tmp, f"optimal damper forces, {sc.label} m/s ({args.mode})"
+                sc.t, runs, model.ports, tmp, f"optimal damper forces, {sc.title} ({args.mode})"
             )
         print(f"wrote {plot}")
     if json_out:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from halfcar_opt.engine.model import Model
+from halfcar_opt.engine.parallel import map_jobs
 from halfcar_opt.optimize.damper import DamperDesign
 from halfcar_opt.optimize.force import ForceOptimizer, WarmStart
 from halfcar_opt.optimize.ride_problem import RideScenario, RideSpec, scenario_data
@@ -31,28 +32,28 @@ def consistency_chain(
     """Semi-active (warm-started from the optimal law) then active optima per scenario [m/s^2].
 
     Returns ``per_scenario`` rows, summed ``total`` objectives, whether the chain ``holds`` and
-    the wall ``seconds`` it took; ``progress`` receives one line per scenario.
+    the wall ``seconds`` it took; ``progress`` receives one line per scenario (from the worker
+    that solved it). The optimizers are built once per grid and mode; the scenarios are solved on
+    :func:`~halfcar_opt.engine.parallel.map_jobs` workers (``HALFCAR_OPT_WORKERS``).
     """
     t0 = time.perf_counter()
     built: dict[tuple, ForceOptimizer] = {}
+    for sc in scenarios:  # built once per grid and mode, before the workers fork
+        for mode in ("semi-active", "active"):
+            key = (sc.n_steps, sc.dt, mode)
+            if key not in built:
+                built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
 
-    def optimizer(sc: RideScenario, mode: str) -> ForceOptimizer:
-        key = (sc.n_steps, sc.dt, mode)
-        if key not in built:
-            built[key] = ForceOptimizer(model, p, sc.n_steps, sc.dt, spec, mode)
-        return built[key]
-
-    per: list[dict[str, Any]] = []
-    for sc in scenarios:
-        d = scenario_data(model, p, sc)
-        semi_opt = optimizer(sc, "semi-active")
-        warm = semi_opt.warm_start(d, design.optimal.law)
-        semi = semi_opt.solve(d, warm)
-        act = optimizer(sc, "active").solve(
-            d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective)
-        )
-        per.append(
-            {
+    def job(sc: RideScenario) -> Callable[[], dict[str, Any]]:
+        def run() -> dict[str, Any]:
+            d = scenario_data(model, p, sc)
+            semi_opt = built[(sc.n_steps, sc.dt, "semi-active")]
+            warm = semi_opt.warm_start(d, design.optimal.law)
+            semi = semi_opt.solve(d, warm)
+            act = built[(sc.n_steps, sc.dt, "active")].solve(
+                d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective)
+            )
+            row = {
                 "scenario": sc.label,
                 "active": act.objective,
                 "semi-active": semi.objective,
@@ -61,12 +62,19 @@ def consistency_chain(
                 "active_status": act.status,
                 "semi-active_status": semi.status,
             }
-        )
-        if progress is not None:
-            progress(
-                f"chain {sc.label}: active {act.objective:.5g} <= semi-active "
-                f"{semi.objective:.5g} <= optimal passive {warm.law_objective:.5g}"
-            )
+            if progress is not None:  # from the worker, as its scenario ends
+                progress(
+                    f"chain {sc.label}: active {act.objective:.5g} <= semi-active "
+                    f"{semi.objective:.5g} <= optimal passive {warm.law_objective:.5g}"
+                )
+            return row
+
+        return run
+
+    # the longest grids first, so that two workers end at about the same time
+    order = sorted(range(len(scenarios)), key=lambda i: -scenarios[i].n_steps)
+    rows = map_jobs([job(scenarios[i]) for i in order])
+    per = [rows[order.index(i)] for i in range(len(scenarios))]
     total = {
         "active": sum(r["active"] for r in per),
         "semi-active": sum(r["semi-active"] for r in per),

@@ -19,14 +19,16 @@ from __future__ import annotations
 import math
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, PolynomialDamper, is_passive
+from halfcar_opt.engine.integrators import compile_function
 from halfcar_opt.engine.law_families import (
     LawFamily,
     LinearFamily,
@@ -35,16 +37,19 @@ from halfcar_opt.engine.law_families import (
     TableFamily,
 )
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.progress import track
+from halfcar_opt.engine.parallel import map_jobs
+from halfcar_opt.engine.progress import bar
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.force import OptimizationFailed
 from halfcar_opt.optimize.ride_problem import (
     LawRollout,
+    LawSensitivityRollout,
     RideChannels,
     RideScenario,
     RideSpec,
     ScenarioData,
-    jit_options,
+    law_sensitivity_outputs,
+    law_sensitivity_step,
     law_step,
     scenario_data,
     simulate_law,
@@ -102,6 +107,46 @@ class _JointPart(ca.Callback):
         if self.cache.get("key") != key:
             self.cache["key"], self.cache["out"] = key, self.joint(args[0])
         return [self.cache["out"][i] for i in self.part]
+
+
+class _LastPoint(ca.Callback):
+    """``theta_s -> (J, limit)`` that keeps its last point's outputs (IPOPT's ``nlp_f`` and
+    ``nlp_g`` at one point cost one rollout); its adjoint comes from ``derivatives``
+    (``theta_s -> (J, limit, dJ, dlimit)``, made on first use)."""
+
+    def __init__(self, name: str, fun: ca.Function, derivatives: Callable[[], ca.Function]):
+        ca.Callback.__init__(self)
+        self.fun, self.derivatives, self.key, self.out = fun, derivatives, b"", []
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 2
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self.fun.sparsity_in(i)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self.fun.sparsity_out(i)
+
+    def eval(self, args: list[Any]) -> list[Any]:
+        key = np.array(args[0]).tobytes()
+        if self.key != key:
+            self.key, self.out = key, self.fun(args[0])
+        return list(self.out)
+
+    def has_reverse(self, nadj: int) -> bool:
+        return True
+
+    def get_reverse(self, nadj: int, name: str, inames: Any, onames: Any, opts: dict) -> Any:
+        x = ca.MX.sym("x", self.fun.sparsity_in(0))
+        nominal = [ca.MX.sym(f"out{i}", self.fun.sparsity_out(i)) for i in range(2)]
+        seeds = [ca.MX.sym(f"adj{i}", 1, nadj) for i in range(2)]
+        _, _, d_total, d_limit = self.derivatives()(x)
+        adj = ca.mtimes(d_total, seeds[0]) + ca.mtimes(d_limit, seeds[1])
+        return ca.Function(name, [x, *nominal, *seeds], [adj], inames, onames, opts)
 
 
 def ks_max(g: Any, rho: float = KS_RHO) -> Any:
@@ -196,30 +241,24 @@ class DamperProblem:
         self.data: list[ScenarioData] = [scenario_data(model, p, sc) for sc in scenarios]
         self.n_passivity = n_passivity
         rollouts: dict[int, LawRollout] = {}
-        step = law_step(model, family, jit_options() if JIT else None)
+        step = law_step(model, family)
+        step = (compile_function(step) or step) if JIT else step
         ts = ca.MX.sym("theta_s", family.n)
         theta = ts * ca.DM(family.scale)
-        per, limits = [], []
+        Ys = []
         for d in self.data:
             n = d.scenario.n_steps
             ro = rollouts.setdefault(n, LawRollout(model, family, n, step))
-            Y, _ = ro.channels(theta, d, p)
-            per.append(ca.sqrt(self.ch.objective_sq(Y, 1.0 / d.scenario.dt)))
-            travel, tyre = self.ch.limit_rows(Y)
-            limits += [ca.vec(travel), -ca.vec(travel), -ca.vec(tyre)]
-        # one Function node: its Jacobian costs two reverse sweeps through the rollouts
-        # one Function node with two outputs: its Jacobian is two reverse sweeps
+            Ys.append(ro.channels(theta, d, p)[0])
+        total, ks, per = self._aggregate(Ys)
+        # one Function node with two outputs: f and g of IPOPT at a point are one rollout
         self.rollout = ca.Function(
-            "damper_rollouts",
-            [ts],
-            [ca.sum1(ca.vertcat(*per)), ks_max(ca.vertcat(*limits))],
-            ["theta_s"],
-            ["J", "limit"],
-            {"ad_weight": 1.0},
+            "damper_rollouts", [ts], [total, ks], ["theta_s"], ["J", "limit"]
         )
-        self.scenario_objectives = ca.Function("damper_scenarios", [ts], [ca.vertcat(*per)])
+        self.scenario_objectives = ca.Function("damper_scenarios", [ts], [per])
         self.theta_s = ca.MX.sym("theta_s", family.n)
-        self.total, self.limits = self.rollout(self.theta_s)  # limits: <= 1
+        self._last = _LastPoint("damper_rollouts_last", self.rollout, lambda: self.sensitivities)
+        self.total, self.limits = self._last(self.theta_s)  # limits: <= 1
         theta = self.theta_s * ca.DM(family.scale)
         if isinstance(family, PerPortFamily):  # each port's law passive on its own
             self.passivity = ca.vertcat(
@@ -287,10 +326,12 @@ class DamperProblem:
     def solver(self) -> ca.Function:
         """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0.
 
-        Derivatives given explicitly: IPOPT asks for the objective gradient and the constraint
-        Jacobian at every iterate; both come from one call of :attr:`joint` per point (one
-        forward and one two-seed reverse sweep through the rollouts). CasADi's own Jacobian of
-        ``g`` would take a forward sweep per parameter, as ``g`` has more rows than theta.
+        IPOPT asks for f and g at every trial point: both come from one rollout (the cached
+        rollout node, :class:`_LastPoint`; CasADi's own ``nlp_f`` and ``nlp_g`` would roll out
+        twice). Derivatives given explicitly: the objective gradient and the constraint Jacobian
+        at every iterate come from one call of :attr:`joint` per point (one forward and one
+        two-seed reverse sweep through the rollouts). CasADi's own Jacobian of ``g`` would take
+        a forward sweep per parameter, as ``g`` has more rows than theta.
         """
         g = ca.vertcat(self.limits, self.passivity)
         nlp = {"x": self.theta_s, "f": self.total, "g": g}
@@ -305,18 +346,66 @@ class DamperProblem:
         }
         return ca.nlpsol("damper_nlp", "ipopt", nlp, options)
 
+    def _aggregate(self, Ys: list[Any]) -> tuple[Any, Any, Any]:
+        """Summed objective, KS aggregate of the scaled limits (<= 1) and per-scenario J from
+        each scenario's channels Y (ny, N+1)."""
+        per, limits = [], []
+        for Y, d in zip(Ys, self.data, strict=True):
+            per.append(ca.sqrt(self.ch.objective_sq(Y, 1.0 / d.scenario.dt)))
+            travel, tyre = self.ch.limit_rows(Y)
+            limits += [ca.vec(travel), -ca.vec(travel), -ca.vec(tyre)]
+        per_v = ca.vertcat(*per)
+        return ca.sum1(per_v), ks_max(ca.vertcat(*limits)), per_v
+
+    @cached_property
+    def sensitivities(self) -> ca.Function:
+        """``theta_s -> (J, limit, dJ/dtheta_s, dlimit/dtheta_s)``: one forward sweep of the
+        rollouts with their parameter sensitivities (:class:`LawSensitivityRollout`, compiled
+        and cached across processes), then the adjoint of the cheap aggregate over the channels."""
+        m, fam = self.model, self.family
+        step, outputs = law_sensitivity_step(m, fam), law_sensitivity_outputs(m, fam)
+        if JIT:
+            step = compile_function(step) or step
+            outputs = compile_function(outputs) or outputs
+        ts = ca.MX.sym("theta_s", fam.n)
+        theta = ts * ca.DM(fam.scale)
+        rollouts: dict[int, LawSensitivityRollout] = {}
+        Ys, Dts = [], []
+        for d in self.data:
+            n = d.scenario.n_steps
+            ro = rollouts.setdefault(n, LawSensitivityRollout(m, n, step, outputs))
+            Y, Dt = ro.channels(theta, d, self.p)
+            Ys.append(Y)
+            Dts.append(Dt)
+        sizes = [Y.numel() for Y in Ys]
+        y_all = ca.MX.sym("Y", sum(sizes))
+        cuts = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        y_sym = [
+            ca.reshape(y_all[int(a) : int(b)], Y.shape[0], Y.shape[1])
+            for a, b, Y in zip(cuts[:-1], cuts[1:], Ys, strict=True)
+        ]
+        total, ks, _ = self._aggregate(y_sym)
+        adjoint = ca.Function(  # d(J, limit) / dY: two adjoint seeds through the aggregate only
+            "damper_aggregate", [y_all], [total, ks, ca.jacobian(ca.vertcat(total, ks), y_all)]
+        )
+        tot, lim, W = adjoint(ca.vertcat(*[ca.vec(Y) for Y in Ys]))
+        grad = 0
+        for a, b, Dt in zip(cuts[:-1], cuts[1:], Dts, strict=True):
+            grad = grad + ca.mtimes(Dt, W[:, int(a) : int(b)].T)  # (n, 2)
+        grad = grad * ca.repmat(ca.DM(fam.scale), 1, 2)
+        return ca.Function("damper_sensitivities", [ts], [tot, lim, grad[:, 0], grad[:, 1]])
+
     @cached_property
     def joint(self) -> ca.Function:
         """``theta_s -> (J, dJ/dtheta_s, g, dg/dtheta_s)``: g = (limit aggregate, passivity)."""
         x = self.theta_s
-        rolled = ca.vertcat(self.total, self.limits)
-        d = ca.jacobian(rolled, x)  # two rows: one reverse sweep with two seeds
-        g = ca.vertcat(self.limits, self.passivity)
+        total, limit, d_total, d_limit = self.sensitivities(x)
+        g = ca.vertcat(limit, self.passivity)
         jac = ca.vertcat(
-            d[1, :],
+            d_limit.T,
             ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
         )
-        return ca.Function("damper_joint", [x], [self.total, d[0, :].T, g, jac])
+        return ca.Function("damper_joint", [x], [total, d_total, g, jac])
 
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""
@@ -349,13 +438,21 @@ class DamperProblem:
         return float(self.check(self.scaled(theta))[0])
 
     def optimise(self, starts: list[tuple[str, np.ndarray]]) -> FamilyOptimum:
-        """IPOPT from each start; the best feasible point among results and (feasible) starts."""
+        """IPOPT from each start; the best feasible point among results and (feasible) starts.
+
+        The starts are independent: they run on :func:`~halfcar_opt.engine.parallel.map_jobs`
+        workers (``HALFCAR_OPT_WORKERS``), the scoring here, in the order of ``starts``.
+        """
         t0 = time.perf_counter()
         best: tuple[float, np.ndarray, str] | None = None
         tried = []
         last_status = "not run"
-        for name, theta0 in track(starts, f"optimize damper ({self.family.name})", "start"):
-            for label, theta, status in self._candidates(name, theta0):
+        _ = self.solver  # built here, before the workers fork
+        jobs = [partial(self._candidates, name, theta0) for name, theta0 in starts]
+        with bar(len(jobs), f"optimize damper ({self.family.name})", "start") as b:
+            results = map_jobs(jobs, lambda _: b.update(1))
+        for candidates in results:
+            for label, theta, status in candidates:
                 value, ok = self.score(theta)
                 tried.append({"start": label, "status": status, "objective": value, "feasible": ok})
                 last_status = status
@@ -384,9 +481,7 @@ class DamperProblem:
         parts = []
         for sc in self.scenarios:
             run = simulate_law(self.model, self.p, self.family.law(theta), sc)
-            parts += [
-                f"{sc.road_text} at {sc.speed:g} m/s: {v}" for v in self.ch.violations(sc.t, run.Y)
-            ]
+            parts += [f"{sc.title}: {v}" for v in self.ch.violations(sc.t, run.Y)]
         if parts:
             return UserError(
                 "no passive law of this family meets the limits on every scenario "

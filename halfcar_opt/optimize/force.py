@@ -95,6 +95,9 @@ class OptimizationFailed(UserError):
         super().__init__(message)
         self.status, self.best = status, best or {}
 
+    def __reduce__(self) -> tuple[Any, ...]:  # back from a worker process in one piece
+        return type(self), (str(self), self.status, self.best)
+
 
 class InfeasibleProblem(UserError):
     """The limits cannot all be met: which ones and by how much (from a relaxed problem)."""
@@ -102,6 +105,9 @@ class InfeasibleProblem(UserError):
     def __init__(self, message: str, shortfalls: dict[str, float]):
         super().__init__(message)
         self.shortfalls = shortfalls
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return type(self), (str(self), self.shortfalls)
 
 
 @dataclass
@@ -538,7 +544,7 @@ class ForceOptimizer:
             raise self.diagnose(d, warm)
         viol = self.ch.violations(d.scenario.t, Y)
         raise OptimizationFailed(
-            f"IPOPT did not solve the {self.mode} force problem on {d.scenario.label} m/s: status "
+            f"IPOPT did not solve the {self.mode} force problem on {d.scenario.title}: status "
             f"{status} after {result.iterations} iterations; best point: J = {J:.6g} m/s^2, "
             f"peak force {np.max(np.abs(F)):.4g} N"
             + (f", limits broken there: {'; '.join(viol)}" if viol else ", limits met there")
@@ -582,8 +588,8 @@ class ForceOptimizer:
                 f"({self.mode}{', force bound' if self.spec.force_max else ''}) is infeasible"
             )
         return InfeasibleProblem(
-            f"the {self.mode} force problem on {d.scenario.road_text} at "
-            f"{d.scenario.speed:g} m/s is infeasible: " + "; ".join(parts),
+            f"the {self.mode} force problem on {d.scenario.title} is infeasible: "
+            + "; ".join(parts),
             shortfalls,
         )
 

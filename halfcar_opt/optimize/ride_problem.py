@@ -84,6 +84,11 @@ class RideScenario:
         return self.road_text if self.recorded else f"{self.road_text}@{self.speed:g}"
 
     @property
+    def title(self) -> str:
+        """The label with its unit for messages: ``bump@5 m/s``; a recording's label alone."""
+        return self.label if self.recorded else f"{self.label} m/s"
+
+    @property
     def recorded(self) -> bool:
         """True when the inputs come from a recording."""
         return isinstance(self.road, SampledExcitation)
@@ -99,10 +104,10 @@ class RideScenario:
         return np.linspace(0.0, self.n_steps * self.dt, self.n_steps + 1)
 
     def describe(self) -> dict[str, Any]:
-        """JSON-ready: road, speed, grid."""
+        """JSON-ready: road, speed (None for a recording: it has no speed), grid."""
         return {
             "road": self.road_text,
-            "speed": self.speed,
+            "speed": None if self.recorded else self.speed,
             "dt": self.dt,
             "t_end": self.n_steps * self.dt,
             "steps": self.n_steps,
@@ -488,6 +493,50 @@ def law_outputs(model: Model, family: LawFamily) -> ca.Function:
     )
 
 
+def law_sensitivity_step(model: Model, family: LawFamily) -> ca.Function:
+    """RK4 step of the state and its forward sensitivity to the law parameters:
+    ``(xa, u0, um, u1, theta, p, h) -> xa+`` with ``xa = [x; vec(S)]``, ``S = dx/dtheta`` (nx, n).
+
+    One step Function for both, so that a rollout's gradient is one forward sweep; CasADi's
+    adjoint sweep through an MX rollout costs about five forward sweeps (docs/optimize_damper.md).
+    """
+    nx, n = model.nx, family.n
+    x, S = ca.SX.sym("x", nx), ca.SX.sym("S", nx, n)
+    p, h, theta = ca.SX.sym("p", model.np), ca.SX.sym("h"), ca.SX.sym("theta", n)
+    u0, um, u1 = (ca.SX.sym(k, model.nu) for k in ("u0", "um", "u1"))
+
+    def force_at(_: int, v: Any) -> Any:
+        return law_forces(model, family, v, theta)
+
+    xn, _, _ = rk4_with_stage_forces(model, x, u0, um, u1, p, h, force_at)
+    Sn = ca.jtimes(xn, x, S) + ca.jacobian(xn, theta)
+    return ca.Function(
+        "law_sens_step",
+        [ca.vertcat(x, ca.vec(S)), u0, um, u1, theta, p, h],
+        [ca.vertcat(xn, ca.vec(Sn))],
+        ["xa", "u0", "um", "u1", "theta", "p", "h"],
+        ["xa_next"],
+    )
+
+
+def law_sensitivity_outputs(model: Model, family: LawFamily) -> ca.Function:
+    """Absolute outputs at a node and their sensitivity: ``(xa, u, theta, p) -> (y, vec(dy^T))``,
+    ``dy = dy/dtheta`` (ny, n) from ``xa = [x; vec(S)]`` as :func:`law_sensitivity_step`."""
+    nx, n = model.nx, family.n
+    x, S = ca.SX.sym("x", nx), ca.SX.sym("S", nx, n)
+    u, p, theta = ca.SX.sym("u", model.nu), ca.SX.sym("p", model.np), ca.SX.sym("theta", n)
+    v = model.casadi["ports"](x, u, p)[1::2]
+    y = model.casadi["outputs"](x, u, law_forces(model, family, v, theta), p)
+    dy = ca.jtimes(y, x, S) + ca.jacobian(y, theta)
+    return ca.Function(
+        "law_sens_outputs",
+        [ca.vertcat(x, ca.vec(S)), u, theta, p],
+        [y, ca.vec(dy.T)],
+        ["xa", "u", "theta", "p"],
+        ["y", "dyT"],
+    )
+
+
 @dataclass
 class ScenarioData:
     """Numeric inputs of one scenario on its grid: RK4 stage inputs, node inputs, x0."""
@@ -555,3 +604,28 @@ class LawRollout:
         Y, F = self.out_map(X, d.U, theta, p)
         offset = ca.DM(self.model.output_offset(p))
         return Y - ca.repmat(offset, 1, self.n_steps + 1), F
+
+
+class LawSensitivityRollout:
+    """Reported channels Y (ny, N+1) of a law family on an N-step grid and their derivative with
+    respect to the law parameters, by forward sensitivities (one sweep), built once per N.
+
+    ``channels(theta, data, p)`` returns Y and ``Dt`` (n, ny (N+1)) with ``Dt[j, k ny + i] =
+    dY[i, k] / dtheta_j``: ``Dt @ vec(W)`` is the gradient of ``sum(W * Y)``.
+    """
+
+    def __init__(self, model: Model, n_steps: int, step: ca.Function, outputs: ca.Function):
+        self.model, self.n_steps = model, n_steps
+        self.n = step.size1_in(4)
+        self.accum = step.mapaccum("law_sens_rollout", n_steps, [0], [0])
+        self.out_map = outputs.map(n_steps + 1)
+
+    def channels(self, theta: Any, d: ScenarioData, p: np.ndarray) -> tuple[Any, Any]:
+        """Reported channels (ny, N+1) and their parameter derivative ``Dt`` (n, ny (N+1))."""
+        m = self.model
+        xa0 = np.concatenate([d.x0, np.zeros(m.nx * self.n)])
+        Xa = ca.horzcat(ca.DM(xa0), self.accum(xa0, d.U0, d.Um, d.U1, theta, p, d.h))
+        Y, Q = self.out_map(Xa, d.U, theta, p)
+        offset = ca.DM(m.output_offset(p))
+        Dt = ca.reshape(Q, self.n, Q.numel() // self.n)
+        return Y - ca.repmat(offset, 1, self.n_steps + 1), Dt
