@@ -4,8 +4,8 @@ Design variables: the parameters of a :class:`~halfcar_opt.engine.law_families.L
 of chosen order over a valid velocity range, continued linearly outside it, or a monotone table
 law through (0, 0) whose segment slopes are bounded below by 0). Objective: the sum
 over scenarios of the ride objective J (:mod:`halfcar_opt.optimize.ride_problem`) of the law simulated by
-RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout; exact gradients by
-CasADi's algorithmic differentiation). Constraints: rattle space and tyre contact at every
+RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout whose compiled step
+carries the state's forward sensitivities to the law parameters: exact gradients in one sweep). Constraints: rattle space and tyre contact at every
 sample of every scenario, as one Kreisselmeier-Steinhauser aggregate, which bounds the maximum
 from above (so a law that meets it meets every sample-wise limit); passivity ``F(v) v >= 0`` on a velocity grid over
 the range and non-negative end slopes (so the linear extension is passive too).
@@ -42,15 +42,14 @@ from halfcar_opt.engine.progress import bar
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.force import OptimizationFailed
 from halfcar_opt.optimize.ride_problem import (
-    LawRollout,
     LawSensitivityRollout,
     RideChannels,
     RideScenario,
     RideSpec,
     ScenarioData,
+    keep_freed_memory,
     law_sensitivity_outputs,
     law_sensitivity_step,
-    law_step,
     scenario_data,
     simulate_law,
 )
@@ -110,40 +109,45 @@ class _JointPart(ca.Callback):
 
 
 class _LastPoint(ca.Callback):
-    """``theta_s -> (J, limit)`` that keeps its last point's outputs (IPOPT's ``nlp_f`` and
-    ``nlp_g`` at one point cost one rollout); its adjoint comes from ``derivatives``
-    (``theta_s -> (J, limit, dJ, dlimit)``, made on first use)."""
+    """``theta_s -> (J, limit, dJ/dtheta_s, dlimit/dtheta_s)`` that keeps its last point's
+    outputs: IPOPT asks for f, g, their gradients and Jacobian at one point (nearly every trial
+    point is accepted here), and they cost one sweep of the rollouts with sensitivities.
 
-    def __init__(self, name: str, fun: ca.Function, derivatives: Callable[[], ca.Function]):
+    ``derivatives()`` gives the Function (made on first use). The adjoint of J and limit is
+    their gradient; the gradient outputs have no derivatives of their own (their adjoint is not
+    formed: nothing differentiates them, the Hessian is L-BFGS).
+    """
+
+    def __init__(self, name: str, derivatives: Callable[[], ca.Function], n: int):
         ca.Callback.__init__(self)
-        self.fun, self.derivatives, self.key, self.out = fun, derivatives, b"", []
+        self.derivatives, self.n, self.key, self.out = derivatives, n, b"", []
         self.construct(name, {})
 
     def get_n_in(self) -> int:
         return 1
 
     def get_n_out(self) -> int:
-        return 2
+        return 4
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return self.fun.sparsity_in(i)
+        return ca.Sparsity.dense(self.n, 1)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return self.fun.sparsity_out(i)
+        return ca.Sparsity.dense(1, 1) if i < 2 else ca.Sparsity.dense(self.n, 1)
 
     def eval(self, args: list[Any]) -> list[Any]:
         key = np.array(args[0]).tobytes()
         if self.key != key:
-            self.key, self.out = key, self.fun(args[0])
+            self.key, self.out = key, self.derivatives()(args[0])
         return list(self.out)
 
     def has_reverse(self, nadj: int) -> bool:
         return True
 
     def get_reverse(self, nadj: int, name: str, inames: Any, onames: Any, opts: dict) -> Any:
-        x = ca.MX.sym("x", self.fun.sparsity_in(0))
-        nominal = [ca.MX.sym(f"out{i}", self.fun.sparsity_out(i)) for i in range(2)]
-        seeds = [ca.MX.sym(f"adj{i}", 1, nadj) for i in range(2)]
+        x = ca.MX.sym("x", self.n)
+        nominal = [ca.MX.sym(f"out{i}", self.get_sparsity_out(i)) for i in range(4)]
+        seeds = [ca.MX.sym(f"adj{i}", self.get_sparsity_out(i).size1(), nadj) for i in range(4)]
         _, _, d_total, d_limit = self.derivatives()(x)
         adj = ca.mtimes(d_total, seeds[0]) + ca.mtimes(d_limit, seeds[1])
         return ca.Function(name, [x, *nominal, *seeds], [adj], inames, onames, opts)
@@ -238,27 +242,13 @@ class DamperProblem:
             family,
         )
         self.ch = RideChannels(model, p, spec)
+        keep_freed_memory()
         self.data: list[ScenarioData] = [scenario_data(model, p, sc) for sc in scenarios]
         self.n_passivity = n_passivity
-        rollouts: dict[int, LawRollout] = {}
-        step = law_step(model, family)
-        step = (compile_function(step) or step) if JIT else step
-        ts = ca.MX.sym("theta_s", family.n)
-        theta = ts * ca.DM(family.scale)
-        Ys = []
-        for d in self.data:
-            n = d.scenario.n_steps
-            ro = rollouts.setdefault(n, LawRollout(model, family, n, step))
-            Ys.append(ro.channels(theta, d, p)[0])
-        total, ks, per = self._aggregate(Ys)
-        # one Function node with two outputs: f and g of IPOPT at a point are one rollout
-        self.rollout = ca.Function(
-            "damper_rollouts", [ts], [total, ks], ["theta_s"], ["J", "limit"]
-        )
-        self.scenario_objectives = ca.Function("damper_scenarios", [ts], [per])
         self.theta_s = ca.MX.sym("theta_s", family.n)
-        self._last = _LastPoint("damper_rollouts_last", self.rollout, lambda: self.sensitivities)
-        self.total, self.limits = self._last(self.theta_s)  # limits: <= 1
+        self._last = _LastPoint("damper_point", lambda: self.sensitivities, family.n)
+        # limits: <= 1
+        self.total, self.limits, self._d_total, self._d_limit = self._last(self.theta_s)
         theta = self.theta_s * ca.DM(family.scale)
         if isinstance(family, PerPortFamily):  # each port's law passive on its own
             self.passivity = ca.vertcat(
@@ -326,12 +316,11 @@ class DamperProblem:
     def solver(self) -> ca.Function:
         """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0.
 
-        IPOPT asks for f and g at every trial point: both come from one rollout (the cached
-        rollout node, :class:`_LastPoint`; CasADi's own ``nlp_f`` and ``nlp_g`` would roll out
-        twice). Derivatives given explicitly: the objective gradient and the constraint Jacobian
-        at every iterate come from one call of :attr:`joint` per point (one forward and one
-        two-seed reverse sweep through the rollouts). CasADi's own Jacobian of ``g`` would take
-        a forward sweep per parameter, as ``g`` has more rows than theta.
+        IPOPT asks for f and g at every trial point and for the objective gradient and the
+        constraint Jacobian at every iterate: all four come from one sweep of the rollouts with
+        their sensitivities per point (the cached node :class:`_LastPoint`), the Jacobian
+        through :attr:`joint`. CasADi's own ``nlp_f`` and ``nlp_g`` would roll out twice and
+        its Jacobian of ``g`` take an adjoint sweep per row (about five forward sweeps each).
         """
         g = ca.vertcat(self.limits, self.passivity)
         nlp = {"x": self.theta_s, "f": self.total, "g": g}
@@ -358,10 +347,11 @@ class DamperProblem:
         return ca.sum1(per_v), ks_max(ca.vertcat(*limits)), per_v
 
     @cached_property
-    def sensitivities(self) -> ca.Function:
-        """``theta_s -> (J, limit, dJ/dtheta_s, dlimit/dtheta_s)``: one forward sweep of the
-        rollouts with their parameter sensitivities (:class:`LawSensitivityRollout`, compiled
-        and cached across processes), then the adjoint of the cheap aggregate over the channels."""
+    def _channels(self) -> tuple[ca.Function, ca.Function]:
+        """``theta_s -> (Y, Dt)``: every scenario's channels stacked (``vec`` of each, in order)
+        and their parameter derivative ``Dt`` (n, ny (N+1) summed) from one forward sweep with
+        sensitivities (:class:`LawSensitivityRollout`, compiled and cached across processes);
+        and the aggregate ``Y -> (J, limit)`` on the stacked channels."""
         m, fam = self.model, self.family
         step, outputs = law_sensitivity_step(m, fam), law_sensitivity_outputs(m, fam)
         if JIT:
@@ -375,37 +365,45 @@ class DamperProblem:
             n = d.scenario.n_steps
             ro = rollouts.setdefault(n, LawSensitivityRollout(m, n, step, outputs))
             Y, Dt = ro.channels(theta, d, self.p)
-            Ys.append(Y)
-            Dts.append(Dt)
-        sizes = [Y.numel() for Y in Ys]
-        y_all = ca.MX.sym("Y", sum(sizes))
-        cuts = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+            Ys.append(ca.vec(Y))
+            Dts.append(Dt * ca.repmat(ca.DM(fam.scale), 1, Dt.shape[1]))  # d / d theta_s
+        channels = ca.Function("damper_channels", [ts], [ca.vertcat(*Ys), ca.horzcat(*Dts)])
+        y_all = ca.MX.sym("Y", channels.size1_out(0))
+        shapes = [(len(m.outputs), d.scenario.n_steps + 1) for d in self.data]
+        cuts = np.concatenate([[0], np.cumsum([r * c for r, c in shapes])]).astype(int)
         y_sym = [
-            ca.reshape(y_all[int(a) : int(b)], Y.shape[0], Y.shape[1])
-            for a, b, Y in zip(cuts[:-1], cuts[1:], Ys, strict=True)
+            ca.reshape(y_all[int(a) : int(b)], r, c)
+            for a, b, (r, c) in zip(cuts[:-1], cuts[1:], shapes, strict=True)
         ]
         total, ks, _ = self._aggregate(y_sym)
-        adjoint = ca.Function(  # d(J, limit) / dY: two adjoint seeds through the aggregate only
-            "damper_aggregate", [y_all], [total, ks, ca.jacobian(ca.vertcat(total, ks), y_all)]
+        return channels, ca.Function("damper_aggregate", [y_all], [total, ks])
+
+    @cached_property
+    def sensitivities(self) -> ca.Function:
+        """``theta_s -> (J, limit, dJ/dtheta_s, dlimit/dtheta_s)``: the channels with their
+        sensitivities (:attr:`_channels`), then two adjoint seeds through the aggregate only."""
+        channels, aggregate = self._channels
+        ts = ca.MX.sym("theta_s", self.family.n)
+        Y, Dt = channels(ts)
+        y = ca.MX.sym("Y", Y.shape[0])
+        total, ks = aggregate(y)
+        adjoint = ca.Function(
+            "damper_aggregate_adjoint", [y], [total, ks, ca.jacobian(ca.vertcat(total, ks), y)]
         )
-        tot, lim, W = adjoint(ca.vertcat(*[ca.vec(Y) for Y in Ys]))
-        grad = 0
-        for a, b, Dt in zip(cuts[:-1], cuts[1:], Dts, strict=True):
-            grad = grad + ca.mtimes(Dt, W[:, int(a) : int(b)].T)  # (n, 2)
-        grad = grad * ca.repmat(ca.DM(fam.scale), 1, 2)
+        tot, lim, W = adjoint(Y)
+        grad = ca.mtimes(Dt, W.T)  # (n, 2)
         return ca.Function("damper_sensitivities", [ts], [tot, lim, grad[:, 0], grad[:, 1]])
 
     @cached_property
     def joint(self) -> ca.Function:
         """``theta_s -> (J, dJ/dtheta_s, g, dg/dtheta_s)``: g = (limit aggregate, passivity)."""
         x = self.theta_s
-        total, limit, d_total, d_limit = self.sensitivities(x)
-        g = ca.vertcat(limit, self.passivity)
+        g = ca.vertcat(self.limits, self.passivity)
         jac = ca.vertcat(
-            d_limit.T,
+            self._d_limit.T,
             ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
         )
-        return ca.Function("damper_joint", [x], [total, d_total, g, jac])
+        return ca.Function("damper_joint", [x], [self.total, self._d_total, g, jac])
 
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""

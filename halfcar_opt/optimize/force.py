@@ -53,6 +53,7 @@ from halfcar_opt.optimize.ride_problem import (
     RideSpec,
     ScenarioData,
     damper_mask,
+    keep_freed_memory,
     rk4_with_stage_forces,
     scenario_data,
     simulate_law,
@@ -194,6 +195,7 @@ class ForceOptimizer:
             raise UserError("ports outside --ports need a passive law to follow")
         self.fixed_law = fixed_law
         self.ch = RideChannels(model, p, spec)
+        keep_freed_memory()
         self.step = foh_step(model)
         self.replay = self.step.mapaccum("force_replay", n_steps, [0], [0])
         nq = model.nq

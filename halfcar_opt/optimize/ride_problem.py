@@ -430,6 +430,33 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
+#: glibc ``mallopt`` parameters and the freed heap [bytes] :func:`keep_freed_memory` keeps.
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_KEEP_BYTES = 1 << 30
+
+
+@lru_cache(maxsize=1)
+def keep_freed_memory() -> bool:
+    """Serve large allocations from the heap and keep up to 1 GiB of freed heap (glibc).
+
+    An IPOPT iteration allocates and frees the same work arrays (MUMPS factors, the work vector
+    of a rollout Function, tens of MB) every time; glibc maps such blocks fresh and unmaps them
+    again, and each evaluation faults the pages in anew: 3-4 of 18-23 s CPU were system time on
+    one damper start, 0.2 s with this (docs/optimize_damper.md). True when set; other C
+    libraries are left alone.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_MAX, 0) and mallopt(_M_TRIM_THRESHOLD, _KEEP_BYTES))
+
+
 @lru_cache(maxsize=1)
 def jit_options() -> dict[str, Any]:
     """CasADi options to compile a Function and its derivatives just in time with the C compiler.
