@@ -62,6 +62,29 @@ def test_gradient_against_finite_differences_of_simulation():
         assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-12 * FAMILY.scale[i])
 
 
+def test_limit_jacobian_is_the_rollout_slope_and_one_sweep_per_point(monkeypatch):
+    """The constraint Jacobian IPOPT gets (forward sensitivities through the aggregate) equals
+    central differences of the limit aggregate, and f, g, gradient and Jacobian at one point
+    cost one sweep of the rollouts (the cached point)."""
+    scs = _scenarios(("bump", 10.0), ("sine", 20.0), t_end=1.5)
+    prob = DamperProblem(MODEL, P, scs, RideSpec(), FAMILY)
+    ts = prob.scaled(FAMILY.embed(load_law("paper")))
+    sweeps = []
+    sens = prob.sensitivities
+    monkeypatch.setattr(prob._last, "derivatives", lambda: sweeps.append(1) or sens)
+    _, _, g, jac = (np.array(v) for v in prob.joint(ts))
+    assert float(prob.check(ts)[1]) == pytest.approx(g[0, 0], rel=1e-12)  # same point: cached
+    assert len(sweeps) == 1
+    for i in (0, 3, 6):
+        h = 1e-6
+        up, dn = ts.copy(), ts.copy()
+        up[i] += h
+        dn[i] -= h
+        fd = (float(prob.check(up)[1]) - float(prob.check(dn)[1])) / (2 * h)
+        assert jac[0, i] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+    assert len(sweeps) == 7
+
+
 @pytest.fixture(scope="module")
 def design():
     scs = _scenarios(("bump", 5.0), ("sine", 20.0))

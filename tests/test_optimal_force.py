@@ -257,3 +257,15 @@ def test_a_recorded_scenario_has_no_speed(tmp_path, capsys):
     assert data["scenario"]["speed"] is None and data["scenario"]["road"] == f"inputs:{floor}"
     sc = make_ride_scenario(MODEL, P, "bump", 5.0, dt=DT, t_end=1.0)
     assert sc.title == "bump@5 m/s" and sc.describe()["speed"] == 5.0
+
+
+def test_optimisation_errors_come_back_from_a_worker_whole():
+    """The chain solves scenarios on worker processes: its errors pickle with their details."""
+    import pickle
+
+    from halfcar_opt.optimize.force import OptimizationFailed
+
+    err = pickle.loads(pickle.dumps(OptimizationFailed("no", "Maximum_Iterations", {"J": 1.0})))
+    assert (str(err), err.status, err.best) == ("no", "Maximum_Iterations", {"J": 1.0})
+    err2 = pickle.loads(pickle.dumps(InfeasibleProblem("short", {"rattle:defl_front": 0.01})))
+    assert (str(err2), err2.shortfalls) == ("short", {"rattle:defl_front": 0.01})

@@ -11,7 +11,9 @@ commands are run through the command line instead.
 - ``optimize_damper``: the order-7 passive law over the 8 default scenarios (target 20 s).
 - ``optimize_damper_chain``: the same with ``--chain`` (16 force problems; target 60 s).
 
-The two damper commands take tens of seconds each, so they run ``min(repeats, 1)`` times unless
+The damper commands run their starts and the chain's scenarios on ``HALFCAR_OPT_WORKERS``
+processes (default: the CPU count, at most 4); the entry records how many. They take tens of
+seconds each, so they run ``min(repeats, 1)`` times unless
 ``HALFCAR_OPT_BENCH_LONG_REPEATS`` says otherwise; the force case takes the median of ``repeats``.
 """
 
@@ -24,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 from halfcar_opt.bench.cases import Case, Context, register, timed_process
+from halfcar_opt.engine.parallel import workers
 
 FORCE = ["--road", "bump", "--speed", "5", "--mode", "semi-active", "--dt", "0.01"]
 FORCE += ["--duration", "10"]
@@ -70,7 +73,11 @@ def _damper(chain: bool):
             entry, data = _command(
                 args + (["--chain"] if chain else []), _long_repeats(ctx), Path(tmp) / "d.json"
             )
-        entry |= {"setting": "order 7, 4 starts", "objective": data["objective"]}
+        entry |= {
+            "setting": f"order 7, 4 starts, {workers()} worker processes",
+            "objective": data["objective"],
+            "workers": workers(),
+        }
         entry["design_s"] = data["solve_time_s"]
         if chain:
             entry["chain_total"] = data["chain"]["total"]
