@@ -44,7 +44,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw
-from halfcar_opt.engine.integrators import SimResult
+from halfcar_opt.engine.integrators import SimResult, compile_function
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.ride_problem import (
@@ -366,25 +366,33 @@ class ForceOptimizer:
         sigma = ca.SX.sym("sigma")
         lam_c, lam_d = ca.SX.sym("lam_c", nc), ca.SX.sym("lam_d", nd)
         node_args, pair_in = sym_n[1:], [zp, *sym_p[2:]]
-        node_d = ca.Function(
-            "force_node_derivatives",
-            [zn, *node_args],
-            [ca.gradient(obj_sn, zn), ca.jacobian(c_sn, zn)],
+        node_d = _compiled(
+            ca.Function(
+                "force_node_derivatives",
+                [zn, *node_args],
+                [ca.gradient(obj_sn, zn), ca.jacobian(c_sn, zn)],
+            )
         ).map(N + 1)
-        node_h = ca.Function(
-            "force_node_hessian",
-            [zn, *node_args, sigma, lam_c],
-            [ca.hessian(sigma * obj_sn + ca.dot(lam_c, c_sn), zn)[0]],
+        node_h = _compiled(
+            ca.Function(
+                "force_node_hessian",
+                [zn, *node_args, sigma, lam_c],
+                [ca.hessian(sigma * obj_sn + ca.dot(lam_c, c_sn), zn)[0]],
+            )
         ).map(N + 1)
-        pair_d = ca.Function(
-            "force_pair_derivatives",
-            pair_in,
-            [ca.gradient(obj_sp, zp), ca.jacobian(d_sp, zp)],
+        pair_d = _compiled(
+            ca.Function(
+                "force_pair_derivatives",
+                pair_in,
+                [ca.gradient(obj_sp, zp), ca.jacobian(d_sp, zp)],
+            )
         ).map(N)
-        pair_h = ca.Function(
-            "force_pair_hessian",
-            [*pair_in, sigma, lam_d],
-            [ca.hessian(sigma * obj_sp + ca.dot(lam_d, d_sp), zp)[0]],
+        pair_h = _compiled(
+            ca.Function(
+                "force_pair_hessian",
+                [*pair_in, sigma, lam_d],
+                [ca.hessian(sigma * obj_sp + ca.dot(lam_d, d_sp), zp)[0]],
+            )
         ).map(N)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
         Lam_d = ca.reshape(lam_g[: nd * N], nd, N)
@@ -594,6 +602,13 @@ class ForceOptimizer:
             + "; ".join(parts),
             shortfalls,
         )
+
+
+def _compiled(fun: ca.Function) -> ca.Function:
+    """``fun`` (a per-stage derivative block, SX) compiled with gcc through the cross-process
+    cache, or ``fun`` itself without a compiler: IPOPT's derivative callbacks cost 1.0 of 7.3 s
+    CPU in the SX virtual machine on the 10 s bump (docs/optimize_force.md)."""
+    return compile_function(fun) or fun
 
 
 def free_ports(model: Model, ports: Sequence[str] | None) -> np.ndarray:
