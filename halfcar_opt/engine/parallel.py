@@ -32,9 +32,12 @@ def _run(i: int) -> Any:
 
 
 def map_jobs(
-    jobs: Sequence[Callable[[], T]], on_done: Callable[[int], None] | None = None
+    jobs: Sequence[Callable[[], T]],
+    on_done: Callable[[int], None] | None = None,
+    on_result: Callable[[int, T], None] | None = None,
 ) -> list[T]:
-    """The results of ``jobs`` in order; ``on_done(i)`` is called as job ``i``'s result arrives."""
+    """The results of ``jobs`` in order; ``on_done(i)`` and ``on_result(i, result)`` are called
+    in this process as job ``i``'s result arrives."""
     global _JOBS
     n = min(workers(), len(jobs))
     nested = multiprocessing.parent_process() is not None  # a worker itself: no pool in a pool
@@ -44,6 +47,8 @@ def map_jobs(
             out.append(job())
             if on_done:
                 on_done(i)
+            if on_result:
+                on_result(i, out[-1])
         return out
     _JOBS = jobs
     try:
@@ -53,6 +58,8 @@ def map_jobs(
                 results.append(r)
                 if on_done:
                     on_done(i)
+                if on_result:
+                    on_result(i, r)
             return results
     finally:
         _JOBS = ()

@@ -32,8 +32,8 @@ def consistency_chain(
     """Semi-active (warm-started from the optimal law) then active optima per scenario [m/s^2].
 
     Returns ``per_scenario`` rows, summed ``total`` objectives, whether the chain ``holds`` and
-    the wall ``seconds`` it took; ``progress`` receives one line per scenario (from the worker
-    that solved it). The optimizers are built once per grid and mode; the scenarios are solved on
+    the wall ``seconds`` it took; ``progress`` receives one line per scenario as it arrives (in
+    this process, longest grids first). The optimizers are built once per grid and mode; the scenarios are solved on
     :func:`~halfcar_opt.engine.parallel.map_jobs` workers (``HALFCAR_OPT_WORKERS``).
     """
     t0 = time.perf_counter()
@@ -53,7 +53,7 @@ def consistency_chain(
             act = built[(sc.n_steps, sc.dt, "active")].solve(
                 d, WarmStart(semi.X, semi.F, "semi-active", semi.objective, semi.objective)
             )
-            row = {
+            return {
                 "scenario": sc.label,
                 "active": act.objective,
                 "semi-active": semi.objective,
@@ -62,18 +62,19 @@ def consistency_chain(
                 "active_status": act.status,
                 "semi-active_status": semi.status,
             }
-            if progress is not None:  # from the worker, as its scenario ends
-                progress(
-                    f"chain {sc.label}: active {act.objective:.5g} <= semi-active "
-                    f"{semi.objective:.5g} <= optimal passive {warm.law_objective:.5g}"
-                )
-            return row
 
         return run
 
+    def arrived(_: int, r: dict[str, Any]) -> None:
+        if progress is not None:
+            progress(
+                f"chain {r['scenario']}: active {r['active']:.5g} <= semi-active "
+                f"{r['semi-active']:.5g} <= optimal passive {r['optimal_passive']:.5g}"
+            )
+
     # the longest grids first, so that two workers end at about the same time
     order = sorted(range(len(scenarios)), key=lambda i: -scenarios[i].n_steps)
-    rows = map_jobs([job(scenarios[i]) for i in order])
+    rows = map_jobs([job(scenarios[i]) for i in order], on_result=arrived)
     per = [rows[order.index(i)] for i in range(len(scenarios))]
     total = {
         "active": sum(r["active"] for r in per),
