@@ -26,3 +26,16 @@ def test_one_worker_runs_here(monkeypatch) -> None:
     assert workers() == 1
     out = map_jobs([_job(i) for i in range(3)])
     assert [v for v, _ in out] == [0, 1, 4] and {pid for _, pid in out} == {os.getpid()}
+
+
+def test_results_reach_this_process_as_they_arrive(monkeypatch) -> None:
+    """on_result(i, result) runs here (the chain's progress lines and bar), on workers and not."""
+    for n in ("2", "1"):
+        monkeypatch.setenv("HALFCAR_OPT_WORKERS", n)
+        seen: list[tuple[int, int, int]] = []
+
+        def arrived(i: int, r: tuple[int, int], seen: list = seen) -> None:
+            seen.append((i, r[0], os.getpid()))
+
+        map_jobs([_job(i) for i in range(4)], on_result=arrived)
+        assert seen == [(i, i * i, os.getpid()) for i in range(4)]
