@@ -33,6 +33,17 @@ from halfcar_opt.engine.specedit import add_parameter, clone, two_point_elements
 from halfcar_opt.errors import UserError
 
 DRIFT_INPUT = "drift_time"
+#: Bounds tied to the data's resolution (the sample interval dt), not to an integration step:
+#: the smallest mount time constant c/k_m, in samples (corner frequency 1/(2 pi dt) = fs/2pi, the
+#: top of the band a record resolves; a stiffer mount is the damper itself to the data).
+MOUNT_TAU_MIN = 1.0
+#: The smallest Dahl deflection scale d_h, as the travel of this many samples at the element's
+#: rms rate: a loop that builds up faster is a force step to the record (dry friction, its own
+#: candidate); it also keeps the state's rate |v|/d_h * h <= 0.1 |v|/v_rms at any step h <= dt/2.
+DAHL_MIN_SAMPLES = 5.0
+#: Free-play contact time constant c/k_contact in samples: as rigid as RK4 stays stable at the
+#: coarsest step a candidate gets (h <= dt/2, pipeline.MIN_SUBSTEPS: h/taup <= 2 < 2.78).
+PLAY_TAU = 0.25
 
 
 @dataclass
@@ -56,7 +67,9 @@ class Context:
     channels: list[str]
     channel_std: dict[str, float]
     duration: float
-    step: float
+    #: the record's sample interval [s]: candidate bounds tied to the data's resolution use it,
+    #: never the integration step (which follows each candidate's own stiffness, :mod:`.pipeline`)
+    sample_interval: float
     peak_frequency: float
     heaviest_body: str
 
@@ -265,13 +278,13 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
     [s] is fitted (the mount stiffness ``k_m`` is reported).  Needs dampers of the form ``c*v``.
     """
     data, free, where = clone(base), [], []
-    h = ctx.step
+    dt = ctx.sample_interval
     for e in _targets(base, ctx, "damper"):
         c_name = _damper_coefficient(base, e)
         if c_name is None:
             continue
         tau = f"taum_{e}"
-        add_parameter(data, tau, 3 * h, "s", f"mount time constant c/k_m at {e}")
+        add_parameter(data, tau, 1.5 * dt, "s", f"mount time constant c/k_m at {e}")
         entry = data["elements"][e]
         entry["force"] = "F"
         entry["states"] = {
@@ -281,7 +294,7 @@ def mount_compliance(base: dict[str, Any], ctx: Context) -> Augmentation:
                 "description": "force through the damper and its series mount",
             }
         }
-        free.append(FreeParam(tau, 3 * h, 3 * h, 2 * h, 0.5))
+        free.append(FreeParam(tau, 1.5 * dt, 1.5 * dt, MOUNT_TAU_MIN * dt, 0.5))
         where.append(e)
     if not where:
         raise UserError("mount_compliance needs a damper of the form c*v")
@@ -303,7 +316,7 @@ def free_play(base: dict[str, Any], ctx: Context) -> Augmentation:
     The damper's stroke follows the deflection only once the clearance is taken up.  The internal
     state ``e`` [m] is the rod's position in the clearance (0: centred, the start); the contact
     is a stiff spring in series with the damper, time constant ``taup = c/k_contact`` fixed at
-    half an integration step (as rigid as RK4 stays stable: ``h/taup = 2 < 2.78``)::
+    :data:`PLAY_TAU` sample intervals (as rigid as RK4 stays stable at any step ``h <= dt/2``)::
 
         e' = v - dz(e)/taup,   F = c dz(e)/taup,   dz(e) = max(e - gp, 0) + min(e + gp, 0)
 
@@ -320,7 +333,9 @@ def free_play(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(
             data, gp, 0.05 * reach, "m", f"free play (half-width of the clearance) at {e}"
         )
-        add_parameter(data, tau, 0.5 * ctx.step, "s", f"contact time constant at {e} (fixed)")
+        add_parameter(
+            data, tau, PLAY_TAU * ctx.sample_interval, "s", f"contact time constant at {e} (fixed)"
+        )
         dz = f"(max(e - {gp}, 0) + min(e + {gp}, 0))"
         entry = data["elements"][e]
         entry["force"] = f"{c_name}*{dz}/{tau}"
@@ -346,7 +361,7 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
     for e in _targets(base, ctx, "damper"):
         s = ctx.elements[e]
         fh, dh, ve = f"Fh_{e}", f"dh_{e}", f"vh_{e}"
-        dh_min = 10 * ctx.step * s.v_std  # keeps the state's rate |v|/d_h within RK4's reach
+        dh_min = DAHL_MIN_SAMPLES * ctx.sample_interval * s.v_std
         dh0 = max(0.2 * s.d_std, 3 * dh_min)
         add_parameter(data, fh, 0.0, "N", f"Dahl hysteresis force at {e}")
         add_parameter(data, dh, dh0, "m", f"Dahl deflection scale at {e}")
@@ -448,7 +463,8 @@ def sensor_delay(base: dict[str, Any], ctx: Context) -> Augmentation:
     """A delay per measured channel (relative to the inputs)."""
     terms = [MeasurementTerm("delay", c) for c in ctx.channels]
     free = [
-        FreeParam(t.name, 0.0, 2 * ctx.step, -0.2 * ctx.duration, 0.2 * ctx.duration) for t in terms
+        FreeParam(t.name, 0.0, ctx.sample_interval, -0.2 * ctx.duration, 0.2 * ctx.duration)
+        for t in terms
     ]
     return Augmentation(
         "sensor_delay", clone(base), free, measurement=terms, where=list(ctx.channels)

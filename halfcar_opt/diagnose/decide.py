@@ -83,13 +83,21 @@ class Verdict:
     scale_ambiguity: dict | None = None
 
 
-def effect_entry(cf, data: FitData, before: PlantFit, first_before: PlantFit) -> dict:
+def effect_entry(
+    cf, data: FitData, before: PlantFit, first_before: PlantFit, judged: Verdict | None = None
+) -> dict:
     """One accepted effect for ``verdict.effects``: word, location, fitted parameters, and the
     validation error it removed (NRMSE before -> after its round; share of the first baseline's
-    validation MSE, averaged over channels, that it removed)."""
+    validation MSE, averaged over channels, that it removed), with its own confidence from
+    ``judged``, the decision of its round (:func:`rank_confidence` against that round's other
+    candidates on that round's residual: level, basis, near ties with the excitation that
+    separates each; null without a decision)."""
     mse0 = _mse(data, first_before.Y)
     removed = float(np.mean((_mse(data, before.Y) - cf.val_mse) / mse0))
     return {
+        "confidence": None if judged is None else judged.confidence,
+        "confidence_basis": None if judged is None else judged.confidence_basis,
+        "near_ties": [] if judged is None else list(judged.near_ties),
         "effect": cf.effect,
         "where": cf.aug.where,
         "parameters": _param_table(cf.result, [f.name for f in cf.aug.free], cf.aug.derived_values),

@@ -22,6 +22,7 @@ from halfcar_opt.diagnose.decide import (
     effect_entry,
     evidence,
     flag_inseparable,
+    near_tie_text,
     unexplained,
 )
 from halfcar_opt.diagnose.fitting import (
@@ -522,7 +523,7 @@ def _diagnose(
         channels=data.channels,
         channel_std=dict(zip(data.channels, data.scale.tolist(), strict=True)),
         duration=float(data.t[-1] - data.t[0]),
-        step=data.dt / sub,
+        sample_interval=data.dt,
         peak_frequency=max(loc.peak_frequency, 0.5),
         heaviest_body=_heaviest(
             base_data,
@@ -568,7 +569,7 @@ def _diagnose(
             verdict.fallback["rejected"] = found.error
     if verdict.fallback and verdict.fallback.get("formula") and not verdict.effects:
         # the formula is the verdict: its entry in verdict.effects, with the formula
-        entry = effect_entry(verdict.chosen, data, verdict.before, verdict.before)
+        entry = effect_entry(verdict.chosen, data, verdict.before, verdict.before, verdict)
         verdict.effects = [
             {**entry, "effect": verdict.effect, "formula": verdict.fallback["formula"]}
         ]
@@ -650,7 +651,7 @@ def _more_effects(
     with every accepted effect."""
     first_before = verdict.before
     chosen, before = verdict.chosen, verdict.before
-    entries = [effect_entry(chosen, data, before, first_before)]
+    entries = [effect_entry(chosen, data, before, first_before, verdict)]
     left = [n for n in names if n != chosen.effect]
     while len(entries) < MAX_ROUNDS and left:
         res = chosen.result
@@ -682,7 +683,7 @@ def _more_effects(
         if nxt is None or nxt.chosen is None:
             break
         before, chosen = res, nxt.chosen
-        entries.append(effect_entry(chosen, data, before, first_before))
+        entries.append(effect_entry(chosen, data, before, first_before, nxt))
         left = [n for n in left if n != chosen.effect]
     entries.sort(key=lambda e: -e["error_removed"])
     verdict.effects = entries
@@ -692,11 +693,17 @@ def _more_effects(
             " Further effects, each accepted on the residual of the ones before: "
             + "; ".join(
                 f"{e['effect'].replace('_', ' ')} at {', '.join(e['where'])} (validation NRMSE "
-                f"{e['val_nrmse_before']:.4f} -> {e['val_nrmse_after']:.4f})"
+                f"{e['val_nrmse_before']:.4f} -> {e['val_nrmse_after']:.4f}, confidence "
+                f"{e['confidence']})"
                 for e in entries
                 if e["effect"] != verdict.effect
             )
             + "."
+            + "".join(
+                near_tie_text(e["effect"], e["near_ties"])
+                for e in entries
+                if e["effect"] != verdict.effect
+            )
         )
 
 
@@ -773,7 +780,7 @@ def _fallback_after_effects(
             f"{100 * ACCEPT:.0f}% of the validation error to it: stand-ins for it, dropped."
         )
         return out
-    entry = effect_entry(after.chosen, data, res, verdict.before)
+    entry = effect_entry(after.chosen, data, res, verdict.before, after)
     entry.update(effect=after.effect, formula=after.fallback["formula"])
     verdict.effects = sorted([*verdict.effects, entry], key=lambda e: -e["error_removed"])
     if verdict.effects[0] is entry:  # the formula removed the most: it leads the verdict

@@ -127,8 +127,12 @@ def report_problems(obj: Any, path: str = "$") -> list[str]:
 
 
 def confidence_text(v) -> str:
-    """What the verdict's confidence rests on, and its near ties by name (empty without a basis)."""
-    b = v.confidence_basis
+    """What the verdict's confidence rests on, and its near ties by name (empty without a basis);
+    ``v``: the verdict, or one entry of ``verdict.effects`` (a dict with the same fields)."""
+    if isinstance(v, dict):
+        b, ties = v.get("confidence_basis"), v.get("near_ties") or []
+    else:
+        b, ties = v.confidence_basis, v.near_ties
     if not b:
         return ""
     rival = "the baseline" if b["effect"] == "none" else b["effect"]
@@ -136,11 +140,25 @@ def confidence_text(v) -> str:
         f" (closest rival {rival}: the verdict removes {100 * b['lead']:.0f}% of its remaining "
         f"validation error and is better in {b['blocks_won']} of {b['blocks']} validation blocks)"
     )
-    if v.near_ties:
+    if ties:
         text += "; near ties: " + ", ".join(
-            f"{r['effect']} (score {r['score']:.3f})" for r in v.near_ties
+            f"{r['effect']} (score {r['score']:.3f}; to separate them: "
+            f"{r['separated_by'] or 'an excitation where the two laws predict different forces'})"
+            for r in ties
         )
     return text
+
+
+def effects_lines(v) -> list[str]:
+    """One line per accepted effect (``verdict.effects``, most important first): where, the error
+    it removed and its own confidence with what it rests on (the decision of its round)."""
+    return [
+        f"- {e['effect']} at {', '.join(e['where'])}: validation NRMSE "
+        f"{e['val_nrmse_before']:.4f} -> {e['val_nrmse_after']:.4f} "
+        f"({100 * e['error_removed']:.0f}% of the first baseline's validation error); confidence "
+        f"{e.get('confidence') or 'not ranked'}{confidence_text(e)}."
+        for e in v.effects
+    ]
 
 
 def identifiability_lines(d: Diagnosis) -> list[str]:
@@ -292,6 +310,9 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
         + ".",
         "",
     ]
+    if len(v.effects) > 1:
+        lines += ["## Effects (each with the confidence of its own round)", ""]
+        lines += effects_lines(v) + [""]
     if d.numerical:
         lines += [numerical_line(d), ""]
     lines += [f"- {t}" for t in identifiability_lines(d)] + (
