@@ -312,7 +312,7 @@ def write_report(d: Diagnosis, folder: Path) -> Path:
     ]
     if len(v.effects) > 1:
         lines += ["## Effects (each with the confidence of its own round)", ""]
-        lines += effects_lines(v) + [""]
+        lines += [*effects_lines(v), ""]
     if d.numerical:
         lines += [numerical_line(d), ""]
     lines += [f"- {t}" for t in identifiability_lines(d)] + (
