@@ -107,7 +107,9 @@ def test_every_effect_gets_the_confidence_of_its_own_round(monkeypatch):
 
 
 def _context(base, dt: float, sub: int):
-    stats = {e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0) for e in base["elements"]}
+    stats = {
+        e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0, 5.0) for e in base["elements"]
+    }
     values = {n: p["value"] for n, p in base["parameters"].items()}
     ctx = cands.Context(
         values, stats, list(pt.CHANNELS), {c: 1.0 for c in pt.CHANNELS}, 10.0, dt, 5.0, "body"
@@ -140,3 +142,18 @@ def test_candidate_bounds_follow_the_sample_interval_not_the_step(effect):
     if effect == "free_play":
         taus = {n: p["value"] for n, p in a.data["parameters"].items() if n.startswith("taup_")}
         assert taus and all(v == pytest.approx(cands.PLAY_TAU * 0.002) for v in taus.values())
+
+
+def test_records_give_each_effect_the_confidence_of_its_round():
+    from halfcar_opt.diagnose.records import _effect_confidence
+
+    effects = [
+        {"effect": "bump_stop", "confidence": "high"},
+        {"effect": "coulomb_friction", "confidence": "low"},
+    ]
+    d = SimpleNamespace(
+        verdict=SimpleNamespace(effect="bump_stop", confidence="high", effects=effects)
+    )
+    assert _effect_confidence(d, "coulomb_friction") == "low"
+    assert _effect_confidence(d, "bump_stop") == "high"
+    assert _effect_confidence(d, "hysteresis") is None

@@ -44,6 +44,17 @@ DAHL_MIN_SAMPLES = 5.0
 #: Free-play contact time constant c/k_contact in samples: as rigid as RK4 stays stable at the
 #: coarsest step a candidate gets (h <= dt/2, pipeline.MIN_SUBSTEPS: h/taup <= 2 < 2.78).
 PLAY_TAU = 0.25
+#: Smoothing velocity of the friction candidates (tanh of dry friction, Dahl's tanh) as the
+#: element's rate change over this many sample intervals at its rms deceleration: the rate passes
+#: through |v| < v_eps in 2 v_eps/|a| = one sample, the sharpest reversal the record resolves (a
+#: sharper law is the same step to the data, a wider one smears the force step it does resolve).
+SMOOTHING_SAMPLES = 0.5
+
+
+def smoothing_velocity(s: ElementStats, dt: float) -> float:
+    """The friction smoothing velocity [m/s] of an element from the record's resolution: its rms
+    deceleration times :data:`SMOOTHING_SAMPLES` sample intervals ``dt`` [s]."""
+    return max(SMOOTHING_SAMPLES * s.a_std * dt, 1e-12)
 
 
 @dataclass
@@ -56,6 +67,8 @@ class ElementStats:
     d_min: float
     v_std: float
     force_scale: float
+    #: rms of the rate's time derivative [m/s^2]: how fast the rate passes through zero
+    a_std: float
 
 
 @dataclass
@@ -181,7 +194,11 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
         s = ctx.elements[e]
         add_parameter(data, f"Fc_{e}", 0.0, "N", f"Coulomb friction force at {e}")
         add_parameter(
-            data, f"veps_{e}", max(0.02 * s.v_std, 1e-12), "m/s", "friction smoothing velocity"
+            data,
+            f"veps_{e}",
+            smoothing_velocity(s, ctx.sample_interval),
+            "m/s",
+            "friction smoothing velocity (fixed: the record's resolution)",
         )
         add_parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
         free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
@@ -366,7 +383,11 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(data, fh, 0.0, "N", f"Dahl hysteresis force at {e}")
         add_parameter(data, dh, dh0, "m", f"Dahl deflection scale at {e}")
         add_parameter(
-            data, ve, max(0.02 * s.v_std, 1e-12), "m/s", "Dahl smoothing velocity (fixed)"
+            data,
+            ve,
+            smoothing_velocity(s, ctx.sample_interval),
+            "m/s",
+            "Dahl smoothing velocity (fixed: the record's resolution)",
         )
         add_parallel(data, e, f"dahl_{e}", f"{fh}*w")
         data["elements"][f"dahl_{e}"]["states"] = {

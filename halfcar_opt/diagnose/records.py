@@ -110,6 +110,15 @@ def _scores(d: Diagnosis) -> dict[str, float | None]:
     return {c.effect: (float(c.score) if np.isfinite(c.score) else None) for c in d.candidates}
 
 
+def _effect_confidence(d: Diagnosis, word: str) -> str | None:
+    """The confidence one record gives ``word``: that of its entry in the verdict's effects (the
+    decision of the round that accepted it), None when the record does not name it."""
+    for e in d.verdict.effects:
+        if e["effect"] == word:
+            return e.get("confidence")
+    return d.verdict.confidence if d.verdict.effect == word else None
+
+
 def _effect_parameters(d: Diagnosis, word: str) -> dict[str, dict]:
     """The fitted parameters of ``word`` on one record: from its entry in the verdict's effects,
     else from that candidate's fit (a record that does not name it)."""
@@ -277,6 +286,7 @@ def joint_verdict(sources: list[str], diagnoses: list[Diagnosis]) -> dict:
                     for n in names
                 },
                 "error_removed_mean": removed(word),
+                "confidence_per_record": [_effect_confidence(d, word) for d in diagnoses],
             }
         )
     main = effects[0]

@@ -21,7 +21,7 @@ the baseline's parameters), and the formula is reported with the refitted coeffi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -192,9 +192,7 @@ def _locations(base: dict, ctx: Context) -> list[LibrarySite]:
 def _merged(ctx: Context, names: list[str]):
     """The motion statistics of a location (its elements share deflection; force: the largest)."""
     s = ctx.elements[names[0]]
-    return type(s)(
-        s.d0, s.d_std, s.d_max, s.d_min, s.v_std, max(ctx.elements[n].force_scale for n in names)
-    )
+    return replace(s, force_scale=max(ctx.elements[n].force_scale for n in names))
 
 
 def _add_location(
