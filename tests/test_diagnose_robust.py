@@ -254,3 +254,31 @@ def test_verdict_does_not_depend_on_the_step_count(monkeypatch):
     assert fine.verdict.parameters["Fc_damper_front"]["value"] == pytest.approx(
         coarse.verdict.parameters["Fc_damper_front"]["value"], rel=0.01
     )
+
+
+@pytest.mark.proof
+def test_in_band_rod_mode_is_not_an_unmodelled_mode(rig, monkeypatch):
+    """The guessed 1000 kg on the spec's 1e9 N/m rod puts a spurious 159 Hz mode in the band
+    (docs/diagnose.md): the unmodelled-mode candidate adds a mode on the heaviest body and keeps
+    its total mass, so it cannot remove it (measured score -0.006); m_t is held as not separable
+    from k_r and k_r stays at its bound, so the refit cannot either."""
+    rec, folder = rig
+    text = (ROOT / "derive" / "specs" / "damper_rig.toml").read_text(encoding="utf-8")
+    text = text.replace("bounds = [0.01, 100.0]", "bounds = [0.01, 10000.0]")
+    text = re.sub(r"m_t = \{ value = [0-9.e+-]+", "m_t = { value = 1000.0", text)
+    text = re.sub(r"k_r = \{ value = [0-9.e+-]+", "k_r = { value = 1.0e9", text)
+    path = folder / "damper_rig_in_band.toml"
+    path.write_text(text, encoding="utf-8")
+    monkeypatch.setattr(pipeline, "MAX_ROUNDS", 1)
+    d = diagnose(
+        rec,
+        path,
+        load_law("linear"),
+        channels=["load_cell"],
+        effects=[*RIG_EFFECTS, "unmodelled_mode"],
+    )
+    scores = {c.effect: c.score for c in d.candidates}
+    assert scores["unmodelled_mode"] < 0.02 < scores["coulomb_friction"] < scores["hysteresis"]
+    assert "m_t" in d.identifiability["fixed"] and "k_r" in d.identifiability["fixed"]["m_t"]
+    assert d.baseline.values["k_r"] > 0.95e9  # at the spec's bound: the mode cannot rise
+    assert d.verdict.effect != "unmodelled_mode"
