@@ -107,9 +107,7 @@ def test_every_effect_gets_the_confidence_of_its_own_round(monkeypatch):
 
 
 def _context(base, dt: float, sub: int):
-    stats = {
-        e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0, 5.0) for e in base["elements"]
-    }
+    stats = {e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0) for e in base["elements"]}
     values = {n: p["value"] for n, p in base["parameters"].items()}
     ctx = cands.Context(
         values, stats, list(pt.CHANNELS), {c: 1.0 for c in pt.CHANNELS}, 10.0, dt, 5.0, "body"
@@ -157,3 +155,13 @@ def test_records_give_each_effect_the_confidence_of_its_round():
     assert _effect_confidence(d, "coulomb_friction") == "low"
     assert _effect_confidence(d, "bump_stop") == "high"
     assert _effect_confidence(d, "hysteresis") is None
+
+
+def test_friction_smoothing_is_a_share_of_the_rate_spread():
+    s = cands.ElementStats(0.0, 1e-3, 2e-3, -2e-3, 0.05, 10.0)
+    assert cands.smoothing_velocity(s) == pytest.approx(cands.SMOOTHING_SHARE * 0.05)
+    base, _ = cands.baseline_spec(read_spec_data("halfcar")[0], load_law("linear"))
+    ctx, _ = _context(base, 0.002, 2)
+    aug = cands.REGISTRY["coulomb_friction"].build(base, ctx)
+    veps = {n: p["value"] for n, p in aug.data["parameters"].items() if n.startswith("veps_")}
+    assert veps and all(v == pytest.approx(0.02 * 0.1) for v in veps.values())

@@ -1,27 +1,15 @@
-"""diagnose, issue 13 item 3 leftover: the friction candidates' smoothing velocity comes from the
-record's resolution (candidates.smoothing_velocity), so one experiment sampled at 1 kHz and at
-200 Hz gives the same dry-friction force within its standard errors.  Records from the
+"""diagnose, issue 13 item 3 leftover: one experiment sampled at 1 kHz and at 200 Hz gives the same
+dry-friction force within its standard errors (the friction candidates' smoothing velocity,
+candidates.smoothing_velocity, must not tie F_c to the sample rate).  Records from the
 springless stage of tests/test_diagnose_open.py (hand-written equations, solve_ivp)."""
 
 import numpy as np
 import pytest
 from test_diagnose_open import STAGE, STAGE_TRUTH, _stage_record
 
-from halfcar_opt.diagnose import candidates as cands
 from halfcar_opt.diagnose import pipeline
 from halfcar_opt.diagnose.pipeline import diagnose
 from halfcar_opt.engine.recording import read_recording
-
-
-def test_smoothing_velocity_is_one_sample_of_the_rms_deceleration():
-    s = cands.ElementStats(0.0, 1e-3, 2e-3, -2e-3, 0.05, 10.0, 4.0)
-    assert cands.smoothing_velocity(s, 1e-3) == pytest.approx(cands.SMOOTHING_SAMPLES * 4e-3)
-    # the rate passes through |v| < v_eps at 4 m/s^2 in 2 v_eps / 4 = one sample interval
-    for dt in (1e-3, 5e-3):
-        assert 2 * cands.smoothing_velocity(s, dt) / s.a_std == pytest.approx(dt)
-    # not a share of the rate's spread: the same deceleration at twice the stroke, same v_eps
-    big = cands.ElementStats(0.0, 2e-3, 4e-3, -4e-3, 0.1, 20.0, 4.0)
-    assert cands.smoothing_velocity(big, 1e-3) == cands.smoothing_velocity(s, 1e-3)
 
 
 @pytest.mark.proof

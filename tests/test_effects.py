@@ -38,9 +38,7 @@ def base():
 
 
 def _context(base) -> cands.Context:
-    stats = {
-        e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0, 5.0) for e in base["elements"]
-    }
+    stats = {e: cands.ElementStats(0.01, 0.005, 0.02, -0.02, 0.1, 300.0) for e in base["elements"]}
     values = {n: p["value"] for n, p in base["parameters"].items()}
     return cands.Context(
         values, stats, list(pt.CHANNELS), {c: 1.0 for c in pt.CHANNELS}, 10.0, 0.002, 5.0, "body"

@@ -44,17 +44,18 @@ DAHL_MIN_SAMPLES = 5.0
 #: Free-play contact time constant c/k_contact in samples: as rigid as RK4 stays stable at the
 #: coarsest step a candidate gets (h <= dt/2, pipeline.MIN_SUBSTEPS: h/taup <= 2 < 2.78).
 PLAY_TAU = 0.25
-#: Smoothing velocity of the friction candidates (tanh of dry friction, Dahl's tanh) as the
-#: element's rate change over this many sample intervals at its rms deceleration: the rate passes
-#: through |v| < v_eps in 2 v_eps/|a| = one sample, the sharpest reversal the record resolves (a
-#: sharper law is the same step to the data, a wider one smears the force step it does resolve).
-SMOOTHING_SAMPLES = 0.5
+#: Smoothing velocity of the friction candidates (tanh of dry friction, Dahl's tanh) as a share
+#: of the element rate's std.  A rule from the record's resolution (half a sample of the rms
+#: deceleration) was tried and measured: the same F_c at 1 kHz and 200 Hz on the stage, but on the
+#: damper rig with a 1000 kg guess F_c fell to 118.6 N (truth 150 N; 133.3 N with this share),
+#: see docs/diagnose.md.
+SMOOTHING_SHARE = 0.02
 
 
-def smoothing_velocity(s: ElementStats, dt: float) -> float:
-    """The friction smoothing velocity [m/s] of an element from the record's resolution: its rms
-    deceleration times :data:`SMOOTHING_SAMPLES` sample intervals ``dt`` [s]."""
-    return max(SMOOTHING_SAMPLES * s.a_std * dt, 1e-12)
+def smoothing_velocity(s: ElementStats) -> float:
+    """The friction smoothing velocity [m/s] of an element: :data:`SMOOTHING_SHARE` of its
+    rate's std."""
+    return max(SMOOTHING_SHARE * s.v_std, 1e-12)
 
 
 @dataclass
@@ -67,8 +68,6 @@ class ElementStats:
     d_min: float
     v_std: float
     force_scale: float
-    #: rms of the rate's time derivative [m/s^2]: how fast the rate passes through zero
-    a_std: float
 
 
 @dataclass
@@ -196,9 +195,9 @@ def coulomb_friction(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(
             data,
             f"veps_{e}",
-            smoothing_velocity(s, ctx.sample_interval),
+            smoothing_velocity(s),
             "m/s",
-            "friction smoothing velocity (fixed: the record's resolution)",
+            "friction smoothing velocity (fixed)",
         )
         add_parallel(data, e, f"friction_{e}", f"Fc_{e}*tanh(v/veps_{e})")
         free.append(FreeParam(f"Fc_{e}", 0.02 * s.force_scale, 0.1 * s.force_scale, 0.0))
@@ -385,9 +384,9 @@ def hysteresis(base: dict[str, Any], ctx: Context) -> Augmentation:
         add_parameter(
             data,
             ve,
-            smoothing_velocity(s, ctx.sample_interval),
+            smoothing_velocity(s),
             "m/s",
-            "Dahl smoothing velocity (fixed: the record's resolution)",
+            "Dahl smoothing velocity (fixed)",
         )
         add_parallel(data, e, f"dahl_{e}", f"{fh}*w")
         data["elements"][f"dahl_{e}"]["states"] = {

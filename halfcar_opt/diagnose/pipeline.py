@@ -375,7 +375,6 @@ def _element_variables(
             float(np.min(dd)),
             float(np.std(v)),
             float(max(np.std(F), 1e-9)),
-            float(np.std(np.gradient(v, dt))),
         )
         variables[f"d_{e.name}"] = dd
         variables[f"v_{e.name}"] = v
