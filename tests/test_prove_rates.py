@@ -39,7 +39,9 @@ def test_top1_counts_the_first_word_on_single_effect_groups_only():
         row("clean", "none", ["bump_stop"]),
         row("pair", "bump_stop", ["bump_stop"], words=["bump_stop", "sensor_offset"]),
     ]
-    assert prove.top1(rows) == {"n": 5, "hits": 3, "rate": 0.6}
+    got = prove.top1(rows)
+    assert (got["n"], got["hits"], got["rate"]) == (5, 3, 0.6)
+    assert got["ci95"] == pytest.approx(prove.wilson(3, 5))
 
 
 def test_false_positives_are_clean_records_with_any_word():
@@ -47,8 +49,9 @@ def test_false_positives_are_clean_records_with_any_word():
     rows += [row("clean", "none", ["parameter_error"]), row("clean", "none", ["sensor_offset"])]
     rows += [row("catalogue", "bump_stop", [])]  # a missed effect is not a false positive
     fp = prove.false_positives(rows)
-    assert fp == {"n": 19, "hits": 2, "rate": 2 / 19}
-    assert prove.false_positives([row("catalogue", "bump_stop", [])])["rate"] is None
+    assert (fp["n"], fp["hits"], fp["rate"]) == (19, 2, 2 / 19)
+    none = prove.false_positives([row("catalogue", "bump_stop", [])])
+    assert none["rate"] is None and none["ci95"] is None
 
 
 def test_all_effects_needs_both_words_and_exact_needs_nothing_more():
@@ -97,6 +100,22 @@ def test_detection_curve_and_the_smallest_size_found_90_percent():
     assert curves["sensor_delay"]["points"][-1]["rate"] == 0.75
 
 
+@pytest.mark.parametrize("hits, n", [(0, 6), (0, 40), (3, 5), (17, 18), (20, 20), (1, 1)])
+def test_wilson_interval_matches_scipy(hits, n):
+    from scipy.stats import binomtest
+
+    ref = binomtest(hits, n).proportion_ci(confidence_level=0.95, method="wilson")
+    assert prove.wilson(hits, n) == pytest.approx((ref.low, ref.high), abs=1e-12)
+
+
+def test_wilson_bounds_by_hand():
+    """0 of n: the upper bound is z^2 / (n + z^2) (0 of 6: 39 %, the old docs' 'below 40 %')."""
+    z2 = prove.Z95**2
+    assert prove.wilson(0, 6) == pytest.approx((0.0, z2 / (6 + z2)))
+    assert prove.wilson(0, 6)[1] == pytest.approx(0.390, abs=1e-3)
+    assert prove.wilson(0, 0) is None
+
+
 def test_confusion_rows_are_truths_columns_first_words():
     labels = ["none", "bump_stop", "hysteresis", "other"]
     rows = [
@@ -124,7 +143,7 @@ def test_score_recovery_uses_only_records_where_the_effect_was_named():
     s = prove.score(rows)
     assert s["recovery"]["Fc"] == {"n": 2, "median_abs": pytest.approx(0.06), "max_abs": 0.1}
     assert s["by_group"]["clean"]["rate"] == 1.0
-    assert s["by_group"]["ladder"] == {"n": 2, "hits": 1, "rate": 0.5}
+    assert (s["by_group"]["ladder"]["hits"], s["by_group"]["ladder"]["n"]) == (1, 2)
 
 
 def test_scaled_switch_scales_amounts_keeps_shapes_and_inverts_series_stiffness():
@@ -178,6 +197,119 @@ def test_plan_covers_every_group_and_every_effect():
     }
 
 
+def test_plan_seeds_give_several_records_per_rung_each_its_own_seed():
+    cases = prove.plan(Settings(clean=2, ladder=(1.0, 3.0), seeds=3, pairs=0, forms=False,
+                                extras=False, only=("bump_stop",)))  # fmt: skip
+    ladder = [c for c in cases if c.group == "ladder"]
+    assert sorted(c.name for c in ladder) == sorted(
+        f"bump_stop_at_{r}_{k}" for r in (1, 3) for k in (1, 2, 3)
+    )
+    assert len({c.seed for c in cases}) == len(cases) == 2 + 1 + 6
+
+
+def test_schedule_lets_groups_take_turns_and_keeps_every_record():
+    cases = prove.plan(Settings(clean=3, ladder=(1.0,), pairs=2))
+    order = prove.schedule(cases)
+    assert sorted(c.name for c in order) == sorted(c.name for c in cases)
+    first = [c.group for c in order[:8]]
+    assert first == list(prove.GROUP_ORDER)  # one of each group in the first turn
+    # the small, costly groups are done early: the end belongs to the two most numerous
+    assert {c.group for c in order[-6:]} == {"catalogue", "ladder"}
+
+
+class _Inline:
+    """An executor that runs each job at once, in this process."""
+
+    def __init__(self, max_workers=1, mp_context=None):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        fut = Future()
+        fut.set_result(fn(*args))
+        return fut
+
+
+def _fake_run(tmp_path, monkeypatch, budget_s, fail=()):
+    """prove.run on three clean records whose jobs report 100 s each and name nothing."""
+    cases = [
+        prove.Case(f"clean_{i}", pt.TruthCase("none"), group="clean", size=0.0) for i in range(3)
+    ]
+    res = {"verdict": {"effect": "none", "effects": []}, "seconds": 100.0,
+           "fit": {"before": {"val_nrmse": 1.0}, "after": {"val_nrmse": 1.0}},
+           "numerical_warnings": ["overflow encountered in matmul (x3)"]}  # fmt: skip
+
+    def job(case, out, settings):
+        t = {"simulate_s": 1.0, "diagnose_s": 99.0, "simulate_cpu_s": 1.0, "diagnose_cpu_s": 98.0}
+        err = "RuntimeError: broke" if case.name in fail else None
+        return {"case": case, "path": out / f"{case.name}.csv", "result": None if err else res,
+                "error": err, "time": t, "warnings": ["UserWarning: w (x1)"]}  # fmt: skip
+
+    monkeypatch.setattr(prove, "plan", lambda settings: cases)
+    monkeypatch.setattr(prove, "_record_job", job)
+    monkeypatch.setattr(prove, "ProcessPoolExecutor", _Inline)
+    lines = []
+    summary = prove.run(tmp_path, Settings(), workers=2, say=lines.append, budget_s=budget_s)
+    return summary, lines
+
+
+def test_budget_starts_only_records_expected_to_end_in_time_and_lists_the_rest(
+    tmp_path, monkeypatch
+):
+    # the first two start unestimated; then a record is expected to take 100 s > 50 s of budget
+    summary, lines = _fake_run(tmp_path, monkeypatch, budget_s=50.0)
+    assert [r["record"] for r in summary["records"]] == ["clean_0.csv", "clean_1.csv"]
+    assert summary["dropped"] == [{"record": "clean_2", "group": "clean"}]
+    assert summary["false_positives"]["n"] == 2  # dropped records are in no rate
+    assert summary["planned"] == 3
+    text = prove.format_summary(summary)
+    assert "not run (budget): clean_2 (clean)" in text
+    assert any("budget of 0.8 min reached; 1 record(s) not run" in x for x in lines)
+    # each record's time split and the run's sums
+    assert summary["records"][0]["time"]["diagnose_s"] == 99.0
+    assert (
+        summary["timing"]["diagnose_s"] == 198.0 and summary["timing"]["record_median_s"] == 100.0
+    )
+    # the worker's warnings and diagnose's numerical notes, with the records they came from
+    assert summary["warnings"] == {
+        "overflow encountered in matmul": ["clean_0.csv", "clean_1.csv"],
+        "UserWarning: w": ["clean_0.csv", "clean_1.csv"],
+    }
+    assert "warning on 2 record(s): UserWarning: w" in text
+
+
+def test_without_budget_every_record_runs_and_a_failed_one_is_reported(tmp_path, monkeypatch):
+    summary, lines = _fake_run(tmp_path, monkeypatch, budget_s=None, fail=("clean_1",))
+    assert [r["record"] for r in summary["records"]] == ["clean_0.csv", "clean_2.csv"]
+    assert summary["failed"] == [
+        {"record": "clean_1", "group": "clean", "error": "RuntimeError: broke"}
+    ]
+    assert summary["dropped"] == []
+    assert "FAILED: clean_1 (clean): RuntimeError: broke" in prove.format_summary(summary)
+    assert lines[-1].startswith("[3/3] clean_2: none (100 s; elapsed")
+
+
+def test_worker_warnings_are_counted_by_category_and_message():
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(3):
+            warnings.warn("overflow in exp", RuntimeWarning, stacklevel=1)
+        warnings.warn("rest load", UserWarning, stacklevel=1)
+    assert prove._counted(caught) == [
+        "RuntimeWarning: overflow in exp (x3)",
+        "UserWarning: rest load (x1)",
+    ]
+
+
 @pytest.mark.parametrize(
     "argv, match",
     [
@@ -187,6 +319,8 @@ def test_plan_covers_every_group_and_every_effect():
         (["--clean", "-1"], "--clean -1: expected an integer >= 0"),
         (["--duration", "1"], "--duration >= 3 s"),
         (["--workers", "0"], "--workers 0"),
+        (["--seeds", "0"], "--seeds 0: expected an integer >= 1"),
+        (["--budget", "0"], "--budget 0: expected minutes > 0"),
     ],
 )
 def test_bad_options_exit_2_with_the_option_named(tmp_path, capsys, argv, match):

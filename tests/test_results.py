@@ -188,7 +188,7 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
     from halfcar_opt.diagnose.prove_settings import QUICK
 
     class Inline(Executor):
-        def __init__(self, max_workers: int = 1):
+        def __init__(self, max_workers: int = 1, mp_context=None):
             pass
 
         def submit(self, fn, *args, **kwargs):
@@ -196,18 +196,27 @@ def test_prove_json_validates(tmp_path, monkeypatch, diagnosis):
             fut.set_result(fn(*args, **kwargs))
             return fut
 
-    made = [
-        (prove.Case("none", pt.TruthCase("none"), group="clean", size=0.0), tmp_path / "none.csv"),
-        (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0), size=3.0), tmp_path / "stiff.csv"),
-    ]
-    monkeypatch.setattr(prove, "make_records", lambda out, settings: iter(made))
-    monkeypatch.setattr(prove, "plan", lambda settings: made)
-    monkeypatch.setattr(prove, "_diagnose_one", lambda path: diagnosis)
+    made = {
+        "none": (prove.Case("none", pt.TruthCase("none"), group="clean", size=0.0), "none.csv"),
+        "stiff": (prove.Case("stiff", pt.TruthCase("none"), ("k", 1.0), size=3.0), "stiff.csv"),
+    }
+
+    def job(case, out, settings):
+        timing = dict.fromkeys(
+            ("simulate_s", "diagnose_s", "simulate_cpu_s", "diagnose_cpu_s"), 1.0
+        )
+        c, name = made[case.name]
+        return {"case": c, "path": out / name, "result": diagnosis, "error": None,
+                "time": timing, "warnings": ["UserWarning: a warning (x2)"]}  # fmt: skip
+
+    monkeypatch.setattr(prove, "plan", lambda settings: [c for c, _ in made.values()])
+    monkeypatch.setattr(prove, "_record_job", job)
     monkeypatch.setattr(prove, "ProcessPoolExecutor", Inline)
     prove.run(tmp_path, QUICK, workers=1, say=lambda line: None)
     summary = json.loads((tmp_path / "prove.json").read_text())
     results.validate(summary)
     assert summary["records"][1]["parameter"]["name"] == "k"
+    assert summary["warnings"]["UserWarning: a warning"] == ["none.csv", "stiff.csv"]
     results.validate(json.loads((tmp_path / "none.diagnosis.json").read_text()))
 
 

@@ -41,6 +41,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="sizes below the catalogue size, in multiples of the sensor noise, comma separated "
         f"('{','.join(f'{x:g}' for x in d.ladder)}'; 'none' for no ladder)",
     )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=None,
+        help=f"records per ladder rung and effect, each its own road and noise ({d.seeds})",
+    )
     p.add_argument("--pairs", type=int, default=None, help=f"records with two effects ({d.pairs})")
     p.add_argument("--no-forms", action="store_true", help="leave out the truth laws of other form")
     p.add_argument(
@@ -54,7 +60,15 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         action="store_true",
         help="the machinery on a few short records (a clean one, friction, a pair; < 2 min)",
     )
-    p.add_argument("--workers", type=int, default=2, help="parallel diagnoses")
+    p.add_argument("--workers", type=int, default=2, help="records run in parallel (processes)")
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="MINUTES",
+        help="start a record only if it is expected to end within MINUTES of the start; the "
+        "records left out are listed and not scored (default: run every record)",
+    )
     add_force_option(p)
     p.set_defaults(func=run)
     return p
@@ -80,11 +94,11 @@ def settings_from(args: argparse.Namespace):
         )
     if args.seed < 0:
         raise UserError(f"--seed {args.seed}: expected an integer >= 0")
-    for opt in ("clean", "pairs"):
+    for opt, least in (("clean", 0), ("pairs", 0), ("seeds", 1)):
         n = getattr(args, opt)
         if n is not None:
-            if n < 0:
-                raise UserError(f"--{opt} {n}: expected an integer >= 0")
+            if n < least:
+                raise UserError(f"--{opt} {n}: expected an integer >= {least}")
             s = replace(s, **{opt: n})
     if args.ladder is not None:
         text = args.ladder.strip()
@@ -112,6 +126,8 @@ def settings_from(args: argparse.Namespace):
         s = replace(s, extras=False)
     if args.workers < 1:
         raise UserError(f"--workers {args.workers}: expected an integer >= 1")
+    if args.budget is not None and not args.budget > 0:
+        raise UserError(f"--budget {args.budget:g}: expected minutes > 0")
     return s
 
 
@@ -126,9 +142,12 @@ def run(args: argparse.Namespace) -> int:
     if note:
         print(note)
     print(
-        f"prove: {len(plan(settings))} records, {settings.duration:g} s at {settings.fs:g} Hz, {args.workers} worker(s)"
+        f"prove: {len(plan(settings))} records, {settings.duration:g} s at {settings.fs:g} Hz, "
+        f"{args.workers} worker(s)"
+        + ("" if args.budget is None else f", budget {args.budget:g} min")
     )
-    summary = prove(out, settings, args.workers)
+    budget = None if args.budget is None else 60.0 * args.budget
+    summary = prove(out, settings, args.workers, budget_s=budget)
     print(format_summary(summary))
     figs = [out / "confusion.png"] + ([out / "detection.png"] if summary["curves"] else [])
     print(f"results: {out / 'prove.json'}, {', '.join(map(str, figs))}")

@@ -13,10 +13,12 @@ rates are computed from the outcome table by the pure functions :func:`score` an
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+import warnings
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -205,14 +207,15 @@ def plan(settings: Settings) -> list[Case]:
         Case(f"clean_{i + 1}", pt.TruthCase("none", params=dict(nom)), group="clean")
         for i in range(settings.clean)
     ]
-    for e in effects:  # the energy of fade is set per record in make_records
+    for e in effects:  # the energy of fade is set per record in simulate_case
         out.append(effect_case(e, nom, 1.0))
         if e == "tyre_liftoff":
             continue
         for target in settings.ladder:
-            c = effect_case(e, nom, 1.0, group="ladder", rung=target)
-            c.name = f"{e}_at_{target:g}"
-            out.append(c)
+            for k in range(settings.seeds):  # each its own seed (road and noise)
+                c = effect_case(e, nom, 1.0, group="ladder", rung=target)
+                c.name = f"{e}_at_{target:g}" + (f"_{k + 1}" if settings.seeds > 1 else "")
+                out.append(c)
     pool = {e: effect_case(e, nom, 1.0) for e in REGISTRY}
     pairs = [p for p in PAIRS if all(e in pool for e in p)][: settings.pairs]
     out += [combined(f"{a}+{b}", [pool[a], pool[b]]) for a, b in pairs]
@@ -284,28 +287,99 @@ def case_energy(ref: dict[str, np.ndarray], t: np.ndarray) -> float:
     return float(np.trapezoid(pt.NOMINAL["c_f"] * v**2, t))
 
 
-def make_records(out: Path, settings: Settings) -> Iterator[tuple[Case, Path]]:
-    """Simulate, measure and write every planned case's CSV into ``out``, yielding (case, path)
-    as each is written (so diagnoses can start while the rest are simulated)."""
+def write_record(case: Case, out: Path, settings: Settings) -> tuple[Case, Path]:
+    """Simulate and measure ``case``, write its CSV into ``out``: (the case with its measured
+    size, the CSV's path)."""
     from halfcar_opt.engine.recording import Recording
 
-    out.mkdir(parents=True, exist_ok=True)
-    for case in plan(settings):
-        case, chans = simulate_case(case, settings.duration, settings.fs)
-        path = out / f"{case.name}.csv"
-        t = chans.pop("t")
-        Recording(t, chans, source=str(path)).save(path)
-        yield case, path
+    case, chans = simulate_case(case, settings.duration, settings.fs)
+    path = out / f"{case.name}.csv"
+    t = chans.pop("t")
+    Recording(t, chans, source=str(path)).save(path)
+    return case, path
 
 
-def _diagnose_one(path: str) -> dict:
+def _cpu() -> float:
+    """CPU time of this process and its finished children (compilers) so far [s]."""
+    import resource
+
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + kids.ru_utime + kids.ru_stime
+
+
+def _counted(caught: list[warnings.WarningMessage]) -> list[str]:
+    """Distinct warnings as ``"Category: message (xN)"``, in order of first appearance."""
+    counts: dict[str, int] = {}
+    for w in caught:
+        key = f"{w.category.__name__}: {w.message}"
+        counts[key] = counts.get(key, 0) + 1
+    return [f"{k} (x{n})" for k, n in counts.items()]
+
+
+def _record_job(case: Case, out: Path, settings: Settings) -> dict:
+    """One record, in a worker process: simulate and write it, diagnose it blind.  Returns the
+    case (with its size), the CSV path, the diagnosis (JSON-ready; ``error`` instead when it
+    raised), the time split [s] and every warning raised on the way (a worker's warnings would
+    otherwise only reach its stderr)."""
     from halfcar_opt.diagnose.pipeline import diagnose
     from halfcar_opt.diagnose.report import to_json
     from halfcar_opt.engine.dampers import load_law
     from halfcar_opt.engine.recording import read_recording
 
-    d = diagnose(read_recording(path), "halfcar", load_law("linear"))
-    return to_json(d)
+    t0, c0 = time.perf_counter(), _cpu()
+    res, error = None, None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        case, path = write_record(case, out, settings)
+        t1, c1 = time.perf_counter(), _cpu()
+        try:
+            effects = list(settings.candidates) or None
+            d = diagnose(read_recording(path), "halfcar", load_law("linear"), effects=effects)
+            res = to_json(d)
+        except Exception as exc:  # a record that breaks diagnose is reported, not fatal
+            error = f"{type(exc).__name__}: {exc}"
+    t2, c2 = time.perf_counter(), _cpu()
+    timing = {
+        "simulate_s": t1 - t0,
+        "diagnose_s": t2 - t1,
+        "simulate_cpu_s": c1 - c0,
+        "diagnose_cpu_s": c2 - c1,
+    }
+    return {"case": case, "path": path, "result": res, "error": error, "time": timing,
+            "warnings": _counted(caught)}  # fmt: skip
+
+
+#: Order in which groups take turns when records are started (the costly ones early, so that
+#: the cheap clean and ladder records fill the end; each group represented under a budget).
+GROUP_ORDER = ("pair", "form", "catalogue", "corner", "detuned", "open", "ladder", "clean")
+
+
+def schedule(cases: list[Case]) -> list[Case]:
+    """The cases in the order they are started: the groups of :data:`GROUP_ORDER` take turns
+    (one record each per turn), each group in plan order."""
+    queues = [[c for c in cases if c.group == g] for g in GROUP_ORDER]
+    queues.append([c for c in cases if c.group not in GROUP_ORDER])
+    out: list[Case] = []
+    while any(queues):
+        for q in queues:
+            if q:
+                out.append(q.pop(0))
+    return out
+
+
+class _Clock:
+    """Expected wall time of a record [s]: the mean of the finished records of its group, else
+    of all finished records (0 before the first)."""
+
+    def __init__(self) -> None:
+        self.spent: dict[str, list[float]] = {}
+
+    def add(self, group: str, seconds: float) -> None:
+        self.spent.setdefault(group, []).append(seconds)
+
+    def expect(self, case: Case) -> float:
+        mine = self.spent.get(case.group) or [s for v in self.spent.values() for s in v]
+        return float(np.mean(mine)) if mine else 0.0
 
 
 def named(res: dict) -> list[str]:
@@ -356,9 +430,33 @@ def outcome(case: Case, path: Path, res: dict) -> dict:
 
 
 # -- rates from the outcome table (pure) -----------------------------------------------------
+#: Normal quantile of the two-sided 95 % Wilson score interval.
+Z95 = 1.959963984540054
+
+
+def wilson(hits: int, n: int, z: float = Z95) -> tuple[float, float] | None:
+    """Wilson score interval of a rate of ``hits`` in ``n`` (95 % by default); None when n = 0.
+
+    Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or n hits
+    (0 of 10 gives [0, 0.28])."""
+    if n == 0:
+        return None
+    p = hits / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, float(mid - half)), min(1.0, float(mid + half))
+
+
 def _rate(hits: list[bool]) -> dict:
-    n = len(hits)
-    return {"n": n, "hits": int(sum(hits)), "rate": sum(hits) / n if n else None}
+    """Count, hits, rate and its 95 % Wilson interval ``ci95`` (None without records)."""
+    n, k = len(hits), int(sum(hits))
+    ci = wilson(k, n)
+    return {
+        "n": n,
+        "hits": k,
+        "rate": k / n if n else None,
+        "ci95": None if ci is None else list(ci),
+    }
 
 
 def top1(rows: list[dict]) -> dict:
@@ -477,40 +575,81 @@ def run(
     settings: Settings = DEFAULT,
     workers: int = 2,
     say: Callable[[str], None] = print,
+    budget_s: float | None = None,
 ) -> dict:
-    """Generate the benchmark, diagnose every record blind, score; results saved into ``out``."""
+    """Generate the benchmark, diagnose every record blind, score; results saved into ``out``.
+
+    Each record (simulation, CSV, diagnosis) is one job on ``workers`` processes, started in
+    :func:`schedule` order while fewer than ``workers`` run.  With ``budget_s`` [s], a record
+    starts only if it is expected to end within the budget (:class:`_Clock`); the others are
+    listed under ``dropped`` and left out of every rate."""
     t0 = time.time()
-    total = len(plan(settings))
-    made: list[tuple[Case, Path]] = []
-    results: dict[int, dict] = {}
-    futures: dict[Future, int] = {}
-    with ProcessPoolExecutor(max_workers=workers) as pool, bar(total, "prove", "record") as b:
+    out.mkdir(parents=True, exist_ok=True)
+    pending = schedule(plan(settings))
+    total = len(pending)
+    clock = _Clock()
+    done: list[dict] = []
+    failed: list[dict] = []
+    running: dict[Future, tuple[Case, float]] = {}
+    fork = multiprocessing.get_context("fork")
+    with (
+        ProcessPoolExecutor(max_workers=workers, mp_context=fork) as pool,
+        bar(total, "prove", "record") as b,
+    ):
 
-        def report(fut: Future) -> None:
-            i = futures.pop(fut)
-            results[i] = res = fut.result()
-            case = made[i][0]
-            write_json(out / f"{case.name}.diagnosis.json", "diagnose", res)
-            k, spent = len(results), time.time() - t0
-            b.update(1)
-            say(
-                f"[{k}/{total}] {case.name}: {', '.join(named(res)) or 'none'} "
-                f"({res['seconds']:.0f} s; elapsed {spent / 60:.1f} min, "
-                f"ETA {spent / k * (total - k) / 60:.1f} min)"
+        def start() -> None:
+            for case in list(pending):
+                if len(running) >= workers:
+                    return
+                now = time.time() - t0
+                if budget_s is not None and now + clock.expect(case) > budget_s:
+                    continue
+                pending.remove(case)
+                running[pool.submit(_record_job, case, out, settings)] = (case, time.time())
+
+        def eta() -> float:
+            now = time.time()
+            left = sum(clock.expect(c) for c in pending) + sum(
+                max(clock.expect(c) - (now - began), 0.0) for c, began in running.values()
             )
+            return left / workers
 
-        for case, path in make_records(out, settings):
-            made.append((case, path))
-            futures[pool.submit(_diagnose_one, str(path))] = len(made) - 1
-            for fut in [f for f in futures if f.done()]:
-                report(fut)
-        say(f"prove: {len(made)} records simulated ({settings.duration:g} s at {settings.fs:g} Hz)")
-        for fut in as_completed(list(futures)):
-            report(fut)
-    rows = []
-    for i, (case, path) in enumerate(made):
-        rows.append(outcome(case, path, results[i]))
+        start()
+        while running:
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                case, _began = running.pop(fut)
+                job = fut.result()
+                seconds = job["time"]["simulate_s"] + job["time"]["diagnose_s"]
+                clock.add(case.group, seconds)
+                b.update(1)
+                if job["error"] is not None:
+                    failed.append({"record": case.name, "group": case.group, "error": job["error"]})
+                    words = f"FAILED ({job['error'][:80]})"
+                else:
+                    write_json(out / f"{case.name}.diagnosis.json", "diagnose", job["result"])
+                    done.append(job)
+                    words = ", ".join(named(job["result"])) or "none"
+                k, spent = len(done) + len(failed), time.time() - t0
+                say(
+                    f"[{k}/{total}] {case.name}: {words} ({seconds:.0f} s; elapsed "
+                    f"{spent / 60:.1f} min, ETA {eta() / 60:.1f} min)"
+                )
+            start()
+    dropped = [{"record": c.name, "group": c.group} for c in pending]
+    if dropped:
+        say(f"prove: budget of {budget_s / 60:.1f} min reached; {len(dropped)} record(s) not run")
+    order = {c.name: i for i, c in enumerate(plan(settings))}
+    done.sort(key=lambda j: order[j["case"].name])
+    rows = [
+        dict(outcome(j["case"], j["path"], j["result"]), time=j["time"], warnings=j["warnings"])
+        for j in done
+    ]
     rates = score(rows)
+    t_fig = time.time()
+    plot_confusion(np.array(rates["confusion"]), rates["labels"], out / "confusion.png")
+    if rates["curves"]:
+        plot_detection(rates["curves"], out / "detection.png", FOUND_RATE)
     summary = {
         "records": rows,
         **rates,
@@ -521,25 +660,60 @@ def run(
         "settings": {
             "clean": settings.clean,
             "ladder": list(settings.ladder),
+            "seeds": settings.seeds,
             "pairs": settings.pairs,
             "forms": settings.forms,
             "extras": settings.extras,
             "only": list(settings.only),
+            "candidates": list(settings.candidates),
             "workers": workers,
+            "budget_s": budget_s,
         },
+        "planned": total,
+        "dropped": dropped,
+        "failed": failed,
+        "timing": timing(rows, time.time() - t_fig),
+        "warnings": warnings_by_message(rows),
         "wall_seconds": time.time() - t0,
         "load_average": list(os.getloadavg()),
     }
     write_json(out / "prove.json", "prove", summary)
-    plot_confusion(np.array(rates["confusion"]), rates["labels"], out / "confusion.png")
-    if rates["curves"]:
-        plot_detection(rates["curves"], out / "detection.png", FOUND_RATE)
     return summary
 
 
+def timing(rows: list[dict], figures_s: float) -> dict:
+    """Where the run's time went [s]: sums and medians of the per-record split, figures."""
+
+    def total(key: str) -> float:
+        return float(sum(r["time"][key] for r in rows))
+
+    per = [r["time"]["simulate_s"] + r["time"]["diagnose_s"] for r in rows]
+    return {
+        "simulate_s": total("simulate_s"),
+        "diagnose_s": total("diagnose_s"),
+        "simulate_cpu_s": total("simulate_cpu_s"),
+        "diagnose_cpu_s": total("diagnose_cpu_s"),
+        "figures_s": figures_s,
+        "record_median_s": float(np.median(per)) if per else None,
+        "record_max_s": float(np.max(per)) if per else None,
+    }
+
+
+def warnings_by_message(rows: list[dict]) -> dict[str, list[str]]:
+    """Every distinct warning (diagnose's numerical notes and the worker's own warnings, counts
+    stripped) with the records it was raised on."""
+    out: dict[str, list[str]] = {}
+    for r in rows:
+        for w in [*r.get("numerical_warnings", []), *r.get("warnings", [])]:
+            key = w.rsplit(" (x", 1)[0]
+            out.setdefault(key, []).append(r["record"])
+    return out
+
+
 def format_summary(summary: dict) -> str:
-    """The results as plain text: the outcome table, the rates against their targets, curves."""
-    lines = [f"{'record':34s} {'group':9s} {'size':>7s}  {'named':34s} recovery"]
+    """The results as plain text: the outcome table (with each record's time), the rates with
+    their 95 % Wilson intervals against their targets, curves, warnings, dropped records, time."""
+    lines = [f"{'record':34s} {'group':9s} {'size':>7s} {'time':>6s}  {'named':34s} recovery"]
     for r in summary["records"]:
         rec = ""
         p = r.get("parameter")
@@ -547,13 +721,20 @@ def format_summary(summary: dict) -> str:
             rec = f"{p['name']} {p['true']:.4g} -> {p['fitted']:.4g} ({100 * p['relative_error']:+.1f}%)"
         ok = "ok " if set(r["truth_words"]) <= set(r["named"] or ["none"]) else "MISS"
         size = "" if r["size"] is None else f"{r['size']:7.2f}"
+        t = r.get("time")
+        spent = "" if t is None else f"{t['simulate_s'] + t['diagnose_s']:5.0f}s"
         lines.append(
-            f"{r['record'][:-4]:34s} {r['group']:9s} {size:>7s}  "
+            f"{r['record'][:-4]:34s} {r['group']:9s} {size:>7s} {spent:>6s}  "
             f"{ok} {', '.join(r['named']) or 'none':30s} {rec}"
         )
 
     def pct(d: dict) -> str:
-        return "n/a" if d["rate"] is None else f"{100 * d['rate']:.0f}% ({d['hits']}/{d['n']})"
+        if d["rate"] is None:
+            return "n/a"
+        lo, hi = d["ci95"]
+        return (
+            f"{100 * d['rate']:.0f}% ({d['hits']}/{d['n']}; 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
+        )
 
     t1, fp, pa = summary["top1"], summary["false_positives"], summary["all_effects"]
     met = lambda ok: "" if ok is None else (" - target met" if ok else " - TARGET MISSED")  # noqa: E731
@@ -578,11 +759,21 @@ def format_summary(summary: dict) -> str:
         f"inf or a standard error below 1e-12 relative"
         + (f" (not: {', '.join(bad)})" if bad else "")
     )
-    noisy = [r["record"] for r in summary["records"] if r.get("numerical_warnings")]
-    if noisy:
+    for msg, where in (summary.get("warnings") or {}).items():
+        lines.append(f"warning on {len(where)} record(s): {msg} ({', '.join(where)})")
+    for key, what in (("dropped", "not run (budget)"), ("failed", "FAILED")):
+        for d in summary.get(key) or []:
+            lines.append(
+                f"{what}: {d['record']} ({d['group']})"
+                + (f": {d['error']}" if "error" in d else "")
+            )
+    tm = summary.get("timing")
+    if tm and tm["record_median_s"] is not None:
         lines.append(
-            f"numerical warnings (overflowing trial points, rejected) in {len(noisy)} record(s): "
-            f"{', '.join(noisy)}; see their .diagnosis.json"
+            f"time per record: median {tm['record_median_s']:.0f} s, longest "
+            f"{tm['record_max_s']:.0f} s; summed over records: truth simulation "
+            f"{tm['simulate_s']:.0f} s ({tm['simulate_cpu_s']:.0f} s CPU), diagnose "
+            f"{tm['diagnose_s']:.0f} s ({tm['diagnose_cpu_s']:.0f} s CPU); figures {tm['figures_s']:.1f} s"
         )
     lines.append(
         f"wall time {summary['wall_seconds'] / 60:.1f} min, load average "
