@@ -52,6 +52,9 @@ def main(argv: list[str]) -> int:
         "duration_s": _same(runs, "duration_s"),
         "fs_Hz": _same(runs, "fs_Hz"),
         "settings": {"pooled_runs": len(runs)},
+        "dropped": [d for run in runs for d in run.get("dropped") or []],
+        "failed": [d for run in runs for d in run.get("failed") or []],
+        "warnings": prove.warnings_by_message(rows),
         "wall_seconds": sum(run.get("wall_seconds") or 0.0 for run in runs),
         "load_average": [
             max((run.get("load_average") or [0.0])[i] for run in runs) for i in range(3)

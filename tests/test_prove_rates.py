@@ -217,6 +217,25 @@ def test_schedule_lets_groups_take_turns_and_keeps_every_record():
     assert {c.group for c in order[-6:]} == {"catalogue", "ladder"}
 
 
+def test_plan_table_counts_records_per_rate_and_their_intervals(capsys):
+    s = Settings(clean=4, ladder=(1.0, 3.0), seeds=2, pairs=2)
+    text = prove.plan_table(s)
+    cases = prove.plan(s)
+    assert text.startswith(f"{len(cases)} records (8 s at 200 Hz): clean 4, catalogue 14")
+    lines = {ln[:50].strip(): ln[50:].split() for ln in text.splitlines()[2:]}
+    lo, hi = prove.wilson(0, 4)
+    assert lines["false-positive rate (clean records)"][:3] == [
+        "4",
+        f"{100 * lo:.0f}-{100 * hi:.0f}",
+        "%",
+    ]
+    assert lines["top-1 accuracy (catalogue, form, corner, detuned)"][0] == "23"
+    assert lines["detection rate per effect and ladder rung"][0] == "2"
+    assert cli.main(["prove", "--plan", "--clean", "4", "--ladder", "1,3", "--seeds", "2",
+                     "--pairs", "2"]) == 0  # fmt: skip
+    assert capsys.readouterr().out.startswith(text)
+
+
 class _Inline:
     """An executor that runs each job at once, in this process."""
 
@@ -345,5 +364,13 @@ def test_quick_run_end_to_end(tmp_path, capsys):
         assert (out / name).stat().st_size > 0
     # the rates are those of the outcome table
     assert summary["top1"] == prove.top1(summary["records"])
+    # each record's time split, measured in its worker; the run's sums
+    for r in summary["records"]:
+        assert 0 < r["time"]["simulate_s"] < r["time"]["diagnose_s"]
+        assert r["time"]["diagnose_cpu_s"] > 0 and isinstance(r["warnings"], list)
+    assert summary["timing"]["diagnose_s"] == pytest.approx(
+        sum(r["time"]["diagnose_s"] for r in summary["records"])
+    )
+    assert summary["dropped"] == [] and summary["failed"] == []
     # never overwrite: a second run goes elsewhere or is refused
     assert cli.main(["prove", "--quick", "--out", str(out)]) == 2

@@ -69,6 +69,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="start a record only if it is expected to end within MINUTES of the start; the "
         "records left out are listed and not scored (default: run every record)",
     )
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the records per group and per rate with the 95 %% Wilson interval each "
+        "allows, then stop (nothing simulated or written)",
+    )
     add_force_option(p)
     p.set_defaults(func=run)
     return p
@@ -138,6 +144,11 @@ def run(args: argparse.Namespace) -> int:
     from halfcar_opt.outputs import choose_folder
 
     settings = settings_from(args)
+    if args.plan:
+        from halfcar_opt.diagnose.prove import plan_table
+
+        print(plan_table(settings))
+        return 0
     out, note = choose_folder(args.out, "prove", args.overwrite)
     if note:
         print(note)

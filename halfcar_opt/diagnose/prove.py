@@ -570,6 +570,39 @@ def score(rows: list[dict]) -> dict:
     }
 
 
+def plan_table(settings: Settings) -> str:
+    """The plan as text: records per group, records per cell of each rate, and the 95 % Wilson
+    interval each cell allows when every record is right and when one is not (no simulation)."""
+    cases = plan(settings)
+    count = {g: sum(c.group == g for c in cases) for g in dict.fromkeys(c.group for c in cases)}
+    n_top1 = sum(count.get(g, 0) for g in ("catalogue", "form", "corner", "detuned"))
+    rungs = {(c.truth.effect, c.rung) for c in cases if c.group == "ladder"}
+    per_rung = sum(c.group == "ladder" for c in cases) // max(len(rungs), 1)
+
+    def ci(hits: int, n: int) -> str:
+        w = wilson(hits, n)
+        return "-" if w is None or hits < 0 else f"{100 * w[0]:.0f}-{100 * w[1]:.0f} %"
+
+    lines = [
+        f"{len(cases)} records ({settings.duration:g} s at {settings.fs:g} Hz): "
+        + ", ".join(f"{g} {n}" for g, n in count.items()),
+        f"{'rate (95 % Wilson interval)':50s} {'records':>7s}  {'if all right':>12s}  "
+        f"{'if one wrong':>12s}",
+    ]
+    n_ladder = per_rung if rungs else 0
+    cells = [  # (rate, records, hits when all are right)
+        ("false-positive rate (clean records)", count.get("clean", 0), 0),
+        ("top-1 accuracy (catalogue, form, corner, detuned)", n_top1, n_top1),
+        ("all-effects accuracy (pairs)", count.get("pair", 0), count.get("pair", 0)),
+        ("detection rate per effect and ladder rung", n_ladder, n_ladder),
+        ("detection rate per effect at catalogue size", min(count.get("catalogue", 0), 1), 1),
+    ]
+    for name, n, right in cells:
+        wrong = right + 1 if right == 0 else right - 1
+        lines.append(f"{name:50s} {n:7d}  {ci(right, n):>12s}  {ci(wrong, n) if n else '-':>12s}")
+    return "\n".join(lines)
+
+
 def run(
     out: Path,
     settings: Settings = DEFAULT,
