@@ -5,9 +5,11 @@ spec may be named), ``c`` [N s/m], one linear damper on every damper port, and s
 dampers *per element*: a spring or damper element's name (``spring_front``, ``damper_rr``), or
 ``springs`` / ``dampers`` for every one of the spec.  Each such element gets its own parameter in
 a variant of the spec (:func:`per_element_spec`): a linear spring ``P*d`` becomes
-``k_<element>*d``, a linear damper ``P*v`` becomes ``c_<element>*v``, a damper port becomes the
-linear damper ``c_<element>*v`` (starting from the seed's linear c), each with the bounds of its
-source; the variant is derived like any spec (so ``simulate --spec VARIANT --param
+``k_<element>*d``, a linear damper ``P*v`` becomes ``c_<element>*v``, a nonlinear element
+(a progressive spring ``k*d + k3*d**3``, a polynomial damper) has every spec parameter ``P`` of
+its law replaced by its own ``P_<element>``, a damper port becomes the linear damper
+``c_<element>*v`` (starting from the seed's linear c; a nonlinear law on a port is the work of
+``optimize damper``), each with the bounds of its source; the variant is derived like any spec (so ``simulate --spec VARIANT --param
 k_spring_front=...`` re-runs a design exactly).  For each
 scenario the RK4 rollout of :mod:`halfcar_opt.optimize.ride_problem` (the engine's discretisation,
 what ``simulate --integrator rk4`` runs) is built with the parameters symbolic: the start state
@@ -113,7 +115,9 @@ def per_element_spec(
     named; returns (variant model, its parameters from ``p``, the new parameter names).
 
     Spring ``P*d`` -> ``k_<element>*d``, damper ``P*v`` -> ``c_<element>*v`` (value and bounds of
-    ``P`` in ``p``); a damper port -> ``c_<element>*v`` at the seed's linear c, bounds C_BOUNDS.
+    ``P`` in ``p``); a nonlinear law (``k*d + k3*d**3``, a polynomial damper ``c1*v + c2*v*abs(v)``)
+    -> every spec parameter ``P`` in it becomes its own ``P_<element>`` (value and bounds of ``P``);
+    a damper port -> ``c_<element>*v`` at the seed's linear c, bounds C_BOUNDS.
     A parameter of ``designed`` that no longer appears in the variant (every element using it
     got its own) is a UserError: it would be a design variable without effect.
     """
@@ -136,27 +140,45 @@ def per_element_spec(
             match = _LINEAR.match(str(force))
             source = match and (match.group(1) or match.group(4))
             rate = match and (match.group(2) or match.group(3))
-            if (
-                not source
-                or source not in model.param_names
-                or rate != ("d" if prefix == "k" else "v")
-            ):
-                raise UserError(
-                    f"--design {name}: its force '{force}' ({model.spec_path.name}) is not a linear "
-                    f"{kind} P*{'d' if prefix == 'k' else 'v'} with a parameter P; only those can "
-                    "be designed per element"
+            if source in model.param_names and rate == ("d" if prefix == "k" else "v"):
+                own = {source: param}
+            else:  # a nonlinear law: every spec parameter in it gets its own <P>_<element>
+                own = {
+                    q: f"{q}_{name}"
+                    for q in dict.fromkeys(re.findall(r"[A-Za-z_]\w*", str(force)))
+                    if q in model.param_names
+                }
+                if not own:
+                    raise UserError(
+                        f"--design {name}: its force '{force}' ({model.spec_path.name}) has no "
+                        "spec parameter to design"
+                    )
+            for source, copy in own.items():
+                i = model.index("params", source)
+                if model.param_bounds[i] is None:
+                    raise UserError(
+                        f"--design {name}: the spec gives no bounds for {source}; add bounds = "
+                        f"[lo, hi] to it in {model.spec_path.name}"
+                    )
+                if copy in data.get("parameters", {}):
+                    raise UserError(f"--design {name}: the spec already has a parameter '{copy}'")
+                add_parameter(
+                    data,
+                    copy,
+                    float(p[i]),
+                    model.param_units[i],
+                    f"{kind} {name}: its own {source}",
+                    model.param_bounds[i],
                 )
-            i = model.index("params", source)
-            value, unit, bounds = float(p[i]), model.param_units[i], model.param_bounds[i]
-            if bounds is None:
-                raise UserError(
-                    f"--design {name}: the spec gives no bounds for {source}; add bounds = [lo, "
-                    f"hi] to it in {model.spec_path.name}"
-                )
+                new.append(copy)
+            e["force"] = re.sub(
+                r"[A-Za-z_]\w*", lambda m, own=own: own.get(m.group(0), m.group(0)), str(force)
+            )
+            continue
         if param in data.get("parameters", {}):
             raise UserError(f"--design {name}: the spec already has a parameter '{param}'")
         add_parameter(data, param, value, unit, f"{kind} {name}: its own coefficient", bounds)
-        e["force"] = f"{param}*{'d' if prefix == 'k' else 'v'}"
+        e["force"] = f"{param}*v"
         new.append(param)
     rest = " ".join(_expressions({k: v for k, v in data.items() if k != "parameters"}))
     idle = [
@@ -287,8 +309,14 @@ class SuspensionProblem:
             [self.c0 if n == "c" else p[model.index("params", n)] for n in design]
         )
         self.lower, self.upper = self._bounds()
-        self.z = ca.MX.sym("z", len(design))  # scaled: value = z * start
-        value = self.z * ca.DM(self.start)
+        # the NLP's variables are scaled: value = z * scale, the start's size (for a parameter
+        # starting at 0, a cubic term's k3, the size of its larger bound)
+        edge = np.maximum(
+            np.abs(self.lower), np.where(np.isfinite(self.upper), np.abs(self.upper), 0)
+        )
+        self.scale = np.where(self.start != 0, np.abs(self.start), np.where(edge > 0, edge, 1.0))
+        self.z = ca.MX.sym("z", len(design))
+        value = self.z * ca.DM(self.scale)
         self._build(value)
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -385,9 +413,14 @@ class SuspensionProblem:
         return self._solvers[goal]
 
     def solve(
-        self, goal: str = "comfort", holding: float | None = None, start: np.ndarray | None = None
+        self,
+        goal: str = "comfort",
+        holding: float | None = None,
+        start: np.ndarray | None = None,
+        pinned: Sequence[int] = (),
     ) -> Design:
-        """Optimal design for ``goal`` with road holding <= ``holding`` (None: unconstrained)."""
+        """Optimal design for ``goal`` with road holding <= ``holding`` (None: unconstrained);
+        the design variables of index ``pinned`` are held at their start."""
         solver = self._solver(goal)
         n_h = self.holding_rows.numel()
         n_t = self.travel_rows.numel()
@@ -396,25 +429,27 @@ class SuspensionProblem:
         else:
             ubg = np.full(n_t, 1 - MARGIN)
         eps = holding * (1 - MARGIN) if holding is not None else 1e6
-        z0 = (start if start is not None else self.start) / self.start
+        z0 = (start if start is not None else self.start) / self.scale
+        lbx, ubx = self.lower / self.scale, self.upper / self.scale
+        lbx[list(pinned)] = ubx[list(pinned)] = z0[list(pinned)]
         t0 = time.perf_counter()
         sol = solver(
             x0=z0,
             p=eps,
-            lbx=self.lower / self.start,
-            ubx=self.upper / self.start,
+            lbx=lbx,
+            ubx=ubx,
             lbg=-np.inf,
             ubg=ubg,
         )
         status = str(solver.stats()["return_status"])
-        z = np.clip(np.array(sol["x"]).ravel(), self.lower / self.start, self.upper / self.start)
-        design = self.design_at(z * self.start, status)
+        z = np.clip(np.array(sol["x"]).ravel(), self.lower / self.scale, self.upper / self.scale)
+        design = self.design_at(z * self.scale, status)
         design.extra["solve_time_s"] = time.perf_counter() - t0
         return design
 
     def design_at(self, values: np.ndarray, status: str = "") -> Design:
         """Numbers of a design (parameter values in --design order) by the NLP's rollout."""
-        out = self.evaluate(np.asarray(values, dtype=float) / self.start)
+        out = self.evaluate(np.asarray(values, dtype=float) / self.scale)
         return Design(
             dict(zip(self.design, (float(v) for v in values), strict=True)),
             float(out[0]),
@@ -424,8 +459,10 @@ class SuspensionProblem:
         )
 
     def best_comfort(self, holding: float | None = None, progress: Any = None) -> Design:
-        """Least J from the default and from a softer start (the problem is not convex);
-        ``progress``: a bar advanced once per solve."""
+        """Least J from the default and from a softer start (the problem is not convex), and,
+        when design variables start at 0 (a nonlinear law's higher terms), the optimum with those
+        held at 0 and the one started from it (:attr:`solves` solves); ``progress``: a bar
+        advanced once per solve."""
         soft = np.array(
             [0.5 * v if n == "c" else 0.4 * v for n, v in zip(self.design, self.start, strict=True)]
         )
@@ -434,6 +471,12 @@ class SuspensionProblem:
             tries.append(self.solve("comfort", holding, start))
             if progress is not None:
                 progress.update(1)
+        zero = [i for i, v in enumerate(self.start) if v == 0]
+        if zero:  # the design without those terms (a candidate itself), then free from there
+            base = self.solve("comfort", holding, pinned=zero)
+            tries += [base, self.solve("comfort", holding, np.array(list(base.values.values())))]
+            if progress is not None:
+                progress.update(2)
         ok = [d for d in tries if d.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")]
         if not ok:
             raise UserError(
@@ -443,6 +486,11 @@ class SuspensionProblem:
                 "--holding"
             )
         return min(ok, key=lambda d: d.comfort)
+
+    @property
+    def solves(self) -> int:
+        """IPOPT solves of :meth:`best_comfort`: 2 starts, 2 more with a design variable at 0."""
+        return 4 if np.any(self.start == 0) else 2
 
     def default(self) -> Design:
         """The spec's default springs with the seed's linear damper."""
@@ -456,12 +504,12 @@ class SuspensionProblem:
         if points < 2:
             raise UserError(f"--front needs at least 2 points, got {points}")
         if not self.ch.tyre:
-            with bar(2, "comfort optimum", "solve") as progress:
+            with bar(self.solves, "comfort optimum", "solve") as progress:
                 best = self.best_comfort(progress=progress)
             best.extra["holding_limit"] = None
             return [best]
-        # one bar over every IPOPT solve: 2 comfort starts, the least road holding, the points
-        with bar(points + 2, "Pareto front", "solve") as progress:
+        # one bar over every IPOPT solve: the comfort starts, the least road holding, the points
+        with bar(points + self.solves, "Pareto front", "solve") as progress:
             best = self.best_comfort(progress=progress)
             least = self.solve("holding", start=np.array(list(best.values.values())))
             progress.update(1)
