@@ -60,7 +60,13 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         action="store_true",
         help="the machinery on a few short records (a clean one, friction, a pair; < 2 min)",
     )
-    p.add_argument("--workers", type=int, default=2, help="records run in parallel (processes)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="records run at once, one process each (default: HALFCAR_OPT_WORKERS, else the CPU "
+        "count, at most 4)",
+    )
     p.add_argument(
         "--budget",
         type=float,
@@ -130,7 +136,7 @@ def settings_from(args: argparse.Namespace):
         s = replace(s, forms=False)
     if args.no_extras:
         s = replace(s, extras=False)
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: expected an integer >= 1")
     if args.budget is not None and not args.budget > 0:
         raise UserError(f"--budget {args.budget:g}: expected minutes > 0")
@@ -141,9 +147,11 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark."""
     from halfcar_opt.diagnose.prove import format_summary, plan
     from halfcar_opt.diagnose.prove import run as prove
+    from halfcar_opt.engine.parallel import workers
     from halfcar_opt.outputs import choose_folder
 
     settings = settings_from(args)
+    n_workers = args.workers or workers()
     if args.plan:
         from halfcar_opt.diagnose.prove import plan_table
 
@@ -154,11 +162,10 @@ def run(args: argparse.Namespace) -> int:
         print(note)
     print(
         f"prove: {len(plan(settings))} records, {settings.duration:g} s at {settings.fs:g} Hz, "
-        f"{args.workers} worker(s)"
-        + ("" if args.budget is None else f", budget {args.budget:g} min")
+        f"{n_workers} worker(s)" + ("" if args.budget is None else f", budget {args.budget:g} min")
     )
     budget = None if args.budget is None else 60.0 * args.budget
-    summary = prove(out, settings, args.workers, budget_s=budget)
+    summary = prove(out, settings, n_workers, budget_s=budget)
     print(format_summary(summary))
     figs = [out / "confusion.png"] + ([out / "detection.png"] if summary["curves"] else [])
     print(f"results: {out / 'prove.json'}, {', '.join(map(str, figs))}")
