@@ -312,7 +312,7 @@ def test_without_budget_every_record_runs_and_a_failed_one_is_reported(tmp_path,
     ]
     assert summary["dropped"] == []
     assert "FAILED: clean_1 (clean): RuntimeError: broke" in prove.format_summary(summary)
-    assert lines[-1].startswith("[3/3] clean_2: none (100 s; elapsed")
+    assert lines[-1].startswith("[3/3] clean_2: none (100 s, 99 s CPU; elapsed")
 
 
 def test_worker_warnings_are_counted_by_category_and_message():

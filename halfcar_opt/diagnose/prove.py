@@ -654,6 +654,7 @@ def run(
                 case, _began = running.pop(fut)
                 job = fut.result()
                 seconds = job["time"]["simulate_s"] + job["time"]["diagnose_s"]
+                cpu = job["time"]["simulate_cpu_s"] + job["time"]["diagnose_cpu_s"]
                 clock.add(case.group, seconds)
                 b.update(1)
                 if job["error"] is not None:
@@ -665,7 +666,7 @@ def run(
                     words = ", ".join(named(job["result"])) or "none"
                 k, spent = len(done) + len(failed), time.time() - t0
                 say(
-                    f"[{k}/{total}] {case.name}: {words} ({seconds:.0f} s; elapsed "
+                    f"[{k}/{total}] {case.name}: {words} ({seconds:.0f} s, {cpu:.0f} s CPU; elapsed "
                     f"{spent / 60:.1f} min, ETA {eta() / 60:.1f} min)"
                 )
             start()
