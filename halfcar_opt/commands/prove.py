@@ -10,10 +10,9 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``prove`` sub-command."""
-    from halfcar_opt.diagnose.prove_settings import Settings
+    from halfcar_opt.diagnose.prove_settings import DEFAULT as d
     from halfcar_opt.outputs import add_force_option
 
-    d = Settings()
     p = subparsers.add_parser(
         "prove",
         help="error-rate benchmark of diagnose on simulated records with concealed effects",
@@ -91,10 +90,10 @@ def settings_from(args: argparse.Namespace):
     from dataclasses import replace
 
     from halfcar_opt.diagnose.candidates import REGISTRY
-    from halfcar_opt.diagnose.prove_settings import QUICK, Settings
+    from halfcar_opt.diagnose.prove_settings import DEFAULT, QUICK
     from halfcar_opt.errors import UserError
 
-    s = QUICK if args.quick else Settings()
+    s = QUICK if args.quick else DEFAULT
     s = replace(s, seed=args.seed)
     if args.duration is not None:
         s = replace(s, duration=args.duration)

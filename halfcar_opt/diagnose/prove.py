@@ -444,7 +444,8 @@ def wilson(hits: int, n: int, z: float = Z95) -> tuple[float, float] | None:
     p = hits / n
     mid = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, float(mid - half)), min(1.0, float(mid + half))
+    lo = 0.0 if hits == 0 else max(0.0, float(mid - half))  # exact ends (no rounding residue)
+    return lo, 1.0 if hits == n else min(1.0, float(mid + half))
 
 
 def _rate(hits: list[bool]) -> dict:

@@ -16,8 +16,8 @@ class Settings:
     duration: float = 8.0
     fs: float = 200.0
     seed: int = 7
-    clean: int = 6
-    ladder: tuple[float, ...] = (1.0,)
+    clean: int = 12
+    ladder: tuple[float, ...] = (1.0, 3.0)
     seeds: int = 1
     pairs: int = 3
     forms: bool = True
@@ -26,7 +26,9 @@ class Settings:
     candidates: tuple[str, ...] = ()
 
 
-#: The default run (docs/prove.md).
+#: The default run (docs/prove.md: 65 records).  Clean and ladder records are cheap (a clean
+#: diagnosis stops at the noise; a small effect rarely takes a second round), the pairs, other
+#: forms and detuned records are not: the plan keeps every group and adds cheap records.
 DEFAULT = Settings()
 #: ``--quick``: the machinery on a few short records (a clean one, one effect, a pair), with
 #: four candidates instead of the registry (the smoke test of the command, not a rate).
