@@ -293,10 +293,12 @@ def _interp_weights(t: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray
 
 
 class _Compiled:
-    """CasADi functions of one model on given record lengths, built once and compiled together:
-    the multiple-shooting interval with exact forward sensitivities of the states and reported
-    channels with respect to the interval's start state and *every* model parameter (so any
-    choice of fitted parameters reuses them), the node outputs, and the free run per length."""
+    """CasADi functions of one model on given record lengths, in two groups each built (and
+    compiled together) on its first call: the free runs ``run<n>`` per record length, and the
+    fit's ``node`` outputs and multiple-shooting intervals ``int<M>`` with exact forward
+    sensitivities of the states and reported channels with respect to the interval's start state
+    and *every* model parameter (so any choice of fitted parameters reuses them).  A plant that
+    only simulates (a replay, a fit's result in another process) never builds the sensitivities."""
 
     def __init__(
         self,
@@ -308,22 +310,66 @@ class _Compiled:
         native: bool = True,
     ):
         m = system.model
-        nx, nu, npar, ny = m.nx, m.nu, m.np, len(out_idx)
+        self.system, self.out_idx, self.lengths, self.use_native = system, out_idx, lengths, native
+        self.nx, self.ny, self.npar, self.K, self.S = m.nx, len(out_idx), m.np, K, substeps
+        #: the functions built so far by name, and their compiled forms
+        self.funs: dict[str, ca.Function] = {}
+        self.native: dict[str, NativeFunction] = {}
+
+    @cached_property
+    def _step(self) -> ca.Function:
+        """One RK4 step of the closed loop."""
+        return rk4_step(self.system.functions["rhs"], "oe_rk4")
+
+    def _runs(self) -> dict[str, ca.Function]:
+        """``run<n>``: the free run from a start state on ``n`` samples (outputs and states)."""
+        nx, nu, npar, substeps = self.nx, self.system.model.nu, self.npar, self.S
+        x, p, h = ca.SX.sym("x", nx), ca.SX.sym("p", npar), ca.SX.sym("h")
+        u0, um, u1, u = (ca.SX.sym(n, nu) for n in ("u0", "um", "u1", "u"))
+        plain = ca.Function("oe_plain", [x, u0, um, u1, p, h], [self._step(x, u0, um, u1, p, h)])
+        yf = ca.Function(
+            "oe_y", [x, u, p], [self.system.functions["outputs"](x, u, p)[self.out_idx]]
+        )
+        pm = ca.MX.sym("p", npar)
+        funs: dict[str, ca.Function] = {}
+        for n in sorted(set(self.lengths)):
+            steps = (n - 1) * substeps
+            x0 = ca.MX.sym("x0", nx)
+            V0, Vm, V1 = (ca.MX.sym(k, nu, steps) for k in ("V0", "Vm", "V1"))
+            Hn, Un = ca.MX.sym("H", 1, steps), ca.MX.sym("U", nu, n)
+            X = ca.horzcat(
+                x0,
+                plain.mapaccum("oe_roll", steps)(x0, V0, Vm, V1, pm, Hn)[
+                    :, substeps - 1 :: substeps
+                ],
+            )
+            funs[f"run{n}"] = ca.Function(
+                f"oe_run_{n}", [x0, V0, Vm, V1, Hn, Un, pm], [yf.map(n)(X, Un, pm), X]
+            )
+        return funs
+
+    def _sensitivities(self) -> dict[str, ca.Function]:
+        """``node`` (outputs and their Jacobian at a node) and ``int<M>`` (M shooting intervals)."""
+        nx, nu, npar, ny, K, substeps = (
+            self.nx,
+            self.system.model.nu,
+            self.npar,
+            self.ny,
+            self.K,
+            self.S,
+        )
         nz = nx + npar
-        self.nx, self.ny, self.npar, self.K, self.S = nx, ny, npar, K, substeps
-        rhs, outf = system.functions["rhs"], system.functions["outputs"]
-        step = rk4_step(rhs, "oe_rk4")
         x, p, h = ca.SX.sym("x", nx), ca.SX.sym("p", npar), ca.SX.sym("h")
         u0, um, u1, u = (ca.SX.sym(n, nu) for n in ("u0", "um", "u1", "u"))
         S = ca.SX.sym("S", nx, nz)
-        xn = step(x, u0, um, u1, p, h)
+        xn = self._step(x, u0, um, u1, p, h)
         Sn = ca.jacobian(xn, x) @ S + ca.horzcat(ca.SX.zeros(nx, nx), ca.jacobian(xn, p))
         sens_step = ca.Function(
             "oe_sens_step",
             [ca.vertcat(x, ca.vec(S)), u0, um, u1, p, h],
             [ca.vertcat(xn, ca.vec(Sn))],
         )
-        y = outf(x, u, p)[out_idx]
+        y = self.system.functions["outputs"](x, u, p)[self.out_idx]
         Jy = ca.jacobian(y, x) @ S + ca.horzcat(ca.SX.zeros(ny, nx), ca.jacobian(y, p))
         out_sens = ca.Function(
             "oe_out_sens", [ca.vertcat(x, ca.vec(S)), u, p], [ca.vertcat(y, ca.vec(Jy))]
@@ -341,35 +387,30 @@ class _Compiled:
         funs: dict[str, ca.Function] = {
             "node": ca.Function("oe_node", [ss, us, p], [out_sens(xs_node, us, p)])
         }
-        plain = ca.Function("oe_plain", [x, u0, um, u1, p, h], [xn])
-        yf = ca.Function("oe_y", [x, u, p], [y])
-        for n in sorted(set(lengths)):
+        for n in sorted(set(self.lengths)):
             M = -(-(n - 1) // K)
             funs[f"int{M}"] = interval.map(f"oe_interval_{M}", "serial", M, [6], [])
-            steps = (n - 1) * substeps
-            x0 = ca.MX.sym("x0", nx)
-            V0, Vm, V1 = (ca.MX.sym(k, nu, steps) for k in ("V0", "Vm", "V1"))
-            Hn, Un = ca.MX.sym("H", 1, steps), ca.MX.sym("U", nu, n)
-            X = ca.horzcat(
-                x0,
-                plain.mapaccum("oe_roll", steps)(x0, V0, Vm, V1, pm, Hn)[
-                    :, substeps - 1 :: substeps
-                ],
-            )
-            funs[f"run{n}"] = ca.Function(
-                f"oe_run_{n}", [x0, V0, Vm, V1, Hn, Un, pm], [yf.map(n)(X, Un, pm), X]
-            )
-        self.funs = funs
+        return funs
+
+    def _build(self, name: str) -> None:
+        """Build (and compile, when native) the group of function ``name``."""
+        runs = name.startswith("run")
+        funs = self._runs() if runs else self._sensitivities()
+        self.funs.update(funs)
+        if not self.use_native:
+            return
         gen = ca.CodeGenerator("oe_functions.c", {"with_header": False})
         for f in funs.values():
             gen.add(f)
-        lib = compile_cached(gen.dump(), f"oe_{m.name}", OE_CFLAGS) if native else None
-        self.native: dict[str, NativeFunction] = (
-            {k: NativeFunction(f, lib) for k, f in funs.items()} if lib is not None else {}
-        )
+        stem = f"oe_{self.system.model.name}" + ("_run" if runs else "")
+        lib = compile_cached(gen.dump(), stem, OE_CFLAGS)
+        if lib is not None:
+            self.native.update({k: NativeFunction(f, lib) for k, f in funs.items()})
 
     def call(self, name: str, *args: np.ndarray) -> list[np.ndarray]:
         """Evaluate function ``name`` on NumPy arrays (compiled when a C compiler was found)."""
+        if name not in self.funs:
+            self._build(name)
         if name in self.native:
             return self.native[name](*(np.asarray(a, dtype=float) for a in args))
         return [np.array(r) for r in self.funs[name](*args)]
@@ -623,16 +664,21 @@ class Plant:
                     y[i] = y[i] + val
         return y
 
-    def linearise(self, p: np.ndarray, nodes: np.ndarray, record: int) -> dict[str, np.ndarray]:
+    def linearise(
+        self, p: np.ndarray, nodes: np.ndarray, record: int, columns: Sequence[int] | None = None
+    ) -> dict[str, np.ndarray]:
         """Multiple-shooting evaluation of ``record`` from node states ``nodes`` (nx, M) at full
         parameters ``p``, condensed: reported channels ``Y`` (N, ny), their Jacobian ``J``
-        (N, ny, nP) with respect to the full parameter vector (node 0 is the start state of the
-        parameters; the other nodes follow the linearised continuity), the constant ``Yc``
-        (N, ny) of the linearised prediction ``Y + Yc + J dP``, the continuity defects ``c``
-        (nx, M-1), the node-step maps ``A`` (M, nx, nP) and ``a`` (M, nx) with
-        ``ds_i = A_i dP + a_i``, and ``JYs`` (M, K, ny, nx) for the multipliers."""
+        (N, ny, nc) with respect to the full parameter vector's entries ``columns`` (all when
+        None; node 0 is the start state of the parameters; the other nodes follow the linearised
+        continuity), the constant ``Yc`` (N, ny) of the linearised prediction ``Y + Yc + J dP``
+        (``dP`` on ``columns``), the continuity defects ``c`` (nx, M-1), the node-step maps ``A``
+        (M, nx, nc) and ``a`` (M, nx) with ``ds_i = A_i dP + a_i``, and ``JYs`` (M, K, ny, nx)
+        for the multipliers."""
         cp, nx, ny, K = self.compiled, self.model.nx, len(self.out_idx), self.K
-        npar, nP = self.n_dyn, len(self.param_names)
+        npar = self.n_dyn
+        cols = np.arange(len(self.param_names)) if columns is None else np.asarray(columns, int)
+        nc = cols.size
         nz = nx + npar
         si = self.step_inputs[record]
         M, n = si["M"], self.records[record].t.size
@@ -642,61 +688,76 @@ class Plant:
         _, dxeq, yoff, dyoff = self.equilibrium(pd)
         Send = xend[nx:].reshape(nz, nx, M).transpose(2, 1, 0)  # (M, nx, nz)
         Jk = Yk[ny:].reshape(nz, ny, M, K).transpose(2, 3, 1, 0)  # (M, K, ny, nz)
-        G, P = Send[:, :, :nx], Send[:, :, nx:]
-        JYs, JYp = Jk[..., :nx], Jk[..., nx:]
+        # the chosen columns: model parameters (their place among the columns, and in p) and
+        # this record's start-state offsets (the other records' columns stay zero)
+        dyn = np.flatnonzero(cols < npar)
+        dyn_p = cols[dyn]
         ix0 = self.i_x0 + record * nx
-        A = np.zeros((M, nx, nP))
+        own = np.flatnonzero((cols >= ix0) & (cols < ix0 + nx))
+        G, P = Send[:, :, :nx], Send[:, :, nx:][:, :, dyn_p]
+        JYs, JYp = Jk[..., :nx], Jk[..., nx:][..., dyn_p]
+        A = np.zeros((M, nx, nc))
         a = np.zeros((M, nx))
-        A[0, :, :npar] = dxeq
-        A[0, :, ix0 : ix0 + nx] = np.eye(nx)
+        A[0][:, dyn] = dxeq[:, dyn_p]
+        A[0][cols[own] - ix0, own] = 1.0
         c = xend[:nx, :-1] - nodes[:, 1:]
         for i in range(M - 1):
             A[i + 1] = G[i] @ A[i]
-            A[i + 1, :, :npar] += P[i]
+            A[i + 1][:, dyn] += P[i]
             a[i + 1] = G[i] @ a[i] + c[:, i]
-        J = JYs @ A[:, None]  # (M, K, ny, nP)
-        J[..., :npar] += JYp
+        J = JYs @ A[:, None]  # (M, K, ny, nc)
+        J[..., dyn] += JYp
         Yc = (JYs @ a[:, None, :, None])[..., 0]
-        J0 = np.zeros((1, ny, nP))
-        J0[0, :, :npar] = (
-            node[ny:].reshape(nz, ny).T[:, nx:] + node[ny:].reshape(nz, ny).T[:, :nx] @ dxeq
-        )
-        J0[0, :, ix0 : ix0 + nx] = node[ny:].reshape(nz, ny).T[:, :nx]
+        Jnode = node[ny:].reshape(nz, ny).T  # (ny, nz): start state, then model parameters
+        J0 = (Jnode[:, :nx] @ A[0])[None]
+        J0[0][:, dyn] += Jnode[:, nx:][:, dyn_p]
         Y = np.concatenate([node[None, :ny], Yk[:ny].T[: n - 1]]) - yoff
-        J = np.concatenate([J0, J.reshape(M * K, ny, nP)[: n - 1]])
-        J[..., :npar] -= dyoff
+        J = np.concatenate([J0, J.reshape(M * K, ny, nc)[: n - 1]])
+        J[..., dyn] -= dyoff[:, dyn_p]
         Yc = np.concatenate([np.zeros((1, ny)), Yc.reshape(M * K, ny)[: n - 1]])
-        Y, J, Yc = self._measure_linear(Y, J, Yc, p, record)
+        Y, J, Yc = self._measure_linear(Y, J, Yc, p, record, cols)
         return {"Y": Y, "J": J, "Yc": Yc, "c": c, "A": A, "a": a, "JYs": JYs, "G": G}
 
     def _measure_linear(
-        self, Y: np.ndarray, J: np.ndarray, Yc: np.ndarray, p: np.ndarray, record: int
+        self,
+        Y: np.ndarray,
+        J: np.ndarray,
+        Yc: np.ndarray,
+        p: np.ndarray,
+        record: int,
+        cols: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The measurement model applied to a linearised prediction (rows: samples)."""
+        """The measurement model applied to a linearised prediction (rows: samples; the
+        Jacobian's columns are the parameter vector's entries ``cols``)."""
         terms = self._terms(p, record)
         if not terms:
             return Y, J, Yc
         Y, J, Yc = Y.copy(), J.copy(), Yc.copy()
         t = self.records[record].t
+        place = {int(j): k for k, j in enumerate(cols)}
         for order in ("delay", "gain", "bias"):
             for j, i, kind, val in terms:
                 if kind != order:
                     continue
+                k = place.get(j)
                 if kind == "delay":
                     i0, w, g = _interp_weights(t, val)
                     slope = g * (Y[i0 + 1, i] - Y[i0, i])
                     Y[:, i] = (1 - w) * Y[i0, i] + w * Y[i0 + 1, i]
                     J[:, i] = (1 - w)[:, None] * J[i0, i] + w[:, None] * J[i0 + 1, i]
                     Yc[:, i] = (1 - w) * Yc[i0, i] + w * Yc[i0 + 1, i]
-                    J[:, i, j] = slope
+                    if k is not None:
+                        J[:, i, k] = slope
                 elif kind == "gain":
                     J[:, i] *= val
-                    J[:, i, j] = Y[:, i]
+                    if k is not None:
+                        J[:, i, k] = Y[:, i]
                     Y[:, i] *= val
                     Yc[:, i] *= val
                 else:
                     Y[:, i] += val
-                    J[:, i, j] = 1.0
+                    if k is not None:
+                        J[:, i, k] = 1.0
         return Y, J, Yc
 
     def _measure_transpose(self, v: np.ndarray, p: np.ndarray, record: int) -> np.ndarray:
@@ -782,13 +843,13 @@ def _evaluate(
     for r, (mask, w) in enumerate(zip(masks, weights, strict=True)):
         if not mask.any():
             continue
-        lin = plant.linearise(p, nodes[r], r)
+        lin = plant.linearise(p, nodes[r], r, idx)
         Yd = plant.records[r].Y.T
         rows = w[None, :] * mask[:, None]
         e = (rows * (Yd - lin["Y"]))[mask]
         parts["e"].append(e.ravel())
         parts["b"].append((e - (rows * lin["Yc"])[mask]).ravel())
-        parts["J"].append(-(rows[:, :, None] * lin["J"][:, :, idx])[mask].reshape(-1, len(idx)))
+        parts["J"].append(-(rows[:, :, None] * lin["J"])[mask].reshape(-1, len(idx)))
         parts["c"].append(lin["c"])
         parts["lin"][r] = lin
     return {
@@ -908,8 +969,7 @@ def solve(
     def step_to(dzv: np.ndarray, ev: dict[str, Any]) -> tuple[np.ndarray, list[np.ndarray]]:
         p_new = p.copy()
         p_new[idx] = np.clip(p[idx] + dzv, lo, hi)
-        dP = np.zeros(p.size)
-        dP[idx] = p_new[idx] - p[idx]
+        dP = p_new[idx] - p[idx]
         new_nodes = [n.copy() for n in nodes]
         for r, lin in ev["lin"].items():
             new_nodes[r] = nodes[r] + (lin["A"] @ dP + lin["a"]).T

@@ -4,8 +4,8 @@ Design variables: the parameters of a :class:`~halfcar_opt.engine.law_families.L
 of chosen order over a valid velocity range, continued linearly outside it, or a monotone table
 law through (0, 0) whose segment slopes are bounded below by 0). Objective: the sum
 over scenarios of the ride objective J (:mod:`halfcar_opt.optimize.ride_problem`) of the law simulated by
-RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout; exact gradients by
-CasADi's algorithmic differentiation). Constraints: rattle space and tyre contact at every
+RK4 on each scenario's grid (single shooting through a ``mapaccum`` rollout whose compiled step
+carries the state's forward sensitivities to the law parameters: exact gradients in one sweep). Constraints: rattle space and tyre contact at every
 sample of every scenario, as one Kreisselmeier-Steinhauser aggregate, which bounds the maximum
 from above (so a law that meets it meets every sample-wise limit); passivity ``F(v) v >= 0`` on a velocity grid over
 the range and non-negative end slopes (so the linear extension is passive too).
@@ -19,14 +19,16 @@ from __future__ import annotations
 import math
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw, PolynomialDamper, is_passive
+from halfcar_opt.engine.integrators import compile_function
 from halfcar_opt.engine.law_families import (
     LawFamily,
     LinearFamily,
@@ -35,17 +37,19 @@ from halfcar_opt.engine.law_families import (
     TableFamily,
 )
 from halfcar_opt.engine.model import Model
-from halfcar_opt.engine.progress import track
+from halfcar_opt.engine.parallel import map_jobs
+from halfcar_opt.engine.progress import bar
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.force import OptimizationFailed
 from halfcar_opt.optimize.ride_problem import (
-    LawRollout,
+    LawSensitivityRollout,
     RideChannels,
     RideScenario,
     RideSpec,
     ScenarioData,
-    jit_options,
-    law_step,
+    keep_freed_memory,
+    law_sensitivity_outputs,
+    law_sensitivity_step,
     scenario_data,
     simulate_law,
 )
@@ -102,6 +106,51 @@ class _JointPart(ca.Callback):
         if self.cache.get("key") != key:
             self.cache["key"], self.cache["out"] = key, self.joint(args[0])
         return [self.cache["out"][i] for i in self.part]
+
+
+class _LastPoint(ca.Callback):
+    """``theta_s -> (J, limit, dJ/dtheta_s, dlimit/dtheta_s)`` that keeps its last point's
+    outputs: IPOPT asks for f, g, their gradients and Jacobian at one point (nearly every trial
+    point is accepted here), and they cost one sweep of the rollouts with sensitivities.
+
+    ``derivatives()`` gives the Function (made on first use). The adjoint of J and limit is
+    their gradient; the gradient outputs have no derivatives of their own (their adjoint is not
+    formed: nothing differentiates them, the Hessian is L-BFGS).
+    """
+
+    def __init__(self, name: str, derivatives: Callable[[], ca.Function], n: int):
+        ca.Callback.__init__(self)
+        self.derivatives, self.n, self.key, self.out = derivatives, n, b"", []
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 4
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self.n, 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, 1) if i < 2 else ca.Sparsity.dense(self.n, 1)
+
+    def eval(self, args: list[Any]) -> list[Any]:
+        key = np.array(args[0]).tobytes()
+        if self.key != key:
+            self.key, self.out = key, self.derivatives()(args[0])
+        return list(self.out)
+
+    def has_reverse(self, nadj: int) -> bool:
+        return True
+
+    def get_reverse(self, nadj: int, name: str, inames: Any, onames: Any, opts: dict) -> Any:
+        x = ca.MX.sym("x", self.n)
+        nominal = [ca.MX.sym(f"out{i}", self.get_sparsity_out(i)) for i in range(4)]
+        seeds = [ca.MX.sym(f"adj{i}", self.get_sparsity_out(i).size1(), nadj) for i in range(4)]
+        _, _, d_total, d_limit = self.derivatives()(x)
+        adj = ca.mtimes(d_total, seeds[0]) + ca.mtimes(d_limit, seeds[1])
+        return ca.Function(name, [x, *nominal, *seeds], [adj], inames, onames, opts)
 
 
 def ks_max(g: Any, rho: float = KS_RHO) -> Any:
@@ -193,33 +242,13 @@ class DamperProblem:
             family,
         )
         self.ch = RideChannels(model, p, spec)
+        keep_freed_memory()
         self.data: list[ScenarioData] = [scenario_data(model, p, sc) for sc in scenarios]
         self.n_passivity = n_passivity
-        rollouts: dict[int, LawRollout] = {}
-        step = law_step(model, family, jit_options() if JIT else None)
-        ts = ca.MX.sym("theta_s", family.n)
-        theta = ts * ca.DM(family.scale)
-        per, limits = [], []
-        for d in self.data:
-            n = d.scenario.n_steps
-            ro = rollouts.setdefault(n, LawRollout(model, family, n, step))
-            Y, _ = ro.channels(theta, d, p)
-            per.append(ca.sqrt(self.ch.objective_sq(Y, 1.0 / d.scenario.dt)))
-            travel, tyre = self.ch.limit_rows(Y)
-            limits += [ca.vec(travel), -ca.vec(travel), -ca.vec(tyre)]
-        # one Function node: its Jacobian costs two reverse sweeps through the rollouts
-        # one Function node with two outputs: its Jacobian is two reverse sweeps
-        self.rollout = ca.Function(
-            "damper_rollouts",
-            [ts],
-            [ca.sum1(ca.vertcat(*per)), ks_max(ca.vertcat(*limits))],
-            ["theta_s"],
-            ["J", "limit"],
-            {"ad_weight": 1.0},
-        )
-        self.scenario_objectives = ca.Function("damper_scenarios", [ts], [ca.vertcat(*per)])
         self.theta_s = ca.MX.sym("theta_s", family.n)
-        self.total, self.limits = self.rollout(self.theta_s)  # limits: <= 1
+        self._last = _LastPoint("damper_point", lambda: self.sensitivities, family.n)
+        # limits: <= 1
+        self.total, self.limits, self._d_total, self._d_limit = self._last(self.theta_s)
         theta = self.theta_s * ca.DM(family.scale)
         if isinstance(family, PerPortFamily):  # each port's law passive on its own
             self.passivity = ca.vertcat(
@@ -287,10 +316,11 @@ class DamperProblem:
     def solver(self) -> ca.Function:
         """IPOPT on theta_s: min total s.t. limits <= 1, passivity >= 0.
 
-        Derivatives given explicitly: IPOPT asks for the objective gradient and the constraint
-        Jacobian at every iterate; both come from one call of :attr:`joint` per point (one
-        forward and one two-seed reverse sweep through the rollouts). CasADi's own Jacobian of
-        ``g`` would take a forward sweep per parameter, as ``g`` has more rows than theta.
+        IPOPT asks for f and g at every trial point and for the objective gradient and the
+        constraint Jacobian at every iterate: all four come from one sweep of the rollouts with
+        their sensitivities per point (the cached node :class:`_LastPoint`), the Jacobian
+        through :attr:`joint`. CasADi's own ``nlp_f`` and ``nlp_g`` would roll out twice and
+        its Jacobian of ``g`` take an adjoint sweep per row (about five forward sweeps each).
         """
         g = ca.vertcat(self.limits, self.passivity)
         nlp = {"x": self.theta_s, "f": self.total, "g": g}
@@ -305,18 +335,75 @@ class DamperProblem:
         }
         return ca.nlpsol("damper_nlp", "ipopt", nlp, options)
 
+    def _aggregate(self, Ys: list[Any]) -> tuple[Any, Any, Any]:
+        """Summed objective, KS aggregate of the scaled limits (<= 1) and per-scenario J from
+        each scenario's channels Y (ny, N+1)."""
+        per, limits = [], []
+        for Y, d in zip(Ys, self.data, strict=True):
+            per.append(ca.sqrt(self.ch.objective_sq(Y, 1.0 / d.scenario.dt)))
+            travel, tyre = self.ch.limit_rows(Y)
+            limits += [ca.vec(travel), -ca.vec(travel), -ca.vec(tyre)]
+        per_v = ca.vertcat(*per)
+        return ca.sum1(per_v), ks_max(ca.vertcat(*limits)), per_v
+
+    @cached_property
+    def _channels(self) -> tuple[ca.Function, ca.Function]:
+        """``theta_s -> (Y, Dt)``: every scenario's channels stacked (``vec`` of each, in order)
+        and their parameter derivative ``Dt`` (n, ny (N+1) summed) from one forward sweep with
+        sensitivities (:class:`LawSensitivityRollout`, compiled and cached across processes);
+        and the aggregate ``Y -> (J, limit)`` on the stacked channels."""
+        m, fam = self.model, self.family
+        step, outputs = law_sensitivity_step(m, fam), law_sensitivity_outputs(m, fam)
+        if JIT:
+            step = compile_function(step) or step
+            outputs = compile_function(outputs) or outputs
+        ts = ca.MX.sym("theta_s", fam.n)
+        theta = ts * ca.DM(fam.scale)
+        rollouts: dict[int, LawSensitivityRollout] = {}
+        Ys, Dts = [], []
+        for d in self.data:
+            n = d.scenario.n_steps
+            ro = rollouts.setdefault(n, LawSensitivityRollout(m, n, step, outputs))
+            Y, Dt = ro.channels(theta, d, self.p)
+            Ys.append(ca.vec(Y))
+            Dts.append(Dt * ca.repmat(ca.DM(fam.scale), 1, Dt.shape[1]))  # d / d theta_s
+        channels = ca.Function("damper_channels", [ts], [ca.vertcat(*Ys), ca.horzcat(*Dts)])
+        y_all = ca.MX.sym("Y", channels.size1_out(0))
+        shapes = [(len(m.outputs), d.scenario.n_steps + 1) for d in self.data]
+        cuts = np.concatenate([[0], np.cumsum([r * c for r, c in shapes])]).astype(int)
+        y_sym = [
+            ca.reshape(y_all[int(a) : int(b)], r, c)
+            for a, b, (r, c) in zip(cuts[:-1], cuts[1:], shapes, strict=True)
+        ]
+        total, ks, _ = self._aggregate(y_sym)
+        return channels, ca.Function("damper_aggregate", [y_all], [total, ks])
+
+    @cached_property
+    def sensitivities(self) -> ca.Function:
+        """``theta_s -> (J, limit, dJ/dtheta_s, dlimit/dtheta_s)``: the channels with their
+        sensitivities (:attr:`_channels`), then two adjoint seeds through the aggregate only."""
+        channels, aggregate = self._channels
+        ts = ca.MX.sym("theta_s", self.family.n)
+        Y, Dt = channels(ts)
+        y = ca.MX.sym("Y", Y.shape[0])
+        total, ks = aggregate(y)
+        adjoint = ca.Function(
+            "damper_aggregate_adjoint", [y], [total, ks, ca.jacobian(ca.vertcat(total, ks), y)]
+        )
+        tot, lim, W = adjoint(Y)
+        grad = ca.mtimes(Dt, W.T)  # (n, 2)
+        return ca.Function("damper_sensitivities", [ts], [tot, lim, grad[:, 0], grad[:, 1]])
+
     @cached_property
     def joint(self) -> ca.Function:
         """``theta_s -> (J, dJ/dtheta_s, g, dg/dtheta_s)``: g = (limit aggregate, passivity)."""
         x = self.theta_s
-        rolled = ca.vertcat(self.total, self.limits)
-        d = ca.jacobian(rolled, x)  # two rows: one reverse sweep with two seeds
         g = ca.vertcat(self.limits, self.passivity)
         jac = ca.vertcat(
-            d[1, :],
+            self._d_limit.T,
             ca.jacobian(self.passivity, x) if self.passivity.numel() else ca.MX(0, x.numel()),
         )
-        return ca.Function("damper_joint", [x], [self.total, d[0, :].T, g, jac])
+        return ca.Function("damper_joint", [x], [self.total, self._d_total, g, jac])
 
     def bounds(self) -> dict[str, np.ndarray]:
         """Constraint bounds for :attr:`solver`."""
@@ -349,13 +436,21 @@ class DamperProblem:
         return float(self.check(self.scaled(theta))[0])
 
     def optimise(self, starts: list[tuple[str, np.ndarray]]) -> FamilyOptimum:
-        """IPOPT from each start; the best feasible point among results and (feasible) starts."""
+        """IPOPT from each start; the best feasible point among results and (feasible) starts.
+
+        The starts are independent: they run on :func:`~halfcar_opt.engine.parallel.map_jobs`
+        workers (``HALFCAR_OPT_WORKERS``), the scoring here, in the order of ``starts``.
+        """
         t0 = time.perf_counter()
         best: tuple[float, np.ndarray, str] | None = None
         tried = []
         last_status = "not run"
-        for name, theta0 in track(starts, f"optimize damper ({self.family.name})", "start"):
-            for label, theta, status in self._candidates(name, theta0):
+        _ = self.solver  # built here, before the workers fork
+        jobs = [partial(self._candidates, name, theta0) for name, theta0 in starts]
+        with bar(len(jobs), f"optimize damper ({self.family.name})", "start") as b:
+            results = map_jobs(jobs, lambda _: b.update(1))
+        for candidates in results:
+            for label, theta, status in candidates:
                 value, ok = self.score(theta)
                 tried.append({"start": label, "status": status, "objective": value, "feasible": ok})
                 last_status = status
@@ -384,9 +479,7 @@ class DamperProblem:
         parts = []
         for sc in self.scenarios:
             run = simulate_law(self.model, self.p, self.family.law(theta), sc)
-            parts += [
-                f"{sc.road_text} at {sc.speed:g} m/s: {v}" for v in self.ch.violations(sc.t, run.Y)
-            ]
+            parts += [f"{sc.title}: {v}" for v in self.ch.violations(sc.t, run.Y)]
         if parts:
             return UserError(
                 "no passive law of this family meets the limits on every scenario "

@@ -44,7 +44,7 @@ import casadi as ca
 import numpy as np
 
 from halfcar_opt.engine.dampers import DamperLaw
-from halfcar_opt.engine.integrators import SimResult
+from halfcar_opt.engine.integrators import SimResult, compile_function
 from halfcar_opt.engine.model import Model
 from halfcar_opt.errors import UserError
 from halfcar_opt.optimize.ride_problem import (
@@ -53,6 +53,7 @@ from halfcar_opt.optimize.ride_problem import (
     RideSpec,
     ScenarioData,
     damper_mask,
+    keep_freed_memory,
     rk4_with_stage_forces,
     scenario_data,
     simulate_law,
@@ -95,6 +96,9 @@ class OptimizationFailed(UserError):
         super().__init__(message)
         self.status, self.best = status, best or {}
 
+    def __reduce__(self) -> tuple[Any, ...]:  # back from a worker process in one piece
+        return type(self), (str(self), self.status, self.best)
+
 
 class InfeasibleProblem(UserError):
     """The limits cannot all be met: which ones and by how much (from a relaxed problem)."""
@@ -102,6 +106,9 @@ class InfeasibleProblem(UserError):
     def __init__(self, message: str, shortfalls: dict[str, float]):
         super().__init__(message)
         self.shortfalls = shortfalls
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return type(self), (str(self), self.shortfalls)
 
 
 @dataclass
@@ -188,6 +195,7 @@ class ForceOptimizer:
             raise UserError("ports outside --ports need a passive law to follow")
         self.fixed_law = fixed_law
         self.ch = RideChannels(model, p, spec)
+        keep_freed_memory()
         self.step = foh_step(model)
         self.replay = self.step.mapaccum("force_replay", n_steps, [0], [0])
         nq = model.nq
@@ -358,25 +366,33 @@ class ForceOptimizer:
         sigma = ca.SX.sym("sigma")
         lam_c, lam_d = ca.SX.sym("lam_c", nc), ca.SX.sym("lam_d", nd)
         node_args, pair_in = sym_n[1:], [zp, *sym_p[2:]]
-        node_d = ca.Function(
-            "force_node_derivatives",
-            [zn, *node_args],
-            [ca.gradient(obj_sn, zn), ca.jacobian(c_sn, zn)],
+        node_d = _compiled(
+            ca.Function(
+                "force_node_derivatives",
+                [zn, *node_args],
+                [ca.gradient(obj_sn, zn), ca.jacobian(c_sn, zn)],
+            )
         ).map(N + 1)
-        node_h = ca.Function(
-            "force_node_hessian",
-            [zn, *node_args, sigma, lam_c],
-            [ca.hessian(sigma * obj_sn + ca.dot(lam_c, c_sn), zn)[0]],
+        node_h = _compiled(
+            ca.Function(
+                "force_node_hessian",
+                [zn, *node_args, sigma, lam_c],
+                [ca.hessian(sigma * obj_sn + ca.dot(lam_c, c_sn), zn)[0]],
+            )
         ).map(N + 1)
-        pair_d = ca.Function(
-            "force_pair_derivatives",
-            pair_in,
-            [ca.gradient(obj_sp, zp), ca.jacobian(d_sp, zp)],
+        pair_d = _compiled(
+            ca.Function(
+                "force_pair_derivatives",
+                pair_in,
+                [ca.gradient(obj_sp, zp), ca.jacobian(d_sp, zp)],
+            )
         ).map(N)
-        pair_h = ca.Function(
-            "force_pair_hessian",
-            [*pair_in, sigma, lam_d],
-            [ca.hessian(sigma * obj_sp + ca.dot(lam_d, d_sp), zp)[0]],
+        pair_h = _compiled(
+            ca.Function(
+                "force_pair_hessian",
+                [*pair_in, sigma, lam_d],
+                [ca.hessian(sigma * obj_sp + ca.dot(lam_d, d_sp), zp)[0]],
+            )
         ).map(N)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
         Lam_d = ca.reshape(lam_g[: nd * N], nd, N)
@@ -538,7 +554,7 @@ class ForceOptimizer:
             raise self.diagnose(d, warm)
         viol = self.ch.violations(d.scenario.t, Y)
         raise OptimizationFailed(
-            f"IPOPT did not solve the {self.mode} force problem on {d.scenario.label} m/s: status "
+            f"IPOPT did not solve the {self.mode} force problem on {d.scenario.title}: status "
             f"{status} after {result.iterations} iterations; best point: J = {J:.6g} m/s^2, "
             f"peak force {np.max(np.abs(F)):.4g} N"
             + (f", limits broken there: {'; '.join(viol)}" if viol else ", limits met there")
@@ -582,10 +598,17 @@ class ForceOptimizer:
                 f"({self.mode}{', force bound' if self.spec.force_max else ''}) is infeasible"
             )
         return InfeasibleProblem(
-            f"the {self.mode} force problem on {d.scenario.road_text} at "
-            f"{d.scenario.speed:g} m/s is infeasible: " + "; ".join(parts),
+            f"the {self.mode} force problem on {d.scenario.title} is infeasible: "
+            + "; ".join(parts),
             shortfalls,
         )
+
+
+def _compiled(fun: ca.Function) -> ca.Function:
+    """``fun`` (a per-stage derivative block, SX) compiled with gcc through the cross-process
+    cache, or ``fun`` itself without a compiler: IPOPT's derivative callbacks cost 1.0 of 7.3 s
+    CPU in the SX virtual machine on the 10 s bump (docs/optimize_force.md)."""
+    return compile_function(fun) or fun
 
 
 def free_ports(model: Model, ports: Sequence[str] | None) -> np.ndarray:
