@@ -72,10 +72,14 @@ def test_one_json_writer():
     ]
     # damper_report.py quotes a TOML string with json.dumps, it writes no JSON result (TOML files go
     # through derive.spec_writer); bench/export_c_speed.py writes the benchmark's own file under
-    # benchmarks/results/ (not yet moved onto results.py: it has no schema)
-    assert sorted(writers) == ["bench/export_c_speed.py", "fit/damper_report.py", "results.py"], (
-        writers
-    )
+    # benchmarks/results/ (not yet moved onto results.py: it has no schema); engine/model.py hashes
+    # a spec's structure as canonical (sorted) JSON text, it writes no file
+    assert sorted(writers) == [
+        "bench/export_c_speed.py",
+        "engine/model.py",
+        "fit/damper_report.py",
+        "results.py",
+    ], writers
 
 
 @pytest.mark.parametrize("command", COMMANDS)
