@@ -247,10 +247,11 @@ def test_verdict_does_not_depend_on_the_step_count(monkeypatch):
     assert coarse.baseline.plant.substeps < 6 <= fine.baseline.plant.substeps
     assert coarse.verdict.effect == fine.verdict.effect == "coulomb_friction"
     assert coarse.verdict.confidence == fine.verdict.confidence
-    # the winner's score; the Dahl rival's lower bound of d_h follows the step (candidates.py),
-    # so its score does not have to agree
+    # the scores: the Dahl rival's bounds count sample intervals, not steps (candidates.py), so
+    # its score agrees too (before: 0.148 against 0.474)
     a, b = ({c.effect: c.score for c in d.candidates} for d in (coarse, fine))
     assert a["coulomb_friction"] == pytest.approx(b["coulomb_friction"], abs=0.01)
+    assert a["hysteresis"] == pytest.approx(b["hysteresis"], abs=0.01)
     assert fine.verdict.parameters["Fc_damper_front"]["value"] == pytest.approx(
         coarse.verdict.parameters["Fc_damper_front"]["value"], rel=0.01
     )
