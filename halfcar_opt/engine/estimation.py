@@ -293,12 +293,14 @@ def _interp_weights(t: np.ndarray, delay: float) -> tuple[np.ndarray, np.ndarray
 
 
 class _Compiled:
-    """CasADi functions of one model on given record lengths, in two groups each built (and
-    compiled together) on its first call: the free runs ``run<n>`` per record length, and the
-    fit's ``node`` outputs and multiple-shooting intervals ``int<M>`` with exact forward
-    sensitivities of the states and reported channels with respect to the interval's start state
-    and *every* model parameter (so any choice of fitted parameters reuses them).  A plant that
-    only simulates (a replay, a fit's result in another process) never builds the sensitivities."""
+    """CasADi functions of one model on given record lengths, in groups each built (and
+    compiled together) on its first call: the free runs ``run<n>`` per record length, and, per
+    set of fitted model parameters ``sel`` (indices), the fit's ``node`` outputs and
+    multiple-shooting intervals ``int<M>`` (names ``node/<sel>``, ``int<M>/<sel>``, ``sel``
+    comma-separated) with exact forward sensitivities of the states and reported channels with
+    respect to the interval's start state and the parameters ``sel`` only (a candidate's first
+    stage fits two to six of the model's parameters).  A plant that only simulates (a replay, a
+    fit's result in another process) never builds the sensitivities."""
 
     def __init__(
         self,
@@ -348,8 +350,10 @@ class _Compiled:
             )
         return funs
 
-    def _sensitivities(self) -> dict[str, ca.Function]:
-        """``node`` (outputs and their Jacobian at a node) and ``int<M>`` (M shooting intervals)."""
+    def _sensitivities(self, sel: str) -> dict[str, ca.Function]:
+        """``node/<sel>`` (outputs and their Jacobian at a node) and ``int<M>/<sel>`` (M shooting
+        intervals), the parameter columns those of the model parameters ``sel`` (indices,
+        comma-separated)."""
         nx, nu, npar, ny, K, substeps = (
             self.nx,
             self.system.model.nu,
@@ -358,19 +362,21 @@ class _Compiled:
             self.K,
             self.S,
         )
-        nz = nx + npar
+        cols = [int(i) for i in sel.split(",")] if sel else []
+        nz = nx + len(cols)
         x, p, h = ca.SX.sym("x", nx), ca.SX.sym("p", npar), ca.SX.sym("h")
+        ps = ca.vertcat(*(p[i] for i in cols)) if cols else ca.SX(0, 1)
         u0, um, u1, u = (ca.SX.sym(n, nu) for n in ("u0", "um", "u1", "u"))
         S = ca.SX.sym("S", nx, nz)
         xn = self._step(x, u0, um, u1, p, h)
-        Sn = ca.jacobian(xn, x) @ S + ca.horzcat(ca.SX.zeros(nx, nx), ca.jacobian(xn, p))
+        Sn = ca.jacobian(xn, x) @ S + ca.horzcat(ca.SX.zeros(nx, nx), ca.jacobian(xn, ps))
         sens_step = ca.Function(
             "oe_sens_step",
             [ca.vertcat(x, ca.vec(S)), u0, um, u1, p, h],
             [ca.vertcat(xn, ca.vec(Sn))],
         )
         y = self.system.functions["outputs"](x, u, p)[self.out_idx]
-        Jy = ca.jacobian(y, x) @ S + ca.horzcat(ca.SX.zeros(ny, nx), ca.jacobian(y, p))
+        Jy = ca.jacobian(y, x) @ S + ca.horzcat(ca.SX.zeros(ny, nx), ca.jacobian(y, ps))
         out_sens = ca.Function(
             "oe_out_sens", [ca.vertcat(x, ca.vec(S)), u, p], [ca.vertcat(y, ca.vec(Jy))]
         )
@@ -378,31 +384,31 @@ class _Compiled:
         s, pm = ca.MX.sym("s", nx), ca.MX.sym("p", npar)
         U0, Um, U1 = (ca.MX.sym(n, nu, L) for n in ("U0", "Um", "U1"))
         H, Us = ca.MX.sym("H", 1, L), ca.MX.sym("Us", nu, K)
-        xs0 = ca.vertcat(s, ca.vec(ca.DM.eye(nx)), ca.MX.zeros(nx * npar))
+        xs0 = ca.vertcat(s, ca.vec(ca.DM.eye(nx)), ca.MX.zeros(nx * len(cols)))
         XS = sens_step.mapaccum("oe_acc", L)(xs0, U0, Um, U1, pm, H)
         Yk = out_sens.map(K)(XS[:, substeps - 1 :: substeps], Us, pm)
         interval = ca.Function("oe_interval", [s, U0, Um, U1, H, Us, pm], [XS[:, -1], Yk])
         ss, us = ca.SX.sym("s", nx), ca.SX.sym("u", nu)
-        xs_node = ca.vertcat(ss, ca.vec(ca.DM.eye(nx)), ca.SX.zeros(nx * npar))
+        xs_node = ca.vertcat(ss, ca.vec(ca.DM.eye(nx)), ca.SX.zeros(nx * len(cols)))
         funs: dict[str, ca.Function] = {
-            "node": ca.Function("oe_node", [ss, us, p], [out_sens(xs_node, us, p)])
+            f"node/{sel}": ca.Function("oe_node", [ss, us, p], [out_sens(xs_node, us, p)])
         }
         for n in sorted(set(self.lengths)):
             M = -(-(n - 1) // K)
-            funs[f"int{M}"] = interval.map(f"oe_interval_{M}", "serial", M, [6], [])
+            funs[f"int{M}/{sel}"] = interval.map(f"oe_interval_{M}", "serial", M, [6], [])
         return funs
 
     def _build(self, name: str) -> None:
         """Build (and compile, when native) the group of function ``name``."""
         runs = name.startswith("run")
-        funs = self._runs() if runs else self._sensitivities()
+        funs = self._runs() if runs else self._sensitivities(name.partition("/")[2])
         self.funs.update(funs)
         if not self.use_native:
             return
         gen = ca.CodeGenerator("oe_functions.c", {"with_header": False})
         for f in funs.values():
             gen.add(f)
-        stem = f"oe_{self.system.model.name}" + ("_run" if runs else "")
+        stem = f"oe_{self.system.model.name}" + ("_run" if runs else "_sens")
         lib = compile_cached(gen.dump(), stem, OE_CFLAGS)
         if lib is not None:
             self.native.update({k: NativeFunction(f, lib) for k, f in funs.items()})
@@ -679,23 +685,27 @@ class Plant:
         npar = self.n_dyn
         cols = np.arange(len(self.param_names)) if columns is None else np.asarray(columns, int)
         nc = cols.size
-        nz = nx + npar
         si = self.step_inputs[record]
         M, n = si["M"], self.records[record].t.size
         pd = p[:npar]
-        xend, Yk = cp.call(f"int{M}", nodes, *si["int"], si["Us"], pd)
-        node = cp.call("node", nodes[:, 0], self.U_all[record][:, 0], pd)[0].ravel()
+        # the chosen columns: model parameters (their place among the columns, in p, and among
+        # the sensitivities' columns ``sel``) and this record's start-state offsets (the other
+        # records' columns stay zero)
+        dyn = np.flatnonzero(cols < npar)
+        dyn_p = cols[dyn]
+        sel = np.unique(dyn_p)
+        at = np.searchsorted(sel, dyn_p)
+        nz = nx + sel.size
+        key = ",".join(str(i) for i in sel)
+        xend, Yk = cp.call(f"int{M}/{key}", nodes, *si["int"], si["Us"], pd)
+        node = cp.call(f"node/{key}", nodes[:, 0], self.U_all[record][:, 0], pd)[0].ravel()
         _, dxeq, yoff, dyoff = self.equilibrium(pd)
         Send = xend[nx:].reshape(nz, nx, M).transpose(2, 1, 0)  # (M, nx, nz)
         Jk = Yk[ny:].reshape(nz, ny, M, K).transpose(2, 3, 1, 0)  # (M, K, ny, nz)
-        # the chosen columns: model parameters (their place among the columns, and in p) and
-        # this record's start-state offsets (the other records' columns stay zero)
-        dyn = np.flatnonzero(cols < npar)
-        dyn_p = cols[dyn]
         ix0 = self.i_x0 + record * nx
         own = np.flatnonzero((cols >= ix0) & (cols < ix0 + nx))
-        G, P = Send[:, :, :nx], Send[:, :, nx:][:, :, dyn_p]
-        JYs, JYp = Jk[..., :nx], Jk[..., nx:][..., dyn_p]
+        G, P = Send[:, :, :nx], Send[:, :, nx:][:, :, at]
+        JYs, JYp = Jk[..., :nx], Jk[..., nx:][..., at]
         A = np.zeros((M, nx, nc))
         a = np.zeros((M, nx))
         A[0][:, dyn] = dxeq[:, dyn_p]
@@ -710,7 +720,7 @@ class Plant:
         Yc = (JYs @ a[:, None, :, None])[..., 0]
         Jnode = node[ny:].reshape(nz, ny).T  # (ny, nz): start state, then model parameters
         J0 = (Jnode[:, :nx] @ A[0])[None]
-        J0[0][:, dyn] += Jnode[:, nx:][:, dyn_p]
+        J0[0][:, dyn] += Jnode[:, nx:][:, at]
         Y = np.concatenate([node[None, :ny], Yk[:ny].T[: n - 1]]) - yoff
         J = np.concatenate([J0, J.reshape(M * K, ny, nc)[: n - 1]])
         J[..., dyn] -= dyoff[:, dyn_p]
