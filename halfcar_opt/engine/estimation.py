@@ -324,27 +324,36 @@ class _Compiled:
         return rk4_step(self.system.functions["rhs"], "oe_rk4")
 
     def _runs(self) -> dict[str, ca.Function]:
-        """``run<n>``: the free run from a start state on ``n`` samples (outputs and states)."""
-        nx, nu, npar, substeps = self.nx, self.system.model.nu, self.npar, self.S
+        """``run<n>``: the free run from a start state on ``n`` samples (outputs and states), on
+        the inputs padded to whole shooting intervals (the intervals' own inputs).  Built as a
+        loop over the intervals of a loop over one interval's steps: CasADi unrolls a
+        ``mapaccum``, and one over all ``(n - 1) * substeps`` steps took seconds to build."""
+        nx, nu, npar, K, substeps = self.nx, self.system.model.nu, self.npar, self.K, self.S
         x, p, h = ca.SX.sym("x", nx), ca.SX.sym("p", npar), ca.SX.sym("h")
         u0, um, u1, u = (ca.SX.sym(n, nu) for n in ("u0", "um", "u1", "u"))
         plain = ca.Function("oe_plain", [x, u0, um, u1, p, h], [self._step(x, u0, um, u1, p, h)])
         yf = ca.Function(
             "oe_y", [x, u, p], [self.system.functions["outputs"](x, u, p)[self.out_idx]]
         )
+        L = K * substeps
+        xb, pb = ca.MX.sym("x", nx), ca.MX.sym("p", npar)
+        B0, Bm, B1 = (ca.MX.sym(k, nu, L) for k in ("B0", "Bm", "B1"))
+        Hb = ca.MX.sym("H", 1, L)
+        Xb = plain.mapaccum("oe_roll", L)(xb, B0, Bm, B1, pb, Hb)
+        block = ca.Function(
+            "oe_block",
+            [xb, B0, Bm, B1, Hb, pb],
+            [Xb[:, -1], Xb[:, substeps - 1 :: substeps]],
+        )
         pm = ca.MX.sym("p", npar)
         funs: dict[str, ca.Function] = {}
         for n in sorted(set(self.lengths)):
-            steps = (n - 1) * substeps
+            M = -(-(n - 1) // K)
             x0 = ca.MX.sym("x0", nx)
-            V0, Vm, V1 = (ca.MX.sym(k, nu, steps) for k in ("V0", "Vm", "V1"))
-            Hn, Un = ca.MX.sym("H", 1, steps), ca.MX.sym("U", nu, n)
-            X = ca.horzcat(
-                x0,
-                plain.mapaccum("oe_roll", steps)(x0, V0, Vm, V1, pm, Hn)[
-                    :, substeps - 1 :: substeps
-                ],
-            )
+            V0, Vm, V1 = (ca.MX.sym(k, nu, M * L) for k in ("V0", "Vm", "V1"))
+            Hn, Un = ca.MX.sym("H", 1, M * L), ca.MX.sym("U", nu, n)
+            roll = block.mapaccum("oe_blocks", M, [0], [0], {})
+            X = ca.horzcat(x0, roll(x0, V0, Vm, V1, Hn, pm)[1][:, : n - 1])
             funs[f"run{n}"] = ca.Function(
                 f"oe_run_{n}", [x0, V0, Vm, V1, Hn, Un, pm], [yf.map(n)(X, Un, pm), X]
             )
@@ -619,7 +628,7 @@ class Plant:
         Y, X = self.compiled.call(
             f"run{n}",
             self.x_start(p, record),
-            *self.step_inputs[record]["run"],
+            *self.step_inputs[record]["int"],
             self.U_all[record],
             p[: self.n_dyn],
         )
