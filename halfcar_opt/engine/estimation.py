@@ -700,8 +700,11 @@ class Plant:
         # the chosen columns: model parameters (their place among the columns, in p, and among
         # the sensitivities' columns ``sel``) and this record's start-state offsets (the other
         # records' columns stay zero)
-        dyn = np.flatnonzero(cols < npar)
-        dyn_p = cols[dyn]
+        pos = np.flatnonzero(cols < npar)
+        dyn_p = cols[pos]
+        dyn: np.ndarray | slice = pos
+        if pos.size and pos[-1] - pos[0] == pos.size - 1:  # adjacent: a slice, the same numbers
+            dyn = slice(int(pos[0]), int(pos[-1]) + 1)
         sel = np.unique(dyn_p)
         at = np.searchsorted(sel, dyn_p)
         nz = nx + sel.size
