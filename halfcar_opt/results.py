@@ -16,13 +16,15 @@ import math
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.errors import UserError
 from halfcar_opt.outputs import atomic_file, write_text
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 #: Version of the JSON result documents; raised when a field changes meaning or is removed.
 SCHEMA_VERSION = 1

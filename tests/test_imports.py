@@ -76,3 +76,12 @@ def test_derive_check_needs_no_runtime_dependencies():
         " from halfcar_opt.cli import main; print(main(['derive', '--check']))"
     )
     assert out.splitlines()[-1] == "0"
+
+
+def test_simulate_without_out_needs_no_pandas():
+    """``simulate`` printing its summary runs with pandas unavailable (~0.4 s of its start-up)."""
+    out = _run(
+        "import sys; sys.modules['pandas'] = None;"
+        " from halfcar_opt.cli import main; print(main(['simulate', '--duration', '1']))"
+    )
+    assert out.splitlines()[-1] == "0"

@@ -69,6 +69,19 @@ def test_channel_summary():
     assert out.loc["defl_front", "mean"] == pytest.approx(0.02)
 
 
+def test_summary_text_is_the_pandas_table():
+    """The pandas-free summary of ``simulate`` prints exactly what ``DataFrame.to_string`` did."""
+    rng = np.random.default_rng(3)
+    cols = {
+        "t": np.arange(50.0),
+        "a": rng.normal(size=50) * 1e-5,
+        "long_name_x": rng.normal(size=50) * 300,
+    }
+    cols["z"] = np.zeros(50)
+    want = metrics.channel_summary(pd.DataFrame(cols)).to_string(float_format=lambda v: f"{v:.4g}")
+    assert metrics.summary_text(cols) == want
+
+
 @pytest.mark.parametrize("band_num", sorted(ISO2631_WK_TABLE))
 def test_wk_gain_matches_iso_table(band_num):
     f = 10.0 ** (band_num / 10.0)

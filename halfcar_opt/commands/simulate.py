@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     out = check_file(args.out, args.overwrite, "--out")
     plot = check_plot(args.plot, args.overwrite)
     sc = scenario_from_args(args)
-    from halfcar_opt.engine.metrics import channel_summary
+    from halfcar_opt.engine.metrics import summary_text
     from halfcar_opt.engine.run_metrics import headline_metrics, liftoff_messages, seat_metrics
     from halfcar_opt.engine.scenario import build_simulator, start_state
     from halfcar_opt.results import write_csv
@@ -169,7 +169,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"warning: {w.message}")
     for message in liftoff_messages(result, sim.model, p):
         print(f"warning: {message}")
-    frame = result.frame()
     road = getattr(sim.excitation, "road", None)
     where = f"inputs {sc.inputs}" if sc.inputs else f"road {sc.road} at {sc.speed:g} m/s"
     step = float(result.t[1] - result.t[0])
@@ -177,8 +176,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{sim.model.name}: {where}, {damper}, {sc.integrator}, {result.t[-1]:g} s at dt {step:g} s"
     )
-    summary = channel_summary(frame)
-    print(summary.to_string(float_format=lambda v: f"{v:.4g}"))
+    print(summary_text(dict(zip(result.outputs, result.Y, strict=True))))
     headline = headline_metrics(result, sim.model, p, road, sc.speed)
     if args.seat:
         seat, _, floor = args.seat.partition(":")
@@ -188,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
     if out:
         write_csv(
             out,
-            frame,
+            result.frame(),
             {"t": "s", **dict(zip(sim.model.outputs, sim.model.output_units, strict=True))},
         )
         print(f"wrote {out}")

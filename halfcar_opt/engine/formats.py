@@ -24,11 +24,14 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.errors import UserError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 #: Extension -> format name; ``read_recording`` reads ``.csv`` and anything not listed as CSV.
 SUFFIXES = {
@@ -71,6 +74,8 @@ def _table(
     what: str = "sample",
 ) -> Table:
     """Validate numeric, finite, equally long columns; ``t`` strictly increasing and uniform."""
+    import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
     names: dict[str, str] = {}
     clean: dict[str, np.ndarray] = {}
     out_units: dict[str, str] = {}

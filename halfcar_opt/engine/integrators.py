@@ -29,11 +29,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.engine.dampers import RangeReport
 from halfcar_opt.engine.excitation import Excitation
@@ -47,6 +46,9 @@ from halfcar_opt.engine.native import (
 )
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 METHODS = ("cvodes", "rk4", "dp5", "rk45", "rk")
 
@@ -92,6 +94,8 @@ class SimResult:
 
     def frame(self) -> pd.DataFrame:
         """Column ``t`` [s] then every channel (docs/conventions.md §2); ``attrs["units"]``: column -> unit."""
+        import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
         df = pd.DataFrame({"t": self.t, **{n: self.Y[i] for i, n in enumerate(self.outputs)}})
         df.attrs["units"] = {"t": "s", **dict(zip(self.outputs, self.units, strict=True))}
         return df

@@ -7,12 +7,15 @@ ISO 2631-1 Wk weighting parameters are those of ISO 2631-1:1997 Annex A / ISO 80
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.errors import UserError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 #: Wk (vertical, seated) parameters: band limits f1, f2 [Hz] (Q = 1/sqrt 2), a-v transition f3, f4
 #: [Hz], Q4, upward step f5, f6 [Hz], Q5, Q6. Gain K = 1.
@@ -47,13 +50,40 @@ def peak(x: Any) -> float:
     return float(np.max(np.abs(np.asarray(x, dtype=float))))
 
 
-def channel_summary(df: pd.DataFrame) -> pd.DataFrame:
-    """Per channel (every column except 't'): rms, peak (max |x|) and mean, indexed by channel."""
-    cols = [c for c in df.columns if c != "t"]
-    rows = {
-        c: {"rms": rms(df[c]), "peak": peak(df[c]), "mean": float(np.mean(df[c]))} for c in cols
+def channel_stats(columns: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """Per channel (every key except 't'): rms, peak (max |x|) and mean, in the channel's unit."""
+    return {
+        c: {"rms": rms(x), "peak": peak(x), "mean": float(np.mean(x))}
+        for c, x in columns.items()
+        if c != "t"
     }
+
+
+def channel_summary(df: pd.DataFrame) -> pd.DataFrame:
+    """:func:`channel_stats` of the columns of ``df`` as a table indexed by channel."""
+    import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
+    rows = channel_stats({c: df[c] for c in df.columns})
     return pd.DataFrame.from_dict(rows, orient="index", columns=["rms", "peak", "mean"])
+
+
+def summary_text(columns: Mapping[str, Any], digits: int = 4) -> str:
+    """:func:`channel_stats` as a plain-text table (names left, ``digits`` significant digits).
+
+    The layout of ``DataFrame.to_string``, without importing pandas (the start-up of
+    ``simulate``).
+    """
+    rows = channel_stats(columns)
+    heads = ["rms", "peak", "mean"]
+    cells = {n: [f"{r[h]:.{digits}g}" for h in heads] for n, r in rows.items()}
+    name_w = max((len(n) for n in rows), default=0)
+    widths = [max([len(h)] + [len(c[i]) for c in cells.values()]) for i, h in enumerate(heads)]
+    lines = [" " * name_w + "".join(f" {h:>{w}}" for h, w in zip(heads, widths, strict=True))]
+    lines += [
+        f"{n:<{name_w}}" + "".join(f" {v:>{w}}" for v, w in zip(c, widths, strict=True))
+        for n, c in cells.items()
+    ]
+    return "\n".join(lines)
 
 
 def sample_rate(t: Any) -> float:

@@ -30,9 +30,9 @@ import csv
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.engine import formats
 from halfcar_opt.errors import UserError
@@ -43,6 +43,9 @@ from halfcar_opt.limits import (
     human_bytes,
 )
 from halfcar_opt.results import join_unit
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 #: Relative tolerance on the sampling grid (on top of the printed precision of ``t``).
 TIME_RTOL = 1e-6
@@ -137,6 +140,8 @@ class Recording:
 
     def to_frame(self) -> pd.DataFrame:
         """A DataFrame with ``t`` first, then the channels in order."""
+        import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
         return pd.DataFrame({"t": self.t, **self.channels})
 
     def save(self, path: str | Path) -> None:
@@ -316,6 +321,8 @@ def check_rows(path: str, rows: int) -> None:
 def _numeric(path: str, name: str, raw: pd.Series) -> np.ndarray:
     """Column ``raw`` (strings) as floats; UserError naming the first empty, non-numeric,
     non-finite or absurd (above :data:`MAX_ABS_VALUE` in magnitude) line."""
+    import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
     values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float)
     with np.errstate(invalid="ignore"):
         bad = np.flatnonzero(~(np.abs(values) <= MAX_ABS_VALUE))
@@ -352,6 +359,8 @@ def read_recording(
     ``t`` column it must agree with it (0.1 %). ``rename`` maps file names to new names before
     ``columns`` (new names) selects the channels to keep; ``None`` keeps every data column.
     """
+    import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
     path = str(path)
     if formats.is_other_format(path):
         table = formats.read_table(path)
@@ -438,6 +447,8 @@ def read_recording(
 
 def _read_csv(path: str) -> formats.Table:
     """The CSV as text columns, ``name [unit]`` headers split into names and units."""
+    import pandas as pd  # lazy: about 0.4 s of every command's start-up
+
     try:
         raw = pd.read_csv(
             path,

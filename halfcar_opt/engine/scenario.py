@@ -13,9 +13,9 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.engine.dampers import DamperLaw, is_passive, load_law
 from halfcar_opt.engine.excitation import (
@@ -33,6 +33,9 @@ from halfcar_opt.engine.sensitivity import sensitivity as run_sensitivity
 from halfcar_opt.engine.system import ClosedLoop
 from halfcar_opt.errors import UserError
 from halfcar_opt.limits import check_magnitude, check_samples
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 DEFAULT_DT = 1e-3
 DEFAULT_DURATION = 10.0
