@@ -202,7 +202,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_force(args: argparse.Namespace) -> int:
     """Run ``optimize force``."""
     import numpy as np
-    import pandas as pd
 
     from halfcar_opt.optimize.force import OptimizationFailed, force_problem
     from halfcar_opt.optimize.report import plot_forces
@@ -250,6 +249,8 @@ def run_force(args: argparse.Namespace) -> int:
     limits = ch.violations(sc.t, sol.Y)
     print("  limits: " + ("; ".join(limits) if limits else "all met"))
     if out:
+        import pandas as pd  # only for the CSV: about 0.4 s of start-up
+
         frame = pd.DataFrame({"t": sc.t, **{n: sol.Y[i] for i, n in enumerate(model.outputs)}})
         write_csv(
             out, frame, {"t": "s", **dict(zip(model.outputs, model.output_units, strict=True))}

@@ -5,14 +5,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from halfcar_opt.engine.dampers import DamperLaw
 from halfcar_opt.errors import UserError
 from halfcar_opt.plots.figures import save_figure, subplots
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def _save(fig: Any, path: str | Path) -> None:
