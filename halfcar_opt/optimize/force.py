@@ -294,9 +294,12 @@ class ForceOptimizer:
         )
         node_map, pair_map = node.map(N + 1), pair.map(N)
         pair_args = (W[:, :-1], W[:, 1:], x0, U[:, :-1], U[:, 1:], U0, Um, U1)
-        obj_n, C, _ = node_map(W, x0, U)
-        obj_p, D = pair_map(*pair_args)
-        f = ca.sum2(obj_n) + ca.sum2(obj_p)
+        _, C, _ = node_map(W, x0, U)
+        _, D = pair_map(*pair_args)
+        # the objective from functions of it alone: IPOPT's f evaluations skip the RK4 steps
+        obj_n = node.slice("force_node_objective", range(node.n_in()), [0]).map(N + 1)
+        obj_p = pair.slice("force_pair_objective", range(pair.n_in()), [0]).map(N)
+        f = ca.sum2(obj_n(W, x0, U)) + ca.sum2(obj_p(*pair_args))
         nc, nd = node.size1_out(1), pair.size1_out(1)
         ch = self.ch
         n_tr, n_ty = len(ch.travel), len(ch.tyre)
@@ -366,13 +369,15 @@ class ForceOptimizer:
         sigma = ca.SX.sym("sigma")
         lam_c, lam_d = ca.SX.sym("lam_c", nc), ca.SX.sym("lam_d", nd)
         node_args, pair_in = sym_n[1:], [zp, *sym_p[2:]]
-        node_d = _compiled(
-            ca.Function(
-                "force_node_derivatives",
-                [zn, *node_args],
-                [ca.gradient(obj_sn, zn), ca.jacobian(c_sn, zn)],
+        # gradient and Jacobian blocks apart: the gradient callback (twice as many calls as
+        # the Jacobian's) then evaluates no Jacobian
+        node_g, node_j = (
+            _compiled(ca.Function(f"force_node_{name}", [zn, *node_args], [expr])).map(N + 1)
+            for name, expr in (
+                ("gradient", ca.gradient(obj_sn, zn)),
+                ("jacobian", ca.jacobian(c_sn, zn)),
             )
-        ).map(N + 1)
+        )
         node_h = _compiled(
             ca.Function(
                 "force_node_hessian",
@@ -380,13 +385,13 @@ class ForceOptimizer:
                 [ca.hessian(sigma * obj_sn + ca.dot(lam_c, c_sn), zn)[0]],
             )
         ).map(N + 1)
-        pair_d = _compiled(
-            ca.Function(
-                "force_pair_derivatives",
-                pair_in,
-                [ca.gradient(obj_sp, zp), ca.jacobian(d_sp, zp)],
+        pair_g, pair_j = (
+            _compiled(ca.Function(f"force_pair_{name}", pair_in, [expr])).map(N)
+            for name, expr in (
+                ("gradient", ca.gradient(obj_sp, zp)),
+                ("jacobian", ca.jacobian(d_sp, zp)),
             )
-        ).map(N)
+        )
         pair_h = _compiled(
             ca.Function(
                 "force_pair_hessian",
@@ -398,8 +403,8 @@ class ForceOptimizer:
         Lam_d = ca.reshape(lam_g[: nd * N], nd, N)
         Lam_c = ca.reshape(lam_g[nd * N :], nc, N + 1)
         pair_w = ca.vertcat(W[:, :-1], W[:, 1:])
-        gn, jn = node_d(W, x0, U)
-        gp, jp = pair_d(pair_w, *pair_args[2:])
+        gn, jn = node_g(W, x0, U), node_j(W, x0, U)
+        gp, jp = pair_g(pair_w, *pair_args[2:]), pair_j(pair_w, *pair_args[2:])
         hn = node_h(W, x0, U, lam_f, Lam_c)
         hp = pair_h(pair_w, *pair_args[2:], lam_f, Lam_d)
         grad = (
