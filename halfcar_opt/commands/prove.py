@@ -10,10 +10,9 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``prove`` sub-command."""
-    from halfcar_opt.diagnose.prove_settings import Settings
+    from halfcar_opt.diagnose.prove_settings import DEFAULT as d
     from halfcar_opt.outputs import add_force_option
 
-    d = Settings()
     p = subparsers.add_parser(
         "prove",
         help="error-rate benchmark of diagnose on simulated records with concealed effects",
@@ -41,6 +40,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="sizes below the catalogue size, in multiples of the sensor noise, comma separated "
         f"('{','.join(f'{x:g}' for x in d.ladder)}'; 'none' for no ladder)",
     )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=None,
+        help=f"records per ladder rung and effect, each its own road and noise ({d.seeds})",
+    )
     p.add_argument("--pairs", type=int, default=None, help=f"records with two effects ({d.pairs})")
     p.add_argument("--no-forms", action="store_true", help="leave out the truth laws of other form")
     p.add_argument(
@@ -54,7 +59,27 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         action="store_true",
         help="the machinery on a few short records (a clean one, friction, a pair; < 2 min)",
     )
-    p.add_argument("--workers", type=int, default=2, help="parallel diagnoses")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="records run at once, one process each (default: HALFCAR_OPT_WORKERS, else the CPU "
+        "count, at most 4)",
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="MINUTES",
+        help="start a record only if it is expected to end within MINUTES of the start; the "
+        "records left out are listed and not scored (default: run every record)",
+    )
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the records per group and per rate with the 95 %% Wilson interval each "
+        "allows, then stop (nothing simulated or written)",
+    )
     add_force_option(p)
     p.set_defaults(func=run)
     return p
@@ -65,10 +90,10 @@ def settings_from(args: argparse.Namespace):
     from dataclasses import replace
 
     from halfcar_opt.diagnose.candidates import REGISTRY
-    from halfcar_opt.diagnose.prove_settings import QUICK, Settings
+    from halfcar_opt.diagnose.prove_settings import DEFAULT, QUICK
     from halfcar_opt.errors import UserError
 
-    s = QUICK if args.quick else Settings()
+    s = QUICK if args.quick else DEFAULT
     s = replace(s, seed=args.seed)
     if args.duration is not None:
         s = replace(s, duration=args.duration)
@@ -80,11 +105,11 @@ def settings_from(args: argparse.Namespace):
         )
     if args.seed < 0:
         raise UserError(f"--seed {args.seed}: expected an integer >= 0")
-    for opt in ("clean", "pairs"):
+    for opt, least in (("clean", 0), ("pairs", 0), ("seeds", 1)):
         n = getattr(args, opt)
         if n is not None:
-            if n < 0:
-                raise UserError(f"--{opt} {n}: expected an integer >= 0")
+            if n < least:
+                raise UserError(f"--{opt} {n}: expected an integer >= {least}")
             s = replace(s, **{opt: n})
     if args.ladder is not None:
         text = args.ladder.strip()
@@ -110,8 +135,10 @@ def settings_from(args: argparse.Namespace):
         s = replace(s, forms=False)
     if args.no_extras:
         s = replace(s, extras=False)
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: expected an integer >= 1")
+    if args.budget is not None and not args.budget > 0:
+        raise UserError(f"--budget {args.budget:g}: expected minutes > 0")
     return s
 
 
@@ -119,16 +146,25 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark."""
     from halfcar_opt.diagnose.prove import format_summary, plan
     from halfcar_opt.diagnose.prove import run as prove
+    from halfcar_opt.engine.parallel import workers
     from halfcar_opt.outputs import choose_folder
 
     settings = settings_from(args)
+    n_workers = args.workers or workers()
+    if args.plan:
+        from halfcar_opt.diagnose.prove import plan_table
+
+        print(plan_table(settings))
+        return 0
     out, note = choose_folder(args.out, "prove", args.overwrite)
     if note:
         print(note)
     print(
-        f"prove: {len(plan(settings))} records, {settings.duration:g} s at {settings.fs:g} Hz, {args.workers} worker(s)"
+        f"prove: {len(plan(settings))} records, {settings.duration:g} s at {settings.fs:g} Hz, "
+        f"{n_workers} worker(s)" + ("" if args.budget is None else f", budget {args.budget:g} min")
     )
-    summary = prove(out, settings, args.workers)
+    budget = None if args.budget is None else 60.0 * args.budget
+    summary = prove(out, settings, n_workers, budget_s=budget)
     print(format_summary(summary))
     figs = [out / "confusion.png"] + ([out / "detection.png"] if summary["curves"] else [])
     print(f"results: {out / 'prove.json'}, {', '.join(map(str, figs))}")
