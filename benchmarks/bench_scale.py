@@ -58,23 +58,37 @@ def study_argv(runs: int, out: Path, *extra: str, with_json: bool = True) -> lis
     ]
 
 
+#: A small launcher between this process and the measured one: Linux counts a child's peak RSS
+#: from its parent's size at fork (and keeps it across exec), and this process grows (a Dask client,
+#: the Parquet files it compares), so the measured command is forked from a bare interpreter that
+#: reports the command's own ``wait4`` figures on its last stderr line.
+LAUNCHER = (
+    "import os, subprocess, sys\n"
+    "p = subprocess.Popen(sys.argv[1:])\n"
+    "_, status, u = os.wait4(p.pid, 0)\n"
+    "sys.stderr.write(f'\\n{os.waitstatus_to_exitcode(status)} {u.ru_utime + u.ru_stime} {u.ru_maxrss}\\n')\n"
+)
+
+
 def measure(argv: list[str], env: dict[str, str]) -> dict:
     """Run ``argv``; wall [s], CPU [s] (its own and its children's), peak RSS [MiB], load."""
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out, err = proc.stdout.read(), proc.stderr.read()
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc = subprocess.run(
+        [sys.executable, "-S", "-c", LAUNCHER, *argv], cwd=ROOT, env=env, capture_output=True
+    )
     wall = time.perf_counter() - t0
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"{' '.join(argv)} failed:\n{out.decode()}\n{err.decode()}")
+    err = proc.stderr.decode()
+    code, cpu, maxrss = err.strip().splitlines()[-1].split()
+    if int(code) != 0 or proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} failed:\n{proc.stdout.decode()}\n{err}")
     return {
         "wall_s": wall,
-        "cpu_s": usage.ru_utime + usage.ru_stime,
-        "peak_rss_mib": usage.ru_maxrss / 1024,
+        "cpu_s": float(cpu),
+        "peak_rss_mib": int(maxrss) / 1024,
         "load_before": load0,
         "load_after": os.getloadavg()[0],
-        "stdout": out.decode().strip().splitlines()[0],
+        "stdout": proc.stdout.decode().strip().splitlines()[0],
     }
 
 
