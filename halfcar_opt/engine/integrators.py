@@ -326,14 +326,7 @@ class Simulator:
         The compiled ``rk4`` kernel does all runs in C (``threads`` parallel calls); other methods
         run one after another.
         """
-        m = self.model
-        P = np.atleast_2d(np.asarray(P, dtype=float))
-        speeds = np.array([self.forward_speed(v) for v in np.ravel(speeds)])
-        X0 = (
-            np.stack([m.x_equilibrium(p) for p in P])
-            if X0 is None
-            else np.atleast_2d(np.asarray(X0, float))
-        )
+        P, speeds, X0 = self._batch_arrays(P, speeds, X0)
         if not (P.shape[0] == speeds.size == X0.shape[0]):
             raise UserError(
                 f"run_batch: {P.shape[0]} parameter rows, {speeds.size} speeds and "
@@ -350,6 +343,20 @@ class Simulator:
             threads,
         )
         return [r for chunk in chunks for r in chunk]
+
+    def _batch_arrays(
+        self, P: np.ndarray, speeds: list[float] | np.ndarray, X0: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Parameter rows (n, np), forward speeds [m/s] (n,) and start states (n, nx; default
+        each row's rest state) of a batch of runs, as float arrays."""
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        speeds = np.array([self.forward_speed(v) for v in np.ravel(speeds)])
+        X0 = (
+            np.stack([self.model.x_equilibrium(p) for p in P])
+            if X0 is None
+            else np.atleast_2d(np.asarray(X0, float))
+        )
+        return P, speeds, X0
 
     def run_sums(
         self,
@@ -371,14 +378,7 @@ class Simulator:
                 f"run_sums needs the compiled engine kernel (rk4 or dp5 with a C compiler and "
                 f"laws with a C form); this simulator runs {self.method} without it"
             )
-        m = self.model
-        P = np.atleast_2d(np.asarray(P, dtype=float))
-        speeds = np.array([self.forward_speed(v) for v in np.ravel(speeds)])
-        X0 = (
-            np.stack([m.x_equilibrium(p) for p in P])
-            if X0 is None
-            else np.atleast_2d(np.asarray(X0, float))
-        )
+        P, speeds, X0 = self._batch_arrays(P, speeds, X0)
         return self._native.sums(P, speeds, X0, threads=threads, weighted=weighted, sos=sos)
 
     def _run_native(
