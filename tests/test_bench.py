@@ -114,3 +114,25 @@ def test_progress_lines_go_to_stdout_above_the_bar(capsys):
         step("case b")
     assert capsys.readouterr().out == "  case a: 1.00 ms\n"
     assert "2/2" in bar_out.getvalue() and "1.00 ms" not in bar_out.getvalue()
+
+
+def test_bar_off_a_terminal_needs_no_tqdm(monkeypatch, capsys):
+    """Off a terminal a bar is a silent counter: `derive --check` in CI needs no progress library,
+    and a Steps log line still reaches stdout."""
+    import io
+    import sys
+
+    import pytest
+
+    from halfcar_opt.engine import progress
+
+    monkeypatch.setitem(sys.modules, "tqdm", None)  # importing tqdm now fails
+    with progress.bar(3, "derive", "spec", file=io.StringIO()) as b:
+        b.update(2)
+        assert (b.n, b.total) == (2, 3)
+    with progress.Steps("bench", file=io.StringIO()) as steps:
+        steps("case 1", planned=2)
+        steps.write("case 1: 2.0 ms")
+    assert capsys.readouterr().out == "case 1: 2.0 ms\n"
+    with pytest.raises(ImportError):
+        progress.bar(1, "x", file=io.StringIO(), tty_only=False)

@@ -1,7 +1,8 @@
 """Progress bars with an ETA for long commands: tqdm on stderr, shown on a terminal only.
 
-``disable=None`` makes tqdm quiet when stderr is not a TTY (logs, CI, pipes), so logs get no
-carriage-return noise; on a terminal the bar shows the count, rate and remaining time.
+Off a terminal (logs, CI, pipes) a bar is a silent counter that never imports tqdm, so logs get
+no carriage-return noise and a command such as ``derive --check`` needs no progress library; on a
+terminal the bar shows the count, rate and remaining time.
 """
 
 from __future__ import annotations
@@ -24,20 +25,50 @@ def bar(
     delay: float = 0.0,
     tty_only: bool = True,
 ) -> Any:
-    """A tqdm bar on ``file`` (default stderr), None-disabled off a terminal (unless not
-    ``tty_only``) or when not ``enabled``; shown only once ``delay`` seconds [s] have passed."""
+    """A tqdm bar on ``file`` (default stderr), shown only once ``delay`` seconds [s] have passed;
+    a :class:`_Silent` counter off a terminal (unless not ``tty_only``) or when not ``enabled``."""
+    out = file or sys.stderr
+    if not enabled or (tty_only and not (hasattr(out, "isatty") and out.isatty())):
+        return _Silent(total)
     from tqdm import tqdm
 
     return tqdm(
         total=total,
         desc=desc,
         unit=unit,
-        file=file or sys.stderr,
-        disable=True if not enabled else (None if tty_only else False),
+        file=out,
         dynamic_ncols=True,
         mininterval=0.5,
         delay=delay,
     )
+
+
+class _Silent:
+    """The bar where none is drawn: it counts (``n``, ``total``) and prints :meth:`write`'s lines,
+    the part of tqdm's interface the commands use."""
+
+    def __init__(self, total: int | None) -> None:
+        self.total, self.n = total, 0
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+
+    def set_postfix_str(self, *args: Any, **kwargs: Any) -> None:
+        """Nothing to draw."""
+
+    set_description = refresh = set_postfix_str
+
+    def write(self, text: str, file: Any = None) -> None:
+        print(text, file=file or sys.stdout)
+
+    def close(self) -> None:
+        """Nothing to close."""
+
+    def __enter__(self) -> _Silent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class Steps:
